@@ -1,0 +1,29 @@
+"""casadical: kinematic calibration of serial robots in product-of-exponentials form."""
+
+from casadical.errors import CalibrationError
+from casadical.io import load_measurements, load_robot, save_measurements, save_robot
+from casadical.measurements import Measurements, NoiseModel, sample_configurations, simulate
+from casadical.metrics import pose_errors, residual_stats
+from casadical.model import Joint, Relation, Robot
+from casadical.relations import project_onto_relations, relation_errors
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "CalibrationError",
+    "Joint",
+    "Measurements",
+    "NoiseModel",
+    "Relation",
+    "Robot",
+    "load_measurements",
+    "load_robot",
+    "pose_errors",
+    "project_onto_relations",
+    "relation_errors",
+    "residual_stats",
+    "sample_configurations",
+    "save_measurements",
+    "save_robot",
+    "simulate",
+]

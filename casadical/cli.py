@@ -1,0 +1,200 @@
+"""The ``casadical`` command line: a thin layer over the library.
+
+Every command exits non-zero with a one-line message on bad input, and with ``--json``
+the JSON object is the only thing on stdout (warnings go to stderr).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import warnings
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+
+from casadical.errors import CalibrationError
+
+
+def _emit(obj: dict[str, Any], as_json: bool, text: Callable[[dict[str, Any]], str]) -> None:
+    if as_json:
+        print(json.dumps(obj, indent=2, default=float))
+    else:
+        print(text(obj))
+
+
+def _rng(seed: int) -> np.random.Generator:
+    return np.random.default_rng(seed)
+
+
+# ---------------------------------------------------------------------------- show
+
+
+def cmd_show(args: argparse.Namespace) -> None:
+    from casadical.io.models import load_robot, model_report
+
+    robot = load_robot(args.robot)
+    rep = model_report(robot)
+
+    def text(r: dict[str, Any]) -> str:
+        out = [f"{args.robot}: {r['name'] or '(unnamed)'}, {len(r['joints'])} joints"]
+        out.append(f"{'#':>2} {'type':<9} {'twist (v mm, omega)':<72} range")
+        for j in r["joints"]:
+            tw = " ".join(f"{x:10.4f}" for x in j["twist"])
+            out.append(f"{j['index']:>2} {j['type']:<9} {tw}  [{j['range'][0]:.4g}, {j['range'][1]:.4g}]")
+        out.append("tool at home:")
+        out += ["   " + " ".join(f"{x:11.4f}" for x in row) for row in r["tool"][:3]]
+        C = np.array(r["transmission"])
+        if not np.array_equal(C, np.eye(C.shape[0])):
+            out.append("transmission (joint = C @ motor):")
+            out += ["   " + " ".join(f"{x:11.6g}" for x in row) for row in C]
+        worst_norm = max(j["norm_error"] for j in r["joints"])
+        worst_pitch = max(j["pitch_error_mm"] for j in r["joints"])
+        out.append(f"joints: unit norms within {worst_norm:.2g}, pitches within {worst_pitch:.2g} mm")
+        tol = r["tolerance"]
+        out.append(f"relations (tolerance {math.degrees(tol['angle_rad']):.2g} deg, {tol['distance_mm']:.2g} mm):")
+        for rel in r["relations"]:
+            state = "kept" if rel["kept"] else "BROKEN"
+            out.append(
+                f"   {rel['relation']:<28} angle {rel['angle_deg']:.3g} deg, "
+                f"distance {rel['distance_mm']:.3g} mm  {state}"
+            )
+        if not r["relations"]:
+            out.append("   (none declared)")
+        return "\n".join(out)
+
+    _emit(rep, args.json, text)
+
+
+# ------------------------------------------------------------------------ simulate
+
+
+def cmd_simulate(args: argparse.Namespace) -> None:
+    from casadical.io import load_robot, save_measurements
+    from casadical.measurements import NoiseModel, sample_configurations, simulate
+
+    robot = load_robot(args.robot)
+    if args.poses < 1:
+        raise CalibrationError(f"--poses: expected at least 1, got {args.poses}")
+    rng = _rng(args.seed)
+    motor = sample_configurations(robot, args.poses, rng)
+    data = simulate(robot, motor, NoiseModel(args.noise_position, args.noise_orientation), rng)
+    if args.position_only:
+        data = type(data)(data.motor, data.position, data.rotation, np.zeros(data.n_poses, bool))
+    save_measurements(data, args.output)
+    print(f"wrote {args.poses} poses to {args.output}", file=sys.stderr)
+
+
+# -------------------------------------------------------------------------- verify
+
+
+def cmd_verify(args: argparse.Namespace) -> None:
+    from casadical.io import load_robot
+    from casadical.measurements import sample_configurations
+    from casadical.metrics import pose_errors
+
+    actual, model = load_robot(args.actual), load_robot(args.model)
+    if actual.n != model.n:
+        raise CalibrationError(f"{args.model}: {model.n} joints, {args.actual} has {actual.n}")
+    if args.poses < 1:
+        raise CalibrationError(f"--poses: expected at least 1, got {args.poses}")
+    motor = sample_configurations(actual, args.poses, _rng(args.seed))
+    e = pose_errors(actual, model, motor)
+    rep = {"poses": args.poses, "max_mm": float(e.max()), "mean_mm": float(e.mean())}
+    _emit(rep, args.json, lambda r: f"{r['poses']} poses: max error {r['max_mm']:.6g} mm, mean {r['mean_mm']:.6g} mm")
+
+
+# ----------------------------------------------------------------------- residuals
+
+
+def cmd_residuals(args: argparse.Namespace) -> None:
+    from casadical.io import load_measurements, load_robot
+    from casadical.metrics import residual_stats
+
+    model = load_robot(args.model)
+    data = load_measurements(args.data, model.n)
+    s = residual_stats(model, data)
+    rep = {
+        "poses": s.poses,
+        "rms_position_mm": s.rms_position_mm,
+        "max_position_mm": s.max_position_mm,
+        "rms_orientation_rad": s.rms_orientation_rad,
+        "max_orientation_rad": s.max_orientation_rad,
+    }
+    _emit(
+        rep,
+        args.json,
+        lambda r: (
+            f"{r['poses']} poses: position rms {r['rms_position_mm']:.6g} mm, max {r['max_position_mm']:.6g} mm; "
+            f"orientation rms {r['rms_orientation_rad']:.6g} rad, max {r['max_orientation_rad']:.6g} rad"
+        ),
+    )
+
+
+# -------------------------------------------------------------------------- parser
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="casadical", description="Kinematic calibration of serial robots (POE).")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("show", help="joints, tool, ranges, relations and how well the geometry keeps them")
+    s.add_argument("robot")
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(func=cmd_show)
+
+    s = sub.add_parser("simulate", help="simulate a measurement file from a model")
+    s.add_argument("robot")
+    s.add_argument("--poses", type=int, default=100)
+    s.add_argument("--noise-position", type=float, default=0.02, metavar="MM")
+    s.add_argument("--noise-orientation", type=float, default=0.0002, metavar="RAD")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--position-only", action="store_true", help="leave the quaternion cells empty")
+    s.add_argument("--output", required=True)
+    s.set_defaults(func=cmd_simulate)
+
+    s = sub.add_parser("verify", help="the paper's error metric between two models over random poses")
+    s.add_argument("actual")
+    s.add_argument("model")
+    s.add_argument("--poses", type=int, default=500)
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(func=cmd_verify)
+
+    s = sub.add_parser("residuals", help="how far a model is from measured poses")
+    s.add_argument("model")
+    s.add_argument("data")
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(func=cmd_residuals)
+
+    for register in _EXTRA_COMMANDS:
+        register(sub)
+    return p
+
+
+# Later floors (identify, calibrate, study) add their subcommands here.
+_EXTRA_COMMANDS: list[Callable[[Any], None]] = []
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``casadical`` console script."""
+    args = build_parser().parse_args(argv)
+    with warnings.catch_warnings():
+        warnings.simplefilter("always")
+        warnings.showwarning = lambda m, c, f, lineno, file=None, line=None: print(f"warning: {m}", file=sys.stderr)
+        try:
+            args.func(args)
+        except CalibrationError as e:
+            print(f"casadical {args.command}: error: {e}", file=sys.stderr)
+            return 2
+        except KeyboardInterrupt:
+            print(f"casadical {args.command}: interrupted", file=sys.stderr)
+            return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,426 @@
+"""Robot model files (TOML): load with validation, save so that the file loads back equal.
+
+The schema is documented in the README. Every error names the file, the key path and
+what is wrong, e.g. ``robot.toml: joints[2].twist: expected 6 numbers, got 5``.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+import warnings
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from casadical.errors import CalibrationError
+from casadical.lie import rotation_from_rotvec, transform_from_twist, twist_from_line
+from casadical.model import JOINT_TYPES, RELATION_KINDS, Joint, Relation, Robot
+from casadical.relations import joint_errors, relation_errors, validate_relations
+
+_TOP_KEYS = {"name", "units", "tool", "joints", "dh", "transmission", "relations", "tolerance", "source"}
+_LENGTH = {"mm": 1.0, "m": 1000.0}
+_ANGLE = {"rad": 1.0, "deg": math.pi / 180}
+
+
+class RelationWarning(UserWarning):
+    """A model file's geometry breaks one of its declared relations."""
+
+
+class _Reader:
+    """Typed access to a parsed TOML document with key paths in every error."""
+
+    def __init__(self, source: str) -> None:
+        self.source = source
+
+    def fail(self, key: str, problem: str) -> CalibrationError:
+        return CalibrationError(f"{self.source}: {key}: {problem}")
+
+    def table(self, doc: Any, key: str) -> Mapping[str, Any]:
+        if not isinstance(doc, Mapping):
+            raise self.fail(key, f"expected a table, got {type(doc).__name__}")
+        return doc
+
+    def keys(self, doc: Mapping[str, Any], key: str, allowed: set[str]) -> None:
+        for k in doc:
+            if k not in allowed:
+                raise self.fail(f"{key}.{k}" if key else k, f"unknown key (allowed: {', '.join(sorted(allowed))})")
+
+    def number(self, value: Any, key: str) -> float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise self.fail(key, f"expected a number, got {value!r}")
+        if not math.isfinite(value):
+            raise self.fail(key, f"expected a finite number, got {value!r}")
+        return float(value)
+
+    def vector(self, value: Any, key: str, size: int) -> np.ndarray:
+        if not isinstance(value, list):
+            raise self.fail(key, f"expected a list of {size} numbers, got {value!r}")
+        if len(value) != size:
+            raise self.fail(key, f"expected {size} numbers, got {len(value)}")
+        return np.array([self.number(v, f"{key}[{i}]") for i, v in enumerate(value)])
+
+    def string(self, value: Any, key: str, choices: tuple[str, ...] | None = None) -> str:
+        if not isinstance(value, str):
+            raise self.fail(key, f"expected a string, got {value!r}")
+        if choices is not None and value not in choices:
+            raise self.fail(key, f"unknown value {value!r} (expected one of: {', '.join(choices)})")
+        return value
+
+
+def _rot(axis: str, angle: float) -> np.ndarray:
+    c, s = math.cos(angle), math.sin(angle)
+    T = np.eye(4)
+    i, j = {"x": (1, 2), "z": (0, 1)}[axis]
+    T[i, i], T[i, j], T[j, i], T[j, j] = c, -s, s, c
+    return T
+
+
+def _trans(axis: str, dist: float) -> np.ndarray:
+    T = np.eye(4)
+    T["xyz".index(axis), 3] = dist
+    return T
+
+
+def _frame(rd: _Reader, doc: Mapping[str, Any], key: str, L: float, A: float) -> np.ndarray:
+    """A rigid transform from ``twist``, ``matrix`` or ``translation`` + ``rotvec``."""
+    rd.keys(doc, key, {"twist", "matrix", "translation", "rotvec"})
+    if "twist" in doc:
+        if len(doc) > 1:
+            raise rd.fail(key, "give either twist, or translation/rotvec, or matrix")
+        t = rd.vector(doc["twist"], f"{key}.twist", 6)
+        return transform_from_twist(np.concatenate([t[:3] * L, t[3:]]))
+    if "matrix" in doc:
+        m = doc["matrix"]
+        if not isinstance(m, list) or len(m) != 4:
+            raise rd.fail(f"{key}.matrix", "expected 4 rows of 4 numbers")
+        T = np.array([rd.vector(r, f"{key}.matrix[{i}]", 4) for i, r in enumerate(m)])
+        R = T[:3, :3]
+        if np.abs(R.T @ R - np.eye(3)).max() > 1e-9 or np.abs(T[3] - [0, 0, 0, 1]).max() > 0:
+            raise rd.fail(
+                f"{key}.matrix", "not a rigid transform (rotation not orthonormal to 1e-9, or last row not 0 0 0 1)"
+            )
+        T[:3, 3] *= L
+        return T
+    T = np.eye(4)
+    if "translation" in doc:
+        T[:3, 3] = rd.vector(doc["translation"], f"{key}.translation", 3) * L
+    if "rotvec" in doc:
+        T[:3, :3] = rotation_from_rotvec(rd.vector(doc["rotvec"], f"{key}.rotvec", 3) * A)
+    return T
+
+
+def _joint_range(rd: _Reader, doc: Mapping[str, Any], key: str, kind: str, L: float, A: float) -> tuple[float, float]:
+    if "range" not in doc:
+        return (-math.pi, math.pi) if kind != "prismatic" else (0.0, 100.0)
+    r = rd.vector(doc["range"], f"{key}.range", 2) * (L if kind == "prismatic" else A)
+    if r[0] >= r[1]:
+        raise rd.fail(f"{key}.range", f"lower limit {r[0]} is not below upper limit {r[1]}")
+    return float(r[0]), float(r[1])
+
+
+def _joints_from_list(rd: _Reader, items: Any, L: float, A: float) -> list[Joint]:
+    if not isinstance(items, list) or not items:
+        raise rd.fail("joints", "expected a non-empty array of tables [[joints]]")
+    out = []
+    for i, doc in enumerate(items):
+        key = f"joints[{i}]"
+        rd.table(doc, key)
+        rd.keys(doc, key, {"type", "twist", "direction", "point", "pitch", "range", "name"})
+        if "type" not in doc:
+            raise rd.fail(key, "missing key 'type'")
+        kind = rd.string(doc["type"], f"{key}.type", JOINT_TYPES)
+        if "twist" in doc and ("direction" in doc or "point" in doc):
+            raise rd.fail(key, "give either twist or direction/point, not both")
+        pitch = rd.number(doc.get("pitch", 0.0), f"{key}.pitch") * L
+        if "pitch" in doc and kind != "screw":
+            raise rd.fail(f"{key}.pitch", f"only a screw joint has a pitch, this one is {kind}")
+        if "twist" in doc:
+            t = rd.vector(doc["twist"], f"{key}.twist", 6)
+            t = np.concatenate([t[:3] * (L if kind != "prismatic" else 1.0), t[3:]])
+            if kind == "screw" and "pitch" not in doc:
+                pitch = float(np.dot(t[3:], t[:3]) / np.dot(t[3:], t[3:]))
+        elif "direction" in doc:
+            d = rd.vector(doc["direction"], f"{key}.direction", 3)
+            if np.linalg.norm(d) == 0:
+                raise rd.fail(f"{key}.direction", "is the zero vector")
+            if kind == "prismatic":
+                if "point" in doc:
+                    raise rd.fail(f"{key}.point", "a prismatic joint has a direction only")
+                t = np.concatenate([d / np.linalg.norm(d), np.zeros(3)])
+            else:
+                if "point" not in doc:
+                    raise rd.fail(key, "a rotational joint given by direction needs a point")
+                q = rd.vector(doc["point"], f"{key}.point", 3) * L
+                t = twist_from_line(d, q, pitch)
+        else:
+            raise rd.fail(key, "missing 'twist' (or 'direction' and 'point')")
+        out.append(
+            _valid_joint(rd, key, kind, t, pitch, _joint_range(rd, doc, key, kind, L, A), str(doc.get("name", "")))
+        )
+    return out
+
+
+def _valid_joint(
+    rd: _Reader, key: str, kind: str, t: np.ndarray, pitch: float, rng: tuple[float, float], name: str
+) -> Joint:
+    """Make ``t`` a valid joint of its type: unit direction and the stated pitch.
+
+    Printed tables are rounded, so small departures are corrected; large ones are errors.
+    """
+    v, w = t[:3], t[3:]
+    if kind == "prismatic":
+        if np.linalg.norm(w) > 1e-12:
+            raise rd.fail(f"{key}.twist", "a prismatic joint has omega = 0")
+        if abs(np.linalg.norm(v) - 1) > 1e-2:
+            raise rd.fail(f"{key}.twist", f"direction norm {np.linalg.norm(v):.6g} is not 1")
+        nv = np.linalg.norm(v)
+        return Joint("prismatic", np.concatenate([v if abs(nv - 1) < 1e-12 else v / nv, np.zeros(3)]), rng, 0.0, name)
+    nw = np.linalg.norm(w)
+    if abs(nw - 1) < 1e-12 and abs(np.dot(w, v) - pitch) < 1e-12 * max(1.0, np.linalg.norm(v)):
+        return Joint(kind, t.copy(), rng, pitch, name)  # type: ignore[arg-type]  # already valid
+    if abs(nw - 1) > 1e-2:
+        raise rd.fail(f"{key}.twist", f"omega has norm {nw:.6g}, expected 1")
+    wu = w / nw
+    # NOTES.md: omega normalised, its component along omega removed from v
+    m = v - np.dot(v, wu) * wu
+    if kind == "revolute" and abs(np.dot(wu, v)) > 1e-4 * max(1.0, np.linalg.norm(v)):
+        raise rd.fail(
+            f"{key}.twist",
+            f"omega.v = {np.dot(wu, v):.6g}: not a revolute joint (declare it a screw joint with that pitch)",
+        )
+    return Joint(kind, np.concatenate([m + pitch * wu, wu]), rng, pitch, name)  # type: ignore[arg-type]
+
+
+def _joints_from_dh(rd: _Reader, doc: Any, L: float, A: float) -> tuple[list[Joint], np.ndarray]:
+    rd.table(doc, "dh")
+    rd.keys(doc, "dh", {"convention", "joints", "tool"})
+    conv = rd.string(doc.get("convention", "standard"), "dh.convention", ("standard", "modified"))
+    rows = doc.get("joints")
+    if not isinstance(rows, list) or not rows:
+        raise rd.fail("dh.joints", "expected a non-empty array of tables [[dh.joints]]")
+    F = np.eye(4)
+    joints = []
+    for i, row in enumerate(rows):
+        key = f"dh.joints[{i}]"
+        rd.table(row, key)
+        rd.keys(row, key, {"type", "a", "alpha", "d", "theta", "range", "name"})
+        kind = rd.string(row.get("type", "revolute"), f"{key}.type", ("revolute", "prismatic"))
+        a = rd.number(row.get("a", 0.0), f"{key}.a") * L
+        alpha = rd.number(row.get("alpha", 0.0), f"{key}.alpha") * A
+        d = rd.number(row.get("d", 0.0), f"{key}.d") * L
+        theta = rd.number(row.get("theta", 0.0), f"{key}.theta") * A
+        if conv == "modified":
+            F = F @ _rot("x", alpha) @ _trans("x", a)
+        z, o = F[:3, 2], F[:3, 3]
+        t = np.concatenate([z, np.zeros(3)]) if kind == "prismatic" else twist_from_line(z, o)
+        joints.append(Joint(kind, t, _joint_range(rd, row, key, kind, L, A), 0.0, str(row.get("name", ""))))  # type: ignore[arg-type]
+        F = F @ _rot("z", theta) @ _trans("z", d)
+        if conv == "standard":
+            F = F @ _trans("x", a) @ _rot("x", alpha)
+    tool = F @ (_frame(rd, rd.table(doc["tool"], "dh.tool"), "dh.tool", L, A) if "tool" in doc else np.eye(4))
+    return joints, tool
+
+
+def _transmission(rd: _Reader, doc: Any, n: int) -> np.ndarray:
+    rd.table(doc, "transmission")
+    rd.keys(doc, "transmission", {"ratios", "coupling"})
+    C = np.eye(n)
+    if "ratios" in doc:
+        r = rd.vector(doc["ratios"], "transmission.ratios", n)
+        if np.any(r == 0):
+            raise rd.fail("transmission.ratios", "a reduction ratio is 0")
+        C[np.arange(n), np.arange(n)] = r
+    for k, c in enumerate(doc.get("coupling", [])):
+        key = f"transmission.coupling[{k}]"
+        rd.table(c, key)
+        rd.keys(c, key, {"joint", "motor", "value"})
+        for f in ("joint", "motor", "value"):
+            if f not in c:
+                raise rd.fail(key, f"missing key '{f}'")
+        i, j = (int(rd.number(c[f], f"{key}.{f}")) for f in ("joint", "motor"))
+        for f, v in (("joint", i), ("motor", j)):
+            if not 1 <= v <= n:
+                raise rd.fail(f"{key}.{f}", f"{v} is not a joint of this {n}-joint robot")
+        if i == j:
+            raise rd.fail(key, "joint and motor are the same: that is a ratio")
+        C[i - 1, j - 1] = rd.number(c["value"], f"{key}.value")
+    return C
+
+
+def _relations(rd: _Reader, items: Any, n: int) -> list[Relation]:
+    if not isinstance(items, list):
+        raise rd.fail("relations", "expected an array of tables [[relations]]")
+    out = []
+    for k, doc in enumerate(items):
+        key = f"relations[{k}]"
+        rd.table(doc, key)
+        rd.keys(doc, key, {"kind", "joints"})
+        for f in ("kind", "joints"):
+            if f not in doc:
+                raise rd.fail(key, f"missing key '{f}'")
+        kind = rd.string(doc["kind"], f"{key}.kind", tuple(RELATION_KINDS))
+        js = doc["joints"]
+        if not isinstance(js, list) or not all(isinstance(j, int) and not isinstance(j, bool) for j in js):
+            raise rd.fail(f"{key}.joints", f"expected a list of joint numbers, got {js!r}")
+        lo, hi = RELATION_KINDS[kind]
+        if len(js) < lo or (hi is not None and len(js) > hi):
+            want = f"{lo}" if lo == hi else f"at least {lo}"
+            raise rd.fail(f"{key}.joints", f"{kind} ties {want} joints, got {len(js)}")
+        for j in js:
+            if not 1 <= j <= n:
+                raise rd.fail(f"{key}.joints", f"joint {j} does not exist (the robot has {n} joints)")
+        out.append(Relation(kind, tuple(j - 1 for j in js)))  # type: ignore[arg-type]
+    return out
+
+
+def parse_robot(doc: Mapping[str, Any], source: str = "<model>") -> Robot:
+    """Build a :class:`Robot` from a parsed TOML document; ``source`` names it in errors."""
+    rd = _Reader(source)
+    rd.keys(doc, "", _TOP_KEYS)
+    units = rd.table(doc.get("units", {}), "units")
+    rd.keys(units, "units", {"length", "angle"})
+    L = _LENGTH[rd.string(units.get("length", "mm"), "units.length", tuple(_LENGTH))]
+    A = _ANGLE[rd.string(units.get("angle", "rad"), "units.angle", tuple(_ANGLE))]
+    if ("joints" in doc) == ("dh" in doc):
+        raise rd.fail("joints", "give the joints either as [[joints]] or as a [dh] table, exactly one")
+    if "dh" in doc:
+        joints, tool = _joints_from_dh(rd, doc["dh"], L, A)
+        if "tool" in doc:
+            raise rd.fail("tool", "with a [dh] table the tool goes in [dh.tool], relative to the last frame")
+    else:
+        joints = _joints_from_list(rd, doc["joints"], L, A)
+        if "tool" not in doc:
+            raise rd.fail("tool", "missing table [tool]")
+        tool = _frame(rd, rd.table(doc["tool"], "tool"), "tool", L, A)
+    n = len(joints)
+    C = _transmission(rd, doc["transmission"], n) if "transmission" in doc else np.eye(n)
+    rels = _relations(rd, doc.get("relations", []), n)
+    tol = rd.table(doc.get("tolerance", {}), "tolerance")
+    rd.keys(tol, "tolerance", {"angle", "distance"})
+    tolerance = (
+        rd.number(tol.get("angle", 1e-6), "tolerance.angle") * A,
+        rd.number(tol.get("distance", 1e-4), "tolerance.distance") * L,
+    )
+    name = rd.string(doc.get("name", ""), "name")
+    robot = Robot(tuple(joints), tool, C, tuple(rels), name, tolerance)
+    try:
+        validate_relations(robot)
+    except CalibrationError as e:
+        raise CalibrationError(f"{source}: {e}") from None
+    return robot
+
+
+def broken_relations(robot: Robot) -> list[str]:
+    """One line per declared relation that the geometry breaks beyond the tolerance."""
+    lines = []
+    for err in relation_errors(robot):
+        if err.broken(robot.relation_tolerance):
+            lines.append(
+                f"{err.relation.label()} is off by {math.degrees(err.angle_rad):.3g} deg and {err.distance_mm:.3g} mm"
+            )
+    return lines
+
+
+def load_robot(path: str | Path) -> Robot:
+    """Load and validate a model file; warn (:class:`RelationWarning`) for broken relations."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as e:
+        raise CalibrationError(f"{p}: cannot read: {e.strerror}") from None
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise CalibrationError(f"{p}: not valid TOML: {e}") from None
+    robot = parse_robot(doc, str(p))
+    for line in broken_relations(robot):
+        warnings.warn(f"{p}: {line}", RelationWarning, stacklevel=2)
+    return robot
+
+
+def _fmt(x: float) -> str:
+    return repr(float(x))
+
+
+def _vec(xs: np.ndarray) -> str:
+    return "[" + ", ".join(_fmt(x) for x in xs) + "]"
+
+
+def robot_to_toml(robot: Robot, header: str = "") -> str:
+    """TOML text of a robot in twist form (mm, rad), full precision."""
+    lines = [f"# {line}" for line in header.splitlines()]
+    lines += [f"name = {robot.name!r}".replace("'", '"'), 'units = { length = "mm", angle = "rad" }', ""]
+    T = robot.tool
+    lines += ["[tool]", f"matrix = [{', '.join(_vec(r) for r in T)}]", ""]
+    for j in robot.joints:
+        lines.append("[[joints]]")
+        if j.name:
+            lines.append(f'name = "{j.name}"')
+        lines.append(f'type = "{j.type}"')
+        lines.append(f"twist = {_vec(j.twist)}")
+        if j.type == "screw":
+            lines.append(f"pitch = {_fmt(j.pitch)}")
+        lines.append(f"range = {_vec(np.array(j.range))}")
+        lines.append("")
+    C = robot.transmission
+    if not np.array_equal(C, np.eye(robot.n)):
+        lines += ["[transmission]", f"ratios = {_vec(np.diag(C))}"]
+        for i, k in robot.couplings:
+            lines += ["[[transmission.coupling]]", f"joint = {i + 1}", f"motor = {k + 1}", f"value = {_fmt(C[i, k])}"]
+        lines.append("")
+    lines += [
+        "[tolerance]",
+        f"angle = {_fmt(robot.relation_tolerance[0])}",
+        f"distance = {_fmt(robot.relation_tolerance[1])}",
+        "",
+    ]
+    for rel in robot.relations:
+        lines += [
+            "[[relations]]",
+            f'kind = "{rel.kind}"',
+            f"joints = [{', '.join(str(j + 1) for j in rel.joints)}]",
+            "",
+        ]
+    return "\n".join(lines)
+
+
+def save_robot(robot: Robot, path: str | Path, header: str = "") -> None:
+    """Write a model file that :func:`load_robot` reads back to the same robot."""
+    Path(path).write_text(robot_to_toml(robot, header), encoding="utf-8")
+
+
+def model_report(robot: Robot) -> dict[str, Any]:
+    """Everything ``casadical show`` prints, as plain data."""
+    rel = relation_errors(robot)
+    je = joint_errors(robot)
+    return {
+        "name": robot.name,
+        "joints": [
+            {
+                "index": i + 1,
+                "name": j.name,
+                "type": j.type,
+                "twist": j.twist.tolist(),
+                "pitch": j.pitch,
+                "range": list(j.range),
+                "norm_error": je[i].norm_error,
+                "pitch_error_mm": je[i].pitch_error_mm,
+            }
+            for i, j in enumerate(robot.joints)
+        ],
+        "tool": robot.tool.tolist(),
+        "transmission": robot.transmission.tolist(),
+        "relations": [
+            {
+                "relation": e.relation.label(),
+                "angle_deg": math.degrees(e.angle_rad),
+                "distance_mm": e.distance_mm,
+                "kept": not e.broken(robot.relation_tolerance),
+            }
+            for e in rel
+        ],
+        "tolerance": {"angle_rad": robot.relation_tolerance[0], "distance_mm": robot.relation_tolerance[1]},
+    }

@@ -1,0 +1,255 @@
+"""SE(3) and screw algebra in numpy, batched over leading axes.
+
+Twists are ordered ``xi = (v, omega)`` (Murray, Li and Sastry), lengths in mm and angles
+in rad. Every function accepts arrays with any number of leading batch axes: a twist is
+``(..., 6)``, a transform ``(..., 4, 4)``, an Adjoint ``(..., 6, 6)``. The CasADi twins in
+:mod:`casadical.symbolic` have the same names and compute the same formulas.
+
+Small-angle coefficients switch to their Taylor series below ``SERIES_BELOW`` rad, where
+the closed forms lose digits to cancellation; both branches agree to machine precision at
+the switch.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+SERIES_BELOW = 1e-2
+"""Angle (rad) under which the exp/log coefficients are evaluated by their series."""
+
+# Above this angle (rad) the rotation axis is taken from the symmetric part of R, since
+# the skew part (sin theta * axis) vanishes at pi.
+_NEAR_PI = 3.0
+
+FloatArray = NDArray[np.float64]
+
+
+def so3_hat(omega: ArrayLike) -> FloatArray:
+    """Skew-symmetric matrix of a 3-vector.
+
+    Parameters
+    ----------
+    omega : array_like, shape (..., 3)
+
+    Returns
+    -------
+    W : ndarray, shape (..., 3, 3)
+        ``W @ x == cross(omega, x)``.
+    """
+    w = np.asarray(omega, dtype=float)
+    z = np.zeros(w.shape[:-1])
+    x, y, zz = w[..., 0], w[..., 1], w[..., 2]
+    return np.stack([np.stack([z, -zz, y], -1), np.stack([zz, z, -x], -1), np.stack([-y, x, z], -1)], -2)
+
+
+def so3_vee(W: ArrayLike) -> FloatArray:
+    """Inverse of :func:`so3_hat` (reads the skew part of ``W``), shape (..., 3)."""
+    m = np.asarray(W, dtype=float)
+    return 0.5 * np.stack(
+        [m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1]],
+        -1,
+    )
+
+
+def se3_hat(xi: ArrayLike) -> FloatArray:
+    """4x4 matrix of a twist ``xi = (v, omega)``, shape (..., 4, 4)."""
+    t = np.asarray(xi, dtype=float)
+    out = np.zeros(t.shape[:-1] + (4, 4))
+    out[..., :3, :3] = so3_hat(t[..., 3:])
+    out[..., :3, 3] = t[..., :3]
+    return out
+
+
+def se3_vee(X: ArrayLike) -> FloatArray:
+    """Inverse of :func:`se3_hat`, shape (..., 6)."""
+    m = np.asarray(X, dtype=float)
+    return np.concatenate([m[..., :3, 3], so3_vee(m[..., :3, :3])], -1)
+
+
+def _coefficients(theta: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """``sin(t)/t``, ``(1-cos t)/t^2``, ``(t-sin t)/t^3`` with series near 0."""
+    small = theta < SERIES_BELOW
+    t = np.where(small, 1.0, theta)
+    t2 = theta * theta
+    a = np.where(small, 1 - t2 / 6 * (1 - t2 / 20 * (1 - t2 / 42)), np.sin(t) / t)
+    b = np.where(small, 0.5 - t2 / 24 * (1 - t2 / 30 * (1 - t2 / 56)), 2 * np.sin(t / 2) ** 2 / t**2)
+    c = np.where(small, 1 / 6 - t2 / 120 * (1 - t2 / 42 * (1 - t2 / 72)), (t - np.sin(t)) / t**3)
+    return a, b, c
+
+
+def rotation_from_rotvec(omega: ArrayLike) -> FloatArray:
+    """Rodrigues' formula ``exp(omega^)``, shape (..., 3, 3)."""
+    w = np.asarray(omega, dtype=float)
+    theta = np.linalg.norm(w, axis=-1)
+    a, b, _ = _coefficients(theta)
+    W = so3_hat(w)
+    return np.eye(3) + a[..., None, None] * W + b[..., None, None] * (W @ W)
+
+
+def transform_from_twist(xi: ArrayLike) -> FloatArray:
+    """Exponential ``exp(xi^)`` of a twist ``xi = (v, omega)``, shape (..., 4, 4).
+
+    ``p = (I + b W + c W^2) v`` with ``b = (1-cos t)/t^2``, ``c = (t-sin t)/t^3``; a pure
+    translation (``omega = 0``) gives ``p = v``.
+    """
+    t = np.asarray(xi, dtype=float)
+    w = t[..., 3:]
+    theta = np.linalg.norm(w, axis=-1)
+    a, b, c = _coefficients(theta)
+    W = so3_hat(w)
+    W2 = W @ W
+    out = np.zeros(t.shape[:-1] + (4, 4))
+    out[..., :3, :3] = np.eye(3) + a[..., None, None] * W + b[..., None, None] * W2
+    V = np.eye(3) + b[..., None, None] * W + c[..., None, None] * W2
+    out[..., :3, 3] = np.einsum("...ij,...j->...i", V, t[..., :3])
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def rotvec_from_rotation(R: ArrayLike) -> FloatArray:
+    """Logarithm of a rotation matrix, the rotation vector with angle in [0, pi].
+
+    Stable at angle 0 (series for ``t/sin t``) and near pi (axis from the symmetric part).
+    """
+    m = np.asarray(R, dtype=float)
+    s = so3_vee(m)
+    cos_t = np.clip((np.trace(m, axis1=-2, axis2=-1) - 1) / 2, -1.0, 1.0)
+    sin_t = np.linalg.norm(s, axis=-1)
+    theta = np.arctan2(sin_t, cos_t)
+    small = theta < SERIES_BELOW
+    t2 = theta * theta
+    ratio = np.where(small, 1 + t2 / 6 * (1 + 7 * t2 / 60), theta / np.where(small, 1.0, np.sin(theta)))
+    w = ratio[..., None] * s
+    near_pi = theta > _NEAR_PI
+    if np.any(near_pi):
+        sym = 0.5 * (m + np.swapaxes(m, -1, -2))
+        kk = (sym - cos_t[..., None, None] * np.eye(3)) / (1 - cos_t)[..., None, None]
+        diag = np.diagonal(kk, axis1=-2, axis2=-1)
+        j = np.argmax(diag, axis=-1)
+        col = np.take_along_axis(kk, j[..., None, None].repeat(3, -2), -1)[..., 0]
+        dj = np.take_along_axis(diag, j[..., None], -1)
+        k = col / np.sqrt(np.maximum(dj, 1e-300))
+        sign = np.where(np.einsum("...i,...i->...", k, s) < 0, -1.0, 1.0)
+        w = np.where(near_pi[..., None], (sign * theta)[..., None] * k, w)
+    return w
+
+
+def twist_from_transform(T: ArrayLike) -> FloatArray:
+    """Logarithm of a rigid transform, the twist ``xi`` with ``exp(xi^) = T``, (..., 6)."""
+    m = np.asarray(T, dtype=float)
+    w = rotvec_from_rotation(m[..., :3, :3])
+    theta = np.linalg.norm(w, axis=-1)
+    small = theta < SERIES_BELOW
+    t = np.where(small, 1.0, theta)
+    t2 = theta * theta
+    half = t / 2
+    d = np.where(
+        small,
+        1 / 12 + t2 / 720 + t2 * t2 / 30240,
+        (1 - half * np.cos(half) / np.sin(half)) / t**2,
+    )
+    W = so3_hat(w)
+    Vinv = np.eye(3) - 0.5 * W + d[..., None, None] * (W @ W)
+    v = np.einsum("...ij,...j->...i", Vinv, m[..., :3, 3])
+    return np.concatenate([v, w], -1)
+
+
+def so3_left_jacobian_inv(omega: ArrayLike) -> FloatArray:
+    """Inverse left Jacobian of SO(3), ``d log(exp(d) R) / d d`` at ``log R = omega``."""
+    w = np.asarray(omega, dtype=float)
+    theta = np.linalg.norm(w, axis=-1)
+    small = theta < SERIES_BELOW
+    t = np.where(small, 1.0, theta)
+    t2 = theta * theta
+    half = t / 2
+    d = np.where(
+        small,
+        1 / 12 + t2 / 720 + t2 * t2 / 30240,
+        (1 - half * np.cos(half) / np.sin(half)) / t**2,
+    )
+    W = so3_hat(w)
+    return np.eye(3) - 0.5 * W + d[..., None, None] * (W @ W)
+
+
+def invert_transform(T: ArrayLike) -> FloatArray:
+    """Inverse of a rigid transform without a general matrix inverse, (..., 4, 4)."""
+    m = np.asarray(T, dtype=float)
+    Rt = np.swapaxes(m[..., :3, :3], -1, -2)
+    out = np.zeros_like(m)
+    out[..., :3, :3] = Rt
+    out[..., :3, 3] = -np.einsum("...ij,...j->...i", Rt, m[..., :3, 3])
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def adjoint_from_transform(T: ArrayLike) -> FloatArray:
+    """Adjoint ``Ad_T = [[R, p^ R], [0, R]]`` acting on ``(v, omega)``, (..., 6, 6)."""
+    m = np.asarray(T, dtype=float)
+    R = m[..., :3, :3]
+    out = np.zeros(m.shape[:-2] + (6, 6))
+    out[..., :3, :3] = R
+    out[..., 3:, 3:] = R
+    out[..., :3, 3:] = so3_hat(m[..., :3, 3]) @ R
+    return out
+
+
+def adjoint_of_twist(xi: ArrayLike) -> FloatArray:
+    """Lie bracket matrix ``ad_xi = [[w^, v^], [0, w^]]``, so ``ad_xi eta = [xi, eta]``."""
+    t = np.asarray(xi, dtype=float)
+    out = np.zeros(t.shape[:-1] + (6, 6))
+    W = so3_hat(t[..., 3:])
+    out[..., :3, :3] = W
+    out[..., 3:, 3:] = W
+    out[..., :3, 3:] = so3_hat(t[..., :3])
+    return out
+
+
+def twist_from_line(direction: ArrayLike, point: ArrayLike, pitch: ArrayLike = 0.0) -> FloatArray:
+    """Unit twist of a screw axis: ``(-omega x q + h omega, omega)`` with ``omega`` normalised.
+
+    Parameters
+    ----------
+    direction : array_like, shape (..., 3)
+        Axis direction; normalised here.
+    point : array_like, shape (..., 3)
+        Any point on the axis, mm.
+    pitch : array_like, shape (...)
+        Translation per radian, mm/rad; 0 for a revolute joint.
+    """
+    d = np.asarray(direction, dtype=float)
+    w = d / np.linalg.norm(d, axis=-1, keepdims=True)
+    q = np.asarray(point, dtype=float)
+    h = np.asarray(pitch, dtype=float)[..., None]
+    return np.concatenate([-np.cross(w, q) + h * w, w], -1)
+
+
+def point_on_twist_axis(xi: ArrayLike) -> FloatArray:
+    """The point of a rotational twist's axis closest to the origin, ``omega x v / |omega|^2``."""
+    t = np.asarray(xi, dtype=float)
+    w = t[..., 3:]
+    return np.cross(w, t[..., :3]) / np.sum(w * w, -1, keepdims=True)
+
+
+def rotation_from_quaternion(quat: ArrayLike) -> FloatArray:
+    """Rotation matrix of a unit quaternion ``(w, x, y, z)``, shape (..., 3, 3)."""
+    q = np.asarray(quat, dtype=float)
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        -2,
+    )
+
+
+def quaternion_from_rotation(R: ArrayLike) -> FloatArray:
+    """Unit quaternion ``(w, x, y, z)`` with ``w >= 0`` of a rotation matrix, (..., 4)."""
+    w = rotvec_from_rotation(R)
+    theta = np.linalg.norm(w, axis=-1)
+    small = theta < SERIES_BELOW
+    t = np.where(small, 1.0, theta)
+    s = np.where(small, 0.5 - theta**2 / 48, np.sin(t / 2) / t)
+    return np.concatenate([np.cos(theta / 2)[..., None], s[..., None] * w], -1)

@@ -1,0 +1,69 @@
+"""The paper's error metric and residual statistics."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from casadical.lie import rotvec_from_rotation
+from casadical.measurements import Measurements
+from casadical.model import Robot
+
+TOOL_POINTS_MM = np.array([[0, 0, 0], [100, 0, 0], [0, 100, 0], [0, 0, 100]], dtype=float)
+"""Points of the tool frame (mm) whose displacement is the paper's error."""
+
+
+def pose_errors(actual: Robot, model: Robot, motor: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Per-pose error: the largest distance, over :data:`TOOL_POINTS_MM`, between the
+    images of the tool points under ``actual`` and under ``model``.
+
+    Parameters
+    ----------
+    motor : ndarray, shape (N, n)
+
+    Returns
+    -------
+    ndarray, shape (N,), mm
+    """
+    ga = actual.forward_kinematics(motor)
+    gm = model.forward_kinematics(motor)
+    pa = ga[:, None, :3, :3] @ TOOL_POINTS_MM[None, :, :, None]
+    pm = gm[:, None, :3, :3] @ TOOL_POINTS_MM[None, :, :, None]
+    d = (pa - pm)[..., 0] + (ga[:, None, :3, 3] - gm[:, None, :3, 3])
+    return np.linalg.norm(d, axis=-1).max(axis=1)
+
+
+@dataclass(frozen=True)
+class ResidualStats:
+    """How far a model is from measured poses."""
+
+    poses: int
+    rms_position_mm: float
+    max_position_mm: float
+    rms_orientation_rad: float
+    max_orientation_rad: float
+
+
+def pose_residuals(model: Robot, data: Measurements) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Position (mm) and orientation (rad) residual norms per pose, model minus measured;
+    the orientation is NaN for position-only rows."""
+    g = model.forward_kinematics(data.motor)
+    dp = np.linalg.norm(g[:, :3, 3] - data.position, axis=1)
+    dr = np.linalg.norm(rotvec_from_rotation(g[:, :3, :3] @ np.swapaxes(data.rotation, 1, 2)), axis=1)
+    return dp, np.where(data.has_orientation, dr, np.nan)
+
+
+def residual_stats(model: Robot, data: Measurements) -> ResidualStats:
+    """RMS and max of the position and orientation residuals (orientation over the rows
+    that have one; 0 when none do)."""
+    dp, dr = pose_residuals(model, data)
+    o = dr[data.has_orientation]
+    return ResidualStats(
+        data.n_poses,
+        float(np.sqrt(np.mean(dp**2))),
+        float(dp.max()),
+        float(np.sqrt(np.mean(o**2))) if o.size else 0.0,
+        float(o.max()) if o.size else 0.0,
+    )

@@ -1,0 +1,452 @@
+"""Joint relations: how well a model keeps them, the set of models that keep them, and the
+nearest model on that set.
+
+Two views of the same relations live here:
+
+* :func:`relation_errors` and :func:`joint_errors` measure, in degrees-free units (rad and
+  mm), how far a robot's geometry is from its declared relations and from valid joints.
+* :class:`ConstraintSet` writes the set of robots that keep the relations as variables
+  ``x`` and equality constraints ``h(x) = 0`` whose Jacobian has full row rank (LICQ):
+  parallel and coaxial axes share one direction variable (and coaxial ones one moment),
+  axes through one point share that point and have no moment of their own, and only
+  perpendicularity, intersection and the per-joint unit-norm and pitch conditions remain as
+  rows. The explicit method and the identifiability analysis use it, and
+  :func:`project_onto_relations` finds the nearest model on it in the metric of NOTES.md.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from functools import lru_cache
+
+import casadi as ca
+import numpy as np
+from numpy.typing import NDArray
+
+from casadical.errors import CalibrationError
+from casadical.model import Relation, Robot
+
+DIRECTION_WEIGHT_MM = 1000.0
+"""Length (mm) that turns a change of a unit direction into mm in the projection metric
+``|dv|^2 + (1000 mm |d omega|)^2`` of NOTES.md."""
+
+
+# --------------------------------------------------------------------------- measurement
+
+
+@dataclass(frozen=True)
+class RelationError:
+    """How far a robot is from keeping one relation."""
+
+    relation: Relation
+    angle_rad: float
+    distance_mm: float
+
+    def broken(self, tolerance: tuple[float, float]) -> bool:
+        """True when the angle or the distance exceeds its tolerance."""
+        return self.angle_rad > tolerance[0] or self.distance_mm > tolerance[1]
+
+
+def _unit(d: NDArray[np.float64]) -> NDArray[np.float64]:
+    return d / np.linalg.norm(d)
+
+
+def _parallel_angle(a: NDArray[np.float64], b: NDArray[np.float64]) -> float:
+    c = abs(float(np.dot(_unit(a), _unit(b))))
+    s = float(np.linalg.norm(np.cross(_unit(a), _unit(b))))
+    return float(np.arctan2(s, c))
+
+
+def _line(robot: Robot, j: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Unit direction and the point nearest the origin of a rotational joint's axis."""
+    joint = robot.joints[j]
+    w = joint.direction
+    m = joint.moment
+    return _unit(w), np.cross(w, m) / np.dot(w, w)
+
+
+def _line_distance(robot: Robot, i: int, j: int) -> float:
+    (wi, pi), (wj, pj) = _line(robot, i), _line(robot, j)
+    n = np.cross(wi, wj)
+    if np.linalg.norm(n) < 1e-9:  # parallel lines: distance between them
+        d = pj - pi
+        return float(np.linalg.norm(d - np.dot(d, wi) * wi))
+    return float(abs(np.dot(pj - pi, n)) / np.linalg.norm(n))
+
+
+def common_point(robot: Robot, joints: Sequence[int]) -> NDArray[np.float64]:
+    """The point with the least summed squared distance to the axes of ``joints``."""
+    A = np.zeros((3, 3))
+    b = np.zeros(3)
+    for j in joints:
+        w, p = _line(robot, j)
+        P = np.eye(3) - np.outer(w, w)
+        A += P
+        b += P @ p
+    return np.linalg.solve(A, b)
+
+
+def relation_errors(robot: Robot, relations: Sequence[Relation] | None = None) -> list[RelationError]:
+    """Angle (rad) and distance (mm) by which each relation is broken.
+
+    parallel / coaxial: largest angle between the first axis and the others (sign-free),
+    coaxial also the largest distance between the lines; perpendicular: ``|90 deg - angle|``;
+    intersecting: the length of the common perpendicular; concurrent: the largest distance
+    from the axes to their least-squares common point.
+    """
+    out = []
+    for rel in robot.relations if relations is None else relations:
+        js = rel.joints
+        d = [robot.joints[j].direction for j in js]
+        angle, dist = 0.0, 0.0
+        if rel.kind in ("parallel", "coaxial"):
+            angle = max(_parallel_angle(d[0], x) for x in d[1:])
+            if rel.kind == "coaxial":
+                rot = [j for j in js if robot.joints[j].rotational]
+                dist = max((_line_distance(robot, rot[0], j) for j in rot[1:]), default=0.0)
+        elif rel.kind == "perpendicular":
+            c = float(np.dot(_unit(d[0]), _unit(d[1])))
+            angle = float(abs(np.arcsin(np.clip(c, -1, 1))))
+        elif rel.kind == "intersecting":
+            dist = _line_distance(robot, js[0], js[1])
+        elif rel.kind == "concurrent":
+            c = common_point(robot, js)
+            dist = 0.0
+            for j in js:
+                w, p = _line(robot, j)
+                r = c - p
+                dist = max(dist, float(np.linalg.norm(r - np.dot(r, w) * w)))
+        out.append(RelationError(rel, angle, dist))
+    return out
+
+
+@dataclass(frozen=True)
+class JointError:
+    """How far one joint's twist is from a valid joint of its type."""
+
+    joint: int
+    norm_error: float  # | |direction| - 1 |
+    pitch_error_mm: float  # |omega.v - h| (rotational) or |omega| * 1000 mm (prismatic)
+
+
+def joint_errors(robot: Robot) -> list[JointError]:
+    """Unit-norm and pitch errors of every joint."""
+    out = []
+    for i, j in enumerate(robot.joints):
+        v, w = j.twist[:3], j.twist[3:]
+        if j.rotational:
+            out.append(JointError(i, abs(np.linalg.norm(w) - 1), abs(np.dot(w, v) - j.pitch)))
+        else:
+            out.append(JointError(i, abs(np.linalg.norm(v) - 1), float(np.linalg.norm(w)) * 1000.0))
+    return out
+
+
+def validate_relations(robot: Robot, where: str = "relations") -> None:
+    """Raise :class:`CalibrationError` for a relation that cannot apply to its joints."""
+    n = robot.n
+    for k, rel in enumerate(robot.relations):
+        key = f"{where}[{k}] {rel.label()}"
+        for j in rel.joints:
+            if not 0 <= j < n:
+                raise CalibrationError(f"{key}: joint {j + 1} does not exist (the robot has {n})")
+        if len(set(rel.joints)) != len(rel.joints):
+            raise CalibrationError(f"{key}: a joint is named twice")
+        if rel.kind in ("intersecting", "concurrent"):
+            for j in rel.joints:
+                if not robot.joints[j].rotational:
+                    raise CalibrationError(f"{key}: joint {j + 1} is prismatic, its axis has no position")
+
+
+# ------------------------------------------------------------------ the constraint set
+
+
+class _UnionFind:
+    def __init__(self, n: int) -> None:
+        self.parent = list(range(n))
+
+    def find(self, a: int) -> int:
+        while self.parent[a] != a:
+            self.parent[a] = self.parent[self.parent[a]]
+            a = self.parent[a]
+        return a
+
+    def union(self, a: int, b: int) -> None:
+        ra, rb = self.find(a), self.find(b)
+        if ra != rb:
+            self.parent[max(ra, rb)] = min(ra, rb)
+
+
+@dataclass(frozen=True)
+class Structure:
+    """What fixes the shape of a constraint set: joint types, pitches, relations, signs."""
+
+    types: tuple[str, ...]
+    pitches: tuple[float, ...]
+    relations: tuple[Relation, ...]
+    signs: tuple[float, ...]  # orientation of each direction relative to its group's first
+    length_scale: float
+
+    @staticmethod
+    def of(robot: Robot, relations: Sequence[Relation] | None = None) -> Structure:
+        """The structure of ``robot`` with its declared relations (or the ones given)."""
+        rels = tuple(robot.relations if relations is None else relations)
+        uf = _UnionFind(robot.n)
+        for rel in rels:
+            if rel.kind in ("parallel", "coaxial"):
+                for j in rel.joints[1:]:
+                    uf.union(rel.joints[0], j)
+        signs = []
+        for i, joint in enumerate(robot.joints):
+            ref = robot.joints[uf.find(i)].direction
+            signs.append(1.0 if np.dot(ref, joint.direction) >= 0 else -1.0)
+        scale = max(100.0, float(np.max(np.abs(robot.twists[:, :3]))))
+        scale = float(10 ** np.round(np.log10(scale)))
+        return Structure(robot.types, tuple(j.pitch for j in robot.joints), rels, tuple(signs), scale)
+
+
+class ConstraintSet:
+    """The robots (joint twists) that keep a set of relations, as ``x`` and ``h(x) = 0``.
+
+    Variables, in this order: one unit direction per parallel/coaxial group (3 each), one
+    point per concurrent group (3 each, in units of ``length_scale`` mm), one moment per
+    line that is neither in a concurrent group nor coaxial with an earlier line (3 each,
+    scaled likewise). Rows: ``|d|^2 = 1`` per direction group, ``omega . m = 0`` per free
+    moment, ``omega_i . omega_j = 0`` per perpendicular pair, the reciprocal product of the
+    lines per intersecting pair not already tied by a shared point or line.
+    """
+
+    def __init__(self, structure: Structure) -> None:
+        self.structure = s = structure
+        n = len(s.types)
+        rot = [t != "prismatic" for t in s.types]
+        uf_dir, uf_line = _UnionFind(n), _UnionFind(n)
+        point_of: dict[int, int] = {}
+        points: list[tuple[int, ...]] = []
+        for k, rel in enumerate(s.relations):
+            js = rel.joints
+            if rel.kind in ("parallel", "coaxial"):
+                for j in js[1:]:
+                    uf_dir.union(js[0], j)
+            if rel.kind == "coaxial":
+                rj = [j for j in js if rot[j]]
+                for j in rj[1:]:
+                    uf_line.union(rj[0], j)
+            if rel.kind == "concurrent":
+                for j in js:
+                    if j in point_of:
+                        raise CalibrationError(
+                            f"relations[{k}] {rel.label()}: joint {j + 1} is already in "
+                            "another concurrent group; state the groups as one"
+                        )
+                    point_of[j] = len(points)
+                points.append(js)
+        dir_groups = sorted({uf_dir.find(i) for i in range(n)})
+        self._dir_index = {g: k for k, g in enumerate(dir_groups)}
+        self._dir_of = [self._dir_index[uf_dir.find(i)] for i in range(n)]
+        # a coaxial line group shares the point of any member in a concurrent group
+        line_point: dict[int, int] = {}
+        for j, p in point_of.items():
+            root = uf_line.find(j)
+            if root in line_point and line_point[root] != p:
+                raise CalibrationError("a coaxial group spans two concurrent groups")
+            line_point[root] = p
+        moment_roots = sorted({uf_line.find(i) for i in range(n) if rot[i]} - set(line_point))
+        self._line_root = [uf_line.find(i) for i in range(n)]
+        self._line_point = line_point
+        self.n_dir, self.n_point, self.n_moment = len(dir_groups), len(points), len(moment_roots)
+        self._moment_index = {r: k for k, r in enumerate(moment_roots)}
+        self.n_x = 3 * (self.n_dir + self.n_point + self.n_moment)
+        self._rot = rot
+        self._points = points
+        for k, rel in enumerate(s.relations):
+            if rel.kind == "perpendicular":
+                a, b = rel.joints
+                if self._dir_of[a] == self._dir_of[b]:
+                    raise CalibrationError(f"relations[{k}] {rel.label()}: the joints are also declared parallel")
+
+    # offsets of the variable blocks
+    def _d(self, x: ca.SX, g: int) -> ca.SX:
+        return x[3 * g : 3 * g + 3]
+
+    def _c(self, x: ca.SX, p: int) -> ca.SX:
+        o = 3 * self.n_dir
+        return x[o + 3 * p : o + 3 * p + 3] * self.structure.length_scale
+
+    def _m(self, x: ca.SX, k: int) -> ca.SX:
+        o = 3 * (self.n_dir + self.n_point)
+        return x[o + 3 * k : o + 3 * k + 3] * self.structure.length_scale
+
+    def _direction(self, x: ca.SX, i: int) -> ca.SX:
+        return self.structure.signs[i] * self._d(x, self._dir_of[i])
+
+    def _line_moment(self, x: ca.SX, i: int) -> ca.SX:
+        root = self._line_root[i]
+        w = self._direction(x, i)
+        if root in self._line_point:
+            return ca.cross(self._c(x, self._line_point[root]), w)
+        m = self._m(x, self._moment_index[root])
+        # a coaxial member with the opposite direction has the opposite moment
+        return self.structure.signs[i] * self.structure.signs[root] * m
+
+    def twists(self, x: ca.SX) -> ca.SX:
+        """Joint twists as a 6 x n expression of ``x``."""
+        cols = []
+        for i, t in enumerate(self.structure.types):
+            w = self._direction(x, i)
+            if t == "prismatic":
+                cols.append(ca.vertcat(w, ca.SX.zeros(3)))
+            else:
+                cols.append(ca.vertcat(self._line_moment(x, i) + self.structure.pitches[i] * w, w))
+        return ca.horzcat(*cols)
+
+    def constraints(self, x: ca.SX) -> tuple[ca.SX, list[str]]:
+        """The rows ``h(x)`` and a label for each."""
+        rows, labels = [], []
+        for g in range(self.n_dir):
+            rows.append(ca.sumsqr(self._d(x, g)) - 1)
+            labels.append(f"unit direction of group {g + 1}")
+        for root, k in self._moment_index.items():
+            w = self._direction(x, root)
+            rows.append(ca.dot(w, self._m(x, k)) / self.structure.length_scale)
+            labels.append(f"axis {root + 1} is a line (moment normal to direction)")
+        for rel in self.structure.relations:
+            a, b = rel.joints[:2]
+            if rel.kind == "perpendicular":
+                rows.append(ca.dot(self._direction(x, a), self._direction(x, b)))
+                labels.append(rel.label())
+            elif rel.kind == "intersecting":
+                shared_point = (
+                    self._line_root[a] in self._line_point
+                    and self._line_root[b] in self._line_point
+                    and self._line_point[self._line_root[a]] == self._line_point[self._line_root[b]]
+                )
+                if shared_point or self._line_root[a] == self._line_root[b]:
+                    continue
+                wa, wb = self._direction(x, a), self._direction(x, b)
+                ma, mb = self._line_moment(x, a), self._line_moment(x, b)
+                rows.append((ca.dot(ma, wb) + ca.dot(mb, wa)) / self.structure.length_scale)
+                labels.append(rel.label())
+        return (ca.vertcat(*rows) if rows else ca.SX(0, 1)), labels
+
+    def x_from_twists(self, twists: NDArray[np.float64]) -> NDArray[np.float64]:
+        """A point of the variable space near the given twists (n, 6): the start of a
+        projection or a solve. It keeps the relations only if the twists do."""
+        s = self.structure
+        L = s.length_scale
+        x = np.zeros(self.n_x)
+        dirs = []
+        for i, t in enumerate(s.types):
+            d = twists[i, 3:] if t != "prismatic" else twists[i, :3]
+            dirs.append(d / np.linalg.norm(d))
+        for g in range(self.n_dir):
+            members = [i for i in range(len(s.types)) if self._dir_of[i] == g]
+            avg = sum(s.signs[i] * dirs[i] for i in members)
+            x[3 * g : 3 * g + 3] = avg / np.linalg.norm(avg)
+        for p, js in enumerate(self._points):
+            A, b = np.zeros((3, 3)), np.zeros(3)
+            for j in js:
+                w = dirs[j]
+                m = twists[j, :3] - s.pitches[j] * twists[j, 3:]
+                q = np.cross(twists[j, 3:], m) / np.dot(twists[j, 3:], twists[j, 3:])
+                P = np.eye(3) - np.outer(w, w)
+                A += P
+                b += P @ q
+            o = 3 * self.n_dir + 3 * p
+            x[o : o + 3] = np.linalg.solve(A, b) / L
+        for root, k in self._moment_index.items():
+            w = twists[root, 3:]
+            m = twists[root, :3] - s.pitches[root] * w
+            q = np.cross(w, m) / np.dot(w, w)  # the point of the line nearest the origin
+            g = self._dir_of[root]
+            d = s.signs[root] * x[3 * g : 3 * g + 3]
+            o = 3 * (self.n_dir + self.n_point) + 3 * k
+            x[o : o + 3] = np.cross(q, d) / L
+        return x
+
+    def row_rank(self, x: NDArray[np.float64], tol: float = 1e-9) -> tuple[int, int]:
+        """(rank, number of rows) of the constraint Jacobian at ``x``."""
+        f = _functions(self.structure)
+        Jh = np.array(f["Jh"](x))
+        if Jh.size == 0:
+            return 0, 0
+        sv = np.linalg.svd(Jh, compute_uv=False)
+        return int(np.sum(sv > tol * max(1.0, sv[0]))), Jh.shape[0]
+
+
+@lru_cache(maxsize=64)
+def constraint_set(structure: Structure) -> ConstraintSet:
+    """The (cached) constraint set of a structure."""
+    return ConstraintSet(structure)
+
+
+@lru_cache(maxsize=64)
+def _functions(structure: Structure) -> dict[str, ca.Function]:
+    cs = constraint_set(structure)
+    x = ca.SX.sym("x", cs.n_x)
+    n = len(structure.types)
+    target = ca.SX.sym("target", 6, n)
+    xi = cs.twists(x)
+    h, _ = cs.constraints(x)
+    # the NOTES.md metric, in units of length_scale so that the numbers stay near 1
+    w = []
+    for i, t in enumerate(structure.types):
+        dv = xi[0:3, i] - target[0:3, i]
+        dw = xi[3:6, i] - target[3:6, i]
+        if t == "prismatic":  # its v is a direction: weigh it as one
+            w += [dv * DIRECTION_WEIGHT_MM, dw * DIRECTION_WEIGHT_MM]
+        else:
+            w += [dv, dw * DIRECTION_WEIGHT_MM]
+    r = ca.vertcat(*w) / structure.length_scale
+    return {
+        "twists": ca.Function("twists", [x], [xi]),
+        "proj": ca.Function("proj", [x, target], [r, ca.jacobian(r, x), h, ca.jacobian(h, x)]),
+        "Jh": ca.Function("Jh", [x], [ca.jacobian(h, x)]),
+    }
+
+
+def constrained_twists(structure: Structure, x: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Twists (n, 6) of the point ``x`` of a structure's constraint set."""
+    return np.array(_functions(structure)["twists"](x)).T
+
+
+def project_onto_relations(
+    robot: Robot,
+    relations: Sequence[Relation] | None = None,
+    *,
+    target: NDArray[np.float64] | None = None,
+    tol: float = 1e-13,
+    max_iter: int = 50,
+) -> Robot:
+    """The nearest robot that keeps the relations and has valid joints.
+
+    Minimises ``sum_i |dv_i|^2 + (1000 mm |d omega_i|)^2`` over the joint twists (the
+    metric of NOTES.md; a prismatic joint's direction is weighed like ``omega``) subject to
+    the relations, by Gauss-Newton SQP on the equality-constrained least-squares problem.
+    Tool and transmission are unchanged. ``target`` (n, 6) gives the twists to stay near
+    when they are not ``robot``'s own (a printed column that is not yet a valid robot).
+
+    Raises
+    ------
+    CalibrationError
+        If the iteration does not converge.
+    """
+    structure = Structure.of(robot, relations)
+    cs = constraint_set(structure)
+    f = _functions(structure)["proj"]
+    target_twists = robot.twists if target is None else np.asarray(target, dtype=float)
+    x = cs.x_from_twists(robot.twists)
+    target = target_twists.T
+    for _ in range(max_iter):
+        r, J, h, Jh = (np.array(v) for v in f(x, target))
+        r, h = r.ravel(), h.ravel()
+        m = h.size
+        K = np.block([[J.T @ J, Jh.T], [Jh, np.zeros((m, m))]])
+        rhs = -np.concatenate([J.T @ r, h])
+        step = np.linalg.lstsq(K, rhs, rcond=None)[0][: cs.n_x]
+        x = x + step
+        if np.linalg.norm(step) <= tol * max(1.0, np.linalg.norm(x)):
+            break
+    else:
+        raise CalibrationError("projection onto the relations did not converge")
+    return robot.with_twists(constrained_twists(structure, x))

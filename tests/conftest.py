@@ -1,0 +1,48 @@
+"""Shared fixtures: the paper's robots from problems/, and random robots."""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from casadical.io import load_robot
+from casadical.lie import twist_from_line
+from casadical.model import Joint, Robot
+
+ROOT = Path(__file__).resolve().parents[1]
+PROBLEMS = ROOT / "problems"
+PAPER_FILES = [f"{r}_{m}" for r in ("robot6", "scara") for m in ("nominal", "strict", "relax")]
+
+
+def load_problem(name: str) -> Robot:
+    """A problem file by stem, with the relax files' relation warnings silenced."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return load_robot(PROBLEMS / f"{name}.toml")
+
+
+@pytest.fixture(params=PAPER_FILES)
+def paper_robot(request: pytest.FixtureRequest) -> Robot:
+    return load_problem(request.param)
+
+
+def random_robot(rng: np.random.Generator, types: list[str] | None = None, n: int | None = None) -> Robot:
+    """A robot with random axes, tool and mix of joint types."""
+    if types is None:
+        n = n or int(rng.integers(1, 9))
+        types = list(rng.choice(["revolute", "prismatic", "screw"], size=n, p=[0.6, 0.2, 0.2]))
+    joints = []
+    for t in types:
+        d = rng.normal(size=3)
+        d /= np.linalg.norm(d)
+        if t == "prismatic":
+            joints.append(Joint("prismatic", np.concatenate([d, np.zeros(3)]), (-100.0, 100.0)))
+        else:
+            h = float(rng.uniform(-5, 5)) if t == "screw" else 0.0
+            joints.append(Joint(t, twist_from_line(d, rng.uniform(-500, 500, 3), h), (-np.pi, np.pi), h))
+    tool = np.eye(4)
+    tool[:3, 3] = rng.uniform(-500, 500, 3)
+    return Robot(tuple(joints), tool)

@@ -1,0 +1,127 @@
+"""Measurements: simulation, the CSV format and its errors, the error metric."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from casadical.errors import CalibrationError
+from casadical.io import load_measurements, save_measurements
+from casadical.measurements import NoiseModel, sample_configurations, simulate
+from casadical.metrics import pose_errors, residual_stats
+from tests.conftest import PROBLEMS, load_problem
+
+
+def test_sampling_is_seeded_and_in_range() -> None:
+    r = load_problem("scara_nominal")
+    a = sample_configurations(r, 1000, np.random.default_rng(5))
+    b = sample_configurations(r, 1000, np.random.default_rng(5))
+    assert np.array_equal(a, b)
+    q = a * r.ratios
+    assert np.all(q >= r.ranges[:, 0]) and np.all(q <= r.ranges[:, 1])
+
+
+def test_noise_free_round_trip(tmp_path: Path) -> None:
+    for name in ("robot6_strict", "scara_strict"):
+        r = load_problem(name)
+        m = sample_configurations(r, 50, np.random.default_rng(1))
+        save_measurements(simulate(r, m), tmp_path / "d.csv")
+        d = load_measurements(tmp_path / "d.csv", r.n)
+        g = r.forward_kinematics(d.motor)
+        assert np.abs(d.position - g[:, :3, 3]).max() < 1e-9
+        assert np.abs(d.rotation - g[:, :3, :3]).max() < 1e-9
+
+
+def test_noise_statistics() -> None:
+    r = load_problem("robot6_strict")
+    m = sample_configurations(r, 4000, np.random.default_rng(2))
+    d = simulate(r, m, NoiseModel(0.02, 0.0002), np.random.default_rng(3))
+    s = residual_stats(r, d)
+    # rms of a 3-D Gaussian norm is sqrt(3) sigma; 4000 samples give about 1% spread
+    assert s.rms_position_mm == pytest.approx(0.02 * np.sqrt(3), rel=0.05)
+    assert s.rms_orientation_rad == pytest.approx(0.0002 * np.sqrt(3), rel=0.05)
+
+
+HEADER = "q1,q2,x,y,z,qw,qx,qy,qz\n"
+BAD_CSV = [
+    ("q1,q2,x,y,z\n", "line 1: header"),
+    (HEADER + "0,0,1,2,3,1,0,0\n", "line 2: 8 columns, expected 9"),
+    (HEADER + "0,0,1,2,3,1,0,0,0\n0,zero,1,2,3,1,0,0,0\n", "line 3, column q2: 'zero' is not a number"),
+    (HEADER + "0,0,nan,2,3,1,0,0,0\n", "line 2, column x: 'nan' is not finite"),
+    (HEADER + "0,0,1,inf,3,1,0,0,0\n", "line 2, column y: 'inf' is not finite"),
+    (HEADER + "0,0,1,2,3,1.001,0,0,0\n", "line 2, columns qw..qz: quaternion norm 1.001"),
+    (HEADER + "0,0,1,2,3,1,,0,0\n", "line 2: give all four quaternion cells or none"),
+    (HEADER, "no data rows"),
+]
+
+
+@pytest.mark.parametrize(("text", "message"), BAD_CSV)
+def test_bad_measurements_are_named(text: str, message: str, tmp_path: Path) -> None:
+    p = tmp_path / "m.csv"
+    p.write_text(text)
+    with pytest.raises(CalibrationError) as e:
+        load_measurements(p)
+    assert str(e.value).startswith(f"{p}: ") and message in str(e.value)
+
+
+def test_wrong_joint_count(tmp_path: Path) -> None:
+    p = tmp_path / "m.csv"
+    p.write_text(HEADER + "0,0,1,2,3,1,0,0,0\n")
+    with pytest.raises(CalibrationError, match="2 joint columns, the model has 6 joints"):
+        load_measurements(p, 6)
+
+
+def test_quaternion_normalised_and_position_only(tmp_path: Path) -> None:
+    p = tmp_path / "m.csv"
+    p.write_text(HEADER + "0,0,1,2,3,1.0000005,0,0,0\n0,0,1,2,3,,,,\n")
+    d = load_measurements(p)
+    assert np.allclose(d.rotation[0], np.eye(3), atol=0) and list(d.has_orientation) == [True, False]
+
+
+def test_metric_on_known_offset() -> None:
+    """A pure tool translation of 1 mm moves every tool point by 1 mm."""
+    r = load_problem("robot6_strict")
+    tool = r.tool.copy()
+    tool[:3, 3] += [0.6, 0.8, 0.0]
+    e = pose_errors(r, r.replace(tool=tool), sample_configurations(r, 20, np.random.default_rng(0)))
+    assert np.allclose(e, 1.0)
+
+
+def test_metric_takes_the_worst_tool_point() -> None:
+    """A tool rotation by a small angle a about z moves (100,0,0) and (0,100,0) by 100 a."""
+    r = load_problem("robot6_strict")
+    a = 1e-3
+    tool = r.tool.copy()
+    tool[:3, :3] = tool[:3, :3] @ np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    e = pose_errors(r, r.replace(tool=tool), np.zeros((1, 6)))
+    assert e[0] == pytest.approx(2 * 100 * np.sin(a / 2), rel=1e-9)
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "casadical.cli", *args], capture_output=True, text=True)
+
+
+def test_cli_verify_and_residuals(tmp_path: Path) -> None:
+    out = _cli(
+        "verify",
+        str(PROBLEMS / "robot6_nominal.toml"),
+        str(PROBLEMS / "robot6_strict.toml"),
+        "--poses",
+        "500",
+        "--seed",
+        "1",
+        "--json",
+    )
+    rep = json.loads(out.stdout)
+    assert rep["poses"] == 500 and 200 < rep["max_mm"] < 300
+    out = _cli("verify", str(PROBLEMS / "robot6_strict.toml"), str(PROBLEMS / "robot6_strict.toml"), "--json")
+    assert json.loads(out.stdout)["max_mm"] == 0.0
+    csv = tmp_path / "d.csv"
+    _cli("simulate", str(PROBLEMS / "scara_strict.toml"), "--poses", "30", "--seed", "4", "--output", str(csv))
+    rep = json.loads(_cli("residuals", str(PROBLEMS / "scara_strict.toml"), str(csv), "--json").stdout)
+    assert rep["poses"] == 30 and 0.005 < rep["rms_position_mm"] < 0.08
