@@ -134,6 +134,93 @@ def cmd_residuals(args: argparse.Namespace) -> None:
     )
 
 
+# ------------------------------------------------------------------------ identify
+
+
+def cmd_identify(args: argparse.Namespace) -> None:
+    from casadical import identifiability as idf
+    from casadical.io import load_measurements, load_robot
+    from casadical.measurements import NoiseModel, sample_configurations
+
+    robot = load_robot(args.robot)
+    if args.data:
+        data = load_measurements(args.data, robot.n)
+        motor, has_o = data.motor, data.has_orientation
+        source = f"{data.n_poses} poses of {args.data}"
+    elif args.strategy == "eq16":
+        motor = idf.eq16_configurations(robot)
+        has_o, source = None, f"eq. 16 strategy ({motor.shape[0]} poses)"
+    else:
+        if args.samples < 1:
+            raise CalibrationError(f"--samples: expected at least 1, got {args.samples}")
+        motor = sample_configurations(robot, args.samples, _rng(args.seed))
+        has_o, source = None, f"{args.samples} random poses (seed {args.seed})"
+    if args.couplings_requested and not robot.couplings:
+        raise CalibrationError(f"--pitch: {args.robot} has no transmission coupling (ball-screw pitch) to calibrate")
+    noise = NoiseModel(args.noise_position, args.noise_orientation)
+    poses = robot.forward_kinematics(motor)
+    if args.constrained:
+        if not robot.relations:
+            raise CalibrationError(f"--constrained: {args.robot} declares no relations")
+        cj = idf.constrained_jacobian(robot, motor, ratios=args.ratios, couplings=args.couplings_requested)
+        A = cj.A
+        params = [idf.Parameter(f"direction{k + 1}", "adjoint") for k in range(A.shape[1])]
+        expected = cj.dimension
+    else:
+        A, params = idf.calibration_jacobian(
+            robot, motor, offsets=args.offsets, ratios=args.ratios, couplings=args.couplings_requested
+        )
+        expected = idf.expected_rank(robot, ratios=args.ratios, couplings=args.couplings_requested)
+    rep = idf.rank_report(idf.weighted(A, poses, noise, has_o), params, motor.shape[0])
+    notes = idf.degenerate_data_notes(robot, motor, A.shape[1])
+    out = {
+        "robot": args.robot,
+        "data": source,
+        "constrained": args.constrained,
+        "columns": A.shape[1],
+        "rank": rep.rank,
+        "expected": expected,
+        "kernel_dim": rep.kernel_dim,
+        "condition_number": rep.condition_number,
+        "unidentifiable": [p.name for p, ok in zip(params, rep.identifiable) if not ok and p.kind != "kernel"],
+        "kernel_by_construction": [p.name for p in params if p.kind == "kernel"],
+        "dependent_on": rep.combinations,
+        "indices": rep.indices,
+        "notes": notes,
+        "rank_tolerance": idf.RANK_TOLERANCE,
+    }
+    if args.constrained:
+        out["constraint_rows"], out["constraint_rank"] = cj.constraint_rows, cj.constraint_rank
+
+    def text(r: dict[str, Any]) -> str:
+        lines = [f"{r['robot']}: {r['data']}" + (", constrained by the declared relations" if r["constrained"] else "")]
+        lines.append(
+            f"rank {r['rank']} of {r['columns']} columns (theory: {r['expected']}), kernel {r['kernel_dim']}, "
+            f"condition number {r['condition_number']:.4g}"
+        )
+        for note in r["notes"]:
+            lines.append(f"note: {note}")
+        if not args.constrained:
+            lines.append(f"{'parameter':<20} status")
+            for p, ok in zip(params, rep.identifiable):
+                if p.kind == "kernel":
+                    status = "no effect (kernel of eq. 14)"
+                elif ok:
+                    status = "identifiable"
+                else:
+                    status = (
+                        "dependent on " + ", ".join(r["dependent_on"].get(p.name, []))
+                        if r["dependent_on"].get(p.name)
+                        else "unidentifiable (no effect in this data)"
+                    )
+                lines.append(f"{p.name:<20} {status}")
+        ind = r["indices"]
+        lines.append("observability: " + ", ".join(f"{k} {v:.4g}" for k, v in ind.items()))
+        return "\n".join(lines)
+
+    _emit(out, args.json, text)
+
+
 # -------------------------------------------------------------------------- parser
 
 
@@ -170,6 +257,27 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--json", action="store_true")
     s.set_defaults(func=cmd_residuals)
 
+    s = sub.add_parser("identify", help="which parameters a set of poses can identify")
+    s.add_argument("robot")
+    s.add_argument("--constrained", action="store_true", help="restrict to models that keep the declared relations")
+    s.add_argument("--ratios", action="store_true", help="calibrate the reduction ratios")
+    s.add_argument(
+        "--pitch",
+        dest="couplings_requested",
+        action="store_true",
+        help="calibrate the transmission's coupling terms (a decomposed screw's pitch, eq. 46)",
+    )
+    s.add_argument("--offsets", action="store_true", help="add joint-offset columns (eq. 2c)")
+    g = s.add_mutually_exclusive_group()
+    g.add_argument("--samples", type=int, default=100, metavar="N", help="random poses in the joint ranges")
+    g.add_argument("--strategy", choices=["eq16"], help="the sample strategy of eq. 16")
+    g.add_argument("--data", metavar="FILE.csv", help="the configurations of a measurement file")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--noise-position", type=float, default=0.02, metavar="MM")
+    s.add_argument("--noise-orientation", type=float, default=0.0002, metavar="RAD")
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(func=cmd_identify)
+
     for register in _EXTRA_COMMANDS:
         register(sub)
     return p
@@ -190,6 +298,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         except CalibrationError as e:
             print(f"casadical {args.command}: error: {e}", file=sys.stderr)
             return 2
+        except BrokenPipeError:  # output piped into head and the like
+            return 0
         except KeyboardInterrupt:
             print(f"casadical {args.command}: interrupted", file=sys.stderr)
             return 130

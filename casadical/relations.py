@@ -366,7 +366,7 @@ class ConstraintSet:
 
     def row_rank(self, x: NDArray[np.float64], tol: float = 1e-9) -> tuple[int, int]:
         """(rank, number of rows) of the constraint Jacobian at ``x``."""
-        f = _functions(self.structure)
+        f = constraint_functions(self.structure)
         Jh = np.array(f["Jh"](x))
         if Jh.size == 0:
             return 0, 0
@@ -381,7 +381,9 @@ def constraint_set(structure: Structure) -> ConstraintSet:
 
 
 @lru_cache(maxsize=64)
-def _functions(structure: Structure) -> dict[str, ca.Function]:
+def constraint_functions(structure: Structure) -> dict[str, ca.Function]:
+    """CasADi Functions of a structure's constraint set: ``twists(x)``, the constraint
+    Jacobian ``Jh(x)`` and the projection's residual and Jacobians ``proj(x, target)``."""
     cs = constraint_set(structure)
     x = ca.SX.sym("x", cs.n_x)
     n = len(structure.types)
@@ -407,7 +409,7 @@ def _functions(structure: Structure) -> dict[str, ca.Function]:
 
 def constrained_twists(structure: Structure, x: NDArray[np.float64]) -> NDArray[np.float64]:
     """Twists (n, 6) of the point ``x`` of a structure's constraint set."""
-    return np.array(_functions(structure)["twists"](x)).T
+    return np.array(constraint_functions(structure)["twists"](x)).T
 
 
 def project_onto_relations(
@@ -433,7 +435,7 @@ def project_onto_relations(
     """
     structure = Structure.of(robot, relations)
     cs = constraint_set(structure)
-    f = _functions(structure)["proj"]
+    f = constraint_functions(structure)["proj"]
     target_twists = robot.twists if target is None else np.asarray(target, dtype=float)
     x = cs.x_from_twists(robot.twists)
     target = target_twists.T

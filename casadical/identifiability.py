@@ -1,0 +1,416 @@
+"""Identifiability: the calibration Jacobian, its rank and kernel, constrained models,
+observability indices.
+
+The calibration Jacobian maps parameter errors to the spatial error twist
+``(delta g g^-1)^vee`` of each pose (paper eq. 2-5, 35):
+
+* joint offset ``l_i = P_{i-1} xi_i``,
+* reduction ratio ``u_i = P_{i-1} xi_i theta_i`` (and a coupling ``C_ij``:
+  ``P_{i-1} xi_i theta_j``),
+* Adjoint error of joint ``i``, ``Q_i = P_{i-1} - P_i`` (6 columns),
+* tool ``Q_Gamma = P_n``,
+
+with ``P_k = Ad(exp(xi_1 q_1) ... exp(xi_k q_k))``. Adjoint errors are written in each
+joint's own basis (:func:`joint_error_basis`): the first 4 (revolute, screw) or 2
+(prismatic) directions move the axis, the others span ``ker(I - Ad)`` (eq. 14) and never
+change the robot.
+
+Rank tolerance. Rows are made dimensionless by moving the error to the tool origin and
+dividing position by ``sigma_p`` and orientation by ``sigma_o`` (the calibration cost),
+columns are scaled to unit norm, and a singular value counts when it exceeds
+``RANK_TOLERANCE`` times the largest. Structural rank drops sit at 1e-14 or below; real
+directions of the paper's robots sit at 1e-4 or above with 100 random poses.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import casadi as ca
+import numpy as np
+from numpy.typing import NDArray
+
+from casadical import symbolic
+from casadical.lie import adjoint_from_transform, so3_hat, transform_from_twist
+from casadical.measurements import NoiseModel
+from casadical.model import Joint, Robot
+from casadical.relations import Structure, constraint_functions, constraint_set
+
+RANK_TOLERANCE = 1e-9
+"""Relative singular-value threshold of the scaled Jacobian."""
+
+ParameterKind = Literal["adjoint", "kernel", "tool", "offset", "ratio", "coupling"]
+
+
+@dataclass(frozen=True)
+class Parameter:
+    """One column of a calibration Jacobian."""
+
+    name: str
+    kind: ParameterKind
+    joint: int | None = None  # 0-based
+
+
+def _perpendicular_pair(d: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    e = np.eye(3)[int(np.argmin(np.abs(d)))]
+    u1 = np.cross(d, e)
+    u1 /= np.linalg.norm(u1)
+    return u1, np.cross(d, u1)
+
+
+def joint_error_basis(joint: Joint) -> tuple[NDArray[np.float64], list[str]]:
+    """Basis of a joint's Adjoint error ``eta``: columns that move the axis first.
+
+    Returns
+    -------
+    B : ndarray, shape (6, 6)
+        Revolute and screw: rotations about two normals through the axis, translations
+        along them, then the kernel ``xi`` and ``(omega, 0)``. Prismatic: rotations about
+        two normals, then the kernel (three translations and the rotation about the axis).
+    names : list of str
+    """
+    d = joint.direction / np.linalg.norm(joint.direction)
+    u1, u2 = _perpendicular_pair(d)
+    z = np.zeros(3)
+    if joint.rotational:
+        q = np.cross(d, joint.moment)  # point on the axis
+        cols = [
+            np.r_[np.cross(q, u1), u1],
+            np.r_[np.cross(q, u2), u2],
+            np.r_[u1, z],
+            np.r_[u2, z],
+            joint.twist / np.linalg.norm(joint.twist[3:]),
+            np.r_[d, z],
+        ]
+        names = ["rot_n1", "rot_n2", "trans_n1", "trans_n2", "rot_axis", "trans_axis"]
+    else:
+        cols = [np.r_[z, u1], np.r_[z, u2], np.r_[1.0, 0, 0, z], np.r_[0, 1.0, 0, z], np.r_[0, 0, 1.0, z], np.r_[z, d]]
+        names = ["rot_n1", "rot_n2", "trans_x", "trans_y", "trans_z", "rot_axis"]
+    return np.array(cols).T, names
+
+
+def n_moving(joint: Joint) -> int:
+    """Adjoint directions that move a joint's axis: 4 (revolute, screw) or 2 (prismatic)."""
+    return 4 if joint.rotational else 2
+
+
+def cumulative_adjoints(robot: Robot, motor: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """``P_k`` for k = 0..n, shape (n+1, N, 6, 6), and the poses, (N, 4, 4)."""
+    q = robot.joint_values(motor)
+    N = q.shape[0]
+    exps = transform_from_twist(q[:, :, None] * robot.twists[None])  # (N, n, 4, 4)
+    g = np.broadcast_to(np.eye(4), (N, 4, 4))
+    P = [np.broadcast_to(np.eye(6), (N, 6, 6))]
+    for i in range(robot.n):
+        g = g @ exps[:, i]
+        P.append(adjoint_from_transform(g))
+    return np.array(P), g @ robot.tool
+
+
+def calibration_jacobian(
+    robot: Robot,
+    motor: NDArray[np.float64],
+    *,
+    offsets: bool = False,
+    ratios: bool = False,
+    couplings: bool = False,
+) -> tuple[NDArray[np.float64], list[Parameter]]:
+    """The calibration Jacobian of eq. 3 and 36 over a set of configurations.
+
+    Parameters
+    ----------
+    motor : ndarray, shape (N, n)
+    offsets, ratios, couplings : bool
+        Add joint-offset, reduction-ratio and transmission-coupling columns.
+
+    Returns
+    -------
+    A : ndarray, shape (6N, m)
+        Rows ``(v, omega)`` of pose 1, then pose 2, ...: the spatial error twist.
+    parameters : list of Parameter, length m
+        Adjoint and kernel columns of every joint (6 each), the tool (6), then ratios,
+        couplings and offsets as asked.
+    """
+    motor = np.atleast_2d(np.asarray(motor, dtype=float))
+    P, _ = cumulative_adjoints(robot, motor)
+    N = motor.shape[0]
+    cols: list[NDArray[np.float64]] = []
+    params: list[Parameter] = []
+    for i, joint in enumerate(robot.joints):
+        B, names = joint_error_basis(joint)
+        Q = (P[i] - P[i + 1]) @ B  # (N, 6, 6)
+        for k in range(6):
+            cols.append(Q[:, :, k].reshape(-1))
+            params.append(Parameter(f"J{i + 1}.{names[k]}", "adjoint" if k < n_moving(joint) else "kernel", i))
+    tool_names = ["vx", "vy", "vz", "wx", "wy", "wz"]
+    for k in range(6):
+        cols.append(P[robot.n][:, :, k].reshape(-1))
+        params.append(Parameter(f"tool.{tool_names[k]}", "tool"))
+    l = np.einsum("inab,ib->nia", P[:-1], robot.twists)  # (N, n, 6): P_{i-1} xi_i
+    if ratios:
+        for i in range(robot.n):
+            cols.append((l[:, i] * motor[:, i, None]).reshape(-1))
+            params.append(Parameter(f"ratio{i + 1}", "ratio", i))
+    if couplings:
+        for i, j in robot.couplings:
+            cols.append((l[:, i] * motor[:, j, None]).reshape(-1))
+            params.append(Parameter(f"coupling{i + 1},{j + 1}", "coupling", i))
+    if offsets:
+        for i in range(robot.n):
+            cols.append(l[:, i].reshape(-1))
+            params.append(Parameter(f"offset{i + 1}", "offset", i))
+    return np.array(cols).T.reshape(6 * N, -1), params
+
+
+def tool_point_weighting(poses: NDArray[np.float64], noise: NoiseModel) -> NDArray[np.float64]:
+    """Per-pose 6x6 maps from the spatial error twist to the weighted residual at the tool
+    origin, ``[(dv + domega x p) / sigma_p, domega / sigma_o]``, shape (N, 6, 6)."""
+    N = poses.shape[0]
+    W = np.zeros((N, 6, 6))
+    W[:, :3, :3] = np.eye(3) / noise.position_mm
+    W[:, :3, 3:] = -so3_hat(poses[:, :3, 3]) / noise.position_mm
+    W[:, 3:, 3:] = np.eye(3) / noise.orientation_rad
+    return W
+
+
+def weighted(
+    A: NDArray[np.float64],
+    poses: NDArray[np.float64],
+    noise: NoiseModel,
+    has_orientation: NDArray[np.bool_] | None = None,
+) -> NDArray[np.float64]:
+    """Apply :func:`tool_point_weighting` to the rows of a Jacobian; rows of the
+    orientation of position-only poses are zeroed."""
+    N = poses.shape[0]
+    W = tool_point_weighting(poses, noise)
+    if has_orientation is not None:
+        W[~has_orientation, 3:, :] = 0.0
+    return np.einsum("nab,nbm->nam", W, A.reshape(N, 6, -1)).reshape(6 * N, -1)
+
+
+@dataclass(frozen=True)
+class RankReport:
+    """Rank, kernel and per-parameter status of a (scaled) calibration Jacobian."""
+
+    parameters: list[Parameter]
+    rank: int
+    singular_values: NDArray[np.float64]
+    kernel: NDArray[np.float64]  # (m, m - rank), in the unscaled parameters
+    identifiable: list[bool]
+    combinations: dict[str, list[str]]  # dependent parameter -> identifiable ones it combines
+    indices: dict[str, float]
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def kernel_dim(self) -> int:
+        """Number of kernel directions."""
+        return self.kernel.shape[1]
+
+    @property
+    def condition_number(self) -> float:
+        """Largest over smallest non-zero singular value of the scaled Jacobian."""
+        s = self.singular_values[: self.rank]
+        return float(s[0] / s[-1]) if s.size else float("inf")
+
+    @property
+    def unidentifiable(self) -> list[str]:
+        """Names of the parameters that the data cannot determine (given the others)."""
+        return [p.name for p, ok in zip(self.parameters, self.identifiable) if not ok]
+
+
+def observability_indices(sv: NDArray[np.float64], n_poses: int) -> dict[str, float]:
+    """Pose-selection indices of the scaled identifiable columns' singular values.
+
+    O1 (Borm and Menq) ``(prod sigma)^(1/m) / sqrt(N)``; O2 condition number
+    ``sigma_max / sigma_min``; O3 ``sigma_min``; O4 noise amplification
+    ``sigma_min^2 / sigma_max``; D-optimality ``log det(J^T J) = 2 sum log sigma``.
+    """
+    s = np.asarray(sv, dtype=float)
+    if s.size == 0 or s[-1] <= 0:
+        return {"O1": 0.0, "O2": float("inf"), "O3": 0.0, "O4": 0.0, "log_det": float("-inf")}
+    return {
+        "O1": float(np.exp(np.mean(np.log(s))) / np.sqrt(n_poses)),
+        "O2": float(s[0] / s[-1]),
+        "O3": float(s[-1]),
+        "O4": float(s[-1] ** 2 / s[0]),
+        "log_det": float(2 * np.sum(np.log(s))),
+    }
+
+
+def rank_report(
+    A: NDArray[np.float64], parameters: list[Parameter], n_poses: int, tol: float = RANK_TOLERANCE
+) -> RankReport:
+    """Rank, kernel, identifiable subset and dependencies of a weighted Jacobian.
+
+    Parameters are taken greedily in the given order (Adjoint errors and tool, then
+    ratios, couplings, offsets): a column is identifiable when it adds to the span of the
+    identifiable columns before it. A dependent column is written as a combination of the
+    identifiable ones; the names with a non-negligible coefficient are listed.
+    """
+    norms = np.linalg.norm(A, axis=0)
+    # a column at rounding level (a kernel direction evaluated in floating point) is zero:
+    # normalising it would turn rounding noise into a direction
+    norms = np.where(norms > 1e-10 * (norms.max() if norms.size else 0.0), norms, 0.0)
+    scale = np.where(norms > 0, norms, 1.0)
+    As = np.where(norms > 0, A / scale, 0.0)
+    sv, Vt = (np.linalg.svd(As, full_matrices=True)[1:]) if As.size else (np.zeros(0), np.zeros((0, 0)))
+    s0 = sv[0] if sv.size else 0.0
+    rank = int(np.sum(sv > tol * s0)) if s0 > 0 else 0
+    kernel = (Vt[rank:].T / scale[:, None]) if Vt.size else np.zeros((A.shape[1], 0))
+    ident: list[bool] = []
+    chosen: list[int] = []
+    Qb = np.zeros((A.shape[0], 0))
+    for k in range(A.shape[1]):
+        c = As[:, k] if norms[k] > 0 else np.zeros(A.shape[0])
+        res = c - Qb @ (Qb.T @ c)
+        res -= Qb @ (Qb.T @ res)  # re-orthogonalise once
+        ok = bool(np.linalg.norm(res) > np.sqrt(tol) and len(chosen) < rank)
+        ident.append(ok)
+        if ok:
+            chosen.append(k)
+            Qb = np.column_stack([Qb, res / np.linalg.norm(res)])
+    combos: dict[str, list[str]] = {}
+    if chosen:
+        base = As[:, chosen]
+        for k, ok in enumerate(ident):
+            if ok or parameters[k].kind == "kernel":
+                continue
+            coef = np.linalg.lstsq(base, As[:, k], rcond=None)[0]
+            big = np.abs(coef) > 1e-6 * max(1.0, np.abs(coef).max())
+            combos[parameters[k].name] = [parameters[chosen[j]].name for j in np.flatnonzero(big)]
+    s_id = np.linalg.svd(As[:, chosen], compute_uv=False) if chosen else np.zeros(0)
+    return RankReport(parameters, rank, sv, kernel, ident, combos, observability_indices(s_id, n_poses))
+
+
+def expected_rank(robot: Robot, *, ratios: bool = False, couplings: bool = False) -> int:
+    """``4r + 2t + 6`` (a screw of fixed pitch counts as revolute), plus one per ratio and
+    per coupling when they are calibrated."""
+    r = sum(j.rotational for j in robot.joints)
+    t = robot.n - r
+    return 4 * r + 2 * t + 6 + (robot.n if ratios else 0) + (len(robot.couplings) if couplings else 0)
+
+
+# ----------------------------------------------------------------- constrained models
+
+
+def _constrained_pose_function(structure: Structure, n_couplings: tuple[tuple[int, int], ...]) -> ca.Function:
+    cs = constraint_set(structure)
+    n = len(structure.types)
+    x = ca.SX.sym("x", cs.n_x)
+    eta = ca.SX.sym("eta", 6)  # tool update on the left
+    r = ca.SX.sym("r", n)
+    c = ca.SX.sym("c", len(n_couplings))
+    G0 = ca.SX.sym("G0", 4, 4)
+    motor = ca.SX.sym("motor", n)
+    C = ca.diag(r)
+    for k, (i, j) in enumerate(n_couplings):
+        C[i, j] = c[k]
+    g = symbolic.product_of_exponentials(cs.twists(x), C @ motor, symbolic.transform_from_twist(eta) @ G0)
+    z = ca.vertcat(x, eta, r, c)
+    return ca.Function("pose", [z, motor, G0], [ca.jacobian(ca.vec(g), z), g])
+
+
+@dataclass(frozen=True)
+class ConstrainedJacobian:
+    """The calibration Jacobian on the tangent space of the declared relations.
+
+    Attributes
+    ----------
+    A : ndarray, shape (6N, d)
+        Columns span the first-order pose changes of the models that keep the relations.
+    dimension : int
+        ``d``: variables minus independent constraint rows, the count theory expects.
+    constraint_rows, constraint_rank : int
+        Rows of the constraint Jacobian and their rank (equal when LICQ holds).
+    """
+
+    A: NDArray[np.float64]
+    dimension: int
+    constraint_rows: int
+    constraint_rank: int
+
+
+def constrained_jacobian(
+    robot: Robot,
+    motor: NDArray[np.float64],
+    *,
+    ratios: bool = False,
+    couplings: bool = False,
+) -> ConstrainedJacobian:
+    """The calibration Jacobian restricted to the models that keep the declared relations.
+
+    The models are written as in :class:`~casadical.relations.ConstraintSet` plus the tool
+    (a left update) and, when asked, the ratios and couplings; the Jacobian of the spatial
+    error twist with respect to them is restricted to the null space of the constraint
+    Jacobian.
+    """
+    structure = Structure.of(robot)
+    cs = constraint_set(structure)
+    x0 = cs.x_from_twists(robot.twists)
+    cps = robot.couplings
+    f = _constrained_pose_function(structure, cps)
+    z0 = np.concatenate([x0, np.zeros(6), robot.ratios, [robot.transmission[i, j] for i, j in cps]])
+    N = motor.shape[0]
+    nz = z0.size
+    Jg, g = f.map(N)(z0, motor.T, robot.tool)
+    Jg = np.array(Jg).reshape(16, N, nz).transpose(1, 0, 2)  # (N, vec(g), nz)
+    dg = Jg.reshape(N, 4, 4, nz).transpose(0, 2, 1, 3)  # vec is column-major: (N, row, col, nz)
+    g = np.array(g).reshape(4, N, 4).transpose(1, 0, 2)
+    twist = np.einsum("nabk,nbc->nkac", dg, np.linalg.inv(g))  # dg g^-1, (N, nz, 4, 4)
+    A = np.concatenate(
+        [twist[..., :3, 3], np.stack([twist[..., 2, 1], twist[..., 0, 2], twist[..., 1, 0]], -1)], -1
+    ).transpose(0, 2, 1)  # (N, 6, nz)
+    Jh = np.zeros((0, nz))
+    Jx = np.array(constraint_functions(structure)["Jh"](x0))
+    if Jx.size:
+        Jh = np.zeros((Jx.shape[0], nz))
+        Jh[:, : cs.n_x] = Jx
+    keep = np.ones(nz, dtype=bool)
+    keep[cs.n_x + 6 : cs.n_x + 6 + robot.n] = ratios
+    keep[cs.n_x + 6 + robot.n :] = couplings
+    A = A[:, :, keep].reshape(6 * N, -1)
+    Jh = Jh[:, keep]
+    h_rank = 0
+    null = np.eye(A.shape[1])
+    if Jh.shape[0]:
+        _, s, Vt = np.linalg.svd(Jh)
+        h_rank = int(np.sum(s > 1e-9 * max(1.0, s[0])))
+        null = Vt[h_rank:].T
+    return ConstrainedJacobian(A @ null, null.shape[1], Jh.shape[0], h_rank)
+
+
+# -------------------------------------------------------------- configurations
+
+
+def eq16_configurations(robot: Robot) -> NDArray[np.float64]:
+    """The sample strategy of eq. 16: two distinct non-zero values per joint, one joint at a
+    time (at a quarter and three quarters of its range), as motor readings, (2n, n)."""
+    rows = []
+    for i, (lo, hi) in enumerate(robot.ranges):
+        for frac in (0.25, 0.75):
+            v = lo + frac * (hi - lo)
+            if abs(v) < 1e-9 * max(1.0, hi - lo):
+                v = lo + (frac + 0.1) * (hi - lo)
+            q = np.zeros(robot.n)
+            q[i] = v
+            rows.append(q / robot.ratios)
+    return np.array(rows)
+
+
+def degenerate_data_notes(robot: Robot, motor: NDArray[np.float64], n_columns: int) -> list[str]:
+    """What in a configuration set limits identifiability, in words."""
+    notes = []
+    N = motor.shape[0]
+    if 6 * N < n_columns:
+        notes.append(f"too few poses: {N} poses give {6 * N} equations for {n_columns} parameters")
+    q = robot.joint_values(motor)
+    still = [i for i in range(robot.n) if np.ptp(q[:, i]) < 1e-9 * max(1.0, np.abs(q[:, i]).max())]
+    if N > 1 and np.ptp(motor, axis=0).max() < 1e-12:
+        notes.append("all poses are the same configuration")
+    elif N == 1:
+        notes.append("one pose only")
+    for i in still:
+        if N > 1:
+            notes.append(f"joint {i + 1} never moves in the data (value {q[0, i]:.6g})")
+    return notes
