@@ -221,6 +221,54 @@ def cmd_identify(args: argparse.Namespace) -> None:
     _emit(out, args.json, text)
 
 
+# ----------------------------------------------------------------------- calibrate
+
+
+def cmd_calibrate(args: argparse.Namespace) -> None:
+    from casadical.calibrate import calibrate
+    from casadical.io import load_measurements, load_robot, save_robot
+    from casadical.measurements import NoiseModel
+
+    nominal = load_robot(args.nominal)
+    data = load_measurements(args.data, nominal.n)
+    relations = () if args.relations == "none" else None
+    if args.relations == "none" and args.method != "explicit":
+        raise CalibrationError(
+            "--relations none: only the explicit method takes it (the free method keeps no relation)"
+        )
+    res = calibrate(
+        nominal,
+        data,
+        args.method,
+        noise=NoiseModel(args.noise_position, args.noise_orientation),
+        ratios=args.ratios,
+        pitch=args.pitch,
+        offsets=args.offsets,
+        relations=relations,
+    )
+    header = f"Calibrated by casadical ({res.method}) from {args.nominal} and {args.data}.\n{res.status}: {res.message}"
+    save_robot(res.robot, args.output, header)
+    out = res.summary()
+    out["output"] = args.output
+    if not args.json:
+        print(
+            f"{res.method}: {'converged' if res.converged else 'NOT converged'} ({res.message}) after "
+            f"{res.iterations} iterations in {res.time_s * 1000:.1f} ms",
+            file=sys.stdout,
+        )
+    _emit(
+        out,
+        args.json,
+        lambda r: (
+            f"cost {r['cost_initial']:.6g} -> {r['cost_final']:.6g}; position rms {r['rms_position_mm']:.4g} mm, "
+            f"orientation rms {r['rms_orientation_rad']:.4g} rad; relations off by at most "
+            f"{r['max_relation_violation']:.2g}; wrote {r['output']}"
+        ),
+    )
+    if not res.converged:
+        raise CalibrationError(f"{res.method} did not converge: {res.message} (the result was written all the same)")
+
+
 # -------------------------------------------------------------------------- parser
 
 
@@ -277,6 +325,25 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--noise-orientation", type=float, default=0.0002, metavar="RAD")
     s.add_argument("--json", action="store_true")
     s.set_defaults(func=cmd_identify)
+
+    s = sub.add_parser("calibrate", help="calibrate a model against measurements")
+    s.add_argument("nominal")
+    s.add_argument("data")
+    s.add_argument("--method", choices=["free", "constrained", "projection", "explicit"], default="free")
+    s.add_argument("--ratios", action="store_true", help="also calibrate the reduction ratios")
+    s.add_argument("--pitch", action="store_true", help="also calibrate the transmission's coupling (screw pitch)")
+    s.add_argument("--offsets", action="store_true", help="joint offsets where identifiable (free method)")
+    s.add_argument(
+        "--relations",
+        choices=["declared", "none"],
+        default="declared",
+        help="explicit method: keep the declared relations, or only the per-joint constraints",
+    )
+    s.add_argument("--noise-position", type=float, default=0.02, metavar="MM")
+    s.add_argument("--noise-orientation", type=float, default=0.0002, metavar="RAD")
+    s.add_argument("--output", required=True, metavar="CALIBRATED.toml")
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(func=cmd_calibrate)
 
     for register in _EXTRA_COMMANDS:
         register(sub)

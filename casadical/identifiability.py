@@ -32,7 +32,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from casadical import symbolic
-from casadical.lie import adjoint_from_transform, so3_hat, transform_from_twist
+from casadical.lie import adjoint_from_transform, cross, so3_hat, transform_from_twist
 from casadical.measurements import NoiseModel
 from casadical.model import Joint, Robot
 from casadical.relations import Structure, constraint_functions, constraint_set
@@ -54,9 +54,9 @@ class Parameter:
 
 def _perpendicular_pair(d: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     e = np.eye(3)[int(np.argmin(np.abs(d)))]
-    u1 = np.cross(d, e)
+    u1 = cross(d, e)
     u1 /= np.linalg.norm(u1)
-    return u1, np.cross(d, u1)
+    return u1, cross(d, u1)
 
 
 def joint_error_basis(joint: Joint) -> tuple[NDArray[np.float64], list[str]]:
@@ -74,10 +74,10 @@ def joint_error_basis(joint: Joint) -> tuple[NDArray[np.float64], list[str]]:
     u1, u2 = _perpendicular_pair(d)
     z = np.zeros(3)
     if joint.rotational:
-        q = np.cross(d, joint.moment)  # point on the axis
+        q = cross(d, joint.moment)  # point on the axis
         cols = [
-            np.r_[np.cross(q, u1), u1],
-            np.r_[np.cross(q, u2), u2],
+            np.r_[cross(q, u1), u1],
+            np.r_[cross(q, u2), u2],
             np.r_[u1, z],
             np.r_[u2, z],
             joint.twist / np.linalg.norm(joint.twist[3:]),

@@ -25,6 +25,20 @@ _NEAR_PI = 3.0
 FloatArray = NDArray[np.float64]
 
 
+def cross(a: ArrayLike, b: ArrayLike) -> FloatArray:
+    """Cross product over the last axis (numpy's np.cross is slow on small arrays)."""
+    x = np.asarray(a, dtype=float)
+    y = np.asarray(b, dtype=float)
+    return np.stack(
+        [
+            x[..., 1] * y[..., 2] - x[..., 2] * y[..., 1],
+            x[..., 2] * y[..., 0] - x[..., 0] * y[..., 2],
+            x[..., 0] * y[..., 1] - x[..., 1] * y[..., 0],
+        ],
+        -1,
+    )
+
+
 def so3_hat(omega: ArrayLike) -> FloatArray:
     """Skew-symmetric matrix of a 3-vector.
 
@@ -38,9 +52,14 @@ def so3_hat(omega: ArrayLike) -> FloatArray:
         ``W @ x == cross(omega, x)``.
     """
     w = np.asarray(omega, dtype=float)
-    z = np.zeros(w.shape[:-1])
-    x, y, zz = w[..., 0], w[..., 1], w[..., 2]
-    return np.stack([np.stack([z, -zz, y], -1), np.stack([zz, z, -x], -1), np.stack([-y, x, z], -1)], -2)
+    W = np.zeros(w.shape[:-1] + (3, 3))
+    W[..., 0, 1] = -w[..., 2]
+    W[..., 0, 2] = w[..., 1]
+    W[..., 1, 0] = w[..., 2]
+    W[..., 1, 2] = -w[..., 0]
+    W[..., 2, 0] = -w[..., 1]
+    W[..., 2, 1] = w[..., 0]
+    return W
 
 
 def so3_vee(W: ArrayLike) -> FloatArray:
@@ -78,13 +97,23 @@ def _coefficients(theta: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray
     return a, b, c
 
 
+def _rotation_and_v(w: FloatArray, v: FloatArray | None) -> tuple[FloatArray, FloatArray | None]:
+    """``exp(w^)`` and ``V v`` by element formulas (``W^2 = w w^T - |w|^2 I``), no matmul."""
+    t2 = np.einsum("...i,...i->...", w, w)
+    a, b, c = _coefficients(np.sqrt(t2))
+    outer = w[..., :, None] * w[..., None, :]
+    R = b[..., None, None] * outer + (1 - b * t2)[..., None, None] * np.eye(3) + a[..., None, None] * so3_hat(w)
+    if v is None:
+        return R, None
+    wxv = cross(w, v)
+    wv = np.einsum("...i,...i->...", w, v)
+    p = v + b[..., None] * wxv + c[..., None] * (w * wv[..., None] - t2[..., None] * v)
+    return R, p
+
+
 def rotation_from_rotvec(omega: ArrayLike) -> FloatArray:
     """Rodrigues' formula ``exp(omega^)``, shape (..., 3, 3)."""
-    w = np.asarray(omega, dtype=float)
-    theta = np.linalg.norm(w, axis=-1)
-    a, b, _ = _coefficients(theta)
-    W = so3_hat(w)
-    return np.eye(3) + a[..., None, None] * W + b[..., None, None] * (W @ W)
+    return _rotation_and_v(np.asarray(omega, dtype=float), None)[0]
 
 
 def transform_from_twist(xi: ArrayLike) -> FloatArray:
@@ -94,15 +123,10 @@ def transform_from_twist(xi: ArrayLike) -> FloatArray:
     translation (``omega = 0``) gives ``p = v``.
     """
     t = np.asarray(xi, dtype=float)
-    w = t[..., 3:]
-    theta = np.linalg.norm(w, axis=-1)
-    a, b, c = _coefficients(theta)
-    W = so3_hat(w)
-    W2 = W @ W
+    R, p = _rotation_and_v(t[..., 3:], t[..., :3])
     out = np.zeros(t.shape[:-1] + (4, 4))
-    out[..., :3, :3] = np.eye(3) + a[..., None, None] * W + b[..., None, None] * W2
-    V = np.eye(3) + b[..., None, None] * W + c[..., None, None] * W2
-    out[..., :3, 3] = np.einsum("...ij,...j->...i", V, t[..., :3])
+    out[..., :3, :3] = R
+    out[..., :3, 3] = p
     out[..., 3, 3] = 1.0
     return out
 
@@ -221,14 +245,14 @@ def twist_from_line(direction: ArrayLike, point: ArrayLike, pitch: ArrayLike = 0
     w = d / np.linalg.norm(d, axis=-1, keepdims=True)
     q = np.asarray(point, dtype=float)
     h = np.asarray(pitch, dtype=float)[..., None]
-    return np.concatenate([-np.cross(w, q) + h * w, w], -1)
+    return np.concatenate([-cross(w, q) + h * w, w], -1)
 
 
 def point_on_twist_axis(xi: ArrayLike) -> FloatArray:
     """The point of a rotational twist's axis closest to the origin, ``omega x v / |omega|^2``."""
     t = np.asarray(xi, dtype=float)
     w = t[..., 3:]
-    return np.cross(w, t[..., :3]) / np.sum(w * w, -1, keepdims=True)
+    return cross(w, t[..., :3]) / np.sum(w * w, -1, keepdims=True)
 
 
 def rotation_from_quaternion(quat: ArrayLike) -> FloatArray:
@@ -253,3 +277,19 @@ def quaternion_from_rotation(R: ArrayLike) -> FloatArray:
     t = np.where(small, 1.0, theta)
     s = np.where(small, 0.5 - theta**2 / 48, np.sin(t / 2) / t)
     return np.concatenate([np.cos(theta / 2)[..., None], s[..., None] * w], -1)
+
+
+def se3_left_jacobian(xi: ArrayLike, terms: int = 30) -> FloatArray:
+    """Left Jacobian of SE(3), ``sum_k ad_xi^k / (k+1)!``, shape (..., 6, 6).
+
+    ``exp((xi + d)^) = exp((J d)^) exp(xi^)`` to first order in ``d``. Evaluated by its
+    series, which converges for every ``xi`` (the translation enters linearly); ``terms``
+    gives machine precision for rotation angles up to about 2 rad.
+    """
+    A = adjoint_of_twist(xi)
+    out = np.broadcast_to(np.eye(6), A.shape).copy()
+    term = out.copy()
+    for k in range(1, terms):
+        term = term @ A / (k + 1)
+        out += term
+    return out

@@ -25,6 +25,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from casadical.errors import CalibrationError
+from casadical.lie import cross
 from casadical.model import Relation, Robot
 
 DIRECTION_WEIGHT_MM = 1000.0
@@ -54,7 +55,7 @@ def _unit(d: NDArray[np.float64]) -> NDArray[np.float64]:
 
 def _parallel_angle(a: NDArray[np.float64], b: NDArray[np.float64]) -> float:
     c = abs(float(np.dot(_unit(a), _unit(b))))
-    s = float(np.linalg.norm(np.cross(_unit(a), _unit(b))))
+    s = float(np.linalg.norm(cross(_unit(a), _unit(b))))
     return float(np.arctan2(s, c))
 
 
@@ -63,12 +64,12 @@ def _line(robot: Robot, j: int) -> tuple[NDArray[np.float64], NDArray[np.float64
     joint = robot.joints[j]
     w = joint.direction
     m = joint.moment
-    return _unit(w), np.cross(w, m) / np.dot(w, w)
+    return _unit(w), cross(w, m) / np.dot(w, w)
 
 
 def _line_distance(robot: Robot, i: int, j: int) -> float:
     (wi, pi), (wj, pj) = _line(robot, i), _line(robot, j)
-    n = np.cross(wi, wj)
+    n = cross(wi, wj)
     if np.linalg.norm(n) < 1e-9:  # parallel lines: distance between them
         d = pj - pi
         return float(np.linalg.norm(d - np.dot(d, wi) * wi))
@@ -348,7 +349,7 @@ class ConstraintSet:
             for j in js:
                 w = dirs[j]
                 m = twists[j, :3] - s.pitches[j] * twists[j, 3:]
-                q = np.cross(twists[j, 3:], m) / np.dot(twists[j, 3:], twists[j, 3:])
+                q = cross(twists[j, 3:], m) / np.dot(twists[j, 3:], twists[j, 3:])
                 P = np.eye(3) - np.outer(w, w)
                 A += P
                 b += P @ q
@@ -357,11 +358,11 @@ class ConstraintSet:
         for root, k in self._moment_index.items():
             w = twists[root, 3:]
             m = twists[root, :3] - s.pitches[root] * w
-            q = np.cross(w, m) / np.dot(w, w)  # the point of the line nearest the origin
+            q = cross(w, m) / np.dot(w, w)  # the point of the line nearest the origin
             g = self._dir_of[root]
             d = s.signs[root] * x[3 * g : 3 * g + 3]
             o = 3 * (self.n_dir + self.n_point) + 3 * k
-            x[o : o + 3] = np.cross(q, d) / L
+            x[o : o + 3] = cross(q, d) / L
         return x
 
     def row_rank(self, x: NDArray[np.float64], tol: float = 1e-9) -> tuple[int, int]:
@@ -409,7 +410,7 @@ def constraint_functions(structure: Structure) -> dict[str, ca.Function]:
 
 def constrained_twists(structure: Structure, x: NDArray[np.float64]) -> NDArray[np.float64]:
     """Twists (n, 6) of the point ``x`` of a structure's constraint set."""
-    return np.array(constraint_functions(structure)["twists"](x)).T
+    return constraint_functions(structure)["twists"](x).full().T
 
 
 def project_onto_relations(
@@ -440,12 +441,18 @@ def project_onto_relations(
     x = cs.x_from_twists(robot.twists)
     target = target_twists.T
     for _ in range(max_iter):
-        r, J, h, Jh = (np.array(v) for v in f(x, target))
+        r, J, h, Jh = (v.full() for v in f(x, target))
         r, h = r.ravel(), h.ravel()
         m = h.size
-        K = np.block([[J.T @ J, Jh.T], [Jh, np.zeros((m, m))]])
+        K = np.zeros((cs.n_x + m, cs.n_x + m))
+        K[: cs.n_x, : cs.n_x] = J.T @ J
+        K[: cs.n_x, cs.n_x :] = Jh.T
+        K[cs.n_x :, : cs.n_x] = Jh
         rhs = -np.concatenate([J.T @ r, h])
-        step = np.linalg.lstsq(K, rhs, rcond=None)[0][: cs.n_x]
+        try:  # the KKT matrix is regular when the rows are independent (LICQ)
+            step = np.linalg.solve(K, rhs)[: cs.n_x]
+        except np.linalg.LinAlgError:
+            step = np.linalg.lstsq(K, rhs, rcond=None)[0][: cs.n_x]
         x = x + step
         if np.linalg.norm(step) <= tol * max(1.0, np.linalg.norm(x)):
             break

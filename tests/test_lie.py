@@ -146,3 +146,18 @@ def test_casadi_exp_derivative_at_zero_is_finite() -> None:
     h = 1e-6
     fd = (lie.transform_from_twist(np.eye(6)[2] * h) - lie.transform_from_twist(-np.eye(6)[2] * h)) / (2 * h)
     assert np.allclose(val[:, 2].reshape(4, 4, order="F"), fd, atol=1e-8)
+
+
+def test_se3_left_jacobian_by_finite_differences() -> None:
+    xi = np.array([30.0, -20.0, 10.0, 0.3, -0.2, 0.4])
+    J = lie.se3_left_jacobian(xi)
+    h = 1e-6
+    T0inv = lie.invert_transform(lie.transform_from_twist(xi))
+    for k in range(6):
+        d = np.zeros(6)
+        d[k] = h
+        fd = (
+            lie.twist_from_transform(lie.transform_from_twist(xi + d) @ T0inv)
+            - lie.twist_from_transform(lie.transform_from_twist(xi - d) @ T0inv)
+        ) / (2 * h)
+        assert np.allclose(fd, J[:, k], atol=1e-6)

@@ -1,0 +1,194 @@
+"""The constrained method (paper Section III): a basis composed so that the declared
+relations hold exactly at every iterate.
+
+Rules, applied to the relations declared in the model (not to a robot's name):
+
+* joints tied by parallel, perpendicular or coaxial relations form an angular group that
+  shares one rotation about the origin (3 columns, eq. 25, 27, 32's ``B_r``); a joint in no
+  such group has its own two rotations about normals through its axis (or through the
+  common point of its position group);
+* joints tied by intersecting, concurrent or coaxial relations form a position group that
+  shares one translation (3 columns, eq. 31, 32's ``B_tq``); any other rotational joint has
+  its own translation (3 columns, as ``B_ti`` of eq. 32); a prismatic joint has none;
+* each perpendicular pair ``(i, j)``, ``i < j``, brings back the offset of joint ``i``
+  (eq. 29), which turns the distal chain about axis ``i``; offsets that add no direction
+  (such as eq. 32's ``delta theta_1``, covered by ``B_r``) are left out;
+* the tool has its own 6 columns; ratios and couplings their own (eq. 47's ``I_5``).
+
+The basis is checked where it is built: every column must keep every relation to first
+order, and together they must reach every model that keeps the relations (the count of
+:func:`casadical.identifiability.constrained_jacobian`). Where the rules fall short the
+method stops with a message that names the relation and points to the explicit method.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from casadical.errors import CalibrationError
+from casadical.identifiability import _perpendicular_pair, constrained_jacobian
+from casadical.measurements import sample_configurations, simulate
+from casadical.methods.adjoint import (
+    Options,
+    StepBasis,
+    apply_step,
+    axis_points,
+    levenberg_marquardt,
+    make_result,
+    weighted_jacobian,
+)
+from casadical.model import Relation, Robot
+from casadical.problem import Problem
+from casadical.relations import Structure, _UnionFind, common_point, relation_errors
+from casadical.result import Result
+
+_ANGULAR = ("parallel", "perpendicular", "coaxial")
+_POSITIONAL = ("intersecting", "concurrent", "coaxial")
+
+
+def _groups(
+    n: int, rels: tuple[Relation, ...], kinds: tuple[str, ...], robot: Robot, rotational_only: bool
+) -> list[list[int]]:
+    uf = _UnionFind(n)
+    for rel in rels:
+        if rel.kind in kinds:
+            js = [j for j in rel.joints if robot.joints[j].rotational or not rotational_only]
+            for j in js[1:]:
+                uf.union(js[0], j)
+    groups: dict[int, list[int]] = {}
+    for i in range(n):
+        groups.setdefault(uf.find(i), []).append(i)
+    return [g for g in groups.values() if len(g) > 1]
+
+
+def _compose(robot: Robot, problem: Problem, offsets: tuple[int, ...]) -> StepBasis:
+    rels = problem.relations or ()
+    n = robot.n
+    angular = _groups(n, rels, _ANGULAR, robot, False)
+    positional = _groups(n, rels, _POSITIONAL, robot, True)
+    in_ang = {j: g for g, members in enumerate(angular) for j in members}
+    in_pos = {j: g for g, members in enumerate(positional) for j in members}
+    pivot = axis_points(robot)
+    for members in positional:
+        c = common_point(robot, members)
+        for j in members:
+            if j not in in_ang:
+                pivot[j] = c
+    for j in in_ang:
+        pivot[j] = 0.0  # the shared rotation is about the origin
+    cols: list[tuple[str, list[int], np.ndarray, str]] = []
+    for g, members in enumerate(angular):
+        for a, e in enumerate(np.eye(3)):
+            cols.append(("rot", members, e, f"B_r{g + 1}.{'xyz'[a]}"))
+    for i, j in enumerate(robot.joints):
+        if i not in in_ang:
+            for a, u in enumerate(_perpendicular_pair(j.direction / np.linalg.norm(j.direction))):
+                cols.append(("rot", [i], u, f"J{i + 1}.rot_n{a + 1}"))
+    for g, members in enumerate(positional):
+        for a, e in enumerate(np.eye(3)):
+            cols.append(("trans", members, e, f"B_tq{g + 1}.{'xyz'[a]}"))
+    for i, j in enumerate(robot.joints):
+        if j.rotational and i not in in_pos:
+            for a, e in enumerate(np.eye(3)):
+                cols.append(("trans", [i], e, f"J{i + 1}.trans_{'xyz'[a]}"))
+    extras = []
+    if problem.ratios:
+        extras += [("ratio", i, f"ratio{i + 1}") for i in range(n)]
+    if problem.couplings:
+        extras += [("coupling", c, f"coupling{i + 1},{j + 1}") for c, (i, j) in enumerate(robot.couplings)]
+    k = len(cols) + 6 + len(extras) + len(offsets)
+    b = StepBasis.empty(robot, k, pivot)
+    for c, (kind, members, u, name) in enumerate(cols):
+        for m in members:
+            (b.rot if kind == "rot" else b.trans)[m, :, c] = u
+        b.names[c] = name
+    c = len(cols)
+    for a in range(6):
+        b.tool[a, c] = 1.0
+        b.names[c] = f"tool.{['vx', 'vy', 'vz', 'wx', 'wy', 'wz'][a]}"
+        c += 1
+    for kind, i, name in extras:
+        (b.ratio if kind == "ratio" else b.coupling)[i, c] = 1.0
+        b.names[c] = name
+        c += 1
+    for i in offsets:
+        b.offset[i, c] = 1.0
+        b.names[c] = f"offset{i + 1}"
+        c += 1
+    return b
+
+
+def _weighted_rank(robot: Robot, problem: Problem, basis: StepBasis, motor: np.ndarray) -> int:
+    """Rank of the basis' weighted Jacobian on noise-free poses of ``robot`` itself."""
+    probe = Problem(
+        robot, simulate(robot, motor), problem.noise, problem.ratios, problem.couplings, relations=problem.relations
+    )
+    _, J = weighted_jacobian(robot, probe, basis)
+    d = np.linalg.norm(J, axis=0)
+    live = d > 1e-12 * d.max()
+    s = np.linalg.svd(J[:, live] / d[live], compute_uv=False)
+    return int(np.sum(s > 1e-9 * s[0]))
+
+
+def _check(robot: Robot, problem: Problem) -> tuple[int, ...]:
+    """Offsets to use, after checking the rules against the relations (raises if they fail)."""
+    rels = problem.relations or ()
+    perp_offsets = sorted({min(r.joints) for r in rels if r.kind == "perpendicular"})
+    basis = _compose(robot, problem, tuple(perp_offsets))
+    before = relation_errors(robot, rels)
+    eps = 1e-4
+    bad_offsets = set()
+    for c in range(basis.k):
+        delta = np.zeros(basis.k)
+        delta[c] = eps
+        after = relation_errors(apply_step(robot, basis, delta), rels)
+        for e0, e1 in zip(before, after):
+            if abs(e1.angle_rad - e0.angle_rad) > 1e-9 or abs(e1.distance_mm - e0.distance_mm) > 1e-7:
+                if basis.names[c].startswith("offset"):
+                    bad_offsets.add(int(basis.names[c][6:]) - 1)
+                    continue
+                raise CalibrationError(
+                    f"method constrained: relation {e0.relation.label()} is not kept by the basis rules "
+                    f"(parameter {basis.names[c]} breaks it); use method='explicit', which keeps any relation set"
+                )
+    offsets = [i for i in perp_offsets if i not in bad_offsets]
+    motor = sample_configurations(robot, 60, np.random.default_rng(12345))
+    # leave out offsets that add no direction, as eq. 32 leaves out delta theta_1
+    kept: list[int] = []
+    rank = _weighted_rank(robot, problem, _compose(robot, problem, ()), motor)
+    for i in offsets:
+        r = _weighted_rank(robot, problem, _compose(robot, problem, tuple(kept + [i])), motor)
+        if r > rank:
+            kept.append(i)
+            rank = r
+    need = constrained_jacobian(robot, motor, ratios=problem.ratios, couplings=problem.couplings).dimension
+    if rank < need:
+        labels = ", ".join(r.label() for r in rels)
+        raise CalibrationError(
+            f"method constrained: the basis rules reach {rank} of the {need} directions that keep the relations "
+            f"{labels}; use method='explicit', which keeps any relation set"
+        )
+    return tuple(kept)
+
+
+_OFFSET_CACHE: dict[tuple, tuple[int, ...]] = {}
+
+
+def constrained_basis_offsets(robot: Robot, problem: Problem) -> tuple[int, ...]:
+    """The offsets of the checked basis, cached per robot structure and options."""
+    key = (Structure.of(robot, problem.relations), problem.ratios, problem.couplings)
+    if key not in _OFFSET_CACHE:
+        _OFFSET_CACHE[key] = _check(robot, problem)
+    return _OFFSET_CACHE[key]
+
+
+def solve(problem: Problem, options: Options | None = None) -> Result:
+    """Calibrate by the constrained-basis method."""
+    if not problem.relations:
+        raise CalibrationError("method constrained: the model declares no relations (use method='free')")
+    t0 = time.perf_counter()
+    offsets = constrained_basis_offsets(problem.nominal, problem)
+    out = levenberg_marquardt(problem, lambda r: _compose(r, problem, offsets), options=options or Options())
+    return make_result("constrained", problem, out, t0)

@@ -1,0 +1,110 @@
+"""The free method: Adjoint-error calibration with each joint's own basis (paper ref. [9]).
+
+Per joint, the directions that move its axis (two rotations about normals through the axis
+and two translations along them; two rotations for a prismatic joint), the tool's six,
+and the ratios and couplings when asked. This removes the kernel of eq. 14, so the
+Jacobian has full column rank 4r + 2t + 6 (+ ratios, couplings) on generic data.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from casadical.lie import cross
+from casadical.methods.adjoint import (
+    Options,
+    StepBasis,
+    axis_points,
+    levenberg_marquardt,
+    make_result,
+    weighted_jacobian,
+)
+from casadical.model import Robot
+from casadical.problem import Problem
+from casadical.result import Result
+
+
+def _extras(robot: Robot, problem: Problem) -> list[tuple[str, str, int]]:
+    out = []
+    if problem.ratios:
+        out += [("ratio", f"ratio{i + 1}", i) for i in range(robot.n)]
+    if problem.couplings:
+        out += [("coupling", f"coupling{i + 1},{j + 1}", c) for c, (i, j) in enumerate(robot.couplings)]
+    return out
+
+
+def perpendicular_pairs(directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit normals of each direction (rows), batched version of the joint basis'."""
+    d = directions / np.linalg.norm(directions, axis=1, keepdims=True)
+    e = np.eye(3)[np.argmin(np.abs(d), axis=1)]
+    u1 = cross(d, e)
+    u1 /= np.linalg.norm(u1, axis=1, keepdims=True)
+    return u1, cross(d, u1)
+
+
+def free_basis(robot: Robot, problem: Problem, offsets: tuple[int, ...] = ()) -> StepBasis:
+    """The free method's basis at ``robot`` (``offsets``: joints whose offset is added)."""
+    rot = np.array([j.rotational for j in robot.joints])
+    u1, u2 = perpendicular_pairs(np.array([j.direction for j in robot.joints]))
+    n_joint = int(2 * robot.n + 2 * rot.sum())
+    extras = _extras(robot, problem)
+    k = n_joint + 6 + len(extras) + len(offsets)
+    b = StepBasis.empty(robot, k, axis_points(robot))
+    c = 0
+    for i in range(robot.n):
+        b.rot[i, :, c], b.rot[i, :, c + 1] = u1[i], u2[i]
+        b.names[c : c + 2] = [f"J{i + 1}.rot_n1", f"J{i + 1}.rot_n2"]
+        c += 2
+        if rot[i]:
+            b.trans[i, :, c], b.trans[i, :, c + 1] = u1[i], u2[i]
+            b.names[c : c + 2] = [f"J{i + 1}.trans_n1", f"J{i + 1}.trans_n2"]
+            c += 2
+    b.tool[:, c : c + 6] = np.eye(6)
+    b.names[c : c + 6] = [f"tool.{a}" for a in ("vx", "vy", "vz", "wx", "wy", "wz")]
+    c += 6
+    for kind, name, i in extras:
+        (b.ratio if kind == "ratio" else b.coupling)[i, c] = 1.0
+        b.names[c] = name
+        c += 1
+    for i in offsets:
+        b.offset[i, c] = 1.0
+        b.names[c] = f"offset{i + 1}"
+        c += 1
+    return b
+
+
+def identifiable_offsets(problem: Problem) -> tuple[tuple[int, ...], list[int]]:
+    """Offsets that add a direction beside the free basis on this data (none, in theory:
+    eq. 7), and the ones left out."""
+    base = free_basis(problem.nominal, problem)
+    _, J0 = weighted_jacobian(problem.nominal, problem, base)
+    rank0 = np.linalg.matrix_rank(J0 / np.linalg.norm(J0, axis=0), tol=1e-9 * np.sqrt(J0.shape[1]))
+    keep, drop = [], []
+    for i in range(problem.nominal.n):
+        b = free_basis(problem.nominal, problem, tuple(keep) + (i,))
+        _, J = weighted_jacobian(problem.nominal, problem, b)
+        Js = J / np.where(np.linalg.norm(J, axis=0) > 0, np.linalg.norm(J, axis=0), 1.0)
+        if np.linalg.matrix_rank(Js, tol=1e-9 * np.sqrt(J.shape[1])) > rank0 + len(keep):
+            keep.append(i)
+        else:
+            drop.append(i)
+    return tuple(keep), drop
+
+
+def solve(problem: Problem, options: Options | None = None) -> Result:
+    """Calibrate by the free method."""
+    t0 = time.perf_counter()
+    offsets: tuple[int, ...] = ()
+    note = ""
+    if problem.offsets:
+        offsets, dropped = identifiable_offsets(problem)
+        if dropped:
+            note = (
+                "; offsets "
+                + ", ".join(str(i + 1) for i in dropped)
+                + " depend on the Adjoint errors (eq. 7) and were not calibrated"
+            )
+    out = levenberg_marquardt(problem, lambda r: free_basis(r, problem, offsets), options=options or Options())
+    return make_result("free", problem, out, t0, note)

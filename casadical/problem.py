@@ -1,0 +1,89 @@
+"""The calibration problem as plain data, and the cost every method minimises.
+
+Cost (NOTES.md): for each pose, the residual moved to the tool origin, position divided by
+``sigma_p`` and orientation by ``sigma_o``,
+
+.. math:: r_k = \\left[\\frac{p_k(\\text{model}) - p_k}{\\sigma_p},\\;
+          \\frac{\\log(R_k(\\text{model}) R_k^T)^\\vee}{\\sigma_o}\\right],
+          \\qquad \\text{cost} = \\tfrac12 \\sum_k |r_k|^2,
+
+the negative log-likelihood under the noise model; position-only poses contribute their
+position part only.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from casadical.errors import CalibrationError
+from casadical.lie import rotvec_from_rotation
+from casadical.measurements import Measurements, NoiseModel
+from casadical.model import Relation, Robot
+
+
+@dataclass(frozen=True, eq=False)
+class Problem:
+    """A calibration problem: start model, data, noise, and what to calibrate.
+
+    Attributes
+    ----------
+    nominal : Robot
+        The model to start from; its structure (joint types, relations) is kept.
+    data : Measurements
+    noise : NoiseModel
+        Standard deviations that weigh the residuals.
+    ratios : bool
+        Calibrate the reduction ratios (the transmission's diagonal).
+    couplings : bool
+        Calibrate the transmission's coupling terms (the pitch of a decomposed screw).
+    offsets : bool
+        Calibrate joint offsets where they are identifiable beside the other parameters.
+    relations : tuple of Relation
+        The relations a constrained method keeps; by default the nominal model's.
+    """
+
+    nominal: Robot
+    data: Measurements
+    noise: NoiseModel = field(default_factory=NoiseModel)
+    ratios: bool = False
+    couplings: bool = False
+    offsets: bool = False
+    relations: tuple[Relation, ...] | None = None
+
+    def __post_init__(self) -> None:
+        if self.data.n_joints != self.nominal.n:
+            raise CalibrationError(
+                f"measurements: {self.data.n_joints} joint readings per pose, the model has {self.nominal.n} joints"
+            )
+        if self.noise.position_mm <= 0 or self.noise.orientation_rad <= 0:
+            raise CalibrationError("noise: both standard deviations must be > 0 to weigh the residuals")
+        if self.couplings and not self.nominal.couplings:
+            raise CalibrationError("couplings (pitch): the model's transmission has no coupling term to calibrate")
+        if self.relations is None:
+            object.__setattr__(self, "relations", self.nominal.relations)
+
+    @property
+    def n_residuals(self) -> int:
+        """Number of scalar residuals that carry information."""
+        return 3 * self.data.n_poses + 3 * int(self.data.has_orientation.sum())
+
+
+def weighted_residuals(
+    robot: Robot, data: Measurements, noise: NoiseModel, poses: NDArray[np.float64] | None = None
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Weighted residuals (N, 6) of a model, and the orientation errors' rotation vectors
+    (N, 3) (model minus measured, spatial), which the Jacobian needs."""
+    g = robot.forward_kinematics(data.motor) if poses is None else poses
+    dp = (g[:, :3, 3] - data.position) / noise.position_mm
+    phi = rotvec_from_rotation(g[:, :3, :3] @ np.swapaxes(data.rotation, 1, 2))
+    phi = np.where(data.has_orientation[:, None], phi, 0.0)
+    return np.concatenate([dp, phi / noise.orientation_rad], 1), phi
+
+
+def cost(robot: Robot, problem: Problem) -> float:
+    """``0.5 * sum |r|^2`` of a model on a problem's data."""
+    r, _ = weighted_residuals(robot, problem.data, problem.noise)
+    return 0.5 * float(np.sum(r * r))

@@ -1,0 +1,148 @@
+"""Time one calibration of the paper's 6-DoF robot by every method, beside baselines.
+
+    python studies/benchmark.py [--reps 20] [--poses 100] [--seed 0] [--json]
+
+Data: 100 noisy poses (NOTES.md noise) of the strict robot; every method starts from the
+nominal model; each time is the median of ``--reps`` runs on the same data, all in one
+process and one run, so that the ratios compare like with like. Baselines, the code a user
+would otherwise write:
+
+* ``scipy_lm``: ``scipy.optimize.least_squares(method="lm")`` on the free problem, with the
+  analytic Jacobian (the free basis at the nominal model as a chart, differentiated exactly
+  with the SE(3) left Jacobian), scipy's default tolerances;
+* ``scipy_trust_constr``: the explicit problem (the same variables and equality
+  constraints as the explicit method) solved by ``scipy.optimize.minimize(method=
+  "trust-constr")`` with exact gradients and constraint Jacobians (from CasADi) and a
+  Gauss-Newton Hessian.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.optimize import least_squares
+
+from casadical import NoiseModel, load_robot, sample_configurations, simulate
+from casadical.calibrate import _methods, calibrate
+from casadical.lie import adjoint_from_transform, se3_left_jacobian, so3_hat, transform_from_twist
+from casadical.methods.adjoint import StepBasis, apply_step, weighted_jacobian
+from casadical.methods.free import free_basis
+from casadical.problem import Problem, weighted_residuals
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@dataclass(frozen=True, eq=False)
+class _ChartBasis(StepBasis):
+    """A basis whose Adjoint errors are given directly (the chart's exact derivative)."""
+
+    eta: NDArray[np.float64] | None = None
+
+    def adjoint_errors(self) -> NDArray[np.float64]:
+        assert self.eta is not None
+        return self.eta
+
+
+def scipy_lm(problem: Problem) -> tuple[float, int]:
+    """The free problem by scipy's MINPACK Levenberg-Marquardt; returns (cost, nfev)."""
+    nominal = problem.nominal
+    B0 = free_basis(nominal, problem)
+    n = nominal.n
+
+    def model(d: NDArray[np.float64]):
+        return apply_step(nominal, B0, d)
+
+    def fun(d: NDArray[np.float64]) -> NDArray[np.float64]:
+        return weighted_residuals(model(d), problem.data, problem.noise)[0].reshape(-1)
+
+    def jac(d: NDArray[np.float64]) -> NDArray[np.float64]:
+        w = B0.rot @ d
+        t = B0.trans @ d
+        eta_rot = np.concatenate([np.cross(B0.pivot, w), w], 1)  # (n, 6)
+        E1 = adjoint_from_transform(transform_from_twist(np.concatenate([t, np.zeros_like(t)], 1)))
+        rot_cols = np.concatenate([so3_hat(B0.pivot) @ B0.rot, B0.rot], 1)  # (n, 6, k)
+        trans_cols = np.concatenate([B0.trans, np.zeros_like(B0.trans)], 1)
+        eta = trans_cols + E1 @ se3_left_jacobian(eta_rot) @ rot_cols
+        tool = se3_left_jacobian(B0.tool @ d) @ B0.tool
+        chart = _ChartBasis(B0.rot, B0.trans, B0.pivot, tool, B0.ratio, B0.coupling, B0.offset, B0.names, eta)
+        return weighted_jacobian(model(d), problem, chart)[1]
+
+    assert n > 0
+    sol = least_squares(fun, np.zeros(B0.k), jac=jac, method="lm")
+    return float(sol.cost), int(sol.nfev)
+
+
+def _median_ms(f: Any, reps: int) -> tuple[float, Any]:
+    out = f()  # warm-up: caches, compiled solvers
+    times = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        out = f()
+        times.append(time.perf_counter() - t0)
+    return 1000 * statistics.median(times), out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--reps", type=int, default=20)
+    ap.add_argument("--poses", type=int, default=100)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        nominal = load_robot(ROOT / "problems/robot6_nominal.toml")
+        actual = load_robot(ROOT / "problems/robot6_strict.toml")
+    rng = np.random.default_rng(args.seed)
+    data = simulate(actual, sample_configurations(actual, args.poses, rng), NoiseModel(), rng)
+    problem = Problem(nominal, data)
+    report: dict[str, Any] = {"poses": args.poses, "reps": args.reps, "costs": {}, "iterations": {}}
+    for name in _methods():
+        ms, res = _median_ms(lambda name=name: calibrate(nominal, data, name), args.reps)
+        report[f"{name}_ms"] = ms
+        report["costs"][name] = res.cost_final
+        report["iterations"][name] = res.iterations
+        if name == "explicit":
+            ms, res = _median_ms(lambda: calibrate(nominal, data, "explicit", relations=()), args.reps)
+            report["explicit_free_ms"] = ms
+            report["costs"]["explicit_free"] = res.cost_final
+            report["iterations"]["explicit_free"] = res.iterations
+    ms, (c, nfev) = _median_ms(lambda: scipy_lm(problem), args.reps)
+    report["scipy_lm_ms"] = ms
+    report["costs"]["scipy_lm"] = c
+    report["iterations"]["scipy_lm"] = nfev
+    if "explicit" in report["costs"]:
+        from casadical.methods.explicit import scipy_trust_constr
+
+        ms, (c, nit) = _median_ms(lambda: scipy_trust_constr(problem), max(3, args.reps // 5))
+        report["scipy_trust_constr_ms"] = ms
+        report["costs"]["scipy_trust_constr"] = c
+        report["iterations"]["scipy_trust_constr"] = nit
+    ratios = {"scipy_lm_over_free": report["scipy_lm_ms"] / report["free_ms"]}
+    if "explicit_ms" in report:
+        ratios["explicit_over_free"] = report["explicit_ms"] / report["free_ms"]
+        ratios["explicit_free_over_free"] = report["explicit_free_ms"] / report["free_ms"]
+        ratios["scipy_trust_constr_over_explicit"] = report["scipy_trust_constr_ms"] / report["explicit_ms"]
+    report["ratios"] = ratios
+    if args.json:
+        print(json.dumps(report, indent=2))
+        return
+    print(f"6-DoF robot, {args.poses} noisy poses, median of {args.reps} runs")
+    print(f"{'solver':<22} {'ms':>9} {'cost':>12} {'iterations':>11}")
+    for key in report["costs"]:
+        print(f"{key:<22} {report[key + '_ms']:9.2f} {report['costs'][key]:12.6f} {report['iterations'][key]:>11}")
+    for k, v in ratios.items():
+        print(f"{k:<34} {v:7.2f}")
+
+
+if __name__ == "__main__":
+    main()

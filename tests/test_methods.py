@@ -1,0 +1,197 @@
+"""The paper's methods on the same cases: exact recovery, agreement, relations, honesty."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from casadical import CalibrationError, NoiseModel, sample_configurations, simulate
+from casadical.calibrate import calibrate
+from casadical.io import load_robot, save_measurements
+from casadical.lie import adjoint_from_transform, transform_from_twist
+from casadical.methods.adjoint import Options
+from casadical.metrics import pose_errors
+from casadical.model import Relation
+from casadical.relations import relation_errors
+from tests.conftest import PROBLEMS, load_problem, random_robot
+
+PAPER_METHODS = ["free", "constrained", "projection"]
+
+
+def _data(actual, n=100, seed=0, noise=None):
+    rng = np.random.default_rng(seed)
+    return simulate(actual, sample_configurations(actual, n, rng), noise, rng)
+
+
+def _verify(actual, model, seed=99):
+    return float(pose_errors(actual, model, sample_configurations(actual, 500, np.random.default_rng(seed))).max())
+
+
+CASES = [  # (nominal, actual, calibrate options, methods that must recover it)
+    ("robot6_nominal", "robot6_strict", {}, PAPER_METHODS),
+    ("robot6_nominal", "robot6_relax", {}, ["free"]),
+    ("scara_nominal", "scara_strict", {"ratios": True, "pitch": True}, PAPER_METHODS),
+    ("scara_nominal", "scara_relax", {"ratios": True, "pitch": True}, ["free"]),
+]
+
+
+@pytest.mark.parametrize(("nominal", "actual", "kw", "methods"), CASES)
+def test_exact_recovery_from_noise_free_data(nominal, actual, kw, methods) -> None:
+    nom, act = load_problem(nominal), load_problem(actual)
+    data = _data(act)
+    for m in methods:
+        res = calibrate(nom, data, m, **kw)
+        assert res.converged, (m, res.message)
+        assert _verify(act, res.robot) < 1e-6, m
+        if m != "free":
+            assert res.max_relation_violation < 1e-9, m
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+@pytest.mark.parametrize(
+    ("nominal", "actual", "kw"),
+    [
+        ("robot6_nominal", "robot6_strict", {}),
+        ("scara_nominal", "scara_strict", {"ratios": True, "pitch": True}),
+    ],
+)
+def test_noisy_data_orders_the_costs(seed, nominal, actual, kw) -> None:
+    """Theory: the free optimum is below every constrained one; the constrained method's
+    is the optimum on the constraint set, so the projection method's is not below it."""
+    nom, act = load_problem(nominal), load_problem(actual)
+    data = _data(act, seed=seed, noise=NoiseModel())
+    res = {m: calibrate(nom, data, m, **kw) for m in PAPER_METHODS}
+    assert all(r.converged for r in res.values())
+    assert res["free"].cost_final <= res["constrained"].cost_final * (1 + 1e-12)
+    assert res["constrained"].cost_final <= res["projection"].cost_final * (1 + 1e-9)
+    for m in ("constrained", "projection"):
+        for e in relation_errors(res[m].robot):
+            assert e.angle_rad < 1e-9 and e.distance_mm < 1e-9
+    # calibration helps a lot: the nominal model is hundreds of mm off
+    assert max(_verify(act, r.robot) for r in res.values()) < 0.5
+
+
+def test_graded_starts() -> None:
+    """From the actual model itself nothing moves; from a perturbed start it comes back."""
+    act = load_problem("robot6_strict")
+    data = _data(act)
+    res = calibrate(act, data, "constrained")
+    assert res.converged and res.iterations <= 2 and res.cost_final < 1e-18
+    rng = np.random.default_rng(4)
+    tw = act.twists.copy()
+    for i in range(act.n):  # a random Adjoint error of 2 mm and 0.02 rad per joint
+        eta = np.r_[rng.normal(0, 2, 3), rng.normal(0, 0.02, 3)]
+        tw[i] = adjoint_from_transform(transform_from_twist(eta)) @ tw[i]
+    res = calibrate(act.with_twists(tw), data, "free")
+    assert res.converged and _verify(act, res.robot) < 1e-6
+
+
+def test_non_convergence_is_reported() -> None:
+    nom, act = load_problem("robot6_nominal"), load_problem("robot6_strict")
+    res = calibrate(nom, _data(act), "free", options=Options(max_iterations=1))
+    assert not res.converged and res.status == "max_iterations" and "limit" in res.message
+
+
+def test_result_fields_and_covariance() -> None:
+    nom, act = load_problem("robot6_nominal"), load_problem("robot6_strict")
+    res = calibrate(nom, _data(act, noise=NoiseModel()), "free")
+    assert res.covariance.shape == (30, 30) and len(res.parameter_names) == 30
+    assert np.allclose(res.covariance, res.covariance.T) and np.all(np.linalg.eigvalsh(res.covariance) > 0)
+    assert res.residual_position_mm.shape == (100,) and 0.01 < res.rms_position_mm < 0.06
+    assert res.cost_initial > 1e6 > res.cost_final > 0
+
+
+def test_offsets_are_not_calibrated_beside_adjoint_errors() -> None:
+    nom, act = load_problem("robot6_nominal"), load_problem("robot6_strict")
+    res = calibrate(nom, _data(act), "free", offsets=True)
+    assert "offsets 1, 2, 3, 4, 5, 6 depend on the Adjoint errors" in res.message
+    assert _verify(act, res.robot) < 1e-6
+
+
+def test_constrained_rules_name_what_they_cannot_keep() -> None:
+    """intersecting(1, 2) with parallel(2, 3): joint 2 turns with joint 3 about the origin,
+    which moves the intersection point; the rules cannot keep it."""
+    rng = np.random.default_rng(5)
+    base = random_robot(rng, ["revolute"] * 3)
+    tw = base.twists.copy()
+    c = np.array([200.0, 50.0, 30.0])  # axes 1 and 2 meet here, away from the origin
+    tw[0] = np.r_[np.cross(c, tw[0, 3:]), tw[0, 3:]]
+    tw[1] = np.r_[np.cross(c, tw[1, 3:]), tw[1, 3:]]
+    tw[2] = np.r_[np.cross(c + [100.0, 0, 0], tw[1, 3:]), tw[1, 3:]]  # axis 3 parallel to 2
+    robot = base.with_twists(tw).replace(relations=(Relation("intersecting", (0, 1)), Relation("parallel", (1, 2))))
+    with pytest.raises(CalibrationError, match=r"intersecting\(1, 2\).*explicit"):
+        calibrate(robot, _data(robot, 30), "constrained")
+
+
+def test_front_end_validates() -> None:
+    nom = load_problem("robot6_nominal")
+    with pytest.raises(CalibrationError, match="unknown method 'magic'"):
+        calibrate(nom, _data(nom, 10), "magic")
+    with pytest.raises(CalibrationError, match="6 joints"):
+        calibrate(nom, _data(load_problem("scara_nominal"), 10), "free")
+    with pytest.raises(CalibrationError, match="no coupling"):
+        calibrate(nom, _data(nom, 10), "free", pitch=True)
+
+
+@settings(max_examples=15, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1))
+def test_free_method_recovers_random_robots(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    nom = random_robot(rng)
+    tw = nom.twists.copy()
+    for i in range(nom.n):
+        eta = np.r_[rng.normal(0, 2, 3), rng.normal(0, 0.02, 3)]
+        tw[i] = adjoint_from_transform(transform_from_twist(eta)) @ tw[i]
+    tool = transform_from_twist(np.r_[rng.normal(0, 2, 3), rng.normal(0, 0.02, 3)]) @ nom.tool
+    act = nom.with_twists(tw).replace(tool=tool)
+    res = calibrate(nom, _data(act, 12 * nom.n + 12, seed=seed % 1000), "free")
+    assert res.converged
+    assert _verify(act, res.robot) < 1e-6 * max(1.0, np.abs(act.twists).max() / 100)
+
+
+def test_cli_calibrate_json(tmp_path: Path) -> None:
+    act = load_robot(PROBLEMS / "scara_strict.toml")
+    save_measurements(_data(act, noise=NoiseModel()), tmp_path / "d.csv")
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "casadical.cli",
+            "calibrate",
+            str(PROBLEMS / "scara_nominal.toml"),
+            str(tmp_path / "d.csv"),
+            "--method",
+            "constrained",
+            "--ratios",
+            "--pitch",
+            "--output",
+            str(tmp_path / "c.toml"),
+            "--json",
+        ],
+        capture_output=True,
+        text=True,
+    )
+    assert out.returncode == 0, out.stderr
+    rep = json.loads(out.stdout)
+    for key in (
+        "method",
+        "converged",
+        "iterations",
+        "cost_initial",
+        "cost_final",
+        "rms_position_mm",
+        "rms_orientation_rad",
+        "max_relation_violation",
+        "time_s",
+    ):
+        assert key in rep
+    assert rep["converged"] and rep["max_relation_violation"] < 1e-9
+    back = load_robot(tmp_path / "c.toml")
+    assert _verify(act, back) < 0.2
