@@ -12,8 +12,9 @@ would otherwise write:
   with the SE(3) left Jacobian), scipy's default tolerances;
 * ``scipy_trust_constr``: the explicit problem (the same variables and equality
   constraints as the explicit method) solved by ``scipy.optimize.minimize(method=
-  "trust-constr")`` with exact gradients and constraint Jacobians (from CasADi) and a
-  Gauss-Newton Hessian.
+  "trust-constr")`` with exact gradients and constraint Jacobians (from the same compiled
+  CasADi functions) and scipy's BFGS Hessian; ``scipy_trust_constr_gn`` also gets the
+  explicit method's Gauss-Newton Hessian, the most a peer could be handed.
 """
 
 from __future__ import annotations
@@ -81,6 +82,36 @@ def scipy_lm(problem: Problem) -> tuple[float, int]:
     return float(sol.cost), int(sol.nfev)
 
 
+def scipy_trust_constr(problem: Problem, gauss_newton: bool = False) -> tuple[float, int]:
+    """The explicit problem by ``scipy.optimize.minimize(method="trust-constr")``: the same
+    variables, cost, equality constraints and exact gradients and constraint Jacobians (from
+    the explicit method's compiled CasADi functions); the Hessian is scipy's BFGS update, or
+    with ``gauss_newton`` the explicit method's own ``J^T J``. Returns (cost, iterations)."""
+    from scipy.optimize import BFGS, NonlinearConstraint, minimize
+
+    from casadical.methods.explicit import solver_for
+
+    cb = solver_for(Problem(problem.nominal, problem.data, problem.noise)).callbacks(problem)
+    nz = len(cb["x0"])
+    con = NonlinearConstraint(
+        cb["constraints"],
+        0.0,
+        0.0,
+        jac=cb["constraints_jacobian"],
+        hess=(lambda z, v: np.zeros((nz, nz))) if gauss_newton else BFGS(),
+    )
+    sol = minimize(
+        cb["fun"],
+        cb["x0"],
+        jac=cb["grad"],
+        hess=cb["hess"] if gauss_newton else BFGS(),
+        constraints=[con],
+        method="trust-constr",
+        options={"gtol": 1e-8, "xtol": 1e-10, "maxiter": 3000},
+    )
+    return float(sol.fun), int(sol.nit)
+
+
 def _median_ms(f: Any, reps: int) -> tuple[float, Any]:
     out = f()  # warm-up: caches, compiled solvers
     times = []
@@ -121,17 +152,20 @@ def main() -> None:
     report["costs"]["scipy_lm"] = c
     report["iterations"]["scipy_lm"] = nfev
     if "explicit" in report["costs"]:
-        from casadical.methods.explicit import scipy_trust_constr
-
         ms, (c, nit) = _median_ms(lambda: scipy_trust_constr(problem), max(3, args.reps // 5))
         report["scipy_trust_constr_ms"] = ms
         report["costs"]["scipy_trust_constr"] = c
         report["iterations"]["scipy_trust_constr"] = nit
+        ms, (c, nit) = _median_ms(lambda: scipy_trust_constr(problem, gauss_newton=True), max(3, args.reps // 5))
+        report["scipy_trust_constr_gn_ms"] = ms
+        report["costs"]["scipy_trust_constr_gn"] = c
+        report["iterations"]["scipy_trust_constr_gn"] = nit
     ratios = {"scipy_lm_over_free": report["scipy_lm_ms"] / report["free_ms"]}
     if "explicit_ms" in report:
         ratios["explicit_over_free"] = report["explicit_ms"] / report["free_ms"]
         ratios["explicit_free_over_free"] = report["explicit_free_ms"] / report["free_ms"]
         ratios["scipy_trust_constr_over_explicit"] = report["scipy_trust_constr_ms"] / report["explicit_ms"]
+        ratios["scipy_trust_constr_gn_over_explicit"] = report["scipy_trust_constr_gn_ms"] / report["explicit_ms"]
     report["ratios"] = ratios
     if args.json:
         print(json.dumps(report, indent=2))

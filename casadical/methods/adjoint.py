@@ -259,7 +259,7 @@ def make_result(
     dp = np.linalg.norm(res[:, :3], axis=1) * problem.noise.position_mm
     dr = np.linalg.norm(res[:, 3:], axis=1) * problem.noise.orientation_rad
     dr = np.where(problem.data.has_orientation, dr, np.nan)
-    errs = relation_errors(out.robot, problem.relations)
+    errs = relation_errors(out.robot)  # the relations the model file declares
     viol = max((max(e.angle_rad, e.distance_mm) for e in errs), default=0.0)
     H = out.jacobian.T @ out.jacobian
     cov = np.linalg.pinv(H, rcond=1e-12, hermitian=True) if H.size else H

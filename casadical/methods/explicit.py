@@ -1,0 +1,398 @@
+"""The explicit method: POE kinematics in CasADi, the relations as equality constraints,
+solved by IPOPT, for any robot and any set of relations.
+
+Formulation (:class:`ExplicitSolver`):
+
+* decision variables: the point ``x`` of the relations' constraint set
+  (:class:`~casadical.relations.ConstraintSet`: shared directions of parallel and coaxial
+  axes, common points of concurrent axes, line moments, lengths in units of the robot's
+  scale), a left update of the tool ``G = exp(eta^) G0`` (smooth at its start, unlike a
+  rotation vector of the tool itself), and, when asked, the ratios and coupling terms
+  (each relative to its nominal value);
+* cost: the weighted pose residual of NOTES.md, the same as every other method;
+* constraints: unit directions, line moments normal to their directions, perpendicular
+  and intersecting pairs; with full row rank (LICQ, checked in the tests).
+
+Speed: a small SX function per pose returns its cost, gradient and Gauss-Newton Hessian
+``J^T J``; ``map`` sums them over the poses; IPOPT gets that gradient and ``J^T J`` as the
+Hessian of the Lagrangian (the constraints' curvature is left out on purpose: with it the
+bilinear perpendicularity rows make IPOPT regularise and crawl). The solver is built once
+per structure (robot structure, relations, number of poses, what is calibrated), compiled
+with the C compiler where one is found (pure CasADi otherwise), and reused with the data
+passed as parameters.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+from numpy.typing import NDArray
+
+from casadical import symbolic
+from casadical.errors import CalibrationError
+from casadical.lie import transform_from_twist
+from casadical.methods.adjoint import Outcome, make_result
+from casadical.model import Relation, Robot
+from casadical.problem import Problem, weighted_residuals
+from casadical.relations import Structure, constrained_twists, constraint_set
+from casadical.result import Result
+
+_IPOPT_STATUS_OK = {"Solve_Succeeded", "Solved_To_Acceptable_Level"}
+
+
+@dataclass(frozen=True)
+class ExplicitOptions:
+    """Options of the explicit method.
+
+    Attributes
+    ----------
+    max_iterations : int
+        IPOPT's ``max_iter``.
+    tolerance : float
+        IPOPT's ``tol`` (on the scaled KKT conditions; the cost is O(number of residuals)).
+    compile : bool or None
+        Compile the solver's functions with the C compiler; ``None``: when one is found.
+    """
+
+    max_iterations: int = 200
+    tolerance: float = 1e-10
+    compile: bool | None = None
+
+
+def _compiler_available() -> bool:
+    return os.environ.get("CASADICAL_NO_COMPILE") is None and shutil.which(os.environ.get("CC", "gcc")) is not None
+
+
+def _exp_unit(xi: ca.SX, q: ca.SX, rotational: bool) -> ca.SX:
+    """``exp(xi^ q)`` for a twist with unit omega (revolute, screw) or omega = 0."""
+    v, w = xi[0:3], xi[3:6]
+    if not rotational:
+        return ca.vertcat(ca.horzcat(ca.SX.eye(3), v * q), ca.DM([[0, 0, 0, 1]]))
+    W = symbolic.so3_hat(w)
+    R = ca.SX.eye(3) + ca.sin(q) * W + (1 - ca.cos(q)) * (W @ W)
+    p = (ca.SX.eye(3) - R) @ ca.cross(w, v) + w * ca.dot(w, v) * q
+    return ca.vertcat(ca.horzcat(R, p), ca.DM([[0, 0, 0, 1]]))
+
+
+def _small_rotvec(M: ca.SX) -> ca.SX:
+    """Rotation vector of a rotation that is far from pi (a residual), smooth at 0."""
+    s = symbolic.so3_vee(M)
+    n2 = ca.sumsqr(s)
+    sin_t = ca.sqrt(ca.if_else(n2 > 0, n2, 1.0))
+    theta = ca.atan2(ca.if_else(n2 > 0, sin_t, 0.0), (ca.trace(M) - 1) / 2)
+    small = n2 < 1e-4
+    ratio = ca.if_else(small, 1 + n2 / 6 + 3 * n2 * n2 / 40, theta / ca.if_else(small, 1.0, sin_t))
+    return ratio * s
+
+
+class ExplicitSolver:
+    """The explicit problem for one structure and number of poses, built once.
+
+    Parameters
+    ----------
+    structure : Structure
+        Joint types, pitches, relations (as in :class:`~casadical.relations.Structure`).
+    n_poses : int
+    ratios : bool
+        Calibrate the transmission's diagonal.
+    couplings : tuple of (int, int)
+        Transmission entries (joint, motor) to calibrate.
+    options : ExplicitOptions
+    """
+
+    def __init__(
+        self,
+        structure: Structure,
+        n_poses: int,
+        ratios: bool,
+        couplings: tuple[tuple[int, int], ...],
+        options: ExplicitOptions,
+    ) -> None:
+        self.structure = structure
+        self.cs = cs = constraint_set(structure)
+        self.n = n = len(structure.types)
+        self.n_poses = n_poses
+        self.ratios = ratios
+        self.couplings = couplings
+        L = structure.length_scale
+        nr = n if ratios else 0
+        nc = len(couplings)
+        self.n_z = nz = cs.n_x + 6 + nr + nc
+        z = ca.SX.sym("z", nz)
+        x = z[: cs.n_x]
+        eta = ca.vertcat(z[cs.n_x : cs.n_x + 3] * L, z[cs.n_x + 3 : cs.n_x + 6])
+        # global parameters: tool G0 (16), fixed transmission C0 (n*n), 1/sigma_p, 1/sigma_o
+        n_pg = 16 + n * n + 2
+        pg = ca.SX.sym("pg", n_pg)
+        G0 = ca.reshape(pg[:16], 4, 4)
+        C = ca.reshape(pg[16 : 16 + n * n], n, n)
+        wp, wo = pg[16 + n * n], pg[17 + n * n]
+        # calibrated entries are relative to their nominal value: well scaled for IPOPT
+        C = ca.SX(C)
+        for i in range(nr):
+            C[i, i] = C[i, i] * z[cs.n_x + 6 + i]
+        for k, (i, j) in enumerate(couplings):
+            C[i, j] = C[i, j] * z[cs.n_x + 6 + nr + k]
+        # per-pose data: motor (n), measured position (3), rotation (9, column-major), mask
+        d = ca.SX.sym("d", n + 13)
+        motor, pm, Rm, mask = d[:n], d[n : n + 3], ca.reshape(d[n + 3 : n + 12], 3, 3), d[n + 12]
+        q = C @ motor
+        xi = cs.twists(x)
+        g = symbolic.transform_from_twist(eta) @ G0
+        for i in range(n - 1, -1, -1):
+            g = _exp_unit(xi[:, i], q[i], structure.types[i] != "prismatic") @ g
+        r = ca.vertcat((g[0:3, 3] - pm) * wp, _small_rotvec(g[0:3, 0:3] @ Rm.T) * (wo * mask))
+        J = ca.jacobian(r, z)
+        # three per-pose functions, so that IPOPT's cost evaluations in the line search do
+        # not pay for the Hessian
+        pose_fns = [
+            ca.Function("pose_cost", [z, pg, d], [0.5 * ca.sumsqr(r)]),
+            ca.Function("pose_grad", [z, pg, d], [0.5 * ca.sumsqr(r), ca.gradient(0.5 * ca.sumsqr(r), z)]),
+            ca.Function("pose_hess", [z, pg, d], [ca.triu(J.T @ J)]),
+        ]
+        compile_ = _compiler_available() if options.compile is None else options.compile
+        if compile_:
+            pose_fns = _compiled(pose_fns)
+        cost_map, grad_map, hess_map = (fn.map(n_poses, [True, True, False], [True] * fn.n_out()) for fn in pose_fns)
+        h, self.constraint_labels = cs.constraints(x)
+        h_fun = ca.Function("h", [x], [h])
+        self.n_h = h.shape[0]
+
+        Z = ca.MX.sym("z", nz)
+        P = ca.MX.sym("p", n_pg + (n + 13) * n_poses)
+        PG, D = P[:n_pg], ca.reshape(P[n_pg:], n + 13, n_poses)
+        f = cost_map(Z, PG, D)
+        fg, grad = grad_map(Z, PG, D)
+        H = hess_map(Z, PG, D)
+        G = h_fun(Z[: cs.n_x])
+        lam_f = ca.MX.sym("lam_f")
+        lam_g = ca.MX.sym("lam_g", self.n_h)
+        grad_f = ca.Function("nlp_grad_f", [Z, P], [fg, grad], ["x", "p"], ["f", "grad_f_x"])
+        hess = ca.Function(
+            "nlp_hess_l", [Z, P, lam_f, lam_g], [lam_f * H], ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"]
+        )
+        ipopt = {
+            "print_level": 0,
+            "sb": "yes",
+            "max_iter": options.max_iterations,
+            "tol": options.tolerance,
+            "acceptable_tol": 1e-8,
+            "acceptable_iter": 5,
+        }
+        self.solver = ca.nlpsol(
+            "explicit",
+            "ipopt",
+            {"x": Z, "p": P, "f": f, "g": G},
+            {"grad_f": grad_f, "hess_lag": hess, "ipopt": ipopt, "print_time": False, "calc_lam_p": False},
+        )
+        self._cost, self._grad, self._hess = cost_map, grad_map, hess_map
+        self.compiled = compile_
+        self._jh = ca.Function("jh", [x], [ca.jacobian(h, x)])
+        self._h = h_fun
+
+    # ------------------------------------------------------------------ data in, model out
+
+    def _parameters(self, problem: Problem) -> NDArray[np.float64]:
+        nom, data = problem.nominal, problem.data
+        Rm = np.swapaxes(data.rotation, 1, 2).reshape(data.n_poses, 9)  # column-major 3x3
+        D = np.column_stack([data.motor, data.position, Rm, data.has_orientation.astype(float)])
+        pg = np.concatenate(
+            [
+                nom.tool.T.reshape(-1),
+                nom.transmission.T.reshape(-1),
+                [1 / problem.noise.position_mm, 1 / problem.noise.orientation_rad],
+            ]
+        )
+        return np.concatenate([pg, D.reshape(-1)])
+
+    def _start(self, robot: Robot) -> NDArray[np.float64]:
+        nr = self.n if self.ratios else 0
+        return np.concatenate([self.cs.x_from_twists(robot.twists), np.zeros(6), np.ones(nr + len(self.couplings))])
+
+    def robot_at(self, nominal: Robot, z: NDArray[np.float64]) -> Robot:
+        """The robot of a solution vector (nominal supplies tool, transmission, ranges)."""
+        cs = self.cs
+        L = self.structure.length_scale
+        tw = constrained_twists(self.structure, z[: cs.n_x])
+        eta = np.concatenate([z[cs.n_x : cs.n_x + 3] * L, z[cs.n_x + 3 : cs.n_x + 6]])
+        C = nominal.transmission.copy()
+        o = cs.n_x + 6
+        if self.ratios:
+            C[np.diag_indices(self.n)] *= z[o : o + self.n]
+            o += self.n
+        for k, (i, j) in enumerate(self.couplings):
+            C[i, j] *= z[o + k]
+        return nominal.with_twists(tw).replace(tool=transform_from_twist(eta) @ nominal.tool, transmission=C)
+
+    def variable_names(self) -> list[str]:
+        """A name for each decision variable."""
+        cs = self.cs
+        names = [f"direction{g + 1}.{a}" for g in range(cs.n_dir) for a in "xyz"]
+        names += [f"point{p + 1}.{a}" for p in range(cs.n_point) for a in "xyz"]
+        names += [f"moment{k + 1}.{a}" for k in range(cs.n_moment) for a in "xyz"]
+        names += [f"tool.{a}" for a in ("vx", "vy", "vz", "wx", "wy", "wz")]
+        if self.ratios:
+            names += [f"ratio{i + 1}/nominal" for i in range(self.n)]
+        names += [f"coupling{i + 1},{j + 1}/nominal" for i, j in self.couplings]
+        return names
+
+    def constraint_row_rank(self, z: NDArray[np.float64]) -> tuple[int, int]:
+        """(rank, rows) of the constraint Jacobian at ``z`` (LICQ holds when equal)."""
+        Jh = np.array(self._jh(z[: self.cs.n_x]))
+        if Jh.size == 0:
+            return 0, 0
+        s = np.linalg.svd(Jh, compute_uv=False)
+        return int(np.sum(s > 1e-9 * s[0])), Jh.shape[0]
+
+    def callbacks(self, problem: Problem) -> dict[str, object]:
+        """The same problem as numpy callables, to hand to another solver.
+
+        Returns a dict with ``x0``, ``fun``, ``grad``, ``hess`` (Gauss-Newton, full
+        matrix), ``constraints`` and ``constraints_jacobian`` (with respect to all of z).
+        """
+        p = self._parameters(problem)
+        pg, D = p[: 16 + self.n * self.n + 2], p[16 + self.n * self.n + 2 :].reshape(self.n_poses, -1).T
+        nx = self.cs.n_x
+
+        def hess(z: NDArray[np.float64], *_: object) -> NDArray[np.float64]:
+            H = np.array(self._hess(z, pg, D))
+            return np.triu(H) + np.triu(H, 1).T
+
+        def jac_h(z: NDArray[np.float64]) -> NDArray[np.float64]:
+            J = np.zeros((self.n_h, self.n_z))
+            J[:, :nx] = np.array(self._jh(z[:nx]))
+            return J
+
+        return {
+            "x0": self._start(problem.nominal),
+            "fun": lambda z: float(self._cost(z, pg, D)),
+            "grad": lambda z: np.array(self._grad(z, pg, D)[1]).ravel(),
+            "hess": hess,
+            "constraints": lambda z: np.array(self._h(z[:nx])).ravel(),
+            "constraints_jacobian": jac_h,
+        }
+
+    def solve(self, problem: Problem) -> Result:
+        """Calibrate with this solver (the problem must match its structure)."""
+        t0 = time.perf_counter()
+        p = self._parameters(problem)
+        z0 = self._start(problem.nominal)
+        pg, D = p[: 16 + self.n * self.n + 2], p[16 + self.n * self.n + 2 :].reshape(self.n_poses, -1).T
+        f0 = float(self._cost(z0, pg, D))
+        sol = self.solver(x0=z0, p=p, lbg=0.0, ubg=0.0)
+        stats = self.solver.stats()
+        status = str(stats["return_status"])
+        z = np.array(sol["x"]).ravel()
+        robot = self.robot_at(problem.nominal, z)
+        r, _ = weighted_residuals(robot, problem.data, problem.noise)
+        # covariance on the tangent space of the constraint set, in the variables' coordinates
+        H = np.array(self._hess(z, pg, D))
+        H = np.triu(H) + np.triu(H, 1).T
+        Jh = np.zeros((self.n_h, self.n_z))
+        if self.n_h:
+            Jh[:, : self.cs.n_x] = np.array(self._jh(z[: self.cs.n_x]))
+            _, s, Vt = np.linalg.svd(Jh)
+            null = Vt[int(np.sum(s > 1e-9 * s[0])) :].T
+        else:
+            null = np.eye(self.n_z)
+        Hn = null.T @ H @ null
+        # a Jacobian whose J^T J is the reduced Hessian, so that make_result's covariance is
+        # (N^T H N)^-1 mapped back: J = L^T N^T with H_N = L L^T
+        w, V = np.linalg.eigh(Hn)
+        Jeq = (V * np.sqrt(np.clip(w, 0, None))).T @ null.T
+        lam = np.array(sol["lam_g"]).ravel()
+        multipliers = {label: float(v) for label, v in zip(self.constraint_labels, lam)}
+        ok = status in _IPOPT_STATUS_OK
+        out = Outcome(
+            robot,
+            int(stats["iter_count"]),
+            ok,
+            status,
+            f"IPOPT: {status.replace('_', ' ').lower()}",
+            f0,
+            float(sol["f"]),
+            r.reshape(-1),
+            Jeq if ok else np.zeros((0, self.n_z)),
+            self.variable_names(),
+        )
+        # IPOPT's status is the result's: a run that hit max_iter or ended infeasible says so
+        return make_result("explicit", problem, out, t0, multipliers=multipliers)
+
+
+def _cache_dir() -> Path:
+    root = os.environ.get("CASADICAL_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "casadical")
+    d = Path(root)
+    d.mkdir(parents=True, exist_ok=True)
+    return d
+
+
+def _compiled(functions: list[ca.Function]) -> list[ca.Function]:
+    """The functions as C, compiled once into a shared library and loaded back.
+
+    The library is cached on disk under the hash of its C source (``CASADICAL_CACHE`` or
+    ``~/.cache/casadical``), so a structure is compiled once per machine, not per process.
+    """
+    import hashlib
+    import subprocess
+
+    with tempfile.TemporaryDirectory() as tmp:
+        cg = ca.CodeGenerator("casadical_pose.c", {"with_header": False})
+        for fn in functions:
+            cg.add(fn)
+        # the cost's reverse derivative, which IPOPT's interface builds the Lagrangian's
+        # gradient from (CasADi finds it in the library by its name, adj1_<name>)
+        cg.add(functions[0].reverse(1))
+        cg.generate(tmp + os.sep)
+        source = Path(tmp, "casadical_pose.c").read_bytes()
+        digest = hashlib.sha256(source + ca.__version__.encode()).hexdigest()[:20]
+        lib = _cache_dir() / f"pose_{digest}.so"
+        if not lib.exists():
+            cc = os.environ.get("CC", "gcc")
+            part = lib.with_suffix(f".{os.getpid()}.part")
+            subprocess.run(
+                [cc, "-O1", "-fPIC", "-shared", str(Path(tmp, "casadical_pose.c")), "-o", str(part), "-lm"],
+                check=True,
+                capture_output=True,
+            )
+            os.replace(part, lib)  # atomic: concurrent workers never load a half-written file
+    return [ca.external(fn.name(), str(lib)) for fn in functions]  # adj1_* is found by name
+
+
+def _jit_dir() -> str:
+    d = Path(tempfile.gettempdir()) / f"casadical-jit-{os.getuid() if hasattr(os, 'getuid') else 0}"
+    d.mkdir(exist_ok=True)
+    return str(d)
+
+
+_CACHE: dict[tuple, ExplicitSolver] = {}
+_LOCK = threading.Lock()
+
+
+def solver_for(problem: Problem, options: ExplicitOptions | None = None) -> ExplicitSolver:
+    """The cached solver for a problem's structure (built on first use)."""
+    opts = options or ExplicitOptions()
+    structure = Structure.of(problem.nominal, problem.relations)
+    couplings = problem.nominal.couplings if problem.couplings else ()
+    key = (structure, problem.data.n_poses, problem.ratios, couplings, opts)
+    with _LOCK:
+        if key not in _CACHE:
+            _CACHE[key] = ExplicitSolver(structure, problem.data.n_poses, problem.ratios, couplings, opts)
+        return _CACHE[key]
+
+
+def solve(problem: Problem, options: ExplicitOptions | None = None) -> Result:
+    """Calibrate by the explicit method (IPOPT on the constrained problem)."""
+    if problem.offsets:
+        raise CalibrationError("offsets: the explicit method calibrates the axes themselves; offsets are redundant")
+    for k, rel in enumerate(problem.relations or ()):
+        if not isinstance(rel, Relation):
+            raise CalibrationError(f"relations[{k}]: expected a Relation, got {type(rel).__name__}")
+    return solver_for(problem, options).solve(problem)

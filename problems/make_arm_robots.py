@@ -1,0 +1,42 @@
+"""Write perturbed actual models of the UR5-type and Panda arms that keep their relations.
+
+Run from the repository root: ``python problems/make_arm_robots.py``. Each joint of the
+nominal model gets a random Adjoint error (1 mm and 0.01 rad standard deviation, seeded),
+the tool one too, and the result is projected onto the declared relations
+(:func:`casadical.project_onto_relations`): an actual robot that differs from its nominal
+model by a few mm and tenths of a degree but keeps every relation exactly.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from casadical.io import load_robot, save_robot
+from casadical.lie import adjoint_from_transform, transform_from_twist
+from casadical.relations import project_onto_relations
+
+HERE = Path(__file__).resolve().parent
+
+
+def perturbed(name: str, seed: int) -> None:
+    nominal = load_robot(HERE / f"{name}_nominal.toml")
+    rng = np.random.default_rng(seed)
+    tw = nominal.twists.copy()
+    for i in range(nominal.n):
+        eta = np.r_[rng.normal(0, 1.0, 3), rng.normal(0, 0.01, 3)]
+        tw[i] = adjoint_from_transform(transform_from_twist(eta)) @ tw[i]
+    tool = transform_from_twist(np.r_[rng.normal(0, 1.0, 3), rng.normal(0, 0.01, 3)]) @ nominal.tool
+    actual = project_onto_relations(nominal.with_twists(tw).replace(tool=tool, name=f"{name} actual"))
+    save_robot(
+        actual,
+        HERE / f"{name}_actual.toml",
+        f"{name}: a perturbed actual model that keeps the nominal relations (seed {seed}).\n"
+        "Written by problems/make_arm_robots.py.",
+    )
+
+
+if __name__ == "__main__":
+    perturbed("ur5", 5)
+    perturbed("panda", 7)
