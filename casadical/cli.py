@@ -269,6 +269,54 @@ def cmd_calibrate(args: argparse.Namespace) -> None:
         raise CalibrationError(f"{res.method} did not converge: {res.message} (the result was written all the same)")
 
 
+# --------------------------------------------------------------------------- study
+
+
+def cmd_study(args: argparse.Namespace) -> None:
+    import time
+
+    from casadical.study import load_study, run_study, write_outputs
+    from casadical.study.runner import Progress
+
+    config = load_study(args.study)
+    if args.trials is not None:
+        if args.trials < 1:
+            raise CalibrationError(f"--trials: expected at least 1, got {args.trials}")
+        config = config.with_trials(args.trials)
+    if args.workers is not None and args.workers < 1:
+        raise CalibrationError(f"--workers: expected at least 1, got {args.workers}")
+    output = args.output or f"study-out/{config.name}"
+    t0 = time.perf_counter()
+    try:
+        rows = run_study(
+            config,
+            output,
+            workers=args.workers,
+            scheduler=args.scheduler,
+            resume=args.resume,
+            progress=lambda total, done: Progress(total, done, f"study {config.name}"),
+        )
+    except KeyboardInterrupt:
+        raise CalibrationError(
+            f"interrupted; the finished trials are in {output}: run the same command with --resume to finish"
+        ) from None
+    wall = time.perf_counter() - t0
+    summ = write_outputs(config, rows, output, wall, predict_accuracy=not args.no_prediction)
+    print(
+        f"{config.trials} trials in {wall:.1f} s; wrote {output}/rows.csv, summary.json, figure.png, report.md",
+        file=sys.stderr,
+    )
+    _emit(
+        summ,
+        args.json,
+        lambda s: "\n".join(
+            f"{model:>7} {method:<12} median max {v['median_max_mm']:.4g} mm, mean max {v['mean_max_mm']:.4g} mm"
+            for model, by in s.items()
+            for method, v in by.items()
+        ),
+    )
+
+
 # -------------------------------------------------------------------------- parser
 
 
@@ -345,13 +393,18 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--json", action="store_true")
     s.set_defaults(func=cmd_calibrate)
 
-    for register in _EXTRA_COMMANDS:
-        register(sub)
+    s = sub.add_parser("study", help="Monte Carlo comparison of methods (paper Fig. 4 and Fig. 6)")
+    s.add_argument("study", help="a study description (TOML) or a folder holding study.toml")
+    s.add_argument("--trials", type=int, help="number of trials (default: the study's)")
+    s.add_argument("--workers", type=int, help="local worker processes (default: all cores)")
+    s.add_argument("--scheduler", metavar="ADDRESS", help="a running Dask distributed scheduler")
+    s.add_argument("--output", metavar="DIR", help="output folder (default: study-out/NAME)")
+    s.add_argument("--resume", action="store_true", help="finish an interrupted study in --output")
+    s.add_argument("--no-prediction", action="store_true", help="skip the Cramer-Rao prediction")
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(func=cmd_study)
+
     return p
-
-
-# Later floors (identify, calibrate, study) add their subcommands here.
-_EXTRA_COMMANDS: list[Callable[[Any], None]] = []
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -192,3 +192,8 @@ def solve(problem: Problem, options: Options | None = None) -> Result:
     offsets = constrained_basis_offsets(problem.nominal, problem)
     out = levenberg_marquardt(problem, lambda r: _compose(r, problem, offsets), options=options or Options())
     return make_result("constrained", problem, out, t0)
+
+
+def constrained_basis(robot: Robot, problem: Problem) -> StepBasis:
+    """The checked constrained basis at ``robot`` (the one :func:`solve` iterates with)."""
+    return _compose(robot, problem, constrained_basis_offsets(problem.nominal, problem))

@@ -1,0 +1,59 @@
+"""Monte Carlo studies that compare calibration methods (the paper's Fig. 4 and Fig. 6).
+
+``load_study`` reads a description, ``run_study`` runs (or resumes) its trials and writes
+their rows as they finish, ``write_outputs`` turns the rows into ``summary.json``, the
+figure, the report and the predicted accuracy.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from casadical.study.analysis import median_times_ms, report_markdown, summary, verdicts
+from casadical.study.config import StudyConfig, load_study
+from casadical.study.runner import run_study
+from casadical.study.trial import Row, run_trial
+
+
+def write_outputs(
+    config: StudyConfig, rows: list[Row], output: str | Path, wall_s: float | None = None, predict_accuracy: bool = True
+) -> dict[str, Any]:
+    """Summary, verdicts, prediction, figure and report of a study's rows; returns the
+    summary (``summary[model][method]``)."""
+    from casadical.study.plots import study_figure
+    from casadical.study.prediction import predict
+
+    out = Path(output)
+    summ = summary(rows, config)
+    vs = verdicts(rows, config)
+    pred = predict(config) if predict_accuracy else None
+    (out / "summary.json").write_text(json.dumps(summ, indent=2), encoding="utf-8")
+    (out / "claims.json").write_text(
+        json.dumps(
+            [
+                {
+                    "claim": v.claim,
+                    "statement": v.statement,
+                    "supported": v.supported,
+                    "paper_claims_it": v.paper_claims_it,
+                    "evidence": [p.as_dict() for p in v.evidence],
+                }
+                for v in vs
+            ],
+            indent=2,
+        ),
+        encoding="utf-8",
+    )
+    if pred is not None:
+        (out / "prediction.json").write_text(json.dumps(pred, indent=2), encoding="utf-8")
+    study_figure(rows, config, out, pred)
+    trials = len({r.trial for r in rows})
+    (out / "report.md").write_text(
+        report_markdown(config, summ, vs, trials, wall_s, pred, "figure.png", median_times_ms(rows)), encoding="utf-8"
+    )
+    return summ
+
+
+__all__ = ["Row", "StudyConfig", "load_study", "run_study", "run_trial", "write_outputs"]

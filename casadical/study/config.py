@@ -1,0 +1,211 @@
+"""Study descriptions (TOML): what a Monte Carlo comparison of methods runs."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import tomllib
+import warnings
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from casadical.errors import CalibrationError
+from casadical.io import load_robot
+from casadical.measurements import NoiseModel
+from casadical.model import Robot
+
+CLAIMS = (
+    "calibration_reduces_error",
+    "strict_constrained_best",
+    "relax_free_better_than_constrained",
+    "projection_worst",
+    "constrained_projection_nearly_same",
+)
+METHODS = ("free", "constrained", "projection", "explicit")
+_KEYS = {
+    "name",
+    "title",
+    "nominal",
+    "actual",
+    "methods",
+    "calibration_poses",
+    "verification_poses",
+    "trials",
+    "seed",
+    "claims",
+    "noise",
+    "calibrate",
+    "sampling",
+}
+
+
+@dataclass(frozen=True)
+class StudyConfig:
+    """A study: robots, methods, protocol. Paths are absolute once loaded.
+
+    Attributes
+    ----------
+    name, title : str
+    nominal : str
+        Model file every method starts from.
+    actual : dict of str to str
+        Actual robots by label (``strict``, ``relax``), model files.
+    methods : tuple of str
+    calibration_poses, verification_poses, trials, seed : int
+    noise_position_mm, noise_orientation_rad : float
+    ratios, pitch : bool
+        Calibrate the reduction ratios, the transmission's coupling.
+    ranges : tuple of (float, float), optional
+        Joint-value ranges to sample in (default: the nominal model's).
+    claims : tuple of str
+        The paper's claims for this figure.
+    source : str
+        The description file.
+    """
+
+    name: str
+    title: str
+    nominal: str
+    actual: dict[str, str]
+    methods: tuple[str, ...]
+    calibration_poses: int
+    verification_poses: int
+    trials: int
+    seed: int
+    noise_position_mm: float = 0.02
+    noise_orientation_rad: float = 0.0002
+    ratios: bool = False
+    pitch: bool = False
+    ranges: tuple[tuple[float, float], ...] | None = None
+    claims: tuple[str, ...] = ()
+    source: str = ""
+
+    @property
+    def noise(self) -> NoiseModel:
+        """The measurement noise of the study."""
+        return NoiseModel(self.noise_position_mm, self.noise_orientation_rad)
+
+    def with_trials(self, trials: int) -> StudyConfig:
+        """The same study with another number of trials."""
+        d = asdict(self)
+        d["trials"] = trials
+        return StudyConfig(**d)
+
+    def fingerprint(self) -> str:
+        """A hash of everything that decides the rows except the number of trials: a resumed
+        run must have the same one."""
+        d = asdict(self)
+        d.pop("trials")
+        d.pop("source")
+        for key in ("nominal",):
+            d[key] = Path(d[key]).read_text(encoding="utf-8")
+        d["actual"] = {k: Path(v).read_text(encoding="utf-8") for k, v in d["actual"].items()}
+        return hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+    def robots(self) -> tuple[Robot, dict[str, Robot]]:
+        """The nominal robot (with the study's sampling ranges) and the actual robots."""
+        with warnings.catch_warnings():  # relax models break relations on purpose
+            warnings.simplefilter("ignore")
+            nominal = load_robot(self.nominal)
+            actual = {k: load_robot(v) for k, v in self.actual.items()}
+        if self.ranges is not None:
+            joints = tuple(
+                j.__class__(j.type, j.twist, tuple(r), j.pitch, j.name)  # type: ignore[arg-type]
+                for j, r in zip(nominal.joints, self.ranges)
+            )
+            nominal = nominal.replace(joints=joints)
+        for k, a in actual.items():
+            if a.n != nominal.n:
+                raise CalibrationError(f"{self.source}: actual.{k}: {a.n} joints, the nominal model has {nominal.n}")
+        return nominal, actual
+
+
+def load_study(path: str | Path) -> StudyConfig:
+    """Read a study description; ``path`` is the TOML file or a folder holding study.toml."""
+    p = Path(path)
+    if p.is_dir():
+        p = p / "study.toml"
+    try:
+        doc = tomllib.loads(p.read_text(encoding="utf-8"))
+    except OSError as e:
+        raise CalibrationError(f"{p}: cannot read: {e.strerror}") from None
+    except tomllib.TOMLDecodeError as e:
+        raise CalibrationError(f"{p}: not valid TOML: {e}") from None
+
+    def fail(key: str, msg: str) -> CalibrationError:
+        return CalibrationError(f"{p}: {key}: {msg}")
+
+    for k in doc:
+        if k not in _KEYS:
+            raise fail(k, f"unknown key (allowed: {', '.join(sorted(_KEYS))})")
+    for k in ("nominal", "actual", "methods"):
+        if k not in doc:
+            raise fail(k, "missing")
+
+    def model_path(value: Any, key: str) -> str:
+        if not isinstance(value, str):
+            raise fail(key, f"expected a file name, got {value!r}")
+        f = (p.parent / value).resolve()
+        if not f.is_file():
+            raise fail(key, f"no such model file {f}")
+        return str(f)
+
+    def integer(key: str, default: int, least: int) -> int:
+        v = doc.get(key, default)
+        if isinstance(v, bool) or not isinstance(v, int) or v < least:
+            raise fail(key, f"expected an integer >= {least}, got {v!r}")
+        return v
+
+    if not isinstance(doc["actual"], dict) or not doc["actual"]:
+        raise fail("actual", "expected a table of label = model file")
+    actual = {k: model_path(v, f"actual.{k}") for k, v in doc["actual"].items()}
+    methods = doc["methods"]
+    if not isinstance(methods, list) or not methods:
+        raise fail("methods", "expected a non-empty list")
+    for m in methods:
+        if m not in METHODS:
+            raise fail("methods", f"unknown method {m!r} (expected some of: {', '.join(METHODS)})")
+    claims = doc.get("claims", [])
+    for c in claims:
+        if c not in CLAIMS:
+            raise fail("claims", f"unknown claim {c!r} (known: {', '.join(CLAIMS)})")
+    noise = doc.get("noise", {})
+    cal = doc.get("calibrate", {})
+    for k in cal:
+        if k not in ("ratios", "pitch"):
+            raise fail(f"calibrate.{k}", "unknown key (allowed: pitch, ratios)")
+    ranges = None
+    if "sampling" in doc:
+        r = doc["sampling"].get("ranges")
+        if not isinstance(r, list) or not all(isinstance(x, list) and len(x) == 2 for x in r):
+            raise fail("sampling.ranges", "expected a list of [low, high] per joint")
+        ranges = tuple((float(a), float(b)) for a, b in r)
+        for i, (a, b) in enumerate(ranges):
+            if not np.isfinite([a, b]).all() or a >= b:
+                raise fail(f"sampling.ranges[{i}]", f"expected low < high, got [{a}, {b}]")
+    cfg = StudyConfig(
+        name=str(doc.get("name", p.parent.name)),
+        title=str(doc.get("title", doc.get("name", p.parent.name))),
+        nominal=model_path(doc["nominal"], "nominal"),
+        actual=actual,
+        methods=tuple(methods),
+        calibration_poses=integer("calibration_poses", 100, 1),
+        verification_poses=integer("verification_poses", 500, 1),
+        trials=integer("trials", 1000, 1),
+        seed=integer("seed", 0, 0),
+        noise_position_mm=float(noise.get("position_mm", 0.02)),
+        noise_orientation_rad=float(noise.get("orientation_rad", 0.0002)),
+        ratios=bool(cal.get("ratios", False)),
+        pitch=bool(cal.get("pitch", False)),
+        ranges=ranges,
+        claims=tuple(claims),
+        source=str(p),
+    )
+    nominal, _ = cfg.robots()
+    if ranges is not None and len(ranges) != nominal.n:
+        raise fail("sampling.ranges", f"{len(ranges)} ranges for a {nominal.n}-joint robot")
+    cfg.noise  # validates the noise values  # noqa: B018
+    return cfg

@@ -1,0 +1,69 @@
+"""Predicted accuracy from the Fisher information (Cramer-Rao bound).
+
+For a method whose estimate is the maximum-likelihood model on its model set (free:
+every valid robot; constrained and explicit: the robots that keep the relations), the
+estimate is, to first order, the best model of that set for noise-free data (the actual
+robot when it is in the set; otherwise a biased one) plus a Gaussian error with the
+covariance ``(J^T J)^+`` of the weighted Jacobian there (the bound for an unbiased
+estimator on that set). Sampling that error and computing the paper's metric for each
+sample predicts the distribution of the per-trial max error. The projection method is no
+maximum-likelihood estimator on any set, so it has no prediction. The prediction uses the
+poses of trial 0; other trials' random poses carry about the same information.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from casadical.calibrate import calibrate
+from casadical.measurements import simulate
+from casadical.methods.adjoint import apply_step, weighted_jacobian
+from casadical.methods.constrained import constrained_basis
+from casadical.methods.free import free_basis
+from casadical.metrics import pose_errors
+from casadical.problem import Problem
+from casadical.study.config import StudyConfig
+from casadical.study.trial import trial_data
+
+PREDICTABLE = {"free": "free", "constrained": "constrained", "explicit": "constrained"}
+
+
+def predict(config: StudyConfig, samples: int = 400, seed: int = 0) -> dict[str, Any]:
+    """Predicted per-trial max errors for each actual model and predictable method."""
+    nominal, actuals = config.robots()
+    out: dict[str, Any] = {"models": {}, "samples": samples, "explanation": __doc__.split("\n\n")[1].replace("\n", " ")}
+    rng = np.random.default_rng(seed)
+    for k, (label, actual) in enumerate(actuals.items()):
+        data, verify = trial_data(config, 0, k, actual, nominal)
+        exact = simulate(actual, data.motor)  # noise-free poses: the estimator's limit
+        out["models"][label] = {}
+        cache: dict[str, dict[str, Any]] = {}
+        for method in config.methods:
+            kind = PREDICTABLE.get(method)
+            if kind is None:
+                continue
+            if kind not in cache:
+                center = calibrate(
+                    nominal, exact, kind, noise=config.noise, ratios=config.ratios, pitch=config.pitch
+                ).robot
+                problem = Problem(center, data, config.noise, config.ratios, config.pitch, relations=nominal.relations)
+                basis = free_basis(center, problem) if kind == "free" else constrained_basis(center, problem)
+                _, J = weighted_jacobian(center, problem, basis)
+                cov = np.linalg.pinv(J.T @ J, rcond=1e-12, hermitian=True)
+                w, V = np.linalg.eigh(cov)
+                L = V * np.sqrt(np.clip(w, 0, None))
+                errs = np.empty(samples)
+                for s in range(samples):
+                    delta = L @ rng.standard_normal(L.shape[1])
+                    errs[s] = pose_errors(actual, apply_step(center, basis, delta), verify).max()
+                bias = float(pose_errors(actual, center, verify).max())
+                cache[kind] = {
+                    "max_mm": errs.tolist(),
+                    "median_max_mm": float(np.median(errs)),
+                    "mean_max_mm": float(np.mean(errs)),
+                    "bias_max_mm": bias,
+                }
+            out["models"][label][method] = cache[kind]
+    return out

@@ -1,0 +1,194 @@
+"""Studies: determinism across workers, resume after a kill, Dask, verdicts from data."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+
+from casadical import CalibrationError
+from casadical.study import load_study, run_study, write_outputs
+from casadical.study.analysis import verdicts
+from casadical.study.runner import ROWS_FILE, read_rows
+from casadical.study.trial import Row
+from tests.conftest import PROBLEMS
+
+STUDY = f"""
+name = "mini"
+nominal = "{PROBLEMS / "robot6_nominal.toml"}"
+methods = ["free", "constrained", "projection", "explicit"]
+calibration_poses = 40
+verification_poses = 50
+trials = 6
+seed = 3
+claims = ["strict_constrained_best"]
+[actual]
+strict = "{PROBLEMS / "robot6_strict.toml"}"
+relax = "{PROBLEMS / "robot6_relax.toml"}"
+"""
+
+
+@pytest.fixture
+def study_file(tmp_path: Path) -> Path:
+    p = tmp_path / "mini.toml"
+    p.write_text(STUDY)
+    return p
+
+
+def _strip(rows: list[Row]) -> list[tuple]:
+    return [(r.trial, r.model, r.method, r.max_mm, r.mean_mm, r.converged, r.iterations, r.cost) for r in rows]
+
+
+def test_one_and_two_workers_give_the_same_rows(study_file: Path, tmp_path: Path) -> None:
+    cfg = load_study(study_file)
+    a = run_study(cfg, tmp_path / "w1", workers=1)
+    b = run_study(cfg, tmp_path / "w2", workers=2)
+    assert len(a) == 6 * 2 * 5 and _strip(a) == _strip(b)
+    sa = write_outputs(cfg, a, tmp_path / "w1", predict_accuracy=False)
+    sb = write_outputs(cfg, b, tmp_path / "w2", predict_accuracy=False)
+    assert sa == sb
+    assert (tmp_path / "w1" / "summary.json").read_text() == (tmp_path / "w2" / "summary.json").read_text()
+    assert sa["strict"]["free"]["trials"] == 6 and "median_max_mm" in sa["relax"]["explicit"]
+    for name in ("figure.png", "figure.pdf", "report.md", "claims.json"):
+        assert (tmp_path / "w1" / name).stat().st_size > 0
+
+
+def test_resume_after_kill_gives_the_uninterrupted_rows(study_file: Path, tmp_path: Path) -> None:
+    cfg = load_study(study_file).with_trials(14)
+    reference = run_study(cfg, tmp_path / "ref", workers=1)
+    out = tmp_path / "killed"
+    cmd = [
+        sys.executable,
+        "-m",
+        "casadical.cli",
+        "study",
+        str(study_file),
+        "--trials",
+        "14",
+        "--workers",
+        "1",
+        "--output",
+        str(out),
+        "--no-prediction",
+    ]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.time() + 120
+    while time.time() < deadline:
+        if len(read_rows(out / ROWS_FILE)) >= 3 * 10:  # three trials on disk
+            break
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    partial = read_rows(out / ROWS_FILE)
+    assert 0 < len({r.trial for r in partial}) < 14
+    with (out / ROWS_FILE).open("a") as f:  # a row cut short by the kill
+        f.write("9,strict,free,0.1")
+    done = subprocess.run(cmd + ["--resume"], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    final = read_rows(out / ROWS_FILE)
+    assert _strip(final) == _strip(reference)
+    assert len({r.key() for r in final}) == len(final)  # none twice
+
+
+def test_output_is_not_overwritten(study_file: Path, tmp_path: Path) -> None:
+    cfg = load_study(study_file).with_trials(1)
+    run_study(cfg, tmp_path / "o", workers=1)
+    with pytest.raises(CalibrationError, match="--resume"):
+        run_study(cfg, tmp_path / "o", workers=1)
+    other = replace(cfg, seed=99)
+    with pytest.raises(CalibrationError, match="different study"):
+        run_study(other, tmp_path / "o", workers=1, resume=True)
+
+
+def test_dask_local_cluster_gives_the_same_rows(study_file: Path, tmp_path: Path) -> None:
+    distributed = pytest.importorskip("dask.distributed")
+    cfg = load_study(study_file).with_trials(4)
+    local = run_study(cfg, tmp_path / "local", workers=1)
+    env = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
+    with distributed.LocalCluster(
+        n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None, env=env
+    ) as cluster:
+        dask_rows = run_study(cfg, tmp_path / "dask", scheduler=cluster.scheduler_address)
+    assert _strip(dask_rows) == _strip(local)
+
+
+def _rows(values: dict[tuple[str, str], list[float]]) -> list[Row]:
+    out = []
+    for (model, method), vs in values.items():
+        for t, v in enumerate(vs):
+            out.append(Row(t, model, method, v, v / 2, True, 1, 0.0, 0.0))
+    return out
+
+
+def test_verdicts_come_from_the_data(study_file: Path) -> None:
+    cfg = load_study(study_file)
+    n = 30
+    good = {
+        ("strict", "nominal"): [270.0] * n,
+        ("relax", "nominal"): [270.0] * n,
+        ("strict", "free"): [0.03 + 0.001 * i for i in range(n)],
+        ("strict", "constrained"): [0.02 + 0.001 * i for i in range(n)],
+        ("strict", "explicit"): [0.02 + 0.001 * i for i in range(n)],
+        ("strict", "projection"): [0.05 + 0.001 * i for i in range(n)],
+        ("relax", "free"): [0.03 + 0.001 * i for i in range(n)],
+        ("relax", "constrained"): [0.2 + 0.001 * i for i in range(n)],
+        ("relax", "explicit"): [0.2 + 0.001 * i for i in range(n)],
+        ("relax", "projection"): [0.4 + 0.001 * i for i in range(n)],
+    }
+    v = {x.claim: x.supported for x in verdicts(_rows(good), cfg)}
+    assert v == {
+        "calibration_reduces_error": True,
+        "strict_constrained_best": True,
+        "relax_free_better_than_constrained": True,
+        "projection_worst": True,
+        "constrained_projection_nearly_same": False,
+    }
+    flipped = dict(good)
+    flipped[("strict", "projection")] = [0.01 + 0.001 * i for i in range(n)]
+    flipped[("relax", "constrained")] = [0.02 + 0.001 * i for i in range(n)]
+    v = {x.claim: x.supported for x in verdicts(_rows(flipped), cfg)}
+    assert not v["strict_constrained_best"] and not v["projection_worst"]
+    assert not v["relax_free_better_than_constrained"]
+
+
+def test_bad_study_file_is_named(tmp_path: Path) -> None:
+    p = tmp_path / "bad.toml"
+    p.write_text(STUDY.replace('"explicit"]', '"magic"]'))
+    with pytest.raises(CalibrationError, match=r"bad.toml: methods: unknown method 'magic'"):
+        load_study(p)
+    p.write_text(STUDY.replace("robot6_relax.toml", "nope.toml"))
+    with pytest.raises(CalibrationError, match=r"bad.toml: actual.relax: no such model file"):
+        load_study(p)
+
+
+def test_cli_study_writes_everything(study_file: Path, tmp_path: Path) -> None:
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "casadical.cli",
+            "study",
+            str(study_file),
+            "--trials",
+            "2",
+            "--workers",
+            "1",
+            "--output",
+            str(tmp_path / "s"),
+            "--json",
+        ],
+        capture_output=True,
+        text=True,
+    )
+    assert out.returncode == 0, out.stderr
+    summ = json.loads(out.stdout)
+    assert summ["strict"]["constrained"]["trials"] == 2
+    assert (tmp_path / "s" / "prediction.json").exists()
+    assert "Predicted accuracy" in (tmp_path / "s" / "report.md").read_text()
