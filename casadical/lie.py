@@ -163,19 +163,8 @@ def twist_from_transform(T: ArrayLike) -> FloatArray:
     """Logarithm of a rigid transform, the twist ``xi`` with ``exp(xi^) = T``, (..., 6)."""
     m = np.asarray(T, dtype=float)
     w = rotvec_from_rotation(m[..., :3, :3])
-    theta = np.linalg.norm(w, axis=-1)
-    small = theta < SERIES_BELOW
-    t = np.where(small, 1.0, theta)
-    t2 = theta * theta
-    half = t / 2
-    d = np.where(
-        small,
-        1 / 12 + t2 / 720 + t2 * t2 / 30240,
-        (1 - half * np.cos(half) / np.sin(half)) / t**2,
-    )
-    W = so3_hat(w)
-    Vinv = np.eye(3) - 0.5 * W + d[..., None, None] * (W @ W)
-    v = np.einsum("...ij,...j->...i", Vinv, m[..., :3, 3])
+    # V^-1 of the SE(3) log is the inverse left Jacobian of SO(3)
+    v = np.einsum("...ij,...j->...i", so3_left_jacobian_inv(w), m[..., :3, 3])
     return np.concatenate([v, w], -1)
 
 

@@ -81,6 +81,28 @@ class StepBasis:
         return np.concatenate([v, self.rot], axis=1)
 
 
+TOOL_NAMES = ("tool.vx", "tool.vy", "tool.vz", "tool.wx", "tool.wy", "tool.wz")
+
+
+def tail_columns(robot: Robot, ratios: bool, couplings: bool, offsets: tuple[int, ...]) -> list[tuple[str, int, str]]:
+    """The columns every basis ends with: tool (6), ratios, couplings, offsets, as
+    (kind, index, name)."""
+    cols = [("tool", a, name) for a, name in enumerate(TOOL_NAMES)]
+    if ratios:
+        cols += [("ratio", i, f"ratio{i + 1}") for i in range(robot.n)]
+    if couplings:
+        cols += [("coupling", c, f"coupling{i + 1},{j + 1}") for c, (i, j) in enumerate(robot.couplings)]
+    return cols + [("offset", i, f"offset{i + 1}") for i in offsets]
+
+
+def fill_tail(basis: StepBasis, start: int, cols: list[tuple[str, int, str]]) -> None:
+    """Write :func:`tail_columns` into a basis from column ``start`` on."""
+    target = {"tool": basis.tool, "ratio": basis.ratio, "coupling": basis.coupling, "offset": basis.offset}
+    for c, (kind, i, name) in enumerate(cols, start=start):
+        target[kind][i, c] = 1.0
+        basis.names[c] = name
+
+
 def axis_points(robot: Robot) -> NDArray[np.float64]:
     """Point of each axis nearest the origin (the origin for prismatic joints), (n, 3)."""
     out = np.zeros((robot.n, 3))
@@ -166,7 +188,7 @@ class Options:
     accept_rise: float = 0.0
 
 
-def _solve_damped(J: NDArray[np.float64], r: NDArray[np.float64], lam: float) -> NDArray[np.float64]:
+def damped_step(J: NDArray[np.float64], r: NDArray[np.float64], lam: float) -> NDArray[np.float64]:
     """Minimum-norm LM step ``-(J^T J + lam D)^+ J^T r`` with column scaling ``D``."""
     d = np.linalg.norm(J, axis=0)
     d = np.where(d > 1e-12 * max(d.max(), 1e-300), d, np.inf)  # a column with no effect gets no step
@@ -217,7 +239,7 @@ def levenberg_marquardt(
     it = 0
     while it < options.max_iterations:
         it += 1
-        delta = _solve_damped(J, r, lam)
+        delta = damped_step(J, r, lam)
         trial = apply_step(robot, basis, delta)
         if after_step is not None:
             trial = after_step(trial)

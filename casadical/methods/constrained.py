@@ -35,8 +35,10 @@ from casadical.methods.adjoint import (
     StepBasis,
     apply_step,
     axis_points,
+    fill_tail,
     levenberg_marquardt,
     make_result,
+    tail_columns,
     weighted_jacobian,
 )
 from casadical.model import Relation, Robot
@@ -93,30 +95,13 @@ def _compose(robot: Robot, problem: Problem, offsets: tuple[int, ...]) -> StepBa
         if j.rotational and i not in in_pos:
             for a, e in enumerate(np.eye(3)):
                 cols.append(("trans", [i], e, f"J{i + 1}.trans_{'xyz'[a]}"))
-    extras = []
-    if problem.ratios:
-        extras += [("ratio", i, f"ratio{i + 1}") for i in range(n)]
-    if problem.couplings:
-        extras += [("coupling", c, f"coupling{i + 1},{j + 1}") for c, (i, j) in enumerate(robot.couplings)]
-    k = len(cols) + 6 + len(extras) + len(offsets)
-    b = StepBasis.empty(robot, k, pivot)
+    tail = tail_columns(robot, problem.ratios, problem.couplings, offsets)
+    b = StepBasis.empty(robot, len(cols) + len(tail), pivot)
     for c, (kind, members, u, name) in enumerate(cols):
         for m in members:
             (b.rot if kind == "rot" else b.trans)[m, :, c] = u
         b.names[c] = name
-    c = len(cols)
-    for a in range(6):
-        b.tool[a, c] = 1.0
-        b.names[c] = f"tool.{['vx', 'vy', 'vz', 'wx', 'wy', 'wz'][a]}"
-        c += 1
-    for kind, i, name in extras:
-        (b.ratio if kind == "ratio" else b.coupling)[i, c] = 1.0
-        b.names[c] = name
-        c += 1
-    for i in offsets:
-        b.offset[i, c] = 1.0
-        b.names[c] = f"offset{i + 1}"
-        c += 1
+    fill_tail(b, len(cols), tail)
     return b
 
 

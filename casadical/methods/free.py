@@ -17,22 +17,15 @@ from casadical.methods.adjoint import (
     Options,
     StepBasis,
     axis_points,
+    fill_tail,
     levenberg_marquardt,
     make_result,
+    tail_columns,
     weighted_jacobian,
 )
 from casadical.model import Robot
 from casadical.problem import Problem
 from casadical.result import Result
-
-
-def _extras(robot: Robot, problem: Problem) -> list[tuple[str, str, int]]:
-    out = []
-    if problem.ratios:
-        out += [("ratio", f"ratio{i + 1}", i) for i in range(robot.n)]
-    if problem.couplings:
-        out += [("coupling", f"coupling{i + 1},{j + 1}", c) for c, (i, j) in enumerate(robot.couplings)]
-    return out
 
 
 def perpendicular_pairs(directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -49,9 +42,8 @@ def free_basis(robot: Robot, problem: Problem, offsets: tuple[int, ...] = ()) ->
     rot = np.array([j.rotational for j in robot.joints])
     u1, u2 = perpendicular_pairs(np.array([j.direction for j in robot.joints]))
     n_joint = int(2 * robot.n + 2 * rot.sum())
-    extras = _extras(robot, problem)
-    k = n_joint + 6 + len(extras) + len(offsets)
-    b = StepBasis.empty(robot, k, axis_points(robot))
+    tail = tail_columns(robot, problem.ratios, problem.couplings, offsets)
+    b = StepBasis.empty(robot, n_joint + len(tail), axis_points(robot))
     c = 0
     for i in range(robot.n):
         b.rot[i, :, c], b.rot[i, :, c + 1] = u1[i], u2[i]
@@ -61,17 +53,7 @@ def free_basis(robot: Robot, problem: Problem, offsets: tuple[int, ...] = ()) ->
             b.trans[i, :, c], b.trans[i, :, c + 1] = u1[i], u2[i]
             b.names[c : c + 2] = [f"J{i + 1}.trans_n1", f"J{i + 1}.trans_n2"]
             c += 2
-    b.tool[:, c : c + 6] = np.eye(6)
-    b.names[c : c + 6] = [f"tool.{a}" for a in ("vx", "vy", "vz", "wx", "wy", "wz")]
-    c += 6
-    for kind, name, i in extras:
-        (b.ratio if kind == "ratio" else b.coupling)[i, c] = 1.0
-        b.names[c] = name
-        c += 1
-    for i in offsets:
-        b.offset[i, c] = 1.0
-        b.names[c] = f"offset{i + 1}"
-        c += 1
+    fill_tail(b, c, tail)
     return b
 
 
