@@ -171,7 +171,7 @@ def main() -> None:
         print(json.dumps(report, indent=2))
         return
     print(f"6-DoF robot, {args.poses} noisy poses, median of {args.reps} runs")
-    print(f"{'solver':<22} {'ms':>9} {'cost':>12} {'iterations':>11}")
+    print(f"{'solver':<22} {'ms':>9} {'cost':>12} {'iterations':>11}  (scipy_lm: function evaluations)")
     for key in report["costs"]:
         print(f"{key:<22} {report[key + '_ms']:9.2f} {report['costs'][key]:12.6f} {report['iterations'][key]:>11}")
     for k, v in ratios.items():

@@ -7,8 +7,9 @@ robot when it is in the set; otherwise a biased one) plus a Gaussian error with 
 covariance ``(J^T J)^+`` of the weighted Jacobian there (the bound for an unbiased
 estimator on that set). Sampling that error and computing the paper's metric for each
 sample predicts the distribution of the per-trial max error. The projection method is no
-maximum-likelihood estimator on any set, so it has no prediction. The prediction uses the
-poses of trial 0; other trials' random poses carry about the same information.
+maximum-likelihood estimator on any set, so it has no prediction. The prediction pools the
+poses of the first few trials (the bias of a model set that misses the actual robot
+depends on the poses).
 """
 
 from __future__ import annotations
@@ -30,14 +31,19 @@ from casadical.study.trial import trial_data
 PREDICTABLE = {"free": "free", "constrained": "constrained", "explicit": "constrained"}
 
 
-def predict(config: StudyConfig, samples: int = 400, seed: int = 0) -> dict[str, Any]:
-    """Predicted per-trial max errors for each actual model and predictable method."""
+def predict(config: StudyConfig, samples: int = 400, trials: int = 4, seed: int = 0) -> dict[str, Any]:
+    """Predicted per-trial max errors for each actual model and predictable method, from
+    ``samples`` draws spread over the poses of the first ``trials`` trials."""
     nominal, actuals = config.robots()
-    out: dict[str, Any] = {"models": {}, "samples": samples, "explanation": __doc__.split("\n\n")[1].replace("\n", " ")}
+    out: dict[str, Any] = {
+        "models": {},
+        "samples": samples,
+        "trials": trials,
+        "explanation": __doc__.split("\n\n")[1].replace("\n", " "),
+    }
     rng = np.random.default_rng(seed)
+    trials = max(1, min(trials, config.trials))
     for k, (label, actual) in enumerate(actuals.items()):
-        data, verify = trial_data(config, 0, k, actual, nominal)
-        exact = simulate(actual, data.motor)  # noise-free poses: the estimator's limit
         out["models"][label] = {}
         cache: dict[str, dict[str, Any]] = {}
         for method in config.methods:
@@ -45,25 +51,30 @@ def predict(config: StudyConfig, samples: int = 400, seed: int = 0) -> dict[str,
             if kind is None:
                 continue
             if kind not in cache:
-                center = calibrate(
-                    nominal, exact, kind, noise=config.noise, ratios=config.ratios, pitch=config.pitch
-                ).robot
-                problem = Problem(center, data, config.noise, config.ratios, config.pitch, relations=nominal.relations)
-                basis = free_basis(center, problem) if kind == "free" else constrained_basis(center, problem)
-                _, J = weighted_jacobian(center, problem, basis)
-                cov = np.linalg.pinv(J.T @ J, rcond=1e-12, hermitian=True)
-                w, V = np.linalg.eigh(cov)
-                L = V * np.sqrt(np.clip(w, 0, None))
-                errs = np.empty(samples)
-                for s in range(samples):
-                    delta = L @ rng.standard_normal(L.shape[1])
-                    errs[s] = pose_errors(actual, apply_step(center, basis, delta), verify).max()
-                bias = float(pose_errors(actual, center, verify).max())
+                errs, biases = [], []
+                for t in range(trials):
+                    data, verify = trial_data(config, t, k, actual, nominal)
+                    exact = simulate(actual, data.motor)  # noise-free poses: the estimator's limit
+                    center = calibrate(
+                        nominal, exact, kind, noise=config.noise, ratios=config.ratios, pitch=config.pitch
+                    ).robot
+                    problem = Problem(
+                        center, data, config.noise, config.ratios, config.pitch, relations=nominal.relations
+                    )
+                    basis = free_basis(center, problem) if kind == "free" else constrained_basis(center, problem)
+                    _, J = weighted_jacobian(center, problem, basis)
+                    cov = np.linalg.pinv(J.T @ J, rcond=1e-12, hermitian=True)
+                    w, V = np.linalg.eigh(cov)
+                    L = V * np.sqrt(np.clip(w, 0, None))
+                    for _ in range(samples // trials):
+                        delta = L @ rng.standard_normal(L.shape[1])
+                        errs.append(float(pose_errors(actual, apply_step(center, basis, delta), verify).max()))
+                    biases.append(float(pose_errors(actual, center, verify).max()))
                 cache[kind] = {
-                    "max_mm": errs.tolist(),
+                    "max_mm": errs,
                     "median_max_mm": float(np.median(errs)),
                     "mean_max_mm": float(np.mean(errs)),
-                    "bias_max_mm": bias,
+                    "bias_max_mm": float(np.mean(biases)),
                 }
             out["models"][label][method] = cache[kind]
     return out
