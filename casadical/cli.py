@@ -33,8 +33,44 @@ def _rng(seed: int) -> np.random.Generator:
 # ---------------------------------------------------------------------------- show
 
 
+def model_report(robot: Any) -> dict[str, Any]:
+    """Everything ``casadical show`` prints, as plain data."""
+    from casadical.relations import joint_errors, relation_errors
+
+    rel = relation_errors(robot)
+    je = joint_errors(robot)
+    return {
+        "name": robot.name,
+        "joints": [
+            {
+                "index": i + 1,
+                "name": j.name,
+                "type": j.type,
+                "twist": j.twist.tolist(),
+                "pitch": j.pitch,
+                "range": list(j.range),
+                "norm_error": je[i].norm_error,
+                "pitch_error_mm": je[i].pitch_error_mm,
+            }
+            for i, j in enumerate(robot.joints)
+        ],
+        "tool": robot.tool.tolist(),
+        "transmission": robot.transmission.tolist(),
+        "relations": [
+            {
+                "relation": e.relation.label(),
+                "angle_deg": math.degrees(e.angle_rad),
+                "distance_mm": e.distance_mm,
+                "kept": not e.broken(robot.relation_tolerance),
+            }
+            for e in rel
+        ],
+        "tolerance": {"angle_rad": robot.relation_tolerance[0], "distance_mm": robot.relation_tolerance[1]},
+    }
+
+
 def cmd_show(args: argparse.Namespace) -> None:
-    from casadical.io.models import load_robot, model_report
+    from casadical.io.models import load_robot
 
     robot = load_robot(args.robot)
     rep = model_report(robot)
@@ -64,6 +100,14 @@ def cmd_show(args: argparse.Namespace) -> None:
             )
         if not r["relations"]:
             out.append("   (none declared)")
+        else:
+            broken = [x["relation"] for x in r["relations"] if not x["kept"]]
+            worst_a = max(x["angle_deg"] for x in r["relations"])
+            worst_d = max(x["distance_mm"] for x in r["relations"])
+            out.append(
+                f"{'all relations kept' if not broken else 'BROKEN: ' + ', '.join(broken)} "
+                f"(largest errors: {worst_a:.2g} deg, {worst_d:.2g} mm)"
+            )
         return "\n".join(out)
 
     _emit(rep, args.json, text)

@@ -32,7 +32,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from casadical import symbolic
-from casadical.lie import adjoint_from_transform, cross, so3_hat, transform_from_twist
+from casadical.lie import adjoint_from_transform, cross, normals_of, so3_hat, transform_from_twist
 from casadical.measurements import NoiseModel
 from casadical.model import Joint, Robot
 from casadical.relations import Structure, constraint_functions, constraint_set
@@ -52,13 +52,6 @@ class Parameter:
     joint: int | None = None  # 0-based
 
 
-def _perpendicular_pair(d: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    e = np.eye(3)[int(np.argmin(np.abs(d)))]
-    u1 = cross(d, e)
-    u1 /= np.linalg.norm(u1)
-    return u1, cross(d, u1)
-
-
 def joint_error_basis(joint: Joint) -> tuple[NDArray[np.float64], list[str]]:
     """Basis of a joint's Adjoint error ``eta``: columns that move the axis first.
 
@@ -71,7 +64,7 @@ def joint_error_basis(joint: Joint) -> tuple[NDArray[np.float64], list[str]]:
     names : list of str
     """
     d = joint.direction / np.linalg.norm(joint.direction)
-    u1, u2 = _perpendicular_pair(d)
+    u1, u2 = normals_of(d)
     z = np.zeros(3)
     if joint.rotational:
         q = cross(d, joint.moment)  # point on the axis

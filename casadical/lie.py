@@ -218,6 +218,20 @@ def adjoint_of_twist(xi: ArrayLike) -> FloatArray:
     return out
 
 
+def normals_of(directions: ArrayLike) -> tuple[FloatArray, FloatArray]:
+    """Two unit vectors normal to each direction and to each other, (..., 3) each.
+
+    The first is ``d x e`` for the coordinate axis ``e`` least aligned with ``d``, so the
+    choice is smooth while that axis does not change.
+    """
+    d = np.asarray(directions, dtype=float)
+    d = d / np.linalg.norm(d, axis=-1, keepdims=True)
+    e = np.eye(3)[np.argmin(np.abs(d), axis=-1)]
+    u1 = cross(d, e)
+    u1 = u1 / np.linalg.norm(u1, axis=-1, keepdims=True)
+    return u1, cross(d, u1)
+
+
 def twist_from_line(direction: ArrayLike, point: ArrayLike, pitch: ArrayLike = 0.0) -> FloatArray:
     """Unit twist of a screw axis: ``(-omega x q + h omega, omega)`` with ``omega`` normalised.
 

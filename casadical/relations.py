@@ -162,7 +162,9 @@ def validate_relations(robot: Robot, where: str = "relations") -> None:
 # ------------------------------------------------------------------ the constraint set
 
 
-class _UnionFind:
+class UnionFind:
+    """Disjoint sets of joints (the smallest index is a set's representative)."""
+
     def __init__(self, n: int) -> None:
         self.parent = list(range(n))
 
@@ -192,7 +194,7 @@ class Structure:
     def of(robot: Robot, relations: Sequence[Relation] | None = None) -> Structure:
         """The structure of ``robot`` with its declared relations (or the ones given)."""
         rels = tuple(robot.relations if relations is None else relations)
-        uf = _UnionFind(robot.n)
+        uf = UnionFind(robot.n)
         for rel in rels:
             if rel.kind in ("parallel", "coaxial"):
                 for j in rel.joints[1:]:
@@ -221,7 +223,7 @@ class ConstraintSet:
         self.structure = s = structure
         n = len(s.types)
         rot = [t != "prismatic" for t in s.types]
-        uf_dir, uf_line = _UnionFind(n), _UnionFind(n)
+        uf_dir, uf_line = UnionFind(n), UnionFind(n)
         point_of: dict[int, int] = {}
         points: list[tuple[int, ...]] = []
         for k, rel in enumerate(s.relations):

@@ -18,7 +18,7 @@ import numpy as np
 from casadical.errors import CalibrationError
 from casadical.lie import rotation_from_rotvec, transform_from_twist, twist_from_line
 from casadical.model import JOINT_TYPES, RELATION_KINDS, Joint, Relation, Robot
-from casadical.relations import joint_errors, relation_errors, validate_relations
+from casadical.relations import relation_errors, validate_relations
 
 _TOP_KEYS = {"name", "units", "tool", "joints", "dh", "transmission", "relations", "tolerance", "source"}
 _LENGTH = {"mm": 1.0, "m": 1000.0}
@@ -390,37 +390,3 @@ def robot_to_toml(robot: Robot, header: str = "") -> str:
 def save_robot(robot: Robot, path: str | Path, header: str = "") -> None:
     """Write a model file that :func:`load_robot` reads back to the same robot."""
     Path(path).write_text(robot_to_toml(robot, header), encoding="utf-8")
-
-
-def model_report(robot: Robot) -> dict[str, Any]:
-    """Everything ``casadical show`` prints, as plain data."""
-    rel = relation_errors(robot)
-    je = joint_errors(robot)
-    return {
-        "name": robot.name,
-        "joints": [
-            {
-                "index": i + 1,
-                "name": j.name,
-                "type": j.type,
-                "twist": j.twist.tolist(),
-                "pitch": j.pitch,
-                "range": list(j.range),
-                "norm_error": je[i].norm_error,
-                "pitch_error_mm": je[i].pitch_error_mm,
-            }
-            for i, j in enumerate(robot.joints)
-        ],
-        "tool": robot.tool.tolist(),
-        "transmission": robot.transmission.tolist(),
-        "relations": [
-            {
-                "relation": e.relation.label(),
-                "angle_deg": math.degrees(e.angle_rad),
-                "distance_mm": e.distance_mm,
-                "kept": not e.broken(robot.relation_tolerance),
-            }
-            for e in rel
-        ],
-        "tolerance": {"angle_rad": robot.relation_tolerance[0], "distance_mm": robot.relation_tolerance[1]},
-    }

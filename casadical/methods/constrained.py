@@ -28,7 +28,8 @@ import time
 import numpy as np
 
 from casadical.errors import CalibrationError
-from casadical.identifiability import _perpendicular_pair, constrained_jacobian
+from casadical.identifiability import constrained_jacobian
+from casadical.lie import normals_of
 from casadical.measurements import sample_configurations, simulate
 from casadical.methods.adjoint import (
     Options,
@@ -43,7 +44,7 @@ from casadical.methods.adjoint import (
 )
 from casadical.model import Relation, Robot
 from casadical.problem import Problem
-from casadical.relations import Structure, _UnionFind, common_point, relation_errors
+from casadical.relations import Structure, UnionFind, common_point, relation_errors
 from casadical.result import Result
 
 _ANGULAR = ("parallel", "perpendicular", "coaxial")
@@ -53,7 +54,7 @@ _POSITIONAL = ("intersecting", "concurrent", "coaxial")
 def _groups(
     n: int, rels: tuple[Relation, ...], kinds: tuple[str, ...], robot: Robot, rotational_only: bool
 ) -> list[list[int]]:
-    uf = _UnionFind(n)
+    uf = UnionFind(n)
     for rel in rels:
         if rel.kind in kinds:
             js = [j for j in rel.joints if robot.joints[j].rotational or not rotational_only]
@@ -86,7 +87,7 @@ def _compose(robot: Robot, problem: Problem, offsets: tuple[int, ...]) -> StepBa
             cols.append(("rot", members, e, f"B_r{g + 1}.{'xyz'[a]}"))
     for i, j in enumerate(robot.joints):
         if i not in in_ang:
-            for a, u in enumerate(_perpendicular_pair(j.direction / np.linalg.norm(j.direction))):
+            for a, u in enumerate(normals_of(j.direction)):
                 cols.append(("rot", [i], u, f"J{i + 1}.rot_n{a + 1}"))
     for g, members in enumerate(positional):
         for a, e in enumerate(np.eye(3)):

@@ -366,12 +366,6 @@ def _compiled(functions: list[ca.Function]) -> list[ca.Function]:
     return [ca.external(fn.name(), str(lib)) for fn in functions]  # adj1_* is found by name
 
 
-def _jit_dir() -> str:
-    d = Path(tempfile.gettempdir()) / f"casadical-jit-{os.getuid() if hasattr(os, 'getuid') else 0}"
-    d.mkdir(exist_ok=True)
-    return str(d)
-
-
 _CACHE: dict[tuple, ExplicitSolver] = {}
 _LOCK = threading.Lock()
 

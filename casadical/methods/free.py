@@ -12,7 +12,7 @@ import time
 
 import numpy as np
 
-from casadical.lie import cross
+from casadical.lie import normals_of
 from casadical.methods.adjoint import (
     Options,
     StepBasis,
@@ -28,19 +28,10 @@ from casadical.problem import Problem
 from casadical.result import Result
 
 
-def perpendicular_pairs(directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Two unit normals of each direction (rows), batched version of the joint basis'."""
-    d = directions / np.linalg.norm(directions, axis=1, keepdims=True)
-    e = np.eye(3)[np.argmin(np.abs(d), axis=1)]
-    u1 = cross(d, e)
-    u1 /= np.linalg.norm(u1, axis=1, keepdims=True)
-    return u1, cross(d, u1)
-
-
 def free_basis(robot: Robot, problem: Problem, offsets: tuple[int, ...] = ()) -> StepBasis:
     """The free method's basis at ``robot`` (``offsets``: joints whose offset is added)."""
     rot = np.array([j.rotational for j in robot.joints])
-    u1, u2 = perpendicular_pairs(np.array([j.direction for j in robot.joints]))
+    u1, u2 = normals_of(np.array([j.direction for j in robot.joints]))
     n_joint = int(2 * robot.n + 2 * rot.sum())
     tail = tail_columns(robot, problem.ratios, problem.couplings, offsets)
     b = StepBasis.empty(robot, n_joint + len(tail), axis_points(robot))
