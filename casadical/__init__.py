@@ -1,5 +1,6 @@
 """casadical: kinematic calibration of serial robots in product-of-exponentials form."""
 
+from casadical.calibration import calibrate
 from casadical.errors import CalibrationError
 from casadical.io import load_measurements, load_robot, save_measurements, save_robot
 from casadical.measurements import Measurements, NoiseModel, sample_configurations, simulate
@@ -11,6 +12,7 @@ __version__ = "0.1.0"
 
 __all__ = [
     "CalibrationError",
+    "calibrate",
     "Joint",
     "Measurements",
     "NoiseModel",

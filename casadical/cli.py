@@ -269,7 +269,7 @@ def cmd_identify(args: argparse.Namespace) -> None:
 
 
 def cmd_calibrate(args: argparse.Namespace) -> None:
-    from casadical.calibrate import calibrate
+    from casadical.calibration import calibrate
     from casadical.io import load_measurements, load_robot, save_robot
     from casadical.measurements import NoiseModel
 

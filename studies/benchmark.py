@@ -33,7 +33,7 @@ from numpy.typing import NDArray
 from scipy.optimize import least_squares
 
 from casadical import NoiseModel, load_robot, sample_configurations, simulate
-from casadical.calibrate import _methods, calibrate
+from casadical.calibration import _methods, calibrate
 from casadical.lie import adjoint_from_transform, se3_left_jacobian, so3_hat, transform_from_twist
 from casadical.methods.adjoint import StepBasis, apply_step, weighted_jacobian
 from casadical.methods.free import free_basis

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
 import warnings
 from pathlib import Path
 
@@ -10,6 +12,7 @@ import pytest
 
 from casadical.io import load_robot
 from casadical.lie import twist_from_line
+from casadical.measurements import Measurements, NoiseModel, sample_configurations, simulate
 from casadical.model import Joint, Robot
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -46,3 +49,14 @@ def random_robot(rng: np.random.Generator, types: list[str] | None = None, n: in
     tool = np.eye(4)
     tool[:3, 3] = rng.uniform(-500, 500, 3)
     return Robot(tuple(joints), tool)
+
+
+def run_cli(*args: object) -> subprocess.CompletedProcess:
+    """Run ``casadical ARGS`` in a fresh interpreter, capturing its output."""
+    return subprocess.run([sys.executable, "-m", "casadical.cli", *map(str, args)], capture_output=True, text=True)
+
+
+def measured(actual: Robot, n: int = 100, seed: int = 0, noise: NoiseModel | None = None) -> Measurements:
+    """Measurements of ``actual`` at ``n`` random configurations (seeded)."""
+    rng = np.random.default_rng(seed)
+    return simulate(actual, sample_configurations(actual, n, rng), noise, rng)

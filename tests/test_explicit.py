@@ -4,27 +4,22 @@ robots, LICQ, honest statuses."""
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from casadical import NoiseModel, sample_configurations, simulate
-from casadical.calibrate import calibrate
+from casadical import NoiseModel, sample_configurations
+from casadical.calibration import calibrate
 from casadical.identifiability import constrained_jacobian
 from casadical.io import save_measurements
 from casadical.methods.explicit import ExplicitOptions, solver_for
 from casadical.metrics import pose_errors
 from casadical.problem import Problem
 from casadical.relations import relation_errors
-from tests.conftest import PROBLEMS, load_problem
+from tests.conftest import PROBLEMS, load_problem, measured, run_cli
 
-
-def _data(actual, n=100, seed=0, noise=None):
-    rng = np.random.default_rng(seed)
-    return simulate(actual, sample_configurations(actual, n, rng), noise, rng)
+_data = measured
 
 
 def _diff(a, b, ref):
@@ -145,23 +140,16 @@ def test_cli_explicit_relations_none(tmp_path: Path) -> None:
     save_measurements(_data(act, noise=NoiseModel()), tmp_path / "d.csv")
     outs = {}
     for extra in ([], ["--relations", "none"]):
-        out = subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "casadical.cli",
-                "calibrate",
-                str(PROBLEMS / "robot6_nominal.toml"),
-                str(tmp_path / "d.csv"),
-                "--method",
-                "explicit",
-                *extra,
-                "--output",
-                str(tmp_path / "c.toml"),
-                "--json",
-            ],
-            capture_output=True,
-            text=True,
+        out = run_cli(
+            "calibrate",
+            str(PROBLEMS / "robot6_nominal.toml"),
+            str(tmp_path / "d.csv"),
+            "--method",
+            "explicit",
+            *extra,
+            "--output",
+            str(tmp_path / "c.toml"),
+            "--json",
         )
         assert out.returncode == 0, out.stderr
         outs[bool(extra)] = json.loads(out.stdout)

@@ -4,8 +4,6 @@ constrained counts, degenerate data."""
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -18,7 +16,7 @@ from casadical.io import save_measurements
 from casadical.lie import invert_transform, transform_from_twist, twist_from_transform
 from casadical.measurements import NoiseModel, sample_configurations, simulate
 from casadical.model import product_of_exponentials
-from tests.conftest import PROBLEMS, load_problem, random_robot
+from tests.conftest import PROBLEMS, load_problem, random_robot, run_cli
 
 NOISE = NoiseModel()
 
@@ -157,20 +155,7 @@ def test_still_joint_is_named(tmp_path: Path) -> None:
     m[:, 2] = 0.0
     path = tmp_path / "still.csv"
     save_measurements(simulate(r, m), path)
-    out = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "casadical.cli",
-            "identify",
-            str(PROBLEMS / "robot6_strict.toml"),
-            "--data",
-            str(path),
-            "--json",
-        ],
-        capture_output=True,
-        text=True,
-    )
+    out = run_cli("identify", str(PROBLEMS / "robot6_strict.toml"), "--data", str(path), "--json")
     rep = json.loads(out.stdout)
     assert any("joint 3 never moves" in n for n in rep["notes"])
     assert rep["rank"] < rep["expected"]
@@ -178,22 +163,15 @@ def test_still_joint_is_named(tmp_path: Path) -> None:
 
 
 def test_cli_identify_keys() -> None:
-    out = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "casadical.cli",
-            "identify",
-            str(PROBLEMS / "scara_strict.toml"),
-            "--constrained",
-            "--ratios",
-            "--pitch",
-            "--strategy",
-            "eq16",
-            "--json",
-        ],
-        capture_output=True,
-        text=True,
+    out = run_cli(
+        "identify",
+        str(PROBLEMS / "scara_strict.toml"),
+        "--constrained",
+        "--ratios",
+        "--pitch",
+        "--strategy",
+        "eq16",
+        "--json",
     )
     rep = json.loads(out.stdout)
     assert rep["rank"] == rep["expected"] == 19 and rep["kernel_dim"] == 0

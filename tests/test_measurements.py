@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -14,7 +12,7 @@ from casadical.errors import CalibrationError
 from casadical.io import load_measurements, save_measurements
 from casadical.measurements import NoiseModel, sample_configurations, simulate
 from casadical.metrics import pose_errors, residual_stats
-from tests.conftest import PROBLEMS, load_problem
+from tests.conftest import PROBLEMS, load_problem, run_cli
 
 
 def test_sampling_is_seeded_and_in_range() -> None:
@@ -102,12 +100,8 @@ def test_metric_takes_the_worst_tool_point() -> None:
     assert e[0] == pytest.approx(2 * 100 * np.sin(a / 2), rel=1e-9)
 
 
-def _cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "casadical.cli", *args], capture_output=True, text=True)
-
-
 def test_cli_verify_and_residuals(tmp_path: Path) -> None:
-    out = _cli(
+    out = run_cli(
         "verify",
         str(PROBLEMS / "robot6_nominal.toml"),
         str(PROBLEMS / "robot6_strict.toml"),
@@ -119,9 +113,9 @@ def test_cli_verify_and_residuals(tmp_path: Path) -> None:
     )
     rep = json.loads(out.stdout)
     assert rep["poses"] == 500 and 200 < rep["max_mm"] < 300
-    out = _cli("verify", str(PROBLEMS / "robot6_strict.toml"), str(PROBLEMS / "robot6_strict.toml"), "--json")
+    out = run_cli("verify", str(PROBLEMS / "robot6_strict.toml"), str(PROBLEMS / "robot6_strict.toml"), "--json")
     assert json.loads(out.stdout)["max_mm"] == 0.0
     csv = tmp_path / "d.csv"
-    _cli("simulate", str(PROBLEMS / "scara_strict.toml"), "--poses", "30", "--seed", "4", "--output", str(csv))
-    rep = json.loads(_cli("residuals", str(PROBLEMS / "scara_strict.toml"), str(csv), "--json").stdout)
+    run_cli("simulate", str(PROBLEMS / "scara_strict.toml"), "--poses", "30", "--seed", "4", "--output", str(csv))
+    rep = json.loads(run_cli("residuals", str(PROBLEMS / "scara_strict.toml"), str(csv), "--json").stdout)
     assert rep["poses"] == 30 and 0.005 < rep["rms_position_mm"] < 0.08

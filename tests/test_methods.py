@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -12,22 +10,20 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from casadical import CalibrationError, NoiseModel, sample_configurations, simulate
-from casadical.calibrate import calibrate
+from casadical import CalibrationError, NoiseModel, sample_configurations
+from casadical.calibration import calibrate
 from casadical.io import load_robot, save_measurements
 from casadical.lie import adjoint_from_transform, transform_from_twist
 from casadical.methods.adjoint import Options
 from casadical.metrics import pose_errors
 from casadical.model import Relation
 from casadical.relations import relation_errors
-from tests.conftest import PROBLEMS, load_problem, random_robot
+from tests.conftest import PROBLEMS, load_problem, measured, random_robot, run_cli
 
 PAPER_METHODS = ["free", "constrained", "projection"]
 
 
-def _data(actual, n=100, seed=0, noise=None):
-    rng = np.random.default_rng(seed)
-    return simulate(actual, sample_configurations(actual, n, rng), noise, rng)
+_data = measured
 
 
 def _verify(actual, model, seed=99):
@@ -159,24 +155,17 @@ def test_free_method_recovers_random_robots(seed: int) -> None:
 def test_cli_calibrate_json(tmp_path: Path) -> None:
     act = load_robot(PROBLEMS / "scara_strict.toml")
     save_measurements(_data(act, noise=NoiseModel()), tmp_path / "d.csv")
-    out = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "casadical.cli",
-            "calibrate",
-            str(PROBLEMS / "scara_nominal.toml"),
-            str(tmp_path / "d.csv"),
-            "--method",
-            "constrained",
-            "--ratios",
-            "--pitch",
-            "--output",
-            str(tmp_path / "c.toml"),
-            "--json",
-        ],
-        capture_output=True,
-        text=True,
+    out = run_cli(
+        "calibrate",
+        str(PROBLEMS / "scara_nominal.toml"),
+        str(tmp_path / "d.csv"),
+        "--method",
+        "constrained",
+        "--ratios",
+        "--pitch",
+        "--output",
+        str(tmp_path / "c.toml"),
+        "--json",
     )
     assert out.returncode == 0, out.stderr
     rep = json.loads(out.stdout)

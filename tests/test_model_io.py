@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import math
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +11,7 @@ import pytest
 from casadical.errors import CalibrationError
 from casadical.io import load_robot, save_robot
 from casadical.io.models import RelationWarning, parse_robot
-from tests.conftest import PAPER_FILES, PROBLEMS, load_problem, random_robot
+from tests.conftest import PAPER_FILES, PROBLEMS, load_problem, random_robot, run_cli
 
 UR5_DH = """
 name = "ur5 dh"
@@ -206,7 +204,7 @@ def test_cli_error_is_one_line(tmp_path: Path) -> None:
         '[tool]\ntranslation = [0, 0, 0]\n[[joints]]\ntype = "revolute"\ntwist = [0, 0, 0, 0, 0, 1]\n'
         '[[relations]]\nkind = "parallel"\njoints = [1, 9]\n'
     )
-    out = subprocess.run([sys.executable, "-m", "casadical.cli", "show", str(p)], capture_output=True, text=True)
+    out = run_cli("show", str(p))
     assert out.returncode == 2
     lines = out.stderr.strip().splitlines()
     assert len(lines) == 1 and "joint 9 does not exist" in lines[0] and "Traceback" not in out.stderr

@@ -18,7 +18,7 @@ from casadical.study import load_study, run_study, write_outputs
 from casadical.study.analysis import verdicts
 from casadical.study.runner import ROWS_FILE, read_rows
 from casadical.study.trial import Row
-from tests.conftest import PROBLEMS
+from tests.conftest import PROBLEMS, run_cli
 
 STUDY = f"""
 name = "mini"
@@ -169,23 +169,8 @@ def test_bad_study_file_is_named(tmp_path: Path) -> None:
 
 
 def test_cli_study_writes_everything(study_file: Path, tmp_path: Path) -> None:
-    out = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "casadical.cli",
-            "study",
-            str(study_file),
-            "--trials",
-            "2",
-            "--workers",
-            "1",
-            "--output",
-            str(tmp_path / "s"),
-            "--json",
-        ],
-        capture_output=True,
-        text=True,
+    out = run_cli(
+        "study", str(study_file), "--trials", "2", "--workers", "1", "--output", str(tmp_path / "s"), "--json"
     )
     assert out.returncode == 0, out.stderr
     summ = json.loads(out.stdout)

@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from casadical.calibrate import calibrate
+from casadical.calibration import calibrate
 from casadical.measurements import simulate
 from casadical.methods.adjoint import apply_step, weighted_jacobian
 from casadical.methods.constrained import constrained_basis

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from casadical.calibrate import calibrate
+from casadical.calibration import calibrate
 from casadical.errors import CalibrationError
 from casadical.measurements import sample_configurations, simulate
 from casadical.metrics import pose_errors
