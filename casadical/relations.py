@@ -421,7 +421,7 @@ def project_onto_relations(
     *,
     target: NDArray[np.float64] | None = None,
     tol: float = 1e-13,
-    max_iter: int = 50,
+    max_iter: int = 100,
 ) -> Robot:
     """The nearest robot that keeps the relations and has valid joints.
 
@@ -442,9 +442,17 @@ def project_onto_relations(
     target_twists = robot.twists if target is None else np.asarray(target, dtype=float)
     x = cs.x_from_twists(robot.twists)
     target = target_twists.T
+
+    def evaluate(z: NDArray[np.float64]) -> tuple[NDArray[np.float64], ...]:
+        r, J, h, Jh = (v.full() for v in f(z, target))
+        return r.ravel(), J, h.ravel(), Jh
+
+    def merit(r: NDArray[np.float64], h: NDArray[np.float64], rho: float) -> float:
+        return 0.5 * float(r @ r) + rho * float(np.abs(h).sum())
+
+    r, J, h, Jh = evaluate(x)
+    rho = 1.0
     for _ in range(max_iter):
-        r, J, h, Jh = (v.full() for v in f(x, target))
-        r, h = r.ravel(), h.ravel()
         m = h.size
         K = np.zeros((cs.n_x + m, cs.n_x + m))
         K[: cs.n_x, : cs.n_x] = J.T @ J
@@ -452,12 +460,27 @@ def project_onto_relations(
         K[cs.n_x :, : cs.n_x] = Jh
         rhs = -np.concatenate([J.T @ r, h])
         try:  # the KKT matrix is regular when the rows are independent (LICQ)
-            step = np.linalg.solve(K, rhs)[: cs.n_x]
+            sol = np.linalg.solve(K, rhs)
         except np.linalg.LinAlgError:
-            step = np.linalg.lstsq(K, rhs, rcond=None)[0][: cs.n_x]
-        x = x + step
-        if np.linalg.norm(step) <= tol * max(1.0, np.linalg.norm(x)):
+            sol = np.linalg.lstsq(K, rhs, rcond=None)[0]
+        step, lam = sol[: cs.n_x], sol[cs.n_x :]
+        small = np.linalg.norm(step) <= 1e-6 * max(1.0, np.linalg.norm(x))
+        # far from the set, backtrack on the l1 merit function; near it, take full steps
+        # (quadratic convergence, no Maratos effect)
+        rho = max(rho, 2.0 * float(np.abs(lam).max(initial=0.0)))
+        alpha, phi0 = 1.0, merit(r, h, rho)
+        while True:
+            trial = evaluate(x + alpha * step)
+            if small or merit(trial[0], trial[2], rho) < phi0 or alpha < 1e-8:
+                break
+            alpha /= 2
+        x = x + alpha * step
+        r, J, h, Jh = trial
+        if np.linalg.norm(alpha * step) <= tol * max(1.0, np.linalg.norm(x)):
             break
-    else:
-        raise CalibrationError("projection onto the relations did not converge")
+    if h.size and np.abs(h).max() > 1e-9:
+        raise CalibrationError(
+            f"projection onto the relations did not converge in {max_iter} iterations "
+            f"(largest constraint residual {np.abs(h).max():.3g}); the relations may contradict each other"
+        )
     return robot.with_twists(constrained_twists(structure, x))

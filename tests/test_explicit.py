@@ -8,6 +8,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from casadical import NoiseModel, sample_configurations
 from casadical.calibration import calibrate
@@ -155,3 +157,54 @@ def test_cli_explicit_relations_none(tmp_path: Path) -> None:
         outs[bool(extra)] = json.loads(out.stdout)
     assert outs[True]["cost_final"] < outs[False]["cost_final"]
     assert outs[False]["max_relation_violation"] < 1e-9 < outs[True]["max_relation_violation"]
+
+
+def _random_related_robot(rng: np.random.Generator):
+    """A random revolute robot with random relations between consecutive axes, made exact
+    by projection, and a perturbed actual robot that keeps them."""
+    from casadical.lie import adjoint_from_transform, transform_from_twist
+    from casadical.model import Relation
+    from casadical.relations import project_onto_relations
+    from tests.conftest import random_robot
+
+    n = int(rng.integers(3, 7))
+    base = random_robot(rng, ["revolute"] * n)
+    rels = []
+    for i in range(n - 1):
+        kind = rng.choice(["none", "parallel", "perpendicular", "intersecting", "perp+intersect"])
+        if kind == "perp+intersect":
+            rels += [Relation("perpendicular", (i, i + 1)), Relation("intersecting", (i, i + 1))]
+        elif kind != "none":
+            rels.append(Relation(str(kind), (i, i + 1)))
+    if not rels:
+        rels.append(Relation("perpendicular", (0, 1)))
+    nominal = project_onto_relations(base.replace(relations=tuple(rels)))
+    tw = nominal.twists.copy()
+    for i in range(n):
+        eta = np.r_[rng.normal(0, 1.0, 3), rng.normal(0, 0.01, 3)]
+        tw[i] = adjoint_from_transform(transform_from_twist(eta)) @ tw[i]
+    actual = project_onto_relations(nominal.with_twists(tw))
+    return nominal, actual
+
+
+@settings(max_examples=12, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1))
+def test_any_relation_set_is_recovered_and_agrees_with_the_basis_rules(seed: int) -> None:
+    from casadical import CalibrationError
+
+    rng = np.random.default_rng(seed)
+    nominal, actual = _random_related_robot(rng)
+    data = _data(actual, 8 * nominal.n + 10, seed=seed % 997)
+    exp = calibrate(nominal, data, "explicit", options=ExplicitOptions(compile=False))
+    assert exp.converged, exp.message
+    assert _diff(actual, exp.robot, actual) < 1e-6
+    assert exp.max_relation_violation < 1e-9
+    noisy = _data(actual, 8 * nominal.n + 10, seed=seed % 997, noise=NoiseModel())
+    try:
+        con = calibrate(nominal, noisy, "constrained")
+    except CalibrationError as err:
+        assert "explicit" in str(err)
+        return
+    exp = calibrate(nominal, noisy, "explicit", options=ExplicitOptions(compile=False))
+    assert con.converged and exp.converged
+    assert exp.cost_final == pytest.approx(con.cost_final, rel=1e-7)
