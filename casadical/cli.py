@@ -216,7 +216,7 @@ def cmd_identify(args: argparse.Namespace) -> None:
         )
         expected = idf.expected_rank(robot, ratios=args.ratios, couplings=args.couplings_requested)
     rep = idf.rank_report(idf.weighted(A, poses, noise, has_o), params, motor.shape[0])
-    notes = idf.degenerate_data_notes(robot, motor, A.shape[1])
+    notes = idf.degenerate_data_notes(robot, motor, A.shape[1], has_o)
     out = {
         "robot": args.robot,
         "data": source,
@@ -331,14 +331,15 @@ def cmd_study(args: argparse.Namespace) -> None:
         raise CalibrationError(f"--workers: expected at least 1, got {args.workers}")
     output = args.output or f"study-out/{config.name}"
     t0 = time.perf_counter()
+    bars: list[Progress] = []
+
+    def progress(total: int, done: int) -> Progress:
+        bars.append(Progress(total, done, f"study {config.name}"))
+        return bars[-1]
+
     try:
         rows = run_study(
-            config,
-            output,
-            workers=args.workers,
-            scheduler=args.scheduler,
-            resume=args.resume,
-            progress=lambda total, done: Progress(total, done, f"study {config.name}"),
+            config, output, workers=args.workers, scheduler=args.scheduler, resume=args.resume, progress=progress
         )
     except KeyboardInterrupt:
         raise CalibrationError(
@@ -346,8 +347,11 @@ def cmd_study(args: argparse.Namespace) -> None:
         ) from None
     wall = time.perf_counter() - t0
     summ = write_outputs(config, rows, output, wall, predict_accuracy=not args.no_prediction)
+    before = bars[0].start_done if bars else 0
+    note = f" ({before} were done already)" if before else ""
     print(
-        f"{config.trials} trials in {wall:.1f} s; wrote {output}/rows.csv, summary.json, figure.png, report.md",
+        f"{config.trials - before} trials run in {wall:.1f} s{note}; wrote {output}/rows.csv, summary.json, "
+        "figure.png, report.md",
         file=sys.stderr,
     )
     _emit(

@@ -391,9 +391,13 @@ def eq16_configurations(robot: Robot) -> NDArray[np.float64]:
     return np.array(rows)
 
 
-def degenerate_data_notes(robot: Robot, motor: NDArray[np.float64], n_columns: int) -> list[str]:
+def degenerate_data_notes(
+    robot: Robot, motor: NDArray[np.float64], n_columns: int, has_orientation: NDArray[np.bool_] | None = None
+) -> list[str]:
     """What in a configuration set limits identifiability, in words."""
     notes = []
+    if has_orientation is not None and not has_orientation.any():
+        notes.append("no pose has an orientation (position-only data): the tool frame's orientation is not observed")
     N = motor.shape[0]
     if 6 * N < n_columns:
         notes.append(f"too few poses: {N} poses give {6 * N} equations for {n_columns} parameters")

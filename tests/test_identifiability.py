@@ -138,15 +138,22 @@ def test_constrained_counts(name: str, kw: dict, count: int, strategy: str) -> N
     assert rep.rank == count
 
 
-@settings(max_examples=25, deadline=None)
-@given(seed=st.integers(0, 2**32 - 1), ratios=st.booleans())
-def test_random_robots_have_rank_4r_2t_6(seed: int, ratios: bool) -> None:
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), ratios=st.booleans(), coupling=st.booleans())
+def test_random_robots_have_rank_4r_2t_6(seed: int, ratios: bool, coupling: bool) -> None:
+    """4r + 2t + 6, plus one per ratio and one per transmission coupling (pitch)."""
     rng = np.random.default_rng(seed)
     r = random_robot(rng)
+    if coupling and r.n > 1:  # a coupling term like eq. 46's h r4: joint i moves with motor j
+        C = r.transmission.copy()
+        i, j = rng.choice(r.n, size=2, replace=False)
+        C[i, j] = rng.uniform(0.1, 2.0)
+        r = r.replace(transmission=C)
     m = sample_configurations(r, 60, rng)
-    rep = _rank(r, m, ratios=ratios)
+    rep = _rank(r, m, ratios=ratios, couplings=coupling)
     rr = sum(j.rotational for j in r.joints)
-    assert rep.rank == 4 * rr + 2 * (r.n - rr) + 6 + (r.n if ratios else 0)
+    assert rep.rank == 4 * rr + 2 * (r.n - rr) + 6 + (r.n if ratios else 0) + len(r.couplings)
+    assert rep.rank == idf.expected_rank(r, ratios=ratios, couplings=coupling)
 
 
 def test_still_joint_is_named(tmp_path: Path) -> None:

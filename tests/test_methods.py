@@ -184,3 +184,25 @@ def test_cli_calibrate_json(tmp_path: Path) -> None:
     assert rep["converged"] and rep["max_relation_violation"] < 1e-9
     back = load_robot(tmp_path / "c.toml")
     assert _verify(act, back) < 0.2
+
+
+def test_position_only_data(tmp_path: Path) -> None:
+    """A laser tracker sees positions only: positions are calibrated, the tool's
+    orientation is reported unobserved, free and explicit (no relations) still agree."""
+    from casadical.measurements import Measurements
+
+    nom, act = load_problem("robot6_nominal"), load_problem("robot6_strict")
+    d = _data(act, noise=NoiseModel())
+    po = Measurements(d.motor, d.position, d.rotation, np.zeros(d.n_poses, bool))
+    free = calibrate(nom, po, "free")
+    exp = calibrate(nom, po, "explicit", relations=())
+    assert free.converged and exp.converged
+    assert exp.cost_final == pytest.approx(free.cost_final, rel=1e-7)
+    assert np.isnan(free.residual_orientation_rad).all() and free.rms_orientation_rad == 0.0
+    m = sample_configurations(act, 200, np.random.default_rng(1))
+    assert np.abs(free.robot.forward_kinematics(m)[:, :3, 3] - act.forward_kinematics(m)[:, :3, 3]).max() < 0.1
+    save_measurements(po, tmp_path / "po.csv")
+    out = run_cli("identify", PROBLEMS / "robot6_strict.toml", "--data", tmp_path / "po.csv", "--json")
+    rep = json.loads(out.stdout)
+    assert rep["rank"] == 27 and set(rep["unidentifiable"]) == {"tool.wx", "tool.wy", "tool.wz"}
+    assert any("position-only" in n for n in rep["notes"])

@@ -7,10 +7,11 @@ import io
 import json
 import math
 import os
+import signal
 import sys
 import time
 from collections.abc import Callable, Iterable
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from functools import partial
 from multiprocessing import get_context
 from pathlib import Path
 
@@ -234,19 +235,26 @@ def _run_local(config: StudyConfig, todo: list[int], n: int, record: Callable[[l
                 os.environ[k] = v
 
 
+def _ignore_interrupts() -> None:
+    # Ctrl-C reaches every process of the terminal; only the parent acts on it
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def _run_pool(config: StudyConfig, todo: list[int], n: int, record: Callable[[list[Row]], None]) -> None:
     size = max(1, min(10, len(todo) // (4 * n)))
-    with ProcessPoolExecutor(max_workers=n, mp_context=get_context("spawn")) as pool:
-        pending = {pool.submit(run_trials, config, chunk) for chunk in _chunks(todo, size)}
-        try:
-            while pending:
-                finished, pending = wait(pending, return_when=FIRST_COMPLETED)
-                for fut in finished:
-                    record(fut.result())
-        except BaseException:
-            for fut in pending:
-                fut.cancel()
-            raise
+    pool = get_context("spawn").Pool(processes=n, initializer=_ignore_interrupts)
+    try:
+        for rows in pool.imap_unordered(partial(run_trials, config), _chunks(todo, size)):
+            record(rows)
+    except BaseException:
+        # Ctrl-C or a failed trial: stop the workers now; the trials they had not finished
+        # are not on disk and run again on --resume
+        pool.terminate()
+        raise
+    else:
+        pool.close()
+    finally:
+        pool.join()
 
 
 def _run_dask(config: StudyConfig, todo: list[int], address: str, record: Callable[[list[Row]], None]) -> None:
