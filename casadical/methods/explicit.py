@@ -26,9 +26,11 @@ from __future__ import annotations
 
 import os
 import shutil
+import subprocess
 import tempfile
 import threading
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -160,7 +162,11 @@ class ExplicitSolver:
         ]
         compile_ = _compiler_available() if options.compile is None else options.compile
         if compile_:
-            pose_fns = _compiled(pose_fns)
+            try:
+                pose_fns = _compiled(pose_fns)
+            except (OSError, subprocess.CalledProcessError) as err:  # a broken compiler: stay correct, run slower
+                warnings.warn(f"explicit method: compiling failed ({err}); using pure CasADi", stacklevel=2)
+                compile_ = False
         cost_map, grad_map, hess_map = (fn.map(n_poses, [True, True, False], [True] * fn.n_out()) for fn in pose_fns)
         h, self.constraint_labels = cs.constraints(x)
         h_fun = ca.Function("h", [x], [h])
@@ -341,7 +347,6 @@ def _compiled(functions: list[ca.Function]) -> list[ca.Function]:
     ``~/.cache/casadical``), so a structure is compiled once per machine, not per process.
     """
     import hashlib
-    import subprocess
 
     with tempfile.TemporaryDirectory() as tmp:
         cg = ca.CodeGenerator("casadical_pose.c", {"with_header": False})
