@@ -15,17 +15,6 @@ from casadical.problem import Problem
 from casadical.result import Result
 
 
-def _methods() -> dict[str, Any]:
-    if "explicit" not in REGISTRY:
-        try:
-            from casadical.methods import explicit
-        except ImportError:  # pragma: no cover - the explicit method ships with the package
-            pass
-        else:
-            REGISTRY["explicit"] = explicit.solve
-    return REGISTRY
-
-
 def calibrate(
     model: Robot,
     measurements: Measurements,
@@ -65,7 +54,7 @@ def calibrate(
     -------
     Result
     """
-    methods = _methods()
+    methods = REGISTRY
     if method not in methods:
         raise CalibrationError(f"method: unknown method {method!r} (expected one of: {', '.join(methods)})")
     if not isinstance(model, Robot):

@@ -33,8 +33,9 @@ from numpy.typing import NDArray
 from scipy.optimize import least_squares
 
 from casadical import NoiseModel, load_robot, sample_configurations, simulate
-from casadical.calibration import _methods, calibrate
+from casadical.calibration import calibrate
 from casadical.lie import adjoint_from_transform, se3_left_jacobian, so3_hat, transform_from_twist
+from casadical.methods import REGISTRY
 from casadical.methods.adjoint import StepBasis, apply_step, weighted_jacobian
 from casadical.methods.free import free_basis
 from casadical.problem import Problem, weighted_residuals
@@ -137,7 +138,7 @@ def main() -> None:
     data = simulate(actual, sample_configurations(actual, args.poses, rng), NoiseModel(), rng)
     problem = Problem(nominal, data)
     report: dict[str, Any] = {"poses": args.poses, "reps": args.reps, "costs": {}, "iterations": {}}
-    for name in _methods():
+    for name in REGISTRY:
         ms, res = _median_ms(lambda name=name: calibrate(nominal, data, name), args.reps)
         report[f"{name}_ms"] = ms
         report["costs"][name] = res.cost_final

@@ -14,6 +14,7 @@ from casadical import CalibrationError, NoiseModel, sample_configurations
 from casadical.calibration import calibrate
 from casadical.io import load_robot, save_measurements
 from casadical.lie import adjoint_from_transform, transform_from_twist
+from casadical.methods import REGISTRY
 from casadical.methods.adjoint import Options
 from casadical.metrics import pose_errors
 from casadical.model import Relation
@@ -206,3 +207,26 @@ def test_position_only_data(tmp_path: Path) -> None:
     rep = json.loads(out.stdout)
     assert rep["rank"] == 27 and set(rep["unidentifiable"]) == {"tool.wx", "tool.wy", "tool.wz"}
     assert any("position-only" in n for n in rep["notes"])
+
+
+@pytest.mark.parametrize("method", sorted(REGISTRY))
+@pytest.mark.parametrize(
+    ("nominal", "actual", "kw"),
+    [
+        ("robot6_nominal", "robot6_strict", {}),
+        ("scara_nominal", "scara_strict", {"ratios": True, "pitch": True}),
+    ],
+)
+def test_every_registered_method_on_the_canonical_cases(method, nominal, actual, kw) -> None:
+    """Every method in the registry: exact recovery from noise-free data of a robot that
+    keeps its relations, and the uniform result (cost at the truth is the noise floor)."""
+    nom, act = load_problem(nominal), load_problem(actual)
+    res = calibrate(nom, _data(act), method, **kw)
+    assert res.method == method and res.converged, res.message
+    assert _verify(act, res.robot) < 1e-6 and res.cost_final < 1e-12 < res.cost_initial
+    assert res.residual_position_mm.shape == (100,) and res.max_position_mm < 1e-6
+    assert res.time_s > 0 and len(res.parameter_names) == res.covariance.shape[0]
+    noisy = _data(act, seed=5, noise=NoiseModel())
+    res = calibrate(nom, noisy, method, **kw)
+    # at the optimum 0.5 * chi^2 is about (6N - parameters) / 2 = 285 for 100 poses
+    assert res.converged and 200 < res.cost_final < 400
