@@ -208,8 +208,14 @@ class RankReport:
 
     @property
     def unidentifiable(self) -> list[str]:
-        """Names of the parameters that the data cannot determine (given the others)."""
-        return [p.name for p, ok in zip(self.parameters, self.identifiable) if not ok]
+        """Names of the parameters that the data cannot determine (given the others),
+        leaving out the kernel directions of eq. 14, which no data can."""
+        return [p.name for p, ok in zip(self.parameters, self.identifiable) if not ok and p.kind != "kernel"]
+
+    @property
+    def kernel_parameters(self) -> list[str]:
+        """Directions in ``ker(I - Ad)`` of their joint (eq. 14): no effect by construction."""
+        return [p.name for p in self.parameters if p.kind == "kernel"]
 
 
 def observability_indices(sv: NDArray[np.float64], n_poses: int) -> dict[str, float]:

@@ -403,7 +403,10 @@ def constraint_functions(structure: Structure) -> dict[str, ca.Function]:
         else:
             w += [dv, dw * DIRECTION_WEIGHT_MM]
     r = ca.vertcat(*w) / structure.length_scale
+    lam = ca.SX.sym("lam", h.shape[0])
+    lagrangian = 0.5 * ca.sumsqr(r) + (ca.dot(lam, h) if h.shape[0] else 0)
     return {
+        "lag_hess": ca.Function("lag_hess", [x, target, lam], [ca.hessian(lagrangian, x)[0]]),
         "twists": ca.Function("twists", [x], [xi]),
         "proj": ca.Function("proj", [x, target], [r, ca.jacobian(r, x), h, ca.jacobian(h, x)]),
         "Jh": ca.Function("Jh", [x], [ca.jacobian(h, x)]),
@@ -450,12 +453,25 @@ def project_onto_relations(
     def merit(r: NDArray[np.float64], h: NDArray[np.float64], rho: float) -> float:
         return 0.5 * float(r @ r) + rho * float(np.abs(h).sum())
 
+    lag_hess = constraint_functions(structure)["lag_hess"]
     r, J, h, Jh = evaluate(x)
     rho = 1.0
-    for _ in range(max_iter):
+    lam = np.zeros(h.size)
+    for it in range(max_iter):
         m = h.size
         K = np.zeros((cs.n_x + m, cs.n_x + m))
-        K[: cs.n_x, : cs.n_x] = J.T @ J
+        # SQP with the Lagrangian's Hessian (Gauss-Newton on the first step, before there
+        # are multipliers): quadratic convergence also for far projections, where the
+        # constraints' curvature matters
+        H = J.T @ J
+        if it > 0:
+            H_exact = lag_hess(x, target, lam).full()
+            # only where the exact Hessian is positive definite on the constraints' tangent
+            # space (else, far from the set, its step can lead astray): Gauss-Newton there
+            null = np.linalg.svd(Jh)[2][np.linalg.matrix_rank(Jh) :].T if m else np.eye(cs.n_x)
+            if null.size == 0 or np.linalg.eigvalsh(null.T @ H_exact @ null).min() > 0:
+                H = H_exact
+        K[: cs.n_x, : cs.n_x] = H
         K[: cs.n_x, cs.n_x :] = Jh.T
         K[cs.n_x :, : cs.n_x] = Jh
         rhs = -np.concatenate([J.T @ r, h])

@@ -9,11 +9,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import settings
 
 from casadical.io import load_robot
 from casadical.lie import twist_from_line
 from casadical.measurements import Measurements, NoiseModel, sample_configurations, simulate
 from casadical.model import Joint, Robot
+
+# property tests draw the same examples on every run (reproducible CI, like fixed seeds)
+settings.register_profile("casadical", derandomize=True, deadline=None)
+settings.load_profile("casadical")
 
 ROOT = Path(__file__).resolve().parents[1]
 PROBLEMS = ROOT / "problems"

@@ -207,4 +207,5 @@ def test_any_relation_set_is_recovered_and_agrees_with_the_basis_rules(seed: int
         return
     exp = calibrate(nominal, noisy, "explicit", options=ExplicitOptions(compile=False))
     assert con.converged and exp.converged
-    assert exp.cost_final == pytest.approx(con.cost_final, rel=1e-7)
+    assert exp.cost_final == pytest.approx(con.cost_final, rel=1e-9)
+    assert con.max_relation_violation < 1e-9

@@ -189,3 +189,17 @@ def test_observability_indices_on_a_known_spectrum() -> None:
     ind = idf.observability_indices(np.array([4.0, 2.0, 1.0]), 4)
     assert ind["O1"] == pytest.approx(2.0 / 2.0) and ind["O2"] == 4.0
     assert ind["O3"] == 1.0 and ind["O4"] == 0.25 and ind["log_det"] == pytest.approx(2 * np.log(8.0))
+
+
+def test_too_few_and_identical_poses_are_named() -> None:
+    r = load_problem("robot6_strict")
+    m = sample_configurations(r, 3, np.random.default_rng(6))
+    A, _ = idf.calibration_jacobian(r, m)
+    notes = idf.degenerate_data_notes(r, m, A.shape[1])
+    assert any("too few poses: 3 poses give 18 equations for 42 parameters" in n for n in notes)
+    same = np.repeat(m[:1], 20, axis=0)
+    notes = idf.degenerate_data_notes(r, same, A.shape[1])
+    assert "all poses are the same configuration" in notes
+    assert sum("never moves" in n for n in notes) == 6
+    rep = _rank(r, same)
+    assert rep.rank == 6 and len(rep.unidentifiable) == 30 - 6  # one pose pins 6 directions only

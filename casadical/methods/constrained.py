@@ -124,14 +124,16 @@ def _check(robot: Robot, problem: Problem) -> tuple[int, ...]:
     perp_offsets = sorted({min(r.joints) for r in rels if r.kind == "perpendicular"})
     basis = _compose(robot, problem, tuple(perp_offsets))
     before = relation_errors(robot, rels)
-    eps = 1e-4
+    # a finite step, so that a column keeping a relation to first order only (not a rigid
+    # motion of the tied axes) shows at second order: 1e-6 against rounding at 1e-14
+    eps = 1e-3
     bad_offsets = set()
     for c in range(basis.k):
         delta = np.zeros(basis.k)
         delta[c] = eps
         after = relation_errors(apply_step(robot, basis, delta), rels)
         for e0, e1 in zip(before, after):
-            if abs(e1.angle_rad - e0.angle_rad) > 1e-9 or abs(e1.distance_mm - e0.distance_mm) > 1e-7:
+            if abs(e1.angle_rad - e0.angle_rad) > 1e-11 or abs(e1.distance_mm - e0.distance_mm) > 1e-9:
                 if basis.names[c].startswith("offset"):
                     bad_offsets.add(int(basis.names[c][6:]) - 1)
                     continue
