@@ -44,7 +44,7 @@ from casadical.lie import transform_from_twist
 from casadical.methods.adjoint import Outcome, make_result
 from casadical.model import Relation, Robot
 from casadical.problem import Problem, weighted_residuals
-from casadical.relations import Structure, constrained_twists, constraint_set
+from casadical.relations import Structure, constrained_twists, constraint_functions, constraint_set
 from casadical.result import Result
 
 _IPOPT_STATUS_OK = {"Solve_Succeeded", "Solved_To_Acceptable_Level"}
@@ -201,8 +201,8 @@ class ExplicitSolver:
         )
         self._cost, self._grad, self._hess = cost_map, grad_map, hess_map
         self.compiled = compile_
-        self._jh = ca.Function("jh", [x], [ca.jacobian(h, x)])
         self._h = h_fun
+        self._jh = constraint_functions(structure)["Jh"]
 
     # ------------------------------------------------------------------ data in, model out
 
@@ -252,11 +252,7 @@ class ExplicitSolver:
 
     def constraint_row_rank(self, z: NDArray[np.float64]) -> tuple[int, int]:
         """(rank, rows) of the constraint Jacobian at ``z`` (LICQ holds when equal)."""
-        Jh = np.array(self._jh(z[: self.cs.n_x]))
-        if Jh.size == 0:
-            return 0, 0
-        s = np.linalg.svd(Jh, compute_uv=False)
-        return int(np.sum(s > 1e-9 * s[0])), Jh.shape[0]
+        return self.cs.row_rank(z[: self.cs.n_x])
 
     def callbacks(self, problem: Problem) -> dict[str, object]:
         """The same problem as numpy callables, to hand to another solver.
