@@ -260,8 +260,11 @@ def levenberg_marquardt(
                 )
                 break
         else:
-            if scaled < options.step_tolerance:
-                converged, status, message = True, "converged", "no step lowers the cost further"
+            rise = (tc - c) / max(c, 1e-300)
+            if scaled < options.step_tolerance or rise < options.cost_tolerance:
+                # the model is at the cost's rounding floor: a step changes it by no more
+                # than the tolerance either way
+                converged, status, message = True, "converged", f"no step lowers the cost further (change {rise:.2g})"
                 break
             lam = max(1e-4, 10 * lam)
     return Outcome(robot, it, converged, status, message, c0, c, r, J, basis.names)
