@@ -203,3 +203,18 @@ def test_too_few_and_identical_poses_are_named() -> None:
     assert sum("never moves" in n for n in notes) == 6
     rep = _rank(r, same)
     assert rep.rank == 6 and len(rep.unidentifiable) == 30 - 6  # one pose pins 6 directions only
+
+
+@pytest.mark.parametrize(("name", "free", "constrained"), [("ur5_nominal", 30, 23), ("panda_nominal", 34, 25)])
+@pytest.mark.parametrize("strategy", ["random", "eq16"])
+def test_arm_ranks(name: str, free: int, constrained: int, strategy: str) -> None:
+    r = load_problem(name)
+    m = sample_configurations(r, 100, np.random.default_rng(7)) if strategy == "random" else idf.eq16_configurations(r)
+    assert _rank(r, m).rank == free == idf.expected_rank(r)
+    cj = idf.constrained_jacobian(r, m)
+    rep = idf.rank_report(
+        idf.weighted(cj.A, r.forward_kinematics(m), NOISE),
+        [idf.Parameter(str(k), "adjoint") for k in range(cj.A.shape[1])],
+        m.shape[0],
+    )
+    assert rep.rank == cj.dimension == constrained
