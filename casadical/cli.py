@@ -232,6 +232,7 @@ def cmd_identify(args: argparse.Namespace) -> None:
         "indices": rep.indices,
         "notes": notes,
         "rank_tolerance": idf.RANK_TOLERANCE,
+        "singular_values": (rep.singular_values / rep.singular_values[0]).tolist() if rep.singular_values.size else [],
     }
     if args.constrained:
         out["constraint_rows"], out["constraint_rank"] = cj.constraint_rows, cj.constraint_rank
