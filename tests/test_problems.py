@@ -40,8 +40,11 @@ def test_projection_of_printed_column_reproduces_the_file(name: str) -> None:
     start = r.with_twists(printed)
     p = project_onto_relations(start, target=printed)
     assert np.abs(p.twists - r.twists).max() < 1e-9
-    # the change is the small one NOTES.md describes
+    # the change is the small one NOTES.md describes (the README quotes these bounds)
     assert np.abs(r.twists[:, 3:] - printed[:, 3:]).max() < 1e-4
+    if name == "robot6_strict":
+        assert np.abs(r.twists[:, :3] - printed[:, :3]).max() < 0.0202
+        assert np.abs(r.twists[:, 3:] - printed[:, 3:]).max() < 6.9e-5
 
 
 def test_projection_is_idempotent_on_exact_models() -> None:
