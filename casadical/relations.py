@@ -468,7 +468,11 @@ def project_onto_relations(
             H_exact = lag_hess(x, target, lam).full()
             # only where the exact Hessian is positive definite on the constraints' tangent
             # space (else, far from the set, its step can lead astray): Gauss-Newton there
-            null = np.linalg.svd(Jh)[2][np.linalg.matrix_rank(Jh) :].T if m else np.eye(cs.n_x)
+            if m:
+                _, sv, Vt = np.linalg.svd(Jh)
+                null = Vt[int(np.sum(sv > 1e-12 * max(sv[0], 1e-300))) :].T
+            else:
+                null = np.eye(cs.n_x)
             if null.size == 0 or np.linalg.eigvalsh(null.T @ H_exact @ null).min() > 0:
                 H = H_exact
         K[: cs.n_x, : cs.n_x] = H

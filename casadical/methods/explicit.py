@@ -260,34 +260,42 @@ class ExplicitSolver:
         Returns a dict with ``x0``, ``fun``, ``grad``, ``hess`` (Gauss-Newton, full
         matrix), ``constraints`` and ``constraints_jacobian`` (with respect to all of z).
         """
-        p = self._parameters(problem)
-        pg, D = p[: 16 + self.n * self.n + 2], p[16 + self.n * self.n + 2 :].reshape(self.n_poses, -1).T
+        _, pg, D = self._data(problem)
         nx = self.cs.n_x
-
-        def hess(z: NDArray[np.float64], *_: object) -> NDArray[np.float64]:
-            H = np.array(self._hess(z, pg, D))
-            return np.triu(H) + np.triu(H, 1).T
-
-        def jac_h(z: NDArray[np.float64]) -> NDArray[np.float64]:
-            J = np.zeros((self.n_h, self.n_z))
-            J[:, :nx] = np.array(self._jh(z[:nx]))
-            return J
-
         return {
             "x0": self._start(problem.nominal),
             "fun": lambda z: float(self._cost(z, pg, D)),
             "grad": lambda z: np.array(self._grad(z, pg, D)[1]).ravel(),
-            "hess": hess,
+            "hess": lambda z, *_: self._full_hessian(z, pg, D),
             "constraints": lambda z: np.array(self._h(z[:nx])).ravel(),
-            "constraints_jacobian": jac_h,
+            "constraints_jacobian": self._constraint_jacobian,
         }
+
+    def _data(self, problem: Problem) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        """The solver's parameter vector, and its global and per-pose parts."""
+        p = self._parameters(problem)
+        k = 16 + self.n * self.n + 2
+        return p, p[:k], p[k:].reshape(self.n_poses, -1).T
+
+    def _full_hessian(
+        self, z: NDArray[np.float64], pg: NDArray[np.float64], D: NDArray[np.float64]
+    ) -> NDArray[np.float64]:
+        """``J^T J`` summed over the poses, both triangles."""
+        H = np.array(self._hess(z, pg, D))
+        return np.triu(H) + np.triu(H, 1).T
+
+    def _constraint_jacobian(self, z: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Jacobian of the constraint rows with respect to all of ``z``."""
+        J = np.zeros((self.n_h, self.n_z))
+        if self.n_h:
+            J[:, : self.cs.n_x] = np.array(self._jh(z[: self.cs.n_x]))
+        return J
 
     def solve(self, problem: Problem) -> Result:
         """Calibrate with this solver (the problem must match its structure)."""
         t0 = time.perf_counter()
-        p = self._parameters(problem)
+        p, pg, D = self._data(problem)
         z0 = self._start(problem.nominal)
-        pg, D = p[: 16 + self.n * self.n + 2], p[16 + self.n * self.n + 2 :].reshape(self.n_poses, -1).T
         f0 = float(self._cost(z0, pg, D))
         sol = self.solver(x0=z0, p=p, lbg=0.0, ubg=0.0)
         stats = self.solver.stats()
@@ -296,12 +304,9 @@ class ExplicitSolver:
         robot = self.robot_at(problem.nominal, z)
         r, _ = weighted_residuals(robot, problem.data, problem.noise)
         # covariance on the tangent space of the constraint set, in the variables' coordinates
-        H = np.array(self._hess(z, pg, D))
-        H = np.triu(H) + np.triu(H, 1).T
-        Jh = np.zeros((self.n_h, self.n_z))
+        H = self._full_hessian(z, pg, D)
         if self.n_h:
-            Jh[:, : self.cs.n_x] = np.array(self._jh(z[: self.cs.n_x]))
-            _, s, Vt = np.linalg.svd(Jh)
+            _, s, Vt = np.linalg.svd(self._constraint_jacobian(z))
             null = Vt[int(np.sum(s > 1e-9 * s[0])) :].T
         else:
             null = np.eye(self.n_z)
