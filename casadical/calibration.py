@@ -1,4 +1,6 @@
-"""The calibration front end: validate, dispatch by method name, return a Result."""
+"""The calibration front end: validate, prepare the relations and the start, ask the data
+what they determine, dispatch by method name, and return a :class:`Result` with its
+verdict."""
 
 from __future__ import annotations
 
@@ -8,11 +10,37 @@ import numpy as np
 
 from casadical.errors import CalibrationError
 from casadical.measurements import Measurements, NoiseModel
-from casadical.methods import REGISTRY
+from casadical.methods import KEEPS_RELATIONS, REGISTRY
 from casadical.methods.adjoint import Options
 from casadical.model import Relation, Robot
+from casadical.modelset import independent_relations
 from casadical.problem import Problem
+from casadical.relations import project_onto_relations, relation_errors, validate_relations
 from casadical.result import Result
+from casadical.verdict import VerdictOptions, assess, gate, refused
+
+_START_TOLERANCE = (1e-10, 1e-8)
+"""Relation errors (rad, mm) of a start below which it is not projected first."""
+
+
+def _prepare_relations(model: Robot, relations: tuple[Relation, ...], notes: list[str]) -> tuple[Robot, tuple]:
+    """The start projected onto the relations if it breaks them, and the relations
+    reduced to an independent set."""
+    errs = relation_errors(model, relations)
+    worst = [e for e in errs if e.angle_rad > _START_TOLERANCE[0] or e.distance_mm > _START_TOLERANCE[1]]
+    if worst:
+        e = max(worst, key=lambda e: max(e.angle_rad * 1000.0, e.distance_mm))
+        model = project_onto_relations(model, relations)
+        if any(x.broken(model.relation_tolerance) for x in worst):
+            notes.append(
+                f"the start model breaks {', '.join(x.relation.label() for x in worst)} (up to "
+                f"{np.degrees(e.angle_rad):.3g} deg, {e.distance_mm:.3g} mm in {e.relation.label()}); "
+                "it was projected onto the relations first"
+            )
+    kept, dropped = independent_relations(model, relations)
+    if dropped:
+        notes.append(f"{', '.join(r.label() for r in dropped)} implied by the other relations; dropped")
+    return model, tuple(kept)
 
 
 def calibrate(
@@ -26,18 +54,21 @@ def calibrate(
     offsets: bool = False,
     relations: tuple[Relation, ...] | None = None,
     options: Any = None,
+    verdict: VerdictOptions | None = None,
 ) -> Result:
-    """Calibrate ``model`` against ``measurements``.
+    """Calibrate ``model`` against ``measurements``, and say whether to trust the answer.
 
     Parameters
     ----------
     model : Robot
         The nominal model to start from; its declared relations are the ones the
         constrained, projection and explicit methods keep (unless ``relations`` is given).
+        A start that breaks them is projected onto them first (the message says so).
     measurements : Measurements
     method : {"free", "constrained", "projection", "explicit"}
     noise : NoiseModel, optional
-        Standard deviations that weigh the residuals (default 0.02 mm, 0.0002 rad).
+        Standard deviations that weigh the residuals (default 0.02 mm, 0.0002 rad); the
+        fit test compares the residuals with them.
     ratios : bool
         Also calibrate the reduction ratios (eq. 33-37).
     pitch : bool
@@ -48,11 +79,24 @@ def calibrate(
         (free method).
     relations : tuple of Relation, optional
         Override the relations to keep; ``()`` keeps only the per-joint constraints.
+        Relations implied by the others are dropped (the notes say which).
     options : method options, optional
+    verdict : VerdictOptions, optional
+        Thresholds of the verdict.
 
     Returns
     -------
     Result
+        Always returned, also when the data cannot support the calibration: check
+        ``result.verdict`` (``"ok"`` only when every test passed). For verdict
+        ``"unidentifiable"`` the model is the start model, unchanged, and
+        ``result.unidentified`` names what the data do not determine.
+
+    Raises
+    ------
+    CalibrationError
+        For bad input: an unknown method, data that do not fit the model, relations that
+        contradict each other, a method that cannot keep the relations.
     """
     methods = REGISTRY
     if method not in methods:
@@ -72,10 +116,23 @@ def calibrate(
             raise CalibrationError(f"measurements.{name}: contains NaN or inf")
     if offsets and method != "free":
         raise CalibrationError(f"offsets: only the free method calibrates joint offsets, not {method!r}")
-    problem = Problem(model, measurements, noise or NoiseModel(), ratios, pitch, offsets, relations)
-    if options is None:
-        return methods[method](problem)
-    return methods[method](problem, options)
+    rels = tuple(model.relations if relations is None else relations)
+    for k, rel in enumerate(rels):
+        if not isinstance(rel, Relation):
+            raise CalibrationError(f"relations[{k}]: expected a Relation, got {type(rel).__name__}")
+    validate_relations(model.replace(relations=rels))
+    keeps = KEEPS_RELATIONS[method] and bool(rels)
+    notes: list[str] = []
+    if keeps:
+        model, rels = _prepare_relations(model, rels, notes)
+    vopts = verdict or VerdictOptions()
+    problem = Problem(model, measurements, noise or NoiseModel(), ratios, pitch, offsets, rels)
+    g = gate(problem, keeps, vopts)
+    if g.unidentified:
+        return refused(problem, method, g, keeps, notes)
+    problem = problem.replace(hold=g.hold)
+    solution = methods[method](problem) if options is None else methods[method](problem, options)
+    return assess(problem, solution, g, keeps, notes, vopts)
 
 
 __all__ = ["Options", "calibrate"]

@@ -161,13 +161,34 @@ def cmd_residuals(args: argparse.Namespace) -> None:
     model = load_robot(args.model)
     data = load_measurements(args.data, model.n)
     s = residual_stats(model, data)
-    rep = {
+    rep: dict[str, Any] = {
         "poses": s.poses,
         "rms_position_mm": s.rms_position_mm,
         "max_position_mm": s.max_position_mm,
         "rms_orientation_rad": s.rms_orientation_rad,
         "max_orientation_rad": s.max_orientation_rad,
     }
+    if args.per_pose:
+        from casadical.measurements import NoiseModel
+        from casadical.metrics import normalized_residuals, pose_residuals
+
+        noise = NoiseModel(args.noise_position, args.noise_orientation)
+        dp, dr = pose_residuals(model, data)
+        nr = normalized_residuals(model, data, noise)
+        rep["per_pose"] = [
+            {
+                "pose": i,
+                "position_mm": float(dp[i]),
+                "orientation_rad": None if np.isnan(dr[i]) else float(dr[i]),
+                "normalized": float(nr[i]),
+            }
+            for i in range(data.n_poses)
+        ]
+        if not args.json:
+            print(f"{'pose':>5} {'position mm':>12} {'orient. rad':>12} {'normalized':>10}")
+            for row in rep["per_pose"]:
+                o = "" if row["orientation_rad"] is None else f"{row['orientation_rad']:.4g}"
+                print(f"{row['pose']:>5} {row['position_mm']:>12.4g} {o:>12} {row['normalized']:>10.3g}")
     _emit(
         rep,
         args.json,
@@ -184,6 +205,7 @@ def cmd_residuals(args: argparse.Namespace) -> None:
 def cmd_identify(args: argparse.Namespace) -> None:
     from casadical import identifiability as idf
     from casadical.io import load_measurements, load_robot
+    from casadical.jacobian import weighted
     from casadical.measurements import NoiseModel, sample_configurations
 
     robot = load_robot(args.robot)
@@ -215,7 +237,7 @@ def cmd_identify(args: argparse.Namespace) -> None:
             robot, motor, offsets=args.offsets, ratios=args.ratios, couplings=args.couplings_requested
         )
         expected = idf.expected_rank(robot, ratios=args.ratios, couplings=args.couplings_requested)
-    rep = idf.rank_report(idf.weighted(A, poses, noise, has_o), params, motor.shape[0])
+    rep = idf.rank_report(weighted(A, poses, noise, has_o), params, motor.shape[0])
     notes = idf.degenerate_data_notes(robot, motor, A.shape[1], has_o)
     out = {
         "robot": args.robot,
@@ -269,9 +291,14 @@ def cmd_identify(args: argparse.Namespace) -> None:
 # ----------------------------------------------------------------------- calibrate
 
 
-def cmd_calibrate(args: argparse.Namespace) -> None:
+EXIT_STATUS = {"ok": 0, "unidentifiable": 3, "poor-fit": 4, "relations-rejected": 5, "not-converged": 6}
+"""Exit status of ``casadical calibrate`` per verdict (2 is bad input, 130 an interrupt)."""
+
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
     from casadical.calibration import calibrate
     from casadical.io import load_measurements, load_robot, save_robot
+    from casadical.io.files import check_writable
     from casadical.measurements import NoiseModel
 
     nominal = load_robot(args.nominal)
@@ -281,6 +308,7 @@ def cmd_calibrate(args: argparse.Namespace) -> None:
         raise CalibrationError(
             "--relations none: only the explicit method takes it (the free method keeps no relation)"
         )
+    check_writable(args.output)  # before the solve, not after it
     res = calibrate(
         nominal,
         data,
@@ -291,27 +319,42 @@ def cmd_calibrate(args: argparse.Namespace) -> None:
         offsets=args.offsets,
         relations=relations,
     )
-    header = f"Calibrated by casadical ({res.method}) from {args.nominal} and {args.data}.\n{res.status}: {res.message}"
-    save_robot(res.robot, args.output, header)
+    written = res.ok or args.save_anyway
+    if written:
+        header = f"Calibrated by casadical ({res.method}) from {args.nominal} and {args.data}.\nverdict {res.message}"
+        save_robot(res.robot, args.output, header)
     out = res.summary()
-    out["output"] = args.output
+    out["output"] = args.output if written else None
     if not args.json:
-        print(
-            f"{res.method}: {'converged' if res.converged else 'NOT converged'} ({res.message}) after "
-            f"{res.iterations} iterations in {res.time_s * 1000:.1f} ms",
-            file=sys.stdout,
+        lines = [
+            f"{res.method}: verdict {res.verdict} after {res.iterations} iterations in {res.time_s * 1000:.1f} ms",
+            f"  {res.message}",
+            f"  cost {res.cost_initial:.6g} -> {res.cost_final:.6g}; position rms {res.rms_position_mm:.4g} mm, "
+            f"orientation rms {res.rms_orientation_rad:.4g} rad; sigma ratio {res.sigma_ratio:.3g}",
+        ]
+        if res.relations:
+            lines.append(
+                f"  relations kept to {res.relation_angle_rad:.2g} rad and {res.relation_distance_mm:.2g} mm"
+            )
+        if res.relations_test is not None:
+            t = res.relations_test
+            lines.append(
+                f"  relation test: statistic {t.statistic:.4g} on {t.dof} dof, p = {t.p_value:.3g}; "
+                f"rejected: {', '.join(t.rejected) or 'none'}"
+            )
+        if res.unobserved:
+            lines.append(f"  unobserved (held): {', '.join(res.unobserved)}")
+        if res.outliers:
+            lines.append(f"  suspected outliers (0-based rows): {', '.join(map(str, res.outliers))}")
+        lines.append(
+            f"  wrote {args.output}"
+            if written
+            else f"  {args.output} not written (verdict {res.verdict}; --save-anyway writes it all the same)"
         )
-    _emit(
-        out,
-        args.json,
-        lambda r: (
-            f"cost {r['cost_initial']:.6g} -> {r['cost_final']:.6g}; position rms {r['rms_position_mm']:.4g} mm, "
-            f"orientation rms {r['rms_orientation_rad']:.4g} rad; relations off by at most "
-            f"{r['max_relation_violation']:.2g}; wrote {r['output']}"
-        ),
-    )
-    if not res.converged:
-        raise CalibrationError(f"{res.method} did not converge: {res.message} (the result was written all the same)")
+        print("\n".join(lines))
+    else:
+        _emit(out, True, str)
+    return EXIT_STATUS[res.verdict]
 
 
 # --------------------------------------------------------------------------- study
@@ -399,6 +442,13 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("residuals", help="how far a model is from measured poses")
     s.add_argument("model")
     s.add_argument("data")
+    s.add_argument(
+        "--per-pose",
+        action="store_true",
+        help="each pose's residuals and its normalised residual (RMS in units of the stated noise)",
+    )
+    s.add_argument("--noise-position", type=float, default=0.02, metavar="MM")
+    s.add_argument("--noise-orientation", type=float, default=0.0002, metavar="RAD")
     s.add_argument("--json", action="store_true")
     s.set_defaults(func=cmd_residuals)
 
@@ -439,6 +489,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--noise-position", type=float, default=0.02, metavar="MM")
     s.add_argument("--noise-orientation", type=float, default=0.0002, metavar="RAD")
     s.add_argument("--output", required=True, metavar="CALIBRATED.toml")
+    s.add_argument(
+        "--save-anyway",
+        action="store_true",
+        help="write --output whatever the verdict (by default only for verdict ok)",
+    )
     s.add_argument("--json", action="store_true")
     s.set_defaults(func=cmd_calibrate)
 
@@ -463,7 +518,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         warnings.simplefilter("always")
         warnings.showwarning = lambda m, c, f, lineno, file=None, line=None: print(f"warning: {m}", file=sys.stderr)
         try:
-            args.func(args)
+            status = args.func(args)
         except CalibrationError as e:
             print(f"casadical {args.command}: error: {e}", file=sys.stderr)
             return 2
@@ -472,7 +527,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         except KeyboardInterrupt:
             print(f"casadical {args.command}: interrupted", file=sys.stderr)
             return 130
-    return 0
+    return int(status or 0)
 
 
 if __name__ == "__main__":

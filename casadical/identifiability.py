@@ -32,9 +32,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from casadical import symbolic
-from casadical.lie import adjoint_from_transform, cross, normals_of, so3_hat, transform_from_twist
-from casadical.measurements import NoiseModel
-from casadical.model import Joint, Robot
+from casadical.jacobian import cumulative_adjoints, joint_error_basis, n_moving
+from casadical.model import Robot
 from casadical.relations import Structure, constraint_functions, constraint_set
 
 RANK_TOLERANCE = 1e-9
@@ -50,55 +49,6 @@ class Parameter:
     name: str
     kind: ParameterKind
     joint: int | None = None  # 0-based
-
-
-def joint_error_basis(joint: Joint) -> tuple[NDArray[np.float64], list[str]]:
-    """Basis of a joint's Adjoint error ``eta``: columns that move the axis first.
-
-    Returns
-    -------
-    B : ndarray, shape (6, 6)
-        Revolute and screw: rotations about two normals through the axis, translations
-        along them, then the kernel ``xi`` and ``(omega, 0)``. Prismatic: rotations about
-        two normals, then the kernel (three translations and the rotation about the axis).
-    names : list of str
-    """
-    d = joint.direction / np.linalg.norm(joint.direction)
-    u1, u2 = normals_of(d)
-    z = np.zeros(3)
-    if joint.rotational:
-        q = cross(d, joint.moment)  # point on the axis
-        cols = [
-            np.r_[cross(q, u1), u1],
-            np.r_[cross(q, u2), u2],
-            np.r_[u1, z],
-            np.r_[u2, z],
-            joint.twist / np.linalg.norm(joint.twist[3:]),
-            np.r_[d, z],
-        ]
-        names = ["rot_n1", "rot_n2", "trans_n1", "trans_n2", "rot_axis", "trans_axis"]
-    else:
-        cols = [np.r_[z, u1], np.r_[z, u2], np.r_[1.0, 0, 0, z], np.r_[0, 1.0, 0, z], np.r_[0, 0, 1.0, z], np.r_[z, d]]
-        names = ["rot_n1", "rot_n2", "trans_x", "trans_y", "trans_z", "rot_axis"]
-    return np.array(cols).T, names
-
-
-def n_moving(joint: Joint) -> int:
-    """Adjoint directions that move a joint's axis: 4 (revolute, screw) or 2 (prismatic)."""
-    return 4 if joint.rotational else 2
-
-
-def cumulative_adjoints(robot: Robot, motor: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """``P_k`` for k = 0..n, shape (n+1, N, 6, 6), and the poses, (N, 4, 4)."""
-    q = robot.joint_values(motor)
-    N = q.shape[0]
-    exps = transform_from_twist(q[:, :, None] * robot.twists[None])  # (N, n, 4, 4)
-    g = np.broadcast_to(np.eye(4), (N, 4, 4))
-    P = [np.broadcast_to(np.eye(6), (N, 6, 6))]
-    for i in range(robot.n):
-        g = g @ exps[:, i]
-        P.append(adjoint_from_transform(g))
-    return np.array(P), g @ robot.tool
 
 
 def calibration_jacobian(
@@ -154,32 +104,6 @@ def calibration_jacobian(
             cols.append(l[:, i].reshape(-1))
             params.append(Parameter(f"offset{i + 1}", "offset", i))
     return np.array(cols).T.reshape(6 * N, -1), params
-
-
-def tool_point_weighting(poses: NDArray[np.float64], noise: NoiseModel) -> NDArray[np.float64]:
-    """Per-pose 6x6 maps from the spatial error twist to the weighted residual at the tool
-    origin, ``[(dv + domega x p) / sigma_p, domega / sigma_o]``, shape (N, 6, 6)."""
-    N = poses.shape[0]
-    W = np.zeros((N, 6, 6))
-    W[:, :3, :3] = np.eye(3) / noise.position_mm
-    W[:, :3, 3:] = -so3_hat(poses[:, :3, 3]) / noise.position_mm
-    W[:, 3:, 3:] = np.eye(3) / noise.orientation_rad
-    return W
-
-
-def weighted(
-    A: NDArray[np.float64],
-    poses: NDArray[np.float64],
-    noise: NoiseModel,
-    has_orientation: NDArray[np.bool_] | None = None,
-) -> NDArray[np.float64]:
-    """Apply :func:`tool_point_weighting` to the rows of a Jacobian; rows of the
-    orientation of position-only poses are zeroed."""
-    N = poses.shape[0]
-    W = tool_point_weighting(poses, noise)
-    if has_orientation is not None:
-        W[~has_orientation, 3:, :] = 0.0
-    return np.einsum("nab,nbm->nam", W, A.reshape(N, 6, -1)).reshape(6 * N, -1)
 
 
 @dataclass(frozen=True)
@@ -336,15 +260,16 @@ def constrained_jacobian(
     *,
     ratios: bool = False,
     couplings: bool = False,
+    relations: tuple | None = None,
 ) -> ConstrainedJacobian:
     """The calibration Jacobian restricted to the models that keep the declared relations.
 
     The models are written as in :class:`~casadical.relations.ConstraintSet` plus the tool
     (a left update) and, when asked, the ratios and couplings; the Jacobian of the spatial
     error twist with respect to them is restricted to the null space of the constraint
-    Jacobian.
+    Jacobian. ``relations`` overrides the declared ones.
     """
-    structure = Structure.of(robot)
+    structure = Structure.of(robot, relations)
     cs = constraint_set(structure)
     x0 = cs.x_from_twists(robot.twists)
     cps = robot.couplings

@@ -8,7 +8,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from casadical.lie import rotvec_from_rotation
-from casadical.measurements import Measurements
+from casadical.measurements import Measurements, NoiseModel
 from casadical.model import Robot
 
 TOOL_POINTS_MM = np.array([[0, 0, 0], [100, 0, 0], [0, 100, 0], [0, 0, 100]], dtype=float)
@@ -67,3 +67,13 @@ def residual_stats(model: Robot, data: Measurements) -> ResidualStats:
         float(np.sqrt(np.mean(o**2))) if o.size else 0.0,
         float(o.max()) if o.size else 0.0,
     )
+
+
+def normalized_residuals(model: Robot, data: Measurements, noise: NoiseModel) -> NDArray[np.float64]:
+    """Per pose, the RMS of its residual components in units of the stated noise
+    (position over ``sigma_p``, orientation over ``sigma_o``), shape (N,)."""
+    g = model.forward_kinematics(data.motor)
+    dp = (g[:, :3, 3] - data.position) / noise.position_mm
+    phi = rotvec_from_rotation(g[:, :3, :3] @ np.swapaxes(data.rotation, 1, 2)) / noise.orientation_rad
+    sq = np.sum(dp * dp, axis=1) + np.where(data.has_orientation, np.sum(phi * phi, axis=1), 0.0)
+    return np.sqrt(sq / np.where(data.has_orientation, 6.0, 3.0))

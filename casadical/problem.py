@@ -1,7 +1,7 @@
 """The calibration problem as plain data, and the cost every method minimises.
 
-Cost (NOTES.md): for each pose, the residual moved to the tool origin, position divided by
-``sigma_p`` and orientation by ``sigma_o``,
+Cost (the negative log-likelihood under Gaussian noise): for each pose, the residual
+moved to the tool origin, position divided by ``sigma_p`` and orientation by ``sigma_o``,
 
 .. math:: r_k = \\left[\\frac{p_k(\\text{model}) - p_k}{\\sigma_p},\\;
           \\frac{\\log(R_k(\\text{model}) R_k^T)^\\vee}{\\sigma_o}\\right],
@@ -13,6 +13,7 @@ position part only.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -43,6 +44,9 @@ class Problem:
         Calibrate joint offsets where they are identifiable beside the other parameters.
     relations : tuple of Relation
         The relations a constrained method keeps; by default the nominal model's.
+    hold : frozenset of str
+        Parameters (Adjoint-error coordinate names, such as ``"tool.wx"``) held at their
+        start values: the ones the kind of measurement cannot see.
     """
 
     nominal: Robot
@@ -52,6 +56,7 @@ class Problem:
     couplings: bool = False
     offsets: bool = False
     relations: tuple[Relation, ...] | None = None
+    hold: frozenset[str] = frozenset()
 
     def __post_init__(self) -> None:
         if self.data.n_joints != self.nominal.n:
@@ -64,6 +69,10 @@ class Problem:
             raise CalibrationError("couplings (pitch): the model's transmission has no coupling term to calibrate")
         if self.relations is None:
             object.__setattr__(self, "relations", self.nominal.relations)
+
+    def replace(self, **changes: object) -> Problem:
+        """A copy with some fields changed."""
+        return dataclasses.replace(self, **changes)
 
     @property
     def n_residuals(self) -> int:

@@ -385,8 +385,9 @@ def constraint_set(structure: Structure) -> ConstraintSet:
 
 @lru_cache(maxsize=64)
 def constraint_functions(structure: Structure) -> dict[str, ca.Function]:
-    """CasADi Functions of a structure's constraint set: ``twists(x)``, the constraint
-    Jacobian ``Jh(x)`` and the projection's residual and Jacobians ``proj(x, target)``."""
+    """CasADi Functions of a structure's constraint set: ``twists(x)`` and its Jacobian
+    ``Jtw(x)`` (of the column-major 6 x n twists), the constraint Jacobian ``Jh(x)``, and
+    the projection's residual and Jacobians ``proj(x, target)``."""
     cs = constraint_set(structure)
     x = ca.SX.sym("x", cs.n_x)
     n = len(structure.types)
@@ -408,6 +409,7 @@ def constraint_functions(structure: Structure) -> dict[str, ca.Function]:
     return {
         "lag_hess": ca.Function("lag_hess", [x, target, lam], [ca.hessian(lagrangian, x)[0]]),
         "twists": ca.Function("twists", [x], [xi]),
+        "Jtw": ca.Function("Jtw", [x], [ca.jacobian(ca.vec(xi), x)]),
         "proj": ca.Function("proj", [x, target], [r, ca.jacobian(r, x), h, ca.jacobian(h, x)]),
         "Jh": ca.Function("Jh", [x], [ca.jacobian(h, x)]),
     }

@@ -1,52 +1,160 @@
-"""The one result type every calibration method returns."""
+"""What a method hands back (:class:`Solution`) and what a calibration returns
+(:class:`Result`: the solution with its verdict)."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
 from casadical.model import Robot
 
+Verdict = Literal["ok", "unidentifiable", "poor-fit", "relations-rejected", "not-converged"]
+VERDICTS: tuple[str, ...] = ("ok", "unidentifiable", "poor-fit", "relations-rejected", "not-converged")
+
 
 @dataclass(frozen=True, eq=False)
-class Result:
-    """Outcome of a calibration.
+class Solution:
+    """A method's raw outcome: where its solver stopped and what it said. No method
+    decides on its own that it succeeded; :mod:`casadical.verdict` does.
 
     Attributes
     ----------
     method : str
     robot : Robot
-        The calibrated model (saves like any other with :func:`casadical.save_robot`).
-    converged : bool
-        True only when a stopping rule on step size or cost decrease was met.
+    solver_converged : bool
+        The solver's own stopping rule was met.
     status : str
-        Short machine-readable status (``"converged"``, ``"max_iterations"``, IPOPT's
-        return status, ...).
+        The solver's status (``"converged"``, ``"max_iterations"``, IPOPT's return status).
     message : str
-        What happened, in words.
     iterations : int
     cost_initial, cost_final : float
         ``0.5 * sum |r|^2`` of the weighted residuals at the start and the end.
-    residual_position_mm, residual_orientation_rad : ndarray, shape (N,)
-        Per-pose residual norms at the end (orientation NaN for position-only poses).
-    max_relation_violation : float
-        Largest error of the declared relations at the end: the largest angle (rad) or
-        distance (mm), whichever is larger.
     time_s : float
-        Wall time of the solve.
-    covariance : ndarray, shape (k, k)
-        Covariance of the identified parameters (in ``parameter_names``' directions),
-        ``(J^T J)^+`` of the weighted Jacobian at the solution.
-    parameter_names : list of str
     multipliers : dict of str to float
-        Lagrange multipliers of the relation constraints (explicit method only).
+        Lagrange multipliers of the constraint rows (explicit method only).
+    least_squares : bool
+        False when the model is not a least-squares optimum over its model set (the
+        projection method's fixed point): no covariance is reported then.
     """
 
     method: str
     robot: Robot
+    solver_converged: bool
+    status: str
+    message: str
+    iterations: int
+    cost_initial: float
+    cost_final: float
+    time_s: float
+    multipliers: dict[str, float] = field(default_factory=dict)
+    least_squares: bool = True
+
+
+@dataclass(frozen=True)
+class FitTest:
+    """The final cost against its expectation under the stated noise.
+
+    ``chi2 = sum |r|^2`` (twice the cost), ``dof = m - p`` (residuals minus identified
+    parameters), ``p_value = P(chi2_dof > chi2)``, ``sigma_ratio = sqrt(chi2 / dof)``: the
+    a-posteriori noise over the stated noise.
+    """
+
+    chi2: float
+    dof: int
+    p_value: float
+    sigma_ratio: float
+
+    def as_dict(self) -> dict[str, float]:
+        return {"chi2": self.chi2, "dof": self.dof, "p_value": self.p_value, "sigma_ratio": self.sigma_ratio}
+
+
+@dataclass(frozen=True)
+class RelationTest:
+    """Do the data accept the relations the method kept?
+
+    ``statistic`` is the likelihood-ratio statistic ``2 (cost_kept - cost_free)`` against a
+    free fit of the same data, on ``dof`` degrees of freedom (the difference of the
+    identified dimensions). ``p_value`` is its F-test form, with the noise estimated from
+    the free fit (valid when the stated noise is wrong); ``chi2_p_value`` trusts the stated
+    noise. ``per_relation`` holds, for each relation, the score statistic of dropping it,
+    its degrees of freedom and p-value; ``rejected`` the labels the data reject.
+    """
+
+    statistic: float
+    dof: int
+    p_value: float
+    chi2_p_value: float
+    per_relation: dict[str, tuple[float, int, float]]
+    rejected: list[str]
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "statistic": self.statistic,
+            "dof": self.dof,
+            "p_value": self.p_value,
+            "chi2_p_value": self.chi2_p_value,
+            "rejected": list(self.rejected),
+            "per_relation": {
+                k: {"statistic": s, "dof": d, "p_value": p} for k, (s, d, p) in self.per_relation.items()
+            },
+        }
+
+
+@dataclass(frozen=True, eq=False)
+class Result:
+    """Outcome of a calibration, with its verdict.
+
+    Attributes
+    ----------
+    method : str
+    robot : Robot
+        The calibrated model (the start model when the verdict is ``unidentifiable``).
+    verdict : {"ok", "unidentifiable", "poor-fit", "relations-rejected", "not-converged"}
+        Whether the answer can be trusted; ``message`` says why in words.
+    converged : bool
+        The model passed casadical's own optimality test: a Gauss-Newton step in the
+        method's model set would lower the cost by less than ``1e-6`` of it, and the kept
+        relations hold within the model's tolerance. Not the solver's claim (``status``).
+    status : str
+        The solver's own status.
+    message : str
+    iterations : int
+    cost_initial, cost_final : float
+    residual_position_mm, residual_orientation_rad : ndarray, shape (N,)
+        Per-pose residual norms at the end (orientation NaN for position-only poses).
+    normalized_residuals : ndarray, shape (N,)
+        Per pose, the RMS of its weighted residuals (in units of the stated noise).
+    outliers : list of int
+        Poses (0-based rows) whose normalised residual stands out (robust z-score).
+    relation_angle_rad, relation_distance_mm : float
+        Largest angle and largest distance by which the kept relations are broken.
+    time_s : float
+    covariance : ndarray, shape (k, k)
+        Covariance of the parameters under the *stated* noise, in the Adjoint-error
+        coordinates named by ``parameter_names`` (the same for every method); singular
+        where the model set or the data leave directions fixed. Empty for the projection
+        method.
+    parameter_names : list of str
+    unobserved : list of str
+        Parameters the kind of measurement cannot see (held at their start values).
+    unidentified : list of str
+        Parameters these data do not determine (verdict ``unidentifiable``).
+    fit : FitTest or None
+    relations_test : RelationTest or None
+        None for a method that keeps no relation.
+    relations : tuple of Relation
+        The relations the method kept (after dropping redundant ones).
+    multipliers : dict of str to float
+    notes : list of str
+        What the front end did on the way (relations dropped, start projected, ...).
+    """
+
+    method: str
+    robot: Robot
+    verdict: str
     converged: bool
     status: str
     message: str
@@ -55,14 +163,41 @@ class Result:
     cost_final: float
     residual_position_mm: NDArray[np.float64]
     residual_orientation_rad: NDArray[np.float64]
-    max_relation_violation: float
+    normalized_residuals: NDArray[np.float64]
+    outliers: list[int]
+    relation_angle_rad: float
+    relation_distance_mm: float
     time_s: float
     covariance: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 0)))
     parameter_names: list[str] = field(default_factory=list)
+    unobserved: list[str] = field(default_factory=list)
+    unidentified: list[str] = field(default_factory=list)
+    fit: FitTest | None = None
+    relations_test: RelationTest | None = None
+    relations: tuple = ()
     multipliers: dict[str, float] = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
 
     def _finite(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
         return x[np.isfinite(x)]
+
+    @property
+    def ok(self) -> bool:
+        """True only for verdict ``ok``."""
+        return self.verdict == "ok"
+
+    @property
+    def sigma_ratio(self) -> float:
+        """A-posteriori noise over the stated noise (NaN when not computed)."""
+        return self.fit.sigma_ratio if self.fit is not None else float("nan")
+
+    @property
+    def covariance_scaled(self) -> NDArray[np.float64]:
+        """The covariance scaled by the noise the residuals show, ``sigma_ratio^2``
+        times :attr:`covariance`: the one to use when the stated noise is doubtful."""
+        if self.fit is None or not np.isfinite(self.fit.sigma_ratio):
+            return self.covariance
+        return self.covariance * self.fit.sigma_ratio**2
 
     @property
     def rms_position_mm(self) -> float:
@@ -86,15 +221,16 @@ class Result:
         o = self._finite(self.residual_orientation_rad)
         return float(o.max()) if o.size else 0.0
 
-    @property
-    def standard_deviations(self) -> dict[str, float]:
-        """Standard deviation of each identified parameter."""
-        return dict(zip(self.parameter_names, np.sqrt(np.clip(np.diag(self.covariance), 0, None)).tolist()))
+    def standard_deviations(self, scaled: bool = False) -> dict[str, float]:
+        """Standard deviation of each parameter (``scaled``: by the estimated noise)."""
+        c = self.covariance_scaled if scaled else self.covariance
+        return dict(zip(self.parameter_names, np.sqrt(np.clip(np.diag(c), 0, None)).tolist()))
 
     def summary(self) -> dict[str, Any]:
         """The JSON-ready summary that ``casadical calibrate --json`` prints."""
-        return {
+        out: dict[str, Any] = {
             "method": self.method,
+            "verdict": self.verdict,
             "converged": self.converged,
             "status": self.status,
             "message": self.message,
@@ -105,8 +241,20 @@ class Result:
             "max_position_mm": self.max_position_mm,
             "rms_orientation_rad": self.rms_orientation_rad,
             "max_orientation_rad": self.max_orientation_rad,
-            "max_relation_violation": self.max_relation_violation,
+            "relation_angle_rad": self.relation_angle_rad,
+            "relation_distance_mm": self.relation_distance_mm,
+            "relations": [r.label() for r in self.relations],
             "time_s": self.time_s,
             "parameters": len(self.parameter_names),
+            "unobserved": list(self.unobserved),
+            "unidentified": list(self.unidentified),
+            "fit": self.fit.as_dict() if self.fit else None,
+            "outliers": list(self.outliers),
+            "notes": list(self.notes),
             "multipliers": self.multipliers,
+            "standard_deviations": self.standard_deviations(),
+            "standard_deviations_scaled": self.standard_deviations(scaled=True),
         }
+        if self.relations_test is not None:
+            out["relations_test"] = self.relations_test.as_dict()
+        return out

@@ -54,7 +54,7 @@ def test_explicit_with_relations_equals_constrained(seed, nominal, actual, kw) -
     assert con.converged and exp.converged
     assert exp.cost_final == pytest.approx(con.cost_final, rel=1e-8)
     assert _diff(con.robot, exp.robot, act) < 1e-6
-    assert exp.max_relation_violation < 1e-9
+    assert max(exp.relation_angle_rad, exp.relation_distance_mm) < 1e-9
 
 
 @pytest.mark.parametrize(
@@ -132,7 +132,7 @@ def test_beyond_the_basis_rules() -> None:
     with pytest.raises(CalibrationError, match="explicit"):
         calibrate(nom, data, "constrained")
     res = calibrate(nom, data, "explicit")
-    assert res.converged and res.max_relation_violation < 1e-9
+    assert res.converged and max(res.relation_angle_rad, res.relation_distance_mm) < 1e-9
     free = calibrate(nom, data, "free")
     assert free.cost_final <= res.cost_final
 
@@ -156,7 +156,8 @@ def test_cli_explicit_relations_none(tmp_path: Path) -> None:
         assert out.returncode == 0, out.stderr
         outs[bool(extra)] = json.loads(out.stdout)
     assert outs[True]["cost_final"] < outs[False]["cost_final"]
-    assert outs[False]["max_relation_violation"] < 1e-9 < outs[True]["max_relation_violation"]
+    assert outs[True]["relations"] == [] and len(outs[False]["relations"]) == 6
+    assert max(outs[False]["relation_angle_rad"], outs[False]["relation_distance_mm"]) < 1e-9
 
 
 def _random_related_robot(rng: np.random.Generator):
@@ -198,7 +199,7 @@ def test_any_relation_set_is_recovered_and_agrees_with_the_basis_rules(seed: int
     exp = calibrate(nominal, data, "explicit", options=ExplicitOptions(compile=False))
     assert exp.converged, exp.message
     assert _diff(actual, exp.robot, actual) < 1e-6
-    assert exp.max_relation_violation < 1e-9
+    assert max(exp.relation_angle_rad, exp.relation_distance_mm) < 1e-9
     noisy = _data(actual, 8 * nominal.n + 10, seed=seed % 997, noise=NoiseModel())
     try:
         con = calibrate(nominal, noisy, "constrained")
@@ -208,4 +209,4 @@ def test_any_relation_set_is_recovered_and_agrees_with_the_basis_rules(seed: int
     exp = calibrate(nominal, noisy, "explicit", options=ExplicitOptions(compile=False))
     assert con.converged and exp.converged
     assert exp.cost_final == pytest.approx(con.cost_final, rel=1e-9)
-    assert con.max_relation_violation < 1e-9
+    assert max(con.relation_angle_rad, con.relation_distance_mm) < 1e-9

@@ -13,7 +13,8 @@ from hypothesis import strategies as st
 
 from casadical import identifiability as idf
 from casadical.io import save_measurements
-from casadical.lie import invert_transform, transform_from_twist, twist_from_transform
+from casadical.jacobian import cumulative_adjoints, joint_error_basis, weighted
+from casadical.lie import adjoint_from_transform, invert_transform, transform_from_twist, twist_from_transform
 from casadical.measurements import NoiseModel, sample_configurations, simulate
 from casadical.model import product_of_exponentials
 from tests.conftest import PROBLEMS, load_problem, random_robot, run_cli
@@ -29,9 +30,9 @@ def _perturbed(robot, p, params):
     q_off = np.zeros(robot.n)
     for k, par in enumerate(params):
         if par.kind in ("adjoint", "kernel"):
-            B, _ = idf.joint_error_basis(robot.joints[par.joint])
+            B, _ = joint_error_basis(robot.joints[par.joint])
             j = k - 6 * par.joint
-            tw[par.joint] = idf.adjoint_from_transform(transform_from_twist(B[:, j] * p[k])) @ tw[par.joint]
+            tw[par.joint] = adjoint_from_transform(transform_from_twist(B[:, j] * p[k])) @ tw[par.joint]
         elif par.kind == "tool":
             e = np.zeros(6)
             e[k - 6 * robot.n] = p[k]
@@ -64,7 +65,7 @@ def test_jacobian_matches_finite_differences(name: str) -> None:
 
 def _rank(robot, motor, **kw):
     A, params = idf.calibration_jacobian(robot, motor, **kw)
-    return idf.rank_report(idf.weighted(A, robot.forward_kinematics(motor), NOISE), params, motor.shape[0])
+    return idf.rank_report(weighted(A, robot.forward_kinematics(motor), NOISE), params, motor.shape[0])
 
 
 PAPER_RANKS = [  # NOTES.md
@@ -108,7 +109,7 @@ def test_eq7_holds_to_machine_precision() -> None:
     """l_i = (Q_i + ... + Q_n + Q_Gamma) xi_i (eq. 7), in raw Adjoint components."""
     r = load_problem("robot6_relax")
     m = sample_configurations(r, 20, np.random.default_rng(3))
-    P, _ = idf.cumulative_adjoints(r, m)
+    P, _ = cumulative_adjoints(r, m)
     for i in range(r.n):
         lhs = P[i] @ r.twists[i]
         rhs = sum((P[k] - P[k + 1]) @ r.twists[i] for k in range(i, r.n)) + P[r.n] @ r.twists[i]
@@ -131,7 +132,7 @@ def test_constrained_counts(name: str, kw: dict, count: int, strategy: str) -> N
     cj = idf.constrained_jacobian(r, m, **kw)
     assert cj.dimension == count and cj.constraint_rank == cj.constraint_rows  # LICQ
     rep = idf.rank_report(
-        idf.weighted(cj.A, r.forward_kinematics(m), NOISE),
+        weighted(cj.A, r.forward_kinematics(m), NOISE),
         [idf.Parameter(str(k), "adjoint") for k in range(cj.A.shape[1])],
         m.shape[0],
     )
@@ -213,7 +214,7 @@ def test_arm_ranks(name: str, free: int, constrained: int, strategy: str) -> Non
     assert _rank(r, m).rank == free == idf.expected_rank(r)
     cj = idf.constrained_jacobian(r, m)
     rep = idf.rank_report(
-        idf.weighted(cj.A, r.forward_kinematics(m), NOISE),
+        weighted(cj.A, r.forward_kinematics(m), NOISE),
         [idf.Parameter(str(k), "adjoint") for k in range(cj.A.shape[1])],
         m.shape[0],
     )

@@ -48,7 +48,7 @@ def test_exact_recovery_from_noise_free_data(nominal, actual, kw, methods) -> No
         assert res.converged, (m, res.message)
         assert _verify(act, res.robot) < 1e-6, m
         if m != "free":
-            assert res.max_relation_violation < 1e-9, m
+            assert max(res.relation_angle_rad, res.relation_distance_mm) < 1e-9, m
 
 
 @pytest.mark.parametrize("seed", [1, 2, 3])
@@ -178,11 +178,14 @@ def test_cli_calibrate_json(tmp_path: Path) -> None:
         "cost_final",
         "rms_position_mm",
         "rms_orientation_rad",
-        "max_relation_violation",
+        "relation_angle_rad",
+        "relation_distance_mm",
+        "verdict",
         "time_s",
     ):
         assert key in rep
-    assert rep["converged"] and rep["max_relation_violation"] < 1e-9
+    assert rep["converged"] and rep["verdict"] == "ok"
+    assert rep["relation_angle_rad"] < 1e-9 and rep["relation_distance_mm"] < 1e-9
     back = load_robot(tmp_path / "c.toml")
     assert _verify(act, back) < 0.2
 

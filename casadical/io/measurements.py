@@ -8,12 +8,14 @@ Empty quaternion cells mark a position-only row (laser tracker).
 from __future__ import annotations
 
 import csv
+import io
 import math
 from pathlib import Path
 
 import numpy as np
 
 from casadical.errors import CalibrationError
+from casadical.io.files import write_text_atomic
 from casadical.lie import quaternion_from_rotation, rotation_from_quaternion
 from casadical.measurements import Measurements
 
@@ -92,9 +94,10 @@ def load_measurements(path: str | Path, n_joints: int | None = None) -> Measurem
 def save_measurements(data: Measurements, path: str | Path) -> None:
     """Write a measurement file (full precision); position-only rows get empty cells."""
     quat = quaternion_from_rotation(data.rotation)
-    with Path(path).open("w", newline="", encoding="utf-8") as f:
-        w = csv.writer(f)
-        w.writerow(expected_header(data.n_joints))
-        for i in range(data.n_poses):
-            qcells = [repr(float(v)) for v in quat[i]] if data.has_orientation[i] else [""] * 4
-            w.writerow([repr(float(v)) for v in data.motor[i]] + [repr(float(v)) for v in data.position[i]] + qcells)
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(expected_header(data.n_joints))
+    for i in range(data.n_poses):
+        qcells = [repr(float(v)) for v in quat[i]] if data.has_orientation[i] else [""] * 4
+        w.writerow([repr(float(v)) for v in data.motor[i]] + [repr(float(v)) for v in data.position[i]] + qcells)
+    write_text_atomic(path, buf.getvalue())

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from casadical.errors import CalibrationError
+from casadical.io.files import write_text_atomic
 from casadical.lie import rotation_from_rotvec, transform_from_twist, twist_from_line
 from casadical.model import JOINT_TYPES, RELATION_KINDS, Joint, Relation, Robot
 from casadical.relations import relation_errors, validate_relations
@@ -389,4 +390,4 @@ def robot_to_toml(robot: Robot, header: str = "") -> str:
 
 def save_robot(robot: Robot, path: str | Path, header: str = "") -> None:
     """Write a model file that :func:`load_robot` reads back to the same robot."""
-    Path(path).write_text(robot_to_toml(robot, header), encoding="utf-8")
+    write_text_atomic(path, robot_to_toml(robot, header))

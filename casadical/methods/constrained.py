@@ -29,23 +29,14 @@ import numpy as np
 
 from casadical.errors import CalibrationError
 from casadical.identifiability import constrained_jacobian
+from casadical.jacobian import StepBasis, apply_step, axis_points, fill_tail, tail_columns, weighted_jacobian
 from casadical.lie import normals_of
 from casadical.measurements import sample_configurations, simulate
-from casadical.methods.adjoint import (
-    Options,
-    StepBasis,
-    apply_step,
-    axis_points,
-    fill_tail,
-    levenberg_marquardt,
-    make_result,
-    tail_columns,
-    weighted_jacobian,
-)
+from casadical.methods.adjoint import Options, levenberg_marquardt
 from casadical.model import Relation, Robot
 from casadical.problem import Problem
 from casadical.relations import Structure, UnionFind, common_point, relation_errors
-from casadical.result import Result
+from casadical.result import Solution
 
 _ANGULAR = ("parallel", "perpendicular", "coaxial")
 _POSITIONAL = ("intersecting", "concurrent", "coaxial")
@@ -151,7 +142,9 @@ def _check(robot: Robot, problem: Problem) -> tuple[int, ...]:
         if r > rank:
             kept.append(i)
             rank = r
-    need = constrained_jacobian(robot, motor, ratios=problem.ratios, couplings=problem.couplings).dimension
+    need = constrained_jacobian(
+        robot, motor, ratios=problem.ratios, couplings=problem.couplings, relations=rels
+    ).dimension
     if rank < need:
         labels = ", ".join(r.label() for r in rels)
         raise CalibrationError(
@@ -165,21 +158,28 @@ _OFFSET_CACHE: dict[tuple, tuple[int, ...]] = {}
 
 
 def constrained_basis_offsets(robot: Robot, problem: Problem) -> tuple[int, ...]:
-    """The offsets of the checked basis, cached per robot structure and options."""
-    key = (Structure.of(robot, problem.relations), problem.ratios, problem.couplings)
+    """The offsets of the checked basis, cached per structure, options and geometry (a
+    check at one geometry says nothing of another)."""
+    key = (
+        Structure.of(robot, problem.relations),
+        problem.ratios,
+        problem.couplings,
+        robot.twists.tobytes(),
+        robot.transmission.tobytes(),
+    )
     if key not in _OFFSET_CACHE:
         _OFFSET_CACHE[key] = _check(robot, problem)
     return _OFFSET_CACHE[key]
 
 
-def solve(problem: Problem, options: Options | None = None) -> Result:
+def solve(problem: Problem, options: Options | None = None) -> Solution:
     """Calibrate by the constrained-basis method."""
     if not problem.relations:
         raise CalibrationError("method constrained: the model declares no relations (use method='free')")
     t0 = time.perf_counter()
     offsets = constrained_basis_offsets(problem.nominal, problem)
     out = levenberg_marquardt(problem, lambda r: _compose(r, problem, offsets), options=options or Options())
-    return make_result("constrained", problem, out, t0)
+    return out.solution("constrained", t0)
 
 
 def constrained_basis(robot: Robot, problem: Problem) -> StepBasis:

@@ -9,7 +9,7 @@ Formulation (:class:`ExplicitSolver`):
   scale), a left update of the tool ``G = exp(eta^) G0`` (smooth at its start, unlike a
   rotation vector of the tool itself), and, when asked, the ratios and coupling terms
   (each relative to its nominal value);
-* cost: the weighted pose residual of NOTES.md, the same as every other method;
+* cost: the weighted pose residual of :mod:`casadical.problem`, the same as every other method;
 * constraints: unit directions, line moments normal to their directions, perpendicular
   and intersecting pairs; with full row rank (LICQ, checked in the tests).
 
@@ -41,13 +41,10 @@ from numpy.typing import NDArray
 from casadical import symbolic
 from casadical.errors import CalibrationError
 from casadical.lie import transform_from_twist
-from casadical.methods.adjoint import Outcome, make_result
 from casadical.model import Relation, Robot
-from casadical.problem import Problem, weighted_residuals
+from casadical.problem import Problem
 from casadical.relations import Structure, constrained_twists, constraint_functions, constraint_set
-from casadical.result import Result
-
-_IPOPT_STATUS_OK = {"Solve_Succeeded", "Solved_To_Acceptable_Level"}
+from casadical.result import Solution
 
 
 @dataclass(frozen=True)
@@ -291,47 +288,35 @@ class ExplicitSolver:
             J[:, : self.cs.n_x] = np.array(self._jh(z[: self.cs.n_x]))
         return J
 
-    def solve(self, problem: Problem) -> Result:
-        """Calibrate with this solver (the problem must match its structure)."""
+    def solve(self, problem: Problem) -> Solution:
+        """Calibrate with this solver (the problem must match its structure). Variables
+        named in ``problem.hold`` are fixed at their start values."""
         t0 = time.perf_counter()
         p, pg, D = self._data(problem)
         z0 = self._start(problem.nominal)
         f0 = float(self._cost(z0, pg, D))
-        sol = self.solver(x0=z0, p=p, lbg=0.0, ubg=0.0)
+        lbx, ubx = np.full(self.n_z, -np.inf), np.full(self.n_z, np.inf)
+        held = [k for k, nm in enumerate(self.variable_names()) if nm in problem.hold]
+        lbx[held] = ubx[held] = z0[held]
+        sol = self.solver(x0=z0, p=p, lbg=0.0, ubg=0.0, lbx=lbx, ubx=ubx)
         stats = self.solver.stats()
         status = str(stats["return_status"])
         z = np.array(sol["x"]).ravel()
-        robot = self.robot_at(problem.nominal, z)
-        r, _ = weighted_residuals(robot, problem.data, problem.noise)
-        # covariance on the tangent space of the constraint set, in the variables' coordinates
-        H = self._full_hessian(z, pg, D)
-        if self.n_h:
-            _, s, Vt = np.linalg.svd(self._constraint_jacobian(z))
-            null = Vt[int(np.sum(s > 1e-9 * s[0])) :].T
-        else:
-            null = np.eye(self.n_z)
-        Hn = null.T @ H @ null
-        # a Jacobian whose J^T J is the reduced Hessian, so that make_result's covariance is
-        # (N^T H N)^-1 mapped back: J = L^T N^T with H_N = L L^T
-        w, V = np.linalg.eigh(Hn)
-        Jeq = (V * np.sqrt(np.clip(w, 0, None))).T @ null.T
         lam = np.array(sol["lam_g"]).ravel()
-        multipliers = {label: float(v) for label, v in zip(self.constraint_labels, lam)}
-        ok = status in _IPOPT_STATUS_OK
-        out = Outcome(
-            robot,
-            int(stats["iter_count"]),
-            ok,
+        # IPOPT's status is reported as it is; whether the point is an optimum is the
+        # verdict's to say ("acceptable level" and "search direction too small" included)
+        return Solution(
+            "explicit",
+            self.robot_at(problem.nominal, z),
+            status == "Solve_Succeeded",
             status,
             f"IPOPT: {status.replace('_', ' ').lower()}",
+            int(stats["iter_count"]),
             f0,
             float(sol["f"]),
-            r.reshape(-1),
-            Jeq if ok else np.zeros((0, self.n_z)),
-            self.variable_names(),
+            time.perf_counter() - t0,
+            {label: float(v) for label, v in zip(self.constraint_labels, lam)},
         )
-        # IPOPT's status is the result's: a run that hit max_iter or ended infeasible says so
-        return make_result("explicit", problem, out, t0, multipliers=multipliers)
 
 
 def _cache_dir() -> Path:
@@ -388,7 +373,7 @@ def solver_for(problem: Problem, options: ExplicitOptions | None = None) -> Expl
         return _CACHE[key]
 
 
-def solve(problem: Problem, options: ExplicitOptions | None = None) -> Result:
+def solve(problem: Problem, options: ExplicitOptions | None = None) -> Solution:
     """Calibrate by the explicit method (IPOPT on the constrained problem)."""
     if problem.offsets:
         raise CalibrationError("offsets: the explicit method calibrates the axes themselves; offsets are redundant")

@@ -12,40 +12,10 @@ import time
 
 import numpy as np
 
-from casadical.lie import normals_of
-from casadical.methods.adjoint import (
-    Options,
-    StepBasis,
-    axis_points,
-    fill_tail,
-    levenberg_marquardt,
-    make_result,
-    tail_columns,
-    weighted_jacobian,
-)
-from casadical.model import Robot
+from casadical.jacobian import free_basis, weighted_jacobian
+from casadical.methods.adjoint import Options, levenberg_marquardt
 from casadical.problem import Problem
-from casadical.result import Result
-
-
-def free_basis(robot: Robot, problem: Problem, offsets: tuple[int, ...] = ()) -> StepBasis:
-    """The free method's basis at ``robot`` (``offsets``: joints whose offset is added)."""
-    rot = np.array([j.rotational for j in robot.joints])
-    u1, u2 = normals_of(np.array([j.direction for j in robot.joints]))
-    n_joint = int(2 * robot.n + 2 * rot.sum())
-    tail = tail_columns(robot, problem.ratios, problem.couplings, offsets)
-    b = StepBasis.empty(robot, n_joint + len(tail), axis_points(robot))
-    c = 0
-    for i in range(robot.n):
-        b.rot[i, :, c], b.rot[i, :, c + 1] = u1[i], u2[i]
-        b.names[c : c + 2] = [f"J{i + 1}.rot_n1", f"J{i + 1}.rot_n2"]
-        c += 2
-        if rot[i]:
-            b.trans[i, :, c], b.trans[i, :, c + 1] = u1[i], u2[i]
-            b.names[c : c + 2] = [f"J{i + 1}.trans_n1", f"J{i + 1}.trans_n2"]
-            c += 2
-    fill_tail(b, c, tail)
-    return b
+from casadical.result import Solution
 
 
 def identifiable_offsets(problem: Problem) -> tuple[tuple[int, ...], list[int]]:
@@ -66,7 +36,7 @@ def identifiable_offsets(problem: Problem) -> tuple[tuple[int, ...], list[int]]:
     return tuple(keep), drop
 
 
-def solve(problem: Problem, options: Options | None = None) -> Result:
+def solve(problem: Problem, options: Options | None = None) -> Solution:
     """Calibrate by the free method."""
     t0 = time.perf_counter()
     offsets: tuple[int, ...] = ()
@@ -80,4 +50,4 @@ def solve(problem: Problem, options: Options | None = None) -> Result:
                 + " depend on the Adjoint errors (eq. 7) and were not calibrated"
             )
     out = levenberg_marquardt(problem, lambda r: free_basis(r, problem, offsets), options=options or Options())
-    return make_result("free", problem, out, t0, note)
+    return out.solution("free", t0, note)

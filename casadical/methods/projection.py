@@ -3,14 +3,15 @@
 
 The paper leaves open what "project" means; here it is
 :func:`casadical.relations.project_onto_relations`: the smallest change of the joint
-twists in ``|dv|^2 + (1000 mm |domega|)^2`` onto the set of models that keep the declared
-relations, tool and transmission unchanged. The step is the free method's Gauss-Newton
-step. Step-and-project is a fixed-point iteration, not a descent method: near the free
-optimum one step lands on it and the projection of that point is the fixed point (the
-projection of the free solution), and where the iteration circles, it circles there. So it
-stops when ``stall_iterations`` iterations in a row have not lowered the best cost by the
-relative ``cost_tolerance``, and returns the best model it met. Only a step that at least
-multiplies the cost by ``1 + divergence`` is retried with Marquardt damping.
+twists in ``|dv|^2 + (1000 mm |domega|)^2`` (a unit direction's change weighed as a
+displacement 1 m away) onto the set of models that keep the relations, tool and
+transmission unchanged. The step is the free method's Gauss-Newton step. Step-and-project
+is a fixed-point iteration, not a descent method: its fixed point is not the least-squares
+optimum on the relations (the constrained and explicit methods find that), so the cost may
+rise on the way and no covariance is reported. It stops when an iteration changes the
+weighted residuals by less than ``step_tolerance`` (RMS, in units of the stated noise) and
+returns the model it stopped at. Only a step that multiplies the cost by at least
+``1 + divergence`` is retried with Marquardt damping.
 """
 
 from __future__ import annotations
@@ -18,12 +19,15 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
+import numpy as np
+
 from casadical.errors import CalibrationError
-from casadical.methods.adjoint import Outcome, apply_step, damped_step, make_result, weighted_jacobian
-from casadical.methods.free import free_basis
+from casadical.jacobian import apply_step, free_basis, weighted_jacobian
+from casadical.methods.adjoint import Outcome, damped_step
+from casadical.modelset import held_basis, restore_held
 from casadical.problem import Problem, cost
 from casadical.relations import project_onto_relations
-from casadical.result import Result
+from casadical.result import Solution
 
 
 @dataclass(frozen=True)
@@ -31,12 +35,11 @@ class ProjectionOptions:
     """Stopping rules of the projection method."""
 
     max_iterations: int = 100
-    cost_tolerance: float = 1e-9
-    stall_iterations: int = 3
+    step_tolerance: float = 1e-7
     divergence: float = 0.5
 
 
-def solve(problem: Problem, options: ProjectionOptions | None = None) -> Result:
+def solve(problem: Problem, options: ProjectionOptions | None = None) -> Solution:
     """Calibrate by the projection method."""
     if not problem.relations:
         raise CalibrationError("method projection: the model declares no relations to project onto")
@@ -45,30 +48,26 @@ def solve(problem: Problem, options: ProjectionOptions | None = None) -> Result:
     rels = problem.relations
 
     def evaluate(robot):
-        basis = free_basis(robot, problem)
+        basis = held_basis(robot, free_basis(robot, problem), problem.hold, problem.ratios, problem.couplings)
         r, J = weighted_jacobian(robot, problem, basis)
         return robot, basis, r, J, 0.5 * float(r @ r)
 
     robot, basis, r, J, c = evaluate(project_onto_relations(problem.nominal, rels))
     c0 = cost(problem.nominal, problem)
-    best = (robot, basis, r, J, c)
-    lam, stall, it = 0.0, 0, 0
+    lam, it = 0.0, 0
     converged, status, message = False, "max_iterations", f"iteration limit {opts.max_iterations} reached"
     while it < opts.max_iterations:
         it += 1
-        trial = evaluate(project_onto_relations(apply_step(robot, basis, damped_step(J, r, lam)), rels))
+        stepped = restore_held(apply_step(robot, basis, damped_step(J, r, lam)), problem.nominal, problem.hold)
+        trial = evaluate(project_onto_relations(stepped, rels))
         if trial[4] > c * (1 + opts.divergence):
             lam = max(1e-4, 10 * lam)
             continue
+        change = float(np.sqrt(np.mean((trial[2] - r) ** 2)))
         robot, basis, r, J, c = trial
         lam = lam / 10 if lam > 1e-8 else 0.0
-        if c < best[4] * (1 - opts.cost_tolerance):
-            best, stall = trial, 0
-        else:
-            stall += 1
-        if stall >= opts.stall_iterations:
+        if change < opts.step_tolerance:
             converged, status = True, "converged"
-            message = f"fixed point of step-and-project: {stall} iterations without a lower cost"
+            message = f"fixed point of step-and-project (the last iteration changed the residuals by {change:.2g})"
             break
-    out = Outcome(best[0], it, converged, status, message, c0, best[4], best[2], best[3], best[1].names)
-    return make_result("projection", problem, out, t0)
+    return Outcome(robot, it, converged, status, message, c0, c).solution("projection", t0, least_squares=False)

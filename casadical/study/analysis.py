@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 from scipy.stats import wilcoxon
 
+from casadical.result import VERDICTS
 from casadical.study.config import StudyConfig
 from casadical.study.trial import Row
 
@@ -44,6 +45,9 @@ def summary(rows: list[Row], config: StudyConfig) -> dict[str, dict[str, dict[st
                 "mean_mean_mm": float(np.mean(mn)),
                 "converged_fraction": float(np.mean([r.converged for r in sel])),
             }
+            if method != "nominal":
+                share = {v: float(np.mean([r.verdict == v for r in sel])) for v in VERDICTS}
+                out[model][method]["verdicts"] = {v: f for v, f in share.items() if f > 0}
     return out
 
 
@@ -192,15 +196,16 @@ def report_markdown(
         "(0,0,0), (100,0,0), (0,100,0), (0,0,100) mm between the actual and the calibrated model.",
         "",
         "| model | method | median max (mm) | mean max (mm) | p90 max (mm) | median mean (mm) | converged | "
-        "median time (ms) |",
-        "|---|---|---|---|---|---|---|---|",
+        "verdicts | median time (ms) |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for model, by in summ.items():
         for method, s in by.items():
+            verdicts = ", ".join(f"{v} {f:.3f}" for v, f in s.get("verdicts", {}).items()) or "-"
             lines.append(
                 f"| {model} | {method} | {s['median_max_mm']:.4g} | {s['mean_max_mm']:.4g} | "
                 f"{s['p90_max_mm']:.4g} | {s['median_mean_mm']:.4g} | {s['converged_fraction']:.3f} | "
-                f"{(times or {}).get((model, method), float('nan')):.3g} |"
+                f"{verdicts} | {(times or {}).get((model, method), float('nan')):.3g} |"
             )
     lines += [
         "",

@@ -34,6 +34,7 @@ def _format(row: Row) -> str:
         str(row.iterations),
         repr(row.cost),
         repr(row.time_s),
+        row.verdict,
     ]
     return ",".join(vals) + "\n"
 
@@ -53,6 +54,7 @@ def _parse(line: str) -> Row | None:
             int(parts[6]),
             float(parts[7]),
             float(parts[8]),
+            parts[9],
         )
     except ValueError:
         return None

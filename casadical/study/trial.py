@@ -17,7 +17,7 @@ from casadical.model import Robot
 from casadical.problem import Problem, cost
 from casadical.study.config import StudyConfig
 
-ROW_FIELDS = ("trial", "model", "method", "max_mm", "mean_mm", "converged", "iterations", "cost", "time_s")
+ROW_FIELDS = ("trial", "model", "method", "max_mm", "mean_mm", "converged", "iterations", "cost", "time_s", "verdict")
 """Columns of the rows file; ``time_s`` is the only one that depends on the machine."""
 
 
@@ -34,6 +34,7 @@ class Row:
     iterations: int
     cost: float
     time_s: float
+    verdict: str = "ok"
 
     def key(self) -> tuple[int, str, str]:
         """Sort key: trial, model, method."""
@@ -75,7 +76,7 @@ def run_trial(config: StudyConfig, trial: int) -> list[Row]:
         data, verify = trial_data(config, trial, k, actual, nominal)
         e = pose_errors(actual, nominal, verify)
         c = cost(nominal, Problem(nominal, data, config.noise))
-        rows.append(Row(trial, label, "nominal", float(e.max()), float(e.mean()), True, 0, c, 0.0))
+        rows.append(Row(trial, label, "nominal", float(e.max()), float(e.mean()), True, 0, c, 0.0, "-"))
         for method in config.methods:
             t0 = time.perf_counter()
             try:
@@ -95,6 +96,7 @@ def run_trial(config: StudyConfig, trial: int) -> list[Row]:
                     int(res.iterations),
                     float(res.cost_final),
                     dt,
+                    res.verdict,
                 )
             )
     return rows

@@ -1,0 +1,305 @@
+"""The calibration Jacobian of the Adjoint-error model, shared by identifiability, the
+methods and the verdict.
+
+The calibration Jacobian maps parameter errors to the spatial error twist
+``(delta g g^-1)^vee`` of each pose (paper eq. 2-5, 35), with the cumulative Adjoints
+``P_k = Ad(exp(xi_1 q_1) ... exp(xi_k q_k))``: the Adjoint error of joint ``i`` enters as
+``Q_i = P_{i-1} - P_i``, the tool as ``P_n``, an offset as ``P_{i-1} xi_i``.
+
+A :class:`StepBasis` says how a parameter vector ``delta`` moves a robot: for each joint
+the rotation ``omega_i`` (about a pivot ``c_i``) and translation ``t_i`` it applies, plus
+tool, ratio, coupling and offset parts. The joint's Adjoint error is
+``eta_i = (c_i x omega_i + t_i, omega_i)`` to first order, and the update is
+``xi_i <- Ad(exp((t_i, 0))) Ad(exp((c_i x omega_i, omega_i))) xi_i``: a rotation about the
+pivot, then a translation, so that joints given the same rotation and translation move
+rigidly together and keep their relations exactly.
+
+The free basis (:func:`free_basis`) defines the *Adjoint-error coordinates* every result's
+covariance is written in: per joint the two rotations about normals through its axis and
+(rotational joints) the two translations along them, the tool's left update, the ratios
+and the couplings.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from casadical.lie import (
+    adjoint_from_transform,
+    cross,
+    normals_of,
+    so3_hat,
+    so3_left_jacobian_inv,
+    transform_from_twist,
+)
+from casadical.measurements import NoiseModel
+from casadical.model import Joint, Robot
+from casadical.problem import Problem, weighted_residuals
+
+
+def joint_error_basis(joint: Joint) -> tuple[NDArray[np.float64], list[str]]:
+    """Basis of a joint's Adjoint error ``eta``: columns that move the axis first.
+
+    Returns
+    -------
+    B : ndarray, shape (6, 6)
+        Revolute and screw: rotations about two normals through the axis, translations
+        along them, then the kernel ``xi`` and ``(omega, 0)``. Prismatic: rotations about
+        two normals, then the kernel (three translations and the rotation about the axis).
+    names : list of str
+    """
+    d = joint.direction / np.linalg.norm(joint.direction)
+    u1, u2 = normals_of(d)
+    z = np.zeros(3)
+    if joint.rotational:
+        q = cross(d, joint.moment)  # point on the axis
+        cols = [
+            np.r_[cross(q, u1), u1],
+            np.r_[cross(q, u2), u2],
+            np.r_[u1, z],
+            np.r_[u2, z],
+            joint.twist / np.linalg.norm(joint.twist[3:]),
+            np.r_[d, z],
+        ]
+        names = ["rot_n1", "rot_n2", "trans_n1", "trans_n2", "rot_axis", "trans_axis"]
+    else:
+        cols = [np.r_[z, u1], np.r_[z, u2], np.r_[1.0, 0, 0, z], np.r_[0, 1.0, 0, z], np.r_[0, 0, 1.0, z], np.r_[z, d]]
+        names = ["rot_n1", "rot_n2", "trans_x", "trans_y", "trans_z", "rot_axis"]
+    return np.array(cols).T, names
+
+
+def n_moving(joint: Joint) -> int:
+    """Adjoint directions that move a joint's axis: 4 (revolute, screw) or 2 (prismatic)."""
+    return 4 if joint.rotational else 2
+
+
+def cumulative_adjoints(robot: Robot, motor: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """``P_k`` for k = 0..n, shape (n+1, N, 6, 6), and the poses, (N, 4, 4)."""
+    q = robot.joint_values(motor)
+    N = q.shape[0]
+    exps = transform_from_twist(q[:, :, None] * robot.twists[None])  # (N, n, 4, 4)
+    g = np.broadcast_to(np.eye(4), (N, 4, 4))
+    P = [np.broadcast_to(np.eye(6), (N, 6, 6))]
+    for i in range(robot.n):
+        g = g @ exps[:, i]
+        P.append(adjoint_from_transform(g))
+    return np.array(P), g @ robot.tool
+
+
+def tool_point_weighting(poses: NDArray[np.float64], noise: NoiseModel) -> NDArray[np.float64]:
+    """Per-pose 6x6 maps from the spatial error twist to the weighted residual at the tool
+    origin, ``[(dv + domega x p) / sigma_p, domega / sigma_o]``, shape (N, 6, 6)."""
+    N = poses.shape[0]
+    W = np.zeros((N, 6, 6))
+    W[:, :3, :3] = np.eye(3) / noise.position_mm
+    W[:, :3, 3:] = -so3_hat(poses[:, :3, 3]) / noise.position_mm
+    W[:, 3:, 3:] = np.eye(3) / noise.orientation_rad
+    return W
+
+
+def weighted(
+    A: NDArray[np.float64],
+    poses: NDArray[np.float64],
+    noise: NoiseModel,
+    has_orientation: NDArray[np.bool_] | None = None,
+) -> NDArray[np.float64]:
+    """Apply :func:`tool_point_weighting` to the rows of a Jacobian; rows of the
+    orientation of position-only poses are zeroed."""
+    N = poses.shape[0]
+    W = tool_point_weighting(poses, noise)
+    if has_orientation is not None:
+        W[~has_orientation, 3:, :] = 0.0
+    return np.einsum("nab,nbm->nam", W, A.reshape(N, 6, -1)).reshape(6 * N, -1)
+
+
+@dataclass(frozen=True, eq=False)
+class StepBasis:
+    """How a parameter vector ``delta`` (length k) changes a robot.
+
+    Attributes
+    ----------
+    rot, trans : ndarray, shape (n, 3, k)
+        Rotation and translation of each joint's axis per unit of each parameter.
+    pivot : ndarray, shape (n, 3)
+        The point each joint's rotation is about.
+    tool : ndarray, shape (6, k)
+        Left update ``G <- exp(eta^) G``.
+    ratio : ndarray, shape (n, k)
+    coupling : ndarray, shape (c, k)
+        Changes of the transmission's coupling terms (``robot.couplings`` order).
+    offset : ndarray, shape (n, k)
+        Joint offsets, absorbed into the geometry (the distal chain rotates about the axis).
+    names : list of str
+    """
+
+    rot: NDArray[np.float64]
+    trans: NDArray[np.float64]
+    pivot: NDArray[np.float64]
+    tool: NDArray[np.float64]
+    ratio: NDArray[np.float64]
+    coupling: NDArray[np.float64]
+    offset: NDArray[np.float64]
+    names: list[str]
+
+    @property
+    def k(self) -> int:
+        """Number of parameters."""
+        return len(self.names)
+
+    @staticmethod
+    def empty(robot: Robot, k: int, pivot: NDArray[np.float64]) -> StepBasis:
+        n = robot.n
+        return StepBasis(
+            np.zeros((n, 3, k)),
+            np.zeros((n, 3, k)),
+            pivot,
+            np.zeros((6, k)),
+            np.zeros((n, k)),
+            np.zeros((len(robot.couplings), k)),
+            np.zeros((n, k)),
+            [""] * k,
+        )
+
+    def without(self, names: frozenset[str]) -> StepBasis:
+        """The basis without the columns named in ``names`` (parameters held fixed)."""
+        keep = [c for c, nm in enumerate(self.names) if nm not in names]
+        if len(keep) == self.k:
+            return self
+        return StepBasis(
+            self.rot[:, :, keep],
+            self.trans[:, :, keep],
+            self.pivot,
+            self.tool[:, keep],
+            self.ratio[:, keep],
+            self.coupling[:, keep],
+            self.offset[:, keep],
+            [self.names[c] for c in keep],
+        )
+
+    def combined(self, N: NDArray[np.float64]) -> StepBasis:
+        """The basis whose columns are the combinations ``N`` (k, k') of these."""
+        return StepBasis(
+            self.rot @ N,
+            self.trans @ N,
+            self.pivot,
+            self.tool @ N,
+            self.ratio @ N,
+            self.coupling @ N,
+            self.offset @ N,
+            [f"combination{c + 1}" for c in range(N.shape[1])],
+        )
+
+    def adjoint_errors(self) -> NDArray[np.float64]:
+        """``eta_i`` per unit parameter, shape (n, 6, k)."""
+        v = np.einsum("nab,nbk->nak", so3_hat(self.pivot), self.rot) + self.trans
+        return np.concatenate([v, self.rot], axis=1)
+
+
+TOOL_NAMES = ("tool.vx", "tool.vy", "tool.vz", "tool.wx", "tool.wy", "tool.wz")
+
+
+def tail_columns(robot: Robot, ratios: bool, couplings: bool, offsets: tuple[int, ...]) -> list[tuple[str, int, str]]:
+    """The columns every basis ends with: tool (6), ratios, couplings, offsets, as
+    (kind, index, name)."""
+    cols = [("tool", a, name) for a, name in enumerate(TOOL_NAMES)]
+    if ratios:
+        cols += [("ratio", i, f"ratio{i + 1}") for i in range(robot.n)]
+    if couplings:
+        cols += [("coupling", c, f"coupling{i + 1},{j + 1}") for c, (i, j) in enumerate(robot.couplings)]
+    return cols + [("offset", i, f"offset{i + 1}") for i in offsets]
+
+
+def fill_tail(basis: StepBasis, start: int, cols: list[tuple[str, int, str]]) -> None:
+    """Write :func:`tail_columns` into a basis from column ``start`` on."""
+    target = {"tool": basis.tool, "ratio": basis.ratio, "coupling": basis.coupling, "offset": basis.offset}
+    for c, (kind, i, name) in enumerate(cols, start=start):
+        target[kind][i, c] = 1.0
+        basis.names[c] = name
+
+
+def axis_points(robot: Robot) -> NDArray[np.float64]:
+    """Point of each axis nearest the origin (the origin for prismatic joints), (n, 3)."""
+    out = np.zeros((robot.n, 3))
+    for i, j in enumerate(robot.joints):
+        if j.rotational:
+            w = j.direction
+            out[i] = cross(w, j.moment) / np.dot(w, w)
+    return out
+
+
+def apply_step(robot: Robot, basis: StepBasis, delta: NDArray[np.float64]) -> Robot:
+    """The robot after the step ``delta``: valid joints by construction."""
+    tw = robot.twists.copy()
+    w = basis.rot @ delta  # (n, 3)
+    t = basis.trans @ delta
+    rot_twists = np.concatenate([cross(basis.pivot, w), w], 1)
+    A = adjoint_from_transform(transform_from_twist(np.concatenate([t, np.zeros_like(t)], 1))) @ adjoint_from_transform(
+        transform_from_twist(rot_twists)
+    )
+    tw = np.einsum("nab,nb->na", A, tw)
+    tool = transform_from_twist(basis.tool @ delta) @ robot.tool
+    C = robot.transmission.copy()
+    C[np.diag_indices(robot.n)] += basis.ratio @ delta
+    for (i, j), dc in zip(robot.couplings, basis.coupling @ delta):
+        C[i, j] += dc
+    off = basis.offset @ delta
+    for i in np.flatnonzero(off):
+        g = transform_from_twist(tw[i] * off[i])
+        tw[i + 1 :] = tw[i + 1 :] @ adjoint_from_transform(g).T
+        tool = g @ tool
+    for i, j in enumerate(robot.joints):  # remove rounding drift of the per-joint invariants
+        if j.rotational:
+            tw[i, 3:] /= np.linalg.norm(tw[i, 3:])
+            tw[i, :3] += (j.pitch - tw[i, :3] @ tw[i, 3:]) * tw[i, 3:]
+        else:
+            tw[i, :3] /= np.linalg.norm(tw[i, :3])
+    return robot.with_twists(tw).replace(tool=tool, transmission=C)
+
+
+def weighted_jacobian(
+    robot: Robot, problem: Problem, basis: StepBasis
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Weighted residuals (6N,) and their Jacobian (6N, k) with respect to ``delta``."""
+    data = problem.data
+    P, poses = cumulative_adjoints(robot, data.motor)
+    r, phi = weighted_residuals(robot, data, problem.noise, poses)
+    eta = basis.adjoint_errors()  # (n, 6, k)
+    # sum_i (P_{i-1} - P_i) eta_i + P_n eta_tool, as one batched matmul
+    Q = P[:-1] - P[1:]  # (n, N, 6, 6)
+    J = (Q @ eta[:, None]).sum(0) + P[robot.n] @ basis.tool
+    if basis.ratio.any() or basis.coupling.any() or basis.offset.any():
+        q_rate = data.motor[:, :, None] * basis.ratio[None] + basis.offset[None]  # dq_i / d delta
+        for (i, j), row in zip(robot.couplings, basis.coupling):
+            q_rate[:, i] += data.motor[:, j, None] * row
+        l = (P[:-1] @ robot.twists[:, None, :, None])[..., 0]  # (n, N, 6): P_{i-1} xi_i
+        J += np.einsum("ina,nik->nak", l, q_rate)
+    W = tool_point_weighting(poses, problem.noise)
+    # exact derivative of log(R R_meas^T) under a left perturbation of R
+    W[:, 3:, 3:] = so3_left_jacobian_inv(phi) / problem.noise.orientation_rad
+    W[~data.has_orientation, 3:, :] = 0.0
+    return r.reshape(-1), (W @ J).reshape(-1, basis.k)
+
+
+def free_basis(robot: Robot, problem: Problem, offsets: tuple[int, ...] = ()) -> StepBasis:
+    """The free method's basis at ``robot`` (``offsets``: joints whose offset is added)."""
+    rot = np.array([j.rotational for j in robot.joints])
+    u1, u2 = normals_of(np.array([j.direction for j in robot.joints]))
+    n_joint = int(2 * robot.n + 2 * rot.sum())
+    tail = tail_columns(robot, problem.ratios, problem.couplings, offsets)
+    b = StepBasis.empty(robot, n_joint + len(tail), axis_points(robot))
+    c = 0
+    for i in range(robot.n):
+        b.rot[i, :, c], b.rot[i, :, c + 1] = u1[i], u2[i]
+        b.names[c : c + 2] = [f"J{i + 1}.rot_n1", f"J{i + 1}.rot_n2"]
+        c += 2
+        if rot[i]:
+            b.trans[i, :, c], b.trans[i, :, c + 1] = u1[i], u2[i]
+            b.names[c : c + 2] = [f"J{i + 1}.trans_n1", f"J{i + 1}.trans_n2"]
+            c += 2
+    fill_tail(b, c, tail)
+    return b
+
+

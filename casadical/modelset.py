@@ -1,0 +1,240 @@
+"""The set of models a method searches, as a subspace of the Adjoint-error coordinates.
+
+Every method moves the robot within a set: all valid robots (free), or those that keep a
+relation set (constrained, projection, explicit). At a robot of the set, its first-order
+changes form a subspace of the Adjoint-error coordinates of
+:func:`casadical.jacobian.free_basis` (per joint ``rot_n1, rot_n2[, trans_n1, trans_n2]``,
+the tool's six, ratios, couplings). Writing every method's set in those coordinates lets
+one piece of code compute, for every method, the identifiability gate, the covariance,
+the optimality test and the relation tests (:mod:`casadical.verdict`).
+
+A twist change ``dxi`` of joint ``i`` is the Adjoint error ``eta`` with
+``dxi = [eta, xi] = -ad_xi eta``; its coordinates are the least-squares solution over
+the joint's moving directions (exact for a change that keeps the joint valid).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+
+from casadical.jacobian import TOOL_NAMES, StepBasis, joint_error_basis, n_moving
+from casadical.lie import (
+    adjoint_of_twist,
+    invert_transform,
+    rotation_from_rotvec,
+    rotvec_from_rotation,
+    twist_from_transform,
+)
+from casadical.model import Relation, Robot
+from casadical.relations import Structure, constraint_functions, constraint_set
+
+
+def coordinate_names(robot: Robot, ratios: bool, couplings: bool) -> list[str]:
+    """Names of the Adjoint-error coordinates, in :func:`~casadical.jacobian.free_basis`
+    order."""
+    names: list[str] = []
+    for i, j in enumerate(robot.joints):
+        names += [f"J{i + 1}.rot_n1", f"J{i + 1}.rot_n2"]
+        if j.rotational:
+            names += [f"J{i + 1}.trans_n1", f"J{i + 1}.trans_n2"]
+    names += list(TOOL_NAMES)
+    if ratios:
+        names += [f"ratio{i + 1}" for i in range(robot.n)]
+    if couplings:
+        names += [f"coupling{i + 1},{j + 1}" for i, j in robot.couplings]
+    return names
+
+
+_MAPS: dict[bytes, list[NDArray[np.float64]]] = {}
+
+
+def _joint_maps(robot: Robot) -> list[NDArray[np.float64]]:
+    """Per joint, the pseudo-inverse (n_moving, 6) of the map from its moving
+    coordinates to its twist change (cached per geometry: the verdict asks often)."""
+    key = robot.twists.tobytes() + "".join(robot.types).encode()
+    if key not in _MAPS:
+        if len(_MAPS) > 64:
+            _MAPS.clear()
+        out = []
+        for j in robot.joints:
+            B, _ = joint_error_basis(j)
+            out.append(np.linalg.pinv(-adjoint_of_twist(j.twist) @ B[:, : n_moving(j)]))
+        _MAPS[key] = out
+    return _MAPS[key]
+
+
+def twist_change_coordinates(robot: Robot, dtwists: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Joint part of the Adjoint-error coordinates of twist changes.
+
+    Parameters
+    ----------
+    dtwists : ndarray, shape (n, 6, k)
+        First-order changes of each joint's twist.
+
+    Returns
+    -------
+    ndarray, shape (kj, k)
+        ``kj = 4 r + 2 t`` rows, in :func:`coordinate_names` order.
+    """
+    return np.concatenate([Mp @ dtwists[i] for i, Mp in enumerate(_joint_maps(robot))], axis=0)
+
+
+def basis_coordinates(robot: Robot, basis: StepBasis, ratios: bool, couplings: bool) -> NDArray[np.float64]:
+    """Adjoint-error coordinates (k, basis.k) of each column of a step basis: the first-
+    order change of the robot that a unit step of the column makes (an offset turns the
+    distal joints and the tool about its axis)."""
+    eta = basis.adjoint_errors()  # (n, 6, kb)
+    tw = robot.twists
+    dtw = -np.einsum("nab,nbk->nak", adjoint_of_twist(tw), eta)
+    tool = basis.tool.copy()
+    for i in np.flatnonzero(np.abs(basis.offset).sum(axis=1)):
+        off = basis.offset[i]  # (kb,)
+        for j in range(i + 1, robot.n):
+            dtw[j] += np.outer(adjoint_of_twist(tw[i]) @ tw[j], off)
+        tool += np.outer(tw[i], off)
+    out = [twist_change_coordinates(robot, dtw), tool]
+    if ratios:
+        out.append(basis.ratio)
+    if couplings:
+        out.append(basis.coupling)
+    return np.concatenate(out, axis=0)
+
+
+def held_basis(robot: Robot, basis: StepBasis, hold: frozenset[str], ratios: bool, couplings: bool) -> StepBasis:
+    """The part of a step basis that leaves the coordinates named in ``hold`` unchanged
+    (to first order): its columns without them where that suffices, combinations of its
+    columns otherwise (a constrained basis' offsets also turn the tool)."""
+    if not hold:
+        return basis
+    names = coordinate_names(robot, ratios, couplings)
+    rows = [i for i, nm in enumerate(names) if nm in hold]
+    M = basis_coordinates(robot, basis, ratios, couplings)[rows]
+    own = np.array([nm in hold for nm in basis.names])
+    scale = np.abs(M).max(initial=0.0)
+    if not np.any(np.abs(M[:, ~own]) > 1e-12 * max(scale, 1e-300)):
+        return basis.without(hold)
+    _, sv, Vt = np.linalg.svd(M)
+    return basis.combined(Vt[int(np.sum(sv > 1e-12 * max(scale, 1e-300))) :].T)
+
+
+def restore_held(robot: Robot, start: Robot, hold: frozenset[str]) -> Robot:
+    """``robot`` with its held tool-orientation coordinates set back to ``start``'s
+    exactly (a finite step of a combined basis turns the tool at second order). The
+    data cannot see them, so the cost does not change."""
+    held = [a for a, nm in enumerate(TOOL_NAMES[3:]) if nm in hold]
+    if not held:
+        return robot
+    R0 = start.tool[:3, :3]
+    phi = rotvec_from_rotation(robot.tool[:3, :3] @ R0.T)
+    phi[held] = 0.0
+    tool = robot.tool.copy()
+    tool[:3, :3] = rotation_from_rotvec(phi) @ R0
+    return robot.replace(tool=tool)
+
+
+def coordinates_of(robot: Robot, other: Robot, ratios: bool = False, couplings: bool = False) -> NDArray[np.float64]:
+    """First-order Adjoint-error coordinates of ``other`` relative to ``robot`` (same
+    structure): what a parameter error "true minus estimate" is, in the coordinates of a
+    result's covariance."""
+    dtw = (other.twists - robot.twists)[:, :, None]
+    out = [twist_change_coordinates(robot, dtw)[:, 0]]
+    out.append(twist_from_transform(other.tool @ invert_transform(robot.tool)))
+    if ratios:
+        out.append(other.ratios - robot.ratios)
+    if couplings:
+        out.append(np.array([other.transmission[i, j] - robot.transmission[i, j] for i, j in robot.couplings]))
+    return np.concatenate(out)
+
+
+def _orthonormal(A: NDArray[np.float64], tol: float = 1e-9) -> NDArray[np.float64]:
+    if A.shape[1] == 0:
+        return A
+    U, s, _ = np.linalg.svd(A, full_matrices=False)
+    return U[:, s > tol * max(s[0], 1e-300)] if s.size else A[:, :0]
+
+
+def relation_tangent(robot: Robot, relations: Sequence[Relation]) -> NDArray[np.float64]:
+    """Orthonormal basis (kj, d) of the joint-geometry changes that keep ``relations``
+    to first order, at a robot that keeps them."""
+    structure = Structure.of(robot, tuple(relations))
+    cs = constraint_set(structure)
+    f = constraint_functions(structure)
+    x0 = cs.x_from_twists(robot.twists)
+    Jtw = np.array(f["Jtw"](x0))  # (6n, n_x), column-major 6 x n
+    null = np.eye(cs.n_x)
+    if relations or cs.n_x:
+        Jh = np.array(f["Jh"](x0))
+        if Jh.size:
+            _, s, Vt = np.linalg.svd(Jh)
+            null = Vt[int(np.sum(s > 1e-9 * max(1.0, s[0]))) :].T
+    dtw = (Jtw @ null).reshape(robot.n, 6, -1)
+    return _orthonormal(twist_change_coordinates(robot, dtw))
+
+
+def model_set_basis(
+    robot: Robot,
+    relations: Sequence[Relation] | None,
+    ratios: bool,
+    couplings: bool,
+    hold: frozenset[str] = frozenset(),
+) -> NDArray[np.float64]:
+    """Basis (k, d) of a method's model set at ``robot`` in Adjoint-error coordinates.
+
+    ``relations=None`` is the free set (the identity); otherwise the relations' tangent
+    space with tool, ratios and couplings free. Coordinates named in ``hold`` are zero on
+    the set (held at their start values).
+    """
+    names = coordinate_names(robot, ratios, couplings)
+    k = len(names)
+    kj = k - 6 - (robot.n if ratios else 0) - (len(robot.couplings) if couplings else 0)
+    if relations is None:
+        T = np.eye(k)
+    else:
+        Tj = relation_tangent(robot, relations)
+        T = np.zeros((k, Tj.shape[1] + k - kj))
+        T[:kj, : Tj.shape[1]] = Tj
+        T[kj:, Tj.shape[1] :] = np.eye(k - kj)
+    held = [i for i, nm in enumerate(names) if nm in hold]
+    if held:
+        # the part of the set on which the held coordinates stay zero
+        _, s, Vt = np.linalg.svd(T[held])
+        T = T @ Vt[int(np.sum(s > 1e-9)) :].T
+    return _orthonormal(T)
+
+
+def set_dimension(robot: Robot, relations: Sequence[Relation]) -> int:
+    """Dimension of the joint geometries that keep ``relations`` (at a robot that keeps
+    them)."""
+    return relation_tangent(robot, relations).shape[1]
+
+
+_INDEPENDENT: dict[tuple[Structure, bytes], tuple[int, ...]] = {}
+
+
+def independent_relations(robot: Robot, relations: Sequence[Relation]) -> tuple[list[Relation], list[Relation]]:
+    """Split ``relations`` into an independent set and the ones the others imply.
+
+    A relation is implied when dropping it leaves the set of relation-keeping geometries
+    as it is (the same dimension at ``robot``, which must keep them all); of two that
+    imply each other the later one goes. Cached per structure and geometry.
+
+    Returns
+    -------
+    kept, dropped : list of Relation
+    """
+    rels = tuple(relations)
+    if len(rels) < 2:
+        return list(rels), []
+    key = (Structure.of(robot, rels), robot.twists.round(9).tobytes())
+    if key not in _INDEPENDENT:
+        full = set_dimension(robot, rels)
+        keep = list(range(len(rels)))
+        for k in reversed(range(len(rels))):
+            if set_dimension(robot, [rels[i] for i in keep if i != k]) == full:
+                keep.remove(k)
+        _INDEPENDENT[key] = tuple(keep)
+    keep_t = _INDEPENDENT[key]
+    return [rels[i] for i in keep_t], [r for i, r in enumerate(rels) if i not in keep_t]
