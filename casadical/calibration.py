@@ -4,20 +4,21 @@ verdict."""
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import numpy as np
 
 from casadical.errors import CalibrationError
 from casadical.measurements import Measurements, NoiseModel
-from casadical.methods import KEEPS_RELATIONS, REGISTRY
+from casadical.methods import KEEPS_RELATIONS, REGISTRY, free
 from casadical.methods.adjoint import Options
 from casadical.model import Relation, Robot
 from casadical.modelset import independent_relations
 from casadical.problem import Problem
 from casadical.relations import project_onto_relations, relation_errors, validate_relations
-from casadical.result import Result
-from casadical.verdict import VerdictOptions, assess, gate, refused
+from casadical.result import Result, Solution
+from casadical.verdict import VerdictOptions, assess, gate, predicted_cost, refused
 
 _START_TOLERANCE = (1e-10, 1e-8)
 """Relation errors (rad, mm) of a start below which it is not projected first."""
@@ -131,8 +132,48 @@ def calibrate(
     if g.unidentified:
         return refused(problem, method, g, keeps, notes)
     problem = problem.replace(hold=g.hold)
-    solution = methods[method](problem) if options is None else methods[method](problem, options)
-    return assess(problem, solution, g, keeps, notes, vopts)
+
+    def run(p: Problem) -> Solution:
+        return methods[method](p) if options is None else methods[method](p, options)
+
+    solution = run(problem)
+    if not keeps:
+        return assess(problem, solution, g, keeps, notes, vopts)
+    free_fit = free.solve(problem.replace(nominal=solution.robot, relations=()))
+    result = assess(problem, solution, g, keeps, notes, vopts, free_fit)
+    if result.verdict in ("ok", "not-converged"):  # a solver that ran out of iterations is not re-run
+        return result
+    # a relation-keeping fit that fails may sit in a local minimum that the free method
+    # (which converges from far starts) escapes: where the free fit projected onto the
+    # relations promises a clearly lower cost, start once more from there and keep the
+    # better of the two
+    best_free = free_fit
+    if result.fit is None or free_fit.cost_final > 0.5 * result.fit.dof * vopts.fit_threshold**2:
+        free_start = free.solve(problem.replace(relations=()))
+        best_free = min((free_fit, free_start), key=lambda s: s.cost_final)
+    try:
+        restart = project_onto_relations(best_free.robot, rels)
+        promise = predicted_cost(problem, restart, rels)
+    except CalibrationError:
+        return result
+    second = None
+    if promise < solution.cost_final - max(1e-3 * solution.cost_final, 1.0):
+        second = run(problem.replace(nominal=restart))
+    if second is not None and second.cost_final < solution.cost_final * (1 - 1e-6):
+        first = solution
+        solution = dataclasses.replace(
+            second,
+            cost_initial=first.cost_initial,
+            iterations=first.iterations + second.iterations,
+            time_s=first.time_s + second.time_s,
+        )
+        notes = notes + [
+            f"the first solve stopped at a local minimum (cost {first.cost_final:.6g}); restarted from the free "
+            "fit projected onto the relations"
+        ]
+    elif best_free is free_fit:
+        return result
+    return assess(problem, solution, g, keeps, notes, vopts, best_free)
 
 
 __all__ = ["Options", "calibrate"]

@@ -36,6 +36,8 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.special import chdtrc, fdtrc
 
+from casadical.errors import CalibrationError
+from casadical.identifiability import degenerate_data_notes
 from casadical.jacobian import free_basis, weighted_jacobian
 from casadical.lie import adjoint_from_transform, transform_from_twist
 from casadical.measurements import Measurements, sample_configurations
@@ -43,7 +45,7 @@ from casadical.methods import free
 from casadical.model import Robot
 from casadical.modelset import coordinate_names, model_set_basis
 from casadical.problem import Problem
-from casadical.relations import relation_errors
+from casadical.relations import project_onto_relations, relation_errors
 from casadical.result import FitTest, RelationTest, Result, Solution
 
 
@@ -245,8 +247,10 @@ def gate(problem: Problem, keeps_relations: bool, options: VerdictOptions = Verd
             + " and are held at their start values"
         )
     unidentified = _unidentifiable_names(names, T, J, J_kind) if rank < expected else []
-    if rank < expected and not unidentified:
-        unidentified = ["(a combination of parameters)"]
+    if rank < expected:
+        unidentified = unidentified or ["(a combination of parameters)"]
+        d = problem.data
+        notes += degenerate_data_notes(robot, d.motor, T.shape[1], d.has_orientation)
     return Gate(hold, unobserved, unidentified, rank, expected, notes)
 
 
@@ -260,26 +264,49 @@ def _outliers(res: NDArray[np.float64], has_o: NDArray[np.bool_], options: Verdi
     return per, [int(i) for i in np.flatnonzero((z > options.outlier_z) & (per > options.outlier_floor))]
 
 
+def predicted_cost(problem: Problem, robot: Robot, relations: tuple | None) -> float:
+    """The cost one Gauss-Newton step from ``robot`` reaches in the models that keep
+    ``relations`` (None: the free set): a cheap estimate of the optimum near ``robot``."""
+    r, J = _free_jacobian(robot, problem)
+    Q, R = np.linalg.qr(J)
+    fit = _Fit.of(R, model_set_basis(robot, relations, problem.ratios, problem.couplings, problem.hold))
+    return 0.5 * float(r @ r) - fit.predicted_decrease(Q.T @ r)
+
+
+def _one_relation(problem: Problem, free_robot: Robot, rel, c_free: float, p_free: int) -> tuple[float, int] | None:
+    """Likelihood ratio of keeping ``rel`` alone, against the free fit: the free model
+    projected onto ``rel``, then one Gauss-Newton step in the models that keep it (a
+    one-step estimator; exact to first order where the relation nearly holds)."""
+    try:
+        start = project_onto_relations(free_robot, (rel,))
+    except CalibrationError:
+        return None
+    r, J = _free_jacobian(start, problem)
+    Q, R = np.linalg.qr(J)
+    fit = _Fit.of(R, model_set_basis(start, (rel,), problem.ratios, problem.couplings, problem.hold))
+    c_rel = 0.5 * float(r @ r) - fit.predicted_decrease(Q.T @ r)
+    q = p_free - fit.rank
+    return (max(2 * (c_rel - c_free), 0.0), q) if q > 0 else None
+
+
 def _relation_test(
     problem: Problem,
-    robot: Robot,
     chi2: float,
     r: NDArray[np.float64],
     J: NDArray[np.float64],
     fit: _Fit,
+    free_fit: Solution,
     options: VerdictOptions,
 ) -> tuple[RelationTest | None, float, str]:
     """The relation test, the free fit's sigma ratio, and a note when it cannot be done
-    (``r``, ``J``: the residuals and Jacobian in the reduced form ``Q^T r``, ``R``)."""
+    (``r``, ``J``: the method's residuals and Jacobian in the reduced form ``Q^T r``, ``R``)."""
     rels = tuple(problem.relations or ())
     m = problem.n_residuals
-    T_free = model_set_basis(robot, None, problem.ratios, problem.couplings, problem.hold)
+    T_free = model_set_basis(free_fit.robot, None, problem.ratios, problem.couplings, problem.hold)
     p_free = _Fit.of(J, T_free).rank
     if p_free < T_free.shape[1] or m <= p_free:
         return None, float("nan"), "the data do not determine a free fit, so the relations cannot be tested"
-    # the free optimum, warm-started at the method's model: a few Gauss-Newton steps
-    sol = free.solve(problem.replace(nominal=robot, relations=()))
-    c_free = min(sol.cost_final, 0.5 * chi2)
+    c_free = min(free_fit.cost_final, 0.5 * chi2)
     s2 = max(2 * c_free / (m - p_free), 1e-12)  # a noise estimate at rounding level is no estimate
     c_set = 0.5 * chi2 - fit.predicted_decrease(r)
     q = p_free - fit.rank
@@ -288,18 +315,19 @@ def _relation_test(
         return None, float(np.sqrt(s2)), "the relations fix no direction the data determine"
     p_f = float(fdtrc(q, m - p_free, lr / q / s2))
     per: dict[str, tuple[float, int, float]] = {}
-    d_set = fit.predicted_decrease(r)
-    for rel in rels:
-        T_r = model_set_basis(robot, [x for x in rels if x != rel], problem.ratios, problem.couplings, problem.hold)
-        fr = _Fit.of(J, T_r)
-        q_r = fr.rank - fit.rank
-        if q_r <= 0:
-            continue
-        s_r = max(2 * (fr.predicted_decrease(r) - d_set), 0.0)
-        per[rel.label()] = (s_r, q_r, float(fdtrc(q_r, m - p_free, s_r / q_r / s2)))
     rejected: list[str] = []
     if p_f < options.alpha:
-        rejected = [k for k, v in per.items() if v[2] < options.alpha]
+        # which relations: each one alone against the free fit
+        for rel in rels:
+            one = _one_relation(problem, free_fit.robot, rel, c_free, p_free)
+            if one is not None:
+                per[rel.label()] = (one[0], one[1], float(fdtrc(one[1], m - p_free, one[0] / one[1] / s2)))
+        # Holm's step-down correction: one test per relation, family-wise level alpha
+        for i, k in enumerate(sorted(per, key=lambda k: per[k][2])):
+            if per[k][2] >= options.alpha / (len(per) - i):
+                break
+            rejected.append(k)
+        rejected.sort(key=[rel.label() for rel in rels].index)
         if not rejected and per:
             rejected = [min(per, key=lambda k: per[k][2])]
     test = RelationTest(lr, q, p_f, float(chdtrc(q, lr)), per, rejected)
@@ -320,8 +348,11 @@ def assess(
     keeps_relations: bool,
     notes: list[str] | None = None,
     options: VerdictOptions = VerdictOptions(),
+    free_fit: Solution | None = None,
 ) -> Result:
-    """The verdict on a method's solution (see the module docstring)."""
+    """The verdict on a method's solution (see the module docstring). ``free_fit``: the
+    free method's fit of the same data, against which kept relations are tested (made
+    here, warm-started at the solution, when not given)."""
     robot = solution.robot
     data = problem.data
     rels = tuple(problem.relations or ()) if keeps_relations else ()
@@ -355,7 +386,9 @@ def assess(
     notes = list(notes or []) + list(gate_.notes)
     rel_test, free_sigma = None, float("nan")
     if keeps_relations and rels and converged:
-        rel_test, free_sigma, why = _relation_test(problem, robot, chi2, rq, R, fit, options)
+        if free_fit is None:
+            free_fit = free.solve(problem.replace(nominal=robot, relations=()))
+        rel_test, free_sigma, why = _relation_test(problem, chi2, rq, R, fit, free_fit, options)
         if why:
             notes.append(why)
     if not converged:
