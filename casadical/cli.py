@@ -296,7 +296,7 @@ EXIT_STATUS = {"ok": 0, "unidentifiable": 3, "poor-fit": 4, "relations-rejected"
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
-    from casadical.calibration import calibrate
+    from casadical.calibration import Options, calibrate
     from casadical.io import load_measurements, load_robot, save_robot
     from casadical.io.files import check_writable
     from casadical.measurements import NoiseModel
@@ -309,6 +309,15 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
             "--relations none: only the explicit method takes it (the free method keeps no relation)"
         )
     check_writable(args.output)  # before the solve, not after it
+    options = None
+    if args.max_iterations is not None:
+        if args.max_iterations < 1:
+            raise CalibrationError(f"--max-iterations: expected at least 1, got {args.max_iterations}")
+        from casadical.methods.explicit import ExplicitOptions
+        from casadical.methods.projection import ProjectionOptions
+
+        kinds = {"explicit": ExplicitOptions, "projection": ProjectionOptions}
+        options = kinds.get(args.method, Options)(max_iterations=args.max_iterations)
     res = calibrate(
         nominal,
         data,
@@ -318,6 +327,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         pitch=args.pitch,
         offsets=args.offsets,
         relations=relations,
+        options=options,
     )
     written = res.ok or args.save_anyway
     if written:
@@ -326,8 +336,10 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     out = res.summary()
     out["output"] = args.output if written else None
     if not args.json:
+        ms = res.time_s * 1e3
+        solved = "" if res.status == "not_solved" else f" after {res.iterations} iterations in {ms:.1f} ms"
         lines = [
-            f"{res.method}: verdict {res.verdict} after {res.iterations} iterations in {res.time_s * 1000:.1f} ms",
+            f"{res.method}: verdict {res.verdict}{solved}",
             f"  {res.message}",
             f"  cost {res.cost_initial:.6g} -> {res.cost_final:.6g}; position rms {res.rms_position_mm:.4g} mm, "
             f"orientation rms {res.rms_orientation_rad:.4g} rad; sigma ratio {res.sigma_ratio:.3g}",
@@ -489,6 +501,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--noise-position", type=float, default=0.02, metavar="MM")
     s.add_argument("--noise-orientation", type=float, default=0.0002, metavar="RAD")
     s.add_argument("--output", required=True, metavar="CALIBRATED.toml")
+    s.add_argument("--max-iterations", type=int, metavar="N", help="the method's iteration limit")
     s.add_argument(
         "--save-anyway",
         action="store_true",

@@ -414,7 +414,7 @@ def assess(
             f"the data reject relation{'s' if len(rel_test.rejected) > 1 else ''} {', '.join(rel_test.rejected)} "
             f"(likelihood ratio {rel_test.statistic:.4g} on {rel_test.dof} degrees of freedom, "
             f"p = {rel_test.p_value:.2g}); "
-            "drop it from the model, or calibrate with the free method"
+            f"drop {'them' if len(rel_test.rejected) > 1 else 'it'} from the model, or calibrate with the free method"
         )
     elif sigma_ratio > options.fit_threshold:
         verdict = "poor-fit"

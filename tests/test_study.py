@@ -56,6 +56,10 @@ def test_one_and_two_workers_give_the_same_rows(study_file: Path, tmp_path: Path
     assert sa == sb
     assert (tmp_path / "w1" / "summary.json").read_text() == (tmp_path / "w2" / "summary.json").read_text()
     assert sa["strict"]["free"]["trials"] == 6 and "median_max_mm" in sa["relax"]["explicit"]
+    # every fit's verdict is recorded: the relax robot breaks the relations the methods keep
+    assert {r.verdict for r in a if r.model == "relax" and r.method == "explicit"} == {"relations-rejected"}
+    assert sa["relax"]["explicit"]["verdicts"] == {"relations-rejected": 1.0}
+    assert sum(sa["strict"]["free"]["verdicts"].values()) == pytest.approx(1.0)
     for name in ("figure.png", "figure.pdf", "report.md", "claims.json"):
         assert (tmp_path / "w1" / name).stat().st_size > 0
 

@@ -1,0 +1,394 @@
+"""Verdicts: no calibration reports success it has not earned.
+
+Every degenerate case gets a verdict other than ``ok`` (or, where a method copes, a model
+within 0.1 mm of the truth); good data get ``ok``; the relation tests reject relations the
+robot breaks and keep the ones it has, at their stated size; the covariance is checked
+against the spread of the estimates over many noise draws.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from casadical import NoiseModel, sample_configurations, simulate
+from casadical.calibration import calibrate
+from casadical.lie import adjoint_from_transform, rotation_from_rotvec, transform_from_twist
+from casadical.measurements import Measurements
+from casadical.methods import REGISTRY, free
+from casadical.metrics import pose_errors
+from casadical.model import Relation
+from casadical.modelset import coordinates_of
+from casadical.problem import Problem
+from casadical.relations import relation_errors
+from casadical.verdict import assess, gate
+from tests.conftest import load_problem, measured
+
+METHODS = sorted(REGISTRY)
+NOM, ACT, RELAX = (load_problem(f"robot6_{m}") for m in ("nominal", "strict", "relax"))
+
+
+def _verify(actual, model) -> float:
+    motor = sample_configurations(actual, 300, np.random.default_rng(99))
+    return float(pose_errors(actual, model, motor).max())
+
+
+def _honest(res, actual) -> None:
+    """The rule every case obeys: ``ok`` only for a model within 0.1 mm of the truth."""
+    if res.verdict == "ok":
+        assert _verify(actual, res.robot) < 0.1, res.message
+
+
+# ------------------------------------------------------------------ degenerate data
+
+
+def _still(joint: int, value: float) -> Measurements:
+    m = measured(ACT, 100, seed=1).motor.copy()
+    m[:, joint] = value
+    return simulate(ACT, m, NoiseModel(), np.random.default_rng(2))
+
+
+DEGENERATE = {
+    "one pose": lambda: measured(ACT, 1, seed=1, noise=NoiseModel()),
+    "two poses": lambda: measured(ACT, 2, seed=1, noise=NoiseModel()),
+    "identical poses": lambda: measured(ACT, 100, seed=1, noise=NoiseModel()).subset(np.zeros(100, int)),
+    "joint 6 still": lambda: _still(5, 0.3),
+    "joint 2 still": lambda: _still(1, -0.2),
+}
+
+
+@pytest.mark.parametrize("case", sorted(DEGENERATE))
+@pytest.mark.parametrize("method", METHODS)
+def test_data_that_cannot_determine_the_model_are_refused(case, method) -> None:
+    data = DEGENERATE[case]()
+    res = calibrate(NOM, data, method)
+    assert res.verdict == "unidentifiable" and not res.converged, res.message
+    assert res.unidentified and "unidentifiable" in res.message
+    assert np.array_equal(res.robot.twists, NOM.twists)  # nothing moved
+    assert res.covariance.size == 0  # no standard deviations that look better than good data's
+    if "still" in case:
+        j = case.split()[1]
+        assert any(name.startswith(f"J{j}.") for name in res.unidentified), res.unidentified
+        assert f"joint {j} never moves" in res.message
+
+
+# ------------------------------------------------------------ starts and relations
+
+
+def _far_start(seed: int = 3):
+    rng = np.random.default_rng(seed)
+    tw = NOM.twists.copy()
+    for i in range(NOM.n):  # 200 mm and about 1 rad off per joint
+        eta = np.r_[rng.normal(0, 200, 3), rng.normal(0, 1.0, 3) / np.sqrt(3)]
+        tw[i] = adjoint_from_transform(transform_from_twist(eta)) @ tw[i]
+    return NOM.with_twists(tw)
+
+
+def _in_frame(data: Measurements, degrees: float) -> Measurements:
+    axis = np.array([0.3, 0.5, 0.8]) / np.linalg.norm([0.3, 0.5, 0.8])
+    R = rotation_from_rotvec(np.deg2rad(degrees) * axis)
+    t = np.array([3000.0, -1500.0, 500.0])
+    return Measurements(data.motor, data.position @ R.T + t, R @ data.rotation, data.has_orientation)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_far_starts_are_solved_or_refused(method) -> None:
+    data = measured(ACT, 100, seed=1, noise=NoiseModel())
+    far = calibrate(_far_start(), data, method)
+    assert "projected onto the relations first" in far.message or method == "free"
+    _honest(far, ACT)
+    for degrees in (60, 170):  # data in a measurement frame the model does not know
+        res = calibrate(NOM, _in_frame(data, degrees), method)
+        assert res.verdict != "ok" or res.sigma_ratio < 1.5
+        # the model absorbs the frame: judged by its fit, which must match the noise when ok
+        if res.verdict == "ok":
+            assert res.rms_position_mm < 0.05
+
+
+def test_a_start_that_breaks_its_relations_is_projected_every_time() -> None:
+    data = measured(ACT, 100, seed=4, noise=NoiseModel())
+    assert calibrate(ACT, data, "constrained").verdict == "ok"  # the structure is now cached
+    tw = ACT.twists.copy()
+    tw[2] = adjoint_from_transform(transform_from_twist([0, 0, 5.0, 0.02, 0, 0])) @ tw[2]
+    broken = ACT.with_twists(tw)
+    assert any(e.broken(ACT.relation_tolerance) for e in relation_errors(broken))
+    for method in ("constrained", "explicit", "projection"):
+        res = calibrate(broken, data, method)
+        assert "projected onto the relations first" in res.message, res.message
+        assert res.relation_angle_rad < 1e-9 and res.relation_distance_mm < 1e-6
+        _honest(res, ACT)
+
+
+def _tilted_axis3(degrees: float = 0.01):
+    """The strict robot with axis 3 tilted out of its declared parallel to axis 2."""
+    tw = ACT.twists.copy()
+    j = ACT.joints[2]
+    u = np.cross(j.direction, [0.0, 0.0, 1.0])
+    u /= np.linalg.norm(u)
+    point = np.cross(j.direction, j.moment)  # tilt about a normal through the axis
+    eta = np.r_[np.cross(point, u), u] * np.deg2rad(degrees)
+    tw[2] = adjoint_from_transform(transform_from_twist(eta)) @ tw[2]
+    return ACT.with_twists(tw)
+
+
+@pytest.mark.parametrize("method", ["constrained", "explicit", "projection"])
+def test_a_relation_the_data_contradict_is_named(method) -> None:
+    actual = _tilted_axis3()
+    assert relation_errors(actual)[1].angle_rad == pytest.approx(np.deg2rad(0.01), rel=1e-3)
+    res = calibrate(NOM, measured(actual, 100, seed=5, noise=NoiseModel()), method)
+    assert res.verdict == "relations-rejected", res.message
+    assert res.relations_test.rejected == ["parallel(2, 3)"], res.relations_test.per_relation
+    assert "parallel(2, 3)" in res.message and "free method" in res.message
+    assert calibrate(NOM, measured(actual, 100, seed=5, noise=NoiseModel()), "free").verdict == "ok"
+
+
+@pytest.mark.parametrize("method", ["explicit", "projection"])
+def test_a_relation_the_robot_does_not_have_is_named(method) -> None:
+    """Axes 1 and 6 meet at home in the nominal model, not in the actual robot."""
+    false = NOM.replace(relations=NOM.relations + (Relation("intersecting", (0, 5)),))
+    assert relation_errors(false)[-1].distance_mm < 1e-9 < relation_errors(ACT, false.relations)[-1].distance_mm
+    res = calibrate(false, measured(ACT, 100, seed=1, noise=NoiseModel()), method)
+    assert res.verdict == "relations-rejected" and res.relations_test.rejected == ["intersecting(1, 6)"]
+
+
+def test_the_relations_passed_are_the_ones_checked_and_measured() -> None:
+    data = measured(RELAX, 100, seed=6, noise=NoiseModel())
+    kept = (Relation("parallel", (1, 2)),)
+    res = calibrate(NOM, data, "explicit", relations=kept)
+    assert res.relations == kept and set(res.relations_test.per_relation) <= {"parallel(2, 3)"}
+    assert res.relation_angle_rad < 1e-9  # the one kept, not the broken declared ones
+    assert relation_errors(res.robot)[0].angle_rad > 1e-6  # perpendicular(1, 2), not kept
+    con = calibrate(NOM, data, "constrained", relations=kept)
+    assert con.cost_final == pytest.approx(res.cost_final, rel=1e-8)
+
+
+def test_redundant_relations_are_dropped_with_a_note() -> None:
+    nom, act = load_problem("ur5_nominal"), load_problem("ur5_actual")
+    data = measured(act, 100, seed=7, noise=NoiseModel())
+    extra = nom.relations + (Relation("perpendicular", (0, 2)), Relation("perpendicular", (2, 4)))
+    for method in ("explicit", "constrained"):
+        base = calibrate(nom, data, method)
+        red = calibrate(nom, data, method, relations=extra)
+        assert "perpendicular(1, 3), perpendicular(3, 5) implied by the other relations; dropped" in red.message
+        assert red.relations == nom.relations
+        assert red.cost_final == pytest.approx(base.cost_final, rel=1e-9) and red.verdict == base.verdict == "ok"
+
+
+# --------------------------------------------------------------------- convergence
+
+
+def test_ipopt_statuses_are_judged_by_the_point() -> None:
+    data = measured(ACT, 100, seed=8, noise=NoiseModel())
+    problem = Problem(NOM, data)
+    g = gate(problem, True)
+    sol = REGISTRY["explicit"](problem)
+    small = dataclasses.replace(sol, solver_converged=False, status="Search_Direction_Becomes_Too_Small")
+    res = assess(problem, small, g, True)
+    assert res.converged and res.verdict == "ok" and res.status == "Search_Direction_Becomes_Too_Small"
+    # an "acceptable" point that is not an optimum (0.01 mm and 0.01 mrad off) is not success
+    tw = sol.robot.twists.copy()
+    tw[3] = adjoint_from_transform(transform_from_twist([0.01, 0, 0, 0, 1e-5, 0])) @ tw[3]
+    off = dataclasses.replace(sol, robot=sol.robot.with_twists(tw), status="Solved_To_Acceptable_Level")
+    res = assess(problem, off, g, True)
+    assert not res.converged and res.verdict == "not-converged" and "not an optimum" in res.message
+
+
+def test_the_projection_method_returns_its_fixed_point() -> None:
+    nom, relax = load_problem("scara_nominal"), load_problem("scara_relax")
+    data = measured(relax, 100, seed=1, noise=NoiseModel())
+    res = calibrate(nom, data, "projection", ratios=True, pitch=True)
+    assert res.converged and "fixed point" in res.message
+    # one more step-and-project from the returned model changes nothing
+    again = REGISTRY["projection"](Problem(res.robot, data, ratios=True, couplings=True))
+    assert again.cost_final == pytest.approx(res.cost_final, rel=1e-7)
+    assert res.covariance.size == 0 and "no covariance" in res.message
+
+
+# ---------------------------------------------------------------- position-only data
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_position_only_data_leave_the_tool_orientation_alone(method) -> None:
+    d = measured(ACT, 100, seed=2, noise=NoiseModel())
+    po = Measurements(d.motor, d.position, d.rotation, np.zeros(d.n_poses, bool))
+    res = calibrate(NOM, po, method)
+    assert res.unobserved == ["tool.wx", "tool.wy", "tool.wz"]
+    assert np.abs(res.robot.tool[:3, :3] - NOM.tool[:3, :3]).max() < 1e-12, method
+    assert "held at their start values" in res.message
+    _honest(res, ACT) if res.verdict != "ok" else None
+    if method != "projection":
+        assert res.verdict == "ok", res.message
+        m = sample_configurations(ACT, 200, np.random.default_rng(1))
+        err = res.robot.forward_kinematics(m)[:, :3, 3] - ACT.forward_kinematics(m)[:, :3, 3]
+        assert np.abs(err).max() < 0.1
+
+
+# -------------------------------------------------------- statistics, by simulation
+
+
+@pytest.fixture(scope="module")
+def strict_fits():
+    """200 noise draws of the strict robot (50 poses), free and explicit; 100 constrained."""
+    out: dict[str, list] = {"free": [], "explicit": [], "constrained": []}
+    for seed in range(200):
+        data = measured(ACT, 50, seed=1000 + seed, noise=NoiseModel())
+        for method in ("free", "explicit") + (("constrained",) if seed < 100 else ()):
+            out[method].append(calibrate(NOM, data, method))
+    return out
+
+
+def test_good_data_are_ok(strict_fits) -> None:
+    for method, fits in strict_fits.items():
+        ok = [r for r in fits if r.verdict == "ok"]
+        assert len(ok) >= 0.98 * len(fits), (method, [r.message for r in fits if r.verdict != "ok"][:3])
+        # 50 poses: sigma_ratio's spread is about 0.045, so 10 % is two of them
+        assert np.mean([abs(r.sigma_ratio - 1) < 0.1 for r in ok]) >= 0.95
+        assert abs(np.mean([r.sigma_ratio for r in ok]) - 1) < 0.02
+
+
+def test_true_relations_are_kept_at_the_tests_size(strict_fits) -> None:
+    for method in ("explicit", "constrained"):
+        fits = strict_fits[method]
+        rejected = [r for r in fits if r.relations_test.p_value < 0.01]
+        assert len(rejected) <= 0.05 * len(fits), method
+        # the p-value is uniform under the null: about a tenth below 0.1
+        assert 0.03 < np.mean([r.relations_test.p_value < 0.1 for r in fits]) < 0.2
+
+
+def _whitened(res, actual) -> float:
+    """(true - estimate) whitened by the reported covariance, on its identified directions."""
+    delta = coordinates_of(res.robot, actual)
+    w, V = np.linalg.eigh(res.covariance)
+    keep = w > 1e-12 * w.max()
+    return float(np.sum((V[:, keep].T @ delta) ** 2 / w[keep]))
+
+
+def _chi2_mean(fits, actual, scale: float = 1.0, scaled: bool = False):
+    vals = []
+    for r in fits:
+        cov = r.covariance_scaled if scaled else r.covariance
+        vals.append(_whitened(dataclasses.replace(r, covariance=cov * scale), actual))
+    dim = int(np.sum(np.linalg.eigvalsh(fits[0].covariance) > 1e-12 * np.abs(fits[0].covariance).max()))
+    return float(np.mean(vals)), dim
+
+
+@pytest.mark.parametrize(("method", "dim"), [("free", 30), ("explicit", 21)])
+def test_covariance_matches_the_spread_of_the_estimates(strict_fits, method, dim) -> None:
+    mean, d = _chi2_mean(strict_fits[method], ACT)
+    assert d == dim
+    assert abs(mean - dim) < 0.1 * dim, mean
+    # a covariance 100 times too large (or 4 times too small) fails this test
+    assert _chi2_mean(strict_fits[method], ACT, scale=100.0)[0] < 0.5 * dim
+    assert _chi2_mean(strict_fits[method], ACT, scale=0.25)[0] > 2 * dim
+
+
+@pytest.mark.parametrize(("method", "dim"), [("free", 30), ("explicit", 21)])
+def test_scaled_covariance_corrects_a_wrong_stated_noise(method, dim) -> None:
+    """Data twice as noisy as stated: the stated-noise covariance is 4 times too small,
+    the one scaled by the residuals is right, and the fit test says so."""
+    fits = []
+    for seed in range(200):
+        data = measured(ACT, 50, seed=5000 + seed, noise=NoiseModel(0.04, 0.0004))
+        fits.append(calibrate(NOM, data, method))
+    assert all(r.verdict == "poor-fit" and 1.7 < r.sigma_ratio < 2.3 for r in fits)
+    assert "too optimistic" in fits[0].message
+    mean, _ = _chi2_mean(fits, ACT, scaled=True)
+    assert abs(mean - dim) < 0.1 * dim, mean
+    assert _chi2_mean(fits, ACT)[0] > 3 * dim
+
+
+def test_relax_robots_reject_the_relations_they_break() -> None:
+    for name, kw in (("robot6", {}), ("scara", {"ratios": True, "pitch": True})):
+        nom, relax = load_problem(f"{name}_nominal"), load_problem(f"{name}_relax")
+        broken = {e.relation.label() for e in relation_errors(relax) if e.broken(relax.relation_tolerance)}
+        data = measured(relax, 100, seed=3, noise=NoiseModel())
+        for method in ("constrained", "explicit"):
+            res = calibrate(nom, data, method, **kw)
+            assert res.verdict == "relations-rejected", res.message
+            assert res.relations_test.rejected and set(res.relations_test.rejected) <= broken
+        assert calibrate(nom, data, "free", **kw).verdict == "ok"
+
+
+def test_the_free_fit_used_by_the_relation_test_is_the_free_optimum() -> None:
+    data = measured(RELAX, 100, seed=9, noise=NoiseModel())
+    res = calibrate(NOM, data, "explicit")
+    fr = free.solve(Problem(NOM, data, relations=()))
+    lr = 2 * (res.cost_final - fr.cost_final)
+    assert res.relations_test.statistic == pytest.approx(lr, rel=1e-6)
+    assert res.relations_test.dof == 9
+
+
+# ------------------------------------------------------------------- command line
+
+
+def test_cli_exit_status_and_output_follow_the_verdict(tmp_path) -> None:
+    import json
+
+    from casadical.cli import EXIT_STATUS
+    from casadical.io import save_measurements
+    from tests.conftest import PROBLEMS, run_cli
+
+    nominal = PROBLEMS / "robot6_nominal.toml"
+    out = tmp_path / "cal.toml"
+    out.write_text("# an earlier calibration\n")
+    cases = {
+        "ok": (measured(ACT, 60, seed=1, noise=NoiseModel()), "explicit"),
+        "unidentifiable": (measured(ACT, 3, seed=1, noise=NoiseModel()), "free"),
+        "relations-rejected": (measured(RELAX, 60, seed=1, noise=NoiseModel()), "explicit"),
+        "poor-fit": (measured(ACT, 60, seed=1, noise=NoiseModel(0.1, 0.001)), "free"),
+    }
+    for verdict, (data, method) in cases.items():
+        save_measurements(data, tmp_path / "d.csv")
+        r = run_cli("calibrate", nominal, tmp_path / "d.csv", "--method", method, "--output", out, "--json")
+        rep = json.loads(r.stdout)
+        assert rep["verdict"] == verdict and r.returncode == EXIT_STATUS[verdict], r.stderr
+        for key in ("unobserved", "unidentified", "fit", "outliers"):
+            assert key in rep
+        assert set(rep["fit"] or {}) >= ({"chi2", "dof", "p_value", "sigma_ratio"} if rep["fit"] else set())
+        assert ("relations_test" in rep) == (method != "free" and verdict != "unidentifiable")
+        if verdict != "ok":  # a failing run leaves the earlier file as it was
+            assert out.read_text() == "# an earlier calibration\n" and rep["output"] is None
+        else:
+            assert "verdict ok" in out.read_text()
+            out.write_text("# an earlier calibration\n")
+    r = run_cli("calibrate", nominal, tmp_path / "d.csv", "--output", out, "--save-anyway")
+    assert r.returncode == EXIT_STATUS["poor-fit"] and "verdict poor-fit" in out.read_text()
+    assert set(EXIT_STATUS.values()) == {0, 3, 4, 5, 6}
+
+
+def test_cli_checks_the_output_before_solving(tmp_path) -> None:
+    from casadical.io import save_measurements
+    from tests.conftest import PROBLEMS, run_cli
+
+    save_measurements(measured(ACT, 60, seed=1, noise=NoiseModel()), tmp_path / "d.csv")
+    r = run_cli("calibrate", PROBLEMS / "robot6_nominal.toml", tmp_path / "d.csv", "--output", tmp_path / "no" / "c")
+    assert r.returncode == 2 and "does not exist" in r.stderr and "Traceback" not in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_cli_residuals_per_pose(tmp_path) -> None:
+    import json
+
+    from casadical.io import save_measurements
+    from tests.conftest import PROBLEMS, run_cli
+
+    data = measured(ACT, 20, seed=1, noise=NoiseModel())
+    data.position[7] += [5.0, 0, 0]  # a 5 mm blunder
+    save_measurements(data, tmp_path / "d.csv")
+    r = run_cli("residuals", PROBLEMS / "robot6_strict.toml", tmp_path / "d.csv", "--per-pose", "--json")
+    per = json.loads(r.stdout)["per_pose"]
+    assert len(per) == 20 and max(per, key=lambda p: p["normalized"])["pose"] == 7
+    assert per[7]["normalized"] == pytest.approx(np.sqrt((250**2 + 2) / 6), rel=0.05)
+    assert np.median([p["normalized"] for p in per]) < 1.5
+
+
+def test_a_blunder_is_listed_as_an_outlier() -> None:
+    data = measured(ACT, 60, seed=2, noise=NoiseModel())
+    data.position[11] += [0.0, 5.0, 0.0]
+    res = calibrate(NOM, data, "free")
+    assert res.outliers == [11] and res.verdict == "poor-fit"
+    assert res.normalized_residuals[11] > 20 * np.median(res.normalized_residuals)
+    clean = calibrate(NOM, measured(ACT, 60, seed=2, noise=NoiseModel()), "free")
+    assert clean.outliers == [] and clean.verdict == "ok"
