@@ -15,7 +15,7 @@ from casadical.methods import KEEPS_RELATIONS, REGISTRY, free
 from casadical.methods.adjoint import Options
 from casadical.model import Relation, Robot
 from casadical.modelset import independent_relations
-from casadical.problem import Problem
+from casadical.problem import Problem, cost
 from casadical.relations import project_onto_relations, relation_errors, validate_relations
 from casadical.result import Result, Solution
 from casadical.verdict import VerdictOptions, assess, gate, predicted_cost, refused
@@ -44,6 +44,29 @@ def _prepare_relations(model: Robot, relations: tuple[Relation, ...], notes: lis
     return model, tuple(kept)
 
 
+def _free_reference(problem: Problem, reference: Result | None) -> Solution | None:
+    if reference is None:
+        return None
+    if not isinstance(reference, Result) or reference.method != "free" or reference.robot.n != problem.nominal.n:
+        raise CalibrationError("reference: expected the free method's Result on the same data")
+    if reference.verdict in ("unidentifiable", "not-converged"):
+        return None
+    c = cost(reference.robot, problem)
+    if abs(c - reference.cost_final) > 1e-9 * max(c, 1.0):
+        raise CalibrationError("reference: its cost on these data differs from its own; it is a fit of other data")
+    return Solution(
+        "free",
+        reference.robot,
+        True,
+        reference.status,
+        reference.message,
+        reference.iterations,
+        reference.cost_initial,
+        reference.cost_final,
+        reference.time_s,
+    )
+
+
 def calibrate(
     model: Robot,
     measurements: Measurements,
@@ -56,6 +79,7 @@ def calibrate(
     relations: tuple[Relation, ...] | None = None,
     options: Any = None,
     verdict: VerdictOptions | None = None,
+    reference: Result | None = None,
 ) -> Result:
     """Calibrate ``model`` against ``measurements``, and say whether to trust the answer.
 
@@ -84,6 +108,10 @@ def calibrate(
     options : method options, optional
     verdict : VerdictOptions, optional
         Thresholds of the verdict.
+    reference : Result, optional
+        The free method's result on the same data and noise (a study has it already): the
+        relation test uses it instead of fitting the free model again. It is checked to be
+        a free fit of these data.
 
     Returns
     -------
@@ -139,7 +167,7 @@ def calibrate(
     solution = run(problem)
     if not keeps:
         return assess(problem, solution, g, keeps, notes, vopts)
-    free_fit = free.solve(problem.replace(nominal=solution.robot, relations=()))
+    free_fit = _free_reference(problem, reference) or free.solve(problem.replace(nominal=solution.robot, relations=()))
     result = assess(problem, solution, g, keeps, notes, vopts, free_fit)
     if result.verdict in ("ok", "not-converged"):  # a solver that ran out of iterations is not re-run
         return result

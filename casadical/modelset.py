@@ -20,10 +20,12 @@ from collections.abc import Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from casadical.jacobian import TOOL_NAMES, StepBasis, joint_error_basis, n_moving
+from casadical.jacobian import TOOL_NAMES, StepBasis
 from casadical.lie import (
     adjoint_of_twist,
+    cross,
     invert_transform,
+    normals_of,
     rotation_from_rotvec,
     rotvec_from_rotation,
     twist_from_transform,
@@ -48,21 +50,42 @@ def coordinate_names(robot: Robot, ratios: bool, couplings: bool) -> list[str]:
     return names
 
 
-_MAPS: dict[bytes, list[NDArray[np.float64]]] = {}
+_MAPS: dict[bytes, tuple[list[NDArray[np.float64]], list[NDArray[np.float64]]]] = {}
 
 
-def _joint_maps(robot: Robot) -> list[NDArray[np.float64]]:
-    """Per joint, the pseudo-inverse (n_moving, 6) of the map from its moving
-    coordinates to its twist change (cached per geometry: the verdict asks often)."""
+def joint_maps(robot: Robot) -> tuple[list[NDArray[np.float64]], list[NDArray[np.float64]]]:
+    """Per joint, the map (6, n_moving) from its moving Adjoint-error coordinates to its
+    twist change, and its pseudo-inverse (cached per geometry: the verdict asks often)."""
     key = robot.twists.tobytes() + "".join(robot.types).encode()
     if key not in _MAPS:
         if len(_MAPS) > 64:
             _MAPS.clear()
-        out = []
-        for j in robot.joints:
-            B, _ = joint_error_basis(j)
-            out.append(np.linalg.pinv(-adjoint_of_twist(j.twist) @ B[:, : n_moving(j)]))
-        _MAPS[key] = out
+        tw = robot.twists
+        rot = np.array([j.rotational for j in robot.joints])
+        d = np.where(rot[:, None], tw[:, 3:], tw[:, :3])
+        d = d / np.linalg.norm(d, axis=1, keepdims=True)
+        u1, u2 = normals_of(d)
+        moment = tw[:, :3] - np.array([j.pitch for j in robot.joints])[:, None] * tw[:, 3:]
+        q = cross(d, moment)  # the point of each rotational axis nearest the origin
+        z = np.zeros_like(d)
+        B = np.stack(  # (n, 6, 4): the moving directions of joint_error_basis
+            [
+                np.concatenate([cross(q, u1), u1], 1),
+                np.concatenate([cross(q, u2), u2], 1),
+                np.concatenate([u1, z], 1),
+                np.concatenate([u2, z], 1),
+            ],
+            axis=2,
+        )
+        B[~rot, :, 0] = np.concatenate([z, u1], 1)[~rot]
+        B[~rot, :, 1] = np.concatenate([z, u2], 1)[~rot]
+        M = -adjoint_of_twist(tw) @ B
+        maps, pinvs = [], []
+        for i in range(robot.n):
+            Mi = M[i] if rot[i] else M[i, :, :2]
+            maps.append(Mi)
+            pinvs.append(np.linalg.pinv(Mi))
+        _MAPS[key] = (maps, pinvs)
     return _MAPS[key]
 
 
@@ -79,7 +102,7 @@ def twist_change_coordinates(robot: Robot, dtwists: NDArray[np.float64]) -> NDAr
     ndarray, shape (kj, k)
         ``kj = 4 r + 2 t`` rows, in :func:`coordinate_names` order.
     """
-    return np.concatenate([Mp @ dtwists[i] for i, Mp in enumerate(_joint_maps(robot))], axis=0)
+    return np.concatenate([Mp @ dtwists[i] for i, Mp in enumerate(joint_maps(robot)[1])], axis=0)
 
 
 def basis_coordinates(robot: Robot, basis: StepBasis, ratios: bool, couplings: bool) -> NDArray[np.float64]:

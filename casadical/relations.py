@@ -25,7 +25,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from casadical.errors import CalibrationError
-from casadical.lie import cross
+from casadical.lie import cross, normals_of
 from casadical.model import Relation, Robot
 
 DIRECTION_WEIGHT_MM = 1000.0
@@ -120,6 +120,53 @@ def relation_errors(robot: Robot, relations: Sequence[Relation] | None = None) -
                 dist = max(dist, float(np.linalg.norm(r - np.dot(r, w) * w)))
         out.append(RelationError(rel, angle, dist))
     return out
+
+
+def relation_rows(robot: Robot, relation: Relation):
+    """The relation as a smooth residual vector of the joint twists, zero where it holds:
+    a function of twists (n, 6) that :mod:`casadical.verdict` differentiates for its Wald
+    test. One row per condition: perpendicular 1 (cosine), parallel 2 per extra axis (the
+    cross product on two normals of the first axis, fixed at ``robot``), coaxial also the
+    lines' offset on those normals, intersecting 1 (the signed distance of the lines),
+    concurrent ``2k - 3`` intersections of chosen pairs."""
+    js = relation.joints
+    rot = [j.rotational for j in robot.joints]
+    pitch = [j.pitch for j in robot.joints]
+    first = robot.joints[js[0]].direction
+    u = np.array(normals_of(first / np.linalg.norm(first)))  # (2, 3), fixed
+
+    def direction(tw: NDArray[np.float64], j: int) -> NDArray[np.float64]:
+        d = tw[j, 3:] if rot[j] else tw[j, :3]
+        return d / np.linalg.norm(d)
+
+    def point(tw: NDArray[np.float64], j: int) -> NDArray[np.float64]:
+        w = tw[j, 3:]
+        return cross(w, tw[j, :3] - pitch[j] * w) / np.dot(w, w)
+
+    def meet(tw: NDArray[np.float64], a: int, b: int) -> float:
+        n = cross(direction(tw, a), direction(tw, b))
+        return float(np.dot(point(tw, b) - point(tw, a), n) / np.linalg.norm(n))
+
+    def rows(tw: NDArray[np.float64]) -> NDArray[np.float64]:
+        out: list[float] = []
+        if relation.kind == "perpendicular":
+            out.append(float(np.dot(direction(tw, js[0]), direction(tw, js[1]))))
+        elif relation.kind in ("parallel", "coaxial"):
+            d0 = direction(tw, js[0])
+            for j in js[1:]:
+                out += list(u @ cross(d0, direction(tw, j)))
+            if relation.kind == "coaxial":
+                r = [j for j in js if rot[j]]
+                for j in r[1:]:
+                    out += list(u @ (point(tw, j) - point(tw, r[0])))
+        elif relation.kind == "intersecting":
+            out.append(meet(tw, js[0], js[1]))
+        elif relation.kind == "concurrent":
+            pairs = [(0, 1), (0, 2), (1, 2)] + [(a, k) for k in range(3, len(js)) for a in (0, 1)]
+            out += [meet(tw, js[a], js[b]) for a, b in pairs]
+        return np.array(out)
+
+    return rows
 
 
 @dataclass(frozen=True)

@@ -36,16 +36,15 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.special import chdtrc, fdtrc
 
-from casadical.errors import CalibrationError
 from casadical.identifiability import degenerate_data_notes
 from casadical.jacobian import free_basis, weighted_jacobian
 from casadical.lie import adjoint_from_transform, transform_from_twist
 from casadical.measurements import Measurements, sample_configurations
 from casadical.methods import free
 from casadical.model import Robot
-from casadical.modelset import coordinate_names, model_set_basis
+from casadical.modelset import coordinate_names, joint_maps, model_set_basis
 from casadical.problem import Problem
-from casadical.relations import project_onto_relations, relation_errors
+from casadical.relations import relation_errors, relation_rows
 from casadical.result import FitTest, RelationTest, Result, Solution
 
 
@@ -273,20 +272,33 @@ def predicted_cost(problem: Problem, robot: Robot, relations: tuple | None) -> f
     return 0.5 * float(r @ r) - fit.predicted_decrease(Q.T @ r)
 
 
-def _one_relation(problem: Problem, free_robot: Robot, rel, c_free: float, p_free: int) -> tuple[float, int] | None:
-    """Likelihood ratio of keeping ``rel`` alone, against the free fit: the free model
-    projected onto ``rel``, then one Gauss-Newton step in the models that keep it (a
-    one-step estimator; exact to first order where the relation nearly holds)."""
-    try:
-        start = project_onto_relations(free_robot, (rel,))
-    except CalibrationError:
+def _wald(free_robot: Robot, cov: NDArray[np.float64], rel) -> tuple[float, int] | None:
+    """Wald statistic of one relation at the free fit: its residual rows ``h`` against
+    their covariance ``G C G^T`` (``G`` by central differences of the twists, mapped to
+    Adjoint-error coordinates), and its degrees of freedom."""
+    h_of = relation_rows(free_robot, rel)
+    tw0 = free_robot.twists
+    h0 = h_of(tw0)
+    maps = joint_maps(free_robot)[0]
+    G = np.zeros((h0.size, cov.shape[0]))
+    col = np.cumsum([0] + [m.shape[1] for m in maps])
+    for j in sorted(set(rel.joints)):
+        Gj = np.zeros((h0.size, 6))
+        for a in range(6):
+            e = 1e-6 * max(1.0, abs(tw0[j, a]))
+            tp, tm = tw0.copy(), tw0.copy()
+            tp[j, a] += e
+            tm[j, a] -= e
+            Gj[:, a] = (h_of(tp) - h_of(tm)) / (2 * e)
+        G[:, col[j] : col[j + 1]] = Gj @ maps[j]
+    V = G @ cov @ G.T
+    dsc = np.sqrt(np.clip(np.diag(V), 1e-300, None))
+    w, U = np.linalg.eigh(V / np.outer(dsc, dsc))
+    keep = w > 1e-10 * max(w.max(initial=0.0), 1e-300)
+    if not keep.any():
         return None
-    r, J = _free_jacobian(start, problem)
-    Q, R = np.linalg.qr(J)
-    fit = _Fit.of(R, model_set_basis(start, (rel,), problem.ratios, problem.couplings, problem.hold))
-    c_rel = 0.5 * float(r @ r) - fit.predicted_decrease(Q.T @ r)
-    q = p_free - fit.rank
-    return (max(2 * (c_rel - c_free), 0.0), q) if q > 0 else None
+    u = U[:, keep].T @ (h0 / dsc)
+    return float(np.sum(u * u / w[keep])), int(keep.sum())
 
 
 def _relation_test(
@@ -317,9 +329,11 @@ def _relation_test(
     per: dict[str, tuple[float, int, float]] = {}
     rejected: list[str] = []
     if p_f < options.alpha:
-        # which relations: each one alone against the free fit
+        # which relations: each one alone, by its Wald test at the free fit
+        r_f, J_f = _free_jacobian(free_fit.robot, problem)
+        cov_free = _Fit.of(np.linalg.qr(J_f)[1], T_free).covariance()
         for rel in rels:
-            one = _one_relation(problem, free_fit.robot, rel, c_free, p_free)
+            one = _wald(free_fit.robot, cov_free, rel)
             if one is not None:
                 per[rel.label()] = (one[0], one[1], float(fdtrc(one[1], m - p_free, one[0] / one[1] / s2)))
         # Holm's step-down correction: one test per relation, family-wise level alpha

@@ -2,9 +2,10 @@
 
     python studies/benchmark.py [--reps 20] [--poses 100] [--seed 0] [--json]
 
-Data: 100 noisy poses (NOTES.md noise) of the strict robot; every method starts from the
-nominal model; each time is the median of ``--reps`` runs on the same data, all in one
-process and one run, so that the ratios compare like with like. Baselines, the code a user
+Data: 100 noisy poses (0.02 mm, 0.0002 rad) of the strict robot; every method starts from
+the nominal model; ``NAME_ms`` is the method's solve alone, ``calibrate_ms[NAME]`` the
+whole ``calibrate`` call with its verdict; each time is the median of ``--reps`` runs on
+the same data, all in one process and one run, so that the ratios compare like with like. Baselines, the code a user
 would otherwise write:
 
 * ``scipy_lm``: ``scipy.optimize.least_squares(method="lm")`` on the free problem, with the
@@ -34,10 +35,9 @@ from scipy.optimize import least_squares
 
 from casadical import NoiseModel, load_robot, sample_configurations, simulate
 from casadical.calibration import calibrate
+from casadical.jacobian import StepBasis, apply_step, free_basis, weighted_jacobian
 from casadical.lie import adjoint_from_transform, se3_left_jacobian, so3_hat, transform_from_twist
 from casadical.methods import REGISTRY
-from casadical.methods.adjoint import StepBasis, apply_step, weighted_jacobian
-from casadical.methods.free import free_basis
 from casadical.problem import Problem, weighted_residuals
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -138,13 +138,17 @@ def main() -> None:
     data = simulate(actual, sample_configurations(actual, args.poses, rng), NoiseModel(), rng)
     problem = Problem(nominal, data)
     report: dict[str, Any] = {"poses": args.poses, "reps": args.reps, "costs": {}, "iterations": {}}
+    report["calibrate_ms"] = {}
     for name in REGISTRY:
-        ms, res = _median_ms(lambda name=name: calibrate(nominal, data, name), args.reps)
+        # the method alone (like for like with the peers), then the whole calibrate call
+        # with the identifiability gate, the verdict and the relation tests
+        ms, res = _median_ms(lambda name=name: REGISTRY[name](problem), args.reps)
         report[f"{name}_ms"] = ms
         report["costs"][name] = res.cost_final
         report["iterations"][name] = res.iterations
+        report["calibrate_ms"][name] = _median_ms(lambda name=name: calibrate(nominal, data, name), args.reps)[0]
         if name == "explicit":
-            ms, res = _median_ms(lambda: calibrate(nominal, data, "explicit", relations=()), args.reps)
+            ms, res = _median_ms(lambda: REGISTRY["explicit"](Problem(nominal, data, relations=())), args.reps)
             report["explicit_free_ms"] = ms
             report["costs"]["explicit_free"] = res.cost_final
             report["iterations"]["explicit_free"] = res.iterations
@@ -177,6 +181,9 @@ def main() -> None:
         print(f"{key:<22} {report[key + '_ms']:9.2f} {report['costs'][key]:12.6f} {report['iterations'][key]:>11}")
     for k, v in ratios.items():
         print(f"{k:<34} {v:7.2f}")
+    print("whole calibrate call (gate, solve, verdict, relation tests), ms:")
+    for k, v in report["calibrate_ms"].items():
+        print(f"  {k:<20} {v:9.2f}")
 
 
 if __name__ == "__main__":

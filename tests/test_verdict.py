@@ -392,3 +392,24 @@ def test_a_blunder_is_listed_as_an_outlier() -> None:
     assert res.normalized_residuals[11] > 20 * np.median(res.normalized_residuals)
     clean = calibrate(NOM, measured(ACT, 60, seed=2, noise=NoiseModel()), "free")
     assert clean.outliers == [] and clean.verdict == "ok"
+
+
+def test_per_relation_statistic_equals_refitting_with_that_relation_alone() -> None:
+    """The Wald statistic of one relation at the free fit against the likelihood ratio of
+    an actual refit that keeps only that relation (explicit method, uncompiled)."""
+    from casadical.methods.explicit import ExplicitOptions
+    from casadical.modelset import model_set_basis
+    from casadical.relations import project_onto_relations
+    from casadical.verdict import _Fit, _free_jacobian, _wald
+
+    data = measured(ACT, 100, seed=1, noise=NoiseModel())
+    problem = Problem(NOM, data)
+    fit = free.solve(problem.replace(relations=()))
+    _, J = _free_jacobian(fit.robot, problem)
+    cov = _Fit.of(np.linalg.qr(J)[1], model_set_basis(fit.robot, None, False, False)).covariance()
+    for rel, dof in zip(NOM.relations, (1, 2, 1, 1, 1, 3)):
+        stat, q = _wald(fit.robot, cov, rel)
+        start = project_onto_relations(fit.robot, (rel,))
+        refit = REGISTRY["explicit"](problem.replace(nominal=start, relations=(rel,)), ExplicitOptions(compile=False))
+        assert q == dof
+        assert stat == pytest.approx(2 * (refit.cost_final - fit.cost_final), rel=1e-3, abs=1e-3), rel

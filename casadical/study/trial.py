@@ -77,10 +77,22 @@ def run_trial(config: StudyConfig, trial: int) -> list[Row]:
         e = pose_errors(actual, nominal, verify)
         c = cost(nominal, Problem(nominal, data, config.noise))
         rows.append(Row(trial, label, "nominal", float(e.max()), float(e.mean()), True, 0, c, 0.0, "-"))
-        for method in config.methods:
+        reference = None
+        # the free fit first: the other methods' relation tests are made against it
+        for method in sorted(config.methods, key=lambda m: m != "free"):
             t0 = time.perf_counter()
             try:
-                res = calibrate(nominal, data, method, noise=config.noise, ratios=config.ratios, pitch=config.pitch)
+                res = calibrate(
+                    nominal,
+                    data,
+                    method,
+                    noise=config.noise,
+                    ratios=config.ratios,
+                    pitch=config.pitch,
+                    reference=reference,
+                )
+                if method == "free":
+                    reference = res
             except CalibrationError as err:
                 raise CalibrationError(f"study {config.name}: method {method} on {label}: {err}") from None
             dt = time.perf_counter() - t0
