@@ -1,12 +1,13 @@
 """casadical: kinematic calibration of serial robots in product-of-exponentials form."""
 
 from casadical.calibration import calibrate
+from casadical.constraints import project_onto_relations
 from casadical.errors import CalibrationError
 from casadical.io import load_measurements, load_robot, save_measurements, save_robot
 from casadical.measurements import Measurements, NoiseModel, sample_configurations, simulate
 from casadical.metrics import pose_errors, residual_stats
 from casadical.model import Joint, Relation, Robot
-from casadical.relations import project_onto_relations, relation_errors
+from casadical.relations import relation_errors
 
 __version__ = "0.1.0"
 

@@ -9,16 +9,19 @@ from typing import Any
 
 import numpy as np
 
+from casadical.constraints import project_onto_relations
 from casadical.errors import CalibrationError
+from casadical.fitstats import predicted_cost
+from casadical.gate import gate
 from casadical.measurements import Measurements, NoiseModel
 from casadical.methods import KEEPS_RELATIONS, REGISTRY, free
 from casadical.methods.adjoint import Options
 from casadical.model import Relation, Robot
 from casadical.modelset import independent_relations
 from casadical.problem import Problem, cost
-from casadical.relations import project_onto_relations, relation_errors, validate_relations
+from casadical.relations import relation_errors, validate_relations
 from casadical.result import Result, Solution
-from casadical.verdict import VerdictOptions, assess, gate, predicted_cost, refused
+from casadical.verdict import VerdictOptions, assess, refused
 
 _START_TOLERANCE = (1e-10, 1e-8)
 """Relation errors (rad, mm) of a start below which it is not projected first."""
@@ -156,7 +159,7 @@ def calibrate(
         model, rels = _prepare_relations(model, rels, notes)
     vopts = verdict or VerdictOptions()
     problem = Problem(model, measurements, noise or NoiseModel(), ratios, pitch, offsets, rels)
-    g = gate(problem, keeps, vopts)
+    g = gate(problem, keeps, vopts.reference_poses)
     if g.unidentified:
         return refused(problem, method, g, keeps, notes)
     problem = problem.replace(hold=g.hold)

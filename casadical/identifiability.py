@@ -32,9 +32,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from casadical import symbolic
+from casadical.constraints import Structure, constraint_functions, constraint_set
 from casadical.jacobian import cumulative_adjoints, joint_error_basis, n_moving
 from casadical.model import Robot
-from casadical.relations import Structure, constraint_functions, constraint_set
 
 RANK_TOLERANCE = 1e-9
 """Relative singular-value threshold of the scaled Jacobian."""

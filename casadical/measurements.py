@@ -83,7 +83,7 @@ def sample_configurations(robot: Robot, n_poses: int, rng: np.random.Generator) 
     """Motor readings for joint values drawn uniformly in the joint ranges.
 
     The reading of each joint is its value divided by the nominal reduction ratio (the
-    diagonal of the transmission), as NOTES.md states for the SCARA.
+    diagonal of the transmission), as for the paper's SCARA.
 
     Returns
     -------

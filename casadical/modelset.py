@@ -20,6 +20,7 @@ from collections.abc import Sequence
 import numpy as np
 from numpy.typing import NDArray
 
+from casadical.constraints import Structure, constraint_functions, constraint_set
 from casadical.jacobian import TOOL_NAMES, StepBasis
 from casadical.lie import (
     adjoint_of_twist,
@@ -31,7 +32,6 @@ from casadical.lie import (
     twist_from_transform,
 )
 from casadical.model import Relation, Robot
-from casadical.relations import Structure, constraint_functions, constraint_set
 
 
 def coordinate_names(robot: Robot, ratios: bool, couplings: bool) -> list[str]:

@@ -1,4 +1,4 @@
-"""Write the paper's robots (Tables I and II) as model files, following NOTES.md.
+"""Write the paper's robots (Tables I and II) as model files, as the README's "The robots in problems/" describes.
 
 Run from the repository root: ``python problems/make_paper_robots.py``. The printed
 columns are kept in each file's ``[source]`` table; the strict actual models are the printed
@@ -13,8 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
+from casadical.constraints import project_onto_relations
 from casadical.io.models import parse_robot, robot_to_toml
-from casadical.relations import project_onto_relations
 
 HERE = Path(__file__).resolve().parent
 PI = math.pi
@@ -77,14 +77,14 @@ SCARA = {
 }
 SCARA_TOOL = {"nominal": (350, 0, 217), "strict": (337.2009, 27.3724, 237.0478), "relax": (337.2009, 27.3724, 237.0478)}
 SCARA_RATIOS = {"nominal": (1 / 80, 1 / 50, 5 / 6, 1 / 11.4), "strict": (1 / 80.2, 1 / 49.9, 0.85, 1 / 11.27)}
-SCARA_RATIOS["relax"] = SCARA_RATIOS["strict"]  # NOTES.md: the relax column gives none
+SCARA_RATIOS["relax"] = SCARA_RATIOS["strict"]  # the relax column gives none: the strict ones
 DEG = PI / 180
 SCARA_RANGES = [(-130 * DEG, 130 * DEG), (-145 * DEG, 145 * DEG), (0, 150), (-360 * DEG, 360 * DEG)]
 SCARA_RELATIONS = [("parallel", [1, 2, 3, 4])]
 
 
 def _pitch(t: tuple[float, ...]) -> float:
-    """NOTES.md: the actual pitch is omega4 . v4 / |omega4|^2 of the strict column."""
+    """The table gives no actual pitch: it is omega4 . v4 / |omega4|^2 of the strict column."""
     v, w = np.array(t[:3]), np.array(t[3:])
     return float(w @ v / (w @ w))
 
@@ -123,7 +123,7 @@ def main() -> None:
             robot = project_onto_relations(robot, target=np.array(printed, dtype=float))
         text = robot_to_toml(
             robot,
-            f"6-DoF robot of the paper, Table I, {model} column (see NOTES.md).\n"
+            f"6-DoF robot of the paper, Table I, {model} column (see the README, 'The robots in problems/').\n"
             "Written by problems/make_paper_robots.py.",
         )
         (HERE / f"robot6_{model}.toml").write_text(text + _source_table(printed, ROBOT6_TOOL[model]))
@@ -154,7 +154,7 @@ def main() -> None:
             robot = project_onto_relations(robot, target=np.array(twists, dtype=float))
         text = robot_to_toml(
             robot,
-            f"SCARA of the paper, Table II, {model} column (see NOTES.md).\n"
+            f"SCARA of the paper, Table II, {model} column (see the README, 'The robots in problems/').\n"
             "Joint 4's screw is decomposed (eq. 46): joint 3 travels r3 theta3 + h r4 theta4,\n"
             f"the coupling value is h * r4 with pitch h = {h!r} mm/rad.\n"
             "Written by problems/make_paper_robots.py.",

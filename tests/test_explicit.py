@@ -163,9 +163,9 @@ def test_cli_explicit_relations_none(tmp_path: Path) -> None:
 def _random_related_robot(rng: np.random.Generator):
     """A random revolute robot with random relations between consecutive axes, made exact
     by projection, and a perturbed actual robot that keeps them."""
+    from casadical.constraints import project_onto_relations
     from casadical.lie import adjoint_from_transform, transform_from_twist
     from casadical.model import Relation
-    from casadical.relations import project_onto_relations
     from tests.conftest import random_robot
 
     n = int(rng.integers(3, 7))

@@ -68,7 +68,7 @@ def _rank(robot, motor, **kw):
     return idf.rank_report(weighted(A, robot.forward_kinematics(motor), NOISE), params, motor.shape[0])
 
 
-PAPER_RANKS = [  # NOTES.md
+PAPER_RANKS = [  # the counts the README lists
     ("robot6", {}, 30),
     ("robot6", {"offsets": True}, 30),
     ("robot6", {"ratios": True}, 36),

@@ -8,7 +8,8 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from casadical.relations import joint_errors, project_onto_relations, relation_errors
+from casadical.constraints import project_onto_relations
+from casadical.relations import joint_errors, relation_errors
 from casadical.symbolic import forward_kinematics_function
 from tests.conftest import PAPER_FILES, PROBLEMS, load_problem
 
@@ -40,7 +41,7 @@ def test_projection_of_printed_column_reproduces_the_file(name: str) -> None:
     start = r.with_twists(printed)
     p = project_onto_relations(start, target=printed)
     assert np.abs(p.twists - r.twists).max() < 1e-9
-    # the change is the small one NOTES.md describes (the README quotes these bounds)
+    # the change is small (the README quotes these bounds)
     assert np.abs(r.twists[:, 3:] - printed[:, 3:]).max() < 1e-4
     if name == "robot6_strict":
         assert np.abs(r.twists[:, :3] - printed[:, :3]).max() < 0.0202

@@ -15,6 +15,7 @@ import pytest
 
 from casadical import NoiseModel, sample_configurations, simulate
 from casadical.calibration import calibrate
+from casadical.gate import gate
 from casadical.lie import adjoint_from_transform, rotation_from_rotvec, transform_from_twist
 from casadical.measurements import Measurements
 from casadical.methods import REGISTRY, free
@@ -23,7 +24,7 @@ from casadical.model import Relation
 from casadical.modelset import coordinates_of
 from casadical.problem import Problem
 from casadical.relations import relation_errors
-from casadical.verdict import assess, gate
+from casadical.verdict import assess
 from tests.conftest import load_problem, measured
 
 METHODS = sorted(REGISTRY)
@@ -397,18 +398,18 @@ def test_a_blunder_is_listed_as_an_outlier() -> None:
 def test_per_relation_statistic_equals_refitting_with_that_relation_alone() -> None:
     """The Wald statistic of one relation at the free fit against the likelihood ratio of
     an actual refit that keeps only that relation (explicit method, uncompiled)."""
+    from casadical.constraints import project_onto_relations
+    from casadical.fitstats import SetFit, free_jacobian, wald
     from casadical.methods.explicit import ExplicitOptions
     from casadical.modelset import model_set_basis
-    from casadical.relations import project_onto_relations
-    from casadical.verdict import _Fit, _free_jacobian, _wald
 
     data = measured(ACT, 100, seed=1, noise=NoiseModel())
     problem = Problem(NOM, data)
     fit = free.solve(problem.replace(relations=()))
-    _, J = _free_jacobian(fit.robot, problem)
-    cov = _Fit.of(np.linalg.qr(J)[1], model_set_basis(fit.robot, None, False, False)).covariance()
+    _, J = free_jacobian(fit.robot, problem)
+    cov = SetFit.of(np.linalg.qr(J)[1], model_set_basis(fit.robot, None, False, False)).covariance()
     for rel, dof in zip(NOM.relations, (1, 2, 1, 1, 1, 3)):
-        stat, q = _wald(fit.robot, cov, rel)
+        stat, q = wald(fit.robot, cov, rel)
         start = project_onto_relations(fit.robot, (rel,))
         refit = REGISTRY["explicit"](problem.replace(nominal=start, relations=(rel,)), ExplicitOptions(compile=False))
         assert q == dof

@@ -185,7 +185,7 @@ def _valid_joint(
     if abs(nw - 1) > 1e-2:
         raise rd.fail(f"{key}.twist", f"omega has norm {nw:.6g}, expected 1")
     wu = w / nw
-    # NOTES.md: omega normalised, its component along omega removed from v
+    # a printed, rounded twist: omega normalised, its component along omega removed from v
     m = v - np.dot(v, wu) * wu
     if kind == "revolute" and abs(np.dot(wu, v)) > 1e-4 * max(1.0, np.linalg.norm(v)):
         raise rd.fail(

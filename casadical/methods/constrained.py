@@ -27,6 +27,7 @@ import time
 
 import numpy as np
 
+from casadical.constraints import Structure, UnionFind
 from casadical.errors import CalibrationError
 from casadical.identifiability import constrained_jacobian
 from casadical.jacobian import StepBasis, apply_step, axis_points, fill_tail, tail_columns, weighted_jacobian
@@ -35,7 +36,7 @@ from casadical.measurements import sample_configurations, simulate
 from casadical.methods.adjoint import Options, levenberg_marquardt
 from casadical.model import Relation, Robot
 from casadical.problem import Problem
-from casadical.relations import Structure, UnionFind, common_point, relation_errors
+from casadical.relations import common_point, relation_errors
 from casadical.result import Solution
 
 _ANGULAR = ("parallel", "perpendicular", "coaxial")

@@ -39,11 +39,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from casadical import symbolic
+from casadical.constraints import Structure, constrained_twists, constraint_functions, constraint_set
 from casadical.errors import CalibrationError
 from casadical.lie import transform_from_twist
 from casadical.model import Relation, Robot
 from casadical.problem import Problem
-from casadical.relations import Structure, constrained_twists, constraint_functions, constraint_set
 from casadical.result import Solution
 
 

@@ -1,5 +1,5 @@
 """The projection method: a free step, then the nearest model that keeps the relations
-(in the metric of NOTES.md), at every iteration.
+(in the projection metric), at every iteration.
 
 The paper leaves open what "project" means; here it is
 :func:`casadical.relations.project_onto_relations`: the smallest change of the joint
@@ -21,12 +21,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from casadical.constraints import project_onto_relations
 from casadical.errors import CalibrationError
 from casadical.jacobian import apply_step, free_basis, weighted_jacobian
 from casadical.methods.adjoint import Outcome, damped_step
 from casadical.modelset import held_basis, restore_held
 from casadical.problem import Problem, cost
-from casadical.relations import project_onto_relations
 from casadical.result import Solution
 
 

@@ -1,0 +1,145 @@
+"""Statistics of a fit on its model set: the weighted free-basis Jacobian restricted to the
+set (in column-scaled SVD form), the covariance, the Gauss-Newton-predicted optimum, and
+the tests of kept relations against a free fit (likelihood ratio, per-relation Wald).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.special import chdtrc, fdtrc
+
+from casadical.jacobian import free_basis, weighted_jacobian
+from casadical.model import Robot
+from casadical.modelset import joint_maps, model_set_basis
+from casadical.problem import Problem
+from casadical.relations import relation_rows
+from casadical.result import RelationTest, Solution
+
+
+def free_jacobian(robot: Robot, problem: Problem) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    return weighted_jacobian(robot, problem, free_basis(robot, problem))
+
+
+@dataclass(frozen=True)
+class SetFit:
+    """A Jacobian restricted to a model set, in column-scaled SVD form.
+
+    ``J`` may be the triangular factor ``R`` of ``J = Q R``: the singular values, the
+    covariance and (for residuals ``Q^T r``) the predicted decrease are the same.
+    """
+
+    rank: int
+    U: NDArray[np.float64]  # (rows, rank)
+    W: NDArray[np.float64]  # (k, rank): coordinates of the set's identified directions, whitened
+
+    @staticmethod
+    def of(J: NDArray[np.float64], T: NDArray[np.float64]) -> SetFit:
+        A = J @ T
+        d = np.linalg.norm(A, axis=0)
+        live = d > 1e-12 * max(d.max(initial=0.0), 1e-300)
+        if not live.any():
+            return SetFit(0, np.zeros((J.shape[0], 0)), np.zeros((T.shape[0], 0)))
+        U, s, Vt = np.linalg.svd(A[:, live] / d[live], full_matrices=False)
+        r = int(np.sum(s > 1e-9 * s[0]))
+        # A (T_live D^-1 V S^-1) = U: W maps unit steps of U's directions to coordinates
+        W = T[:, live] @ ((Vt[:r].T / d[live][:, None]) / s[:r])
+        return SetFit(r, U[:, :r], W)
+
+    def predicted_decrease(self, r: NDArray[np.float64]) -> float:
+        """Cost decrease of the Gauss-Newton step in the set."""
+        u = self.U.T @ r
+        return 0.5 * float(u @ u)
+
+    def covariance(self) -> NDArray[np.float64]:
+        """``(J^T J)^+`` restricted to the set, in coordinates."""
+        return self.W @ self.W.T
+
+
+def predicted_cost(problem: Problem, robot: Robot, relations: tuple | None) -> float:
+    """The cost one Gauss-Newton step from ``robot`` reaches in the models that keep
+    ``relations`` (None: the free set): a cheap estimate of the optimum near ``robot``."""
+    r, J = free_jacobian(robot, problem)
+    Q, R = np.linalg.qr(J)
+    fit = SetFit.of(R, model_set_basis(robot, relations, problem.ratios, problem.couplings, problem.hold))
+    return 0.5 * float(r @ r) - fit.predicted_decrease(Q.T @ r)
+
+
+def wald(free_robot: Robot, cov: NDArray[np.float64], rel) -> tuple[float, int] | None:
+    """Wald statistic of one relation at the free fit: its residual rows ``h`` against
+    their covariance ``G C G^T`` (``G`` by central differences of the twists, mapped to
+    Adjoint-error coordinates), and its degrees of freedom."""
+    h_of = relation_rows(free_robot, rel)
+    tw0 = free_robot.twists
+    h0 = h_of(tw0)
+    maps = joint_maps(free_robot)[0]
+    G = np.zeros((h0.size, cov.shape[0]))
+    col = np.cumsum([0] + [m.shape[1] for m in maps])
+    for j in sorted(set(rel.joints)):
+        Gj = np.zeros((h0.size, 6))
+        for a in range(6):
+            e = 1e-6 * max(1.0, abs(tw0[j, a]))
+            tp, tm = tw0.copy(), tw0.copy()
+            tp[j, a] += e
+            tm[j, a] -= e
+            Gj[:, a] = (h_of(tp) - h_of(tm)) / (2 * e)
+        G[:, col[j] : col[j + 1]] = Gj @ maps[j]
+    V = G @ cov @ G.T
+    dsc = np.sqrt(np.clip(np.diag(V), 1e-300, None))
+    w, U = np.linalg.eigh(V / np.outer(dsc, dsc))
+    keep = w > 1e-10 * max(w.max(initial=0.0), 1e-300)
+    if not keep.any():
+        return None
+    u = U[:, keep].T @ (h0 / dsc)
+    return float(np.sum(u * u / w[keep])), int(keep.sum())
+
+
+def relation_test(
+    problem: Problem,
+    chi2: float,
+    r: NDArray[np.float64],
+    J: NDArray[np.float64],
+    fit: SetFit,
+    free_fit: Solution,
+    alpha: float,
+) -> tuple[RelationTest | None, float, str]:
+    """The relation test, the free fit's sigma ratio, and a note when it cannot be done
+    (``r``, ``J``: the method's residuals and Jacobian in the reduced form ``Q^T r``, ``R``)."""
+    rels = tuple(problem.relations or ())
+    m = problem.n_residuals
+    T_free = model_set_basis(free_fit.robot, None, problem.ratios, problem.couplings, problem.hold)
+    p_free = SetFit.of(J, T_free).rank
+    if p_free < T_free.shape[1] or m <= p_free:
+        return None, float("nan"), "the data do not determine a free fit, so the relations cannot be tested"
+    c_free = min(free_fit.cost_final, 0.5 * chi2)
+    s2 = max(2 * c_free / (m - p_free), 1e-12)  # a noise estimate at rounding level is no estimate
+    c_set = 0.5 * chi2 - fit.predicted_decrease(r)
+    q = p_free - fit.rank
+    lr = max(2 * (c_set - c_free), 0.0)
+    if q <= 0:
+        return None, float(np.sqrt(s2)), "the relations fix no direction the data determine"
+    p_f = float(fdtrc(q, m - p_free, lr / q / s2))
+    per: dict[str, tuple[float, int, float]] = {}
+    rejected: list[str] = []
+    if p_f < alpha:
+        # which relations: each one alone, by its Wald test at the free fit
+        r_f, J_f = free_jacobian(free_fit.robot, problem)
+        cov_free = SetFit.of(np.linalg.qr(J_f)[1], T_free).covariance()
+        for rel in rels:
+            one = wald(free_fit.robot, cov_free, rel)
+            if one is not None:
+                per[rel.label()] = (one[0], one[1], float(fdtrc(one[1], m - p_free, one[0] / one[1] / s2)))
+        # Holm's step-down correction: one test per relation, family-wise level alpha
+        for i, k in enumerate(sorted(per, key=lambda k: per[k][2])):
+            if per[k][2] >= alpha / (len(per) - i):
+                break
+            rejected.append(k)
+        rejected.sort(key=[rel.label() for rel in rels].index)
+        if not rejected and per:
+            rejected = [min(per, key=lambda k: per[k][2])]
+    test = RelationTest(lr, q, p_f, float(chdtrc(q, lr)), per, rejected)
+    return test, float(np.sqrt(s2)), ""
+
+
