@@ -8,11 +8,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import math
 import sys
 import warnings
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import Any, NoReturn
 
 import numpy as np
 
@@ -24,6 +25,48 @@ def _emit(obj: dict[str, Any], as_json: bool, text: Callable[[dict[str, Any]], s
         print(json.dumps(obj, indent=2, default=float))
     else:
         print(text(obj))
+
+
+MAX_POSES = 2_000_000
+"""Most poses a command accepts: about 4 KB each in a calibration, 8 GB in all."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """Bad arguments end in one line on stderr and status 2, like every other bad input."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def _whole(least: int, most: int) -> Callable[[str], int]:
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+        if not least <= v <= most:
+            raise argparse.ArgumentTypeError(f"expected a whole number from {least} to {most}, got {v}")
+        return v
+
+    return parse
+
+
+def _sigma(zero_ok: bool) -> Callable[[str], float]:
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        if not math.isfinite(v) or v < 0 or (v == 0 and not zero_ok) or v > 1e3:
+            low = ">= 0" if zero_ok else "> 0"
+            raise argparse.ArgumentTypeError(f"expected a standard deviation {low} and at most 1000, got {text}")
+        return v
+
+    return parse
+
+
+_POSES = _whole(1, MAX_POSES)
+_SEED = _whole(0, 2**63 - 1)
 
 
 def _rng(seed: int) -> np.random.Generator:
@@ -121,8 +164,6 @@ def cmd_simulate(args: argparse.Namespace) -> None:
     from casadical.measurements import NoiseModel, sample_configurations, simulate
 
     robot = load_robot(args.robot)
-    if args.poses < 1:
-        raise CalibrationError(f"--poses: expected at least 1, got {args.poses}")
     rng = _rng(args.seed)
     motor = sample_configurations(robot, args.poses, rng)
     data = simulate(robot, motor, NoiseModel(args.noise_position, args.noise_orientation), rng)
@@ -143,8 +184,6 @@ def cmd_verify(args: argparse.Namespace) -> None:
     actual, model = load_robot(args.actual), load_robot(args.model)
     if actual.n != model.n:
         raise CalibrationError(f"{args.model}: {model.n} joints, {args.actual} has {actual.n}")
-    if args.poses < 1:
-        raise CalibrationError(f"--poses: expected at least 1, got {args.poses}")
     motor = sample_configurations(actual, args.poses, _rng(args.seed))
     e = pose_errors(actual, model, motor)
     rep = {"poses": args.poses, "max_mm": float(e.max()), "mean_mm": float(e.mean())}
@@ -217,8 +256,6 @@ def cmd_identify(args: argparse.Namespace) -> None:
         motor = idf.eq16_configurations(robot)
         has_o, source = None, f"eq. 16 strategy ({motor.shape[0]} poses)"
     else:
-        if args.samples < 1:
-            raise CalibrationError(f"--samples: expected at least 1, got {args.samples}")
         motor = sample_configurations(robot, args.samples, _rng(args.seed))
         has_o, source = None, f"{args.samples} random poses (seed {args.seed})"
     if args.couplings_requested and not robot.couplings:
@@ -311,8 +348,6 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     check_writable(args.output)  # before the solve, not after it
     options = None
     if args.max_iterations is not None:
-        if args.max_iterations < 1:
-            raise CalibrationError(f"--max-iterations: expected at least 1, got {args.max_iterations}")
         from casadical.methods.explicit import ExplicitOptions
         from casadical.methods.projection import ProjectionOptions
 
@@ -345,9 +380,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
             f"orientation rms {res.rms_orientation_rad:.4g} rad; sigma ratio {res.sigma_ratio:.3g}",
         ]
         if res.relations:
-            lines.append(
-                f"  relations kept to {res.relation_angle_rad:.2g} rad and {res.relation_distance_mm:.2g} mm"
-            )
+            lines.append(f"  relations kept to {res.relation_angle_rad:.2g} rad and {res.relation_distance_mm:.2g} mm")
         if res.relations_test is not None:
             t = res.relations_test
             lines.append(
@@ -380,11 +413,7 @@ def cmd_study(args: argparse.Namespace) -> None:
 
     config = load_study(args.study)
     if args.trials is not None:
-        if args.trials < 1:
-            raise CalibrationError(f"--trials: expected at least 1, got {args.trials}")
         config = config.with_trials(args.trials)
-    if args.workers is not None and args.workers < 1:
-        raise CalibrationError(f"--workers: expected at least 1, got {args.workers}")
     output = args.output or f"study-out/{config.name}"
     t0 = time.perf_counter()
     bars: list[Progress] = []
@@ -425,33 +454,50 @@ def cmd_study(args: argparse.Namespace) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="casadical", description="Kinematic calibration of serial robots (POE).")
-    sub = p.add_subparsers(dest="command", required=True)
+    fmt = argparse.ArgumentDefaultsHelpFormatter
+    p = _Parser(prog="casadical", description="Kinematic calibration of serial robots (POE).", formatter_class=fmt)
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
-    s = sub.add_parser("show", help="joints, tool, ranges, relations and how well the geometry keeps them")
+    s = sub.add_parser(
+        "show", formatter_class=fmt, help="joints, tool, ranges, relations and how well the geometry keeps them"
+    )
     s.add_argument("robot")
-    s.add_argument("--json", action="store_true")
+    s.add_argument("--json", action="store_true", help="print only a JSON object on stdout")
     s.set_defaults(func=cmd_show)
 
-    s = sub.add_parser("simulate", help="simulate a measurement file from a model")
+    s = sub.add_parser("simulate", formatter_class=fmt, help="simulate a measurement file from a model")
     s.add_argument("robot")
-    s.add_argument("--poses", type=int, default=100)
-    s.add_argument("--noise-position", type=float, default=0.02, metavar="MM")
-    s.add_argument("--noise-orientation", type=float, default=0.0002, metavar="RAD")
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--poses", type=_POSES, default=100, help="number of poses")
+    s.add_argument(
+        "--noise-position",
+        type=_sigma(True),
+        default=0.02,
+        metavar="MM",
+        help="position noise (standard deviation per axis)",
+    )
+    s.add_argument(
+        "--noise-orientation",
+        type=_sigma(True),
+        default=0.0002,
+        metavar="RAD",
+        help="orientation noise (standard deviation per axis)",
+    )
+    s.add_argument("--seed", type=_SEED, default=0, help="random seed (a whole number >= 0)")
     s.add_argument("--position-only", action="store_true", help="leave the quaternion cells empty")
     s.add_argument("--output", required=True)
     s.set_defaults(func=cmd_simulate)
 
-    s = sub.add_parser("verify", help="the paper's error metric between two models over random poses")
+    s = sub.add_parser(
+        "verify", formatter_class=fmt, help="the paper's error metric between two models over random poses"
+    )
     s.add_argument("actual")
     s.add_argument("model")
-    s.add_argument("--poses", type=int, default=500)
-    s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--json", action="store_true")
+    s.add_argument("--poses", type=_POSES, default=500, help="number of poses")
+    s.add_argument("--seed", type=_SEED, default=0, help="random seed (a whole number >= 0)")
+    s.add_argument("--json", action="store_true", help="print only a JSON object on stdout")
     s.set_defaults(func=cmd_verify)
 
-    s = sub.add_parser("residuals", help="how far a model is from measured poses")
+    s = sub.add_parser("residuals", formatter_class=fmt, help="how far a model is from measured poses")
     s.add_argument("model")
     s.add_argument("data")
     s.add_argument(
@@ -459,12 +505,24 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="each pose's residuals and its normalised residual (RMS in units of the stated noise)",
     )
-    s.add_argument("--noise-position", type=float, default=0.02, metavar="MM")
-    s.add_argument("--noise-orientation", type=float, default=0.0002, metavar="RAD")
-    s.add_argument("--json", action="store_true")
+    s.add_argument(
+        "--noise-position",
+        type=_sigma(False),
+        default=0.02,
+        metavar="MM",
+        help="position noise (standard deviation per axis)",
+    )
+    s.add_argument(
+        "--noise-orientation",
+        type=_sigma(False),
+        default=0.0002,
+        metavar="RAD",
+        help="orientation noise (standard deviation per axis)",
+    )
+    s.add_argument("--json", action="store_true", help="print only a JSON object on stdout")
     s.set_defaults(func=cmd_residuals)
 
-    s = sub.add_parser("identify", help="which parameters a set of poses can identify")
+    s = sub.add_parser("identify", formatter_class=fmt, help="which parameters a set of poses can identify")
     s.add_argument("robot")
     s.add_argument("--constrained", action="store_true", help="restrict to models that keep the declared relations")
     s.add_argument("--ratios", action="store_true", help="calibrate the reduction ratios")
@@ -476,16 +534,28 @@ def build_parser() -> argparse.ArgumentParser:
     )
     s.add_argument("--offsets", action="store_true", help="add joint-offset columns (eq. 2c)")
     g = s.add_mutually_exclusive_group()
-    g.add_argument("--samples", type=int, default=100, metavar="N", help="random poses in the joint ranges")
+    g.add_argument("--samples", type=_POSES, default=100, metavar="N", help="random poses in the joint ranges")
     g.add_argument("--strategy", choices=["eq16"], help="the sample strategy of eq. 16")
     g.add_argument("--data", metavar="FILE.csv", help="the configurations of a measurement file")
-    s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--noise-position", type=float, default=0.02, metavar="MM")
-    s.add_argument("--noise-orientation", type=float, default=0.0002, metavar="RAD")
-    s.add_argument("--json", action="store_true")
+    s.add_argument("--seed", type=_SEED, default=0, help="random seed (a whole number >= 0)")
+    s.add_argument(
+        "--noise-position",
+        type=_sigma(False),
+        default=0.02,
+        metavar="MM",
+        help="position noise (standard deviation per axis)",
+    )
+    s.add_argument(
+        "--noise-orientation",
+        type=_sigma(False),
+        default=0.0002,
+        metavar="RAD",
+        help="orientation noise (standard deviation per axis)",
+    )
+    s.add_argument("--json", action="store_true", help="print only a JSON object on stdout")
     s.set_defaults(func=cmd_identify)
 
-    s = sub.add_parser("calibrate", help="calibrate a model against measurements")
+    s = sub.add_parser("calibrate", formatter_class=fmt, help="calibrate a model against measurements")
     s.add_argument("nominal")
     s.add_argument("data")
     s.add_argument("--method", choices=["free", "constrained", "projection", "explicit"], default="free")
@@ -498,27 +568,39 @@ def build_parser() -> argparse.ArgumentParser:
         default="declared",
         help="explicit method: keep the declared relations, or only the per-joint constraints",
     )
-    s.add_argument("--noise-position", type=float, default=0.02, metavar="MM")
-    s.add_argument("--noise-orientation", type=float, default=0.0002, metavar="RAD")
+    s.add_argument(
+        "--noise-position",
+        type=_sigma(False),
+        default=0.02,
+        metavar="MM",
+        help="position noise (standard deviation per axis)",
+    )
+    s.add_argument(
+        "--noise-orientation",
+        type=_sigma(False),
+        default=0.0002,
+        metavar="RAD",
+        help="orientation noise (standard deviation per axis)",
+    )
     s.add_argument("--output", required=True, metavar="CALIBRATED.toml")
-    s.add_argument("--max-iterations", type=int, metavar="N", help="the method's iteration limit")
+    s.add_argument("--max-iterations", type=_whole(1, 100_000), metavar="N", help="the method's iteration limit")
     s.add_argument(
         "--save-anyway",
         action="store_true",
         help="write --output whatever the verdict (by default only for verdict ok)",
     )
-    s.add_argument("--json", action="store_true")
+    s.add_argument("--json", action="store_true", help="print only a JSON object on stdout")
     s.set_defaults(func=cmd_calibrate)
 
-    s = sub.add_parser("study", help="Monte Carlo comparison of methods (paper Fig. 4 and Fig. 6)")
+    s = sub.add_parser("study", formatter_class=fmt, help="Monte Carlo comparison of methods (paper Fig. 4 and Fig. 6)")
     s.add_argument("study", help="a study description (TOML) or a folder holding study.toml")
-    s.add_argument("--trials", type=int, help="number of trials (default: the study's)")
-    s.add_argument("--workers", type=int, help="local worker processes (default: all cores)")
+    s.add_argument("--trials", type=_whole(1, 10**7), help="number of trials (default: the study's)")
+    s.add_argument("--workers", type=_whole(1, 1024), help="local worker processes (default: all cores)")
     s.add_argument("--scheduler", metavar="ADDRESS", help="a running Dask distributed scheduler")
     s.add_argument("--output", metavar="DIR", help="output folder (default: study-out/NAME)")
     s.add_argument("--resume", action="store_true", help="finish an interrupted study in --output")
     s.add_argument("--no-prediction", action="store_true", help="skip the Cramer-Rao prediction")
-    s.add_argument("--json", action="store_true")
+    s.add_argument("--json", action="store_true", help="print only a JSON object on stdout")
     s.set_defaults(func=cmd_study)
 
     return p
@@ -527,6 +609,12 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``casadical`` console script."""
     args = build_parser().parse_args(argv)
+    log = logging.getLogger("casadical")  # progress of long steps (compiling), to stderr
+    if not log.handlers:
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(logging.Formatter("casadical: %(message)s"))
+        log.addHandler(handler)
+        log.setLevel(logging.INFO)
     with warnings.catch_warnings():
         warnings.simplefilter("always")
         warnings.showwarning = lambda m, c, f, lineno, file=None, line=None: print(f"warning: {m}", file=sys.stderr)

@@ -182,7 +182,8 @@ def validate_relations(robot: Robot, where: str = "relations") -> None:
                 raise CalibrationError(f"{key}: joint {j + 1} does not exist (the robot has {n})")
         if len(set(rel.joints)) != len(rel.joints):
             raise CalibrationError(f"{key}: a joint is named twice")
-        if rel.kind in ("intersecting", "concurrent"):
+        if rel.kind in ("intersecting", "concurrent", "coaxial"):
             for j in rel.joints:
                 if not robot.joints[j].rotational:
-                    raise CalibrationError(f"{key}: joint {j + 1} is prismatic, its axis has no position")
+                    hint = " (use parallel for its direction)" if rel.kind == "coaxial" else ""
+                    raise CalibrationError(f"{key}: joint {j + 1} is prismatic, its axis has no position{hint}")

@@ -16,7 +16,7 @@ import pytest
 from casadical import CalibrationError
 from casadical.study import load_study, run_study, write_outputs
 from casadical.study.analysis import verdicts
-from casadical.study.runner import ROWS_FILE, read_rows
+from casadical.study.folder import ROWS_FILE, read_rows
 from casadical.study.trial import Row
 from tests.conftest import PROBLEMS, run_cli
 

@@ -15,11 +15,15 @@ from pathlib import Path
 import numpy as np
 
 from casadical.errors import CalibrationError
-from casadical.io.files import write_text_atomic
+from casadical.io.files import read_text, write_text_atomic
 from casadical.lie import quaternion_from_rotation, rotation_from_quaternion
 from casadical.measurements import Measurements
 
 QUATERNION_NORM_TOLERANCE = 1e-6
+
+
+MAX_MAGNITUDE = 1e9
+"""Largest magnitude of a reading or coordinate (mm, rad) accepted in a measurement file."""
 
 
 def expected_header(n_joints: int) -> list[str]:
@@ -36,11 +40,12 @@ def load_measurements(path: str | Path, n_joints: int | None = None) -> Measurem
         The model's number of joints; the header must match it.
     """
     p = Path(path)
+    text = read_text(p)
+    csv.field_size_limit(1 << 20)
     try:
-        with p.open(newline="", encoding="utf-8") as f:
-            rows = list(csv.reader(f))
-    except OSError as e:
-        raise CalibrationError(f"{p}: cannot read: {e.strerror}") from None
+        rows = list(csv.reader(io.StringIO(text, newline="")))
+    except csv.Error as e:
+        raise CalibrationError(f"{p}: not a CSV file: {e}") from None
     if not rows:
         raise CalibrationError(f"{p}: empty file, expected a header line")
     header = [h.strip() for h in rows[0]]
@@ -64,9 +69,12 @@ def load_measurements(path: str | Path, n_joints: int | None = None) -> Measurem
             try:
                 v = float(cell)
             except ValueError:
-                raise CalibrationError(f"{p}: line {k}, column {name}: {cell!r} is not a number") from None
+                shown = cell if len(cell) <= 40 else cell[:40] + "..."
+                raise CalibrationError(f"{p}: line {k}, column {name}: {shown!r} is not a number") from None
             if not math.isfinite(v):
                 raise CalibrationError(f"{p}: line {k}, column {name}: {cell!r} is not finite")
+            if abs(v) > MAX_MAGNITUDE:
+                raise CalibrationError(f"{p}: line {k}, column {name}: {cell!r} is beyond {MAX_MAGNITUDE:g}")
             vals.append(v)
         q = np.array(vals[n + 3 :])
         missing = np.isnan(q)

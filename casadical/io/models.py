@@ -14,9 +14,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import tomli_w
 
 from casadical.errors import CalibrationError
-from casadical.io.files import write_text_atomic
+from casadical.io.files import read_text, write_text_atomic
 from casadical.lie import rotation_from_rotvec, transform_from_twist, twist_from_line
 from casadical.model import JOINT_TYPES, RELATION_KINDS, Joint, Relation, Robot
 from casadical.relations import relation_errors, validate_relations
@@ -24,6 +25,16 @@ from casadical.relations import relation_errors, validate_relations
 _TOP_KEYS = {"name", "units", "tool", "joints", "dh", "transmission", "relations", "tolerance", "source"}
 _LENGTH = {"mm": 1.0, "m": 1000.0}
 _ANGLE = {"rad": 1.0, "deg": math.pi / 180}
+
+
+MAX_MAGNITUDE = 1e9
+"""Largest magnitude of any number in a model file."""
+
+MAX_LENGTH_MM = 1e6
+"""Largest length in a model (1 km): twists' moments, the tool, prismatic ranges."""
+
+MAX_ANGLE_RAD = 1e3
+"""Largest joint-value magnitude of a rotational joint (rad), about 160 turns."""
 
 
 class RelationWarning(UserWarning):
@@ -52,9 +63,18 @@ class _Reader:
     def number(self, value: Any, key: str) -> float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise self.fail(key, f"expected a number, got {value!r}")
+        if isinstance(value, int) and abs(value) > MAX_MAGNITUDE:  # before float() can overflow
+            raise self.fail(key, f"{value} is beyond the largest magnitude accepted, {MAX_MAGNITUDE:g}")
         if not math.isfinite(value):
             raise self.fail(key, f"expected a finite number, got {value!r}")
+        if abs(value) > MAX_MAGNITUDE:
+            raise self.fail(key, f"{value!r} is beyond the largest magnitude accepted, {MAX_MAGNITUDE:g}")
         return float(value)
+
+    def integer(self, value: Any, key: str) -> int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise self.fail(key, f"expected a whole number, got {value!r}")
+        return value
 
     def vector(self, value: Any, key: str, size: int) -> np.ndarray:
         if not isinstance(value, list):
@@ -234,14 +254,17 @@ def _transmission(rd: _Reader, doc: Any, n: int) -> np.ndarray:
         if np.any(r == 0):
             raise rd.fail("transmission.ratios", "a reduction ratio is 0")
         C[np.arange(n), np.arange(n)] = r
-    for k, c in enumerate(doc.get("coupling", [])):
+    couplings = doc.get("coupling", [])
+    if not isinstance(couplings, list):
+        raise rd.fail("transmission.coupling", f"expected an array of tables, got {couplings!r}")
+    for k, c in enumerate(couplings):
         key = f"transmission.coupling[{k}]"
         rd.table(c, key)
         rd.keys(c, key, {"joint", "motor", "value"})
         for f in ("joint", "motor", "value"):
             if f not in c:
                 raise rd.fail(key, f"missing key '{f}'")
-        i, j = (int(rd.number(c[f], f"{key}.{f}")) for f in ("joint", "motor"))
+        i, j = (rd.integer(c[f], f"{key}.{f}") for f in ("joint", "motor"))
         for f, v in (("joint", i), ("motor", j)):
             if not 1 <= v <= n:
                 raise rd.fail(f"{key}.{f}", f"{v} is not a joint of this {n}-joint robot")
@@ -305,13 +328,41 @@ def parse_robot(doc: Mapping[str, Any], source: str = "<model>") -> Robot:
         rd.number(tol.get("angle", 1e-6), "tolerance.angle") * A,
         rd.number(tol.get("distance", 1e-4), "tolerance.distance") * L,
     )
+    for key, v in zip(("tolerance.angle", "tolerance.distance"), tolerance):
+        if v <= 0:
+            raise rd.fail(key, f"expected a tolerance > 0, got {v!r}")
     name = rd.string(doc.get("name", ""), "name")
     robot = Robot(tuple(joints), tool, C, tuple(rels), name, tolerance)
+    _check_physical(rd, robot)
     try:
         validate_relations(robot)
     except CalibrationError as e:
         raise CalibrationError(f"{source}: {e}") from None
     return robot
+
+
+def _check_physical(rd: _Reader, robot: Robot) -> None:
+    """Bounds a real robot keeps, and forward kinematics that stay finite over the ranges."""
+    key = "joints"
+    for i, j in enumerate(robot.joints):
+        if not np.all(np.isfinite(j.twist)) or np.abs(j.twist[:3]).max() > MAX_LENGTH_MM:
+            raise rd.fail(f"{key}[{i}]", f"the axis is not finite or lies beyond {MAX_LENGTH_MM:g} mm")
+        bound = MAX_ANGLE_RAD if j.rotational else MAX_LENGTH_MM
+        if max(abs(j.range[0]), abs(j.range[1])) > bound:
+            raise rd.fail(f"{key}[{i}].range", f"beyond {bound:g} {'rad' if j.rotational else 'mm'}")
+        if abs(j.pitch) > MAX_LENGTH_MM:
+            raise rd.fail(f"{key}[{i}].pitch", f"beyond {MAX_LENGTH_MM:g} mm/rad")
+    if not np.all(np.isfinite(robot.tool)) or np.abs(robot.tool[:3, 3]).max() > MAX_LENGTH_MM:
+        raise rd.fail("tool", f"not finite or beyond {MAX_LENGTH_MM:g} mm")
+    C = robot.transmission
+    if not np.all(np.isfinite(C)) or np.abs(C).max() > 1e6 or np.abs(np.diag(C)).min() < 1e-9:
+        raise rd.fail("transmission", "ratios and couplings must be finite, at most 1e6, ratios at least 1e-9")
+    # the corners and the middle of the ranges, as motor readings
+    r = robot.ranges
+    corners = np.array([r[:, 0], r[:, 1], r.mean(axis=1)])
+    g = robot.forward_kinematics(corners / robot.ratios)
+    if not np.all(np.isfinite(g)):
+        raise rd.fail("joints", "forward kinematics is not finite over the joint ranges")
 
 
 def broken_relations(robot: Robot) -> list[str]:
@@ -328,10 +379,7 @@ def broken_relations(robot: Robot) -> list[str]:
 def load_robot(path: str | Path) -> Robot:
     """Load and validate a model file; warn (:class:`RelationWarning`) for broken relations."""
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except OSError as e:
-        raise CalibrationError(f"{p}: cannot read: {e.strerror}") from None
+    text = read_text(p)
     try:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
@@ -342,50 +390,38 @@ def load_robot(path: str | Path) -> Robot:
     return robot
 
 
-def _fmt(x: float) -> str:
-    return repr(float(x))
-
-
-def _vec(xs: np.ndarray) -> str:
-    return "[" + ", ".join(_fmt(x) for x in xs) + "]"
+def robot_document(robot: Robot) -> dict[str, Any]:
+    """A robot as a TOML-ready document in twist form (mm, rad), full precision."""
+    doc: dict[str, Any] = {"name": robot.name, "units": {"length": "mm", "angle": "rad"}}
+    doc["tool"] = {"matrix": robot.tool.tolist()}
+    joints = []
+    for j in robot.joints:
+        entry: dict[str, Any] = {"name": j.name} if j.name else {}
+        entry |= {"type": j.type, "twist": j.twist.tolist()}
+        if j.type == "screw":
+            entry["pitch"] = float(j.pitch)
+        entry["range"] = [float(x) for x in j.range]
+        joints.append(entry)
+    doc["joints"] = joints
+    C = robot.transmission
+    if not np.array_equal(C, np.eye(robot.n)):
+        doc["transmission"] = {
+            "ratios": np.diag(C).tolist(),
+            "coupling": [{"joint": i + 1, "motor": k + 1, "value": float(C[i, k])} for i, k in robot.couplings],
+        }
+        if not doc["transmission"]["coupling"]:
+            del doc["transmission"]["coupling"]
+    doc["tolerance"] = {"angle": float(robot.relation_tolerance[0]), "distance": float(robot.relation_tolerance[1])}
+    if robot.relations:
+        doc["relations"] = [{"kind": r.kind, "joints": [j + 1 for j in r.joints]} for r in robot.relations]
+    return doc
 
 
 def robot_to_toml(robot: Robot, header: str = "") -> str:
-    """TOML text of a robot in twist form (mm, rad), full precision."""
-    lines = [f"# {line}" for line in header.splitlines()]
-    lines += [f"name = {robot.name!r}".replace("'", '"'), 'units = { length = "mm", angle = "rad" }', ""]
-    T = robot.tool
-    lines += ["[tool]", f"matrix = [{', '.join(_vec(r) for r in T)}]", ""]
-    for j in robot.joints:
-        lines.append("[[joints]]")
-        if j.name:
-            lines.append(f'name = "{j.name}"')
-        lines.append(f'type = "{j.type}"')
-        lines.append(f"twist = {_vec(j.twist)}")
-        if j.type == "screw":
-            lines.append(f"pitch = {_fmt(j.pitch)}")
-        lines.append(f"range = {_vec(np.array(j.range))}")
-        lines.append("")
-    C = robot.transmission
-    if not np.array_equal(C, np.eye(robot.n)):
-        lines += ["[transmission]", f"ratios = {_vec(np.diag(C))}"]
-        for i, k in robot.couplings:
-            lines += ["[[transmission.coupling]]", f"joint = {i + 1}", f"motor = {k + 1}", f"value = {_fmt(C[i, k])}"]
-        lines.append("")
-    lines += [
-        "[tolerance]",
-        f"angle = {_fmt(robot.relation_tolerance[0])}",
-        f"distance = {_fmt(robot.relation_tolerance[1])}",
-        "",
-    ]
-    for rel in robot.relations:
-        lines += [
-            "[[relations]]",
-            f'kind = "{rel.kind}"',
-            f"joints = [{', '.join(str(j + 1) for j in rel.joints)}]",
-            "",
-        ]
-    return "\n".join(lines)
+    """TOML text of a robot in twist form (mm, rad), full precision, written by tomli-w
+    (names with quotes, backslashes or control characters stay valid TOML)."""
+    comments = "".join(f"# {line}\n" for line in header.replace("\r", "").splitlines())
+    return comments + tomli_w.dumps(robot_document(robot))
 
 
 def save_robot(robot: Robot, path: str | Path, header: str = "") -> None:

@@ -24,14 +24,21 @@ passed as parameters.
 
 from __future__ import annotations
 
+import logging
 import os
+import platform
 import shutil
+import signal
 import subprocess
+import sys
 import tempfile
 import threading
 import time
 import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 
 import casadi as ca
@@ -197,6 +204,7 @@ class ExplicitSolver:
             {"grad_f": grad_f, "hess_lag": hess, "ipopt": ipopt, "print_time": False, "calc_lam_p": False},
         )
         self._cost, self._grad, self._hess = cost_map, grad_map, hess_map
+        self._lock = threading.Lock()
         self.compiled = compile_
         self._h = h_fun
         self._jh = constraint_functions(structure)["Jh"]
@@ -298,8 +306,13 @@ class ExplicitSolver:
         lbx, ubx = np.full(self.n_z, -np.inf), np.full(self.n_z, np.inf)
         held = [k for k, nm in enumerate(self.variable_names()) if nm in problem.hold]
         lbx[held] = ubx[held] = z0[held]
-        sol = self.solver(x0=z0, p=p, lbg=0.0, ubg=0.0, lbx=lbx, ubx=ubx)
-        stats = self.solver.stats()
+        # one solve at a time per solver: CasADi Functions share their work memory, and
+        # stats() belongs to the last call
+        with self._lock, _noting_interrupts() as interrupted:
+            sol = self.solver(x0=z0, p=p, lbg=0.0, ubg=0.0, lbx=lbx, ubx=ubx)
+            stats = self.solver.stats()
+        if interrupted:
+            raise KeyboardInterrupt
         status = str(stats["return_status"])
         z = np.array(sol["x"]).ravel()
         lam = np.array(sol["lam_g"]).ravel()
@@ -319,6 +332,31 @@ class ExplicitSolver:
         )
 
 
+@contextmanager
+def _noting_interrupts() -> Iterator[list[bool]]:
+    """CasADi turns Ctrl-C inside IPOPT into a failed solve; note it, so that the caller
+    raises it (a stopped solve is no result). In the main thread only, and not where
+    SIGINT is ignored (study workers leave it to their parent)."""
+    hit: list[bool] = []
+    if threading.current_thread() is not threading.main_thread():
+        yield hit
+        return
+    previous = signal.getsignal(signal.SIGINT)
+    if previous is signal.SIG_IGN:
+        yield hit
+        return
+
+    def handler(signum: int, frame: object) -> None:
+        hit.append(True)
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGINT, handler)
+    try:
+        yield hit
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
 def _cache_dir() -> Path:
     root = os.environ.get("CASADICAL_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "casadical")
     d = Path(root)
@@ -326,14 +364,54 @@ def _cache_dir() -> Path:
     return d
 
 
+_FLAGS = ("-O1", "-fPIC", "-shared")
+"""Compiler flags: -O1 halves the Hessian's time against -O0 at a few seconds' compile."""
+
+LOG = logging.getLogger("casadical")
+
+
+@lru_cache(maxsize=4)
+def _compiler_identity(cc: str) -> bytes:
+    """What the cache key needs to know of the compiler: its own version text."""
+    try:
+        out = subprocess.run([cc, "--version"], capture_output=True, check=True, timeout=30).stdout
+    except (OSError, subprocess.SubprocessError):
+        out = b"unknown"
+    return out + " ".join(_FLAGS).encode() + f"{sys.platform} {platform.machine()}".encode()
+
+
+def _build(source: Path, lib: Path, cc: str) -> None:
+    """Compile ``source`` into ``lib`` through a uniquely named temporary file and an atomic
+    rename, so that concurrent builders (threads, processes, hosts sharing a cache) never
+    load a half-written library."""
+    fd, part = tempfile.mkstemp(prefix=f".{lib.stem}.", suffix=".part", dir=lib.parent)
+    os.close(fd)
+    try:
+        subprocess.run([cc, *_FLAGS, str(source), "-o", part, "-lm"], check=True, capture_output=True)
+        os.replace(part, lib)
+    finally:
+        Path(part).unlink(missing_ok=True)
+
+
+def _build_logged(source: Path, lib: Path, cc: str) -> None:
+    t0 = time.perf_counter()
+    LOG.info("compiling the explicit solver for this robot structure (once per machine, a few seconds)")
+    _build(source, lib, cc)
+    LOG.info("compiled in %.1f s into %s", time.perf_counter() - t0, lib)
+
+
 def _compiled(functions: list[ca.Function]) -> list[ca.Function]:
     """The functions as C, compiled once into a shared library and loaded back.
 
-    The library is cached on disk under the hash of its C source (``CASADICAL_CACHE`` or
-    ``~/.cache/casadical``), so a structure is compiled once per machine, not per process.
+    The library is cached on disk (``CASADICAL_CACHE`` or ``~/.cache/casadical``) under a
+    hash of its C source, the CasADi version, the compiler's version, the flags and the
+    platform, so a structure is compiled once per machine, not per process. A library that
+    does not load is rebuilt once; if it still does not, the caller falls back to pure
+    CasADi.
     """
     import hashlib
 
+    cc = os.environ.get("CC", "gcc")
     with tempfile.TemporaryDirectory() as tmp:
         cg = ca.CodeGenerator("casadical_pose.c", {"with_header": False})
         for fn in functions:
@@ -342,19 +420,20 @@ def _compiled(functions: list[ca.Function]) -> list[ca.Function]:
         # gradient from (CasADi finds it in the library by its name, adj1_<name>)
         cg.add(functions[0].reverse(1))
         cg.generate(tmp + os.sep)
-        source = Path(tmp, "casadical_pose.c").read_bytes()
-        digest = hashlib.sha256(source + ca.__version__.encode()).hexdigest()[:20]
-        lib = _cache_dir() / f"pose_{digest}.so"
+        source = Path(tmp, "casadical_pose.c")
+        key = source.read_bytes() + ca.__version__.encode() + _compiler_identity(cc)
+        lib = _cache_dir() / f"pose_{hashlib.sha256(key).hexdigest()[:20]}.so"
         if not lib.exists():
-            cc = os.environ.get("CC", "gcc")
-            part = lib.with_suffix(f".{os.getpid()}.part")
-            subprocess.run(
-                [cc, "-O1", "-fPIC", "-shared", str(Path(tmp, "casadical_pose.c")), "-o", str(part), "-lm"],
-                check=True,
-                capture_output=True,
-            )
-            os.replace(part, lib)  # atomic: concurrent workers never load a half-written file
-    return [ca.external(fn.name(), str(lib)) for fn in functions]  # adj1_* is found by name
+            _build_logged(source, lib, cc)
+        try:
+            return [ca.external(fn.name(), str(lib)) for fn in functions]  # adj1_* is found by name
+        except RuntimeError:  # a corrupt or foreign library: build it again, once
+            lib.unlink(missing_ok=True)
+            _build_logged(source, lib, cc)
+        try:
+            return [ca.external(fn.name(), str(lib)) for fn in functions]
+        except RuntimeError as err:
+            raise OSError(f"the compiled library {lib} does not load: {err}") from None
 
 
 _CACHE: dict[tuple, ExplicitSolver] = {}

@@ -11,6 +11,7 @@ import json
 from pathlib import Path
 from typing import Any
 
+from casadical.io.files import write_text_atomic
 from casadical.study.analysis import median_times_ms, report_markdown, summary, verdicts
 from casadical.study.config import StudyConfig, load_study
 from casadical.study.runner import run_study
@@ -29,8 +30,9 @@ def write_outputs(
     summ = summary(rows, config)
     vs = verdicts(rows, config)
     pred = predict(config) if predict_accuracy else None
-    (out / "summary.json").write_text(json.dumps(summ, indent=2), encoding="utf-8")
-    (out / "claims.json").write_text(
+    write_text_atomic(out / "summary.json", json.dumps(summ, indent=2))
+    write_text_atomic(
+        out / "claims.json",
         json.dumps(
             [
                 {
@@ -44,14 +46,13 @@ def write_outputs(
             ],
             indent=2,
         ),
-        encoding="utf-8",
     )
     if pred is not None:
-        (out / "prediction.json").write_text(json.dumps(pred, indent=2), encoding="utf-8")
+        write_text_atomic(out / "prediction.json", json.dumps(pred, indent=2))
     study_figure(rows, config, out, pred)
     trials = len({r.trial for r in rows})
-    (out / "report.md").write_text(
-        report_markdown(config, summ, vs, trials, wall_s, pred, "figure.png", median_times_ms(rows)), encoding="utf-8"
+    write_text_atomic(
+        out / "report.md", report_markdown(config, summ, vs, trials, wall_s, pred, "figure.png", median_times_ms(rows))
     )
     return summ
 

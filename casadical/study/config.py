@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import tomllib
 import warnings
 from dataclasses import asdict, dataclass
@@ -14,6 +15,7 @@ import numpy as np
 
 from casadical.errors import CalibrationError
 from casadical.io import load_robot
+from casadical.io.files import read_text
 from casadical.measurements import NoiseModel
 from casadical.model import Robot
 
@@ -97,9 +99,12 @@ class StudyConfig:
     def fingerprint(self) -> str:
         """A hash of everything that decides the rows except the number of trials: a resumed
         run must have the same one."""
+        from casadical import __version__
+
         d = asdict(self)
         d.pop("trials")
         d.pop("source")
+        d["casadical"] = __version__
         for key in ("nominal",):
             d[key] = Path(d[key]).read_text(encoding="utf-8")
         d["actual"] = {k: Path(v).read_text(encoding="utf-8") for k, v in d["actual"].items()}
@@ -129,9 +134,7 @@ def load_study(path: str | Path) -> StudyConfig:
     if p.is_dir():
         p = p / "study.toml"
     try:
-        doc = tomllib.loads(p.read_text(encoding="utf-8"))
-    except OSError as e:
-        raise CalibrationError(f"{p}: cannot read: {e.strerror}") from None
+        doc = tomllib.loads(read_text(p))
     except tomllib.TOMLDecodeError as e:
         raise CalibrationError(f"{p}: not valid TOML: {e}") from None
 
@@ -148,15 +151,43 @@ def load_study(path: str | Path) -> StudyConfig:
     def model_path(value: Any, key: str) -> str:
         if not isinstance(value, str):
             raise fail(key, f"expected a file name, got {value!r}")
-        f = (p.parent / value).resolve()
-        if not f.is_file():
+        try:
+            f = (p.parent / value).resolve()
+            found = f.is_file()
+        except (OSError, ValueError) as e:  # a name too long, a NUL byte
+            raise fail(key, f"not a usable file name ({e})") from None
+        if not found:
             raise fail(key, f"no such model file {f}")
         return str(f)
 
     def integer(key: str, default: int, least: int) -> int:
         v = doc.get(key, default)
-        if isinstance(v, bool) or not isinstance(v, int) or v < least:
+        if isinstance(v, bool) or not isinstance(v, int) or v < least or v > 10**9:
             raise fail(key, f"expected an integer >= {least}, got {v!r}")
+        return v
+
+    def table(key: str) -> dict[str, Any]:
+        v = doc.get(key, {})
+        if not isinstance(v, dict):
+            raise fail(key, f"expected a table, got {v!r}")
+        return v
+
+    def flag(tbl: dict[str, Any], key: str, where: str) -> bool:
+        v = tbl.get(key, False)
+        if not isinstance(v, bool):
+            raise fail(f"{where}.{key}", f"expected true or false, got {v!r}")
+        return v
+
+    def positive(tbl: dict[str, Any], key: str, default: float, where: str) -> float:
+        v = tbl.get(key, default)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0 or v > 1e3:
+            raise fail(f"{where}.{key}", f"expected a number in (0, 1000], got {v!r}")
+        return float(v)
+
+    def text(key: str, default: str) -> str:
+        v = doc.get(key, default)
+        if not isinstance(v, str):
+            raise fail(key, f"expected a string, got {v!r}")
         return v
 
     if not isinstance(doc["actual"], dict) or not doc["actual"]:
@@ -166,29 +197,40 @@ def load_study(path: str | Path) -> StudyConfig:
     if not isinstance(methods, list) or not methods:
         raise fail("methods", "expected a non-empty list")
     for m in methods:
-        if m not in METHODS:
+        if not isinstance(m, str) or m not in METHODS:
             raise fail("methods", f"unknown method {m!r} (expected some of: {', '.join(METHODS)})")
     claims = doc.get("claims", [])
+    if not isinstance(claims, list):
+        raise fail("claims", f"expected a list, got {claims!r}")
     for c in claims:
-        if c not in CLAIMS:
+        if not isinstance(c, str) or c not in CLAIMS:
             raise fail("claims", f"unknown claim {c!r} (known: {', '.join(CLAIMS)})")
-    noise = doc.get("noise", {})
-    cal = doc.get("calibrate", {})
+    noise = table("noise")
+    for k in noise:
+        if k not in ("position_mm", "orientation_rad"):
+            raise fail(f"noise.{k}", "unknown key (allowed: orientation_rad, position_mm)")
+    cal = table("calibrate")
     for k in cal:
         if k not in ("ratios", "pitch"):
             raise fail(f"calibrate.{k}", "unknown key (allowed: pitch, ratios)")
     ranges = None
     if "sampling" in doc:
-        r = doc["sampling"].get("ranges")
-        if not isinstance(r, list) or not all(isinstance(x, list) and len(x) == 2 for x in r):
-            raise fail("sampling.ranges", "expected a list of [low, high] per joint")
+        r = table("sampling").get("ranges")
+        number = (int, float)
+        if not isinstance(r, list) or not all(
+            isinstance(x, list)
+            and len(x) == 2
+            and all(isinstance(v, number) and not isinstance(v, bool) and abs(v) < 1e6 for v in x)
+            for x in r
+        ):
+            raise fail("sampling.ranges", "expected a list of [low, high] numbers per joint")
         ranges = tuple((float(a), float(b)) for a, b in r)
         for i, (a, b) in enumerate(ranges):
             if not np.isfinite([a, b]).all() or a >= b:
                 raise fail(f"sampling.ranges[{i}]", f"expected low < high, got [{a}, {b}]")
     cfg = StudyConfig(
-        name=str(doc.get("name", p.parent.name)),
-        title=str(doc.get("title", doc.get("name", p.parent.name))),
+        name=text("name", p.parent.name),
+        title=text("title", text("name", p.parent.name)),
         nominal=model_path(doc["nominal"], "nominal"),
         actual=actual,
         methods=tuple(methods),
@@ -196,10 +238,10 @@ def load_study(path: str | Path) -> StudyConfig:
         verification_poses=integer("verification_poses", 500, 1),
         trials=integer("trials", 1000, 1),
         seed=integer("seed", 0, 0),
-        noise_position_mm=float(noise.get("position_mm", 0.02)),
-        noise_orientation_rad=float(noise.get("orientation_rad", 0.0002)),
-        ratios=bool(cal.get("ratios", False)),
-        pitch=bool(cal.get("pitch", False)),
+        noise_position_mm=positive(noise, "position_mm", 0.02, "noise"),
+        noise_orientation_rad=positive(noise, "orientation_rad", 0.0002, "noise"),
+        ratios=flag(cal, "ratios", "calibrate"),
+        pitch=flag(cal, "pitch", "calibrate"),
         ranges=ranges,
         claims=tuple(claims),
         source=str(p),

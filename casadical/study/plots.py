@@ -9,6 +9,8 @@ from typing import Any
 
 import matplotlib
 
+from casadical.io.files import atomic_target
+
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
@@ -58,12 +60,16 @@ def study_figure(
         allv = np.concatenate([v for v in vals.values() if v.size])
         hi = float(np.percentile(allv, 99.5)) if allv.size else 1.0
         bins = np.linspace(0, hi * 1.05, 45)
+        beyond: list[tuple[str, int]] = []
         for meth, v in vals.items():
             if not v.size:
                 continue
             ls = "--" if meth == "explicit" else "-"
+            if np.any(v > bins[-1]):  # counted beside the axes, not piled into the last bin
+                beyond.append((meth, int(np.sum(v > bins[-1]))))
+            v = v[v <= bins[-1]]
             ax.hist(
-                np.clip(v, 0, bins[-1]),
+                v,
                 bins=bins,
                 histtype="step",
                 lw=1.6,
@@ -72,13 +78,23 @@ def study_figure(
                 label=f"{meth} (median {np.median(v):.3g})",
             )
             if meth != "explicit" and meth in ("free", "constrained"):
-                ax.hist(np.clip(v, 0, bins[-1]), bins=bins, histtype="stepfilled", alpha=0.12, color=COLORS[meth])
+                ax.hist(v, bins=bins, histtype="stepfilled", alpha=0.12, color=COLORS[meth])
+        for k, (meth, count) in enumerate(beyond):
+            ax.annotate(
+                f"{count} beyond {bins[-1]:.3g} mm \u2192",
+                xy=(1.0, 0.42 - 0.07 * k),
+                xycoords="axes fraction",
+                ha="right",
+                fontsize=7,
+                color=COLORS[meth],
+            )
         if prediction:
             for meth, pr in prediction["models"].get(m, {}).items():
                 if meth == "explicit":
                     continue
-                p = np.clip(np.array(pr["max_mm"]), 0, bins[-1])
-                w = np.full(p.size, len(vals[meth]) / p.size)
+                p = np.array(pr["max_mm"])
+                p = p[p <= bins[-1]]
+                w = np.full(p.size, len(vals[meth]) / len(pr["max_mm"]))
                 ax.hist(
                     p,
                     bins=bins,
@@ -96,6 +112,7 @@ def study_figure(
     fig.tight_layout()
     paths = [output / "figure.png", output / "figure.pdf"]
     for p in paths:
-        fig.savefig(p, dpi=130)
+        with atomic_target(p) as tmp:
+            fig.savefig(tmp, dpi=130, format=p.suffix[1:])
     plt.close(fig)
     return paths

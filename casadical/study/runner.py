@@ -3,90 +3,21 @@ finish, resumable after an interruption."""
 
 from __future__ import annotations
 
-import io
-import json
 import math
 import os
 import signal
 import sys
 import time
-from collections.abc import Callable, Iterable
+import warnings
+from collections.abc import Callable
 from functools import partial
 from multiprocessing import get_context
 from pathlib import Path
 
 from casadical.errors import CalibrationError
 from casadical.study.config import StudyConfig
-from casadical.study.trial import ROW_FIELDS, Row, run_trial, run_trials
-
-ROWS_FILE = "rows.csv"
-STATE_FILE = "study.json"
-
-
-def _format(row: Row) -> str:
-    vals = [
-        str(row.trial),
-        row.model,
-        row.method,
-        repr(row.max_mm),
-        repr(row.mean_mm),
-        "1" if row.converged else "0",
-        str(row.iterations),
-        repr(row.cost),
-        repr(row.time_s),
-        row.verdict,
-    ]
-    return ",".join(vals) + "\n"
-
-
-def _parse(line: str) -> Row | None:
-    parts = line.rstrip("\n").split(",")
-    if not line.endswith("\n") or len(parts) != len(ROW_FIELDS):
-        return None  # a line cut short by a kill
-    try:
-        return Row(
-            int(parts[0]),
-            parts[1],
-            parts[2],
-            float(parts[3]),
-            float(parts[4]),
-            parts[5] == "1",
-            int(parts[6]),
-            float(parts[7]),
-            float(parts[8]),
-            parts[9],
-        )
-    except ValueError:
-        return None
-
-
-def rows_per_trial(config: StudyConfig) -> int:
-    """Rows one trial writes: per actual model, the nominal model and every method."""
-    return len(config.actual) * (1 + len(config.methods))
-
-
-def read_rows(path: Path) -> list[Row]:
-    """Every complete, well-formed row of a rows file (header skipped)."""
-    if not path.exists():
-        return []
-    text = path.read_text(encoding="utf-8")
-    rows = []
-    for line in io.StringIO(text).readlines()[1:]:
-        r = _parse(line)
-        if r is not None:
-            rows.append(r)
-    return rows
-
-
-def _write_atomic(path: Path, rows: Iterable[Row]) -> None:
-    tmp = path.with_suffix(".tmp")
-    with tmp.open("w", encoding="utf-8") as f:
-        f.write(",".join(ROW_FIELDS) + "\n")
-        for r in rows:
-            f.write(_format(r))
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+from casadical.study.folder import ROWS_FILE, format_row, locked, prepare_output, write_rows
+from casadical.study.trial import Row, run_trial, run_trials
 
 
 class Progress:
@@ -96,13 +27,19 @@ class Progress:
         self.total, self.done, self.start_done = total, done, done
         self.label, self.stream, self.every = label, stream, every
         self.t0 = self.last = time.perf_counter()
+        self._base = done
+
+    def restart_clock(self) -> None:
+        """Measure the rate from now on (after a first trial that compiled solvers)."""
+        self.t0 = time.perf_counter()
+        self._base = self.done
 
     def update(self, n: int) -> None:
         self.done += n
         now = time.perf_counter()
         if now - self.last >= self.every or self.done >= self.total:
             self.last = now
-            rate = (self.done - self.start_done) / max(now - self.t0, 1e-9)
+            rate = (self.done - self._base) / max(now - self.t0, 1e-9)
             left = (self.total - self.done) / rate if rate > 0 else math.inf
             eta = f"{int(left // 60):02d}:{int(left % 60):02d}" if math.isfinite(left) else "--:--"
             width = 30
@@ -120,43 +57,6 @@ class Progress:
 
 def _chunks(trials: list[int], size: int) -> list[list[int]]:
     return [trials[i : i + size] for i in range(0, len(trials), size)]
-
-
-def prepare_output(config: StudyConfig, output: Path, resume: bool) -> list[Row]:
-    """Check the output folder against the study and return the complete rows already
-    there (none for a new study). Incomplete trials are dropped so they run again."""
-    output.mkdir(parents=True, exist_ok=True)
-    state_path, rows_path = output / STATE_FILE, output / ROWS_FILE
-    fingerprint = config.fingerprint()
-    if rows_path.exists() and not resume:
-        raise CalibrationError(
-            f"{output}: holds results of a study already; pass --resume to continue it, or choose another --output"
-        )
-    if resume and state_path.exists():
-        state = json.loads(state_path.read_text(encoding="utf-8"))
-        if state.get("fingerprint") != fingerprint:
-            raise CalibrationError(
-                f"{output}: was written by a different study (models, methods or protocol "
-                "changed); choose another --output"
-            )
-    state_path.write_text(
-        json.dumps({"name": config.name, "source": config.source, "fingerprint": fingerprint}, indent=2),
-        encoding="utf-8",
-    )
-    rows = read_rows(rows_path)
-    per = rows_per_trial(config)
-    by_trial: dict[int, list[Row]] = {}
-    for r in rows:
-        by_trial.setdefault(r.trial, []).append(r)
-    complete = [r for t, rs in by_trial.items() if len({x.key() for x in rs}) == per for r in rs]
-    seen: set[tuple[int, str, str]] = set()
-    unique = []
-    for r in complete:
-        if r.key() not in seen:
-            seen.add(r.key())
-            unique.append(r)
-    _write_atomic(rows_path, unique)
-    return unique
 
 
 def run_study(
@@ -182,6 +82,20 @@ def run_study(
         ``progress(total, done) -> Progress`` for a progress display.
     """
     out = Path(output)
+    with locked(out) as notes:
+        for note in notes:
+            warnings.warn(f"{out}: {note}", stacklevel=2)
+        return _run_locked(config, out, workers, scheduler, resume, progress)
+
+
+def _run_locked(
+    config: StudyConfig,
+    out: Path,
+    workers: int | None,
+    scheduler: str | None,
+    resume: bool,
+    progress: Callable[[int, int], Progress] | None,
+) -> list[Row]:
     rows = prepare_output(config, out, resume)
     done = {r.trial for r in rows}
     todo = [t for t in range(config.trials) if t not in done]
@@ -191,7 +105,7 @@ def run_study(
         with rows_path.open("a", encoding="utf-8") as f:
 
             def record(new: list[Row]) -> None:
-                f.write("".join(_format(r) for r in new))
+                f.write("".join(format_row(r) for r in new))
                 f.flush()
                 os.fsync(f.fileno())
                 rows.extend(new)
@@ -203,6 +117,8 @@ def run_study(
                 # compiled solvers that the workers then load from the disk cache
                 record(run_trial(config, todo[0]))
                 todo = todo[1:]
+                if bar:
+                    bar.restart_clock()
             n = workers if workers is not None else (os.cpu_count() or 1)
             if scheduler:
                 _run_dask(config, todo, scheduler, record)
@@ -215,7 +131,7 @@ def run_study(
         if bar:
             bar.close()
     rows = sorted(rows, key=Row.key)
-    _write_atomic(rows_path, rows)
+    write_rows(rows_path, rows)
     return rows
 
 
