@@ -5,6 +5,7 @@ verdict."""
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from typing import Any
 
 import numpy as np
@@ -21,6 +22,7 @@ from casadical.modelset import independent_relations
 from casadical.problem import Problem, cost
 from casadical.relations import relation_errors, validate_relations
 from casadical.result import Result, Solution
+from casadical.threads import single_blas_thread
 from casadical.verdict import VerdictOptions, assess, refused
 
 _START_TOLERANCE = (1e-10, 1e-8)
@@ -130,6 +132,25 @@ def calibrate(
         For bad input: an unknown method, data that do not fit the model, relations that
         contradict each other, a method that cannot keep the relations.
     """
+    with single_blas_thread():
+        return _calibrate(
+            model, measurements, method, noise, ratios, pitch, offsets, relations, options, verdict, reference
+        )
+
+
+def _calibrate(
+    model: Robot,
+    measurements: Measurements,
+    method: str,
+    noise: NoiseModel | None,
+    ratios: bool,
+    pitch: bool,
+    offsets: bool,
+    relations: tuple[Relation, ...] | None,
+    options: Any,
+    verdict: VerdictOptions | None,
+    reference: Result | None,
+) -> Result:
     methods = REGISTRY
     if method not in methods:
         raise CalibrationError(f"method: unknown method {method!r} (expected one of: {', '.join(methods)})")
@@ -146,6 +167,16 @@ def calibrate(
     ):
         if not np.all(np.isfinite(arr)):
             raise CalibrationError(f"measurements.{name}: contains NaN or inf")
+    q = model.joint_values(measurements.motor)
+    lo, hi = model.ranges[:, 0], model.ranges[:, 1]
+    margin = 0.05 * (hi - lo)
+    outside = np.any((q < lo - margin) | (q > hi + margin), axis=1)
+    if outside.any():
+        warnings.warn(
+            f"measurements: {int(outside.sum())} of {measurements.n_poses} poses have joint values outside the "
+            "model's joint ranges (by more than 5 % of a range); are the readings in the model's units?",
+            stacklevel=3,
+        )
     if offsets and method != "free":
         raise CalibrationError(f"offsets: only the free method calibrates joint offsets, not {method!r}")
     rels = tuple(model.relations if relations is None else relations)

@@ -405,7 +405,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 # --------------------------------------------------------------------------- study
 
 
-def cmd_study(args: argparse.Namespace) -> None:
+def cmd_study(args: argparse.Namespace) -> int:
     import time
 
     from casadical.study import load_study, run_study, write_outputs
@@ -427,9 +427,12 @@ def cmd_study(args: argparse.Namespace) -> None:
             config, output, workers=args.workers, scheduler=args.scheduler, resume=args.resume, progress=progress
         )
     except KeyboardInterrupt:
-        raise CalibrationError(
-            f"interrupted; the finished trials are in {output}: run the same command with --resume to finish"
-        ) from None
+        print(
+            f"\ncasadical study: interrupted; the finished trials are in {output}: run the same command with "
+            "--resume to finish",
+            file=sys.stderr,
+        )
+        return 130
     wall = time.perf_counter() - t0
     summ = write_outputs(config, rows, output, wall, predict_accuracy=not args.no_prediction)
     before = bars[0].start_done if bars else 0
@@ -558,7 +561,9 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("calibrate", formatter_class=fmt, help="calibrate a model against measurements")
     s.add_argument("nominal")
     s.add_argument("data")
-    s.add_argument("--method", choices=["free", "constrained", "projection", "explicit"], default="free")
+    s.add_argument(
+        "--method", choices=["free", "constrained", "projection", "explicit"], default="free", help="calibration method"
+    )
     s.add_argument("--ratios", action="store_true", help="also calibrate the reduction ratios")
     s.add_argument("--pitch", action="store_true", help="also calibrate the transmission's coupling (screw pitch)")
     s.add_argument("--offsets", action="store_true", help="joint offsets where identifiable (free method)")

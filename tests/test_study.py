@@ -115,10 +115,8 @@ def test_dask_local_cluster_gives_the_same_rows(study_file: Path, tmp_path: Path
     distributed = pytest.importorskip("dask.distributed")
     cfg = load_study(study_file).with_trials(4)
     local = run_study(cfg, tmp_path / "local", workers=1)
-    env = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
-    with distributed.LocalCluster(
-        n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None, env=env
-    ) as cluster:
+    # Dask's defaults: several threads per worker, BLAS left as it is (casadical pins it)
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=True, dashboard_address=None) as cluster:
         dask_rows = run_study(cfg, tmp_path / "dask", scheduler=cluster.scheduler_address)
     assert _strip(dask_rows) == _strip(local)
 

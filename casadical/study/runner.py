@@ -96,6 +96,7 @@ def _run_locked(
     resume: bool,
     progress: Callable[[int, int], Progress] | None,
 ) -> list[Row]:
+    client = _dask_client(scheduler) if scheduler else None
     rows = prepare_output(config, out, resume)
     done = {r.trial for r in rows}
     todo = [t for t in range(config.trials) if t not in done]
@@ -120,8 +121,8 @@ def _run_locked(
                 if bar:
                     bar.restart_clock()
             n = workers if workers is not None else (os.cpu_count() or 1)
-            if scheduler:
-                _run_dask(config, todo, scheduler, record)
+            if client is not None:
+                _run_dask(config, todo, client, record)
             elif n <= 1 or len(todo) <= 1:
                 for t in todo:
                     record(run_trial(config, t))
@@ -134,6 +135,9 @@ def _run_locked(
     write_rows(rows_path, rows)
     return rows
 
+
+SCHEDULER_TIMEOUT_S = 10.0
+"""How long a Dask scheduler address may take to answer."""
 
 _SINGLE_THREAD = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
@@ -175,12 +179,25 @@ def _run_pool(config: StudyConfig, todo: list[int], n: int, record: Callable[[li
         pool.join()
 
 
-def _run_dask(config: StudyConfig, todo: list[int], address: str, record: Callable[[list[Row]], None]) -> None:
+def _dask_client(address: str):
+    """A client of the scheduler at ``address``, before any work starts (a dead address
+    is an error at once, not after the first trial)."""
     try:
-        from dask.distributed import Client, as_completed
+        from dask.distributed import Client
     except ImportError:
         raise CalibrationError("--scheduler needs Dask: pip install 'casadical[dask]'") from None
-    with Client(address) as client:
+    try:
+        return Client(address, timeout=SCHEDULER_TIMEOUT_S)
+    except (OSError, TimeoutError, ValueError) as e:
+        raise CalibrationError(
+            f"--scheduler {address}: no Dask scheduler answered within {SCHEDULER_TIMEOUT_S:g} s ({e})"
+        ) from None
+
+
+def _run_dask(config: StudyConfig, todo: list[int], client, record: Callable[[list[Row]], None]) -> None:
+    from dask.distributed import as_completed
+
+    with client:
         n = max(1, sum(client.nthreads().values()))
         size = max(1, min(10, len(todo) // (4 * n)))
         futures = client.map(run_trials, [config] * len(_chunks(todo, size)), _chunks(todo, size), pure=False)

@@ -16,6 +16,7 @@ from casadical.metrics import pose_errors
 from casadical.model import Robot
 from casadical.problem import Problem, cost
 from casadical.study.config import StudyConfig
+from casadical.threads import single_blas_thread
 
 ROW_FIELDS = ("trial", "model", "method", "max_mm", "mean_mm", "converged", "iterations", "cost", "time_s", "verdict")
 """Columns of the rows file; ``time_s`` is the only one that depends on the machine."""
@@ -115,8 +116,9 @@ def run_trial(config: StudyConfig, trial: int) -> list[Row]:
 
 
 def run_trials(config: StudyConfig, trials: list[int]) -> list[Row]:
-    """Rows of several trials (a worker's chunk)."""
+    """Rows of several trials (a worker's chunk), on one BLAS thread."""
     out: list[Row] = []
-    for t in trials:
-        out += run_trial(config, t)
+    with single_blas_thread():
+        for t in trials:
+            out += run_trial(config, t)
     return out

@@ -1,0 +1,367 @@
+"""Nothing lost, nothing crashes: bad input gets one line, files are never half-written,
+interrupts stop promptly, concurrent use is safe."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from casadical import CalibrationError, NoiseModel, load_measurements, load_robot, save_measurements, save_robot
+from casadical.calibration import calibrate
+from casadical.study import load_study, run_study
+from casadical.study.folder import LOCK_FILE, ROWS_FILE, read_rows
+from tests.conftest import PROBLEMS, load_problem, measured, run_cli
+
+NOMINAL = PROBLEMS / "robot6_nominal.toml"
+
+
+def _one_line_error(r: subprocess.CompletedProcess, *words: str) -> None:
+    assert r.returncode == 2, (r.returncode, r.stderr)
+    assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    for w in words:
+        assert w in r.stderr, r.stderr
+
+
+# ------------------------------------------------------------------------ loaders
+
+
+ENCODINGS = {
+    "binary": bytes(range(256)) * 4,
+    "utf-16": 'name = "x"\n'.encode("utf-16"),
+    "latin-1": 'name = "caf\u00e9"\n'.encode("latin-1"),
+}
+
+
+@pytest.mark.parametrize("kind", sorted(ENCODINGS))
+def test_every_loader_names_a_file_that_is_not_utf8(kind, tmp_path) -> None:
+    f = tmp_path / "bad.txt"
+    f.write_bytes(ENCODINGS[kind])
+    for loader in (load_robot, lambda p: load_measurements(p, 6), load_study):
+        with pytest.raises(CalibrationError, match=r"bad\.txt: not UTF-8 text") as e:
+            loader(f)
+        assert "\n" not in str(e.value)
+        assert "UTF-16" in str(e.value) or kind != "utf-16"
+
+
+def test_a_byte_order_mark_is_accepted(tmp_path) -> None:
+    for src, name in ((NOMINAL, "m.toml"), (PROBLEMS.parent / "studies/fig4/study.toml", "study.toml")):
+        text = src.read_text().replace('"../../problems/', f'"{PROBLEMS}/')
+        (tmp_path / name).write_bytes(b"\xef\xbb\xbf" + text.encode())
+    assert load_robot(tmp_path / "m.toml").n == 6
+    assert load_study(tmp_path / "study.toml").trials == 1000
+    save_measurements(measured(load_problem("robot6_strict"), 3), tmp_path / "d.csv")
+    (tmp_path / "b.csv").write_bytes(b"\xef\xbb\xbf" + (tmp_path / "d.csv").read_bytes())
+    assert load_measurements(tmp_path / "b.csv", 6).n_poses == 3
+
+
+MODEL_CASES = {  # replacement in robot6_nominal.toml -> words the error must hold
+    "coupling table": ("[[joints]]", "[transmission]\ncoupling = 5\n\n[[joints]]", ["transmission.coupling"]),
+    "huge integer": ("range = [-3.141592653589793,", "range = [-" + "9" * 400 + ",", ["beyond the largest magnitude"]),
+    "1e300": ("range = [-3.141592653589793,", "range = [-1e300,", ["beyond"]),
+    "1e8 rad": ("range = [-3.141592653589793,", "range = [-1e8,", ["range: beyond 1000 rad"]),
+    "negative tolerance": ("angle = 1e-06", "angle = -1e-06", ["tolerance.angle", "> 0"]),
+}
+
+
+def _model_text() -> str:
+    return NOMINAL.read_text()
+
+
+@pytest.mark.parametrize("case", sorted(MODEL_CASES))
+def test_bad_model_values_are_refused(case, tmp_path) -> None:
+    old, new, words = MODEL_CASES[case]
+    text = _model_text()
+    assert old in text
+    f = tmp_path / "m.toml"
+    f.write_text(text.replace(old, new, 1))
+    with pytest.raises(CalibrationError) as e:
+        load_robot(f)
+    for w in words:
+        assert w in str(e.value), str(e.value)
+    r = run_cli("show", f)
+    _one_line_error(r, "m.toml")
+
+
+def test_a_fractional_joint_index_is_refused(tmp_path) -> None:
+    f = tmp_path / "m.toml"
+    text = (PROBLEMS / "scara_nominal.toml").read_text()
+    assert "joint = 3" in text
+    f.write_text(text.replace("joint = 3", "joint = 3.5"))
+    with pytest.raises(CalibrationError, match="coupling.*joint: expected a whole number, got 3.5"):
+        load_robot(f)
+
+
+def test_coaxial_needs_axes_with_a_position(tmp_path) -> None:
+    f = tmp_path / "m.toml"
+    f.write_text((PROBLEMS / "scara_nominal.toml").read_text() + '\n[[relations]]\nkind = "coaxial"\njoints = [3, 4]\n')
+    with pytest.raises(CalibrationError, match="joint 3 is prismatic.*use parallel"):
+        load_robot(f)
+
+
+def test_a_dh_table_whose_kinematics_are_not_finite_is_refused(tmp_path) -> None:
+    text = (PROBLEMS / "ur5_nominal.toml").read_text()
+    f = tmp_path / "m.toml"
+    f.write_text(text.replace("d = 89.159", "d = 1e8", 1))
+    with pytest.raises(CalibrationError, match="beyond"):
+        load_robot(f)
+
+
+def test_study_values_of_the_wrong_type_are_refused(tmp_path) -> None:
+    base = (PROBLEMS.parent / "studies/fig6/study.toml").read_text().replace('"../../problems/', f'"{PROBLEMS}/')
+    cases = {
+        "ratios = true": ("ratios = \"no\"", "calibrate.ratios: expected true or false"),
+        "trials = 1000": ("trials = \"many\"", "trials: expected an integer"),
+        "position_mm = 0.02": ("position_mm = -1", "noise.position_mm"),
+    }
+    for old, (new, words) in cases.items():
+        assert old in base, old
+        f = tmp_path / "s.toml"
+        f.write_text(base.replace(old, new))
+        with pytest.raises(CalibrationError, match=words.replace("(", r"\(")):
+            load_study(f)
+
+
+def test_a_huge_csv_field_is_a_one_line_error(tmp_path) -> None:
+    save_measurements(measured(load_problem("robot6_strict"), 3), tmp_path / "d.csv")
+    lines = (tmp_path / "d.csv").read_text().splitlines()
+    lines[2] = "x" * 200_000 + lines[2][1:]
+    (tmp_path / "d.csv").write_text("\n".join(lines) + "\n")
+    r = run_cli("residuals", PROBLEMS / "robot6_strict.toml", tmp_path / "d.csv")
+    _one_line_error(r, "line 3", "is not a number")
+    assert len(r.stderr) < 400
+
+
+def test_readings_outside_the_ranges_are_counted() -> None:
+    data = measured(load_problem("robot6_strict"), 50, seed=1, noise=NoiseModel())
+    data.motor[:7, 1] = np.degrees(data.motor[:7, 1]) + 100  # degrees by mistake
+    with pytest.warns(UserWarning, match="7 of 50 poses have joint values outside"):
+        calibrate(load_problem("robot6_nominal"), data, "free")
+
+
+# ---------------------------------------------------------------- command line
+
+
+def test_cli_arguments_are_validated(tmp_path) -> None:
+    robot = PROBLEMS / "robot6_strict.toml"
+    _one_line_error(run_cli("simulate", robot, "--seed", "-1", "--output", tmp_path / "x.csv"), "--seed")
+    _one_line_error(run_cli("simulate", robot, "--poses", "10000000000", "--output", tmp_path / "x.csv"), "--poses")
+    _one_line_error(run_cli("verify", robot, robot, "--poses", "1.5"), "whole number")
+    _one_line_error(run_cli("identify", robot, "--noise-position", "0"), "--noise-position")
+    assert not (tmp_path / "x.csv").exists()
+    help_text = run_cli("calibrate", "--help").stdout
+    assert "0.02)" in help_text and "(default: free)" in help_text
+
+
+def test_cli_output_into_a_missing_folder_or_onto_a_folder(tmp_path) -> None:
+    save_measurements(measured(load_problem("robot6_strict"), 30, seed=1, noise=NoiseModel()), tmp_path / "d.csv")
+    for out in (tmp_path / "missing" / "c.toml", tmp_path):
+        r = run_cli("calibrate", NOMINAL, tmp_path / "d.csv", "--output", out)
+        _one_line_error(r)
+    _one_line_error(run_cli("simulate", PROBLEMS / "robot6_strict.toml", "--output", tmp_path / "no" / "x.csv"))
+
+
+def test_a_dead_scheduler_is_a_one_line_error(tmp_path) -> None:
+    pytest.importorskip("dask.distributed")
+    with socket.socket() as s:  # a port on this machine that nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    study = tmp_path / "s.toml"
+    study.write_text(_mini_study(2))
+    t0 = time.perf_counter()
+    r = run_cli("study", study, "--output", tmp_path / "out", "--scheduler", f"tcp://127.0.0.1:{port}")
+    _one_line_error(r, "no Dask scheduler answered")
+    assert time.perf_counter() - t0 < 60
+
+
+def test_model_names_that_need_escaping_round_trip(tmp_path) -> None:
+    robot = load_problem("scara_strict")
+    for name in ('a "quoted" name', "back\\slash", "tab\tand\x01control", "line\nbreak"):
+        save_robot(robot.replace(name=name), tmp_path / "m.toml", header="first\nsecond")
+        assert load_robot(tmp_path / "m.toml").name == name
+
+
+# ------------------------------------------------------------------- interrupts
+
+
+def test_ctrl_c_inside_ipopt_exits_130_and_leaves_the_output(tmp_path) -> None:
+    act = load_problem("robot6_strict")
+    save_measurements(measured(act, 60_000, seed=1, noise=NoiseModel()), tmp_path / "big.csv")
+    out = tmp_path / "c.toml"
+    out.write_text("# before\n")
+    cmd = [sys.executable, "-m", "casadical.cli", "calibrate", str(NOMINAL), str(tmp_path / "big.csv")]
+    proc = subprocess.Popen(
+        [*cmd, "--method", "explicit", "--output", str(out)], stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True
+    )
+    # wait until the solve runs (the loading and the gate take a while for 60 000 poses)
+    time.sleep(6.0)
+    t0 = time.perf_counter()
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert time.perf_counter() - t0 < 2.0
+    assert out.read_text() == "# before\n" and "interrupted" in err
+
+
+def _mini_study(trials: int) -> str:
+    return f"""
+name = "mini"
+nominal = "{NOMINAL}"
+methods = ["free", "explicit"]
+calibration_poses = 30
+verification_poses = 20
+trials = {trials}
+seed = 5
+[actual]
+strict = "{PROBLEMS / "robot6_strict.toml"}"
+"""
+
+
+def test_ctrl_c_in_a_one_worker_study_records_no_bogus_row(tmp_path) -> None:
+    study = tmp_path / "s.toml"
+    study.write_text(_mini_study(400))
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "casadical.cli", "study", str(study), "--workers", "1", "--no-prediction"]
+    proc = subprocess.Popen([*cmd, "--output", str(out)], stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while time.time() < deadline and len(read_rows(out / ROWS_FILE)) < 3 * 5:
+        time.sleep(0.2)
+    t0 = time.perf_counter()
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and "--resume" in err, err
+    assert time.perf_counter() - t0 < 2.0
+    partial = read_rows(out / ROWS_FILE)
+    assert partial and all(r.verdict == "ok" for r in partial if r.method != "nominal")
+    assert not (out / LOCK_FILE).exists()
+    resumed = run_study(load_study(study).with_trials(12), out, workers=1, resume=True)
+    fresh = run_study(load_study(study).with_trials(12), tmp_path / "fresh", workers=1)
+    key = [(r.trial, r.model, r.method, r.max_mm, r.cost, r.verdict) for r in fresh]
+    assert [(r.trial, r.model, r.method, r.max_mm, r.cost, r.verdict) for r in resumed] == key
+
+
+# ---------------------------------------------------------------- study folders
+
+
+def test_resume_refuses_what_is_not_this_studys(tmp_path) -> None:
+    study = tmp_path / "s.toml"
+    study.write_text(_mini_study(3))
+    cfg = load_study(study)
+    out = tmp_path / "out"
+    run_study(cfg, out, workers=1)
+    rows = out / ROWS_FILE
+    good = rows.read_text()
+    # a row of another model
+    rows.write_text(good + "0,relax,free,1.0,0.5,1,5,100.0,0.01,ok\n")
+    with pytest.raises(CalibrationError, match="models or methods this study does not have"):
+        run_study(cfg, out, workers=1, resume=True)
+    # a line that does not parse
+    rows.write_text(good + "garbage,line\n")
+    with pytest.raises(CalibrationError, match="are not rows of this study"):
+        run_study(cfg, out, workers=1, resume=True)
+    rows.write_text(good)
+    # fewer trials than the folder holds
+    with pytest.raises(CalibrationError, match="holds trials up to 2; --trials 2 is fewer"):
+        run_study(cfg.with_trials(2), out, workers=1, resume=True)
+    # another study's fingerprint, or none at all
+    other = tmp_path / "o.toml"
+    other.write_text(_mini_study(3).replace("seed = 5", "seed = 6"))
+    with pytest.raises(CalibrationError, match="different study"):
+        run_study(load_study(other), out, workers=1, resume=True)
+    (out / "study.json").unlink()
+    with pytest.raises(CalibrationError, match="no study.json"):
+        run_study(cfg, out, workers=1, resume=True)
+    assert rows.read_text() == good  # refused, never merged or rewritten
+
+
+def test_a_second_run_on_the_same_folder_is_refused(tmp_path) -> None:
+    study = tmp_path / "s.toml"
+    study.write_text(_mini_study(2))
+    out = tmp_path / "out"
+    out.mkdir()
+    sleeper = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        (out / LOCK_FILE).write_text(f"{sleeper.pid} {socket.gethostname()}\n")
+        with pytest.raises(CalibrationError, match=f"another run \\(process {sleeper.pid}"):
+            run_study(load_study(study), out, workers=1)
+    finally:
+        sleeper.kill()
+        sleeper.wait()
+    # the same lock, its process gone: reported and taken over
+    with pytest.warns(UserWarning, match=f"stale lock of process {sleeper.pid}"):
+        rows = run_study(load_study(study), out, workers=1)
+    assert len(rows) == 2 * 3 and not (out / LOCK_FILE).exists()
+
+
+# ------------------------------------------------------------ threads and caches
+
+
+def test_eight_threads_calibrate_at_once() -> None:
+    nom, act = load_problem("robot6_nominal"), load_problem("robot6_strict")
+    data = [measured(act, 40, seed=s, noise=NoiseModel()) for s in range(8)]
+    alone = [calibrate(nom, d, "explicit").cost_final for d in data]
+    out: dict[int, float] = {}
+    errors: list[BaseException] = []
+
+    def work(k: int) -> None:
+        try:
+            for _ in range(3):
+                out[k] = calibrate(nom, data[k], "explicit").cost_final
+        except BaseException as e:  # noqa: BLE001 - reported below
+            errors.append(e)
+
+    threads = [threading.Thread(target=work, args=(k,)) for k in range(8)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors and [out[k] for k in range(8)] == pytest.approx(alone, rel=1e-12)
+
+
+def test_a_corrupt_cached_library_is_rebuilt(tmp_path) -> None:
+    """A foreign or broken file in the cache is built again, in a fresh process each time
+    (a process keeps the library it loaded)."""
+    act = load_problem("robot6_strict")
+    save_measurements(measured(act, 30, seed=1, noise=NoiseModel()), tmp_path / "d.csv")
+    env = dict(os.environ, CASADICAL_CACHE=str(tmp_path / "cache"))
+    cmd = [sys.executable, "-W", "error", "-m", "casadical.cli", "calibrate", str(NOMINAL), str(tmp_path / "d.csv"),
+           "--method", "explicit", "--output", str(tmp_path / "c.toml"), "--json"]  # fmt: skip
+    first = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    assert first.returncode == 0, first.stderr
+    (lib,) = (tmp_path / "cache").glob("pose_*.so")
+    lib.unlink()
+    lib.write_bytes(b"not a shared library")
+    again = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    assert again.returncode == 0 and "warning" not in again.stderr, again.stderr
+    assert json.loads(again.stdout)["cost_final"] == pytest.approx(json.loads(first.stdout)["cost_final"], rel=1e-12)
+    assert lib.read_bytes()[:4] == b"\x7fELF" and "compiling" in again.stderr
+    assert not list((tmp_path / "cache").glob("*.part"))
+
+
+def test_the_compile_cache_key_names_the_compiler_and_platform() -> None:
+    from casadical.methods.explicit import _compiler_identity
+
+    ident = _compiler_identity(os.environ.get("CC", "gcc"))
+    assert b"-O1" in ident and sys.platform.encode() in ident
+
+
+def test_json_on_stdout_only_with_a_compile_on_stderr(tmp_path) -> None:
+    act = load_problem("robot6_strict")
+    save_measurements(measured(act, 30, seed=1, noise=NoiseModel()), tmp_path / "d.csv")
+    env = dict(os.environ, CASADICAL_CACHE=str(tmp_path / "cache"))
+    r = subprocess.run(
+        [sys.executable, "-m", "casadical.cli", "calibrate", str(NOMINAL), str(tmp_path / "d.csv"), "--method",
+         "explicit", "--output", str(tmp_path / "c.toml"), "--json"],
+        capture_output=True, text=True, env=env,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["verdict"] == "ok"
+    assert "compiling the explicit solver" in r.stderr
