@@ -167,16 +167,6 @@ def _calibrate(
     ):
         if not np.all(np.isfinite(arr)):
             raise CalibrationError(f"measurements.{name}: contains NaN or inf")
-    q = model.joint_values(measurements.motor)
-    lo, hi = model.ranges[:, 0], model.ranges[:, 1]
-    margin = 0.05 * (hi - lo)
-    outside = np.any((q < lo - margin) | (q > hi + margin), axis=1)
-    if outside.any():
-        warnings.warn(
-            f"measurements: {int(outside.sum())} of {measurements.n_poses} poses have joint values outside the "
-            "model's joint ranges (by more than 5 % of a range); are the readings in the model's units?",
-            stacklevel=3,
-        )
     if offsets and method != "free":
         raise CalibrationError(f"offsets: only the free method calibrates joint offsets, not {method!r}")
     rels = tuple(model.relations if relations is None else relations)
@@ -190,6 +180,16 @@ def _calibrate(
         model, rels = _prepare_relations(model, rels, notes)
     vopts = verdict or VerdictOptions()
     problem = Problem(model, measurements, noise or NoiseModel(), ratios, pitch, offsets, rels)
+    q = model.joint_values(measurements.motor)
+    lo, hi = model.ranges[:, 0], model.ranges[:, 1]
+    margin = 0.25 * (hi - lo)  # far outside: a wrong unit, not a tight range
+    outside = np.any((q < lo - margin) | (q > hi + margin), axis=1)
+    if outside.any():
+        warnings.warn(
+            f"measurements: {int(outside.sum())} of {measurements.n_poses} poses have joint values outside the "
+            "model's joint ranges (by more than a quarter of a range); are the readings in the model's units?",
+            stacklevel=3,
+        )
     g = gate(problem, keeps, vopts.reference_poses)
     if g.unidentified:
         return refused(problem, method, g, keeps, notes)
