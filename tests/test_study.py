@@ -179,3 +179,7 @@ def test_cli_study_writes_everything(study_file: Path, tmp_path: Path) -> None:
     assert summ["strict"]["constrained"]["trials"] == 2
     assert (tmp_path / "s" / "prediction.json").exists()
     assert "Predicted accuracy" in (tmp_path / "s" / "report.md").read_text()
+    # the last line names every file the study wrote, and only those
+    named = out.stderr.strip().splitlines()[-1].split(": ", 1)[1].split(", ")
+    on_disk = sorted(p.name for p in (tmp_path / "s").iterdir())
+    assert sorted(named) == on_disk, (named, on_disk)
