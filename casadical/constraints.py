@@ -69,9 +69,28 @@ class Structure:
         for i, joint in enumerate(robot.joints):
             ref = robot.joints[uf.find(i)].direction
             signs.append(1.0 if np.dot(ref, joint.direction) >= 0 else -1.0)
+        # a joint in two concurrent groups runs from the first group's point to the second's
+        groups = [rel.joints for rel in rels if rel.kind == "concurrent"]
+        for i in range(robot.n):
+            mine = [g for g in groups if i in g]
+            if len(mine) >= 2:
+                chord = _least_squares_point(robot, mine[1]) - _least_squares_point(robot, mine[0])
+                signs[i] = 1.0 if np.dot(robot.joints[i].direction, chord) >= 0 else -1.0
         scale = max(100.0, float(np.max(np.abs(robot.twists[:, :3]))))
         scale = float(10 ** np.round(np.log10(scale)))
         return Structure(robot.types, tuple(j.pitch for j in robot.joints), rels, tuple(signs), scale)
+
+
+def _least_squares_point(robot: Robot, joints: Sequence[int]) -> NDArray[np.float64]:
+    """The point nearest (least squares) to the axes of ``joints``."""
+    A, b = np.zeros((3, 3)), np.zeros(3)
+    for j in joints:
+        w = robot.joints[j].direction / np.linalg.norm(robot.joints[j].direction)
+        q = cross(w, robot.joints[j].moment)
+        P = np.eye(3) - np.outer(w, w)
+        A += P
+        b += P @ q
+    return np.linalg.lstsq(A, b, rcond=None)[0]
 
 
 class ConstraintSet:
@@ -80,7 +99,9 @@ class ConstraintSet:
     Variables, in this order: one unit direction per parallel/coaxial group (3 each), one
     point per concurrent group (3 each, in units of ``length_scale`` mm), one moment per
     line that is neither in a concurrent group nor coaxial with an earlier line (3 each,
-    scaled likewise). Rows: ``|d|^2 = 1`` per direction group, ``omega . m = 0`` per free
+    scaled likewise). A joint in two concurrent groups (an iiwa's elbow axis through the
+    shoulder and the wrist point) has no variable of its own: its axis is the line through
+    the two points. Rows: ``|d|^2 = 1`` per direction group, ``omega . m = 0`` per free
     moment, ``omega_i . omega_j = 0`` per perpendicular pair, the reciprocal product of the
     lines per intersecting pair not already tied by a shared point or line.
     """
@@ -90,7 +111,7 @@ class ConstraintSet:
         n = len(s.types)
         rot = [t != "prismatic" for t in s.types]
         uf_dir, uf_line = UnionFind(n), UnionFind(n)
-        point_of: dict[int, int] = {}
+        point_sets: dict[int, list[int]] = {}
         points: list[tuple[int, ...]] = []
         for k, rel in enumerate(s.relations):
             js = rel.joints
@@ -103,16 +124,28 @@ class ConstraintSet:
                     uf_line.union(rj[0], j)
             if rel.kind == "concurrent":
                 for j in js:
-                    if j in point_of:
+                    point_sets.setdefault(j, []).append(len(points))
+                    if len(point_sets[j]) > 2:
                         raise CalibrationError(
-                            f"relations[{k}] {rel.label()}: joint {j + 1} is already in "
-                            "another concurrent group; state the groups as one"
+                            f"relations[{k}] {rel.label()}: joint {j + 1} is in a third concurrent group; "
+                            "an axis through three points is not supported (state two of the groups as one)"
                         )
-                    point_of[j] = len(points)
                 points.append(js)
-        dir_groups = sorted({uf_dir.find(i) for i in range(n)})
+        # joints whose axis is the line through two group points: no direction of their own
+        self._through = {j: (ps[0], ps[1]) for j, ps in point_sets.items() if len(ps) == 2}
+        for j in self._through:
+            if any(uf_dir.find(i) == uf_dir.find(j) for i in range(n) if i != j) or uf_line.find(j) != j or any(
+                uf_line.find(i) == j for i in range(n) if i != j
+            ):
+                raise CalibrationError(
+                    f"joint {j + 1} is in two concurrent groups and also parallel or coaxial to another axis: "
+                    "not supported"
+                )
+        point_of = {j: ps[0] for j, ps in point_sets.items()}
+        self._points_of = {j: set(ps) for j, ps in point_sets.items()}
+        dir_groups = sorted({uf_dir.find(i) for i in range(n) if i not in self._through})
         self._dir_index = {g: k for k, g in enumerate(dir_groups)}
-        self._dir_of = [self._dir_index[uf_dir.find(i)] for i in range(n)]
+        self._dir_of = [None if i in self._through else self._dir_index[uf_dir.find(i)] for i in range(n)]
         # a coaxial line group shares the point of any member in a concurrent group
         line_point: dict[int, int] = {}
         for j, p in point_of.items():
@@ -131,7 +164,7 @@ class ConstraintSet:
         for k, rel in enumerate(s.relations):
             if rel.kind == "perpendicular":
                 a, b = rel.joints
-                if self._dir_of[a] == self._dir_of[b]:
+                if self._dir_of[a] is not None and self._dir_of[a] == self._dir_of[b]:
                     raise CalibrationError(f"relations[{k}] {rel.label()}: the joints are also declared parallel")
 
     # offsets of the variable blocks
@@ -147,6 +180,10 @@ class ConstraintSet:
         return x[o + 3 * k : o + 3 * k + 3] * self.structure.length_scale
 
     def _direction(self, x: ca.SX, i: int) -> ca.SX:
+        if i in self._through:
+            a, b = self._through[i]
+            chord = self._c(x, b) - self._c(x, a)
+            return self.structure.signs[i] * chord / ca.sqrt(ca.sumsqr(chord))
         return self.structure.signs[i] * self._d(x, self._dir_of[i])
 
     def _line_moment(self, x: ca.SX, i: int) -> ca.SX:
@@ -185,7 +222,7 @@ class ConstraintSet:
                 rows.append(ca.dot(self._direction(x, a), self._direction(x, b)))
                 labels.append(rel.label())
             elif rel.kind == "intersecting":
-                shared_point = (
+                shared_point = bool(self._points_of.get(a, set()) & self._points_of.get(b, set())) or (
                     self._line_root[a] in self._line_point
                     and self._line_root[b] in self._line_point
                     and self._line_point[self._line_root[a]] == self._line_point[self._line_root[b]]

@@ -15,7 +15,7 @@ from casadical.jacobian import free_basis, weighted_jacobian
 from casadical.model import Robot
 from casadical.modelset import joint_maps, model_set_basis
 from casadical.problem import Problem
-from casadical.relations import relation_rows
+from casadical.relations import relation_rank, relation_rows
 from casadical.result import RelationTest, Solution
 
 
@@ -80,16 +80,23 @@ def wald(free_robot: Robot, cov: NDArray[np.float64], rel) -> tuple[float, int] 
     for j in sorted(set(rel.joints)):
         Gj = np.zeros((h0.size, 6))
         for a in range(6):
-            e = 1e-6 * max(1.0, abs(tw0[j, a]))
+            e = 1e-5 * max(1.0, abs(tw0[j, a]))
             tp, tm = tw0.copy(), tw0.copy()
             tp[j, a] += e
             tm[j, a] -= e
             Gj[:, a] = (h_of(tp) - h_of(tm)) / (2 * e)
         G[:, col[j] : col[j + 1]] = Gj @ maps[j]
+    # rows with no first-order effect (an axis' normal offset where the axes coincide)
+    # carry only differencing noise: leave them out before the rows are normalised
+    norms = np.linalg.norm(G, axis=1)
+    live = norms > 1e-8 * max(norms.max(initial=0.0), 1e-300)
+    G, h0 = G[live], h0[live]
     V = G @ cov @ G.T
     dsc = np.sqrt(np.clip(np.diag(V), 1e-300, None))
     w, U = np.linalg.eigh(V / np.outer(dsc, dsc))
+    # the rows' own rank bounds the test's: directions beyond it are differencing noise
     keep = w > 1e-10 * max(w.max(initial=0.0), 1e-300)
+    keep &= np.arange(w.size) >= w.size - relation_rank(free_robot, rel)
     if not keep.any():
         return None
     u = U[:, keep].T @ (h0 / dsc)

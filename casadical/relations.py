@@ -110,12 +110,15 @@ def relation_rows(robot: Robot, relation: Relation):
     test. One row per condition: perpendicular 1 (cosine), parallel 2 per extra axis (the
     cross product on two normals of the first axis, fixed at ``robot``), coaxial also the
     lines' offset on those normals, intersecting 1 (the signed distance of the lines),
-    concurrent ``2k - 3`` intersections of chosen pairs."""
+    concurrent ``2k`` rows of rank ``2k - 3`` (each axis' distance from the axes'
+    least-squares common point, on two normals of the axis fixed at ``robot``: well posed
+    also where two of the axes are parallel, as an iiwa's axes 1 and 3 at home)."""
     js = relation.joints
     rot = [j.rotational for j in robot.joints]
     pitch = [j.pitch for j in robot.joints]
     first = robot.joints[js[0]].direction
     u = np.array(normals_of(first / np.linalg.norm(first)))  # (2, 3), fixed
+    normals = {j: np.array(normals_of(_unit(robot.joints[j].direction))) for j in js}
 
     def direction(tw: NDArray[np.float64], j: int) -> NDArray[np.float64]:
         d = tw[j, 3:] if rot[j] else tw[j, :3]
@@ -144,11 +147,36 @@ def relation_rows(robot: Robot, relation: Relation):
         elif relation.kind == "intersecting":
             out.append(meet(tw, js[0], js[1]))
         elif relation.kind == "concurrent":
-            pairs = [(0, 1), (0, 2), (1, 2)] + [(a, k) for k in range(3, len(js)) for a in (0, 1)]
-            out += [meet(tw, js[a], js[b]) for a, b in pairs]
+            A, b = np.zeros((3, 3)), np.zeros(3)
+            for j in js:
+                d = direction(tw, j)
+                P = np.eye(3) - np.outer(d, d)
+                A += P
+                b += P @ point(tw, j)
+            c = np.linalg.solve(A, b)
+            for j in js:
+                d = direction(tw, j)
+                r = c - point(tw, j)
+                out += list(normals[j] @ (r - np.dot(r, d) * d))
         return np.array(out)
 
     return rows
+
+
+def relation_rank(robot: Robot, relation: Relation) -> int:
+    """How many independent conditions :func:`relation_rows` holds: the codimension of the
+    relation (perpendicular and intersecting 1, parallel 2 per extra axis, coaxial also 2
+    per extra rotational axis, concurrent ``2k - 3``)."""
+    js = relation.joints
+    k = len(js)
+    if relation.kind in ("perpendicular", "intersecting"):
+        return 1
+    if relation.kind == "parallel":
+        return 2 * (k - 1)
+    if relation.kind == "coaxial":
+        r = sum(robot.joints[j].rotational for j in js)
+        return 2 * (k - 1) + 2 * max(r - 1, 0)
+    return 2 * k - 3
 
 
 @dataclass(frozen=True)

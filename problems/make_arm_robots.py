@@ -40,3 +40,4 @@ def perturbed(name: str, seed: int) -> None:
 if __name__ == "__main__":
     perturbed("ur5", 5)
     perturbed("panda", 7)
+    perturbed("iiwa14", 11)

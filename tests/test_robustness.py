@@ -365,3 +365,23 @@ def test_json_on_stdout_only_with_a_compile_on_stderr(tmp_path) -> None:
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout)["verdict"] == "ok"
     assert "compiling the explicit solver" in r.stderr
+
+
+def test_blas_runs_on_one_thread_inside_calibrate(monkeypatch) -> None:
+    from threadpoolctl import threadpool_info
+
+    import casadical.calibration as cal
+    from casadical.threads import single_blas_thread
+
+    def blas_threads() -> set[int]:
+        return {i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"}
+
+    before = blas_threads()
+    with single_blas_thread():
+        assert blas_threads() == {1}
+    assert blas_threads() == before  # the user's setting comes back
+    seen: list[set[int]] = []
+    real = cal.free.solve
+    monkeypatch.setitem(cal.REGISTRY, "free", lambda p, *a: (seen.append(blas_threads()), real(p, *a))[1])
+    calibrate(load_problem("robot6_nominal"), measured(load_problem("robot6_strict"), 30, noise=NoiseModel()), "free")
+    assert seen == [{1}]

@@ -1,0 +1,68 @@
+"""Arms beyond the paper's two robots: the KUKA iiwa, whose concurrent groups share axes."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from casadical import NoiseModel, sample_configurations
+from casadical.calibration import calibrate
+from casadical.identifiability import constrained_jacobian, expected_rank
+from casadical.metrics import pose_errors
+from casadical.modelset import joint_maps
+from casadical.relations import relation_errors, relation_rows
+from tests.conftest import PROBLEMS, load_problem, measured, run_cli
+
+
+def _independent_count(robot) -> int:
+    """Free count minus the rank of every relation's residual rows, differentiated by
+    central differences and mapped to the Adjoint-error coordinates: an independent
+    computation of the constrained count (no constraint set involved)."""
+    maps = joint_maps(robot)[0]
+    cols = np.cumsum([0] + [m.shape[1] for m in maps])
+    rows = []
+    tw0 = robot.twists
+    for rel in robot.relations:
+        h = relation_rows(robot, rel)
+        G = np.zeros((h(tw0).size, cols[-1]))
+        for j in range(robot.n):
+            Gj = np.zeros((G.shape[0], 6))
+            for a in range(6):
+                tp, tm = tw0.copy(), tw0.copy()
+                tp[j, a] += 1e-5
+                tm[j, a] -= 1e-5
+                Gj[:, a] = (h(tp) - h(tm)) / 2e-5
+            G[:, cols[j] : cols[j + 1]] = Gj @ maps[j]
+        rows.append(G)
+    G = np.vstack(rows)
+    norms = np.linalg.norm(G, axis=1)
+    G = G[norms > 1e-8 * norms.max()]  # rows with no first-order effect hold only differencing noise
+    s = np.linalg.svd(G / np.linalg.norm(G, axis=1, keepdims=True), compute_uv=False)
+    return expected_rank(robot) - int(np.sum(s > 1e-6 * s[0]))  # the gap: 0.5 against 1e-9
+
+
+def test_iiwa_shoulder_elbow_and_wrist_share_axes_and_count_19() -> None:
+    nom = load_problem("iiwa14_nominal")
+    groups = ["concurrent(1, 2, 3)", "concurrent(3, 4, 5)", "concurrent(5, 6, 7)"]
+    assert [r.label() for r in nom.relations][:3] == groups
+    assert expected_rank(nom) == 34
+    motor = sample_configurations(nom, 100, np.random.default_rng(0))
+    cj = constrained_jacobian(nom, motor)
+    assert cj.dimension == 19 and cj.constraint_rank == cj.constraint_rows  # LICQ
+    assert _independent_count(nom) == 19  # 34 free minus 15 independent relation rows
+    out = run_cli("identify", PROBLEMS / "iiwa14_nominal.toml", "--constrained", "--json")
+    assert json.loads(out.stdout)["rank"] == 19, out.stderr
+
+
+def test_iiwa_is_recovered_by_the_explicit_method() -> None:
+    nom, act = load_problem("iiwa14_nominal"), load_problem("iiwa14_actual")
+    assert act.relations == nom.relations
+    assert all(e.angle_rad < 1e-12 and e.distance_mm < 1e-9 for e in relation_errors(act))
+    verify = sample_configurations(act, 300, np.random.default_rng(1))
+    assert pose_errors(act, nom, verify).max() > 10.0  # a real calibration problem
+    res = calibrate(nom, measured(act, 100), "explicit")
+    assert res.verdict == "ok" and pose_errors(act, res.robot, verify).max() < 1e-6
+    assert res.relation_angle_rad < 1e-9 and res.relation_distance_mm < 1e-6
+    noisy = calibrate(nom, measured(act, 100, seed=3, noise=NoiseModel()), "explicit")
+    assert noisy.verdict == "ok" and noisy.relations_test.dof == 15
