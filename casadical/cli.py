@@ -17,6 +17,7 @@ from typing import NoReturn
 from casadical.commands import (
     cmd_calibrate,
     cmd_identify,
+    cmd_relations,
     cmd_residuals,
     cmd_show,
     cmd_simulate,
@@ -92,6 +93,16 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("robot")
     s.add_argument("--json", action="store_true", help="print only a JSON object on stdout")
     s.set_defaults(func=cmd_show)
+
+    s = sub.add_parser(
+        "relations", formatter_class=fmt, help="the relations a model's geometry keeps, as an independent set"
+    )
+    s.add_argument("robot")
+    s.add_argument("--tolerance-angle", type=float, default=1e-6, metavar="RAD", help="angle tolerance")
+    s.add_argument("--tolerance-distance", type=float, default=1e-4, metavar="MM", help="distance tolerance")
+    s.add_argument("--write", metavar="OUT.toml", help="a copy of the model with these relations")
+    s.add_argument("--json", action="store_true", help="print only a JSON object on stdout")
+    s.set_defaults(func=cmd_relations)
 
     s = sub.add_parser("simulate", formatter_class=fmt, help="simulate a measurement file from a model")
     s.add_argument("robot")

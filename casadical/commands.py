@@ -109,6 +109,45 @@ def cmd_show(args: argparse.Namespace) -> None:
     _emit(rep, args.json, text)
 
 
+# ----------------------------------------------------------------------- relations
+
+
+def cmd_relations(args: argparse.Namespace) -> None:
+    from casadical.constraints import project_onto_relations
+    from casadical.detection import detect_relations
+    from casadical.io import load_robot, save_robot
+    from casadical.io.files import check_writable
+
+    robot = load_robot(args.robot)
+    if args.write:
+        check_writable(args.write)
+    kept, implied = detect_relations(robot, args.tolerance_angle, args.tolerance_distance)
+    declared = {r.label() for r in robot.relations}
+    out = {
+        "robot": args.robot,
+        "tolerance": {"angle_rad": args.tolerance_angle, "distance_mm": args.tolerance_distance},
+        "relations": [r.label() for r in kept],
+        "implied": [r.label() for r in implied],
+        "declared": sorted(declared),
+        "new": [r.label() for r in kept if r.label() not in declared],
+    }
+    if args.write:
+        model = project_onto_relations(robot.replace(relations=tuple(kept)))
+        save_robot(model, args.write, f"{args.robot} with the relations its geometry keeps (casadical relations).")
+        out["written"] = args.write
+
+    def text(r: dict[str, Any]) -> str:
+        lines = [f"{r['robot']}: {len(r['relations'])} independent relations kept at every configuration"]
+        lines += [f"   {x}{'' if x in declared else '   (not declared)'}" for x in r["relations"]]
+        if r["implied"]:
+            lines.append("implied by those: " + ", ".join(r["implied"]))
+        if "written" in r:
+            lines.append(f"wrote {r['written']}")
+        return "\n".join(lines)
+
+    _emit(out, args.json, text)
+
+
 # ------------------------------------------------------------------------ simulate
 
 
@@ -409,4 +448,3 @@ def cmd_study(args: argparse.Namespace) -> int:
 
 
 # -------------------------------------------------------------------------- parser
-

@@ -58,8 +58,16 @@ class Structure:
 
     @staticmethod
     def of(robot: Robot, relations: Sequence[Relation] | None = None) -> Structure:
-        """The structure of ``robot`` with its declared relations (or the ones given)."""
-        rels = tuple(robot.relations if relations is None else relations)
+        """The structure of ``robot`` with its declared relations (or the ones given); a
+        relation stated twice (the same kind and joints) counts once."""
+        seen: set[tuple[str, frozenset[int]]] = set()
+        rels_list = []
+        for rel in robot.relations if relations is None else relations:
+            key = (rel.kind, frozenset(rel.joints))
+            if key not in seen:
+                seen.add(key)
+                rels_list.append(rel)
+        rels = tuple(rels_list)
         uf = UnionFind(robot.n)
         for rel in rels:
             if rel.kind in ("parallel", "coaxial"):

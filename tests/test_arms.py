@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 
 from casadical import NoiseModel, sample_configurations
 from casadical.calibration import calibrate
@@ -66,3 +67,43 @@ def test_iiwa_is_recovered_by_the_explicit_method() -> None:
     assert res.relation_angle_rad < 1e-9 and res.relation_distance_mm < 1e-6
     noisy = calibrate(nom, measured(act, 100, seed=3, noise=NoiseModel()), "explicit")
     assert noisy.verdict == "ok" and noisy.relations_test.dof == 15
+
+
+# the tolerances at which each file's geometry is read: exact models at the file's own,
+# the relax models at their deliberate breakage (0.006 degree, 0.04 mm; SCARA 0.018 degree)
+DETECTION = {
+    **{f"{r}_{m}": (1e-6, 1e-4) for r in ("robot6", "scara") for m in ("nominal", "strict")},
+    "robot6_relax": (2e-4, 0.1),
+    "scara_relax": (5e-4, 0.1),
+    **{f"{r}_{m}": (1e-6, 1e-4) for r in ("ur5", "panda", "iiwa14") for m in ("nominal", "actual")},
+}
+
+
+def _dimension(robot, relations) -> int:
+    motor = sample_configurations(robot, 60, np.random.default_rng(0))
+    return constrained_jacobian(robot.replace(relations=tuple(relations)), motor).dimension
+
+
+@pytest.mark.parametrize("name", sorted(DETECTION))
+def test_relations_found_from_the_geometry(name) -> None:
+    """Every declared relation is found (or implied); the set is independent; the actual
+    models give exactly the declared constrained rank. Idealised nominal tables keep more
+    than their files declare (the 6-DoF's axes 1 and 4 always meet, say): there the
+    found set can only constrain more."""
+    from casadical.constraints import project_onto_relations
+    from casadical.detection import detect_relations
+    from casadical.modelset import independent_relations
+
+    robot = load_problem(name)
+    kept, implied = detect_relations(robot, *DETECTION[name])
+    labels = {r.label() for r in kept + implied}
+    exact = project_onto_relations(robot.replace(relations=tuple(kept)))
+    assert independent_relations(exact, kept)[1] == []  # none implied by the others
+    declared = _dimension(project_onto_relations(robot), robot.relations)
+    found = _dimension(exact, kept)
+    both = _dimension(exact, tuple(kept) + robot.relations)
+    assert both == found  # the declared relations add nothing: all found or implied
+    if name.endswith("nominal") and name != "iiwa14_nominal" and not name.startswith("scara"):
+        assert found <= declared
+    else:
+        assert found == declared, (sorted(labels), found, declared)

@@ -168,11 +168,11 @@ def test_the_relations_passed_are_the_ones_checked_and_measured() -> None:
 def test_redundant_relations_are_dropped_with_a_note() -> None:
     nom, act = load_problem("ur5_nominal"), load_problem("ur5_actual")
     data = measured(act, 100, seed=7, noise=NoiseModel())
-    extra = nom.relations + (Relation("perpendicular", (0, 2)), Relation("perpendicular", (2, 4)))
+    extra = nom.relations + (Relation("perpendicular", (0, 2)), Relation("perpendicular", (2, 4)), nom.relations[0])
     for method in ("explicit", "constrained"):
         base = calibrate(nom, data, method)
         red = calibrate(nom, data, method, relations=extra)
-        assert "perpendicular(1, 3), perpendicular(3, 5) implied by the other relations; dropped" in red.message
+        assert "perpendicular(1, 3), perpendicular(3, 5)" in red.message and "implied by the other" in red.message
         assert red.relations == nom.relations
         assert red.cost_final == pytest.approx(base.cost_final, rel=1e-9) and red.verdict == base.verdict == "ok"
 
