@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -112,9 +113,10 @@ def test_offsets_are_not_calibrated_beside_adjoint_errors() -> None:
     assert _verify(act, res.robot) < 1e-6
 
 
-def test_constrained_rules_name_what_they_cannot_keep() -> None:
-    """intersecting(1, 2) with parallel(2, 3): joint 2 turns with joint 3 about the origin,
-    which moves the intersection point; the rules cannot keep it."""
+def test_constrained_rules_pivot_about_their_own_axes() -> None:
+    """intersecting(1, 2) with parallel(2, 3): joints 2 and 3 turn together about the point
+    where axes 1 and 2 meet, so the intersection is kept (about the origin it was not), and
+    the constrained method finds the explicit method's optimum."""
     rng = np.random.default_rng(5)
     base = random_robot(rng, ["revolute"] * 3)
     tw = base.twists.copy()
@@ -123,8 +125,17 @@ def test_constrained_rules_name_what_they_cannot_keep() -> None:
     tw[1] = np.r_[np.cross(c, tw[1, 3:]), tw[1, 3:]]
     tw[2] = np.r_[np.cross(c + [100.0, 0, 0], tw[1, 3:]), tw[1, 3:]]  # axis 3 parallel to 2
     robot = base.with_twists(tw).replace(relations=(Relation("intersecting", (0, 1)), Relation("parallel", (1, 2))))
-    with pytest.raises(CalibrationError, match=r"intersecting\(1, 2\).*explicit"):
-        calibrate(robot, _data(robot, 30), "constrained")
+    data = _data(robot, 30, noise=NoiseModel())
+    con, exp = calibrate(robot, data, "constrained"), calibrate(robot, data, "explicit")
+    assert con.converged and con.cost_final == pytest.approx(exp.cost_final, rel=1e-8)
+    assert con.relation_angle_rad < 1e-9 and con.relation_distance_mm < 1e-6
+
+
+@pytest.mark.parametrize(("arm", "relation"), [("iiwa14", "concurrent(3, 4, 5)"), ("panda", "intersecting(1, 2)")])
+def test_constrained_rules_name_the_one_relation_they_cannot_keep(arm, relation) -> None:
+    nom = load_problem(f"{arm}_nominal")
+    with pytest.raises(CalibrationError, match=rf"cannot keep relation {re.escape(relation)}; .*--method explicit"):
+        calibrate(nom, _data(load_problem(f"{arm}_actual"), 40), "constrained")
 
 
 def test_front_end_validates() -> None:

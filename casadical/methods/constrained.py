@@ -66,13 +66,20 @@ def _compose(robot: Robot, problem: Problem, offsets: tuple[int, ...]) -> StepBa
     in_ang = {j: g for g, members in enumerate(angular) for j in members}
     in_pos = {j: g for g, members in enumerate(positional) for j in members}
     pivot = axis_points(robot)
-    for members in positional:
-        c = common_point(robot, members)
+    centers = [common_point(robot, members) for members in positional]
+    for g, members in enumerate(positional):
         for j in members:
             if j not in in_ang:
-                pivot[j] = c
-    for j in in_ang:
-        pivot[j] = 0.0  # the shared rotation is about the origin
+                pivot[j] = centers[g]
+    for members in angular:
+        # one rotation for the group, about a point of its own axes: the common point of a
+        # position group one of them belongs to (so that rotating keeps that point), else
+        # a point of its first rotational axis
+        where = [in_pos[j] for j in members if j in in_pos]
+        rotational = [j for j in members if robot.joints[j].rotational]
+        c = centers[where[0]] if where else (axis_points(robot)[rotational[0]] if rotational else np.zeros(3))
+        for j in members:
+            pivot[j] = c
     cols: list[tuple[str, list[int], np.ndarray, str]] = []
     for g, members in enumerate(angular):
         for a, e in enumerate(np.eye(3)):
@@ -131,7 +138,7 @@ def _check(robot: Robot, problem: Problem) -> tuple[int, ...]:
                     continue
                 raise CalibrationError(
                     f"method constrained: relation {e0.relation.label()} is not kept by the basis rules "
-                    f"(parameter {basis.names[c]} breaks it); use method='explicit', which keeps any relation set"
+                    f"(parameter {basis.names[c]} breaks it); {_USE_EXPLICIT}"
                 )
     offsets = [i for i in perp_offsets if i not in bad_offsets]
     motor = sample_configurations(robot, 60, np.random.default_rng(12345))
@@ -147,12 +154,31 @@ def _check(robot: Robot, problem: Problem) -> tuple[int, ...]:
         robot, motor, ratios=problem.ratios, couplings=problem.couplings, relations=rels
     ).dimension
     if rank < need:
-        labels = ", ".join(r.label() for r in rels)
+        culprit = _culprit(robot, problem, motor)
+        which = f"relation {culprit.label()}" if culprit else "the relations " + ", ".join(r.label() for r in rels)
         raise CalibrationError(
-            f"method constrained: the basis rules reach {rank} of the {need} directions that keep the relations "
-            f"{labels}; use method='explicit', which keeps any relation set"
+            f"method constrained: the basis rules reach {rank} of the {need} directions that keep the relations; "
+            f"they cannot keep {which}; {_USE_EXPLICIT}"
         )
     return tuple(kept)
+
+
+_USE_EXPLICIT = "use the explicit method (--method explicit; method='explicit'), which keeps any relation set"
+
+
+def _culprit(robot: Robot, problem: Problem, motor: np.ndarray) -> Relation | None:
+    """The first relation without which the rules reach every direction the rest keep."""
+    rels = tuple(problem.relations or ())
+    for r in rels:
+        rest = problem.replace(relations=tuple(x for x in rels if x is not r))
+        offsets = tuple(sorted({min(x.joints) for x in rest.relations if x.kind == "perpendicular"}))
+        rank = _weighted_rank(robot, rest, _compose(robot, rest, offsets), motor)
+        need = constrained_jacobian(
+            robot, motor, ratios=problem.ratios, couplings=problem.couplings, relations=rest.relations
+        ).dimension
+        if rank >= need:
+            return r
+    return None
 
 
 _OFFSET_CACHE: dict[tuple, tuple[int, ...]] = {}

@@ -126,20 +126,24 @@ def verdicts(rows: list[Row], config: StudyConfig) -> list[Verdict]:
         ev,
         all(_better(p) and p.relative_median_difference < -0.99 for p in ev),
     )
-    if "strict" in models and "constrained" in methods:
+    # the relation-keeping least-squares fit: the constrained method, or where its basis
+    # rules do not reach (a Panda, an iiwa) the explicit method, which finds the same optimum
+    kept = "constrained" if "constrained" in methods else "explicit" if "explicit" in methods else None
+    named = "constrained" if kept == "constrained" else "constrained (explicit)"
+    if "strict" in models and kept:
         others = [m for m in methods if m not in ("constrained", "explicit")]
-        ev = [paired(rows, "strict", "constrained", m) for m in others]
+        ev = [paired(rows, "strict", kept, m) for m in others]
         add(
             "strict_constrained_best",
-            "Strict model: the constrained method is the best",
+            f"Strict model: the {named} method is the best",
             ev,
             bool(ev) and all(_better(p) for p in ev),
         )
-    if "relax" in models and {"free", "constrained"} <= set(methods):
-        ev = [paired(rows, "relax", "free", "constrained")]
+    if "relax" in models and kept and "free" in methods:
+        ev = [paired(rows, "relax", "free", kept)]
         add(
             "relax_free_better_than_constrained",
-            "Relax model: the free method is better than the constrained method",
+            f"Relax model: the free method is better than the {named} method",
             ev,
             _better(ev[0]),
         )
@@ -152,11 +156,11 @@ def verdicts(rows: list[Row], config: StudyConfig) -> list[Verdict]:
             ev,
             bool(ev) and all(_better(p) for p in ev),
         )
-    if {"constrained", "projection"} <= set(methods):
-        ev = [paired(rows, mo, "projection", "constrained") for mo in models]
+    if kept and "projection" in methods:
+        ev = [paired(rows, mo, "projection", kept) for mo in models]
         add(
             "constrained_projection_nearly_same",
-            f"Constrained and projection methods perform nearly the same "
+            f"{named.capitalize()} and projection methods perform nearly the same "
             f"(median paired difference within {NEARLY_SAME:.0%})",
             ev,
             all(abs(p.relative_median_difference) < NEARLY_SAME for p in ev),

@@ -19,16 +19,18 @@ from typing import Any
 import numpy as np
 
 from casadical.calibration import calibrate
+from casadical.fitstats import SetFit, free_jacobian
+from casadical.jacobian import apply_step, free_basis
 from casadical.measurements import simulate
-from casadical.methods.adjoint import apply_step, weighted_jacobian
-from casadical.methods.constrained import constrained_basis
-from casadical.methods.free import free_basis
 from casadical.metrics import pose_errors
+from casadical.modelset import model_set_basis
 from casadical.problem import Problem
 from casadical.study.config import StudyConfig
 from casadical.study.trial import trial_data
 
-PREDICTABLE = {"free": "free", "constrained": "constrained", "explicit": "constrained"}
+PREDICTABLE = {"free": "free", "constrained": "explicit", "explicit": "explicit"}
+"""The model set a method's estimate is the maximum-likelihood model of: free, or (by the
+explicit method, for any relation set) the relation-keeping one."""
 
 
 def predict(config: StudyConfig, samples: int = 400, trials: int = 4, seed: int = 0) -> dict[str, Any]:
@@ -61,9 +63,11 @@ def predict(config: StudyConfig, samples: int = 400, trials: int = 4, seed: int 
                     problem = Problem(
                         center, data, config.noise, config.ratios, config.pitch, relations=nominal.relations
                     )
-                    basis = free_basis(center, problem) if kind == "free" else constrained_basis(center, problem)
-                    _, J = weighted_jacobian(center, problem, basis)
-                    cov = np.linalg.pinv(J.T @ J, rcond=1e-12, hermitian=True)
+                    # the covariance on the method's model set, in the free basis' coordinates
+                    basis = free_basis(center, problem)
+                    rels = None if kind == "free" else nominal.relations
+                    T = model_set_basis(center, rels, config.ratios, config.pitch)
+                    cov = SetFit.of(np.linalg.qr(free_jacobian(center, problem)[1])[1], T).covariance()
                     w, V = np.linalg.eigh(cov)
                     L = V * np.sqrt(np.clip(w, 0, None))
                     for _ in range(samples // trials):
