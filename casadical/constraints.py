@@ -22,6 +22,7 @@ from numpy.typing import NDArray
 from casadical.errors import CalibrationError
 from casadical.lie import cross
 from casadical.model import Relation, Robot
+from casadical.relations import common_point
 
 DIRECTION_WEIGHT_MM = 1000.0
 """Length (mm) that turns a change of a unit direction into mm in the projection metric
@@ -82,23 +83,11 @@ class Structure:
         for i in range(robot.n):
             mine = [g for g in groups if i in g]
             if len(mine) >= 2:
-                chord = _least_squares_point(robot, mine[1]) - _least_squares_point(robot, mine[0])
+                chord = common_point(robot, mine[1]) - common_point(robot, mine[0])
                 signs[i] = 1.0 if np.dot(robot.joints[i].direction, chord) >= 0 else -1.0
         scale = max(100.0, float(np.max(np.abs(robot.twists[:, :3]))))
         scale = float(10 ** np.round(np.log10(scale)))
         return Structure(robot.types, tuple(j.pitch for j in robot.joints), rels, tuple(signs), scale)
-
-
-def _least_squares_point(robot: Robot, joints: Sequence[int]) -> NDArray[np.float64]:
-    """The point nearest (least squares) to the axes of ``joints``."""
-    A, b = np.zeros((3, 3)), np.zeros(3)
-    for j in joints:
-        w = robot.joints[j].direction / np.linalg.norm(robot.joints[j].direction)
-        q = cross(w, robot.joints[j].moment)
-        P = np.eye(3) - np.outer(w, w)
-        A += P
-        b += P @ q
-    return np.linalg.lstsq(A, b, rcond=None)[0]
 
 
 class ConstraintSet:
