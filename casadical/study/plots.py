@@ -77,7 +77,7 @@ def study_figure(
                 color=COLORS[meth],
                 label=f"{meth} (median {np.median(v):.3g})",
             )
-            if meth != "explicit" and meth in ("free", "constrained"):
+            if meth in ("free", "constrained") or (meth == "explicit" and "constrained" not in vals):
                 ax.hist(v, bins=bins, histtype="stepfilled", alpha=0.12, color=COLORS[meth])
         for k, (meth, count) in enumerate(beyond):
             ax.annotate(
@@ -90,7 +90,7 @@ def study_figure(
             )
         if prediction:
             for meth, pr in prediction["models"].get(m, {}).items():
-                if meth == "explicit":
+                if meth == "explicit" and "constrained" in vals:  # the same prediction, drawn once
                     continue
                 p = np.array(pr["max_mm"])
                 p = p[p <= bins[-1]]
