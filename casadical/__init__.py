@@ -2,6 +2,7 @@
 
 from casadical.calibration import calibrate
 from casadical.constraints import project_onto_relations
+from casadical.detection import detect_relations
 from casadical.errors import CalibrationError
 from casadical.io import load_measurements, load_robot, save_measurements, save_robot
 from casadical.measurements import Measurements, NoiseModel, sample_configurations, simulate
@@ -13,7 +14,12 @@ __version__ = "0.1.0"
 
 __all__ = [
     "CalibrationError",
+    "Result",
+    "Solution",
+    "VerdictOptions",
     "calibrate",
+    "detect_relations",
+    "independent_relations",
     "Joint",
     "Measurements",
     "NoiseModel",
