@@ -75,5 +75,11 @@ def normalized_residuals(model: Robot, data: Measurements, noise: NoiseModel) ->
     g = model.forward_kinematics(data.motor)
     dp = (g[:, :3, 3] - data.position) / noise.position_mm
     phi = rotvec_from_rotation(g[:, :3, :3] @ np.swapaxes(data.rotation, 1, 2)) / noise.orientation_rad
-    sq = np.sum(dp * dp, axis=1) + np.where(data.has_orientation, np.sum(phi * phi, axis=1), 0.0)
-    return np.sqrt(sq / np.where(data.has_orientation, 6.0, 3.0))
+    phi = np.where(data.has_orientation[:, None], phi, 0.0)
+    return per_pose_rms(np.concatenate([dp, phi], axis=1), data.has_orientation)
+
+
+def per_pose_rms(weighted: NDArray[np.float64], has_orientation: NDArray[np.bool_]) -> NDArray[np.float64]:
+    """Per pose, the RMS of its weighted residuals (N, 6): over 6 components, or 3 for a
+    position-only pose (whose orientation part is zero)."""
+    return np.sqrt(np.sum(weighted * weighted, axis=1) / np.where(has_orientation, 6.0, 3.0))

@@ -40,6 +40,7 @@ from scipy.special import chdtrc
 from casadical.fitstats import SetFit, free_jacobian, relation_test
 from casadical.gate import Gate
 from casadical.methods import free
+from casadical.metrics import per_pose_rms
 from casadical.modelset import coordinate_names, model_set_basis
 from casadical.problem import Problem
 from casadical.relations import relation_errors
@@ -79,7 +80,7 @@ class VerdictOptions:
 
 
 def _outliers(res: NDArray[np.float64], has_o: NDArray[np.bool_], options: VerdictOptions):
-    per = np.sqrt(np.sum(res * res, axis=1) / np.where(has_o, 6.0, 3.0))
+    per = per_pose_rms(res, has_o)
     med = float(np.median(per))
     mad = float(np.median(np.abs(per - med)))
     if mad <= 0:
@@ -251,7 +252,7 @@ def refused(problem: Problem, method: str, gate_: Gate, keeps_relations: bool, n
             np.linalg.norm(res[:, 3:], axis=1) * problem.noise.orientation_rad,
             np.nan,
         ),
-        np.sqrt(np.sum(res * res, axis=1) / np.where(problem.data.has_orientation, 6.0, 3.0)),
+        per_pose_rms(res, problem.data.has_orientation),
         [],
         0.0,
         0.0,
