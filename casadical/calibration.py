@@ -85,6 +85,7 @@ def calibrate(
     options: Any = None,
     verdict: VerdictOptions | None = None,
     reference: Result | None = None,
+    screw_pitch: bool = False,
 ) -> Result:
     """Calibrate ``model`` against ``measurements``, and say whether to trust the answer.
 
@@ -113,6 +114,9 @@ def calibrate(
     options : method options, optional
     verdict : VerdictOptions, optional
         Thresholds of the verdict.
+    screw_pitch : bool
+        Also calibrate the pitch of every screw joint (5 parameters per screw joint
+        instead of 4).
     reference : Result, optional
         The free method's result on the same data and noise (a study has it already): the
         relation test uses it instead of fitting the free model again. It is checked to be
@@ -134,7 +138,18 @@ def calibrate(
     """
     with single_blas_thread():
         return _calibrate(
-            model, measurements, method, noise, ratios, pitch, offsets, relations, options, verdict, reference
+            model,
+            measurements,
+            method,
+            noise,
+            ratios,
+            pitch,
+            offsets,
+            relations,
+            options,
+            verdict,
+            reference,
+            screw_pitch,
         )
 
 
@@ -150,6 +165,7 @@ def _calibrate(
     options: Any,
     verdict: VerdictOptions | None,
     reference: Result | None,
+    screw_pitch: bool = False,
 ) -> Result:
     methods = REGISTRY
     if method not in methods:
@@ -179,7 +195,7 @@ def _calibrate(
     if keeps:
         model, rels = _prepare_relations(model, rels, notes)
     vopts = verdict or VerdictOptions()
-    problem = Problem(model, measurements, noise or NoiseModel(), ratios, pitch, offsets, rels)
+    problem = Problem(model, measurements, noise or NoiseModel(), ratios, pitch, offsets, rels, screw_pitch=screw_pitch)
     q = model.joint_values(measurements.motor)
     lo, hi = model.ranges[:, 0], model.ranges[:, 1]
     margin = 0.25 * (hi - lo)  # far outside: a wrong unit, not a tight range

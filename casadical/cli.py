@@ -146,6 +146,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="calibrate the transmission's coupling terms (a decomposed screw's pitch, eq. 46)",
     )
     s.add_argument("--offsets", action="store_true", help="add joint-offset columns (eq. 2c)")
+    s.add_argument("--screw-pitch", action="store_true", help="calibrate the pitch of every screw joint")
     g = s.add_mutually_exclusive_group()
     g.add_argument("--samples", type=_POSES, default=100, metavar="N", help="random poses in the joint ranges")
     g.add_argument("--strategy", choices=["eq16"], help="the sample strategy of eq. 16")
@@ -164,6 +165,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--ratios", action="store_true", help="also calibrate the reduction ratios")
     s.add_argument("--pitch", action="store_true", help="also calibrate the transmission's coupling (screw pitch)")
     s.add_argument("--offsets", action="store_true", help="joint offsets where identifiable (free method)")
+    s.add_argument("--screw-pitch", action="store_true", help="also calibrate the pitch of every screw joint")
     s.add_argument(
         "--relations",
         choices=["declared", "none"],

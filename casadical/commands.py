@@ -250,6 +250,8 @@ def cmd_identify(args: argparse.Namespace) -> None:
     else:
         motor = sample_configurations(robot, args.samples, _rng(args.seed))
         has_o, source = None, f"{args.samples} random poses (seed {args.seed})"
+    if args.screw_pitch and "screw" not in robot.types:
+        raise CalibrationError(f"--screw-pitch: {args.robot} has no screw joint")
     if args.couplings_requested and not robot.couplings:
         raise CalibrationError(f"--pitch: {args.robot} has no transmission coupling (ball-screw pitch) to calibrate")
     noise = NoiseModel(args.noise_position, args.noise_orientation)
@@ -257,15 +259,24 @@ def cmd_identify(args: argparse.Namespace) -> None:
     if args.constrained:
         if not robot.relations:
             raise CalibrationError(f"--constrained: {args.robot} declares no relations")
-        cj = idf.constrained_jacobian(robot, motor, ratios=args.ratios, couplings=args.couplings_requested)
+        cj = idf.constrained_jacobian(
+            robot, motor, ratios=args.ratios, couplings=args.couplings_requested, pitches=args.screw_pitch
+        )
         A = cj.A
         params = [idf.Parameter(f"direction{k + 1}", "adjoint") for k in range(A.shape[1])]
         expected = cj.dimension
     else:
         A, params = idf.calibration_jacobian(
-            robot, motor, offsets=args.offsets, ratios=args.ratios, couplings=args.couplings_requested
+            robot,
+            motor,
+            offsets=args.offsets,
+            ratios=args.ratios,
+            couplings=args.couplings_requested,
+            pitches=args.screw_pitch,
         )
-        expected = idf.expected_rank(robot, ratios=args.ratios, couplings=args.couplings_requested)
+        expected = idf.expected_rank(
+            robot, ratios=args.ratios, couplings=args.couplings_requested, pitches=args.screw_pitch
+        )
     rep = idf.rank_report(weighted(A, poses, noise, has_o), params, motor.shape[0])
     notes = idf.degenerate_data_notes(robot, motor, A.shape[1], has_o)
     out = {
@@ -355,6 +366,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         offsets=args.offsets,
         relations=relations,
         options=options,
+        screw_pitch=args.screw_pitch,
     )
     written = res.ok or args.save_anyway
     if written:

@@ -56,11 +56,13 @@ class Structure:
     relations: tuple[Relation, ...]
     signs: tuple[float, ...]  # orientation of each direction relative to its group's first
     length_scale: float
+    free_pitch: tuple[bool, ...] = ()  # screw joints whose pitch is a variable (its value then 0 here)
 
     @staticmethod
-    def of(robot: Robot, relations: Sequence[Relation] | None = None) -> Structure:
+    def of(robot: Robot, relations: Sequence[Relation] | None = None, free_pitch: bool = False) -> Structure:
         """The structure of ``robot`` with its declared relations (or the ones given); a
-        relation stated twice (the same kind and joints) counts once."""
+        relation stated twice (the same kind and joints) counts once. ``free_pitch``: the
+        screw joints' pitches are variables (one structure for any pitch values)."""
         seen: set[tuple[str, frozenset[int]]] = set()
         rels_list = []
         for rel in robot.relations if relations is None else relations:
@@ -87,7 +89,9 @@ class Structure:
                 signs[i] = 1.0 if np.dot(robot.joints[i].direction, chord) >= 0 else -1.0
         scale = max(100.0, float(np.max(np.abs(robot.twists[:, :3]))))
         scale = float(10 ** np.round(np.log10(scale)))
-        return Structure(robot.types, tuple(j.pitch for j in robot.joints), rels, tuple(signs), scale)
+        free = tuple(free_pitch and t == "screw" for t in robot.types)
+        pitches = tuple(0.0 if f else j.pitch for f, j in zip(free, robot.joints))
+        return Structure(robot.types, pitches, rels, tuple(signs), scale, free)
 
 
 class ConstraintSet:
@@ -155,7 +159,9 @@ class ConstraintSet:
         self._line_point = line_point
         self.n_dir, self.n_point, self.n_moment = len(dir_groups), len(points), len(moment_roots)
         self._moment_index = {r: k for k, r in enumerate(moment_roots)}
-        self.n_x = 3 * (self.n_dir + self.n_point + self.n_moment)
+        self._pitch_of = {i: k for k, i in enumerate(i for i, f in enumerate(s.free_pitch) if f)}
+        self.n_pitch = len(self._pitch_of)
+        self.n_x = 3 * (self.n_dir + self.n_point + self.n_moment) + self.n_pitch
         self._rot = rot
         self._points = points
         for k, rel in enumerate(s.relations):
@@ -200,8 +206,13 @@ class ConstraintSet:
             if t == "prismatic":
                 cols.append(ca.vertcat(w, ca.SX.zeros(3)))
             else:
-                cols.append(ca.vertcat(self._line_moment(x, i) + self.structure.pitches[i] * w, w))
+                cols.append(ca.vertcat(self._line_moment(x, i) + self._pitch(x, i) * w, w))
         return ca.horzcat(*cols)
+
+    def _pitch(self, x: ca.SX, i: int) -> ca.SX | float:
+        if i in self._pitch_of:  # a free pitch: the last variables, mm/rad
+            return x[self.n_x - self.n_pitch + self._pitch_of[i]]
+        return self.structure.pitches[i]
 
     def constraints(self, x: ca.SX) -> tuple[ca.SX, list[str]]:
         """The rows ``h(x)`` and a label for each."""
@@ -242,6 +253,15 @@ class ConstraintSet:
         for i, t in enumerate(s.types):
             d = twists[i, 3:] if t != "prismatic" else twists[i, :3]
             dirs.append(d / np.linalg.norm(d))
+        # the pitch of each rotational joint: the structure's, or (free) the twist's own
+        pitch = [
+            float(twists[i, :3] @ twists[i, 3:] / (twists[i, 3:] @ twists[i, 3:]))
+            if i in self._pitch_of
+            else s.pitches[i]
+            for i in range(len(s.types))
+        ]
+        for i, k in self._pitch_of.items():
+            x[self.n_x - self.n_pitch + k] = pitch[i]
         for g in range(self.n_dir):
             members = [i for i in range(len(s.types)) if self._dir_of[i] == g]
             avg = sum(s.signs[i] * dirs[i] for i in members)
@@ -250,7 +270,7 @@ class ConstraintSet:
             A, b = np.zeros((3, 3)), np.zeros(3)
             for j in js:
                 w = dirs[j]
-                m = twists[j, :3] - s.pitches[j] * twists[j, 3:]
+                m = twists[j, :3] - pitch[j] * twists[j, 3:]
                 q = cross(twists[j, 3:], m) / np.dot(twists[j, 3:], twists[j, 3:])
                 P = np.eye(3) - np.outer(w, w)
                 A += P
@@ -259,7 +279,7 @@ class ConstraintSet:
             x[o : o + 3] = np.linalg.solve(A, b) / L
         for root, k in self._moment_index.items():
             w = twists[root, 3:]
-            m = twists[root, :3] - s.pitches[root] * w
+            m = twists[root, :3] - pitch[root] * w
             q = cross(w, m) / np.dot(w, w)  # the point of the line nearest the origin
             g = self._dir_of[root]
             d = s.signs[root] * x[3 * g : 3 * g + 3]

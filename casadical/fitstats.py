@@ -63,7 +63,9 @@ def predicted_cost(problem: Problem, robot: Robot, relations: tuple | None) -> f
     ``relations`` (None: the free set): a cheap estimate of the optimum near ``robot``."""
     r, J = free_jacobian(robot, problem)
     Q, R = np.linalg.qr(J)
-    fit = SetFit.of(R, model_set_basis(robot, relations, problem.ratios, problem.couplings, problem.hold))
+    fit = SetFit.of(
+        R, model_set_basis(robot, relations, problem.ratios, problem.couplings, problem.hold, problem.screw_pitch)
+    )
     return 0.5 * float(r @ r) - fit.predicted_decrease(Q.T @ r)
 
 
@@ -116,7 +118,7 @@ def relation_test(
     (``r``, ``J``: the method's residuals and Jacobian in the reduced form ``Q^T r``, ``R``)."""
     rels = tuple(problem.relations or ())
     m = problem.n_residuals
-    T_free = model_set_basis(free_fit.robot, None, problem.ratios, problem.couplings, problem.hold)
+    T_free = model_set_basis(free_fit.robot, None, problem.ratios, problem.couplings, problem.hold, problem.screw_pitch)
     p_free = SetFit.of(J, T_free).rank
     if p_free < T_free.shape[1] or m <= p_free:
         return None, float("nan"), "the data do not determine a free fit, so the relations cannot be tested"
@@ -148,5 +150,3 @@ def relation_test(
             rejected = [min(per, key=lambda k: per[k][2])]
     test = RelationTest(lr, q, p_f, float(chdtrc(q, lr)), per, rejected)
     return test, float(np.sqrt(s2)), ""
-
-

@@ -97,13 +97,14 @@ def _reference(problem: Problem, orientation: bool, n_ref: int) -> tuple[NDArray
         robot.ranges.tobytes(),
         problem.ratios,
         problem.couplings,
+        problem.screw_pitch,
         problem.noise,
         orientation,
         n_ref,
     )
     if key in _REFERENCE:
         return _REFERENCE[key]
-    names = coordinate_names(robot, problem.ratios, problem.couplings)
+    names = coordinate_names(robot, problem.ratios, problem.couplings, problem.screw_pitch)
     J_kind = _reference_jacobian(problem, orientation, n_ref)
     unobserved: list[str] = []
     if not orientation:
@@ -130,12 +131,19 @@ def _reference(problem: Problem, orientation: bool, n_ref: int) -> tuple[NDArray
 def gate(problem: Problem, keeps_relations: bool, reference_poses: int = REFERENCE_POSES) -> Gate:
     """Identifiability of the method's model set on these data, at the start model."""
     robot = problem.nominal
-    names = coordinate_names(robot, problem.ratios, problem.couplings)
+    names = coordinate_names(robot, problem.ratios, problem.couplings, problem.screw_pitch)
     n_ref = max(reference_poses, len(names))
     orientation = bool(problem.data.has_orientation.any())
     J_kind, unobserved = _reference(problem, orientation, n_ref)
     hold = frozenset(unobserved)
-    T = model_set_basis(robot, problem.relations if keeps_relations else None, problem.ratios, problem.couplings, hold)
+    T = model_set_basis(
+        robot,
+        problem.relations if keeps_relations else None,
+        problem.ratios,
+        problem.couplings,
+        hold,
+        problem.screw_pitch,
+    )
     J = np.linalg.qr(free_jacobian(robot, problem)[1])[1]
     expected = SetFit.of(J_kind, T).rank
     rank = SetFit.of(J, T).rank
@@ -152,5 +160,3 @@ def gate(problem: Problem, keeps_relations: bool, reference_poses: int = REFEREN
         d = problem.data
         notes += degenerate_data_notes(robot, d.motor, T.shape[1], d.has_orientation)
     return Gate(hold, unobserved, unidentified, rank, expected, notes)
-
-

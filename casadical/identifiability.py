@@ -39,7 +39,7 @@ from casadical.model import Robot
 RANK_TOLERANCE = 1e-9
 """Relative singular-value threshold of the scaled Jacobian."""
 
-ParameterKind = Literal["adjoint", "kernel", "tool", "offset", "ratio", "coupling"]
+ParameterKind = Literal["adjoint", "kernel", "tool", "offset", "ratio", "coupling", "pitch"]
 
 
 @dataclass(frozen=True)
@@ -58,6 +58,7 @@ def calibration_jacobian(
     offsets: bool = False,
     ratios: bool = False,
     couplings: bool = False,
+    pitches: bool = False,
 ) -> tuple[NDArray[np.float64], list[Parameter]]:
     """The calibration Jacobian of eq. 3 and 36 over a set of configurations.
 
@@ -99,6 +100,13 @@ def calibration_jacobian(
         for i, j in robot.couplings:
             cols.append((l[:, i] * motor[:, j, None]).reshape(-1))
             params.append(Parameter(f"coupling{i + 1},{j + 1}", "coupling", i))
+    if pitches:  # a screw's pitch: (w dh, 0) added to its twist, P_{i-1} (w, 0) q_i
+        q = robot.joint_values(motor)
+        for i, j in enumerate(robot.joints):
+            if j.type == "screw":
+                w0 = np.r_[j.direction, np.zeros(3)]
+                cols.append(((P[i] @ w0) * q[:, i, None]).reshape(-1))
+                params.append(Parameter(f"J{i + 1}.pitch", "pitch", i))
     if offsets:
         for i in range(robot.n):
             cols.append(l[:, i].reshape(-1))
@@ -206,12 +214,14 @@ def rank_report(
     return RankReport(parameters, rank, sv, kernel, ident, combos, observability_indices(s_id, n_poses))
 
 
-def expected_rank(robot: Robot, *, ratios: bool = False, couplings: bool = False) -> int:
-    """``4r + 2t + 6`` (a screw of fixed pitch counts as revolute), plus one per ratio and
-    per coupling when they are calibrated."""
+def expected_rank(robot: Robot, *, ratios: bool = False, couplings: bool = False, pitches: bool = False) -> int:
+    """``4r + 2t + 6`` (a screw of fixed pitch counts as revolute; with its pitch
+    calibrated it has 5, Wu et al.'s ``5h + 4r + 2t + 6``), plus one per ratio and per
+    coupling when they are calibrated."""
     r = sum(j.rotational for j in robot.joints)
     t = robot.n - r
-    return 4 * r + 2 * t + 6 + (robot.n if ratios else 0) + (len(robot.couplings) if couplings else 0)
+    h = sum(j.type == "screw" for j in robot.joints) if pitches else 0
+    return 4 * r + 2 * t + 6 + h + (robot.n if ratios else 0) + (len(robot.couplings) if couplings else 0)
 
 
 # ----------------------------------------------------------------- constrained models
@@ -261,6 +271,7 @@ def constrained_jacobian(
     ratios: bool = False,
     couplings: bool = False,
     relations: tuple | None = None,
+    pitches: bool = False,
 ) -> ConstrainedJacobian:
     """The calibration Jacobian restricted to the models that keep the declared relations.
 
@@ -269,7 +280,7 @@ def constrained_jacobian(
     error twist with respect to them is restricted to the null space of the constraint
     Jacobian. ``relations`` overrides the declared ones.
     """
-    structure = Structure.of(robot, relations)
+    structure = Structure.of(robot, relations, free_pitch=pitches)
     cs = constraint_set(structure)
     x0 = cs.x_from_twists(robot.twists)
     cps = robot.couplings

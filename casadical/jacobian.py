@@ -132,6 +132,8 @@ class StepBasis:
         Changes of the transmission's coupling terms (``robot.couplings`` order).
     offset : ndarray, shape (n, k)
         Joint offsets, absorbed into the geometry (the distal chain rotates about the axis).
+    pitch : ndarray, shape (n, k)
+        Changes of the screw joints' pitches (mm/rad): the twist gains ``(w dh, 0)``.
     names : list of str
     """
 
@@ -143,6 +145,11 @@ class StepBasis:
     coupling: NDArray[np.float64]
     offset: NDArray[np.float64]
     names: list[str]
+    pitch: NDArray[np.float64] | None = None
+
+    def __post_init__(self) -> None:
+        if self.pitch is None:
+            object.__setattr__(self, "pitch", np.zeros_like(self.offset))
 
     @property
     def k(self) -> int:
@@ -177,6 +184,7 @@ class StepBasis:
             self.coupling[:, keep],
             self.offset[:, keep],
             [self.names[c] for c in keep],
+            self.pitch[:, keep],
         )
 
     def combined(self, N: NDArray[np.float64]) -> StepBasis:
@@ -190,6 +198,7 @@ class StepBasis:
             self.coupling @ N,
             self.offset @ N,
             [f"combination{c + 1}" for c in range(N.shape[1])],
+            self.pitch @ N,
         )
 
     def adjoint_errors(self) -> NDArray[np.float64]:
@@ -201,20 +210,30 @@ class StepBasis:
 TOOL_NAMES = ("tool.vx", "tool.vy", "tool.vz", "tool.wx", "tool.wy", "tool.wz")
 
 
-def tail_columns(robot: Robot, ratios: bool, couplings: bool, offsets: tuple[int, ...]) -> list[tuple[str, int, str]]:
-    """The columns every basis ends with: tool (6), ratios, couplings, offsets, as
-    (kind, index, name)."""
+def tail_columns(
+    robot: Robot, ratios: bool, couplings: bool, offsets: tuple[int, ...], pitches: bool = False
+) -> list[tuple[str, int, str]]:
+    """The columns every basis ends with: tool (6), ratios, couplings, screw pitches,
+    offsets, as (kind, index, name)."""
     cols = [("tool", a, name) for a, name in enumerate(TOOL_NAMES)]
     if ratios:
         cols += [("ratio", i, f"ratio{i + 1}") for i in range(robot.n)]
     if couplings:
         cols += [("coupling", c, f"coupling{i + 1},{j + 1}") for c, (i, j) in enumerate(robot.couplings)]
+    if pitches:
+        cols += [("pitch", i, f"J{i + 1}.pitch") for i, t in enumerate(robot.types) if t == "screw"]
     return cols + [("offset", i, f"offset{i + 1}") for i in offsets]
 
 
 def fill_tail(basis: StepBasis, start: int, cols: list[tuple[str, int, str]]) -> None:
     """Write :func:`tail_columns` into a basis from column ``start`` on."""
-    target = {"tool": basis.tool, "ratio": basis.ratio, "coupling": basis.coupling, "offset": basis.offset}
+    target = {
+        "tool": basis.tool,
+        "ratio": basis.ratio,
+        "coupling": basis.coupling,
+        "offset": basis.offset,
+        "pitch": basis.pitch,
+    }
     for c, (kind, i, name) in enumerate(cols, start=start):
         target[kind][i, c] = 1.0
         basis.names[c] = name
@@ -250,13 +269,14 @@ def apply_step(robot: Robot, basis: StepBasis, delta: NDArray[np.float64]) -> Ro
         g = transform_from_twist(tw[i] * off[i])
         tw[i + 1 :] = tw[i + 1 :] @ adjoint_from_transform(g).T
         tool = g @ tool
+    pitches = np.array([j.pitch for j in robot.joints]) + basis.pitch @ delta
     for i, j in enumerate(robot.joints):  # remove rounding drift of the per-joint invariants
         if j.rotational:
             tw[i, 3:] /= np.linalg.norm(tw[i, 3:])
-            tw[i, :3] += (j.pitch - tw[i, :3] @ tw[i, 3:]) * tw[i, 3:]
+            tw[i, :3] += (pitches[i] - tw[i, :3] @ tw[i, 3:]) * tw[i, 3:]  # a pitch step lands here too
         else:
             tw[i, :3] /= np.linalg.norm(tw[i, :3])
-    return robot.with_twists(tw).replace(tool=tool, transmission=C)
+    return robot.with_twists(tw, pitches).replace(tool=tool, transmission=C)
 
 
 def weighted_jacobian(
@@ -276,6 +296,12 @@ def weighted_jacobian(
             q_rate[:, i] += data.motor[:, j, None] * row
         l = (P[:-1] @ robot.twists[:, None, :, None])[..., 0]  # (n, N, 6): P_{i-1} xi_i
         J += np.einsum("ina,nik->nak", l, q_rate)
+    if basis.pitch.any():
+        # a pitch step adds (w dh, 0) to the twist, which commutes with it: P_{i-1} (w, 0) q_i
+        q = robot.joint_values(data.motor)
+        w0 = np.concatenate([robot.twists[:, 3:], np.zeros((robot.n, 3))], 1)
+        lp = (P[:-1] @ w0[:, None, :, None])[..., 0]  # (n, N, 6)
+        J += np.einsum("nia,in,nk->iak", lp, q, basis.pitch)
     W = tool_point_weighting(poses, problem.noise)
     # exact derivative of log(R R_meas^T) under a left perturbation of R
     W[:, 3:, 3:] = so3_left_jacobian_inv(phi) / problem.noise.orientation_rad
@@ -288,7 +314,7 @@ def free_basis(robot: Robot, problem: Problem, offsets: tuple[int, ...] = ()) ->
     rot = np.array([j.rotational for j in robot.joints])
     u1, u2 = normals_of(np.array([j.direction for j in robot.joints]))
     n_joint = int(2 * robot.n + 2 * rot.sum())
-    tail = tail_columns(robot, problem.ratios, problem.couplings, offsets)
+    tail = tail_columns(robot, problem.ratios, problem.couplings, offsets, problem.screw_pitch)
     b = StepBasis.empty(robot, n_joint + len(tail), axis_points(robot))
     c = 0
     for i in range(robot.n):

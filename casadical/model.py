@@ -172,10 +172,12 @@ class Robot:
         """A copy with some fields changed (``dataclasses.replace``)."""
         return dataclasses.replace(self, **changes)
 
-    def with_twists(self, twists: ArrayLike) -> Robot:
-        """A copy with new joint twists (shape (n, 6)); types, ranges, pitches kept."""
+    def with_twists(self, twists: ArrayLike, pitches: ArrayLike | None = None) -> Robot:
+        """A copy with new joint twists (shape (n, 6)); types and ranges kept, and the
+        pitches too unless new ones (shape (n,)) are given."""
         t = np.asarray(twists, dtype=float)
-        joints = tuple(dataclasses.replace(j, twist=t[i].copy()) for i, j in enumerate(self.joints))
+        h = [j.pitch for j in self.joints] if pitches is None else [float(x) for x in np.asarray(pitches)]
+        joints = tuple(dataclasses.replace(j, twist=t[i].copy(), pitch=h[i]) for i, j in enumerate(self.joints))
         return self.replace(joints=joints)
 
 

@@ -34,7 +34,12 @@ from casadical.lie import (
 from casadical.model import Relation, Robot
 
 
-def coordinate_names(robot: Robot, ratios: bool, couplings: bool) -> list[str]:
+def screw_joints(robot: Robot) -> list[int]:
+    """The screw joints, whose pitch is a coordinate when it is calibrated."""
+    return [i for i, t in enumerate(robot.types) if t == "screw"]
+
+
+def coordinate_names(robot: Robot, ratios: bool, couplings: bool, pitches: bool = False) -> list[str]:
     """Names of the Adjoint-error coordinates, in :func:`~casadical.jacobian.free_basis`
     order."""
     names: list[str] = []
@@ -47,6 +52,8 @@ def coordinate_names(robot: Robot, ratios: bool, couplings: bool) -> list[str]:
         names += [f"ratio{i + 1}" for i in range(robot.n)]
     if couplings:
         names += [f"coupling{i + 1},{j + 1}" for i, j in robot.couplings]
+    if pitches:
+        names += [f"J{i + 1}.pitch" for i in screw_joints(robot)]
     return names
 
 
@@ -105,7 +112,23 @@ def twist_change_coordinates(robot: Robot, dtwists: NDArray[np.float64]) -> NDAr
     return np.concatenate([Mp @ dtwists[i] for i, Mp in enumerate(joint_maps(robot)[1])], axis=0)
 
 
-def basis_coordinates(robot: Robot, basis: StepBasis, ratios: bool, couplings: bool) -> NDArray[np.float64]:
+def split_pitch_changes(robot: Robot, dtwists: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Twist changes (n, 6, k) split into the part that moves the axes and the screw
+    joints' pitch changes (n_screw, k): a pitch change adds ``(w dh, 0)``."""
+    maps = joint_maps(robot)[0]
+    rest = dtwists.copy()
+    dh = []
+    for i in screw_joints(robot):
+        w0 = np.r_[robot.joints[i].direction, np.zeros(3)]
+        coef = np.linalg.lstsq(np.column_stack([maps[i], w0]), dtwists[i], rcond=None)[0]
+        dh.append(coef[-1])
+        rest[i] = dtwists[i] - np.outer(w0, coef[-1])
+    return rest, (np.array(dh) if dh else np.zeros((0, dtwists.shape[2])))
+
+
+def basis_coordinates(
+    robot: Robot, basis: StepBasis, ratios: bool, couplings: bool, pitches: bool = False
+) -> NDArray[np.float64]:
     """Adjoint-error coordinates (k, basis.k) of each column of a step basis: the first-
     order change of the robot that a unit step of the column makes (an offset turns the
     distal joints and the tool about its axis)."""
@@ -123,18 +146,22 @@ def basis_coordinates(robot: Robot, basis: StepBasis, ratios: bool, couplings: b
         out.append(basis.ratio)
     if couplings:
         out.append(basis.coupling)
+    if pitches:
+        out.append(basis.pitch[screw_joints(robot)])
     return np.concatenate(out, axis=0)
 
 
-def held_basis(robot: Robot, basis: StepBasis, hold: frozenset[str], ratios: bool, couplings: bool) -> StepBasis:
+def held_basis(
+    robot: Robot, basis: StepBasis, hold: frozenset[str], ratios: bool, couplings: bool, pitches: bool = False
+) -> StepBasis:
     """The part of a step basis that leaves the coordinates named in ``hold`` unchanged
     (to first order): its columns without them where that suffices, combinations of its
     columns otherwise (a constrained basis' offsets also turn the tool)."""
     if not hold:
         return basis
-    names = coordinate_names(robot, ratios, couplings)
+    names = coordinate_names(robot, ratios, couplings, pitches)
     rows = [i for i, nm in enumerate(names) if nm in hold]
-    M = basis_coordinates(robot, basis, ratios, couplings)[rows]
+    M = basis_coordinates(robot, basis, ratios, couplings, pitches)[rows]
     own = np.array([nm in hold for nm in basis.names])
     scale = np.abs(M).max(initial=0.0)
     if not np.any(np.abs(M[:, ~own]) > 1e-12 * max(scale, 1e-300)):
@@ -158,17 +185,21 @@ def restore_held(robot: Robot, start: Robot, hold: frozenset[str]) -> Robot:
     return robot.replace(tool=tool)
 
 
-def coordinates_of(robot: Robot, other: Robot, ratios: bool = False, couplings: bool = False) -> NDArray[np.float64]:
+def coordinates_of(
+    robot: Robot, other: Robot, ratios: bool = False, couplings: bool = False, pitches: bool = False
+) -> NDArray[np.float64]:
     """First-order Adjoint-error coordinates of ``other`` relative to ``robot`` (same
     structure): what a parameter error "true minus estimate" is, in the coordinates of a
     result's covariance."""
-    dtw = (other.twists - robot.twists)[:, :, None]
+    dtw, dh = split_pitch_changes(robot, (other.twists - robot.twists)[:, :, None])
     out = [twist_change_coordinates(robot, dtw)[:, 0]]
     out.append(twist_from_transform(other.tool @ invert_transform(robot.tool)))
     if ratios:
         out.append(other.ratios - robot.ratios)
     if couplings:
         out.append(np.array([other.transmission[i, j] - robot.transmission[i, j] for i, j in robot.couplings]))
+    if pitches:
+        out.append(dh[:, 0])
     return np.concatenate(out)
 
 
@@ -179,10 +210,11 @@ def _orthonormal(A: NDArray[np.float64], tol: float = 1e-9) -> NDArray[np.float6
     return U[:, s > tol * max(s[0], 1e-300)] if s.size else A[:, :0]
 
 
-def relation_tangent(robot: Robot, relations: Sequence[Relation]) -> NDArray[np.float64]:
-    """Orthonormal basis (kj, d) of the joint-geometry changes that keep ``relations``
-    to first order, at a robot that keeps them."""
-    structure = Structure.of(robot, tuple(relations))
+def relation_tangent(robot: Robot, relations: Sequence[Relation], pitches: bool = False) -> NDArray[np.float64]:
+    """Orthonormal basis (kj [+ n_screw], d) of the joint-geometry changes (and, with
+    ``pitches``, the screw pitches' changes, in the last rows) that keep ``relations`` to
+    first order, at a robot that keeps them."""
+    structure = Structure.of(robot, tuple(relations), free_pitch=pitches)
     cs = constraint_set(structure)
     f = constraint_functions(structure)
     x0 = cs.x_from_twists(robot.twists)
@@ -194,7 +226,10 @@ def relation_tangent(robot: Robot, relations: Sequence[Relation]) -> NDArray[np.
             _, s, Vt = np.linalg.svd(Jh)
             null = Vt[int(np.sum(s > 1e-9 * max(1.0, s[0]))) :].T
     dtw = (Jtw @ null).reshape(robot.n, 6, -1)
-    return _orthonormal(twist_change_coordinates(robot, dtw))
+    if not pitches:
+        return _orthonormal(twist_change_coordinates(robot, dtw))
+    rest, dh = split_pitch_changes(robot, dtw)
+    return _orthonormal(np.concatenate([twist_change_coordinates(robot, rest), dh], axis=0))
 
 
 def model_set_basis(
@@ -203,6 +238,7 @@ def model_set_basis(
     ratios: bool,
     couplings: bool,
     hold: frozenset[str] = frozenset(),
+    pitches: bool = False,
 ) -> NDArray[np.float64]:
     """Basis (k, d) of a method's model set at ``robot`` in Adjoint-error coordinates.
 
@@ -210,16 +246,21 @@ def model_set_basis(
     space with tool, ratios and couplings free. Coordinates named in ``hold`` are zero on
     the set (held at their start values).
     """
-    names = coordinate_names(robot, ratios, couplings)
+    names = coordinate_names(robot, ratios, couplings, pitches)
     k = len(names)
-    kj = k - 6 - (robot.n if ratios else 0) - (len(robot.couplings) if couplings else 0)
+    n_pitch = len(screw_joints(robot)) if pitches else 0
+    kj = k - 6 - (robot.n if ratios else 0) - (len(robot.couplings) if couplings else 0) - n_pitch
     if relations is None:
         T = np.eye(k)
     else:
-        Tj = relation_tangent(robot, relations)
-        T = np.zeros((k, Tj.shape[1] + k - kj))
-        T[:kj, : Tj.shape[1]] = Tj
-        T[kj:, Tj.shape[1] :] = np.eye(k - kj)
+        # joint block and (last) pitch rows move with the relations; tool, ratios and
+        # couplings are free
+        Tg = relation_tangent(robot, relations, pitches)
+        d, free = Tg.shape[1], k - kj - n_pitch
+        T = np.zeros((k, d + free))
+        T[:kj, :d] = Tg[:kj]
+        T[k - n_pitch :, :d] = Tg[kj:]
+        T[kj : k - n_pitch, d:] = np.eye(free)
     held = [i for i, nm in enumerate(names) if nm in hold]
     if held:
         # the part of the set on which the held coordinates stay zero

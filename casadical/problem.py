@@ -44,6 +44,8 @@ class Problem:
         Calibrate joint offsets where they are identifiable beside the other parameters.
     relations : tuple of Relation
         The relations a constrained method keeps; by default the nominal model's.
+    screw_pitch : bool
+        Calibrate the pitch of every screw joint (a coordinate of its own, ``Ji.pitch``).
     hold : frozenset of str
         Parameters (Adjoint-error coordinate names, such as ``"tool.wx"``) held at their
         start values: the ones the kind of measurement cannot see.
@@ -57,6 +59,7 @@ class Problem:
     offsets: bool = False
     relations: tuple[Relation, ...] | None = None
     hold: frozenset[str] = frozenset()
+    screw_pitch: bool = False
 
     def __post_init__(self) -> None:
         if self.data.n_joints != self.nominal.n:
@@ -67,6 +70,8 @@ class Problem:
             raise CalibrationError("noise: both standard deviations must be > 0 to weigh the residuals")
         if self.couplings and not self.nominal.couplings:
             raise CalibrationError("couplings (pitch): the model's transmission has no coupling term to calibrate")
+        if self.screw_pitch and "screw" not in self.nominal.types:
+            raise CalibrationError("screw pitch: the model has no screw joint")
         if self.relations is None:
             object.__setattr__(self, "relations", self.nominal.relations)
 

@@ -114,8 +114,10 @@ def assess(
     r, J = free_jacobian(robot, problem)
     Q, R = np.linalg.qr(J)  # every test below needs only R and Q^T r
     rq = Q.T @ r
-    names = coordinate_names(robot, problem.ratios, problem.couplings)
-    T = model_set_basis(robot, rels if keeps_relations else None, problem.ratios, problem.couplings, problem.hold)
+    names = coordinate_names(robot, problem.ratios, problem.couplings, problem.screw_pitch)
+    T = model_set_basis(
+        robot, rels if keeps_relations else None, problem.ratios, problem.couplings, problem.hold, problem.screw_pitch
+    )
     fit = SetFit.of(R, T)
     m = problem.n_residuals
     chi2 = float(r @ r)

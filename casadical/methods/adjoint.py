@@ -98,7 +98,7 @@ def levenberg_marquardt(
     model (the projection method projects it).
     """
     def held_basis(r: Robot) -> StepBasis:
-        return held_basis_(r, basis_at(r), problem.hold, problem.ratios, problem.couplings)
+        return held_basis_(r, basis_at(r), problem.hold, problem.ratios, problem.couplings, problem.screw_pitch)
 
     robot = problem.nominal if after_step is None else after_step(problem.nominal)
     basis = held_basis(robot)

@@ -95,7 +95,7 @@ def _compose(robot: Robot, problem: Problem, offsets: tuple[int, ...]) -> StepBa
         if j.rotational and i not in in_pos:
             for a, e in enumerate(np.eye(3)):
                 cols.append(("trans", [i], e, f"J{i + 1}.trans_{'xyz'[a]}"))
-    tail = tail_columns(robot, problem.ratios, problem.couplings, offsets)
+    tail = tail_columns(robot, problem.ratios, problem.couplings, offsets, problem.screw_pitch)
     b = StepBasis.empty(robot, len(cols) + len(tail), pivot)
     for c, (kind, members, u, name) in enumerate(cols):
         for m in members:
@@ -108,7 +108,13 @@ def _compose(robot: Robot, problem: Problem, offsets: tuple[int, ...]) -> StepBa
 def _weighted_rank(robot: Robot, problem: Problem, basis: StepBasis, motor: np.ndarray) -> int:
     """Rank of the basis' weighted Jacobian on noise-free poses of ``robot`` itself."""
     probe = Problem(
-        robot, simulate(robot, motor), problem.noise, problem.ratios, problem.couplings, relations=problem.relations
+        robot,
+        simulate(robot, motor),
+        problem.noise,
+        problem.ratios,
+        problem.couplings,
+        relations=problem.relations,
+        screw_pitch=problem.screw_pitch,
     )
     _, J = weighted_jacobian(robot, probe, basis)
     d = np.linalg.norm(J, axis=0)
@@ -151,7 +157,7 @@ def _check(robot: Robot, problem: Problem) -> tuple[int, ...]:
             kept.append(i)
             rank = r
     need = constrained_jacobian(
-        robot, motor, ratios=problem.ratios, couplings=problem.couplings, relations=rels
+        robot, motor, ratios=problem.ratios, couplings=problem.couplings, relations=rels, pitches=problem.screw_pitch
     ).dimension
     if rank < need:
         culprit = _culprit(robot, problem, motor)
@@ -174,7 +180,12 @@ def _culprit(robot: Robot, problem: Problem, motor: np.ndarray) -> Relation | No
         offsets = tuple(sorted({min(x.joints) for x in rest.relations if x.kind == "perpendicular"}))
         rank = _weighted_rank(robot, rest, _compose(robot, rest, offsets), motor)
         need = constrained_jacobian(
-            robot, motor, ratios=problem.ratios, couplings=problem.couplings, relations=rest.relations
+            robot,
+            motor,
+            ratios=problem.ratios,
+            couplings=problem.couplings,
+            relations=rest.relations,
+            pitches=problem.screw_pitch,
         ).dimension
         if rank >= need:
             return r

@@ -241,7 +241,11 @@ class ExplicitSolver:
             o += self.n
         for k, (i, j) in enumerate(self.couplings):
             C[i, j] *= z[o + k]
-        return nominal.with_twists(tw).replace(tool=transform_from_twist(eta) @ nominal.tool, transmission=C)
+        pitches = [
+            float(tw[i, :3] @ tw[i, 3:]) if free else j.pitch
+            for i, (free, j) in enumerate(zip(self.structure.free_pitch or [False] * self.n, nominal.joints))
+        ]
+        return nominal.with_twists(tw, pitches).replace(tool=transform_from_twist(eta) @ nominal.tool, transmission=C)
 
     def variable_names(self) -> list[str]:
         """A name for each decision variable."""
@@ -249,6 +253,7 @@ class ExplicitSolver:
         names = [f"direction{g + 1}.{a}" for g in range(cs.n_dir) for a in "xyz"]
         names += [f"point{p + 1}.{a}" for p in range(cs.n_point) for a in "xyz"]
         names += [f"moment{k + 1}.{a}" for k in range(cs.n_moment) for a in "xyz"]
+        names += [f"J{i + 1}.pitch" for i, free in enumerate(self.structure.free_pitch) if free]
         names += [f"tool.{a}" for a in ("vx", "vy", "vz", "wx", "wy", "wz")]
         if self.ratios:
             names += [f"ratio{i + 1}/nominal" for i in range(self.n)]
@@ -443,7 +448,7 @@ _LOCK = threading.Lock()
 def solver_for(problem: Problem, options: ExplicitOptions | None = None) -> ExplicitSolver:
     """The cached solver for a problem's structure (built on first use)."""
     opts = options or ExplicitOptions()
-    structure = Structure.of(problem.nominal, problem.relations)
+    structure = Structure.of(problem.nominal, problem.relations, free_pitch=problem.screw_pitch)
     couplings = problem.nominal.couplings if problem.couplings else ()
     key = (structure, problem.data.n_poses, problem.ratios, couplings, opts)
     with _LOCK:

@@ -48,7 +48,9 @@ def solve(problem: Problem, options: ProjectionOptions | None = None) -> Solutio
     rels = problem.relations
 
     def evaluate(robot):
-        basis = held_basis(robot, free_basis(robot, problem), problem.hold, problem.ratios, problem.couplings)
+        basis = held_basis(
+            robot, free_basis(robot, problem), problem.hold, problem.ratios, problem.couplings, problem.screw_pitch
+        )
         r, J = weighted_jacobian(robot, problem, basis)
         return robot, basis, r, J, 0.5 * float(r @ r)
 
