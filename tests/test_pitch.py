@@ -86,3 +86,6 @@ def test_both_descriptions_of_the_scara_screw_calibrate_to_one_model() -> None:
     assert pose_errors(coupled.robot, screw.robot, verify).max() < 1e-6
     r4 = screw.robot.transmission[3, 3]
     assert screw.robot.joints[3].pitch * r4 == pytest.approx(coupled.robot.transmission[2, 3], rel=1e-6)
+    # the paper's constrained basis takes the free pitch as well, and finds the same optimum
+    basis = calibrate(_as_screw(nom), data, "constrained", ratios=True, screw_pitch=True)
+    assert basis.verdict == "ok" and basis.cost_final == pytest.approx(screw.cost_final, rel=1e-8)
