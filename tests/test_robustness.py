@@ -347,7 +347,7 @@ def test_a_corrupt_cached_library_is_rebuilt(tmp_path) -> None:
 
 
 def test_the_compile_cache_key_names_the_compiler_and_platform() -> None:
-    from casadical.methods.explicit import _compiler_identity
+    from casadical.methods.compiled import _compiler_identity
 
     ident = _compiler_identity(os.environ.get("CC", "gcc"))
     assert b"-O1" in ident and sys.platform.encode() in ident

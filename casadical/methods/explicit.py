@@ -24,22 +24,14 @@ passed as parameters.
 
 from __future__ import annotations
 
-import logging
-import os
-import platform
-import shutil
 import signal
 import subprocess
-import sys
-import tempfile
 import threading
 import time
 import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
-from functools import lru_cache
-from pathlib import Path
 
 import casadi as ca
 import numpy as np
@@ -49,6 +41,7 @@ from casadical import symbolic
 from casadical.constraints import Structure, constrained_twists, constraint_functions, constraint_set
 from casadical.errors import CalibrationError
 from casadical.lie import transform_from_twist
+from casadical.methods.compiled import compiled, compiler_available
 from casadical.model import Relation, Robot
 from casadical.problem import Problem
 from casadical.result import Solution
@@ -71,10 +64,6 @@ class ExplicitOptions:
     max_iterations: int = 200
     tolerance: float = 1e-10
     compile: bool | None = None
-
-
-def _compiler_available() -> bool:
-    return os.environ.get("CASADICAL_NO_COMPILE") is None and shutil.which(os.environ.get("CC", "gcc")) is not None
 
 
 def _exp_unit(xi: ca.SX, q: ca.SX, rotational: bool) -> ca.SX:
@@ -164,10 +153,10 @@ class ExplicitSolver:
             ca.Function("pose_grad", [z, pg, d], [0.5 * ca.sumsqr(r), ca.gradient(0.5 * ca.sumsqr(r), z)]),
             ca.Function("pose_hess", [z, pg, d], [ca.triu(J.T @ J)]),
         ]
-        compile_ = _compiler_available() if options.compile is None else options.compile
+        compile_ = compiler_available() if options.compile is None else options.compile
         if compile_:
             try:
-                pose_fns = _compiled(pose_fns)
+                pose_fns = compiled(pose_fns)
             except (OSError, subprocess.CalledProcessError) as err:  # a broken compiler: stay correct, run slower
                 warnings.warn(f"explicit method: compiling failed ({err}); using pure CasADi", stacklevel=2)
                 compile_ = False
@@ -360,85 +349,6 @@ def _noting_interrupts() -> Iterator[list[bool]]:
         yield hit
     finally:
         signal.signal(signal.SIGINT, previous)
-
-
-def _cache_dir() -> Path:
-    root = os.environ.get("CASADICAL_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "casadical")
-    d = Path(root)
-    d.mkdir(parents=True, exist_ok=True)
-    return d
-
-
-_FLAGS = ("-O1", "-fPIC", "-shared")
-"""Compiler flags: -O1 halves the Hessian's time against -O0 at a few seconds' compile."""
-
-LOG = logging.getLogger("casadical")
-
-
-@lru_cache(maxsize=4)
-def _compiler_identity(cc: str) -> bytes:
-    """What the cache key needs to know of the compiler: its own version text."""
-    try:
-        out = subprocess.run([cc, "--version"], capture_output=True, check=True, timeout=30).stdout
-    except (OSError, subprocess.SubprocessError):
-        out = b"unknown"
-    return out + " ".join(_FLAGS).encode() + f"{sys.platform} {platform.machine()}".encode()
-
-
-def _build(source: Path, lib: Path, cc: str) -> None:
-    """Compile ``source`` into ``lib`` through a uniquely named temporary file and an atomic
-    rename, so that concurrent builders (threads, processes, hosts sharing a cache) never
-    load a half-written library."""
-    fd, part = tempfile.mkstemp(prefix=f".{lib.stem}.", suffix=".part", dir=lib.parent)
-    os.close(fd)
-    try:
-        subprocess.run([cc, *_FLAGS, str(source), "-o", part, "-lm"], check=True, capture_output=True)
-        os.replace(part, lib)
-    finally:
-        Path(part).unlink(missing_ok=True)
-
-
-def _build_logged(source: Path, lib: Path, cc: str) -> None:
-    t0 = time.perf_counter()
-    LOG.info("compiling the explicit solver for this robot structure (once per machine, a few seconds)")
-    _build(source, lib, cc)
-    LOG.info("compiled in %.1f s into %s", time.perf_counter() - t0, lib)
-
-
-def _compiled(functions: list[ca.Function]) -> list[ca.Function]:
-    """The functions as C, compiled once into a shared library and loaded back.
-
-    The library is cached on disk (``CASADICAL_CACHE`` or ``~/.cache/casadical``) under a
-    hash of its C source, the CasADi version, the compiler's version, the flags and the
-    platform, so a structure is compiled once per machine, not per process. A library that
-    does not load is rebuilt once; if it still does not, the caller falls back to pure
-    CasADi.
-    """
-    import hashlib
-
-    cc = os.environ.get("CC", "gcc")
-    with tempfile.TemporaryDirectory() as tmp:
-        cg = ca.CodeGenerator("casadical_pose.c", {"with_header": False})
-        for fn in functions:
-            cg.add(fn)
-        # the cost's reverse derivative, which IPOPT's interface builds the Lagrangian's
-        # gradient from (CasADi finds it in the library by its name, adj1_<name>)
-        cg.add(functions[0].reverse(1))
-        cg.generate(tmp + os.sep)
-        source = Path(tmp, "casadical_pose.c")
-        key = source.read_bytes() + ca.__version__.encode() + _compiler_identity(cc)
-        lib = _cache_dir() / f"pose_{hashlib.sha256(key).hexdigest()[:20]}.so"
-        if not lib.exists():
-            _build_logged(source, lib, cc)
-        try:
-            return [ca.external(fn.name(), str(lib)) for fn in functions]  # adj1_* is found by name
-        except RuntimeError:  # a corrupt or foreign library: build it again, once
-            lib.unlink(missing_ok=True)
-            _build_logged(source, lib, cc)
-        try:
-            return [ca.external(fn.name(), str(lib)) for fn in functions]
-        except RuntimeError as err:
-            raise OSError(f"the compiled library {lib} does not load: {err}") from None
 
 
 _CACHE: dict[tuple, ExplicitSolver] = {}
