@@ -156,9 +156,7 @@ def _check(robot: Robot, problem: Problem) -> tuple[int, ...]:
         if r > rank:
             kept.append(i)
             rank = r
-    need = constrained_jacobian(
-        robot, motor, ratios=problem.ratios, couplings=problem.couplings, relations=rels, pitches=problem.screw_pitch
-    ).dimension
+    need = _needed(robot, problem, motor)
     if rank < need:
         culprit = _culprit(robot, problem, motor)
         which = f"relation {culprit.label()}" if culprit else "the relations " + ", ".join(r.label() for r in rels)
@@ -179,17 +177,21 @@ def _culprit(robot: Robot, problem: Problem, motor: np.ndarray) -> Relation | No
         rest = problem.replace(relations=tuple(x for x in rels if x is not r))
         offsets = tuple(sorted({min(x.joints) for x in rest.relations if x.kind == "perpendicular"}))
         rank = _weighted_rank(robot, rest, _compose(robot, rest, offsets), motor)
-        need = constrained_jacobian(
-            robot,
-            motor,
-            ratios=problem.ratios,
-            couplings=problem.couplings,
-            relations=rest.relations,
-            pitches=problem.screw_pitch,
-        ).dimension
-        if rank >= need:
+        if rank >= _needed(robot, rest, motor):
             return r
     return None
+
+
+def _needed(robot: Robot, problem: Problem, motor: np.ndarray) -> int:
+    """The directions that keep the problem's relations: the count a basis must reach."""
+    return constrained_jacobian(
+        robot,
+        motor,
+        ratios=problem.ratios,
+        couplings=problem.couplings,
+        relations=tuple(problem.relations or ()),
+        pitches=problem.screw_pitch,
+    ).dimension
 
 
 _OFFSET_CACHE: dict[tuple, tuple[int, ...]] = {}
