@@ -13,15 +13,18 @@ import numpy as np
 from casadical.constraints import project_onto_relations
 from casadical.errors import CalibrationError
 from casadical.fitstats import predicted_cost
+from casadical.frames import Framed, in_base_frame
 from casadical.gate import gate
+from casadical.lie import rotvec_from_rotation
 from casadical.measurements import Measurements, NoiseModel
 from casadical.methods import KEEPS_RELATIONS, REGISTRY, free
 from casadical.methods.adjoint import Options
 from casadical.model import Relation, Robot
 from casadical.modelset import independent_relations
-from casadical.problem import Problem, cost
+from casadical.problem import Problem, cost, weighted_residuals
 from casadical.relations import relation_errors, validate_relations
 from casadical.result import Result, Solution
+from casadical.robust import loss_derivative, row_weights
 from casadical.threads import single_blas_thread
 from casadical.verdict import VerdictOptions, assess, refused
 
@@ -86,6 +89,9 @@ def calibrate(
     verdict: VerdictOptions | None = None,
     reference: Result | None = None,
     screw_pitch: bool = False,
+    register: bool = False,
+    loss: str = "linear",
+    loss_scale: float = 3.0,
 ) -> Result:
     """Calibrate ``model`` against ``measurements``, and say whether to trust the answer.
 
@@ -121,6 +127,18 @@ def calibrate(
         The free method's result on the same data and noise (a study has it already): the
         relation test uses it instead of fitting the free model again. It is checked to be
         a free fit of these data.
+    register : bool
+        First register the measurement frame to the model (closed form, see
+        :mod:`casadical.frames`) and return the calibrated model in that base frame, with
+        the registration in ``robot.base``. Off by default: the measurements are taken to
+        be in the model's own ``base`` frame (as simulated data are); the command line
+        registers unless ``--no-register``.
+    loss : {"linear", "huber", "soft_l1", "cauchy", "arctan"}
+        Robust loss (scipy.optimize.least_squares' names), by iteratively reweighted
+        least squares around the method; ``result.downweighted`` lists the rows it
+        down-weights.
+    loss_scale : float
+        The loss' scale ``C`` in units of the stated noise (default 3).
 
     Returns
     -------
@@ -136,21 +154,98 @@ def calibrate(
         For bad input: an unknown method, data that do not fit the model, relations that
         contradict each other, a method that cannot keep the relations.
     """
+    if method not in REGISTRY:
+        raise CalibrationError(f"method: unknown method {method!r} (expected one of: {', '.join(REGISTRY)})")
+    if not isinstance(model, Robot):
+        raise CalibrationError(f"model: expected a Robot, got {type(model).__name__}")
+    if not isinstance(measurements, Measurements):
+        raise CalibrationError(f"measurements: expected Measurements, got {type(measurements).__name__}")
+    if measurements.n_poses < 1:
+        raise CalibrationError("measurements: no poses")
+    for name, arr in (
+        ("motor", measurements.motor),
+        ("position", measurements.position),
+        ("rotation", measurements.rotation),
+    ):
+        if not np.all(np.isfinite(arr)):
+            raise CalibrationError(f"measurements.{name}: contains NaN or inf")
+    loss_derivative(loss)  # an unknown loss is bad input, before any work
     with single_blas_thread():
-        return _calibrate(
-            model,
-            measurements,
-            method,
-            noise,
-            ratios,
-            pitch,
-            offsets,
-            relations,
-            options,
-            verdict,
-            reference,
-            screw_pitch,
+        framed = in_base_frame(model, measurements, register)
+        if reference is not None and isinstance(reference, Result):
+            reference = dataclasses.replace(reference, robot=reference.robot.replace(base=np.eye(4)))
+
+        def run(start: Robot, weights: np.ndarray | None) -> Result:
+            return _calibrate(
+                start,
+                framed.data,
+                method,
+                noise,
+                ratios,
+                pitch,
+                offsets,
+                relations,
+                options,
+                verdict,
+                reference if weights is None else None,
+                screw_pitch,
+                framed.held,
+                weights,
+            )
+
+        result = run(framed.robot, None)
+        notes: list[str] = []
+        if register:
+            notes.append(_registration_note(framed.base))
+        downweighted: list[int] = []
+        if loss != "linear" and result.verdict != "unidentifiable":
+            result, downweighted, rounds = _reweighted(result, framed, run, noise or NoiseModel(), loss, loss_scale)
+            notes.append(
+                f"robust loss {loss} (scale {loss_scale:g} sigma) by {rounds} reweighting rounds; "
+                + (f"rows {', '.join(map(str, downweighted))} down-weighted" if downweighted else "none down-weighted")
+            )
+        return dataclasses.replace(
+            result,
+            robot=framed.calibrated(result.robot),
+            notes=notes + list(result.notes),
+            downweighted=downweighted,
+            loss=loss,
         )
+
+
+def _registration_note(base: np.ndarray) -> str:
+    angle = float(np.degrees(np.linalg.norm(rotvec_from_rotation(base[:3, :3]))))
+    return (
+        f"registered the measurement frame: the robot's base is {np.linalg.norm(base[:3, 3]):.1f} mm from its "
+        f"origin, turned {angle:.1f} deg ([base] in the calibrated model)"
+    )
+
+
+_DOWNWEIGHTED = 0.5
+"""A row whose final IRLS weight is below this counts as down-weighted."""
+
+
+def _reweighted(first: Result, framed: Framed, run: Any, noise: NoiseModel, loss: str, scale: float):
+    """Iteratively reweighted least squares from the linear fit: the robust fit, the rows it
+    down-weights, and the number of rounds."""
+    data = framed.data
+    components = 3 + 3 * data.has_orientation.astype(int)
+    result, weights, rounds = first, None, 0
+    while rounds < 50:
+        rounds += 1
+        r, _ = weighted_residuals(result.robot, data, noise)
+        new = row_weights(r, components, loss, scale)
+        if weights is not None and np.max(np.abs(new - weights)) < 1e-4:
+            break
+        weights = new
+        result = run(result.robot, weights)
+        if result.verdict == "unidentifiable":
+            break
+    result = dataclasses.replace(
+        result, cost_initial=first.cost_initial, iterations=first.iterations + result.iterations
+    )
+    down = [int(i) for i in np.flatnonzero(weights < _DOWNWEIGHTED)] if weights is not None else []
+    return result, down, rounds
 
 
 def _calibrate(
@@ -166,23 +261,10 @@ def _calibrate(
     verdict: VerdictOptions | None,
     reference: Result | None,
     screw_pitch: bool = False,
+    hold: frozenset[str] = frozenset(),
+    weights: np.ndarray | None = None,
 ) -> Result:
     methods = REGISTRY
-    if method not in methods:
-        raise CalibrationError(f"method: unknown method {method!r} (expected one of: {', '.join(methods)})")
-    if not isinstance(model, Robot):
-        raise CalibrationError(f"model: expected a Robot, got {type(model).__name__}")
-    if not isinstance(measurements, Measurements):
-        raise CalibrationError(f"measurements: expected Measurements, got {type(measurements).__name__}")
-    if measurements.n_poses < 1:
-        raise CalibrationError("measurements: no poses")
-    for name, arr in (
-        ("motor", measurements.motor),
-        ("position", measurements.position),
-        ("rotation", measurements.rotation),
-    ):
-        if not np.all(np.isfinite(arr)):
-            raise CalibrationError(f"measurements.{name}: contains NaN or inf")
     if offsets and method != "free":
         raise CalibrationError(f"offsets: only the free method calibrates joint offsets, not {method!r}")
     rels = tuple(model.relations if relations is None else relations)
@@ -195,7 +277,18 @@ def _calibrate(
     if keeps:
         model, rels = _prepare_relations(model, rels, notes)
     vopts = verdict or VerdictOptions()
-    problem = Problem(model, measurements, noise or NoiseModel(), ratios, pitch, offsets, rels, screw_pitch=screw_pitch)
+    problem = Problem(
+        model,
+        measurements,
+        noise or NoiseModel(),
+        ratios,
+        pitch,
+        offsets,
+        rels,
+        hold=hold,
+        screw_pitch=screw_pitch,
+        weights=weights,
+    )
     q = model.joint_values(measurements.motor)
     lo, hi = model.ranges[:, 0], model.ranges[:, 1]
     margin = 0.25 * (hi - lo)  # far outside: a wrong unit, not a tight range

@@ -135,8 +135,10 @@ class ConstraintSet:
         # joints whose axis is the line through two group points: no direction of their own
         self._through = {j: (ps[0], ps[1]) for j, ps in point_sets.items() if len(ps) == 2}
         for j in self._through:
-            if any(uf_dir.find(i) == uf_dir.find(j) for i in range(n) if i != j) or uf_line.find(j) != j or any(
-                uf_line.find(i) == j for i in range(n) if i != j
+            if (
+                any(uf_dir.find(i) == uf_dir.find(j) for i in range(n) if i != j)
+                or uf_line.find(j) != j
+                or any(uf_line.find(i) == j for i in range(n) if i != j)
             ):
                 raise CalibrationError(
                     f"joint {j + 1} is in two concurrent groups and also parallel or coaxial to another axis: "

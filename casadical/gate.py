@@ -3,6 +3,7 @@ model, and which directions can no data of this kind see?"""
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -11,7 +12,7 @@ from numpy.typing import NDArray
 from casadical.fitstats import SetFit, free_jacobian
 from casadical.identifiability import degenerate_data_notes
 from casadical.lie import adjoint_from_transform, transform_from_twist
-from casadical.measurements import Measurements, sample_configurations
+from casadical.measurements import sample_configurations, simulate
 from casadical.model import Robot
 from casadical.modelset import coordinate_names, model_set_basis
 from casadical.problem import Problem
@@ -61,10 +62,10 @@ def _reference_jacobian(problem: Problem, orientation: bool, n: int, generic: bo
     robot = _generic(problem.nominal) if generic else problem.nominal
     problem = problem.replace(nominal=robot)
     motor = sample_configurations(robot, n, np.random.default_rng(20261214))
-    ref = Measurements.from_poses(motor, robot.forward_kinematics(motor))
+    ref = simulate(robot, motor, targets=problem.data.target_names if problem.data.uses_targets else ())
     if not orientation:
-        ref = Measurements(ref.motor, ref.position, ref.rotation, np.zeros(n, bool))
-    return free_jacobian(robot, problem.replace(data=ref))[1]
+        ref = dataclasses.replace(ref, has_orientation=np.zeros(ref.n_poses, bool))
+    return free_jacobian(robot, problem.replace(data=ref, weights=None))[1]
 
 
 def _unidentifiable_names(
@@ -101,13 +102,16 @@ def _reference(problem: Problem, orientation: bool, n_ref: int) -> tuple[NDArray
         problem.noise,
         orientation,
         n_ref,
+        problem.data.target_names if problem.data.uses_targets else (),
+        tuple((t.name, t.frame, t.offset.tobytes()) for t in robot.targets),
+        problem.hold,
     )
     if key in _REFERENCE:
         return _REFERENCE[key]
     names = coordinate_names(robot, problem.ratios, problem.couplings, problem.screw_pitch)
     J_kind = _reference_jacobian(problem, orientation, n_ref)
     unobserved: list[str] = []
-    if not orientation:
+    if not orientation and not robot.targets:  # with targets, the front end holds the tool
         eye = np.eye(len(names))
         J_gen = _reference_jacobian(problem, False, n_ref, generic=True)
         rank_kind = SetFit.of(J_gen, eye).rank
@@ -135,7 +139,7 @@ def gate(problem: Problem, keeps_relations: bool, reference_poses: int = REFEREN
     n_ref = max(reference_poses, len(names))
     orientation = bool(problem.data.has_orientation.any())
     J_kind, unobserved = _reference(problem, orientation, n_ref)
-    hold = frozenset(unobserved)
+    hold = frozenset(unobserved) | problem.hold
     T = model_set_basis(
         robot,
         problem.relations if keeps_relations else None,

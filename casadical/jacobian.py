@@ -22,6 +22,7 @@ and the couplings.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -37,7 +38,7 @@ from casadical.lie import (
 )
 from casadical.measurements import NoiseModel
 from casadical.model import Joint, Robot
-from casadical.problem import Problem, weighted_residuals
+from casadical.problem import Problem, row_poses, row_targets, weighted_residuals
 
 
 def joint_error_basis(joint: Joint) -> tuple[NDArray[np.float64], list[str]]:
@@ -134,6 +135,9 @@ class StepBasis:
         Joint offsets, absorbed into the geometry (the distal chain rotates about the axis).
     pitch : ndarray, shape (n, k)
         Changes of the screw joints' pitches (mm/rad): the twist gains ``(w dh, 0)``.
+    target : ndarray, shape (t, 6, k)
+        Right updates of the targets' offsets, ``X <- X exp(eps^)`` (in the target's
+        own frame: a point moves by its translation part).
     names : list of str
     """
 
@@ -146,10 +150,13 @@ class StepBasis:
     offset: NDArray[np.float64]
     names: list[str]
     pitch: NDArray[np.float64] | None = None
+    target: NDArray[np.float64] | None = None
 
     def __post_init__(self) -> None:
         if self.pitch is None:
             object.__setattr__(self, "pitch", np.zeros_like(self.offset))
+        if self.target is None:
+            object.__setattr__(self, "target", np.zeros((0, 6, self.offset.shape[1])))
 
     @property
     def k(self) -> int:
@@ -168,6 +175,7 @@ class StepBasis:
             np.zeros((len(robot.couplings), k)),
             np.zeros((n, k)),
             [""] * k,
+            target=np.zeros((len(robot.targets), 6, k)),
         )
 
     def without(self, names: frozenset[str]) -> StepBasis:
@@ -185,6 +193,7 @@ class StepBasis:
             self.offset[:, keep],
             [self.names[c] for c in keep],
             self.pitch[:, keep],
+            self.target[:, :, keep],
         )
 
     def combined(self, N: NDArray[np.float64]) -> StepBasis:
@@ -199,6 +208,7 @@ class StepBasis:
             self.offset @ N,
             [f"combination{c + 1}" for c in range(N.shape[1])],
             self.pitch @ N,
+            self.target @ N,
         )
 
     def adjoint_errors(self) -> NDArray[np.float64]:
@@ -208,14 +218,25 @@ class StepBasis:
 
 
 TOOL_NAMES = ("tool.vx", "tool.vy", "tool.vz", "tool.wx", "tool.wy", "tool.wz")
+COMPONENTS = ("vx", "vy", "vz", "wx", "wy", "wz")
+
+
+def target_columns(robot: Robot) -> list[tuple[str, int, str]]:
+    """The targets' columns, as (kind, index, name) with index ``6 * target + component``:
+    a point's three translations, a frame's six components."""
+    cols = []
+    for t, target in enumerate(robot.targets):
+        for a in range(6 if target.frame else 3):
+            cols.append(("target", 6 * t + a, f"target.{target.name}.{COMPONENTS[a]}"))
+    return cols
 
 
 def tail_columns(
     robot: Robot, ratios: bool, couplings: bool, offsets: tuple[int, ...], pitches: bool = False
 ) -> list[tuple[str, int, str]]:
-    """The columns every basis ends with: tool (6), ratios, couplings, screw pitches,
-    offsets, as (kind, index, name)."""
-    cols = [("tool", a, name) for a, name in enumerate(TOOL_NAMES)]
+    """The columns every basis ends with: tool (6), targets, ratios, couplings, screw
+    pitches, offsets, as (kind, index, name)."""
+    cols = [("tool", a, name) for a, name in enumerate(TOOL_NAMES)] + target_columns(robot)
     if ratios:
         cols += [("ratio", i, f"ratio{i + 1}") for i in range(robot.n)]
     if couplings:
@@ -234,8 +255,9 @@ def fill_tail(basis: StepBasis, start: int, cols: list[tuple[str, int, str]]) ->
         "offset": basis.offset,
         "pitch": basis.pitch,
     }
+    flat_target = basis.target.reshape(-1, basis.k)  # a view: row 6 t + a
     for c, (kind, i, name) in enumerate(cols, start=start):
-        target[kind][i, c] = 1.0
+        (flat_target if kind == "target" else target[kind])[i, c] = 1.0
         basis.names[c] = name
 
 
@@ -276,7 +298,15 @@ def apply_step(robot: Robot, basis: StepBasis, delta: NDArray[np.float64]) -> Ro
             tw[i, :3] += (pitches[i] - tw[i, :3] @ tw[i, 3:]) * tw[i, 3:]  # a pitch step lands here too
         else:
             tw[i, :3] /= np.linalg.norm(tw[i, :3])
-    return robot.with_twists(tw, pitches).replace(tool=tool, transmission=C)
+    out = robot.with_twists(tw, pitches).replace(tool=tool, transmission=C)
+    if robot.targets:
+        eps = basis.target @ delta  # (t, 6)
+        targets = tuple(
+            dataclasses.replace(t, offset=t.offset @ transform_from_twist(e)) if e.any() else t
+            for t, e in zip(robot.targets, eps)
+        )
+        out = out.replace(targets=targets)
+    return out
 
 
 def weighted_jacobian(
@@ -286,6 +316,8 @@ def weighted_jacobian(
     data = problem.data
     P, poses = cumulative_adjoints(robot, data.motor)
     r, phi = weighted_residuals(robot, data, problem.noise, poses)
+    if data.uses_targets:
+        poses = row_poses(robot, data, poses)  # the measured points' frames
     eta = basis.adjoint_errors()  # (n, 6, k)
     # sum_i (P_{i-1} - P_i) eta_i + P_n eta_tool, as one batched matmul
     Q = P[:-1] - P[1:]  # (n, N, 6, 6)
@@ -302,10 +334,19 @@ def weighted_jacobian(
         w0 = np.concatenate([robot.twists[:, 3:], np.zeros((robot.n, 3))], 1)
         lp = (P[:-1] @ w0[:, None, :, None])[..., 0]  # (n, N, 6)
         J += np.einsum("nia,in,nk->iak", lp, q, basis.pitch)
+    if basis.target.size and basis.target.any():
+        # a target's right update moves its frame by the spatial twist Ad(g X) eps
+        idx = row_targets(robot, data)
+        on = idx >= 0
+        J[on] += adjoint_from_transform(poses[on]) @ basis.target[idx[on]]
     W = tool_point_weighting(poses, problem.noise)
     # exact derivative of log(R R_meas^T) under a left perturbation of R
     W[:, 3:, 3:] = so3_left_jacobian_inv(phi) / problem.noise.orientation_rad
     W[~data.has_orientation, 3:, :] = 0.0
+    if problem.weights is not None:
+        w = np.sqrt(problem.weights)
+        W *= w[:, None, None]
+        r = r * w[:, None]
     return r.reshape(-1), (W @ J).reshape(-1, basis.k)
 
 
@@ -327,5 +368,3 @@ def free_basis(robot: Robot, problem: Problem, offsets: tuple[int, ...] = ()) ->
             c += 2
     fill_tail(b, c, tail)
     return b
-
-

@@ -7,6 +7,7 @@ such rows have ``has_orientation = False`` and count for position only.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -30,23 +31,36 @@ class Measurements:
     rotation : ndarray, shape (N, 3, 3)
         Measured tool orientation (identity where ``has_orientation`` is False).
     has_orientation : ndarray of bool, shape (N,)
+    target : ndarray of int, shape (N,)
+        Which target each row measured: an index into ``target_names``, or -1 for the
+        tool origin (the default). Rows with equal readings are one pose measured at
+        several targets.
+    target_names : tuple of str
+        Names of the model's targets that the rows refer to.
     """
 
     motor: NDArray[np.float64]
     position: NDArray[np.float64]
     rotation: NDArray[np.float64]
     has_orientation: NDArray[np.bool_]
+    target: NDArray[np.int_] | None = None
+    target_names: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         N = self.motor.shape[0]
+        if self.target is None:
+            object.__setattr__(self, "target", np.full(N, -1, dtype=int))
         shapes = {
             "position": (self.position.shape, (N, 3)),
             "rotation": (self.rotation.shape, (N, 3, 3)),
             "has_orientation": (self.has_orientation.shape, (N,)),
+            "target": (self.target.shape, (N,)),
         }
         for name, (got, want) in shapes.items():
             if got != want:
                 raise CalibrationError(f"measurements.{name}: shape {got}, expected {want}")
+        if N and (self.target.min() < -1 or self.target.max() >= len(self.target_names)):
+            raise CalibrationError("measurements.target: an index outside target_names")
 
     @property
     def n_poses(self) -> int:
@@ -70,13 +84,33 @@ class Measurements:
         )
 
     def subset(self, index: NDArray[np.int_] | slice) -> Measurements:
-        """The measurements of some poses."""
+        """The measurements of some rows."""
         return Measurements(
             self.motor[index],
             self.position[index],
             self.rotation[index],
             self.has_orientation[index],
+            self.target[index],
+            self.target_names,
         )
+
+    def with_frame(self, T: NDArray[np.float64]) -> Measurements:
+        """The same measurements expressed in another frame: ``T @ pose`` for every row."""
+        return dataclasses.replace(
+            self, position=self.position @ T[:3, :3].T + T[:3, 3], rotation=T[:3, :3] @ self.rotation
+        )
+
+    def pose_groups(self) -> NDArray[np.int_]:
+        """A pose number per row: rows with equal readings are one pose (several targets
+        measured at one configuration), numbered in order of first appearance."""
+        _, first, inverse = np.unique(self.motor, axis=0, return_index=True, return_inverse=True)
+        order = np.argsort(np.argsort(first))
+        return order[inverse.reshape(-1)]
+
+    @property
+    def uses_targets(self) -> bool:
+        """True when some row names a target."""
+        return bool(np.any(self.target >= 0))
 
 
 def sample_configurations(robot: Robot, n_poses: int, rng: np.random.Generator) -> NDArray[np.float64]:
@@ -121,10 +155,33 @@ def simulate(
     motor: NDArray[np.float64],
     noise: NoiseModel | None = None,
     rng: np.random.Generator | None = None,
+    targets: tuple[str, ...] = (),
 ) -> Measurements:
-    """Measurements of ``robot`` at the given motor readings, with optional noise."""
-    poses = robot.forward_kinematics(np.atleast_2d(motor))
-    m = Measurements.from_poses(np.atleast_2d(motor), poses)
+    """Measurements of ``robot`` at the given motor readings, with optional noise.
+
+    With ``targets`` (names of the robot's targets), each configuration is measured at
+    every target, in turn (rows ``pose * len(targets) + k``); point targets give
+    position-only rows.
+    """
+    motor = np.atleast_2d(np.asarray(motor, dtype=float))
+    poses = robot.forward_kinematics(motor)
+    if targets:
+        robot = robot.resolved()
+        index = robot.target_index(tuple(targets))
+        X = np.array([robot.targets[index[nm]].offset for nm in targets])
+        frame = np.array([robot.targets[index[nm]].frame for nm in targets])
+        k = len(targets)
+        poses = (poses[:, None] @ X[None]).reshape(-1, 4, 4)
+        m = Measurements(
+            np.repeat(motor, k, axis=0),
+            poses[:, :3, 3].copy(),
+            poses[:, :3, :3].copy(),
+            np.tile(frame, motor.shape[0]),
+            np.tile(np.arange(k), motor.shape[0]),
+            tuple(targets),
+        )
+    else:
+        m = Measurements.from_poses(motor, poses)
     if noise is None or (noise.position_mm == 0 and noise.orientation_rad == 0):
         return m
     if rng is None:
@@ -132,4 +189,4 @@ def simulate(
     N = m.n_poses
     dp = rng.normal(0.0, noise.position_mm, size=(N, 3))
     dr = rng.normal(0.0, noise.orientation_rad, size=(N, 3))
-    return Measurements(m.motor, m.position + dp, m.rotation @ rotation_from_rotvec(dr), m.has_orientation)
+    return dataclasses.replace(m, position=m.position + dp, rotation=m.rotation @ rotation_from_rotvec(dr))

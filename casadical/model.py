@@ -89,6 +89,29 @@ class Relation:
 
 
 @dataclass(frozen=True, eq=False)
+class Target:
+    """A point or frame carried by the tool: what an instrument measures.
+
+    Attributes
+    ----------
+    name : str
+    offset : ndarray, shape (4, 4)
+        The target's frame in the tool frame (for a point, only the translation counts).
+    frame : bool
+        True when its orientation is measured too (a frame); False for a point (a
+        tracker's reflector).
+    home : ndarray, shape (3,), or None
+        The point's measured position at home (all readings zero) in the measurement
+        frame: it fixes the offset on whichever model is evaluated (:meth:`Robot.resolved`).
+    """
+
+    name: str
+    offset: NDArray[np.float64] = field(default_factory=lambda: np.eye(4))
+    frame: bool = False
+    home: NDArray[np.float64] | None = None
+
+
+@dataclass(frozen=True, eq=False)
 class Robot:
     """A serial robot in product-of-exponentials form.
 
@@ -103,6 +126,11 @@ class Robot:
     name : str
     relation_tolerance : (float, float)
         Angle (rad) and distance (mm) beyond which a relation counts as broken.
+    base : ndarray, shape (4, 4)
+        The robot's base frame in the measurement frame (a tracker's registration):
+        measured poses are ``base @ g(theta)``. Identity by default.
+    targets : tuple of Target
+        Points or frames on the tool that the measurements may name.
     """
 
     joints: tuple[Joint, ...]
@@ -111,9 +139,16 @@ class Robot:
     relations: tuple[Relation, ...] = ()
     name: str = ""
     relation_tolerance: tuple[float, float] = (1e-6, 1e-4)
+    base: NDArray[np.float64] = field(default_factory=lambda: np.eye(4))
+    targets: tuple[Target, ...] = ()
 
     def __post_init__(self) -> None:
         n = len(self.joints)
+        if np.shape(self.base) != (4, 4):
+            raise CalibrationError(f"base: shape {np.shape(self.base)}, expected (4, 4)")
+        names = [t.name for t in self.targets]
+        if len(set(names)) != len(names):
+            raise CalibrationError(f"targets: repeated names in {names}")
         if self.transmission.size == 0:
             object.__setattr__(self, "transmission", np.eye(n))
         if self.transmission.shape != (n, n):
@@ -166,7 +201,43 @@ class Robot:
         ndarray, shape (N, 4, 4) or (4, 4)
         """
         q = self.joint_values(motor)
-        return product_of_exponentials(self.twists, q, self.tool)
+        g = product_of_exponentials(self.twists, q, self.tool)
+        return g if _is_identity(self.base) else self.base @ g
+
+    def target_index(self, names: tuple[str, ...]) -> dict[str, int]:
+        """Index in :attr:`targets` of each named target (an error names a missing one)."""
+        have = {t.name: k for k, t in enumerate(self.targets)}
+        for nm in names:
+            if nm not in have:
+                raise CalibrationError(
+                    f"target {nm!r}: the model declares no such target "
+                    f"(it has: {', '.join(have) or 'none'}; declare it in [[targets]])"
+                )
+        return {nm: have[nm] for nm in names}
+
+    def target_offsets(self) -> NDArray[np.float64]:
+        """Each target's frame in the tool frame, shape (k + 1, 4, 4), with the identity
+        (the tool origin) last, so that index -1 is the tool itself."""
+        out = np.empty((len(self.targets) + 1, 4, 4))
+        out[-1] = np.eye(4)
+        for k, t in enumerate(self.targets):
+            out[k] = t.offset
+        return out
+
+    def resolved(self) -> Robot:
+        """The robot with every target given by its home position turned into an offset in
+        the tool frame, for this robot's base and tool: ``(base G)^-1 home``."""
+        if not any(t.home is not None for t in self.targets):
+            return self
+        inv = np.linalg.inv(self.base @ self.tool)
+        targets = []
+        for t in self.targets:
+            if t.home is not None:
+                off = np.eye(4)
+                off[:3, 3] = inv[:3, :3] @ np.asarray(t.home, dtype=float) + inv[:3, 3]
+                t = dataclasses.replace(t, offset=off, home=None)
+            targets.append(t)
+        return self.replace(targets=tuple(targets))
 
     def replace(self, **changes: object) -> Robot:
         """A copy with some fields changed (``dataclasses.replace``)."""
@@ -179,6 +250,10 @@ class Robot:
         h = [j.pitch for j in self.joints] if pitches is None else [float(x) for x in np.asarray(pitches)]
         joints = tuple(dataclasses.replace(j, twist=t[i].copy(), pitch=h[i]) for i, j in enumerate(self.joints))
         return self.replace(joints=joints)
+
+
+def _is_identity(T: NDArray[np.float64]) -> bool:
+    return bool(np.array_equal(T, np.eye(4)))
 
 
 def product_of_exponentials(twists: ArrayLike, q: ArrayLike, tool: ArrayLike) -> NDArray[np.float64]:

@@ -15,13 +15,14 @@ the joint's moving directions (exact for a change that keeps the joint valid).
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 
 import numpy as np
 from numpy.typing import NDArray
 
 from casadical.constraints import Structure, constraint_functions, constraint_set
-from casadical.jacobian import TOOL_NAMES, StepBasis
+from casadical.jacobian import TOOL_NAMES, StepBasis, target_columns
 from casadical.lie import (
     adjoint_of_twist,
     cross,
@@ -48,6 +49,7 @@ def coordinate_names(robot: Robot, ratios: bool, couplings: bool, pitches: bool 
         if j.rotational:
             names += [f"J{i + 1}.trans_n1", f"J{i + 1}.trans_n2"]
     names += list(TOOL_NAMES)
+    names += [name for _, _, name in target_columns(robot)]
     if ratios:
         names += [f"ratio{i + 1}" for i in range(robot.n)]
     if couplings:
@@ -142,6 +144,9 @@ def basis_coordinates(
             dtw[j] += np.outer(adjoint_of_twist(tw[i]) @ tw[j], off)
         tool += np.outer(tw[i], off)
     out = [twist_change_coordinates(robot, dtw), tool]
+    if robot.targets:
+        flat = basis.target.reshape(-1, basis.k)
+        out.append(flat[[i for _, i, _ in target_columns(robot)]])
     if ratios:
         out.append(basis.ratio)
     if couplings:
@@ -174,6 +179,14 @@ def restore_held(robot: Robot, start: Robot, hold: frozenset[str]) -> Robot:
     """``robot`` with its held tool-orientation coordinates set back to ``start``'s
     exactly (a finite step of a combined basis turns the tool at second order). The
     data cannot see them, so the cost does not change."""
+    if robot.targets and TOOL_NAMES[0] in hold:
+        # with targets the tool is a gauge: set it back exactly and move the targets by the
+        # same transform, which leaves every target's pose unchanged
+        H = invert_transform(start.tool) @ robot.tool
+        if np.array_equal(H, np.eye(4)):
+            return robot
+        targets = tuple(dataclasses.replace(t, offset=H @ t.offset) for t in robot.targets)
+        return robot.replace(tool=start.tool.copy(), targets=targets)
     held = [a for a, nm in enumerate(TOOL_NAMES[3:]) if nm in hold]
     if not held:
         return robot
@@ -194,6 +207,10 @@ def coordinates_of(
     dtw, dh = split_pitch_changes(robot, (other.twists - robot.twists)[:, :, None])
     out = [twist_change_coordinates(robot, dtw)[:, 0]]
     out.append(twist_from_transform(other.tool @ invert_transform(robot.tool)))
+    if robot.targets:
+        pairs = zip(robot.targets, other.targets)
+        eps = [twist_from_transform(invert_transform(a.offset) @ b.offset) for a, b in pairs]
+        out.append(np.array(eps).reshape(-1)[[i for _, i, _ in target_columns(robot)]])
     if ratios:
         out.append(other.ratios - robot.ratios)
     if couplings:
@@ -249,7 +266,8 @@ def model_set_basis(
     names = coordinate_names(robot, ratios, couplings, pitches)
     k = len(names)
     n_pitch = len(screw_joints(robot)) if pitches else 0
-    kj = k - 6 - (robot.n if ratios else 0) - (len(robot.couplings) if couplings else 0) - n_pitch
+    n_tail = 6 + len(target_columns(robot)) + (robot.n if ratios else 0) + (len(robot.couplings) if couplings else 0)
+    kj = k - n_tail - n_pitch
     if relations is None:
         T = np.eye(k)
     else:

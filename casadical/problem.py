@@ -49,6 +49,8 @@ class Problem:
     hold : frozenset of str
         Parameters (Adjoint-error coordinate names, such as ``"tool.wx"``) held at their
         start values: the ones the kind of measurement cannot see.
+    weights : ndarray, shape (N,), optional
+        Per-row weights of the cost (a robust loss' reweighting); all 1 by default.
     """
 
     nominal: Robot
@@ -60,8 +62,13 @@ class Problem:
     relations: tuple[Relation, ...] | None = None
     hold: frozenset[str] = frozenset()
     screw_pitch: bool = False
+    weights: NDArray[np.float64] | None = None
 
     def __post_init__(self) -> None:
+        if self.weights is not None and np.shape(self.weights) != (self.data.n_poses,):
+            raise CalibrationError(f"weights: shape {np.shape(self.weights)}, expected ({self.data.n_poses},)")
+        if self.data.target_names:
+            self.nominal.target_index(self.data.target_names)  # every named target is declared
         if self.data.n_joints != self.nominal.n:
             raise CalibrationError(
                 f"measurements: {self.data.n_joints} joint readings per pose, the model has {self.nominal.n} joints"
@@ -85,19 +92,48 @@ class Problem:
         return 3 * self.data.n_poses + 3 * int(self.data.has_orientation.sum())
 
 
+def row_targets(robot: Robot, data: Measurements) -> NDArray[np.int_]:
+    """Per row, the index of its target in ``robot.targets`` (-1: the tool origin)."""
+    if not data.target_names:
+        return data.target
+    index = robot.target_index(data.target_names)
+    lookup = np.array([index[nm] for nm in data.target_names] + [-1])
+    return lookup[data.target]
+
+
+def row_poses(robot: Robot, data: Measurements, poses: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
+    """The modelled pose of what each row measured: the tool pose times the row's target
+    offset, shape (N, 4, 4)."""
+    g = robot.forward_kinematics(data.motor) if poses is None else poses
+    if not data.uses_targets:
+        return g
+    return g @ robot.resolved().target_offsets()[row_targets(robot, data)]
+
+
 def weighted_residuals(
-    robot: Robot, data: Measurements, noise: NoiseModel, poses: NDArray[np.float64] | None = None
+    robot: Robot,
+    data: Measurements,
+    noise: NoiseModel,
+    poses: NDArray[np.float64] | None = None,
+    weights: NDArray[np.float64] | None = None,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Weighted residuals (N, 6) of a model, and the orientation errors' rotation vectors
-    (N, 3) (model minus measured, spatial), which the Jacobian needs."""
-    g = robot.forward_kinematics(data.motor) if poses is None else poses
+    (N, 3) (model minus measured, spatial), which the Jacobian needs.
+
+    ``poses`` are the tool poses (computed when not given); each row's target offset is
+    applied here. ``weights`` (N,) multiply each row's squared residual.
+    """
+    g = row_poses(robot, data, poses)
     dp = (g[:, :3, 3] - data.position) / noise.position_mm
     phi = rotvec_from_rotation(g[:, :3, :3] @ np.swapaxes(data.rotation, 1, 2))
     phi = np.where(data.has_orientation[:, None], phi, 0.0)
-    return np.concatenate([dp, phi / noise.orientation_rad], 1), phi
+    r = np.concatenate([dp, phi / noise.orientation_rad], 1)
+    if weights is not None:
+        r = r * np.sqrt(weights)[:, None]
+    return r, phi
 
 
 def cost(robot: Robot, problem: Problem) -> float:
     """``0.5 * sum |r|^2`` of a model on a problem's data."""
-    r, _ = weighted_residuals(robot, problem.data, problem.noise)
+    r, _ = weighted_residuals(robot, problem.data, problem.noise, weights=problem.weights)
     return 0.5 * float(np.sum(r * r))

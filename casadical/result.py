@@ -97,9 +97,7 @@ class RelationTest:
             "p_value": self.p_value,
             "chi2_p_value": self.chi2_p_value,
             "rejected": list(self.rejected),
-            "per_relation": {
-                k: {"statistic": s, "dof": d, "p_value": p} for k, (s, d, p) in self.per_relation.items()
-            },
+            "per_relation": {k: {"statistic": s, "dof": d, "p_value": p} for k, (s, d, p) in self.per_relation.items()},
         }
 
 
@@ -150,6 +148,10 @@ class Result:
     multipliers : dict of str to float
     notes : list of str
         What the front end did on the way (relations dropped, start projected, ...).
+    downweighted : list of int
+        Rows (0-based) the robust loss down-weighted (final weight below 0.5).
+    loss : str
+        The loss the fit minimised (``"linear"``: least squares).
     """
 
     method: str
@@ -177,6 +179,8 @@ class Result:
     relations: tuple = ()
     multipliers: dict[str, float] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
+    downweighted: list[int] = field(default_factory=list)
+    loss: str = "linear"
 
     def _finite(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
         return x[np.isfinite(x)]
@@ -250,6 +254,8 @@ class Result:
             "unidentified": list(self.unidentified),
             "fit": self.fit.as_dict() if self.fit else None,
             "outliers": list(self.outliers),
+            "loss": self.loss,
+            "downweighted": list(self.downweighted),
             "notes": list(self.notes),
             "multipliers": self.multipliers,
             "standard_deviations": self.standard_deviations(),

@@ -47,13 +47,15 @@ def test_noise_statistics() -> None:
 
 HEADER = "q1,q2,x,y,z,qw,qx,qy,qz\n"
 BAD_CSV = [
-    ("q1,q2,x,y,z\n", "line 1: header"),
+    ("q1,q2,x,y\n", "line 1: header"),
+    ("q1,q2,x,y,z,a,b,c\n0,0,1,2,3,0,0,0\n", "need their convention"),
+    ("q1,q2,x,y,z,target\n0,0,1,2,3,\n", "column target: empty"),
     (HEADER + "0,0,1,2,3,1,0,0\n", "line 2: 8 columns, expected 9"),
     (HEADER + "0,0,1,2,3,1,0,0,0\n0,zero,1,2,3,1,0,0,0\n", "line 3, column q2: 'zero' is not a number"),
     (HEADER + "0,0,nan,2,3,1,0,0,0\n", "line 2, column x: 'nan' is not finite"),
     (HEADER + "0,0,1,inf,3,1,0,0,0\n", "line 2, column y: 'inf' is not finite"),
     (HEADER + "0,0,1,2,3,1.001,0,0,0\n", "line 2, columns qw..qz: quaternion norm 1.001"),
-    (HEADER + "0,0,1,2,3,1,,0,0\n", "line 2: give all four quaternion cells or none"),
+    (HEADER + "0,0,1,2,3,1,,0,0\n", "line 2: give all 4 orientation cells or none"),
     (HEADER, "no data rows"),
 ]
 

@@ -1,8 +1,13 @@
-"""Measurement files: CSV with header ``q1,...,qn,x,y,z,qw,qx,qy,qz``, one row per pose.
+"""Measurement files: CSV with header ``q1,...,qn,x,y,z`` then the orientation, one row per
+measurement.
 
-Joint readings are motor angles (rad) where the model has a transmission, otherwise joint
-values (rad, or mm for prismatic joints); position in mm; orientation as a unit quaternion.
-Empty quaternion cells mark a position-only row (laser tracker).
+Joint readings are motor angles where the model has a transmission, otherwise joint values
+(rad, or degrees with ``joint_unit="deg"``; mm for prismatic joints); position in mm.
+The orientation columns are one of: ``qw,qx,qy,qz`` (unit quaternion), ``rx,ry,rz``
+(rotation vector), ``a,b,c`` (Euler angles in a declared scipy convention), or none
+(a laser tracker's position-only file). Empty orientation cells mark a position-only
+row. An optional ``target`` column names the target each row measured; rows with equal
+readings are one pose measured at several targets. Lines starting with ``#`` are comments.
 """
 
 from __future__ import annotations
@@ -10,9 +15,11 @@ from __future__ import annotations
 import csv
 import io
 import math
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from casadical.errors import CalibrationError
 from casadical.io.files import read_text, write_text_atomic
@@ -26,44 +33,117 @@ MAX_MAGNITUDE = 1e9
 """Largest magnitude of a reading or coordinate (mm, rad) accepted in a measurement file."""
 
 
+ORIENTATION_COLUMNS = {"quaternion": ("qw", "qx", "qy", "qz"), "rotvec": ("rx", "ry", "rz"), "euler": ("a", "b", "c")}
+
+
+@dataclass(frozen=True)
+class ReadOptions:
+    """How to read a measurement file's numbers.
+
+    Attributes
+    ----------
+    joint_unit : {"rad", "deg"}
+        Unit of the readings of rotational joints (revolute, screw); prismatic readings
+        are mm either way.
+    euler : str or None
+        The Euler convention of ``a,b,c`` orientation columns, in scipy's notation
+        (``"zyx"`` extrinsic, ``"ZYX"`` intrinsic); needed when the file has them.
+    angle_unit : {"rad", "deg"}
+        Unit of ``rx,ry,rz`` and ``a,b,c`` orientation columns.
+    """
+
+    joint_unit: str = "rad"
+    euler: str | None = None
+    angle_unit: str = "rad"
+
+    def __post_init__(self) -> None:
+        for name in ("joint_unit", "angle_unit"):
+            if getattr(self, name) not in ("rad", "deg"):
+                raise CalibrationError(f"{name}: expected rad or deg, got {getattr(self, name)!r}")
+        if self.euler is not None:
+            e = self.euler
+            if len(e) != 3 or not (set(e) <= set("xyz") or set(e) <= set("XYZ")) or e[0] == e[1] or e[1] == e[2]:
+                raise CalibrationError(
+                    f"euler: {e!r} is not a convention such as zyx (extrinsic) or ZYX (intrinsic), as in scipy"
+                )
+
+
 def expected_header(n_joints: int) -> list[str]:
-    """The header of a measurement file for ``n_joints`` joints."""
+    """The header of a measurement file for ``n_joints`` joints (quaternion form)."""
     return [f"q{i + 1}" for i in range(n_joints)] + ["x", "y", "z", "qw", "qx", "qy", "qz"]
 
 
-def load_measurements(path: str | Path, n_joints: int | None = None) -> Measurements:
+def _layout(p: Path, header: list[str], n_joints: int | None) -> tuple[int, str, int | None]:
+    """Number of joints, orientation form and the target column's index of a header."""
+    shown = ",".join(header)
+    target = header.index("target") if "target" in header else None
+    cols = [h for h in header if h != "target"]
+    n = 0
+    while n < len(cols) and cols[n] == f"q{n + 1}":
+        n += 1
+    rest = cols[n:]
+    form = next((f for f, c in ORIENTATION_COLUMNS.items() if rest == ["x", "y", "z", *c]), None)
+    if rest == ["x", "y", "z"]:
+        form = "none"
+    if n < 1 or form is None:
+        raise CalibrationError(
+            f"{p}: line 1: header {shown!r} is not q1,...,qn,x,y,z followed by qw,qx,qy,qz, rx,ry,rz, a,b,c "
+            "or nothing (and an optional target column)"
+        )
+    if n_joints is not None and n != n_joints:
+        raise CalibrationError(f"{p}: line 1: {n} joint columns, the model has {n_joints} joints")
+    return n, form, target
+
+
+def load_measurements(
+    path: str | Path,
+    n_joints: int | None = None,
+    options: ReadOptions | None = None,
+    rotational: tuple[bool, ...] | None = None,
+) -> Measurements:
     """Read a measurement file, rejecting bad rows with their row and column named.
 
     Parameters
     ----------
     n_joints : int, optional
         The model's number of joints; the header must match it.
+    options : ReadOptions, optional
+        Units and the Euler convention.
+    rotational : tuple of bool, optional
+        Which joints are rotational (their readings take ``options.joint_unit``); all
+        of them by default.
     """
     p = Path(path)
+    opts = options or ReadOptions()
     text = read_text(p)
     csv.field_size_limit(1 << 20)
     try:
         rows = list(csv.reader(io.StringIO(text, newline="")))
     except csv.Error as e:
         raise CalibrationError(f"{p}: not a CSV file: {e}") from None
+    rows = [r for r in rows if not (r and r[0].lstrip().startswith("#"))]  # comment lines
     if not rows:
         raise CalibrationError(f"{p}: empty file, expected a header line")
     header = [h.strip() for h in rows[0]]
-    n = len(header) - 7
-    if n < 1 or header != expected_header(n):
-        raise CalibrationError(f"{p}: line 1: header {','.join(header)!r} is not q1,...,qn,x,y,z,qw,qx,qy,qz")
-    if n_joints is not None and n != n_joints:
-        raise CalibrationError(f"{p}: line 1: {n} joint columns, the model has {n_joints} joints")
-    motor, pos, quat, full = [], [], [], []
+    n, form, tcol = _layout(p, header, n_joints)
+    if form == "euler" and opts.euler is None:
+        raise CalibrationError(f"{p}: line 1: Euler columns a,b,c need their convention (--euler, e.g. zyx)")
+    ocols = ORIENTATION_COLUMNS.get(form, ())
+    motor, pos, orient, full, names = [], [], [], [], []
     for k, row in enumerate(rows[1:], start=2):
         if not row or all(not c.strip() for c in row):
             continue
         if len(row) != len(header):
             raise CalibrationError(f"{p}: line {k}: {len(row)} columns, expected {len(header)}")
         vals = []
-        for name, cell in zip(header, row):
+        for c, (name, cell) in enumerate(zip(header, row)):
             cell = cell.strip()
-            if cell == "" and name in ("qw", "qx", "qy", "qz"):
+            if c == tcol:
+                if not cell:
+                    raise CalibrationError(f"{p}: line {k}, column target: empty; name the target")
+                names.append(cell)
+                continue
+            if cell == "" and name in ocols:
                 vals.append(math.nan)
                 continue
             try:
@@ -76,27 +156,44 @@ def load_measurements(path: str | Path, n_joints: int | None = None) -> Measurem
             if abs(v) > MAX_MAGNITUDE:
                 raise CalibrationError(f"{p}: line {k}, column {name}: {cell!r} is beyond {MAX_MAGNITUDE:g}")
             vals.append(v)
-        q = np.array(vals[n + 3 :])
-        missing = np.isnan(q)
+        o = np.array(vals[n + 3 :])
+        missing = np.isnan(o)
         if missing.any() and not missing.all():
-            raise CalibrationError(f"{p}: line {k}: give all four quaternion cells or none")
-        if not missing.any():
-            norm = float(np.linalg.norm(q))
+            raise CalibrationError(f"{p}: line {k}: give all {len(ocols)} orientation cells or none")
+        if form == "quaternion" and o.size and not missing.any():
+            norm = float(np.linalg.norm(o))
             if abs(norm - 1) > QUATERNION_NORM_TOLERANCE:
                 raise CalibrationError(
                     f"{p}: line {k}, columns qw..qz: quaternion norm {norm:.9g} is not 1 "
                     f"(tolerance {QUATERNION_NORM_TOLERANCE:g})"
                 )
-            q = q / norm
-        else:
-            q = np.array([1.0, 0, 0, 0])
         motor.append(vals[:n])
         pos.append(vals[n : n + 3])
-        quat.append(q)
-        full.append(not missing.any())
+        orient.append(o)
+        full.append(o.size > 0 and not missing.any())
     if not motor:
         raise CalibrationError(f"{p}: no data rows")
-    return Measurements(np.array(motor), np.array(pos), rotation_from_quaternion(np.array(quat)), np.array(full))
+    has = np.array(full)
+    rotation = np.broadcast_to(np.eye(3), (len(motor), 3, 3)).copy()
+    if has.any():
+        rotation[has] = _rotations(np.array([o for o, f in zip(orient, full) if f]), form, opts)
+    m = np.array(motor)
+    if opts.joint_unit == "deg":
+        mask = np.ones(n, bool) if rotational is None else np.array(rotational, bool)
+        m[:, mask] = np.radians(m[:, mask])
+    if tcol is None:
+        return Measurements(m, np.array(pos), rotation, has)
+    order = list(dict.fromkeys(names))
+    return Measurements(m, np.array(pos), rotation, has, np.array([order.index(x) for x in names]), tuple(order))
+
+
+def _rotations(o: np.ndarray, form: str, opts: ReadOptions) -> np.ndarray:
+    if form == "quaternion":
+        return rotation_from_quaternion(o / np.linalg.norm(o, axis=1, keepdims=True))
+    deg = opts.angle_unit == "deg"
+    if form == "rotvec":
+        return Rotation.from_rotvec(o, degrees=deg).as_matrix()
+    return Rotation.from_euler(opts.euler, o, degrees=deg).as_matrix()
 
 
 def save_measurements(data: Measurements, path: str | Path) -> None:
@@ -104,8 +201,11 @@ def save_measurements(data: Measurements, path: str | Path) -> None:
     quat = quaternion_from_rotation(data.rotation)
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(expected_header(data.n_joints))
+    targets = data.uses_targets
+    w.writerow(expected_header(data.n_joints) + (["target"] if targets else []))
     for i in range(data.n_poses):
         qcells = [repr(float(v)) for v in quat[i]] if data.has_orientation[i] else [""] * 4
-        w.writerow([repr(float(v)) for v in data.motor[i]] + [repr(float(v)) for v in data.position[i]] + qcells)
+        tcell = [data.target_names[data.target[i]] if data.target[i] >= 0 else ""] if targets else []
+        numbers = [repr(float(v)) for v in data.motor[i]] + [repr(float(v)) for v in data.position[i]]
+        w.writerow(numbers + qcells + tcell)
     write_text_atomic(path, buf.getvalue())

@@ -18,11 +18,23 @@ import tomli_w
 
 from casadical.errors import CalibrationError
 from casadical.io.files import read_text, write_text_atomic
-from casadical.lie import rotation_from_rotvec, transform_from_twist, twist_from_line
-from casadical.model import JOINT_TYPES, RELATION_KINDS, Joint, Relation, Robot
+from casadical.lie import rotation_from_rotvec, rotvec_from_rotation, transform_from_twist, twist_from_line
+from casadical.model import JOINT_TYPES, RELATION_KINDS, Joint, Relation, Robot, Target
 from casadical.relations import relation_errors, validate_relations
 
-_TOP_KEYS = {"name", "units", "tool", "joints", "dh", "transmission", "relations", "tolerance", "source"}
+_TOP_KEYS = {
+    "name",
+    "units",
+    "tool",
+    "joints",
+    "dh",
+    "transmission",
+    "relations",
+    "tolerance",
+    "source",
+    "base",
+    "targets",
+}
 _LENGTH = {"mm": 1.0, "m": 1000.0}
 _ANGLE = {"rad": 1.0, "deg": math.pi / 180}
 
@@ -332,13 +344,63 @@ def parse_robot(doc: Mapping[str, Any], source: str = "<model>") -> Robot:
         if v <= 0:
             raise rd.fail(key, f"expected a tolerance > 0, got {v!r}")
     name = rd.string(doc.get("name", ""), "name")
-    robot = Robot(tuple(joints), tool, C, tuple(rels), name, tolerance)
+    base = _base(rd, doc["base"], L, A) if "base" in doc else np.eye(4)
+    targets = _targets(rd, doc.get("targets", []), L, A)
+    robot = Robot(tuple(joints), tool, C, tuple(rels), name, tolerance, base, targets)
     _check_physical(rd, robot)
     try:
         validate_relations(robot)
     except CalibrationError as e:
         raise CalibrationError(f"{source}: {e}") from None
     return robot
+
+
+def _base(rd: _Reader, doc: Any, L: float, A: float) -> np.ndarray:
+    """``[base]``: the robot's base frame in the measurement frame."""
+    table = rd.table(doc, "base")
+    if "twist" in table:
+        raise rd.fail("base.twist", "give the base as translation + rotvec, or as matrix")
+    return _frame(rd, table, "base", L, A)
+
+
+def _targets(rd: _Reader, items: Any, L: float, A: float) -> tuple[Target, ...]:
+    """``[[targets]]``: named points (``translation``, or ``home``) or frames on the tool."""
+    if not isinstance(items, list):
+        raise rd.fail("targets", "expected an array of tables [[targets]]")
+    out, seen = [], set()
+    for k, item in enumerate(items):
+        key = f"targets[{k}]"
+        t = rd.table(item, key)
+        rd.keys(t, key, {"name", "translation", "rotvec", "home", "frame"})
+        if "name" not in t:
+            raise rd.fail(key, "missing name")
+        name = rd.string(t["name"], f"{key}.name")
+        if not name.strip() or name != name.strip() or "," in name:
+            raise rd.fail(f"{key}.name", f"{name!r}: expected a non-empty name without surrounding spaces or commas")
+        if name in seen:
+            raise rd.fail(f"{key}.name", f"{name!r} is declared twice")
+        seen.add(name)
+        if ("home" in t) == ("translation" in t):
+            raise rd.fail(key, "give the target either by translation (in the tool frame) or by home, exactly one")
+        frame = t.get("frame", "rotvec" in t)
+        if not isinstance(frame, bool):
+            raise rd.fail(f"{key}.frame", f"expected true or false, got {frame!r}")
+        if "home" in t:
+            if frame or "rotvec" in t:
+                raise rd.fail(key, "a target given by home is a point: no rotvec, no frame")
+            home = rd.vector(t["home"], f"{key}.home", 3) * L
+            if np.abs(home).max() > MAX_LENGTH_MM:
+                raise rd.fail(f"{key}.home", f"beyond {MAX_LENGTH_MM:g} mm")
+            out.append(Target(name, np.eye(4), False, home))
+            continue
+        T = np.eye(4)
+        T[:3, 3] = rd.vector(t["translation"], f"{key}.translation", 3) * L
+        if np.abs(T[:3, 3]).max() > MAX_LENGTH_MM:
+            raise rd.fail(f"{key}.translation", f"beyond {MAX_LENGTH_MM:g} mm")
+        if "rotvec" in t:
+            T[:3, :3] = rotation_from_rotvec(rd.vector(t["rotvec"], f"{key}.rotvec", 3) * A)
+        out.append(Target(name, T, frame))
+    return tuple(out)
 
 
 def _check_physical(rd: _Reader, robot: Robot) -> None:
@@ -354,6 +416,8 @@ def _check_physical(rd: _Reader, robot: Robot) -> None:
             raise rd.fail(f"{key}[{i}].pitch", f"beyond {MAX_LENGTH_MM:g} mm/rad")
     if not np.all(np.isfinite(robot.tool)) or np.abs(robot.tool[:3, 3]).max() > MAX_LENGTH_MM:
         raise rd.fail("tool", f"not finite or beyond {MAX_LENGTH_MM:g} mm")
+    if not np.all(np.isfinite(robot.base)) or np.abs(robot.base[:3, 3]).max() > MAX_LENGTH_MM:
+        raise rd.fail("base", f"not finite or beyond {MAX_LENGTH_MM:g} mm")
     C = robot.transmission
     if not np.all(np.isfinite(C)) or np.abs(C).max() > 1e6 or np.abs(np.diag(C)).min() < 1e-9:
         raise rd.fail("transmission", "ratios and couplings must be finite, at most 1e6, ratios at least 1e-9")
@@ -414,6 +478,22 @@ def robot_document(robot: Robot) -> dict[str, Any]:
     doc["tolerance"] = {"angle": float(robot.relation_tolerance[0]), "distance": float(robot.relation_tolerance[1])}
     if robot.relations:
         doc["relations"] = [{"kind": r.kind, "joints": [j + 1 for j in r.joints]} for r in robot.relations]
+    if not np.array_equal(robot.base, np.eye(4)):
+        doc["base"] = {
+            "translation": robot.base[:3, 3].tolist(),
+            "rotvec": rotvec_from_rotation(robot.base[:3, :3]).tolist(),
+        }
+    if robot.targets:
+        doc["targets"] = []
+        for t in robot.targets:
+            entry: dict[str, Any] = {"name": t.name}
+            if t.home is not None:
+                entry["home"] = [float(x) for x in t.home]
+            else:
+                entry["translation"] = t.offset[:3, 3].tolist()
+                if t.frame:
+                    entry |= {"rotvec": rotvec_from_rotation(t.offset[:3, :3]).tolist(), "frame": True}
+            doc["targets"].append(entry)
     return doc
 
 

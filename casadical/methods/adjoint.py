@@ -97,6 +97,7 @@ def levenberg_marquardt(
     damping, which is relaxed again after each success. ``after_step`` maps every trial
     model (the projection method projects it).
     """
+
     def held_basis(r: Robot) -> StepBasis:
         return held_basis_(r, basis_at(r), problem.hold, problem.ratios, problem.couplings, problem.screw_pitch)
 

@@ -23,6 +23,7 @@ method stops with a message that names the relation and points to the explicit m
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import numpy as np
@@ -32,7 +33,7 @@ from casadical.errors import CalibrationError
 from casadical.identifiability import constrained_jacobian
 from casadical.jacobian import StepBasis, apply_step, axis_points, fill_tail, tail_columns, weighted_jacobian
 from casadical.lie import normals_of
-from casadical.measurements import sample_configurations, simulate
+from casadical.measurements import Measurements, sample_configurations, simulate
 from casadical.methods.adjoint import Options, levenberg_marquardt
 from casadical.model import Relation, Robot
 from casadical.problem import Problem
@@ -197,6 +198,10 @@ def _needed(robot: Robot, problem: Problem, motor: np.ndarray) -> int:
 _OFFSET_CACHE: dict[tuple, tuple[int, ...]] = {}
 
 
+def _tool_only(data: Measurements) -> Measurements:
+    return dataclasses.replace(data, target=np.full(data.n_poses, -1), target_names=())
+
+
 def constrained_basis_offsets(robot: Robot, problem: Problem) -> tuple[int, ...]:
     """The offsets of the checked basis, cached per structure, options and geometry (a
     check at one geometry says nothing of another)."""
@@ -208,7 +213,8 @@ def constrained_basis_offsets(robot: Robot, problem: Problem) -> tuple[int, ...]
         robot.transmission.tobytes(),
     )
     if key not in _OFFSET_CACHE:
-        _OFFSET_CACHE[key] = _check(robot, problem)
+        # the rules concern the joints: check them on the tool alone (targets are free columns)
+        _OFFSET_CACHE[key] = _check(robot.replace(targets=()), problem.replace(data=_tool_only(problem.data)))
     return _OFFSET_CACHE[key]
 
 

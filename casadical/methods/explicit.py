@@ -24,6 +24,7 @@ passed as parameters.
 
 from __future__ import annotations
 
+import dataclasses
 import signal
 import subprocess
 import threading
@@ -40,10 +41,11 @@ from numpy.typing import NDArray
 from casadical import symbolic
 from casadical.constraints import Structure, constrained_twists, constraint_functions, constraint_set
 from casadical.errors import CalibrationError
+from casadical.jacobian import COMPONENTS, target_columns
 from casadical.lie import transform_from_twist
 from casadical.methods.compiled import compiled, compiler_available
 from casadical.model import Relation, Robot
-from casadical.problem import Problem
+from casadical.problem import Problem, row_targets
 from casadical.result import Solution
 
 
@@ -110,8 +112,10 @@ class ExplicitSolver:
         ratios: bool,
         couplings: tuple[tuple[int, int], ...],
         options: ExplicitOptions,
+        targets: tuple[bool, ...] = (),
     ) -> None:
         self.structure = structure
+        self.targets = targets  # per target: True for a frame (6 variables), False for a point (3)
         self.cs = cs = constraint_set(structure)
         self.n = n = len(structure.types)
         self.n_poses = n_poses
@@ -120,12 +124,17 @@ class ExplicitSolver:
         L = structure.length_scale
         nr = n if ratios else 0
         nc = len(couplings)
-        self.n_z = nz = cs.n_x + 6 + nr + nc
+        nt = len(targets)
+        self.n_target_vars = ntv = sum(6 if f else 3 for f in targets)
+        self.n_z = nz = cs.n_x + 6 + ntv + nr + nc
         z = ca.SX.sym("z", nz)
         x = z[: cs.n_x]
         eta = ca.vertcat(z[cs.n_x : cs.n_x + 3] * L, z[cs.n_x + 3 : cs.n_x + 6])
-        # global parameters: tool G0 (16), fixed transmission C0 (n*n), 1/sigma_p, 1/sigma_o
-        n_pg = 16 + n * n + 2
+        o_r = cs.n_x + 6 + ntv  # first ratio variable
+        # global parameters: tool G0 (16), fixed transmission C0 (n*n), 1/sigma_p, 1/sigma_o,
+        # the targets' start offsets X0 (16 each)
+        n_pg = 16 + n * n + 2 + 16 * nt
+        self._n_pg = n_pg
         pg = ca.SX.sym("pg", n_pg)
         G0 = ca.reshape(pg[:16], 4, 4)
         C = ca.reshape(pg[16 : 16 + n * n], n, n)
@@ -133,18 +142,32 @@ class ExplicitSolver:
         # calibrated entries are relative to their nominal value: well scaled for IPOPT
         C = ca.SX(C)
         for i in range(nr):
-            C[i, i] = C[i, i] * z[cs.n_x + 6 + i]
+            C[i, i] = C[i, i] * z[o_r + i]
         for k, (i, j) in enumerate(couplings):
-            C[i, j] = C[i, j] * z[cs.n_x + 6 + nr + k]
-        # per-pose data: motor (n), measured position (3), rotation (9, column-major), mask
-        d = ca.SX.sym("d", n + 13)
+            C[i, j] = C[i, j] * z[o_r + nr + k]
+        # per-pose data: motor (n), measured position (3), rotation (9, column-major), mask,
+        # the row's weight, and a one-hot choice of its target
+        self._n_d = n_d = n + 14 + nt
+        d = ca.SX.sym("d", n_d)
         motor, pm, Rm, mask = d[:n], d[n : n + 3], ca.reshape(d[n + 3 : n + 12], 3, 3), d[n + 12]
+        weight = ca.sqrt(d[n + 13])
         q = C @ motor
         xi = cs.twists(x)
         g = symbolic.transform_from_twist(eta) @ G0
         for i in range(n - 1, -1, -1):
             g = _exp_unit(xi[:, i], q[i], structure.types[i] != "prismatic") @ g
-        r = ca.vertcat((g[0:3, 3] - pm) * wp, _small_rotvec(g[0:3, 0:3] @ Rm.T) * (wo * mask))
+        if nt:
+            # the row's target, X0 exp(eps^) with a translation-only eps for a point
+            X = ca.SX.zeros(4, 4)
+            o = cs.n_x + 6
+            for t, is_frame in enumerate(targets):
+                X0 = ca.reshape(pg[18 + n * n + 16 * t : 34 + n * n + 16 * t], 4, 4)
+                k = 6 if is_frame else 3
+                e = ca.vertcat(z[o : o + 3] * L, z[o + 3 : o + 6] if is_frame else ca.SX.zeros(3))
+                o += k
+                X += d[n + 14 + t] * (X0 @ symbolic.transform_from_twist(e))
+            g = g @ X
+        r = weight * ca.vertcat((g[0:3, 3] - pm) * wp, _small_rotvec(g[0:3, 0:3] @ Rm.T) * (wo * mask))
         J = ca.jacobian(r, z)
         # three per-pose functions, so that IPOPT's cost evaluations in the line search do
         # not pay for the Hessian
@@ -166,8 +189,8 @@ class ExplicitSolver:
         self.n_h = h.shape[0]
 
         Z = ca.MX.sym("z", nz)
-        P = ca.MX.sym("p", n_pg + (n + 13) * n_poses)
-        PG, D = P[:n_pg], ca.reshape(P[n_pg:], n + 13, n_poses)
+        P = ca.MX.sym("p", n_pg + n_d * n_poses)
+        PG, D = P[:n_pg], ca.reshape(P[n_pg:], n_d, n_poses)
         f = cost_map(Z, PG, D)
         fg, grad = grad_map(Z, PG, D)
         H = hess_map(Z, PG, D)
@@ -203,19 +226,26 @@ class ExplicitSolver:
     def _parameters(self, problem: Problem) -> NDArray[np.float64]:
         nom, data = problem.nominal, problem.data
         Rm = np.swapaxes(data.rotation, 1, 2).reshape(data.n_poses, 9)  # column-major 3x3
-        D = np.column_stack([data.motor, data.position, Rm, data.has_orientation.astype(float)])
+        w = np.ones(data.n_poses) if problem.weights is None else problem.weights
+        cols = [data.motor, data.position, Rm, data.has_orientation.astype(float), w]
+        if self.targets:
+            cols.append(np.eye(len(self.targets))[row_targets(nom, data)])
+        D = np.column_stack(cols)
         pg = np.concatenate(
             [
                 nom.tool.T.reshape(-1),
                 nom.transmission.T.reshape(-1),
                 [1 / problem.noise.position_mm, 1 / problem.noise.orientation_rad],
+                *(t.offset.T.reshape(-1) for t in nom.targets),
             ]
         )
         return np.concatenate([pg, D.reshape(-1)])
 
     def _start(self, robot: Robot) -> NDArray[np.float64]:
         nr = self.n if self.ratios else 0
-        return np.concatenate([self.cs.x_from_twists(robot.twists), np.zeros(6), np.ones(nr + len(self.couplings))])
+        return np.concatenate(
+            [self.cs.x_from_twists(robot.twists), np.zeros(6 + self.n_target_vars), np.ones(nr + len(self.couplings))]
+        )
 
     def robot_at(self, nominal: Robot, z: NDArray[np.float64]) -> Robot:
         """The robot of a solution vector (nominal supplies tool, transmission, ranges)."""
@@ -225,6 +255,14 @@ class ExplicitSolver:
         eta = np.concatenate([z[cs.n_x : cs.n_x + 3] * L, z[cs.n_x + 3 : cs.n_x + 6]])
         C = nominal.transmission.copy()
         o = cs.n_x + 6
+        targets = []
+        for t, is_frame in zip(nominal.targets, self.targets):
+            k = 6 if is_frame else 3
+            e = np.zeros(6)
+            e[:k] = z[o : o + k]
+            e[:3] *= L
+            targets.append(dataclasses.replace(t, offset=t.offset @ transform_from_twist(e)))
+            o += k
         if self.ratios:
             C[np.diag_indices(self.n)] *= z[o : o + self.n]
             o += self.n
@@ -234,16 +272,22 @@ class ExplicitSolver:
             float(tw[i, :3] @ tw[i, 3:]) if free else j.pitch
             for i, (free, j) in enumerate(zip(self.structure.free_pitch or [False] * self.n, nominal.joints))
         ]
-        return nominal.with_twists(tw, pitches).replace(tool=transform_from_twist(eta) @ nominal.tool, transmission=C)
+        return nominal.with_twists(tw, pitches).replace(
+            tool=transform_from_twist(eta) @ nominal.tool, transmission=C, targets=tuple(targets)
+        )
 
-    def variable_names(self) -> list[str]:
-        """A name for each decision variable."""
+    def variable_names(self, robot: Robot | None = None) -> list[str]:
+        """A name for each decision variable (the targets named as ``robot``'s)."""
         cs = self.cs
         names = [f"direction{g + 1}.{a}" for g in range(cs.n_dir) for a in "xyz"]
         names += [f"point{p + 1}.{a}" for p in range(cs.n_point) for a in "xyz"]
         names += [f"moment{k + 1}.{a}" for k in range(cs.n_moment) for a in "xyz"]
         names += [f"J{i + 1}.pitch" for i, free in enumerate(self.structure.free_pitch) if free]
         names += [f"tool.{a}" for a in ("vx", "vy", "vz", "wx", "wy", "wz")]
+        if robot is not None:
+            names += [name for _, _, name in target_columns(robot)]
+        else:
+            names += [f"target{t + 1}.{a}" for t, f in enumerate(self.targets) for a in COMPONENTS[: 6 if f else 3]]
         if self.ratios:
             names += [f"ratio{i + 1}/nominal" for i in range(self.n)]
         names += [f"coupling{i + 1},{j + 1}/nominal" for i, j in self.couplings]
@@ -273,7 +317,7 @@ class ExplicitSolver:
     def _data(self, problem: Problem) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
         """The solver's parameter vector, and its global and per-pose parts."""
         p = self._parameters(problem)
-        k = 16 + self.n * self.n + 2
+        k = self._n_pg
         return p, p[:k], p[k:].reshape(self.n_poses, -1).T
 
     def _full_hessian(
@@ -298,7 +342,7 @@ class ExplicitSolver:
         z0 = self._start(problem.nominal)
         f0 = float(self._cost(z0, pg, D))
         lbx, ubx = np.full(self.n_z, -np.inf), np.full(self.n_z, np.inf)
-        held = [k for k, nm in enumerate(self.variable_names()) if nm in problem.hold]
+        held = [k for k, nm in enumerate(self.variable_names(problem.nominal)) if nm in problem.hold]
         lbx[held] = ubx[held] = z0[held]
         # one solve at a time per solver: CasADi Functions share their work memory, and
         # stats() belongs to the last call
@@ -360,10 +404,11 @@ def solver_for(problem: Problem, options: ExplicitOptions | None = None) -> Expl
     opts = options or ExplicitOptions()
     structure = Structure.of(problem.nominal, problem.relations, free_pitch=problem.screw_pitch)
     couplings = problem.nominal.couplings if problem.couplings else ()
-    key = (structure, problem.data.n_poses, problem.ratios, couplings, opts)
+    targets = tuple(t.frame for t in problem.nominal.targets)
+    key = (structure, problem.data.n_poses, problem.ratios, couplings, opts, targets)
     with _LOCK:
         if key not in _CACHE:
-            _CACHE[key] = ExplicitSolver(structure, problem.data.n_poses, problem.ratios, couplings, opts)
+            _CACHE[key] = ExplicitSolver(structure, problem.data.n_poses, problem.ratios, couplings, opts, targets)
         return _CACHE[key]
 
 
