@@ -197,6 +197,11 @@ def calibrate(
         notes: list[str] = []
         if register:
             notes.append(_registration_note(framed.base))
+        if framed.held:
+            notes.append(
+                "the tool frame is held at its start value: beside the targets' offsets it is not identifiable, "
+                "and the offsets carry its error"
+            )
         downweighted: list[int] = []
         if loss != "linear" and result.verdict != "unidentifiable":
             result, downweighted, rounds = _reweighted(result, framed, run, noise or NoiseModel(), loss, loss_scale)

@@ -15,16 +15,15 @@ from collections.abc import Callable, Sequence
 from typing import NoReturn
 
 from casadical.commands import (
-    cmd_calibrate,
     cmd_identify,
     cmd_relations,
-    cmd_residuals,
     cmd_show,
     cmd_simulate,
     cmd_study,
     cmd_verify,
 )
 from casadical.errors import CalibrationError
+from casadical.workflow import cmd_calibrate, cmd_residuals, cmd_validate
 
 MAX_POSES = 2_000_000
 """Most poses a command accepts: about 4 KB each in a calibration, 8 GB in all."""
@@ -82,6 +81,41 @@ def _noise_arguments(s: argparse.ArgumentParser, zero_ok: bool) -> None:
         )
 
 
+def _fraction(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not 0 < v < 1:
+        raise argparse.ArgumentTypeError(f"expected a fraction between 0 and 1, got {text}")
+    return v
+
+
+def _positive(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(v) or v <= 0:
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text}")
+    return v
+
+
+def _reading_arguments(s: argparse.ArgumentParser) -> None:
+    """How a command reads a measurement file's numbers."""
+    s.add_argument(
+        "--joint-unit", choices=["rad", "deg"], default="rad", help="unit of the rotational joints' readings"
+    )
+    s.add_argument(
+        "--euler",
+        metavar="SEQ",
+        help="convention of a,b,c orientation columns, as scipy's Rotation: zyx (extrinsic), ZYX (intrinsic), ...",
+    )
+    s.add_argument(
+        "--orientation-unit", choices=["rad", "deg"], default="rad", help="unit of rx,ry,rz and a,b,c columns"
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     fmt = argparse.ArgumentDefaultsHelpFormatter
     p = _Parser(prog="casadical", description="Kinematic calibration of serial robots (POE).", formatter_class=fmt)
@@ -110,6 +144,9 @@ def build_parser() -> argparse.ArgumentParser:
     _noise_arguments(s, zero_ok=True)
     s.add_argument("--seed", type=_SEED, default=0, help="random seed (a whole number >= 0)")
     s.add_argument("--position-only", action="store_true", help="leave the quaternion cells empty")
+    s.add_argument(
+        "--targets", metavar="A,B,...", help="measure these targets of the model at every pose (a target column)"
+    )
     s.add_argument("--output", required=True)
     s.set_defaults(func=cmd_simulate)
 
@@ -132,6 +169,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="each pose's residuals and its normalised residual (RMS in units of the stated noise)",
     )
     _noise_arguments(s, zero_ok=False)
+    _reading_arguments(s)
     s.add_argument("--json", action="store_true", help="print only a JSON object on stdout")
     s.set_defaults(func=cmd_residuals)
 
@@ -152,6 +190,12 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--strategy", choices=["eq16"], help="the sample strategy of eq. 16")
     g.add_argument("--data", metavar="FILE.csv", help="the configurations of a measurement file")
     s.add_argument("--seed", type=_SEED, default=0, help="random seed (a whole number >= 0)")
+    s.add_argument(
+        "--targets",
+        metavar="A,B,...",
+        help="the model's targets measured at every pose (positions only for points): rank with their offsets",
+    )
+    _reading_arguments(s)
     _noise_arguments(s, zero_ok=False)
     s.add_argument("--json", action="store_true", help="print only a JSON object on stdout")
     s.set_defaults(func=cmd_identify)
@@ -180,8 +224,39 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="write --output whatever the verdict (by default only for verdict ok)",
     )
+    s.add_argument(
+        "--no-register",
+        action="store_true",
+        help="take the measurements in the model's [base] frame instead of registering the frame first",
+    )
+    s.add_argument("--validate", metavar="FILE.csv", help="validation statistics on these held-out measurements")
+    s.add_argument(
+        "--holdout", type=_fraction, metavar="FRACTION", help="hold out this fraction of the poses for validation"
+    )
+    s.add_argument("--seed", type=_SEED, default=0, help="random seed of --holdout")
+    s.add_argument(
+        "--loss",
+        choices=["linear", "huber", "soft_l1", "cauchy", "arctan"],
+        default="linear",
+        help="robust loss (scipy.optimize.least_squares' names), by iteratively reweighted least squares",
+    )
+    s.add_argument("--loss-scale", type=_positive, default=3.0, metavar="C", help="the loss' scale, in noise units")
+    s.add_argument("--report", metavar="DIR", help="write report.md and its figures into this folder")
+    _reading_arguments(s)
     s.add_argument("--json", action="store_true", help="print only a JSON object on stdout")
     s.set_defaults(func=cmd_calibrate)
+
+    s = sub.add_parser(
+        "validate", formatter_class=fmt, help="position, orientation and distance errors of a model on measurements"
+    )
+    s.add_argument("model")
+    s.add_argument("data")
+    s.add_argument(
+        "--register", action="store_true", help="register the measurement frame first (instead of the model's [base])"
+    )
+    _reading_arguments(s)
+    s.add_argument("--json", action="store_true", help="print only a JSON object on stdout")
+    s.set_defaults(func=cmd_validate)
 
     s = sub.add_parser("study", formatter_class=fmt, help="Monte Carlo comparison of methods (paper Fig. 4 and Fig. 6)")
     s.add_argument("study", help="a study description (TOML) or a folder holding study.toml")

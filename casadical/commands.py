@@ -4,6 +4,7 @@ what it found; :mod:`casadical.cli` parses the arguments and turns errors into o
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -158,9 +159,15 @@ def cmd_simulate(args: argparse.Namespace) -> None:
     robot = load_robot(args.robot)
     rng = _rng(args.seed)
     motor = sample_configurations(robot, args.poses, rng)
-    data = simulate(robot, motor, NoiseModel(args.noise_position, args.noise_orientation), rng)
+    targets = tuple(x.strip() for x in args.targets.split(",")) if args.targets else ()
+    if targets:
+        try:
+            robot.target_index(targets)
+        except CalibrationError as e:
+            raise CalibrationError(f"--targets: {e}") from None
+    data = simulate(robot, motor, NoiseModel(args.noise_position, args.noise_orientation), rng, targets)
     if args.position_only:
-        data = type(data)(data.motor, data.position, data.rotation, np.zeros(data.n_poses, bool))
+        data = dataclasses.replace(data, has_orientation=np.zeros(data.n_poses, bool))
     save_measurements(data, args.output)
     print(f"wrote {args.poses} poses to {args.output}", file=sys.stderr)
 
@@ -182,66 +189,20 @@ def cmd_verify(args: argparse.Namespace) -> None:
     _emit(rep, args.json, lambda r: f"{r['poses']} poses: max error {r['max_mm']:.6g} mm, mean {r['mean_mm']:.6g} mm")
 
 
-# ----------------------------------------------------------------------- residuals
-
-
-def cmd_residuals(args: argparse.Namespace) -> None:
-    from casadical.io import load_measurements, load_robot
-    from casadical.metrics import residual_stats
-
-    model = load_robot(args.model)
-    data = load_measurements(args.data, model.n)
-    s = residual_stats(model, data)
-    rep: dict[str, Any] = {
-        "poses": s.poses,
-        "rms_position_mm": s.rms_position_mm,
-        "max_position_mm": s.max_position_mm,
-        "rms_orientation_rad": s.rms_orientation_rad,
-        "max_orientation_rad": s.max_orientation_rad,
-    }
-    if args.per_pose:
-        from casadical.measurements import NoiseModel
-        from casadical.metrics import normalized_residuals, pose_residuals
-
-        noise = NoiseModel(args.noise_position, args.noise_orientation)
-        dp, dr = pose_residuals(model, data)
-        nr = normalized_residuals(model, data, noise)
-        rep["per_pose"] = [
-            {
-                "pose": i,
-                "position_mm": float(dp[i]),
-                "orientation_rad": None if np.isnan(dr[i]) else float(dr[i]),
-                "normalized": float(nr[i]),
-            }
-            for i in range(data.n_poses)
-        ]
-        if not args.json:
-            print(f"{'pose':>5} {'position mm':>12} {'orient. rad':>12} {'normalized':>10}")
-            for row in rep["per_pose"]:
-                o = "" if row["orientation_rad"] is None else f"{row['orientation_rad']:.4g}"
-                print(f"{row['pose']:>5} {row['position_mm']:>12.4g} {o:>12} {row['normalized']:>10.3g}")
-    _emit(
-        rep,
-        args.json,
-        lambda r: (
-            f"{r['poses']} poses: position rms {r['rms_position_mm']:.6g} mm, max {r['max_position_mm']:.6g} mm; "
-            f"orientation rms {r['rms_orientation_rad']:.6g} rad, max {r['max_orientation_rad']:.6g} rad"
-        ),
-    )
-
-
 # ------------------------------------------------------------------------ identify
 
 
 def cmd_identify(args: argparse.Namespace) -> None:
     from casadical import identifiability as idf
-    from casadical.io import load_measurements, load_robot
+    from casadical.io import load_robot
     from casadical.jacobian import weighted
     from casadical.measurements import NoiseModel, sample_configurations
 
     robot = load_robot(args.robot)
     if args.data:
-        data = load_measurements(args.data, robot.n)
+        from casadical.workflow import read_data
+
+        data = read_data(args.data, robot, args)
         motor, has_o = data.motor, data.has_orientation
         source = f"{data.n_poses} poses of {args.data}"
     elif args.strategy == "eq16":
@@ -250,6 +211,8 @@ def cmd_identify(args: argparse.Namespace) -> None:
     else:
         motor = sample_configurations(robot, args.samples, _rng(args.seed))
         has_o, source = None, f"{args.samples} random poses (seed {args.seed})"
+    if args.targets:
+        return _identify_targets(args, robot, np.unique(motor, axis=0), source)
     if args.screw_pitch and "screw" not in robot.types:
         raise CalibrationError(f"--screw-pitch: {args.robot} has no screw joint")
     if args.couplings_requested and not robot.couplings:
@@ -328,82 +291,33 @@ def cmd_identify(args: argparse.Namespace) -> None:
     _emit(out, args.json, text)
 
 
-# ----------------------------------------------------------------------- calibrate
-
-
-EXIT_STATUS = {"ok": 0, "unidentifiable": 3, "poor-fit": 4, "relations-rejected": 5, "not-converged": 6}
-"""Exit status of ``casadical calibrate`` per verdict (2 is bad input, 130 an interrupt)."""
-
-
-def cmd_calibrate(args: argparse.Namespace) -> int:
-    from casadical.calibration import Options, calibrate
-    from casadical.io import load_measurements, load_robot, save_robot
-    from casadical.io.files import check_writable
+def _identify_targets(args: argparse.Namespace, robot: Any, motor: np.ndarray, source: str) -> None:
+    from casadical.identifiability import target_identifiability
     from casadical.measurements import NoiseModel
 
-    nominal = load_robot(args.nominal)
-    data = load_measurements(args.data, nominal.n)
-    relations = () if args.relations == "none" else None
-    if args.relations == "none" and args.method != "explicit":
-        raise CalibrationError(
-            "--relations none: only the explicit method takes it (the free method keeps no relation)"
-        )
-    check_writable(args.output)  # before the solve, not after it
-    options = None
-    if args.max_iterations is not None:
-        from casadical.methods.explicit import ExplicitOptions
-        from casadical.methods.projection import ProjectionOptions
-
-        kinds = {"explicit": ExplicitOptions, "projection": ProjectionOptions}
-        options = kinds.get(args.method, Options)(max_iterations=args.max_iterations)
-    res = calibrate(
-        nominal,
-        data,
-        args.method,
-        noise=NoiseModel(args.noise_position, args.noise_orientation),
-        ratios=args.ratios,
-        pitch=args.pitch,
-        offsets=args.offsets,
-        relations=relations,
-        options=options,
-        screw_pitch=args.screw_pitch,
+    names = tuple(x.strip() for x in args.targets.split(","))
+    try:
+        robot.target_index(names)
+    except CalibrationError as e:
+        raise CalibrationError(f"--targets: {e}") from None
+    t = target_identifiability(
+        robot.resolved(), motor, names, NoiseModel(args.noise_position, args.noise_orientation), args.ratios
     )
-    written = res.ok or args.save_anyway
-    if written:
-        header = f"Calibrated by casadical ({res.method}) from {args.nominal} and {args.data}.\nverdict {res.message}"
-        save_robot(res.robot, args.output, header)
-    out = res.summary()
-    out["output"] = args.output if written else None
-    if not args.json:
-        ms = res.time_s * 1e3
-        solved = "" if res.status == "not_solved" else f" after {res.iterations} iterations in {ms:.1f} ms"
-        lines = [
-            f"{res.method}: verdict {res.verdict}{solved}",
-            f"  {res.message}",
-            f"  cost {res.cost_initial:.6g} -> {res.cost_final:.6g}; position rms {res.rms_position_mm:.4g} mm, "
-            f"orientation rms {res.rms_orientation_rad:.4g} rad; sigma ratio {res.sigma_ratio:.3g}",
-        ]
-        if res.relations:
-            lines.append(f"  relations kept to {res.relation_angle_rad:.2g} rad and {res.relation_distance_mm:.2g} mm")
-        if res.relations_test is not None:
-            t = res.relations_test
-            lines.append(
-                f"  relation test: statistic {t.statistic:.4g} on {t.dof} dof, p = {t.p_value:.3g}; "
-                f"rejected: {', '.join(t.rejected) or 'none'}"
-            )
-        if res.unobserved:
-            lines.append(f"  unobserved (held): {', '.join(res.unobserved)}")
-        if res.outliers:
-            lines.append(f"  suspected outliers (0-based rows): {', '.join(map(str, res.outliers))}")
-        lines.append(
-            f"  wrote {args.output}"
-            if written
-            else f"  {args.output} not written (verdict {res.verdict}; --save-anyway writes it all the same)"
+    out = {"robot": args.robot, "data": source, "targets": list(names)} | t.as_dict()
+
+    def text(r: dict[str, Any]) -> str:
+        return "\n".join(
+            [
+                f"{r['robot']}: {r['data']}, measured at targets {', '.join(names)}",
+                f"rank {r['rank']} of {r['columns']} columns (the joints and the targets' offsets; the tool is "
+                "held, a gauge beside the targets)",
+                f"unidentifiable: {', '.join(r['unidentifiable']) or 'none'}",
+                f"tool frame from these targets (offsets known): {r['tool_directions']} of 6 directions observed"
+                + ("" if r["tool_directions"] == 6 else " (its orientation is not observed)"),
+            ]
         )
-        print("\n".join(lines))
-    else:
-        _emit(out, True, str)
-    return EXIT_STATUS[res.verdict]
+
+    _emit(out, args.json, text)
 
 
 # --------------------------------------------------------------------------- study

@@ -33,8 +33,10 @@ from numpy.typing import NDArray
 
 from casadical import symbolic
 from casadical.constraints import Structure, constraint_functions, constraint_set
-from casadical.jacobian import cumulative_adjoints, joint_error_basis, n_moving
+from casadical.jacobian import cumulative_adjoints, free_basis, joint_error_basis, n_moving, weighted_jacobian
+from casadical.measurements import NoiseModel, simulate
 from casadical.model import Robot
+from casadical.problem import Problem
 
 RANK_TOLERANCE = 1e-9
 """Relative singular-value threshold of the scaled Jacobian."""
@@ -353,3 +355,68 @@ def degenerate_data_notes(
         if N > 1:
             notes.append(f"joint {i + 1} never moves in the data (value {q[0, i]:.6g})")
     return notes
+
+
+@dataclass(frozen=True)
+class TargetIdentifiability:
+    """What poses measured at several targets determine.
+
+    Attributes
+    ----------
+    rank, columns : int
+        Rank of the calibration Jacobian over the joints' Adjoint errors and the targets'
+        offsets (the tool held: beside the targets it is a gauge), and its columns.
+    unidentifiable : list of str
+        Coordinates with a share in the directions the data leave open.
+    tool_directions : int
+        Directions of the tool frame (of 6) these targets observe when their offsets are
+        known: 6 for three points not on a line, 3 for one point.
+    """
+
+    rank: int
+    columns: int
+    unidentifiable: list[str]
+    tool_directions: int
+
+    def as_dict(self) -> dict[str, object]:
+        """JSON-ready form."""
+        return {
+            "rank": self.rank,
+            "columns": self.columns,
+            "unidentifiable": list(self.unidentifiable),
+            "tool_directions": self.tool_directions,
+        }
+
+
+def target_identifiability(
+    robot: Robot, motor: NDArray[np.float64], targets: tuple[str, ...], noise: NoiseModel, ratios: bool = False
+) -> TargetIdentifiability:
+    """Rank with the targets' offsets, and how much of the tool frame the targets observe.
+
+    Parameters
+    ----------
+    robot : Robot
+        With its targets resolved (offsets in the tool frame).
+    motor : ndarray, shape (N, n)
+        Configurations; each is measured at every target (positions only for points).
+    """
+    index = robot.target_index(targets)
+    robot = robot.replace(targets=tuple(robot.targets[index[nm]] for nm in targets))
+    data = simulate(robot, motor, targets=targets)
+    problem = Problem(robot, data, noise, ratios=ratios)
+    basis = free_basis(robot, problem)
+    tool = frozenset(n for n in basis.names if n.startswith("tool."))
+    _, J = weighted_jacobian(robot, problem, basis.without(tool))
+    kept = [n for n in basis.names if n not in tool]
+    rep = rank_report(J, [Parameter(n, "adjoint") for n in kept], motor.shape[0])
+    offsets = frozenset(n for n in basis.names if n.startswith("target."))
+    # with the offsets known: how many directions the tool adds to the joints' own
+    with_tool = basis.without(offsets)
+    _, Jt = weighted_jacobian(robot, problem, with_tool)
+    _, Jj = weighted_jacobian(robot, problem, with_tool.without(tool))
+    tool_directions = _rank(Jt) - _rank(Jj)
+    return TargetIdentifiability(rep.rank, J.shape[1], rep.unidentifiable, tool_directions)
+
+
+def _rank(J: NDArray[np.float64]) -> int:
+    return rank_report(J, [Parameter("", "adjoint")] * J.shape[1], 1).rank

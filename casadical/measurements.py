@@ -113,6 +113,24 @@ class Measurements:
         return bool(np.any(self.target >= 0))
 
 
+def row_targets(robot: Robot, data: Measurements) -> NDArray[np.int_]:
+    """Per row, the index of its target in ``robot.targets`` (-1: the tool origin)."""
+    if not data.target_names:
+        return data.target
+    index = robot.target_index(data.target_names)
+    lookup = np.array([index[nm] for nm in data.target_names] + [-1])
+    return lookup[data.target]
+
+
+def row_poses(robot: Robot, data: Measurements, poses: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
+    """The modelled pose of what each row measured: the tool pose times the row's target
+    offset, shape (N, 4, 4)."""
+    g = robot.forward_kinematics(data.motor) if poses is None else poses
+    if not data.uses_targets:
+        return g
+    return g @ robot.resolved().target_offsets()[row_targets(robot, data)]
+
+
 def sample_configurations(robot: Robot, n_poses: int, rng: np.random.Generator) -> NDArray[np.float64]:
     """Motor readings for joint values drawn uniformly in the joint ranges.
 

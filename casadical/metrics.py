@@ -8,7 +8,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from casadical.lie import rotvec_from_rotation
-from casadical.measurements import Measurements, NoiseModel
+from casadical.measurements import Measurements, NoiseModel, row_poses
 from casadical.model import Robot
 
 TOOL_POINTS_MM = np.array([[0, 0, 0], [100, 0, 0], [0, 100, 0], [0, 0, 100]], dtype=float)
@@ -49,7 +49,7 @@ class ResidualStats:
 def pose_residuals(model: Robot, data: Measurements) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Position (mm) and orientation (rad) residual norms per pose, model minus measured;
     the orientation is NaN for position-only rows."""
-    g = model.forward_kinematics(data.motor)
+    g = row_poses(model, data)
     dp = np.linalg.norm(g[:, :3, 3] - data.position, axis=1)
     dr = np.linalg.norm(rotvec_from_rotation(g[:, :3, :3] @ np.swapaxes(data.rotation, 1, 2)), axis=1)
     return dp, np.where(data.has_orientation, dr, np.nan)
@@ -72,7 +72,7 @@ def residual_stats(model: Robot, data: Measurements) -> ResidualStats:
 def normalized_residuals(model: Robot, data: Measurements, noise: NoiseModel) -> NDArray[np.float64]:
     """Per pose, the RMS of its residual components in units of the stated noise
     (position over ``sigma_p``, orientation over ``sigma_o``), shape (N,)."""
-    g = model.forward_kinematics(data.motor)
+    g = row_poses(model, data)
     dp = (g[:, :3, 3] - data.position) / noise.position_mm
     phi = rotvec_from_rotation(g[:, :3, :3] @ np.swapaxes(data.rotation, 1, 2)) / noise.orientation_rad
     phi = np.where(data.has_orientation[:, None], phi, 0.0)

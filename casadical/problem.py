@@ -21,8 +21,10 @@ from numpy.typing import NDArray
 
 from casadical.errors import CalibrationError
 from casadical.lie import rotvec_from_rotation
-from casadical.measurements import Measurements, NoiseModel
+from casadical.measurements import Measurements, NoiseModel, row_poses, row_targets
 from casadical.model import Relation, Robot
+
+__all__ = ["Problem", "cost", "row_poses", "row_targets", "weighted_residuals"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -90,24 +92,6 @@ class Problem:
     def n_residuals(self) -> int:
         """Number of scalar residuals that carry information."""
         return 3 * self.data.n_poses + 3 * int(self.data.has_orientation.sum())
-
-
-def row_targets(robot: Robot, data: Measurements) -> NDArray[np.int_]:
-    """Per row, the index of its target in ``robot.targets`` (-1: the tool origin)."""
-    if not data.target_names:
-        return data.target
-    index = robot.target_index(data.target_names)
-    lookup = np.array([index[nm] for nm in data.target_names] + [-1])
-    return lookup[data.target]
-
-
-def row_poses(robot: Robot, data: Measurements, poses: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
-    """The modelled pose of what each row measured: the tool pose times the row's target
-    offset, shape (N, 4, 4)."""
-    g = robot.forward_kinematics(data.motor) if poses is None else poses
-    if not data.uses_targets:
-        return g
-    return g @ robot.resolved().target_offsets()[row_targets(robot, data)]
 
 
 def weighted_residuals(

@@ -327,7 +327,7 @@ def test_the_free_fit_used_by_the_relation_test_is_the_free_optimum() -> None:
 def test_cli_exit_status_and_output_follow_the_verdict(tmp_path) -> None:
     import json
 
-    from casadical.commands import EXIT_STATUS
+    from casadical.workflow import EXIT_STATUS
     from casadical.io import save_measurements
     from tests.conftest import PROBLEMS, run_cli
 

@@ -196,16 +196,38 @@ def _rotations(o: np.ndarray, form: str, opts: ReadOptions) -> np.ndarray:
     return Rotation.from_euler(opts.euler, o, degrees=deg).as_matrix()
 
 
-def save_measurements(data: Measurements, path: str | Path) -> None:
-    """Write a measurement file (full precision); position-only rows get empty cells."""
+def save_measurements(
+    data: Measurements,
+    path: str | Path,
+    *,
+    orientation: bool = True,
+    joint_unit: str = "rad",
+    rotational: tuple[bool, ...] | None = None,
+    comment: str = "",
+) -> None:
+    """Write a measurement file (full precision); position-only rows get empty cells.
+
+    ``orientation=False`` writes no orientation columns (a tracker's file); ``joint_unit
+    ="deg"`` writes the rotational joints' readings (``rotational``, default all) in
+    degrees; ``comment`` lines go first, after ``#``.
+    """
+    if orientation is False and data.has_orientation.any():
+        raise CalibrationError("save_measurements: orientation=False would drop measured orientations")
+    motor = data.motor.copy()
+    if joint_unit == "deg":
+        mask = np.ones(data.n_joints, bool) if rotational is None else np.array(rotational, bool)
+        motor[:, mask] = np.degrees(motor[:, mask])
     quat = quaternion_from_rotation(data.rotation)
     buf = io.StringIO()
+    for line in comment.splitlines():
+        buf.write(f"# {line}\n")
     w = csv.writer(buf, lineterminator="\n")
     targets = data.uses_targets
-    w.writerow(expected_header(data.n_joints) + (["target"] if targets else []))
+    header = expected_header(data.n_joints) if orientation else expected_header(data.n_joints)[:-4]
+    w.writerow(header + (["target"] if targets else []))
     for i in range(data.n_poses):
         qcells = [repr(float(v)) for v in quat[i]] if data.has_orientation[i] else [""] * 4
         tcell = [data.target_names[data.target[i]] if data.target[i] >= 0 else ""] if targets else []
-        numbers = [repr(float(v)) for v in data.motor[i]] + [repr(float(v)) for v in data.position[i]]
-        w.writerow(numbers + qcells + tcell)
+        numbers = [repr(float(v)) for v in motor[i]] + [repr(float(v)) for v in data.position[i]]
+        w.writerow(numbers + (qcells if orientation else []) + tcell)
     write_text_atomic(path, buf.getvalue())

@@ -1,0 +1,158 @@
+"""Validation statistics of a model on measurements (held-out or from another file).
+
+Position and orientation errors are taken per measured row (each target of each pose),
+model minus measured, in the measurement frame: they depend on the model's ``base``
+(its registration). The distance error (after ISO 9283's distance accuracy) needs no
+registration: for pairs of rows that measured the same target, the measured distance
+between the two positions against the model's.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from casadical.errors import CalibrationError
+from casadical.measurements import Measurements, row_poses
+from casadical.metrics import pose_residuals
+from casadical.model import Robot
+
+MAX_PAIRS = 200_000
+"""Most pairs the distance error uses; beyond it a seeded random sample of pairs."""
+
+
+def _stats(x: NDArray[np.float64]) -> dict[str, float]:
+    if x.size == 0:
+        return {
+            "mean": float("nan"),
+            "rms": float("nan"),
+            "std": float("nan"),
+            "p95": float("nan"),
+            "max": float("nan"),
+        }
+    return {
+        "mean": float(x.mean()),
+        "rms": float(np.sqrt(np.mean(x * x))),
+        "std": float(x.std(ddof=1)) if x.size > 1 else 0.0,
+        "p95": float(np.percentile(x, 95)),
+        "max": float(x.max()),
+    }
+
+
+def _pairs(data: Measurements, rng: np.random.Generator) -> tuple[NDArray[np.int_], NDArray[np.int_]]:
+    """Pairs of rows (i < j) that measured the same target, at most :data:`MAX_PAIRS`."""
+    first, second = [], []
+    for t in np.unique(data.target):
+        rows = np.flatnonzero(data.target == t)
+        i, j = np.triu_indices(rows.size, 1)
+        first.append(rows[i])
+        second.append(rows[j])
+    a, b = np.concatenate(first), np.concatenate(second)
+    if a.size > MAX_PAIRS:
+        keep = rng.choice(a.size, MAX_PAIRS, replace=False)
+        a, b = a[keep], b[keep]
+    return a, b
+
+
+@dataclass(frozen=True)
+class Validation:
+    """How well a model predicts measurements.
+
+    Attributes
+    ----------
+    poses, rows : int
+        Distinct poses (configurations), and measured rows (a pose per target).
+    position_mm : dict
+        ``mean, rms, std, p95, max`` of the rows' position errors, mm.
+    orientation_mrad : dict or None
+        The same for the orientation errors (rows with an orientation), mrad.
+    distance_mm : dict
+        ``mean, rms, max`` of the distance errors and the number of ``pairs``.
+    position_errors_mm : ndarray, shape (rows,)
+    """
+
+    poses: int
+    rows: int
+    position_mm: dict[str, float]
+    orientation_mrad: dict[str, float] | None
+    distance_mm: dict[str, float]
+    position_errors_mm: NDArray[np.float64]
+
+    def as_dict(self) -> dict[str, Any]:
+        """The JSON object of ``casadical validate``."""
+        return {
+            "poses": self.poses,
+            "rows": self.rows,
+            "position_mm": self.position_mm,
+            "orientation_mrad": self.orientation_mrad,
+            "distance_mm": self.distance_mm,
+        }
+
+    def lines(self) -> list[str]:
+        """The statistics as text."""
+        p = self.position_mm
+        out = [
+            f"{self.poses} poses ({self.rows} rows): position error mean {p['mean']:.4g}, rms {p['rms']:.4g}, "
+            f"std {p['std']:.4g}, p95 {p['p95']:.4g}, max {p['max']:.4g} mm"
+        ]
+        if self.orientation_mrad is not None:
+            o = self.orientation_mrad
+            out.append(
+                f"  orientation error mean {o['mean']:.4g}, rms {o['rms']:.4g}, std {o['std']:.4g}, "
+                f"p95 {o['p95']:.4g}, max {o['max']:.4g} mrad"
+            )
+        d = self.distance_mm
+        out.append(
+            f"  distance error (pairs of poses, no registration) mean {d['mean']:.4g}, rms {d['rms']:.4g}, "
+            f"max {d['max']:.4g} mm over {d['pairs']} pairs"
+        )
+        return out
+
+
+def validate(model: Robot, data: Measurements, seed: int = 0) -> Validation:
+    """Validation statistics of ``model`` (with its base and targets) on ``data``."""
+    dp, dr = pose_residuals(model, data)
+    o = dr[data.has_orientation] * 1e3
+    g = row_poses(model, data)
+    a, b = _pairs(data, np.random.default_rng(seed))
+    measured = np.linalg.norm(data.position[a] - data.position[b], axis=1)
+    modelled = np.linalg.norm(g[a, :3, 3] - g[b, :3, 3], axis=1)
+    e = np.abs(measured - modelled)
+    distance = {
+        "mean": float(e.mean()) if e.size else float("nan"),
+        "rms": float(np.sqrt(np.mean(e * e))) if e.size else float("nan"),
+        "max": float(e.max()) if e.size else float("nan"),
+        "pairs": int(e.size),
+    }
+    return Validation(
+        int(np.unique(data.pose_groups()).size),
+        data.n_poses,
+        _stats(dp),
+        _stats(o) if o.size else None,
+        distance,
+        dp,
+    )
+
+
+def holdout_split(
+    data: Measurements, fraction: float, rng: np.random.Generator
+) -> tuple[NDArray[np.int_], NDArray[np.int_]]:
+    """Rows to calibrate with and rows held out: whole poses (all targets of a pose
+    together), ``round(fraction * poses)`` of them, at least one on each side.
+
+    Returns
+    -------
+    fit, held : ndarray of int
+        Row indices.
+    """
+    groups = data.pose_groups()
+    n = int(groups.max()) + 1
+    k = int(round(fraction * n))
+    if not 0 < fraction < 1 or k < 1 or k >= n:
+        raise CalibrationError(f"--holdout: a fraction of {fraction} of {n} poses leaves no pose on one side")
+    held_poses = rng.choice(n, k, replace=False)
+    held = np.isin(groups, held_poses)
+    return np.flatnonzero(~held), np.flatnonzero(held)
