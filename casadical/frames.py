@@ -19,6 +19,7 @@ measure the tool origin.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -138,8 +139,14 @@ def in_base_frame(robot: Robot, data: Measurements, register: bool) -> Framed:
     moved = data.with_frame(invert_transform(base))
     held: frozenset[str] = frozenset()
     if data.uses_targets:
-        index = robot.target_index(data.target_names)
-        used = [index[nm] for nm in data.target_names]
+        # only the targets some row names, renumbered in the data's order
+        present = sorted(set(data.target[data.target >= 0].tolist()))
+        names = tuple(data.target_names[k] for k in present)
+        renumber = np.full(len(data.target_names) + 1, -1)
+        renumber[present] = np.arange(len(present))
+        moved = dataclasses.replace(moved, target=renumber[moved.target], target_names=names)
+        index = robot.target_index(names)
+        used = [index[nm] for nm in names]
         unused = tuple(t for k, t in enumerate(robot.targets) if k not in used)
         robot = robot.replace(targets=tuple(robot.targets[k] for k in used))  # in the data's order
         held = frozenset(("tool.vx", "tool.vy", "tool.vz", "tool.wx", "tool.wy", "tool.wz"))

@@ -140,11 +140,7 @@ def report_text(
         + ("" if data.has_orientation.any() else ", positions only")
         + f"; stated noise {noise.position_mm:g} mm, {noise.orientation_rad:g} rad.",
         f"- Residuals after: position rms {result.rms_position_mm:.4g} mm (max {result.max_position_mm:.4g})"
-        + (
-            f", orientation rms {result.rms_orientation_rad * 1e3:.4g} mrad."
-            if data.has_orientation.any()
-            else "."
-        ),
+        + (f", orientation rms {result.rms_orientation_rad * 1e3:.4g} mrad." if data.has_orientation.any() else "."),
     ]
     if result.fit is not None:
         f = result.fit

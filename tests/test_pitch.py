@@ -65,7 +65,7 @@ def _as_screw(robot):
     """The SCARA with its ball-screw spline as a screw joint 4 (pitch = coupling / ratio
     along the prismatic axis) instead of a coupling of the prismatic joint 3."""
     C = robot.transmission.copy()
-    (i, j), = robot.couplings
+    ((i, j),) = robot.couplings
     v3, w4 = robot.joints[i].direction, robot.joints[j].direction
     h = C[i, j] / C[j, j] * float(v3 @ w4)
     joint = robot.joints[j]

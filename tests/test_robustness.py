@@ -118,8 +118,8 @@ def test_a_dh_table_whose_kinematics_are_not_finite_is_refused(tmp_path) -> None
 def test_study_values_of_the_wrong_type_are_refused(tmp_path) -> None:
     base = (PROBLEMS.parent / "studies/fig6/study.toml").read_text().replace('"../../problems/', f'"{PROBLEMS}/')
     cases = {
-        "ratios = true": ("ratios = \"no\"", "calibrate.ratios: expected true or false"),
-        "trials = 1000": ("trials = \"many\"", "trials: expected an integer"),
+        "ratios = true": ('ratios = "no"', "calibrate.ratios: expected true or false"),
+        "trials = 1000": ('trials = "many"', "trials: expected an integer"),
         "position_mm = 0.02": ("position_mm = -1", "noise.position_mm"),
     }
     for old, (new, words) in cases.items():

@@ -327,8 +327,8 @@ def test_the_free_fit_used_by_the_relation_test_is_the_free_optimum() -> None:
 def test_cli_exit_status_and_output_follow_the_verdict(tmp_path) -> None:
     import json
 
-    from casadical.workflow import EXIT_STATUS
     from casadical.io import save_measurements
+    from casadical.workflow import EXIT_STATUS
     from tests.conftest import PROBLEMS, run_cli
 
     nominal = PROBLEMS / "robot6_nominal.toml"
