@@ -24,7 +24,7 @@ from casadical.modelset import independent_relations
 from casadical.problem import Problem, cost, weighted_residuals
 from casadical.relations import relation_errors, validate_relations
 from casadical.result import Result, Solution
-from casadical.robust import loss_derivative, row_weights
+from casadical.robust import DOWNWEIGHTED, loss_derivative, row_weights
 from casadical.threads import single_blas_thread
 from casadical.verdict import VerdictOptions, assess, refused
 
@@ -172,6 +172,7 @@ def calibrate(
     loss_derivative(loss)  # an unknown loss is bad input, before any work
     with single_blas_thread():
         framed = in_base_frame(model, measurements, register)
+        noise = (noise or NoiseModel()).rotated(framed.base[:3, :3].T)  # per-axis noise follows the data
         if reference is not None and isinstance(reference, Result):
             reference = dataclasses.replace(reference, robot=reference.robot.replace(base=np.eye(4)))
 
@@ -204,7 +205,7 @@ def calibrate(
             )
         downweighted: list[int] = []
         if loss != "linear" and result.verdict != "unidentifiable":
-            result, downweighted, rounds = _reweighted(result, framed, run, noise or NoiseModel(), loss, loss_scale)
+            result, downweighted, rounds = _reweighted(result, framed, run, noise, loss, loss_scale)
             notes.append(
                 f"robust loss {loss} (scale {loss_scale:g} sigma) by {rounds} reweighting rounds; "
                 + (f"rows {', '.join(map(str, downweighted))} down-weighted" if downweighted else "none down-weighted")
@@ -226,10 +227,6 @@ def _registration_note(base: np.ndarray) -> str:
     )
 
 
-_DOWNWEIGHTED = 0.5
-"""A row whose final IRLS weight is below this counts as down-weighted."""
-
-
 def _reweighted(first: Result, framed: Framed, run: Any, noise: NoiseModel, loss: str, scale: float):
     """Iteratively reweighted least squares from the linear fit: the robust fit, the rows it
     down-weights, and the number of rounds."""
@@ -249,7 +246,7 @@ def _reweighted(first: Result, framed: Framed, run: Any, noise: NoiseModel, loss
     result = dataclasses.replace(
         result, cost_initial=first.cost_initial, iterations=first.iterations + result.iterations
     )
-    down = [int(i) for i in np.flatnonzero(weights < _DOWNWEIGHTED)] if weights is not None else []
+    down = [int(i) for i in np.flatnonzero(weights < DOWNWEIGHTED)] if weights is not None else []
     return result, down, rounds
 
 

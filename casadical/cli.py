@@ -101,6 +101,26 @@ def _positive(text: str) -> float:
     return v
 
 
+def _axes(text: str) -> tuple[float, float, float]:
+    parts = text.split(",")
+    try:
+        values = tuple(float(x) for x in parts)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected three numbers SX,SY,SZ, got {text!r}") from None
+    if len(values) != 3 or not all(math.isfinite(v) and 0 < v <= 1e3 for v in values):
+        raise argparse.ArgumentTypeError(f"expected three standard deviations > 0 and at most 1000, got {text!r}")
+    return values  # type: ignore[return-value]
+
+
+def _axes_argument(s: argparse.ArgumentParser) -> None:
+    s.add_argument(
+        "--noise-position-axes",
+        type=_axes,
+        metavar="SX,SY,SZ",
+        help="per-axis position noise (mm) along the measurement frame's axes; replaces --noise-position",
+    )
+
+
 def _reading_arguments(s: argparse.ArgumentParser) -> None:
     """How a command reads a measurement file's numbers."""
     s.add_argument(
@@ -147,6 +167,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument(
         "--targets", metavar="A,B,...", help="measure these targets of the model at every pose (a target column)"
     )
+    s.add_argument(
+        "--joint-unit", choices=["rad", "deg"], default="rad", help="unit of the rotational joints' readings written"
+    )
     s.add_argument("--output", required=True)
     s.set_defaults(func=cmd_simulate)
 
@@ -169,6 +192,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="each pose's residuals and its normalised residual (RMS in units of the stated noise)",
     )
     _noise_arguments(s, zero_ok=False)
+    _axes_argument(s)
     _reading_arguments(s)
     s.add_argument("--json", action="store_true", help="print only a JSON object on stdout")
     s.set_defaults(func=cmd_residuals)
@@ -242,6 +266,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     s.add_argument("--loss-scale", type=_positive, default=3.0, metavar="C", help="the loss' scale, in noise units")
     s.add_argument("--report", metavar="DIR", help="write report.md and its figures into this folder")
+    _axes_argument(s)
     _reading_arguments(s)
     s.add_argument("--json", action="store_true", help="print only a JSON object on stdout")
     s.set_defaults(func=cmd_calibrate)

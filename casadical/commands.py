@@ -63,6 +63,16 @@ def model_report(robot: Any) -> dict[str, Any]:
             for e in rel
         ],
         "tolerance": {"angle_rad": robot.relation_tolerance[0], "distance_mm": robot.relation_tolerance[1]},
+        "base": robot.base.tolist(),
+        "targets": [
+            {
+                "name": t.name,
+                "kind": "frame" if t.frame else "point",
+                "translation": None if t.home is not None else t.offset[:3, 3].tolist(),
+                "home": None if t.home is None else [float(x) for x in t.home],
+            }
+            for t in robot.targets
+        ],
     }
 
 
@@ -80,6 +90,16 @@ def cmd_show(args: argparse.Namespace) -> None:
             out.append(f"{j['index']:>2} {j['type']:<9} {tw}  [{j['range'][0]:.4g}, {j['range'][1]:.4g}]")
         out.append("tool at home:")
         out += ["   " + " ".join(f"{x:11.4f}" for x in row) for row in r["tool"][:3]]
+        if not np.array_equal(np.array(r["base"]), np.eye(4)):
+            out.append("base (the robot's base frame in the measurement frame):")
+            out += ["   " + " ".join(f"{x:11.4f}" for x in row) for row in r["base"][:3]]
+        for t in r["targets"]:
+            where = (
+                f"at {', '.join(f'{x:.4f}' for x in t['translation'])} mm in the tool frame"
+                if t["translation"] is not None
+                else f"measured at home at {', '.join(f'{x:.4f}' for x in t['home'])} mm"
+            )
+            out.append(f"target {t['name']} ({t['kind']}) {where}")
         C = np.array(r["transmission"])
         if not np.array_equal(C, np.eye(C.shape[0])):
             out.append("transmission (joint = C @ motor):")
@@ -168,7 +188,8 @@ def cmd_simulate(args: argparse.Namespace) -> None:
     data = simulate(robot, motor, NoiseModel(args.noise_position, args.noise_orientation), rng, targets)
     if args.position_only:
         data = dataclasses.replace(data, has_orientation=np.zeros(data.n_poses, bool))
-    save_measurements(data, args.output)
+    rotational = tuple(j.rotational for j in robot.joints)
+    save_measurements(data, args.output, joint_unit=args.joint_unit, rotational=rotational)
     print(f"wrote {args.poses} poses to {args.output}", file=sys.stderr)
 
 

@@ -95,8 +95,9 @@ def tool_point_weighting(poses: NDArray[np.float64], noise: NoiseModel) -> NDArr
     origin, ``[(dv + domega x p) / sigma_p, domega / sigma_o]``, shape (N, 6, 6)."""
     N = poses.shape[0]
     W = np.zeros((N, 6, 6))
-    W[:, :3, :3] = np.eye(3) / noise.position_mm
-    W[:, :3, 3:] = -so3_hat(poses[:, :3, 3]) / noise.position_mm
+    S = noise.position_whitening()
+    W[:, :3, :3] = S
+    W[:, :3, 3:] = -S @ so3_hat(poses[:, :3, 3])
     W[:, 3:, 3:] = np.eye(3) / noise.orientation_rad
     return W
 

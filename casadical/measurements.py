@@ -156,16 +156,50 @@ class NoiseModel:
         Standard deviation of each position component, mm.
     orientation_rad : float
         Standard deviation of each component of the body-side rotation vector, rad.
+    position_axes_mm : (float, float, float), optional
+        Per-axis standard deviations where the instrument states them (a tracker is
+        less precise across the beam than along it); they replace ``position_mm``.
+    axes : tuple of 9 floats, optional
+        The directions of those axes (columns of a rotation, row-major) in the frame of
+        the data; the identity (the measurement frame's own axes) by default.
     """
 
     position_mm: float = 0.02
     orientation_rad: float = 0.0002
+    position_axes_mm: tuple[float, float, float] | None = None
+    axes: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         for name in ("position_mm", "orientation_rad"):
             v = getattr(self, name)
             if not np.isfinite(v) or v < 0:
                 raise CalibrationError(f"noise {name}: expected a finite value >= 0, got {v}")
+        if self.position_axes_mm is not None:
+            s = tuple(float(x) for x in self.position_axes_mm)
+            if len(s) != 3 or not all(np.isfinite(x) and x > 0 for x in s):
+                raise CalibrationError(f"noise position_axes_mm: expected three values > 0, got {s}")
+            object.__setattr__(self, "position_axes_mm", s)
+            # the scalar stands for the whole where one number is needed (a summary)
+            object.__setattr__(self, "position_mm", float(np.sqrt(np.mean(np.square(s)))))
+
+    @property
+    def anisotropic(self) -> bool:
+        """True when per-axis position noise is given."""
+        return self.position_axes_mm is not None
+
+    def position_whitening(self) -> NDArray[np.float64]:
+        """``S`` (3, 3) with ``S e`` the position error ``e`` in units of the noise."""
+        if self.position_axes_mm is None:
+            return np.eye(3) / self.position_mm
+        A = np.eye(3) if self.axes is None else np.array(self.axes, dtype=float).reshape(3, 3)
+        return np.diag(1.0 / np.array(self.position_axes_mm)) @ A.T
+
+    def rotated(self, R: NDArray[np.float64]) -> NoiseModel:
+        """The same noise seen from data moved by the rotation ``R`` (``e -> R e``)."""
+        if self.position_axes_mm is None:
+            return self
+        A = np.eye(3) if self.axes is None else np.array(self.axes, dtype=float).reshape(3, 3)
+        return dataclasses.replace(self, axes=tuple((R @ A).reshape(-1).tolist()))
 
 
 def simulate(
@@ -206,5 +240,7 @@ def simulate(
         raise CalibrationError("simulate: noise needs a random generator (rng)")
     N = m.n_poses
     dp = rng.normal(0.0, noise.position_mm, size=(N, 3))
+    if noise.anisotropic:  # S e = z with z standard normal
+        dp = rng.normal(size=(N, 3)) @ np.linalg.inv(noise.position_whitening()).T
     dr = rng.normal(0.0, noise.orientation_rad, size=(N, 3))
     return dataclasses.replace(m, position=m.position + dp, rotation=m.rotation @ rotation_from_rotvec(dr))

@@ -73,7 +73,7 @@ def normalized_residuals(model: Robot, data: Measurements, noise: NoiseModel) ->
     """Per pose, the RMS of its residual components in units of the stated noise
     (position over ``sigma_p``, orientation over ``sigma_o``), shape (N,)."""
     g = row_poses(model, data)
-    dp = (g[:, :3, 3] - data.position) / noise.position_mm
+    dp = (g[:, :3, 3] - data.position) @ noise.position_whitening().T
     phi = rotvec_from_rotation(g[:, :3, :3] @ np.swapaxes(data.rotation, 1, 2)) / noise.orientation_rad
     phi = np.where(data.has_orientation[:, None], phi, 0.0)
     return per_pose_rms(np.concatenate([dp, phi], axis=1), data.has_orientation)

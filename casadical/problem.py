@@ -108,7 +108,7 @@ def weighted_residuals(
     applied here. ``weights`` (N,) multiply each row's squared residual.
     """
     g = row_poses(robot, data, poses)
-    dp = (g[:, :3, 3] - data.position) / noise.position_mm
+    dp = (g[:, :3, 3] - data.position) @ noise.position_whitening().T
     phi = rotvec_from_rotation(g[:, :3, :3] @ np.swapaxes(data.rotation, 1, 2))
     phi = np.where(data.has_orientation[:, None], phi, 0.0)
     r = np.concatenate([dp, phi / noise.orientation_rad], 1)

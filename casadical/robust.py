@@ -19,6 +19,10 @@ from casadical.errors import CalibrationError
 
 LOSSES = ("linear", "huber", "soft_l1", "cauchy", "arctan")
 
+DOWNWEIGHTED = 0.5
+"""A row whose final weight is below this counts as down-weighted: it is listed, and the
+fit test leaves it out."""
+
 
 def loss_derivative(loss: str) -> Callable[[NDArray[np.float64]], NDArray[np.float64]]:
     """``rho'(z)`` of a named loss (``rho(z) = z`` for ``linear``)."""

@@ -40,11 +40,12 @@ from scipy.special import chdtrc
 from casadical.fitstats import SetFit, free_jacobian, relation_test
 from casadical.gate import Gate
 from casadical.methods import free
-from casadical.metrics import per_pose_rms
+from casadical.metrics import per_pose_rms, pose_residuals
 from casadical.modelset import coordinate_names, model_set_basis
-from casadical.problem import Problem
+from casadical.problem import Problem, weighted_residuals
 from casadical.relations import relation_errors
 from casadical.result import FitTest, Result, Solution
+from casadical.robust import DOWNWEIGHTED
 
 
 @dataclass(frozen=True)
@@ -119,11 +120,16 @@ def assess(
         robot, rels if keeps_relations else None, problem.ratios, problem.couplings, problem.hold, problem.screw_pitch
     )
     fit = SetFit.of(R, T)
-    m = problem.n_residuals
     chi2 = float(r @ r)
+    # the fit test, the residuals and the outliers are the data's own: a robust loss'
+    # weights are left out, and the rows it down-weights do not count in the fit test
+    res, _ = weighted_residuals(robot, data, problem.noise)
+    counted = np.ones(data.n_poses, bool) if problem.weights is None else problem.weights >= DOWNWEIGHTED
+    chi2_fit = float(np.sum(res[counted] ** 2))
+    m = int(3 * counted.sum() + 3 * (counted & data.has_orientation).sum())
     dof = m - fit.rank
-    sigma_ratio = float(np.sqrt(chi2 / dof)) if dof > 0 else float("nan")
-    fit_test = FitTest(chi2, dof, float(chdtrc(dof, chi2)) if dof > 0 else float("nan"), sigma_ratio)
+    sigma_ratio = float(np.sqrt(chi2_fit / dof)) if dof > 0 else float("nan")
+    fit_test = FitTest(chi2_fit, dof, float(chdtrc(dof, chi2_fit)) if dof > 0 else float("nan"), sigma_ratio)
     decrease = fit.predicted_decrease(rq)
     errs = relation_errors(robot, rels)
     angle = max((e.angle_rad for e in errs), default=0.0)
@@ -138,7 +144,6 @@ def assess(
         stationary = solution.solver_converged
     kept = angle <= tol[0] and dist <= tol[1]
     converged = stationary and kept
-    res = r.reshape(-1, 6)
     normres, outliers = _outliers(res, data.has_orientation, options)
     notes = list(notes or []) + list(gate_.notes)
     rel_test, free_sigma = None, float("nan")
@@ -205,8 +210,7 @@ def assess(
         solution.iterations,
         solution.cost_initial,
         0.5 * chi2,
-        np.linalg.norm(res[:, :3], axis=1) * problem.noise.position_mm,
-        np.where(data.has_orientation, np.linalg.norm(res[:, 3:], axis=1) * problem.noise.orientation_rad, np.nan),
+        *pose_residuals(robot, data),
         normres,
         outliers,
         angle,
@@ -248,12 +252,7 @@ def refused(problem: Problem, method: str, gate_: Gate, keeps_relations: bool, n
         0,
         0.5 * float(r @ r),
         0.5 * float(r @ r),
-        np.linalg.norm(res[:, :3], axis=1) * problem.noise.position_mm,
-        np.where(
-            problem.data.has_orientation,
-            np.linalg.norm(res[:, 3:], axis=1) * problem.noise.orientation_rad,
-            np.nan,
-        ),
+        *pose_residuals(robot, problem.data),
         per_pose_rms(res, problem.data.has_orientation),
         [],
         0.0,

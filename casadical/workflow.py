@@ -54,7 +54,7 @@ def cmd_residuals(args: argparse.Namespace) -> None:
         from casadical.measurements import NoiseModel
         from casadical.metrics import normalized_residuals, pose_residuals
 
-        noise = NoiseModel(args.noise_position, args.noise_orientation)
+        noise = NoiseModel(args.noise_position, args.noise_orientation, args.noise_position_axes)
         dp, dr = pose_residuals(model, data)
         nr = normalized_residuals(model, data, noise)
         rep["per_pose"] = [
@@ -136,7 +136,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
         kinds = {"explicit": ExplicitOptions, "projection": ProjectionOptions}
         options = kinds.get(args.method, Options)(max_iterations=args.max_iterations)
-    noise = NoiseModel(args.noise_position, args.noise_orientation)
+    noise = NoiseModel(args.noise_position, args.noise_orientation, args.noise_position_axes)
     res = calibrate(
         nominal,
         data,

@@ -382,3 +382,41 @@ def test_tracker_workflow_on_the_command_line(tmp_path):
     assert json.loads(r.stdout)["rows"] == data.n_poses
     r = run_cli("calibrate", model, csv, "--output", tmp_path / "x.toml", "--holdout", "1.5")
     assert r.returncode == 2 and "--holdout" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+
+
+# -------------------------------------------------------------- anisotropic noise
+
+
+def test_per_axis_noise_is_weighed_in_the_measurement_frame():
+    # a tracker far more precise along two axes than along the third, in its own frame
+    noise = NoiseModel(position_axes_mm=(0.01, 0.015, 0.06), orientation_rad=1e-3)
+    rng = np.random.default_rng(22)
+    actual, _ = instrument(rng)
+    motor = sample_configurations(actual, 60, rng)
+    data = simulate(actual, motor, noise, rng, targets=tuple(REFLECTORS))
+    e = data.position - simulate(actual, motor, targets=tuple(REFLECTORS)).position
+    assert np.allclose(e.std(axis=0), [0.01, 0.015, 0.06], rtol=0.15)  # the simulation's noise
+    right = calibrate(start_model(), data, "free", noise=noise, register=True)
+    assert right.verdict == "ok" and abs(right.sigma_ratio - 1) < 0.15
+    swapped = NoiseModel(position_axes_mm=(0.06, 0.015, 0.01), orientation_rad=1e-3)
+    wrong = calibrate(start_model(), data, "free", noise=swapped, register=True)
+    assert wrong.verdict == "poor-fit" and wrong.sigma_ratio > 2.5
+    explicit = calibrate(start_model(), data, "explicit", noise=noise, register=True)
+    constrained = calibrate(start_model(), data, "constrained", noise=noise, register=True)
+    assert abs(explicit.cost_final - constrained.cost_final) < 1e-6 * constrained.cost_final
+
+
+def test_per_axis_noise_weighs_better_than_one_figure():
+    # over several data sets, the right weights predict held-out poses better than the
+    # isotropic figure with the same mean variance
+    noise = NoiseModel(position_axes_mm=(0.005, 0.005, 0.08), orientation_rad=1e-3)
+    flat = NoiseModel(position_mm=noise.position_mm, orientation_rad=1e-3)
+    gains = []
+    for seed in range(6):
+        rng = np.random.default_rng(100 + seed)
+        actual, _ = instrument(rng)
+        data = simulate(actual, sample_configurations(actual, 30, rng), noise, rng, targets=tuple(REFLECTORS))
+        a = calibrate(start_model(), data, "free", noise=noise, register=True)
+        b = calibrate(start_model(), data, "free", noise=flat, register=True)
+        gains.append(_held_out_rms(b, actual) / _held_out_rms(a, actual))
+    assert np.median(gains) > 2.0

@@ -131,14 +131,14 @@ class ExplicitSolver:
         x = z[: cs.n_x]
         eta = ca.vertcat(z[cs.n_x : cs.n_x + 3] * L, z[cs.n_x + 3 : cs.n_x + 6])
         o_r = cs.n_x + 6 + ntv  # first ratio variable
-        # global parameters: tool G0 (16), fixed transmission C0 (n*n), 1/sigma_p, 1/sigma_o,
-        # the targets' start offsets X0 (16 each)
-        n_pg = 16 + n * n + 2 + 16 * nt
+        # global parameters: tool G0 (16), fixed transmission C0 (n*n), the position
+        # whitening S (9, column-major), 1/sigma_o, the targets' start offsets X0 (16 each)
+        n_pg = 16 + n * n + 10 + 16 * nt
         self._n_pg = n_pg
         pg = ca.SX.sym("pg", n_pg)
         G0 = ca.reshape(pg[:16], 4, 4)
         C = ca.reshape(pg[16 : 16 + n * n], n, n)
-        wp, wo = pg[16 + n * n], pg[17 + n * n]
+        wp, wo = ca.reshape(pg[16 + n * n : 25 + n * n], 3, 3), pg[25 + n * n]
         # calibrated entries are relative to their nominal value: well scaled for IPOPT
         C = ca.SX(C)
         for i in range(nr):
@@ -161,13 +161,13 @@ class ExplicitSolver:
             X = ca.SX.zeros(4, 4)
             o = cs.n_x + 6
             for t, is_frame in enumerate(targets):
-                X0 = ca.reshape(pg[18 + n * n + 16 * t : 34 + n * n + 16 * t], 4, 4)
+                X0 = ca.reshape(pg[26 + n * n + 16 * t : 42 + n * n + 16 * t], 4, 4)
                 k = 6 if is_frame else 3
                 e = ca.vertcat(z[o : o + 3] * L, z[o + 3 : o + 6] if is_frame else ca.SX.zeros(3))
                 o += k
                 X += d[n + 14 + t] * (X0 @ symbolic.transform_from_twist(e))
             g = g @ X
-        r = weight * ca.vertcat((g[0:3, 3] - pm) * wp, _small_rotvec(g[0:3, 0:3] @ Rm.T) * (wo * mask))
+        r = weight * ca.vertcat(wp @ (g[0:3, 3] - pm), _small_rotvec(g[0:3, 0:3] @ Rm.T) * (wo * mask))
         J = ca.jacobian(r, z)
         # three per-pose functions, so that IPOPT's cost evaluations in the line search do
         # not pay for the Hessian
@@ -235,7 +235,8 @@ class ExplicitSolver:
             [
                 nom.tool.T.reshape(-1),
                 nom.transmission.T.reshape(-1),
-                [1 / problem.noise.position_mm, 1 / problem.noise.orientation_rad],
+                problem.noise.position_whitening().T.reshape(-1),
+                [1 / problem.noise.orientation_rad],
                 *(t.offset.T.reshape(-1) for t in nom.targets),
             ]
         )
