@@ -14,9 +14,10 @@ from scipy.special import chdtrc, fdtrc
 from casadical.jacobian import free_basis, weighted_jacobian
 from casadical.model import Robot
 from casadical.modelset import joint_maps, model_set_basis
-from casadical.problem import Problem
+from casadical.problem import Problem, weighted_residuals
 from casadical.relations import relation_rank, relation_rows
 from casadical.result import RelationTest, Solution
+from casadical.robust import DOWNWEIGHTED
 
 
 def free_jacobian(robot: Robot, problem: Problem) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -105,6 +106,17 @@ def wald(free_robot: Robot, cov: NDArray[np.float64], rel) -> tuple[float, int] 
     return float(np.sum(u * u / w[keep])), int(keep.sum())
 
 
+def counted_chi2(robot: Robot, problem: Problem) -> tuple[float, int, NDArray[np.float64]]:
+    """The data's own chi-square: the unweighted residuals of the rows a robust loss
+    counts (weight at least :data:`~casadical.robust.DOWNWEIGHTED`; all rows without a
+    loss), their number of residuals, and every row's residuals (N, 6)."""
+    data = problem.data
+    res, _ = weighted_residuals(robot, data, problem.noise)
+    counted = np.ones(data.n_poses, bool) if problem.weights is None else problem.weights >= DOWNWEIGHTED
+    m = int(3 * counted.sum() + 3 * (counted & data.has_orientation).sum())
+    return float(np.sum(res[counted] ** 2)), m, res
+
+
 def relation_test(
     problem: Problem,
     chi2: float,
@@ -124,6 +136,11 @@ def relation_test(
         return None, float("nan"), "the data do not determine a free fit, so the relations cannot be tested"
     c_free = min(free_fit.cost_final, 0.5 * chi2)
     s2 = max(2 * c_free / (m - p_free), 1e-12)  # a noise estimate at rounding level is no estimate
+    if problem.weights is not None:
+        # the noise the free fit shows in the rows the robust loss counts
+        chi2_free, m_counted, _ = counted_chi2(free_fit.robot, problem)
+        if m_counted > p_free:
+            s2 = max(chi2_free / (m_counted - p_free), 1e-12)
     c_set = 0.5 * chi2 - fit.predicted_decrease(r)
     q = p_free - fit.rank
     lr = max(2 * (c_set - c_free), 0.0)

@@ -27,9 +27,8 @@ from numpy.typing import NDArray
 
 from casadical.errors import CalibrationError
 from casadical.lie import invert_transform
-from casadical.measurements import Measurements
+from casadical.measurements import Measurements, row_poses
 from casadical.model import Robot
-from casadical.problem import row_poses
 
 _FRAME_ARM_MM = 100.0
 """Length of the arms of the pseudo-points that carry a measured orientation into the

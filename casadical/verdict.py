@@ -37,15 +37,14 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.special import chdtrc
 
-from casadical.fitstats import SetFit, free_jacobian, relation_test
+from casadical.fitstats import SetFit, counted_chi2, free_jacobian, relation_test
 from casadical.gate import Gate
 from casadical.methods import free
 from casadical.metrics import per_pose_rms, pose_residuals
 from casadical.modelset import coordinate_names, model_set_basis
-from casadical.problem import Problem, weighted_residuals
+from casadical.problem import Problem
 from casadical.relations import relation_errors
 from casadical.result import FitTest, Result, Solution
-from casadical.robust import DOWNWEIGHTED
 
 
 @dataclass(frozen=True)
@@ -123,10 +122,7 @@ def assess(
     chi2 = float(r @ r)
     # the fit test, the residuals and the outliers are the data's own: a robust loss'
     # weights are left out, and the rows it down-weights do not count in the fit test
-    res, _ = weighted_residuals(robot, data, problem.noise)
-    counted = np.ones(data.n_poses, bool) if problem.weights is None else problem.weights >= DOWNWEIGHTED
-    chi2_fit = float(np.sum(res[counted] ** 2))
-    m = int(3 * counted.sum() + 3 * (counted & data.has_orientation).sum())
+    chi2_fit, m, res = counted_chi2(robot, problem)
     dof = m - fit.rank
     sigma_ratio = float(np.sqrt(chi2_fit / dof)) if dof > 0 else float("nan")
     fit_test = FitTest(chi2_fit, dof, float(chdtrc(dof, chi2_fit)) if dof > 0 else float("nan"), sigma_ratio)

@@ -182,8 +182,13 @@ def _calibrate_lines(res: Any, args: argparse.Namespace, written: bool, validati
     lines = [
         f"{res.method}: verdict {res.verdict}{solved}",
         f"  {res.message}",
-        f"  cost {res.cost_initial:.6g} -> {res.cost_final:.6g}; position rms {res.rms_position_mm:.4g} mm, "
-        f"orientation rms {res.rms_orientation_rad:.4g} rad; sigma ratio {res.sigma_ratio:.3g}",
+        f"  cost {res.cost_initial:.6g} -> {res.cost_final:.6g}; position rms {res.rms_position_mm:.4g} mm"
+        + (
+            f", orientation rms {res.rms_orientation_rad:.4g} rad"
+            if np.isfinite(res.residual_orientation_rad).any()
+            else ""
+        )
+        + f"; sigma ratio {res.sigma_ratio:.3g}",
     ]
     if res.relations:
         lines.append(f"  relations kept to {res.relation_angle_rad:.2g} rad and {res.relation_distance_mm:.2g} mm")

@@ -247,7 +247,7 @@ def _held_out_rms(res, actual, rng_seed=14):
     return float(np.sqrt(np.mean(err**2)))
 
 
-@pytest.mark.parametrize("method", ["free", "explicit"])
+@pytest.mark.parametrize("method", ["free", "constrained", "projection", "explicit"])
 def test_a_robust_loss_survives_a_blunder(method):
     rng = np.random.default_rng(15)
     actual, clean = instrument(rng)
@@ -262,6 +262,8 @@ def test_a_robust_loss_survives_a_blunder(method):
         robust = calibrate(start_model(), dirty, method, noise=NOISE, register=True, loss=loss)
         assert robust.downweighted == [3 * 7 + 1], loss
         assert _held_out_rms(robust, actual) < 1.2 * base, loss
+        if method != "projection":  # the others fit the clean rows as well as the clean data
+            assert robust.verdict == "ok", robust.message
     with pytest.raises(Exception, match="unknown loss"):
         calibrate(start_model(), dirty, method, noise=NOISE, loss="l2")
 
