@@ -18,8 +18,10 @@ import tomli_w
 
 from casadical.errors import CalibrationError
 from casadical.io.files import read_text, write_text_atomic
-from casadical.lie import rotation_from_rotvec, rotvec_from_rotation, transform_from_twist, twist_from_line
-from casadical.model import JOINT_TYPES, RELATION_KINDS, Joint, Relation, Robot, Target
+from casadical.io.reader import ANGLE_UNITS, LENGTH_UNITS, MAX_ANGLE_RAD, MAX_LENGTH_MM, Reader, read_frame
+from casadical.io.targets import frames_document, read_base, read_targets
+from casadical.lie import twist_from_line
+from casadical.model import JOINT_TYPES, RELATION_KINDS, Joint, Relation, Robot
 from casadical.relations import relation_errors, validate_relations
 
 _TOP_KEYS = {
@@ -35,72 +37,10 @@ _TOP_KEYS = {
     "base",
     "targets",
 }
-_LENGTH = {"mm": 1.0, "m": 1000.0}
-_ANGLE = {"rad": 1.0, "deg": math.pi / 180}
-
-
-MAX_MAGNITUDE = 1e9
-"""Largest magnitude of any number in a model file."""
-
-MAX_LENGTH_MM = 1e6
-"""Largest length in a model (1 km): twists' moments, the tool, prismatic ranges."""
-
-MAX_ANGLE_RAD = 1e3
-"""Largest joint-value magnitude of a rotational joint (rad), about 160 turns."""
 
 
 class RelationWarning(UserWarning):
     """A model file's geometry breaks one of its declared relations."""
-
-
-class _Reader:
-    """Typed access to a parsed TOML document with key paths in every error."""
-
-    def __init__(self, source: str) -> None:
-        self.source = source
-
-    def fail(self, key: str, problem: str) -> CalibrationError:
-        return CalibrationError(f"{self.source}: {key}: {problem}")
-
-    def table(self, doc: Any, key: str) -> Mapping[str, Any]:
-        if not isinstance(doc, Mapping):
-            raise self.fail(key, f"expected a table, got {type(doc).__name__}")
-        return doc
-
-    def keys(self, doc: Mapping[str, Any], key: str, allowed: set[str]) -> None:
-        for k in doc:
-            if k not in allowed:
-                raise self.fail(f"{key}.{k}" if key else k, f"unknown key (allowed: {', '.join(sorted(allowed))})")
-
-    def number(self, value: Any, key: str) -> float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise self.fail(key, f"expected a number, got {value!r}")
-        if isinstance(value, int) and abs(value) > MAX_MAGNITUDE:  # before float() can overflow
-            raise self.fail(key, f"{value} is beyond the largest magnitude accepted, {MAX_MAGNITUDE:g}")
-        if not math.isfinite(value):
-            raise self.fail(key, f"expected a finite number, got {value!r}")
-        if abs(value) > MAX_MAGNITUDE:
-            raise self.fail(key, f"{value!r} is beyond the largest magnitude accepted, {MAX_MAGNITUDE:g}")
-        return float(value)
-
-    def integer(self, value: Any, key: str) -> int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise self.fail(key, f"expected a whole number, got {value!r}")
-        return value
-
-    def vector(self, value: Any, key: str, size: int) -> np.ndarray:
-        if not isinstance(value, list):
-            raise self.fail(key, f"expected a list of {size} numbers, got {value!r}")
-        if len(value) != size:
-            raise self.fail(key, f"expected {size} numbers, got {len(value)}")
-        return np.array([self.number(v, f"{key}[{i}]") for i, v in enumerate(value)])
-
-    def string(self, value: Any, key: str, choices: tuple[str, ...] | None = None) -> str:
-        if not isinstance(value, str):
-            raise self.fail(key, f"expected a string, got {value!r}")
-        if choices is not None and value not in choices:
-            raise self.fail(key, f"unknown value {value!r} (expected one of: {', '.join(choices)})")
-        return value
 
 
 def _rot(axis: str, angle: float) -> np.ndarray:
@@ -117,35 +57,7 @@ def _trans(axis: str, dist: float) -> np.ndarray:
     return T
 
 
-def _frame(rd: _Reader, doc: Mapping[str, Any], key: str, L: float, A: float) -> np.ndarray:
-    """A rigid transform from ``twist``, ``matrix`` or ``translation`` + ``rotvec``."""
-    rd.keys(doc, key, {"twist", "matrix", "translation", "rotvec"})
-    if "twist" in doc:
-        if len(doc) > 1:
-            raise rd.fail(key, "give either twist, or translation/rotvec, or matrix")
-        t = rd.vector(doc["twist"], f"{key}.twist", 6)
-        return transform_from_twist(np.concatenate([t[:3] * L, t[3:]]))
-    if "matrix" in doc:
-        m = doc["matrix"]
-        if not isinstance(m, list) or len(m) != 4:
-            raise rd.fail(f"{key}.matrix", "expected 4 rows of 4 numbers")
-        T = np.array([rd.vector(r, f"{key}.matrix[{i}]", 4) for i, r in enumerate(m)])
-        R = T[:3, :3]
-        if np.abs(R.T @ R - np.eye(3)).max() > 1e-9 or np.abs(T[3] - [0, 0, 0, 1]).max() > 0:
-            raise rd.fail(
-                f"{key}.matrix", "not a rigid transform (rotation not orthonormal to 1e-9, or last row not 0 0 0 1)"
-            )
-        T[:3, 3] *= L
-        return T
-    T = np.eye(4)
-    if "translation" in doc:
-        T[:3, 3] = rd.vector(doc["translation"], f"{key}.translation", 3) * L
-    if "rotvec" in doc:
-        T[:3, :3] = rotation_from_rotvec(rd.vector(doc["rotvec"], f"{key}.rotvec", 3) * A)
-    return T
-
-
-def _joint_range(rd: _Reader, doc: Mapping[str, Any], key: str, kind: str, L: float, A: float) -> tuple[float, float]:
+def _joint_range(rd: Reader, doc: Mapping[str, Any], key: str, kind: str, L: float, A: float) -> tuple[float, float]:
     if "range" not in doc:
         return (-math.pi, math.pi) if kind != "prismatic" else (0.0, 100.0)
     r = rd.vector(doc["range"], f"{key}.range", 2) * (L if kind == "prismatic" else A)
@@ -154,7 +66,7 @@ def _joint_range(rd: _Reader, doc: Mapping[str, Any], key: str, kind: str, L: fl
     return float(r[0]), float(r[1])
 
 
-def _joints_from_list(rd: _Reader, items: Any, L: float, A: float) -> list[Joint]:
+def _joints_from_list(rd: Reader, items: Any, L: float, A: float) -> list[Joint]:
     if not isinstance(items, list) or not items:
         raise rd.fail("joints", "expected a non-empty array of tables [[joints]]")
     out = []
@@ -197,7 +109,7 @@ def _joints_from_list(rd: _Reader, items: Any, L: float, A: float) -> list[Joint
 
 
 def _valid_joint(
-    rd: _Reader, key: str, kind: str, t: np.ndarray, pitch: float, rng: tuple[float, float], name: str
+    rd: Reader, key: str, kind: str, t: np.ndarray, pitch: float, rng: tuple[float, float], name: str
 ) -> Joint:
     """Make ``t`` a valid joint of its type: unit direction and the stated pitch.
 
@@ -227,7 +139,7 @@ def _valid_joint(
     return Joint(kind, np.concatenate([m + pitch * wu, wu]), rng, pitch, name)  # type: ignore[arg-type]
 
 
-def _joints_from_dh(rd: _Reader, doc: Any, L: float, A: float) -> tuple[list[Joint], np.ndarray]:
+def _joints_from_dh(rd: Reader, doc: Any, L: float, A: float) -> tuple[list[Joint], np.ndarray]:
     rd.table(doc, "dh")
     rd.keys(doc, "dh", {"convention", "joints", "tool"})
     conv = rd.string(doc.get("convention", "standard"), "dh.convention", ("standard", "modified"))
@@ -253,11 +165,11 @@ def _joints_from_dh(rd: _Reader, doc: Any, L: float, A: float) -> tuple[list[Joi
         F = F @ _rot("z", theta) @ _trans("z", d)
         if conv == "standard":
             F = F @ _trans("x", a) @ _rot("x", alpha)
-    tool = F @ (_frame(rd, rd.table(doc["tool"], "dh.tool"), "dh.tool", L, A) if "tool" in doc else np.eye(4))
+    tool = F @ (read_frame(rd, rd.table(doc["tool"], "dh.tool"), "dh.tool", L, A) if "tool" in doc else np.eye(4))
     return joints, tool
 
 
-def _transmission(rd: _Reader, doc: Any, n: int) -> np.ndarray:
+def _transmission(rd: Reader, doc: Any, n: int) -> np.ndarray:
     rd.table(doc, "transmission")
     rd.keys(doc, "transmission", {"ratios", "coupling"})
     C = np.eye(n)
@@ -286,7 +198,7 @@ def _transmission(rd: _Reader, doc: Any, n: int) -> np.ndarray:
     return C
 
 
-def _relations(rd: _Reader, items: Any, n: int) -> list[Relation]:
+def _relations(rd: Reader, items: Any, n: int) -> list[Relation]:
     if not isinstance(items, list):
         raise rd.fail("relations", "expected an array of tables [[relations]]")
     out = []
@@ -314,12 +226,12 @@ def _relations(rd: _Reader, items: Any, n: int) -> list[Relation]:
 
 def parse_robot(doc: Mapping[str, Any], source: str = "<model>") -> Robot:
     """Build a :class:`Robot` from a parsed TOML document; ``source`` names it in errors."""
-    rd = _Reader(source)
+    rd = Reader(source)
     rd.keys(doc, "", _TOP_KEYS)
     units = rd.table(doc.get("units", {}), "units")
     rd.keys(units, "units", {"length", "angle"})
-    L = _LENGTH[rd.string(units.get("length", "mm"), "units.length", tuple(_LENGTH))]
-    A = _ANGLE[rd.string(units.get("angle", "rad"), "units.angle", tuple(_ANGLE))]
+    L = LENGTH_UNITS[rd.string(units.get("length", "mm"), "units.length", tuple(LENGTH_UNITS))]
+    A = ANGLE_UNITS[rd.string(units.get("angle", "rad"), "units.angle", tuple(ANGLE_UNITS))]
     if ("joints" in doc) == ("dh" in doc):
         raise rd.fail("joints", "give the joints either as [[joints]] or as a [dh] table, exactly one")
     if "dh" in doc:
@@ -330,7 +242,7 @@ def parse_robot(doc: Mapping[str, Any], source: str = "<model>") -> Robot:
         joints = _joints_from_list(rd, doc["joints"], L, A)
         if "tool" not in doc:
             raise rd.fail("tool", "missing table [tool]")
-        tool = _frame(rd, rd.table(doc["tool"], "tool"), "tool", L, A)
+        tool = read_frame(rd, rd.table(doc["tool"], "tool"), "tool", L, A)
     n = len(joints)
     C = _transmission(rd, doc["transmission"], n) if "transmission" in doc else np.eye(n)
     rels = _relations(rd, doc.get("relations", []), n)
@@ -344,8 +256,8 @@ def parse_robot(doc: Mapping[str, Any], source: str = "<model>") -> Robot:
         if v <= 0:
             raise rd.fail(key, f"expected a tolerance > 0, got {v!r}")
     name = rd.string(doc.get("name", ""), "name")
-    base = _base(rd, doc["base"], L, A) if "base" in doc else np.eye(4)
-    targets = _targets(rd, doc.get("targets", []), L, A)
+    base = read_base(rd, doc["base"], L, A) if "base" in doc else np.eye(4)
+    targets = read_targets(rd, doc.get("targets", []), L, A)
     robot = Robot(tuple(joints), tool, C, tuple(rels), name, tolerance, base, targets)
     _check_physical(rd, robot)
     try:
@@ -355,55 +267,7 @@ def parse_robot(doc: Mapping[str, Any], source: str = "<model>") -> Robot:
     return robot
 
 
-def _base(rd: _Reader, doc: Any, L: float, A: float) -> np.ndarray:
-    """``[base]``: the robot's base frame in the measurement frame."""
-    table = rd.table(doc, "base")
-    if "twist" in table:
-        raise rd.fail("base.twist", "give the base as translation + rotvec, or as matrix")
-    return _frame(rd, table, "base", L, A)
-
-
-def _targets(rd: _Reader, items: Any, L: float, A: float) -> tuple[Target, ...]:
-    """``[[targets]]``: named points (``translation``, or ``home``) or frames on the tool."""
-    if not isinstance(items, list):
-        raise rd.fail("targets", "expected an array of tables [[targets]]")
-    out, seen = [], set()
-    for k, item in enumerate(items):
-        key = f"targets[{k}]"
-        t = rd.table(item, key)
-        rd.keys(t, key, {"name", "translation", "rotvec", "home", "frame"})
-        if "name" not in t:
-            raise rd.fail(key, "missing name")
-        name = rd.string(t["name"], f"{key}.name")
-        if not name.strip() or name != name.strip() or "," in name:
-            raise rd.fail(f"{key}.name", f"{name!r}: expected a non-empty name without surrounding spaces or commas")
-        if name in seen:
-            raise rd.fail(f"{key}.name", f"{name!r} is declared twice")
-        seen.add(name)
-        if ("home" in t) == ("translation" in t):
-            raise rd.fail(key, "give the target either by translation (in the tool frame) or by home, exactly one")
-        frame = t.get("frame", "rotvec" in t)
-        if not isinstance(frame, bool):
-            raise rd.fail(f"{key}.frame", f"expected true or false, got {frame!r}")
-        if "home" in t:
-            if frame or "rotvec" in t:
-                raise rd.fail(key, "a target given by home is a point: no rotvec, no frame")
-            home = rd.vector(t["home"], f"{key}.home", 3) * L
-            if np.abs(home).max() > MAX_LENGTH_MM:
-                raise rd.fail(f"{key}.home", f"beyond {MAX_LENGTH_MM:g} mm")
-            out.append(Target(name, np.eye(4), False, home))
-            continue
-        T = np.eye(4)
-        T[:3, 3] = rd.vector(t["translation"], f"{key}.translation", 3) * L
-        if np.abs(T[:3, 3]).max() > MAX_LENGTH_MM:
-            raise rd.fail(f"{key}.translation", f"beyond {MAX_LENGTH_MM:g} mm")
-        if "rotvec" in t:
-            T[:3, :3] = rotation_from_rotvec(rd.vector(t["rotvec"], f"{key}.rotvec", 3) * A)
-        out.append(Target(name, T, frame))
-    return tuple(out)
-
-
-def _check_physical(rd: _Reader, robot: Robot) -> None:
+def _check_physical(rd: Reader, robot: Robot) -> None:
     """Bounds a real robot keeps, and forward kinematics that stay finite over the ranges."""
     key = "joints"
     for i, j in enumerate(robot.joints):
@@ -478,22 +342,7 @@ def robot_document(robot: Robot) -> dict[str, Any]:
     doc["tolerance"] = {"angle": float(robot.relation_tolerance[0]), "distance": float(robot.relation_tolerance[1])}
     if robot.relations:
         doc["relations"] = [{"kind": r.kind, "joints": [j + 1 for j in r.joints]} for r in robot.relations]
-    if not np.array_equal(robot.base, np.eye(4)):
-        doc["base"] = {
-            "translation": robot.base[:3, 3].tolist(),
-            "rotvec": rotvec_from_rotation(robot.base[:3, :3]).tolist(),
-        }
-    if robot.targets:
-        doc["targets"] = []
-        for t in robot.targets:
-            entry: dict[str, Any] = {"name": t.name}
-            if t.home is not None:
-                entry["home"] = [float(x) for x in t.home]
-            else:
-                entry["translation"] = t.offset[:3, 3].tolist()
-                if t.frame:
-                    entry |= {"rotvec": rotvec_from_rotation(t.offset[:3, :3]).tolist(), "frame": True}
-            doc["targets"].append(entry)
+    doc |= frames_document(robot)
     return doc
 
 
