@@ -43,7 +43,7 @@ def _bars(ax: Any, before: np.ndarray, after: np.ndarray, unit: str, what: str, 
         ax.annotate("outlier", (m, after[m]), xytext=(0, 8), textcoords="offset points", ha="center", fontsize=7)
     ax.set_xlabel("row (a pose at one target)")
     ax.set_ylabel(f"{what} error ({unit}, log scale)")
-    ax.legend(fontsize=8, loc="lower right", framealpha=0.95)
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))  # beside the bars, never on them
 
 
 def residual_figures(
@@ -61,7 +61,7 @@ def residual_figures(
         h1, r1 = pose_residuals(result.robot, held)
         sets.append(("held-out data", h0, h1, r0, r1, held, []))
     rows = len(sets) * (2 if orient else 1)
-    fig, axes = plt.subplots(rows, 1, figsize=(10, 3.2 * rows), squeeze=False)
+    fig, axes = plt.subplots(rows, 1, figsize=(12, 3.2 * rows), squeeze=False)
     k = 0
     for title, b, a, ob, oa, d, marks in sets:
         _bars(axes[k, 0], b, a, "mm", "position", marks)
