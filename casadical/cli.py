@@ -15,6 +15,7 @@ from collections.abc import Callable, Sequence
 from typing import NoReturn
 
 from casadical.commands import (
+    cmd_convert,
     cmd_identify,
     cmd_relations,
     cmd_show,
@@ -266,6 +267,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     s.add_argument("--loss-scale", type=_positive, default=3.0, metavar="C", help="the loss' scale, in noise units")
     s.add_argument("--report", metavar="DIR", help="write report.md and its figures into this folder")
+    s.add_argument("--form", choices=["twist", "dh", "mdh"], default="twist", help="the form of a TOML or JSON output")
+    s.add_argument(
+        "--template", metavar="T.urdf", help="a .urdf output: the URDF to write into (default: a URDF nominal)"
+    )
     _axes_argument(s)
     _reading_arguments(s)
     s.add_argument("--json", action="store_true", help="print only a JSON object on stdout")
@@ -283,6 +288,15 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--json", action="store_true", help="print only a JSON object on stdout")
     s.set_defaults(func=cmd_validate)
 
+    s = sub.add_parser(
+        "convert", formatter_class=fmt, help="a model in another form: twist, DH, modified DH (TOML or JSON), URDF"
+    )
+    s.add_argument("model", help="a model file (TOML, JSON or URDF)")
+    s.add_argument("output", help="OUT.toml, OUT.json or OUT.urdf")
+    s.add_argument("--form", choices=["twist", "dh", "mdh"], default="twist", help="the form of a TOML or JSON output")
+    s.add_argument("--template", metavar="T.urdf", help="the URDF to write a .urdf output into")
+    s.set_defaults(func=cmd_convert)
+
     s = sub.add_parser("study", formatter_class=fmt, help="Monte Carlo comparison of methods (paper Fig. 4 and Fig. 6)")
     s.add_argument("study", help="a study description (TOML) or a folder holding study.toml")
     s.add_argument("--trials", type=_whole(1, 10**7), help="number of trials (default: the study's)")
@@ -294,6 +308,14 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--json", action="store_true", help="print only a JSON object on stdout")
     s.set_defaults(func=cmd_study)
 
+    for name, command in sub.choices.items():
+        if name != "study":
+            command.add_argument(
+                "--base-link", metavar="LINK", help="URDF models: the chain's base link (default: the root)"
+            )
+            command.add_argument(
+                "--tip-link", metavar="LINK", help="URDF models: the chain's tip link (default: the single leaf)"
+            )
     return p
 
 

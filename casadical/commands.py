@@ -79,7 +79,7 @@ def model_report(robot: Any) -> dict[str, Any]:
 def cmd_show(args: argparse.Namespace) -> None:
     from casadical.io.models import load_robot
 
-    robot = load_robot(args.robot)
+    robot = load_robot(args.robot, args.base_link, args.tip_link)
     rep = model_report(robot)
 
     def text(r: dict[str, Any]) -> str:
@@ -139,7 +139,7 @@ def cmd_relations(args: argparse.Namespace) -> None:
     from casadical.io import load_robot, save_robot
     from casadical.io.files import check_writable
 
-    robot = load_robot(args.robot)
+    robot = load_robot(args.robot, args.base_link, args.tip_link)
     if args.write:
         check_writable(args.write)
     kept, implied = detect_relations(robot, args.tolerance_angle, args.tolerance_distance)
@@ -176,7 +176,7 @@ def cmd_simulate(args: argparse.Namespace) -> None:
     from casadical.io import load_robot, save_measurements
     from casadical.measurements import NoiseModel, sample_configurations, simulate
 
-    robot = load_robot(args.robot)
+    robot = load_robot(args.robot, args.base_link, args.tip_link)
     rng = _rng(args.seed)
     motor = sample_configurations(robot, args.poses, rng)
     targets = tuple(x.strip() for x in args.targets.split(",")) if args.targets else ()
@@ -201,7 +201,10 @@ def cmd_verify(args: argparse.Namespace) -> None:
     from casadical.measurements import sample_configurations
     from casadical.metrics import pose_errors
 
-    actual, model = load_robot(args.actual), load_robot(args.model)
+    actual, model = (
+        load_robot(args.actual, args.base_link, args.tip_link),
+        load_robot(args.model, args.base_link, args.tip_link),
+    )
     if actual.n != model.n:
         raise CalibrationError(f"{args.model}: {model.n} joints, {args.actual} has {actual.n}")
     motor = sample_configurations(actual, args.poses, _rng(args.seed))
@@ -219,7 +222,7 @@ def cmd_identify(args: argparse.Namespace) -> None:
     from casadical.jacobian import weighted
     from casadical.measurements import NoiseModel, sample_configurations
 
-    robot = load_robot(args.robot)
+    robot = load_robot(args.robot, args.base_link, args.tip_link)
     if args.data:
         from casadical.workflow import read_data
 
@@ -339,6 +342,30 @@ def _identify_targets(args: argparse.Namespace, robot: Any, motor: np.ndarray, s
         )
 
     _emit(out, args.json, text)
+
+
+# ------------------------------------------------------------------------- convert
+
+
+def cmd_convert(args: argparse.Namespace) -> None:
+    from casadical.io import load_robot, save_robot
+    from casadical.io.files import check_writable
+
+    robot = load_robot(args.model, args.base_link, args.tip_link)
+    check_writable(args.output)
+    template = args.template
+    if template is None and str(args.output).lower().endswith(".urdf") and str(args.model).lower().endswith(".urdf"):
+        template = args.model
+    save_robot(
+        robot,
+        args.output,
+        f"Converted by casadical from {args.model}.",
+        form=args.form,
+        template=template,
+        base_link=args.base_link,
+        tip_link=args.tip_link,
+    )
+    print(f"wrote {args.output}", file=sys.stderr)
 
 
 # --------------------------------------------------------------------------- study

@@ -40,7 +40,7 @@ def cmd_residuals(args: argparse.Namespace) -> None:
     from casadical.io import load_robot
     from casadical.metrics import residual_stats
 
-    model = load_robot(args.model)
+    model = load_robot(args.model, args.base_link, args.tip_link)
     data = read_data(args.data, model, args)
     s = residual_stats(model, data)
     rep: dict[str, Any] = {
@@ -87,7 +87,7 @@ def cmd_validate(args: argparse.Namespace) -> None:
     from casadical.io import load_robot
     from casadical.validation import validate
 
-    model = load_robot(args.model)
+    model = load_robot(args.model, args.base_link, args.tip_link)
     data = read_data(args.data, model, args)
     if args.register:
         model = model.replace(base=registration(model, data))
@@ -109,7 +109,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     from casadical.measurements import NoiseModel
     from casadical.validation import holdout_split, validate
 
-    nominal = load_robot(args.nominal)
+    nominal = load_robot(args.nominal, args.base_link, args.tip_link)
     data = read_data(args.data, nominal, args)
     relations = () if args.relations == "none" else None
     if args.relations == "none" and args.method != "explicit":
@@ -119,6 +119,11 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     if args.validate and args.holdout is not None:
         raise CalibrationError("--validate and --holdout: give one of them")
     check_writable(args.output)  # before the solve, not after it
+    template = args.template
+    if template is None and args.output.lower().endswith(".urdf") and args.nominal.lower().endswith(".urdf"):
+        template = args.nominal
+    if args.output.lower().endswith(".urdf") and template is None:
+        raise CalibrationError(f"--output {args.output}: a URDF is written into a template URDF (--template T.urdf)")
     if args.report:
         report_dir = Path(args.report)
         if report_dir.exists() and not report_dir.is_dir():
@@ -157,7 +162,15 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     written = res.ok or args.save_anyway
     if written:
         header = f"Calibrated by casadical ({res.method}) from {args.nominal} and {args.data}.\nverdict {res.message}"
-        save_robot(res.robot, args.output, header)
+        save_robot(
+            res.robot,
+            args.output,
+            header,
+            form=args.form,
+            template=template,
+            base_link=args.base_link,
+            tip_link=args.tip_link,
+        )
     out = res.summary()
     out["output"] = args.output if written else None
     validation = None

@@ -6,6 +6,7 @@ what is wrong, e.g. ``robot.toml: joints[2].twist: expected 6 numbers, got 5``.
 
 from __future__ import annotations
 
+import json
 import math
 import tomllib
 import warnings
@@ -46,7 +47,7 @@ class RelationWarning(UserWarning):
 def _rot(axis: str, angle: float) -> np.ndarray:
     c, s = math.cos(angle), math.sin(angle)
     T = np.eye(4)
-    i, j = {"x": (1, 2), "z": (0, 1)}[axis]
+    i, j = {"x": (1, 2), "y": (2, 0), "z": (0, 1)}[axis]
     T[i, i], T[i, j], T[j, i], T[j, j] = c, -s, s, c
     return T
 
@@ -141,24 +142,27 @@ def _valid_joint(
 
 def _joints_from_dh(rd: Reader, doc: Any, L: float, A: float) -> tuple[list[Joint], np.ndarray]:
     rd.table(doc, "dh")
-    rd.keys(doc, "dh", {"convention", "joints", "tool"})
+    rd.keys(doc, "dh", {"convention", "joints", "tool", "base"})
     conv = rd.string(doc.get("convention", "standard"), "dh.convention", ("standard", "modified"))
     rows = doc.get("joints")
     if not isinstance(rows, list) or not rows:
         raise rd.fail("dh.joints", "expected a non-empty array of tables [[dh.joints]]")
-    F = np.eye(4)
+    # frame 0 in the model's base frame
+    F = read_frame(rd, rd.table(doc["base"], "dh.base"), "dh.base", L, A) if "base" in doc else np.eye(4)
     joints = []
     for i, row in enumerate(rows):
         key = f"dh.joints[{i}]"
         rd.table(row, key)
-        rd.keys(row, key, {"type", "a", "alpha", "d", "theta", "range", "name"})
+        allowed = {"type", "a", "alpha", "d", "theta", "range", "name"} | ({"beta"} if conv == "modified" else set())
+        rd.keys(row, key, allowed)
         kind = rd.string(row.get("type", "revolute"), f"{key}.type", ("revolute", "prismatic"))
         a = rd.number(row.get("a", 0.0), f"{key}.a") * L
         alpha = rd.number(row.get("alpha", 0.0), f"{key}.alpha") * A
         d = rd.number(row.get("d", 0.0), f"{key}.d") * L
         theta = rd.number(row.get("theta", 0.0), f"{key}.theta") * A
-        if conv == "modified":
-            F = F @ _rot("x", alpha) @ _trans("x", a)
+        if conv == "modified":  # Hayati's beta (about y) for nearly parallel axes, 0 otherwise
+            beta = rd.number(row.get("beta", 0.0), f"{key}.beta") * A
+            F = F @ _trans("x", a) @ _rot("x", alpha) @ _rot("y", beta)
         z, o = F[:3, 2], F[:3, 3]
         t = np.concatenate([z, np.zeros(3)]) if kind == "prismatic" else twist_from_line(z, o)
         joints.append(Joint(kind, t, _joint_range(rd, row, key, kind, L, A), 0.0, str(row.get("name", ""))))  # type: ignore[arg-type]
@@ -304,14 +308,33 @@ def broken_relations(robot: Robot) -> list[str]:
     return lines
 
 
-def load_robot(path: str | Path) -> Robot:
-    """Load and validate a model file; warn (:class:`RelationWarning`) for broken relations."""
+def load_robot(path: str | Path, base_link: str | None = None, tip_link: str | None = None) -> Robot:
+    """Load and validate a model file; warn (:class:`RelationWarning`) for broken relations.
+
+    ``.urdf`` files are read by :func:`casadical.io.urdf.load_urdf` (``base_link``,
+    ``tip_link`` choose the chain), ``.json`` files hold the same document as the TOML
+    form, anything else is TOML.
+    """
     p = Path(path)
+    if p.suffix.lower() == ".urdf":
+        from casadical.io.urdf import load_urdf
+
+        return load_urdf(p, base_link, tip_link)
+    if base_link is not None or tip_link is not None:
+        raise CalibrationError(f"{p}: --base-link and --tip-link choose a chain in a URDF file only")
     text = read_text(p)
-    try:
-        doc = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as e:
-        raise CalibrationError(f"{p}: not valid TOML: {e}") from None
+    if p.suffix.lower() == ".json":
+        try:
+            doc = json.loads(text)
+        except json.JSONDecodeError as e:
+            raise CalibrationError(f"{p}: not valid JSON: {e}") from None
+        if not isinstance(doc, dict):
+            raise CalibrationError(f"{p}: expected a JSON object")
+    else:
+        try:
+            doc = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as e:
+            raise CalibrationError(f"{p}: not valid TOML: {e}") from None
     robot = parse_robot(doc, str(p))
     for line in broken_relations(robot):
         warnings.warn(f"{p}: {line}", RelationWarning, stacklevel=2)
@@ -353,6 +376,46 @@ def robot_to_toml(robot: Robot, header: str = "") -> str:
     return comments + tomli_w.dumps(robot_document(robot))
 
 
-def save_robot(robot: Robot, path: str | Path, header: str = "") -> None:
-    """Write a model file that :func:`load_robot` reads back to the same robot."""
-    write_text_atomic(path, robot_to_toml(robot, header))
+FORMS = ("twist", "dh", "mdh")
+
+
+def save_robot(
+    robot: Robot,
+    path: str | Path,
+    header: str = "",
+    *,
+    form: str = "twist",
+    template: str | Path | None = None,
+    base_link: str | None = None,
+    tip_link: str | None = None,
+) -> None:
+    """Write a model file that :func:`load_robot` reads back to the same robot.
+
+    ``form``: ``"twist"`` (the default, exact), ``"dh"`` or ``"mdh"`` (a DH table with
+    base and tool transforms, checked to reproduce the model to 1e-9 mm; refused where it
+    cannot). A ``.json`` path writes the same document as JSON; a ``.urdf`` path writes
+    the calibrated geometry into a copy of ``template`` (:func:`casadical.io.urdf.save_urdf`).
+    """
+    p = Path(path)
+    if form not in FORMS:
+        raise CalibrationError(f"form: unknown form {form!r} (expected one of: {', '.join(FORMS)})")
+    if p.suffix.lower() == ".urdf":
+        if template is None:
+            raise CalibrationError(f"{p}: a URDF is written into a template URDF (--template T.urdf)")
+        from casadical.io.urdf import save_urdf
+
+        save_urdf(robot, p, template, base_link, tip_link)
+        return
+    if template is not None:
+        raise CalibrationError(f"{p}: --template is for writing a .urdf file")
+    if form == "twist":
+        doc = robot_document(robot)
+    else:
+        from casadical.io.dh import dh_document
+
+        doc = dh_document(robot, form)
+    if p.suffix.lower() == ".json":
+        write_text_atomic(p, json.dumps(doc, indent=2) + "\n")
+        return
+    comments = "".join(f"# {line}\n" for line in header.replace("\r", "").splitlines())
+    write_text_atomic(p, comments + tomli_w.dumps(doc))

@@ -1,0 +1,286 @@
+"""URDF files: a chain of a URDF as a POE model, and a calibrated model written back into
+a template URDF.
+
+Reading uses yourdfpy (a maintained URDF parser). The chain runs from ``base_link`` to
+``tip_link``; each revolute, continuous or prismatic joint becomes a POE joint whose axis
+is the URDF axis in the base link's frame at home (all joint values zero); fixed joints
+fold into the next transform; the tool is the tip link's frame at home. Lengths go from m
+to mm. The joint values are the readings (no transmission). Ranges come from the limits
+(continuous joints: -pi to pi). The relations are found from the geometry
+(:func:`casadical.detection.detect_relations`).
+
+Writing keeps the template's text: links, names, inertias, meshes, limits and everything
+else. Only the chain's joints change: each movable joint keeps the template's ``rpy`` and
+gets a new ``xyz`` (its frame's origin moved to the point of the calibrated axis nearest
+the template's) and a new ``axis`` (the calibrated direction in that frame); the fixed
+joint that ends the chain carries the calibrated tool. Where the tip link hangs directly
+on a movable joint, a fixed joint ``casadical_tcp_joint`` to a new link ``casadical_tcp``
+carries the tool. Joint offsets need no field of their own: the calibrated home is in the
+origins (a rotated origin, as ROS does it), so zero joint values stay the robot's zero.
+The base registration (``[base]``) and the targets are left out: the URDF describes the
+robot in its own base frame.
+"""
+
+from __future__ import annotations
+
+import math
+import xml.etree.ElementTree as ET
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from casadical.errors import CalibrationError
+from casadical.io.files import write_text_atomic
+from casadical.lie import cross, twist_from_line
+from casadical.model import Joint, Robot
+
+MOVABLE = ("revolute", "continuous", "prismatic")
+
+
+def _parse(path: Path) -> Any:
+    try:
+        import yourdfpy
+    except ImportError:  # pragma: no cover - a dependency
+        raise CalibrationError("URDF files need the yourdfpy package: pip install yourdfpy") from None
+    try:
+        return yourdfpy.URDF.load(
+            str(path),
+            build_scene_graph=False,
+            load_meshes=False,
+            build_collision_scene_graph=False,
+            load_collision_meshes=False,
+        )
+    except (OSError, ET.ParseError, ValueError, KeyError, AttributeError, TypeError) as e:
+        raise CalibrationError(f"{path}: not a URDF file that loads: {e}") from None
+
+
+def chain(urdf: Any, path: Path, base_link: str | None, tip_link: str | None) -> list[Any]:
+    """The URDF joints from ``base_link`` to ``tip_link``, in order.
+
+    Defaults: the root link, and the chain's single leaf (an error names the candidates
+    where there are several).
+    """
+    joints = urdf.robot.joints
+    by_child = {j.child: j for j in joints}
+    links = {link.name for link in urdf.robot.links}
+    parents = {j.parent for j in joints}
+    roots = sorted(links - set(by_child))
+    if base_link is None:
+        if len(roots) != 1:
+            raise CalibrationError(f"{path}: several root links ({', '.join(roots)}); give --base-link")
+        base_link = roots[0]
+    if base_link not in links:
+        raise CalibrationError(f"{path}: no link {base_link!r} (links: {', '.join(sorted(links))})")
+    if tip_link is None:
+        below = _below(joints, base_link)
+        leaves = sorted(x for x in below if x not in parents)
+        if len(leaves) != 1:
+            raise CalibrationError(
+                f"{path}: the chain from {base_link} has several leaves ({', '.join(leaves)}); give --tip-link"
+            )
+        tip_link = leaves[0]
+    if tip_link not in links:
+        raise CalibrationError(f"{path}: no link {tip_link!r} (links: {', '.join(sorted(links))})")
+    out, link = [], tip_link
+    while link != base_link:
+        if link not in by_child:
+            raise CalibrationError(f"{path}: link {tip_link!r} does not hang below {base_link!r}")
+        out.append(by_child[link])
+        link = by_child[link].parent
+    return out[::-1]
+
+
+def _below(joints: list[Any], base: str) -> set[str]:
+    children: dict[str, list[str]] = {}
+    for j in joints:
+        children.setdefault(j.parent, []).append(j.child)
+    seen, todo = set(), [base]
+    while todo:
+        x = todo.pop()
+        seen.add(x)
+        todo += children.get(x, [])
+    return seen
+
+
+def _origin_mm(j: Any) -> np.ndarray:
+    T = np.eye(4) if j.origin is None else np.array(j.origin, dtype=float)
+    T[:3, 3] *= 1000.0
+    return T
+
+
+def load_urdf(path: str | Path, base_link: str | None = None, tip_link: str | None = None) -> Robot:
+    """A URDF chain as a :class:`Robot` (see the module docstring)."""
+    from casadical.detection import detect_relations
+
+    p = Path(path)
+    urdf = _parse(p)
+    joints: list[Joint] = []
+    T = np.eye(4)
+    for j in chain(urdf, p, base_link, tip_link):
+        T = T @ _origin_mm(j)
+        if j.type == "fixed":
+            continue
+        if j.type not in MOVABLE:
+            raise CalibrationError(f"{p}: joint {j.name!r}: type {j.type!r} is not a serial joint casadical models")
+        if j.mimic is not None:
+            raise CalibrationError(
+                f"{p}: joint {j.name!r} mimics {j.mimic.joint!r}: mimic joints are not supported in a calibrated "
+                "chain; end the chain before it (--tip-link)"
+            )
+        axis = np.array([1.0, 0.0, 0.0] if j.axis is None else j.axis, dtype=float)
+        axis = T[:3, :3] @ (axis / np.linalg.norm(axis))
+        lo, hi = (-math.pi, math.pi)
+        if j.limit is not None and j.type != "continuous" and j.limit.lower is not None and j.limit.upper is not None:
+            lo, hi = float(j.limit.lower), float(j.limit.upper)
+        if j.type == "prismatic":
+            joints.append(Joint("prismatic", np.r_[axis, 0, 0, 0], (1000.0 * lo, 1000.0 * hi), 0.0, j.name))
+        else:
+            joints.append(Joint("revolute", twist_from_line(axis, T[:3, 3]), (lo, hi), 0.0, j.name))
+    if not joints:
+        raise CalibrationError(f"{p}: the chain has no movable joint")
+    robot = Robot(tuple(joints), T, name=urdf.robot.name or p.stem)
+    kept, _ = detect_relations(robot)
+    return robot.replace(relations=tuple(kept))
+
+
+# ------------------------------------------------------------------------- writing
+
+
+def _xyz(v: np.ndarray) -> str:
+    return " ".join(repr(float(x)) for x in v)
+
+
+def rpy_from_rotation(R: np.ndarray) -> np.ndarray:
+    """URDF roll, pitch, yaw (``R = Rz(yaw) Ry(pitch) Rx(roll)``), exact to rounding also
+    near pitch +-90 degrees. Yaw comes from the first column (``cos p`` times its cosine
+    and sine: badly determined only where it matters as little); roll from yaw and
+    ``yaw - roll`` (near +90) or ``yaw + roll`` (near -90), which sums of elements give
+    with the scale ``1 + sin p`` or ``1 - sin p``, well away from zero there."""
+    pitch = math.atan2(-R[2, 0], math.hypot(R[0, 0], R[1, 0]))
+    yaw = math.atan2(R[1, 0], R[0, 0])
+    if R[2, 0] <= 0:  # sin p >= 0
+        roll = yaw - math.atan2(R[1, 2] - R[0, 1], R[0, 2] + R[1, 1])
+    else:
+        roll = math.atan2(-(R[1, 2] + R[0, 1]), R[1, 1] - R[0, 2]) - yaw
+    return np.array([math.remainder(roll, 2 * math.pi), pitch, yaw])
+
+
+def _rotation_rpy(rpy: np.ndarray) -> np.ndarray:
+    r, p, y = rpy
+    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
+    return np.array(
+        [
+            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+            [-sp, cp * sr, cp * cr],
+        ]
+    )
+
+
+def _set_origin(element: ET.Element, T_mm: np.ndarray | None, rpy: np.ndarray | None = None) -> None:
+    origin = element.find("origin")
+    if origin is None:
+        origin = ET.SubElement(element, "origin")
+    if T_mm is not None:
+        origin.set("xyz", _xyz(T_mm[:3, 3] / 1000.0))
+    if rpy is not None:
+        origin.set("rpy", _xyz(rpy))
+
+
+def urdf_text(robot: Robot, template: str | Path, base_link: str | None = None, tip_link: str | None = None) -> str:
+    """The template URDF's text with the calibrated geometry written into its chain."""
+    t = Path(template)
+    if any(j.type == "screw" for j in robot.joints):
+        raise CalibrationError("URDF: a screw joint has no URDF form (URDF joints turn or slide, not both)")
+    if not np.allclose(robot.transmission, np.eye(robot.n), rtol=0, atol=1e-12):
+        raise CalibrationError("URDF: the model's reduction ratios or couplings have no place in a URDF's joints")
+    urdf = _parse(t)
+    links = chain(urdf, t, base_link, tip_link)
+    movable = [j for j in links if j.type != "fixed"]
+    if len(movable) != robot.n:
+        raise CalibrationError(f"{t}: the chain has {len(movable)} movable joints, the model {robot.n}")
+    for j, mine in zip(movable, robot.joints):
+        if (j.type == "prismatic") != (mine.type == "prismatic"):
+            raise CalibrationError(f"{t}: joint {j.name!r} is {j.type}, the model's joint is {mine.type}")
+    parser = ET.XMLParser(target=ET.TreeBuilder(insert_comments=True))  # the template's comments stay
+    tree = ET.ElementTree(ET.fromstring(t.read_text(encoding="utf-8"), parser=parser))
+    xml_joints = {e.get("name"): e for e in tree.getroot().findall("joint")}
+    F = np.eye(4)  # the frame of the current link at home, calibrated
+    k = 0
+    last_fixed = None
+    for j in links:
+        e = xml_joints[j.name]
+        G = F @ _origin_mm(j)  # where the template puts this joint's frame
+        if j.type == "fixed":
+            F, last_fixed = G, (j, e, F)
+            continue
+        last_fixed = None
+        joint = robot.joints[k]
+        k += 1
+        R = G[:3, :3]
+        if joint.rotational:
+            w = joint.direction / np.linalg.norm(joint.direction)
+            c = cross(w, joint.moment)  # the calibrated axis' point nearest the origin
+            o = c + w * float(w @ (G[:3, 3] - c))
+        else:
+            w, o = joint.direction / np.linalg.norm(joint.direction), G[:3, 3]
+        new = np.eye(4)
+        new[:3, :3], new[:3, 3] = R, o
+        _set_origin(e, np.linalg.inv(F) @ new)
+        axis = e.find("axis")
+        if axis is None:
+            axis = ET.SubElement(e, "axis")
+        axis.set("xyz", _xyz(R.T @ w))
+        F = new
+    tool = robot.tool
+    if last_fixed is not None:
+        # the fixed joint that ends the chain carries the calibrated tool
+        j, e, parent = last_fixed
+        rel = np.linalg.inv(parent) @ tool
+        _set_origin(e, rel, rpy_from_rotation(rel[:3, :3]))
+    else:
+        rel = np.linalg.inv(F) @ tool
+        tip = links[-1].child
+        ET.SubElement(tree.getroot(), "link", {"name": "casadical_tcp"})
+        tcp = ET.SubElement(tree.getroot(), "joint", {"name": "casadical_tcp_joint", "type": "fixed"})
+        ET.SubElement(tcp, "parent", {"link": tip})
+        ET.SubElement(tcp, "child", {"link": "casadical_tcp"})
+        _set_origin(tcp, rel, rpy_from_rotation(rel[:3, :3]))
+    ET.indent(tree)
+    return ET.tostring(tree.getroot(), encoding="unicode", xml_declaration=True) + "\n"
+
+
+def save_urdf(
+    robot: Robot, path: str | Path, template: str | Path, base_link: str | None = None, tip_link: str | None = None
+) -> None:
+    """Write the calibrated model into a copy of ``template`` (see the module docstring)."""
+    write_text_atomic(path, urdf_text(robot, template, base_link, tip_link))
+
+
+def urdf_poses(
+    path: str | Path, q: np.ndarray, base_link: str | None = None, tip_link: str | None = None
+) -> np.ndarray:
+    """Forward kinematics of a URDF computed by yourdfpy (not by casadical): the tip
+    link's pose in the base link's frame, mm, shape (N, 4, 4), for joint values (N, n)
+    in the chain's order."""
+    import yourdfpy
+
+    p = Path(path)
+    urdf = yourdfpy.URDF.load(str(p), build_scene_graph=True, load_meshes=False, build_collision_scene_graph=False)
+    links = chain(urdf, p, base_link, tip_link)
+    movable = [j for j in links if j.type != "fixed"]
+    names = [j.name for j in movable]
+    scale = np.array([1e-3 if j.type == "prismatic" else 1.0 for j in movable])  # URDF slides in m
+    base = links[0].parent
+    tip = links[-1].child
+    if tip_link is not None and tip_link != tip:  # pragma: no cover - chain() ends at tip_link
+        tip = tip_link
+    out = []
+    for row in np.atleast_2d(q):
+        cfg = dict(zip(names, row * scale))
+        urdf.update_cfg(cfg)
+        T = np.array(urdf.get_transform(frame_to=tip, frame_from=base), dtype=float)
+        T[:3, 3] *= 1000.0
+        out.append(T)
+    return np.array(out)

@@ -1,0 +1,242 @@
+"""URDF in and out, DH and modified DH out: round trips checked by the URDF library's own
+forward kinematics (yourdfpy) on robot descriptions shipped by an installed package
+(example-robot-data), and on the robots in problems/."""
+
+from __future__ import annotations
+
+import json
+import sysconfig
+import tomllib
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from casadical.calibration import calibrate
+from casadical.io import load_robot, save_robot
+from casadical.io.dh import dh_document
+from casadical.io.models import parse_robot
+from casadical.io.urdf import load_urdf, rpy_from_rotation, save_urdf, urdf_poses
+from casadical.lie import adjoint_from_transform, rotation_from_rotvec, transform_from_twist
+from casadical.measurements import NoiseModel, sample_configurations, simulate
+from tests.conftest import PROBLEMS, load_problem, run_cli
+
+ROBOTS = Path(sysconfig.get_paths()["purelib"]) / "cmeel.prefix" / "share" / "example-robot-data" / "robots"
+# (file, base link, tip link): real descriptions as a robot-description package ships them
+DESCRIPTIONS = {
+    "ur5": ("ur_description/urdf/ur5_robot.urdf", "base_link", "tool0"),
+    "panda": ("panda_description/urdf/panda.urdf", None, "panda_hand_tcp"),
+    "kinova": ("kinova_description/robots/kinova.urdf", None, "j2s6s200_end_effector"),
+    "xarm7": ("xarm_description/urdf/xarm7.urdf", None, None),
+}
+MM = 1e-9  # the required agreement, mm
+
+
+def description(name: str) -> tuple[Path, str | None, str | None]:
+    f, base, tip = DESCRIPTIONS[name]
+    path = ROBOTS / f
+    assert path.exists(), f"example-robot-data is not installed where expected: {path}"
+    return path, base, tip
+
+
+def random_q(robot, n=40, seed=0):
+    r = robot.ranges
+    return np.random.default_rng(seed).uniform(r[:, 0], r[:, 1], (n, robot.n))
+
+
+def perturbed(robot, seed=1, mm=1.0, rad=0.01):
+    """A calibrated-like model: every axis and the tool moved by a random Adjoint error."""
+    rng = np.random.default_rng(seed)
+    tw = robot.twists.copy()
+    for i in range(robot.n):
+        eta = np.r_[rng.normal(0, mm, 3), rng.normal(0, rad, 3)]
+        tw[i] = adjoint_from_transform(transform_from_twist(eta)) @ tw[i]
+    tool = transform_from_twist(np.r_[rng.normal(0, mm, 3), rng.normal(0, rad, 3)]) @ robot.tool
+    return robot.with_twists(tw).replace(tool=tool)
+
+
+@pytest.mark.parametrize("name", list(DESCRIPTIONS))
+def test_a_urdf_chain_has_the_urdf_librarys_kinematics(name):
+    path, base, tip = description(name)
+    robot = load_urdf(path, base, tip)
+    q = random_q(robot)
+    assert np.abs(robot.forward_kinematics(q) - urdf_poses(path, q, base, tip)).max() < MM
+    assert robot.relations  # found from the geometry
+
+
+def test_urdf_relations_and_names_are_those_of_the_arm():
+    path, base, tip = description("ur5")
+    robot = load_urdf(path, base, tip)
+    labels = {r.label() for r in robot.relations}
+    assert "parallel(2, 3, 4)" in labels and "perpendicular(1, 2)" in labels
+    assert [j.name for j in robot.joints][0] == "shoulder_pan_joint"
+    assert robot.ranges[0, 1] == pytest.approx(6.28318530718)
+
+
+@pytest.mark.parametrize("name", list(DESCRIPTIONS))
+def test_urdf_round_trip_and_calibrated_urdf(name, tmp_path):
+    path, base, tip = description(name)
+    robot = load_urdf(path, base, tip)
+    q = random_q(robot, seed=2)
+    same = tmp_path / "same.urdf"
+    save_robot(robot, same, template=path, base_link=base, tip_link=tip)
+    assert np.abs(urdf_poses(same, q, base, tip) - urdf_poses(path, q, base, tip)).max() < MM
+    cal = perturbed(robot)
+    out = tmp_path / "calibrated.urdf"
+    save_urdf(cal, out, path, base, tip)
+    # computed by yourdfpy, not by casadical
+    assert np.abs(urdf_poses(out, q, base, tip) - cal.forward_kinematics(q)).max() < MM
+    assert np.abs(load_urdf(out, base, tip).forward_kinematics(q) - cal.forward_kinematics(q)).max() < MM
+    # the template's links, inertias, meshes, limits and everything else are kept
+    a, b = ET.parse(path).getroot(), ET.parse(out).getroot()
+    for tag in ("link", "inertial", "visual", "collision", "limit", "mesh", "transmission"):
+        assert len(a.findall(f".//{tag}")) == len(b.findall(f".//{tag}")), tag
+    for ja, jb in zip(a.findall("joint"), b.findall("joint")):
+        assert ja.get("name") == jb.get("name") and ja.get("type") == jb.get("type")
+        la, lb = ja.find("limit"), jb.find("limit")
+        assert (la is None and lb is None) or la.attrib == lb.attrib
+
+
+def test_a_tip_on_a_movable_joint_gets_a_tool_link(tmp_path):
+    path, _, _ = description("ur5")
+    robot = load_urdf(path, "base_link", "wrist_3_link")
+    cal = perturbed(robot, seed=3)
+    out = tmp_path / "c.urdf"
+    save_urdf(cal, out, path, "base_link", "wrist_3_link")
+    q = random_q(robot, seed=4)
+    assert np.abs(urdf_poses(out, q, "base_link", "casadical_tcp") - cal.forward_kinematics(q)).max() < MM
+
+
+def test_chain_choice_errors_name_the_candidates(tmp_path):
+    path, _, _ = description("ur5")
+    with pytest.raises(Exception, match="several leaves"):
+        load_urdf(path, "base_link")
+    with pytest.raises(Exception, match="no link 'nowhere'"):
+        load_urdf(path, "base_link", "nowhere")
+    panda, _, _ = description("panda")
+    with pytest.raises(Exception, match="mimics"):
+        load_urdf(panda, None, "panda_rightfinger")
+    bad = tmp_path / "bad.urdf"
+    bad.write_text("<robot name='x'><link name='a'/>")
+    with pytest.raises(Exception, match="bad.urdf"):
+        load_urdf(bad)
+
+
+def test_rpy_is_exact_near_gimbal_lock():
+    rng = np.random.default_rng(5)
+    for pitch in (np.pi / 2, -np.pi / 2, np.pi / 2 - 1e-7, -np.pi / 2 + 1e-9, np.pi / 2 - 1e-13, 0.3, 3.0):
+        r, y = rng.uniform(-np.pi, np.pi, 2)
+        R = (
+            rotation_from_rotvec(np.r_[0, 0, y])
+            @ rotation_from_rotvec(np.r_[0, pitch, 0])
+            @ rotation_from_rotvec(np.r_[r, 0, 0])
+        )
+        # a rotation as a calibration leaves it: rounding in every element, not relative
+        U, _, Vt = np.linalg.svd(R + rng.normal(0, 1e-16, (3, 3)))
+        R = U @ Vt
+        rr, pp, yy = rpy_from_rotation(R)
+        back = (
+            rotation_from_rotvec(np.r_[0, 0, yy])
+            @ rotation_from_rotvec(np.r_[0, pp, 0])
+            @ rotation_from_rotvec(np.r_[rr, 0, 0])
+        )
+        assert np.abs(back - R).max() < 1e-14
+
+
+# --------------------------------------------------------------------------- DH
+
+
+@pytest.mark.parametrize(("name", "form"), [("ur5_nominal", "dh"), ("panda_nominal", "mdh"), ("iiwa14_nominal", "dh")])
+def test_a_dh_table_comes_back_as_it_was(name, form):
+    path = PROBLEMS / f"{name}.toml"
+    original = tomllib.loads(path.read_text())
+    length = 1000.0 if original.get("units", {}).get("length") == "m" else 1.0
+    angle = np.pi / 180 if original.get("units", {}).get("angle") == "deg" else 1.0
+    doc = dh_document(load_robot(path), form)
+    assert np.allclose(doc["dh"]["base"]["matrix"], np.eye(4), atol=1e-12)
+    for a, b in zip(original["dh"]["joints"], doc["dh"]["joints"]):
+        for k in ("a", "d", "alpha", "theta"):
+            unit = length if k in ("a", "d") else angle
+            assert b[k] == pytest.approx(a.get(k, 0.0) * unit, abs=1e-9), (k, a, b)
+
+
+@pytest.mark.parametrize(
+    "name", ["robot6_strict", "robot6_relax", "scara_strict", "ur5_actual", "panda_actual", "iiwa14_actual"]
+)
+def test_every_problem_robot_converts_exactly_or_says_why(name, tmp_path):
+    robot = load_problem(name)
+    q = sample_configurations(robot, 100, np.random.default_rng(6))
+    for form in ("dh", "mdh"):
+        out = tmp_path / f"{form}.toml"
+        try:
+            save_robot(robot, out, form=form)
+        except Exception as e:
+            assert form == "dh" and "nearly parallel" in str(e) and "form mdh" in str(e)
+            continue
+        back = load_robot(out)
+        assert np.abs(back.forward_kinematics(q) - robot.forward_kinematics(q)).max() < MM
+
+
+def test_nearly_parallel_axes_need_hayati():
+    robot = perturbed(load_problem("ur5_nominal"), seed=7, rad=1e-4)
+    with pytest.raises(Exception, match=r"axes 2 and 3 are nearly parallel.*form mdh"):
+        dh_document(robot, "dh")
+    doc = dh_document(robot, "mdh")
+    betas = [row.get("beta", 0.0) for row in doc["dh"]["joints"]]
+    assert any(b != 0.0 for b in betas) and max(abs(b) for b in betas) < 1e-3
+    q = sample_configurations(robot, 100, np.random.default_rng(8))
+    back = parse_robot(doc)
+    assert np.abs(back.forward_kinematics(q) - robot.forward_kinematics(q)).max() < MM
+
+
+def test_a_screw_joint_has_no_dh_and_no_urdf(tmp_path):
+    from tests.conftest import random_robot
+
+    robot = random_robot(np.random.default_rng(9), ["revolute", "screw", "revolute"])
+    with pytest.raises(Exception, match="joint 2 is a screw joint"):
+        dh_document(robot, "mdh")
+
+
+def test_json_form_loads_back(tmp_path):
+    robot = load_problem("scara_strict")
+    out = tmp_path / "m.json"
+    save_robot(robot, out)
+    assert json.loads(out.read_text())["joints"]
+    back = load_robot(out)
+    q = sample_configurations(robot, 20, np.random.default_rng(10))
+    assert np.abs(back.forward_kinematics(q) - robot.forward_kinematics(q)).max() < 1e-12
+    assert np.array_equal(back.transmission, robot.transmission)
+
+
+# ------------------------------------------------------------------ command line
+
+
+def test_ur5_urdf_simulate_calibrate_calibrated_urdf(tmp_path):
+    # the README's round trip: UR5 URDF -> simulate -> calibrate -> calibrated URDF
+    path, base, tip = description("ur5")
+    nominal = load_urdf(path, base, tip)
+    actual = perturbed(nominal, seed=11)
+    rng = np.random.default_rng(12)
+    data = simulate(actual, sample_configurations(nominal, 60, rng), NoiseModel(0.02, 2e-4), rng)
+    from casadical.io import save_measurements
+
+    csv = tmp_path / "poses.csv"
+    save_measurements(data, csv)
+    out = tmp_path / "ur5_calibrated.urdf"
+    chain = ["--base-link", base, "--tip-link", tip]
+    r = run_cli("calibrate", path, csv, *chain, "--no-register", "--output", out, "--json")
+    assert r.returncode == 0, r.stderr
+    q = random_q(nominal, seed=13)
+    got = urdf_poses(out, q, base, tip)
+    fit = calibrate(nominal, data, "free")
+    assert np.abs(got - fit.robot.forward_kinematics(q)).max() < MM
+    assert np.abs(got - actual.forward_kinematics(q))[:, :3, 3].max() < 0.1  # the robot, within the noise
+    r = run_cli("show", path, *chain, "--json")
+    assert r.returncode == 0 and len(json.loads(r.stdout)["joints"]) == 6
+    r = run_cli("convert", path, tmp_path / "ur5_mdh.toml", *chain, "--form", "mdh")
+    assert r.returncode == 0, r.stderr
+    back = load_robot(tmp_path / "ur5_mdh.toml")
+    assert np.abs(back.forward_kinematics(q) - nominal.forward_kinematics(q)).max() < MM
+    r = run_cli("convert", path, tmp_path / "x.urdf", "--base-link", base)
+    assert r.returncode == 2 and "several leaves" in r.stderr and len(r.stderr.strip().splitlines()) == 1
