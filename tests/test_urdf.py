@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from casadical.calibration import calibrate
+from casadical.errors import CalibrationError
 from casadical.io import load_robot, save_robot
 from casadical.io.dh import dh_document
 from casadical.io.models import parse_robot
@@ -240,3 +241,25 @@ def test_ur5_urdf_simulate_calibrate_calibrated_urdf(tmp_path):
     assert np.abs(back.forward_kinematics(q) - nominal.forward_kinematics(q)).max() < MM
     r = run_cli("convert", path, tmp_path / "x.urdf", "--base-link", base)
     assert r.returncode == 2 and "several leaves" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_damaged_urdf_files_give_one_line_errors(tmp_path):
+    path, base, tip = description("ur5")
+    text = path.read_bytes()
+    rng = np.random.default_rng(14)
+    for k in range(150):
+        damaged = bytearray(text)
+        for _ in range(int(rng.integers(1, 6))):
+            i = int(rng.integers(0, len(damaged)))
+            damaged[i] = int(rng.integers(0, 256))
+        if k % 3 == 0:
+            damaged = damaged[: int(rng.integers(0, len(damaged)))]
+        f = tmp_path / f"d{k}.urdf"
+        f.write_bytes(bytes(damaged))
+        try:
+            robot = load_urdf(f, base, tip)
+        except CalibrationError as e:
+            assert "\n" not in str(e) and str(f) in str(e)
+            continue
+        q = random_q(robot, n=3)
+        assert np.all(np.isfinite(robot.forward_kinematics(q)))

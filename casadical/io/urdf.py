@@ -51,8 +51,9 @@ def _parse(path: Path) -> Any:
             build_collision_scene_graph=False,
             load_collision_meshes=False,
         )
-    except (OSError, ET.ParseError, ValueError, KeyError, AttributeError, TypeError) as e:
-        raise CalibrationError(f"{path}: not a URDF file that loads: {e}") from None
+    except Exception as e:  # the parser's own errors are many (lxml, its schema checks): one line here
+        first = str(e).splitlines()[0] if str(e) else type(e).__name__
+        raise CalibrationError(f"{path}: not a URDF file that loads: {first}") from None
 
 
 def chain(urdf: Any, path: Path, base_link: str | None, tip_link: str | None) -> list[Any]:
@@ -139,6 +140,11 @@ def load_urdf(path: str | Path, base_link: str | None = None, tip_link: str | No
             joints.append(Joint("revolute", twist_from_line(axis, T[:3, 3]), (lo, hi), 0.0, j.name))
     if not joints:
         raise CalibrationError(f"{p}: the chain has no movable joint")
+    for j in joints:
+        if not (np.all(np.isfinite(j.twist)) and np.all(np.isfinite(j.range))) or j.range[0] > j.range[1]:
+            raise CalibrationError(f"{p}: joint {j.name!r}: its origin, axis or limits are not finite numbers")
+    if not np.all(np.isfinite(T)):
+        raise CalibrationError(f"{p}: the tip link's frame is not finite")
     robot = Robot(tuple(joints), T, name=urdf.robot.name or p.stem)
     kept, _ = detect_relations(robot)
     return robot.replace(relations=tuple(kept))
