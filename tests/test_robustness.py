@@ -192,6 +192,12 @@ def test_model_names_that_need_escaping_round_trip(tmp_path) -> None:
 # ------------------------------------------------------------------- interrupts
 
 
+def _default_sigint() -> None:
+    # a terminal's Ctrl-C reaches a command with SIGINT at its default; a test run started
+    # in the background (where the shell ignores SIGINT) must not pass that on
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def test_ctrl_c_inside_ipopt_exits_130_and_leaves_the_output(tmp_path) -> None:
     act = load_problem("robot6_strict")
     save_measurements(measured(act, 60_000, seed=1, noise=NoiseModel()), tmp_path / "big.csv")
@@ -199,7 +205,11 @@ def test_ctrl_c_inside_ipopt_exits_130_and_leaves_the_output(tmp_path) -> None:
     out.write_text("# before\n")
     cmd = [sys.executable, "-m", "casadical.cli", "calibrate", str(NOMINAL), str(tmp_path / "big.csv")]
     proc = subprocess.Popen(
-        [*cmd, "--method", "explicit", "--output", str(out)], stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True
+        [*cmd, "--method", "explicit", "--output", str(out)],
+        stderr=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+        preexec_fn=_default_sigint,
     )
     # wait until the solve runs (the loading and the gate take a while for 60 000 poses)
     time.sleep(6.0)
@@ -230,7 +240,13 @@ def test_ctrl_c_in_a_one_worker_study_records_no_bogus_row(tmp_path) -> None:
     study.write_text(_mini_study(400))
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "casadical.cli", "study", str(study), "--workers", "1", "--no-prediction"]
-    proc = subprocess.Popen([*cmd, "--output", str(out)], stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [*cmd, "--output", str(out)],
+        stderr=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+        preexec_fn=_default_sigint,
+    )
     deadline = time.time() + 120
     while time.time() < deadline and len(read_rows(out / ROWS_FILE)) < 3 * 5:
         time.sleep(0.2)
