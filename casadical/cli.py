@@ -23,6 +23,7 @@ from casadical.commands import (
     cmd_study,
     cmd_verify,
 )
+from casadical.design_commands import cmd_design
 from casadical.errors import CalibrationError
 from casadical.workflow import cmd_calibrate, cmd_residuals, cmd_validate
 
@@ -171,6 +172,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument(
         "--joint-unit", choices=["rad", "deg"], default="rad", help="unit of the rotational joints' readings written"
     )
+    s.add_argument("--configurations", metavar="POSES.csv", help="measure these configurations (q1..qn) instead")
     s.add_argument("--output", required=True)
     s.set_defaults(func=cmd_simulate)
 
@@ -287,6 +289,30 @@ def build_parser() -> argparse.ArgumentParser:
     _reading_arguments(s)
     s.add_argument("--json", action="store_true", help="print only a JSON object on stdout")
     s.set_defaults(func=cmd_validate)
+
+    s = sub.add_parser("design", formatter_class=fmt, help="choose the poses to measure (optimal experiment design)")
+    s.add_argument("robot")
+    s.add_argument("--poses", type=_whole(1, 100_000), required=True, metavar="K", help="poses to choose")
+    g = s.add_mutually_exclusive_group()
+    g.add_argument("--candidates", type=_whole(1, 1_000_000), default=2000, metavar="N", help="random candidates")
+    g.add_argument("--candidate-file", metavar="F.csv", help="candidates of your own (q1..qn columns)")
+    s.add_argument("--criterion", choices=["d", "a", "e", "o1", "metric"], default="d", help="optimality criterion")
+    s.add_argument("--constrained", action="store_true", help="the model set that keeps the declared relations")
+    s.add_argument("--ratios", action="store_true", help="calibrate the reduction ratios too")
+    s.add_argument("--pitch", action="store_true", help="calibrate the transmission's coupling terms too")
+    s.add_argument("--screw-pitch", action="store_true", help="calibrate the screw joints' pitch too")
+    s.add_argument("--position-only", action="store_true", help="a tracker's data: positions only")
+    s.add_argument("--targets", metavar="A,B,...", help="each pose measured at these targets of the model")
+    s.add_argument(
+        "--margin", type=float, default=0.0, metavar="F", help="fraction of each joint range kept clear at both ends"
+    )
+    s.add_argument("--seed", type=_SEED, default=0, help="random seed (a whole number >= 0)")
+    s.add_argument("--curve", metavar="FIG.png", help="predicted error against the number of poses: figure and table")
+    _noise_arguments(s, zero_ok=False)
+    s.add_argument("--joint-unit", choices=["rad", "deg"], default="rad", help="unit of a candidate file's readings")
+    s.add_argument("--output", required=True, metavar="POSES.csv")
+    s.add_argument("--json", action="store_true", help="print only a JSON object on stdout")
+    s.set_defaults(func=cmd_design)
 
     s = sub.add_parser(
         "convert", formatter_class=fmt, help="a model in another form: twist, DH, modified DH (TOML or JSON), URDF"

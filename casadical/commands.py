@@ -178,7 +178,12 @@ def cmd_simulate(args: argparse.Namespace) -> None:
 
     robot = load_robot(args.robot, args.base_link, args.tip_link)
     rng = _rng(args.seed)
-    motor = sample_configurations(robot, args.poses, rng)
+    if args.configurations:
+        from casadical.io.measurements import load_configurations
+
+        motor = load_configurations(args.configurations, robot.n)
+    else:
+        motor = sample_configurations(robot, args.poses, rng)
     targets = tuple(x.strip() for x in args.targets.split(",")) if args.targets else ()
     if targets:
         try:
@@ -190,7 +195,7 @@ def cmd_simulate(args: argparse.Namespace) -> None:
         data = dataclasses.replace(data, has_orientation=np.zeros(data.n_poses, bool))
     rotational = tuple(j.rotational for j in robot.joints)
     save_measurements(data, args.output, joint_unit=args.joint_unit, rotational=rotational)
-    print(f"wrote {args.poses} poses to {args.output}", file=sys.stderr)
+    print(f"wrote {motor.shape[0]} poses to {args.output}", file=sys.stderr)
 
 
 # -------------------------------------------------------------------------- verify

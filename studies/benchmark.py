@@ -123,6 +123,19 @@ def _median_ms(f: Any, reps: int) -> tuple[float, Any]:
     return 1000 * statistics.median(times), out
 
 
+def design_timing(nominal: Any, reps: int) -> dict[str, Any]:
+    """Pose design from 10 000 candidates: building the information blocks, and choosing
+    K = 30 and K = 100 poses by D-optimality (greedy and exchange), median of ``reps``."""
+    from casadical.design import candidates, design_space, select
+
+    cand = candidates(nominal, 10_000, np.random.default_rng(0))
+    out: dict[str, Any] = {"candidates": 10_000, "reps": reps}
+    out["space_ms"], space = _median_ms(lambda: design_space(nominal, cand), reps)
+    for k in (30, 100):
+        out[f"select_{k}_ms"] = _median_ms(lambda k=k: select(space, k, "d"), reps)[0]
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--reps", type=int, default=20)
@@ -172,6 +185,7 @@ def main() -> None:
         ratios["scipy_trust_constr_over_explicit"] = report["scipy_trust_constr_ms"] / report["explicit_ms"]
         ratios["scipy_trust_constr_gn_over_explicit"] = report["scipy_trust_constr_gn_ms"] / report["explicit_ms"]
     report["ratios"] = ratios
+    report["design"] = design_timing(nominal, max(1, args.reps // 10))
     if args.json:
         print(json.dumps(report, indent=2))
         return
@@ -184,6 +198,11 @@ def main() -> None:
     print("whole calibrate call (gate, solve, verdict, relation tests), ms:")
     for k, v in report["calibrate_ms"].items():
         print(f"  {k:<20} {v:9.2f}")
+    d = report["design"]
+    print(
+        f"pose design from {d['candidates']} candidates: information {d['space_ms']:.0f} ms; D-optimal "
+        f"30 poses {d['select_30_ms']:.0f} ms, 100 poses {d['select_100_ms']:.0f} ms"
+    )
 
 
 if __name__ == "__main__":

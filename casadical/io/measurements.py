@@ -231,3 +231,53 @@ def save_measurements(
         numbers = [repr(float(v)) for v in motor[i]] + [repr(float(v)) for v in data.position[i]]
         w.writerow(numbers + (qcells if orientation else []) + tcell)
     write_text_atomic(path, buf.getvalue())
+
+
+def load_configurations(
+    path: str | Path, n_joints: int, joint_unit: str = "rad", rotational: tuple[bool, ...] | None = None
+) -> np.ndarray:
+    """Readings only: a CSV whose header starts ``q1,...,qn`` (further columns, such as a
+    measurement file's, are ignored), one configuration per row; shape (N, n)."""
+    p = Path(path)
+    rows = [r for r in csv.reader(io.StringIO(read_text(p), newline="")) if r and not r[0].lstrip().startswith("#")]
+    if not rows:
+        raise CalibrationError(f"{p}: empty file, expected a header line")
+    header = [h.strip() for h in rows[0]]
+    want = [f"q{i + 1}" for i in range(n_joints)]
+    if header[:n_joints] != want:
+        raise CalibrationError(f"{p}: line 1: header {','.join(header)!r} does not start with {','.join(want)}")
+    out = []
+    for k, row in enumerate(rows[1:], start=2):
+        if all(not c.strip() for c in row):
+            continue
+        if len(row) < n_joints:
+            raise CalibrationError(f"{p}: line {k}: {len(row)} columns, expected at least {n_joints}")
+        vals = []
+        for name, cell in zip(want, row):
+            try:
+                v = float(cell)
+            except ValueError:
+                raise CalibrationError(f"{p}: line {k}, column {name}: {cell.strip()[:40]!r} is not a number") from None
+            if not math.isfinite(v) or abs(v) > MAX_MAGNITUDE:
+                raise CalibrationError(f"{p}: line {k}, column {name}: {cell.strip()!r} is not a finite reading")
+            vals.append(v)
+        out.append(vals)
+    if not out:
+        raise CalibrationError(f"{p}: no configurations")
+    q = np.array(out)
+    if joint_unit == "deg":
+        mask = np.ones(n_joints, bool) if rotational is None else np.array(rotational, bool)
+        q[:, mask] = np.radians(q[:, mask])
+    return q
+
+
+def save_configurations(motor: np.ndarray, path: str | Path, comment: str = "") -> None:
+    """Write readings (rad, mm) as a CSV with header ``q1,...,qn``."""
+    buf = io.StringIO()
+    for line in comment.splitlines():
+        buf.write(f"# {line}\n")
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow([f"q{i + 1}" for i in range(motor.shape[1])])
+    for row in motor:
+        w.writerow([repr(float(v)) for v in row])
+    write_text_atomic(path, buf.getvalue())

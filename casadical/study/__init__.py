@@ -28,6 +28,8 @@ def write_outputs(
 
     out = Path(output)
     summ = summary(rows, config)
+    if config.pose_sets:
+        return _design_outputs(config, rows, out, wall_s, predict_accuracy, summ)
     vs = verdicts(rows, config)
     pred = predict(config) if predict_accuracy else None
     write_text_atomic(out / "summary.json", json.dumps(summ, indent=2))
@@ -54,6 +56,27 @@ def write_outputs(
     write_text_atomic(
         out / "report.md", report_markdown(config, summ, vs, trials, wall_s, pred, "figure.png", median_times_ms(rows))
     )
+    return summ
+
+
+def _design_outputs(
+    config: StudyConfig, rows: list[Row], out: Path, wall_s: float | None, predict_accuracy: bool, summ: dict
+) -> dict[str, Any]:
+    """The outputs of a pose-design study: the summary, the paired comparisons (in
+    ``claims.json``), the prediction, the figure and the report."""
+    from casadical.study.design_analysis import comparisons, design_figure, design_report, prediction
+
+    comp = comparisons(rows, config)
+    pred = prediction(config) if predict_accuracy else None
+    write_text_atomic(out / "summary.json", json.dumps(summ, indent=2))
+    write_text_atomic(out / "claims.json", json.dumps(comp, indent=2))
+    if pred is not None:
+        write_text_atomic(out / "prediction.json", json.dumps(pred, indent=2))
+    design_figure(rows, config, out)
+    trials = len({r.trial for r in rows})
+    head = report_markdown(config, summ, [], trials, wall_s, None, "figure.png", median_times_ms(rows))
+    head = head.split("## The paper's claims")[0]
+    write_text_atomic(out / "report.md", head + "\n".join(design_report(config, comp, pred, summ)) + "\n")
     return summ
 
 

@@ -30,7 +30,7 @@ def summary(rows: list[Row], config: StudyConfig) -> dict[str, dict[str, dict[st
     out: dict[str, dict[str, dict[str, float]]] = {}
     for model in config.actual:
         out[model] = {}
-        for method in ("nominal", *config.methods):
+        for method in ("nominal", *config.labels):
             sel = [r for r in rows if r.model == model and r.method == method]
             if not sel:
                 continue

@@ -41,7 +41,10 @@ _KEYS = {
     "noise",
     "calibrate",
     "sampling",
+    "pose_sets",
+    "design",
 }
+POSE_SET_KINDS = ("random", "d", "a", "e", "o1", "metric")
 
 
 @dataclass(frozen=True)
@@ -66,6 +69,13 @@ class StudyConfig:
         The paper's claims for this figure.
     source : str
         The description file.
+    pose_sets : tuple of str
+        Optional: the calibration pose sets to compare, ``"random:K"`` (K poses drawn anew
+        each trial) or ``"CRITERION:K"`` (K poses chosen once by ``casadical design`` for
+        each method's model set, the noise redrawn each trial); rows are then labelled
+        ``method@set``. Without it every trial draws ``calibration_poses`` random poses.
+    design_candidates : int
+        Candidates the designed sets are chosen from.
     """
 
     name: str
@@ -84,6 +94,15 @@ class StudyConfig:
     ranges: tuple[tuple[float, float], ...] | None = None
     claims: tuple[str, ...] = ()
     source: str = ""
+    pose_sets: tuple[str, ...] = ()
+    design_candidates: int = 2000
+
+    @property
+    def labels(self) -> tuple[str, ...]:
+        """The row labels of the methods: the methods, or ``method@set`` per pose set."""
+        if not self.pose_sets:
+            return self.methods
+        return tuple(f"{m}@{s}" for s in self.pose_sets for m in self.methods)
 
     @property
     def noise(self) -> NoiseModel:
@@ -228,6 +247,22 @@ def load_study(path: str | Path) -> StudyConfig:
         for i, (a, b) in enumerate(ranges):
             if not np.isfinite([a, b]).all() or a >= b:
                 raise fail(f"sampling.ranges[{i}]", f"expected low < high, got [{a}, {b}]")
+    pose_sets = doc.get("pose_sets", [])
+    if not isinstance(pose_sets, list):
+        raise fail("pose_sets", f"expected a list, got {pose_sets!r}")
+    for ps in pose_sets:
+        kind, _, k = ps.partition(":") if isinstance(ps, str) else ("", "", "")
+        if kind not in POSE_SET_KINDS or not k.isdigit() or not 1 <= int(k) <= 100_000:
+            raise fail("pose_sets", f"{ps!r} is not KIND:K with KIND one of {', '.join(POSE_SET_KINDS)} and K >= 1")
+    if len(set(pose_sets)) != len(pose_sets):
+        raise fail("pose_sets", "a pose set is repeated")
+    design = table("design")
+    for k in design:
+        if k != "candidates":
+            raise fail(f"design.{k}", "unknown key (allowed: candidates)")
+    candidates = design.get("candidates", 2000)
+    if isinstance(candidates, bool) or not isinstance(candidates, int) or not 1 <= candidates <= 10**6:
+        raise fail("design.candidates", f"expected a whole number from 1 to 1000000, got {candidates!r}")
     cfg = StudyConfig(
         name=text("name", p.parent.name),
         title=text("title", text("name", p.parent.name)),
@@ -245,6 +280,8 @@ def load_study(path: str | Path) -> StudyConfig:
         ranges=ranges,
         claims=tuple(claims),
         source=str(p),
+        pose_sets=tuple(pose_sets),
+        design_candidates=candidates,
     )
     nominal, _ = cfg.robots()
     if ranges is not None and len(ranges) != nominal.n:

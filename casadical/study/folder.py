@@ -64,7 +64,7 @@ def _parse(line: str) -> Row | None:
 
 def rows_per_trial(config: StudyConfig) -> int:
     """Rows one trial writes: per actual model, the nominal model and every method."""
-    return len(config.actual) * (1 + len(config.methods))
+    return len(config.actual) * (1 + len(config.labels))
 
 
 def read_rows(path: Path) -> list[Row]:
@@ -129,7 +129,7 @@ def prepare_output(config: StudyConfig, output: Path, resume: bool) -> list[Row]
     if bad:
         shown = ", ".join(map(str, bad[:5])) + (" ..." if len(bad) > 5 else "")
         raise CalibrationError(f"{rows_path}: lines {shown} are not rows of this study; not resuming over them")
-    models, methods = set(config.actual), {"nominal", *config.methods}
+    models, methods = set(config.actual), {"nominal", *config.labels}
     foreign = [r for r in rows if r.model not in models or r.method not in methods]
     if foreign:
         r = foreign[0]

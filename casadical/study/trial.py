@@ -4,6 +4,7 @@ order."""
 
 from __future__ import annotations
 
+import hashlib
 import time
 from dataclasses import dataclass
 
@@ -68,9 +69,48 @@ def trial_data(config: StudyConfig, trial: int, model_index: int, actual: Robot,
     return data, verify
 
 
+_DESIGNS: dict[tuple, np.ndarray] = {}
+
+
+def designed_configurations(config: StudyConfig, kind: str, k: int, method: str, nominal: Robot) -> np.ndarray:
+    """The pose set ``kind:k`` chosen for ``method``'s model set (the relation-keeping one
+    for the methods that keep relations), from the nominal model: a pure function of the
+    study, cached per process."""
+    from casadical.design import candidates, design_space, select
+
+    constrained = method != "free"
+    key = (config.nominal, config.ranges, config.seed, config.design_candidates, config.noise, kind, k, constrained)
+    if key not in _DESIGNS:
+        rng = np.random.default_rng(np.random.SeedSequence([config.seed, 7_000_001]))
+        cand = candidates(nominal, config.design_candidates, rng)
+        space = design_space(
+            nominal,
+            cand,
+            noise=config.noise,
+            constrained=constrained and bool(nominal.relations),
+            ratios=config.ratios,
+            couplings=config.pitch,
+        )
+        _DESIGNS[key] = cand[select(space, k, kind)]
+    return _DESIGNS[key]
+
+
+def _pose_set_data(config: StudyConfig, trial: int, k: int, actual: Robot, nominal: Robot, pose_set: str, method: str):
+    """Calibration data of one pose set: random poses drawn anew, or the designed ones with
+    the noise drawn anew (the same noise stream for every set of a trial)."""
+    kind, _, size = pose_set.partition(":")
+    tag = int.from_bytes(hashlib.sha256(pose_set.encode()).digest()[:4], "little")
+    rng = np.random.default_rng(np.random.SeedSequence([config.seed, trial, k, tag]))
+    if kind == "random":
+        motor = sample_configurations(nominal, int(size), rng)
+    else:
+        motor = designed_configurations(config, kind, int(size), method, nominal)
+    return simulate(actual, motor, config.noise, rng)
+
+
 def run_trial(config: StudyConfig, trial: int) -> list[Row]:
     """All rows of one trial: for each actual model, the nominal model and every method,
-    on the same data (a paired comparison)."""
+    on the same data (a paired comparison); with pose sets, every method on every set."""
     nominal, actuals = _robots(config)
     rows = []
     for k, (label, actual) in enumerate(actuals.items()):
@@ -78,40 +118,52 @@ def run_trial(config: StudyConfig, trial: int) -> list[Row]:
         e = pose_errors(actual, nominal, verify)
         c = cost(nominal, Problem(nominal, data, config.noise))
         rows.append(Row(trial, label, "nominal", float(e.max()), float(e.mean()), True, 0, c, 0.0, "-"))
-        reference = None
-        # the free fit first: the other methods' relation tests are made against it
-        for method in sorted(config.methods, key=lambda m: m != "free"):
-            t0 = time.perf_counter()
-            try:
-                res = calibrate(
-                    nominal,
-                    data,
-                    method,
-                    noise=config.noise,
-                    ratios=config.ratios,
-                    pitch=config.pitch,
-                    reference=reference,
-                )
-                if method == "free":
-                    reference = res
-            except CalibrationError as err:
-                raise CalibrationError(f"study {config.name}: method {method} on {label}: {err}") from None
-            dt = time.perf_counter() - t0
-            e = pose_errors(actual, res.robot, verify)
-            rows.append(
-                Row(
-                    trial,
-                    label,
-                    method,
-                    float(e.max()),
-                    float(e.mean()),
-                    bool(res.converged),
-                    int(res.iterations),
-                    float(res.cost_final),
-                    dt,
-                    res.verdict,
-                )
+        for pose_set in config.pose_sets or ("",):
+            rows += _method_rows(config, trial, k, label, actual, nominal, data, verify, pose_set)
+    return rows
+
+
+def _method_rows(config, trial, k, label, actual, nominal, data, verify, pose_set: str) -> list[Row]:  # noqa: PLR0913
+    rows = []
+    reference = None
+    # the free fit first: the other methods' relation tests are made against it
+    for method in sorted(config.methods, key=lambda m: m != "free"):
+        if pose_set:
+            data = _pose_set_data(config, trial, k, actual, nominal, pose_set, method)
+            if method != "free" and not pose_set.startswith("random"):
+                reference = None  # the designed sets differ between the model sets
+        name = f"{method}@{pose_set}" if pose_set else method
+        t0 = time.perf_counter()
+        try:
+            res = calibrate(
+                nominal,
+                data,
+                method,
+                noise=config.noise,
+                ratios=config.ratios,
+                pitch=config.pitch,
+                reference=reference,
             )
+            if method == "free":
+                reference = res
+        except CalibrationError as err:
+            raise CalibrationError(f"study {config.name}: method {method} on {label}: {err}") from None
+        dt = time.perf_counter() - t0
+        e = pose_errors(actual, res.robot, verify)
+        rows.append(
+            Row(
+                trial,
+                label,
+                name,
+                float(e.max()),
+                float(e.mean()),
+                bool(res.converged),
+                int(res.iterations),
+                float(res.cost_final),
+                dt,
+                res.verdict,
+            )
+        )
     return rows
 
 

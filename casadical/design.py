@@ -1,0 +1,346 @@
+"""Which poses to measure: optimal experiment design on the calibration Fisher information.
+
+For a candidate configuration ``c`` the weighted, noise-free calibration Jacobian of the
+chosen model set (:func:`casadical.modelset.model_set_basis`: free, or the relations'
+tangent space; the unobserved directions held as the gate holds them) is a block ``B_c``
+of 3 to 6 rows per measured target; a set ``S`` of poses has the information
+``M = sum_{c in S} B_c^T B_c``. Parameters are first whitened by the average candidate's
+information, so that A- and E-optimality do not depend on units (D-optimality does not
+anyway). Criteria:
+
+* ``d``: maximise ``log det M`` (D-optimality);
+* ``o1``: Borm and Menq's O1 index, ``det(M)^(1/2d) / sqrt(K)``: for a fixed number of
+  poses a monotone function of ``det M``, so it picks the D-optimal set;
+* ``a``: minimise ``tr M^-1``;
+* ``e``: maximise the smallest eigenvalue of ``M``;
+* ``metric``: minimise ``tr(M^-1 Q)``, the mean squared displacement of the paper's four
+  tool points over random verification configurations to first order (``Q`` their
+  information), the quantity whose distribution the paper's error metric summarises.
+
+Search: greedy forward selection, then exchange passes (Fedorov): each selected pose is
+taken out and the best candidate put in, while that improves the criterion. Every step
+is a rank-``r`` update (``r`` rows per pose, Woodbury): adding ``c`` changes ``M^-1`` by
+``-W_c^T S_c^-1 W_c`` with ``W_c = B_c M^-1`` and ``S_c = I + W_c B_c^T``, and the gain in
+each criterion is a function of ``S_c`` and ``W_c`` alone, evaluated for all candidates in
+one batched product. The per-joint structure of the Adjoint-error Jacobian (each joint's
+block is ``P_{i-1} - P_i`` applied to its own 4 or 2 columns) makes ``B_c`` cheap to
+build for all candidates at once; the update itself needs nothing beyond the rank.
+Starting from an empty set, ``M`` is regularised by ``1e-9`` of the average information
+until it has full rank.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from casadical.errors import CalibrationError
+from casadical.fitstats import free_jacobian
+from casadical.gate import gate
+from casadical.identifiability import observability_indices
+from casadical.jacobian import apply_step, free_basis
+from casadical.measurements import NoiseModel, sample_configurations, simulate
+from casadical.metrics import TOOL_POINTS_MM, pose_errors
+from casadical.model import Robot
+from casadical.modelset import model_set_basis
+from casadical.problem import Problem
+
+CRITERIA = ("d", "a", "e", "o1", "metric")
+
+
+@dataclass(frozen=True)
+class DesignSpace:
+    """Candidates and the information blocks of a model set.
+
+    Attributes
+    ----------
+    robot : Robot
+    motor : ndarray, shape (N, n)
+        Candidate configurations (readings).
+    blocks : ndarray, shape (N, r, d)
+        Whitened information rows of each candidate.
+    T : ndarray, shape (k, d)
+        The model set in Adjoint-error coordinates.
+    whiten : ndarray, shape (d, d)
+        ``L^-T``: model-set coordinates per whitened coordinate.
+    Q : ndarray, shape (d, d)
+        Verification information of the tool points (whitened coordinates).
+    hold : frozenset of str
+    """
+
+    robot: Robot
+    motor: NDArray[np.float64]
+    blocks: NDArray[np.float64]
+    T: NDArray[np.float64]
+    whiten: NDArray[np.float64]
+    Q: NDArray[np.float64]
+    hold: frozenset[str]
+    problem: Problem
+
+
+def design_space(
+    robot: Robot,
+    motor: NDArray[np.float64],
+    *,
+    noise: NoiseModel | None = None,
+    constrained: bool = False,
+    ratios: bool = False,
+    couplings: bool = False,
+    screw_pitch: bool = False,
+    position_only: bool = False,
+    targets: tuple[str, ...] = (),
+    verification: int = 500,
+    seed: int = 0,
+) -> DesignSpace:
+    """The information blocks of candidate configurations for one model set."""
+    noise = noise or NoiseModel()
+    motor = np.atleast_2d(np.asarray(motor, dtype=float))
+    if constrained and not robot.relations:
+        raise CalibrationError("design --constrained: the model declares no relations")
+    if targets:
+        index = robot.target_index(targets)
+        robot = robot.resolved().replace(targets=tuple(robot.targets[index[t]] for t in targets))
+    else:
+        robot = robot.replace(targets=())
+    data = simulate(robot, motor, targets=targets)
+    if position_only:
+        data = dataclasses.replace(data, has_orientation=np.zeros(data.n_poses, bool))
+    hold = frozenset(f"tool.{a}" for a in ("vx", "vy", "vz", "wx", "wy", "wz")) if targets else frozenset()
+    rels = robot.relations if constrained else ()
+    problem = Problem(robot, data, noise, ratios, couplings, relations=rels, hold=hold, screw_pitch=screw_pitch)
+    g = gate(problem, constrained)
+    T = model_set_basis(robot, rels if constrained else None, ratios, couplings, g.hold, screw_pitch)
+    _, J = free_jacobian(robot, problem.replace(hold=g.hold))
+    rows = J.shape[0] // motor.shape[0]
+    blocks = (J @ T).reshape(motor.shape[0], rows, T.shape[1])
+    blocks = blocks[:, np.any(blocks != 0, axis=(0, 2))]  # rows no candidate measures (orientation)
+    M_avg = np.einsum("nrd,nre->de", blocks, blocks) / motor.shape[0]
+    w, V = np.linalg.eigh(M_avg)
+    if w[0] <= 1e-12 * w[-1]:
+        raise CalibrationError(
+            "design: the candidates do not determine the model set (its information has rank "
+            f"{int(np.sum(w > 1e-12 * w[-1]))} of {w.size}); widen the ranges or give other candidates"
+        )
+    whiten = V / np.sqrt(w)  # M_avg^-1/2: whitened coordinates
+    blocks = blocks @ whiten
+    Q = _verification_information(robot, problem.replace(hold=g.hold), T @ whiten, verification, seed)
+    return DesignSpace(robot, motor, blocks, T, whiten, Q, g.hold, problem)
+
+
+def _verification_information(
+    robot: Robot, problem: Problem, TW: NDArray[np.float64], n: int, seed: int
+) -> NDArray[np.float64]:
+    """``Q = sum over configurations and tool points of G^T G``, with ``G`` the first-order
+    displacement of a tool point per whitened coordinate."""
+    motor = sample_configurations(robot, n, np.random.default_rng(seed))
+    data = simulate(robot, motor)
+    unit = NoiseModel(1.0, 1.0)
+    _, J = free_jacobian(robot, problem.replace(data=data, noise=unit, weights=None))
+    A = (J @ TW).reshape(n, 6, -1)  # rows: origin displacement, rotation
+    R = robot.forward_kinematics(motor)[:, :3, :3]
+    Q = np.zeros((TW.shape[1], TW.shape[1]))
+    for p in (R @ point for point in TOOL_POINTS_MM):
+        # dx = dp + dw x d = dp - hat(d) dw for the point's offset d from the origin
+        G = A[:, :3] - np.einsum("nab,nbk->nak", _hat(p), A[:, 3:])
+        Q += np.einsum("nak,nal->kl", G, G)
+    return Q / (n * len(TOOL_POINTS_MM))
+
+
+def _hat(v: NDArray[np.float64]) -> NDArray[np.float64]:
+    out = np.zeros(v.shape[:-1] + (3, 3))
+    out[..., 0, 1], out[..., 0, 2] = -v[..., 2], v[..., 1]
+    out[..., 1, 0], out[..., 1, 2] = v[..., 2], -v[..., 0]
+    out[..., 2, 0], out[..., 2, 1] = -v[..., 1], v[..., 0]
+    return out
+
+
+# --------------------------------------------------------------------------- search
+
+
+def _gains(B: NDArray[np.float64], Minv: NDArray[np.float64], criterion: str, Q: NDArray[np.float64]):
+    """Improvement of the criterion (larger is better) from adding each candidate."""
+    W = B @ Minv  # (N, r, d)
+    S = np.eye(B.shape[1]) + W @ np.swapaxes(B, 1, 2)  # (N, r, r)
+    if criterion in ("d", "o1"):
+        return np.linalg.slogdet(S)[1]
+    Sinv = np.linalg.inv(S)
+    if criterion == "a":
+        return np.einsum("nrs,nsr->n", Sinv, W @ np.swapaxes(W, 1, 2))
+    if criterion == "metric":
+        return np.einsum("nrs,nsr->n", Sinv, W @ Q @ np.swapaxes(W, 1, 2))
+    raise CalibrationError(f"criterion: unknown criterion {criterion!r}")
+
+
+def _add(Minv: NDArray[np.float64], b: NDArray[np.float64], sign: float = 1.0) -> NDArray[np.float64]:
+    """``(M + sign b^T b)^-1`` from ``M^-1`` (Woodbury)."""
+    W = b @ Minv
+    S = sign * np.eye(b.shape[0]) + W @ b.T
+    return Minv - W.T @ np.linalg.solve(S, W)
+
+
+def criterion_value(M: NDArray[np.float64], criterion: str, Q: NDArray[np.float64]) -> float:
+    """The criterion of an information matrix, as a number to maximise."""
+    w = np.linalg.eigvalsh(M)
+    if w[0] <= 0:
+        return -np.inf
+    if criterion in ("d", "o1"):
+        return float(np.sum(np.log(w)))
+    if criterion == "a":
+        return -float(np.sum(1.0 / w))
+    if criterion == "e":
+        return float(w[0])
+    return -float(np.trace(np.linalg.solve(M, Q)))
+
+
+def _e_step(B, M, chosen_mask, pool: int = 64) -> int:
+    """E-optimality: screen by the first-order gain along the weakest direction, then
+    evaluate the best few exactly."""
+    w, V = np.linalg.eigh(M)
+    screen = np.sum((B @ V[:, :3]) ** 2 * (1.0 / (1.0 + np.arange(3))), axis=(1, 2))
+    screen[chosen_mask] = -np.inf
+    best, value = -1, -np.inf
+    for c in np.argsort(screen)[::-1][:pool]:
+        v = np.linalg.eigvalsh(M + B[c].T @ B[c])[0]
+        if v > value:
+            best, value = int(c), v
+    return best
+
+
+def select(
+    space: DesignSpace, k: int, criterion: str = "d", exchange: bool = True, max_passes: int = 5
+) -> NDArray[np.int_]:
+    """Indices of ``k`` candidates (distinct) chosen by greedy selection and exchange."""
+    if criterion not in CRITERIA:
+        raise CalibrationError(f"criterion: unknown criterion {criterion!r} (expected one of: {', '.join(CRITERIA)})")
+    B, Q = space.blocks, space.Q
+    N, r, d = B.shape
+    if not 0 < k <= N:
+        raise CalibrationError(f"design: {k} poses from {N} candidates")
+    ridge = 1e-9  # the whitened average information is the identity
+    M = ridge * np.eye(d)
+    Minv = np.eye(d) / ridge
+    chosen: list[int] = []
+    taken = np.zeros(N, bool)
+    for _ in range(k):
+        # below full rank every criterion but D is flat: grow the rank first
+        crit = criterion if len(chosen) * r >= d else "d"
+        if crit == "e":
+            c = _e_step(B, M, taken)
+        else:
+            g = _gains(B, Minv, crit, Q)
+            g[taken] = -np.inf
+            c = int(np.argmax(g))
+        chosen.append(c)
+        taken[c] = True
+        M = M + B[c].T @ B[c]
+        Minv = _add(Minv, B[c])
+    if exchange:
+        for _ in range(max_passes):
+            improved = False
+            for pos in range(k):
+                old = chosen[pos]
+                M_out = M - B[old].T @ B[old]
+                base = criterion_value(M, criterion, Q)
+                Minv_out = np.linalg.inv(M_out + 1e-12 * np.eye(d))
+                taken[old] = False
+                if criterion == "e":
+                    c = _e_step(B, M_out, taken)
+                else:
+                    g = _gains(B, Minv_out, criterion, Q)
+                    g[taken] = -np.inf
+                    c = int(np.argmax(g))
+                M_new = M_out + B[c].T @ B[c]
+                if c != old and criterion_value(M_new, criterion, Q) > base * (1 + 1e-12) + 1e-12 * abs(base):
+                    chosen[pos], M, improved = c, M_new, True
+                    Minv = np.linalg.inv(M)
+                taken[chosen[pos]] = True
+            if not improved:
+                break
+    return np.array(chosen)
+
+
+@dataclass(frozen=True)
+class Design:
+    """A selected pose set and what it promises.
+
+    Attributes
+    ----------
+    motor : ndarray, shape (K, n)
+    index : ndarray of int, shape (K,)
+        Candidate rows chosen.
+    criterion : str
+    value : float
+        The criterion (to maximise) of the selection.
+    rank : int
+        Rank of its information matrix, of ``dimension``.
+    dimension : int
+    indices : dict
+        Observability indices O1..O4 and log det (whitened coordinates).
+    """
+
+    motor: NDArray[np.float64]
+    index: NDArray[np.int_]
+    criterion: str
+    value: float
+    rank: int
+    dimension: int
+    indices: dict[str, float]
+
+
+def information(space: DesignSpace, index: NDArray[np.int_]) -> NDArray[np.float64]:
+    """The whitened information matrix of a set of candidates."""
+    B = space.blocks[index]
+    return np.einsum("nrd,nre->de", B, B)
+
+
+def describe(space: DesignSpace, index: NDArray[np.int_], criterion: str) -> Design:
+    """The :class:`Design` of a set of candidate rows."""
+    M = information(space, index)
+    s = np.sqrt(np.clip(np.linalg.eigvalsh(M)[::-1], 0, None))
+    rank = int(np.sum(s > 1e-9 * max(s[0], 1e-300)))
+    return Design(
+        space.motor[index],
+        np.asarray(index),
+        criterion,
+        criterion_value(M, criterion, space.Q),
+        rank,
+        M.shape[0],
+        observability_indices(s[:rank], len(index)),
+    )
+
+
+def predicted_metric(
+    space: DesignSpace, index: NDArray[np.int_], verify: NDArray[np.float64], samples: int = 200, seed: int = 0
+) -> dict[str, float]:
+    """Median and 90th percentile of the paper's error metric (the max over ``verify``
+    of the tool points' displacement) predicted by the Cramer-Rao bound of the set: errors
+    drawn from its covariance around the robot itself."""
+    M = information(space, index)
+    sigma = np.linalg.pinv(M)  # whitened coordinates, stated noise already in the rows
+    cov = space.T @ space.whiten @ sigma @ space.whiten.T @ space.T.T
+    w, V = np.linalg.eigh(cov)
+    L = V * np.sqrt(np.clip(w, 0, None))
+    robot = space.robot
+    basis = free_basis(robot, space.problem)
+    rng = np.random.default_rng(seed)
+    errs = [
+        float(pose_errors(robot, apply_step(robot, basis, L @ rng.standard_normal(L.shape[1])), verify).max())
+        for _ in range(samples)
+    ]
+    return {"median_mm": float(np.median(errs)), "p90_mm": float(np.percentile(errs, 90))}
+
+
+def candidates(robot: Robot, n: int, rng: np.random.Generator, margin: float = 0.0) -> NDArray[np.float64]:
+    """``n`` configurations uniform in the joint ranges, each range narrowed by ``margin``
+    (a fraction) at both ends."""
+    if not 0 <= margin < 0.5:
+        raise CalibrationError(f"margin: expected a fraction from 0 to 0.5, got {margin}")
+    r = robot.ranges.copy()
+    span = r[:, 1] - r[:, 0]
+    r[:, 0] += margin * span
+    r[:, 1] -= margin * span
+    q = rng.uniform(r[:, 0], r[:, 1], size=(n, robot.n))
+    return q / robot.ratios

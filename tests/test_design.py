@@ -1,0 +1,143 @@
+"""Pose design: the rank-r updates against direct algebra, full rank on every robot, the
+criterion against random sets, the constrained and position-only information against the
+identifiability counts, and the predicted error against a Monte Carlo run."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from casadical.calibration import calibrate
+from casadical.design import (
+    _add,
+    _gains,
+    candidates,
+    criterion_value,
+    describe,
+    design_space,
+    information,
+    predicted_metric,
+    select,
+)
+from casadical.identifiability import constrained_jacobian, expected_rank
+from casadical.io.measurements import load_configurations
+from casadical.measurements import NoiseModel, sample_configurations, simulate
+from casadical.metrics import pose_errors
+from tests.conftest import PROBLEMS, load_problem, run_cli
+
+ALL = sorted(p.stem for p in PROBLEMS.glob("*.toml"))
+
+
+def space_of(name, n=600, seed=0, **kw):
+    robot = load_problem(name)
+    kw.setdefault("ratios", name.startswith("scara"))
+    kw.setdefault("couplings", name.startswith("scara"))
+    return design_space(robot, candidates(robot, n, np.random.default_rng(seed)), **kw)
+
+
+def test_rank_r_updates_are_the_direct_algebra():
+    sp = space_of("robot6_strict", n=50)
+    B, Q = sp.blocks, sp.Q
+    M = information(sp, np.arange(10))
+    Minv = np.linalg.inv(M)
+    for crit in ("d", "a", "metric"):
+        g = _gains(B, Minv, crit, Q)
+        direct = [criterion_value(M + B[c].T @ B[c], crit, Q) - criterion_value(M, crit, Q) for c in range(50)]
+        assert np.allclose(g, direct, rtol=1e-8, atol=1e-10), crit
+    assert np.allclose(_add(Minv, B[20]), np.linalg.inv(M + B[20].T @ B[20]), rtol=1e-9, atol=1e-12)
+    assert np.allclose(_add(_add(Minv, B[20]), B[20], -1.0), Minv, rtol=1e-8, atol=1e-12)
+
+
+@pytest.mark.parametrize("name", ALL)
+def test_a_design_has_full_rank_on_every_robot(name):
+    sp = space_of(name)
+    d = sp.blocks.shape[2]
+    k = -(-d // sp.blocks.shape[1]) + 2
+    chosen = describe(sp, select(sp, k, "d"), "d")
+    assert chosen.rank == chosen.dimension == d
+
+
+@pytest.mark.parametrize("name", ["robot6_nominal", "scara_nominal"])
+def test_d_optimal_beats_the_best_of_100_random_sets(name):
+    sp = space_of(name, n=2000)
+    rng = np.random.default_rng(1)
+    for k in (15, 30):
+        best = max(criterion_value(information(sp, rng.choice(2000, k, replace=False)), "d", sp.Q) for _ in range(100))
+        got = describe(sp, select(sp, k, "d"), "d").value
+        assert got > best + 1.0, (k, got, best)  # log det: a factor e in the determinant at least
+    for crit in ("a", "e", "metric"):
+        best = max(
+            criterion_value(information(sp, rng.choice(2000, 30, replace=False)), crit, sp.Q) for _ in range(100)
+        )
+        assert describe(sp, select(sp, 30, crit), crit).value > best, crit
+
+
+def test_exchange_improves_on_greedy():
+    sp = space_of("robot6_nominal", n=1000)
+    greedy = criterion_value(information(sp, select(sp, 20, "d", exchange=False)), "d", sp.Q)
+    full = criterion_value(information(sp, select(sp, 20, "d")), "d", sp.Q)
+    assert full >= greedy
+
+
+def test_constrained_and_position_only_information_have_the_identifiability_counts():
+    robot = load_problem("robot6_strict")
+    motor = sample_configurations(robot, 300, np.random.default_rng(2))
+    sp = design_space(robot, motor, constrained=True)
+    assert sp.blocks.shape[2] == constrained_jacobian(robot, motor, relations=robot.relations).dimension
+    assert describe(sp, select(sp, 12, "d"), "d").rank == sp.blocks.shape[2]
+    ur5 = load_problem("ur5_actual")  # generic geometry: positions see 4r + 2t + 3
+    sp = design_space(ur5, sample_configurations(ur5, 300, np.random.default_rng(3)), position_only=True)
+    assert sp.blocks.shape[1] == 3 and sp.blocks.shape[2] == expected_rank(ur5) - 3
+    assert sorted(sp.hold) == ["tool.wx", "tool.wy", "tool.wz"]
+    assert describe(sp, select(sp, 12, "d"), "d").rank == sp.blocks.shape[2]
+
+
+def test_the_predicted_error_matches_a_monte_carlo_run():
+    # the designed set fixed, the noise drawn anew: the median of the paper's metric
+    actual = load_problem("robot6_strict")
+    nominal = load_problem("robot6_nominal")
+    cand = candidates(nominal, 1500, np.random.default_rng(4))
+    idx = select(design_space(nominal, cand), 20, "d")
+    verify = sample_configurations(nominal, 300, np.random.default_rng(5))
+    predicted = predicted_metric(design_space(actual, cand[idx]), np.arange(20), verify, samples=300)["median_mm"]
+    rng = np.random.default_rng(6)
+    errors = []
+    for _ in range(60):
+        data = simulate(actual, cand[idx], NoiseModel(), rng)
+        errors.append(pose_errors(actual, calibrate(nominal, data, "free").robot, verify).max())
+    ratio = np.median(errors) / predicted
+    assert 0.8 < ratio < 1.25, ratio
+
+
+def test_margin_keeps_clear_of_the_limits():
+    robot = load_problem("robot6_nominal")
+    q = candidates(robot, 500, np.random.default_rng(7), margin=0.1)
+    r = robot.ranges
+    span = r[:, 1] - r[:, 0]
+    assert np.all(q >= r[:, 0] + 0.1 * span - 1e-12) and np.all(q <= r[:, 1] - 0.1 * span + 1e-12)
+    with pytest.raises(Exception, match="margin"):
+        candidates(robot, 5, np.random.default_rng(0), margin=0.6)
+
+
+def test_design_on_the_command_line(tmp_path):
+    out = tmp_path / "poses.csv"
+    robot = PROBLEMS / "robot6_nominal.toml"
+    r = run_cli("design", robot, "--poses", "20", "--candidates", "800", "--output", out, "--json")
+    assert r.returncode == 0, r.stderr
+    rep = json.loads(r.stdout)
+    assert rep["rank"] == rep["dimension"] == 30 and rep["value"] > rep["random_value"]
+    assert rep["predicted"]["median_mm"] < rep["random_predicted"]["median_mm"]
+    assert set(rep["indices"]) == {"O1", "O2", "O3", "O4", "log_det"}
+    assert load_configurations(out, 6).shape == (20, 6)
+    data = tmp_path / "data.csv"
+    r = run_cli("simulate", PROBLEMS / "robot6_strict.toml", "--configurations", out, "--output", data)
+    assert r.returncode == 0, r.stderr
+    r = run_cli("calibrate", robot, data, "--output", tmp_path / "c.toml", "--no-register")
+    assert r.returncode == 0, r.stderr
+    curve = tmp_path / "curve.png"
+    r = run_cli("design", robot, "--poses", "12", "--candidates", "300", "--output", out, "--curve", curve)
+    assert r.returncode == 0 and curve.stat().st_size > 10_000, r.stderr
+    r = run_cli("design", robot, "--poses", "10", "--criterion", "x", "--output", out)
+    assert r.returncode == 2 and "criterion" in r.stderr
