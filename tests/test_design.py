@@ -141,3 +141,56 @@ def test_design_on_the_command_line(tmp_path):
     assert r.returncode == 0 and curve.stat().st_size > 10_000, r.stderr
     r = run_cli("design", robot, "--poses", "10", "--criterion", "x", "--output", out)
     assert r.returncode == 2 and "criterion" in r.stderr
+
+
+def _design_study(tmp_path, pose_sets: str) -> object:
+    from casadical.study import load_study
+
+    f = tmp_path / "study.toml"
+    f.write_text(
+        f"""
+name = "mini-design"
+nominal = "{PROBLEMS / "robot6_nominal.toml"}"
+methods = ["free", "constrained"]
+verification_poses = 50
+trials = 3
+seed = 11
+pose_sets = {pose_sets}
+[design]
+candidates = 400
+[actual]
+strict = "{PROBLEMS / "robot6_strict.toml"}"
+"""
+    )
+    return load_study(f)
+
+
+def test_a_design_study_fixes_the_designed_poses_and_redraws_the_noise(tmp_path):
+    from casadical.study import run_trial, write_outputs
+    from casadical.study.trial import _pose_set_data, designed_configurations
+
+    config = _design_study(tmp_path, '["random:12", "d:12"]')
+    assert config.labels == ("free@random:12", "constrained@random:12", "free@d:12", "constrained@d:12")
+    rows = run_trial(config, 0) + run_trial(config, 1)
+    assert {r.method for r in rows} == {"nominal", *config.labels} and len(rows) == 2 * 5
+    nominal, actuals = config.robots()
+    a = _pose_set_data(config, 0, 0, actuals["strict"], nominal, "d:12", "free")
+    b = _pose_set_data(config, 1, 0, actuals["strict"], nominal, "d:12", "free")
+    assert np.array_equal(a.motor, b.motor) and not np.array_equal(a.position, b.position)
+    assert np.array_equal(a.motor, designed_configurations(config, "d", 12, "free", nominal))
+    c = _pose_set_data(config, 0, 0, actuals["strict"], nominal, "random:12", "free")
+    d = _pose_set_data(config, 1, 0, actuals["strict"], nominal, "random:12", "free")
+    assert not np.array_equal(c.motor, d.motor)
+    out = tmp_path / "out"
+    out.mkdir()
+    write_outputs(config, rows, out, predict_accuracy=False)
+    comp = json.loads((out / "claims.json").read_text())
+    assert comp["strict"]["free"]["paired"][0]["trials"] == 2
+    assert "Designed against random" in (out / "report.md").read_text() and (out / "figure.png").exists()
+
+
+def test_bad_pose_sets_are_named(tmp_path):
+    with pytest.raises(Exception, match="pose_sets"):
+        _design_study(tmp_path, '["best:12"]')
+    with pytest.raises(Exception, match="repeated"):
+        _design_study(tmp_path, '["d:12", "d:12"]')

@@ -75,7 +75,9 @@ def _design_outputs(
     design_figure(rows, config, out)
     trials = len({r.trial for r in rows})
     head = report_markdown(config, summ, [], trials, wall_s, None, "figure.png", median_times_ms(rows))
-    head = head.split("## The paper's claims")[0]
+    head = head.split("## The paper's claims")[0].replace(
+        f"{config.calibration_poses} calibration and", f"the pose sets {', '.join(config.pose_sets)} to calibrate, and"
+    )
     write_text_atomic(out / "report.md", head + "\n".join(design_report(config, comp, pred, summ)) + "\n")
     return summ
 
