@@ -75,7 +75,9 @@ def scipy_lm(problem: Problem) -> tuple[float, int]:
         trans_cols = np.concatenate([B0.trans, np.zeros_like(B0.trans)], 1)
         eta = trans_cols + E1 @ se3_left_jacobian(eta_rot) @ rot_cols
         tool = se3_left_jacobian(B0.tool @ d) @ B0.tool
-        chart = _ChartBasis(B0.rot, B0.trans, B0.pivot, tool, B0.ratio, B0.coupling, B0.offset, B0.names, B0.pitch, eta)
+        chart = _ChartBasis(
+            B0.rot, B0.trans, B0.pivot, tool, B0.ratio, B0.coupling, B0.offset, B0.names, B0.pitch, B0.target, eta=eta
+        )
         return weighted_jacobian(model(d), problem, chart)[1]
 
     assert n > 0
