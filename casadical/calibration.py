@@ -210,6 +210,7 @@ def calibrate(
                 f"robust loss {loss} (scale {loss_scale:g} sigma) by {rounds} reweighting rounds; "
                 + (f"rows {', '.join(map(str, downweighted))} down-weighted" if downweighted else "none down-weighted")
             )
+            result = _too_many_set_aside(result, len(downweighted), framed.data.n_poses)
         return dataclasses.replace(
             result,
             robot=framed.calibrated(result.robot),
@@ -217,6 +218,23 @@ def calibrate(
             downweighted=downweighted,
             loss=loss,
         )
+
+
+MAX_SET_ASIDE = 0.1
+"""Largest fraction of the rows a robust fit may down-weight and still be ``ok``: blunders
+are a few rows; more is a model the data do not fit."""
+
+
+def _too_many_set_aside(result: Result, down: int, rows: int) -> Result:
+    """A robust fit that fits only part of the data is no fit of the data."""
+    if result.verdict != "ok" or down <= max(1, MAX_SET_ASIDE * rows):
+        return result
+    text = (
+        f"poor-fit: the robust loss set aside {down} of {rows} rows (more than {MAX_SET_ASIDE:.0%}); a blunder is "
+        "a few rows, this many is a model the data do not fit: compliance, a wrong relation, a wrong target, "
+        "or readings in the wrong unit"
+    )
+    return dataclasses.replace(result, verdict="poor-fit", message=text + "; " + result.message.split("; ", 1)[-1])
 
 
 def _registration_note(base: np.ndarray) -> str:

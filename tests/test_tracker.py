@@ -422,3 +422,16 @@ def test_per_axis_noise_weighs_better_than_one_figure():
         b = calibrate(start_model(), data, "free", noise=flat, register=True)
         gains.append(_held_out_rms(b, actual) / _held_out_rms(a, actual))
     assert np.median(gains) > 2.0
+
+
+def test_a_robust_loss_that_sets_aside_many_rows_is_no_fit():
+    # a systematic error in 40 % of the poses (a sag the model does not have): the robust
+    # loss would fit the rest and call it good; it must not
+    rng = np.random.default_rng(23)
+    actual, data = instrument(rng)
+    sag = np.isin(data.pose_groups(), np.arange(16))
+    position = data.position + np.where(sag[:, None], [0.0, 0.0, -2.0], 0.0)
+    bent = dataclasses.replace(data, position=position)
+    res = calibrate(start_model(), bent, "free", noise=NOISE, register=True, loss="cauchy")
+    assert len(res.downweighted) > 0.1 * bent.n_poses
+    assert res.verdict == "poor-fit" and "set aside" in res.message
