@@ -42,6 +42,7 @@ from casadical.fitstats import free_jacobian
 from casadical.gate import gate
 from casadical.identifiability import observability_indices
 from casadical.jacobian import apply_step, free_basis
+from casadical.lie import so3_hat
 from casadical.measurements import NoiseModel, sample_configurations, simulate
 from casadical.metrics import TOOL_POINTS_MM, pose_errors
 from casadical.model import Robot
@@ -144,17 +145,9 @@ def _verification_information(
     Q = np.zeros((TW.shape[1], TW.shape[1]))
     for p in (R @ point for point in TOOL_POINTS_MM):
         # dx = dp + dw x d = dp - hat(d) dw for the point's offset d from the origin
-        G = A[:, :3] - np.einsum("nab,nbk->nak", _hat(p), A[:, 3:])
+        G = A[:, :3] - np.einsum("nab,nbk->nak", so3_hat(p), A[:, 3:])
         Q += np.einsum("nak,nal->kl", G, G)
     return Q / (n * len(TOOL_POINTS_MM))
-
-
-def _hat(v: NDArray[np.float64]) -> NDArray[np.float64]:
-    out = np.zeros(v.shape[:-1] + (3, 3))
-    out[..., 0, 1], out[..., 0, 2] = -v[..., 2], v[..., 1]
-    out[..., 1, 0], out[..., 1, 2] = v[..., 2], -v[..., 0]
-    out[..., 2, 0], out[..., 2, 1] = -v[..., 1], v[..., 0]
-    return out
 
 
 # --------------------------------------------------------------------------- search
