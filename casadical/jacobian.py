@@ -36,7 +36,7 @@ from casadical.lie import (
     so3_left_jacobian_inv,
     transform_from_twist,
 )
-from casadical.measurements import NoiseModel
+from casadical.measurements import Measurements, NoiseModel
 from casadical.model import Joint, Robot
 from casadical.problem import Problem, row_poses, row_targets, weighted_residuals
 
@@ -310,19 +310,50 @@ def apply_step(robot: Robot, basis: StepBasis, delta: NDArray[np.float64]) -> Ro
     return out
 
 
+CHUNK_POSES = 4096
+"""Poses per block of :func:`weighted_jacobian`: the memory beyond its result stays that of
+one block, whatever the number of poses."""
+
+
 def weighted_jacobian(
     robot: Robot, problem: Problem, basis: StepBasis
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Weighted residuals (6N,) and their Jacobian (6N, k) with respect to ``delta``."""
+    """Weighted residuals (6N,) and their Jacobian (6N, k) with respect to ``delta``,
+    assembled in blocks of :data:`CHUNK_POSES` poses."""
     data = problem.data
+    N = data.n_poses
+    if N <= CHUNK_POSES:
+        return _weighted_block(robot, data, problem.noise, problem.weights, basis)
+    r = np.empty(6 * N)
+    J = np.empty((6 * N, basis.k))
+    for start in range(0, N, CHUNK_POSES):
+        rows = slice(start, min(N, start + CHUNK_POSES))
+        w = None if problem.weights is None else problem.weights[rows]
+        r[6 * rows.start : 6 * rows.stop], J[6 * rows.start : 6 * rows.stop] = _weighted_block(
+            robot, data.subset(rows), problem.noise, w, basis
+        )
+    return r, J
+
+
+def _weighted_block(
+    robot: Robot, data: Measurements, noise: NoiseModel, weights: NDArray[np.float64] | None, basis: StepBasis
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     P, poses = cumulative_adjoints(robot, data.motor)
-    r, phi = weighted_residuals(robot, data, problem.noise, poses)
+    r, phi = weighted_residuals(robot, data, noise, poses)
     if data.uses_targets:
         poses = row_poses(robot, data, poses)  # the measured points' frames
     eta = basis.adjoint_errors()  # (n, 6, k)
-    # sum_i (P_{i-1} - P_i) eta_i + P_n eta_tool, as one batched matmul
-    Q = P[:-1] - P[1:]  # (n, N, 6, 6)
-    J = (Q @ eta[:, None]).sum(0) + P[robot.n] @ basis.tool
+    # sum_i (P_{i-1} - P_i) eta_i + P_n eta_tool = sum_k P_k c_k with c_0 = eta_1,
+    # c_k = eta_{k+1} - eta_k, c_n = eta_tool - eta_n: n + 1 products and no (n, N, 6, k)
+    # intermediate
+    n = robot.n
+    c = np.empty((n + 1, 6, basis.k))
+    c[0] = eta[0]
+    c[1:n] = eta[1:] - eta[:-1]
+    c[n] = basis.tool - eta[n - 1]
+    J = np.broadcast_to(c[0], (data.n_poses, 6, basis.k)).copy()  # P_0 is the identity
+    for k in range(1, n + 1):
+        J += P[k] @ c[k]
     if basis.ratio.any() or basis.coupling.any() or basis.offset.any():
         q_rate = data.motor[:, :, None] * basis.ratio[None] + basis.offset[None]  # dq_i / d delta
         for (i, j), row in zip(robot.couplings, basis.coupling):
@@ -340,12 +371,12 @@ def weighted_jacobian(
         idx = row_targets(robot, data)
         on = idx >= 0
         J[on] += adjoint_from_transform(poses[on]) @ basis.target[idx[on]]
-    W = tool_point_weighting(poses, problem.noise)
+    W = tool_point_weighting(poses, noise)
     # exact derivative of log(R R_meas^T) under a left perturbation of R
-    W[:, 3:, 3:] = so3_left_jacobian_inv(phi) / problem.noise.orientation_rad
+    W[:, 3:, 3:] = so3_left_jacobian_inv(phi) / noise.orientation_rad
     W[~data.has_orientation, 3:, :] = 0.0
-    if problem.weights is not None:
-        w = np.sqrt(problem.weights)
+    if weights is not None:
+        w = np.sqrt(weights)
         W *= w[:, None, None]
         r = r * w[:, None]
     return r.reshape(-1), (W @ J).reshape(-1, basis.k)

@@ -125,6 +125,52 @@ def _median_ms(f: Any, reps: int) -> tuple[float, Any]:
     return 1000 * statistics.median(times), out
 
 
+_SCALING_CHILD = """
+import json, resource, sys, time, warnings
+import numpy as np
+warnings.simplefilter("ignore")
+from casadical import NoiseModel, load_robot, sample_configurations, simulate
+from casadical.methods import REGISTRY
+from casadical.problem import Problem
+from casadical.threads import single_blas_thread
+root, method, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
+nominal = load_robot(root + "/problems/robot6_nominal.toml")
+actual = load_robot(root + "/problems/robot6_strict.toml")
+rng = np.random.default_rng(0)
+problem = Problem(nominal, simulate(actual, sample_configurations(actual, n, rng), NoiseModel(), rng))
+if method == "explicit":
+    REGISTRY[method](problem)  # build (and compile) the solver for this size first
+before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+with single_blas_thread():
+    t0 = time.perf_counter()
+    REGISTRY[method](problem)
+    ms = 1000 * (time.perf_counter() - t0)
+peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+print(json.dumps({"poses": n, "ms": ms, "peak_mb": (peak - before) / 1024}))
+"""
+
+
+def scaling(sizes: tuple[int, ...] = (100, 1000, 10_000, 100_000)) -> dict[str, list[dict[str, float]]]:
+    """Time and peak memory of one calibration per method and number of poses, each in a
+    fresh process (peak memory beyond the data: the process' high-water mark after the
+    data were made, minus before; the explicit solver is built before the clock starts)."""
+    import subprocess
+    import sys
+
+    out: dict[str, list[dict[str, float]]] = {}
+    for method in REGISTRY:
+        out[method] = []
+        for n in sizes:
+            res = subprocess.run(
+                [sys.executable, "-c", _SCALING_CHILD, str(ROOT), method, str(n)],
+                capture_output=True,
+                text=True,
+                check=True,
+            )
+            out[method].append(json.loads(res.stdout.strip().splitlines()[-1]))
+    return out
+
+
 def design_timing(nominal: Any, reps: int) -> dict[str, Any]:
     """Pose design from 10 000 candidates: building the information blocks, and choosing
     K = 30 and K = 100 poses by D-optimality (greedy and exchange), median of ``reps``."""
@@ -144,6 +190,7 @@ def main() -> None:
     ap.add_argument("--poses", type=int, default=100)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--scaling", action="store_true", help="also time 100 to 100 000 poses per method (a few minutes)")
     args = ap.parse_args()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -188,6 +235,8 @@ def main() -> None:
         ratios["scipy_trust_constr_gn_over_explicit"] = report["scipy_trust_constr_gn_ms"] / report["explicit_ms"]
     report["ratios"] = ratios
     report["design"] = design_timing(nominal, max(1, args.reps // 10))
+    if args.scaling:
+        report["scaling"] = scaling()
     if args.json:
         print(json.dumps(report, indent=2))
         return
@@ -200,6 +249,11 @@ def main() -> None:
     print("whole calibrate call (gate, solve, verdict, relation tests), ms:")
     for k, v in report["calibrate_ms"].items():
         print(f"  {k:<20} {v:9.2f}")
+    if "scaling" in report:
+        print("scaling (one calibration, fresh process): poses, ms, peak MB beyond the data")
+        for method, rows in report["scaling"].items():
+            cells = ", ".join(f"{r['poses']}: {r['ms']:.0f} ms {r['peak_mb']:.0f} MB" for r in rows)
+            print(f"  {method:<12} {cells}")
     d = report["design"]
     print(
         f"pose design from {d['candidates']} candidates: information {d['space_ms']:.0f} ms; D-optimal "

@@ -11,7 +11,9 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.linalg import LinAlgError
 from numpy.typing import NDArray
+from scipy.linalg import cho_factor, cho_solve
 
 from casadical.jacobian import StepBasis, apply_step, weighted_jacobian
 from casadical.model import Robot
@@ -44,12 +46,26 @@ class Options:
 
 
 def damped_step(J: NDArray[np.float64], r: NDArray[np.float64], lam: float) -> NDArray[np.float64]:
-    """Minimum-norm LM step ``-(J^T J + lam D)^+ J^T r`` with column scaling ``D``."""
+    """Minimum-norm LM step ``-(J^T J + lam D)^+ J^T r`` with column scaling ``D``.
+
+    Cholesky on the column-scaled normal equations (unit diagonal) where they are well
+    conditioned; the eigen-decomposition, which drops the directions the data do not
+    determine, only where they are not.
+    """
     d = np.linalg.norm(J, axis=0)
     d = np.where(d > 1e-12 * max(d.max(), 1e-300), d, np.inf)  # a column with no effect gets no step
     Js = J / d
     H = Js.T @ Js
     g = Js.T @ r
+    if np.all(np.isfinite(d)):
+        try:
+            c, low = cho_factor(H + lam * np.eye(H.shape[0]), check_finite=False)
+            # the factor's smallest pivot bounds the smallest eigenvalue from above: a tiny
+            # one means directions the data barely see, which the minimum-norm step drops
+            if np.min(np.abs(np.diag(c))) ** 2 > 1e-8:
+                return -cho_solve((c, low), g, check_finite=False) / d
+        except LinAlgError:
+            pass
     s, V = np.linalg.eigh(H)
     keep = s > 1e-12 * s.max()
     step = -(V[:, keep] @ ((V[:, keep].T @ g) / (s[keep] + lam)))
