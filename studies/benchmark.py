@@ -126,7 +126,7 @@ def _median_ms(f: Any, reps: int) -> tuple[float, Any]:
 
 
 _SCALING_CHILD = """
-import json, resource, sys, time, warnings
+import json, sys, time, tracemalloc, warnings
 import numpy as np
 warnings.simplefilter("ignore")
 from casadical import NoiseModel, load_robot, sample_configurations, simulate
@@ -140,20 +140,23 @@ rng = np.random.default_rng(0)
 problem = Problem(nominal, simulate(actual, sample_configurations(actual, n, rng), NoiseModel(), rng))
 if method == "explicit":
     REGISTRY[method](problem)  # build (and compile) the solver for this size first
-before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 with single_blas_thread():
     t0 = time.perf_counter()
     REGISTRY[method](problem)
     ms = 1000 * (time.perf_counter() - t0)
-peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-print(json.dumps({"poses": n, "ms": ms, "peak_mb": (peak - before) / 1024}))
+    tracemalloc.start()
+    REGISTRY[method](problem)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+print(json.dumps({"poses": n, "ms": ms, "peak_mb": peak / 2**20}))
 """
 
 
 def scaling(sizes: tuple[int, ...] = (100, 1000, 10_000, 100_000)) -> dict[str, list[dict[str, float]]]:
     """Time and peak memory of one calibration per method and number of poses, each in a
-    fresh process (peak memory beyond the data: the process' high-water mark after the
-    data were made, minus before; the explicit solver is built before the clock starts)."""
+    fresh process: the time of the first call (the explicit solver is built before the
+    clock starts), and the peak of the memory a second call allocates through Python and
+    numpy (tracemalloc; CasADi's own work memory, inside the explicit method, is not seen)."""
     import subprocess
     import sys
 
@@ -250,7 +253,7 @@ def main() -> None:
     for k, v in report["calibrate_ms"].items():
         print(f"  {k:<20} {v:9.2f}")
     if "scaling" in report:
-        print("scaling (one calibration, fresh process): poses, ms, peak MB beyond the data")
+        print("scaling (one calibration, fresh process): poses, ms, peak MB the call allocates (numpy)")
         for method, rows in report["scaling"].items():
             cells = ", ".join(f"{r['poses']}: {r['ms']:.0f} ms {r['peak_mb']:.0f} MB" for r in rows)
             print(f"  {method:<12} {cells}")

@@ -45,6 +45,11 @@ class Options:
     accept_rise: float = 0.0
 
 
+def column_norms(J: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Euclidean norm of each column, without a squared copy of ``J``."""
+    return np.sqrt(np.einsum("ij,ij->j", J, J))
+
+
 def damped_step(J: NDArray[np.float64], r: NDArray[np.float64], lam: float) -> NDArray[np.float64]:
     """Minimum-norm LM step ``-(J^T J + lam D)^+ J^T r`` with column scaling ``D``.
 
@@ -52,11 +57,11 @@ def damped_step(J: NDArray[np.float64], r: NDArray[np.float64], lam: float) -> N
     conditioned; the eigen-decomposition, which drops the directions the data do not
     determine, only where they are not.
     """
-    d = np.linalg.norm(J, axis=0)
+    d = column_norms(J)
     d = np.where(d > 1e-12 * max(d.max(), 1e-300), d, np.inf)  # a column with no effect gets no step
-    Js = J / d
-    H = Js.T @ Js
-    g = Js.T @ r
+    # the scaled products without a scaled copy of J (the largest array of a large problem)
+    H = (J.T @ J) / np.outer(d, d)
+    g = (J.T @ r) / d
     if np.all(np.isfinite(d)):
         try:
             c, low = cho_factor(H + lam * np.eye(H.shape[0]), check_finite=False)
@@ -133,7 +138,7 @@ def levenberg_marquardt(
         tb = held_basis(trial)
         tr, tJ = weighted_jacobian(trial, problem, tb)
         tc = 0.5 * float(tr @ tr)
-        scaled = float(np.linalg.norm(delta * np.linalg.norm(J, axis=0)) / max(1.0, np.sqrt(2 * c)))
+        scaled = float(np.linalg.norm(delta * column_norms(J)) / max(1.0, np.sqrt(2 * c)))
         if tc <= c * (1 + options.accept_rise):
             decrease = abs(c - tc) / max(c, 1e-300)
             robot, basis, r, J, c = trial, tb, tr, tJ, tc
