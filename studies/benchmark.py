@@ -115,6 +115,19 @@ def scipy_trust_constr(problem: Problem, gauss_newton: bool = False) -> tuple[fl
     return float(sol.fun), int(sol.nit)
 
 
+def _interleaved_ms(fns: dict[str, Any], reps: int) -> dict[str, tuple[float, Any]]:
+    """Median ms of each callable, the callables taking turns within every repetition: a
+    drift of the machine's speed hits all of them alike, not one method's block."""
+    outs = {name: f() for name, f in fns.items()}  # warm-up: caches, compiled solvers
+    times: dict[str, list[float]] = {name: [] for name in fns}
+    for _ in range(reps):
+        for name, f in fns.items():
+            t0 = time.perf_counter()
+            outs[name] = f()
+            times[name].append(time.perf_counter() - t0)
+    return {name: (1000 * statistics.median(times[name]), outs[name]) for name in fns}
+
+
 def _median_ms(f: Any, reps: int) -> tuple[float, Any]:
     out = f()  # warm-up: caches, compiled solvers
     times = []
@@ -204,23 +217,20 @@ def main() -> None:
     problem = Problem(nominal, data)
     report: dict[str, Any] = {"poses": args.poses, "reps": args.reps, "costs": {}, "iterations": {}}
     report["calibrate_ms"] = {}
-    for name in REGISTRY:
-        # the method alone (like for like with the peers), then the whole calibrate call
-        # with the identifiability gate, the verdict and the relation tests
-        ms, res = _median_ms(lambda name=name: REGISTRY[name](problem), args.reps)
+    # the methods' solves and the peers' in turn within every repetition, then the whole
+    # calibrate calls (gate, verdict, relation tests) likewise
+    solves: dict[str, Any] = {name: (lambda name=name: REGISTRY[name](problem)) for name in REGISTRY}
+    solves["explicit_free"] = lambda: REGISTRY["explicit"](Problem(nominal, data, relations=()))
+    solves["scipy_lm"] = lambda: scipy_lm(problem)
+    for name, (ms, res) in _interleaved_ms(solves, args.reps).items():
         report[f"{name}_ms"] = ms
-        report["costs"][name] = res.cost_final
-        report["iterations"][name] = res.iterations
-        report["calibrate_ms"][name] = _median_ms(lambda name=name: calibrate(nominal, data, name), args.reps)[0]
-        if name == "explicit":
-            ms, res = _median_ms(lambda: REGISTRY["explicit"](Problem(nominal, data, relations=())), args.reps)
-            report["explicit_free_ms"] = ms
-            report["costs"]["explicit_free"] = res.cost_final
-            report["iterations"]["explicit_free"] = res.iterations
-    ms, (c, nfev) = _median_ms(lambda: scipy_lm(problem), args.reps)
-    report["scipy_lm_ms"] = ms
-    report["costs"]["scipy_lm"] = c
-    report["iterations"]["scipy_lm"] = nfev
+        if name == "scipy_lm":
+            report["costs"][name], report["iterations"][name] = res
+        else:
+            report["costs"][name] = res.cost_final
+            report["iterations"][name] = res.iterations
+    whole = {name: (lambda name=name: calibrate(nominal, data, name)) for name in REGISTRY}
+    report["calibrate_ms"] = {name: ms for name, (ms, _) in _interleaved_ms(whole, args.reps).items()}
     if "explicit" in report["costs"]:
         ms, (c, nit) = _median_ms(lambda: scipy_trust_constr(problem), max(3, args.reps // 5))
         report["scipy_trust_constr_ms"] = ms
