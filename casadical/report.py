@@ -149,11 +149,7 @@ def report_text(
             "(1 when the residuals match the stated noise)."
         )
     if result.relations_test is not None:
-        t = result.relations_test
-        lines.append(
-            f"- Relation test: statistic {t.statistic:.4g} on {t.dof} dof, p = {t.p_value:.3g}; "
-            f"rejected: {', '.join(t.rejected) or 'none'}."
-        )
+        lines.append(f"- Relation test: {result.relations_test.line()}.")
     if result.outliers:
         lines.append(f"- Suspected outliers (rows): {', '.join(map(str, result.outliers))}.")
     if result.downweighted:

@@ -100,6 +100,13 @@ class RelationTest:
             "per_relation": {k: {"statistic": s, "dof": d, "p_value": p} for k, (s, d, p) in self.per_relation.items()},
         }
 
+    def line(self) -> str:
+        """The test in words: statistic, dof, p-value, the relations rejected."""
+        return (
+            f"statistic {self.statistic:.4g} on {self.dof} dof, p = {self.p_value:.3g}; "
+            f"rejected: {', '.join(self.rejected) or 'none'}"
+        )
+
 
 @dataclass(frozen=True, eq=False)
 class Result:

@@ -206,11 +206,7 @@ def _calibrate_lines(res: Any, args: argparse.Namespace, written: bool, validati
     if res.relations:
         lines.append(f"  relations kept to {res.relation_angle_rad:.2g} rad and {res.relation_distance_mm:.2g} mm")
     if res.relations_test is not None:
-        t = res.relations_test
-        lines.append(
-            f"  relation test: statistic {t.statistic:.4g} on {t.dof} dof, p = {t.p_value:.3g}; "
-            f"rejected: {', '.join(t.rejected) or 'none'}"
-        )
+        lines.append(f"  relation test: {res.relations_test.line()}")
     if res.unobserved:
         lines.append(f"  unobserved (held): {', '.join(res.unobserved)}")
     if res.outliers:

@@ -9,7 +9,6 @@ from typing import Any
 
 import numpy as np
 
-from casadical.io.files import atomic_target
 from casadical.study.analysis import paired
 from casadical.study.config import StudyConfig
 from casadical.study.trial import Row, designed_configurations, trial_data
@@ -98,11 +97,10 @@ def prediction(config: StudyConfig, samples: int = 200) -> dict[str, Any]:
 def design_figure(rows: list[Row], config: StudyConfig, output: Path) -> list[Path]:
     """Median per-trial max error against the number of poses, random and each criterion,
     per method (interquartile range as bars)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.ticker import NullFormatter, ScalarFormatter
+
+    from casadical.study.plots import save_figure  # sets the Agg backend
 
     sizes, kinds = _sets(config)
     models = list(config.actual)
@@ -146,13 +144,7 @@ def design_figure(rows: list[Row], config: StudyConfig, output: Path) -> list[Pa
             ax.grid(True, which="both", alpha=0.3)
             ax.legend(fontsize=8)
     fig.suptitle(f"{config.title}: {len({r.trial for r in rows})} trials")
-    fig.tight_layout()
-    paths = [output / "figure.png", output / "figure.pdf"]
-    for p in paths:
-        with atomic_target(p) as tmp:
-            fig.savefig(tmp, dpi=130, format=p.suffix[1:])
-    plt.close(fig)
-    return paths
+    return save_figure(fig, output)
 
 
 def design_report(config: StudyConfig, comp: dict[str, Any], pred: dict[str, Any] | None, summ: dict) -> list[str]:

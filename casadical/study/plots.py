@@ -109,6 +109,11 @@ def study_figure(
         ax.set_xlabel("per-trial max error (mm)")
         ax.legend(fontsize=7)
     fig.suptitle(f"{config.title}: {len({r.trial for r in rows})} trials")
+    return save_figure(fig, output)
+
+
+def save_figure(fig: Any, output: Path) -> list[Path]:
+    """``figure.png`` and ``figure.pdf`` of a study, written atomically; the figure closed."""
     fig.tight_layout()
     paths = [output / "figure.png", output / "figure.pdf"]
     for p in paths:
