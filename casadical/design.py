@@ -70,6 +70,9 @@ class DesignSpace:
     Q : ndarray, shape (d, d)
         Verification information of the tool points (whitened coordinates).
     hold : frozenset of str
+        Coordinates held (the unobserved ones, the tool beside targets).
+    problem : Problem
+        The noise-free problem of the candidates (its basis maps coordinates to models).
     """
 
     robot: Robot
@@ -202,6 +205,15 @@ def _e_step(B, M, chosen_mask, pool: int = 64) -> int:
     return best
 
 
+def _best(B, M, Minv, criterion: str, Q, taken) -> int:
+    """The candidate not yet taken whose addition improves the criterion most."""
+    if criterion == "e":
+        return _e_step(B, M, taken)
+    g = _gains(B, Minv, criterion, Q)
+    g[taken] = -np.inf
+    return int(np.argmax(g))
+
+
 def select(
     space: DesignSpace, k: int, criterion: str = "d", exchange: bool = True, max_passes: int = 5
 ) -> NDArray[np.int_]:
@@ -219,35 +231,24 @@ def select(
     taken = np.zeros(N, bool)
     for _ in range(k):
         # below full rank every criterion but D is flat: grow the rank first
-        crit = criterion if len(chosen) * r >= d else "d"
-        if crit == "e":
-            c = _e_step(B, M, taken)
-        else:
-            g = _gains(B, Minv, crit, Q)
-            g[taken] = -np.inf
-            c = int(np.argmax(g))
+        c = _best(B, M, Minv, criterion if len(chosen) * r >= d else "d", Q, taken)
         chosen.append(c)
         taken[c] = True
         M = M + B[c].T @ B[c]
         Minv = _add(Minv, B[c])
     if exchange:
+        base = criterion_value(M, criterion, Q)
         for _ in range(max_passes):
             improved = False
             for pos in range(k):
                 old = chosen[pos]
                 M_out = M - B[old].T @ B[old]
-                base = criterion_value(M, criterion, Q)
-                Minv_out = np.linalg.inv(M_out + 1e-12 * np.eye(d))
                 taken[old] = False
-                if criterion == "e":
-                    c = _e_step(B, M_out, taken)
-                else:
-                    g = _gains(B, Minv_out, criterion, Q)
-                    g[taken] = -np.inf
-                    c = int(np.argmax(g))
+                c = _best(B, M_out, np.linalg.inv(M_out + 1e-12 * np.eye(d)), criterion, Q, taken)
                 M_new = M_out + B[c].T @ B[c]
-                if c != old and criterion_value(M_new, criterion, Q) > base * (1 + 1e-12) + 1e-12 * abs(base):
-                    chosen[pos], M, improved = c, M_new, True
+                value = criterion_value(M_new, criterion, Q)
+                if c != old and value > base * (1 + 1e-12) + 1e-12 * abs(base):
+                    chosen[pos], M, base, improved = c, M_new, value, True
                     Minv = np.linalg.inv(M)
                 taken[chosen[pos]] = True
             if not improved:
