@@ -31,7 +31,9 @@ from numpy.typing import NDArray
 from casadical.lie import (
     adjoint_from_transform,
     cross,
+    joint_exponentials,
     normals_of,
+    rotation_from_rotvec,
     so3_hat,
     so3_left_jacobian_inv,
     transform_from_twist,
@@ -81,13 +83,12 @@ def cumulative_adjoints(robot: Robot, motor: NDArray[np.float64]) -> tuple[NDArr
     """``P_k`` for k = 0..n, shape (n+1, N, 6, 6), and the poses, (N, 4, 4)."""
     q = robot.joint_values(motor)
     N = q.shape[0]
-    exps = transform_from_twist(q[:, :, None] * robot.twists[None])  # (N, n, 4, 4)
-    g = np.broadcast_to(np.eye(4), (N, 4, 4))
-    P = [np.broadcast_to(np.eye(6), (N, 6, 6))]
+    exps = joint_exponentials(robot.twists, q)  # (N, n, 4, 4)
+    g = np.empty((robot.n + 1, N, 4, 4))
+    g[0] = np.eye(4)
     for i in range(robot.n):
-        g = g @ exps[:, i]
-        P.append(adjoint_from_transform(g))
-    return np.array(P), g @ robot.tool
+        np.matmul(g[i], exps[:, i], out=g[i + 1])
+    return adjoint_from_transform(g), g[-1] @ robot.tool
 
 
 def tool_point_weighting(poses: NDArray[np.float64], noise: NoiseModel) -> NDArray[np.float64]:
@@ -264,24 +265,25 @@ def fill_tail(basis: StepBasis, start: int, cols: list[tuple[str, int, str]]) ->
 
 def axis_points(robot: Robot) -> NDArray[np.float64]:
     """Point of each axis nearest the origin (the origin for prismatic joints), (n, 3)."""
-    out = np.zeros((robot.n, 3))
-    for i, j in enumerate(robot.joints):
-        if j.rotational:
-            w = j.direction
-            out[i] = cross(w, j.moment) / np.dot(w, w)
-    return out
+    tw = robot.twists
+    w = tw[:, 3:]
+    ww = np.einsum("ij,ij->i", w, w)
+    rot = np.array([j.rotational for j in robot.joints])
+    # cross(w, v - h w) = cross(w, v): the pitch does not move the line
+    return np.where(rot[:, None], cross(w, tw[:, :3]) / np.where(rot, ww, 1.0)[:, None], 0.0)
 
 
 def apply_step(robot: Robot, basis: StepBasis, delta: NDArray[np.float64]) -> Robot:
     """The robot after the step ``delta``: valid joints by construction."""
-    tw = robot.twists.copy()
     w = basis.rot @ delta  # (n, 3)
     t = basis.trans @ delta
-    rot_twists = np.concatenate([cross(basis.pivot, w), w], 1)
-    A = adjoint_from_transform(transform_from_twist(np.concatenate([t, np.zeros_like(t)], 1))) @ adjoint_from_transform(
-        transform_from_twist(rot_twists)
-    )
-    tw = np.einsum("nab,nb->na", A, tw)
+    # Ad(exp((t, 0))) Ad(exp((c x w, w))) xi: the rotation R = exp(w^) about the pivot c
+    # (translation (I - R) c), then the translation t, on xi = (v, omega)
+    R = rotation_from_rotvec(w)
+    old = robot.twists
+    omega = np.einsum("nab,nb->na", R, old[:, 3:])
+    p = basis.pivot - np.einsum("nab,nb->na", R, basis.pivot) + t
+    tw = np.concatenate([np.einsum("nab,nb->na", R, old[:, :3]) + cross(p, omega), omega], 1)
     tool = transform_from_twist(basis.tool @ delta) @ robot.tool
     C = robot.transmission.copy()
     C[np.diag_indices(robot.n)] += basis.ratio @ delta

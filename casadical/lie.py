@@ -29,14 +29,11 @@ def cross(a: ArrayLike, b: ArrayLike) -> FloatArray:
     """Cross product over the last axis (numpy's np.cross is slow on small arrays)."""
     x = np.asarray(a, dtype=float)
     y = np.asarray(b, dtype=float)
-    return np.stack(
-        [
-            x[..., 1] * y[..., 2] - x[..., 2] * y[..., 1],
-            x[..., 2] * y[..., 0] - x[..., 0] * y[..., 2],
-            x[..., 0] * y[..., 1] - x[..., 1] * y[..., 0],
-        ],
-        -1,
-    )
+    out = np.empty(np.broadcast_shapes(x.shape, y.shape))
+    out[..., 0] = x[..., 1] * y[..., 2] - x[..., 2] * y[..., 1]
+    out[..., 1] = x[..., 2] * y[..., 0] - x[..., 0] * y[..., 2]
+    out[..., 2] = x[..., 0] * y[..., 1] - x[..., 1] * y[..., 0]
+    return out
 
 
 def so3_hat(omega: ArrayLike) -> FloatArray:
@@ -127,6 +124,47 @@ def transform_from_twist(xi: ArrayLike) -> FloatArray:
     out = np.zeros(t.shape[:-1] + (4, 4))
     out[..., :3, :3] = R
     out[..., :3, 3] = p
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def joint_exponentials(twists: ArrayLike, q: ArrayLike) -> FloatArray:
+    """``exp(xi_i q_i)`` for fixed joint twists and a batch of joint values.
+
+    The axis-angle form of the exponential: with ``u = omega / |omega|`` and angle
+    ``t = |omega| q``, ``R = I + sin t U + (1 - cos t) U^2`` and
+    ``p = (I - R)(u x v') + u (u . v') t`` where ``v' = v / |omega|``; a twist with
+    ``omega = 0`` (prismatic) gives ``R = I``, ``p = v q``. No series and no square root
+    per pose: sines and cosines of the joint angles and per-joint constants, about twice as
+    fast as :func:`transform_from_twist` of ``q xi``, to which it is equal to rounding.
+
+    Parameters
+    ----------
+    twists : array_like, shape (n, 6)
+    q : array_like, shape (..., n)
+
+    Returns
+    -------
+    ndarray, shape (..., n, 4, 4)
+    """
+    xi = np.asarray(twists, dtype=float)
+    qq = np.asarray(q, dtype=float)
+    w, v = xi[:, 3:], xi[:, :3]
+    norm = np.sqrt(np.einsum("ij,ij->i", w, w))
+    rot = norm > 0
+    scale = np.where(rot, norm, 1.0)[:, None]
+    u, vu = w / scale, v / scale
+    U = so3_hat(u)
+    U2 = U @ U
+    uxv = cross(u, vu)
+    a1 = cross(u, uxv)  # U (u x v')
+    a2 = cross(u, a1)  # U^2 (u x v')
+    along = u * np.einsum("ij,ij->i", u, vu)[:, None] * norm[:, None] + np.where(rot, 0.0, 1.0)[:, None] * v
+    t = qq * np.where(rot, norm, 0.0)
+    sn, cs = np.sin(t)[..., None], (1.0 - np.cos(t))[..., None]
+    out = np.zeros(qq.shape + (4, 4))
+    out[..., :3, :3] = np.eye(3) + sn[..., None] * U + cs[..., None] * U2
+    out[..., :3, 3] = along * qq[..., None] - sn * a1 - cs * a2
     out[..., 3, 3] = 1.0
     return out
 

@@ -19,7 +19,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from casadical.errors import CalibrationError
-from casadical.lie import transform_from_twist
+from casadical.lie import joint_exponentials
 
 JointType = Literal["revolute", "prismatic", "screw"]
 JOINT_TYPES: tuple[str, ...] = ("revolute", "prismatic", "screw")
@@ -271,7 +271,7 @@ def product_of_exponentials(twists: ArrayLike, q: ArrayLike, tool: ArrayLike) ->
     """
     xi = np.asarray(twists, dtype=float)
     qq = np.asarray(q, dtype=float)
-    exps = transform_from_twist(qq[..., :, None] * xi)  # (..., n, 4, 4)
+    exps = joint_exponentials(xi, qq)  # (..., n, 4, 4)
     g = np.broadcast_to(np.eye(4), qq.shape[:-1] + (4, 4))
     for i in range(xi.shape[0]):
         g = g @ exps[..., i, :, :]

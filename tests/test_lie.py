@@ -44,6 +44,29 @@ def test_exp_matches_matrix_series(scale: float) -> None:
         assert np.allclose(lie.transform_from_twist(xi), expm(lie.se3_hat(xi)), rtol=1e-12, atol=1e-10)
 
 
+def test_joint_exponentials_match_the_matrix_exponential() -> None:
+    """Revolute, screw (pitch 7 mm/rad), prismatic and non-unit omegas, joint values from
+    0 through 1e-9 to several turns, against scipy's expm of the 4x4 twist."""
+    w = RNG.normal(size=(3, 3))
+    w[0] /= np.linalg.norm(w[0])
+    point = RNG.normal(size=(3, 3)) * 400
+    twists = np.array(
+        [
+            lie.twist_from_line(w[0], point[0]),
+            lie.twist_from_line(w[1], point[1], 7.0) * np.linalg.norm(w[1]),  # a screw, |omega| != 1
+            np.r_[w[2] / np.linalg.norm(w[2]), 0, 0, 0],  # prismatic
+            0.3 * lie.twist_from_line(w[2], point[2]),
+        ]
+    )
+    q = np.concatenate([RNG.uniform(-20, 20, (8, 4)), np.zeros((1, 4)), np.full((1, 4), 1e-9)])
+    got = lie.joint_exponentials(twists, q)
+    assert got.shape == (10, 4, 4, 4)
+    for a in range(q.shape[0]):
+        for i in range(4):
+            want = expm(lie.se3_hat(twists[i] * q[a, i]))
+            assert np.allclose(got[a, i], want, rtol=1e-12, atol=1e-9), (a, i)
+
+
 def test_exp_pure_translation() -> None:
     xi = np.array([1.0, -2.0, 3.0, 0, 0, 0])
     T = lie.transform_from_twist(xi)
