@@ -11,6 +11,7 @@ import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -342,24 +343,83 @@ def test_eight_threads_calibrate_at_once() -> None:
     assert not errors and [out[k] for k in range(8)] == pytest.approx(alone, rel=1e-12)
 
 
+_TINY_BUILD = """
+import sys, time
+import casadi as ca
+from casadical.methods.compiled import compiled, compiled_or_building
+x = ca.SX.sym("x", 2)
+fns = [ca.Function("pose_cost", [x], [ca.sumsqr(x) + float(sys.argv[2])])]
+if sys.argv[1] == "now":
+    print(float(compiled(fns)[0]([1.0, 2.0])))
+else:
+    t0 = time.perf_counter()
+    built, lib = compiled_or_building(fns)
+    print(built is None, time.perf_counter() - t0, lib)
+"""
+
+
+def _tiny(tmp_path, mode: str, constant: float = 0.5) -> str:
+    env = dict(os.environ, CASADICAL_CACHE=str(tmp_path / "cache"))
+    out = subprocess.run(
+        [sys.executable, "-c", _TINY_BUILD, mode, str(constant)], capture_output=True, text=True, env=env
+    )
+    assert out.returncode == 0, out.stderr
+    return out.stdout.strip()
+
+
+def _wait_for(path, seconds: float = 120.0) -> None:
+    t0 = time.perf_counter()
+    while not path.exists() and time.perf_counter() - t0 < seconds:
+        time.sleep(0.05)
+
+
 def test_a_corrupt_cached_library_is_rebuilt(tmp_path) -> None:
     """A foreign or broken file in the cache is built again, in a fresh process each time
     (a process keeps the library it loaded)."""
+    assert float(_tiny(tmp_path, "now")) == 5.5
+    (lib,) = (tmp_path / "cache").glob("pose_*.so")
+    lib.write_bytes(b"not a shared library")
+    assert float(_tiny(tmp_path, "now")) == 5.5
+    assert lib.read_bytes()[:4] == b"\x7fELF"
+    assert not list((tmp_path / "cache").glob(".*"))  # no temporary file left
+
+
+def test_the_compiler_runs_in_the_background_and_its_library_is_used_next(tmp_path) -> None:
+    """An uncached structure returns at once with no library; the detached build lands it
+    atomically (also over a corrupt file), and the next process loads it."""
+    pending, _, lib = _tiny(tmp_path, "later", 1.5).split()
+    assert pending == "True"
+    _wait_for(Path(lib))
+    assert Path(lib).read_bytes()[:4] == b"\x7fELF"
+    assert _tiny(tmp_path, "later", 1.5).split()[0] == "False"  # loaded, not built again
+    Path(lib).write_bytes(b"not a shared library")
+    assert _tiny(tmp_path, "later", 1.5).split()[0] == "True"  # refused and built again
+    _wait_for(Path(lib))  # the corrupt file was removed before the build started
+    assert Path(lib).read_bytes()[:4] == b"\x7fELF"
+    assert _tiny(tmp_path, "later", 1.5).split()[0] == "False"
+    assert not list((tmp_path / "cache").glob(".*"))
+
+
+def test_a_first_explicit_solve_does_not_wait_for_the_compiler(tmp_path) -> None:
+    """With an empty cache the explicit method answers from pure CasADi (the same optimum
+    as the compiled solver) and hands over to the compiled one once it is built; the JSON
+    stays alone on stdout, the compiler's notice goes to stderr."""
     act = load_problem("robot6_strict")
-    save_measurements(measured(act, 30, seed=1, noise=NoiseModel()), tmp_path / "d.csv")
+    data = measured(act, 30, seed=1, noise=NoiseModel())
+    save_measurements(data, tmp_path / "d.csv")
+    warm = calibrate(load_problem("robot6_nominal"), data, "explicit", noise=NoiseModel())
     env = dict(os.environ, CASADICAL_CACHE=str(tmp_path / "cache"))
-    cmd = [sys.executable, "-W", "error", "-m", "casadical.cli", "calibrate", str(NOMINAL), str(tmp_path / "d.csv"),
+    cmd = [sys.executable, "-m", "casadical.cli", "calibrate", str(NOMINAL), str(tmp_path / "d.csv"),
            "--method", "explicit", "--output", str(tmp_path / "c.toml"), "--json"]  # fmt: skip
     first = subprocess.run(cmd, capture_output=True, text=True, env=env)
-    assert first.returncode == 0, first.stderr
-    (lib,) = (tmp_path / "cache").glob("pose_*.so")
-    lib.unlink()
-    lib.write_bytes(b"not a shared library")
+    assert first.returncode == 0 and "in the background" in first.stderr, first.stderr
+    assert json.loads(first.stdout)["cost_final"] == pytest.approx(warm.cost_final, rel=1e-9)
+    assert json.loads(first.stdout)["verdict"] == "ok"
+    (build,) = (tmp_path / "cache").glob(".*.building")
+    _wait_for(tmp_path / "cache" / build.name[1:].replace(".building", ".so"))
     again = subprocess.run(cmd, capture_output=True, text=True, env=env)
-    assert again.returncode == 0 and "warning" not in again.stderr, again.stderr
-    assert json.loads(again.stdout)["cost_final"] == pytest.approx(json.loads(first.stdout)["cost_final"], rel=1e-12)
-    assert lib.read_bytes()[:4] == b"\x7fELF" and "compiling" in again.stderr
-    assert not list((tmp_path / "cache").glob("*.part"))
+    assert again.returncode == 0 and "compiling" not in again.stderr, again.stderr
+    assert json.loads(again.stdout)["cost_final"] == pytest.approx(warm.cost_final, rel=1e-9)
 
 
 def test_the_compile_cache_key_names_the_compiler_and_platform() -> None:
@@ -367,20 +427,6 @@ def test_the_compile_cache_key_names_the_compiler_and_platform() -> None:
 
     ident = _compiler_identity(os.environ.get("CC", "gcc"))
     assert b"-O1" in ident and sys.platform.encode() in ident
-
-
-def test_json_on_stdout_only_with_a_compile_on_stderr(tmp_path) -> None:
-    act = load_problem("robot6_strict")
-    save_measurements(measured(act, 30, seed=1, noise=NoiseModel()), tmp_path / "d.csv")
-    env = dict(os.environ, CASADICAL_CACHE=str(tmp_path / "cache"))
-    r = subprocess.run(
-        [sys.executable, "-m", "casadical.cli", "calibrate", str(NOMINAL), str(tmp_path / "d.csv"), "--method",
-         "explicit", "--output", str(tmp_path / "c.toml"), "--json"],
-        capture_output=True, text=True, env=env,
-    )  # fmt: skip
-    assert r.returncode == 0, r.stderr
-    assert json.loads(r.stdout)["verdict"] == "ok"
-    assert "compiling the explicit solver" in r.stderr
 
 
 def test_blas_runs_on_one_thread_inside_calibrate(monkeypatch) -> None:

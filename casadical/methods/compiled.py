@@ -66,6 +66,24 @@ def _build_logged(source: Path, lib: Path, cc: str) -> None:
     LOG.info("compiled in %.1f s into %s", time.perf_counter() - t0, lib)
 
 
+def _generated(functions: list[ca.Function], tmp: str) -> tuple[Path, Path]:
+    """The C source of the functions (in ``tmp``) and the cached library it builds."""
+    cg = ca.CodeGenerator("casadical_pose.c", {"with_header": False})
+    for fn in functions:
+        cg.add(fn)
+    # the cost's reverse derivative, which IPOPT's interface builds the Lagrangian's
+    # gradient from (CasADi finds it in the library by its name, adj1_<name>)
+    cg.add(functions[0].reverse(1))
+    cg.generate(tmp + os.sep)
+    source = Path(tmp, "casadical_pose.c")
+    key = source.read_bytes() + ca.__version__.encode() + _compiler_identity(os.environ.get("CC", "gcc"))
+    return source, _cache_dir() / f"pose_{hashlib.sha256(key).hexdigest()[:20]}.so"
+
+
+def _load(functions: list[ca.Function], lib: Path) -> list[ca.Function]:
+    return [ca.external(fn.name(), str(lib)) for fn in functions]  # adj1_* is found by name
+
+
 def compiled(functions: list[ca.Function]) -> list[ca.Function]:
     """The functions as C, compiled once into a shared library and loaded back.
 
@@ -77,24 +95,71 @@ def compiled(functions: list[ca.Function]) -> list[ca.Function]:
     """
     cc = os.environ.get("CC", "gcc")
     with tempfile.TemporaryDirectory() as tmp:
-        cg = ca.CodeGenerator("casadical_pose.c", {"with_header": False})
-        for fn in functions:
-            cg.add(fn)
-        # the cost's reverse derivative, which IPOPT's interface builds the Lagrangian's
-        # gradient from (CasADi finds it in the library by its name, adj1_<name>)
-        cg.add(functions[0].reverse(1))
-        cg.generate(tmp + os.sep)
-        source = Path(tmp, "casadical_pose.c")
-        key = source.read_bytes() + ca.__version__.encode() + _compiler_identity(cc)
-        lib = _cache_dir() / f"pose_{hashlib.sha256(key).hexdigest()[:20]}.so"
+        source, lib = _generated(functions, tmp)
         if not lib.exists():
             _build_logged(source, lib, cc)
         try:
-            return [ca.external(fn.name(), str(lib)) for fn in functions]  # adj1_* is found by name
+            return _load(functions, lib)
         except RuntimeError:  # a corrupt or foreign library: build it again, once
             lib.unlink(missing_ok=True)
             _build_logged(source, lib, cc)
         try:
-            return [ca.external(fn.name(), str(lib)) for fn in functions]
+            return _load(functions, lib)
         except RuntimeError as err:
             raise OSError(f"the compiled library {lib} does not load: {err}") from None
+
+
+STALE_BUILD_S = 600.0
+"""A background build whose lock is older than this (s) is taken to have died."""
+
+
+def compiled_or_building(functions: list[ca.Function]) -> tuple[list[ca.Function] | None, Path]:
+    """The compiled functions if their library is in the cache; otherwise ``None`` and a
+    compiler started in the background, detached from this process, so that nobody waits
+    for it: the caller solves with pure CasADi meanwhile and builds its solver
+    again once the library exists. The library's path is returned either way.
+
+    The background build writes through a temporary file and an atomic rename, and a lock
+    file keeps concurrent callers (a study's workers) from starting a second compiler.
+    Without a POSIX shell the build runs in the foreground, as :func:`compiled`.
+    """
+    cc = os.environ.get("CC", "gcc")
+    with tempfile.TemporaryDirectory() as tmp:
+        source, lib = _generated(functions, tmp)
+        if lib.exists():
+            try:
+                return _load(functions, lib), lib
+            except RuntimeError:  # a corrupt or foreign library: build it again
+                lib.unlink(missing_ok=True)
+        sh = shutil.which("sh")
+        if sh is None:
+            return compiled(functions), lib
+        lock = lib.with_name(f".{lib.stem}.building")
+        try:
+            if time.time() - lock.stat().st_mtime < STALE_BUILD_S:
+                return None, lib  # another process is building it
+            lock.unlink(missing_ok=True)
+        except FileNotFoundError:
+            pass
+        try:
+            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        except FileExistsError:
+            return None, lib
+        os.close(fd)
+        src = lib.with_name(f".{lib.stem}.c")
+        shutil.copyfile(source, src)
+    part = lib.with_name(f".{lib.stem}.{os.getpid()}.part")
+    script = f'"$0" {" ".join(_FLAGS)} "$1" -o "$2" -lm && mv -f "$2" "$3"; rm -f "$1" "$2" "$4"'
+    LOG.info(
+        "compiling the explicit solver for this robot structure in the background (once per machine, "
+        "a few seconds); pure CasADi until it is ready, into %s",
+        lib,
+    )
+    subprocess.Popen(
+        [sh, "-c", script, cc, str(src), str(part), str(lib), str(lock)],
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,  # it outlives this process and its Ctrl-C
+    )
+    return None, lib

@@ -33,6 +33,7 @@ import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
@@ -43,7 +44,7 @@ from casadical.constraints import Structure, constrained_twists, constraint_func
 from casadical.errors import CalibrationError
 from casadical.jacobian import COMPONENTS, target_columns
 from casadical.lie import transform_from_twist
-from casadical.methods.compiled import compiled, compiler_available
+from casadical.methods.compiled import compiled, compiled_or_building, compiler_available
 from casadical.model import Relation, Robot
 from casadical.problem import Problem, row_targets
 from casadical.result import Solution
@@ -60,7 +61,11 @@ class ExplicitOptions:
     tolerance : float
         IPOPT's ``tol`` (on the scaled KKT conditions; the cost is O(number of residuals)).
     compile : bool or None
-        Compile the solver's functions with the C compiler; ``None``: when one is found.
+        Compile the solver's functions with the C compiler and wait for it (True), never
+        (False), or, by default (None), when a compiler is found and without waiting: a
+        structure not yet in the cache is compiled in the background while pure CasADi
+        solves (about 5 times slower, the same answers to rounding), and the compiled
+        solver takes over from the first solve after the build has finished.
     """
 
     max_iterations: int = 200
@@ -177,9 +182,17 @@ class ExplicitSolver:
             ca.Function("pose_hess", [z, pg, d], [ca.triu(J.T @ J)]),
         ]
         compile_ = compiler_available() if options.compile is None else options.compile
+        self.pending: Path | None = None  # the library a background compile is building
         if compile_:
             try:
-                pose_fns = compiled(pose_fns)
+                if options.compile is None:
+                    built, lib = compiled_or_building(pose_fns)
+                    if built is None:
+                        self.pending, compile_ = lib, False
+                    else:
+                        pose_fns = built
+                else:
+                    pose_fns = compiled(pose_fns)
             except (OSError, subprocess.CalledProcessError) as err:  # a broken compiler: stay correct, run slower
                 warnings.warn(f"explicit method: compiling failed ({err}); using pure CasADi", stacklevel=2)
                 compile_ = False
@@ -408,7 +421,9 @@ def solver_for(problem: Problem, options: ExplicitOptions | None = None) -> Expl
     targets = tuple(t.frame for t in problem.nominal.targets)
     key = (structure, problem.data.n_poses, problem.ratios, couplings, opts, targets)
     with _LOCK:
-        if key not in _CACHE:
+        cached = _CACHE.get(key)
+        if cached is None or (cached.pending is not None and cached.pending.exists()):
+            # built now, or rebuilt on the library a background compile has just finished
             _CACHE[key] = ExplicitSolver(structure, problem.data.n_poses, problem.ratios, couplings, opts, targets)
         return _CACHE[key]
 
