@@ -187,6 +187,81 @@ def scaling(sizes: tuple[int, ...] = (100, 1000, 10_000, 100_000)) -> dict[str, 
     return out
 
 
+_COLD_CHILD = """
+import json, logging, sys, time, warnings
+t0 = time.perf_counter()
+import numpy as np
+warnings.simplefilter("ignore")
+from casadical import NoiseModel, load_robot, sample_configurations, simulate
+from casadical.calibration import calibrate
+from casadical.methods.explicit import ExplicitOptions, _CACHE
+t_import = time.perf_counter() - t0
+root, wait = sys.argv[1], sys.argv[2] == "wait"
+nominal = load_robot(root + "/problems/robot6_nominal.toml")
+actual = load_robot(root + "/problems/robot6_strict.toml")
+rng = np.random.default_rng(0)
+data = simulate(actual, sample_configurations(actual, 100, rng), NoiseModel(), rng)
+opts = ExplicitOptions(compile=True) if wait else None
+t0 = time.perf_counter()
+calibrate(nominal, data, "explicit", options=opts)
+first = time.perf_counter() - t0
+# until the background build has landed (at most two minutes), then one more call
+t0 = time.perf_counter()
+while not all(s.compiled for s in _CACHE.values()) and time.perf_counter() - t0 < 120:
+    time.sleep(0.25)
+    calibrate(nominal, data, "explicit", options=opts)
+ready = time.perf_counter() - t0
+t0 = time.perf_counter()
+calibrate(nominal, data, "explicit", options=opts)
+print(json.dumps({"import_s": t_import, "first_s": first, "compiled_after_s": ready,
+                  "next_s": time.perf_counter() - t0}))
+"""
+
+
+def cold_start() -> dict[str, dict[str, float]]:
+    """The first explicit ``calibrate`` of the 6-DoF robot in a fresh process with an empty
+    solver cache (wall time), by default (the compiler in the background) and waiting for
+    the compiler (``compile=True``); also how long until the compiled solver took over and
+    the call after that."""
+    import os
+    import subprocess
+    import sys
+    import tempfile
+
+    out = {}
+    for mode in ("background", "wait"):
+        with tempfile.TemporaryDirectory() as cache:
+            env = dict(os.environ, CASADICAL_CACHE=cache)
+            res = subprocess.run(
+                [sys.executable, "-c", _COLD_CHILD, str(ROOT), mode],
+                capture_output=True,
+                text=True,
+                check=True,
+                env=env,
+            )
+            out[mode] = json.loads(res.stdout.strip().splitlines()[-1])
+    return out
+
+
+def position_only(nominal: Any, actual: Any, reps: int, seed: int) -> dict[str, dict[str, float]]:
+    """Every method on 30 position-only poses (a tracker's single reflector) against the
+    same 30 poses with orientation: iterations and ms (the tool's orientation, which
+    positions do not see, is held by the gate)."""
+    import dataclasses
+
+    rng = np.random.default_rng(seed)
+    full = simulate(actual, sample_configurations(actual, 30, rng), NoiseModel(), rng)
+    points = dataclasses.replace(full, has_orientation=np.zeros(full.n_poses, bool))
+    out: dict[str, dict[str, float]] = {}
+    for label, data in (("full", full), ("position_only", points)):
+        fns = {name: (lambda name=name, data=data: calibrate(nominal, data, name)) for name in REGISTRY}
+        for name, (ms, res) in _interleaved_ms(fns, reps).items():
+            out.setdefault(name, {})[f"{label}_ms"] = ms
+            out[name][f"{label}_iterations"] = res.iterations
+            out[name][f"{label}_verdict"] = res.verdict
+    return out
+
+
 def design_timing(nominal: Any, reps: int) -> dict[str, Any]:
     """Pose design from 10 000 candidates: building the information blocks, and choosing
     K = 30 and K = 100 poses by D-optimality (greedy and exchange), median of ``reps``."""
@@ -248,6 +323,8 @@ def main() -> None:
         ratios["scipy_trust_constr_gn_over_explicit"] = report["scipy_trust_constr_gn_ms"] / report["explicit_ms"]
     report["ratios"] = ratios
     report["design"] = design_timing(nominal, max(1, args.reps // 10))
+    report["position_only"] = position_only(nominal, actual, args.reps, args.seed)
+    report["cold_start"] = cold_start()
     if args.scaling:
         report["scaling"] = scaling()
     if args.json:
@@ -267,6 +344,20 @@ def main() -> None:
         for method, rows in report["scaling"].items():
             cells = ", ".join(f"{r['poses']}: {r['ms']:.0f} ms {r['peak_mb']:.0f} MB" for r in rows)
             print(f"  {method:<12} {cells}")
+    print("30 poses, whole calibrate call: full poses against positions only (ms, iterations, verdict)")
+    for name, v in report["position_only"].items():
+        print(
+            f"  {name:<12} full {v['full_ms']:7.2f} ms {v['full_iterations']:3d} it {v['full_verdict']:<8}"
+            f"  position-only {v['position_only_ms']:7.2f} ms {v['position_only_iterations']:3d} it "
+            f"{v['position_only_verdict']}"
+        )
+    cs = report["cold_start"]
+    print(
+        f"cold start, first explicit calibrate with an empty cache: {cs['background']['first_s']:.2f} s "
+        f"(compiled solver in use {cs['background']['compiled_after_s']:.1f} s later, then "
+        f"{1000 * cs['background']['next_s']:.0f} ms); waiting for the compiler: {cs['wait']['first_s']:.2f} s; "
+        f"import {cs['background']['import_s']:.2f} s"
+    )
     d = report["design"]
     print(
         f"pose design from {d['candidates']} candidates: information {d['space_ms']:.0f} ms; D-optimal "
