@@ -27,7 +27,24 @@ def pose_errors(actual: Robot, model: Robot, motor: NDArray[np.float64]) -> NDAr
     -------
     ndarray, shape (N,), mm
     """
-    ga = actual.forward_kinematics(motor)
+    return tool_point_errors(actual.forward_kinematics(motor), model, motor)
+
+
+def tool_point_errors(reference: NDArray[np.float64], model: Robot, motor: NDArray[np.float64]) -> NDArray[np.float64]:
+    """:func:`pose_errors` against reference tool poses computed once (a study verifies
+    every method's model against the same actual poses).
+
+    Parameters
+    ----------
+    reference : ndarray, shape (N, 4, 4)
+        The actual robot's tool poses at ``motor``.
+    motor : ndarray, shape (N, n)
+
+    Returns
+    -------
+    ndarray, shape (N,), mm
+    """
+    ga = reference
     gm = model.forward_kinematics(motor)
     pa = ga[:, None, :3, :3] @ TOOL_POINTS_MM[None, :, :, None]
     pm = gm[:, None, :3, :3] @ TOOL_POINTS_MM[None, :, :, None]

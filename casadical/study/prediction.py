@@ -22,7 +22,7 @@ from casadical.calibration import calibrate
 from casadical.fitstats import SetFit, free_jacobian
 from casadical.jacobian import apply_step, free_basis
 from casadical.measurements import simulate
-from casadical.metrics import pose_errors
+from casadical.metrics import tool_point_errors
 from casadical.modelset import model_set_basis
 from casadical.problem import Problem
 from casadical.study.config import StudyConfig
@@ -70,10 +70,11 @@ def predict(config: StudyConfig, samples: int = 400, trials: int = 4, seed: int 
                     cov = SetFit.of(np.linalg.qr(free_jacobian(center, problem)[1])[1], T).covariance()
                     w, V = np.linalg.eigh(cov)
                     L = V * np.sqrt(np.clip(w, 0, None))
+                    truth = actual.forward_kinematics(verify)  # once, not per sample
                     for _ in range(samples // trials):
                         delta = L @ rng.standard_normal(L.shape[1])
-                        errs.append(float(pose_errors(actual, apply_step(center, basis, delta), verify).max()))
-                    biases.append(float(pose_errors(actual, center, verify).max()))
+                        errs.append(float(tool_point_errors(truth, apply_step(center, basis, delta), verify).max()))
+                    biases.append(float(tool_point_errors(truth, center, verify).max()))
                 cache[kind] = {
                     "max_mm": errs,
                     "median_max_mm": float(np.median(errs)),

@@ -13,7 +13,7 @@ import numpy as np
 from casadical.calibration import calibrate
 from casadical.errors import CalibrationError
 from casadical.measurements import sample_configurations, simulate
-from casadical.metrics import pose_errors
+from casadical.metrics import tool_point_errors
 from casadical.model import Robot
 from casadical.problem import Problem, cost
 from casadical.study.config import StudyConfig
@@ -115,15 +115,17 @@ def run_trial(config: StudyConfig, trial: int) -> list[Row]:
     rows = []
     for k, (label, actual) in enumerate(actuals.items()):
         data, verify = trial_data(config, trial, k, actual, nominal)
-        e = pose_errors(actual, nominal, verify)
+        truth = actual.forward_kinematics(verify)  # once per verification set
+        e = tool_point_errors(truth, nominal, verify)
         c = cost(nominal, Problem(nominal, data, config.noise))
         rows.append(Row(trial, label, "nominal", float(e.max()), float(e.mean()), True, 0, c, 0.0, "-"))
         for pose_set in config.pose_sets or ("",):
-            rows += _method_rows(config, trial, k, label, actual, nominal, data, verify, pose_set)
+            rows += _method_rows(config, trial, k, label, actual, nominal, data, (verify, truth), pose_set)
     return rows
 
 
 def _method_rows(config, trial, k, label, actual, nominal, data, verify, pose_set: str) -> list[Row]:  # noqa: PLR0913
+    # verify: the verification configurations and the actual robot's poses at them
     rows = []
     reference = None
     # the free fit first: the other methods' relation tests are made against it
@@ -149,7 +151,7 @@ def _method_rows(config, trial, k, label, actual, nominal, data, verify, pose_se
         except CalibrationError as err:
             raise CalibrationError(f"study {config.name}: method {method} on {label}: {err}") from None
         dt = time.perf_counter() - t0
-        e = pose_errors(actual, res.robot, verify)
+        e = tool_point_errors(verify[1], res.robot, verify[0])
         rows.append(
             Row(
                 trial,
