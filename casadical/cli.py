@@ -328,6 +328,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--trials", type=_whole(1, 10**7), help="number of trials (default: the study's)")
     s.add_argument("--workers", type=_whole(1, 1024), help="local worker processes (default: all cores)")
     s.add_argument("--scheduler", metavar="ADDRESS", help="a running Dask distributed scheduler")
+    s.add_argument(
+        "--scheduler-timeout", type=_positive, metavar="S", help="seconds the scheduler may take to answer (default 10)"
+    )
     s.add_argument("--output", metavar="DIR", help="output folder (default: study-out/NAME)")
     s.add_argument("--resume", action="store_true", help="finish an interrupted study in --output")
     s.add_argument("--no-prediction", action="store_true", help="skip the Cramer-Rao prediction")

@@ -395,7 +395,13 @@ def cmd_study(args: argparse.Namespace) -> int:
 
     try:
         rows = run_study(
-            config, output, workers=args.workers, scheduler=args.scheduler, resume=args.resume, progress=progress
+            config,
+            output,
+            workers=args.workers,
+            scheduler=args.scheduler,
+            resume=args.resume,
+            progress=progress,
+            scheduler_timeout=args.scheduler_timeout,
         )
     except KeyboardInterrupt:
         print(

@@ -44,7 +44,7 @@ from casadical.identifiability import observability_indices
 from casadical.jacobian import apply_step, free_basis
 from casadical.lie import so3_hat
 from casadical.measurements import NoiseModel, sample_configurations, simulate
-from casadical.metrics import TOOL_POINTS_MM, pose_errors
+from casadical.metrics import TOOL_POINTS_MM, tool_point_errors
 from casadical.model import Robot
 from casadical.modelset import model_set_basis
 from casadical.problem import Problem
@@ -320,8 +320,9 @@ def predicted_metric(
     robot = space.robot
     basis = free_basis(robot, space.problem)
     rng = np.random.default_rng(seed)
+    truth = robot.forward_kinematics(verify)  # once, not per sample
     errs = [
-        float(pose_errors(robot, apply_step(robot, basis, L @ rng.standard_normal(L.shape[1])), verify).max())
+        float(tool_point_errors(truth, apply_step(robot, basis, L @ rng.standard_normal(L.shape[1])), verify).max())
         for _ in range(samples)
     ]
     return {"median_mm": float(np.median(errs)), "p90_mm": float(np.percentile(errs, 90))}

@@ -295,12 +295,13 @@ def apply_step(robot: Robot, basis: StepBasis, delta: NDArray[np.float64]) -> Ro
         tw[i + 1 :] = tw[i + 1 :] @ adjoint_from_transform(g).T
         tool = g @ tool
     pitches = np.array([j.pitch for j in robot.joints]) + basis.pitch @ delta
-    for i, j in enumerate(robot.joints):  # remove rounding drift of the per-joint invariants
-        if j.rotational:
-            tw[i, 3:] /= np.linalg.norm(tw[i, 3:])
-            tw[i, :3] += (pitches[i] - tw[i, :3] @ tw[i, 3:]) * tw[i, 3:]  # a pitch step lands here too
-        else:
-            tw[i, :3] /= np.linalg.norm(tw[i, :3])
+    # remove rounding drift of the per-joint invariants: unit direction, and for rotational
+    # joints omega . v = pitch (where a pitch step lands too)
+    rot = np.array([j.rotational for j in robot.joints])
+    w, v = tw[:, 3:], tw[:, :3]
+    w /= np.where(rot, np.sqrt(np.einsum("ij,ij->i", w, w)), 1.0)[:, None]
+    v += np.where(rot, pitches - np.einsum("ij,ij->i", v, w), 0.0)[:, None] * w
+    v /= np.where(rot, 1.0, np.sqrt(np.einsum("ij,ij->i", v, v)))[:, None]
     out = robot.with_twists(tw, pitches).replace(tool=tool, transmission=C)
     if robot.targets:
         eps = basis.target @ delta  # (t, 6)

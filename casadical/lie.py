@@ -128,15 +128,33 @@ def transform_from_twist(xi: ArrayLike) -> FloatArray:
     return out
 
 
-def joint_exponentials(twists: ArrayLike, q: ArrayLike) -> FloatArray:
+def joint_exponential_constants(twists: ArrayLike) -> tuple[FloatArray, ...]:
+    """The per-joint constants of :func:`joint_exponentials` (a robot computes them once):
+    ``U`` and ``U^2`` flattened (n, 9), ``U (u x v')``, ``U^2 (u x v')`` and the
+    translation rate along the axis (n, 3), and the angle rate ``|omega|`` (0 for
+    prismatic joints), (n,)."""
+    xi = np.asarray(twists, dtype=float)
+    w, v = xi[:, 3:], xi[:, :3]
+    norm = np.sqrt(np.einsum("ij,ij->i", w, w))
+    rot = norm > 0
+    scale = np.where(rot, norm, 1.0)[:, None]
+    u, vu = w / scale, v / scale
+    U = so3_hat(u)
+    a1 = cross(u, cross(u, vu))  # U (u x v')
+    along = u * (np.einsum("ij,ij->i", u, vu) * norm)[:, None] + np.where(rot, 0.0, 1.0)[:, None] * v
+    return U.reshape(-1, 9), (U @ U).reshape(-1, 9), a1, cross(u, a1), along, np.where(rot, norm, 0.0)
+
+
+def joint_exponentials(twists: ArrayLike, q: ArrayLike, constants: tuple[FloatArray, ...] | None = None) -> FloatArray:
     """``exp(xi_i q_i)`` for fixed joint twists and a batch of joint values.
 
     The axis-angle form of the exponential: with ``u = omega / |omega|`` and angle
     ``t = |omega| q``, ``R = I + sin t U + (1 - cos t) U^2`` and
     ``p = (I - R)(u x v') + u (u . v') t`` where ``v' = v / |omega|``; a twist with
     ``omega = 0`` (prismatic) gives ``R = I``, ``p = v q``. No series and no square root
-    per pose: sines and cosines of the joint angles and per-joint constants, about twice as
-    fast as :func:`transform_from_twist` of ``q xi``, to which it is equal to rounding.
+    per pose: sines and cosines of the joint angles and per-joint constants
+    (:func:`joint_exponential_constants`, passed when known), equal to
+    :func:`transform_from_twist` of ``q xi`` to rounding.
 
     Parameters
     ----------
@@ -147,26 +165,30 @@ def joint_exponentials(twists: ArrayLike, q: ArrayLike) -> FloatArray:
     -------
     ndarray, shape (..., n, 4, 4)
     """
-    xi = np.asarray(twists, dtype=float)
+    Uf, U2f, a1, a2, along, rate = joint_exponential_constants(twists) if constants is None else constants
     qq = np.asarray(q, dtype=float)
-    w, v = xi[:, 3:], xi[:, :3]
-    norm = np.sqrt(np.einsum("ij,ij->i", w, w))
-    rot = norm > 0
-    scale = np.where(rot, norm, 1.0)[:, None]
-    u, vu = w / scale, v / scale
-    U = so3_hat(u)
-    U2 = U @ U
-    uxv = cross(u, vu)
-    a1 = cross(u, uxv)  # U (u x v')
-    a2 = cross(u, a1)  # U^2 (u x v')
-    along = u * np.einsum("ij,ij->i", u, vu)[:, None] * norm[:, None] + np.where(rot, 0.0, 1.0)[:, None] * v
-    t = qq * np.where(rot, norm, 0.0)
-    sn, cs = np.sin(t)[..., None], (1.0 - np.cos(t))[..., None]
-    out = np.zeros(qq.shape + (4, 4))
-    out[..., :3, :3] = np.eye(3) + sn[..., None] * U + cs[..., None] * U2
-    out[..., :3, 3] = along * qq[..., None] - sn * a1 - cs * a2
-    out[..., 3, 3] = 1.0
-    return out
+    n = rate.shape[0]
+    # joints first and the batch last, so that numpy's inner loops run over the batch,
+    # not over 3 or 9 entries; transposed back (a view) at the end
+    qt = qq.reshape(-1, n).T  # (n, M)
+    t = qt * rate[:, None]
+    sn = np.sin(t)[:, None, :]
+    cs = 1.0 - np.cos(t)[:, None, :]
+    out = np.empty((n, 4, 4, qt.shape[1]))
+    R = Uf[:, :, None] * sn
+    R += U2f[:, :, None] * cs
+    R += _I9[None, :, None]
+    out[:, :3, :3] = R.reshape(n, 3, 3, -1)
+    p = along[:, :, None] * qt[:, None, :]
+    p -= a1[:, :, None] * sn
+    p -= a2[:, :, None] * cs
+    out[:, :3, 3] = p
+    out[:, 3, :3] = 0.0
+    out[:, 3, 3] = 1.0
+    return np.ascontiguousarray(out.transpose(3, 0, 1, 2)).reshape(qq.shape + (4, 4))
+
+
+_I9 = np.eye(3).reshape(9)
 
 
 def rotvec_from_rotation(R: ArrayLike) -> FloatArray:

@@ -178,8 +178,9 @@ def test_a_dead_scheduler_is_a_one_line_error(tmp_path) -> None:
     study = tmp_path / "s.toml"
     study.write_text(_mini_study(2))
     t0 = time.perf_counter()
-    r = run_cli("study", study, "--output", tmp_path / "out", "--scheduler", f"tcp://127.0.0.1:{port}")
-    _one_line_error(r, "no Dask scheduler answered")
+    address = f"tcp://127.0.0.1:{port}"
+    r = run_cli("study", study, "--output", tmp_path / "out", "--scheduler", address, "--scheduler-timeout", "1")
+    _one_line_error(r, "no Dask scheduler answered within 1 s")
     assert time.perf_counter() - t0 < 60
 
 

@@ -67,6 +67,7 @@ def run_study(
     scheduler: str | None = None,
     resume: bool = False,
     progress: Callable[[int, int], Progress] | None = None,
+    scheduler_timeout: float | None = None,
 ) -> list[Row]:
     """Run (or finish) a study and return all its rows, sorted by trial, model, method.
 
@@ -80,12 +81,14 @@ def run_study(
         Continue the study in ``output``, running only the trials it is missing.
     progress : callable, optional
         ``progress(total, done) -> Progress`` for a progress display.
+    scheduler_timeout : float, optional
+        Seconds the scheduler may take to answer (default :data:`SCHEDULER_TIMEOUT_S`).
     """
     out = Path(output)
     with locked(out) as notes:
         for note in notes:
             warnings.warn(f"{out}: {note}", stacklevel=2)
-        return _run_locked(config, out, workers, scheduler, resume, progress)
+        return _run_locked(config, out, workers, scheduler, resume, progress, scheduler_timeout or SCHEDULER_TIMEOUT_S)
 
 
 def _run_locked(
@@ -95,8 +98,9 @@ def _run_locked(
     scheduler: str | None,
     resume: bool,
     progress: Callable[[int, int], Progress] | None,
+    timeout: float,
 ) -> list[Row]:
-    client = _dask_client(scheduler) if scheduler else None
+    client = _dask_client(scheduler, timeout) if scheduler else None
     rows = prepare_output(config, out, resume)
     done = {r.trial for r in rows}
     todo = [t for t in range(config.trials) if t not in done]
@@ -179,7 +183,7 @@ def _run_pool(config: StudyConfig, todo: list[int], n: int, record: Callable[[li
         pool.join()
 
 
-def _dask_client(address: str):
+def _dask_client(address: str, timeout: float):
     """A client of the scheduler at ``address``, before any work starts (a dead address
     is an error at once, not after the first trial)."""
     try:
@@ -187,10 +191,11 @@ def _dask_client(address: str):
     except ImportError:
         raise CalibrationError("--scheduler needs Dask: pip install 'casadical[dask]'") from None
     try:
-        return Client(address, timeout=SCHEDULER_TIMEOUT_S)
+        return Client(address, timeout=timeout)
     except (OSError, TimeoutError, ValueError) as e:
         raise CalibrationError(
-            f"--scheduler {address}: no Dask scheduler answered within {SCHEDULER_TIMEOUT_S:g} s ({e})"
+            f"--scheduler {address}: no Dask scheduler answered within {timeout:g} s ({e}); "
+            "a slow cluster may need --scheduler-timeout"
         ) from None
 
 
