@@ -37,14 +37,15 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from casadical.accuracy import sampled_max_errors
 from casadical.errors import CalibrationError
 from casadical.fitstats import free_jacobian
 from casadical.gate import gate
 from casadical.identifiability import observability_indices
-from casadical.jacobian import apply_step, free_basis
+from casadical.jacobian import free_basis
 from casadical.lie import so3_hat
 from casadical.measurements import NoiseModel, sample_configurations, simulate
-from casadical.metrics import TOOL_POINTS_MM, tool_point_errors
+from casadical.metrics import TOOL_POINTS_MM
 from casadical.model import Robot
 from casadical.modelset import model_set_basis
 from casadical.problem import Problem
@@ -311,7 +312,8 @@ def predicted_metric(
 ) -> dict[str, float]:
     """Median and 90th percentile of the paper's error metric (the max over ``verify``
     of the tool points' displacement) predicted by the Cramer-Rao bound of the set: errors
-    drawn from its covariance around the robot itself."""
+    drawn from its covariance around the robot itself, the metric to first order
+    (:func:`~casadical.accuracy.sampled_max_errors`)."""
     M = information(space, index)
     sigma = np.linalg.pinv(M)  # whitened coordinates, stated noise already in the rows
     cov = space.T @ space.whiten @ sigma @ space.whiten.T @ space.T.T
@@ -319,12 +321,8 @@ def predicted_metric(
     L = V * np.sqrt(np.clip(w, 0, None))
     robot = space.robot
     basis = free_basis(robot, space.problem)
-    rng = np.random.default_rng(seed)
-    truth = robot.forward_kinematics(verify)  # once, not per sample
-    errs = [
-        float(tool_point_errors(truth, apply_step(robot, basis, L @ rng.standard_normal(L.shape[1])), verify).max())
-        for _ in range(samples)
-    ]
+    draws = np.random.default_rng(seed).standard_normal((samples, L.shape[1])).T  # the draws one by one
+    errs = sampled_max_errors(robot, verify, basis, L, draws)
     return {"median_mm": float(np.median(errs)), "p90_mm": float(np.percentile(errs, 90))}
 
 

@@ -338,13 +338,11 @@ def weighted_jacobian(
     return r, J
 
 
-def _weighted_block(
-    robot: Robot, data: Measurements, noise: NoiseModel, weights: NDArray[np.float64] | None, basis: StepBasis
-) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    P, poses = cumulative_adjoints(robot, data.motor)
-    r, phi = weighted_residuals(robot, data, noise, poses)
-    if data.uses_targets:
-        poses = row_poses(robot, data, poses)  # the measured points' frames
+def twist_jacobian(
+    robot: Robot, motor: NDArray[np.float64], P: NDArray[np.float64], basis: StepBasis
+) -> NDArray[np.float64]:
+    """The spatial error twist of the tool frame per unit ``delta``, (N, 6, k), from the
+    cumulative Adjoints ``P`` of :func:`cumulative_adjoints` (targets not included)."""
     eta = basis.adjoint_errors()  # (n, 6, k)
     # sum_i (P_{i-1} - P_i) eta_i + P_n eta_tool = sum_k P_k c_k with c_0 = eta_1,
     # c_k = eta_{k+1} - eta_k, c_n = eta_tool - eta_n: n + 1 products and no (n, N, 6, k)
@@ -354,21 +352,33 @@ def _weighted_block(
     c[0] = eta[0]
     c[1:n] = eta[1:] - eta[:-1]
     c[n] = basis.tool - eta[n - 1]
-    J = np.broadcast_to(c[0], (data.n_poses, 6, basis.k)).copy()  # P_0 is the identity
-    for k in range(1, n + 1):
-        J += P[k] @ c[k]
+    # P_1 .. P_n side by side, (6N, 6n): the sum is one matrix product (P_0 is the identity)
+    N = motor.shape[0]
+    J = (P[1:].transpose(1, 2, 0, 3).reshape(6 * N, 6 * n) @ c[1:].reshape(6 * n, basis.k)).reshape(N, 6, basis.k)
+    J += c[0]
     if basis.ratio.any() or basis.coupling.any() or basis.offset.any():
-        q_rate = data.motor[:, :, None] * basis.ratio[None] + basis.offset[None]  # dq_i / d delta
+        q_rate = motor[:, :, None] * basis.ratio[None] + basis.offset[None]  # dq_i / d delta
         for (i, j), row in zip(robot.couplings, basis.coupling):
-            q_rate[:, i] += data.motor[:, j, None] * row
+            q_rate[:, i] += motor[:, j, None] * row
         l = (P[:-1] @ robot.twists[:, None, :, None])[..., 0]  # (n, N, 6): P_{i-1} xi_i
         J += np.einsum("ina,nik->nak", l, q_rate)
     if basis.pitch.any():
         # a pitch step adds (w dh, 0) to the twist, which commutes with it: P_{i-1} (w, 0) q_i
-        q = robot.joint_values(data.motor)
+        q = robot.joint_values(motor)
         w0 = np.concatenate([robot.twists[:, 3:], np.zeros((robot.n, 3))], 1)
         lp = (P[:-1] @ w0[:, None, :, None])[..., 0]  # (n, N, 6)
         J += np.einsum("nia,in,nk->iak", lp, q, basis.pitch)
+    return J
+
+
+def _weighted_block(
+    robot: Robot, data: Measurements, noise: NoiseModel, weights: NDArray[np.float64] | None, basis: StepBasis
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    P, poses = cumulative_adjoints(robot, data.motor)
+    r, phi = weighted_residuals(robot, data, noise, poses)
+    if data.uses_targets:
+        poses = row_poses(robot, data, poses)  # the measured points' frames
+    J = twist_jacobian(robot, data.motor, P, basis)
     if basis.target.size and basis.target.any():
         # a target's right update moves its frame by the spatial twist Ad(g X) eps
         idx = row_targets(robot, data)

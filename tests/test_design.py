@@ -111,6 +111,40 @@ def test_the_predicted_error_matches_a_monte_carlo_run():
     assert 0.8 < ratio < 1.25, ratio
 
 
+def test_first_order_metric_draws_equal_the_exact_metric_of_each_moved_model():
+    """sampled_max_errors against apply_step + forward kinematics per draw: a SCARA with
+    ratios, couplings and a prismatic joint, and the 6-DoF robot 3 m away and turned
+    (non-identity base), with a bias against a different actual robot."""
+    from casadical.accuracy import sampled_max_errors
+    from casadical.fitstats import free_jacobian
+    from casadical.jacobian import apply_step, free_basis
+    from casadical.lie import transform_from_twist
+    from casadical.metrics import tool_point_errors
+    from casadical.problem import Problem
+
+    rng = np.random.default_rng(3)
+    cases = [
+        (load_problem("scara_nominal"), load_problem("scara_strict"), {"ratios": True, "couplings": True}),
+        (load_problem("robot6_nominal"), load_problem("robot6_relax"), {}),
+    ]
+    base = transform_from_twist(np.array([3000.0, -500, 800, 0.3, -2.0, 1.0]))
+    cases.append((cases[1][0].replace(base=base), cases[1][1].replace(base=base), {}))
+    for robot, actual, kw in cases:
+        verify = sample_configurations(robot, 40, rng)
+        problem = Problem(robot, simulate(robot, verify), **kw)
+        basis = free_basis(robot, problem)
+        # the covariance 30 poses at the default noise give, three times over
+        J = free_jacobian(robot, Problem(robot, simulate(robot, sample_configurations(robot, 30, rng)), **kw))[1]
+        w, V = np.linalg.eigh(np.linalg.pinv(J.T @ J))
+        L = 3 * V * np.sqrt(np.clip(w, 0, None))
+        draws = rng.standard_normal((basis.k, 25))
+        for reference in (None, actual.forward_kinematics(verify)):
+            got = sampled_max_errors(robot, verify, basis, L, draws, reference)
+            truth = robot.forward_kinematics(verify) if reference is None else reference
+            want = [tool_point_errors(truth, apply_step(robot, basis, L @ z), verify).max() for z in draws.T]
+            assert np.allclose(got, want, rtol=2e-3, atol=1e-9), (robot.name, np.max(np.abs(got / want - 1)))
+
+
 def test_margin_keeps_clear_of_the_limits():
     robot = load_problem("robot6_nominal")
     q = candidates(robot, 500, np.random.default_rng(7), margin=0.1)

@@ -6,7 +6,8 @@ estimate is, to first order, the best model of that set for noise-free data (the
 robot when it is in the set; otherwise a biased one) plus a Gaussian error with the
 covariance ``(J^T J)^+`` of the weighted Jacobian there (the bound for an unbiased
 estimator on that set). Sampling that error and computing the paper's metric for each
-sample predicts the distribution of the per-trial max error. The projection method is no
+sample (to first order, :mod:`casadical.accuracy`: all samples in one product) predicts
+the distribution of the per-trial max error. The projection method is no
 maximum-likelihood estimator on any set, so it has no prediction. The prediction pools the
 poses of the first few trials (the bias of a model set that misses the actual robot
 depends on the poses).
@@ -18,9 +19,10 @@ from typing import Any
 
 import numpy as np
 
+from casadical.accuracy import sampled_max_errors
 from casadical.calibration import calibrate
 from casadical.fitstats import SetFit, free_jacobian
-from casadical.jacobian import apply_step, free_basis
+from casadical.jacobian import free_basis
 from casadical.measurements import simulate
 from casadical.metrics import tool_point_errors
 from casadical.modelset import model_set_basis
@@ -71,9 +73,8 @@ def predict(config: StudyConfig, samples: int = 400, trials: int = 4, seed: int 
                     w, V = np.linalg.eigh(cov)
                     L = V * np.sqrt(np.clip(w, 0, None))
                     truth = actual.forward_kinematics(verify)  # once, not per sample
-                    for _ in range(samples // trials):
-                        delta = L @ rng.standard_normal(L.shape[1])
-                        errs.append(float(tool_point_errors(truth, apply_step(center, basis, delta), verify).max()))
+                    draws = rng.standard_normal((samples // trials, L.shape[1])).T  # the draws one by one
+                    errs += list(sampled_max_errors(center, verify, basis, L, draws, truth))
                     biases.append(float(tool_point_errors(truth, center, verify).max()))
                 cache[kind] = {
                     "max_mm": errs,
