@@ -80,14 +80,16 @@ def wald(free_robot: Robot, cov: NDArray[np.float64], rel) -> tuple[float, int] 
     maps = joint_maps(free_robot)[0]
     G = np.zeros((h0.size, cov.shape[0]))
     col = np.cumsum([0] + [m.shape[1] for m in maps])
-    for j in sorted(set(rel.joints)):
-        Gj = np.zeros((h0.size, 6))
-        for a in range(6):
-            e = 1e-5 * max(1.0, abs(tw0[j, a]))
-            tp, tm = tw0.copy(), tw0.copy()
-            tp[j, a] += e
-            tm[j, a] -= e
-            Gj[:, a] = (h_of(tp) - h_of(tm)) / (2 * e)
+    joints = sorted(set(rel.joints))
+    # every +-e change of every component of the relation's twists, in one batch
+    steps = 1e-5 * np.maximum(1.0, np.abs(tw0[joints]))  # (J, 6)
+    batch = np.broadcast_to(tw0, (2, len(joints), 6) + tw0.shape).copy()
+    for k, j in enumerate(joints):
+        batch[0, k, :, j, :] += np.diag(steps[k])
+        batch[1, k, :, j, :] -= np.diag(steps[k])
+    h = h_of(batch)  # (2, J, 6, rows)
+    for k, j in enumerate(joints):
+        Gj = ((h[0, k] - h[1, k]) / (2 * steps[k][:, None])).T  # (rows, 6)
         G[:, col[j] : col[j + 1]] = Gj @ maps[j]
     # rows with no first-order effect (an axis' normal offset where the axes coincide)
     # carry only differencing noise: leave them out before the rows are normalised

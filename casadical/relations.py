@@ -112,7 +112,8 @@ def relation_rows(robot: Robot, relation: Relation):
     lines' offset on those normals, intersecting 1 (the signed distance of the lines),
     concurrent ``2k`` rows of rank ``2k - 3`` (each axis' distance from the axes'
     least-squares common point, on two normals of the axis fixed at ``robot``: well posed
-    also where two of the axes are parallel, as an iiwa's axes 1 and 3 at home)."""
+    also where two of the axes are parallel, as an iiwa's axes 1 and 3 at home). The
+    function also takes a batch of twist sets, (..., n, 6), and returns (..., rows)."""
     js = relation.joints
     rot = [j.rotational for j in robot.joints]
     pitch = [j.pitch for j in robot.joints]
@@ -120,45 +121,50 @@ def relation_rows(robot: Robot, relation: Relation):
     u = np.array(normals_of(first / np.linalg.norm(first)))  # (2, 3), fixed
     normals = {j: np.array(normals_of(_unit(robot.joints[j].direction))) for j in js}
 
+    # every helper takes twists of shape (..., n, 6): the Wald test differences them in one batch
     def direction(tw: NDArray[np.float64], j: int) -> NDArray[np.float64]:
-        d = tw[j, 3:] if rot[j] else tw[j, :3]
-        return d / np.linalg.norm(d)
+        d = tw[..., j, 3:] if rot[j] else tw[..., j, :3]
+        return d / np.linalg.norm(d, axis=-1, keepdims=True)
 
     def point(tw: NDArray[np.float64], j: int) -> NDArray[np.float64]:
-        w = tw[j, 3:]
-        return cross(w, tw[j, :3] - pitch[j] * w) / np.dot(w, w)
+        w = tw[..., j, 3:]
+        return cross(w, tw[..., j, :3] - pitch[j] * w) / np.sum(w * w, -1, keepdims=True)
 
-    def meet(tw: NDArray[np.float64], a: int, b: int) -> float:
+    def dot(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
+        return np.sum(a * b, -1, keepdims=True)
+
+    def meet(tw: NDArray[np.float64], a: int, b: int) -> NDArray[np.float64]:
         n = cross(direction(tw, a), direction(tw, b))
-        return float(np.dot(point(tw, b) - point(tw, a), n) / np.linalg.norm(n))
+        return dot(point(tw, b) - point(tw, a), n) / np.linalg.norm(n, axis=-1, keepdims=True)
 
     def rows(tw: NDArray[np.float64]) -> NDArray[np.float64]:
-        out: list[float] = []
+        out: list[NDArray[np.float64]] = []
         if relation.kind == "perpendicular":
-            out.append(float(np.dot(direction(tw, js[0]), direction(tw, js[1]))))
+            out.append(dot(direction(tw, js[0]), direction(tw, js[1])))
         elif relation.kind in ("parallel", "coaxial"):
             d0 = direction(tw, js[0])
             for j in js[1:]:
-                out += list(u @ cross(d0, direction(tw, j)))
+                out.append(cross(d0, direction(tw, j)) @ u.T)
             if relation.kind == "coaxial":
                 r = [j for j in js if rot[j]]
                 for j in r[1:]:
-                    out += list(u @ (point(tw, j) - point(tw, r[0])))
+                    out.append((point(tw, j) - point(tw, r[0])) @ u.T)
         elif relation.kind == "intersecting":
             out.append(meet(tw, js[0], js[1]))
         elif relation.kind == "concurrent":
-            A, b = np.zeros((3, 3)), np.zeros(3)
+            A = np.zeros(tw.shape[:-2] + (3, 3))
+            b = np.zeros(tw.shape[:-2] + (3,))
             for j in js:
                 d = direction(tw, j)
-                P = np.eye(3) - np.outer(d, d)
+                P = np.eye(3) - d[..., :, None] * d[..., None, :]
                 A += P
-                b += P @ point(tw, j)
-            c = np.linalg.solve(A, b)
+                b += (P @ point(tw, j)[..., None])[..., 0]
+            c = np.linalg.solve(A, b[..., None])[..., 0]
             for j in js:
                 d = direction(tw, j)
                 r = c - point(tw, j)
-                out += list(normals[j] @ (r - np.dot(r, d) * d))
-        return np.array(out)
+                out.append((r - dot(r, d) * d) @ normals[j].T)
+        return np.concatenate(out, -1)
 
     return rows
 
