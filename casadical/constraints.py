@@ -19,6 +19,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
+from casadical.arrayfn import ArrayFunction
 from casadical.errors import CalibrationError
 from casadical.lie import cross
 from casadical.model import Relation, Robot
@@ -291,8 +292,7 @@ class ConstraintSet:
 
     def row_rank(self, x: NDArray[np.float64], tol: float = 1e-9) -> tuple[int, int]:
         """(rank, number of rows) of the constraint Jacobian at ``x``."""
-        f = constraint_functions(self.structure)
-        Jh = np.array(f["Jh"](x))
+        Jh = constraint_arrays(self.structure)["Jh"](x)[0]
         if Jh.size == 0:
             return 0, 0
         sv = np.linalg.svd(Jh, compute_uv=False)
@@ -337,9 +337,16 @@ def constraint_functions(structure: Structure) -> dict[str, ca.Function]:
     }
 
 
+@lru_cache(maxsize=64)
+def constraint_arrays(structure: Structure) -> dict[str, ArrayFunction]:
+    """:func:`constraint_functions` called on numpy arrays (no DM conversions), the same
+    keys; each returns a tuple of dense arrays."""
+    return {key: ArrayFunction(fn) for key, fn in constraint_functions(structure).items()}
+
+
 def constrained_twists(structure: Structure, x: NDArray[np.float64]) -> NDArray[np.float64]:
     """Twists (n, 6) of the point ``x`` of a structure's constraint set."""
-    return constraint_functions(structure)["twists"](x).full().T
+    return constraint_arrays(structure)["twists"](x)[0].T
 
 
 def project_onto_relations(
@@ -365,19 +372,20 @@ def project_onto_relations(
     """
     structure = Structure.of(robot, relations)
     cs = constraint_set(structure)
-    f = constraint_functions(structure)["proj"]
+    fns = constraint_arrays(structure)
+    f = fns["proj"]
     target_twists = robot.twists if target is None else np.asarray(target, dtype=float)
     x = cs.x_from_twists(robot.twists)
     target = target_twists.T
 
     def evaluate(z: NDArray[np.float64]) -> tuple[NDArray[np.float64], ...]:
-        r, J, h, Jh = (v.full() for v in f(z, target))
+        r, J, h, Jh = f(z, target)
         return r.ravel(), J, h.ravel(), Jh
 
     def merit(r: NDArray[np.float64], h: NDArray[np.float64], rho: float) -> float:
         return 0.5 * float(r @ r) + rho * float(np.abs(h).sum())
 
-    lag_hess = constraint_functions(structure)["lag_hess"]
+    lag_hess = fns["lag_hess"]
     r, J, h, Jh = evaluate(x)
     rho = 1.0
     lam = np.zeros(h.size)
@@ -389,7 +397,7 @@ def project_onto_relations(
         # constraints' curvature matters
         H = J.T @ J
         if it > 0:
-            H_exact = lag_hess(x, target, lam).full()
+            H_exact = lag_hess(x, target, lam)[0]
             # only where the exact Hessian is positive definite on the constraints' tangent
             # space (else, far from the set, its step can lead astray): Gauss-Newton there
             if m:

@@ -32,7 +32,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from casadical import symbolic
-from casadical.constraints import Structure, constraint_functions, constraint_set
+from casadical.constraints import Structure, constraint_arrays, constraint_set
 from casadical.jacobian import cumulative_adjoints, free_basis, joint_error_basis, n_moving, weighted_jacobian
 from casadical.measurements import NoiseModel, simulate
 from casadical.model import Robot
@@ -299,7 +299,7 @@ def constrained_jacobian(
         [twist[..., :3, 3], np.stack([twist[..., 2, 1], twist[..., 0, 2], twist[..., 1, 0]], -1)], -1
     ).transpose(0, 2, 1)  # (N, 6, nz)
     Jh = np.zeros((0, nz))
-    Jx = np.array(constraint_functions(structure)["Jh"](x0))
+    Jx = constraint_arrays(structure)["Jh"](x0)[0]
     if Jx.size:
         Jh = np.zeros((Jx.shape[0], nz))
         Jh[:, : cs.n_x] = Jx

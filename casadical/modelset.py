@@ -21,7 +21,7 @@ from collections.abc import Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from casadical.constraints import Structure, constraint_functions, constraint_set
+from casadical.constraints import Structure, constraint_arrays, constraint_set
 from casadical.jacobian import TOOL_NAMES, StepBasis, target_columns
 from casadical.lie import (
     adjoint_of_twist,
@@ -233,12 +233,12 @@ def relation_tangent(robot: Robot, relations: Sequence[Relation], pitches: bool 
     first order, at a robot that keeps them."""
     structure = Structure.of(robot, tuple(relations), free_pitch=pitches)
     cs = constraint_set(structure)
-    f = constraint_functions(structure)
+    f = constraint_arrays(structure)
     x0 = cs.x_from_twists(robot.twists)
-    Jtw = np.array(f["Jtw"](x0))  # (6n, n_x), column-major 6 x n
+    Jtw = f["Jtw"](x0)[0]  # (6n, n_x), column-major 6 x n
     null = np.eye(cs.n_x)
     if relations or cs.n_x:
-        Jh = np.array(f["Jh"](x0))
+        Jh = f["Jh"](x0)[0]
         if Jh.size:
             _, s, Vt = np.linalg.svd(Jh)
             null = Vt[int(np.sum(s > 1e-9 * max(1.0, s[0]))) :].T

@@ -184,3 +184,26 @@ def test_se3_left_jacobian_by_finite_differences() -> None:
             - lie.twist_from_transform(lie.transform_from_twist(xi - d) @ T0inv)
         ) / (2 * h)
         assert np.allclose(fd, J[:, k], atol=1e-6)
+
+
+def test_array_functions_equal_casadi_calls() -> None:
+    """The buffer interface gives the plain call's dense results: matrix arguments in
+    column-major order, sparse outputs densified, empty outputs, from several threads."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from casadical.arrayfn import ArrayFunction
+
+    x = ca.SX.sym("x", 3)
+    M = ca.SX.sym("M", 2, 3)
+    fn = ca.Function("f", [x, M], [M @ x, ca.jacobian(ca.sin(x), x), ca.SX(0, 3), ca.vec(M.T) * x[0]])
+    af = ArrayFunction(fn)
+    calls = [(RNG.normal(size=3), RNG.normal(size=(2, 3))) for _ in range(40)]
+    with ThreadPoolExecutor(4) as pool:
+        got = list(pool.map(lambda a: af(*a), calls))
+    for (xv, Mv), out in zip(calls, got):
+        want = [np.array(v) for v in fn(xv, Mv)]
+        assert [o.shape for o in out] == [w.shape for w in want] == [(2, 1), (3, 3), (0, 3), (6, 1)]
+        for o, w in zip(out, want):
+            assert np.array_equal(o, w)
+    with pytest.raises(ValueError, match="argument 1"):
+        af(np.zeros(3), np.zeros(5))

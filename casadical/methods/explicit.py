@@ -40,7 +40,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from casadical import symbolic
-from casadical.constraints import Structure, constrained_twists, constraint_functions, constraint_set
+from casadical.constraints import Structure, constrained_twists, constraint_arrays, constraint_set
 from casadical.errors import CalibrationError
 from casadical.jacobian import COMPONENTS, target_columns
 from casadical.lie import transform_from_twist
@@ -232,7 +232,7 @@ class ExplicitSolver:
         self._lock = threading.Lock()
         self.compiled = compile_
         self._h = h_fun
-        self._jh = constraint_functions(structure)["Jh"]
+        self._jh = constraint_arrays(structure)["Jh"]
 
     # ------------------------------------------------------------------ data in, model out
 
@@ -345,7 +345,7 @@ class ExplicitSolver:
         """Jacobian of the constraint rows with respect to all of ``z``."""
         J = np.zeros((self.n_h, self.n_z))
         if self.n_h:
-            J[:, : self.cs.n_x] = np.array(self._jh(z[: self.cs.n_x]))
+            J[:, : self.cs.n_x] = self._jh(z[: self.cs.n_x])[0]
         return J
 
     def solve(self, problem: Problem) -> Solution:
