@@ -5,6 +5,7 @@ verdict."""
 from __future__ import annotations
 
 import dataclasses
+import logging
 import warnings
 from typing import Any
 
@@ -30,6 +31,10 @@ from casadical.verdict import VerdictOptions, assess, refused
 
 _START_TOLERANCE = (1e-10, 1e-8)
 """Relation errors (rad, mm) of a start below which it is not projected first."""
+
+LOG = logging.getLogger("casadical")
+LARGE_POSES = 10_000
+"""From this many poses the front end logs (INFO, ``casadical`` logger) each solve it starts."""
 
 
 def _prepare_relations(model: Robot, relations: tuple[Relation, ...], notes: list[str]) -> tuple[Robot, tuple]:
@@ -325,6 +330,8 @@ def _calibrate(
     problem = problem.replace(hold=g.hold)
 
     def run(p: Problem) -> Solution:
+        if p.data.n_poses >= LARGE_POSES:  # long work says what it is doing
+            LOG.info("solving %d poses by the %s method", p.data.n_poses, method)
         return methods[method](p) if options is None else methods[method](p, options)
 
     solution = run(problem)

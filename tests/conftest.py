@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import io
+import logging
 import subprocess
 import sys
 import warnings
+from contextlib import redirect_stderr, redirect_stdout
 from pathlib import Path
 
 import numpy as np
@@ -57,8 +60,31 @@ def random_robot(rng: np.random.Generator, types: list[str] | None = None, n: in
 
 
 def run_cli(*args: object) -> subprocess.CompletedProcess:
-    """Run ``casadical ARGS`` in a fresh interpreter, capturing its output."""
-    return subprocess.run([sys.executable, "-m", "casadical.cli", *map(str, args)], capture_output=True, text=True)
+    """Run ``casadical ARGS`` through the console script's entry point in this process,
+    capturing its stdout, its stderr and its exit status (argparse's exits included); a
+    fresh interpreter costs more than most commands (see :func:`run_cli_process`)."""
+    from casadical.cli import main
+
+    out, err = io.StringIO(), io.StringIO()
+    log = logging.getLogger("casadical")
+    handlers, level = list(log.handlers), log.level
+    log.handlers.clear()  # main() adds its stderr handler, bound to this call's stderr
+    try:
+        with redirect_stdout(out), redirect_stderr(err):
+            try:
+                code = main([str(a) for a in args])
+            except SystemExit as e:
+                code = e.code if isinstance(e.code, int) else int(e.code is not None)
+    finally:
+        log.handlers[:] = handlers
+        log.setLevel(level)
+    return subprocess.CompletedProcess(list(args), code, out.getvalue(), err.getvalue())
+
+
+def run_cli_process(*args: object, env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
+    """Run ``python -m casadical.cli ARGS`` in a fresh interpreter, capturing its output."""
+    cmd = [sys.executable, "-m", "casadical.cli", *map(str, args)]
+    return subprocess.run(cmd, capture_output=True, text=True, env=env)
 
 
 def measured(actual: Robot, n: int = 100, seed: int = 0, noise: NoiseModel | None = None) -> Measurements:

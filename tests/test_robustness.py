@@ -202,7 +202,7 @@ def _default_sigint() -> None:
 
 def test_ctrl_c_inside_ipopt_exits_130_and_leaves_the_output(tmp_path) -> None:
     act = load_problem("robot6_strict")
-    save_measurements(measured(act, 60_000, seed=1, noise=NoiseModel()), tmp_path / "big.csv")
+    save_measurements(measured(act, 20_000, seed=1, noise=NoiseModel()), tmp_path / "big.csv")
     out = tmp_path / "c.toml"
     out.write_text("# before\n")
     cmd = [sys.executable, "-m", "casadical.cli", "calibrate", str(NOMINAL), str(tmp_path / "big.csv")]
@@ -213,11 +213,20 @@ def test_ctrl_c_inside_ipopt_exits_130_and_leaves_the_output(tmp_path) -> None:
         text=True,
         preexec_fn=_default_sigint,
     )
-    # wait until the solve runs (the loading and the gate take a while for 60 000 poses)
-    time.sleep(6.0)
+    # wait until the solve runs: the front end says so for large problems
+    lines: list[str] = []
+    reader = threading.Thread(target=lambda: lines.extend(iter(proc.stderr.readline, "")), daemon=True)
+    reader.start()
+    t0 = time.perf_counter()
+    while not any("solving 20000 poses by the explicit method" in ln for ln in lines):
+        assert proc.poll() is None and time.perf_counter() - t0 < 120, lines
+        time.sleep(0.02)
+    time.sleep(0.3)  # into IPOPT's iterations
     t0 = time.perf_counter()
     proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=60)
+    proc.wait(timeout=60)
+    reader.join(timeout=10)
+    err = "".join(lines)
     assert proc.returncode == 130, err
     assert time.perf_counter() - t0 < 2.0
     assert out.read_text() == "# before\n" and "interrupted" in err

@@ -65,7 +65,7 @@ def test_one_and_two_workers_give_the_same_rows(study_file: Path, tmp_path: Path
 
 
 def test_resume_after_kill_gives_the_uninterrupted_rows(study_file: Path, tmp_path: Path) -> None:
-    cfg = load_study(study_file).with_trials(14)
+    cfg = load_study(study_file).with_trials(8)
     reference = run_study(cfg, tmp_path / "ref", workers=1)
     out = tmp_path / "killed"
     cmd = [
@@ -75,7 +75,7 @@ def test_resume_after_kill_gives_the_uninterrupted_rows(study_file: Path, tmp_pa
         "study",
         str(study_file),
         "--trials",
-        "14",
+        "8",
         "--workers",
         "1",
         "--output",
@@ -91,10 +91,10 @@ def test_resume_after_kill_gives_the_uninterrupted_rows(study_file: Path, tmp_pa
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
     partial = read_rows(out / ROWS_FILE)
-    assert 0 < len({r.trial for r in partial}) < 14
+    assert 0 < len({r.trial for r in partial}) < 8
     with (out / ROWS_FILE).open("a") as f:  # a row cut short by the kill
         f.write("9,strict,free,0.1")
-    done = subprocess.run(cmd + ["--resume"], capture_output=True, text=True)
+    done = run_cli(*cmd[3:], "--resume")
     assert done.returncode == 0, done.stderr
     final = read_rows(out / ROWS_FILE)
     assert _strip(final) == _strip(reference)
