@@ -235,8 +235,10 @@ def strict_fits():
     out: dict[str, list] = {"free": [], "explicit": [], "constrained": []}
     for seed in range(200):
         data = measured(ACT, 50, seed=1000 + seed, noise=NoiseModel())
-        for method in ("free", "explicit") + (("constrained",) if seed < 100 else ()):
-            out[method].append(calibrate(NOM, data, method))
+        out["free"].append(calibrate(NOM, data, "free"))
+        # the free fit of the same data is the relation test's reference, as in a study
+        for method in ("explicit",) + (("constrained",) if seed < 100 else ()):
+            out[method].append(calibrate(NOM, data, method, reference=out["free"][-1]))
     return out
 
 
