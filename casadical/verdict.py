@@ -122,7 +122,10 @@ def assess(
     chi2 = float(r @ r)
     # the fit test, the residuals and the outliers are the data's own: a robust loss'
     # weights are left out, and the rows it down-weights do not count in the fit test
-    chi2_fit, m, res = counted_chi2(robot, problem)
+    if problem.weights is None:  # the Jacobian's residuals are the data's own: no second evaluation
+        chi2_fit, m, res = chi2, problem.n_residuals, r.reshape(-1, 6)
+    else:
+        chi2_fit, m, res = counted_chi2(robot, problem)
     dof = m - fit.rank
     sigma_ratio = float(np.sqrt(chi2_fit / dof)) if dof > 0 else float("nan")
     fit_test = FitTest(chi2_fit, dof, float(chdtrc(dof, chi2_fit)) if dof > 0 else float("nan"), sigma_ratio)
