@@ -7,7 +7,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from scipy.stats import wilcoxon
 
 from casadical.result import VERDICTS
 from casadical.study.config import StudyConfig
@@ -79,6 +78,8 @@ def paired(rows: list[Row], model: str, a: str, b: str) -> Paired:
     if len(trials) < 2 or np.all(d == 0):
         p = 1.0
     else:
+        from scipy.stats import wilcoxon  # here: scipy.stats costs a study's workers 0.7 s of import
+
         p = float(wilcoxon(xa, xb, zero_method="zsplit").pvalue)
     med = float(np.median(d)) if d.size else math.nan
     return Paired(
