@@ -423,6 +423,7 @@ def test_a_first_explicit_solve_does_not_wait_for_the_compiler(tmp_path) -> None
            "--method", "explicit", "--output", str(tmp_path / "c.toml"), "--json"]  # fmt: skip
     first = subprocess.run(cmd, capture_output=True, text=True, env=env)
     assert first.returncode == 0 and "in the background" in first.stderr, first.stderr
+    assert "warning" not in first.stderr, first.stderr  # no child process left behind
     assert json.loads(first.stdout)["cost_final"] == pytest.approx(warm.cost_final, rel=1e-9)
     assert json.loads(first.stdout)["verdict"] == "ok"
     (build,) = (tmp_path / "cache").glob(".*.building")

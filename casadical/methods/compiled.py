@@ -155,11 +155,14 @@ def compiled_or_building(functions: list[ca.Function]) -> tuple[list[ca.Function
         "a few seconds); pure CasADi until it is ready, into %s",
         lib,
     )
-    subprocess.Popen(
-        [sh, "-c", script, cc, str(src), str(part), str(lib), str(lock)],
+    # the shell starts the build in a subshell and returns at once: the build outlives this
+    # process (and its Ctrl-C, in a session of its own), and no child is left to wait for
+    subprocess.run(
+        [sh, "-c", f"({script}) &", cc, str(src), str(part), str(lib), str(lock)],
         stdin=subprocess.DEVNULL,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
-        start_new_session=True,  # it outlives this process and its Ctrl-C
+        start_new_session=True,
+        check=False,
     )
     return None, lib
