@@ -345,8 +345,7 @@ def twist_jacobian(
     cumulative Adjoints ``P`` of :func:`cumulative_adjoints` (targets not included)."""
     eta = basis.adjoint_errors()  # (n, 6, k)
     # sum_i (P_{i-1} - P_i) eta_i + P_n eta_tool = sum_k P_k c_k with c_0 = eta_1,
-    # c_k = eta_{k+1} - eta_k, c_n = eta_tool - eta_n: n + 1 products and no (n, N, 6, k)
-    # intermediate
+    # c_k = eta_{k+1} - eta_k, c_n = eta_tool - eta_n: no (n, N, 6, k) intermediate
     n = robot.n
     c = np.empty((n + 1, 6, basis.k))
     c[0] = eta[0]
