@@ -413,14 +413,16 @@ def test_the_compiler_runs_in_the_background_and_its_library_is_used_next(tmp_pa
 def test_a_first_explicit_solve_does_not_wait_for_the_compiler(tmp_path) -> None:
     """With an empty cache the explicit method answers from pure CasADi (the same optimum
     as the compiled solver) and hands over to the compiled one once it is built; the JSON
-    stays alone on stdout, the compiler's notice goes to stderr."""
-    act = load_problem("robot6_strict")
+    stays alone on stdout, the compiler's notice goes to stderr. The SCARA with ratios and
+    pitch: the smallest structure to compile (about 2 s)."""
+    act = load_problem("scara_strict")
     data = measured(act, 30, seed=1, noise=NoiseModel())
     save_measurements(data, tmp_path / "d.csv")
-    warm = calibrate(load_problem("robot6_nominal"), data, "explicit", noise=NoiseModel())
+    warm = calibrate(load_problem("scara_nominal"), data, "explicit", noise=NoiseModel(), ratios=True, pitch=True)
     env = dict(os.environ, CASADICAL_CACHE=str(tmp_path / "cache"))
-    cmd = [sys.executable, "-m", "casadical.cli", "calibrate", str(NOMINAL), str(tmp_path / "d.csv"),
-           "--method", "explicit", "--output", str(tmp_path / "c.toml"), "--json"]  # fmt: skip
+    cmd = [sys.executable, "-m", "casadical.cli", "calibrate", str(PROBLEMS / "scara_nominal.toml"),
+           str(tmp_path / "d.csv"), "--method", "explicit", "--ratios", "--pitch", "--output",
+           str(tmp_path / "c.toml"), "--json"]  # fmt: skip
     first = subprocess.run(cmd, capture_output=True, text=True, env=env)
     assert first.returncode == 0 and "in the background" in first.stderr, first.stderr
     assert "warning" not in first.stderr, first.stderr  # no child process left behind
