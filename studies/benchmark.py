@@ -39,6 +39,7 @@ from casadical.jacobian import StepBasis, apply_step, free_basis, weighted_jacob
 from casadical.lie import adjoint_from_transform, se3_left_jacobian, so3_hat, transform_from_twist
 from casadical.methods import REGISTRY
 from casadical.problem import Problem, weighted_residuals
+from casadical.threads import single_blas_thread
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -276,6 +277,13 @@ def design_timing(nominal: Any, reps: int) -> dict[str, Any]:
 
 
 def main() -> None:
+    """Every solve and baseline on one BLAS thread, as inside ``calibrate`` and a study's
+    trials: two threads on 30-column matrices only slow a busy machine down."""
+    with single_blas_thread():
+        _main()
+
+
+def _main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--reps", type=int, default=20)
     ap.add_argument("--poses", type=int, default=100)
