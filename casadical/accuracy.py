@@ -19,7 +19,7 @@ from numpy.typing import NDArray
 
 from casadical.jacobian import StepBasis, cumulative_adjoints, twist_jacobian
 from casadical.lie import so3_hat
-from casadical.metrics import TOOL_POINTS_MM
+from casadical.metrics import tool_points
 from casadical.model import Robot
 
 _DRAWS_PER_BLOCK = 64
@@ -44,8 +44,7 @@ def tool_point_jacobian(
     """
     P, poses = cumulative_adjoints(robot, motor)
     J = twist_jacobian(robot, motor, P, basis)  # (N, 6, k)
-    points = poses[:, None, :3, :3] @ TOOL_POINTS_MM[None, :, :, None]
-    points = points[..., 0] + poses[:, None, :3, 3]
+    points = tool_points(poses)
     # a spatial twist (v, w) moves a point p by v + w x p = v - p^ w
     D = J[:, None, :3, :] - so3_hat(points) @ J[:, None, 3:, :]
     B = robot.base  # into the measurement frame, where forward_kinematics puts the poses
@@ -83,8 +82,7 @@ def sampled_max_errors(
     A = D.reshape(-1, D.shape[-1]) @ factor  # (N * 4 * 3, r)
     bias = np.zeros(A.shape[0])
     if reference is not None:
-        ref = reference[:, None, :3, :3] @ TOOL_POINTS_MM[None, :, :, None]
-        bias = (points - (ref[..., 0] + reference[:, None, :3, 3])).reshape(-1)
+        bias = (points - tool_points(reference)).reshape(-1)
     out = np.empty(draws.shape[1])
     for s in range(0, draws.shape[1], _DRAWS_PER_BLOCK):
         block = slice(s, min(draws.shape[1], s + _DRAWS_PER_BLOCK))

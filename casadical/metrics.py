@@ -44,12 +44,13 @@ def tool_point_errors(reference: NDArray[np.float64], model: Robot, motor: NDArr
     -------
     ndarray, shape (N,), mm
     """
-    ga = reference
-    gm = model.forward_kinematics(motor)
-    pa = ga[:, None, :3, :3] @ TOOL_POINTS_MM[None, :, :, None]
-    pm = gm[:, None, :3, :3] @ TOOL_POINTS_MM[None, :, :, None]
-    d = (pa - pm)[..., 0] + (ga[:, None, :3, 3] - gm[:, None, :3, 3])
+    d = tool_points(reference) - tool_points(model.forward_kinematics(motor))
     return np.linalg.norm(d, axis=-1).max(axis=1)
+
+
+def tool_points(poses: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The images of :data:`TOOL_POINTS_MM` under tool poses (N, 4, 4), shape (N, 4, 3), mm."""
+    return (poses[:, None, :3, :3] @ TOOL_POINTS_MM[None, :, :, None])[..., 0] + poses[:, None, :3, 3]
 
 
 @dataclass(frozen=True)
