@@ -251,43 +251,36 @@ class ConstraintSet:
         projection or a solve. It keeps the relations only if the twists do."""
         s = self.structure
         L = s.length_scale
+        rot = np.asarray(self._rot)
         x = np.zeros(self.n_x)
-        dirs = []
-        for i, t in enumerate(s.types):
-            d = twists[i, 3:] if t != "prismatic" else twists[i, :3]
-            dirs.append(d / np.linalg.norm(d))
+        v, w = twists[:, :3], twists[:, 3:]
+        raw = np.where(rot[:, None], w, v)
+        dirs = raw / np.sqrt(np.einsum("ij,ij->i", raw, raw))[:, None]
+        ww = np.where(rot, np.einsum("ij,ij->i", w, w), 1.0)
         # the pitch of each rotational joint: the structure's, or (free) the twist's own
-        pitch = [
-            float(twists[i, :3] @ twists[i, 3:] / (twists[i, 3:] @ twists[i, 3:]))
-            if i in self._pitch_of
-            else s.pitches[i]
-            for i in range(len(s.types))
-        ]
-        for i, k in self._pitch_of.items():
-            x[self.n_x - self.n_pitch + k] = pitch[i]
-        for g in range(self.n_dir):
-            members = [i for i in range(len(s.types)) if self._dir_of[i] == g]
-            avg = sum(s.signs[i] * dirs[i] for i in members)
-            x[3 * g : 3 * g + 3] = avg / np.linalg.norm(avg)
-        for p, js in enumerate(self._points):
-            A, b = np.zeros((3, 3)), np.zeros(3)
-            for j in js:
-                w = dirs[j]
-                m = twists[j, :3] - pitch[j] * twists[j, 3:]
-                q = cross(twists[j, 3:], m) / np.dot(twists[j, 3:], twists[j, 3:])
-                P = np.eye(3) - np.outer(w, w)
-                A += P
-                b += P @ q
-            o = 3 * self.n_dir + 3 * p
-            x[o : o + 3] = np.linalg.solve(A, b) / L
-        for root, k in self._moment_index.items():
-            w = twists[root, 3:]
-            m = twists[root, :3] - pitch[root] * w
-            q = cross(w, m) / np.dot(w, w)  # the point of the line nearest the origin
-            g = self._dir_of[root]
-            d = s.signs[root] * x[3 * g : 3 * g + 3]
-            o = 3 * (self.n_dir + self.n_point) + 3 * k
-            x[o : o + 3] = cross(q, d) / L
+        pitch = np.array(s.pitches, dtype=float)
+        free = list(self._pitch_of)
+        if free:
+            pitch[free] = np.einsum("ij,ij->i", v[free], w[free]) / ww[free]
+            x[self.n_x - self.n_pitch :] = pitch[free]
+        grouped = [i for i, g in enumerate(self._dir_of) if g is not None]
+        if grouped:
+            avg = np.zeros((self.n_dir, 3))
+            np.add.at(avg, [self._dir_of[i] for i in grouped], np.asarray(s.signs)[grouped, None] * dirs[grouped])
+            x[: 3 * self.n_dir] = (avg / np.sqrt(np.einsum("ij,ij->i", avg, avg))[:, None]).ravel()
+        # the point of each rotational axis nearest the origin: cross(w, v - h w) / |w|^2
+        q = np.where(rot[:, None], cross(w, v - pitch[:, None] * w), 0.0) / ww[:, None]
+        if self._points:
+            P = np.eye(3) - dirs[:, :, None] * dirs[:, None, :]  # projections across each axis
+            Pq = np.einsum("nab,nb->na", P, q)
+            o = 3 * self.n_dir
+            for p, js in enumerate(self._points):  # the point nearest the group's lines
+                x[o + 3 * p : o + 3 * p + 3] = np.linalg.solve(P[list(js)].sum(0), Pq[list(js)].sum(0)) / L
+        if self._moment_index:
+            roots = list(self._moment_index)
+            d = np.asarray(s.signs)[roots, None] * x[: 3 * self.n_dir].reshape(-1, 3)[[self._dir_of[r] for r in roots]]
+            o = 3 * (self.n_dir + self.n_point)
+            x[o : o + 3 * len(roots)] = (cross(q[roots], d) / L).ravel()
         return x
 
     def row_rank(self, x: NDArray[np.float64], tol: float = 1e-9) -> tuple[int, int]:

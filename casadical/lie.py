@@ -12,6 +12,8 @@ the switch.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -85,6 +87,17 @@ def se3_vee(X: ArrayLike) -> FloatArray:
 
 def _coefficients(theta: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
     """``sin(t)/t``, ``(1-cos t)/t^2``, ``(t-sin t)/t^3`` with series near 0."""
+    if theta.ndim == 0:  # one angle (a tool step): the same formulas on floats, without np.where
+        t = float(theta)
+        t2 = t * t
+        if t < SERIES_BELOW:
+            return (
+                np.float64(1 - t2 / 6 * (1 - t2 / 20 * (1 - t2 / 42))),
+                np.float64(0.5 - t2 / 24 * (1 - t2 / 30 * (1 - t2 / 56))),
+                np.float64(1 / 6 - t2 / 120 * (1 - t2 / 42 * (1 - t2 / 72))),
+            )
+        s = math.sin(t)
+        return np.float64(s / t), np.float64(2 * math.sin(t / 2) ** 2 / t**2), np.float64((t - s) / t**3)
     small = theta < SERIES_BELOW
     t = np.where(small, 1.0, theta)
     t2 = theta * theta

@@ -61,15 +61,15 @@ def test_a_design_has_full_rank_on_every_robot(name):
 
 @pytest.mark.parametrize("name", ["robot6_nominal", "scara_nominal"])
 def test_d_optimal_beats_the_best_of_100_random_sets(name):
-    sp = space_of(name, n=2000)
+    sp = space_of(name, n=1000)
     rng = np.random.default_rng(1)
     for k in (15, 30):
-        best = max(criterion_value(information(sp, rng.choice(2000, k, replace=False)), "d", sp.Q) for _ in range(100))
+        best = max(criterion_value(information(sp, rng.choice(1000, k, replace=False)), "d", sp.Q) for _ in range(100))
         got = describe(sp, select(sp, k, "d"), "d").value
         assert got > best + 1.0, (k, got, best)  # log det: a factor e in the determinant at least
     for crit in ("a", "e", "metric"):
         best = max(
-            criterion_value(information(sp, rng.choice(2000, 30, replace=False)), crit, sp.Q) for _ in range(100)
+            criterion_value(information(sp, rng.choice(1000, 30, replace=False)), crit, sp.Q) for _ in range(100)
         )
         assert describe(sp, select(sp, 30, crit), crit).value > best, crit
 

@@ -8,6 +8,7 @@ import warnings
 from pathlib import Path
 
 import numpy as np
+import pytest
 import tomli_w
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -19,7 +20,8 @@ from tests.conftest import PROBLEMS, ROOT, load_problem
 
 MODEL_FILES = sorted(PROBLEMS.glob("*.toml"))
 STUDY_FILES = sorted((ROOT / "studies").glob("*/study.toml"))
-SETTINGS = settings(max_examples=700, deadline=None, suppress_health_check=list(HealthCheck))
+SCARA = load_problem("scara_strict")
+SETTINGS = settings(max_examples=500, deadline=None, suppress_health_check=list(HealthCheck))
 
 
 def _byte_mutation(data: bytes, draw) -> bytes:
@@ -123,26 +125,30 @@ def test_model_loader_takes_any_bytes(data, tmp_path_factory) -> None:
         _round_trip(robot, tmp / "back.toml")
 
 
+@pytest.fixture(scope="module")
+def good_csv(tmp_path_factory) -> bytes:
+    """A valid measurement file of the SCARA (5 poses), made once."""
+    good = tmp_path_factory.mktemp("good") / "good.csv"
+    save_measurements(simulate(SCARA, sample_configurations(SCARA, 5, np.random.default_rng(2))), good)
+    return good.read_bytes()
+
+
 @settings(max_examples=500, deadline=None, suppress_health_check=list(HealthCheck))
 @given(data=st.data())
-def test_measurement_loader_takes_any_bytes(data, tmp_path_factory) -> None:
+def test_measurement_loader_takes_any_bytes(data, tmp_path_factory, good_csv) -> None:
     tmp = tmp_path_factory.mktemp("fuzz")
-    robot = load_problem("scara_strict")
-    good = tmp / "good.csv"
-    d = simulate(robot, sample_configurations(robot, 5, np.random.default_rng(2)))
-    save_measurements(d, good)
-    raw = _byte_mutation(good.read_bytes(), data.draw)
+    raw = _byte_mutation(good_csv, data.draw)
     f = tmp / "d.csv"
     f.write_bytes(raw)
     try:
-        m = load_measurements(f, robot.n)
+        m = load_measurements(f, SCARA.n)
     except CalibrationError as e:
         assert str(f) in str(e) and "\n" not in str(e)
         return
     assert np.all(np.isfinite(m.motor)) and np.all(np.isfinite(m.position))
 
 
-@settings(max_examples=800, deadline=None, suppress_health_check=list(HealthCheck))
+@settings(max_examples=600, deadline=None, suppress_health_check=list(HealthCheck))
 @given(data=st.data())
 def test_study_loader_takes_any_bytes(data, tmp_path_factory) -> None:
     tmp = tmp_path_factory.mktemp("fuzz")

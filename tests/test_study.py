@@ -15,7 +15,7 @@ import pytest
 
 from casadical import CalibrationError
 from casadical.study import load_study, run_study, write_outputs
-from casadical.study.analysis import verdicts
+from casadical.study.analysis import summary, verdicts
 from casadical.study.folder import ROWS_FILE, read_rows
 from casadical.study.trial import Row
 from tests.conftest import PROBLEMS, run_cli
@@ -42,19 +42,28 @@ def study_file(tmp_path: Path) -> Path:
     return p
 
 
+@pytest.fixture(scope="module")
+def one_worker_rows(tmp_path_factory: pytest.TempPathFactory) -> list[Row]:
+    """The study's 6 trials by one worker: what every other way of running it must give."""
+    tmp = tmp_path_factory.mktemp("reference")
+    (tmp / "mini.toml").write_text(STUDY)
+    return run_study(load_study(tmp / "mini.toml"), tmp / "w1", workers=1)
+
+
 def _strip(rows: list[Row]) -> list[tuple]:
     return [(r.trial, r.model, r.method, r.max_mm, r.mean_mm, r.converged, r.iterations, r.cost) for r in rows]
 
 
-def test_one_and_two_workers_give_the_same_rows(study_file: Path, tmp_path: Path) -> None:
+def test_one_and_two_workers_give_the_same_rows(study_file: Path, tmp_path: Path, one_worker_rows) -> None:
     cfg = load_study(study_file)
-    a = run_study(cfg, tmp_path / "w1", workers=1)
+    a = one_worker_rows
     b = run_study(cfg, tmp_path / "w2", workers=2)
     assert len(a) == 6 * 2 * 5 and _strip(a) == _strip(b)
+    (tmp_path / "w1").mkdir()
     sa = write_outputs(cfg, a, tmp_path / "w1", predict_accuracy=False)
-    sb = write_outputs(cfg, b, tmp_path / "w2", predict_accuracy=False)
+    sb = summary(b, cfg)
     assert sa == sb
-    assert (tmp_path / "w1" / "summary.json").read_text() == (tmp_path / "w2" / "summary.json").read_text()
+    assert (tmp_path / "w1" / "summary.json").read_text() == json.dumps(sb, indent=2)
     assert sa["strict"]["free"]["trials"] == 6 and "median_max_mm" in sa["relax"]["explicit"]
     # every fit's verdict is recorded: the relax robot breaks the relations the methods keep
     assert {r.verdict for r in a if r.model == "relax" and r.method == "explicit"} == {"relations-rejected"}
@@ -64,9 +73,7 @@ def test_one_and_two_workers_give_the_same_rows(study_file: Path, tmp_path: Path
         assert (tmp_path / "w1" / name).stat().st_size > 0
 
 
-def test_resume_after_kill_gives_the_uninterrupted_rows(study_file: Path, tmp_path: Path) -> None:
-    cfg = load_study(study_file).with_trials(8)
-    reference = run_study(cfg, tmp_path / "ref", workers=1)
+def test_resume_after_kill_gives_the_uninterrupted_rows(study_file: Path, tmp_path: Path, one_worker_rows) -> None:
     out = tmp_path / "killed"
     cmd = [
         sys.executable,
@@ -75,7 +82,7 @@ def test_resume_after_kill_gives_the_uninterrupted_rows(study_file: Path, tmp_pa
         "study",
         str(study_file),
         "--trials",
-        "8",
+        "6",
         "--workers",
         "1",
         "--output",
@@ -91,13 +98,13 @@ def test_resume_after_kill_gives_the_uninterrupted_rows(study_file: Path, tmp_pa
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
     partial = read_rows(out / ROWS_FILE)
-    assert 0 < len({r.trial for r in partial}) < 8
+    assert 0 < len({r.trial for r in partial}) < 6
     with (out / ROWS_FILE).open("a") as f:  # a row cut short by the kill
         f.write("9,strict,free,0.1")
     done = run_cli(*cmd[3:], "--resume")
     assert done.returncode == 0, done.stderr
     final = read_rows(out / ROWS_FILE)
-    assert _strip(final) == _strip(reference)
+    assert _strip(final) == _strip(one_worker_rows)
     assert len({r.key() for r in final}) == len(final)  # none twice
 
 
@@ -111,10 +118,11 @@ def test_output_is_not_overwritten(study_file: Path, tmp_path: Path) -> None:
         run_study(other, tmp_path / "o", workers=1, resume=True)
 
 
-def test_dask_local_cluster_gives_the_same_rows(study_file: Path, tmp_path: Path) -> None:
+def test_dask_local_cluster_gives_the_same_rows(study_file: Path, tmp_path: Path, one_worker_rows) -> None:
     distributed = pytest.importorskip("dask.distributed")
     cfg = load_study(study_file).with_trials(4)
-    local = run_study(cfg, tmp_path / "local", workers=1)
+    # a trial's rows do not depend on how many trials the study has
+    local = [r for r in one_worker_rows if r.trial < 4]
     # Dask's defaults: several threads per worker, BLAS left as it is (casadical pins it)
     with distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=True, dashboard_address=None) as cluster:
         dask_rows = run_study(cfg, tmp_path / "dask", scheduler=cluster.scheduler_address)

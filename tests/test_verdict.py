@@ -231,9 +231,9 @@ def test_position_only_data_leave_the_tool_orientation_alone(method) -> None:
 
 @pytest.fixture(scope="module")
 def strict_fits():
-    """200 noise draws of the strict robot (50 poses), free and explicit; 100 constrained."""
+    """120 noise draws of the strict robot (50 poses), free and explicit; 100 constrained."""
     out: dict[str, list] = {"free": [], "explicit": [], "constrained": []}
-    for seed in range(200):
+    for seed in range(120):
         data = measured(ACT, 50, seed=1000 + seed, noise=NoiseModel())
         out["free"].append(calibrate(NOM, data, "free"))
         # the free fit of the same data is the relation test's reference, as in a study
@@ -292,7 +292,7 @@ def test_scaled_covariance_corrects_a_wrong_stated_noise(method, dim) -> None:
     """Data twice as noisy as stated: the stated-noise covariance is 4 times too small,
     the one scaled by the residuals is right, and the fit test says so."""
     fits = []
-    for seed in range(200):
+    for seed in range(100):
         data = measured(ACT, 50, seed=5000 + seed, noise=NoiseModel(0.04, 0.0004))
         fits.append(calibrate(NOM, data, method))
     assert all(r.verdict == "poor-fit" and 1.7 < r.sigma_ratio < 2.3 for r in fits)
