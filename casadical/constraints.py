@@ -382,6 +382,7 @@ def project_onto_relations(
     r, J, h, Jh = evaluate(x)
     rho = 1.0
     lam = np.zeros(h.size)
+    last = np.inf  # the previous full step's relative size
     for it in range(max_iter):
         m = h.size
         K = np.zeros((cs.n_x + m, cs.n_x + m))
@@ -421,8 +422,14 @@ def project_onto_relations(
             alpha /= 2
         x = x + alpha * step
         r, J, h, Jh = trial
-        if np.linalg.norm(alpha * step) <= tol * max(1.0, np.linalg.norm(x)):
+        size = float(np.linalg.norm(alpha * step)) / max(1.0, float(np.linalg.norm(x)))
+        # near the set Newton's steps shrink quadratically (s_next ~ s^3 / s_last^2): when
+        # the last full step contracted strongly and the next one would be below the
+        # tolerance, a change at rounding level, the iteration stops without taking it
+        contracting = alpha == 1.0 and np.isfinite(last) and size <= 1e-3 * last
+        if size <= tol or (contracting and size**3 <= tol * last**2):
             break
+        last = size if alpha == 1.0 else np.inf
     if h.size and np.abs(h).max() > 1e-9:
         raise CalibrationError(
             f"projection onto the relations did not converge in {max_iter} iterations "

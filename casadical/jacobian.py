@@ -80,7 +80,12 @@ def n_moving(joint: Joint) -> int:
 
 
 def cumulative_adjoints(robot: Robot, motor: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """``P_k`` for k = 0..n, shape (n+1, N, 6, 6), and the poses, (N, 4, 4)."""
+    """``P_k`` for k = 0..n, shape (n+1, N, 6, 6), and the poses, (N, 4, 4).
+
+    ``P`` is a view of a pose-major (N, 6, n+1, 6) array: the rows of every ``P_k`` of a
+    pose side by side, so that :func:`twist_jacobian`'s sum over joints is one matrix
+    product without a copy.
+    """
     q = robot.joint_values(motor)
     N = q.shape[0]
     exps = joint_exponentials(robot.twists, q)  # (N, n, 4, 4)
@@ -88,7 +93,9 @@ def cumulative_adjoints(robot: Robot, motor: NDArray[np.float64]) -> tuple[NDArr
     g[0] = np.eye(4)
     for i in range(robot.n):
         np.matmul(g[i], exps[:, i], out=g[i + 1])
-    return adjoint_from_transform(g), g[-1] @ robot.tool
+    P = np.empty((N, 6, robot.n + 1, 6)).transpose(2, 0, 1, 3)
+    adjoint_from_transform(g, out=P)
+    return P, g[-1] @ robot.tool
 
 
 def tool_point_weighting(poses: NDArray[np.float64], noise: NoiseModel) -> NDArray[np.float64]:
@@ -351,10 +358,11 @@ def twist_jacobian(
     c[0] = eta[0]
     c[1:n] = eta[1:] - eta[:-1]
     c[n] = basis.tool - eta[n - 1]
-    # P_1 .. P_n side by side, (6N, 6n): the sum is one matrix product (P_0 is the identity)
+    # P_0 .. P_n side by side, (6N, 6(n+1)): the sum is one matrix product (a view of
+    # cumulative_adjoints' storage, copied only if P comes from elsewhere)
     N = motor.shape[0]
-    J = (P[1:].transpose(1, 2, 0, 3).reshape(6 * N, 6 * n) @ c[1:].reshape(6 * n, basis.k)).reshape(N, 6, basis.k)
-    J += c[0]
+    side = P.transpose(1, 2, 0, 3).reshape(6 * N, 6 * (n + 1))
+    J = (side @ c.reshape(6 * (n + 1), basis.k)).reshape(N, 6, basis.k)
     if basis.ratio.any() or basis.coupling.any() or basis.offset.any():
         q_rate = motor[:, :, None] * basis.ratio[None] + basis.offset[None]  # dq_i / d delta
         for (i, j), row in zip(robot.couplings, basis.coupling):

@@ -64,10 +64,12 @@ def so3_hat(omega: ArrayLike) -> FloatArray:
 def so3_vee(W: ArrayLike) -> FloatArray:
     """Inverse of :func:`so3_hat` (reads the skew part of ``W``), shape (..., 3)."""
     m = np.asarray(W, dtype=float)
-    return 0.5 * np.stack(
-        [m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1]],
-        -1,
-    )
+    out = np.empty(m.shape[:-1])
+    np.subtract(m[..., 2, 1], m[..., 1, 2], out=out[..., 0])
+    np.subtract(m[..., 0, 2], m[..., 2, 0], out=out[..., 1])
+    np.subtract(m[..., 1, 0], m[..., 0, 1], out=out[..., 2])
+    out *= 0.5
+    return out
 
 
 def se3_hat(xi: ArrayLike) -> FloatArray:
@@ -153,9 +155,13 @@ def joint_exponential_constants(twists: ArrayLike) -> tuple[FloatArray, ...]:
     scale = np.where(rot, norm, 1.0)[:, None]
     u, vu = w / scale, v / scale
     U = so3_hat(u)
-    a1 = cross(u, cross(u, vu))  # U (u x v')
-    along = u * (np.einsum("ij,ij->i", u, vu) * norm)[:, None] + np.where(rot, 0.0, 1.0)[:, None] * v
-    return U.reshape(-1, 9), (U @ U).reshape(-1, 9), a1, cross(u, a1), along, np.where(rot, norm, 0.0)
+    uu = np.where(rot, 1.0, 0.0)  # |u|^2
+    uv = np.einsum("ij,ij->i", u, vu)
+    # U^2 = u u^T - |u|^2 I, and U (u x v') = u (u . v') - |u|^2 v', U^2 (u x v') = -|u|^2 u x v'
+    U2 = u[:, :, None] * u[:, None, :] - uu[:, None, None] * np.eye(3)
+    a1 = u * uv[:, None] - uu[:, None] * vu
+    along = u * (uv * norm)[:, None] + (1.0 - uu)[:, None] * v
+    return U.reshape(-1, 9), U2.reshape(-1, 9), a1, -uu[:, None] * cross(u, vu), along, np.where(rot, norm, 0.0)
 
 
 def joint_exponentials(twists: ArrayLike, q: ArrayLike, constants: tuple[FloatArray, ...] | None = None) -> FloatArray:
@@ -244,18 +250,21 @@ def twist_from_transform(T: ArrayLike) -> FloatArray:
 def so3_left_jacobian_inv(omega: ArrayLike) -> FloatArray:
     """Inverse left Jacobian of SO(3), ``d log(exp(d) R) / d d`` at ``log R = omega``."""
     w = np.asarray(omega, dtype=float)
-    theta = np.linalg.norm(w, axis=-1)
+    t2 = np.einsum("...i,...i->...", w, w)
+    theta = np.sqrt(t2)
     small = theta < SERIES_BELOW
     t = np.where(small, 1.0, theta)
-    t2 = theta * theta
     half = t / 2
     d = np.where(
         small,
         1 / 12 + t2 / 720 + t2 * t2 / 30240,
         (1 - half * np.cos(half) / np.sin(half)) / t**2,
     )
-    W = so3_hat(w)
-    return np.eye(3) - 0.5 * W + d[..., None, None] * (W @ W)
+    # W^2 = w w^T - |w|^2 I: no matrix product
+    out = (d[..., None, None] * w[..., :, None]) * w[..., None, :]
+    out += (1.0 - d * t2)[..., None, None] * np.eye(3)
+    out -= 0.5 * so3_hat(w)
+    return out
 
 
 def invert_transform(T: ArrayLike) -> FloatArray:
@@ -269,11 +278,15 @@ def invert_transform(T: ArrayLike) -> FloatArray:
     return out
 
 
-def adjoint_from_transform(T: ArrayLike) -> FloatArray:
-    """Adjoint ``Ad_T = [[R, p^ R], [0, R]]`` acting on ``(v, omega)``, (..., 6, 6)."""
+def adjoint_from_transform(T: ArrayLike, out: FloatArray | None = None) -> FloatArray:
+    """Adjoint ``Ad_T = [[R, p^ R], [0, R]]`` acting on ``(v, omega)``, (..., 6, 6);
+    written into ``out`` (any strides) when given."""
     m = np.asarray(T, dtype=float)
     R = m[..., :3, :3]
-    out = np.zeros(m.shape[:-2] + (6, 6))
+    if out is None:
+        out = np.zeros(m.shape[:-2] + (6, 6))
+    else:
+        out[..., 3:, :3] = 0.0
     out[..., :3, :3] = R
     out[..., 3:, 3:] = R
     out[..., :3, 3:] = so3_hat(m[..., :3, 3]) @ R
