@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 from numpy.typing import NDArray
@@ -33,7 +34,6 @@ from casadical.lie import (
     cross,
     joint_exponentials,
     normals_of,
-    rotation_from_rotvec,
     so3_hat,
     so3_left_jacobian_inv,
     transform_from_twist,
@@ -282,20 +282,29 @@ def axis_points(robot: Robot) -> NDArray[np.float64]:
 
 def apply_step(robot: Robot, basis: StepBasis, delta: NDArray[np.float64]) -> Robot:
     """The robot after the step ``delta``: valid joints by construction."""
-    w = basis.rot @ delta  # (n, 3)
-    t = basis.trans @ delta
+    n = robot.n
     # Ad(exp((t, 0))) Ad(exp((c x w, w))) xi: the rotation R = exp(w^) about the pivot c
-    # (translation (I - R) c), then the translation t, on xi = (v, omega)
-    R = rotation_from_rotvec(w)
+    # (translation (I - R) c), then the translation t, on xi = (v, omega); the joints'
+    # rotations and the tool's update in one exponential
+    xi = np.zeros((n + 1, 6))
+    xi[:n, 3:] = basis.rot @ delta
+    xi[n] = basis.tool @ delta
+    E = transform_from_twist(xi)
+    R = E[:n, :3, :3]
+    t = basis.trans @ delta
     old = robot.twists
     omega = np.einsum("nab,nb->na", R, old[:, 3:])
     p = basis.pivot - np.einsum("nab,nb->na", R, basis.pivot) + t
     tw = np.concatenate([np.einsum("nab,nb->na", R, old[:, :3]) + cross(p, omega), omega], 1)
-    tool = transform_from_twist(basis.tool @ delta) @ robot.tool
-    C = robot.transmission.copy()
-    C[np.diag_indices(robot.n)] += basis.ratio @ delta
-    for (i, j), dc in zip(robot.couplings, basis.coupling @ delta):
-        C[i, j] += dc
+    tool = E[n] @ robot.tool
+    C = robot.transmission
+    dr = basis.ratio @ delta
+    dc = basis.coupling @ delta
+    if dr.any() or dc.any():
+        C = C.copy()
+        C[np.diag_indices(n)] += dr
+        for (i, j), d in zip(robot.couplings, dc):
+            C[i, j] += d
     off = basis.offset @ delta
     for i in np.flatnonzero(off):
         g = transform_from_twist(tw[i] * off[i])
@@ -404,19 +413,33 @@ def _weighted_block(
 
 def free_basis(robot: Robot, problem: Problem, offsets: tuple[int, ...] = ()) -> StepBasis:
     """The free method's basis at ``robot`` (``offsets``: joints whose offset is added)."""
-    rot = np.array([j.rotational for j in robot.joints])
-    u1, u2 = normals_of(np.array([j.direction for j in robot.joints]))
-    n_joint = int(2 * robot.n + 2 * rot.sum())
+    rot_cols, trans_joints, trans_cols, names = _free_columns(robot.types)
+    u = np.stack(normals_of(np.array([j.direction for j in robot.joints])), 1)  # (n, 2, 3)
     tail = tail_columns(robot, problem.ratios, problem.couplings, offsets, problem.screw_pitch)
-    b = StepBasis.empty(robot, n_joint + len(tail), axis_points(robot))
-    c = 0
-    for i in range(robot.n):
-        b.rot[i, :, c], b.rot[i, :, c + 1] = u1[i], u2[i]
-        b.names[c : c + 2] = [f"J{i + 1}.rot_n1", f"J{i + 1}.rot_n2"]
-        c += 2
-        if rot[i]:
-            b.trans[i, :, c], b.trans[i, :, c + 1] = u1[i], u2[i]
-            b.names[c : c + 2] = [f"J{i + 1}.trans_n1", f"J{i + 1}.trans_n2"]
-            c += 2
-    fill_tail(b, c, tail)
+    b = StepBasis.empty(robot, len(names) + len(tail), axis_points(robot))
+    b.rot[np.arange(robot.n)[:, None], :, rot_cols] = u
+    b.trans[trans_joints[:, None], :, trans_cols] = u[trans_joints]
+    b.names[: len(names)] = names
+    fill_tail(b, len(names), tail)
     return b
+
+
+@lru_cache(maxsize=256)
+def _free_columns(types: tuple[str, ...]) -> tuple[NDArray[np.int_], NDArray[np.int_], NDArray[np.int_], list[str]]:
+    """The free basis' joint columns: per joint two rotations about the normals, then for a
+    rotational joint two translations along them; (n, 2) and (rotational joints, 2)
+    column indices, the rotational joints, and the names."""
+    rot_cols, trans_joints, trans_cols, names = [], [], [], []
+    for i, t in enumerate(types):
+        rot_cols.append([len(names), len(names) + 1])
+        names += [f"J{i + 1}.rot_n1", f"J{i + 1}.rot_n2"]
+        if t != "prismatic":
+            trans_joints.append(i)
+            trans_cols.append([len(names), len(names) + 1])
+            names += [f"J{i + 1}.trans_n1", f"J{i + 1}.trans_n2"]
+    return (
+        np.array(rot_cols, dtype=int).reshape(-1, 2),
+        np.array(trans_joints, dtype=int),
+        np.array(trans_cols, dtype=int).reshape(-1, 2),
+        names,
+    )

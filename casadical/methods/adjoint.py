@@ -11,9 +11,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.linalg import LinAlgError
 from numpy.typing import NDArray
-from scipy.linalg import cho_factor, cho_solve
+from scipy.linalg.lapack import dpotrf, dpotrs
 
 from casadical.jacobian import StepBasis, apply_step, weighted_jacobian
 from casadical.model import Robot
@@ -63,14 +62,13 @@ def damped_step(J: NDArray[np.float64], r: NDArray[np.float64], lam: float) -> N
     H = (J.T @ J) / np.outer(d, d)
     g = (J.T @ r) / d
     if np.all(np.isfinite(d)):
-        try:
-            c, low = cho_factor(H + lam * np.eye(H.shape[0]), check_finite=False)
-            # the factor's smallest pivot bounds the smallest eigenvalue from above: a tiny
-            # one means directions the data barely see, which the minimum-norm step drops
-            if np.min(np.abs(np.diag(c))) ** 2 > 1e-8:
-                return -cho_solve((c, low), g, check_finite=False) / d
-        except LinAlgError:
-            pass
+        # LAPACK's Cholesky directly (scipy's cho_factor/cho_solve wrap the same two calls
+        # in checks that cost more than the 30 x 30 factorisation)
+        c, info = dpotrf(H + lam * np.eye(H.shape[0]) if lam else H, lower=0, clean=0)
+        # the factor's smallest pivot bounds the smallest eigenvalue from above: a tiny
+        # one means directions the data barely see, which the minimum-norm step drops
+        if info == 0 and np.min(np.abs(np.diag(c))) ** 2 > 1e-8:
+            return -dpotrs(c, g, lower=0)[0] / d
     s, V = np.linalg.eigh(H)
     keep = s > 1e-12 * s.max()
     step = -(V[:, keep] @ ((V[:, keep].T @ g) / (s[keep] + lam)))
