@@ -248,7 +248,9 @@ strict = "{PROBLEMS / "robot6_strict.toml"}"
 
 def test_ctrl_c_in_a_one_worker_study_records_no_bogus_row(tmp_path) -> None:
     study = tmp_path / "s.toml"
-    study.write_text(_mini_study(400))
+    # far more trials than run before the signal: a test process starved on a busy
+    # machine must not see the study finish first (400 trials took 13 s once)
+    study.write_text(_mini_study(5000))
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "casadical.cli", "study", str(study), "--workers", "1", "--no-prediction"]
     proc = subprocess.Popen(
@@ -263,14 +265,20 @@ def test_ctrl_c_in_a_one_worker_study_records_no_bogus_row(tmp_path) -> None:
         time.sleep(0.2)
     t0 = time.perf_counter()
     proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=60)
+    try:
+        _, err = proc.communicate(timeout=60)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.communicate()
+        raise AssertionError("the study went on for 60 s after Ctrl-C") from None
     assert proc.returncode == 130 and "--resume" in err, err
     assert time.perf_counter() - t0 < 2.0
     partial = read_rows(out / ROWS_FILE)
     assert partial and all(r.verdict == "ok" for r in partial if r.method != "nominal")
     assert not (out / LOCK_FILE).exists()
-    resumed = run_study(load_study(study).with_trials(12), out, workers=1, resume=True)
-    fresh = run_study(load_study(study).with_trials(12), tmp_path / "fresh", workers=1)
+    n = max(r.trial for r in partial) + 3  # the interrupted trials and a few it never began
+    resumed = run_study(load_study(study).with_trials(n), out, workers=1, resume=True)
+    fresh = run_study(load_study(study).with_trials(n), tmp_path / "fresh", workers=1)
     key = [(r.trial, r.model, r.method, r.max_mm, r.cost, r.verdict) for r in fresh]
     assert [(r.trial, r.model, r.method, r.max_mm, r.cost, r.verdict) for r in resumed] == key
 
