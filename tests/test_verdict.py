@@ -287,19 +287,22 @@ def test_covariance_matches_the_spread_of_the_estimates(strict_fits, method, dim
     assert _chi2_mean(strict_fits[method], ACT, scale=0.25)[0] > 2 * dim
 
 
-@pytest.mark.parametrize(("method", "dim"), [("free", 30), ("explicit", 21)])
-def test_scaled_covariance_corrects_a_wrong_stated_noise(method, dim) -> None:
+def test_scaled_covariance_corrects_a_wrong_stated_noise() -> None:
     """Data twice as noisy as stated: the stated-noise covariance is 4 times too small,
-    the one scaled by the residuals is right, and the fit test says so."""
-    fits = []
+    the one scaled by the residuals is right, and the fit test says so; free and explicit
+    fits of the same 100 data sets (the free fit is the explicit one's relation-test
+    reference, as in a study)."""
+    free, explicit = [], []
     for seed in range(100):
         data = measured(ACT, 50, seed=5000 + seed, noise=NoiseModel(0.04, 0.0004))
-        fits.append(calibrate(NOM, data, method))
-    assert all(r.verdict == "poor-fit" and 1.7 < r.sigma_ratio < 2.3 for r in fits)
-    assert "too optimistic" in fits[0].message
-    mean, _ = _chi2_mean(fits, ACT, scaled=True)
-    assert abs(mean - dim) < 0.1 * dim, mean
-    assert _chi2_mean(fits, ACT)[0] > 3 * dim
+        free.append(calibrate(NOM, data, "free"))
+        explicit.append(calibrate(NOM, data, "explicit", reference=free[-1]))
+    for fits, dim in ((free, 30), (explicit, 21)):
+        assert all(r.verdict == "poor-fit" and 1.7 < r.sigma_ratio < 2.3 for r in fits)
+        assert "too optimistic" in fits[0].message
+        mean, _ = _chi2_mean(fits, ACT, scaled=True)
+        assert abs(mean - dim) < 0.1 * dim, (dim, mean)
+        assert _chi2_mean(fits, ACT)[0] > 3 * dim
 
 
 def test_relax_robots_reject_the_relations_they_break() -> None:
