@@ -324,8 +324,8 @@ def _calibrate(
             "model's joint ranges (by more than a quarter of a range); are the readings in the model's units?",
             stacklevel=3,
         )
-    g = gate(problem, keeps, vopts.reference_poses)
-    if g.unidentified:
+    g = gate(problem, keeps, vopts.reference_poses, vopts.min_redundancy)
+    if g.unidentified or g.too_few:
         return refused(problem, method, g, keeps, notes)
     problem = problem.replace(hold=g.hold)
 

@@ -34,6 +34,9 @@ class Gate:
         Coordinates the data do not determine (empty when they determine the set).
     rank, expected : int
         Directions the data determine, and the count for generic data of this kind.
+    equations, needed : int
+        Weighted residuals of the data, and the fewest that can check a fit of
+        ``expected`` directions (:data:`MIN_REDUNDANCY` per direction).
     """
 
     hold: frozenset[str]
@@ -42,6 +45,22 @@ class Gate:
     rank: int
     expected: int
     notes: list[str] = field(default_factory=list)
+    equations: int = 0
+    needed: int = 0
+
+    @property
+    def too_few(self) -> bool:
+        """True when the data determine the set but are too few to check the fit."""
+        return not self.unidentified and self.equations < self.needed
+
+
+MIN_REDUNDANCY = 2.0
+"""Equations (weighted residuals) per calibrated direction below which a fit cannot be
+checked. A least-squares residual keeps ``1 - h`` of its noise variance, ``h`` its
+leverage, and the leverages average ``p / m`` (p directions, m equations): below two
+equations per direction the average residual keeps less than half its noise, every pose
+pulls the model to itself, and neither the fit test nor the outlier check sees an error
+(4 poses fitted by a 21-direction model left it 200 mm wrong at a sigma ratio of 0.1)."""
 
 
 def _generic(robot: Robot) -> Robot:
@@ -132,8 +151,15 @@ def _reference(problem: Problem, orientation: bool, n_ref: int) -> tuple[NDArray
     return _REFERENCE[key]
 
 
-def gate(problem: Problem, keeps_relations: bool, reference_poses: int = REFERENCE_POSES) -> Gate:
-    """Identifiability of the method's model set on these data, at the start model."""
+def gate(
+    problem: Problem,
+    keeps_relations: bool,
+    reference_poses: int = REFERENCE_POSES,
+    min_redundancy: float = MIN_REDUNDANCY,
+) -> Gate:
+    """Identifiability of the method's model set on these data, at the start model, and
+    whether the data are enough to check a fit of it (``min_redundancy`` equations per
+    direction)."""
     robot = problem.nominal
     names = coordinate_names(robot, problem.ratios, problem.couplings, problem.screw_pitch)
     n_ref = max(reference_poses, len(names))
@@ -163,4 +189,5 @@ def gate(problem: Problem, keeps_relations: bool, reference_poses: int = REFEREN
         unidentified = unidentified or ["(a combination of parameters)"]
         d = problem.data
         notes += degenerate_data_notes(robot, d.motor, T.shape[1], d.has_orientation)
-    return Gate(hold, unobserved, unidentified, rank, expected, notes)
+    needed = int(np.ceil(min_redundancy * expected))
+    return Gate(hold, unobserved, unidentified, rank, expected, notes, problem.n_residuals, needed)

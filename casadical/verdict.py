@@ -38,7 +38,7 @@ from numpy.typing import NDArray
 from scipy.special import chdtrc
 
 from casadical.fitstats import SetFit, counted_chi2, free_jacobian, relation_test
-from casadical.gate import Gate
+from casadical.gate import MIN_REDUNDANCY, Gate
 from casadical.methods import free
 from casadical.metrics import per_pose_rms, pose_residuals
 from casadical.modelset import coordinate_names, model_set_basis
@@ -69,6 +69,9 @@ class VerdictOptions:
         least 1), at which a model counts as an optimum.
     reference_poses : int
         Random poses of the start model that stand for "generic data of this kind".
+    min_redundancy : float
+        Equations per calibrated direction below which the data cannot check a fit
+        (:data:`casadical.gate.MIN_REDUNDANCY`): the verdict is then ``unidentifiable``.
     """
 
     fit_threshold: float = 1.5
@@ -77,6 +80,7 @@ class VerdictOptions:
     outlier_floor: float = 2.0
     stationarity: float = 1e-6
     reference_poses: int = 60
+    min_redundancy: float = MIN_REDUNDANCY
 
 
 def _outliers(res: NDArray[np.float64], has_o: NDArray[np.bool_], options: VerdictOptions):
@@ -233,11 +237,19 @@ def refused(problem: Problem, method: str, gate_: Gate, keeps_relations: bool, n
     r, _ = free_jacobian(robot, problem)
     res = r.reshape(-1, 6)
     rels = tuple(problem.relations or ()) if keeps_relations else ()
-    shown = ", ".join(gate_.unidentified[:12]) + (" ..." if len(gate_.unidentified) > 12 else "")
-    text = (
-        f"unidentifiable: these data determine {gate_.rank} of the {gate_.expected} directions the "
-        f"{method} method calibrates; not determined: {shown}; the model was not changed"
-    )
+    if gate_.too_few:
+        per_pose = 6 if problem.data.has_orientation.all() else 3
+        text = (
+            f"unidentifiable: these data give {gate_.equations} equations for the {gate_.expected} directions the "
+            f"{method} method calibrates, too few to check a fit (at least {gate_.needed}: about "
+            f"{-(-gate_.needed // per_pose)} poses of this kind); the model was not changed"
+        )
+    else:
+        shown = ", ".join(gate_.unidentified[:12]) + (" ..." if len(gate_.unidentified) > 12 else "")
+        text = (
+            f"unidentifiable: these data determine {gate_.rank} of the {gate_.expected} directions the "
+            f"{method} method calibrates; not determined: {shown}; the model was not changed"
+        )
     all_notes = list(notes) + list(gate_.notes)
     if all_notes:
         text += "; " + "; ".join(all_notes)

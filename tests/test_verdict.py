@@ -75,6 +75,28 @@ def test_data_that_cannot_determine_the_model_are_refused(case, method) -> None:
         assert f"joint {j} never moves" in res.message
 
 
+@pytest.mark.parametrize("method", METHODS)
+def test_too_few_equations_to_check_a_fit_are_refused(method) -> None:
+    """A model set the data determine, but with fewer than two equations per direction:
+    the fit would follow the poses (4 poses left a 21-direction fit 30 mm wrong with a
+    sigma ratio of 0.1, 5 poses a 30-direction one 2.4 mm wrong with no fit test at all).
+    Refused below the bound, judged at it."""
+    dims = {"free": 30, "constrained": 21, "explicit": 21, "projection": 21}
+    short = -(-2 * dims[method] // 6) - 1  # one pose below two equations per direction
+    for n in (4, 5, short):
+        data = measured(ACT, n, seed=1, noise=NoiseModel())
+        res = calibrate(NOM, data, method)
+        assert res.verdict == "unidentifiable" and np.array_equal(res.robot.twists, NOM.twists), (n, res.message)
+        if "too few to check a fit" in res.message:
+            assert f"for the {dims[method]} directions" in res.message and res.covariance.size == 0
+    # at the bound (10 poses free, 7 constrained) the fit is judged, and an "ok" model is
+    # within a millimetre (the covariance says how far: 0.2 to 0.5 mm at 0.02 mm noise)
+    res = calibrate(NOM, measured(ACT, short + 1, seed=1, noise=NoiseModel()), method)
+    assert "too few to check a fit" not in res.message
+    if res.verdict == "ok":
+        assert _verify(ACT, res.robot) < 1.0, res.message
+
+
 # ------------------------------------------------------------ starts and relations
 
 
