@@ -425,11 +425,16 @@ def free_basis(robot: Robot, problem: Problem, offsets: tuple[int, ...] = ()) ->
 
 
 @lru_cache(maxsize=256)
-def _free_columns(types: tuple[str, ...]) -> tuple[NDArray[np.int_], NDArray[np.int_], NDArray[np.int_], list[str]]:
+def _free_columns(
+    types: tuple[str, ...],
+) -> tuple[NDArray[np.int_], NDArray[np.int_], NDArray[np.int_], tuple[str, ...]]:
     """The free basis' joint columns: per joint two rotations about the normals, then for a
     rotational joint two translations along them; (n, 2) and (rotational joints, 2)
     column indices, the rotational joints, and the names."""
-    rot_cols, trans_joints, trans_cols, names = [], [], [], []
+    rot_cols: list[list[int]] = []
+    trans_joints: list[int] = []
+    trans_cols: list[list[int]] = []
+    names: list[str] = []
     for i, t in enumerate(types):
         rot_cols.append([len(names), len(names) + 1])
         names += [f"J{i + 1}.rot_n1", f"J{i + 1}.rot_n2"]
@@ -437,9 +442,11 @@ def _free_columns(types: tuple[str, ...]) -> tuple[NDArray[np.int_], NDArray[np.
             trans_joints.append(i)
             trans_cols.append([len(names), len(names) + 1])
             names += [f"J{i + 1}.trans_n1", f"J{i + 1}.trans_n2"]
-    return (
+    arrays = (
         np.array(rot_cols, dtype=int).reshape(-1, 2),
         np.array(trans_joints, dtype=int),
         np.array(trans_cols, dtype=int).reshape(-1, 2),
-        names,
     )
+    for a in arrays:  # shared by every call (cached): read-only
+        a.flags.writeable = False
+    return (*arrays, tuple(names))
