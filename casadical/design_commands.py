@@ -13,6 +13,7 @@ import numpy as np
 
 def cmd_design(args: argparse.Namespace) -> None:
     from casadical import design as dsg
+    from casadical.gate import MIN_REDUNDANCY
     from casadical.io import load_robot
     from casadical.io.files import check_writable
     from casadical.io.measurements import load_configurations, save_configurations
@@ -65,6 +66,14 @@ def cmd_design(args: argparse.Namespace) -> None:
         "time_s": elapsed,
         "output": args.output,
     }
+    # calibrate refuses fewer than two equations per direction (casadical.gate.MIN_REDUNDANCY)
+    rows = space.blocks.shape[1]
+    needed = int(np.ceil(MIN_REDUNDANCY * chosen.dimension))
+    if args.poses * rows < needed:
+        out["warning"] = (
+            f"{args.poses} poses give {args.poses * rows} equations for {chosen.dimension} directions: calibrate "
+            f"refuses fewer than {needed} (verdict unidentifiable); design at least {-(-needed // rows)} poses"
+        )
     if chosen.rank == chosen.dimension:
         out["predicted"] = dsg.predicted_metric(space, index, verify, seed=args.seed)
     if random.rank == random.dimension:
@@ -92,6 +101,8 @@ def cmd_design(args: argparse.Namespace) -> None:
             lines.append(f"  predicted error metric, {name}: median {p['median_mm']:.4g} mm, p90 {p['p90_mm']:.4g} mm")
     if "curve" in out:
         lines.append(f"  curve: {args.curve}")
+    if "warning" in out:
+        lines.append(f"  warning: {out['warning']}")
     lines.append(f"  wrote {args.output}")
     print("\n".join(lines))
 

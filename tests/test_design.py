@@ -165,6 +165,7 @@ def test_design_on_the_command_line(tmp_path):
     assert rep["predicted"]["median_mm"] < rep["random_predicted"]["median_mm"]
     assert set(rep["indices"]) == {"O1", "O2", "O3", "O4", "log_det"}
     assert load_configurations(out, 6).shape == (20, 6)
+    assert "warning" not in rep  # 120 equations for 30 directions
     data = tmp_path / "data.csv"
     r = run_cli("simulate", PROBLEMS / "robot6_strict.toml", "--configurations", out, "--output", data)
     assert r.returncode == 0, r.stderr
@@ -173,6 +174,9 @@ def test_design_on_the_command_line(tmp_path):
     curve = tmp_path / "curve.png"
     r = run_cli("design", robot, "--poses", "12", "--candidates", "300", "--output", out, "--curve", curve)
     assert r.returncode == 0 and curve.stat().st_size > 10_000, r.stderr
+    # fewer poses than calibrate accepts: said, with the number to design
+    r = run_cli("design", robot, "--poses", "8", "--candidates", "300", "--output", out, "--json")
+    assert r.returncode == 0 and "design at least 10 poses" in json.loads(r.stdout)["warning"], r.stdout
     r = run_cli("design", robot, "--poses", "10", "--criterion", "x", "--output", out)
     assert r.returncode == 2 and "criterion" in r.stderr
 
