@@ -87,25 +87,31 @@ def se3_vee(X: ArrayLike) -> FloatArray:
     return np.concatenate([m[..., :3, 3], so3_vee(m[..., :3, :3])], -1)
 
 
+def _series(t2):
+    """The Taylor series of :func:`_coefficients` in ``t^2`` (floats or arrays)."""
+    return (
+        1 - t2 / 6 * (1 - t2 / 20 * (1 - t2 / 42)),
+        0.5 - t2 / 24 * (1 - t2 / 30 * (1 - t2 / 56)),
+        1 / 6 - t2 / 120 * (1 - t2 / 42 * (1 - t2 / 72)),
+    )
+
+
+def _closed(t, sin):
+    """The closed forms of :func:`_coefficients` (``sin``: ``math.sin`` or ``np.sin``)."""
+    s = sin(t)
+    return s / t, 2 * sin(t / 2) ** 2 / t**2, (t - s) / t**3
+
+
 def _coefficients(theta: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
     """``sin(t)/t``, ``(1-cos t)/t^2``, ``(t-sin t)/t^3`` with series near 0."""
     if theta.ndim == 0:  # one angle (a tool step): the same formulas on floats, without np.where
         t = float(theta)
-        t2 = t * t
-        if t < SERIES_BELOW:
-            return (
-                np.float64(1 - t2 / 6 * (1 - t2 / 20 * (1 - t2 / 42))),
-                np.float64(0.5 - t2 / 24 * (1 - t2 / 30 * (1 - t2 / 56))),
-                np.float64(1 / 6 - t2 / 120 * (1 - t2 / 42 * (1 - t2 / 72))),
-            )
-        s = math.sin(t)
-        return np.float64(s / t), np.float64(2 * math.sin(t / 2) ** 2 / t**2), np.float64((t - s) / t**3)
+        a, b, c = _series(t * t) if t < SERIES_BELOW else _closed(t, math.sin)
+        return np.float64(a), np.float64(b), np.float64(c)
     small = theta < SERIES_BELOW
-    t = np.where(small, 1.0, theta)
-    t2 = theta * theta
-    a = np.where(small, 1 - t2 / 6 * (1 - t2 / 20 * (1 - t2 / 42)), np.sin(t) / t)
-    b = np.where(small, 0.5 - t2 / 24 * (1 - t2 / 30 * (1 - t2 / 56)), 2 * np.sin(t / 2) ** 2 / t**2)
-    c = np.where(small, 1 / 6 - t2 / 120 * (1 - t2 / 42 * (1 - t2 / 72)), (t - np.sin(t)) / t**3)
+    series = _series(theta * theta)
+    closed = _closed(np.where(small, 1.0, theta), np.sin)
+    a, b, c = (np.where(small, s, f) for s, f in zip(series, closed))
     return a, b, c
 
 

@@ -87,8 +87,12 @@ def test_too_few_equations_to_check_a_fit_are_refused(method) -> None:
         data = measured(ACT, n, seed=1, noise=NoiseModel())
         res = calibrate(NOM, data, method)
         assert res.verdict == "unidentifiable" and np.array_equal(res.robot.twists, NOM.twists), (n, res.message)
-        if "too few to check a fit" in res.message:
-            assert f"for the {dims[method]} directions" in res.message and res.covariance.size == 0
+        assert res.covariance.size == 0
+        if 6 * n >= dims[method]:  # enough equations for the rank: refused for redundancy
+            assert f"{6 * n} equations for the {dims[method]} directions" in res.message, res.message
+            assert "too few to check a fit" in res.message
+        else:  # 4 poses for the free method: fewer equations than directions, a rank deficiency
+            assert "too few to check a fit" not in res.message and res.unidentified
     # at the bound (10 poses free, 7 constrained) the fit is judged, and an "ok" model is
     # within a millimetre (the covariance says how far: 0.2 to 0.5 mm at 0.02 mm noise)
     res = calibrate(NOM, measured(ACT, short + 1, seed=1, noise=NoiseModel()), method)
