@@ -27,7 +27,8 @@ from casadical.relations import relation_errors, validate_relations
 from casadical.result import Result, Solution
 from casadical.robust import DOWNWEIGHTED, loss_derivative, row_weights
 from casadical.threads import single_blas_thread
-from casadical.verdict import VerdictOptions, assess, refused
+from casadical.validation import prediction_test
+from casadical.verdict import VerdictOptions, assess, judge_prediction, refused
 
 _START_TOLERANCE = (1e-10, 1e-8)
 """Relation errors (rad, mm) of a start below which it is not projected first."""
@@ -97,6 +98,7 @@ def calibrate(
     register: bool = False,
     loss: str = "linear",
     loss_scale: float = 3.0,
+    validation: Measurements | None = None,
 ) -> Result:
     """Calibrate ``model`` against ``measurements``, and say whether to trust the answer.
 
@@ -144,6 +146,10 @@ def calibrate(
         down-weights.
     loss_scale : float
         The loss' scale ``C`` in units of the stated noise (default 3).
+    validation : Measurements, optional
+        Held-out measurements, in the frame of ``measurements``: the result's
+        ``prediction_test`` compares them with what the calibrated model and its
+        covariance predict, and an ``ok`` model that fails it is ``poor-fit``.
 
     Returns
     -------
@@ -167,17 +173,20 @@ def calibrate(
         raise CalibrationError(f"measurements: expected Measurements, got {type(measurements).__name__}")
     if measurements.n_poses < 1:
         raise CalibrationError("measurements: no poses")
-    for name, arr in (
-        ("motor", measurements.motor),
-        ("position", measurements.position),
-        ("rotation", measurements.rotation),
-    ):
-        if not np.all(np.isfinite(arr)):
-            raise CalibrationError(f"measurements.{name}: contains NaN or inf")
+    for label, given in (("measurements", measurements), ("validation", validation)):
+        if given is None:
+            continue
+        if not isinstance(given, Measurements) or given.n_poses < 1:
+            raise CalibrationError(f"{label}: expected Measurements with at least one pose")
+        for name in ("motor", "position", "rotation"):
+            if not np.all(np.isfinite(getattr(given, name))):
+                raise CalibrationError(f"{label}.{name}: contains NaN or inf")
     loss_derivative(loss)  # an unknown loss is bad input, before any work
+    vopts = verdict or VerdictOptions()
     with single_blas_thread():
         framed = in_base_frame(model, measurements, register)
         noise = (noise or NoiseModel()).rotated(framed.base[:3, :3].T)  # per-axis noise follows the data
+        held_out = None if validation is None else framed.held_out(validation)
         if reference is not None and isinstance(reference, Result):
             reference = dataclasses.replace(reference, robot=reference.robot.replace(base=np.eye(4)))
 
@@ -215,7 +224,20 @@ def calibrate(
                 f"robust loss {loss} (scale {loss_scale:g} sigma) by {rounds} reweighting rounds; "
                 + (f"rows {', '.join(map(str, downweighted))} down-weighted" if downweighted else "none down-weighted")
             )
-            result = _too_many_set_aside(result, len(downweighted), framed.data.n_poses)
+            result = _too_many_set_aside(result, len(downweighted), framed.data.n_poses, vopts.max_set_aside)
+        if held_out is not None and result.verdict != "unidentifiable":
+            test = prediction_test(
+                result.robot,
+                result.covariance,
+                held_out,
+                noise,
+                ratios=ratios,
+                couplings=pitch,
+                screw_pitch=screw_pitch,
+                loss=loss,
+                loss_scale=loss_scale,
+            )
+            result = judge_prediction(result, test, vopts)
         return dataclasses.replace(
             result,
             robot=framed.calibrated(result.robot),
@@ -225,17 +247,12 @@ def calibrate(
         )
 
 
-MAX_SET_ASIDE = 0.1
-"""Largest fraction of the rows a robust fit may down-weight and still be ``ok``: blunders
-are a few rows; more is a model the data do not fit."""
-
-
-def _too_many_set_aside(result: Result, down: int, rows: int) -> Result:
+def _too_many_set_aside(result: Result, down: int, rows: int, limit: float) -> Result:
     """A robust fit that fits only part of the data is no fit of the data."""
-    if result.verdict != "ok" or down <= max(1, MAX_SET_ASIDE * rows):
+    if result.verdict != "ok" or down <= max(1, limit * rows):
         return result
     text = (
-        f"poor-fit: the robust loss set aside {down} of {rows} rows (more than {MAX_SET_ASIDE:.0%}); a blunder is "
+        f"poor-fit: the robust loss set aside {down} of {rows} rows (more than {limit:.0%}); a blunder is "
         "a few rows, this many is a model the data do not fit: compliance, a wrong relation, a wrong target, "
         "or readings in the wrong unit"
     )

@@ -119,6 +119,24 @@ class Framed:
     held: frozenset[str]
     unused: tuple
 
+    def held_out(self, validation: Measurements) -> Measurements:
+        """Held-out measurements (in the frame of the calibration's) moved into the base
+        frame; their joints and targets must be the calibration's: a target the
+        calibration data do not measure has no calibrated offset."""
+        if validation.n_joints != self.robot.n:
+            raise CalibrationError(
+                f"validation: {validation.n_joints} joint readings per pose, the model has {self.robot.n} joints"
+            )
+        if validation.uses_targets != self.data.uses_targets:
+            raise CalibrationError("validation: name targets in both data sets or in neither")
+        known = {t.name for t in self.robot.targets}
+        missing = sorted(set(validation.target_names) - known) if validation.uses_targets else []
+        if missing:
+            raise CalibrationError(
+                f"validation: target {', '.join(missing)} is not in the calibration data: its offset is not calibrated"
+            )
+        return validation.with_frame(invert_transform(self.base))
+
     def calibrated(self, robot: Robot) -> Robot:
         """A solved model back with its base and every target (unused ones unchanged
         relative to the tool: it is held when targets are calibrated)."""

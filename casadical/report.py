@@ -150,6 +150,11 @@ def report_text(
         )
     if result.relations_test is not None:
         lines.append(f"- Relation test: {result.relations_test.line()}.")
+    if result.prediction_test is not None:
+        lines.append(
+            f"- Prediction test: {result.prediction_test.line()} (1 when the held-out rows are as close as the stated "
+            "noise and the model's own uncertainty there predict)."
+        )
     if result.outliers:
         lines.append(f"- Suspected outliers (rows): {', '.join(map(str, result.outliers))}.")
     if result.downweighted:

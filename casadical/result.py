@@ -108,6 +108,50 @@ class RelationTest:
         )
 
 
+@dataclass(frozen=True)
+class PredictionTest:
+    """Do held-out measurements agree with what the calibrated model predicts?
+
+    Each held-out residual is predicted to spread by the stated noise plus the model's own
+    uncertainty at that pose (``J C J^T``, ``C`` the result's covariance), so
+    ``statistic = r^T (I + J C J^T)^-1 r`` (weighted residuals ``r``) is chi-square on
+    ``dof`` (the residuals counted) when the model is right and the noise is as stated.
+    ``ratio = sqrt(statistic / dof)`` is to the prediction what ``sigma_ratio`` is to the
+    fit; ``set_aside`` are held-out rows (0-based) a robust loss leaves out of the test.
+    """
+
+    statistic: float
+    dof: int
+    p_value: float
+    ratio: float
+    rows: int
+    set_aside: list[int] = field(default_factory=list)
+    with_covariance: bool = True
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "statistic": self.statistic,
+            "dof": self.dof,
+            "p_value": self.p_value,
+            "ratio": self.ratio,
+            "rows": self.rows,
+            "set_aside": list(self.set_aside),
+            "with_covariance": self.with_covariance,
+        }
+
+    def line(self) -> str:
+        """The test in words."""
+        out = (
+            f"held-out residuals {self.ratio:.3g} times the prediction (statistic {self.statistic:.4g} on "
+            f"{self.dof} dof, p = {self.p_value:.3g}) over {self.rows} rows"
+        )
+        if self.set_aside:
+            out += f"; rows {', '.join(map(str, self.set_aside))} set aside by the robust loss"
+        if not self.with_covariance:
+            out += "; the noise alone (this method has no covariance)"
+        return out
+
+
 @dataclass(frozen=True, eq=False)
 class Result:
     """Outcome of a calibration, with its verdict.
@@ -159,6 +203,9 @@ class Result:
         Rows (0-based) the robust loss down-weighted (final weight below 0.5).
     loss : str
         The loss the fit minimised (``"linear"``: least squares).
+    prediction_test : PredictionTest or None
+        The test on held-out measurements, when ``calibrate`` was given some
+        (``validation=``); a model that fails it is ``poor-fit``.
     """
 
     method: str
@@ -188,6 +235,7 @@ class Result:
     notes: list[str] = field(default_factory=list)
     downweighted: list[int] = field(default_factory=list)
     loss: str = "linear"
+    prediction_test: PredictionTest | None = None
 
     def _finite(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
         return x[np.isfinite(x)]
@@ -270,4 +318,6 @@ class Result:
         }
         if self.relations_test is not None:
             out["relations_test"] = self.relations_test.as_dict()
+        if self.prediction_test is not None:
+            out["prediction_test"] = self.prediction_test.as_dict()
         return out

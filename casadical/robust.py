@@ -23,6 +23,10 @@ DOWNWEIGHTED = 0.5
 """A row whose final weight is below this counts as down-weighted: it is listed, and the
 fit test leaves it out."""
 
+MAX_SET_ASIDE = 0.1
+"""Largest fraction of the rows a robust fit may down-weight and still be ``ok``: blunders
+are a few rows; more is a model the data do not fit."""
+
 
 def loss_derivative(loss: str) -> Callable[[NDArray[np.float64]], NDArray[np.float64]]:
     """``rho'(z)`` of a named loss (``rho(z) = z`` for ``linear``)."""

@@ -5,6 +5,9 @@ model minus measured, in the measurement frame: they depend on the model's ``bas
 (its registration). The distance error (after ISO 9283's distance accuracy) needs no
 registration: for pairs of rows that measured the same target, the measured distance
 between the two positions against the model's.
+
+:func:`prediction_test` judges held-out measurements against what a calibration result
+predicts for them: the stated noise plus the result's own uncertainty at those poses.
 """
 
 from __future__ import annotations
@@ -14,11 +17,16 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.special import chdtrc
 
 from casadical.errors import CalibrationError
-from casadical.measurements import Measurements, row_poses
+from casadical.jacobian import free_basis, weighted_jacobian
+from casadical.measurements import Measurements, NoiseModel, row_poses
 from casadical.metrics import pose_residuals
 from casadical.model import Robot
+from casadical.problem import Problem
+from casadical.result import PredictionTest
+from casadical.robust import DOWNWEIGHTED, row_weights
 
 MAX_PAIRS = 200_000
 """Most pairs the distance error uses; beyond it a seeded random sample of pairs."""
@@ -156,3 +164,79 @@ def holdout_split(
     held_poses = rng.choice(n, k, replace=False)
     held = np.isin(groups, held_poses)
     return np.flatnonzero(~held), np.flatnonzero(held)
+
+
+def prediction_test(
+    robot: Robot,
+    covariance: NDArray[np.float64] | None,
+    data: Measurements,
+    noise: NoiseModel,
+    *,
+    ratios: bool = False,
+    couplings: bool = False,
+    screw_pitch: bool = False,
+    loss: str = "linear",
+    loss_scale: float = 3.0,
+) -> PredictionTest:
+    """Test held-out measurements against a calibrated model's prediction.
+
+    A held-out weighted residual ``r`` (model minus measured, in units of the stated
+    noise) of a model whose parameters have covariance ``C`` is, to first order,
+    ``N(0, I + J C J^T)`` with ``J`` the weighted free-basis Jacobian at those poses: the
+    noise of the new measurement plus the model's error there. The statistic
+    ``r^T (I + J C J^T)^-1 r`` is computed with ``C = L L^T`` as
+    ``r^T r - b^T (I + A^T A)^-1 b``, ``A = J L``, ``b = A^T r``: no matrix of the size
+    of the data. With a robust loss, rows the loss would down-weight are set aside.
+
+    Parameters
+    ----------
+    robot : Robot
+        The calibrated model, in the frame of ``data``.
+    covariance : ndarray, shape (k, k), or None
+        The result's covariance in its Adjoint-error coordinates (``Result.covariance``);
+        None or empty: the noise alone.
+    data : Measurements
+        The held-out measurements.
+    noise : NoiseModel
+    ratios, couplings, screw_pitch : bool
+        What the calibration calibrated (they set the coordinates of ``covariance``).
+    loss, loss_scale : str, float
+        The calibration's robust loss.
+
+    Returns
+    -------
+    PredictionTest
+    """
+    problem = Problem(robot, data, noise, ratios, couplings, screw_pitch=screw_pitch)
+    basis = free_basis(robot, problem)
+    r, J = weighted_jacobian(robot, problem, basis)
+    components = 3 + 3 * data.has_orientation.astype(int)
+    counted = np.ones(data.n_poses, bool)
+    if loss != "linear":
+        counted = row_weights(r.reshape(-1, 6), components, loss, loss_scale) >= DOWNWEIGHTED
+    keep = np.repeat(counted, 6)
+    r, J = r[keep], J[keep]
+    dof = int(components[counted].sum())
+    statistic = float(r @ r)
+    with_covariance = covariance is not None and np.size(covariance) > 0
+    if with_covariance:
+        C = np.asarray(covariance, dtype=float)
+        if C.shape != (basis.k, basis.k):
+            raise CalibrationError(
+                f"covariance: shape {C.shape}, expected ({basis.k}, {basis.k}) for this model's coordinates"
+            )
+        e, V = np.linalg.eigh(0.5 * (C + C.T))
+        live = e > 1e-12 * max(float(e.max(initial=0.0)), 1e-300)
+        A = J @ (V[:, live] * np.sqrt(e[live]))
+        b = A.T @ r
+        statistic -= float(b @ np.linalg.solve(np.eye(A.shape[1]) + A.T @ A, b))
+    ratio = float(np.sqrt(statistic / dof)) if dof else float("nan")
+    return PredictionTest(
+        statistic,
+        dof,
+        float(chdtrc(dof, statistic)) if dof else float("nan"),
+        ratio,
+        data.n_poses,
+        [int(i) for i in np.flatnonzero(~counted)],
+        with_covariance,
+    )

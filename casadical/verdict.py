@@ -26,11 +26,15 @@ Verdicts, in the order they are decided:
   fit of the same data (F form, noise estimated from the free fit) rejects them at level
   ``alpha``; per-relation Wald tests at the free fit (Holm-corrected) name the ones the
   data reject.
+* ``poor-fit`` also when held-out measurements were given and they are more than
+  ``fit_threshold`` times what the model predicts for them (:func:`judge_prediction`):
+  the model fits its own data but not new ones.
 * ``ok`` otherwise.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -44,7 +48,8 @@ from casadical.metrics import per_pose_rms, pose_residuals
 from casadical.modelset import coordinate_names, model_set_basis
 from casadical.problem import Problem
 from casadical.relations import relation_errors
-from casadical.result import FitTest, Result, Solution
+from casadical.result import FitTest, PredictionTest, Result, Solution
+from casadical.robust import MAX_SET_ASIDE
 
 
 @dataclass(frozen=True)
@@ -72,6 +77,9 @@ class VerdictOptions:
     min_redundancy : float
         Equations per calibrated direction below which the data cannot check a fit
         (:data:`casadical.gate.MIN_REDUNDANCY`): the verdict is then ``unidentifiable``.
+    max_set_aside : float
+        Largest fraction of the rows a robust loss may set aside, of the calibration
+        rows and of the held-out rows alike (:data:`casadical.robust.MAX_SET_ASIDE`).
     """
 
     fit_threshold: float = 1.5
@@ -81,6 +89,7 @@ class VerdictOptions:
     stationarity: float = 1e-6
     reference_poses: int = 60
     min_redundancy: float = MIN_REDUNDANCY
+    max_set_aside: float = MAX_SET_ASIDE
 
 
 def _outliers(res: NDArray[np.float64], has_o: NDArray[np.bool_], options: VerdictOptions):
@@ -229,6 +238,33 @@ def assess(
         solution.multipliers,
         notes,
     )
+
+
+PREDICTION_CAUSES = (
+    "the robot changed between the two sets of measurements (re-mounted, warmed up, a collision), outliers among "
+    "the held-out rows, the stated noise too optimistic for them, or errors the model does not have and the "
+    "calibration poses hid (compliance, backlash, thermal drift)"
+)
+
+
+def judge_prediction(result: Result, test: PredictionTest, options: VerdictOptions = VerdictOptions()) -> Result:
+    """``result`` with the held-out test attached; an ``ok`` model whose held-out rows are
+    more than ``fit_threshold`` times their prediction (or of which a robust loss sets
+    more than ``max_set_aside`` aside) becomes ``poor-fit``."""
+    result = dataclasses.replace(result, prediction_test=test)
+    too_many = len(test.set_aside) > max(1, options.max_set_aside * test.rows)
+    if result.verdict != "ok" or not (too_many or not test.ratio <= options.fit_threshold):
+        return result
+    if too_many:
+        text = f"the robust loss sets aside {len(test.set_aside)} of the {test.rows} held-out rows"
+    else:
+        text = (
+            f"the held-out residuals are {test.ratio:.3g} times what the model and the stated noise predict "
+            f"(threshold {options.fit_threshold:g}; statistic {test.statistic:.4g} on {test.dof} dof)"
+        )
+    own = result.message.split(": ", 1)[-1]
+    message = f"poor-fit: {text}; usual causes: {PREDICTION_CAUSES}; on its own data: {own}"
+    return dataclasses.replace(result, verdict="poor-fit", message=message)
 
 
 def refused(problem: Problem, method: str, gate_: Gate, keeps_relations: bool, notes: list[str]) -> Result:

@@ -156,6 +156,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         register=not args.no_register,
         loss=args.loss,
         loss_scale=args.loss_scale,
+        validation=held,
     )
     # the fair baseline: the nominal model in the same registered frame
     registered = nominal.replace(base=res.robot.base)
@@ -214,6 +215,8 @@ def _calibrate_lines(res: Any, args: argparse.Namespace, written: bool, validati
     for note in res.notes:
         if not note.startswith("suspected outliers"):  # listed above
             lines.append(f"  note: {note}")
+    if res.prediction_test is not None:
+        lines.append(f"  prediction test: {res.prediction_test.line()}")
     if validation is not None:
         for name, v in validation.items():
             lines.append(f"  validation, {name}: " + v.lines()[0])
