@@ -199,6 +199,13 @@ def assess(
     else:
         verdict = "ok"
         text = f"the fit matches the stated noise (sigma ratio {sigma_ratio:.3g})"
+        if sigma_ratio < 1 / options.fit_threshold:
+            # not a wrong model, but a fit test that could not see errors below the noise
+            text = (
+                f"the residuals are {sigma_ratio:.3g} times the stated noise, well below it: the stated noise is "
+                "pessimistic, so errors smaller than it would pass unseen (state the instrument's figures; "
+                "covariance_scaled uses the noise the residuals show)"
+            )
     if outliers:
         notes.append(f"suspected outliers: poses {', '.join(str(i) for i in outliers)} (0-based rows)")
     if solution.least_squares:

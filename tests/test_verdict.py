@@ -331,6 +331,16 @@ def test_scaled_covariance_corrects_a_wrong_stated_noise() -> None:
         assert _chi2_mean(fits, ACT)[0] > 3 * dim
 
 
+def test_a_pessimistic_stated_noise_is_said_to_be_one() -> None:
+    # data at 0.02 mm stated as 0.1 mm: the model is right (ok), but the message must not
+    # say the fit matches the noise, since errors below 0.1 mm could not be seen
+    data = measured(ACT, 60, seed=41, noise=NoiseModel())
+    for stated, says in ((NoiseModel(), "the fit matches the stated noise"), (NoiseModel(0.1, 0.001), "pessimistic")):
+        res = calibrate(NOM, data, "free", noise=stated)
+        assert res.verdict == "ok" and says in res.message, res.message
+    assert res.sigma_ratio < 0.3
+
+
 def test_relax_robots_reject_the_relations_they_break() -> None:
     for name, kw in (("robot6", {}), ("scara", {"ratios": True, "pitch": True})):
         nom, relax = load_problem(f"{name}_nominal"), load_problem(f"{name}_relax")
