@@ -226,6 +226,13 @@ def calibrate(
             )
             result = _too_many_set_aside(result, len(downweighted), framed.data.n_poses, vopts.max_set_aside)
         if held_out is not None and result.verdict != "unidentifiable":
+            if held_out.has_orientation.any() and any(u.startswith("tool.w") for u in result.unobserved):
+                # the model cannot predict what its data did not determine
+                held_out = dataclasses.replace(held_out, has_orientation=np.zeros(held_out.n_poses, bool))
+                notes.append(
+                    "the prediction test leaves the held-out orientations out: the calibration data (positions "
+                    "only) do not determine the tool's orientation"
+                )
             test = prediction_test(
                 result.robot,
                 result.covariance,

@@ -13,6 +13,7 @@ import pytest
 from casadical.calibration import calibrate
 from casadical.errors import CalibrationError
 from casadical.io import save_measurements, save_robot
+from casadical.lie import rotation_from_rotvec
 from casadical.measurements import NoiseModel, sample_configurations, simulate
 from casadical.validation import prediction_test
 from tests.conftest import load_problem, run_cli
@@ -154,3 +155,18 @@ def test_the_command_line_fails_a_model_its_held_out_poses_reject(tmp_path):
     assert r.returncode == 4 and rep["verdict"] == "poor-fit" and rep["prediction_test"]["ratio"] > 3
     r = run_cli("calibrate", model, files["data"], "--output", out)
     assert r.returncode == 0 and out.exists(), r.stdout
+
+
+def test_held_out_orientations_are_not_judged_when_positions_calibrated():
+    # positions only calibrate no tool orientation (held at the start, 2 mrad off here):
+    # the held-out orientations are left out of the test, not blamed on the robot
+    nominal = load_problem("robot6_nominal")
+    tilted = nominal.tool @ np.block([[rotation_from_rotvec([2e-3, 0.0, 0.0]), np.zeros((3, 1))], [np.zeros(4)]])
+    tilted[3, 3] = 1.0
+    data, held = _sessions(8)
+    positions = dataclasses.replace(data, has_orientation=np.zeros(data.n_poses, bool))
+    res = calibrate(nominal.replace(tool=tilted), positions, "free", validation=held)
+    assert res.verdict == "ok" and res.prediction_test.dof == 3 * held.n_poses, res.message
+    assert any("leaves the held-out orientations out" in n for n in res.notes)
+    res = calibrate(nominal.replace(tool=tilted), data, "free", validation=held)  # full poses see the tilt
+    assert res.verdict == "ok" and res.prediction_test.dof == 6 * held.n_poses, res.message
