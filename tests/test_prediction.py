@@ -38,26 +38,29 @@ def _sessions(seed: int, n_fit: int = 60, n_held: int = 20, bump: float = 0.0):
     return data, held
 
 
-@pytest.mark.parametrize(("method", "poses"), [("free", 12), ("constrained", 10)])
-def test_the_prediction_test_has_its_distribution(method, poses):
-    # few calibration poses, so that the model's own uncertainty is a large part of the
-    # held-out residuals: the statistic over its dof averages 1 only with the covariance
-    # as computed; without it (the noise alone) or with 100 times it, it does not
+def test_the_prediction_test_has_its_distribution():
+    # few calibration poses (12), so that the model's own uncertainty is a large part of
+    # the held-out residuals: the statistic over its dof averages 1 only with the
+    # covariance as computed; without it (the noise alone) or with 100 times it, it does
+    # not. The free fit is the constrained fit's relation-test reference, as in a study.
     nominal = load_problem("robot6_nominal")
-    stats: dict[float, list[float]] = {0.0: [], 1.0: [], 100.0: []}
+    stats = {m: {0.0: [], 1.0: [], 100.0: []} for m in ("free", "constrained")}
     for k in range(100):
-        data, held = _sessions(1000 + k, n_fit=poses, n_held=10)
-        res = calibrate(nominal, data, method)
-        # every draw counts, also the 1 % the relation test rejects by chance
-        assert res.converged and res.verdict in ("ok", "relations-rejected"), res.message
-        for f in stats:
-            test = prediction_test(res.robot, f * res.covariance if f else None, held, NOISE)
-            assert test.dof == 60 and test.rows == 10
-            stats[f].append(test.statistic / test.dof)
-    mean = {f: float(np.mean(v)) for f, v in stats.items()}
-    se = float(np.std(stats[1.0], ddof=1) / np.sqrt(len(stats[1.0])))
-    assert abs(mean[1.0] - 1.0) < 3 * se, (mean, se)
-    assert mean[0.0] > 1.0 + 10 * se and mean[100.0] < 1.0 - 10 * se, (mean, se)
+        data, held = _sessions(1000 + k, n_fit=12, n_held=10)
+        fits = {"free": calibrate(nominal, data, "free")}
+        fits["constrained"] = calibrate(nominal, data, "constrained", reference=fits["free"])
+        for method, res in fits.items():
+            # every draw counts, also the 1 % the relation test rejects by chance
+            assert res.converged and res.verdict in ("ok", "relations-rejected"), res.message
+            for f, values in stats[method].items():
+                test = prediction_test(res.robot, f * res.covariance if f else None, held, NOISE)
+                assert test.dof == 60 and test.rows == 10
+                values.append(test.statistic / test.dof)
+    for method, by_factor in stats.items():
+        mean = {f: float(np.mean(v)) for f, v in by_factor.items()}
+        se = float(np.std(by_factor[1.0], ddof=1) / np.sqrt(len(by_factor[1.0])))
+        assert abs(mean[1.0] - 1.0) < 3 * se, (method, mean, se)
+        assert mean[0.0] > 1.0 + 10 * se and mean[100.0] < 1.0 - 10 * se, (method, mean, se)
 
 
 @pytest.mark.parametrize("method", METHODS)
