@@ -27,7 +27,7 @@ from casadical.relations import relation_errors, validate_relations
 from casadical.result import Result, Solution
 from casadical.robust import DOWNWEIGHTED, loss_derivative, row_weights
 from casadical.threads import single_blas_thread
-from casadical.validation import prediction_test
+from casadical.validation import prediction_test, repeated_rows
 from casadical.verdict import VerdictOptions, assess, judge_prediction, refused
 
 _START_TOLERANCE = (1e-10, 1e-8)
@@ -232,6 +232,12 @@ def calibrate(
                 notes.append(
                     "the prediction test leaves the held-out orientations out: the calibration data (positions "
                     "only) do not determine the tool's orientation"
+                )
+            repeats = repeated_rows(framed.data, held_out)
+            if repeats:
+                notes.append(
+                    f"{repeats} of the {held_out.n_poses} held-out rows repeat calibration rows (the same joint "
+                    "readings): the prediction test is no independent check of them"
                 )
             test = prediction_test(
                 result.robot,

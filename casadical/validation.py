@@ -166,6 +166,18 @@ def holdout_split(
     return np.flatnonzero(~held), np.flatnonzero(held)
 
 
+def repeated_rows(data: Measurements, held: Measurements) -> int:
+    """Rows of ``held`` that repeat a row of ``data``: the same joint readings (to 1e-9)
+    and the same target. A held-out set of repeats is no independent check."""
+
+    def keys(d: Measurements) -> list[tuple]:
+        names = [d.target_names[t] if t >= 0 else None for t in d.target]
+        return [(tuple(np.round(m, 9)), name) for m, name in zip(d.motor, names)]
+
+    seen = set(keys(data))
+    return sum(k in seen for k in keys(held))
+
+
 def prediction_test(
     robot: Robot,
     covariance: NDArray[np.float64] | None,

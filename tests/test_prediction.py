@@ -173,3 +173,22 @@ def test_held_out_orientations_are_not_judged_when_positions_calibrated():
     assert any("leaves the held-out orientations out" in n for n in res.notes)
     res = calibrate(nominal.replace(tool=tilted), data, "free", validation=held)  # full poses see the tilt
     assert res.verdict == "ok" and res.prediction_test.dof == 6 * held.n_poses, res.message
+
+
+def test_held_out_rows_that_repeat_calibration_rows_are_noted():
+    nominal = load_problem("robot6_nominal")
+    data, held = _sessions(6, n_fit=30, n_held=10)
+    same = calibrate(nominal, data, "free", validation=data)
+    assert any(n.startswith("30 of the 30 held-out rows repeat calibration rows") for n in same.notes)
+    four = data.subset(slice(0, 4))
+    mixed = dataclasses.replace(
+        held,
+        motor=np.concatenate([four.motor, held.motor]),
+        position=np.concatenate([four.position, held.position]),
+        rotation=np.concatenate([four.rotation, held.rotation]),
+        has_orientation=np.concatenate([four.has_orientation, held.has_orientation]),
+        target=None,
+    )
+    mixed = calibrate(nominal, data, "free", validation=mixed)
+    assert any(n.startswith("4 of the 14 held-out rows repeat") for n in mixed.notes), mixed.notes
+    assert not any("repeat" in n for n in calibrate(nominal, data, "free", validation=held).notes)
