@@ -27,7 +27,7 @@ from casadical.relations import relation_errors, validate_relations
 from casadical.result import Result, Solution
 from casadical.robust import DOWNWEIGHTED, loss_derivative, row_weights
 from casadical.threads import single_blas_thread
-from casadical.validation import prediction_test, repeated_rows
+from casadical.validation import held_out_test
 from casadical.verdict import VerdictOptions, assess, judge_prediction, refused
 
 _START_TOLERANCE = (1e-10, 1e-8)
@@ -226,22 +226,9 @@ def calibrate(
             )
             result = _too_many_set_aside(result, len(downweighted), framed.data.n_poses, vopts.max_set_aside)
         if held_out is not None and result.verdict != "unidentifiable":
-            if held_out.has_orientation.any() and any(u.startswith("tool.w") for u in result.unobserved):
-                # the model cannot predict what its data did not determine
-                held_out = dataclasses.replace(held_out, has_orientation=np.zeros(held_out.n_poses, bool))
-                notes.append(
-                    "the prediction test leaves the held-out orientations out: the calibration data (positions "
-                    "only) do not determine the tool's orientation"
-                )
-            repeats = repeated_rows(framed.data, held_out)
-            if repeats:
-                notes.append(
-                    f"{repeats} of the {held_out.n_poses} held-out rows repeat calibration rows (the same joint "
-                    "readings): the prediction test is no independent check of them"
-                )
-            test = prediction_test(
-                result.robot,
-                result.covariance,
+            test, held_notes = held_out_test(
+                result,
+                framed.data,
                 held_out,
                 noise,
                 ratios=ratios,
@@ -250,6 +237,7 @@ def calibrate(
                 loss=loss,
                 loss_scale=loss_scale,
             )
+            notes += held_notes
             result = judge_prediction(result, test, vopts)
         return dataclasses.replace(
             result,

@@ -12,6 +12,7 @@ predicts for them: the stated noise plus the result's own uncertainty at those p
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
@@ -25,7 +26,7 @@ from casadical.measurements import Measurements, NoiseModel, row_poses
 from casadical.metrics import pose_residuals
 from casadical.model import Robot
 from casadical.problem import Problem
-from casadical.result import PredictionTest
+from casadical.result import PredictionTest, Result
 from casadical.robust import DOWNWEIGHTED, row_weights
 
 MAX_PAIRS = 200_000
@@ -252,3 +253,47 @@ def prediction_test(
         [int(i) for i in np.flatnonzero(~counted)],
         with_covariance,
     )
+
+
+def held_out_test(
+    result: Result,
+    data: Measurements,
+    held: Measurements,
+    noise: NoiseModel,
+    *,
+    ratios: bool = False,
+    couplings: bool = False,
+    screw_pitch: bool = False,
+    loss: str = "linear",
+    loss_scale: float = 3.0,
+) -> tuple[PredictionTest, list[str]]:
+    """:func:`prediction_test` of a calibration ``result`` (fitted to ``data``) on
+    ``held``, all in the calibration's base frame, and notes on what it could not judge:
+    held-out orientations when the data left the tool's orientation unobserved (they are
+    left out), held-out rows that repeat calibration rows."""
+    notes = []
+    if held.has_orientation.any() and any(u.startswith("tool.w") for u in result.unobserved):
+        # the model cannot predict what its data did not determine
+        held = dataclasses.replace(held, has_orientation=np.zeros(held.n_poses, bool))
+        notes.append(
+            "the prediction test leaves the held-out orientations out: the calibration data (positions only) do "
+            "not determine the tool's orientation"
+        )
+    repeats = repeated_rows(data, held)
+    if repeats:
+        notes.append(
+            f"{repeats} of the {held.n_poses} held-out rows repeat calibration rows (the same joint readings): the "
+            "prediction test is no independent check of them"
+        )
+    test = prediction_test(
+        result.robot,
+        result.covariance,
+        held,
+        noise,
+        ratios=ratios,
+        couplings=couplings,
+        screw_pitch=screw_pitch,
+        loss=loss,
+        loss_scale=loss_scale,
+    )
+    return test, notes
