@@ -59,6 +59,7 @@ def test_the_prediction_test_has_its_distribution():
     for method, by_factor in stats.items():
         mean = {f: float(np.mean(v)) for f, v in by_factor.items()}
         se = float(np.std(by_factor[1.0], ddof=1) / np.sqrt(len(by_factor[1.0])))
+        print(f"{method}: statistic/dof by covariance factor {mean}, standard error {se:.3f}")  # the README's figures
         assert abs(mean[1.0] - 1.0) < 3 * se, (method, mean, se)
         assert mean[0.0] > 1.0 + 10 * se and mean[100.0] < 1.0 - 10 * se, (method, mean, se)
 
