@@ -15,7 +15,7 @@ from casadical.errors import CalibrationError
 from casadical.io import save_measurements, save_robot
 from casadical.lie import rotation_from_rotvec
 from casadical.measurements import NoiseModel, sample_configurations, simulate
-from casadical.validation import prediction_test
+from casadical.validation import prediction_test, validate
 from tests.conftest import load_problem, run_cli
 from tests.test_tracker import NOISE as TRACKER_NOISE
 from tests.test_tracker import REFLECTORS, instrument, start_model
@@ -77,6 +77,8 @@ def test_a_robot_that_changed_between_sessions_is_not_ok(method):
     assert t.ratio < 1.3 and t.with_covariance == (method != "projection")
     assert np.allclose(clean.robot.twists, alone.robot.twists)  # the test changes no model
     moved = calibrate(nominal, data, method, validation=bumped)
+    rms = validate(alone.robot, bumped).position_mm["rms"]
+    print(f"{method}: held-out rms {rms:.3g} mm, ratio {moved.prediction_test.ratio:.3g}")  # the README's figures
     assert moved.verdict == "poor-fit" and moved.prediction_test.ratio > 3
     assert (
         moved.message.startswith("poor-fit: the held-out residuals are") and "on its own data: the fit" in moved.message
