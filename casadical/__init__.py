@@ -1,25 +1,28 @@
 """casadical: kinematic calibration of serial robots in product-of-exponentials form."""
 
+from casadical.analysis.detection import detect_relations
+from casadical.analysis.robust import Loss
+from casadical.analysis.validation import Validation, holdout_split, validate
+from casadical.analysis.verdict import VerdictOptions
 from casadical.calibration import calibrate
-from casadical.constraints import project_onto_relations
-from casadical.detection import detect_relations
+from casadical.coordinates.modelset import independent_relations
+from casadical.data.frames import registration, rigid_fit
+from casadical.data.measurements import Measurements, NoiseModel, sample_configurations, simulate
+from casadical.data.metrics import pose_errors, residual_stats
 from casadical.errors import CalibrationError
-from casadical.frames import registration, rigid_fit
 from casadical.io import load_measurements, load_robot, save_measurements, save_robot
 from casadical.io.measurements import ReadOptions
-from casadical.measurements import Measurements, NoiseModel, sample_configurations, simulate
-from casadical.metrics import pose_errors, residual_stats
-from casadical.model import Joint, Relation, Robot, Target
-from casadical.modelset import independent_relations
-from casadical.relations import relation_errors
+from casadical.kinematics.constraints import project_onto_relations
+from casadical.kinematics.model import Joint, Relation, Robot, Target
+from casadical.kinematics.relations import relation_errors
 from casadical.result import Result, Solution
-from casadical.validation import Validation, holdout_split, validate
-from casadical.verdict import VerdictOptions
-
-__version__ = "0.1.0"
+from casadical.unknowns import Unknowns
+from casadical.version import __version__
 
 __all__ = [
+    "__version__",
     "CalibrationError",
+    "Loss",
     "Result",
     "Solution",
     "VerdictOptions",
@@ -33,6 +36,7 @@ __all__ = [
     "Relation",
     "Robot",
     "Target",
+    "Unknowns",
     "Validation",
     "holdout_split",
     "registration",

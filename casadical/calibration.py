@@ -1,34 +1,39 @@
-"""The calibration front end: validate, prepare the relations and the start, ask the data
-what they determine, dispatch by method name, and return a :class:`Result` with its
-verdict."""
+"""The calibration front end: validate every argument up front, register the frame,
+prepare the relations and the start, build the :class:`~casadical.problem.Problem` once,
+ask the data what they determine, dispatch to the method's record, reweigh for a robust
+loss, and return a :class:`~casadical.result.Result` with its verdict."""
 
 from __future__ import annotations
 
 import dataclasses
 import logging
 import warnings
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
-from casadical.constraints import project_onto_relations
+from casadical.analysis.assess import assess, refused
+from casadical.analysis.fitstats import predicted_cost
+from casadical.analysis.gate import Gate, gate
+from casadical.analysis.robust import DOWNWEIGHTED, Loss
+from casadical.analysis.validation import held_out_test
+from casadical.analysis.verdict import VerdictOptions, judge_prediction
+from casadical.coordinates.modelset import independent_relations
+from casadical.data.frames import in_base_frame
+from casadical.data.measurements import Measurements, NoiseModel
 from casadical.errors import CalibrationError
-from casadical.fitstats import predicted_cost
-from casadical.frames import Framed, in_base_frame
-from casadical.gate import gate
-from casadical.lie import rotvec_from_rotation
-from casadical.measurements import Measurements, NoiseModel
-from casadical.methods import KEEPS_RELATIONS, REGISTRY, free
-from casadical.methods.adjoint import Options
-from casadical.model import Relation, Robot
-from casadical.modelset import independent_relations
+from casadical.kinematics.constraints import project_onto_relations
+from casadical.kinematics.lie import rotvec_from_rotation
+from casadical.kinematics.model import Relation, Robot
+from casadical.kinematics.relations import relation_errors, validate_relations
+from casadical.methods import Method, free
+from casadical.methods import method as method_record
+from casadical.methods.lm import Options
 from casadical.problem import Problem, cost, weighted_residuals
-from casadical.relations import relation_errors, validate_relations
 from casadical.result import Result, Solution
-from casadical.robust import DOWNWEIGHTED, loss_derivative, row_weights
 from casadical.threads import single_blas_thread
-from casadical.validation import held_out_test
-from casadical.verdict import VerdictOptions, assess, judge_prediction, refused
+from casadical.unknowns import Unknowns
 
 _START_TOLERANCE = (1e-10, 1e-8)
 """Relation errors (rad, mm) of a start below which it is not projected first."""
@@ -36,6 +41,171 @@ _START_TOLERANCE = (1e-10, 1e-8)
 LOG = logging.getLogger("casadical")
 LARGE_POSES = 10_000
 """From this many poses the front end logs (INFO, ``casadical`` logger) each solve it starts."""
+
+
+def calibrate(
+    model: Robot,
+    measurements: Measurements,
+    method: str = "free",
+    *,
+    noise: NoiseModel | None = None,
+    unknowns: Unknowns | None = None,
+    relations: tuple[Relation, ...] | None = None,
+    options: Any = None,
+    verdict: VerdictOptions | None = None,
+    reference: Result | None = None,
+    register: bool = False,
+    loss: str | Loss = "linear",
+    validation: Measurements | None = None,
+) -> Result:
+    """Calibrate ``model`` against ``measurements``, and say whether to trust the answer.
+
+    Parameters
+    ----------
+    model : Robot
+        The nominal model to start from; its declared relations are the ones the
+        constrained, projection and explicit methods keep (unless ``relations`` is given).
+        A start that breaks them is projected onto them first (the message says so).
+    measurements : Measurements
+    method : {"free", "constrained", "projection", "explicit"}
+        A name of :data:`casadical.methods.REGISTRY`.
+    noise : NoiseModel, optional
+        Standard deviations that weigh the residuals (default 0.02 mm, 0.0002 rad); the
+        fit test compares the residuals with them.
+    unknowns : Unknowns, optional
+        What to calibrate beside the axes, the tool and the targets: reduction ratios,
+        transmission couplings (a decomposed screw's pitch, eq. 44-46), screw pitches,
+        joint offsets (free method). The method must be able to (its record says).
+    relations : tuple of Relation, optional
+        Override the relations to keep; ``()`` keeps only the per-joint constraints.
+        Relations implied by the others are dropped (the notes say which).
+    options : method options, optional
+        The method's own options class (:attr:`casadical.methods.Method.options`).
+    verdict : VerdictOptions, optional
+        Thresholds of the verdict.
+    reference : Result, optional
+        The free method's result on the same data and noise (a study has it already): the
+        relation test uses it instead of fitting the free model again. It is checked to be
+        a free fit of these data.
+    register : bool
+        First register the measurement frame to the model (closed form, see
+        :mod:`casadical.data.frames`) and return the calibrated model in that base frame,
+        with the registration in ``robot.base``. Off by default: the measurements are
+        taken to be in the model's own ``base`` frame (as simulated data are); the command
+        line registers unless ``--no-register``.
+    loss : str or Loss
+        Robust loss (scipy.optimize.least_squares' names; a name takes the default scale,
+        3 sigma), by iteratively reweighted least squares around the method;
+        ``result.downweighted`` lists the rows it down-weights.
+    validation : Measurements, optional
+        Held-out measurements, in the frame of ``measurements``: the result's
+        ``prediction_test`` compares them with what the calibrated model and its
+        covariance predict, and an ``ok`` model that fails it is ``poor-fit``.
+
+    Returns
+    -------
+    Result
+        Always returned, also when the data cannot support the calibration: check
+        ``result.verdict`` (``"ok"`` only when every test passed). For verdict
+        ``"unidentifiable"`` the model is the start model, unchanged, and
+        ``result.unidentified`` names what the data do not determine.
+
+    Raises
+    ------
+    CalibrationError
+        For bad input, before any work: an unknown method, options of another method, an
+        unknown the method cannot calibrate, data that do not fit the model, relations
+        that contradict each other, a method that cannot keep the relations.
+    """
+    record = method_record(method)
+    unknowns = Unknowns() if unknowns is None else unknowns
+    if not isinstance(unknowns, Unknowns):
+        raise CalibrationError(f"unknowns: expected Unknowns, got {type(unknowns).__name__}")
+    record.check(unknowns, options)
+    _check_inputs(model, measurements, validation)
+    loss = Loss.of(loss)
+    rels = _relations(model, relations)
+    if record.needs_relations and not rels:
+        raise CalibrationError(f"method {record.name}: the model declares no relations to keep (use method='free')")
+    vopts = verdict or VerdictOptions()
+    with single_blas_thread():
+        framed = in_base_frame(model, measurements, register)
+        noise = (noise or NoiseModel()).rotated(framed.base[:3, :3].T)  # per-axis noise follows the data
+        held_out = None if validation is None else framed.held_out(validation)
+        if isinstance(reference, Result):
+            reference = dataclasses.replace(reference, robot=reference.robot.replace(base=np.eye(4)))
+        keeps = record.keeps_relations and bool(rels)
+        start, notes = framed.robot, []
+        if keeps:
+            start, rels = _prepare_relations(start, rels, notes)
+        problem = Problem(
+            nominal=start, data=framed.data, noise=noise, unknowns=unknowns.holding(framed.held), relations=rels
+        )
+        _warn_outside_ranges(problem)
+        g = gate(problem, keeps, vopts.reference_poses, vopts.min_redundancy)
+        if g.unidentified or g.too_few:
+            result = refused(problem, record.name, g, keeps, notes)
+        else:
+            problem = problem.replace(unknowns=problem.unknowns.holding(g.hold))
+            result = _solve(problem, record, options, vopts, g, keeps, notes, _free_reference(problem, reference))
+        front: list[str] = []
+        if register:
+            front.append(_registration_note(framed.base))
+        if framed.held:
+            front.append(
+                "the tool frame is held at its start value: beside the targets' offsets it is not identifiable, "
+                "and the offsets carry its error"
+            )
+        downweighted: list[int] = []
+        if loss.robust and result.verdict != "unidentifiable":
+
+            def run(start: Robot, weights: np.ndarray) -> Result:
+                return _solve(problem.replace(nominal=start, weights=weights), record, options, vopts, g, keeps, notes)
+
+            result, downweighted, rounds = _reweighted(result, problem, run, loss)
+            front.append(
+                f"robust loss {loss.name} (scale {loss.scale:g} sigma) by {rounds} reweighting rounds; "
+                + (f"rows {', '.join(map(str, downweighted))} down-weighted" if downweighted else "none down-weighted")
+            )
+            result = _too_many_set_aside(result, len(downweighted), framed.data.n_poses, vopts.max_set_aside)
+        if held_out is not None and result.verdict != "unidentifiable":
+            test, held_notes = held_out_test(result, framed.data, held_out, noise, loss=loss)
+            front += held_notes
+            result = judge_prediction(result, test, vopts)
+        return dataclasses.replace(
+            result,
+            robot=framed.calibrated(result.robot),
+            notes=front + list(result.notes),
+            downweighted=downweighted,
+            loss=loss.name,
+        )
+
+
+def _check_inputs(model: Robot, measurements: Measurements, validation: Measurements | None) -> None:
+    if not isinstance(model, Robot):
+        raise CalibrationError(f"model: expected a Robot, got {type(model).__name__}")
+    if not isinstance(measurements, Measurements):
+        raise CalibrationError(f"measurements: expected Measurements, got {type(measurements).__name__}")
+    if measurements.n_poses < 1:
+        raise CalibrationError("measurements: no poses")
+    for label, given in (("measurements", measurements), ("validation", validation)):
+        if given is None:
+            continue
+        if not isinstance(given, Measurements) or given.n_poses < 1:
+            raise CalibrationError(f"{label}: expected Measurements with at least one pose")
+        for name in ("motor", "position", "rotation"):
+            if not np.all(np.isfinite(getattr(given, name))):
+                raise CalibrationError(f"{label}.{name}: contains NaN or inf")
+
+
+def _relations(model: Robot, relations: tuple[Relation, ...] | None) -> tuple[Relation, ...]:
+    """The relations to keep (the model's unless given), checked against the model."""
+    rels = tuple(model.relations if relations is None else relations)
+    for k, rel in enumerate(rels):
+        if not isinstance(rel, Relation):
+            raise CalibrationError(f"relations[{k}]: expected a Relation, got {type(rel).__name__}")
+    validate_relations(model.replace(relations=rels))
+    return rels
 
 
 def _prepare_relations(model: Robot, relations: tuple[Relation, ...], notes: list[str]) -> tuple[Robot, tuple]:
@@ -58,6 +228,20 @@ def _prepare_relations(model: Robot, relations: tuple[Relation, ...], notes: lis
     return model, tuple(kept)
 
 
+def _warn_outside_ranges(problem: Problem) -> None:
+    model, measurements = problem.nominal, problem.data
+    q = model.joint_values(measurements.motor)
+    lo, hi = model.ranges[:, 0], model.ranges[:, 1]
+    margin = 0.25 * (hi - lo)  # far outside: a wrong unit, not a tight range
+    outside = np.any((q < lo - margin) | (q > hi + margin), axis=1)
+    if outside.any():
+        warnings.warn(
+            f"measurements: {int(outside.sum())} of {measurements.n_poses} poses have joint values outside the "
+            "model's joint ranges (by more than a quarter of a range); are the readings in the model's units?",
+            stacklevel=3,
+        )
+
+
 def _free_reference(problem: Problem, reference: Result | None) -> Solution | None:
     if reference is None:
         return None
@@ -69,293 +253,40 @@ def _free_reference(problem: Problem, reference: Result | None) -> Solution | No
     if abs(c - reference.cost_final) > 1e-9 * max(c, 1.0):
         raise CalibrationError("reference: its cost on these data differs from its own; it is a fit of other data")
     return Solution(
-        "free",
-        reference.robot,
-        True,
-        reference.status,
-        reference.message,
-        reference.iterations,
-        reference.cost_initial,
-        reference.cost_final,
-        reference.time_s,
+        method="free",
+        robot=reference.robot,
+        solver_converged=True,
+        status=reference.status,
+        message=reference.message,
+        iterations=reference.iterations,
+        cost_initial=reference.cost_initial,
+        cost_final=reference.cost_final,
+        time_s=reference.time_s,
     )
 
 
-def calibrate(
-    model: Robot,
-    measurements: Measurements,
-    method: str = "free",
-    *,
-    noise: NoiseModel | None = None,
-    ratios: bool = False,
-    pitch: bool = False,
-    offsets: bool = False,
-    relations: tuple[Relation, ...] | None = None,
-    options: Any = None,
-    verdict: VerdictOptions | None = None,
-    reference: Result | None = None,
-    screw_pitch: bool = False,
-    register: bool = False,
-    loss: str = "linear",
-    loss_scale: float = 3.0,
-    validation: Measurements | None = None,
-) -> Result:
-    """Calibrate ``model`` against ``measurements``, and say whether to trust the answer.
-
-    Parameters
-    ----------
-    model : Robot
-        The nominal model to start from; its declared relations are the ones the
-        constrained, projection and explicit methods keep (unless ``relations`` is given).
-        A start that breaks them is projected onto them first (the message says so).
-    measurements : Measurements
-    method : {"free", "constrained", "projection", "explicit"}
-    noise : NoiseModel, optional
-        Standard deviations that weigh the residuals (default 0.02 mm, 0.0002 rad); the
-        fit test compares the residuals with them.
-    ratios : bool
-        Also calibrate the reduction ratios (eq. 33-37).
-    pitch : bool
-        Also calibrate the transmission's coupling terms: the pitch of a screw joint
-        decomposed as in eq. 44-46.
-    offsets : bool
-        Also calibrate joint offsets where the data identify them beside the rest
-        (free method).
-    relations : tuple of Relation, optional
-        Override the relations to keep; ``()`` keeps only the per-joint constraints.
-        Relations implied by the others are dropped (the notes say which).
-    options : method options, optional
-    verdict : VerdictOptions, optional
-        Thresholds of the verdict.
-    screw_pitch : bool
-        Also calibrate the pitch of every screw joint (5 parameters per screw joint
-        instead of 4).
-    reference : Result, optional
-        The free method's result on the same data and noise (a study has it already): the
-        relation test uses it instead of fitting the free model again. It is checked to be
-        a free fit of these data.
-    register : bool
-        First register the measurement frame to the model (closed form, see
-        :mod:`casadical.frames`) and return the calibrated model in that base frame, with
-        the registration in ``robot.base``. Off by default: the measurements are taken to
-        be in the model's own ``base`` frame (as simulated data are); the command line
-        registers unless ``--no-register``.
-    loss : {"linear", "huber", "soft_l1", "cauchy", "arctan"}
-        Robust loss (scipy.optimize.least_squares' names), by iteratively reweighted
-        least squares around the method; ``result.downweighted`` lists the rows it
-        down-weights.
-    loss_scale : float
-        The loss' scale ``C`` in units of the stated noise (default 3).
-    validation : Measurements, optional
-        Held-out measurements, in the frame of ``measurements``: the result's
-        ``prediction_test`` compares them with what the calibrated model and its
-        covariance predict, and an ``ok`` model that fails it is ``poor-fit``.
-
-    Returns
-    -------
-    Result
-        Always returned, also when the data cannot support the calibration: check
-        ``result.verdict`` (``"ok"`` only when every test passed). For verdict
-        ``"unidentifiable"`` the model is the start model, unchanged, and
-        ``result.unidentified`` names what the data do not determine.
-
-    Raises
-    ------
-    CalibrationError
-        For bad input: an unknown method, data that do not fit the model, relations that
-        contradict each other, a method that cannot keep the relations.
-    """
-    if method not in REGISTRY:
-        raise CalibrationError(f"method: unknown method {method!r} (expected one of: {', '.join(REGISTRY)})")
-    if not isinstance(model, Robot):
-        raise CalibrationError(f"model: expected a Robot, got {type(model).__name__}")
-    if not isinstance(measurements, Measurements):
-        raise CalibrationError(f"measurements: expected Measurements, got {type(measurements).__name__}")
-    if measurements.n_poses < 1:
-        raise CalibrationError("measurements: no poses")
-    for label, given in (("measurements", measurements), ("validation", validation)):
-        if given is None:
-            continue
-        if not isinstance(given, Measurements) or given.n_poses < 1:
-            raise CalibrationError(f"{label}: expected Measurements with at least one pose")
-        for name in ("motor", "position", "rotation"):
-            if not np.all(np.isfinite(getattr(given, name))):
-                raise CalibrationError(f"{label}.{name}: contains NaN or inf")
-    loss_derivative(loss)  # an unknown loss is bad input, before any work
-    vopts = verdict or VerdictOptions()
-    with single_blas_thread():
-        framed = in_base_frame(model, measurements, register)
-        noise = (noise or NoiseModel()).rotated(framed.base[:3, :3].T)  # per-axis noise follows the data
-        held_out = None if validation is None else framed.held_out(validation)
-        if reference is not None and isinstance(reference, Result):
-            reference = dataclasses.replace(reference, robot=reference.robot.replace(base=np.eye(4)))
-
-        def run(start: Robot, weights: np.ndarray | None) -> Result:
-            return _calibrate(
-                start,
-                framed.data,
-                method,
-                noise,
-                ratios,
-                pitch,
-                offsets,
-                relations,
-                options,
-                verdict,
-                reference if weights is None else None,
-                screw_pitch,
-                framed.held,
-                weights,
-            )
-
-        result = run(framed.robot, None)
-        notes: list[str] = []
-        if register:
-            notes.append(_registration_note(framed.base))
-        if framed.held:
-            notes.append(
-                "the tool frame is held at its start value: beside the targets' offsets it is not identifiable, "
-                "and the offsets carry its error"
-            )
-        downweighted: list[int] = []
-        if loss != "linear" and result.verdict != "unidentifiable":
-            result, downweighted, rounds = _reweighted(result, framed, run, noise, loss, loss_scale)
-            notes.append(
-                f"robust loss {loss} (scale {loss_scale:g} sigma) by {rounds} reweighting rounds; "
-                + (f"rows {', '.join(map(str, downweighted))} down-weighted" if downweighted else "none down-weighted")
-            )
-            result = _too_many_set_aside(result, len(downweighted), framed.data.n_poses, vopts.max_set_aside)
-        if held_out is not None and result.verdict != "unidentifiable":
-            test, held_notes = held_out_test(
-                result,
-                framed.data,
-                held_out,
-                noise,
-                ratios=ratios,
-                couplings=pitch,
-                screw_pitch=screw_pitch,
-                loss=loss,
-                loss_scale=loss_scale,
-            )
-            notes += held_notes
-            result = judge_prediction(result, test, vopts)
-        return dataclasses.replace(
-            result,
-            robot=framed.calibrated(result.robot),
-            notes=notes + list(result.notes),
-            downweighted=downweighted,
-            loss=loss,
-        )
-
-
-def _too_many_set_aside(result: Result, down: int, rows: int, limit: float) -> Result:
-    """A robust fit that fits only part of the data is no fit of the data."""
-    if result.verdict != "ok" or down <= max(1, limit * rows):
-        return result
-    text = (
-        f"poor-fit: the robust loss set aside {down} of {rows} rows (more than {limit:.0%}); a blunder is "
-        "a few rows, this many is a model the data do not fit: compliance, a wrong relation, a wrong target, "
-        "or readings in the wrong unit"
-    )
-    return dataclasses.replace(result, verdict="poor-fit", message=text + "; " + result.message.split("; ", 1)[-1])
-
-
-def _registration_note(base: np.ndarray) -> str:
-    angle = float(np.degrees(np.linalg.norm(rotvec_from_rotation(base[:3, :3]))))
-    return (
-        f"registered the measurement frame: the robot's base is {np.linalg.norm(base[:3, 3]):.1f} mm from its "
-        f"origin, turned {angle:.1f} deg ([base] in the calibrated model)"
-    )
-
-
-def _reweighted(first: Result, framed: Framed, run: Any, noise: NoiseModel, loss: str, scale: float):
-    """Iteratively reweighted least squares from the linear fit: the robust fit, the rows it
-    down-weights, and the number of rounds."""
-    data = framed.data
-    components = 3 + 3 * data.has_orientation.astype(int)
-    result, weights, rounds = first, None, 0
-    while rounds < 50:
-        rounds += 1
-        r, _ = weighted_residuals(result.robot, data, noise)
-        new = row_weights(r, components, loss, scale)
-        if weights is not None and np.max(np.abs(new - weights)) < 1e-4:
-            break
-        weights = new
-        result = run(result.robot, weights)
-        if result.verdict == "unidentifiable":
-            break
-    result = dataclasses.replace(
-        result, cost_initial=first.cost_initial, iterations=first.iterations + result.iterations
-    )
-    down = [int(i) for i in np.flatnonzero(weights < DOWNWEIGHTED)] if weights is not None else []
-    return result, down, rounds
-
-
-def _calibrate(
-    model: Robot,
-    measurements: Measurements,
-    method: str,
-    noise: NoiseModel | None,
-    ratios: bool,
-    pitch: bool,
-    offsets: bool,
-    relations: tuple[Relation, ...] | None,
+def _solve(
+    problem: Problem,
+    record: Method,
     options: Any,
-    verdict: VerdictOptions | None,
-    reference: Result | None,
-    screw_pitch: bool = False,
-    hold: frozenset[str] = frozenset(),
-    weights: np.ndarray | None = None,
+    vopts: VerdictOptions,
+    g: Gate,
+    keeps: bool,
+    notes: list[str],
+    reference: Solution | None = None,
 ) -> Result:
-    methods = REGISTRY
-    if offsets and method != "free":
-        raise CalibrationError(f"offsets: only the free method calibrates joint offsets, not {method!r}")
-    rels = tuple(model.relations if relations is None else relations)
-    for k, rel in enumerate(rels):
-        if not isinstance(rel, Relation):
-            raise CalibrationError(f"relations[{k}]: expected a Relation, got {type(rel).__name__}")
-    validate_relations(model.replace(relations=rels))
-    keeps = KEEPS_RELATIONS[method] and bool(rels)
-    notes: list[str] = []
-    if keeps:
-        model, rels = _prepare_relations(model, rels, notes)
-    vopts = verdict or VerdictOptions()
-    problem = Problem(
-        model,
-        measurements,
-        noise or NoiseModel(),
-        ratios,
-        pitch,
-        offsets,
-        rels,
-        hold=hold,
-        screw_pitch=screw_pitch,
-        weights=weights,
-    )
-    q = model.joint_values(measurements.motor)
-    lo, hi = model.ranges[:, 0], model.ranges[:, 1]
-    margin = 0.25 * (hi - lo)  # far outside: a wrong unit, not a tight range
-    outside = np.any((q < lo - margin) | (q > hi + margin), axis=1)
-    if outside.any():
-        warnings.warn(
-            f"measurements: {int(outside.sum())} of {measurements.n_poses} poses have joint values outside the "
-            "model's joint ranges (by more than a quarter of a range); are the readings in the model's units?",
-            stacklevel=3,
-        )
-    g = gate(problem, keeps, vopts.reference_poses, vopts.min_redundancy)
-    if g.unidentified or g.too_few:
-        return refused(problem, method, g, keeps, notes)
-    problem = problem.replace(hold=g.hold)
+    """Solve by the method, judge the answer and, where a relation-keeping fit fails from a
+    local minimum, restart it once."""
 
     def run(p: Problem) -> Solution:
         if p.data.n_poses >= LARGE_POSES:  # long work says what it is doing
-            LOG.info("solving %d poses by the %s method", p.data.n_poses, method)
-        return methods[method](p) if options is None else methods[method](p, options)
+            LOG.info("solving %d poses by the %s method", p.data.n_poses, record.name)
+        return record(p, options)
 
     solution = run(problem)
     if not keeps:
         return assess(problem, solution, g, keeps, notes, vopts)
-    free_fit = _free_reference(problem, reference) or free.solve(problem.replace(nominal=solution.robot, relations=()))
+    free_fit = reference or free.solve(problem.replace(nominal=solution.robot, relations=()))
     result = assess(problem, solution, g, keeps, notes, vopts, free_fit)
     if result.verdict in ("ok", "not-converged"):  # a solver that ran out of iterations is not re-run
         return result
@@ -367,6 +298,7 @@ def _calibrate(
     if result.fit is None or free_fit.cost_final > 0.5 * result.fit.dof * vopts.fit_threshold**2:
         free_start = free.solve(problem.replace(relations=()))
         best_free = min((free_fit, free_start), key=lambda s: s.cost_final)
+    rels = tuple(problem.relations or ())
     try:
         restart = project_onto_relations(best_free.robot, rels)
         promise = predicted_cost(problem, restart, rels)
@@ -390,6 +322,51 @@ def _calibrate(
     elif best_free is free_fit:
         return result
     return assess(problem, solution, g, keeps, notes, vopts, best_free)
+
+
+def _reweighted(
+    first: Result, problem: Problem, run: Callable[[Robot, np.ndarray], Result], loss: Loss
+) -> tuple[Result, list[int], int]:
+    """Iteratively reweighted least squares from the linear fit: the robust fit, the rows it
+    down-weights, and the number of rounds."""
+    data = problem.data
+    components = 3 + 3 * data.has_orientation.astype(int)
+    result, weights, rounds = first, None, 0
+    while rounds < 50:
+        rounds += 1
+        r, _ = weighted_residuals(result.robot, data, problem.noise)
+        new = loss.weights(r, components)
+        if weights is not None and np.max(np.abs(new - weights)) < 1e-4:
+            break
+        weights = new
+        result = run(result.robot, weights)
+        if result.verdict == "unidentifiable":
+            break
+    result = dataclasses.replace(
+        result, cost_initial=first.cost_initial, iterations=first.iterations + result.iterations
+    )
+    down = [int(i) for i in np.flatnonzero(weights < DOWNWEIGHTED)] if weights is not None else []
+    return result, down, rounds
+
+
+def _too_many_set_aside(result: Result, down: int, rows: int, limit: float) -> Result:
+    """A robust fit that fits only part of the data is no fit of the data."""
+    if result.verdict != "ok" or down <= max(1, limit * rows):
+        return result
+    text = (
+        f"poor-fit: the robust loss set aside {down} of {rows} rows (more than {limit:.0%}); a blunder is "
+        "a few rows, this many is a model the data do not fit: compliance, a wrong relation, a wrong target, "
+        "or readings in the wrong unit"
+    )
+    return dataclasses.replace(result, verdict="poor-fit", message=text + "; " + result.message.split("; ", 1)[-1])
+
+
+def _registration_note(base: np.ndarray) -> str:
+    angle = float(np.degrees(np.linalg.norm(rotvec_from_rotation(base[:3, :3]))))
+    return (
+        f"registered the measurement frame: the robot's base is {np.linalg.norm(base[:3, 3]):.1f} mm from its "
+        f"origin, turned {angle:.1f} deg ([base] in the calibrated model)"
+    )
 
 
 __all__ = ["Options", "calibrate"]

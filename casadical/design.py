@@ -1,7 +1,7 @@
 """Which poses to measure: optimal experiment design on the calibration Fisher information.
 
 For a candidate configuration ``c`` the weighted, noise-free calibration Jacobian of the
-chosen model set (:func:`casadical.modelset.model_set_basis`: free, or the relations'
+chosen model set (:func:`casadical.coordinates.modelset.model_set_basis`: free, or the relations'
 tangent space; the unobserved directions held as the gate holds them) is a block ``B_c``
 of 3 to 6 rows per measured target; a set ``S`` of poses has the information
 ``M = sum_{c in S} B_c^T B_c``. Parameters are first whitened by the average candidate's
@@ -37,18 +37,19 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from casadical.accuracy import sampled_max_errors
+from casadical.analysis.accuracy import sampled_max_errors
+from casadical.analysis.fitstats import free_jacobian
+from casadical.analysis.gate import gate
+from casadical.analysis.identifiability import observability_indices
+from casadical.coordinates.jacobian import free_basis
+from casadical.coordinates.modelset import model_set_basis
+from casadical.data.measurements import NoiseModel, sample_configurations, simulate
+from casadical.data.metrics import TOOL_POINTS_MM
 from casadical.errors import CalibrationError
-from casadical.fitstats import free_jacobian
-from casadical.gate import gate
-from casadical.identifiability import observability_indices
-from casadical.jacobian import free_basis
-from casadical.lie import so3_hat
-from casadical.measurements import NoiseModel, sample_configurations, simulate
-from casadical.metrics import TOOL_POINTS_MM
-from casadical.model import Robot
-from casadical.modelset import model_set_basis
+from casadical.kinematics.lie import so3_hat
+from casadical.kinematics.model import Robot
 from casadical.problem import Problem
+from casadical.unknowns import TOOL_NAMES, Unknowns
 
 CRITERIA = ("d", "a", "e", "o1", "metric")
 
@@ -92,16 +93,17 @@ def design_space(
     *,
     noise: NoiseModel | None = None,
     constrained: bool = False,
-    ratios: bool = False,
-    couplings: bool = False,
-    screw_pitch: bool = False,
+    unknowns: Unknowns | None = None,
     position_only: bool = False,
     targets: tuple[str, ...] = (),
     verification: int = 500,
     seed: int = 0,
 ) -> DesignSpace:
-    """The information blocks of candidate configurations for one model set."""
+    """The information blocks of candidate configurations for one model set: the free set,
+    or with ``constrained`` the one that keeps the declared relations, with what
+    ``unknowns`` adds (ratios, couplings, screw pitches)."""
     noise = noise or NoiseModel()
+    unknowns = unknowns or Unknowns()
     motor = np.atleast_2d(np.asarray(motor, dtype=float))
     if constrained and not robot.relations:
         raise CalibrationError("design --constrained: the model declares no relations")
@@ -113,12 +115,14 @@ def design_space(
     data = simulate(robot, motor, targets=targets)
     if position_only:
         data = dataclasses.replace(data, has_orientation=np.zeros(data.n_poses, bool))
-    hold = frozenset(f"tool.{a}" for a in ("vx", "vy", "vz", "wx", "wy", "wz")) if targets else frozenset()
+    if targets:
+        unknowns = unknowns.holding(frozenset(TOOL_NAMES))  # the tool is a gauge beside the targets
     rels = robot.relations if constrained else ()
-    problem = Problem(robot, data, noise, ratios, couplings, relations=rels, hold=hold, screw_pitch=screw_pitch)
+    problem = Problem(nominal=robot, data=data, noise=noise, unknowns=unknowns, relations=rels)
     g = gate(problem, constrained)
-    T = model_set_basis(robot, rels if constrained else None, ratios, couplings, g.hold, screw_pitch)
-    _, J = free_jacobian(robot, problem.replace(hold=g.hold))
+    problem = problem.replace(unknowns=unknowns.holding(g.hold))
+    T = model_set_basis(robot, rels if constrained else None, problem.unknowns)
+    _, J = free_jacobian(robot, problem)
     rows = J.shape[0] // motor.shape[0]
     blocks = (J @ T).reshape(motor.shape[0], rows, T.shape[1])
     blocks = blocks[:, np.any(blocks != 0, axis=(0, 2))]  # rows no candidate measures (orientation)
@@ -131,7 +135,7 @@ def design_space(
         )
     whiten = V / np.sqrt(w)  # M_avg^-1/2: whitened coordinates
     blocks = blocks @ whiten
-    Q = _verification_information(robot, problem.replace(hold=g.hold), T @ whiten, verification, seed)
+    Q = _verification_information(robot, problem, T @ whiten, verification, seed)
     return DesignSpace(robot, motor, blocks, T, whiten, Q, g.hold, problem)
 
 
@@ -313,7 +317,7 @@ def predicted_metric(
     """Median and 90th percentile of the paper's error metric (the max over ``verify``
     of the tool points' displacement) predicted by the Cramer-Rao bound of the set: errors
     drawn from its covariance around the robot itself, the metric to first order
-    (:func:`~casadical.accuracy.sampled_max_errors`)."""
+    (:func:`~casadical.analysis.accuracy.sampled_max_errors`)."""
     M = information(space, index)
     sigma = np.linalg.pinv(M)  # whitened coordinates, stated noise already in the rows
     cov = space.T @ space.whiten @ sigma @ space.whiten.T @ space.T.T

@@ -19,15 +19,16 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from casadical.data.measurements import Measurements, NoiseModel, row_poses, row_targets
 from casadical.errors import CalibrationError
-from casadical.lie import rotvec_from_rotation
-from casadical.measurements import Measurements, NoiseModel, row_poses, row_targets
-from casadical.model import Relation, Robot
+from casadical.kinematics.lie import rotvec_from_rotation
+from casadical.kinematics.model import Relation, Robot
+from casadical.unknowns import Unknowns
 
 __all__ = ["Problem", "cost", "row_poses", "row_targets", "weighted_residuals"]
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(frozen=True, eq=False, kw_only=True)
 class Problem:
     """A calibration problem: start model, data, noise, and what to calibrate.
 
@@ -38,19 +39,11 @@ class Problem:
     data : Measurements
     noise : NoiseModel
         Standard deviations that weigh the residuals.
-    ratios : bool
-        Calibrate the reduction ratios (the transmission's diagonal).
-    couplings : bool
-        Calibrate the transmission's coupling terms (the pitch of a decomposed screw).
-    offsets : bool
-        Calibrate joint offsets where they are identifiable beside the other parameters.
+    unknowns : Unknowns
+        What the fit solves for beside the axes, the tool and the targets, and which
+        coordinates it holds at their start values.
     relations : tuple of Relation
         The relations a constrained method keeps; by default the nominal model's.
-    screw_pitch : bool
-        Calibrate the pitch of every screw joint (a coordinate of its own, ``Ji.pitch``).
-    hold : frozenset of str
-        Parameters (Adjoint-error coordinate names, such as ``"tool.wx"``) held at their
-        start values: the ones the kind of measurement cannot see.
     weights : ndarray, shape (N,), optional
         Per-row weights of the cost (a robust loss' reweighting); all 1 by default.
     """
@@ -58,12 +51,8 @@ class Problem:
     nominal: Robot
     data: Measurements
     noise: NoiseModel = field(default_factory=NoiseModel)
-    ratios: bool = False
-    couplings: bool = False
-    offsets: bool = False
+    unknowns: Unknowns = field(default_factory=Unknowns)
     relations: tuple[Relation, ...] | None = None
-    hold: frozenset[str] = frozenset()
-    screw_pitch: bool = False
     weights: NDArray[np.float64] | None = None
 
     def __post_init__(self) -> None:
@@ -77,16 +66,24 @@ class Problem:
             )
         if self.noise.position_mm <= 0 or self.noise.orientation_rad <= 0:
             raise CalibrationError("noise: both standard deviations must be > 0 to weigh the residuals")
-        if self.couplings and not self.nominal.couplings:
-            raise CalibrationError("couplings (pitch): the model's transmission has no coupling term to calibrate")
-        if self.screw_pitch and "screw" not in self.nominal.types:
-            raise CalibrationError("screw pitch: the model has no screw joint")
+        if not isinstance(self.unknowns, Unknowns):
+            raise CalibrationError(f"unknowns: expected Unknowns, got {type(self.unknowns).__name__}")
+        self.unknowns.check(self.nominal)
         if self.relations is None:
             object.__setattr__(self, "relations", self.nominal.relations)
 
     def replace(self, **changes: object) -> Problem:
         """A copy with some fields changed."""
         return dataclasses.replace(self, **changes)
+
+    @property
+    def hold(self) -> frozenset[str]:
+        """The coordinates held at their start values (``unknowns.hold``)."""
+        return self.unknowns.hold
+
+    def coordinate_names(self) -> list[str]:
+        """The Adjoint-error coordinates of this problem's start model."""
+        return self.unknowns.coordinate_names(self.nominal)
 
     @property
     def n_residuals(self) -> int:

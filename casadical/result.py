@@ -9,16 +9,17 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from casadical.model import Robot
+from casadical.kinematics.model import Robot
+from casadical.unknowns import Unknowns
 
 Verdict = Literal["ok", "unidentifiable", "poor-fit", "relations-rejected", "not-converged"]
 VERDICTS: tuple[str, ...] = ("ok", "unidentifiable", "poor-fit", "relations-rejected", "not-converged")
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(frozen=True, eq=False, kw_only=True)
 class Solution:
     """A method's raw outcome: where its solver stopped and what it said. No method
-    decides on its own that it succeeded; :mod:`casadical.verdict` does.
+    decides on its own that it succeeded; :mod:`casadical.analysis.verdict` does.
 
     Attributes
     ----------
@@ -53,7 +54,7 @@ class Solution:
     least_squares: bool = True
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class FitTest:
     """The final cost against its expectation under the stated noise.
 
@@ -71,7 +72,7 @@ class FitTest:
         return {"chi2": self.chi2, "dof": self.dof, "p_value": self.p_value, "sigma_ratio": self.sigma_ratio}
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class RelationTest:
     """Do the data accept the relations the method kept?
 
@@ -108,7 +109,7 @@ class RelationTest:
         )
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class PredictionTest:
     """Do held-out measurements agree with what the calibrated model predicts?
 
@@ -152,7 +153,7 @@ class PredictionTest:
         return out
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(frozen=True, eq=False, kw_only=True)
 class Result:
     """Outcome of a calibration, with its verdict.
 
@@ -206,6 +207,8 @@ class Result:
     prediction_test : PredictionTest or None
         The test on held-out measurements, when ``calibrate`` was given some
         (``validation=``); a model that fails it is ``poor-fit``.
+    unknowns : Unknowns
+        What the fit solved for (it names the coordinates of ``covariance``) and held.
     """
 
     method: str
@@ -236,6 +239,7 @@ class Result:
     downweighted: list[int] = field(default_factory=list)
     loss: str = "linear"
     prediction_test: PredictionTest | None = None
+    unknowns: Unknowns = field(default_factory=Unknowns)
 
     def _finite(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
         return x[np.isfinite(x)]

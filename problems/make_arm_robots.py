@@ -14,9 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
-from casadical.constraints import project_onto_relations
 from casadical.io import load_robot, save_robot
-from casadical.lie import adjoint_from_transform, transform_from_twist
+from casadical.kinematics.constraints import project_onto_relations
+from casadical.kinematics.lie import adjoint_from_transform, transform_from_twist
 
 HERE = Path(__file__).resolve().parent
 

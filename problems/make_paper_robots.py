@@ -13,8 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-from casadical.constraints import project_onto_relations
 from casadical.io.models import parse_robot, robot_to_toml
+from casadical.kinematics.constraints import project_onto_relations
 
 HERE = Path(__file__).resolve().parent
 PI = math.pi

@@ -35,8 +35,8 @@ from scipy.optimize import least_squares
 
 from casadical import NoiseModel, load_robot, sample_configurations, simulate
 from casadical.calibration import calibrate
-from casadical.jacobian import StepBasis, apply_step, free_basis, weighted_jacobian
-from casadical.lie import adjoint_from_transform, se3_left_jacobian, so3_hat, transform_from_twist
+from casadical.coordinates.jacobian import StepBasis, apply_step, free_basis, weighted_jacobian
+from casadical.kinematics.lie import adjoint_from_transform, se3_left_jacobian, so3_hat, transform_from_twist
 from casadical.methods import REGISTRY
 from casadical.problem import Problem, weighted_residuals
 from casadical.threads import single_blas_thread
@@ -95,7 +95,7 @@ def scipy_trust_constr(problem: Problem, gauss_newton: bool = False) -> tuple[fl
 
     from casadical.methods.explicit import solver_for
 
-    cb = solver_for(Problem(problem.nominal, problem.data, problem.noise)).callbacks(problem)
+    cb = solver_for(Problem(nominal=problem.nominal, data=problem.data, noise=problem.noise)).callbacks(problem)
     nz = len(cb["x0"])
     con = NonlinearConstraint(
         cb["constraints"],
@@ -151,7 +151,7 @@ root, method, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
 nominal = load_robot(root + "/problems/robot6_nominal.toml")
 actual = load_robot(root + "/problems/robot6_strict.toml")
 rng = np.random.default_rng(0)
-problem = Problem(nominal, simulate(actual, sample_configurations(actual, n, rng), NoiseModel(), rng))
+problem = Problem(nominal=nominal, data=simulate(actual, sample_configurations(actual, n, rng), NoiseModel(), rng))
 if method == "explicit":
     REGISTRY[method](problem)  # build (and compile) the solver for this size first
 with single_blas_thread():
@@ -297,13 +297,13 @@ def _main() -> None:
         actual = load_robot(ROOT / "problems/robot6_strict.toml")
     rng = np.random.default_rng(args.seed)
     data = simulate(actual, sample_configurations(actual, args.poses, rng), NoiseModel(), rng)
-    problem = Problem(nominal, data)
+    problem = Problem(nominal=nominal, data=data)
     report: dict[str, Any] = {"poses": args.poses, "reps": args.reps, "costs": {}, "iterations": {}}
     report["calibrate_ms"] = {}
     # the methods' solves and the peers' in turn within every repetition, then the whole
     # calibrate calls (gate, verdict, relation tests) likewise
     solves: dict[str, Any] = {name: (lambda name=name: REGISTRY[name](problem)) for name in REGISTRY}
-    solves["explicit_free"] = lambda: REGISTRY["explicit"](Problem(nominal, data, relations=()))
+    solves["explicit_free"] = lambda: REGISTRY["explicit"](Problem(nominal=nominal, data=data, relations=()))
     solves["scipy_lm"] = lambda: scipy_lm(problem)
     for name, (ms, res) in _interleaved_ms(solves, args.reps).items():
         report[f"{name}_ms"] = ms

@@ -14,10 +14,10 @@ import numpy as np
 import pytest
 from hypothesis import settings
 
+from casadical.data.measurements import Measurements, NoiseModel, sample_configurations, simulate
 from casadical.io import load_robot
-from casadical.lie import twist_from_line
-from casadical.measurements import Measurements, NoiseModel, sample_configurations, simulate
-from casadical.model import Joint, Robot
+from casadical.kinematics.lie import twist_from_line
+from casadical.kinematics.model import Joint, Robot
 
 # property tests draw the same examples on every run (reproducible CI, like fixed seeds)
 settings.register_profile("casadical", derandomize=True, deadline=None)
@@ -91,3 +91,19 @@ def measured(actual: Robot, n: int = 100, seed: int = 0, noise: NoiseModel | Non
     """Measurements of ``actual`` at ``n`` random configurations (seeded)."""
     rng = np.random.default_rng(seed)
     return simulate(actual, sample_configurations(actual, n, rng), noise, rng)
+
+
+def one_line_error(r: subprocess.CompletedProcess, *words: str) -> None:
+    """A command's bad-input exit: status 2, one line on stderr holding ``words``, no traceback."""
+    assert r.returncode == 2, (r.returncode, r.stderr)
+    assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    for w in words:
+        assert w in r.stderr, r.stderr
+
+
+def max_error(actual: Robot, model: Robot, seed: int = 99, poses: int = 500) -> float:
+    """The paper's metric of ``model`` against ``actual``: the largest tool-point error over
+    ``poses`` random configurations (mm)."""
+    from casadical.data.metrics import pose_errors
+
+    return float(pose_errors(actual, model, sample_configurations(actual, poses, np.random.default_rng(seed))).max())

@@ -8,11 +8,12 @@ import numpy as np
 import pytest
 
 from casadical import NoiseModel, sample_configurations
+from casadical.analysis.identifiability import expected_rank
 from casadical.calibration import calibrate
-from casadical.identifiability import constrained_jacobian, expected_rank
-from casadical.metrics import pose_errors
-from casadical.modelset import joint_maps
-from casadical.relations import relation_errors, relation_rows
+from casadical.coordinates.constrained import constrained_jacobian
+from casadical.coordinates.modelset import joint_maps
+from casadical.data.metrics import pose_errors
+from casadical.kinematics.relations import relation_errors, relation_rows
 from tests.conftest import PROBLEMS, load_problem, measured, run_cli
 
 
@@ -90,9 +91,9 @@ def test_relations_found_from_the_geometry(name) -> None:
     models give exactly the declared constrained rank. Idealised nominal tables keep more
     than their files declare (the 6-DoF's axes 1 and 4 always meet, say): there the
     found set can only constrain more."""
-    from casadical.constraints import project_onto_relations
-    from casadical.detection import detect_relations
-    from casadical.modelset import independent_relations
+    from casadical.analysis.detection import detect_relations
+    from casadical.coordinates.modelset import independent_relations
+    from casadical.kinematics.constraints import project_onto_relations
 
     robot = load_problem(name)
     kept, implied = detect_relations(robot, *DETECTION[name])

@@ -9,7 +9,11 @@ import json
 import numpy as np
 import pytest
 
+from casadical.analysis.identifiability import expected_rank
 from casadical.calibration import calibrate
+from casadical.coordinates.constrained import constrained_jacobian
+from casadical.data.measurements import NoiseModel, sample_configurations, simulate
+from casadical.data.metrics import pose_errors
 from casadical.design import (
     _add,
     _gains,
@@ -21,19 +25,16 @@ from casadical.design import (
     predicted_metric,
     select,
 )
-from casadical.identifiability import constrained_jacobian, expected_rank
-from casadical.io.measurements import load_configurations
-from casadical.measurements import NoiseModel, sample_configurations, simulate
-from casadical.metrics import pose_errors
-from tests.conftest import PROBLEMS, load_problem, run_cli
+from casadical.unknowns import Unknowns
+from tests.conftest import PROBLEMS, load_problem
 
 ALL = sorted(p.stem for p in PROBLEMS.glob("*.toml"))
 
 
 def space_of(name, n=600, seed=0, **kw):
     robot = load_problem(name)
-    kw.setdefault("ratios", name.startswith("scara"))
-    kw.setdefault("couplings", name.startswith("scara"))
+    scara = name.startswith("scara")
+    kw.setdefault("unknowns", Unknowns(ratios=scara, couplings=scara))
     return design_space(robot, candidates(robot, n, np.random.default_rng(seed)), **kw)
 
 
@@ -115,26 +116,31 @@ def test_first_order_metric_draws_equal_the_exact_metric_of_each_moved_model():
     """sampled_max_errors against apply_step + forward kinematics per draw: a SCARA with
     ratios, couplings and a prismatic joint, and the 6-DoF robot 3 m away and turned
     (non-identity base), with a bias against a different actual robot."""
-    from casadical.accuracy import sampled_max_errors
-    from casadical.fitstats import free_jacobian
-    from casadical.jacobian import apply_step, free_basis
-    from casadical.lie import transform_from_twist
-    from casadical.metrics import tool_point_errors
+    from casadical.analysis.accuracy import sampled_max_errors
+    from casadical.analysis.fitstats import free_jacobian
+    from casadical.coordinates.jacobian import apply_step, free_basis
+    from casadical.data.metrics import tool_point_errors
+    from casadical.kinematics.lie import transform_from_twist
     from casadical.problem import Problem
 
     rng = np.random.default_rng(3)
     cases = [
-        (load_problem("scara_nominal"), load_problem("scara_strict"), {"ratios": True, "couplings": True}),
+        (
+            load_problem("scara_nominal"),
+            load_problem("scara_strict"),
+            {"unknowns": Unknowns(ratios=True, couplings=True)},
+        ),
         (load_problem("robot6_nominal"), load_problem("robot6_relax"), {}),
     ]
     base = transform_from_twist(np.array([3000.0, -500, 800, 0.3, -2.0, 1.0]))
     cases.append((cases[1][0].replace(base=base), cases[1][1].replace(base=base), {}))
     for robot, actual, kw in cases:
         verify = sample_configurations(robot, 40, rng)
-        problem = Problem(robot, simulate(robot, verify), **kw)
+        problem = Problem(nominal=robot, data=simulate(robot, verify), **kw)
         basis = free_basis(robot, problem)
         # the covariance 30 poses at the default noise give, three times over
-        J = free_jacobian(robot, Problem(robot, simulate(robot, sample_configurations(robot, 30, rng)), **kw))[1]
+        data = simulate(robot, sample_configurations(robot, 30, rng))
+        J = free_jacobian(robot, Problem(nominal=robot, data=data, **kw))[1]
         w, V = np.linalg.eigh(np.linalg.pinv(J.T @ J))
         L = 3 * V * np.sqrt(np.clip(w, 0, None))
         draws = rng.standard_normal((basis.k, 25))
@@ -153,32 +159,6 @@ def test_margin_keeps_clear_of_the_limits():
     assert np.all(q >= r[:, 0] + 0.1 * span - 1e-12) and np.all(q <= r[:, 1] - 0.1 * span + 1e-12)
     with pytest.raises(Exception, match="margin"):
         candidates(robot, 5, np.random.default_rng(0), margin=0.6)
-
-
-def test_design_on_the_command_line(tmp_path):
-    out = tmp_path / "poses.csv"
-    robot = PROBLEMS / "robot6_nominal.toml"
-    r = run_cli("design", robot, "--poses", "20", "--candidates", "800", "--output", out, "--json")
-    assert r.returncode == 0, r.stderr
-    rep = json.loads(r.stdout)
-    assert rep["rank"] == rep["dimension"] == 30 and rep["value"] > rep["random_value"]
-    assert rep["predicted"]["median_mm"] < rep["random_predicted"]["median_mm"]
-    assert set(rep["indices"]) == {"O1", "O2", "O3", "O4", "log_det"}
-    assert load_configurations(out, 6).shape == (20, 6)
-    assert "warning" not in rep  # 120 equations for 30 directions
-    data = tmp_path / "data.csv"
-    r = run_cli("simulate", PROBLEMS / "robot6_strict.toml", "--configurations", out, "--output", data)
-    assert r.returncode == 0, r.stderr
-    r = run_cli("calibrate", robot, data, "--output", tmp_path / "c.toml", "--no-register")
-    assert r.returncode == 0, r.stderr
-    curve = tmp_path / "curve.png"
-    r = run_cli("design", robot, "--poses", "12", "--candidates", "300", "--output", out, "--curve", curve)
-    assert r.returncode == 0 and curve.stat().st_size > 10_000, r.stderr
-    # fewer poses than calibrate accepts: said, with the number to design
-    r = run_cli("design", robot, "--poses", "8", "--candidates", "300", "--output", out, "--json")
-    assert r.returncode == 0 and "design at least 10 poses" in json.loads(r.stdout)["warning"], r.stdout
-    r = run_cli("design", robot, "--poses", "10", "--criterion", "x", "--output", out)
-    assert r.returncode == 2 and "criterion" in r.stderr
 
 
 def _design_study(tmp_path, pose_sets: str) -> object:

@@ -3,9 +3,6 @@ robots, LICQ, honest statuses."""
 
 from __future__ import annotations
 
-import json
-from pathlib import Path
-
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -13,13 +10,13 @@ from hypothesis import strategies as st
 
 from casadical import NoiseModel, sample_configurations
 from casadical.calibration import calibrate
-from casadical.identifiability import constrained_jacobian
-from casadical.io import save_measurements
+from casadical.coordinates.constrained import constrained_jacobian
+from casadical.data.metrics import pose_errors
+from casadical.kinematics.relations import relation_errors
 from casadical.methods.explicit import ExplicitOptions, solver_for
-from casadical.metrics import pose_errors
 from casadical.problem import Problem
-from casadical.relations import relation_errors
-from tests.conftest import PROBLEMS, load_problem, measured, run_cli
+from casadical.unknowns import Unknowns
+from tests.conftest import load_problem, measured
 
 _data = measured
 
@@ -29,7 +26,10 @@ def _diff(a, b, ref):
     return float(pose_errors(a, b, m).max())
 
 
-PAIRS = [("robot6_nominal", "robot6_strict", {}), ("scara_nominal", "scara_strict", {"ratios": True, "pitch": True})]
+PAIRS = [
+    ("robot6_nominal", "robot6_strict", {}),
+    ("scara_nominal", "scara_strict", {"unknowns": Unknowns(ratios=True, couplings=True)}),
+]
 
 
 @pytest.mark.parametrize("seed", [11, 12, 13])
@@ -81,7 +81,7 @@ def test_actual_arm_models_keep_their_relations_and_differ_from_nominal() -> Non
     ("name", "kw", "count"),
     [
         ("robot6_nominal", {}, 21),
-        ("scara_nominal", {"ratios": True, "couplings": True}, 19),
+        ("scara_nominal", {"unknowns": Unknowns(ratios=True, couplings=True)}, 19),
         ("ur5_nominal", {}, 23),
         ("panda_nominal", {}, 25),
     ],
@@ -89,7 +89,7 @@ def test_actual_arm_models_keep_their_relations_and_differ_from_nominal() -> Non
 def test_licq_and_free_directions(name, kw, count) -> None:
     nom = load_problem(name)
     data = _data(nom, 30)
-    problem = Problem(nom, data, ratios=kw.get("ratios", False), couplings=kw.get("couplings", False))
+    problem = Problem(nominal=nom, data=data, **kw)
     solver = solver_for(problem)
     z0 = solver._start(nom)
     rank, rows = solver.constraint_row_rank(z0)
@@ -116,8 +116,9 @@ def test_iteration_cap_and_multipliers_are_reported() -> None:
 def test_without_a_compiler_the_answer_is_the_same() -> None:
     nom, act = load_problem("scara_nominal"), load_problem("scara_strict")
     data = _data(act, 40, noise=NoiseModel())
-    a = calibrate(nom, data, "explicit", ratios=True, pitch=True, options=ExplicitOptions(compile=False))
-    b = calibrate(nom, data, "explicit", ratios=True, pitch=True, options=ExplicitOptions(compile=True))
+    both = Unknowns(ratios=True, couplings=True)
+    a = calibrate(nom, data, "explicit", unknowns=both, options=ExplicitOptions(compile=False))
+    b = calibrate(nom, data, "explicit", unknowns=both, options=ExplicitOptions(compile=True))
     assert a.converged and b.converged
     assert a.cost_final == pytest.approx(b.cost_final, rel=1e-10)
 
@@ -137,35 +138,12 @@ def test_beyond_the_basis_rules() -> None:
     assert free.cost_final <= res.cost_final
 
 
-def test_cli_explicit_relations_none(tmp_path: Path) -> None:
-    act = load_problem("robot6_strict")
-    save_measurements(_data(act, noise=NoiseModel()), tmp_path / "d.csv")
-    outs = {}
-    for extra in ([], ["--relations", "none"]):
-        out = run_cli(
-            "calibrate",
-            str(PROBLEMS / "robot6_nominal.toml"),
-            str(tmp_path / "d.csv"),
-            "--method",
-            "explicit",
-            *extra,
-            "--output",
-            str(tmp_path / "c.toml"),
-            "--json",
-        )
-        assert out.returncode == 0, out.stderr
-        outs[bool(extra)] = json.loads(out.stdout)
-    assert outs[True]["cost_final"] < outs[False]["cost_final"]
-    assert outs[True]["relations"] == [] and len(outs[False]["relations"]) == 6
-    assert max(outs[False]["relation_angle_rad"], outs[False]["relation_distance_mm"]) < 1e-9
-
-
 def _random_related_robot(rng: np.random.Generator):
     """A random revolute robot with random relations between consecutive axes, made exact
     by projection, and a perturbed actual robot that keeps them."""
-    from casadical.constraints import project_onto_relations
-    from casadical.lie import adjoint_from_transform, transform_from_twist
-    from casadical.model import Relation
+    from casadical.kinematics.constraints import project_onto_relations
+    from casadical.kinematics.lie import adjoint_from_transform, transform_from_twist
+    from casadical.kinematics.model import Relation
     from tests.conftest import random_robot
 
     n = int(rng.integers(3, 7))

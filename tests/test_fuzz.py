@@ -14,7 +14,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from casadical import CalibrationError, load_measurements, load_robot, save_measurements, save_robot
-from casadical.measurements import sample_configurations, simulate
+from casadical.data.measurements import sample_configurations, simulate
 from casadical.study import load_study
 from tests.conftest import PROBLEMS, ROOT, load_problem
 
@@ -169,4 +169,4 @@ def test_study_loader_takes_any_bytes(data, tmp_path_factory) -> None:
     except CalibrationError as e:
         assert "\n" not in str(e)
         return
-    assert cfg.trials >= 1 and cfg.noise.position_mm > 0 and isinstance(cfg.ratios, bool)
+    assert cfg.trials >= 1 and cfg.noise.position_mm > 0 and isinstance(cfg.unknowns.ratios, bool)

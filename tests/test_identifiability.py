@@ -8,15 +8,22 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from casadical import identifiability as idf
+from casadical.analysis import identifiability as idf
+from casadical.coordinates.constrained import constrained_jacobian
+from casadical.coordinates.jacobian import cumulative_adjoints, joint_error_basis, weighted
+from casadical.data.measurements import NoiseModel, sample_configurations, simulate
 from casadical.io import save_measurements
-from casadical.jacobian import cumulative_adjoints, joint_error_basis, weighted
-from casadical.lie import adjoint_from_transform, invert_transform, transform_from_twist, twist_from_transform
-from casadical.measurements import NoiseModel, sample_configurations, simulate
-from casadical.model import product_of_exponentials
+from casadical.kinematics.lie import (
+    adjoint_from_transform,
+    invert_transform,
+    transform_from_twist,
+    twist_from_transform,
+)
+from casadical.kinematics.model import product_of_exponentials
+from casadical.unknowns import Unknowns
 from tests.conftest import PROBLEMS, load_problem, random_robot, run_cli
 
 NOISE = NoiseModel()
@@ -48,7 +55,7 @@ def _perturbed(robot, p, params):
 def test_jacobian_matches_finite_differences(name: str) -> None:
     r = load_problem(name)
     m = sample_configurations(r, 5, np.random.default_rng(1))
-    A, params = idf.calibration_jacobian(r, m, offsets=True, ratios=True)
+    A, params = idf.calibration_jacobian(r, m, Unknowns(offsets=True, ratios=True))
     g0 = r.forward_kinematics(m)
     h = 1e-6
     for k in range(A.shape[1]):
@@ -64,7 +71,7 @@ def test_jacobian_matches_finite_differences(name: str) -> None:
 
 
 def _rank(robot, motor, **kw):
-    A, params = idf.calibration_jacobian(robot, motor, **kw)
+    A, params = idf.calibration_jacobian(robot, motor, Unknowns(**kw))
     return idf.rank_report(weighted(A, robot.forward_kinematics(motor), NOISE), params, motor.shape[0])
 
 
@@ -84,9 +91,7 @@ def test_paper_ranks(model: str, robot: str, kw: dict, rank: int, strategy: str)
     r = load_problem(f"{robot}_{model}")
     m = sample_configurations(r, 100, np.random.default_rng(0)) if strategy == "random" else idf.eq16_configurations(r)
     rep = _rank(r, m, **kw)
-    assert (
-        rep.rank == rank == idf.expected_rank(r, ratios=kw.get("ratios", False), couplings=kw.get("couplings", False))
-    )
+    assert rep.rank == rank == idf.expected_rank(r, Unknowns(**kw).replace(offsets=False))
     assert rep.singular_values[rank - 1] > 1e-4 * rep.singular_values[0]  # a clear gap, not a tolerance call
 
 
@@ -129,7 +134,7 @@ def test_eq7_holds_to_machine_precision() -> None:
 def test_constrained_counts(name: str, kw: dict, count: int, strategy: str) -> None:
     r = load_problem(name)
     m = sample_configurations(r, 100, np.random.default_rng(4)) if strategy == "random" else idf.eq16_configurations(r)
-    cj = idf.constrained_jacobian(r, m, **kw)
+    cj = constrained_jacobian(r, m, Unknowns(**kw))
     assert cj.dimension == count and cj.constraint_rank == cj.constraint_rows  # LICQ
     rep = idf.rank_report(
         weighted(cj.A, r.forward_kinematics(m), NOISE),
@@ -142,19 +147,27 @@ def test_constrained_counts(name: str, kw: dict, count: int, strategy: str) -> N
 @settings(max_examples=30, deadline=None)
 @given(seed=st.integers(0, 2**32 - 1), ratios=st.booleans(), coupling=st.booleans())
 def test_random_robots_have_rank_4r_2t_6(seed: int, ratios: bool, coupling: bool) -> None:
-    """4r + 2t + 6, plus one per ratio and one per transmission coupling (pitch)."""
+    """4r + 2t + 6, plus one per ratio and one per transmission coupling (pitch).
+
+    A coupling of a prismatic joint with another prismatic joint's motor, with no
+    rotational joint between them, is left out: it moves the tool along a fixed direction
+    in proportion to the other motor, which that joint's own ratio and direction errors
+    already span (seed 6412 drew one: rank 22 of 23, with the code before and after the
+    move of the Jacobian)."""
     rng = np.random.default_rng(seed)
     r = random_robot(rng)
     if coupling and r.n > 1:  # a coupling term like eq. 46's h r4: joint i moves with motor j
         C = r.transmission.copy()
         i, j = rng.choice(r.n, size=2, replace=False)
+        lo, hi = sorted((int(i), int(j)))
+        assume(any(r.joints[k].rotational for k in range(lo, hi + 1)))
         C[i, j] = rng.uniform(0.1, 2.0)
         r = r.replace(transmission=C)
     m = sample_configurations(r, 60, rng)
     rep = _rank(r, m, ratios=ratios, couplings=coupling)
     rr = sum(j.rotational for j in r.joints)
     assert rep.rank == 4 * rr + 2 * (r.n - rr) + 6 + (r.n if ratios else 0) + len(r.couplings)
-    assert rep.rank == idf.expected_rank(r, ratios=ratios, couplings=coupling)
+    assert rep.rank == idf.expected_rank(r, Unknowns(ratios=ratios, couplings=coupling))
 
 
 def test_still_joint_is_named(tmp_path: Path) -> None:
@@ -168,22 +181,6 @@ def test_still_joint_is_named(tmp_path: Path) -> None:
     assert any("joint 3 never moves" in n for n in rep["notes"])
     assert rep["rank"] < rep["expected"]
     assert {"J3.rot_n1", "J3.rot_n2", "J3.trans_n1", "J3.trans_n2"} <= set(rep["unidentifiable"])
-
-
-def test_cli_identify_keys() -> None:
-    out = run_cli(
-        "identify",
-        str(PROBLEMS / "scara_strict.toml"),
-        "--constrained",
-        "--ratios",
-        "--pitch",
-        "--strategy",
-        "eq16",
-        "--json",
-    )
-    rep = json.loads(out.stdout)
-    assert rep["rank"] == rep["expected"] == 19 and rep["kernel_dim"] == 0
-    assert set(rep["indices"]) >= {"O1", "O2", "O3", "O4", "log_det"} and rep["condition_number"] > 1
 
 
 def test_observability_indices_on_a_known_spectrum() -> None:
@@ -212,7 +209,7 @@ def test_arm_ranks(name: str, free: int, constrained: int, strategy: str) -> Non
     r = load_problem(name)
     m = sample_configurations(r, 100, np.random.default_rng(7)) if strategy == "random" else idf.eq16_configurations(r)
     assert _rank(r, m).rank == free == idf.expected_rank(r)
-    cj = idf.constrained_jacobian(r, m)
+    cj = constrained_jacobian(r, m)
     rep = idf.rank_report(
         weighted(cj.A, r.forward_kinematics(m), NOISE),
         [idf.Parameter(str(k), "adjoint") for k in range(cj.A.shape[1])],

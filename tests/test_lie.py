@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from scipy.linalg import expm, logm
 
-from casadical import lie, symbolic
+from casadical.kinematics import lie, symbolic
 
 RNG = np.random.default_rng(7)
 
@@ -191,7 +191,7 @@ def test_array_functions_equal_casadi_calls() -> None:
     column-major order, sparse outputs densified, empty outputs, from several threads."""
     from concurrent.futures import ThreadPoolExecutor
 
-    from casadical.arrayfn import ArrayFunction
+    from casadical.kinematics.arrayfn import ArrayFunction
 
     x = ca.SX.sym("x", 3)
     M = ca.SX.sym("M", 2, 3)

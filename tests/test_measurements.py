@@ -2,17 +2,17 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from casadical.data.measurements import NoiseModel, sample_configurations, simulate
+from casadical.data.metrics import pose_errors, residual_stats
 from casadical.errors import CalibrationError
 from casadical.io import load_measurements, save_measurements
-from casadical.measurements import NoiseModel, sample_configurations, simulate
-from casadical.metrics import pose_errors, residual_stats
-from tests.conftest import PROBLEMS, load_problem, run_cli
+from casadical.io.measurements import ReadOptions
+from tests.conftest import load_problem
 
 
 def test_sampling_is_seeded_and_in_range() -> None:
@@ -102,22 +102,25 @@ def test_metric_takes_the_worst_tool_point() -> None:
     assert e[0] == pytest.approx(2 * 100 * np.sin(a / 2), rel=1e-9)
 
 
-def test_cli_verify_and_residuals(tmp_path: Path) -> None:
-    out = run_cli(
-        "verify",
-        str(PROBLEMS / "robot6_nominal.toml"),
-        str(PROBLEMS / "robot6_strict.toml"),
-        "--poses",
-        "500",
-        "--seed",
-        "1",
-        "--json",
-    )
-    rep = json.loads(out.stdout)
-    assert rep["poses"] == 500 and 200 < rep["max_mm"] < 300
-    out = run_cli("verify", str(PROBLEMS / "robot6_strict.toml"), str(PROBLEMS / "robot6_strict.toml"), "--json")
-    assert json.loads(out.stdout)["max_mm"] == 0.0
-    csv = tmp_path / "d.csv"
-    run_cli("simulate", str(PROBLEMS / "scara_strict.toml"), "--poses", "30", "--seed", "4", "--output", str(csv))
-    rep = json.loads(run_cli("residuals", str(PROBLEMS / "scara_strict.toml"), str(csv), "--json").stdout)
-    assert rep["poses"] == 30 and 0.005 < rep["rms_position_mm"] < 0.08
+def test_degrees_rotation_vectors_and_euler_angles_read_as_quaternions(tmp_path):
+    robot = load_problem("robot6_strict")
+    rng = np.random.default_rng(17)
+    data = simulate(robot, sample_configurations(robot, 5, rng))
+    ref = tmp_path / "q.csv"
+    save_measurements(data, ref)
+    from scipy.spatial.transform import Rotation
+
+    rot = Rotation.from_matrix(data.rotation)
+    deg = np.degrees(data.motor)
+    forms = {
+        "rotvec": (["rx", "ry", "rz"], rot.as_rotvec(degrees=True), ReadOptions("deg", None, "deg")),
+        "euler": (["a", "b", "c"], rot.as_euler("ZYX", degrees=True), ReadOptions("deg", "ZYX", "deg")),
+    }
+    for name, (cols, values, opts) in forms.items():
+        path = tmp_path / f"{name}.csv"
+        header = ",".join([f"q{i + 1}" for i in range(6)] + ["x", "y", "z"] + cols)
+        rows = [",".join(repr(float(v)) for v in [*deg[i], *data.position[i], *values[i]]) for i in range(5)]
+        path.write_text(header + "\n" + "\n".join(rows) + "\n")
+        got = load_measurements(path, 6, opts)
+        assert np.allclose(got.motor, data.motor, atol=1e-12)
+        assert np.allclose(got.rotation, data.rotation, atol=1e-12), name

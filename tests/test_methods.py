@@ -13,14 +13,16 @@ from hypothesis import strategies as st
 
 from casadical import CalibrationError, NoiseModel, sample_configurations
 from casadical.calibration import calibrate
-from casadical.io import load_robot, save_measurements
-from casadical.lie import adjoint_from_transform, transform_from_twist
+from casadical.io import save_measurements
+from casadical.kinematics.lie import adjoint_from_transform, transform_from_twist
+from casadical.kinematics.model import Relation
+from casadical.kinematics.relations import relation_errors
 from casadical.methods import REGISTRY
-from casadical.methods.adjoint import Options
-from casadical.metrics import pose_errors
-from casadical.model import Relation
-from casadical.relations import relation_errors
-from tests.conftest import PROBLEMS, load_problem, measured, random_robot, run_cli
+from casadical.methods.lm import Options
+from casadical.unknowns import Unknowns
+from tests.conftest import PROBLEMS, load_problem, max_error, measured, random_robot, run_cli
+
+SCARA_UNKNOWNS = Unknowns(ratios=True, couplings=True)
 
 PAPER_METHODS = ["free", "constrained", "projection"]
 
@@ -28,15 +30,11 @@ PAPER_METHODS = ["free", "constrained", "projection"]
 _data = measured
 
 
-def _verify(actual, model, seed=99):
-    return float(pose_errors(actual, model, sample_configurations(actual, 500, np.random.default_rng(seed))).max())
-
-
 CASES = [  # (nominal, actual, calibrate options, methods that must recover it)
     ("robot6_nominal", "robot6_strict", {}, PAPER_METHODS),
     ("robot6_nominal", "robot6_relax", {}, ["free"]),
-    ("scara_nominal", "scara_strict", {"ratios": True, "pitch": True}, PAPER_METHODS),
-    ("scara_nominal", "scara_relax", {"ratios": True, "pitch": True}, ["free"]),
+    ("scara_nominal", "scara_strict", {"unknowns": SCARA_UNKNOWNS}, PAPER_METHODS),
+    ("scara_nominal", "scara_relax", {"unknowns": SCARA_UNKNOWNS}, ["free"]),
 ]
 
 
@@ -47,7 +45,7 @@ def test_exact_recovery_from_noise_free_data(nominal, actual, kw, methods) -> No
     for m in methods:
         res = calibrate(nom, data, m, **kw)
         assert res.converged, (m, res.message)
-        assert _verify(act, res.robot) < 1e-6, m
+        assert max_error(act, res.robot) < 1e-6, m
         if m != "free":
             assert max(res.relation_angle_rad, res.relation_distance_mm) < 1e-9, m
 
@@ -57,7 +55,7 @@ def test_exact_recovery_from_noise_free_data(nominal, actual, kw, methods) -> No
     ("nominal", "actual", "kw"),
     [
         ("robot6_nominal", "robot6_strict", {}),
-        ("scara_nominal", "scara_strict", {"ratios": True, "pitch": True}),
+        ("scara_nominal", "scara_strict", {"unknowns": SCARA_UNKNOWNS}),
     ],
 )
 def test_noisy_data_orders_the_costs(seed, nominal, actual, kw) -> None:
@@ -73,7 +71,7 @@ def test_noisy_data_orders_the_costs(seed, nominal, actual, kw) -> None:
         for e in relation_errors(res[m].robot):
             assert e.angle_rad < 1e-9 and e.distance_mm < 1e-9
     # calibration helps a lot: the nominal model is hundreds of mm off
-    assert max(_verify(act, r.robot) for r in res.values()) < 0.5
+    assert max(max_error(act, r.robot) for r in res.values()) < 0.5
 
 
 def test_graded_starts() -> None:
@@ -88,7 +86,7 @@ def test_graded_starts() -> None:
         eta = np.r_[rng.normal(0, 2, 3), rng.normal(0, 0.02, 3)]
         tw[i] = adjoint_from_transform(transform_from_twist(eta)) @ tw[i]
     res = calibrate(act.with_twists(tw), data, "free")
-    assert res.converged and _verify(act, res.robot) < 1e-6
+    assert res.converged and max_error(act, res.robot) < 1e-6
 
 
 def test_non_convergence_is_reported() -> None:
@@ -108,9 +106,9 @@ def test_result_fields_and_covariance() -> None:
 
 def test_offsets_are_not_calibrated_beside_adjoint_errors() -> None:
     nom, act = load_problem("robot6_nominal"), load_problem("robot6_strict")
-    res = calibrate(nom, _data(act), "free", offsets=True)
+    res = calibrate(nom, _data(act), "free", unknowns=Unknowns(offsets=True))
     assert "offsets 1, 2, 3, 4, 5, 6 depend on the Adjoint errors" in res.message
-    assert _verify(act, res.robot) < 1e-6
+    assert max_error(act, res.robot) < 1e-6
 
 
 def test_constrained_rules_pivot_about_their_own_axes() -> None:
@@ -145,7 +143,7 @@ def test_front_end_validates() -> None:
     with pytest.raises(CalibrationError, match="6 joints"):
         calibrate(nom, _data(load_problem("scara_nominal"), 10), "free")
     with pytest.raises(CalibrationError, match="no coupling"):
-        calibrate(nom, _data(nom, 10), "free", pitch=True)
+        calibrate(nom, _data(nom, 10), "free", unknowns=Unknowns(couplings=True))
 
 
 @settings(max_examples=15, deadline=None)
@@ -161,50 +159,13 @@ def test_free_method_recovers_random_robots(seed: int) -> None:
     act = nom.with_twists(tw).replace(tool=tool)
     res = calibrate(nom, _data(act, 12 * nom.n + 12, seed=seed % 1000), "free")
     assert res.converged
-    assert _verify(act, res.robot) < 1e-6 * max(1.0, np.abs(act.twists).max() / 100)
-
-
-def test_cli_calibrate_json(tmp_path: Path) -> None:
-    act = load_robot(PROBLEMS / "scara_strict.toml")
-    save_measurements(_data(act, noise=NoiseModel()), tmp_path / "d.csv")
-    out = run_cli(
-        "calibrate",
-        str(PROBLEMS / "scara_nominal.toml"),
-        str(tmp_path / "d.csv"),
-        "--method",
-        "constrained",
-        "--ratios",
-        "--pitch",
-        "--output",
-        str(tmp_path / "c.toml"),
-        "--json",
-    )
-    assert out.returncode == 0, out.stderr
-    rep = json.loads(out.stdout)
-    for key in (
-        "method",
-        "converged",
-        "iterations",
-        "cost_initial",
-        "cost_final",
-        "rms_position_mm",
-        "rms_orientation_rad",
-        "relation_angle_rad",
-        "relation_distance_mm",
-        "verdict",
-        "time_s",
-    ):
-        assert key in rep
-    assert rep["converged"] and rep["verdict"] == "ok"
-    assert rep["relation_angle_rad"] < 1e-9 and rep["relation_distance_mm"] < 1e-9
-    back = load_robot(tmp_path / "c.toml")
-    assert _verify(act, back) < 0.2
+    assert max_error(act, res.robot) < 1e-6 * max(1.0, np.abs(act.twists).max() / 100)
 
 
 def test_position_only_data(tmp_path: Path) -> None:
     """A laser tracker sees positions only: positions are calibrated, the tool's
     orientation is reported unobserved, free and explicit (no relations) still agree."""
-    from casadical.measurements import Measurements
+    from casadical.data.measurements import Measurements
 
     nom, act = load_problem("robot6_nominal"), load_problem("robot6_strict")
     d = _data(act, noise=NoiseModel())
@@ -228,7 +189,7 @@ def test_position_only_data(tmp_path: Path) -> None:
     ("nominal", "actual", "kw"),
     [
         ("robot6_nominal", "robot6_strict", {}),
-        ("scara_nominal", "scara_strict", {"ratios": True, "pitch": True}),
+        ("scara_nominal", "scara_strict", {"unknowns": SCARA_UNKNOWNS}),
     ],
 )
 def test_every_registered_method_on_the_canonical_cases(method, nominal, actual, kw) -> None:
@@ -237,7 +198,7 @@ def test_every_registered_method_on_the_canonical_cases(method, nominal, actual,
     nom, act = load_problem(nominal), load_problem(actual)
     res = calibrate(nom, _data(act), method, **kw)
     assert res.method == method and res.converged, res.message
-    assert _verify(act, res.robot) < 1e-6 and res.cost_final < 1e-12 < res.cost_initial
+    assert max_error(act, res.robot) < 1e-6 and res.cost_final < 1e-12 < res.cost_initial
     assert res.residual_position_mm.shape == (100,) and res.max_position_mm < 1e-6
     assert res.time_s > 0 and len(res.parameter_names) == res.covariance.shape[0]
     noisy = _data(act, seed=5, noise=NoiseModel())

@@ -11,7 +11,7 @@ import pytest
 from casadical.errors import CalibrationError
 from casadical.io import load_robot, save_robot
 from casadical.io.models import RelationWarning, parse_robot
-from tests.conftest import PAPER_FILES, PROBLEMS, load_problem, random_robot, run_cli
+from tests.conftest import PAPER_FILES, PROBLEMS, load_problem, random_robot
 
 UR5_DH = """
 name = "ur5 dh"
@@ -196,15 +196,3 @@ def test_broken_relation_is_a_warning(tmp_path: Path) -> None:
     p.write_text(doc_text)
     with pytest.warns(RelationWarning, match=r"perpendicular\(1, 2\) is off by"):
         load_robot(p)
-
-
-def test_cli_error_is_one_line(tmp_path: Path) -> None:
-    p = tmp_path / "bad.toml"
-    p.write_text(
-        '[tool]\ntranslation = [0, 0, 0]\n[[joints]]\ntype = "revolute"\ntwist = [0, 0, 0, 0, 0, 1]\n'
-        '[[relations]]\nkind = "parallel"\njoints = [1, 9]\n'
-    )
-    out = run_cli("show", str(p))
-    assert out.returncode == 2
-    lines = out.stderr.strip().splitlines()
-    assert len(lines) == 1 and "joint 9 does not exist" in lines[0] and "Traceback" not in out.stderr

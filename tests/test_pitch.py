@@ -7,12 +7,13 @@ import numpy as np
 import pytest
 
 from casadical import NoiseModel, sample_configurations
+from casadical.analysis.identifiability import calibration_jacobian, expected_rank, rank_report
 from casadical.calibration import calibrate
-from casadical.identifiability import calibration_jacobian, expected_rank, rank_report
-from casadical.jacobian import weighted
-from casadical.lie import adjoint_from_transform, transform_from_twist
-from casadical.metrics import pose_errors
-from casadical.model import Joint
+from casadical.coordinates.jacobian import weighted
+from casadical.data.metrics import pose_errors
+from casadical.kinematics.lie import adjoint_from_transform, transform_from_twist
+from casadical.kinematics.model import Joint
+from casadical.unknowns import Unknowns
 from tests.conftest import load_problem, measured, random_robot
 
 TYPES = [
@@ -27,10 +28,10 @@ def test_a_free_pitch_adds_one_direction_per_screw(types) -> None:
     """5h + 4r + 2t + 6: the rank of the calibration Jacobian with pitch columns."""
     robot = random_robot(np.random.default_rng(len(types)), types)
     motor = sample_configurations(robot, 60, np.random.default_rng(1))
-    A, params = calibration_jacobian(robot, motor, pitches=True)
+    A, params = calibration_jacobian(robot, motor, Unknowns(screw_pitch=True))
     rep = rank_report(weighted(A, robot.forward_kinematics(motor), NoiseModel()), params, 60)
     h = types.count("screw")
-    assert rep.rank == expected_rank(robot, pitches=True) == expected_rank(robot) + h
+    assert rep.rank == expected_rank(robot, Unknowns(screw_pitch=True)) == expected_rank(robot) + h
     assert not [p for p in rep.unidentifiable if p.endswith(".pitch")]
 
 
@@ -52,7 +53,9 @@ def test_a_changed_pitch_is_recovered(method) -> None:
     nominal = random_robot(rng, TYPES[1])
     actual = _pitch_changed(nominal, rng)
     data = measured(actual, 60, seed=2)
-    res = calibrate(nominal, data, method, screw_pitch=True, relations=() if method == "explicit" else None)
+    res = calibrate(
+        nominal, data, method, unknowns=Unknowns(screw_pitch=True), relations=() if method == "explicit" else None
+    )
     verify = sample_configurations(actual, 200, np.random.default_rng(4))
     assert res.verdict == "ok" and pose_errors(actual, res.robot, verify).max() < 1e-6
     assert [j.pitch for j in res.robot.joints] == pytest.approx([j.pitch for j in actual.joints], abs=1e-9)
@@ -79,13 +82,13 @@ def test_both_descriptions_of_the_scara_screw_calibrate_to_one_model() -> None:
     verify = sample_configurations(act, 300, np.random.default_rng(5))
     assert pose_errors(act, _as_screw(act), verify).max() < 1e-9  # the same robot
     data = measured(act, 100, seed=6, noise=NoiseModel())
-    coupled = calibrate(nom, data, "explicit", ratios=True, pitch=True)
-    screw = calibrate(_as_screw(nom), data, "explicit", ratios=True, screw_pitch=True)
+    coupled = calibrate(nom, data, "explicit", unknowns=Unknowns(ratios=True, couplings=True))
+    screw = calibrate(_as_screw(nom), data, "explicit", unknowns=Unknowns(ratios=True, screw_pitch=True))
     assert coupled.verdict == screw.verdict == "ok"
     assert screw.cost_final == pytest.approx(coupled.cost_final, rel=1e-8)
     assert pose_errors(coupled.robot, screw.robot, verify).max() < 1e-6
     r4 = screw.robot.transmission[3, 3]
     assert screw.robot.joints[3].pitch * r4 == pytest.approx(coupled.robot.transmission[2, 3], rel=1e-6)
     # the paper's constrained basis takes the free pitch as well, and finds the same optimum
-    basis = calibrate(_as_screw(nom), data, "constrained", ratios=True, screw_pitch=True)
+    basis = calibrate(_as_screw(nom), data, "constrained", unknowns=Unknowns(ratios=True, screw_pitch=True))
     assert basis.verdict == "ok" and basis.cost_final == pytest.approx(screw.cost_final, rel=1e-8)

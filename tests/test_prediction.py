@@ -10,15 +10,15 @@ import json
 import numpy as np
 import pytest
 
+from casadical.analysis.validation import prediction_test, validate
 from casadical.calibration import calibrate
+from casadical.data.measurements import NoiseModel, sample_configurations, simulate
 from casadical.errors import CalibrationError
 from casadical.io import save_measurements, save_robot
-from casadical.lie import rotation_from_rotvec
-from casadical.measurements import NoiseModel, sample_configurations, simulate
-from casadical.validation import prediction_test, validate
+from casadical.kinematics.lie import rotation_from_rotvec
 from tests.conftest import load_problem, run_cli
-from tests.test_tracker import NOISE as TRACKER_NOISE
-from tests.test_tracker import REFLECTORS, instrument, start_model
+from tests.instruments import NOISE as TRACKER_NOISE
+from tests.instruments import REFLECTORS, instrument, start_model
 
 NOISE = NoiseModel()
 METHODS = ["free", "constrained", "projection", "explicit"]

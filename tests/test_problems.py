@@ -8,9 +8,9 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from casadical.constraints import project_onto_relations
-from casadical.relations import joint_errors, relation_errors
-from casadical.symbolic import forward_kinematics_function
+from casadical.kinematics.constraints import project_onto_relations
+from casadical.kinematics.relations import joint_errors, relation_errors
+from casadical.kinematics.symbolic import forward_kinematics_function
 from tests.conftest import PAPER_FILES, PROBLEMS, load_problem
 
 

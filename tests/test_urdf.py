@@ -14,13 +14,12 @@ import numpy as np
 import pytest
 
 from casadical.calibration import calibrate
+from casadical.data.measurements import NoiseModel, sample_configurations, simulate
 from casadical.errors import CalibrationError
 from casadical.io import load_robot, save_robot
-from casadical.io.dh import dh_document
-from casadical.io.models import parse_robot
+from casadical.io.models import model_document, parse_robot
 from casadical.io.urdf import load_urdf, rpy_from_rotation, save_urdf, urdf_poses
-from casadical.lie import adjoint_from_transform, rotation_from_rotvec, transform_from_twist
-from casadical.measurements import NoiseModel, sample_configurations, simulate
+from casadical.kinematics.lie import adjoint_from_transform, rotation_from_rotvec, transform_from_twist
 from tests.conftest import PROBLEMS, load_problem, run_cli
 
 ROBOTS = Path(sysconfig.get_paths()["purelib"]) / "cmeel.prefix" / "share" / "example-robot-data" / "robots"
@@ -154,7 +153,7 @@ def test_a_dh_table_comes_back_as_it_was(name, form):
     original = tomllib.loads(path.read_text())
     length = 1000.0 if original.get("units", {}).get("length") == "m" else 1.0
     angle = np.pi / 180 if original.get("units", {}).get("angle") == "deg" else 1.0
-    doc = dh_document(load_robot(path), form)
+    doc = model_document(load_robot(path), form)
     assert np.allclose(doc["dh"]["base"]["matrix"], np.eye(4), atol=1e-12)
     for a, b in zip(original["dh"]["joints"], doc["dh"]["joints"]):
         for k in ("a", "d", "alpha", "theta"):
@@ -182,8 +181,8 @@ def test_every_problem_robot_converts_exactly_or_says_why(name, tmp_path):
 def test_nearly_parallel_axes_need_hayati():
     robot = perturbed(load_problem("ur5_nominal"), seed=7, rad=1e-4)
     with pytest.raises(Exception, match=r"axes 2 and 3 are nearly parallel.*form mdh"):
-        dh_document(robot, "dh")
-    doc = dh_document(robot, "mdh")
+        model_document(robot, "dh")
+    doc = model_document(robot, "mdh")
     betas = [row.get("beta", 0.0) for row in doc["dh"]["joints"]]
     assert any(b != 0.0 for b in betas) and max(abs(b) for b in betas) < 1e-3
     q = sample_configurations(robot, 100, np.random.default_rng(8))
@@ -196,7 +195,7 @@ def test_a_screw_joint_has_no_dh_and_no_urdf(tmp_path):
 
     robot = random_robot(np.random.default_rng(9), ["revolute", "screw", "revolute"])
     with pytest.raises(Exception, match="joint 2 is a screw joint"):
-        dh_document(robot, "mdh")
+        model_document(robot, "mdh")
 
 
 def test_json_form_loads_back(tmp_path):

@@ -14,17 +14,18 @@ import numpy as np
 import pytest
 
 from casadical import NoiseModel, sample_configurations, simulate
+from casadical.analysis.assess import assess
+from casadical.analysis.gate import gate
 from casadical.calibration import calibrate
-from casadical.gate import gate
-from casadical.lie import adjoint_from_transform, rotation_from_rotvec, transform_from_twist
-from casadical.measurements import Measurements
+from casadical.coordinates.modelset import coordinates_of
+from casadical.data.measurements import Measurements
+from casadical.data.metrics import pose_errors
+from casadical.kinematics.lie import adjoint_from_transform, rotation_from_rotvec, transform_from_twist
+from casadical.kinematics.model import Relation
+from casadical.kinematics.relations import relation_errors
 from casadical.methods import REGISTRY, free
-from casadical.metrics import pose_errors
-from casadical.model import Relation
-from casadical.modelset import coordinates_of
 from casadical.problem import Problem
-from casadical.relations import relation_errors
-from casadical.verdict import assess
+from casadical.unknowns import Unknowns
 from tests.conftest import load_problem, measured
 
 METHODS = sorted(REGISTRY)
@@ -208,7 +209,7 @@ def test_redundant_relations_are_dropped_with_a_note() -> None:
 
 def test_ipopt_statuses_are_judged_by_the_point() -> None:
     data = measured(ACT, 100, seed=8, noise=NoiseModel())
-    problem = Problem(NOM, data)
+    problem = Problem(nominal=NOM, data=data)
     g = gate(problem, True)
     sol = REGISTRY["explicit"](problem)
     small = dataclasses.replace(sol, solver_converged=False, status="Search_Direction_Becomes_Too_Small")
@@ -225,10 +226,11 @@ def test_ipopt_statuses_are_judged_by_the_point() -> None:
 def test_the_projection_method_returns_its_fixed_point() -> None:
     nom, relax = load_problem("scara_nominal"), load_problem("scara_relax")
     data = measured(relax, 100, seed=1, noise=NoiseModel())
-    res = calibrate(nom, data, "projection", ratios=True, pitch=True)
+    both = Unknowns(ratios=True, couplings=True)
+    res = calibrate(nom, data, "projection", unknowns=both)
     assert res.converged and "fixed point" in res.message
     # one more step-and-project from the returned model changes nothing
-    again = REGISTRY["projection"](Problem(res.robot, data, ratios=True, couplings=True))
+    again = REGISTRY["projection"](Problem(nominal=res.robot, data=data, unknowns=both))
     assert again.cost_final == pytest.approx(res.cost_final, rel=1e-7)
     assert res.covariance.size == 0 and "no covariance" in res.message
 
@@ -342,7 +344,7 @@ def test_a_pessimistic_stated_noise_is_said_to_be_one() -> None:
 
 
 def test_relax_robots_reject_the_relations_they_break() -> None:
-    for name, kw in (("robot6", {}), ("scara", {"ratios": True, "pitch": True})):
+    for name, kw in (("robot6", {}), ("scara", {"unknowns": Unknowns(ratios=True, couplings=True)})):
         nom, relax = load_problem(f"{name}_nominal"), load_problem(f"{name}_relax")
         broken = {e.relation.label() for e in relation_errors(relax) if e.broken(relax.relation_tolerance)}
         data = measured(relax, 100, seed=3, noise=NoiseModel())
@@ -356,74 +358,13 @@ def test_relax_robots_reject_the_relations_they_break() -> None:
 def test_the_free_fit_used_by_the_relation_test_is_the_free_optimum() -> None:
     data = measured(RELAX, 100, seed=9, noise=NoiseModel())
     res = calibrate(NOM, data, "explicit")
-    fr = free.solve(Problem(NOM, data, relations=()))
+    fr = free.solve(Problem(nominal=NOM, data=data, relations=()))
     lr = 2 * (res.cost_final - fr.cost_final)
     assert res.relations_test.statistic == pytest.approx(lr, rel=1e-6)
     assert res.relations_test.dof == 9
 
 
 # ------------------------------------------------------------------- command line
-
-
-def test_cli_exit_status_and_output_follow_the_verdict(tmp_path) -> None:
-    import json
-
-    from casadical.io import save_measurements
-    from casadical.workflow import EXIT_STATUS
-    from tests.conftest import PROBLEMS, run_cli
-
-    nominal = PROBLEMS / "robot6_nominal.toml"
-    out = tmp_path / "cal.toml"
-    out.write_text("# an earlier calibration\n")
-    cases = {
-        "ok": (measured(ACT, 60, seed=1, noise=NoiseModel()), "explicit"),
-        "unidentifiable": (measured(ACT, 3, seed=1, noise=NoiseModel()), "free"),
-        "relations-rejected": (measured(RELAX, 60, seed=1, noise=NoiseModel()), "explicit"),
-        "poor-fit": (measured(ACT, 60, seed=1, noise=NoiseModel(0.1, 0.001)), "free"),
-    }
-    for verdict, (data, method) in cases.items():
-        save_measurements(data, tmp_path / "d.csv")
-        r = run_cli("calibrate", nominal, tmp_path / "d.csv", "--method", method, "--output", out, "--json")
-        rep = json.loads(r.stdout)
-        assert rep["verdict"] == verdict and r.returncode == EXIT_STATUS[verdict], r.stderr
-        for key in ("unobserved", "unidentified", "fit", "outliers"):
-            assert key in rep
-        assert set(rep["fit"] or {}) >= ({"chi2", "dof", "p_value", "sigma_ratio"} if rep["fit"] else set())
-        assert ("relations_test" in rep) == (method != "free" and verdict != "unidentifiable")
-        if verdict != "ok":  # a failing run leaves the earlier file as it was
-            assert out.read_text() == "# an earlier calibration\n" and rep["output"] is None
-        else:
-            assert "verdict ok" in out.read_text()
-            out.write_text("# an earlier calibration\n")
-    r = run_cli("calibrate", nominal, tmp_path / "d.csv", "--output", out, "--save-anyway")
-    assert r.returncode == EXIT_STATUS["poor-fit"] and "verdict poor-fit" in out.read_text()
-    assert set(EXIT_STATUS.values()) == {0, 3, 4, 5, 6}
-
-
-def test_cli_checks_the_output_before_solving(tmp_path) -> None:
-    from casadical.io import save_measurements
-    from tests.conftest import PROBLEMS, run_cli
-
-    save_measurements(measured(ACT, 60, seed=1, noise=NoiseModel()), tmp_path / "d.csv")
-    r = run_cli("calibrate", PROBLEMS / "robot6_nominal.toml", tmp_path / "d.csv", "--output", tmp_path / "no" / "c")
-    assert r.returncode == 2 and "does not exist" in r.stderr and "Traceback" not in r.stderr
-    assert len(r.stderr.strip().splitlines()) == 1
-
-
-def test_cli_residuals_per_pose(tmp_path) -> None:
-    import json
-
-    from casadical.io import save_measurements
-    from tests.conftest import PROBLEMS, run_cli
-
-    data = measured(ACT, 20, seed=1, noise=NoiseModel())
-    data.position[7] += [5.0, 0, 0]  # a 5 mm blunder
-    save_measurements(data, tmp_path / "d.csv")
-    r = run_cli("residuals", PROBLEMS / "robot6_strict.toml", tmp_path / "d.csv", "--per-pose", "--json")
-    per = json.loads(r.stdout)["per_pose"]
-    assert len(per) == 20 and max(per, key=lambda p: p["normalized"])["pose"] == 7
-    assert per[7]["normalized"] == pytest.approx(np.sqrt((250**2 + 2) / 6), rel=0.05)
-    assert np.median([p["normalized"] for p in per]) < 1.5
 
 
 def test_a_blunder_is_listed_as_an_outlier() -> None:
@@ -439,16 +380,16 @@ def test_a_blunder_is_listed_as_an_outlier() -> None:
 def test_per_relation_statistic_equals_refitting_with_that_relation_alone() -> None:
     """The Wald statistic of one relation at the free fit against the likelihood ratio of
     an actual refit that keeps only that relation (explicit method, uncompiled)."""
-    from casadical.constraints import project_onto_relations
-    from casadical.fitstats import SetFit, free_jacobian, wald
+    from casadical.analysis.fitstats import SetFit, free_jacobian, wald
+    from casadical.coordinates.modelset import model_set_basis
+    from casadical.kinematics.constraints import project_onto_relations
     from casadical.methods.explicit import ExplicitOptions
-    from casadical.modelset import model_set_basis
 
     data = measured(ACT, 100, seed=1, noise=NoiseModel())
-    problem = Problem(NOM, data)
+    problem = Problem(nominal=NOM, data=data)
     fit = free.solve(problem.replace(relations=()))
     _, J = free_jacobian(fit.robot, problem)
-    cov = SetFit.of(np.linalg.qr(J)[1], model_set_basis(fit.robot, None, False, False)).covariance()
+    cov = SetFit.of(np.linalg.qr(J)[1], model_set_basis(fit.robot, None, Unknowns())).covariance()
     for rel, dof in zip(NOM.relations, (1, 2, 1, 1, 1, 3)):
         stat, q = wald(fit.robot, cov, rel)
         start = project_onto_relations(fit.robot, (rel,))

@@ -33,8 +33,9 @@ from typing import Any
 import numpy as np
 
 from casadical.errors import CalibrationError
-from casadical.lie import cross
-from casadical.model import Robot
+from casadical.io.reader import Reader, joint_range, read_frame
+from casadical.kinematics.lie import cross, twist_from_line
+from casadical.kinematics.model import Joint, Robot
 
 HAYATI_ANGLE = 1e-2
 """Consecutive axes closer to parallel than this (rad) get Hayati's beta (modified DH) or
@@ -202,11 +203,10 @@ def _tx(a: float) -> np.ndarray:
     return T
 
 
-def dh_document(robot: Robot, form: str) -> dict[str, Any]:
-    """The model file (a ``[dh]`` table) for ``form`` ``"dh"`` (standard) or ``"mdh"``,
-    checked: it loads back to the same forward kinematics to 1e-9 mm over the ranges."""
-    from casadical.io.models import parse_robot, robot_document
-
+def dh_table(robot: Robot, form: str) -> dict[str, Any]:
+    """The ``[dh]`` table of a model file for ``form`` ``"dh"`` (standard) or ``"mdh"``
+    (modified), with the base and tool transforms. :func:`casadical.io.models.save_robot`
+    checks that the file it writes loads back to the same forward kinematics."""
     scale = max(1.0, float(np.abs(robot.twists[:, :3]).max(initial=0.0)), float(np.abs(robot.tool[:3, 3]).max()))
     rows, base, tool = (standard_dh if form == "dh" else modified_dh)(robot, scale)
     table = []
@@ -216,20 +216,61 @@ def dh_document(robot: Robot, form: str) -> dict[str, Any]:
         if form == "dh" or entry.get("beta", 0.0) == 0.0:
             entry.pop("beta", None)
         table.append(entry)
-    doc = robot_document(robot)
-    for key in ("tool", "joints"):
-        doc.pop(key)
-    doc["dh"] = {
+    return {
         "convention": "standard" if form == "dh" else "modified",
         "base": {"matrix": base.tolist()},
         "tool": {"matrix": tool.tolist()},
         "joints": table,
     }
-    back = parse_robot(doc, "<dh table>")
-    rng = np.random.default_rng(0)
-    r = robot.ranges
-    q = rng.uniform(r[:, 0], r[:, 1], (200, robot.n)) / robot.ratios
-    err = np.linalg.norm(back.forward_kinematics(q)[:, :3, :] - robot.forward_kinematics(q)[:, :3, :], axis=1).max()
-    if not err <= 1e-9:
-        raise CalibrationError(f"DH: the {form} table reproduces the model only to {err:.2g} mm (1e-9 mm needed)")
-    return doc
+
+
+# ---------------------------------------------------------------------- reading
+
+
+def _r(axis: str, angle: float) -> np.ndarray:
+    c, s = math.cos(angle), math.sin(angle)
+    T = np.eye(4)
+    i, j = {"x": (1, 2), "y": (2, 0), "z": (0, 1)}[axis]
+    T[i, i], T[i, j], T[j, i], T[j, j] = c, -s, s, c
+    return T
+
+
+def _t(axis: str, dist: float) -> np.ndarray:
+    T = np.eye(4)
+    T["xyz".index(axis), 3] = dist
+    return T
+
+
+def joints_from_dh(rd: Reader, doc: Any, L: float, A: float) -> tuple[list[Joint], np.ndarray]:
+    """The joints and the tool of a ``[dh]`` table (standard or modified, see the module
+    docstring), in the model's base frame."""
+    rd.table(doc, "dh")
+    rd.keys(doc, "dh", {"convention", "joints", "tool", "base"})
+    conv = rd.string(doc.get("convention", "standard"), "dh.convention", ("standard", "modified"))
+    rows = doc.get("joints")
+    if not isinstance(rows, list) or not rows:
+        raise rd.fail("dh.joints", "expected a non-empty array of tables [[dh.joints]]")
+    # frame 0 in the model's base frame
+    F = read_frame(rd, rd.table(doc["base"], "dh.base"), "dh.base", L, A) if "base" in doc else np.eye(4)
+    joints = []
+    for i, row in enumerate(rows):
+        key = f"dh.joints[{i}]"
+        rd.table(row, key)
+        allowed = {"type", "a", "alpha", "d", "theta", "range", "name"} | ({"beta"} if conv == "modified" else set())
+        rd.keys(row, key, allowed)
+        kind = rd.string(row.get("type", "revolute"), f"{key}.type", ("revolute", "prismatic"))
+        a = rd.number(row.get("a", 0.0), f"{key}.a") * L
+        alpha = rd.number(row.get("alpha", 0.0), f"{key}.alpha") * A
+        d = rd.number(row.get("d", 0.0), f"{key}.d") * L
+        theta = rd.number(row.get("theta", 0.0), f"{key}.theta") * A
+        if conv == "modified":  # Hayati's beta (about y) for nearly parallel axes, 0 otherwise
+            beta = rd.number(row.get("beta", 0.0), f"{key}.beta") * A
+            F = F @ _t("x", a) @ _r("x", alpha) @ _r("y", beta)
+        z, o = F[:3, 2], F[:3, 3]
+        t = np.concatenate([z, np.zeros(3)]) if kind == "prismatic" else twist_from_line(z, o)
+        joints.append(Joint(kind, t, joint_range(rd, row, key, kind, L, A), 0.0, str(row.get("name", ""))))  # type: ignore[arg-type]
+        F = F @ _r("z", theta) @ _t("z", d)
+        if conv == "standard":
+            F = F @ _t("x", a) @ _r("x", alpha)
+    tool = F @ (read_frame(rd, rd.table(doc["tool"], "dh.tool"), "dh.tool", L, A) if "tool" in doc else np.eye(4))
+    return joints, tool

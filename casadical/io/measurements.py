@@ -21,10 +21,10 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from casadical.data.measurements import Measurements
 from casadical.errors import CalibrationError
 from casadical.io.files import read_text, write_text_atomic
-from casadical.lie import quaternion_from_rotation, rotation_from_quaternion
-from casadical.measurements import Measurements
+from casadical.kinematics.lie import quaternion_from_rotation, rotation_from_quaternion
 
 QUATERNION_NORM_TOLERANCE = 1e-6
 

@@ -18,12 +18,21 @@ import numpy as np
 import tomli_w
 
 from casadical.errors import CalibrationError
+from casadical.io.dh import dh_table, joints_from_dh
 from casadical.io.files import read_text, write_text_atomic
-from casadical.io.reader import ANGLE_UNITS, LENGTH_UNITS, MAX_ANGLE_RAD, MAX_LENGTH_MM, Reader, read_frame
+from casadical.io.reader import (
+    ANGLE_UNITS,
+    LENGTH_UNITS,
+    MAX_ANGLE_RAD,
+    MAX_LENGTH_MM,
+    Reader,
+    joint_range,
+    read_frame,
+)
 from casadical.io.targets import frames_document, read_base, read_targets
-from casadical.lie import twist_from_line
-from casadical.model import JOINT_TYPES, RELATION_KINDS, Joint, Relation, Robot
-from casadical.relations import relation_errors, validate_relations
+from casadical.kinematics.lie import twist_from_line
+from casadical.kinematics.model import JOINT_TYPES, RELATION_KINDS, Joint, Relation, Robot
+from casadical.kinematics.relations import relation_errors, validate_relations
 
 _TOP_KEYS = {
     "name",
@@ -42,29 +51,6 @@ _TOP_KEYS = {
 
 class RelationWarning(UserWarning):
     """A model file's geometry breaks one of its declared relations."""
-
-
-def _rot(axis: str, angle: float) -> np.ndarray:
-    c, s = math.cos(angle), math.sin(angle)
-    T = np.eye(4)
-    i, j = {"x": (1, 2), "y": (2, 0), "z": (0, 1)}[axis]
-    T[i, i], T[i, j], T[j, i], T[j, j] = c, -s, s, c
-    return T
-
-
-def _trans(axis: str, dist: float) -> np.ndarray:
-    T = np.eye(4)
-    T["xyz".index(axis), 3] = dist
-    return T
-
-
-def _joint_range(rd: Reader, doc: Mapping[str, Any], key: str, kind: str, L: float, A: float) -> tuple[float, float]:
-    if "range" not in doc:
-        return (-math.pi, math.pi) if kind != "prismatic" else (0.0, 100.0)
-    r = rd.vector(doc["range"], f"{key}.range", 2) * (L if kind == "prismatic" else A)
-    if r[0] >= r[1]:
-        raise rd.fail(f"{key}.range", f"lower limit {r[0]} is not below upper limit {r[1]}")
-    return float(r[0]), float(r[1])
 
 
 def _joints_from_list(rd: Reader, items: Any, L: float, A: float) -> list[Joint]:
@@ -104,7 +90,7 @@ def _joints_from_list(rd: Reader, items: Any, L: float, A: float) -> list[Joint]
         else:
             raise rd.fail(key, "missing 'twist' (or 'direction' and 'point')")
         out.append(
-            _valid_joint(rd, key, kind, t, pitch, _joint_range(rd, doc, key, kind, L, A), str(doc.get("name", "")))
+            _valid_joint(rd, key, kind, t, pitch, joint_range(rd, doc, key, kind, L, A), str(doc.get("name", "")))
         )
     return out
 
@@ -138,39 +124,6 @@ def _valid_joint(
             f"omega.v = {np.dot(wu, v):.6g}: not a revolute joint (declare it a screw joint with that pitch)",
         )
     return Joint(kind, np.concatenate([m + pitch * wu, wu]), rng, pitch, name)  # type: ignore[arg-type]
-
-
-def _joints_from_dh(rd: Reader, doc: Any, L: float, A: float) -> tuple[list[Joint], np.ndarray]:
-    rd.table(doc, "dh")
-    rd.keys(doc, "dh", {"convention", "joints", "tool", "base"})
-    conv = rd.string(doc.get("convention", "standard"), "dh.convention", ("standard", "modified"))
-    rows = doc.get("joints")
-    if not isinstance(rows, list) or not rows:
-        raise rd.fail("dh.joints", "expected a non-empty array of tables [[dh.joints]]")
-    # frame 0 in the model's base frame
-    F = read_frame(rd, rd.table(doc["base"], "dh.base"), "dh.base", L, A) if "base" in doc else np.eye(4)
-    joints = []
-    for i, row in enumerate(rows):
-        key = f"dh.joints[{i}]"
-        rd.table(row, key)
-        allowed = {"type", "a", "alpha", "d", "theta", "range", "name"} | ({"beta"} if conv == "modified" else set())
-        rd.keys(row, key, allowed)
-        kind = rd.string(row.get("type", "revolute"), f"{key}.type", ("revolute", "prismatic"))
-        a = rd.number(row.get("a", 0.0), f"{key}.a") * L
-        alpha = rd.number(row.get("alpha", 0.0), f"{key}.alpha") * A
-        d = rd.number(row.get("d", 0.0), f"{key}.d") * L
-        theta = rd.number(row.get("theta", 0.0), f"{key}.theta") * A
-        if conv == "modified":  # Hayati's beta (about y) for nearly parallel axes, 0 otherwise
-            beta = rd.number(row.get("beta", 0.0), f"{key}.beta") * A
-            F = F @ _trans("x", a) @ _rot("x", alpha) @ _rot("y", beta)
-        z, o = F[:3, 2], F[:3, 3]
-        t = np.concatenate([z, np.zeros(3)]) if kind == "prismatic" else twist_from_line(z, o)
-        joints.append(Joint(kind, t, _joint_range(rd, row, key, kind, L, A), 0.0, str(row.get("name", ""))))  # type: ignore[arg-type]
-        F = F @ _rot("z", theta) @ _trans("z", d)
-        if conv == "standard":
-            F = F @ _trans("x", a) @ _rot("x", alpha)
-    tool = F @ (read_frame(rd, rd.table(doc["tool"], "dh.tool"), "dh.tool", L, A) if "tool" in doc else np.eye(4))
-    return joints, tool
 
 
 def _transmission(rd: Reader, doc: Any, n: int) -> np.ndarray:
@@ -239,7 +192,7 @@ def parse_robot(doc: Mapping[str, Any], source: str = "<model>") -> Robot:
     if ("joints" in doc) == ("dh" in doc):
         raise rd.fail("joints", "give the joints either as [[joints]] or as a [dh] table, exactly one")
     if "dh" in doc:
-        joints, tool = _joints_from_dh(rd, doc["dh"], L, A)
+        joints, tool = joints_from_dh(rd, doc["dh"], L, A)
         if "tool" in doc:
             raise rd.fail("tool", "with a [dh] table the tool goes in [dh.tool], relative to the last frame")
     else:
@@ -378,6 +331,36 @@ def robot_to_toml(robot: Robot, header: str = "") -> str:
 
 FORMS = ("twist", "dh", "mdh")
 
+LOAD_BACK_MM = 1e-9
+"""How closely a written model must load back: its forward kinematics over the ranges."""
+
+
+def model_document(robot: Robot, form: str = "twist") -> dict[str, Any]:
+    """The model file's document in ``form`` (``"twist"``, ``"dh"``, ``"mdh"``), checked
+    to load back to the same forward kinematics to 1e-9 mm over the ranges."""
+    if form not in FORMS:
+        raise CalibrationError(f"form: unknown form {form!r} (expected one of: {', '.join(FORMS)})")
+    doc = robot_document(robot)
+    if form != "twist":
+        for key in ("tool", "joints"):
+            doc.pop(key)
+        doc["dh"] = dh_table(robot, form)
+    _check_loads_back(doc, robot, form)
+    return doc
+
+
+def _check_loads_back(doc: dict[str, Any], robot: Robot, form: str) -> None:
+    """Refuse to write a document that does not load back to the robot (a DH table that
+    cannot hold the geometry, a value the loader would change)."""
+    back = parse_robot(doc, f"<{form} document>")
+    rng = np.random.default_rng(0)
+    r = robot.ranges
+    q = rng.uniform(r[:, 0], r[:, 1], (200, robot.n)) / robot.ratios
+    err = np.linalg.norm(back.forward_kinematics(q)[:, :3, :] - robot.forward_kinematics(q)[:, :3, :], axis=1).max()
+    if not err <= LOAD_BACK_MM:
+        what = f"DH: the {form} table" if form != "twist" else "the model file"
+        raise CalibrationError(f"{what} reproduces the model only to {err:.2g} mm (1e-9 mm needed)")
+
 
 def save_robot(
     robot: Robot,
@@ -408,12 +391,7 @@ def save_robot(
         return
     if template is not None:
         raise CalibrationError(f"{p}: --template is for writing a .urdf file")
-    if form == "twist":
-        doc = robot_document(robot)
-    else:
-        from casadical.io.dh import dh_document
-
-        doc = dh_document(robot, form)
+    doc = model_document(robot, form)
     if p.suffix.lower() == ".json":
         write_text_atomic(p, json.dumps(doc, indent=2) + "\n")
         return

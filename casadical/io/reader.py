@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from casadical.errors import CalibrationError
-from casadical.lie import rotation_from_rotvec, transform_from_twist
+from casadical.kinematics.lie import rotation_from_rotvec, transform_from_twist
 
 LENGTH_UNITS = {"mm": 1.0, "m": 1000.0}
 ANGLE_UNITS = {"rad": 1.0, "deg": math.pi / 180}
@@ -101,3 +101,13 @@ def read_frame(rd: Reader, doc: Mapping[str, Any], key: str, L: float, A: float)
     if "rotvec" in doc:
         T[:3, :3] = rotation_from_rotvec(rd.vector(doc["rotvec"], f"{key}.rotvec", 3) * A)
     return T
+
+
+def joint_range(rd: Reader, doc: Mapping[str, Any], key: str, kind: str, L: float, A: float) -> tuple[float, float]:
+    """A joint's ``range`` (default +-pi, prismatic 0 to 100 mm), in mm or rad."""
+    if "range" not in doc:
+        return (-math.pi, math.pi) if kind != "prismatic" else (0.0, 100.0)
+    r = rd.vector(doc["range"], f"{key}.range", 2) * (L if kind == "prismatic" else A)
+    if r[0] >= r[1]:
+        raise rd.fail(f"{key}.range", f"lower limit {r[0]} is not below upper limit {r[1]}")
+    return float(r[0]), float(r[1])

@@ -8,8 +8,8 @@ from typing import Any
 import numpy as np
 
 from casadical.io.reader import MAX_LENGTH_MM, Reader, read_frame
-from casadical.lie import rotation_from_rotvec, rotvec_from_rotation
-from casadical.model import Robot, Target
+from casadical.kinematics.lie import rotation_from_rotvec, rotvec_from_rotation
+from casadical.kinematics.model import Robot, Target
 
 
 def read_base(rd: Reader, doc: Any, L: float, A: float) -> np.ndarray:

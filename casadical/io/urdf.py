@@ -7,7 +7,7 @@ is the URDF axis in the base link's frame at home (all joint values zero); fixed
 fold into the next transform; the tool is the tip link's frame at home. Lengths go from m
 to mm. The joint values are the readings (no transmission). Ranges come from the limits
 (continuous joints: -pi to pi). The relations are found from the geometry
-(:func:`casadical.detection.detect_relations`).
+(:func:`casadical.analysis.detection.detect_relations`).
 
 Writing keeps the template's text: links, names, inertias, meshes, limits and everything
 else. Only the chain's joints change: each movable joint keeps the template's ``rpy`` and
@@ -32,8 +32,8 @@ import numpy as np
 
 from casadical.errors import CalibrationError
 from casadical.io.files import write_text_atomic
-from casadical.lie import cross, twist_from_line
-from casadical.model import Joint, Robot
+from casadical.kinematics.lie import cross, twist_from_line
+from casadical.kinematics.model import Joint, Robot
 
 MOVABLE = ("revolute", "continuous", "prismatic")
 
@@ -112,7 +112,7 @@ def _origin_mm(j: Any) -> np.ndarray:
 
 def load_urdf(path: str | Path, base_link: str | None = None, tip_link: str | None = None) -> Robot:
     """A URDF chain as a :class:`Robot` (see the module docstring)."""
-    from casadical.detection import detect_relations
+    from casadical.analysis.detection import detect_relations
 
     p = Path(path)
     urdf = _parse(p)

@@ -17,7 +17,7 @@ Rules, applied to the relations declared in the model (not to a robot's name):
 
 The basis is checked where it is built: every column must keep every relation to first
 order, and together they must reach every model that keeps the relations (the count of
-:func:`casadical.identifiability.constrained_jacobian`). Where the rules fall short the
+:func:`casadical.coordinates.constrained.constrained_jacobian`). Where the rules fall short the
 method stops with a message that names the relation and points to the explicit method.
 """
 
@@ -28,16 +28,22 @@ import time
 
 import numpy as np
 
-from casadical.constraints import Structure, UnionFind
+from casadical.coordinates.constrained import constrained_jacobian
+from casadical.coordinates.jacobian import (
+    StepBasis,
+    apply_step,
+    axis_points,
+    fill_tail,
+    weighted_jacobian,
+)
+from casadical.data.measurements import Measurements, sample_configurations, simulate
 from casadical.errors import CalibrationError
-from casadical.identifiability import constrained_jacobian
-from casadical.jacobian import StepBasis, apply_step, axis_points, fill_tail, tail_columns, weighted_jacobian
-from casadical.lie import normals_of
-from casadical.measurements import Measurements, sample_configurations, simulate
-from casadical.methods.adjoint import Options, levenberg_marquardt
-from casadical.model import Relation, Robot
+from casadical.kinematics.constraints import Structure, UnionFind
+from casadical.kinematics.lie import normals_of
+from casadical.kinematics.model import Relation, Robot
+from casadical.kinematics.relations import common_point, relation_errors
+from casadical.methods.lm import Options, levenberg_marquardt
 from casadical.problem import Problem
-from casadical.relations import common_point, relation_errors
 from casadical.result import Solution
 
 _ANGULAR = ("parallel", "perpendicular", "coaxial")
@@ -96,7 +102,7 @@ def _compose(robot: Robot, problem: Problem, offsets: tuple[int, ...]) -> StepBa
         if j.rotational and i not in in_pos:
             for a, e in enumerate(np.eye(3)):
                 cols.append(("trans", [i], e, f"J{i + 1}.trans_{'xyz'[a]}"))
-    tail = tail_columns(robot, problem.ratios, problem.couplings, offsets, problem.screw_pitch)
+    tail = problem.unknowns.tail_columns(robot, offsets)
     b = StepBasis.empty(robot, len(cols) + len(tail), pivot)
     for c, (kind, members, u, name) in enumerate(cols):
         for m in members:
@@ -109,13 +115,11 @@ def _compose(robot: Robot, problem: Problem, offsets: tuple[int, ...]) -> StepBa
 def _weighted_rank(robot: Robot, problem: Problem, basis: StepBasis, motor: np.ndarray) -> int:
     """Rank of the basis' weighted Jacobian on noise-free poses of ``robot`` itself."""
     probe = Problem(
-        robot,
-        simulate(robot, motor),
-        problem.noise,
-        problem.ratios,
-        problem.couplings,
+        nominal=robot,
+        data=simulate(robot, motor),
+        noise=problem.noise,
+        unknowns=problem.unknowns.replace(hold=frozenset()),
         relations=problem.relations,
-        screw_pitch=problem.screw_pitch,
     )
     _, J = weighted_jacobian(robot, probe, basis)
     d = np.linalg.norm(J, axis=0)
@@ -185,14 +189,7 @@ def _culprit(robot: Robot, problem: Problem, motor: np.ndarray) -> Relation | No
 
 def _needed(robot: Robot, problem: Problem, motor: np.ndarray) -> int:
     """The directions that keep the problem's relations: the count a basis must reach."""
-    return constrained_jacobian(
-        robot,
-        motor,
-        ratios=problem.ratios,
-        couplings=problem.couplings,
-        relations=tuple(problem.relations or ()),
-        pitches=problem.screw_pitch,
-    ).dimension
+    return constrained_jacobian(robot, motor, problem.unknowns, relations=tuple(problem.relations or ())).dimension
 
 
 _OFFSET_CACHE: dict[tuple, tuple[int, ...]] = {}
@@ -207,8 +204,7 @@ def constrained_basis_offsets(robot: Robot, problem: Problem) -> tuple[int, ...]
     check at one geometry says nothing of another)."""
     key = (
         Structure.of(robot, problem.relations),
-        problem.ratios,
-        problem.couplings,
+        problem.unknowns.replace(hold=frozenset()),
         robot.twists.tobytes(),
         robot.transmission.tobytes(),
     )

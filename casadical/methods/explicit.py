@@ -4,7 +4,7 @@ solved by IPOPT, for any robot and any set of relations.
 Formulation (:class:`ExplicitSolver`):
 
 * decision variables: the point ``x`` of the relations' constraint set
-  (:class:`~casadical.relations.ConstraintSet`: shared directions of parallel and coaxial
+  (:class:`~casadical.kinematics.relations.ConstraintSet`: shared directions of parallel and coaxial
   axes, common points of concurrent axes, line moments, lengths in units of the robot's
   scale), a left update of the tool ``G = exp(eta^) G0`` (smooth at its start, unlike a
   rotation vector of the tool itself), and, when asked, the ratios and coupling terms
@@ -39,15 +39,15 @@ import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
-from casadical import symbolic
-from casadical.constraints import Structure, constrained_twists, constraint_arrays, constraint_set
 from casadical.errors import CalibrationError
-from casadical.jacobian import COMPONENTS, target_columns
-from casadical.lie import transform_from_twist
+from casadical.kinematics import symbolic
+from casadical.kinematics.constraints import Structure, constrained_twists, constraint_arrays, constraint_set
+from casadical.kinematics.lie import transform_from_twist
+from casadical.kinematics.model import Relation, Robot
 from casadical.methods.compiled import compiled, compiled_or_building, compiler_available
-from casadical.model import Relation, Robot
 from casadical.problem import Problem, row_targets
 from casadical.result import Solution
+from casadical.unknowns import COMPONENTS, Unknowns, target_columns
 
 
 @dataclass(frozen=True)
@@ -101,31 +101,35 @@ class ExplicitSolver:
     Parameters
     ----------
     structure : Structure
-        Joint types, pitches, relations (as in :class:`~casadical.relations.Structure`).
+        Joint types, pitches, relations (as in :class:`~casadical.kinematics.relations.Structure`).
     n_poses : int
-    ratios : bool
-        Calibrate the transmission's diagonal.
+    unknowns : Unknowns
+        What is calibrated beside the geometry (the screw pitches are in ``structure``;
+        the hold is applied per solve, as bounds).
     couplings : tuple of (int, int)
-        Transmission entries (joint, motor) to calibrate.
+        The robot's transmission coupling entries (joint, motor), calibrated when
+        ``unknowns.couplings``.
     options : ExplicitOptions
+    targets : tuple of bool
+        Per target: True for a frame (6 variables), False for a point (3).
     """
 
     def __init__(
         self,
         structure: Structure,
         n_poses: int,
-        ratios: bool,
+        unknowns: Unknowns,
         couplings: tuple[tuple[int, int], ...],
         options: ExplicitOptions,
         targets: tuple[bool, ...] = (),
     ) -> None:
         self.structure = structure
-        self.targets = targets  # per target: True for a frame (6 variables), False for a point (3)
+        self.targets = targets
         self.cs = cs = constraint_set(structure)
         self.n = n = len(structure.types)
         self.n_poses = n_poses
-        self.ratios = ratios
-        self.couplings = couplings
+        self.ratios = ratios = unknowns.ratios
+        self.couplings = couplings = couplings if unknowns.couplings else ()
         L = structure.length_scale
         nr = n if ratios else 0
         nc = len(couplings)
@@ -284,7 +288,7 @@ class ExplicitSolver:
             C[i, j] *= z[o + k]
         pitches = [
             float(tw[i, :3] @ tw[i, 3:]) if free else j.pitch
-            for i, (free, j) in enumerate(zip(self.structure.free_pitch or [False] * self.n, nominal.joints))
+            for i, (free, j) in enumerate(zip(self.structure.screw_pitch or [False] * self.n, nominal.joints))
         ]
         return nominal.with_twists(tw, pitches).replace(
             tool=transform_from_twist(eta) @ nominal.tool, transmission=C, targets=tuple(targets)
@@ -296,7 +300,7 @@ class ExplicitSolver:
         names = [f"direction{g + 1}.{a}" for g in range(cs.n_dir) for a in "xyz"]
         names += [f"point{p + 1}.{a}" for p in range(cs.n_point) for a in "xyz"]
         names += [f"moment{k + 1}.{a}" for k in range(cs.n_moment) for a in "xyz"]
-        names += [f"J{i + 1}.pitch" for i, free in enumerate(self.structure.free_pitch) if free]
+        names += [f"J{i + 1}.pitch" for i, free in enumerate(self.structure.screw_pitch) if free]
         names += [f"tool.{a}" for a in ("vx", "vy", "vz", "wx", "wy", "wz")]
         if robot is not None:
             names += [name for _, _, name in target_columns(robot)]
@@ -371,16 +375,16 @@ class ExplicitSolver:
         # IPOPT's status is reported as it is; whether the point is an optimum is the
         # verdict's to say ("acceptable level" and "search direction too small" included)
         return Solution(
-            "explicit",
-            self.robot_at(problem.nominal, z),
-            status == "Solve_Succeeded",
-            status,
-            f"IPOPT: {status.replace('_', ' ').lower()}",
-            int(stats["iter_count"]),
-            f0,
-            float(sol["f"]),
-            time.perf_counter() - t0,
-            {label: float(v) for label, v in zip(self.constraint_labels, lam)},
+            method="explicit",
+            robot=self.robot_at(problem.nominal, z),
+            solver_converged=status == "Solve_Succeeded",
+            status=status,
+            message=f"IPOPT: {status.replace('_', ' ').lower()}",
+            iterations=int(stats["iter_count"]),
+            cost_initial=f0,
+            cost_final=float(sol["f"]),
+            time_s=time.perf_counter() - t0,
+            multipliers={label: float(v) for label, v in zip(self.constraint_labels, lam)},
         )
 
 
@@ -416,22 +420,21 @@ _LOCK = threading.Lock()
 def solver_for(problem: Problem, options: ExplicitOptions | None = None) -> ExplicitSolver:
     """The cached solver for a problem's structure (built on first use)."""
     opts = options or ExplicitOptions()
-    structure = Structure.of(problem.nominal, problem.relations, free_pitch=problem.screw_pitch)
-    couplings = problem.nominal.couplings if problem.couplings else ()
+    unknowns = problem.unknowns.replace(hold=frozenset())  # the hold is a bound, not a structure
+    structure = Structure.of(problem.nominal, problem.relations, screw_pitch=unknowns.screw_pitch)
+    couplings = problem.nominal.couplings if unknowns.couplings else ()
     targets = tuple(t.frame for t in problem.nominal.targets)
-    key = (structure, problem.data.n_poses, problem.ratios, couplings, opts, targets)
+    key = (structure, problem.data.n_poses, unknowns, couplings, opts, targets)
     with _LOCK:
         cached = _CACHE.get(key)
         if cached is None or (cached.pending is not None and cached.pending.exists()):
             # built now, or rebuilt on the library a background compile has just finished
-            _CACHE[key] = ExplicitSolver(structure, problem.data.n_poses, problem.ratios, couplings, opts, targets)
+            _CACHE[key] = ExplicitSolver(structure, problem.data.n_poses, unknowns, couplings, opts, targets)
         return _CACHE[key]
 
 
 def solve(problem: Problem, options: ExplicitOptions | None = None) -> Solution:
     """Calibrate by the explicit method (IPOPT on the constrained problem)."""
-    if problem.offsets:
-        raise CalibrationError("offsets: the explicit method calibrates the axes themselves; offsets are redundant")
     for k, rel in enumerate(problem.relations or ()):
         if not isinstance(rel, Relation):
             raise CalibrationError(f"relations[{k}]: expected a Relation, got {type(rel).__name__}")

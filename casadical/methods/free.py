@@ -12,8 +12,8 @@ import time
 
 import numpy as np
 
-from casadical.jacobian import free_basis, weighted_jacobian
-from casadical.methods.adjoint import Options, levenberg_marquardt
+from casadical.coordinates.jacobian import free_basis, weighted_jacobian
+from casadical.methods.lm import Options, levenberg_marquardt
 from casadical.problem import Problem
 from casadical.result import Solution
 
@@ -41,7 +41,7 @@ def solve(problem: Problem, options: Options | None = None) -> Solution:
     t0 = time.perf_counter()
     offsets: tuple[int, ...] = ()
     note = ""
-    if problem.offsets:
+    if problem.unknowns.offsets:
         offsets, dropped = identifiable_offsets(problem)
         if dropped:
             note = (

@@ -2,7 +2,7 @@
 (in the projection metric), at every iteration.
 
 The paper leaves open what "project" means; here it is
-:func:`casadical.relations.project_onto_relations`: the smallest change of the joint
+:func:`casadical.kinematics.relations.project_onto_relations`: the smallest change of the joint
 twists in ``|dv|^2 + (1000 mm |domega|)^2`` (a unit direction's change weighed as a
 displacement 1 m away) onto the set of models that keep the relations, tool and
 transmission unchanged. The step is the free method's Gauss-Newton step. Step-and-project
@@ -21,11 +21,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from casadical.constraints import project_onto_relations
+from casadical.coordinates.jacobian import apply_step, free_basis, weighted_jacobian
+from casadical.coordinates.modelset import held_basis, restore_held
 from casadical.errors import CalibrationError
-from casadical.jacobian import apply_step, free_basis, weighted_jacobian
-from casadical.methods.adjoint import Outcome, damped_step
-from casadical.modelset import held_basis, restore_held
+from casadical.kinematics.constraints import project_onto_relations
+from casadical.methods.lm import Outcome, damped_step
 from casadical.problem import Problem, cost
 from casadical.result import Solution
 
@@ -48,9 +48,7 @@ def solve(problem: Problem, options: ProjectionOptions | None = None) -> Solutio
     rels = problem.relations
 
     def evaluate(robot):
-        basis = held_basis(
-            robot, free_basis(robot, problem), problem.hold, problem.ratios, problem.couplings, problem.screw_pitch
-        )
+        basis = held_basis(robot, free_basis(robot, problem), problem.unknowns)
         r, J = weighted_jacobian(robot, problem, basis)
         return robot, basis, r, J, 0.5 * float(r @ r)
 

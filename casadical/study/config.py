@@ -2,22 +2,24 @@
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import math
 import tomllib
 import warnings
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from casadical.data.measurements import NoiseModel
 from casadical.errors import CalibrationError
 from casadical.io import load_robot
 from casadical.io.files import read_text
-from casadical.measurements import NoiseModel
-from casadical.model import Robot
+from casadical.kinematics.model import Robot
+from casadical.unknowns import Unknowns
 
 CLAIMS = (
     "calibration_reduces_error",
@@ -44,6 +46,8 @@ _KEYS = {
     "pose_sets",
     "design",
 }
+STUDY_UNKNOWNS = ("couplings", "ratios", "screw_pitch")
+"""What a study may calibrate beside the geometry (offsets are the free method's alone)."""
 POSE_SET_KINDS = ("random", "d", "a", "e", "o1", "metric")
 
 
@@ -61,8 +65,9 @@ class StudyConfig:
     methods : tuple of str
     calibration_poses, verification_poses, trials, seed : int
     noise_position_mm, noise_orientation_rad : float
-    ratios, pitch : bool
-        Calibrate the reduction ratios, the transmission's coupling.
+    unknowns : Unknowns
+        What every method calibrates beside the geometry (the study file's
+        ``[calibrate]`` table: ``ratios``, ``couplings``, ``screw_pitch``).
     ranges : tuple of (float, float), optional
         Joint-value ranges to sample in (default: the nominal model's).
     claims : tuple of str
@@ -89,8 +94,7 @@ class StudyConfig:
     seed: int
     noise_position_mm: float = 0.02
     noise_orientation_rad: float = 0.0002
-    ratios: bool = False
-    pitch: bool = False
+    unknowns: Unknowns = field(default_factory=Unknowns)
     ranges: tuple[tuple[float, float], ...] | None = None
     claims: tuple[str, ...] = ()
     source: str = ""
@@ -111,14 +115,12 @@ class StudyConfig:
 
     def with_trials(self, trials: int) -> StudyConfig:
         """The same study with another number of trials."""
-        d = asdict(self)
-        d["trials"] = trials
-        return StudyConfig(**d)
+        return dataclasses.replace(self, trials=trials)
 
     def fingerprint(self) -> str:
         """A hash of everything that decides the rows except the number of trials: a resumed
         run must have the same one."""
-        from casadical import __version__
+        from casadical.version import __version__
 
         d = asdict(self)
         d.pop("trials")
@@ -230,8 +232,8 @@ def load_study(path: str | Path) -> StudyConfig:
             raise fail(f"noise.{k}", "unknown key (allowed: orientation_rad, position_mm)")
     cal = table("calibrate")
     for k in cal:
-        if k not in ("ratios", "pitch"):
-            raise fail(f"calibrate.{k}", "unknown key (allowed: pitch, ratios)")
+        if k not in STUDY_UNKNOWNS:
+            raise fail(f"calibrate.{k}", f"unknown key (allowed: {', '.join(STUDY_UNKNOWNS)})")
     ranges = None
     if "sampling" in doc:
         r = table("sampling").get("ranges")
@@ -275,8 +277,7 @@ def load_study(path: str | Path) -> StudyConfig:
         seed=integer("seed", 0, 0),
         noise_position_mm=positive(noise, "position_mm", 0.02, "noise"),
         noise_orientation_rad=positive(noise, "orientation_rad", 0.0002, "noise"),
-        ratios=flag(cal, "ratios", "calibrate"),
-        pitch=flag(cal, "pitch", "calibrate"),
+        unknowns=Unknowns(**{k: flag(cal, k, "calibrate") for k in STUDY_UNKNOWNS}),
         ranges=ranges,
         claims=tuple(claims),
         source=str(p),

@@ -86,8 +86,7 @@ def prediction(config: StudyConfig, samples: int = 200) -> dict[str, Any]:
                     motor,
                     noise=config.noise,
                     constrained=constrained,
-                    ratios=config.ratios,
-                    couplings=config.pitch,
+                    unknowns=config.unknowns,
                 )
                 p = predicted_metric(space, np.arange(motor.shape[0]), verify, samples=samples)
                 out[label][f"{method}@{pose_set}"] = p

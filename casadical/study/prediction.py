@@ -6,7 +6,7 @@ estimate is, to first order, the best model of that set for noise-free data (the
 robot when it is in the set; otherwise a biased one) plus a Gaussian error with the
 covariance ``(J^T J)^+`` of the weighted Jacobian there (the bound for an unbiased
 estimator on that set). Sampling that error and computing the paper's metric for each
-sample (to first order, :mod:`casadical.accuracy`: all samples in one product) predicts
+sample (to first order, :mod:`casadical.analysis.accuracy`: all samples in one product) predicts
 the distribution of the per-trial max error. The projection method is no
 maximum-likelihood estimator on any set, so it has no prediction. The prediction pools the
 poses of the first few trials (the bias of a model set that misses the actual robot
@@ -19,13 +19,13 @@ from typing import Any
 
 import numpy as np
 
-from casadical.accuracy import sampled_max_errors
+from casadical.analysis.accuracy import sampled_max_errors
+from casadical.analysis.fitstats import SetFit, free_jacobian
 from casadical.calibration import calibrate
-from casadical.fitstats import SetFit, free_jacobian
-from casadical.jacobian import free_basis
-from casadical.measurements import simulate
-from casadical.metrics import tool_point_errors
-from casadical.modelset import model_set_basis
+from casadical.coordinates.jacobian import free_basis
+from casadical.coordinates.modelset import model_set_basis
+from casadical.data.measurements import simulate
+from casadical.data.metrics import tool_point_errors
 from casadical.problem import Problem
 from casadical.study.config import StudyConfig
 from casadical.study.trial import trial_data
@@ -59,16 +59,18 @@ def predict(config: StudyConfig, samples: int = 400, trials: int = 4, seed: int 
                 for t in range(trials):
                     data, verify = trial_data(config, t, k, actual, nominal)
                     exact = simulate(actual, data.motor)  # noise-free poses: the estimator's limit
-                    center = calibrate(
-                        nominal, exact, kind, noise=config.noise, ratios=config.ratios, pitch=config.pitch
-                    ).robot
+                    center = calibrate(nominal, exact, kind, noise=config.noise, unknowns=config.unknowns).robot
                     problem = Problem(
-                        center, data, config.noise, config.ratios, config.pitch, relations=nominal.relations
+                        nominal=center,
+                        data=data,
+                        noise=config.noise,
+                        unknowns=config.unknowns,
+                        relations=nominal.relations,
                     )
                     # the covariance on the method's model set, in the free basis' coordinates
                     basis = free_basis(center, problem)
                     rels = None if kind == "free" else nominal.relations
-                    T = model_set_basis(center, rels, config.ratios, config.pitch)
+                    T = model_set_basis(center, rels, config.unknowns)
                     cov = SetFit.of(np.linalg.qr(free_jacobian(center, problem)[1])[1], T).covariance()
                     w, V = np.linalg.eigh(cov)
                     L = V * np.sqrt(np.clip(w, 0, None))

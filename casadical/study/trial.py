@@ -11,10 +11,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from casadical.calibration import calibrate
+from casadical.data.measurements import sample_configurations, simulate
+from casadical.data.metrics import tool_point_errors
 from casadical.errors import CalibrationError
-from casadical.measurements import sample_configurations, simulate
-from casadical.metrics import tool_point_errors
-from casadical.model import Robot
+from casadical.kinematics.model import Robot
 from casadical.problem import Problem, cost
 from casadical.study.config import StudyConfig
 from casadical.threads import single_blas_thread
@@ -88,8 +88,7 @@ def designed_configurations(config: StudyConfig, kind: str, k: int, method: str,
             cand,
             noise=config.noise,
             constrained=constrained and bool(nominal.relations),
-            ratios=config.ratios,
-            couplings=config.pitch,
+            unknowns=config.unknowns,
         )
         _DESIGNS[key] = cand[select(space, k, kind)]
     return _DESIGNS[key]
@@ -117,7 +116,7 @@ def run_trial(config: StudyConfig, trial: int) -> list[Row]:
         data, verify = trial_data(config, trial, k, actual, nominal)
         truth = actual.forward_kinematics(verify)  # once per verification set
         e = tool_point_errors(truth, nominal, verify)
-        c = cost(nominal, Problem(nominal, data, config.noise))
+        c = cost(nominal, Problem(nominal=nominal, data=data, noise=config.noise))
         rows.append(Row(trial, label, "nominal", float(e.max()), float(e.mean()), True, 0, c, 0.0, "-"))
         for pose_set in config.pose_sets or ("",):
             rows += _method_rows(config, trial, k, label, actual, nominal, data, (verify, truth), pose_set)
@@ -142,8 +141,7 @@ def _method_rows(config, trial, k, label, actual, nominal, data, verify, pose_se
                 data,
                 method,
                 noise=config.noise,
-                ratios=config.ratios,
-                pitch=config.pitch,
+                unknowns=config.unknowns,
                 reference=reference,
             )
             if method == "free":

@@ -23,12 +23,12 @@ from pathlib import Path
 
 import numpy as np
 
+from casadical.data.measurements import NoiseModel, sample_configurations, simulate
 from casadical.io import save_robot
 from casadical.io.measurements import save_measurements
 from casadical.io.models import load_robot
-from casadical.lie import transform_from_twist
-from casadical.measurements import NoiseModel, sample_configurations, simulate
-from casadical.model import Target
+from casadical.kinematics.lie import transform_from_twist
+from casadical.kinematics.model import Target
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent.parent

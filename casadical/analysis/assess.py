@@ -1,0 +1,203 @@
+"""The tests a method's answer is put to, and the :class:`~casadical.result.Result` they
+make: optimality, the fit against the stated noise, the covariance, outliers and, for a
+method that keeps relations, the test of those relations against a free fit.
+
+Every test works in the Adjoint-error coordinates of :mod:`casadical.coordinates.modelset`,
+on the weighted Jacobian of the free basis restricted to the method's model set, so the
+same code judges every method and no method judges itself. :func:`examine` computes the
+tests into :class:`Findings`; :func:`casadical.analysis.verdict.decide` words the verdict
+from them.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.special import chdtrc
+
+from casadical.analysis.fitstats import SetFit, counted_chi2, free_jacobian, relation_test
+from casadical.analysis.gate import Gate
+from casadical.analysis.verdict import Findings, VerdictOptions, decide, refusal
+from casadical.coordinates.modelset import model_set_basis
+from casadical.data.metrics import per_pose_rms, pose_residuals
+from casadical.kinematics.relations import relation_errors
+from casadical.methods import free
+from casadical.problem import Problem
+from casadical.result import FitTest, Result, Solution
+
+
+def _outliers(res: NDArray[np.float64], has_o: NDArray[np.bool_], options: VerdictOptions):
+    per = per_pose_rms(res, has_o)
+    med = float(np.median(per))
+    mad = float(np.median(np.abs(per - med)))
+    if mad <= 0:
+        return per, []
+    z = 0.6745 * (per - med) / mad
+    return per, [int(i) for i in np.flatnonzero((z > options.outlier_z) & (per > options.outlier_floor))]
+
+
+def examine(
+    problem: Problem,
+    solution: Solution,
+    keeps_relations: bool,
+    options: VerdictOptions | None = None,
+    free_fit: Solution | None = None,
+) -> Findings:
+    """Put a method's solution to every test (see the module docstring). ``free_fit``:
+    the free method's fit of the same data, against which kept relations are tested (made
+    here, warm-started at the solution, when not given)."""
+    options = options or VerdictOptions()
+    robot = solution.robot
+    data = problem.data
+    rels = tuple(problem.relations or ()) if keeps_relations else ()
+    r, J = free_jacobian(robot, problem)
+    Q, R = np.linalg.qr(J)  # every test below needs only R and Q^T r
+    rq = Q.T @ r
+    T = model_set_basis(robot, rels if keeps_relations else None, problem.unknowns)
+    fit = SetFit.of(R, T)
+    chi2 = float(r @ r)
+    # the fit test, the residuals and the outliers are the data's own: a robust loss'
+    # weights are left out, and the rows it down-weights do not count in the fit test
+    if problem.weights is None:  # the Jacobian's residuals are the data's own: no second evaluation
+        chi2_fit, m, res = chi2, problem.n_residuals, r.reshape(-1, 6)
+    else:
+        chi2_fit, m, res = counted_chi2(robot, problem)
+    dof = m - fit.rank
+    sigma_ratio = float(np.sqrt(chi2_fit / dof)) if dof > 0 else float("nan")
+    fit_test = FitTest(
+        chi2=chi2_fit,
+        dof=dof,
+        p_value=float(chdtrc(dof, chi2_fit)) if dof > 0 else float("nan"),
+        sigma_ratio=sigma_ratio,
+    )
+    decrease = fit.predicted_decrease(rq)
+    errs = relation_errors(robot, rels)
+    angle = max((e.angle_rad for e in errs), default=0.0)
+    dist = max((e.distance_mm for e in errs), default=0.0)
+    tol = problem.nominal.relation_tolerance
+    # a least-squares method must stop at an optimum of its set; the projection method
+    # at its own fixed point, which is not one (its distance from the optimum shows in
+    # the relation test's statistic instead)
+    if solution.least_squares:
+        stationary = decrease <= options.stationarity * max(0.5 * chi2, 1.0)
+    else:
+        stationary = solution.solver_converged
+    kept = angle <= tol[0] and dist <= tol[1]
+    normres, outliers = _outliers(res, data.has_orientation, options)
+    notes: list[str] = []
+    rel_test, free_sigma = None, float("nan")
+    if keeps_relations and rels and stationary and kept:
+        if free_fit is None:
+            free_fit = free.solve(problem.replace(nominal=robot, relations=()))
+        rel_test, free_sigma, why = relation_test(problem, chi2, rq, R, fit, free_fit, options.alpha)
+        if why:
+            notes.append(why)
+    if outliers:
+        notes.append(f"suspected outliers: poses {', '.join(str(i) for i in outliers)} (0-based rows)")
+    if not solution.least_squares:
+        notes.append(
+            "no covariance: the projection method's model is a fixed point of step-and-project, not a "
+            "least-squares optimum"
+        )
+    return Findings(
+        method=solution.method,
+        least_squares=solution.least_squares,
+        stationary=bool(stationary),
+        decrease=decrease,
+        kept=bool(kept),
+        relation_angle_rad=angle,
+        relation_distance_mm=dist,
+        chi2=chi2,
+        fit=fit_test,
+        relations=rel_test,
+        free_sigma=free_sigma,
+        covariance=fit.covariance() if solution.least_squares else np.zeros((0, 0)),
+        residuals=res,
+        normalized_residuals=normres,
+        outliers=outliers,
+        notes=notes,
+    )
+
+
+def assess(
+    problem: Problem,
+    solution: Solution,
+    gate_: Gate,
+    keeps_relations: bool,
+    notes: list[str] | None = None,
+    options: VerdictOptions | None = None,
+    free_fit: Solution | None = None,
+) -> Result:
+    """The :class:`Result` of a method's solution: :func:`examine`, then the verdict
+    :func:`~casadical.analysis.verdict.decide` words from the findings."""
+    options = options or VerdictOptions()
+    found = examine(problem, solution, keeps_relations, options, free_fit)
+    all_notes = list(notes or []) + list(gate_.notes) + found.notes
+    verdict, text = decide(found, options)
+    message = f"{verdict}: {text}; solver: {solution.message}"
+    if all_notes:
+        message += "; " + "; ".join(all_notes)
+    robot = solution.robot
+    dp, dr = pose_residuals(robot, problem.data)
+    return Result(
+        method=solution.method,
+        robot=robot,
+        verdict=verdict,
+        converged=found.converged,
+        status=solution.status,
+        message=message,
+        iterations=solution.iterations,
+        cost_initial=solution.cost_initial,
+        cost_final=0.5 * found.chi2,
+        residual_position_mm=dp,
+        residual_orientation_rad=dr,
+        normalized_residuals=found.normalized_residuals,
+        outliers=found.outliers,
+        relation_angle_rad=found.relation_angle_rad,
+        relation_distance_mm=found.relation_distance_mm,
+        time_s=solution.time_s,
+        covariance=found.covariance,
+        parameter_names=problem.coordinate_names() if solution.least_squares else [],
+        unobserved=list(gate_.unobserved),
+        fit=found.fit,
+        relations_test=found.relations,
+        relations=tuple(problem.relations or ()) if keeps_relations else (),
+        multipliers=solution.multipliers,
+        notes=all_notes,
+        unknowns=problem.unknowns,
+    )
+
+
+def refused(problem: Problem, method: str, gate_: Gate, keeps_relations: bool, notes: list[str]) -> Result:
+    """The result of a calibration the data cannot support: the start model, unchanged."""
+    robot = problem.nominal
+    r, _ = free_jacobian(robot, problem)
+    res = r.reshape(-1, 6)
+    all_notes = list(notes) + list(gate_.notes)
+    text = refusal(problem, method, gate_)
+    if all_notes:
+        text += "; " + "; ".join(all_notes)
+    dp, dr = pose_residuals(robot, problem.data)
+    return Result(
+        method=method,
+        robot=robot,
+        verdict="unidentifiable",
+        converged=False,
+        status="not_solved",
+        message=text,
+        iterations=0,
+        cost_initial=0.5 * float(r @ r),
+        cost_final=0.5 * float(r @ r),
+        residual_position_mm=dp,
+        residual_orientation_rad=dr,
+        normalized_residuals=per_pose_rms(res, problem.data.has_orientation),
+        outliers=[],
+        relation_angle_rad=0.0,
+        relation_distance_mm=0.0,
+        time_s=0.0,
+        unobserved=list(gate_.unobserved),
+        unidentified=list(gate_.unidentified),
+        relations=tuple(problem.relations or ()) if keeps_relations else (),
+        notes=all_notes,
+        unknowns=problem.unknowns,
+    )

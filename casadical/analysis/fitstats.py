@@ -1,0 +1,171 @@
+"""Statistics of a fit on its model set: the weighted free-basis Jacobian restricted to the
+set (in column-scaled SVD form), the covariance, the Gauss-Newton-predicted optimum, and
+the tests of kept relations against a free fit (likelihood ratio, per-relation Wald).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.special import chdtrc, fdtrc
+
+from casadical.analysis.robust import DOWNWEIGHTED
+from casadical.coordinates.jacobian import free_basis, weighted_jacobian
+from casadical.coordinates.modelset import joint_maps, model_set_basis
+from casadical.kinematics.model import Robot
+from casadical.kinematics.relations import relation_rank, relation_rows
+from casadical.problem import Problem, weighted_residuals
+from casadical.result import RelationTest, Solution
+
+
+def free_jacobian(robot: Robot, problem: Problem) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    return weighted_jacobian(robot, problem, free_basis(robot, problem))
+
+
+@dataclass(frozen=True)
+class SetFit:
+    """A Jacobian restricted to a model set, in column-scaled SVD form.
+
+    ``J`` may be the triangular factor ``R`` of ``J = Q R``: the singular values, the
+    covariance and (for residuals ``Q^T r``) the predicted decrease are the same.
+    """
+
+    rank: int
+    U: NDArray[np.float64]  # (rows, rank)
+    W: NDArray[np.float64]  # (k, rank): coordinates of the set's identified directions, whitened
+
+    @staticmethod
+    def of(J: NDArray[np.float64], T: NDArray[np.float64]) -> SetFit:
+        A = J @ T
+        d = np.linalg.norm(A, axis=0)
+        live = d > 1e-12 * max(d.max(initial=0.0), 1e-300)
+        if not live.any():
+            return SetFit(0, np.zeros((J.shape[0], 0)), np.zeros((T.shape[0], 0)))
+        U, s, Vt = np.linalg.svd(A[:, live] / d[live], full_matrices=False)
+        r = int(np.sum(s > 1e-9 * s[0]))
+        # A (T_live D^-1 V S^-1) = U: W maps unit steps of U's directions to coordinates
+        W = T[:, live] @ ((Vt[:r].T / d[live][:, None]) / s[:r])
+        return SetFit(r, U[:, :r], W)
+
+    def predicted_decrease(self, r: NDArray[np.float64]) -> float:
+        """Cost decrease of the Gauss-Newton step in the set."""
+        u = self.U.T @ r
+        return 0.5 * float(u @ u)
+
+    def covariance(self) -> NDArray[np.float64]:
+        """``(J^T J)^+`` restricted to the set, in coordinates."""
+        return self.W @ self.W.T
+
+
+def predicted_cost(problem: Problem, robot: Robot, relations: tuple | None) -> float:
+    """The cost one Gauss-Newton step from ``robot`` reaches in the models that keep
+    ``relations`` (None: the free set): a cheap estimate of the optimum near ``robot``."""
+    r, J = free_jacobian(robot, problem)
+    Q, R = np.linalg.qr(J)
+    fit = SetFit.of(R, model_set_basis(robot, relations, problem.unknowns))
+    return 0.5 * float(r @ r) - fit.predicted_decrease(Q.T @ r)
+
+
+def wald(free_robot: Robot, cov: NDArray[np.float64], rel) -> tuple[float, int] | None:
+    """Wald statistic of one relation at the free fit: its residual rows ``h`` against
+    their covariance ``G C G^T`` (``G`` by central differences of the twists, mapped to
+    Adjoint-error coordinates), and its degrees of freedom."""
+    h_of = relation_rows(free_robot, rel)
+    tw0 = free_robot.twists
+    h0 = h_of(tw0)
+    maps = joint_maps(free_robot)[0]
+    G = np.zeros((h0.size, cov.shape[0]))
+    col = np.cumsum([0] + [m.shape[1] for m in maps])
+    joints = sorted(set(rel.joints))
+    # every +-e change of every component of the relation's twists, in one batch
+    steps = 1e-5 * np.maximum(1.0, np.abs(tw0[joints]))  # (J, 6)
+    batch = np.broadcast_to(tw0, (2, len(joints), 6) + tw0.shape).copy()
+    for k, j in enumerate(joints):
+        batch[0, k, :, j, :] += np.diag(steps[k])
+        batch[1, k, :, j, :] -= np.diag(steps[k])
+    h = h_of(batch)  # (2, J, 6, rows)
+    for k, j in enumerate(joints):
+        Gj = ((h[0, k] - h[1, k]) / (2 * steps[k][:, None])).T  # (rows, 6)
+        G[:, col[j] : col[j + 1]] = Gj @ maps[j]
+    # rows with no first-order effect (an axis' normal offset where the axes coincide)
+    # carry only differencing noise: leave them out before the rows are normalised
+    norms = np.linalg.norm(G, axis=1)
+    live = norms > 1e-8 * max(norms.max(initial=0.0), 1e-300)
+    G, h0 = G[live], h0[live]
+    V = G @ cov @ G.T
+    dsc = np.sqrt(np.clip(np.diag(V), 1e-300, None))
+    w, U = np.linalg.eigh(V / np.outer(dsc, dsc))
+    # the rows' own rank bounds the test's: directions beyond it are differencing noise
+    keep = w > 1e-10 * max(w.max(initial=0.0), 1e-300)
+    keep &= np.arange(w.size) >= w.size - relation_rank(free_robot, rel)
+    if not keep.any():
+        return None
+    u = U[:, keep].T @ (h0 / dsc)
+    return float(np.sum(u * u / w[keep])), int(keep.sum())
+
+
+def counted_chi2(robot: Robot, problem: Problem) -> tuple[float, int, NDArray[np.float64]]:
+    """The data's own chi-square: the unweighted residuals of the rows a robust loss
+    counts (weight at least :data:`~casadical.analysis.robust.DOWNWEIGHTED`; all rows without a
+    loss), their number of residuals, and every row's residuals (N, 6)."""
+    data = problem.data
+    res, _ = weighted_residuals(robot, data, problem.noise)
+    counted = np.ones(data.n_poses, bool) if problem.weights is None else problem.weights >= DOWNWEIGHTED
+    m = int(3 * counted.sum() + 3 * (counted & data.has_orientation).sum())
+    return float(np.sum(res[counted] ** 2)), m, res
+
+
+def relation_test(
+    problem: Problem,
+    chi2: float,
+    r: NDArray[np.float64],
+    J: NDArray[np.float64],
+    fit: SetFit,
+    free_fit: Solution,
+    alpha: float,
+) -> tuple[RelationTest | None, float, str]:
+    """The relation test, the free fit's sigma ratio, and a note when it cannot be done
+    (``r``, ``J``: the method's residuals and Jacobian in the reduced form ``Q^T r``, ``R``)."""
+    rels = tuple(problem.relations or ())
+    m = problem.n_residuals
+    T_free = model_set_basis(free_fit.robot, None, problem.unknowns)
+    p_free = SetFit.of(J, T_free).rank
+    if p_free < T_free.shape[1] or m <= p_free:
+        return None, float("nan"), "the data do not determine a free fit, so the relations cannot be tested"
+    c_free = min(free_fit.cost_final, 0.5 * chi2)
+    s2 = max(2 * c_free / (m - p_free), 1e-12)  # a noise estimate at rounding level is no estimate
+    if problem.weights is not None:
+        # the noise the free fit shows in the rows the robust loss counts
+        chi2_free, m_counted, _ = counted_chi2(free_fit.robot, problem)
+        if m_counted > p_free:
+            s2 = max(chi2_free / (m_counted - p_free), 1e-12)
+    c_set = 0.5 * chi2 - fit.predicted_decrease(r)
+    q = p_free - fit.rank
+    lr = max(2 * (c_set - c_free), 0.0)
+    if q <= 0:
+        return None, float(np.sqrt(s2)), "the relations fix no direction the data determine"
+    p_f = float(fdtrc(q, m - p_free, lr / q / s2))
+    per: dict[str, tuple[float, int, float]] = {}
+    rejected: list[str] = []
+    if p_f < alpha:
+        # which relations: each one alone, by its Wald test at the free fit
+        r_f, J_f = free_jacobian(free_fit.robot, problem)
+        cov_free = SetFit.of(np.linalg.qr(J_f)[1], T_free).covariance()
+        for rel in rels:
+            one = wald(free_fit.robot, cov_free, rel)
+            if one is not None:
+                per[rel.label()] = (one[0], one[1], float(fdtrc(one[1], m - p_free, one[0] / one[1] / s2)))
+        # Holm's step-down correction: one test per relation, family-wise level alpha
+        for i, k in enumerate(sorted(per, key=lambda k: per[k][2])):
+            if per[k][2] >= alpha / (len(per) - i):
+                break
+            rejected.append(k)
+        rejected.sort(key=[rel.label() for rel in rels].index)
+        if not rejected and per:
+            rejected = [min(per, key=lambda k: per[k][2])]
+    test = RelationTest(
+        statistic=lr, dof=q, p_value=p_f, chi2_p_value=float(chdtrc(q, lr)), per_relation=per, rejected=rejected
+    )
+    return test, float(np.sqrt(s2)), ""

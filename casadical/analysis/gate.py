@@ -1,0 +1,192 @@
+"""The identifiability gate: do these data determine the method's model set at the start
+model, and which directions can no data of this kind see?"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from casadical.analysis.fitstats import SetFit, free_jacobian
+from casadical.analysis.identifiability import degenerate_data_notes
+from casadical.coordinates.modelset import model_set_basis
+from casadical.data.measurements import sample_configurations, simulate
+from casadical.kinematics.lie import adjoint_from_transform, transform_from_twist
+from casadical.kinematics.model import Robot
+from casadical.problem import Problem
+
+REFERENCE_POSES = 60
+"""Random poses of the start model that stand for "generic data of this kind"."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class Gate:
+    """What the data determine at the start, for one method's model set.
+
+    Attributes
+    ----------
+    hold : frozenset of str
+        Coordinates held at their start values (the unobserved ones).
+    unobserved : list of str
+    unidentified : list of str
+        Coordinates the data do not determine (empty when they determine the set).
+    rank, expected : int
+        Directions the data determine, and the count for generic data of this kind.
+    equations, needed : int
+        Weighted residuals of the data, and the fewest that can check a fit of
+        ``expected`` directions (:data:`MIN_REDUNDANCY` per direction).
+    """
+
+    hold: frozenset[str]
+    unobserved: list[str]
+    unidentified: list[str]
+    rank: int
+    expected: int
+    notes: list[str] = field(default_factory=list)
+    equations: int = 0
+    needed: int = 0
+
+    @property
+    def too_few(self) -> bool:
+        """True when the data determine the set but are too few to check the fit."""
+        return not self.unidentified and self.equations < self.needed
+
+
+MIN_REDUNDANCY = 2.0
+"""Equations (weighted residuals) per calibrated direction below which a fit cannot be
+checked. A least-squares residual keeps ``1 - h`` of its noise variance, ``h`` its
+leverage, and the leverages average ``p / m`` (p directions, m equations): below two
+equations per direction the average residual keeps less than half its noise, every pose
+pulls the model to itself, and neither the fit test nor the outlier check sees an error
+(4 poses fitted by a 21-direction model left it 200 mm wrong at a sigma ratio of 0.1)."""
+
+
+def _generic(robot: Robot) -> Robot:
+    """The robot with a small, seeded Adjoint error on every joint and the tool: a start
+    at a special geometry (a tool point on the last axis) does not make a direction
+    structurally unobservable."""
+    rng = np.random.default_rng(7)
+    size = max(100.0, float(np.abs(robot.tool[:3, 3]).max()))
+    tw = robot.twists.copy()
+    for i in range(robot.n):
+        eta = np.r_[rng.normal(0, 0.01 * size, 3), rng.normal(0, 0.01, 3)]
+        tw[i] = adjoint_from_transform(transform_from_twist(eta)) @ tw[i]
+    tool = transform_from_twist(np.r_[rng.normal(0, 0.01 * size, 3), rng.normal(0, 0.01, 3)]) @ robot.tool
+    return robot.with_twists(tw).replace(tool=tool)
+
+
+def _reference_jacobian(problem: Problem, orientation: bool, n: int, generic: bool = False) -> NDArray[np.float64]:
+    robot = _generic(problem.nominal) if generic else problem.nominal
+    problem = problem.replace(nominal=robot)
+    motor = sample_configurations(robot, n, np.random.default_rng(20261214))
+    ref = simulate(robot, motor, targets=problem.data.target_names if problem.data.uses_targets else ())
+    if not orientation:
+        ref = dataclasses.replace(ref, has_orientation=np.zeros(ref.n_poses, bool))
+    return free_jacobian(robot, problem.replace(data=ref, weights=None))[1]
+
+
+def _unidentifiable_names(
+    names: list[str], T: NDArray[np.float64], J: NDArray[np.float64], J_ref: NDArray[np.float64]
+) -> list[str]:
+    """Coordinates with a visible share in the directions the data leave open."""
+    ref = SetFit.of(J_ref, T)
+    A = J @ ref.W  # the data in reference-whitened coordinates
+    _, s, Vt = np.linalg.svd(A, full_matrices=True)
+    rank = int(np.sum(s > 1e-9 * max(s[0] if s.size else 0.0, 1e-300)))
+    K = ref.W @ Vt[rank:].T  # open directions, in coordinates
+    if K.size == 0:
+        return []
+    weight = np.abs(K) * np.linalg.norm(J_ref, axis=0)[:, None]
+    share = weight / np.maximum(weight.max(axis=0, keepdims=True), 1e-300)
+    return [nm for nm, row in zip(names, share) if row.max() > 0.2]
+
+
+_REFERENCE: dict[tuple, tuple[NDArray[np.float64], list[str]]] = {}
+
+
+def _reference(problem: Problem, orientation: bool, n_ref: int) -> tuple[NDArray[np.float64], list[str]]:
+    """The reference Jacobian of this kind of data and the unobserved coordinates, cached
+    per start geometry (a study calibrates from one start many times)."""
+    robot = problem.nominal
+    key = (
+        robot.twists.tobytes(),
+        robot.tool.tobytes(),
+        robot.transmission.tobytes(),
+        robot.ranges.tobytes(),
+        problem.unknowns,
+        problem.noise,
+        orientation,
+        n_ref,
+        problem.data.target_names if problem.data.uses_targets else (),
+        tuple((t.name, t.frame, t.offset.tobytes()) for t in robot.targets),
+    )
+    if key in _REFERENCE:
+        return _REFERENCE[key]
+    names = problem.coordinate_names()
+    J_kind = _reference_jacobian(problem, orientation, n_ref)
+    unobserved: list[str] = []
+    if not orientation and not robot.targets:  # with targets, the front end holds the tool
+        eye = np.eye(len(names))
+        J_gen = _reference_jacobian(problem, False, n_ref, generic=True)
+        rank_kind = SetFit.of(J_gen, eye).rank
+        rank_full = SetFit.of(_reference_jacobian(problem, True, n_ref, generic=True), eye).rank
+        # hold coordinates from the end (tool, ratios, couplings before joints) as long as
+        # holding them loses no direction this kind of data sees
+        keep = list(range(len(names)))
+        for c in reversed(range(len(names))):
+            if len(names) - len(keep) >= rank_full - rank_kind:
+                break
+            trial = [k for k in keep if k != c]
+            if SetFit.of(J_gen, eye[:, trial]).rank == rank_kind:
+                keep = trial
+                unobserved.insert(0, names[c])
+    if len(_REFERENCE) > 32:
+        _REFERENCE.clear()
+    _REFERENCE[key] = (np.linalg.qr(J_kind)[1], unobserved)
+    return _REFERENCE[key]
+
+
+def gate(
+    problem: Problem,
+    keeps_relations: bool,
+    reference_poses: int = REFERENCE_POSES,
+    min_redundancy: float = MIN_REDUNDANCY,
+) -> Gate:
+    """Identifiability of the method's model set on these data, at the start model, and
+    whether the data are enough to check a fit of it (``min_redundancy`` equations per
+    direction)."""
+    robot = problem.nominal
+    names = problem.coordinate_names()
+    n_ref = max(reference_poses, len(names))
+    orientation = bool(problem.data.has_orientation.any())
+    J_kind, unobserved = _reference(problem, orientation, n_ref)
+    hold = frozenset(unobserved) | problem.hold
+    T = model_set_basis(robot, problem.relations if keeps_relations else None, problem.unknowns.holding(hold))
+    J = np.linalg.qr(free_jacobian(robot, problem)[1])[1]
+    expected = SetFit.of(J_kind, T).rank
+    rank = SetFit.of(J, T).rank
+    notes = []
+    if unobserved:
+        notes.append(
+            f"{', '.join(unobserved)} cannot be seen by this kind of measurement"
+            + (" (positions only)" if not orientation else "")
+            + " and are held at their start values"
+        )
+    unidentified = _unidentifiable_names(names, T, J, J_kind) if rank < expected else []
+    if rank < expected:
+        unidentified = unidentified or ["(a combination of parameters)"]
+        d = problem.data
+        notes += degenerate_data_notes(robot, d.motor, T.shape[1], d.has_orientation)
+    needed = int(np.ceil(min_redundancy * expected))
+    return Gate(
+        hold=hold,
+        unobserved=unobserved,
+        unidentified=unidentified,
+        rank=rank,
+        expected=expected,
+        notes=notes,
+        equations=problem.n_residuals,
+        needed=needed,
+    )

@@ -1,0 +1,63 @@
+"""The ``casadical`` command line: a thin layer over the library.
+
+:mod:`casadical.cli.common` holds what every command shares (argument groups, the data
+reader, the emitter, exit statuses); one module per family holds its commands' parsers
+and bodies. Every command exits non-zero with a one-line message on bad input, and with
+``--json`` the JSON object is the only thing on stdout (warnings go to stderr).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import warnings
+from collections.abc import Sequence
+
+from casadical.cli import analysis, calibrate, design, models, study
+from casadical.cli.common import FORMATTER, MAX_POSES, Parser
+from casadical.errors import CalibrationError
+
+__all__ = ["MAX_POSES", "build_parser", "main"]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The parser of every command."""
+    p = Parser(prog="casadical", description="Kinematic calibration of serial robots (POE).", formatter_class=FORMATTER)
+    sub = p.add_subparsers(dest="command", required=True, parser_class=Parser)
+    for family in (models, analysis, calibrate, design, study):
+        family.add_parsers(sub)
+    for command in sub.choices.values():
+        if command.get_default("chain") is not False:  # every command that reads a model
+            command.add_argument(
+                "--base-link", metavar="LINK", help="URDF models: the chain's base link (default: the root)"
+            )
+            command.add_argument(
+                "--tip-link", metavar="LINK", help="URDF models: the chain's tip link (default: the single leaf)"
+            )
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``casadical`` console script."""
+    args = build_parser().parse_args(argv)
+    log = logging.getLogger("casadical")  # progress of long steps (compiling), to stderr
+    if not log.handlers:
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(logging.Formatter("casadical: %(message)s"))
+        log.addHandler(handler)
+        log.setLevel(logging.INFO)
+    with warnings.catch_warnings():
+        warnings.simplefilter("always")
+        warnings.showwarning = lambda m, c, f, lineno, file=None, line=None: print(f"warning: {m}", file=sys.stderr)
+        try:
+            status = args.func(args)
+        except CalibrationError as e:
+            print(f"casadical {args.command}: error: {e}", file=sys.stderr)
+            return 2
+        except BrokenPipeError:  # output piped into head and the like
+            return 0
+        except KeyboardInterrupt:
+            print(f"casadical {args.command}: interrupted", file=sys.stderr)
+            return 130
+    return int(status or 0)

@@ -1,0 +1,7 @@
+"""``python -m casadical.cli``."""
+
+import sys
+
+from casadical.cli import main
+
+sys.exit(main())

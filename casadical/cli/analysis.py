@@ -1,0 +1,248 @@
+"""Commands that ask what a model and measurements say: ``identify``, ``residuals``,
+``validate``."""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+import numpy as np
+
+from casadical.cli.common import (
+    FORMATTER,
+    POSES,
+    SEED,
+    emit,
+    json_argument,
+    load_model,
+    noise_arguments,
+    noise_from,
+    read_data,
+    reading_arguments,
+    targets_from,
+    unknowns_arguments,
+    unknowns_from,
+)
+from casadical.errors import CalibrationError
+
+
+def add_parsers(sub: Any) -> None:
+    """The analysis commands' parsers."""
+    s = sub.add_parser("identify", formatter_class=FORMATTER, help="which parameters a set of poses can identify")
+    s.add_argument("robot")
+    s.add_argument("--constrained", action="store_true", help="restrict to models that keep the declared relations")
+    unknowns_arguments(s)
+    g = s.add_mutually_exclusive_group()
+    g.add_argument("--samples", type=POSES, default=100, metavar="N", help="random poses in the joint ranges")
+    g.add_argument("--strategy", choices=["eq16"], help="the sample strategy of eq. 16")
+    g.add_argument("--data", metavar="FILE.csv", help="the configurations of a measurement file")
+    s.add_argument("--seed", type=SEED, default=0, help="random seed (a whole number >= 0)")
+    s.add_argument(
+        "--targets",
+        metavar="A,B,...",
+        help="the model's targets measured at every pose (positions only for points): rank with their offsets",
+    )
+    reading_arguments(s)
+    noise_arguments(s)
+    json_argument(s)
+    s.set_defaults(func=cmd_identify)
+
+    s = sub.add_parser("residuals", formatter_class=FORMATTER, help="how far a model is from measured poses")
+    s.add_argument("model")
+    s.add_argument("data")
+    s.add_argument(
+        "--per-pose",
+        action="store_true",
+        help="each pose's residuals and its normalised residual (RMS in units of the stated noise)",
+    )
+    noise_arguments(s, per_axis=True)
+    reading_arguments(s)
+    json_argument(s)
+    s.set_defaults(func=cmd_residuals)
+
+    s = sub.add_parser(
+        "validate",
+        formatter_class=FORMATTER,
+        help="position, orientation and distance errors of a model on measurements",
+    )
+    s.add_argument("model")
+    s.add_argument("data")
+    s.add_argument(
+        "--register", action="store_true", help="register the measurement frame first (instead of the model's [base])"
+    )
+    reading_arguments(s)
+    json_argument(s)
+    s.set_defaults(func=cmd_validate)
+
+
+# ------------------------------------------------------------------------ identify
+
+
+def cmd_identify(args: argparse.Namespace) -> None:
+    from casadical.analysis import identifiability as idf
+    from casadical.coordinates.constrained import constrained_jacobian
+    from casadical.coordinates.jacobian import weighted
+    from casadical.data.measurements import sample_configurations
+
+    robot = load_model(args.robot, args)
+    if args.data:
+        data = read_data(args.data, robot, args)
+        motor, has_o = data.motor, data.has_orientation
+        source = f"{data.n_poses} poses of {args.data}"
+    elif args.strategy == "eq16":
+        motor = idf.eq16_configurations(robot)
+        has_o, source = None, f"eq. 16 strategy ({motor.shape[0]} poses)"
+    else:
+        motor = sample_configurations(robot, args.samples, np.random.default_rng(args.seed))
+        has_o, source = None, f"{args.samples} random poses (seed {args.seed})"
+    if args.targets:
+        return _identify_targets(args, robot, np.unique(motor, axis=0), source)
+    unknowns = unknowns_from(args)
+    if unknowns.screw_pitch and "screw" not in robot.types:
+        raise CalibrationError(f"--screw-pitch: {args.robot} has no screw joint")
+    if unknowns.couplings and not robot.couplings:
+        raise CalibrationError(
+            f"--couplings: {args.robot} has no transmission coupling (ball-screw pitch) to calibrate"
+        )
+    noise = noise_from(args)
+    poses = robot.forward_kinematics(motor)
+    if args.constrained:
+        if not robot.relations:
+            raise CalibrationError(f"--constrained: {args.robot} declares no relations")
+        cj = constrained_jacobian(robot, motor, unknowns)
+        A = cj.A
+        params = [idf.Parameter(f"direction{k + 1}", "adjoint") for k in range(A.shape[1])]
+        expected = cj.dimension
+    else:
+        A, params = idf.calibration_jacobian(robot, motor, unknowns)
+        expected = idf.expected_rank(robot, unknowns)
+    rep = idf.rank_report(weighted(A, poses, noise, has_o), params, motor.shape[0])
+    notes = idf.degenerate_data_notes(robot, motor, A.shape[1], has_o)
+    out = {
+        "robot": args.robot,
+        "data": source,
+        "constrained": args.constrained,
+        "columns": A.shape[1],
+        "rank": rep.rank,
+        "expected": expected,
+        "kernel_dim": rep.kernel_dim,
+        "condition_number": rep.condition_number,
+        "unidentifiable": rep.unidentifiable,
+        "kernel_by_construction": rep.kernel_parameters,
+        "dependent_on": rep.combinations,
+        "indices": rep.indices,
+        "notes": notes,
+        "rank_tolerance": idf.RANK_TOLERANCE,
+        "singular_values": (rep.singular_values / rep.singular_values[0]).tolist() if rep.singular_values.size else [],
+    }
+    if args.constrained:
+        out["constraint_rows"], out["constraint_rank"] = cj.constraint_rows, cj.constraint_rank
+
+    def text(r: dict[str, Any]) -> str:
+        lines = [f"{r['robot']}: {r['data']}" + (", constrained by the declared relations" if r["constrained"] else "")]
+        lines.append(
+            f"rank {r['rank']} of {r['columns']} columns (theory: {r['expected']}), kernel {r['kernel_dim']}, "
+            f"condition number {r['condition_number']:.4g}"
+        )
+        for note in r["notes"]:
+            lines.append(f"note: {note}")
+        if not args.constrained:
+            lines.append(f"{'parameter':<20} status")
+            for p, ok in zip(params, rep.identifiable):
+                if p.kind == "kernel":
+                    status = "no effect (kernel of eq. 14)"
+                elif ok:
+                    status = "identifiable"
+                else:
+                    status = (
+                        "dependent on " + ", ".join(r["dependent_on"].get(p.name, []))
+                        if r["dependent_on"].get(p.name)
+                        else "unidentifiable (no effect in this data)"
+                    )
+                lines.append(f"{p.name:<20} {status}")
+        ind = r["indices"]
+        lines.append("observability: " + ", ".join(f"{k} {v:.4g}" for k, v in ind.items()))
+        return "\n".join(lines)
+
+    emit(out, args.json, text)
+
+
+def _identify_targets(args: argparse.Namespace, robot: Any, motor: np.ndarray, source: str) -> None:
+    from casadical.analysis.identifiability import target_identifiability
+
+    names = targets_from(args.targets, robot)
+    t = target_identifiability(robot.resolved(), motor, names, noise_from(args), unknowns_from(args))
+    out = {"robot": args.robot, "data": source, "targets": list(names)} | t.as_dict()
+
+    def text(r: dict[str, Any]) -> str:
+        return "\n".join(
+            [
+                f"{r['robot']}: {r['data']}, measured at targets {', '.join(names)}",
+                f"rank {r['rank']} of {r['columns']} columns (the joints and the targets' offsets; the tool is "
+                "held, a gauge beside the targets)",
+                f"unidentifiable: {', '.join(r['unidentifiable']) or 'none'}",
+                f"tool frame from these targets (offsets known): {r['tool_directions']} of 6 directions observed"
+                + ("" if r["tool_directions"] == 6 else " (its orientation is not observed)"),
+            ]
+        )
+
+    emit(out, args.json, text)
+
+
+# ----------------------------------------------------------------------- residuals
+
+
+def cmd_residuals(args: argparse.Namespace) -> None:
+    from casadical.data.metrics import residual_stats
+
+    model = load_model(args.model, args)
+    data = read_data(args.data, model, args)
+    s = residual_stats(model, data)
+    rep: dict[str, Any] = {
+        "poses": s.poses,
+        "rms_position_mm": s.rms_position_mm,
+        "max_position_mm": s.max_position_mm,
+        "rms_orientation_rad": s.rms_orientation_rad,
+        "max_orientation_rad": s.max_orientation_rad,
+    }
+    if args.per_pose:
+        from casadical.data.metrics import normalized_residuals, pose_residuals
+
+        noise = noise_from(args)
+        dp, dr = pose_residuals(model, data)
+        nr = normalized_residuals(model, data, noise)
+        rep["per_pose"] = [
+            {
+                "pose": i,
+                "position_mm": float(dp[i]),
+                "orientation_rad": None if np.isnan(dr[i]) else float(dr[i]),
+                "normalized": float(nr[i]),
+            }
+            for i in range(data.n_poses)
+        ]
+        if not args.json:
+            print(f"{'pose':>5} {'position mm':>12} {'orient. rad':>12} {'normalized':>10}")
+            for row in rep["per_pose"]:
+                o = "" if row["orientation_rad"] is None else f"{row['orientation_rad']:.4g}"
+                print(f"{row['pose']:>5} {row['position_mm']:>12.4g} {o:>12} {row['normalized']:>10.3g}")
+    emit(
+        rep,
+        args.json,
+        f"{rep['poses']} poses: position rms {rep['rms_position_mm']:.6g} mm, max {rep['max_position_mm']:.6g} mm; "
+        f"orientation rms {rep['rms_orientation_rad']:.6g} rad, max {rep['max_orientation_rad']:.6g} rad",
+    )
+
+
+# ------------------------------------------------------------------------ validate
+
+
+def cmd_validate(args: argparse.Namespace) -> None:
+    from casadical.analysis.validation import validate
+    from casadical.data.frames import registration
+
+    model = load_model(args.model, args)
+    data = read_data(args.data, model, args)
+    if args.register:
+        model = model.replace(base=registration(model, data))
+    v = validate(model, data)
+    emit(v.as_dict(), args.json, "\n".join(v.lines()))

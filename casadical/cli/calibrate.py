@@ -1,0 +1,199 @@
+"""``casadical calibrate``: a calibration with its verdict, written only when it can be
+trusted (or asked for), with held-out validation, a robust loss and a report."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from casadical.analysis.robust import LOSSES
+from casadical.cli.common import (
+    EXIT_STATUS,
+    FORMATTER,
+    SEED,
+    emit,
+    fraction,
+    json_argument,
+    load_model,
+    noise_arguments,
+    noise_from,
+    positive,
+    read_data,
+    reading_arguments,
+    unknowns_arguments,
+    unknowns_from,
+    whole,
+)
+from casadical.errors import CalibrationError
+from casadical.methods import REGISTRY
+
+
+def add_parsers(sub: Any) -> None:
+    """The ``calibrate`` parser."""
+    s = sub.add_parser("calibrate", formatter_class=FORMATTER, help="calibrate a model against measurements")
+    s.add_argument("nominal")
+    s.add_argument("data")
+    s.add_argument("--method", choices=list(REGISTRY), default="free", help="calibration method")
+    unknowns_arguments(s)
+    s.add_argument(
+        "--relations",
+        choices=["declared", "none"],
+        default="declared",
+        help="explicit method: keep the declared relations, or only the per-joint constraints",
+    )
+    noise_arguments(s, per_axis=True)
+    s.add_argument("--output", required=True, metavar="CALIBRATED.toml")
+    s.add_argument("--max-iterations", type=whole(1, 100_000), metavar="N", help="the method's iteration limit")
+    s.add_argument(
+        "--save-anyway",
+        action="store_true",
+        help="write --output whatever the verdict (by default only for verdict ok)",
+    )
+    s.add_argument(
+        "--no-register",
+        action="store_true",
+        help="take the measurements in the model's [base] frame instead of registering the frame first",
+    )
+    s.add_argument("--validate", metavar="FILE.csv", help="validation statistics on these held-out measurements")
+    s.add_argument(
+        "--holdout", type=fraction, metavar="FRACTION", help="hold out this fraction of the poses for validation"
+    )
+    s.add_argument("--seed", type=SEED, default=0, help="random seed of --holdout")
+    s.add_argument(
+        "--loss",
+        choices=list(LOSSES),
+        default="linear",
+        help="robust loss (scipy.optimize.least_squares' names), by iteratively reweighted least squares",
+    )
+    s.add_argument("--loss-scale", type=positive, default=3.0, metavar="C", help="the loss' scale, in noise units")
+    s.add_argument("--report", metavar="DIR", help="write report.md and its figures into this folder")
+    s.add_argument("--form", choices=["twist", "dh", "mdh"], default="twist", help="the form of a TOML or JSON output")
+    s.add_argument(
+        "--template", metavar="T.urdf", help="a .urdf output: the URDF to write into (default: a URDF nominal)"
+    )
+    reading_arguments(s)
+    json_argument(s)
+    s.set_defaults(func=cmd_calibrate)
+
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    from casadical.analysis.robust import Loss
+    from casadical.analysis.validation import holdout_split, validate
+    from casadical.calibration import calibrate
+    from casadical.io import save_robot
+    from casadical.io.files import check_writable
+
+    nominal = load_model(args.nominal, args)
+    data = read_data(args.data, nominal, args)
+    relations = () if args.relations == "none" else None
+    if args.relations == "none" and args.method != "explicit":
+        raise CalibrationError(
+            "--relations none: only the explicit method takes it (the free method keeps no relation)"
+        )
+    if args.validate and args.holdout is not None:
+        raise CalibrationError("--validate and --holdout: give one of them")
+    check_writable(args.output)  # before the solve, not after it
+    template = args.template
+    if template is None and args.output.lower().endswith(".urdf") and args.nominal.lower().endswith(".urdf"):
+        template = args.nominal
+    if args.output.lower().endswith(".urdf") and template is None:
+        raise CalibrationError(f"--output {args.output}: a URDF is written into a template URDF (--template T.urdf)")
+    if args.report:
+        report_dir = Path(args.report)
+        if report_dir.exists() and not report_dir.is_dir():
+            raise CalibrationError(f"--report {args.report}: exists and is not a folder")
+    held = None
+    if args.validate:
+        held = read_data(args.validate, nominal, args)
+    elif args.holdout is not None:
+        fit_rows, held_rows = holdout_split(data, args.holdout, np.random.default_rng(args.seed))
+        data, held = data.subset(fit_rows), data.subset(held_rows)
+    record = REGISTRY[args.method]
+    options = None if args.max_iterations is None else record.options(max_iterations=args.max_iterations)
+    noise = noise_from(args)
+    res = calibrate(
+        nominal,
+        data,
+        args.method,
+        noise=noise,
+        unknowns=unknowns_from(args),
+        relations=relations,
+        options=options,
+        register=not args.no_register,
+        loss=Loss(args.loss, args.loss_scale),
+        validation=held,
+    )
+    # the fair baseline: the nominal model in the same registered frame
+    registered = nominal.replace(base=res.robot.base)
+    written = res.ok or args.save_anyway
+    if written:
+        header = f"Calibrated by casadical ({res.method}) from {args.nominal} and {args.data}.\nverdict {res.message}"
+        save_robot(
+            res.robot,
+            args.output,
+            header,
+            form=args.form,
+            template=template,
+            base_link=args.base_link,
+            tip_link=args.tip_link,
+        )
+    out = res.summary()
+    out["output"] = args.output if written else None
+    validation = None
+    if held is not None:
+        validation = {"nominal": validate(registered, held), "calibrated": validate(res.robot, held)}
+        out["validation"] = {k: v.as_dict() for k, v in validation.items()}
+    if args.report:
+        from casadical.io.report import write_report
+
+        files = write_report(Path(args.report), nominal, registered, res, data, held, validation, noise)
+        out["report"] = [str(f) for f in files]
+    if args.json:
+        emit(out, True, "")
+    else:
+        print("\n".join(_calibrate_lines(res, args, written, validation)))
+    return EXIT_STATUS[res.verdict]
+
+
+def _calibrate_lines(res: Any, args: argparse.Namespace, written: bool, validation: dict | None) -> list[str]:
+    ms = res.time_s * 1e3
+    solved = "" if res.status == "not_solved" else f" after {res.iterations} iterations in {ms:.1f} ms"
+    lines = [
+        f"{res.method}: verdict {res.verdict}{solved}",
+        f"  {res.message}",
+        f"  cost {res.cost_initial:.6g} -> {res.cost_final:.6g}; position rms {res.rms_position_mm:.4g} mm"
+        + (
+            f", orientation rms {res.rms_orientation_rad:.4g} rad"
+            if np.isfinite(res.residual_orientation_rad).any()
+            else ""
+        )
+        + f"; sigma ratio {res.sigma_ratio:.3g}",
+    ]
+    if res.relations:
+        lines.append(f"  relations kept to {res.relation_angle_rad:.2g} rad and {res.relation_distance_mm:.2g} mm")
+    if res.relations_test is not None:
+        lines.append(f"  relation test: {res.relations_test.line()}")
+    if res.unobserved:
+        lines.append(f"  unobserved (held): {', '.join(res.unobserved)}")
+    if res.outliers:
+        lines.append(f"  suspected outliers (0-based rows): {', '.join(map(str, res.outliers))}")
+    for note in res.notes:
+        if not note.startswith("suspected outliers"):  # listed above
+            lines.append(f"  note: {note}")
+    if res.prediction_test is not None:
+        lines.append(f"  prediction test: {res.prediction_test.line()}")
+    if validation is not None:
+        for name, v in validation.items():
+            lines.append(f"  validation, {name}: " + v.lines()[0])
+            lines += ["    " + x.strip() for x in v.lines()[1:]]
+    if args.report:
+        lines.append(f"  report in {args.report}/report.md")
+    lines.append(
+        f"  wrote {args.output}"
+        if written
+        else f"  {args.output} not written (verdict {res.verdict}; --save-anyway writes it all the same)"
+    )
+    return lines

@@ -1,0 +1,210 @@
+"""What every command shares: the parser that ends bad arguments in one line, argument
+types and groups (declared once), the measurement-file reader, the emitter of text or
+JSON, and the exit statuses."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from collections.abc import Callable
+from typing import Any, NoReturn
+
+from casadical.errors import CalibrationError
+from casadical.unknowns import Unknowns
+
+MAX_POSES = 2_000_000
+"""Most poses a command accepts: about 4 KB each in a calibration, 8 GB in all."""
+
+EXIT_STATUS = {"ok": 0, "unidentifiable": 3, "poor-fit": 4, "relations-rejected": 5, "not-converged": 6}
+"""Exit status of ``casadical calibrate`` per verdict (2 is bad input, 130 an interrupt)."""
+
+
+class Parser(argparse.ArgumentParser):
+    """Bad arguments end in one line on stderr and status 2, like every other bad input."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+FORMATTER = argparse.ArgumentDefaultsHelpFormatter
+
+
+def emit(obj: dict[str, Any], as_json: bool, text: str | Callable[[dict[str, Any]], str]) -> None:
+    """Print ``obj`` as JSON (the only thing on stdout), or its text form."""
+    if as_json:
+        print(json.dumps(obj, indent=2, default=float))
+    else:
+        print(text(obj) if callable(text) else text)
+
+
+# ------------------------------------------------------------------ argument types
+
+
+def whole(least: int, most: int) -> Callable[[str], int]:
+    """A whole number from ``least`` to ``most``."""
+
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+        if not least <= v <= most:
+            raise argparse.ArgumentTypeError(f"expected a whole number from {least} to {most}, got {v}")
+        return v
+
+    return parse
+
+
+POSES = whole(1, MAX_POSES)
+SEED = whole(0, 2**63 - 1)
+
+
+def sigma(zero_ok: bool) -> Callable[[str], float]:
+    """A standard deviation above 0 (or 0 with ``zero_ok``) and at most 1000."""
+
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        if not math.isfinite(v) or v < 0 or (v == 0 and not zero_ok) or v > 1e3:
+            low = ">= 0" if zero_ok else "> 0"
+            raise argparse.ArgumentTypeError(f"expected a standard deviation {low} and at most 1000, got {text}")
+        return v
+
+    return parse
+
+
+def fraction(text: str) -> float:
+    """A number strictly between 0 and 1."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not 0 < v < 1:
+        raise argparse.ArgumentTypeError(f"expected a fraction between 0 and 1, got {text}")
+    return v
+
+
+def positive(text: str) -> float:
+    """A finite number above 0."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(v) or v <= 0:
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text}")
+    return v
+
+
+def axes(text: str) -> tuple[float, float, float]:
+    """Three standard deviations ``SX,SY,SZ``."""
+    parts = text.split(",")
+    try:
+        values = tuple(float(x) for x in parts)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected three numbers SX,SY,SZ, got {text!r}") from None
+    if len(values) != 3 or not all(math.isfinite(v) and 0 < v <= 1e3 for v in values):
+        raise argparse.ArgumentTypeError(f"expected three standard deviations > 0 and at most 1000, got {text!r}")
+    return values  # type: ignore[return-value]
+
+
+# ----------------------------------------------------------------- argument groups
+
+
+def json_argument(s: argparse.ArgumentParser) -> None:
+    s.add_argument("--json", action="store_true", help="print only a JSON object on stdout")
+
+
+def noise_arguments(s: argparse.ArgumentParser, zero_ok: bool = False, per_axis: bool = False) -> None:
+    """``--noise-position``, ``--noise-orientation`` (and ``--noise-position-axes``)."""
+    for flag, default, unit, what in (
+        ("--noise-position", 0.02, "MM", "position"),
+        ("--noise-orientation", 0.0002, "RAD", "orientation"),
+    ):
+        s.add_argument(
+            flag, type=sigma(zero_ok), default=default, metavar=unit, help=f"{what} noise (standard deviation per axis)"
+        )
+    if per_axis:
+        s.add_argument(
+            "--noise-position-axes",
+            type=axes,
+            metavar="SX,SY,SZ",
+            help="per-axis position noise (mm) along the measurement frame's axes; replaces --noise-position",
+        )
+
+
+def noise_from(args: argparse.Namespace) -> Any:
+    """The :class:`~casadical.data.measurements.NoiseModel` of the noise arguments."""
+    from casadical.data.measurements import NoiseModel
+
+    return NoiseModel(args.noise_position, args.noise_orientation, getattr(args, "noise_position_axes", None))
+
+
+def reading_arguments(s: argparse.ArgumentParser) -> None:
+    """How a command reads a measurement file's numbers."""
+    s.add_argument(
+        "--joint-unit", choices=["rad", "deg"], default="rad", help="unit of the rotational joints' readings"
+    )
+    s.add_argument(
+        "--euler",
+        metavar="SEQ",
+        help="convention of a,b,c orientation columns, as scipy's Rotation: zyx (extrinsic), ZYX (intrinsic), ...",
+    )
+    s.add_argument(
+        "--orientation-unit", choices=["rad", "deg"], default="rad", help="unit of rx,ry,rz and a,b,c columns"
+    )
+
+
+_UNKNOWN_HELP = {
+    "ratios": "also calibrate the reduction ratios (the transmission's diagonal)",
+    "couplings": "also calibrate the transmission's coupling terms (a decomposed screw's pitch, eq. 46)",
+    "screw_pitch": "also calibrate the pitch of every screw joint",
+    "offsets": "also calibrate joint offsets where the data identify them (free method)",
+}
+
+
+def unknowns_arguments(s: argparse.ArgumentParser, flags: tuple[str, ...] = Unknowns.FLAGS) -> None:
+    """One ``--FLAG`` per optional unknown (:data:`casadical.unknowns.Unknowns.FLAGS`)."""
+    for flag in flags:
+        s.add_argument(f"--{flag.replace('_', '-')}", dest=flag, action="store_true", help=_UNKNOWN_HELP[flag])
+
+
+def unknowns_from(args: argparse.Namespace) -> Unknowns:
+    """The :class:`~casadical.unknowns.Unknowns` the flags ask for."""
+    return Unknowns(**{f: bool(getattr(args, f, False)) for f in Unknowns.FLAGS})
+
+
+def targets_from(text: str | None, robot: Any, option: str = "--targets") -> tuple[str, ...]:
+    """The target names of a ``--targets A,B`` option, checked against the model."""
+    names = tuple(x.strip() for x in text.split(",")) if text else ()
+    if names:
+        try:
+            robot.target_index(names)
+        except CalibrationError as e:
+            raise CalibrationError(f"{option}: {e}") from None
+    return names
+
+
+def read_data(path: str, robot: Any, args: argparse.Namespace) -> Any:
+    """A measurement file read with the command's units and Euler convention."""
+    from casadical.io.measurements import ReadOptions, load_measurements
+
+    opts = ReadOptions(
+        getattr(args, "joint_unit", "rad"), getattr(args, "euler", None), getattr(args, "orientation_unit", "rad")
+    )
+    data = load_measurements(path, robot.n, opts, tuple(j.rotational for j in robot.joints))
+    if data.target_names:
+        try:
+            robot.target_index(data.target_names)
+        except CalibrationError as e:
+            raise CalibrationError(f"{path}: {e}") from None
+    return data
+
+
+def load_model(path: str, args: argparse.Namespace) -> Any:
+    """A model file (TOML, JSON, URDF with the chain options)."""
+    from casadical.io import load_robot
+
+    return load_robot(path, getattr(args, "base_link", None), getattr(args, "tip_link", None))

@@ -1,0 +1,167 @@
+"""``casadical design``: choose the poses to measure (see :mod:`casadical.design`)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from typing import Any
+
+import numpy as np
+
+from casadical.cli.common import (
+    FORMATTER,
+    SEED,
+    json_argument,
+    load_model,
+    noise_arguments,
+    noise_from,
+    unknowns_arguments,
+    unknowns_from,
+    whole,
+)
+
+
+def add_parsers(sub: Any) -> None:
+    """The ``design`` parser."""
+    from casadical.design import CRITERIA
+
+    s = sub.add_parser(
+        "design", formatter_class=FORMATTER, help="choose the poses to measure (optimal experiment design)"
+    )
+    s.add_argument("robot")
+    s.add_argument("--poses", type=whole(1, 100_000), required=True, metavar="K", help="poses to choose")
+    g = s.add_mutually_exclusive_group()
+    g.add_argument("--candidates", type=whole(1, 1_000_000), default=2000, metavar="N", help="random candidates")
+    g.add_argument("--candidate-file", metavar="F.csv", help="candidates of your own (q1..qn columns)")
+    s.add_argument("--criterion", choices=list(CRITERIA), default="d", help="optimality criterion")
+    s.add_argument("--constrained", action="store_true", help="the model set that keeps the declared relations")
+    unknowns_arguments(s, ("ratios", "couplings", "screw_pitch"))
+    s.add_argument("--position-only", action="store_true", help="a tracker's data: positions only")
+    s.add_argument("--targets", metavar="A,B,...", help="each pose measured at these targets of the model")
+    s.add_argument(
+        "--margin", type=float, default=0.0, metavar="F", help="fraction of each joint range kept clear at both ends"
+    )
+    s.add_argument("--seed", type=SEED, default=0, help="random seed (a whole number >= 0)")
+    s.add_argument("--curve", metavar="FIG.png", help="predicted error against the number of poses: figure and table")
+    noise_arguments(s)
+    s.add_argument("--joint-unit", choices=["rad", "deg"], default="rad", help="unit of a candidate file's readings")
+    s.add_argument("--output", required=True, metavar="POSES.csv")
+    json_argument(s)
+    s.set_defaults(func=cmd_design)
+
+
+def cmd_design(args: argparse.Namespace) -> None:
+    from casadical import design as dsg
+    from casadical.analysis.gate import MIN_REDUNDANCY
+    from casadical.data.measurements import sample_configurations
+    from casadical.io.files import check_writable
+    from casadical.io.measurements import load_configurations, save_configurations
+
+    robot = load_model(args.robot, args)
+    check_writable(args.output)
+    rng = np.random.default_rng(args.seed)
+    rotational = tuple(j.rotational for j in robot.joints)
+    if args.candidate_file:
+        cand = load_configurations(args.candidate_file, robot.n, args.joint_unit, rotational)
+        source = f"{cand.shape[0]} candidates of {args.candidate_file}"
+    else:
+        cand = dsg.candidates(robot, args.candidates, rng, args.margin)
+        source = f"{cand.shape[0]} random candidates (seed {args.seed}, margin {args.margin:g})"
+    targets = tuple(x.strip() for x in args.targets.split(",")) if args.targets else ()
+    noise = noise_from(args)
+    t0 = time.perf_counter()
+    space = dsg.design_space(
+        robot,
+        cand,
+        noise=noise,
+        constrained=args.constrained,
+        unknowns=unknowns_from(args),
+        position_only=args.position_only,
+        targets=targets,
+        seed=args.seed,
+    )
+    index = dsg.select(space, args.poses, args.criterion)
+    elapsed = time.perf_counter() - t0
+    chosen = dsg.describe(space, index, args.criterion)
+    random_index = rng.choice(cand.shape[0], args.poses, replace=False)
+    random = dsg.describe(space, random_index, args.criterion)
+    verify = sample_configurations(robot, 500, np.random.default_rng(args.seed + 1))
+    out: dict[str, Any] = {
+        "robot": args.robot,
+        "candidates": source,
+        "poses": args.poses,
+        "criterion": args.criterion,
+        "model_set": "constrained" if args.constrained else "free",
+        "dimension": chosen.dimension,
+        "rank": chosen.rank,
+        "value": chosen.value,
+        "random_value": random.value,
+        "indices": chosen.indices,
+        "random_indices": random.indices,
+        "held": sorted(space.hold),
+        "time_s": elapsed,
+        "output": args.output,
+    }
+    # calibrate refuses fewer than two equations per direction (casadical.analysis.gate.MIN_REDUNDANCY)
+    rows = space.blocks.shape[1]
+    needed = int(np.ceil(MIN_REDUNDANCY * chosen.dimension))
+    if args.poses * rows < needed:
+        out["warning"] = (
+            f"{args.poses} poses give {args.poses * rows} equations for {chosen.dimension} directions: calibrate "
+            f"refuses fewer than {needed} (verdict unidentifiable); design at least {-(-needed // rows)} poses"
+        )
+    if chosen.rank == chosen.dimension:
+        out["predicted"] = dsg.predicted_metric(space, index, verify, seed=args.seed)
+    if random.rank == random.dimension:
+        out["random_predicted"] = dsg.predicted_metric(space, random_index, verify, seed=args.seed)
+    if args.curve:
+        out["curve"] = _curve(space, args, verify, rng)
+    save_configurations(
+        chosen.motor,
+        args.output,
+        f"{args.poses} poses chosen by casadical design ({args.criterion}) from {source} for {args.robot}",
+    )
+    if args.json:
+        print(json.dumps(out, indent=2, default=float))
+        return
+    lines = [
+        f"{args.robot}: {args.poses} poses from {source}, criterion {args.criterion}, {out['model_set']} model set "
+        f"({chosen.dimension} directions) in {elapsed:.2f} s",
+        f"  information rank {chosen.rank} of {chosen.dimension}; criterion {chosen.value:.6g} "
+        f"(random {args.poses} poses: {random.value:.6g})",
+        "  observability: " + ", ".join(f"{k} {v:.4g}" for k, v in chosen.indices.items()),
+    ]
+    for key, name in (("predicted", "designed"), ("random_predicted", "random")):
+        if key in out:
+            p = out[key]
+            lines.append(f"  predicted error metric, {name}: median {p['median_mm']:.4g} mm, p90 {p['p90_mm']:.4g} mm")
+    if "curve" in out:
+        lines.append(f"  curve: {args.curve}")
+    if "warning" in out:
+        lines.append(f"  warning: {out['warning']}")
+    lines.append(f"  wrote {args.output}")
+    print("\n".join(lines))
+
+
+def _curve(space: Any, args: argparse.Namespace, verify: np.ndarray, rng: np.random.Generator) -> list[dict]:
+    """Predicted median error against the number of poses, designed and random; with a
+    figure in ``args.curve``."""
+    from casadical import design as dsg
+    from casadical.io.figures import design_curve_figure
+
+    r, d = space.blocks.shape[1:]
+    start = int(np.ceil(d / r)) + 1
+    ks = sorted({int(k) for k in np.unique(np.geomspace(start, max(args.poses, start + 1), 8).round())})
+    table = []
+    for k in ks:
+        idx = dsg.select(space, k, args.criterion, exchange=False)
+        rnd = rng.choice(space.motor.shape[0], k, replace=False)
+        row = {"poses": k, "designed": dsg.predicted_metric(space, idx, verify, samples=100)}
+        if dsg.describe(space, rnd, args.criterion).rank == d:
+            row["random"] = dsg.predicted_metric(space, rnd, verify, samples=100)
+        table.append(row)
+        print(f"curve: {k} poses", file=sys.stderr)
+    design_curve_figure(table, args.curve, args.criterion)
+    return table

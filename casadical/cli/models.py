@@ -1,0 +1,285 @@
+"""Commands on model files: ``show``, ``relations``, ``simulate``, ``verify``, ``convert``."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import sys
+from typing import Any
+
+import numpy as np
+
+from casadical.cli.common import (
+    FORMATTER,
+    POSES,
+    SEED,
+    emit,
+    json_argument,
+    load_model,
+    noise_arguments,
+    noise_from,
+    targets_from,
+)
+from casadical.errors import CalibrationError
+
+
+def add_parsers(sub: Any) -> None:
+    """The model commands' parsers."""
+    s = sub.add_parser(
+        "show", formatter_class=FORMATTER, help="joints, tool, ranges, relations and how well the geometry keeps them"
+    )
+    s.add_argument("robot")
+    json_argument(s)
+    s.set_defaults(func=cmd_show)
+
+    s = sub.add_parser(
+        "relations", formatter_class=FORMATTER, help="the relations a model's geometry keeps, as an independent set"
+    )
+    s.add_argument("robot")
+    s.add_argument("--tolerance-angle", type=float, default=1e-6, metavar="RAD", help="angle tolerance")
+    s.add_argument("--tolerance-distance", type=float, default=1e-4, metavar="MM", help="distance tolerance")
+    s.add_argument("--write", metavar="OUT.toml", help="a copy of the model with these relations")
+    json_argument(s)
+    s.set_defaults(func=cmd_relations)
+
+    s = sub.add_parser("simulate", formatter_class=FORMATTER, help="simulate a measurement file from a model")
+    s.add_argument("robot")
+    s.add_argument("--poses", type=POSES, default=100, help="number of poses")
+    noise_arguments(s, zero_ok=True)
+    s.add_argument("--seed", type=SEED, default=0, help="random seed (a whole number >= 0)")
+    s.add_argument("--position-only", action="store_true", help="leave the quaternion cells empty")
+    s.add_argument(
+        "--targets", metavar="A,B,...", help="measure these targets of the model at every pose (a target column)"
+    )
+    s.add_argument(
+        "--joint-unit", choices=["rad", "deg"], default="rad", help="unit of the rotational joints' readings written"
+    )
+    s.add_argument("--configurations", metavar="POSES.csv", help="measure these configurations (q1..qn) instead")
+    s.add_argument("--output", required=True)
+    s.set_defaults(func=cmd_simulate)
+
+    s = sub.add_parser(
+        "verify", formatter_class=FORMATTER, help="the paper's error metric between two models over random poses"
+    )
+    s.add_argument("actual")
+    s.add_argument("model")
+    s.add_argument("--poses", type=POSES, default=500, help="number of poses")
+    s.add_argument("--seed", type=SEED, default=0, help="random seed (a whole number >= 0)")
+    json_argument(s)
+    s.set_defaults(func=cmd_verify)
+
+    s = sub.add_parser(
+        "convert",
+        formatter_class=FORMATTER,
+        help="a model in another form: twist, DH, modified DH (TOML or JSON), URDF",
+    )
+    s.add_argument("model", help="a model file (TOML, JSON or URDF)")
+    s.add_argument("output", help="OUT.toml, OUT.json or OUT.urdf")
+    s.add_argument("--form", choices=["twist", "dh", "mdh"], default="twist", help="the form of a TOML or JSON output")
+    s.add_argument("--template", metavar="T.urdf", help="the URDF to write a .urdf output into")
+    s.set_defaults(func=cmd_convert)
+
+
+# ---------------------------------------------------------------------------- show
+
+
+def model_report(robot: Any) -> dict[str, Any]:
+    """Everything ``casadical show`` prints, as plain data."""
+    from casadical.kinematics.relations import joint_errors, relation_errors
+
+    rel = relation_errors(robot)
+    je = joint_errors(robot)
+    return {
+        "name": robot.name,
+        "joints": [
+            {
+                "index": i + 1,
+                "name": j.name,
+                "type": j.type,
+                "twist": j.twist.tolist(),
+                "pitch": j.pitch,
+                "range": list(j.range),
+                "norm_error": je[i].norm_error,
+                "pitch_error_mm": je[i].pitch_error_mm,
+            }
+            for i, j in enumerate(robot.joints)
+        ],
+        "tool": robot.tool.tolist(),
+        "transmission": robot.transmission.tolist(),
+        "relations": [
+            {
+                "relation": e.relation.label(),
+                "angle_deg": math.degrees(e.angle_rad),
+                "distance_mm": e.distance_mm,
+                "kept": not e.broken(robot.relation_tolerance),
+            }
+            for e in rel
+        ],
+        "tolerance": {"angle_rad": robot.relation_tolerance[0], "distance_mm": robot.relation_tolerance[1]},
+        "base": robot.base.tolist(),
+        "targets": [
+            {
+                "name": t.name,
+                "kind": "frame" if t.frame else "point",
+                "translation": None if t.home is not None else t.offset[:3, 3].tolist(),
+                "home": None if t.home is None else [float(x) for x in t.home],
+            }
+            for t in robot.targets
+        ],
+    }
+
+
+def cmd_show(args: argparse.Namespace) -> None:
+    robot = load_model(args.robot, args)
+    rep = model_report(robot)
+
+    def text(r: dict[str, Any]) -> str:
+        out = [f"{args.robot}: {r['name'] or '(unnamed)'}, {len(r['joints'])} joints"]
+        out.append(f"{'#':>2} {'type':<9} {'twist (v mm, omega)':<72} range")
+        for j in r["joints"]:
+            tw = " ".join(f"{x:10.4f}" for x in j["twist"])
+            out.append(f"{j['index']:>2} {j['type']:<9} {tw}  [{j['range'][0]:.4g}, {j['range'][1]:.4g}]")
+        out.append("tool at home:")
+        out += ["   " + " ".join(f"{x:11.4f}" for x in row) for row in r["tool"][:3]]
+        if not np.array_equal(np.array(r["base"]), np.eye(4)):
+            out.append("base (the robot's base frame in the measurement frame):")
+            out += ["   " + " ".join(f"{x:11.4f}" for x in row) for row in r["base"][:3]]
+        for t in r["targets"]:
+            where = (
+                f"at {', '.join(f'{x:.4f}' for x in t['translation'])} mm in the tool frame"
+                if t["translation"] is not None
+                else f"measured at home at {', '.join(f'{x:.4f}' for x in t['home'])} mm"
+            )
+            out.append(f"target {t['name']} ({t['kind']}) {where}")
+        C = np.array(r["transmission"])
+        if not np.array_equal(C, np.eye(C.shape[0])):
+            out.append("transmission (joint = C @ motor):")
+            out += ["   " + " ".join(f"{x:11.6g}" for x in row) for row in C]
+        worst_norm = max(j["norm_error"] for j in r["joints"])
+        worst_pitch = max(j["pitch_error_mm"] for j in r["joints"])
+        out.append(f"joints: unit norms within {worst_norm:.2g}, pitches within {worst_pitch:.2g} mm")
+        tol = r["tolerance"]
+        out.append(f"relations (tolerance {math.degrees(tol['angle_rad']):.2g} deg, {tol['distance_mm']:.2g} mm):")
+        for rel in r["relations"]:
+            state = "kept" if rel["kept"] else "BROKEN"
+            out.append(
+                f"   {rel['relation']:<28} angle {rel['angle_deg']:.3g} deg, "
+                f"distance {rel['distance_mm']:.3g} mm  {state}"
+            )
+        if not r["relations"]:
+            out.append("   (none declared)")
+        else:
+            broken = [x["relation"] for x in r["relations"] if not x["kept"]]
+            worst_a = max(x["angle_deg"] for x in r["relations"])
+            worst_d = max(x["distance_mm"] for x in r["relations"])
+            out.append(
+                f"{'all relations kept' if not broken else 'BROKEN: ' + ', '.join(broken)} "
+                f"(largest errors: {worst_a:.2g} deg, {worst_d:.2g} mm)"
+            )
+        return "\n".join(out)
+
+    emit(rep, args.json, text)
+
+
+# ----------------------------------------------------------------------- relations
+
+
+def cmd_relations(args: argparse.Namespace) -> None:
+    from casadical.analysis.detection import detect_relations
+    from casadical.io import save_robot
+    from casadical.io.files import check_writable
+    from casadical.kinematics.constraints import project_onto_relations
+
+    robot = load_model(args.robot, args)
+    if args.write:
+        check_writable(args.write)
+    kept, implied = detect_relations(robot, args.tolerance_angle, args.tolerance_distance)
+    declared = {r.label() for r in robot.relations}
+    out = {
+        "robot": args.robot,
+        "tolerance": {"angle_rad": args.tolerance_angle, "distance_mm": args.tolerance_distance},
+        "relations": [r.label() for r in kept],
+        "implied": [r.label() for r in implied],
+        "declared": sorted(declared),
+        "new": [r.label() for r in kept if r.label() not in declared],
+    }
+    if args.write:
+        model = project_onto_relations(robot.replace(relations=tuple(kept)))
+        save_robot(model, args.write, f"{args.robot} with the relations its geometry keeps (casadical relations).")
+        out["written"] = args.write
+
+    def text(r: dict[str, Any]) -> str:
+        lines = [f"{r['robot']}: {len(r['relations'])} independent relations kept at every configuration"]
+        lines += [f"   {x}{'' if x in declared else '   (not declared)'}" for x in r["relations"]]
+        if r["implied"]:
+            lines.append("implied by those: " + ", ".join(r["implied"]))
+        if "written" in r:
+            lines.append(f"wrote {r['written']}")
+        return "\n".join(lines)
+
+    emit(out, args.json, text)
+
+
+# ------------------------------------------------------------------------ simulate
+
+
+def cmd_simulate(args: argparse.Namespace) -> None:
+    from casadical.data.measurements import sample_configurations, simulate
+    from casadical.io import save_measurements
+
+    robot = load_model(args.robot, args)
+    rng = np.random.default_rng(args.seed)
+    if args.configurations:
+        from casadical.io.measurements import load_configurations
+
+        motor = load_configurations(args.configurations, robot.n)
+    else:
+        motor = sample_configurations(robot, args.poses, rng)
+    targets = targets_from(args.targets, robot)
+    data = simulate(robot, motor, noise_from(args), rng, targets)
+    if args.position_only:
+        data = dataclasses.replace(data, has_orientation=np.zeros(data.n_poses, bool))
+    rotational = tuple(j.rotational for j in robot.joints)
+    save_measurements(data, args.output, joint_unit=args.joint_unit, rotational=rotational)
+    print(f"wrote {motor.shape[0]} poses to {args.output}", file=sys.stderr)
+
+
+# -------------------------------------------------------------------------- verify
+
+
+def cmd_verify(args: argparse.Namespace) -> None:
+    from casadical.data.measurements import sample_configurations
+    from casadical.data.metrics import pose_errors
+
+    actual, model = load_model(args.actual, args), load_model(args.model, args)
+    if actual.n != model.n:
+        raise CalibrationError(f"{args.model}: {model.n} joints, {args.actual} has {actual.n}")
+    motor = sample_configurations(actual, args.poses, np.random.default_rng(args.seed))
+    e = pose_errors(actual, model, motor)
+    rep = {"poses": args.poses, "max_mm": float(e.max()), "mean_mm": float(e.mean())}
+    emit(rep, args.json, lambda r: f"{r['poses']} poses: max error {r['max_mm']:.6g} mm, mean {r['mean_mm']:.6g} mm")
+
+
+# ------------------------------------------------------------------------- convert
+
+
+def cmd_convert(args: argparse.Namespace) -> None:
+    from casadical.io import save_robot
+    from casadical.io.files import check_writable
+
+    robot = load_model(args.model, args)
+    check_writable(args.output)
+    template = args.template
+    if template is None and str(args.output).lower().endswith(".urdf") and str(args.model).lower().endswith(".urdf"):
+        template = args.model
+    save_robot(
+        robot,
+        args.output,
+        f"Converted by casadical from {args.model}.",
+        form=args.form,
+        template=template,
+        base_link=args.base_link,
+        tip_link=args.tip_link,
+    )
+    print(f"wrote {args.output}", file=sys.stderr)

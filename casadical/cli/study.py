@@ -1,0 +1,85 @@
+"""``casadical study``: a Monte Carlo comparison of methods, local or on a Dask cluster,
+resumable."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Any
+
+from casadical.cli.common import FORMATTER, emit, json_argument, positive, whole
+
+
+def add_parsers(sub: Any) -> None:
+    """The ``study`` parser."""
+    s = sub.add_parser(
+        "study", formatter_class=FORMATTER, help="Monte Carlo comparison of methods (paper Fig. 4 and Fig. 6)"
+    )
+    s.add_argument("study", help="a study description (TOML) or a folder holding study.toml")
+    s.add_argument("--trials", type=whole(1, 10**7), help="number of trials (default: the study's)")
+    s.add_argument("--workers", type=whole(1, 1024), help="local worker processes (default: all cores)")
+    s.add_argument("--scheduler", metavar="ADDRESS", help="a running Dask distributed scheduler")
+    s.add_argument(
+        "--scheduler-timeout", type=positive, metavar="S", help="seconds the scheduler may take to answer (default 10)"
+    )
+    s.add_argument("--output", metavar="DIR", help="output folder (default: study-out/NAME)")
+    s.add_argument("--resume", action="store_true", help="finish an interrupted study in --output")
+    s.add_argument("--no-prediction", action="store_true", help="skip the Cramer-Rao prediction")
+    json_argument(s)
+    s.set_defaults(func=cmd_study, chain=False)
+
+
+def cmd_study(args: argparse.Namespace) -> int:
+    import time
+
+    from casadical.study import load_study, run_study, write_outputs
+    from casadical.study.runner import Progress
+
+    config = load_study(args.study)
+    if args.trials is not None:
+        config = config.with_trials(args.trials)
+    output = args.output or f"study-out/{config.name}"
+    t0 = time.perf_counter()
+    bars: list[Progress] = []
+
+    def progress(total: int, done: int) -> Progress:
+        bars.append(Progress(total, done, f"study {config.name}"))
+        return bars[-1]
+
+    try:
+        rows = run_study(
+            config,
+            output,
+            workers=args.workers,
+            scheduler=args.scheduler,
+            resume=args.resume,
+            progress=progress,
+            scheduler_timeout=args.scheduler_timeout,
+        )
+    except KeyboardInterrupt:
+        print(
+            f"\ncasadical study: interrupted; the finished trials are in {output}: run the same command with "
+            "--resume to finish",
+            file=sys.stderr,
+        )
+        return 130
+    wall = time.perf_counter() - t0
+    summ = write_outputs(config, rows, output, wall, predict_accuracy=not args.no_prediction)
+    before = bars[0].start_done if bars else 0
+    note = f" ({before} were done already)" if before else ""
+    written = ["study.json", "rows.csv", "summary.json", "claims.json"]
+    written += [] if args.no_prediction else ["prediction.json"]
+    written += ["figure.png", "figure.pdf", "report.md"]
+    print(
+        f"{config.trials - before} trials run in {wall:.1f} s{note}; wrote in {output}/: {', '.join(written)}",
+        file=sys.stderr,
+    )
+    emit(
+        summ,
+        args.json,
+        lambda s: "\n".join(
+            f"{model:>7} {method:<12} median max {v['median_max_mm']:.4g} mm, mean max {v['mean_max_mm']:.4g} mm"
+            for model, by in s.items()
+            for method, v in by.items()
+        ),
+    )

@@ -1,0 +1,425 @@
+"""The calibration Jacobian of the Adjoint-error model, shared by identifiability, the
+methods and the verdict.
+
+The calibration Jacobian maps parameter errors to the spatial error twist
+``(delta g g^-1)^vee`` of each pose (paper eq. 2-5, 35), with the cumulative Adjoints
+``P_k = Ad(exp(xi_1 q_1) ... exp(xi_k q_k))``: the Adjoint error of joint ``i`` enters as
+``Q_i = P_{i-1} - P_i``, the tool as ``P_n``, an offset as ``P_{i-1} xi_i``.
+
+A :class:`StepBasis` says how a parameter vector ``delta`` moves a robot: for each joint
+the rotation ``omega_i`` (about a pivot ``c_i``) and translation ``t_i`` it applies, plus
+tool, ratio, coupling and offset parts. The joint's Adjoint error is
+``eta_i = (c_i x omega_i + t_i, omega_i)`` to first order, and the update is
+``xi_i <- Ad(exp((t_i, 0))) Ad(exp((c_i x omega_i, omega_i))) xi_i``: a rotation about the
+pivot, then a translation, so that joints given the same rotation and translation move
+rigidly together and keep their relations exactly.
+
+The free basis (:func:`free_basis`) defines the *Adjoint-error coordinates* every result's
+covariance is written in: per joint the two rotations about normals through its axis and
+(rotational joints) the two translations along them, the tool's left update, the ratios
+and the couplings.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+from numpy.typing import NDArray
+
+from casadical.data.measurements import Measurements, NoiseModel
+from casadical.kinematics.lie import (
+    adjoint_from_transform,
+    cross,
+    joint_exponentials,
+    normals_of,
+    so3_hat,
+    so3_left_jacobian_inv,
+    transform_from_twist,
+)
+from casadical.kinematics.model import Joint, Robot
+from casadical.problem import Problem, row_poses, row_targets, weighted_residuals
+from casadical.unknowns import Column
+
+
+def joint_error_basis(joint: Joint) -> tuple[NDArray[np.float64], list[str]]:
+    """Basis of a joint's Adjoint error ``eta``: columns that move the axis first.
+
+    Returns
+    -------
+    B : ndarray, shape (6, 6)
+        Revolute and screw: rotations about two normals through the axis, translations
+        along them, then the kernel ``xi`` and ``(omega, 0)``. Prismatic: rotations about
+        two normals, then the kernel (three translations and the rotation about the axis).
+    names : list of str
+    """
+    d = joint.direction / np.linalg.norm(joint.direction)
+    u1, u2 = normals_of(d)
+    z = np.zeros(3)
+    if joint.rotational:
+        q = cross(d, joint.moment)  # point on the axis
+        cols = [
+            np.r_[cross(q, u1), u1],
+            np.r_[cross(q, u2), u2],
+            np.r_[u1, z],
+            np.r_[u2, z],
+            joint.twist / np.linalg.norm(joint.twist[3:]),
+            np.r_[d, z],
+        ]
+        names = ["rot_n1", "rot_n2", "trans_n1", "trans_n2", "rot_axis", "trans_axis"]
+    else:
+        cols = [np.r_[z, u1], np.r_[z, u2], np.r_[1.0, 0, 0, z], np.r_[0, 1.0, 0, z], np.r_[0, 0, 1.0, z], np.r_[z, d]]
+        names = ["rot_n1", "rot_n2", "trans_x", "trans_y", "trans_z", "rot_axis"]
+    return np.array(cols).T, names
+
+
+def n_moving(joint: Joint) -> int:
+    """Adjoint directions that move a joint's axis: 4 (revolute, screw) or 2 (prismatic)."""
+    return 4 if joint.rotational else 2
+
+
+def cumulative_adjoints(robot: Robot, motor: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """``P_k`` for k = 0..n, shape (n+1, N, 6, 6), and the poses, (N, 4, 4).
+
+    ``P`` is a view of a pose-major (N, 6, n+1, 6) array: the rows of every ``P_k`` of a
+    pose side by side, so that :func:`twist_jacobian`'s sum over joints is one matrix
+    product without a copy.
+    """
+    q = robot.joint_values(motor)
+    N = q.shape[0]
+    exps = joint_exponentials(robot.twists, q)  # (N, n, 4, 4)
+    g = np.empty((robot.n + 1, N, 4, 4))
+    g[0] = np.eye(4)
+    for i in range(robot.n):
+        np.matmul(g[i], exps[:, i], out=g[i + 1])
+    P = np.empty((N, 6, robot.n + 1, 6)).transpose(2, 0, 1, 3)
+    adjoint_from_transform(g, out=P)
+    return P, g[-1] @ robot.tool
+
+
+def tool_point_weighting(poses: NDArray[np.float64], noise: NoiseModel) -> NDArray[np.float64]:
+    """Per-pose 6x6 maps from the spatial error twist to the weighted residual at the tool
+    origin, ``[(dv + domega x p) / sigma_p, domega / sigma_o]``, shape (N, 6, 6)."""
+    N = poses.shape[0]
+    W = np.zeros((N, 6, 6))
+    S = noise.position_whitening()
+    W[:, :3, :3] = S
+    W[:, :3, 3:] = -S @ so3_hat(poses[:, :3, 3])
+    W[:, 3:, 3:] = np.eye(3) / noise.orientation_rad
+    return W
+
+
+def weighted(
+    A: NDArray[np.float64],
+    poses: NDArray[np.float64],
+    noise: NoiseModel,
+    has_orientation: NDArray[np.bool_] | None = None,
+) -> NDArray[np.float64]:
+    """Apply :func:`tool_point_weighting` to the rows of a Jacobian; rows of the
+    orientation of position-only poses are zeroed."""
+    N = poses.shape[0]
+    W = tool_point_weighting(poses, noise)
+    if has_orientation is not None:
+        W[~has_orientation, 3:, :] = 0.0
+    return np.einsum("nab,nbm->nam", W, A.reshape(N, 6, -1)).reshape(6 * N, -1)
+
+
+@dataclass(frozen=True, eq=False)
+class StepBasis:
+    """How a parameter vector ``delta`` (length k) changes a robot.
+
+    Attributes
+    ----------
+    rot, trans : ndarray, shape (n, 3, k)
+        Rotation and translation of each joint's axis per unit of each parameter.
+    pivot : ndarray, shape (n, 3)
+        The point each joint's rotation is about.
+    tool : ndarray, shape (6, k)
+        Left update ``G <- exp(eta^) G``.
+    ratio : ndarray, shape (n, k)
+    coupling : ndarray, shape (c, k)
+        Changes of the transmission's coupling terms (``robot.couplings`` order).
+    offset : ndarray, shape (n, k)
+        Joint offsets, absorbed into the geometry (the distal chain rotates about the axis).
+    pitch : ndarray, shape (n, k)
+        Changes of the screw joints' pitches (mm/rad): the twist gains ``(w dh, 0)``.
+    target : ndarray, shape (t, 6, k)
+        Right updates of the targets' offsets, ``X <- X exp(eps^)`` (in the target's
+        own frame: a point moves by its translation part).
+    names : list of str
+    """
+
+    rot: NDArray[np.float64]
+    trans: NDArray[np.float64]
+    pivot: NDArray[np.float64]
+    tool: NDArray[np.float64]
+    ratio: NDArray[np.float64]
+    coupling: NDArray[np.float64]
+    offset: NDArray[np.float64]
+    names: list[str]
+    pitch: NDArray[np.float64] | None = None
+    target: NDArray[np.float64] | None = None
+
+    def __post_init__(self) -> None:
+        if self.pitch is None:
+            object.__setattr__(self, "pitch", np.zeros_like(self.offset))
+        if self.target is None:
+            object.__setattr__(self, "target", np.zeros((0, 6, self.offset.shape[1])))
+
+    @property
+    def k(self) -> int:
+        """Number of parameters."""
+        return len(self.names)
+
+    @staticmethod
+    def empty(robot: Robot, k: int, pivot: NDArray[np.float64]) -> StepBasis:
+        n = robot.n
+        return StepBasis(
+            np.zeros((n, 3, k)),
+            np.zeros((n, 3, k)),
+            pivot,
+            np.zeros((6, k)),
+            np.zeros((n, k)),
+            np.zeros((len(robot.couplings), k)),
+            np.zeros((n, k)),
+            [""] * k,
+            target=np.zeros((len(robot.targets), 6, k)),
+        )
+
+    def without(self, names: frozenset[str]) -> StepBasis:
+        """The basis without the columns named in ``names`` (parameters held fixed)."""
+        keep = [c for c, nm in enumerate(self.names) if nm not in names]
+        if len(keep) == self.k:
+            return self
+        return StepBasis(
+            self.rot[:, :, keep],
+            self.trans[:, :, keep],
+            self.pivot,
+            self.tool[:, keep],
+            self.ratio[:, keep],
+            self.coupling[:, keep],
+            self.offset[:, keep],
+            [self.names[c] for c in keep],
+            self.pitch[:, keep],
+            self.target[:, :, keep],
+        )
+
+    def combined(self, N: NDArray[np.float64]) -> StepBasis:
+        """The basis whose columns are the combinations ``N`` (k, k') of these."""
+        return StepBasis(
+            self.rot @ N,
+            self.trans @ N,
+            self.pivot,
+            self.tool @ N,
+            self.ratio @ N,
+            self.coupling @ N,
+            self.offset @ N,
+            [f"combination{c + 1}" for c in range(N.shape[1])],
+            self.pitch @ N,
+            self.target @ N,
+        )
+
+    def adjoint_errors(self) -> NDArray[np.float64]:
+        """``eta_i`` per unit parameter, shape (n, 6, k)."""
+        v = np.einsum("nab,nbk->nak", so3_hat(self.pivot), self.rot) + self.trans
+        return np.concatenate([v, self.rot], axis=1)
+
+
+def fill_tail(basis: StepBasis, start: int, cols: list[Column]) -> None:
+    """Write :meth:`~casadical.unknowns.Unknowns.tail_columns` into a basis from column
+    ``start`` on."""
+    target = {
+        "tool": basis.tool,
+        "ratio": basis.ratio,
+        "coupling": basis.coupling,
+        "offset": basis.offset,
+        "pitch": basis.pitch,
+    }
+    flat_target = basis.target.reshape(-1, basis.k)  # a view: row 6 t + a
+    for c, (kind, i, name) in enumerate(cols, start=start):
+        (flat_target if kind == "target" else target[kind])[i, c] = 1.0
+        basis.names[c] = name
+
+
+def axis_points(robot: Robot) -> NDArray[np.float64]:
+    """Point of each axis nearest the origin (the origin for prismatic joints), (n, 3)."""
+    tw = robot.twists
+    w = tw[:, 3:]
+    ww = np.einsum("ij,ij->i", w, w)
+    rot = np.array([j.rotational for j in robot.joints])
+    # cross(w, v - h w) = cross(w, v): the pitch does not move the line
+    return np.where(rot[:, None], cross(w, tw[:, :3]) / np.where(rot, ww, 1.0)[:, None], 0.0)
+
+
+def apply_step(robot: Robot, basis: StepBasis, delta: NDArray[np.float64]) -> Robot:
+    """The robot after the step ``delta``: valid joints by construction."""
+    n = robot.n
+    # Ad(exp((t, 0))) Ad(exp((c x w, w))) xi: the rotation R = exp(w^) about the pivot c
+    # (translation (I - R) c), then the translation t, on xi = (v, omega); the joints'
+    # rotations and the tool's update in one exponential
+    xi = np.zeros((n + 1, 6))
+    xi[:n, 3:] = basis.rot @ delta
+    xi[n] = basis.tool @ delta
+    E = transform_from_twist(xi)
+    R = E[:n, :3, :3]
+    t = basis.trans @ delta
+    old = robot.twists
+    omega = np.einsum("nab,nb->na", R, old[:, 3:])
+    p = basis.pivot - np.einsum("nab,nb->na", R, basis.pivot) + t
+    tw = np.concatenate([np.einsum("nab,nb->na", R, old[:, :3]) + cross(p, omega), omega], 1)
+    tool = E[n] @ robot.tool
+    C = robot.transmission
+    dr = basis.ratio @ delta
+    dc = basis.coupling @ delta
+    if dr.any() or dc.any():
+        C = C.copy()
+        C[np.diag_indices(n)] += dr
+        for (i, j), d in zip(robot.couplings, dc):
+            C[i, j] += d
+    off = basis.offset @ delta
+    for i in np.flatnonzero(off):
+        g = transform_from_twist(tw[i] * off[i])
+        tw[i + 1 :] = tw[i + 1 :] @ adjoint_from_transform(g).T
+        tool = g @ tool
+    pitches = np.array([j.pitch for j in robot.joints]) + basis.pitch @ delta
+    # remove rounding drift of the per-joint invariants: unit direction, and for rotational
+    # joints omega . v = pitch (where a pitch step lands too)
+    rot = np.array([j.rotational for j in robot.joints])
+    w, v = tw[:, 3:], tw[:, :3]
+    w /= np.where(rot, np.sqrt(np.einsum("ij,ij->i", w, w)), 1.0)[:, None]
+    v += np.where(rot, pitches - np.einsum("ij,ij->i", v, w), 0.0)[:, None] * w
+    v /= np.where(rot, 1.0, np.sqrt(np.einsum("ij,ij->i", v, v)))[:, None]
+    out = robot.with_twists(tw, pitches).replace(tool=tool, transmission=C)
+    if robot.targets:
+        eps = basis.target @ delta  # (t, 6)
+        targets = tuple(
+            dataclasses.replace(t, offset=t.offset @ transform_from_twist(e)) if e.any() else t
+            for t, e in zip(robot.targets, eps)
+        )
+        out = out.replace(targets=targets)
+    return out
+
+
+CHUNK_POSES = 4096
+"""Poses per block of :func:`weighted_jacobian`: the memory beyond its result stays that of
+one block, whatever the number of poses."""
+
+
+def weighted_jacobian(
+    robot: Robot, problem: Problem, basis: StepBasis
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Weighted residuals (6N,) and their Jacobian (6N, k) with respect to ``delta``,
+    assembled in blocks of :data:`CHUNK_POSES` poses."""
+    data = problem.data
+    N = data.n_poses
+    if N <= CHUNK_POSES:
+        return _weighted_block(robot, data, problem.noise, problem.weights, basis)
+    r = np.empty(6 * N)
+    J = np.empty((6 * N, basis.k))
+    for start in range(0, N, CHUNK_POSES):
+        rows = slice(start, min(N, start + CHUNK_POSES))
+        w = None if problem.weights is None else problem.weights[rows]
+        r[6 * rows.start : 6 * rows.stop], J[6 * rows.start : 6 * rows.stop] = _weighted_block(
+            robot, data.subset(rows), problem.noise, w, basis
+        )
+    return r, J
+
+
+def twist_jacobian(
+    robot: Robot, motor: NDArray[np.float64], P: NDArray[np.float64], basis: StepBasis
+) -> NDArray[np.float64]:
+    """The spatial error twist of the tool frame per unit ``delta``, (N, 6, k), from the
+    cumulative Adjoints ``P`` of :func:`cumulative_adjoints` (targets not included)."""
+    eta = basis.adjoint_errors()  # (n, 6, k)
+    # sum_i (P_{i-1} - P_i) eta_i + P_n eta_tool = sum_k P_k c_k with c_0 = eta_1,
+    # c_k = eta_{k+1} - eta_k, c_n = eta_tool - eta_n: no (n, N, 6, k) intermediate
+    n = robot.n
+    c = np.empty((n + 1, 6, basis.k))
+    c[0] = eta[0]
+    c[1:n] = eta[1:] - eta[:-1]
+    c[n] = basis.tool - eta[n - 1]
+    # P_0 .. P_n side by side, (6N, 6(n+1)): the sum is one matrix product (a view of
+    # cumulative_adjoints' storage, copied only if P comes from elsewhere)
+    N = motor.shape[0]
+    side = P.transpose(1, 2, 0, 3).reshape(6 * N, 6 * (n + 1))
+    J = (side @ c.reshape(6 * (n + 1), basis.k)).reshape(N, 6, basis.k)
+    if basis.ratio.any() or basis.coupling.any() or basis.offset.any():
+        q_rate = motor[:, :, None] * basis.ratio[None] + basis.offset[None]  # dq_i / d delta
+        for (i, j), row in zip(robot.couplings, basis.coupling):
+            q_rate[:, i] += motor[:, j, None] * row
+        l = (P[:-1] @ robot.twists[:, None, :, None])[..., 0]  # (n, N, 6): P_{i-1} xi_i
+        J += np.einsum("ina,nik->nak", l, q_rate)
+    if basis.pitch.any():
+        # a pitch step adds (w dh, 0) to the twist, which commutes with it: P_{i-1} (w, 0) q_i
+        q = robot.joint_values(motor)
+        w0 = np.concatenate([robot.twists[:, 3:], np.zeros((robot.n, 3))], 1)
+        lp = (P[:-1] @ w0[:, None, :, None])[..., 0]  # (n, N, 6)
+        J += np.einsum("nia,in,nk->iak", lp, q, basis.pitch)
+    return J
+
+
+def _weighted_block(
+    robot: Robot, data: Measurements, noise: NoiseModel, weights: NDArray[np.float64] | None, basis: StepBasis
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    P, poses = cumulative_adjoints(robot, data.motor)
+    r, phi = weighted_residuals(robot, data, noise, poses)
+    if data.uses_targets:
+        poses = row_poses(robot, data, poses)  # the measured points' frames
+    J = twist_jacobian(robot, data.motor, P, basis)
+    if basis.target.size and basis.target.any():
+        # a target's right update moves its frame by the spatial twist Ad(g X) eps
+        idx = row_targets(robot, data)
+        on = idx >= 0
+        J[on] += adjoint_from_transform(poses[on]) @ basis.target[idx[on]]
+    W = tool_point_weighting(poses, noise)
+    # exact derivative of log(R R_meas^T) under a left perturbation of R
+    W[:, 3:, 3:] = so3_left_jacobian_inv(phi) / noise.orientation_rad
+    W[~data.has_orientation, 3:, :] = 0.0
+    if weights is not None:
+        w = np.sqrt(weights)
+        W *= w[:, None, None]
+        r = r * w[:, None]
+    return r.reshape(-1), (W @ J).reshape(-1, basis.k)
+
+
+def free_basis(robot: Robot, problem: Problem, offsets: tuple[int, ...] = ()) -> StepBasis:
+    """The free method's basis at ``robot`` (``offsets``: joints whose offset is added)."""
+    rot_cols, trans_joints, trans_cols, names = _free_columns(robot.types)
+    u = np.stack(normals_of(np.array([j.direction for j in robot.joints])), 1)  # (n, 2, 3)
+    tail = problem.unknowns.tail_columns(robot, offsets)
+    b = StepBasis.empty(robot, len(names) + len(tail), axis_points(robot))
+    b.rot[np.arange(robot.n)[:, None], :, rot_cols] = u
+    b.trans[trans_joints[:, None], :, trans_cols] = u[trans_joints]
+    b.names[: len(names)] = names
+    fill_tail(b, len(names), tail)
+    return b
+
+
+@lru_cache(maxsize=256)
+def _free_columns(
+    types: tuple[str, ...],
+) -> tuple[NDArray[np.int_], NDArray[np.int_], NDArray[np.int_], tuple[str, ...]]:
+    """The free basis' joint columns: per joint two rotations about the normals, then for a
+    rotational joint two translations along them; (n, 2) and (rotational joints, 2)
+    column indices, the rotational joints, and the names."""
+    rot_cols: list[list[int]] = []
+    trans_joints: list[int] = []
+    trans_cols: list[list[int]] = []
+    names: list[str] = []
+    for i, t in enumerate(types):
+        rot_cols.append([len(names), len(names) + 1])
+        names += [f"J{i + 1}.rot_n1", f"J{i + 1}.rot_n2"]
+        if t != "prismatic":
+            trans_joints.append(i)
+            trans_cols.append([len(names), len(names) + 1])
+            names += [f"J{i + 1}.trans_n1", f"J{i + 1}.trans_n2"]
+    arrays = (
+        np.array(rot_cols, dtype=int).reshape(-1, 2),
+        np.array(trans_joints, dtype=int),
+        np.array(trans_cols, dtype=int).reshape(-1, 2),
+    )
+    for a in arrays:  # shared by every call (cached): read-only
+        a.flags.writeable = False
+    return (*arrays, tuple(names))

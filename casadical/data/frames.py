@@ -1,0 +1,173 @@
+"""The measurement frame and the targets: registration of the instrument's frame to the
+robot, and the model the methods solve with.
+
+Convention (how casadical fixes the robot's base frame). The base and the joint twists
+are not separately identifiable: any rigid change of the base can be absorbed into the
+twists and the tool. casadical calibrates in one fixed frame: the *registered frame*, the
+rigid transform that best fits the start model's predicted points (and, where measured,
+orientations) to the measurements, in closed form (Kabsch, :func:`rigid_fit`). The
+calibrated file holds the joints and tool in that frame and the registration in
+``[base]``. Because the registration is equivariant (data moved by ``T`` give a base moved
+by ``T``), the data in the registered frame, and so every method's result, do not depend
+on the frame the instrument measured in.
+
+Targets. With rows that name targets, the tool frame and the targets' offsets are not
+separately identifiable either: casadical holds the tool at its start value and
+calibrates the targets' offsets (three per point, six per frame). Rows that name no target
+measure the tool origin.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from casadical.data.measurements import Measurements, row_poses
+from casadical.errors import CalibrationError
+from casadical.kinematics.lie import invert_transform
+from casadical.kinematics.model import Robot
+
+_FRAME_ARM_MM = 100.0
+"""Length of the arms of the pseudo-points that carry a measured orientation into the
+registration (an orientation error of 1 mrad counts as 0.1 mm)."""
+
+
+def rigid_fit(source: NDArray[np.float64], target: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The rigid transform ``T`` (4, 4) minimising ``sum |T source_k - target_k|^2``.
+
+    Parameters
+    ----------
+    source, target : ndarray, shape (m, 3)
+        Corresponding points, at least three not on one line.
+
+    Raises
+    ------
+    CalibrationError
+        When the points lie on a line (the rotation about it is undetermined).
+    """
+    cs, ct = source.mean(0), target.mean(0)
+    H = (source - cs).T @ (target - ct)
+    s = np.linalg.svd(source - cs, compute_uv=False)
+    if s.size < 2 or s[1] <= 1e-9 * max(s[0], 1e-300):
+        raise CalibrationError("registration: the points lie on a line; the frame's rotation is undetermined")
+    U, _, Vt = np.linalg.svd(H)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    T = np.eye(4)
+    T[:3, :3] = Vt.T @ D @ U.T
+    T[:3, 3] = ct - T[:3, :3] @ cs
+    return T
+
+
+def _points(poses: NDArray[np.float64], full: NDArray[np.bool_]) -> NDArray[np.float64]:
+    """Each pose's origin, plus three arm points for the poses with an orientation."""
+    pts = [poses[:, :3, 3]]
+    for a in range(3):
+        pts.append(poses[full, :3, 3] + _FRAME_ARM_MM * poses[full, :3, a])
+    return np.concatenate(pts)
+
+
+def registration(robot: Robot, data: Measurements, iterations: int = 20) -> NDArray[np.float64]:
+    """The base frame in which ``robot`` best fits ``data`` (closed form).
+
+    Targets given by their home position depend on the base: they are re-resolved and the
+    fit repeated until it settles.
+
+    Returns
+    -------
+    ndarray, shape (4, 4)
+        The robot's base frame in the measurement frame.
+    """
+    measured = np.zeros_like(data.rotation, shape=(data.n_poses, 4, 4))
+    measured[:, :3, :3], measured[:, :3, 3], measured[:, 3, 3] = data.rotation, data.position, 1.0
+    dst = _points(measured, data.has_orientation)
+    base = robot.base
+    homes = any(t.home is not None for t in robot.targets)
+    for _ in range(iterations if homes else 1):
+        model = robot.replace(base=base).resolved().replace(base=np.eye(4))
+        new = rigid_fit(_points(row_poses(model, data), data.has_orientation), dst)
+        settled = np.abs(new - base).max() < 1e-12 * max(1.0, np.abs(new[:3, 3]).max())
+        base = new
+        if settled:
+            break
+    return base
+
+
+@dataclass(frozen=True, eq=False)
+class Framed:
+    """A calibration's model and data in the robot's base frame.
+
+    Attributes
+    ----------
+    robot : Robot
+        The start model with an identity base and only the targets the data name.
+    data : Measurements
+        The measurements moved into the base frame.
+    base : ndarray, shape (4, 4)
+        The base frame (registered, or the model's own).
+    held : frozenset of str
+        Coordinates held because of the targets (the tool, a gauge beside them).
+    unused : tuple
+        The model's targets the data do not name, kept aside unchanged.
+    """
+
+    robot: Robot
+    data: Measurements
+    base: NDArray[np.float64]
+    held: frozenset[str]
+    unused: tuple
+
+    def held_out(self, validation: Measurements) -> Measurements:
+        """Held-out measurements (in the frame of the calibration's) moved into the base
+        frame; their joints and targets must be the calibration's: a target the
+        calibration data do not measure has no calibrated offset."""
+        if validation.n_joints != self.robot.n:
+            raise CalibrationError(
+                f"validation: {validation.n_joints} joint readings per pose, the model has {self.robot.n} joints"
+            )
+        if validation.uses_targets != self.data.uses_targets:
+            raise CalibrationError("validation: name targets in both data sets or in neither")
+        known = {t.name for t in self.robot.targets}
+        missing = sorted(set(validation.target_names) - known) if validation.uses_targets else []
+        if missing:
+            raise CalibrationError(
+                f"validation: target {', '.join(missing)} is not in the calibration data: its offset is not calibrated"
+            )
+        return validation.with_frame(invert_transform(self.base))
+
+    def calibrated(self, robot: Robot) -> Robot:
+        """A solved model back with its base and every target (unused ones unchanged
+        relative to the tool: it is held when targets are calibrated)."""
+        return robot.replace(base=self.base.copy(), targets=tuple(robot.targets) + self.unused)
+
+
+def in_base_frame(robot: Robot, data: Measurements, register: bool) -> Framed:
+    """Prepare a calibration: register (or take the model's ``[base]``), move the data into
+    the base frame, and pick the targets the data name."""
+    if data.uses_targets and np.any(data.target < 0):
+        raise CalibrationError(
+            "measurements.target: some rows name a target and some do not; name the tool origin too "
+            "(a target with translation [0, 0, 0])"
+        )
+    base = registration(robot, data) if register else robot.base
+    robot = robot.replace(base=base).resolved()
+    moved = data.with_frame(invert_transform(base))
+    held: frozenset[str] = frozenset()
+    if data.uses_targets:
+        # only the targets some row names, renumbered in the data's order
+        present = sorted(set(data.target[data.target >= 0].tolist()))
+        names = tuple(data.target_names[k] for k in present)
+        renumber = np.full(len(data.target_names) + 1, -1)
+        renumber[present] = np.arange(len(present))
+        moved = dataclasses.replace(moved, target=renumber[moved.target], target_names=names)
+        index = robot.target_index(names)
+        used = [index[nm] for nm in names]
+        unused = tuple(t for k, t in enumerate(robot.targets) if k not in used)
+        robot = robot.replace(targets=tuple(robot.targets[k] for k in used))  # in the data's order
+        held = frozenset(("tool.vx", "tool.vy", "tool.vz", "tool.wx", "tool.wy", "tool.wz"))
+    else:
+        unused = robot.targets
+        robot = robot.replace(targets=())
+    return Framed(robot.replace(base=np.eye(4)), moved, base, held, unused)

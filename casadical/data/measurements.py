@@ -1,0 +1,246 @@
+"""Measured (or simulated) tool poses, sampling of configurations, and the noise model.
+
+A :class:`Measurements` holds, for N poses, the motor readings the controller reports and
+the measured tool position (mm) and orientation. Laser trackers measure position only:
+such rows have ``has_orientation = False`` and count for position only.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from casadical.errors import CalibrationError
+from casadical.kinematics.lie import rotation_from_rotvec
+from casadical.kinematics.model import Robot
+
+
+@dataclass(frozen=True, eq=False)
+class Measurements:
+    """Tool poses measured at known motor readings.
+
+    Attributes
+    ----------
+    motor : ndarray, shape (N, n)
+        Motor readings (rad, or mm for a prismatic joint without transmission).
+    position : ndarray, shape (N, 3)
+        Measured tool origin, mm.
+    rotation : ndarray, shape (N, 3, 3)
+        Measured tool orientation (identity where ``has_orientation`` is False).
+    has_orientation : ndarray of bool, shape (N,)
+    target : ndarray of int, shape (N,)
+        Which target each row measured: an index into ``target_names``, or -1 for the
+        tool origin (the default). Rows with equal readings are one pose measured at
+        several targets.
+    target_names : tuple of str
+        Names of the model's targets that the rows refer to.
+    """
+
+    motor: NDArray[np.float64]
+    position: NDArray[np.float64]
+    rotation: NDArray[np.float64]
+    has_orientation: NDArray[np.bool_]
+    target: NDArray[np.int_] | None = None
+    target_names: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        N = self.motor.shape[0]
+        if self.target is None:
+            object.__setattr__(self, "target", np.full(N, -1, dtype=int))
+        shapes = {
+            "position": (self.position.shape, (N, 3)),
+            "rotation": (self.rotation.shape, (N, 3, 3)),
+            "has_orientation": (self.has_orientation.shape, (N,)),
+            "target": (self.target.shape, (N,)),
+        }
+        for name, (got, want) in shapes.items():
+            if got != want:
+                raise CalibrationError(f"measurements.{name}: shape {got}, expected {want}")
+        if N and (self.target.min() < -1 or self.target.max() >= len(self.target_names)):
+            raise CalibrationError("measurements.target: an index outside target_names")
+
+    @property
+    def n_poses(self) -> int:
+        """Number of poses N."""
+        return self.motor.shape[0]
+
+    @property
+    def n_joints(self) -> int:
+        """Number of joint readings per pose."""
+        return self.motor.shape[1]
+
+    @staticmethod
+    def from_poses(motor: NDArray[np.float64], poses: NDArray[np.float64]) -> Measurements:
+        """Full-pose measurements from transforms of shape (N, 4, 4)."""
+        N = poses.shape[0]
+        return Measurements(
+            np.asarray(motor, dtype=float).reshape(N, -1),
+            poses[:, :3, 3].copy(),
+            poses[:, :3, :3].copy(),
+            np.ones(N, dtype=bool),
+        )
+
+    def subset(self, index: NDArray[np.int_] | slice) -> Measurements:
+        """The measurements of some rows."""
+        return Measurements(
+            self.motor[index],
+            self.position[index],
+            self.rotation[index],
+            self.has_orientation[index],
+            self.target[index],
+            self.target_names,
+        )
+
+    def with_frame(self, T: NDArray[np.float64]) -> Measurements:
+        """The same measurements expressed in another frame: ``T @ pose`` for every row."""
+        return dataclasses.replace(
+            self, position=self.position @ T[:3, :3].T + T[:3, 3], rotation=T[:3, :3] @ self.rotation
+        )
+
+    def pose_groups(self) -> NDArray[np.int_]:
+        """A pose number per row: rows with equal readings are one pose (several targets
+        measured at one configuration), numbered in order of first appearance."""
+        _, first, inverse = np.unique(self.motor, axis=0, return_index=True, return_inverse=True)
+        order = np.argsort(np.argsort(first))
+        return order[inverse.reshape(-1)]
+
+    @property
+    def uses_targets(self) -> bool:
+        """True when some row names a target."""
+        return bool(np.any(self.target >= 0))
+
+
+def row_targets(robot: Robot, data: Measurements) -> NDArray[np.int_]:
+    """Per row, the index of its target in ``robot.targets`` (-1: the tool origin)."""
+    if not data.target_names:
+        return data.target
+    index = robot.target_index(data.target_names)
+    lookup = np.array([index[nm] for nm in data.target_names] + [-1])
+    return lookup[data.target]
+
+
+def row_poses(robot: Robot, data: Measurements, poses: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
+    """The modelled pose of what each row measured: the tool pose times the row's target
+    offset, shape (N, 4, 4)."""
+    g = robot.forward_kinematics(data.motor) if poses is None else poses
+    if not data.uses_targets:
+        return g
+    return g @ robot.resolved().target_offsets()[row_targets(robot, data)]
+
+
+def sample_configurations(robot: Robot, n_poses: int, rng: np.random.Generator) -> NDArray[np.float64]:
+    """Motor readings for joint values drawn uniformly in the joint ranges.
+
+    The reading of each joint is its value divided by the nominal reduction ratio (the
+    diagonal of the transmission), as for the paper's SCARA.
+
+    Returns
+    -------
+    ndarray, shape (n_poses, n)
+    """
+    r = robot.ranges
+    q = rng.uniform(r[:, 0], r[:, 1], size=(n_poses, robot.n))
+    return q / robot.ratios
+
+
+@dataclass(frozen=True)
+class NoiseModel:
+    """Gaussian measurement noise: ``p + N(0, s_p^2 I)``, ``R exp(N(0, s_o^2 I)^)``.
+
+    Attributes
+    ----------
+    position_mm : float
+        Standard deviation of each position component, mm.
+    orientation_rad : float
+        Standard deviation of each component of the body-side rotation vector, rad.
+    position_axes_mm : (float, float, float), optional
+        Per-axis standard deviations where the instrument states them (a tracker is
+        less precise across the beam than along it); they replace ``position_mm``.
+    axes : tuple of 9 floats, optional
+        The directions of those axes (columns of a rotation, row-major) in the frame of
+        the data; the identity (the measurement frame's own axes) by default.
+    """
+
+    position_mm: float = 0.02
+    orientation_rad: float = 0.0002
+    position_axes_mm: tuple[float, float, float] | None = None
+    axes: tuple[float, ...] | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("position_mm", "orientation_rad"):
+            v = getattr(self, name)
+            if not np.isfinite(v) or v < 0:
+                raise CalibrationError(f"noise {name}: expected a finite value >= 0, got {v}")
+        if self.position_axes_mm is not None:
+            s = tuple(float(x) for x in self.position_axes_mm)
+            if len(s) != 3 or not all(np.isfinite(x) and x > 0 for x in s):
+                raise CalibrationError(f"noise position_axes_mm: expected three values > 0, got {s}")
+            object.__setattr__(self, "position_axes_mm", s)
+            # the scalar stands for the whole where one number is needed (a summary)
+            object.__setattr__(self, "position_mm", float(np.sqrt(np.mean(np.square(s)))))
+
+    @property
+    def anisotropic(self) -> bool:
+        """True when per-axis position noise is given."""
+        return self.position_axes_mm is not None
+
+    def position_whitening(self) -> NDArray[np.float64]:
+        """``S`` (3, 3) with ``S e`` the position error ``e`` in units of the noise."""
+        if self.position_axes_mm is None:
+            return np.eye(3) / self.position_mm
+        A = np.eye(3) if self.axes is None else np.array(self.axes, dtype=float).reshape(3, 3)
+        return np.diag(1.0 / np.array(self.position_axes_mm)) @ A.T
+
+    def rotated(self, R: NDArray[np.float64]) -> NoiseModel:
+        """The same noise seen from data moved by the rotation ``R`` (``e -> R e``)."""
+        if self.position_axes_mm is None:
+            return self
+        A = np.eye(3) if self.axes is None else np.array(self.axes, dtype=float).reshape(3, 3)
+        return dataclasses.replace(self, axes=tuple((R @ A).reshape(-1).tolist()))
+
+
+def simulate(
+    robot: Robot,
+    motor: NDArray[np.float64],
+    noise: NoiseModel | None = None,
+    rng: np.random.Generator | None = None,
+    targets: tuple[str, ...] = (),
+) -> Measurements:
+    """Measurements of ``robot`` at the given motor readings, with optional noise.
+
+    With ``targets`` (names of the robot's targets), each configuration is measured at
+    every target, in turn (rows ``pose * len(targets) + k``); point targets give
+    position-only rows.
+    """
+    motor = np.atleast_2d(np.asarray(motor, dtype=float))
+    poses = robot.forward_kinematics(motor)
+    if targets:
+        robot = robot.resolved()
+        index = robot.target_index(tuple(targets))
+        X = np.array([robot.targets[index[nm]].offset for nm in targets])
+        frame = np.array([robot.targets[index[nm]].frame for nm in targets])
+        k = len(targets)
+        poses = (poses[:, None] @ X[None]).reshape(-1, 4, 4)
+        m = Measurements(
+            np.repeat(motor, k, axis=0),
+            poses[:, :3, 3].copy(),
+            poses[:, :3, :3].copy(),
+            np.tile(frame, motor.shape[0]),
+            np.tile(np.arange(k), motor.shape[0]),
+            tuple(targets),
+        )
+    else:
+        m = Measurements.from_poses(motor, poses)
+    if noise is None or (noise.position_mm == 0 and noise.orientation_rad == 0):
+        return m
+    if rng is None:
+        raise CalibrationError("simulate: noise needs a random generator (rng)")
+    N = m.n_poses
+    dp = rng.normal(0.0, noise.position_mm, size=(N, 3))
+    if noise.anisotropic:  # S e = z with z standard normal
+        dp = rng.normal(size=(N, 3)) @ np.linalg.inv(noise.position_whitening()).T
+    dr = rng.normal(0.0, noise.orientation_rad, size=(N, 3))
+    return dataclasses.replace(m, position=m.position + dp, rotation=m.rotation @ rotation_from_rotvec(dr))

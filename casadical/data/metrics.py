@@ -1,0 +1,103 @@
+"""The paper's error metric and residual statistics."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from casadical.data.measurements import Measurements, NoiseModel, row_poses
+from casadical.kinematics.lie import rotvec_from_rotation
+from casadical.kinematics.model import Robot
+
+TOOL_POINTS_MM = np.array([[0, 0, 0], [100, 0, 0], [0, 100, 0], [0, 0, 100]], dtype=float)
+"""Points of the tool frame (mm) whose displacement is the paper's error."""
+
+
+def pose_errors(actual: Robot, model: Robot, motor: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Per-pose error: the largest distance, over :data:`TOOL_POINTS_MM`, between the
+    images of the tool points under ``actual`` and under ``model``.
+
+    Parameters
+    ----------
+    motor : ndarray, shape (N, n)
+
+    Returns
+    -------
+    ndarray, shape (N,), mm
+    """
+    return tool_point_errors(actual.forward_kinematics(motor), model, motor)
+
+
+def tool_point_errors(reference: NDArray[np.float64], model: Robot, motor: NDArray[np.float64]) -> NDArray[np.float64]:
+    """:func:`pose_errors` against reference tool poses computed once (a study verifies
+    every method's model against the same actual poses).
+
+    Parameters
+    ----------
+    reference : ndarray, shape (N, 4, 4)
+        The actual robot's tool poses at ``motor``.
+    motor : ndarray, shape (N, n)
+
+    Returns
+    -------
+    ndarray, shape (N,), mm
+    """
+    d = tool_points(reference) - tool_points(model.forward_kinematics(motor))
+    return np.linalg.norm(d, axis=-1).max(axis=1)
+
+
+def tool_points(poses: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The images of :data:`TOOL_POINTS_MM` under tool poses (N, 4, 4), shape (N, 4, 3), mm."""
+    return (poses[:, None, :3, :3] @ TOOL_POINTS_MM[None, :, :, None])[..., 0] + poses[:, None, :3, 3]
+
+
+@dataclass(frozen=True)
+class ResidualStats:
+    """How far a model is from measured poses."""
+
+    poses: int
+    rms_position_mm: float
+    max_position_mm: float
+    rms_orientation_rad: float
+    max_orientation_rad: float
+
+
+def pose_residuals(model: Robot, data: Measurements) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Position (mm) and orientation (rad) residual norms per pose, model minus measured;
+    the orientation is NaN for position-only rows."""
+    g = row_poses(model, data)
+    dp = np.linalg.norm(g[:, :3, 3] - data.position, axis=1)
+    dr = np.linalg.norm(rotvec_from_rotation(g[:, :3, :3] @ np.swapaxes(data.rotation, 1, 2)), axis=1)
+    return dp, np.where(data.has_orientation, dr, np.nan)
+
+
+def residual_stats(model: Robot, data: Measurements) -> ResidualStats:
+    """RMS and max of the position and orientation residuals (orientation over the rows
+    that have one; 0 when none do)."""
+    dp, dr = pose_residuals(model, data)
+    o = dr[data.has_orientation]
+    return ResidualStats(
+        data.n_poses,
+        float(np.sqrt(np.mean(dp**2))),
+        float(dp.max()),
+        float(np.sqrt(np.mean(o**2))) if o.size else 0.0,
+        float(o.max()) if o.size else 0.0,
+    )
+
+
+def normalized_residuals(model: Robot, data: Measurements, noise: NoiseModel) -> NDArray[np.float64]:
+    """Per pose, the RMS of its residual components in units of the stated noise
+    (position over ``sigma_p``, orientation over ``sigma_o``), shape (N,)."""
+    g = row_poses(model, data)
+    dp = (g[:, :3, 3] - data.position) @ noise.position_whitening().T
+    phi = rotvec_from_rotation(g[:, :3, :3] @ np.swapaxes(data.rotation, 1, 2)) / noise.orientation_rad
+    phi = np.where(data.has_orientation[:, None], phi, 0.0)
+    return per_pose_rms(np.concatenate([dp, phi], axis=1), data.has_orientation)
+
+
+def per_pose_rms(weighted: NDArray[np.float64], has_orientation: NDArray[np.bool_]) -> NDArray[np.float64]:
+    """Per pose, the RMS of its weighted residuals (N, 6): over 6 components, or 3 for a
+    position-only pose (whose orientation part is zero)."""
+    return np.sqrt(np.sum(weighted * weighted, axis=1) / np.where(has_orientation, 6.0, 3.0))

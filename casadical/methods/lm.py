@@ -1,0 +1,160 @@
+"""The Levenberg-Marquardt loop the paper's three methods share, and the uniform result.
+
+A method is a rule that gives, at the current model, a
+:class:`~casadical.coordinates.jacobian.StepBasis`; the loop takes Gauss-Newton steps in it.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.linalg.lapack import dpotrf, dpotrs
+
+from casadical.coordinates.jacobian import StepBasis, apply_step, weighted_jacobian
+from casadical.coordinates.modelset import held_basis as held_basis_
+from casadical.coordinates.modelset import restore_held
+from casadical.kinematics.model import Robot
+from casadical.problem import Problem
+from casadical.result import Solution
+
+
+@dataclass(frozen=True)
+class Options:
+    """Stopping rules and limits of the Levenberg-Marquardt loop.
+
+    Attributes
+    ----------
+    max_iterations : int
+    step_tolerance : float
+        Stop when the scaled step is below this (relative to 1).
+    cost_tolerance : float
+        Stop when an accepted step changes the cost by less than this fraction.
+    accept_rise : float
+        Accept a step that raises the cost by at most this fraction (0: a descent
+        method). The projection method, a fixed-point iteration, jitters at this level.
+    """
+
+    max_iterations: int = 100
+    step_tolerance: float = 1e-10
+    cost_tolerance: float = 1e-10
+    accept_rise: float = 0.0
+
+
+def column_norms(J: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Euclidean norm of each column, without a squared copy of ``J``."""
+    return np.sqrt(np.einsum("ij,ij->j", J, J))
+
+
+def damped_step(J: NDArray[np.float64], r: NDArray[np.float64], lam: float) -> NDArray[np.float64]:
+    """Minimum-norm LM step ``-(J^T J + lam D)^+ J^T r`` with column scaling ``D``.
+
+    Cholesky on the column-scaled normal equations (unit diagonal) where they are well
+    conditioned; the eigen-decomposition, which drops the directions the data do not
+    determine, only where they are not.
+    """
+    d = column_norms(J)
+    d = np.where(d > 1e-12 * max(d.max(), 1e-300), d, np.inf)  # a column with no effect gets no step
+    # the scaled products without a scaled copy of J (the largest array of a large problem)
+    H = (J.T @ J) / np.outer(d, d)
+    g = (J.T @ r) / d
+    if np.all(np.isfinite(d)):
+        # LAPACK's Cholesky directly (scipy's cho_factor/cho_solve wrap the same two calls
+        # in checks that cost more than the 30 x 30 factorisation)
+        c, info = dpotrf(H + lam * np.eye(H.shape[0]) if lam else H, lower=0, clean=0)
+        # the factor's smallest pivot bounds the smallest eigenvalue from above: a tiny
+        # one means directions the data barely see, which the minimum-norm step drops
+        if info == 0 and np.min(np.abs(np.diag(c))) ** 2 > 1e-8:
+            return -dpotrs(c, g, lower=0)[0] / d
+    s, V = np.linalg.eigh(H)
+    keep = s > 1e-12 * s.max()
+    step = -(V[:, keep] @ ((V[:, keep].T @ g) / (s[keep] + lam)))
+    return step / d
+
+
+@dataclass(frozen=True, eq=False)
+class Outcome:
+    """Where the loop ended: the model and how."""
+
+    robot: Robot
+    iterations: int
+    converged: bool
+    status: str
+    message: str
+    cost_initial: float
+    cost_final: float
+
+    def solution(self, method: str, t0: float, note: str = "", least_squares: bool = True) -> Solution:
+        """The method's :class:`~casadical.result.Solution`, timed from ``t0``."""
+        return Solution(
+            method=method,
+            robot=self.robot,
+            solver_converged=self.converged,
+            status=self.status,
+            message=self.message + note,
+            iterations=self.iterations,
+            cost_initial=self.cost_initial,
+            cost_final=self.cost_final,
+            time_s=time.perf_counter() - t0,
+            least_squares=least_squares,
+        )
+
+
+def levenberg_marquardt(
+    problem: Problem,
+    basis_at: Callable[[Robot], StepBasis],
+    *,
+    after_step: Callable[[Robot], Robot] | None = None,
+    options: Options = Options(),
+) -> Outcome:
+    """Minimise the problem's cost over the steps the basis allows.
+
+    Gauss-Newton steps first; a step that raises the cost is retried with Marquardt
+    damping, which is relaxed again after each success. ``after_step`` maps every trial
+    model (the projection method projects it).
+    """
+
+    def held_basis(r: Robot) -> StepBasis:
+        return held_basis_(r, basis_at(r), problem.unknowns)
+
+    robot = problem.nominal if after_step is None else after_step(problem.nominal)
+    basis = held_basis(robot)
+    r, J = weighted_jacobian(robot, problem, basis)
+    c = c0 = 0.5 * float(r @ r)
+    lam = 0.0
+    status, message, converged = "max_iterations", f"iteration limit {options.max_iterations} reached", False
+    it = 0
+    while it < options.max_iterations:
+        it += 1
+        delta = damped_step(J, r, lam)
+        trial = restore_held(apply_step(robot, basis, delta), problem.nominal, problem.hold)
+        if after_step is not None:
+            trial = after_step(trial)
+        tb = held_basis(trial)
+        tr, tJ = weighted_jacobian(trial, problem, tb)
+        tc = 0.5 * float(tr @ tr)
+        scaled = float(np.linalg.norm(delta * column_norms(J)) / max(1.0, np.sqrt(2 * c)))
+        if tc <= c * (1 + options.accept_rise):
+            decrease = abs(c - tc) / max(c, 1e-300)
+            robot, basis, r, J, c = trial, tb, tr, tJ, tc
+            lam = lam / 10 if lam > 1e-8 else 0.0
+            if scaled < options.step_tolerance or decrease < options.cost_tolerance or c < 1e-28:
+                converged, status = True, "converged"
+                message = (
+                    f"step {scaled:.2g} below tolerance"
+                    if scaled < options.step_tolerance
+                    else f"cost change {decrease:.2g} below tolerance"
+                )
+                break
+        else:
+            rise = (tc - c) / max(c, 1e-300)
+            if scaled < options.step_tolerance or rise < options.cost_tolerance:
+                # the model is at the cost's rounding floor: a step changes it by no more
+                # than the tolerance either way
+                converged, status, message = True, "converged", f"no step lowers the cost further (change {rise:.2g})"
+                break
+            lam = max(1e-4, 10 * lam)
+    return Outcome(robot, it, converged, status, message, c0, c)

@@ -1,0 +1,83 @@
+"""The measurement frame: the closed-form rigid fit, registration of a tracker metres away and
+turned, and the same calibration whatever frame the data come in."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from casadical.calibration import calibrate
+from casadical.data.frames import registration, rigid_fit
+from casadical.data.measurements import sample_configurations
+from casadical.problem import Problem, cost
+from tests.instruments import NOISE, frame, instrument, start_model, target_points
+
+METHODS = ["free", "constrained", "explicit"]
+
+
+def test_rigid_fit_recovers_a_transform_and_refuses_a_line():
+    rng = np.random.default_rng(0)
+    T = frame(123.0, 2500.0)
+    src = rng.normal(0, 300, (20, 3))
+    dst = src @ T[:3, :3].T + T[:3, 3]
+    assert np.allclose(rigid_fit(src, dst), T, atol=1e-9)
+    line = np.outer(np.arange(5.0), [1.0, 2.0, 3.0])
+    with pytest.raises(Exception, match="lie on a line"):
+        rigid_fit(line, line)
+
+
+def test_registration_finds_the_base_within_the_noise():
+    # the model is the robot itself: registration alone must find where the tracker stands
+    rng = np.random.default_rng(1)
+    actual, data = instrument(rng)
+    B = registration(actual.replace(base=np.eye(4)), data)
+    dB = np.linalg.inv(actual.base) @ B
+    assert np.linalg.norm(dB[:3, 3]) < 0.03  # mm; 120 points with 0.03 mm noise
+    assert np.linalg.norm(dB[:3, :3] - np.eye(3)) < 3e-5  # rad
+
+
+@pytest.mark.parametrize("method", METHODS + ["projection"])
+def test_the_same_data_in_two_frames_give_the_same_robot(method):
+    rng = np.random.default_rng(4)
+    _, data = instrument(rng)
+    G = frame(-95.0, 7000.0, axis=(1.0, 1.0, 0.2))
+    a = calibrate(start_model(), data, method, noise=NOISE, register=True)
+    b = calibrate(start_model(), data.with_frame(G), method, noise=NOISE, register=True)
+    motor = sample_configurations(a.robot, 300, np.random.default_rng(5))
+    pa = target_points(a.robot.replace(base=np.eye(4)), motor)
+    pb = target_points(b.robot.replace(base=np.eye(4)), motor)
+    assert np.abs(pa - pb).max() < 1e-6
+    assert np.allclose(b.robot.base, G @ a.robot.base, atol=1e-8)
+    assert abs(a.cost_final - b.cost_final) < 1e-8 * a.cost_final
+
+
+@pytest.mark.parametrize("angle", [60.0, 120.0, 179.0])
+def test_any_rotation_of_the_tracker_reaches_the_same_optimum(angle):
+    rng = np.random.default_rng(6)
+    actual, data = instrument(rng, base=frame(angle, 3000.0, axis=(0.1, 1.0, -0.4)))
+    truth = cost(
+        actual.replace(base=np.eye(4)),
+        Problem(nominal=actual, data=data.with_frame(np.linalg.inv(actual.base)), noise=NOISE),
+    )
+    ref = calibrate(start_model(), data, "explicit", noise=NOISE, register=True)
+    # the global optimum: the truth keeps the relations, so the best relation-keeping
+    # model fits at least as well
+    assert ref.cost_final <= truth
+    for G in (frame(angle, 1000.0), frame(-angle, 5000.0, axis=(1, 0, 0))):
+        for method in ("explicit", "constrained"):
+            other = calibrate(start_model(), data.with_frame(G), method, noise=NOISE, register=True)
+            assert other.verdict == ref.verdict and abs(other.cost_final - ref.cost_final) < 1e-6 * ref.cost_final
+
+
+def test_without_registration_the_frame_goes_into_the_joints():
+    # the free method reaches the optimum even from 4 m and 170 degrees away; without
+    # registration the model keeps its [base] and the joints absorb the tracker's frame
+    rng = np.random.default_rng(7)
+    actual, data = instrument(rng)
+    plain = calibrate(start_model(), data, "free", noise=NOISE, register=False)
+    registered = calibrate(start_model(), data, "free", noise=NOISE, register=True)
+    assert plain.verdict == registered.verdict == "ok"
+    assert np.array_equal(plain.robot.base, np.eye(4))
+    assert np.linalg.norm(plain.robot.joints[0].moment) > 1000  # joint 1 now sits in the tracker frame
+    motor = sample_configurations(actual, 100, np.random.default_rng(8))
+    assert np.abs(target_points(plain.robot, motor) - target_points(registered.robot, motor)).max() < 1e-6

@@ -1,0 +1,96 @@
+"""Robust losses and per-axis noise: blunders down-weighted and named, clean data left alone, a
+fit that sets aside many rows is no fit, and per-axis noise weighed in the measurement frame."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from casadical.calibration import calibrate
+from casadical.data.measurements import NoiseModel, sample_configurations, simulate
+from tests.instruments import NOISE, REFLECTORS, instrument, start_model, target_points
+
+
+def _held_out_rms(res, actual, rng_seed=14):
+    motor = sample_configurations(actual, 300, np.random.default_rng(rng_seed))
+    err = np.linalg.norm(target_points(res.robot, motor) - target_points(actual, motor), axis=1)
+    return float(np.sqrt(np.mean(err**2)))
+
+
+@pytest.mark.parametrize("method", ["free", "constrained", "projection", "explicit"])
+def test_a_robust_loss_survives_a_blunder(method):
+    rng = np.random.default_rng(15)
+    actual, clean = instrument(rng)
+    position = clean.position.copy()
+    position[3 * 7 + 1] += 5.0 * np.array([0.6, 0.0, 0.8])
+    dirty = dataclasses.replace(clean, position=position)
+    base = _held_out_rms(calibrate(start_model(), clean, method, noise=NOISE, register=True), actual)
+    linear = calibrate(start_model(), dirty, method, noise=NOISE, register=True)
+    assert linear.verdict == "poor-fit" and 3 * 7 + 1 in linear.outliers
+    assert _held_out_rms(linear, actual) > 3 * base
+    for loss in ("huber", "soft_l1", "cauchy"):
+        robust = calibrate(start_model(), dirty, method, noise=NOISE, register=True, loss=loss)
+        assert robust.downweighted == [3 * 7 + 1], loss
+        assert _held_out_rms(robust, actual) < 1.2 * base, loss
+        if method != "projection":  # the others fit the clean rows as well as the clean data
+            assert robust.verdict == "ok", robust.message
+    with pytest.raises(Exception, match="unknown loss"):
+        calibrate(start_model(), dirty, method, noise=NOISE, loss="l2")
+
+
+def test_the_robust_loss_leaves_clean_data_alone():
+    rng = np.random.default_rng(16)
+    _, clean = instrument(rng)
+    a = calibrate(start_model(), clean, "free", noise=NOISE, register=True)
+    b = calibrate(start_model(), clean, "free", noise=NOISE, register=True, loss="huber")
+    assert b.downweighted == [] and abs(b.cost_final - a.cost_final) < 0.02 * a.cost_final
+
+
+def test_a_robust_loss_that_sets_aside_many_rows_is_no_fit():
+    # a systematic error in 40 % of the poses (a sag the model does not have): the robust
+    # loss would fit the rest and call it good; it must not
+    rng = np.random.default_rng(23)
+    actual, data = instrument(rng)
+    sag = np.isin(data.pose_groups(), np.arange(16))
+    position = data.position + np.where(sag[:, None], [0.0, 0.0, -2.0], 0.0)
+    bent = dataclasses.replace(data, position=position)
+    res = calibrate(start_model(), bent, "free", noise=NOISE, register=True, loss="cauchy")
+    assert len(res.downweighted) > 0.1 * bent.n_poses
+    assert res.verdict == "poor-fit" and "set aside" in res.message
+
+
+def test_per_axis_noise_is_weighed_in_the_measurement_frame():
+    # a tracker far more precise along two axes than along the third, in its own frame
+    noise = NoiseModel(position_axes_mm=(0.01, 0.015, 0.06), orientation_rad=1e-3)
+    rng = np.random.default_rng(22)
+    actual, _ = instrument(rng)
+    motor = sample_configurations(actual, 60, rng)
+    data = simulate(actual, motor, noise, rng, targets=tuple(REFLECTORS))
+    e = data.position - simulate(actual, motor, targets=tuple(REFLECTORS)).position
+    assert np.allclose(e.std(axis=0), [0.01, 0.015, 0.06], rtol=0.15)  # the simulation's noise
+    right = calibrate(start_model(), data, "free", noise=noise, register=True)
+    assert right.verdict == "ok" and abs(right.sigma_ratio - 1) < 0.15
+    swapped = NoiseModel(position_axes_mm=(0.06, 0.015, 0.01), orientation_rad=1e-3)
+    wrong = calibrate(start_model(), data, "free", noise=swapped, register=True)
+    assert wrong.verdict == "poor-fit" and wrong.sigma_ratio > 2.5
+    explicit = calibrate(start_model(), data, "explicit", noise=noise, register=True)
+    constrained = calibrate(start_model(), data, "constrained", noise=noise, register=True)
+    assert abs(explicit.cost_final - constrained.cost_final) < 1e-6 * constrained.cost_final
+
+
+def test_per_axis_noise_weighs_better_than_one_figure():
+    # over several data sets, the right weights predict held-out poses better than the
+    # isotropic figure with the same mean variance
+    noise = NoiseModel(position_axes_mm=(0.005, 0.005, 0.08), orientation_rad=1e-3)
+    flat = NoiseModel(position_mm=noise.position_mm, orientation_rad=1e-3)
+    gains = []
+    for seed in range(6):
+        rng = np.random.default_rng(100 + seed)
+        actual, _ = instrument(rng)
+        data = simulate(actual, sample_configurations(actual, 30, rng), noise, rng, targets=tuple(REFLECTORS))
+        a = calibrate(start_model(), data, "free", noise=noise, register=True)
+        b = calibrate(start_model(), data, "free", noise=flat, register=True)
+        gains.append(_held_out_rms(b, actual) / _held_out_rms(a, actual))
+    assert np.median(gains) > 2.0
