@@ -12,6 +12,7 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
+from scipy.special import chdtrc
 
 from casadical.analysis.assess import assess, refused
 from casadical.analysis.fitstats import predicted_cost
@@ -21,7 +22,7 @@ from casadical.analysis.validation import held_out_test
 from casadical.analysis.verdict import VerdictOptions, judge_prediction
 from casadical.coordinates.modelset import independent_relations
 from casadical.data.frames import in_base_frame
-from casadical.data.measurements import Measurements, NoiseModel
+from casadical.data.measurements import REPEAT_TOLERANCE, Measurements, NoiseModel, repeat_groups
 from casadical.errors import CalibrationError
 from casadical.kinematics.constraints import project_onto_relations
 from casadical.kinematics.lie import rotvec_from_rotation
@@ -30,7 +31,7 @@ from casadical.kinematics.relations import relation_errors, validate_relations
 from casadical.methods import Method, free
 from casadical.methods import method as method_record
 from casadical.methods.lm import Options
-from casadical.problem import Problem, cost, weighted_residuals
+from casadical.problem import Problem, Repeats, cost, weighted_residuals
 from casadical.result import Result, Solution
 from casadical.threads import single_blas_thread
 from casadical.unknowns import Unknowns
@@ -139,7 +140,12 @@ def calibrate(
         if keeps:
             start, rels = _prepare_relations(start, rels, notes)
         problem = Problem(
-            nominal=start, data=framed.data, noise=noise, unknowns=unknowns.holding(framed.held), relations=rels
+            nominal=start,
+            data=framed.data,
+            noise=noise,
+            unknowns=unknowns.holding(framed.held),
+            relations=rels,
+            repeats=_repeats(start, framed.data),
         )
         _warn_outside_ranges(problem)
         g = gate(problem, keeps, vopts.reference_poses, vopts.min_redundancy)
@@ -148,6 +154,19 @@ def calibrate(
         else:
             problem = problem.replace(unknowns=problem.unknowns.holding(g.hold))
             result = _solve(problem, record, options, vopts, g, keeps, notes, _free_reference(problem, reference))
+
+            def again(p: Problem, gate_: Gate, first: Result) -> Result:
+                second = _solve(p.replace(nominal=first.robot), record, options, vopts, gate_, keeps, notes)
+                return dataclasses.replace(
+                    second, cost_initial=first.cost_initial, iterations=first.iterations + second.iterations
+                )
+
+            if result.undetermined:
+                problem, g = _hold_unseen(problem, g, result.undetermined)
+                result = again(problem, g, result)
+            if problem.repeats is not None:
+                problem, g = _weigh_repeats(problem, g, result.robot)
+                result = again(problem, g, result)
         front: list[str] = []
         if register:
             front.append(_registration_note(framed.base))
@@ -181,6 +200,61 @@ def calibrate(
         )
 
 
+def _repeats(robot: Robot, data: Measurements) -> Repeats | None:
+    """The repeated configurations of the data, or None where every row is one of its own."""
+    group = repeat_groups(robot, data)
+    count = np.bincount(group)
+    return Repeats(group, count) if count.size < data.n_poses else None
+
+
+def _hold_unseen(problem: Problem, g: Gate, names: list[str]) -> tuple[Problem, Gate]:
+    """Directions the data see at the start but not at the solution (a target on a joint's
+    axis): held there and listed, for the method to solve again without them."""
+    g = dataclasses.replace(
+        g,
+        hold=g.hold | frozenset(names),
+        unobserved=list(g.unobserved) + list(names),
+        notes=list(g.notes)
+        + [
+            f"{', '.join(names)} cannot be seen by these data at the calibrated geometry (a target on a joint's "
+            "axis, say) and are held at the first solution's values"
+        ],
+    )
+    return problem.replace(unknowns=problem.unknowns.holding(frozenset(names))), g
+
+
+def _weigh_repeats(problem: Problem, g: Gate, robot: Robot) -> tuple[Problem, Gate]:
+    """The repeats' spread about their configurations' means, from the residuals of a fit
+    (in units of the stated noise: the repeatability), and the problem that counts each
+    configuration with its mean's variance."""
+    rep = problem.repeats
+    assert rep is not None
+    rows, _ = weighted_residuals(robot, problem.data, problem.noise)
+    dev = rows - rep.means(rows)[rep.group]
+    components = 3 + 3 * problem.data.has_orientation.astype(int)
+    first = np.unique(rep.group, return_index=True)[1]
+    dof = float(components.sum() - components[first].sum())  # (R - 1) components per configuration
+    s2 = float(np.sum(dev * dev) / dof) if dof > 0 else 1.0
+    p_more = float(chdtrc(dof, s2 * dof)) if dof > 0 else 1.0
+    excess = p_more < 0.01
+    n, G = problem.data.n_poses, rep.configurations
+    note = (
+        f"{n - G} of the {n} rows repeat a configuration (the same target at joint values within "
+        f"{REPEAT_TOLERANCE[0]:g} rad, {REPEAT_TOLERANCE[1]:g} mm): counted as {G} configurations, each by its mean; "
+        f"the repeats spread {np.sqrt(s2):.3g} times the stated noise about their means"
+        + (
+            f", significantly more than it (p = {p_more:.2g}): the robot's repeatability or a misread (a target "
+            "column left out), not the instrument, limits a measurement; the fit test counts every row at the "
+            "stated noise"
+            if excess
+            else " (what of the stated noise the repeats share counts once)"
+        )
+    )
+    return problem.replace(repeats=dataclasses.replace(rep, spread=s2, excess=excess)), dataclasses.replace(
+        g, notes=list(g.notes) + [note]
+    )
+
+
 def _check_inputs(model: Robot, measurements: Measurements, validation: Measurements | None) -> None:
     if not isinstance(model, Robot):
         raise CalibrationError(f"model: expected a Robot, got {type(model).__name__}")
@@ -188,6 +262,10 @@ def _check_inputs(model: Robot, measurements: Measurements, validation: Measurem
         raise CalibrationError(f"measurements: expected Measurements, got {type(measurements).__name__}")
     if measurements.n_poses < 1:
         raise CalibrationError("measurements: no poses")
+    if measurements.n_joints != model.n:
+        raise CalibrationError(
+            f"measurements: {measurements.n_joints} joint readings per pose, the model has {model.n} joints"
+        )
     for label, given in (("measurements", measurements), ("validation", validation)):
         if given is None:
             continue
@@ -222,10 +300,33 @@ def _prepare_relations(model: Robot, relations: tuple[Relation, ...], notes: lis
                 f"{np.degrees(e.angle_rad):.3g} deg, {e.distance_mm:.3g} mm in {e.relation.label()}); "
                 "it was projected onto the relations first"
             )
+    unreached = [e for e in relation_errors(model, relations) if e.broken(model.relation_tolerance)]
+    if unreached:
+        # a relation the nearest relation-keeping model does not keep cannot hold with the
+        # others between these axes (parallel axes intersect only as one line): bad input
+        e = max(unreached, key=lambda e: max(e.angle_rad * 1000.0, e.distance_mm))
+        raise CalibrationError(
+            f"relations: {', '.join(x.relation.label() for x in unreached)} cannot hold together with the other "
+            f"relations between these axes: the nearest model that keeps the rest breaks "
+            f"{e.relation.label()} by {np.degrees(e.angle_rad):.3g} deg and {e.distance_mm:.3g} mm"
+            + (
+                " (parallel axes meet only as one line: declare coaxial instead)"
+                if _parallel_meet(e.relation, relations)
+                else ""
+            )
+        )
     kept, dropped = independent_relations(model, relations)
     if dropped:
         notes.append(f"{', '.join(r.label() for r in dropped)} implied by the other relations; dropped")
     return model, tuple(kept)
+
+
+def _parallel_meet(rel: Relation, relations: tuple[Relation, ...]) -> bool:
+    """``rel`` asks two axes the relations also declare parallel to meet."""
+    if rel.kind not in ("intersecting", "concurrent"):
+        return False
+    parallel = [set(r.joints) for r in relations if r.kind == "parallel"]
+    return any(len(set(rel.joints) & p) >= 2 for p in parallel)
 
 
 def _warn_outside_ranges(problem: Problem) -> None:
@@ -238,6 +339,18 @@ def _warn_outside_ranges(problem: Problem) -> None:
         warnings.warn(
             f"measurements: {int(outside.sum())} of {measurements.n_poses} poses have joint values outside the "
             "model's joint ranges (by more than a quarter of a range); are the readings in the model's units?",
+            stacklevel=3,
+        )
+    # small motions in degrees stay within a quarter of a range, but no joint whose range
+    # lies within +-pi reads beyond pi in radians
+    rotational = np.array([j.rotational for j in model.joints])
+    within_pi = rotational & (np.abs(model.ranges).max(axis=1) <= np.pi * (1 + 1e-9))
+    beyond = within_pi & (np.abs(q).max(axis=0, initial=0.0) > np.pi * (1 + 1e-9))
+    if beyond.any() and not outside.any():
+        joints = ", ".join(f"{i + 1} (up to {np.abs(q[:, i]).max():.3g})" for i in np.flatnonzero(beyond))
+        warnings.warn(
+            f"measurements: joint {joints} reads beyond pi while its range lies within +-pi: are the readings in "
+            "degrees (--joint-unit deg)?",
             stacklevel=3,
         )
 
@@ -288,7 +401,8 @@ def _solve(
         return assess(problem, solution, g, keeps, notes, vopts)
     free_fit = reference or free.solve(problem.replace(nominal=solution.robot, relations=()))
     result = assess(problem, solution, g, keeps, notes, vopts, free_fit)
-    if result.verdict in ("ok", "not-converged"):  # a solver that ran out of iterations is not re-run
+    # a solver that ran out of iterations is not re-run, nor a fit the data determine too poorly
+    if result.verdict in ("ok", "not-converged", "imprecise"):
         return result
     # a relation-keeping fit that fails may sit in a local minimum that the free method
     # (which converges from far starts) escapes: where the free fit projected onto the

@@ -28,6 +28,63 @@ from casadical.unknowns import Unknowns
 __all__ = ["Problem", "cost", "row_poses", "row_targets", "weighted_residuals"]
 
 
+@dataclass(frozen=True, eq=False)
+class Repeats:
+    """Rows that measure one configuration several times (the same target at readings
+    equal within :data:`~casadical.data.measurements.REPEAT_TOLERANCE`), counted as what
+    they are: one configuration, whose mean carries its model error.
+
+    A measurement's stated noise (variance 1 in the weighted residuals) splits into the part
+    repeats share, ``tau^2 = max(0, 1 - s^2)``, and the part that averages out over repeats,
+    ``s^2``, the pooled spread of the repeats about their mean (the repeatability, in units
+    of the stated noise). The mean of a configuration's ``R`` rows then has variance
+    ``v = tau^2 + s^2 / R``, and each of its rows weighs ``1 / (R v)`` in the cost: a file
+    passed twice (``s = 0``) counts as the file once, independent repeats at the stated noise
+    (``s = 1``) as the rows they are. Repeats that spread significantly more than the stated
+    noise (``excess``) break it themselves: their rows then count as independent rows at the
+    stated noise, as they would without grouping, and the fit test says what they show.
+
+    Attributes
+    ----------
+    group : ndarray of int, shape (N,)
+        Each row's configuration, numbered 0 to G - 1.
+    count : ndarray of int, shape (G,)
+        Rows per configuration.
+    spread : float
+        ``s^2``; 1 until it is estimated from the residuals of a fit.
+    excess : bool
+        ``s^2`` is significantly above 1.
+    """
+
+    group: NDArray[np.int_]
+    count: NDArray[np.int_]
+    spread: float = 1.0
+    excess: bool = False
+
+    @property
+    def configurations(self) -> int:
+        """Number of configurations G."""
+        return int(self.count.size)
+
+    def mean_variance(self) -> NDArray[np.float64]:
+        """``v`` per configuration, shape (G,)."""
+        s2 = min(float(self.spread), 1.0)  # beyond the stated noise: rows as independent rows
+        return max(0.0, 1.0 - s2) + s2 / self.count
+
+    def row_weights(self) -> NDArray[np.float64]:
+        """``1 / (R v)`` per row, shape (N,)."""
+        return 1.0 / (self.count * self.mean_variance())[self.group]
+
+    def means(self, values: NDArray[np.float64], counted: NDArray[np.bool_] | None = None) -> NDArray[np.float64]:
+        """Per configuration the mean of ``values`` (N, ...) over its (counted) rows;
+        configurations with no counted row are zero."""
+        keep = np.ones(self.group.size, bool) if counted is None else counted
+        sums = np.zeros((self.configurations,) + values.shape[1:])
+        np.add.at(sums, self.group[keep], values[keep])
+        n = np.bincount(self.group[keep], minlength=self.configurations)
+        return sums / np.maximum(n, 1).reshape((-1,) + (1,) * (values.ndim - 1))
+
+
 @dataclass(frozen=True, eq=False, kw_only=True)
 class Problem:
     """A calibration problem: start model, data, noise, and what to calibrate.
@@ -46,6 +103,9 @@ class Problem:
         The relations a constrained method keeps; by default the nominal model's.
     weights : ndarray, shape (N,), optional
         Per-row weights of the cost (a robust loss' reweighting); all 1 by default.
+    repeats : Repeats, optional
+        Rows that repeat a configuration, and how they are counted; their row weights
+        multiply ``weights`` in the cost (:attr:`cost_weights`).
     """
 
     nominal: Robot
@@ -54,6 +114,7 @@ class Problem:
     unknowns: Unknowns = field(default_factory=Unknowns)
     relations: tuple[Relation, ...] | None = None
     weights: NDArray[np.float64] | None = None
+    repeats: Repeats | None = None
 
     def __post_init__(self) -> None:
         if self.weights is not None and np.shape(self.weights) != (self.data.n_poses,):
@@ -86,8 +147,20 @@ class Problem:
         return self.unknowns.coordinate_names(self.nominal)
 
     @property
+    def cost_weights(self) -> NDArray[np.float64] | None:
+        """Per-row weights of the cost: the robust loss' times the repeats' (None: all 1)."""
+        if self.repeats is None:
+            return self.weights
+        w = self.repeats.row_weights()
+        return w if self.weights is None else w * self.weights
+
+    @property
     def n_residuals(self) -> int:
-        """Number of scalar residuals that carry information."""
+        """Number of scalar residuals that carry information (repeats of a configuration
+        count as one)."""
+        if self.repeats is not None:
+            first = np.unique(self.repeats.group, return_index=True)[1]
+            return 3 * first.size + 3 * int(self.data.has_orientation[first].sum())
         return 3 * self.data.n_poses + 3 * int(self.data.has_orientation.sum())
 
 
@@ -116,5 +189,5 @@ def weighted_residuals(
 
 def cost(robot: Robot, problem: Problem) -> float:
     """``0.5 * sum |r|^2`` of a model on a problem's data."""
-    r, _ = weighted_residuals(robot, problem.data, problem.noise, weights=problem.weights)
+    r, _ = weighted_residuals(robot, problem.data, problem.noise, weights=problem.cost_weights)
     return 0.5 * float(np.sum(r * r))

@@ -12,8 +12,8 @@ from numpy.typing import NDArray
 from casadical.kinematics.model import Robot
 from casadical.unknowns import Unknowns
 
-Verdict = Literal["ok", "unidentifiable", "poor-fit", "relations-rejected", "not-converged"]
-VERDICTS: tuple[str, ...] = ("ok", "unidentifiable", "poor-fit", "relations-rejected", "not-converged")
+Verdict = Literal["ok", "unidentifiable", "imprecise", "poor-fit", "relations-rejected", "not-converged"]
+VERDICTS: tuple[str, ...] = ("ok", "unidentifiable", "imprecise", "poor-fit", "relations-rejected", "not-converged")
 
 
 @dataclass(frozen=True, eq=False, kw_only=True)
@@ -80,16 +80,31 @@ class RelationTest:
     free fit of the same data, on ``dof`` degrees of freedom (the difference of the
     identified dimensions). ``p_value`` is its F-test form, with the noise estimated from
     the free fit (valid when the stated noise is wrong); ``chi2_p_value`` trusts the stated
-    noise. ``per_relation`` holds, for each relation, the score statistic of dropping it,
-    its degrees of freedom and p-value; ``rejected`` the labels the data reject.
+    noise. When it rejects (``p_value`` below ``alpha``), ``per_relation`` holds, for each
+    relation, its own test at the free fit (Wald statistic, degrees of freedom, p-value, and
+    the p-value Holm-adjusted over the relations), and ``rejected`` the relations whose own
+    adjusted p-value is below ``alpha``: it may be empty while the set is rejected
+    (:attr:`jointly_only`), for the relations' statistics are correlated and do not add up
+    to the joint one.
     """
 
     statistic: float
     dof: int
     p_value: float
     chi2_p_value: float
-    per_relation: dict[str, tuple[float, int, float]]
+    per_relation: dict[str, tuple[float, int, float, float]]
     rejected: list[str]
+    alpha: float = 0.01
+
+    @property
+    def rejects(self) -> bool:
+        """The data reject the kept relations as a set."""
+        return bool(self.p_value < self.alpha)
+
+    @property
+    def jointly_only(self) -> bool:
+        """The set is rejected while no single relation's own test rejects it."""
+        return self.rejects and not self.rejected
 
     def as_dict(self) -> dict[str, Any]:
         return {
@@ -97,16 +112,23 @@ class RelationTest:
             "dof": self.dof,
             "p_value": self.p_value,
             "chi2_p_value": self.chi2_p_value,
+            "alpha": self.alpha,
+            "rejects": self.rejects,
             "rejected": list(self.rejected),
-            "per_relation": {k: {"statistic": s, "dof": d, "p_value": p} for k, (s, d, p) in self.per_relation.items()},
+            "per_relation": {
+                k: {"statistic": s, "dof": d, "p_value": p, "p_adjusted": a}
+                for k, (s, d, p, a) in self.per_relation.items()
+            },
         }
 
     def line(self) -> str:
         """The test in words: statistic, dof, p-value, the relations rejected."""
-        return (
-            f"statistic {self.statistic:.4g} on {self.dof} dof, p = {self.p_value:.3g}; "
-            f"rejected: {', '.join(self.rejected) or 'none'}"
-        )
+        out = f"statistic {self.statistic:.4g} on {self.dof} dof, p = {self.p_value:.3g}; "
+        if self.jointly_only:
+            k = min(self.per_relation, key=lambda k: self.per_relation[k][3], default=None)
+            best = f"; smallest Holm-adjusted p {self.per_relation[k][3]:.2g}, {k}" if k else ""
+            return out + f"rejected as a set, no relation on its own{best}"
+        return out + f"rejected: {', '.join(self.rejected) or 'none'}"
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -162,7 +184,7 @@ class Result:
     method : str
     robot : Robot
         The calibrated model (the start model when the verdict is ``unidentifiable``).
-    verdict : {"ok", "unidentifiable", "poor-fit", "relations-rejected", "not-converged"}
+    verdict : {"ok", "unidentifiable", "imprecise", "poor-fit", "relations-rejected", "not-converged"}
         Whether the answer can be trusted; ``message`` says why in words.
     converged : bool
         The model passed casadical's own optimality test: a Gauss-Newton step in the
@@ -209,6 +231,12 @@ class Result:
         (``validation=``); a model that fails it is ``poor-fit``.
     unknowns : Unknowns
         What the fit solved for (it names the coordinates of ``covariance``) and held.
+    precision : Precision or None
+        How accurate the data make the model over the joint ranges, predicted from the
+        covariance (:mod:`casadical.analysis.precision`); None when nothing was fitted.
+    undetermined : list of str
+        Coordinates the data do not see at the solution's geometry; the front end holds
+        them and solves again (they are then listed in ``unobserved``).
     """
 
     method: str
@@ -240,6 +268,8 @@ class Result:
     loss: str = "linear"
     prediction_test: PredictionTest | None = None
     unknowns: Unknowns = field(default_factory=Unknowns)
+    precision: Any = None
+    undetermined: list[str] = field(default_factory=list)
 
     def _finite(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
         return x[np.isfinite(x)]
@@ -324,4 +354,6 @@ class Result:
             out["relations_test"] = self.relations_test.as_dict()
         if self.prediction_test is not None:
             out["prediction_test"] = self.prediction_test.as_dict()
+        if self.precision is not None:
+            out["precision"] = self.precision.as_dict()
         return out

@@ -89,7 +89,7 @@ def test_cli_exit_status_and_output_follow_the_verdict(tmp_path) -> None:
             out.write_text("# an earlier calibration\n")
     r = run_cli("calibrate", nominal, tmp_path / "d.csv", "--output", out, "--save-anyway")
     assert r.returncode == EXIT_STATUS["poor-fit"] and "verdict poor-fit" in out.read_text()
-    assert set(EXIT_STATUS.values()) == {0, 3, 4, 5, 6}
+    assert set(EXIT_STATUS.values()) == {0, 3, 4, 5, 6, 7}
 
 
 def test_cli_checks_the_output_before_solving(tmp_path) -> None:

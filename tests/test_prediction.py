@@ -50,8 +50,9 @@ def test_the_prediction_test_has_its_distribution():
         fits = {"free": calibrate(nominal, data, "free")}
         fits["constrained"] = calibrate(nominal, data, "constrained", reference=fits["free"])
         for method, res in fits.items():
-            # every draw counts, also the 1 % the relation test rejects by chance
-            assert res.converged and res.verdict in ("ok", "relations-rejected"), res.message
+            # every draw counts, also the 1 % the relation test rejects by chance and the fits
+            # 12 poses determine too poorly for the default accuracy (imprecise: the point here)
+            assert res.converged and res.verdict in ("ok", "relations-rejected", "imprecise"), res.message
             for f, values in stats[method].items():
                 test = prediction_test(res.robot, f * res.covariance if f else None, held, NOISE)
                 assert test.dof == 60 and test.rows == 10

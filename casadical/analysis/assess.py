@@ -11,12 +11,15 @@ from them.
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 from numpy.typing import NDArray
 from scipy.special import chdtrc
 
-from casadical.analysis.fitstats import SetFit, counted_chi2, free_jacobian, relation_test
-from casadical.analysis.gate import Gate
+from casadical.analysis.fitstats import Own, SetFit, free_jacobian, relation_test
+from casadical.analysis.gate import Gate, holds_for_rank, unseen_holds
+from casadical.analysis.precision import predicted_precision
 from casadical.analysis.verdict import Findings, VerdictOptions, decide, refusal
 from casadical.coordinates.modelset import model_set_basis
 from casadical.data.metrics import per_pose_rms, pose_residuals
@@ -42,10 +45,12 @@ def examine(
     keeps_relations: bool,
     options: VerdictOptions | None = None,
     free_fit: Solution | None = None,
+    gate_: Gate | None = None,
 ) -> Findings:
     """Put a method's solution to every test (see the module docstring). ``free_fit``:
     the free method's fit of the same data, against which kept relations are tested (made
-    here, warm-started at the solution, when not given)."""
+    here, warm-started at the solution, when not given); ``gate_``: what the gate found
+    at the start (the weak directions the precision names)."""
     options = options or VerdictOptions()
     robot = solution.robot
     data = problem.data
@@ -57,11 +62,14 @@ def examine(
     fit = SetFit.of(R, T)
     chi2 = float(r @ r)
     # the fit test, the residuals and the outliers are the data's own: a robust loss'
-    # weights are left out, and the rows it down-weights do not count in the fit test
-    if problem.weights is None:  # the Jacobian's residuals are the data's own: no second evaluation
+    # weights are left out and the rows it down-weights do not count in the fit test, and
+    # the rows of a repeated configuration count as their mean
+    own = None
+    if problem.cost_weights is None:  # the Jacobian's residuals are the data's own: no second evaluation
         chi2_fit, m, res = chi2, problem.n_residuals, r.reshape(-1, 6)
     else:
-        chi2_fit, m, res = counted_chi2(robot, problem)
+        own = Own.of(robot, problem)
+        chi2_fit, m, res = own.chi2, own.m, own.rows
     dof = m - fit.rank
     sigma_ratio = float(np.sqrt(chi2_fit / dof)) if dof > 0 else float("nan")
     fit_test = FitTest(
@@ -89,7 +97,7 @@ def examine(
     if keeps_relations and rels and stationary and kept:
         if free_fit is None:
             free_fit = free.solve(problem.replace(nominal=robot, relations=()))
-        rel_test, free_sigma, why = relation_test(problem, chi2, rq, R, fit, free_fit, options.alpha)
+        rel_test, free_sigma, why = relation_test(problem, chi2, rq, R, fit, free_fit, options.alpha, own, T)
         if why:
             notes.append(why)
     if outliers:
@@ -99,6 +107,26 @@ def examine(
             "no covariance: the projection method's model is a fixed point of step-and-project, not a "
             "least-squares optimum"
         )
+    # how accurate these data make the model over the ranges: the set's covariance (also for
+    # the projection method, whose own answer has none), scaled up by the residuals' noise
+    precision = predicted_precision(
+        robot,
+        problem,
+        fit.covariance(),
+        accuracy_mm=options.accuracy(problem.noise.position_mm),
+        noise_scale=max(1.0, sigma_ratio) if np.isfinite(sigma_ratio) else 1.0,
+        poses=options.precision_poses,
+        draws=options.precision_draws,
+    )
+    if gate_ is not None:
+        precision = dataclasses.replace(precision, weak=list(gate_.weak), weakest=gate_.weakest)
+    # directions these data do not see at the solution (a target point on a joint's axis):
+    # the covariance's pseudo-inverse would call them exactly known, so they are named to
+    # be held
+    if fit.rank < T.shape[1]:
+        undetermined = holds_for_rank(problem.coordinate_names(), R, problem.hold)
+    else:
+        undetermined = unseen_holds(problem, robot, T, R, gate_)
     return Findings(
         method=solution.method,
         least_squares=solution.least_squares,
@@ -115,6 +143,8 @@ def examine(
         residuals=res,
         normalized_residuals=normres,
         outliers=outliers,
+        precision=precision,
+        undetermined=undetermined,
         notes=notes,
     )
 
@@ -131,7 +161,7 @@ def assess(
     """The :class:`Result` of a method's solution: :func:`examine`, then the verdict
     :func:`~casadical.analysis.verdict.decide` words from the findings."""
     options = options or VerdictOptions()
-    found = examine(problem, solution, keeps_relations, options, free_fit)
+    found = examine(problem, solution, keeps_relations, options, free_fit, gate_)
     all_notes = list(notes or []) + list(gate_.notes) + found.notes
     verdict, text = decide(found, options)
     message = f"{verdict}: {text}; solver: {solution.message}"
@@ -165,6 +195,8 @@ def assess(
         multipliers=solution.multipliers,
         notes=all_notes,
         unknowns=problem.unknowns,
+        precision=found.precision,
+        undetermined=found.undetermined,
     )
 
 

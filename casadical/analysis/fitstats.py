@@ -16,7 +16,7 @@ from casadical.coordinates.jacobian import free_basis, weighted_jacobian
 from casadical.coordinates.modelset import joint_maps, model_set_basis
 from casadical.kinematics.model import Robot
 from casadical.kinematics.relations import relation_rank, relation_rows
-from casadical.problem import Problem, weighted_residuals
+from casadical.problem import Problem
 from casadical.result import RelationTest, Solution
 
 
@@ -106,15 +106,60 @@ def wald(free_robot: Robot, cov: NDArray[np.float64], rel) -> tuple[float, int] 
     return float(np.sum(u * u / w[keep])), int(keep.sum())
 
 
-def counted_chi2(robot: Robot, problem: Problem) -> tuple[float, int, NDArray[np.float64]]:
-    """The data's own chi-square: the unweighted residuals of the rows a robust loss
-    counts (weight at least :data:`~casadical.analysis.robust.DOWNWEIGHTED`; all rows without a
-    loss), their number of residuals, and every row's residuals (N, 6)."""
-    data = problem.data
-    res, _ = weighted_residuals(robot, data, problem.noise)
-    counted = np.ones(data.n_poses, bool) if problem.weights is None else problem.weights >= DOWNWEIGHTED
-    m = int(3 * counted.sum() + 3 * (counted & data.has_orientation).sum())
-    return float(np.sum(res[counted] ** 2)), m, res
+@dataclass(frozen=True, eq=False)
+class Own:
+    """The data's own equations at a model, in reduced form: the fit test's and, where the
+    cost is weighted, the relation test's.
+
+    Without a robust loss or repeats they are the cost's own residuals. A robust loss'
+    set-aside rows (final weight below
+    :data:`~casadical.analysis.robust.DOWNWEIGHTED`) are left out and the others count
+    unweighted; the rows of a repeated configuration count as their mean, with the mean's
+    variance (:class:`~casadical.problem.Repeats`).
+
+    Attributes
+    ----------
+    R : ndarray, shape (k, k)
+        Triangular factor of the equations' Jacobian in the Adjoint-error coordinates.
+    rq : ndarray, shape (k,)
+        ``Q^T e`` of the equations ``e``.
+    chi2 : float
+        ``|e|^2``.
+    m : int
+        Number of equations.
+    rows : ndarray, shape (N, 6)
+        Every row's own whitened residual (unweighted).
+    """
+
+    R: NDArray[np.float64]
+    rq: NDArray[np.float64]
+    chi2: float
+    m: int
+    rows: NDArray[np.float64]
+
+    @staticmethod
+    def of(robot: Robot, problem: Problem) -> Own:
+        plain = problem.replace(weights=None, repeats=None)
+        r, J = free_jacobian(robot, plain)
+        data = problem.data
+        k = J.shape[1]
+        rows = r.reshape(-1, 6)
+        counted = np.ones(data.n_poses, bool) if problem.weights is None else problem.weights >= DOWNWEIGHTED
+        if problem.repeats is None or problem.repeats.excess:
+            keep = np.repeat(counted, 6)
+            e, Je = r[keep], J[keep]
+            m = int(3 * counted.sum() + 3 * (counted & data.has_orientation).sum())
+        else:
+            rep = problem.repeats
+            present = np.bincount(rep.group[counted], minlength=rep.configurations) > 0
+            scale = 1.0 / np.sqrt(rep.mean_variance()[present])[:, None]
+            e = (rep.means(rows, counted)[present] * scale).reshape(-1)
+            Je = (rep.means(J.reshape(-1, 6, k), counted)[present] * scale[:, :, None]).reshape(-1, k)
+            oriented = np.zeros(rep.configurations, bool)
+            np.logical_or.at(oriented, rep.group, data.has_orientation)
+            m = int(3 * present.sum() + 3 * (present & oriented).sum())
+        Q, R = np.linalg.qr(Je)
+        return Own(R, Q.T @ e, float(e @ e), m, rows)
 
 
 def relation_test(
@@ -125,47 +170,68 @@ def relation_test(
     fit: SetFit,
     free_fit: Solution,
     alpha: float,
+    own: Own | None = None,
+    T_set: NDArray[np.float64] | None = None,
 ) -> tuple[RelationTest | None, float, str]:
     """The relation test, the free fit's sigma ratio, and a note when it cannot be done
-    (``r``, ``J``: the method's residuals and Jacobian in the reduced form ``Q^T r``, ``R``)."""
+    (``r``, ``J``: the method's residuals and Jacobian in the reduced form ``Q^T r``, ``R``;
+    ``own``: the data's own equations at the method's model where the cost is weighted, and
+    ``T_set`` the method's model set there)."""
     rels = tuple(problem.relations or ())
     m = problem.n_residuals
     T_free = model_set_basis(free_fit.robot, None, problem.unknowns)
     p_free = SetFit.of(J, T_free).rank
     if p_free < T_free.shape[1] or m <= p_free:
         return None, float("nan"), "the data do not determine a free fit, so the relations cannot be tested"
-    c_free = min(free_fit.cost_final, 0.5 * chi2)
+    if own is None:
+        c_free = min(free_fit.cost_final, 0.5 * chi2)
+        c_set = 0.5 * chi2 - fit.predicted_decrease(r)
+    else:
+        # a weighted cost (a robust loss, repeats): the likelihood ratio, the noise estimate and
+        # the dof all from the data's own equations, each optimum one Gauss-Newton step from
+        # the fits (the free one from either fit, whichever promises less)
+        m = own.m
+        at_free = Own.of(free_fit.robot, problem)
+        c_free = min(
+            0.5 * at_free.chi2 - SetFit.of(at_free.R, T_free).predicted_decrease(at_free.rq),
+            0.5 * own.chi2 - SetFit.of(own.R, T_free).predicted_decrease(own.rq),
+        )
+        c_set = 0.5 * own.chi2 - SetFit.of(own.R, T_set).predicted_decrease(own.rq)
+        if m <= p_free:
+            return None, float("nan"), "the data do not determine a free fit, so the relations cannot be tested"
     s2 = max(2 * c_free / (m - p_free), 1e-12)  # a noise estimate at rounding level is no estimate
-    if problem.weights is not None:
-        # the noise the free fit shows in the rows the robust loss counts
-        chi2_free, m_counted, _ = counted_chi2(free_fit.robot, problem)
-        if m_counted > p_free:
-            s2 = max(chi2_free / (m_counted - p_free), 1e-12)
-    c_set = 0.5 * chi2 - fit.predicted_decrease(r)
     q = p_free - fit.rank
     lr = max(2 * (c_set - c_free), 0.0)
     if q <= 0:
         return None, float(np.sqrt(s2)), "the relations fix no direction the data determine"
     p_f = float(fdtrc(q, m - p_free, lr / q / s2))
-    per: dict[str, tuple[float, int, float]] = {}
+    per: dict[str, tuple[float, int, float, float]] = {}
     rejected: list[str] = []
     if p_f < alpha:
         # which relations: each one alone, by its Wald test at the free fit
-        r_f, J_f = free_jacobian(free_fit.robot, problem)
-        cov_free = SetFit.of(np.linalg.qr(J_f)[1], T_free).covariance()
+        R_f = np.linalg.qr(free_jacobian(free_fit.robot, problem)[1])[1] if own is None else at_free.R
+        cov_free = SetFit.of(R_f, T_free).covariance()
+        raw: dict[str, tuple[float, int, float]] = {}
         for rel in rels:
             one = wald(free_fit.robot, cov_free, rel)
             if one is not None:
-                per[rel.label()] = (one[0], one[1], float(fdtrc(one[1], m - p_free, one[0] / one[1] / s2)))
-        # Holm's step-down correction: one test per relation, family-wise level alpha
-        for i, k in enumerate(sorted(per, key=lambda k: per[k][2])):
-            if per[k][2] >= alpha / (len(per) - i):
-                break
-            rejected.append(k)
-        rejected.sort(key=[rel.label() for rel in rels].index)
-        if not rejected and per:
-            rejected = [min(per, key=lambda k: per[k][2])]
+                raw[rel.label()] = (one[0], one[1], float(fdtrc(one[1], m - p_free, one[0] / one[1] / s2)))
+        # Holm's step-down correction, family-wise level alpha over the relations: the
+        # i-th smallest p-value is multiplied by (n - i), and the adjusted values kept
+        # increasing; a relation is rejected when its adjusted p-value is below alpha
+        adjusted, running = {}, 0.0
+        for i, k in enumerate(sorted(raw, key=lambda k: raw[k][2])):
+            running = max(running, min(1.0, (len(raw) - i) * raw[k][2]))
+            adjusted[k] = running
+        per = {k: (*raw[k], adjusted[k]) for k in raw}
+        rejected = [rel.label() for rel in rels if rel.label() in adjusted and adjusted[rel.label()] < alpha]
     test = RelationTest(
-        statistic=lr, dof=q, p_value=p_f, chi2_p_value=float(chdtrc(q, lr)), per_relation=per, rejected=rejected
+        statistic=lr,
+        dof=q,
+        p_value=p_f,
+        chi2_p_value=float(chdtrc(q, lr)),
+        per_relation=per,
+        rejected=rejected,
+        alpha=alpha,
     )
     return test, float(np.sqrt(s2)), ""

@@ -8,9 +8,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.linalg import qr
 
 from casadical.analysis.fitstats import SetFit, free_jacobian
 from casadical.analysis.identifiability import degenerate_data_notes
+from casadical.analysis.precision import WEAK_RATIO, weak_directions
 from casadical.coordinates.modelset import model_set_basis
 from casadical.data.measurements import sample_configurations, simulate
 from casadical.kinematics.lie import adjoint_from_transform, transform_from_twist
@@ -37,6 +39,11 @@ class Gate:
     equations, needed : int
         Weighted residuals of the data, and the fewest that can check a fit of
         ``expected`` directions (:data:`MIN_REDUNDANCY` per direction).
+    weak : list of str
+        Coordinates of the directions the data determine per pose far worse than poses
+        spread over the ranges (:func:`casadical.analysis.precision.weak_directions`).
+    weakest : float
+        The smallest ratio of information per pose, data against spread poses.
     """
 
     hold: frozenset[str]
@@ -47,6 +54,8 @@ class Gate:
     notes: list[str] = field(default_factory=list)
     equations: int = 0
     needed: int = 0
+    weak: list[str] = field(default_factory=list)
+    weakest: float = 1.0
 
     @property
     def too_few(self) -> bool:
@@ -84,7 +93,7 @@ def _reference_jacobian(problem: Problem, orientation: bool, n: int, generic: bo
     ref = simulate(robot, motor, targets=problem.data.target_names if problem.data.uses_targets else ())
     if not orientation:
         ref = dataclasses.replace(ref, has_orientation=np.zeros(ref.n_poses, bool))
-    return free_jacobian(robot, problem.replace(data=ref, weights=None))[1]
+    return free_jacobian(robot, problem.replace(data=ref, weights=None, repeats=None))[1]
 
 
 def _unidentifiable_names(
@@ -126,26 +135,82 @@ def _reference(problem: Problem, orientation: bool, n_ref: int) -> tuple[NDArray
         return _REFERENCE[key]
     names = problem.coordinate_names()
     J_kind = _reference_jacobian(problem, orientation, n_ref)
-    unobserved: list[str] = []
-    if not orientation and not robot.targets:  # with targets, the front end holds the tool
-        eye = np.eye(len(names))
-        J_gen = _reference_jacobian(problem, False, n_ref, generic=True)
-        rank_kind = SetFit.of(J_gen, eye).rank
-        rank_full = SetFit.of(_reference_jacobian(problem, True, n_ref, generic=True), eye).rank
-        # hold coordinates from the end (tool, ratios, couplings before joints) as long as
-        # holding them loses no direction this kind of data sees
-        keep = list(range(len(names)))
-        for c in reversed(range(len(names))):
-            if len(names) - len(keep) >= rank_full - rank_kind:
-                break
-            trial = [k for k in keep if k != c]
-            if SetFit.of(J_gen, eye[:, trial]).rank == rank_kind:
-                keep = trial
-                unobserved.insert(0, names[c])
+    # what no data of this kind see (positions only: the tool's orientation; one target
+    # point: ...), at a generic geometry, beside what is held already (the tool beside targets)
+    J_gen = _reference_jacobian(problem, orientation, n_ref, generic=True)
+    unobserved = holds_for_rank(names, J_gen, problem.hold)
     if len(_REFERENCE) > 32:
         _REFERENCE.clear()
     _REFERENCE[key] = (np.linalg.qr(J_kind)[1], unobserved)
     return _REFERENCE[key]
+
+
+def holds_for_rank(names: list[str], J: NDArray[np.float64], hold: frozenset[str]) -> list[str]:
+    """Coordinates to hold, beside ``hold``, so that the weighted Jacobian ``J`` (k columns,
+    or its triangular factor) determines every free coordinate: taken from the end (the
+    tool, ratios and couplings before the joints), each one only where holding it loses no
+    direction the data see."""
+    eye = np.eye(len(names))
+    keep = [k for k, nm in enumerate(names) if nm not in hold]
+    rank = SetFit.of(J, eye[:, keep]).rank
+    out: list[str] = []
+    for c in reversed(list(keep)):
+        if len(keep) <= rank:
+            break
+        trial = [k for k in keep if k != c]
+        if SetFit.of(J, eye[:, trial]).rank == rank:
+            keep = trial
+            out.insert(0, names[c])
+    return out
+
+
+UNSEEN_RATIO = 1e-8
+"""A direction whose information per pose, at the solution, is below this fraction of what
+poses spread over the ranges give there (its standard deviation per pose 10 000 times
+theirs) counts as not seen by the data, where the data saw it at the start."""
+
+
+def unseen_holds(
+    problem: Problem, robot: Robot, T: NDArray[np.float64], R: NDArray[np.float64], gate_: Gate | None
+) -> list[str]:
+    """Coordinates to hold because the data do not see them at the solution ``robot`` (a
+    target point that lies on a joint's axis there), though they saw every direction at
+    the start (``gate_`` found none weak): empty in every other case. ``T`` is the model
+    set at ``robot`` and ``R`` the triangular factor of the data's weighted Jacobian there."""
+    A = R @ T
+    d = np.linalg.norm(A, axis=0)
+    live = d > 1e-12 * max(float(d.max(initial=0.0)), 1e-300)
+    s = np.linalg.svd(A[:, live] / d[live], compute_uv=False) if live.any() else np.ones(1)
+    if s[-1] > 1e-4 * s[0] or gate_ is None or gate_.weakest < WEAK_RATIO:
+        return []  # well conditioned, or weak from the start: the precision gate's to judge
+    names = problem.coordinate_names()
+    orientation = bool(problem.data.has_orientation.any())
+    n_ref = max(REFERENCE_POSES, len(names))
+    at = problem.replace(nominal=robot)
+    J_ref = np.linalg.qr(_reference_jacobian(at, orientation, n_ref, generic=True))[1]
+    ref_rows = n_ref * (len(problem.data.target_names) if problem.data.uses_targets else 1)
+    unseen, _ = weak_directions(names, T, R, problem.data.n_poses, J_ref, ref_rows, UNSEEN_RATIO)
+    if not unseen:
+        return []
+    # hold the coordinates that carry the unseen directions most independently: column-
+    # pivoted QR of the directions, each coordinate scaled by its effect on spread poses
+    K = _directions_below(T, R, problem.data.n_poses, J_ref, ref_rows, UNSEEN_RATIO)
+    scaled = K * np.linalg.norm(J_ref, axis=0)[:, None]
+    pivots = qr(scaled.T, pivoting=True, mode="r")[1]
+    return sorted((names[i] for i in pivots[: K.shape[1]]), key=names.index)
+
+
+def _directions_below(
+    T: NDArray[np.float64], J: NDArray[np.float64], n_data: int, J_ref: NDArray[np.float64], n_ref: int, ratio: float
+) -> NDArray[np.float64]:
+    """The directions of ``T`` (in coordinates, as columns) with information per pose
+    below ``ratio`` of the reference's."""
+    A, B = J @ T, J_ref @ T
+    s, U = np.linalg.eigh(B.T @ B / n_ref)
+    keep = s > 1e-12 * max(float(s.max(initial=0.0)), 1e-300)
+    W = U[:, keep] / np.sqrt(s[keep])
+    lam, E = np.linalg.eigh(W.T @ (A.T @ A / n_data) @ W)
+    return T @ (W @ E[:, lam < ratio])
 
 
 def gate(
@@ -180,6 +245,11 @@ def gate(
         d = problem.data
         notes += degenerate_data_notes(robot, d.motor, T.shape[1], d.has_orientation)
     needed = int(np.ceil(min_redundancy * expected))
+    weak, weakest = [], 1.0
+    if rank == expected:
+        d = problem.data
+        ref_rows = n_ref * (len(d.target_names) if d.uses_targets else 1)
+        weak, weakest = weak_directions(names, T, J, d.n_poses, J_kind, ref_rows)
     return Gate(
         hold=hold,
         unobserved=unobserved,
@@ -189,4 +259,6 @@ def gate(
         notes=notes,
         equations=problem.n_residuals,
         needed=needed,
+        weak=weak,
+        weakest=weakest,
     )

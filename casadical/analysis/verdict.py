@@ -38,7 +38,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from casadical.analysis.gate import MIN_REDUNDANCY, Gate
+from casadical.analysis.precision import ACCURACY_SIGMAS, PRECISION_DRAWS, PRECISION_POSES, Precision
 from casadical.analysis.robust import MAX_SET_ASIDE
+from casadical.errors import CalibrationError
 from casadical.problem import Problem
 from casadical.result import FitTest, PredictionTest, RelationTest, Result
 
@@ -71,6 +73,14 @@ class VerdictOptions:
     max_set_aside : float
         Largest fraction of the rows a robust loss may set aside, of the calibration
         rows and of the held-out rows alike (:data:`casadical.analysis.robust.MAX_SET_ASIDE`).
+    accuracy_mm : float or None
+        The accuracy asked for: the largest error over the joint ranges the model may be
+        predicted to have (95th percentile, :mod:`casadical.analysis.precision`) and be
+        ``ok``; None: ``accuracy_sigmas`` times the stated position noise.
+    accuracy_sigmas : float
+        The default accuracy in units of the stated position noise.
+    precision_poses, precision_draws : int
+        Configurations and covariance draws of the predicted error.
     """
 
     fit_threshold: float = 1.5
@@ -81,6 +91,18 @@ class VerdictOptions:
     reference_poses: int = 60
     min_redundancy: float = MIN_REDUNDANCY
     max_set_aside: float = MAX_SET_ASIDE
+    accuracy_mm: float | None = None
+    accuracy_sigmas: float = ACCURACY_SIGMAS
+    precision_poses: int = PRECISION_POSES
+    precision_draws: int = PRECISION_DRAWS
+
+    def __post_init__(self) -> None:
+        if self.accuracy_mm is not None and not (np.isfinite(self.accuracy_mm) and self.accuracy_mm > 0):
+            raise CalibrationError(f"accuracy: expected a length in mm > 0, got {self.accuracy_mm!r}")
+
+    def accuracy(self, noise_mm: float) -> float:
+        """The accuracy asked for, in mm, for a stated position noise ``noise_mm``."""
+        return self.accuracy_mm if self.accuracy_mm is not None else self.accuracy_sigmas * noise_mm
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -117,6 +139,13 @@ class Findings:
         The data's own weighted residuals.
     normalized_residuals : ndarray, shape (N,)
     outliers : list of int
+    precision : Precision or None
+        The predicted error over the joint ranges (None where the answer has no model set
+        to draw from).
+    undetermined : list of str
+        Coordinates to hold because the data do not see them at the solution's geometry
+        (a target on a joint's axis), though they did at the start: empty when the data
+        determine the whole model set there.
     notes : list of str
     """
 
@@ -135,6 +164,8 @@ class Findings:
     residuals: NDArray[np.float64]
     normalized_residuals: NDArray[np.float64]
     outliers: list[int]
+    precision: Precision | None = None
+    undetermined: list[str] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
 
     @property
@@ -172,12 +203,28 @@ def decide(found: Findings, options: VerdictOptions = VerdictOptions()) -> tuple
             f"even without the relations the residuals are {found.free_sigma:.3g} times the stated noise "
             f"(threshold {options.fit_threshold:g}); usual causes: {POOR_FIT_CAUSES}"
         )
-    if rel_test is not None and rel_test.rejected:
+    if rel_test is not None and rel_test.rejects:
+        joint = (
+            f"likelihood ratio {rel_test.statistic:.4g} on {rel_test.dof} degrees of freedom, "
+            f"p = {rel_test.p_value:.2g}"
+        )
+        if rel_test.jointly_only:
+            k = min(rel_test.per_relation, key=lambda k: rel_test.per_relation[k][3], default=None)
+            nearest = (
+                f"; the smallest of their own tests is {k}'s (p = {rel_test.per_relation[k][2]:.2g}, "
+                f"{rel_test.per_relation[k][3]:.2g} Holm-adjusted over {len(rel_test.per_relation)})"
+                if k
+                else ""
+            )
+            return "relations-rejected", (
+                f"the data reject the kept relations as a set ({joint}) while none of them on its own{nearest}; "
+                "a small error shared by several relations, or one too small to show alone: calibrate with the "
+                "free method, or test the relations one by one"
+            )
         several = len(rel_test.rejected) > 1
         return "relations-rejected", (
-            f"the data reject relation{'s' if several else ''} {', '.join(rel_test.rejected)} "
-            f"(likelihood ratio {rel_test.statistic:.4g} on {rel_test.dof} degrees of freedom, "
-            f"p = {rel_test.p_value:.2g}); "
+            f"the data reject relation{'s' if several else ''} {', '.join(rel_test.rejected)} ({joint}; "
+            f"each by its own test, Holm-adjusted); "
             f"drop {'them' if several else 'it'} from the model, or calibrate with the free method"
         )
     if sigma_ratio > options.fit_threshold:
@@ -185,12 +232,35 @@ def decide(found: Findings, options: VerdictOptions = VerdictOptions()) -> tuple
             f"the residuals are {sigma_ratio:.3g} times the stated noise (threshold {options.fit_threshold:g}); "
             f"usual causes: {POOR_FIT_CAUSES}"
         )
+    p = found.precision
+    if p is not None and not p.precise:
+        weak = ""
+        if p.weak:
+            shown = ", ".join(p.weak[:8]) + (" ..." if len(p.weak) > 8 else "")
+            weak = (
+                f"; {shown} are determined {1 / max(p.weakest, 1e-300):.3g} times worse per pose than by poses "
+                "spread over the joint ranges"
+            )
+        return "imprecise", (
+            f"these data determine the model too poorly for an accuracy of {p.accuracy_mm:.3g} mm over the joint "
+            f"ranges: its predicted largest error there is {p.median_mm:.3g} mm (median; 95th percentile "
+            f"{p.p95_mm:.3g} mm) at {p.points}{weak}; measure more poses, spread over the ranges (casadical "
+            "design chooses them), or state the accuracy you need (--accuracy)"
+        )
     if sigma_ratio < 1 / options.fit_threshold:
         # not a wrong model, but a fit test that could not see errors below the noise
         return "ok", (
             f"the residuals are {sigma_ratio:.3g} times the stated noise, well below it: the stated noise is "
             "pessimistic, so errors smaller than it would pass unseen (state the instrument's figures; "
             "covariance_scaled uses the noise the residuals show)"
+        )
+    if found.fit.p_value < options.alpha:
+        # within the threshold, yet more than the stated noise explains: the p-value says so
+        return "ok", (
+            f"the residuals are {sigma_ratio:.3g} times the stated noise, significantly more than it explains "
+            f"(fit test p = {found.fit.p_value:.2g}): the stated noise is optimistic, or the model lacks an effect "
+            "the data show; the covariance under the stated noise is too small (covariance_scaled is not; the "
+            "precision uses it)"
         )
     return "ok", f"the fit matches the stated noise (sigma ratio {sigma_ratio:.3g})"
 

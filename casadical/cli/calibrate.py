@@ -9,6 +9,7 @@ from typing import Any
 
 import numpy as np
 
+from casadical.analysis.precision import ACCURACY_SIGMAS
 from casadical.analysis.robust import LOSSES
 from casadical.cli.common import (
     EXIT_STATUS,
@@ -69,6 +70,13 @@ def add_parsers(sub: Any) -> None:
         help="robust loss (scipy.optimize.least_squares' names), by iteratively reweighted least squares",
     )
     s.add_argument("--loss-scale", type=positive, default=3.0, metavar="C", help="the loss' scale, in noise units")
+    s.add_argument(
+        "--accuracy",
+        type=positive,
+        metavar="MM",
+        help="the largest error over the joint ranges the model may be predicted to have (95th percentile) and be ok "
+        f"(default: {ACCURACY_SIGMAS:g} times --noise-position)",
+    )
     s.add_argument("--report", metavar="DIR", help="write report.md and its figures into this folder")
     s.add_argument("--form", choices=["twist", "dh", "mdh"], default="twist", help="the form of a TOML or JSON output")
     s.add_argument(
@@ -82,6 +90,7 @@ def add_parsers(sub: Any) -> None:
 def cmd_calibrate(args: argparse.Namespace) -> int:
     from casadical.analysis.robust import Loss
     from casadical.analysis.validation import holdout_split, validate
+    from casadical.analysis.verdict import VerdictOptions
     from casadical.calibration import calibrate
     from casadical.io import save_robot
     from casadical.io.files import check_writable
@@ -125,6 +134,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         register=not args.no_register,
         loss=Loss(args.loss, args.loss_scale),
         validation=held,
+        verdict=VerdictOptions(accuracy_mm=args.accuracy),
     )
     # the fair baseline: the nominal model in the same registered frame
     registered = nominal.replace(base=res.robot.base)
@@ -183,6 +193,8 @@ def _calibrate_lines(res: Any, args: argparse.Namespace, written: bool, validati
     for note in res.notes:
         if not note.startswith("suspected outliers"):  # listed above
             lines.append(f"  note: {note}")
+    if res.precision is not None:
+        lines.append(f"  precision: {res.precision.line()}")
     if res.prediction_test is not None:
         lines.append(f"  prediction test: {res.prediction_test.line()}")
     if validation is not None:

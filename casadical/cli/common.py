@@ -16,7 +16,14 @@ from casadical.unknowns import Unknowns
 MAX_POSES = 2_000_000
 """Most poses a command accepts: about 4 KB each in a calibration, 8 GB in all."""
 
-EXIT_STATUS = {"ok": 0, "unidentifiable": 3, "poor-fit": 4, "relations-rejected": 5, "not-converged": 6}
+EXIT_STATUS = {
+    "ok": 0,
+    "unidentifiable": 3,
+    "poor-fit": 4,
+    "relations-rejected": 5,
+    "not-converged": 6,
+    "imprecise": 7,
+}
 """Exit status of ``casadical calibrate`` per verdict (2 is bad input, 130 an interrupt)."""
 
 

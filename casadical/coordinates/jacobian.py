@@ -314,13 +314,14 @@ def weighted_jacobian(
     assembled in blocks of :data:`CHUNK_POSES` poses."""
     data = problem.data
     N = data.n_poses
+    weights = problem.cost_weights
     if N <= CHUNK_POSES:
-        return _weighted_block(robot, data, problem.noise, problem.weights, basis)
+        return _weighted_block(robot, data, problem.noise, weights, basis)
     r = np.empty(6 * N)
     J = np.empty((6 * N, basis.k))
     for start in range(0, N, CHUNK_POSES):
         rows = slice(start, min(N, start + CHUNK_POSES))
-        w = None if problem.weights is None else problem.weights[rows]
+        w = None if weights is None else weights[rows]
         r[6 * rows.start : 6 * rows.stop], J[6 * rows.start : 6 * rows.stop] = _weighted_block(
             robot, data.subset(rows), problem.noise, w, basis
         )

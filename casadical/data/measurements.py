@@ -113,6 +113,36 @@ class Measurements:
         return bool(np.any(self.target >= 0))
 
 
+REPEAT_TOLERANCE = (1e-3, 1e-2)
+"""Joint values (rad, mm for a prismatic joint) within which two rows of the same target
+measure one configuration: a controller's encoder jitter on a repeated pose (about 1e-5
+rad) is far inside it, and poses that close are one configuration for a calibration (the
+tool moves by about 1 mm at 1 m)."""
+
+
+def repeat_groups(
+    robot: Robot, data: Measurements, tolerance: tuple[float, float] = REPEAT_TOLERANCE
+) -> NDArray[np.int_]:
+    """A configuration number per row: rows of the same target whose joint values are all
+    within ``tolerance`` of each other's (directly or through other rows) measure one
+    configuration, numbered in order of first appearance, shape (N,)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    q = robot.joint_values(data.motor)
+    scale = np.array([tolerance[0] if j.rotational else tolerance[1] for j in robot.joints])
+    # one tree per target: rows of different targets are never one configuration's repeats
+    coords = np.concatenate([q / scale, 1e6 * (data.target[:, None] + 1.0)], axis=1)
+    pairs = cKDTree(coords).query_pairs(1.0, p=np.inf, output_type="ndarray")
+    n = data.n_poses
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n)) if len(pairs) else None
+    labels = np.arange(n) if graph is None else connected_components(graph, directed=False)[1]
+    _, first, inverse = np.unique(labels, return_index=True, return_inverse=True)
+    order = np.argsort(np.argsort(first))
+    return order[inverse.reshape(-1)]
+
+
 def row_targets(robot: Robot, data: Measurements) -> NDArray[np.int_]:
     """Per row, the index of its target in ``robot.targets`` (-1: the tool origin)."""
     if not data.target_names:

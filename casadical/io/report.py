@@ -155,6 +155,11 @@ def report_text(
             f"- Prediction test: {result.prediction_test.line()} (1 when the held-out rows are as close as the stated "
             "noise and the model's own uncertainty there predict)."
         )
+    if result.precision is not None:
+        lines.append(
+            f"- Precision: {result.precision.line()} (the covariance's prediction; `ok` needs the 95th "
+            "percentile within the accuracy asked)."
+        )
     if result.outliers:
         lines.append(f"- Suspected outliers (rows): {', '.join(map(str, result.outliers))}.")
     if result.downweighted:

@@ -59,7 +59,9 @@ def _line_distance(robot: Robot, i: int, j: int) -> float:
 
 
 def common_point(robot: Robot, joints: Sequence[int]) -> NDArray[np.float64]:
-    """The point with the least summed squared distance to the axes of ``joints``."""
+    """The point with the least summed squared distance to the axes of ``joints``; for
+    parallel axes (coaxial ones share every point of their line) the one of those nearest
+    the origin."""
     A = np.zeros((3, 3))
     b = np.zeros(3)
     for j in joints:
@@ -67,7 +69,10 @@ def common_point(robot: Robot, joints: Sequence[int]) -> NDArray[np.float64]:
         P = np.eye(3) - np.outer(w, w)
         A += P
         b += P @ p
-    return np.linalg.solve(A, b)
+    ev = np.linalg.eigvalsh(A)
+    if ev[0] > 1e-9 * ev[-1]:
+        return np.linalg.solve(A, b)
+    return np.linalg.lstsq(A, b, rcond=1e-9)[0]  # parallel axes: no single nearest point
 
 
 def relation_errors(robot: Robot, relations: Sequence[Relation] | None = None) -> list[RelationError]:

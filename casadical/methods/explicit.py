@@ -243,7 +243,7 @@ class ExplicitSolver:
     def _parameters(self, problem: Problem) -> NDArray[np.float64]:
         nom, data = problem.nominal, problem.data
         Rm = np.swapaxes(data.rotation, 1, 2).reshape(data.n_poses, 9)  # column-major 3x3
-        w = np.ones(data.n_poses) if problem.weights is None else problem.weights
+        w = np.ones(data.n_poses) if problem.cost_weights is None else problem.cost_weights
         cols = [data.motor, data.position, Rm, data.has_orientation.astype(float), w]
         if self.targets:
             cols.append(np.eye(len(self.targets))[row_targets(nom, data)])

@@ -1,0 +1,228 @@
+"""The precision gate: how accurate the data make the model where it matters, predicted
+from the result's own covariance, against the accuracy a user asks for.
+
+Rank alone says whether the data determine the model, not how well: one configuration
+re-read a hundred times with encoder jitter, or every joint moved by a few hundredths of a
+radian, determines every direction, a million times worse than poses spread over the
+joint ranges, and fits its own data as well as good poses do. What the data determined is
+in the covariance, so the gate predicts the error a user will see over the joint ranges:
+parameters drawn from the covariance (the Cramer-Rao bound the studies and ``design`` use,
+to first order), the largest error over random configurations of the model's ranges at
+the points the data measure (the paper's four tool points for full poses, the tool
+origin for positions only, the targets with targets), its median and 95th percentile over
+the draws. A result whose 95th percentile exceeds the accuracy asked for
+(:attr:`~casadical.analysis.verdict.VerdictOptions.accuracy_mm`, by default
+:data:`ACCURACY_SIGMAS` times the stated position noise) is ``imprecise``, never ``ok``.
+
+The covariance is the stated noise's, scaled up by the residuals' own noise where that is
+larger (``sigma_ratio`` above 1): a fit that shows more noise than stated is no more
+precise than its residuals say.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from casadical.analysis.accuracy import Points, tool_point_jacobian
+from casadical.coordinates.jacobian import free_basis
+from casadical.data.measurements import sample_configurations
+from casadical.kinematics.model import Robot
+from casadical.problem import Problem
+
+ACCURACY_SIGMAS = 10.0
+"""The default accuracy, in units of the stated position noise: 0.2 mm for a tracker's
+0.02 mm. Calibrations from 100 random poses of the paper's robots predict a 95th
+percentile of 1.5 to 2.5 noise units (README, Verdicts)."""
+
+PRECISION_POSES = 200
+"""Random configurations over the model's joint ranges the predicted error is the largest
+over."""
+
+PRECISION_DRAWS = 200
+"""Draws from the covariance behind the median and the 95th percentile."""
+
+WEAK_RATIO = 1e-2
+"""A direction whose information per pose is below this fraction of what poses spread over
+the ranges give (its standard deviation per pose 10 times theirs) is named as poorly
+determined."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class Precision:
+    """How accurate the data make the model over the joint ranges (predicted).
+
+    Attributes
+    ----------
+    median_mm, p95_mm : float
+        Median and 95th percentile, over draws from the covariance, of the largest error
+        over :attr:`poses` random configurations at :attr:`points`.
+    accuracy_mm : float
+        The accuracy asked for; ``p95_mm`` above it makes the result ``imprecise``.
+    points : str
+        Where the error is measured, in words.
+    poses, draws : int
+    noise_scale : float
+        The factor the stated noise's covariance was scaled by (``max(1, sigma_ratio)``).
+    weak : list of str
+        Coordinates with a visible share in the directions these data determine
+        :data:`WEAK_RATIO` times worse per pose, or worse, than poses spread over the
+        ranges (at the start model).
+    weakest : float
+        The smallest such ratio (1: as well as spread poses).
+    """
+
+    median_mm: float
+    p95_mm: float
+    accuracy_mm: float
+    points: str
+    poses: int
+    draws: int
+    noise_scale: float = 1.0
+    weak: list[str] = field(default_factory=list)
+    weakest: float = 1.0
+
+    @property
+    def precise(self) -> bool:
+        """The 95th percentile is within the accuracy asked for."""
+        return bool(self.p95_mm <= self.accuracy_mm)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "median_mm": self.median_mm,
+            "p95_mm": self.p95_mm,
+            "accuracy_mm": self.accuracy_mm,
+            "precise": self.precise,
+            "points": self.points,
+            "poses": self.poses,
+            "draws": self.draws,
+            "noise_scale": self.noise_scale,
+            "weak": list(self.weak),
+            "weakest": self.weakest,
+        }
+
+    def line(self) -> str:
+        """The prediction in words."""
+        out = (
+            f"predicted largest error over the joint ranges {self.median_mm:.3g} mm (median; 95th percentile "
+            f"{self.p95_mm:.3g} mm, accuracy asked {self.accuracy_mm:.3g} mm) at {self.points}"
+        )
+        if self.weak:
+            out += f"; poorly determined: {', '.join(self.weak[:8])}{' ...' if len(self.weak) > 8 else ''}"
+        return out
+
+
+def predicted_precision(
+    robot: Robot,
+    problem: Problem,
+    covariance: NDArray[np.float64],
+    *,
+    accuracy_mm: float,
+    noise_scale: float = 1.0,
+    poses: int = PRECISION_POSES,
+    draws: int = PRECISION_DRAWS,
+    seed: int = 0,
+) -> Precision:
+    """The predicted error of ``robot`` over the start model's joint ranges, at the points
+    ``problem.data`` measure, for parameters with ``covariance`` (in the coordinates of
+    ``problem.coordinate_names()``) times ``noise_scale**2``.
+
+    Parameters
+    ----------
+    robot : Robot
+        The calibrated model (in the frame of the data).
+    problem : Problem
+    covariance : ndarray, shape (k, k)
+    accuracy_mm : float
+    noise_scale : float
+    poses, draws, seed : int
+
+    Returns
+    -------
+    Precision
+    """
+    rng = np.random.default_rng(seed)
+    motor = sample_configurations(problem.nominal, poses, rng)
+    w, V = np.linalg.eigh(0.5 * (covariance + covariance.T))
+    live = w > 1e-14 * max(float(w.max(initial=0.0)), 1e-300)
+    L = V[:, live] * (noise_scale * np.sqrt(w[live]))
+    if L.shape[1] == 0:
+        median = p95 = 0.0
+    else:
+        basis = free_basis(robot, problem.replace(unknowns=problem.unknowns.replace(hold=frozenset())))
+        normal = rng.standard_normal((L.shape[1], draws))
+        errors = _largest_errors(robot, motor, basis, L, normal, Points.measured(robot, problem.data))
+        median, p95 = (float(x) for x in np.percentile(errors, [50, 95]))
+    return Precision(
+        median_mm=median,
+        p95_mm=p95,
+        accuracy_mm=float(accuracy_mm),
+        points=Points.measured(robot, problem.data).label,
+        poses=poses,
+        draws=draws,
+        noise_scale=float(noise_scale),
+    )
+
+
+SCREEN = 0.5
+"""Points whose error's standard deviation is below this fraction of the largest are left
+out of the draws: they hold the largest error of a draw too rarely to change its
+quantiles, and the draws cost a fraction."""
+
+
+def _largest_errors(
+    robot: Robot,
+    motor: NDArray[np.float64],
+    basis: Any,
+    factor: NDArray[np.float64],
+    draws: NDArray[np.float64],
+    points: Points,
+) -> NDArray[np.float64]:
+    """Per draw the largest error over the poses and points, to first order (as
+    :func:`~casadical.analysis.accuracy.sampled_max_errors`, over the points whose
+    standard deviation is within :data:`SCREEN` of the largest)."""
+    _, D = tool_point_jacobian(robot, motor, basis, points)
+    A = D.reshape(-1, 3, D.shape[-1]) @ factor  # (poses * points, 3, r)
+    sd = np.sqrt(np.einsum("par,par->p", A, A))
+    keep = sd >= SCREEN * sd.max(initial=0.0)
+    moved = (A[keep].reshape(-1, factor.shape[1]) @ draws).reshape(-1, 3, draws.shape[1])
+    return np.sqrt(np.einsum("pas,pas->ps", moved, moved)).max(axis=0)
+
+
+def weak_directions(
+    names: list[str],
+    T: NDArray[np.float64],
+    J: NDArray[np.float64],
+    n_data: int,
+    J_ref: NDArray[np.float64],
+    n_ref: int,
+    ratio: float = WEAK_RATIO,
+) -> tuple[list[str], float]:
+    """The coordinates of the directions of the model set ``T`` (k, d) that the data's
+    weighted Jacobian ``J`` (or its triangular factor; ``n_data`` poses) determines per
+    pose ``ratio`` times worse, or worse, than the reference ``J_ref`` (``n_ref`` spread
+    poses), and the smallest ratio of information per pose over all directions.
+
+    The ratios are the generalised eigenvalues of the two information matrices per pose
+    on the set: 1 for a direction the data see as well as spread poses do.
+    """
+    A, B = J @ T, J_ref @ T
+    M_ref = B.T @ B / max(n_ref, 1)
+    M_dat = A.T @ A / max(n_data, 1)
+    s, U = np.linalg.eigh(M_ref)
+    keep = s > 1e-12 * max(float(s.max(initial=0.0)), 1e-300)
+    if not keep.any():
+        return [], 1.0
+    W = U[:, keep] / np.sqrt(s[keep])  # whitens the reference: W^T M_ref W = I
+    lam, E = np.linalg.eigh(W.T @ M_dat @ W)
+    weakest = float(max(lam.min(initial=1.0), 0.0))
+    low = lam < ratio
+    if not low.any():
+        return [], weakest
+    K = T @ (W @ E[:, low])  # the weak directions, in coordinates
+    weight = np.abs(K) * np.linalg.norm(J_ref, axis=0)[:, None]
+    share = weight / np.maximum(weight.max(axis=0, keepdims=True), 1e-300)
+    return [nm for nm, row in zip(names, share) if row.max() > 0.2], weakest
