@@ -10,6 +10,7 @@ import pytest
 
 from casadical.calibration import calibrate
 from casadical.data.measurements import NoiseModel, sample_configurations, simulate
+from tests.conftest import load_problem
 from tests.instruments import NOISE, REFLECTORS, instrument, start_model, target_points
 
 
@@ -94,3 +95,26 @@ def test_per_axis_noise_weighs_better_than_one_figure():
         b = calibrate(start_model(), data, "free", noise=flat, register=True)
         gains.append(_held_out_rms(b, actual) / _held_out_rms(a, actual))
     assert np.median(gains) > 2.0
+
+
+@pytest.mark.parametrize("loss", ["huber", "soft_l1", "cauchy"])
+def test_true_relations_are_kept_at_the_tests_size_with_five_blunders(loss):
+    """Five rows 2 mm off in 100 poses of the strict robot: the relation test's likelihood
+    ratio, noise estimate and dof all come from the rows the loss keeps. Taken from the
+    weighted costs with the kept rows' noise (the rule before), huber and soft_l1 rejected
+    the true relations in 3 of 20 draws at level 1 %, 4 of these 12 had p below 0.1 and
+    their median p was 0.25; now 1 of 12 and 0.57."""
+    nominal, actual = load_problem("robot6_nominal"), load_problem("robot6_strict")
+    p = []
+    for seed in range(12):
+        rng = np.random.default_rng(100 + seed)
+        data = simulate(actual, sample_configurations(actual, 100, rng), NoiseModel(), rng)
+        rows = rng.choice(100, 5, replace=False)
+        v = rng.normal(size=(5, 3))
+        position = data.position.copy()
+        position[rows] += 2.0 * v / np.linalg.norm(v, axis=1, keepdims=True)
+        res = calibrate(nominal, dataclasses.replace(data, position=position), "explicit", loss=loss)
+        assert set(res.downweighted) >= set(rows.tolist()), (sorted(rows), res.downweighted)
+        p.append(res.relations_test.p_value)
+    # uniform under the null: about one in ten below 0.1 (binomial: more than 3 of 12 in 2.6 %)
+    assert sum(x < 0.01 for x in p) <= 1 and sum(x < 0.1 for x in p) <= 3 and np.median(p) > 0.3, p

@@ -9,11 +9,13 @@ against the spread of the estimates over many noise draws.
 from __future__ import annotations
 
 import dataclasses
+import warnings
 
 import numpy as np
 import pytest
+from scipy.stats import binom
 
-from casadical import NoiseModel, sample_configurations, simulate
+from casadical import CalibrationError, NoiseModel, sample_configurations, simulate
 from casadical.analysis.assess import assess
 from casadical.analysis.gate import gate
 from casadical.calibration import calibrate
@@ -94,12 +96,13 @@ def test_too_few_equations_to_check_a_fit_are_refused(method) -> None:
             assert "too few to check a fit" in res.message
         else:  # 4 poses for the free method: fewer equations than directions, a rank deficiency
             assert "too few to check a fit" not in res.message and res.unidentified
-    # at the bound (10 poses free, 7 constrained) the fit is judged, and an "ok" model is
-    # within a millimetre (the covariance says how far: 0.2 to 0.5 mm at 0.02 mm noise)
-    res = calibrate(NOM, measured(ACT, short + 1, seed=1, noise=NoiseModel()), method)
-    assert "too few to check a fit" not in res.message
-    if res.verdict == "ok":
-        assert _verify(ACT, res.robot) < 1.0, res.message
+    # at the bound (10 poses free, 7 constrained) the fit is judged, and the precision gate
+    # lets an "ok" model through only within the accuracy (10 times the 0.02 mm noise)
+    for seed in (1, 2, 3):
+        res = calibrate(NOM, measured(ACT, short + 1, seed=seed, noise=NoiseModel()), method)
+        assert "too few to check a fit" not in res.message and res.verdict != "unidentifiable"
+        if res.verdict == "ok":
+            assert _verify(ACT, res.robot) < res.precision.accuracy_mm == pytest.approx(0.2), res.message
 
 
 # ------------------------------------------------------------ starts and relations
@@ -114,11 +117,17 @@ def _far_start(seed: int = 3):
     return NOM.with_twists(tw)
 
 
-def _in_frame(data: Measurements, degrees: float) -> Measurements:
+def _frame(degrees: float) -> np.ndarray:
+    """A measurement frame 3.4 m away, turned by ``degrees``."""
     axis = np.array([0.3, 0.5, 0.8]) / np.linalg.norm([0.3, 0.5, 0.8])
-    R = rotation_from_rotvec(np.deg2rad(degrees) * axis)
-    t = np.array([3000.0, -1500.0, 500.0])
-    return Measurements(data.motor, data.position @ R.T + t, R @ data.rotation, data.has_orientation)
+    T = np.eye(4)
+    T[:3, :3] = rotation_from_rotvec(np.deg2rad(degrees) * axis)
+    T[:3, 3] = [3000.0, -1500.0, 500.0]
+    return T
+
+
+def _in_frame(data: Measurements, degrees: float) -> Measurements:
+    return data.with_frame(_frame(degrees))
 
 
 @pytest.mark.parametrize("method", METHODS)
@@ -127,12 +136,13 @@ def test_far_starts_are_solved_or_refused(method) -> None:
     far = calibrate(_far_start(), data, method)
     assert "projected onto the relations first" in far.message or method == "free"
     _honest(far, ACT)
+    assert far.verdict == "ok" or method == "projection", far.message
     for degrees in (60, 170):  # data in a measurement frame the model does not know
         res = calibrate(NOM, _in_frame(data, degrees), method)
-        assert res.verdict != "ok" or res.sigma_ratio < 1.5
-        # the model absorbs the frame: judged by its fit, which must match the noise when ok
-        if res.verdict == "ok":
-            assert res.rms_position_mm < 0.05
+        # without registration the joints absorb the frame (a rigid motion keeps every
+        # relation): the model is judged against the actual robot seen from that frame
+        _honest(res, ACT.replace(base=_frame(degrees)))
+        assert res.verdict == "ok" or method == "projection", res.message
 
 
 def test_a_start_that_breaks_its_relations_is_projected_every_time() -> None:
@@ -246,7 +256,7 @@ def test_position_only_data_leave_the_tool_orientation_alone(method) -> None:
     assert res.unobserved == ["tool.wx", "tool.wy", "tool.wz"]
     assert np.abs(res.robot.tool[:3, :3] - NOM.tool[:3, :3]).max() < 1e-12, method
     assert "held at their start values" in res.message
-    _honest(res, ACT) if res.verdict != "ok" else None
+    _honest(res, ACT)
     if method != "projection":
         assert res.verdict == "ok", res.message
         m = sample_configurations(ACT, 200, np.random.default_rng(1))
@@ -280,12 +290,34 @@ def test_good_data_are_ok(strict_fits) -> None:
 
 
 def test_true_relations_are_kept_at_the_tests_size(strict_fits) -> None:
+    """Under the null the test rejects at its level and its statistic has the mean of its
+    degrees of freedom: reported one degree of freedom off, the mean misses by 1, 3.4 of
+    its standard errors over the 220 fits; the binomial bound on the rejections at 1 % is
+    the 99.9 % quantile."""
+    lr, dof = [], []
     for method in ("explicit", "constrained"):
         fits = strict_fits[method]
         rejected = [r for r in fits if r.relations_test.p_value < 0.01]
-        assert len(rejected) <= 0.05 * len(fits), method
+        assert len(rejected) <= binom.ppf(0.999, len(fits), 0.01), (method, len(rejected))
         # the p-value is uniform under the null: about a tenth below 0.1
         assert 0.03 < np.mean([r.relations_test.p_value < 0.1 for r in fits]) < 0.2
+        lr += [r.relations_test.statistic for r in fits]
+        dof += [r.relations_test.dof for r in fits]
+    assert set(dof) == {9}
+    se = np.sqrt(2 * 9 / len(lr))
+    print(f"relation test under the null: mean statistic {np.mean(lr):.3f} on 9 dof, standard error {se:.3f}")
+    assert abs(np.mean(lr) - 9) < 2 * se, np.mean(lr)
+
+
+def test_the_relation_test_estimates_the_noise_from_the_free_fit() -> None:
+    """Data of 0.02 mm stated as 0.1 mm (a pessimistic noise) and axis 3 tilted 0.002
+    degree out of its parallel: the F form, with the noise the free fit shows, rejects;
+    the chi-square with the stated noise would not see it."""
+    data = measured(_tilted_axis3(0.002), 200, seed=9, noise=NoiseModel())
+    res = calibrate(NOM, data, "explicit", noise=NoiseModel(0.1, 0.001))
+    t = res.relations_test
+    assert t.p_value < 1e-6 and t.chi2_p_value > 0.5, (t.p_value, t.chi2_p_value)
+    assert res.verdict == "relations-rejected" and t.rejected == ["parallel(2, 3)"], res.message
 
 
 def _whitened(res, actual) -> float:
@@ -396,3 +428,79 @@ def test_per_relation_statistic_equals_refitting_with_that_relation_alone() -> N
         refit = REGISTRY["explicit"](problem.replace(nominal=start, relations=(rel,)), ExplicitOptions(compile=False))
         assert q == dof
         assert stat == pytest.approx(2 * (refit.cost_final - fit.cost_final), rel=1e-3, abs=1e-3), rel
+
+
+# ----------------------------------------------------------- relations at the edges
+
+
+@pytest.mark.parametrize("method", ["constrained", "projection", "explicit"])
+def test_a_relation_that_cannot_hold_is_refused_not_called_implied(method) -> None:
+    """intersecting(2, 3) beside parallel(2, 3), the axes 570 mm apart: parallel axes meet
+    only as one line, so no model keeps both. It used to be dropped as implied and the
+    written model broke it by 574 mm; now it is a one-line error. coaxial(2, 3), which
+    can hold, is reached by the projection and rejected by the data, and the constrained
+    method no longer crashes on the coaxial pair's common point."""
+    data = measured(ACT, 100, seed=1, noise=NoiseModel())
+    meet = NOM.replace(relations=NOM.relations + (Relation("intersecting", (1, 2)),))
+    with pytest.raises(CalibrationError, match=r"intersecting\(2, 3\) cannot hold together.*570 mm.*coaxial"):
+        calibrate(meet, data, method)
+    coax = NOM.replace(relations=NOM.relations + (Relation("coaxial", (1, 2)),))
+    res = calibrate(coax, data, method)
+    assert res.verdict == "relations-rejected" and "coaxial(2, 3)" in res.relations_test.rejected, res.message
+
+
+def test_a_set_rejected_with_no_relation_rejected_alone_says_so() -> None:
+    """An error spread over several relations (a tenth of the relax robot's, seed 1): the
+    joint test rejects, no relation's own Holm-adjusted test does. The rule before named
+    the relation with the smallest p-value all the same."""
+    actual = ACT.with_twists(ACT.twists + 0.12 * (RELAX.twists - ACT.twists))
+    res = calibrate(NOM, measured(actual, 100, seed=1, noise=NoiseModel()), "explicit")
+    t = res.relations_test
+    assert res.verdict == "relations-rejected" and t.rejects and t.jointly_only and t.rejected == [], res.message
+    adjusted = sorted(v[3] for v in t.per_relation.values())
+    assert min(adjusted) >= t.alpha and all(v[3] >= v[2] for v in t.per_relation.values())
+    assert "as a set" in res.message and "none of them on its own" in res.message
+    assert "Holm-adjusted over 6" in res.message
+
+
+def test_a_fit_significantly_above_the_noise_says_so_under_the_threshold() -> None:
+    """Noise 1.29 times the stated figure: sigma ratio below 1.5 (ok), fit test p = 1e-21:
+    the message says the residuals are significantly more than the stated noise explains,
+    with the p-value, instead of that the fit matches the noise."""
+    res = calibrate(NOM, measured(ACT, 100, seed=1, noise=NoiseModel(0.025, 0.00025)), "free")
+    assert res.verdict == "ok" and 1.2 < res.sigma_ratio < 1.5 and res.fit.p_value < 1e-10
+    assert "significantly more than it explains" in res.message and f"p = {res.fit.p_value:.2g}" in res.message
+    good = calibrate(NOM, measured(ACT, 100, seed=1, noise=NoiseModel()), "free")
+    assert "matches the stated noise" in good.message and good.fit.p_value > 0.01
+
+
+def test_readings_in_degrees_are_warned_about_for_small_motions() -> None:
+    """Joint 1's readings in degrees, 3.2 to 4.5 (a motion of a degree and a half about 4
+    degrees): within a quarter of its +-pi range, but beyond pi."""
+    data = measured(ACT, 30, seed=2, noise=NoiseModel())
+    motor = data.motor.copy()
+    motor[:, 0] = np.linspace(3.2, 4.5, 30)
+    with pytest.warns(UserWarning, match=r"joint 1 \(up to 4.5\) reads beyond pi.*degrees"):
+        calibrate(NOM, dataclasses.replace(data, motor=motor), "free")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # readings in radians: no warning
+        calibrate(NOM, data, "free")
+
+
+def test_directions_a_target_on_an_axis_cannot_see_are_held_and_listed() -> None:
+    """One reflector exactly on the actual robot's axis 6: its position does not see two
+    directions of joint 6 at the calibrated geometry (the start, where it is off the
+    nominal axis, saw them). They are held and listed, the fit test does not count them,
+    and the free method converges instead of stalling on them."""
+    from tests.instruments import point
+
+    j6 = ACT.joints[5]
+    on_axis = np.cross(j6.direction, j6.moment) + 30 * j6.direction
+    on_axis += j6.direction * np.dot(ACT.tool[:3, 3] - on_axis, j6.direction)
+    offset = (np.linalg.inv(ACT.tool) @ np.r_[on_axis, 1.0])[:3]
+    actual = ACT.replace(targets=(point("A", offset),))
+    rng = np.random.default_rng(1)
+    data = simulate(actual, sample_configurations(actual, 60, rng), NoiseModel(0.02), rng, targets=("A",))
+    res = calibrate(NOM.replace(targets=(point("A", offset),)), data, "free", noise=NoiseModel(0.02))
+    assert res.verdict == "ok" and res.unobserved == ["J6.trans_n1", "J6.trans_n2"], res.message
+    assert res.fit.dof == 60 * 3 - (24 + 3 - 2) and "cannot be seen by these data" in res.message
