@@ -79,7 +79,7 @@ def test_good_data_are_precise_with_a_wide_margin():
 
 
 def test_the_predicted_error_is_the_true_error_by_simulation():
-    """Over 60 draws of 30 poses the true largest error over the ranges (200 random poses,
+    """Over 60 draws of 30 poses the true largest error over the ranges (500 random poses,
     as many as the prediction takes) is below the predicted 95th percentile in about 95 % of
     the fits (100 draws each: 92 % at 15 poses, 95 % at 30, 97 % at 100), and the median
     true error is the predicted median to 20 %. Mistakes it catches: the covariance times 4 (the
@@ -91,7 +91,7 @@ def test_the_predicted_error_is_the_true_error_by_simulation():
         rng = np.random.default_rng(500 + seed)
         data = simulate(ACT, sample_configurations(NOM, 30, rng), NOISE, rng)
         res = calibrate(NOM, data, "free", noise=NOISE, verdict=VerdictOptions(accuracy_mm=100))
-        true.append(max_error(ACT, res.robot, seed=seed, poses=200))
+        true.append(max_error(ACT, res.robot, seed=seed))
         med.append(res.precision.median_mm)
         p95.append(res.precision.p95_mm)
     true, med, p95 = map(np.array, (true, med, p95))

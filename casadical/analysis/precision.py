@@ -28,8 +28,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from casadical.analysis.accuracy import Points, tool_point_jacobian
-from casadical.coordinates.jacobian import free_basis
+from casadical.coordinates.jacobian import cumulative_adjoints, free_basis, twist_jacobian
 from casadical.data.measurements import sample_configurations
+from casadical.kinematics.lie import so3_hat
 from casadical.kinematics.model import Robot
 from casadical.problem import Problem
 
@@ -38,11 +39,11 @@ ACCURACY_SIGMAS = 10.0
 0.02 mm. Calibrations from 100 random poses of the paper's robots predict a 95th
 percentile of 1.5 to 2.5 noise units (README, Verdicts)."""
 
-PRECISION_POSES = 200
+PRECISION_POSES = 500
 """Random configurations over the model's joint ranges the predicted error is the largest
 over."""
 
-PRECISION_DRAWS = 200
+PRECISION_DRAWS = 100
 """Draws from the covariance behind the median and the 95th percentile."""
 
 WEAK_RATIO = 1e-2
@@ -167,6 +168,10 @@ def predicted_precision(
     )
 
 
+SCREEN_POSES = 100
+"""The configurations, of those with the largest error's standard deviation, the draws are
+evaluated at (the largest error of a draw is almost always among them)."""
+
 SCREEN = 0.5
 """Points whose error's standard deviation is below this fraction of the largest are left
 out of the draws: they hold the largest error of a draw too rarely to change its
@@ -182,14 +187,41 @@ def _largest_errors(
     points: Points,
 ) -> NDArray[np.float64]:
     """Per draw the largest error over the poses and points, to first order (as
-    :func:`~casadical.analysis.accuracy.sampled_max_errors`, over the points whose
-    standard deviation is within :data:`SCREEN` of the largest)."""
-    _, D = tool_point_jacobian(robot, motor, basis, points)
-    A = D.reshape(-1, 3, D.shape[-1]) @ factor  # (poses * points, 3, r)
-    sd = np.sqrt(np.einsum("par,par->p", A, A))
-    keep = sd >= SCREEN * sd.max(initial=0.0)
-    moved = (A[keep].reshape(-1, factor.shape[1]) @ draws).reshape(-1, 3, draws.shape[1])
-    return np.sqrt(np.einsum("pas,pas->ps", moved, moved)).max(axis=0)
+    :func:`~casadical.analysis.accuracy.sampled_max_errors`). Points of the tool frame are
+    moved through the frame's error twist (six rows a pose, whatever the number of
+    points), in single precision: a summary's quantiles, not a solve."""
+    if np.any(points.target >= 0):
+        _, D = tool_point_jacobian(robot, motor, basis, points)
+        A = D.reshape(-1, 3, D.shape[-1]) @ factor  # (poses * points, 3, r)
+        sd = np.sqrt(np.einsum("par,par->p", A, A))
+        keep = sd >= SCREEN * sd.max(initial=0.0)
+        moved = (A[keep].reshape(-1, factor.shape[1]) @ draws).reshape(-1, 3, draws.shape[1])
+        return np.sqrt(np.einsum("pas,pas->ps", moved, moved)).max(axis=0)
+    P, poses = cumulative_adjoints(robot, motor)
+    J = twist_jacobian(robot, motor, P, basis) @ factor  # (N, 6, r): the tool frame's spatial twist
+    o = poses[:, :3, 3]
+    # (v, w) moves a point x by v + w x x: at the tool origin a = v + w x o, elsewhere a + w x (x - o)
+    A = np.concatenate([J[:, :3] - so3_hat(o) @ J[:, 3:], J[:, 3:]], axis=1)
+    if len(motor) > SCREEN_POSES:
+        # the largest error of a draw is at the poses the covariance moves most: the draws
+        # over those alone (the arm of a point is at most the points' largest radius)
+        reach = float(np.abs(points.xyz).sum(axis=1).max(initial=0.0))
+        sd = np.sqrt(np.einsum("nar,nar->n", A[:, :3], A[:, :3])) + reach * np.sqrt(
+            np.einsum("nar,nar->n", A[:, 3:], A[:, 3:])
+        )
+        top = np.argsort(sd)[-SCREEN_POSES:]
+        A, poses = A[top], poses[top]
+    A = A.astype(np.float32)
+    tw = (A.reshape(-1, A.shape[-1]) @ draws.astype(np.float32)).reshape(len(A), 6, -1)
+    a, w = tw[:, :3], tw[:, 3:]
+    arms = np.einsum("nab,pb->npa", poses[:, :3, :3], points.xyz).astype(np.float32)  # (N, P, 3)
+    largest = np.zeros(draws.shape[1], np.float32)
+    w0, w1, w2 = w[:, 0], w[:, 1], w[:, 2]
+    for k in range(arms.shape[1]):
+        x0, x1, x2 = (arms[:, k, i, None] for i in range(3))
+        e0, e1, e2 = a[:, 0] + w1 * x2 - w2 * x1, a[:, 1] + w2 * x0 - w0 * x2, a[:, 2] + w0 * x1 - w1 * x0
+        largest = np.maximum(largest, np.sqrt(e0 * e0 + e1 * e1 + e2 * e2).max(axis=0))
+    return largest.astype(float)
 
 
 def weak_directions(
