@@ -20,6 +20,7 @@ from casadical.analysis.gate import Gate, gate
 from casadical.analysis.robust import DOWNWEIGHTED, Loss
 from casadical.analysis.validation import held_out_test
 from casadical.analysis.verdict import VerdictOptions, judge_prediction
+from casadical.coordinates import kernels
 from casadical.coordinates.modelset import independent_relations
 from casadical.data.frames import in_base_frame
 from casadical.data.measurements import REPEAT_TOLERANCE, Measurements, NoiseModel, repeat_groups
@@ -148,6 +149,7 @@ def calibrate(
             repeats=_repeats(start, framed.data),
         )
         _warn_outside_ranges(problem)
+        kernels.wanted(start)
         g = gate(problem, keeps, vopts.reference_poses, vopts.min_redundancy)
         if g.unidentified or g.too_few:
             result = refused(problem, record.name, g, keeps, notes)
@@ -419,7 +421,11 @@ def _solve(
     except CalibrationError:
         return result
     second = None
-    if promise < solution.cost_final - max(1e-3 * solution.cost_final, 1.0):
+    # the projection method's fixed point is by design above the set's optimum (the promise),
+    # and it is the projected free fit to first order: from there the method returns where
+    # it was, so it restarts only from a start the noise can tell apart from its answer
+    near = not record.least_squares and _gap(solution.robot, restart, problem) < problem.noise.position_mm
+    if promise < solution.cost_final - max(1e-3 * solution.cost_final, 1.0) and not near:
         second = run(problem.replace(nominal=restart))
     if second is not None and second.cost_final < solution.cost_final * (1 - 1e-6):
         first = solution
@@ -436,6 +442,15 @@ def _solve(
     elif best_free is free_fit:
         return result
     return assess(problem, solution, g, keeps, notes, vopts, best_free)
+
+
+def _gap(a: Robot, b: Robot, problem: Problem) -> float:
+    """The largest distance between two models' poses (tool origins) at the data's
+    configurations, mm."""
+    motor = problem.data.motor
+    return float(
+        np.linalg.norm(a.forward_kinematics(motor)[:, :3, 3] - b.forward_kinematics(motor)[:, :3, 3], axis=1).max()
+    )
 
 
 def _reweighted(

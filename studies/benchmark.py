@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import time
 import warnings
@@ -276,6 +277,81 @@ def design_timing(nominal: Any, reps: int) -> dict[str, Any]:
     return out
 
 
+def numpy_kernels(f: Any) -> Any:
+    """``f()`` with the numpy reference kernels, not the compiled ones."""
+    os.environ["CASADICAL_NUMPY_KERNELS"] = "1"
+    try:
+        return f()
+    finally:
+        del os.environ["CASADICAL_NUMPY_KERNELS"]
+
+
+def wait_for_kernel(nominal: Any, problem: Problem, seconds: float = 120.0) -> float:
+    """Ask for the structure's compiled kernel until its background build has landed
+    (timed; at most ``seconds``): the timings below are of the compiled path."""
+    from casadical.coordinates.kernels import kernel_for
+
+    t0 = time.perf_counter()
+    while kernel_for(nominal, problem.data.n_poses) is None and time.perf_counter() - t0 < seconds:
+        time.sleep(0.2)
+    return time.perf_counter() - t0
+
+
+def study_trial_phases(trials: int) -> dict[str, float]:
+    """A fig4 trial's time and what it spends in its phases (ms per trial, the mean over
+    ``trials`` trials after two to warm up): the gate, the methods' solves, the tests of
+    each solution (the precision apart) and the verification against the actual robot."""
+    import casadical.analysis.assess as assess_module
+    import casadical.calibration as calibration_module
+    import casadical.study.trial as trial_module
+    from casadical.methods import Method
+    from casadical.study import load_study
+    from casadical.study.trial import run_trial
+
+    config = load_study(ROOT / "studies/fig4")
+    spent = {"gate": 0.0, "solves": 0.0, "tests": 0.0, "precision": 0.0, "verification": 0.0}
+
+    def timed(key: str, f: Any) -> Any:
+        def g(*a: Any, **k: Any) -> Any:
+            t0 = time.perf_counter()
+            try:
+                return f(*a, **k)
+            finally:
+                spent[key] += time.perf_counter() - t0
+
+        return g
+
+    patches = [
+        (calibration_module, "gate", "gate"),
+        (assess_module, "examine", "tests"),
+        (assess_module, "predicted_precision", "precision"),
+        (trial_module, "tool_point_errors", "verification"),
+    ]
+    saved = [(m, name, getattr(m, name)) for m, name, _ in patches]
+    call = Method.__call__
+    try:
+        for m, name, key in patches:
+            setattr(m, name, timed(key, getattr(m, name)))
+        Method.__call__ = timed("solves", call)  # type: ignore[method-assign]
+        for t in range(2):
+            run_trial(config, t)
+        for k in spent:
+            spent[k] = 0.0
+        t0 = time.perf_counter()
+        for t in range(2, 2 + trials):
+            run_trial(config, t)
+        total = time.perf_counter() - t0
+    finally:
+        for m, name, f in saved:
+            setattr(m, name, f)
+        Method.__call__ = call  # type: ignore[method-assign]
+    out = {k: 1e3 * v / trials for k, v in spent.items()}
+    out["tests"] -= out["precision"]  # the precision is one of the tests: counted apart
+    out["total"] = 1e3 * total / trials
+    out["rest"] = out["total"] - sum(v for k, v in out.items() if k != "total")
+    return out
+
+
 def main() -> None:
     """Every solve and baseline on one BLAS thread, as inside ``calibrate`` and a study's
     trials: two threads on 30-column matrices only slow a busy machine down."""
@@ -300,9 +376,11 @@ def _main() -> None:
     problem = Problem(nominal=nominal, data=data)
     report: dict[str, Any] = {"poses": args.poses, "reps": args.reps, "costs": {}, "iterations": {}}
     report["calibrate_ms"] = {}
+    report["kernel_build_s"] = wait_for_kernel(nominal, problem)
     # the methods' solves and the peers' in turn within every repetition, then the whole
     # calibrate calls (gate, verdict, relation tests) likewise
     solves: dict[str, Any] = {name: (lambda name=name: REGISTRY[name](problem)) for name in REGISTRY}
+    solves["numpy_free"] = lambda: numpy_kernels(lambda: REGISTRY["free"](problem))
     solves["explicit_free"] = lambda: REGISTRY["explicit"](Problem(nominal=nominal, data=data, relations=()))
     solves["scipy_lm"] = lambda: scipy_lm(problem)
     for name, (ms, res) in _interleaved_ms(solves, args.reps).items():
@@ -323,13 +401,18 @@ def _main() -> None:
         report["scipy_trust_constr_gn_ms"] = ms
         report["costs"]["scipy_trust_constr_gn"] = c
         report["iterations"]["scipy_trust_constr_gn"] = nit
-    ratios = {"scipy_lm_over_free": report["scipy_lm_ms"] / report["free_ms"]}
+    ratios = {
+        "numpy_free_over_free": report["numpy_free_ms"] / report["free_ms"],
+        "scipy_lm_over_free": report["scipy_lm_ms"] / report["free_ms"],
+        "projection_over_free": report["projection_ms"] / report["free_ms"],
+    }
     if "explicit_ms" in report:
         ratios["explicit_over_free"] = report["explicit_ms"] / report["free_ms"]
         ratios["explicit_free_over_free"] = report["explicit_free_ms"] / report["free_ms"]
         ratios["scipy_trust_constr_over_explicit"] = report["scipy_trust_constr_ms"] / report["explicit_ms"]
         ratios["scipy_trust_constr_gn_over_explicit"] = report["scipy_trust_constr_gn_ms"] / report["explicit_ms"]
     report["ratios"] = ratios
+    report["study_trial_ms"] = study_trial_phases(max(2, args.reps // 4))
     report["design"] = design_timing(nominal, max(1, args.reps // 10))
     report["position_only"] = position_only(nominal, actual, args.reps, args.seed)
     report["cold_start"] = cold_start()
@@ -359,6 +442,13 @@ def _main() -> None:
             f"  position-only {v['position_only_ms']:7.2f} ms {v['position_only_iterations']:3d} it "
             f"{v['position_only_verdict']}"
         )
+    st = report["study_trial_ms"]
+    print(
+        "fig4 trial, ms: "
+        + ", ".join(f"{k} {v:.1f}" for k, v in st.items() if k != "total")
+        + f"; total {st['total']:.1f}"
+    )
+    print(f"compiled kernel of this structure in use after {report['kernel_build_s']:.1f} s")
     cs = report["cold_start"]
     print(
         f"cold start, first explicit calibrate with an empty cache: {cs['background']['first_s']:.2f} s "

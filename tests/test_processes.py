@@ -204,7 +204,7 @@ def test_eight_threads_calibrate_at_once() -> None:
 _TINY_BUILD = """
 import sys, time
 import casadi as ca
-from casadical.methods.compiled import compiled, compiled_or_building
+from casadical.coordinates.compiled import compiled, compiled_or_building
 x = ca.SX.sym("x", 2)
 fns = [ca.Function("pose_cost", [x], [ca.sumsqr(x) + float(sys.argv[2])])]
 if sys.argv[1] == "now":
@@ -290,7 +290,7 @@ def test_a_first_explicit_solve_does_not_wait_for_the_compiler(tmp_path) -> None
 
 
 def test_the_compile_cache_key_names_the_compiler_and_platform() -> None:
-    from casadical.methods.compiled import _compiler_identity
+    from casadical.coordinates.compiled import _compiler_identity
 
     ident = _compiler_identity(os.environ.get("CC", "gcc"))
     assert b"-O1" in ident and sys.platform.encode() in ident

@@ -29,6 +29,7 @@ from functools import lru_cache
 import numpy as np
 from numpy.typing import NDArray
 
+from casadical.coordinates.kernels import NEAR_PI, hooks_of, kernel_for, packed_rows, parameters
 from casadical.data.measurements import Measurements, NoiseModel
 from casadical.kinematics.lie import (
     adjoint_from_transform,
@@ -310,8 +311,41 @@ one block, whatever the number of poses."""
 def weighted_jacobian(
     robot: Robot, problem: Problem, basis: StepBasis
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Weighted residuals (6N,) and their Jacobian (6N, k) with respect to ``delta``,
-    assembled in blocks of :data:`CHUNK_POSES` poses."""
+    """Weighted residuals (6N,) and their Jacobian (6N, k) with respect to ``delta``: the
+    compiled kernel's (:mod:`casadical.coordinates.kernels`) where it is built, the numpy
+    reference's (:func:`numpy_weighted_jacobian`) otherwise."""
+    kernel = kernel_for(robot, problem.data.n_poses)
+    if kernel is None:
+        return numpy_weighted_jacobian(robot, problem, basis)
+    N, n = problem.data.n_poses, robot.n
+    H = hooks_of(robot, basis)
+    per_pose = basis.ratio.any() or basis.coupling.any()
+    r = np.empty((N, 6))
+    J = np.empty((N, 6, basis.k))
+    D = packed_rows(robot, problem)
+    # the rows' angles, to hand rotations near pi to the numpy kernels (module kernels)
+    unweigh = problem.noise.orientation_rad / np.sqrt(np.where(D[n + 13] > 0, D[n + 13], 1.0))
+    for rows, rr, Jh in kernel.chunks(parameters(robot, problem), D):
+        if np.any(np.einsum("ij,ij->i", rr[:, 3:], rr[:, 3:]) * unweigh[rows] ** 2 > NEAR_PI**2):
+            return numpy_weighted_jacobian(robot, problem, basis)
+        r[rows] = rr
+        np.matmul(Jh.reshape(-1, Jh.shape[-1]), H, out=J[rows].reshape(-1, basis.k))
+        if per_pose:
+            # a ratio or a coupling changes a joint value by a reading: per pose
+            motor = problem.data.motor[rows]
+            rate = motor[:, :, None] * basis.ratio[None]  # (rows, n, k): dq_i / d delta
+            for (i, j), row in zip(robot.couplings, basis.coupling):
+                rate[:, i] += motor[:, j, None] * row
+            J[rows] += np.einsum("nai,nik->nak", Jh[:, :, 6 * n + 6 : 7 * n + 6], rate)
+    return r.reshape(-1), J.reshape(6 * N, basis.k)
+
+
+def numpy_weighted_jacobian(
+    robot: Robot, problem: Problem, basis: StepBasis
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Weighted residuals (6N,) and their Jacobian (6N, k) with respect to ``delta``, in
+    numpy (the reference the compiled kernels are tested against), assembled in blocks of
+    :data:`CHUNK_POSES` poses."""
     data = problem.data
     N = data.n_poses
     weights = problem.cost_weights

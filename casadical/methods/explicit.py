@@ -39,12 +39,13 @@ import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
+from casadical.coordinates.compiled import compiled, compiled_or_building, compiler_available
+from casadical.coordinates.kernels import pose_residual
 from casadical.errors import CalibrationError
 from casadical.kinematics import symbolic
 from casadical.kinematics.constraints import Structure, constrained_twists, constraint_arrays, constraint_set
 from casadical.kinematics.lie import transform_from_twist
 from casadical.kinematics.model import Relation, Robot
-from casadical.methods.compiled import compiled, compiled_or_building, compiler_available
 from casadical.problem import Problem, row_targets
 from casadical.result import Solution
 from casadical.unknowns import COMPONENTS, Unknowns, target_columns
@@ -71,28 +72,6 @@ class ExplicitOptions:
     max_iterations: int = 200
     tolerance: float = 1e-10
     compile: bool | None = None
-
-
-def _exp_unit(xi: ca.SX, q: ca.SX, rotational: bool) -> ca.SX:
-    """``exp(xi^ q)`` for a twist with unit omega (revolute, screw) or omega = 0."""
-    v, w = xi[0:3], xi[3:6]
-    if not rotational:
-        return ca.vertcat(ca.horzcat(ca.SX.eye(3), v * q), ca.DM([[0, 0, 0, 1]]))
-    W = symbolic.so3_hat(w)
-    R = ca.SX.eye(3) + ca.sin(q) * W + (1 - ca.cos(q)) * (W @ W)
-    p = (ca.SX.eye(3) - R) @ ca.cross(w, v) + w * ca.dot(w, v) * q
-    return ca.vertcat(ca.horzcat(R, p), ca.DM([[0, 0, 0, 1]]))
-
-
-def _small_rotvec(M: ca.SX) -> ca.SX:
-    """Rotation vector of a rotation that is far from pi (a residual), smooth at 0."""
-    s = symbolic.so3_vee(M)
-    n2 = ca.sumsqr(s)
-    sin_t = ca.sqrt(ca.if_else(n2 > 0, n2, 1.0))
-    theta = ca.atan2(ca.if_else(n2 > 0, sin_t, 0.0), (ca.trace(M) - 1) / 2)
-    small = n2 < 1e-4
-    ratio = ca.if_else(small, 1 + n2 / 6 + 3 * n2 * n2 / 40, theta / ca.if_else(small, 1.0, sin_t))
-    return ratio * s
 
 
 class ExplicitSolver:
@@ -159,12 +138,7 @@ class ExplicitSolver:
         self._n_d = n_d = n + 14 + nt
         d = ca.SX.sym("d", n_d)
         motor, pm, Rm, mask = d[:n], d[n : n + 3], ca.reshape(d[n + 3 : n + 12], 3, 3), d[n + 12]
-        weight = ca.sqrt(d[n + 13])
-        q = C @ motor
-        xi = cs.twists(x)
-        g = symbolic.transform_from_twist(eta) @ G0
-        for i in range(n - 1, -1, -1):
-            g = _exp_unit(xi[:, i], q[i], structure.types[i] != "prismatic") @ g
+        X = None
         if nt:
             # the row's target, X0 exp(eps^) with a translation-only eps for a point
             X = ca.SX.zeros(4, 4)
@@ -175,8 +149,16 @@ class ExplicitSolver:
                 e = ca.vertcat(z[o : o + 3] * L, z[o + 3 : o + 6] if is_frame else ca.SX.zeros(3))
                 o += k
                 X += d[n + 14 + t] * (X0 @ symbolic.transform_from_twist(e))
-            g = g @ X
-        r = weight * ca.vertcat(wp @ (g[0:3, 3] - pm), _small_rotvec(g[0:3, 0:3] @ Rm.T) * (wo * mask))
+        # the one symbolic model every kernel is generated from, at this method's variables
+        r = pose_residual(
+            tuple(t != "prismatic" for t in structure.types),
+            cs.twists(x),
+            C @ motor,
+            symbolic.transform_from_twist(eta) @ G0,
+            X,
+            (pm, Rm, mask, d[n + 13]),
+            (wp, wo),
+        )
         J = ca.jacobian(r, z)
         # three per-pose functions, so that IPOPT's cost evaluations in the line search do
         # not pay for the Hessian

@@ -103,6 +103,15 @@ class Outcome:
         )
 
 
+def rounding_floor(problem: Problem) -> float:
+    """The cost that rounding alone leaves at an exact fit: the weighted measured positions'
+    size times a hundred ulps (the forward kinematics' products, the data's own rounding),
+    squared. Below it no step is meaningful (noise-free data of the same model)."""
+    S = problem.noise.position_whitening()
+    scale = float(np.sum((problem.data.position @ S.T) ** 2)) + problem.data.n_poses
+    return 0.5 * (100 * np.finfo(float).eps) ** 2 * scale
+
+
 def levenberg_marquardt(
     problem: Problem,
     basis_at: Callable[[Robot], StepBasis],
@@ -121,6 +130,7 @@ def levenberg_marquardt(
         return held_basis_(r, basis_at(r), problem.unknowns)
 
     robot = problem.nominal if after_step is None else after_step(problem.nominal)
+    floor = rounding_floor(problem)
     basis = held_basis(robot)
     r, J = weighted_jacobian(robot, problem, basis)
     c = c0 = 0.5 * float(r @ r)
@@ -141,7 +151,7 @@ def levenberg_marquardt(
             decrease = abs(c - tc) / max(c, 1e-300)
             robot, basis, r, J, c = trial, tb, tr, tJ, tc
             lam = lam / 10 if lam > 1e-8 else 0.0
-            if scaled < options.step_tolerance or decrease < options.cost_tolerance or c < 1e-28:
+            if scaled < options.step_tolerance or decrease < options.cost_tolerance or c < floor:
                 converged, status = True, "converged"
                 message = (
                     f"step {scaled:.2g} below tolerance"
@@ -151,7 +161,7 @@ def levenberg_marquardt(
                 break
         else:
             rise = (tc - c) / max(c, 1e-300)
-            if scaled < options.step_tolerance or rise < options.cost_tolerance:
+            if scaled < options.step_tolerance or rise < options.cost_tolerance or tc < floor:
                 # the model is at the cost's rounding floor: a step changes it by no more
                 # than the tolerance either way
                 converged, status, message = True, "converged", f"no step lowers the cost further (change {rise:.2g})"

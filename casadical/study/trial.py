@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from casadical.calibration import calibrate
+from casadical.coordinates import kernels
 from casadical.data.measurements import sample_configurations, simulate
 from casadical.data.metrics import tool_point_errors
 from casadical.errors import CalibrationError
@@ -57,6 +58,9 @@ def _robots(config: StudyConfig) -> tuple[Robot, dict[str, Robot]]:
     key = (config.nominal, tuple(config.actual.items()), config.ranges)
     if key not in _ROBOTS:
         _ROBOTS[key] = config.robots()
+        # every trial in every worker on the same kernels, compiled now if not cached:
+        # rows that do not depend on when a background build finished
+        kernels.ensure(_ROBOTS[key][0])
     return _ROBOTS[key]
 
 

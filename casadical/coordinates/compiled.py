@@ -1,5 +1,6 @@
-"""The explicit method's per-pose functions as C, compiled once per machine and loaded
-back; a cache on disk keyed by everything that decides the library."""
+"""CasADi functions as C (the explicit method's per-pose functions, the calibration
+kernels), compiled once per machine and loaded back; a cache on disk keyed by everything
+that decides the library."""
 
 from __future__ import annotations
 
@@ -20,7 +21,12 @@ import casadi as ca
 
 def compiler_available() -> bool:
     """A C compiler is on the path (and compiling is not turned off)."""
-    return os.environ.get("CASADICAL_NO_COMPILE") is None and shutil.which(os.environ.get("CC", "gcc")) is not None
+    return os.environ.get("CASADICAL_NO_COMPILE") is None and _on_path(os.environ.get("CC", "gcc"))
+
+
+@lru_cache(maxsize=4)
+def _on_path(cc: str) -> bool:
+    return shutil.which(cc) is not None
 
 
 def _cache_dir() -> Path:
@@ -59,61 +65,100 @@ def _build(source: Path, lib: Path, cc: str) -> None:
         Path(part).unlink(missing_ok=True)
 
 
-def _build_logged(source: Path, lib: Path, cc: str) -> None:
+def _build_logged(source: Path, lib: Path, cc: str, what: str) -> None:
     t0 = time.perf_counter()
-    LOG.info("compiling the explicit solver for this robot structure (once per machine, a few seconds)")
+    LOG.info("compiling %s for this robot structure (once per machine, a few seconds)", what)
     _build(source, lib, cc)
     LOG.info("compiled in %.1f s into %s", time.perf_counter() - t0, lib)
 
 
-def _generated(functions: list[ca.Function], tmp: str) -> tuple[Path, Path]:
-    """The C source of the functions (in ``tmp``) and the cached library it builds."""
+def _generated(functions: list[ca.Function], tmp: str, adjoint: bool) -> Path:
+    """The C source of the functions, in ``tmp``."""
     cg = ca.CodeGenerator("casadical_pose.c", {"with_header": False})
     for fn in functions:
         cg.add(fn)
-    # the cost's reverse derivative, which IPOPT's interface builds the Lagrangian's
-    # gradient from (CasADi finds it in the library by its name, adj1_<name>)
-    cg.add(functions[0].reverse(1))
+    if adjoint:
+        # the cost's reverse derivative, which IPOPT's interface builds the Lagrangian's
+        # gradient from (CasADi finds it in the library by its name, adj1_<name>)
+        cg.add(functions[0].reverse(1))
     cg.generate(tmp + os.sep)
-    source = Path(tmp, "casadical_pose.c")
-    key = source.read_bytes() + ca.__version__.encode() + _compiler_identity(os.environ.get("CC", "gcc"))
-    return source, _cache_dir() / f"pose_{hashlib.sha256(key).hexdigest()[:20]}.so"
+    return Path(tmp, "casadical_pose.c")
+
+
+def _library(identity: bytes) -> Path:
+    """The cached library of functions of this identity, built by this compiler."""
+    key = identity + ca.__version__.encode() + _compiler_identity(os.environ.get("CC", "gcc"))
+    return _cache_dir() / f"pose_{hashlib.sha256(key).hexdigest()[:20]}.so"
+
+
+def _source_and_library(
+    functions: list[ca.Function], tmp: str, identity: bytes | None, adjoint: bool
+) -> tuple[Path, Path]:
+    """The C source (in ``tmp``) and the library; keyed on the source unless an identity
+    as good (what generates the source) is given, which spares generating it to look."""
+    source = _generated(functions, tmp, adjoint)
+    return source, _library(source.read_bytes() if identity is None else identity)
 
 
 def _load(functions: list[ca.Function], lib: Path) -> list[ca.Function]:
     return [ca.external(fn.name(), str(lib)) for fn in functions]  # adj1_* is found by name
 
 
-def compiled(functions: list[ca.Function]) -> list[ca.Function]:
+def compiled(
+    functions: list[ca.Function],
+    *,
+    identity: bytes | None = None,
+    adjoint: bool = True,
+    what: str = "the explicit solver",
+) -> list[ca.Function]:
     """The functions as C, compiled once into a shared library and loaded back.
 
     The library is cached on disk (``CASADICAL_CACHE`` or ``~/.cache/casadical``) under a
-    hash of its C source, the CasADi version, the compiler's version, the flags and the
-    platform, so a structure is compiled once per machine, not per process. A library that
-    does not load is rebuilt once; if it still does not, the caller falls back to pure
-    CasADi.
+    hash of its C source (or of ``identity``, what generates it), the CasADi version, the
+    compiler's version, the flags and the platform, so a structure is compiled once per
+    machine, not per process. A library that does not load is rebuilt once; if it still
+    does not, the caller falls back to pure CasADi. ``adjoint`` adds the first function's
+    reverse derivative (IPOPT's gradient); ``what`` names the functions in the log.
     """
     cc = os.environ.get("CC", "gcc")
     with tempfile.TemporaryDirectory() as tmp:
-        source, lib = _generated(functions, tmp)
+        source, lib = _source_and_library(functions, tmp, identity, adjoint)
         if not lib.exists():
-            _build_logged(source, lib, cc)
+            _build_logged(source, lib, cc, what)
         try:
             return _load(functions, lib)
         except RuntimeError:  # a corrupt or foreign library: build it again, once
             lib.unlink(missing_ok=True)
-            _build_logged(source, lib, cc)
+            _build_logged(source, lib, cc, what)
         try:
             return _load(functions, lib)
         except RuntimeError as err:
             raise OSError(f"the compiled library {lib} does not load: {err}") from None
 
 
+def cached(names: list[str], identity: bytes) -> list[ca.Function] | None:
+    """The functions of these names from their library if it is in the cache (nothing is
+    generated to look), else None."""
+    lib = _library(identity)
+    if not lib.exists():
+        return None
+    try:
+        return [ca.external(name, str(lib)) for name in names]
+    except RuntimeError:
+        return None
+
+
 STALE_BUILD_S = 600.0
 """A background build whose lock is older than this (s) is taken to have died."""
 
 
-def compiled_or_building(functions: list[ca.Function]) -> tuple[list[ca.Function] | None, Path]:
+def compiled_or_building(
+    functions: list[ca.Function],
+    *,
+    identity: bytes | None = None,
+    adjoint: bool = True,
+    what: str = "the explicit solver",
+) -> tuple[list[ca.Function] | None, Path]:
     """The compiled functions if their library is in the cache; otherwise ``None`` and a
     compiler started in the background, detached from this process, so that nobody waits
     for it: the caller solves with pure CasADi meanwhile and builds its solver
@@ -121,11 +166,12 @@ def compiled_or_building(functions: list[ca.Function]) -> tuple[list[ca.Function
 
     The background build writes through a temporary file and an atomic rename, and a lock
     file keeps concurrent callers (a study's workers) from starting a second compiler.
-    Without a POSIX shell the build runs in the foreground, as :func:`compiled`.
+    Without a POSIX shell the build runs in the foreground, as :func:`compiled` (whose
+    keywords these are).
     """
     cc = os.environ.get("CC", "gcc")
     with tempfile.TemporaryDirectory() as tmp:
-        source, lib = _generated(functions, tmp)
+        source, lib = _source_and_library(functions, tmp, identity, adjoint)
         if lib.exists():
             try:
                 return _load(functions, lib), lib
@@ -133,7 +179,7 @@ def compiled_or_building(functions: list[ca.Function]) -> tuple[list[ca.Function
                 lib.unlink(missing_ok=True)
         sh = shutil.which("sh")
         if sh is None:
-            return compiled(functions), lib
+            return compiled(functions, identity=identity, adjoint=adjoint, what=what), lib
         lock = lib.with_name(f".{lib.stem}.building")
         try:
             if time.time() - lock.stat().st_mtime < STALE_BUILD_S:
@@ -151,8 +197,9 @@ def compiled_or_building(functions: list[ca.Function]) -> tuple[list[ca.Function
     part = lib.with_name(f".{lib.stem}.{os.getpid()}.part")
     script = f'"$0" {" ".join(_FLAGS)} "$1" -o "$2" -lm && mv -f "$2" "$3"; rm -f "$1" "$2" "$4"'
     LOG.info(
-        "compiling the explicit solver for this robot structure in the background (once per machine, "
-        "a few seconds); pure CasADi until it is ready, into %s",
+        "compiling %s for this robot structure in the background (once per machine, a few seconds); "
+        "pure CasADi or numpy until it is ready, into %s",
+        what,
         lib,
     )
     # the shell starts the build in a subshell and returns at once: the build outlives this

@@ -1,0 +1,108 @@
+"""The compiled kernels against the numpy reference: the same residuals and calibration
+Jacobians to 1e-9 (relative to the largest entry) on every robot in problems/, in the free
+and the constrained basis, with ratios, couplings, a screw's pitch, offsets, targets,
+positions only, weights and a far measurement frame."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from casadical import NoiseModel, sample_configurations, simulate
+from casadical.calibration import calibrate
+from casadical.coordinates import kernels
+from casadical.coordinates.compiled import compiled
+from casadical.coordinates.jacobian import free_basis, numpy_weighted_jacobian, weighted_jacobian
+from casadical.coordinates.kernels import Layout, kernel_for
+from casadical.methods.constrained import constrained_basis
+from casadical.problem import Problem
+from casadical.unknowns import TOOL_NAMES, Unknowns
+from tests.conftest import PROBLEMS, load_problem, measured
+from tests.instruments import point
+
+FILES = sorted(p.stem for p in PROBLEMS.glob("*.toml"))
+
+
+@pytest.fixture(autouse=True)
+def _built_now(monkeypatch):
+    """Build each structure's kernel at once (in the foreground), not after a few asks."""
+
+    def now(robot, rows=0):
+        layout = Layout.of(robot)
+        if layout not in kernels._KERNELS or not isinstance(kernels._KERNELS[layout], kernels.Kernel):
+            kernels._KERNELS[layout] = kernels.Kernel(layout, compiled([kernels.kernel_function(layout)])[0])
+        return kernels._KERNELS[layout]
+
+    monkeypatch.setattr("casadical.coordinates.jacobian.kernel_for", now)
+
+
+def _agree(robot, problem, basis) -> float:
+    r0, J0 = numpy_weighted_jacobian(robot, problem, basis)
+    r1, J1 = weighted_jacobian(robot, problem, basis)
+    assert r0.shape == r1.shape and J0.shape == J1.shape
+    scale = max(1.0, float(np.abs(J0).max()))
+    return max(float(np.abs(r1 - r0).max()), float(np.abs(J1 - J0).max()) / scale)
+
+
+@pytest.mark.parametrize("name", FILES)
+def test_the_compiled_jacobian_is_the_numpy_one(name):
+    robot = load_problem(name)
+    rng = np.random.default_rng(3)
+    data = simulate(robot, sample_configurations(robot, 40, rng), NoiseModel(), rng)
+    flags = {"ratios": True, "couplings": bool(robot.couplings), "screw_pitch": "screw" in robot.types}
+    problem = Problem(nominal=robot, data=data, unknowns=Unknowns(**flags))
+    assert _agree(robot, problem, free_basis(robot, problem, offsets=(0, 2))) < 1e-9
+    weighted = problem.replace(weights=rng.uniform(0.1, 1.0, data.n_poses))
+    assert _agree(robot, weighted, free_basis(robot, weighted)) < 1e-9
+    position_only = problem.replace(data=dataclasses.replace(data, has_orientation=np.arange(40) % 3 == 0))
+    assert _agree(robot, position_only, free_basis(robot, position_only)) < 1e-9
+    if robot.relations and name.startswith(("robot6", "scara", "ur5")) and "relax" not in name:
+        assert _agree(robot, problem, constrained_basis(robot, problem)) < 1e-9
+
+
+def test_targets_and_a_far_base_agree():
+    robot = load_problem("robot6_strict")
+    frame = np.eye(4)
+    frame[:3, 3] = [3000.0, -1500.0, 500.0]
+    targets = (point("A", [80.0, 0, 30]), dataclasses.replace(point("B", [-40.0, 70, 50]), frame=True))
+    actual = robot.replace(targets=targets, base=frame)
+    rng = np.random.default_rng(5)
+    data = simulate(actual, sample_configurations(actual, 30, rng), NoiseModel(), rng, targets=("A", "B"))
+    model = actual.replace(base=np.eye(4))
+    problem = Problem(nominal=model, data=data.with_frame(np.linalg.inv(frame)), unknowns=Unknowns(hold=TOOL_NAMES))
+    assert _agree(model, problem, free_basis(model, problem)) < 1e-9
+
+
+def test_a_structure_is_compiled_only_once_it_is_asked_for_again(monkeypatch, tmp_path):
+    """A one-off calibration answers in numpy and starts no compiler; the kernel is built
+    from the third calibration of a structure, or for a problem of many rows; once in the
+    cache, a new process uses it from its first call."""
+    monkeypatch.undo()
+    monkeypatch.setenv("CASADICAL_CACHE", str(tmp_path))
+    monkeypatch.setattr(kernels, "_KERNELS", {})
+    monkeypatch.setattr(kernels, "_ASKED", {})
+    started = []
+
+    def building(fns, **kw):
+        started.append(kw["what"])
+        return None, tmp_path / "never.so"
+
+    monkeypatch.setattr("casadical.coordinates.compiled.compiled_or_building", building)
+    robot = load_problem("robot6_nominal")
+    calibrate(robot, measured(load_problem("robot6_strict"), 20), "free")
+    assert not started and kernels._ASKED == {Layout.of(robot): 1}
+    kernels.wanted(robot)
+    assert kernel_for(robot) is None and kernel_for(robot) is None and not started
+    kernels.wanted(robot)
+    assert kernel_for(robot) is None and started == ["the calibration kernel"]
+    assert kernel_for(robot) is None and len(started) == 1  # building: not started again
+    scara = load_problem("scara_nominal")
+    assert kernel_for(scara, 1999) is None and len(started) == 1
+    assert kernel_for(scara, 2000) is None and len(started) == 2
+    # built into the cache (by a study, say): a fresh process finds it at its first call
+    assert kernels.ensure(scara) is not None
+    monkeypatch.setattr(kernels, "_KERNELS", {})
+    monkeypatch.setattr(kernels, "_ASKED", {})
+    assert isinstance(kernel_for(scara), kernels.Kernel) and len(started) == 2
