@@ -15,6 +15,7 @@ import numpy as np
 from scipy.special import chdtrc
 
 from casadical.analysis.assess import assess, refused
+from casadical.analysis.compliance import compliance_report
 from casadical.analysis.fitstats import predicted_cost
 from casadical.analysis.gate import Gate, gate
 from casadical.analysis.robust import DOWNWEIGHTED, Loss
@@ -25,6 +26,7 @@ from casadical.coordinates.modelset import independent_relations
 from casadical.data.frames import in_base_frame
 from casadical.data.measurements import REPEAT_TOLERANCE, Measurements, NoiseModel, repeat_groups
 from casadical.errors import CalibrationError
+from casadical.kinematics.compliance import default_compliance
 from casadical.kinematics.constraints import project_onto_relations
 from casadical.kinematics.lie import rotvec_from_rotation
 from casadical.kinematics.model import Relation, Robot
@@ -119,10 +121,76 @@ def calibrate(
         unknown the method cannot calibrate, data that do not fit the model, relations
         that contradict each other, a method that cannot keep the relations.
     """
-    record = method_record(method)
     unknowns = Unknowns() if unknowns is None else unknowns
     if not isinstance(unknowns, Unknowns):
         raise CalibrationError(f"unknowns: expected Unknowns, got {type(unknowns).__name__}")
+    kw = dict(noise=noise, relations=relations, options=options, verdict=verdict, register=register, loss=loss)
+    if not unknowns.compliance:
+        return _calibrate(model, measurements, method, unknowns, reference, validation, **kw)
+    method_record(method).check(unknowns, options)
+    _check_inputs(model, measurements, validation)
+    notes = []
+    if model.compliance is None or not model.compliance.terms:
+        payload = measurements.payload is not None and bool(np.any(measurements.payload > 0))
+        model = model.replace(
+            compliance=default_compliance(model.twists, model.rotational, model.tool, model.ranges, payload=payload)
+        )
+        notes.append(f"compliance: the default lumped model ({', '.join(model.compliance.names) or 'no term'})")
+        if not model.compliance.terms:
+            raise CalibrationError(
+                "compliance: no joint of the model feels a gravity torque that varies over its ranges"
+            )
+    fit = _calibrate(model, measurements, method, unknowns, reference, validation, **kw)
+    if fit.verdict == "unidentifiable":
+        return dataclasses.replace(fit, notes=notes + list(fit.notes))
+    names = set(model.compliance.names)
+    geometric = _calibrate(
+        model.replace(compliance=None),
+        measurements,
+        method,
+        unknowns.replace(compliance=False, hold=unknowns.hold - names),
+        None,
+        validation,
+        **kw,
+    )
+    held = sorted(names & set(fit.unobserved))
+    without = {"verdict": geometric.verdict, "rms_position_mm": geometric.rms_position_mm}
+    if geometric.fit is not None:
+        without["sigma_ratio"] = geometric.fit.sigma_ratio
+    if geometric.prediction_test is not None:
+        without["held_out_rms_mm"] = geometric.prediction_test.rms_mm
+    report = compliance_report(
+        fit.robot,
+        measurements,
+        fit.fit,
+        geometric.fit,
+        fit.standard_deviations(),
+        without,
+        held,
+        (verdict or VerdictOptions()).alpha,
+        None if fit.prediction_test is None else fit.prediction_test.rms_mm,
+    )
+    return dataclasses.replace(
+        fit, compliance=report, message=f"{fit.message}; {report.sentence()}", notes=notes + list(fit.notes)
+    )
+
+
+def _calibrate(
+    model: Robot,
+    measurements: Measurements,
+    method: str,
+    unknowns: Unknowns,
+    reference: Result | None,
+    validation: Measurements | None,
+    *,
+    noise: NoiseModel | None,
+    relations: tuple[Relation, ...] | None,
+    options: Any,
+    verdict: VerdictOptions | None,
+    register: bool,
+    loss: str | Loss,
+) -> Result:
+    record = method_record(method)
     record.check(unknowns, options)
     _check_inputs(model, measurements, validation)
     loss = Loss.of(loss)
@@ -362,6 +430,11 @@ def _free_reference(problem: Problem, reference: Result | None) -> Solution | No
         return None
     if not isinstance(reference, Result) or reference.method != "free" or reference.robot.n != problem.nominal.n:
         raise CalibrationError("reference: expected the free method's Result on the same data")
+    if reference.unknowns.flags != problem.unknowns.flags:
+        raise CalibrationError(
+            f"reference: it solved for {', '.join(reference.unknowns.flags) or 'the geometry only'}, this calibration "
+            f"for {', '.join(problem.unknowns.flags) or 'the geometry only'}"
+        )
     if reference.verdict in ("unidentifiable", "not-converged"):
         return None
     c = cost(reference.robot, problem)

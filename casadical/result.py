@@ -140,7 +140,9 @@ class PredictionTest:
     ``statistic = r^T (I + J C J^T)^-1 r`` (weighted residuals ``r``) is chi-square on
     ``dof`` (the residuals counted) when the model is right and the noise is as stated.
     ``ratio = sqrt(statistic / dof)`` is to the prediction what ``sigma_ratio`` is to the
-    fit; ``set_aside`` are held-out rows (0-based) a robust loss leaves out of the test.
+    fit; ``set_aside`` are held-out rows (0-based) a robust loss leaves out of the test;
+    ``rms_mm`` is the RMS distance of the held-out positions from the model's (rows
+    counted).
     """
 
     statistic: float
@@ -150,9 +152,11 @@ class PredictionTest:
     rows: int
     set_aside: list[int] = field(default_factory=list)
     with_covariance: bool = True
+    rms_mm: float | None = None
 
     def as_dict(self) -> dict[str, Any]:
         return {
+            "rms_mm": self.rms_mm,
             "statistic": self.statistic,
             "dof": self.dof,
             "p_value": self.p_value,
@@ -237,6 +241,10 @@ class Result:
     undetermined : list of str
         Coordinates the data do not see at the solution's geometry; the front end holds
         them and solves again (they are then listed in ``unobserved``).
+    compliance : ComplianceReport or None
+        With ``Unknowns(compliance=True)``: the coefficients, the deflections over the
+        data and the nested test against the fit without compliance
+        (:mod:`casadical.analysis.compliance`).
     """
 
     method: str
@@ -270,6 +278,7 @@ class Result:
     unknowns: Unknowns = field(default_factory=Unknowns)
     precision: Any = None
     undetermined: list[str] = field(default_factory=list)
+    compliance: Any = None
 
     def _finite(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
         return x[np.isfinite(x)]
@@ -356,4 +365,6 @@ class Result:
             out["prediction_test"] = self.prediction_test.as_dict()
         if self.precision is not None:
             out["precision"] = self.precision.as_dict()
+        if self.compliance is not None:
+            out["compliance"] = self.compliance.as_dict()
         return out

@@ -15,8 +15,10 @@ The coordinates, in the order every covariance, Jacobian and name list uses
 * per joint ``Ji.rot_n1, Ji.rot_n2`` and, for a rotational joint, ``Ji.trans_n1, Ji.trans_n2``;
 * ``tool.vx .. tool.wz``;
 * per target ``target.NAME.vx ..`` (three for a point, six for a frame);
-* ``ratio1 .. ratioN`` (``ratios``), ``couplingI,J`` (``couplings``), ``Ji.pitch``
-  (``screw_pitch``, screw joints only).
+* ``ratio1 .. ratioN`` (``ratios``), ``couplingI,J`` (``couplings``), ``Cj.point``
+  (``compliance``: the coefficients of the robot's compliance terms,
+  :mod:`casadical.kinematics.compliance`), ``Ji.pitch`` (``screw_pitch``, screw joints
+  only).
 """
 
 from __future__ import annotations
@@ -32,7 +34,7 @@ COMPONENTS = ("vx", "vy", "vz", "wx", "wy", "wz")
 
 Column = tuple[str, int, str]
 """One column of a step basis' tail: (kind, index, name); kind is ``tool``, ``target``,
-``ratio``, ``coupling``, ``pitch`` or ``offset``."""
+``ratio``, ``coupling``, ``pitch``, ``compliance`` or ``offset``."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -50,6 +52,10 @@ class Unknowns:
     offsets : bool
         Joint offsets where the data identify them beside the rest (the free method; by
         eq. 7 none are, and the method says so).
+    compliance : bool
+        The coefficients of the robot's compliance terms (the model's ``[compliance]``;
+        the front end gives a robot without one the default lumped model). Without it a
+        model's compliance is kept as it is, not fitted.
     hold : frozenset of str
         Coordinates (names of :meth:`coordinate_names`) held at their start values.
     """
@@ -58,9 +64,10 @@ class Unknowns:
     couplings: bool = False
     screw_pitch: bool = False
     offsets: bool = False
+    compliance: bool = False
     hold: frozenset[str] = frozenset()
 
-    FLAGS = ("ratios", "couplings", "screw_pitch", "offsets")
+    FLAGS = ("ratios", "couplings", "screw_pitch", "offsets", "compliance")
     """The names of the optional unknowns, as the command line and study files spell them."""
 
     def __post_init__(self) -> None:
@@ -89,19 +96,24 @@ class Unknowns:
             raise CalibrationError("couplings: the model's transmission has no coupling term to calibrate")
         if self.screw_pitch and "screw" not in robot.types:
             raise CalibrationError("screw_pitch: the model has no screw joint")
+        if self.compliance and (robot.compliance is None or not robot.compliance.terms):
+            raise CalibrationError("compliance: the model has no compliance term to calibrate")
 
     # ---------------------------------------------------------------- the coordinates
 
     def tail_columns(self, robot: Robot, offsets: tuple[int, ...] = ()) -> list[Column]:
         """The columns every step basis ends with, after the joints': tool (6), targets,
-        ratios, couplings, screw pitches, then the offsets of the joints ``offsets``."""
+        ratios, couplings, compliance coefficients, screw pitches, then the offsets of the
+        joints ``offsets``."""
         cols: list[Column] = [("tool", a, name) for a, name in enumerate(TOOL_NAMES)]
         cols += target_columns(robot)
         if self.ratios:
             cols += [("ratio", i, f"ratio{i + 1}") for i in range(robot.n)]
         if self.couplings:
             cols += [("coupling", c, f"coupling{i + 1},{j + 1}") for c, (i, j) in enumerate(robot.couplings)]
-        if self.screw_pitch:
+        if self.compliance and robot.compliance is not None:
+            cols += [("compliance", c, name) for c, name in enumerate(robot.compliance.names)]
+        if self.screw_pitch:  # last: the pitches move with the joint geometry (model sets)
             cols += [("pitch", i, f"J{i + 1}.pitch") for i in screw_joints(robot)]
         return cols + [("offset", i, f"offset{i + 1}") for i in offsets]
 
@@ -112,8 +124,8 @@ class Unknowns:
 
     def sizes(self, robot: Robot) -> tuple[int, int, int]:
         """Counts of the joints' coordinates, of the tail that is free in every model set
-        (tool, targets, ratios, couplings) and of the screw pitches, which move with the
-        joint geometry."""
+        (tool, targets, ratios, couplings, compliance: the relations constrain the
+        geometry only) and of the screw pitches, which move with the joint geometry."""
         tail = self.tail_columns(robot)
         pitch = sum(kind == "pitch" for kind, _, _ in tail)
         return len(joint_coordinate_names(robot)), len(tail) - pitch, pitch

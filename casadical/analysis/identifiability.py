@@ -25,7 +25,7 @@ directions of the paper's robots sit at 1e-4 or above with 100 random poses.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -45,7 +45,7 @@ from casadical.unknowns import Unknowns
 RANK_TOLERANCE = 1e-9
 """Relative singular-value threshold of the scaled Jacobian."""
 
-ParameterKind = Literal["adjoint", "kernel", "tool", "offset", "ratio", "coupling", "pitch"]
+ParameterKind = Literal["adjoint", "kernel", "tool", "offset", "ratio", "coupling", "pitch", "compliance"]
 
 
 @dataclass(frozen=True)
@@ -61,6 +61,7 @@ def calibration_jacobian(
     robot: Robot,
     motor: NDArray[np.float64],
     unknowns: Unknowns | None = None,
+    payload: NDArray[np.float64] | None = None,
 ) -> tuple[NDArray[np.float64], list[Parameter]]:
     """The calibration Jacobian of eq. 3 and 36 over a set of configurations.
 
@@ -68,8 +69,10 @@ def calibration_jacobian(
     ----------
     motor : ndarray, shape (N, n)
     unknowns : Unknowns, optional
-        Adds reduction-ratio, transmission-coupling, screw-pitch and joint-offset columns
-        as it asks.
+        Adds reduction-ratio, transmission-coupling, screw-pitch, compliance and
+        joint-offset columns as it asks.
+    payload : ndarray, shape (N,), optional
+        Payload mass per configuration, kg (for a compliance's payload term).
 
     Returns
     -------
@@ -81,7 +84,7 @@ def calibration_jacobian(
     """
     unknowns = unknowns or Unknowns()
     motor = np.atleast_2d(np.asarray(motor, dtype=float))
-    P, _ = cumulative_adjoints(robot, motor)
+    P, _ = cumulative_adjoints(robot, motor, payload)
     N = motor.shape[0]
     cols: list[NDArray[np.float64]] = []
     params: list[Parameter] = []
@@ -104,8 +107,14 @@ def calibration_jacobian(
         for i, j in robot.couplings:
             cols.append((l[:, i] * motor[:, j, None]).reshape(-1))
             params.append(Parameter(f"coupling{i + 1},{j + 1}", "coupling", i))
+    if unknowns.compliance and robot.compliance is not None:
+        # a coefficient turns its joint by the term's gravity torque: P_{i-1} xi_i tau
+        tau = robot.gravity_torques(robot.commanded(motor), payload)
+        for c, t in enumerate(robot.compliance.terms):
+            cols.append((l[:, t.joint] * tau[:, c, None]).reshape(-1))
+            params.append(Parameter(t.name, "compliance", t.joint))
     if unknowns.screw_pitch:  # a screw's pitch: (w dh, 0) added to its twist, P_{i-1} (w, 0) q_i
-        q = robot.joint_values(motor)
+        q = robot.joint_values(motor, payload)
         for i, j in enumerate(robot.joints):
             if j.type == "screw":
                 w0 = np.r_[j.direction, np.zeros(3)]
@@ -170,6 +179,30 @@ def observability_indices(sv: NDArray[np.float64], n_poses: int) -> dict[str, fl
         "O3": float(s[-1]),
         "O4": float(s[-1] ** 2 / s[0]),
         "log_det": float(2 * np.sum(np.log(s))),
+    }
+
+
+def scaled_rank(A: NDArray[np.float64], tol: float = RANK_TOLERANCE) -> int:
+    """Numerical rank of ``A`` with its columns scaled to unit norm (columns at rounding
+    level count as zero), as :func:`rank_report` counts it."""
+    norms = np.linalg.norm(A, axis=0)
+    live = norms > 1e-10 * (norms.max() if norms.size else 0.0)
+    if not live.any():
+        return 0
+    sv = np.linalg.svd(A[:, live] / norms[live], compute_uv=False)
+    return int(np.sum(sv > tol * sv[0]))
+
+
+def compliance_counts(A: NDArray[np.float64], parameters: list[Parameter], rank: int) -> dict[str, Any]:
+    """How many of the compliance terms' directions a (weighted) calibration Jacobian adds
+    to the geometry's: its rank with them against without them, and the terms the
+    greedy pass of :func:`rank_report` finds dependent."""
+    comp = np.array([p.kind == "compliance" for p in parameters])
+    rep = rank_report(A, parameters, A.shape[0] // 6)
+    return {
+        "terms": int(comp.sum()),
+        "identifiable": rank - scaled_rank(A[:, ~comp]),
+        "unidentifiable": [p.name for p, ok in zip(parameters, rep.identifiable) if p.kind == "compliance" and not ok],
     }
 
 

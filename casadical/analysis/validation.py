@@ -244,6 +244,8 @@ def prediction_test(
         b = A.T @ r
         statistic -= float(b @ np.linalg.solve(np.eye(A.shape[1]) + A.T @ A, b))
     ratio = float(np.sqrt(statistic / dof)) if dof else float("nan")
+    g = row_poses(robot, data)
+    err = np.linalg.norm(g[:, :3, 3] - data.position, axis=1)[counted]
     return PredictionTest(
         statistic=statistic,
         dof=dof,
@@ -252,6 +254,7 @@ def prediction_test(
         rows=data.n_poses,
         set_aside=[int(i) for i in np.flatnonzero(~counted)],
         with_covariance=with_covariance,
+        rms_mm=float(np.sqrt(np.mean(err**2))) if err.size else float("nan"),
     )
 
 

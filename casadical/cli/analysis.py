@@ -85,9 +85,10 @@ def cmd_identify(args: argparse.Namespace) -> None:
     from casadical.data.measurements import sample_configurations
 
     robot = load_model(args.robot, args)
+    payload = None
     if args.data:
         data = read_data(args.data, robot, args)
-        motor, has_o = data.motor, data.has_orientation
+        motor, has_o, payload = data.motor, data.has_orientation, data.payload
         source = f"{data.n_poses} poses of {args.data}"
     elif args.strategy == "eq16":
         motor = idf.eq16_configurations(robot)
@@ -104,19 +105,29 @@ def cmd_identify(args: argparse.Namespace) -> None:
         raise CalibrationError(
             f"--couplings: {args.robot} has no transmission coupling (ball-screw pitch) to calibrate"
         )
+    if unknowns.compliance and robot.compliance is None:
+        from casadical.kinematics.compliance import default_compliance
+
+        loaded = payload is not None and bool(np.any(payload > 0))
+        robot = robot.replace(
+            compliance=default_compliance(robot.twists, robot.rotational, robot.tool, robot.ranges, payload=loaded)
+        )
+    if unknowns.compliance and not robot.compliance.terms:
+        raise CalibrationError(f"--compliance: no joint of {args.robot} feels a gravity torque that varies")
     noise = noise_from(args)
-    poses = robot.forward_kinematics(motor)
+    poses = robot.forward_kinematics(motor, payload)
     if args.constrained:
         if not robot.relations:
             raise CalibrationError(f"--constrained: {args.robot} declares no relations")
-        cj = constrained_jacobian(robot, motor, unknowns)
+        cj = constrained_jacobian(robot, motor, unknowns, payload=payload)
         A = cj.A
         params = [idf.Parameter(f"direction{k + 1}", "adjoint") for k in range(A.shape[1])]
         expected = cj.dimension
     else:
-        A, params = idf.calibration_jacobian(robot, motor, unknowns)
+        A, params = idf.calibration_jacobian(robot, motor, unknowns, payload)
         expected = idf.expected_rank(robot, unknowns)
-    rep = idf.rank_report(weighted(A, poses, noise, has_o), params, motor.shape[0])
+    Aw = weighted(A, poses, noise, has_o)
+    rep = idf.rank_report(Aw, params, motor.shape[0])
     notes = idf.degenerate_data_notes(robot, motor, A.shape[1], has_o)
     out = {
         "robot": args.robot,
@@ -137,6 +148,8 @@ def cmd_identify(args: argparse.Namespace) -> None:
     }
     if args.constrained:
         out["constraint_rows"], out["constraint_rank"] = cj.constraint_rows, cj.constraint_rank
+    if unknowns.compliance:
+        out["compliance"] = idf.compliance_counts(Aw, params, rep.rank)
 
     def text(r: dict[str, Any]) -> str:
         lines = [f"{r['robot']}: {r['data']}" + (", constrained by the declared relations" if r["constrained"] else "")]
@@ -160,6 +173,12 @@ def cmd_identify(args: argparse.Namespace) -> None:
                         else "unidentifiable (no effect in this data)"
                     )
                 lines.append(f"{p.name:<20} {status}")
+        if "compliance" in r:
+            c = r["compliance"]
+            lines.append(
+                f"compliance: {c['identifiable']} of {c['terms']} terms' directions identifiable beside the geometry"
+                + (f" (not: {', '.join(c['unidentifiable'])})" if c["unidentifiable"] else "")
+            )
         ind = r["indices"]
         lines.append("observability: " + ", ".join(f"{k} {v:.4g}" for k, v in ind.items()))
         return "\n".join(lines)

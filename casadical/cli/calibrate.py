@@ -149,6 +149,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
             template=template,
             base_link=args.base_link,
             tip_link=args.tip_link,
+            data=(data.motor, data.payload),
         )
     out = res.summary()
     out["output"] = args.output if written else None

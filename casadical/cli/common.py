@@ -169,6 +169,9 @@ _UNKNOWN_HELP = {
     "couplings": "also calibrate the transmission's coupling terms (a decomposed screw's pitch, eq. 46)",
     "screw_pitch": "also calibrate the pitch of every screw joint",
     "offsets": "also calibrate joint offsets where the data identify them (free method)",
+    "compliance": "also calibrate joint compliance under gravity: the model's [compliance] terms, or the default "
+    "lumped model (every joint whose gravity torque varies: the next axis points and the tool); the fit is tested "
+    "against the fit without it",
 }
 
 

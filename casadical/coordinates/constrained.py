@@ -12,6 +12,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
+from casadical.coordinates.jacobian import cumulative_adjoints
 from casadical.kinematics import symbolic
 from casadical.kinematics.constraints import Structure, constraint_arrays, constraint_set
 from casadical.kinematics.model import Robot
@@ -60,14 +61,16 @@ def constrained_jacobian(
     motor: NDArray[np.float64],
     unknowns: Unknowns | None = None,
     relations: tuple | None = None,
+    payload: NDArray[np.float64] | None = None,
 ) -> ConstrainedJacobian:
     """The calibration Jacobian restricted to the models that keep the declared relations.
 
     The models are written as in :class:`~casadical.kinematics.constraints.ConstraintSet`
     plus the tool (a left update) and, as ``unknowns`` asks, the ratios, couplings and
-    screw pitches; the Jacobian of the spatial error twist with respect to them is
-    restricted to the null space of the constraint Jacobian. ``relations`` overrides the
-    declared ones.
+    screw pitches and compliance coefficients (free of the relations); the Jacobian of the
+    spatial error twist with respect to them is restricted to the null space of the
+    constraint Jacobian. ``relations`` overrides the declared ones; ``payload`` (kg per
+    configuration) feeds a compliance's payload term.
 
     Parameters
     ----------
@@ -105,8 +108,17 @@ def constrained_jacobian(
     keep = np.ones(nz, dtype=bool)
     keep[cs.n_x + 6 : cs.n_x + 6 + robot.n] = unknowns.ratios
     keep[cs.n_x + 6 + robot.n :] = unknowns.couplings
-    A = A[:, :, keep].reshape(6 * N, -1)
+    A = A[:, :, keep]
     Jh = Jh[:, keep]
+    if unknowns.compliance and robot.compliance is not None and robot.compliance.terms:
+        # free of the relations: a coefficient turns its joint by the term's torque
+        P, _ = cumulative_adjoints(robot, motor, payload)
+        tau = robot.gravity_torques(robot.commanded(motor), payload)
+        l = (P[:-1] @ robot.twists[:, None, :, None])[..., 0]  # (n, N, 6): P_{i-1} xi_i
+        C = np.stack([l[t.joint] * tau[:, c, None] for c, t in enumerate(robot.compliance.terms)], -1)
+        A = np.concatenate([A, C], axis=2)
+        Jh = np.concatenate([Jh, np.zeros((Jh.shape[0], C.shape[2]))], axis=1)
+    A = A.reshape(6 * N, -1)
     h_rank = 0
     null = np.eye(A.shape[1])
     if Jh.shape[0]:

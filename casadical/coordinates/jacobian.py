@@ -81,7 +81,9 @@ def n_moving(joint: Joint) -> int:
     return 4 if joint.rotational else 2
 
 
-def cumulative_adjoints(robot: Robot, motor: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+def cumulative_adjoints(
+    robot: Robot, motor: NDArray[np.float64], payload: NDArray[np.float64] | None = None
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """``P_k`` for k = 0..n, shape (n+1, N, 6, 6), and the poses, (N, 4, 4).
 
     ``P`` is a view of a pose-major (N, 6, n+1, 6) array: the rows of every ``P_k`` of a
@@ -149,6 +151,8 @@ class StepBasis:
     target : ndarray, shape (t, 6, k)
         Right updates of the targets' offsets, ``X <- X exp(eps^)`` (in the target's
         own frame: a point moves by its translation part).
+    compliance : ndarray, shape (m, k)
+        Changes of the compliance coefficients (``robot.compliance.terms`` order).
     names : list of str
     """
 
@@ -162,12 +166,15 @@ class StepBasis:
     names: list[str]
     pitch: NDArray[np.float64] | None = None
     target: NDArray[np.float64] | None = None
+    compliance: NDArray[np.float64] | None = None
 
     def __post_init__(self) -> None:
         if self.pitch is None:
             object.__setattr__(self, "pitch", np.zeros_like(self.offset))
         if self.target is None:
             object.__setattr__(self, "target", np.zeros((0, 6, self.offset.shape[1])))
+        if self.compliance is None:
+            object.__setattr__(self, "compliance", np.zeros((0, self.offset.shape[1])))
 
     @property
     def k(self) -> int:
@@ -187,6 +194,7 @@ class StepBasis:
             np.zeros((n, k)),
             [""] * k,
             target=np.zeros((len(robot.targets), 6, k)),
+            compliance=np.zeros((0 if robot.compliance is None else len(robot.compliance.terms), k)),
         )
 
     def without(self, names: frozenset[str]) -> StepBasis:
@@ -205,6 +213,7 @@ class StepBasis:
             [self.names[c] for c in keep],
             self.pitch[:, keep],
             self.target[:, :, keep],
+            self.compliance[:, keep],
         )
 
     def combined(self, N: NDArray[np.float64]) -> StepBasis:
@@ -220,6 +229,7 @@ class StepBasis:
             [f"combination{c + 1}" for c in range(N.shape[1])],
             self.pitch @ N,
             self.target @ N,
+            self.compliance @ N,
         )
 
     def adjoint_errors(self) -> NDArray[np.float64]:
@@ -237,6 +247,7 @@ def fill_tail(basis: StepBasis, start: int, cols: list[Column]) -> None:
         "coupling": basis.coupling,
         "offset": basis.offset,
         "pitch": basis.pitch,
+        "compliance": basis.compliance,
     }
     flat_target = basis.target.reshape(-1, basis.k)  # a view: row 6 t + a
     for c, (kind, i, name) in enumerate(cols, start=start):
@@ -293,6 +304,10 @@ def apply_step(robot: Robot, basis: StepBasis, delta: NDArray[np.float64]) -> Ro
     v += np.where(rot, pitches - np.einsum("ij,ij->i", v, w), 0.0)[:, None] * w
     v /= np.where(rot, 1.0, np.sqrt(np.einsum("ij,ij->i", v, v)))[:, None]
     out = robot.with_twists(tw, pitches).replace(tool=tool, transmission=C)
+    if robot.compliance is not None and basis.compliance.size:
+        dc = basis.compliance @ delta
+        if dc.any():
+            out = out.replace(compliance=robot.compliance.replace(coefficients=robot.compliance.coefficients + dc))
     if robot.targets:
         eps = basis.target @ delta  # (t, 6)
         targets = tuple(
@@ -317,25 +332,26 @@ def weighted_jacobian(
     kernel = kernel_for(robot, problem.data.n_poses)
     if kernel is None:
         return numpy_weighted_jacobian(robot, problem, basis)
-    N, n = problem.data.n_poses, robot.n
+    data = problem.data
+    N, n = data.n_poses, robot.n
     H = hooks_of(robot, basis)
-    per_pose = basis.ratio.any() or basis.coupling.any()
     r = np.empty((N, 6))
     J = np.empty((N, 6, basis.k))
     D = packed_rows(robot, problem)
+    Q = np.ascontiguousarray(robot.joint_values(data.motor, data.payload).T)
     # the rows' angles, to hand rotations near pi to the numpy kernels (module kernels)
-    unweigh = problem.noise.orientation_rad / np.sqrt(np.where(D[n + 13] > 0, D[n + 13], 1.0))
-    for rows, rr, Jh in kernel.chunks(parameters(robot, problem), D):
+    unweigh = problem.noise.orientation_rad / np.sqrt(np.where(D[13] > 0, D[13], 1.0))
+    for rows, rr, Jh in kernel.chunks(parameters(robot, problem), D, Q):
         if np.any(np.einsum("ij,ij->i", rr[:, 3:], rr[:, 3:]) * unweigh[rows] ** 2 > NEAR_PI**2):
             return numpy_weighted_jacobian(robot, problem, basis)
         r[rows] = rr
         np.matmul(Jh.reshape(-1, Jh.shape[-1]), H, out=J[rows].reshape(-1, basis.k))
-        if per_pose:
-            # a ratio or a coupling changes a joint value by a reading: per pose
-            motor = problem.data.motor[rows]
-            rate = motor[:, :, None] * basis.ratio[None]  # (rows, n, k): dq_i / d delta
-            for (i, j), row in zip(robot.couplings, basis.coupling):
-                rate[:, i] += motor[:, j, None] * row
+        # ratios, couplings, compliance change a joint value by a reading or a torque: per
+        # pose (offsets are in H)
+        rate = joint_value_rates(
+            robot, data.motor[rows], basis, None if data.payload is None else data.payload[rows], offsets=False
+        )
+        if rate is not None:
             J[rows] += np.einsum("nai,nik->nak", Jh[:, :, 6 * n + 6 : 7 * n + 6], rate)
     return r.reshape(-1), J.reshape(6 * N, basis.k)
 
@@ -363,10 +379,18 @@ def numpy_weighted_jacobian(
 
 
 def twist_jacobian(
-    robot: Robot, motor: NDArray[np.float64], P: NDArray[np.float64], basis: StepBasis
+    robot: Robot,
+    motor: NDArray[np.float64],
+    P: NDArray[np.float64],
+    basis: StepBasis,
+    payload: NDArray[np.float64] | None = None,
 ) -> NDArray[np.float64]:
     """The spatial error twist of the tool frame per unit ``delta``, (N, 6, k), from the
-    cumulative Adjoints ``P`` of :func:`cumulative_adjoints` (targets not included)."""
+    cumulative Adjoints ``P`` of :func:`cumulative_adjoints` (targets not included).
+
+    A compliance coefficient moves its joint by the term's gravity torque; the torques'
+    own change with the geometry (a coefficient times a torque's derivative, a millionth
+    of the columns) is left out: the residuals are exact, so the fit is too."""
     eta = basis.adjoint_errors()  # (n, 6, k)
     # sum_i (P_{i-1} - P_i) eta_i + P_n eta_tool = sum_k P_k c_k with c_0 = eta_1,
     # c_k = eta_{k+1} - eta_k, c_n = eta_tool - eta_n: no (n, N, 6, k) intermediate
@@ -380,29 +404,52 @@ def twist_jacobian(
     N = motor.shape[0]
     side = P.transpose(1, 2, 0, 3).reshape(6 * N, 6 * (n + 1))
     J = (side @ c.reshape(6 * (n + 1), basis.k)).reshape(N, 6, basis.k)
-    if basis.ratio.any() or basis.coupling.any() or basis.offset.any():
-        q_rate = motor[:, :, None] * basis.ratio[None] + basis.offset[None]  # dq_i / d delta
-        for (i, j), row in zip(robot.couplings, basis.coupling):
-            q_rate[:, i] += motor[:, j, None] * row
+    q_rate = joint_value_rates(robot, motor, basis, payload)
+    if q_rate is not None:
         l = (P[:-1] @ robot.twists[:, None, :, None])[..., 0]  # (n, N, 6): P_{i-1} xi_i
         J += np.einsum("ina,nik->nak", l, q_rate)
     if basis.pitch.any():
         # a pitch step adds (w dh, 0) to the twist, which commutes with it: P_{i-1} (w, 0) q_i
-        q = robot.joint_values(motor)
+        q = robot.joint_values(motor, payload)
         w0 = np.concatenate([robot.twists[:, 3:], np.zeros((robot.n, 3))], 1)
         lp = (P[:-1] @ w0[:, None, :, None])[..., 0]  # (n, N, 6)
         J += np.einsum("nia,in,nk->iak", lp, q, basis.pitch)
     return J
 
 
+def joint_value_rates(
+    robot: Robot,
+    motor: NDArray[np.float64],
+    basis: StepBasis,
+    payload: NDArray[np.float64] | None = None,
+    offsets: bool = True,
+) -> NDArray[np.float64] | None:
+    """``dq_i / d delta`` per pose, (N, n, k), of the terms that change joint values (ratios
+    and couplings by a reading, offsets by one, compliance coefficients by a gravity
+    torque), or None when the basis has none."""
+    live = bool(basis.compliance.size and basis.compliance.any())
+    if not (basis.ratio.any() or basis.coupling.any() or (offsets and basis.offset.any()) or live):
+        return None
+    q_rate = motor[:, :, None] * basis.ratio[None]
+    if offsets:
+        q_rate = q_rate + basis.offset[None]
+    for (i, j), row in zip(robot.couplings, basis.coupling):
+        q_rate[:, i] += motor[:, j, None] * row
+    if live:
+        tau = robot.gravity_torques(robot.commanded(motor), payload)  # (N, m)
+        for c, t in enumerate(robot.compliance.terms):
+            q_rate[:, t.joint] += tau[:, c, None] * basis.compliance[c]
+    return q_rate
+
+
 def _weighted_block(
     robot: Robot, data: Measurements, noise: NoiseModel, weights: NDArray[np.float64] | None, basis: StepBasis
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    P, poses = cumulative_adjoints(robot, data.motor)
+    P, poses = cumulative_adjoints(robot, data.motor, data.payload)
     r, phi = weighted_residuals(robot, data, noise, poses)
     if data.uses_targets:
         poses = row_poses(robot, data, poses)  # the measured points' frames
-    J = twist_jacobian(robot, data.motor, P, basis)
+    J = twist_jacobian(robot, data.motor, P, basis, data.payload)
     if basis.target.size and basis.target.any():
         # a target's right update moves its frame by the spatial twist Ad(g X) eps
         idx = row_targets(robot, data)

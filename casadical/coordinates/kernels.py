@@ -5,17 +5,20 @@ kinematics of the joints' twists at the joint values, the tool, the row's target
 weighted residual against the measured pose, with a hook for every first-order change a
 calibration makes: each joint's Adjoint error ``eta_i`` (its twist becomes
 ``Ad(exp(eta_i)) xi_i``), the tool's left update, a change of each joint value (an offset;
-a ratio or a coupling is one times a reading), of each screw joint's pitch, and of each
-target's offset. The hooks enter as ``I + eps^`` beside each factor, exact to first order,
-so the derivative CasADi generates at ``eps = 0`` is the calibration Jacobian and the value
-is the residual. A step basis (the free one, a constrained one, what a robust loss or the
-hold leave) is a linear map onto the hooks (:func:`hooks_of`), applied outside by one
-matrix product, so one compiled function per robot structure serves every method, every
-basis and every data set.
+a ratio or a coupling is one times a reading, a compliance coefficient one times a gravity
+torque), of each screw joint's pitch, and of each target's offset. The joint values
+themselves (transmission and deflection) come in per row. The hooks enter as ``I + eps^``
+beside each factor, exact to first order, so the derivative CasADi generates at
+``eps = 0`` is the calibration Jacobian and the value is the residual. A step basis (the
+free one, a constrained one, what a robust loss or the hold leave) is a linear map onto
+the hooks (:func:`hooks_of`), applied outside by one matrix product, so one compiled
+function per robot structure serves every method, every basis and every data set. The
+explicit method builds its IPOPT problem on the same :func:`pose_residual`, with the
+deflection of a compliance (:func:`deflection`) inside its forward kinematics.
 
 The function is compiled with the C compiler in the background once a structure has been
-asked for a few times in a process (a study), cached on disk like the explicit solver's,
-and used from the next call after the build; until then, and without a compiler, the
+calibrated a few times in a process, or at once by a study (:func:`ensure`), cached on
+disk like the explicit solver's, and used from then on; until then, and without a compiler, the
 numpy kernels of :mod:`casadical.coordinates.jacobian` answer, to which the compiled ones
 agree to 1e-9 (``tests/test_kernels.py``).
 """
@@ -113,6 +116,49 @@ def small_rotvec(M: ca.SX) -> ca.SX:
     return ratio * s
 
 
+def deflection(
+    rotational: tuple[bool, ...],
+    twists: ca.SX,
+    q: ca.SX,
+    tool: ca.SX,
+    terms: tuple[tuple[int, str], ...],
+    coefficients: ca.SX,
+    gravity: ca.SX,
+    payload_point: ca.SX,
+    payload: ca.SX,
+) -> ca.SX:
+    """Each joint's deflection under gravity (n) at commanded joint values ``q``: the
+    symbolic form of :func:`casadical.kinematics.compliance.deflections` (terms as
+    ``(joint, point)``, gravity a unit 3-vector, the payload point in the tool frame, mm,
+    the row's payload mass, kg), so that a compliance is a few lines of the one model."""
+    n = len(rotational)
+    g = [ca.SX.eye(4)]
+    for i in range(n):
+        g.append(g[-1] @ _exp_unit(twists[:, i], q[i], rotational[i]))
+    end = g[n] @ tool
+    F = 9.80665 * gravity
+    dq = [ca.SX(0) for _ in range(n)]
+    for c, (j, point) in enumerate(terms):
+        R, p0 = g[j][0:3, 0:3], g[j][0:3, 3]
+        w = R @ twists[3:6, j]
+        v = R @ twists[0:3, j] + ca.cross(p0, w)
+        if point == "tool":
+            p = end[0:3, 3]
+        elif point == "payload":
+            p = end[0:3, 0:3] @ payload_point + end[0:3, 3]
+        else:
+            k = int(point[1:]) - 1
+            a = ca.cross(twists[3:6, k], twists[0:3, k]) / ca.sumsqr(twists[3:6, k])
+            p = g[k][0:3, 0:3] @ a + g[k][0:3, 3]
+        tau = ca.dot(v + ca.cross(w, p), F)
+        if rotational[j]:
+            tau = tau / 1000.0
+        if point == "payload":
+            tau = tau * payload
+        dq[j] = dq[j] + coefficients[c] * tau
+    return ca.vertcat(*dq)
+
+
 def pose_residual(
     rotational: tuple[bool, ...],
     twists: ca.SX,
@@ -167,26 +213,27 @@ def _first_order(e: ca.SX) -> tuple[ca.SX, ca.SX]:
 
 
 def kernel_function(layout: Layout) -> ca.Function:
-    """``kernel(pg, d) -> (r, J)`` per row: the weighted residual (6) and its derivative
+    """``kernel(pg, d, q) -> (r, J)`` per row: the weighted residual (6) and its derivative
     (6 x hooks) with respect to the hooks of the module docstring, at zero.
 
-    ``pg``: twists (6 n, column-major), tool (16), transmission (n n), whitening (9), inverse
-    orientation noise, the targets' offsets (16 each). ``d``: readings (n), measured
-    position (3), rotation (9, column-major), orientation mask, weight, target one-hot.
+    ``pg``: twists (6 n, column-major), tool (16), whitening (9), inverse orientation
+    noise, the targets' offsets (16 each). ``d``: measured position (3), rotation (9,
+    column-major), orientation mask, weight, target one-hot. ``q``: the row's joint values
+    (the transmission's and a compliance's work, done outside: they change no shape).
     """
     n, nt = layout.n, len(layout.frames)
     screws = [i for i, s in enumerate(layout.screw) if s]
     eps = ca.SX.sym("eps", layout.hooks)
-    pg = ca.SX.sym("pg", 6 * n + 16 + n * n + 10 + 16 * nt)
-    d = ca.SX.sym("d", n + 14 + nt)
+    pg = ca.SX.sym("pg", 6 * n + 16 + 10 + 16 * nt)
+    d = ca.SX.sym("d", 14 + nt)
+    qv = ca.SX.sym("q", n)
     o = 6 * n
     twists = ca.reshape(pg[:o], 6, n)
     G = ca.reshape(pg[o : o + 16], 4, 4)
-    C = ca.reshape(pg[o + 16 : o + 16 + n * n], n, n)
-    o += 16 + n * n
+    o += 16
     S, wo = ca.reshape(pg[o : o + 9], 3, 3), pg[o + 9]
     o += 10
-    motor, pm, Rm, mask, weight = d[:n], d[n : n + 3], ca.reshape(d[n + 3 : n + 12], 3, 3), d[n + 12], d[n + 13]
+    pm, Rm, mask, weight = d[0:3], ca.reshape(d[3:12], 3, 3), d[12], d[13]
     # the hooks
     eta = [eps[6 * i : 6 * i + 6] for i in range(n)]
     e_tool = eps[6 * n : 6 * n + 6]
@@ -199,14 +246,14 @@ def kernel_function(layout: Layout) -> ca.Function:
         if i in screws:  # a pitch change adds (w dh, 0) to the twist
             xi = ca.vertcat(xi[0:3] + xi[3:6] * dh[screws.index(i)], xi[3:6])
         cols.append(xi)
-    q = C @ motor + dq
+    q = qv + dq
     tool = _first_order(e_tool)[0] @ G
     target = None
     if nt:
         target = ca.SX.zeros(4, 4)
         for t in range(nt):
             X = ca.reshape(pg[o + 16 * t : o + 16 * t + 16], 4, 4)
-            target += d[n + 14 + t] * (X @ _first_order(e_target[6 * t : 6 * t + 6])[0])
+            target += d[14 + t] * (X @ _first_order(e_target[6 * t : 6 * t + 6])[0])
     r = pose_residual(
         layout.rotational,
         ca.horzcat(*cols),
@@ -219,14 +266,14 @@ def kernel_function(layout: Layout) -> ca.Function:
     )
     zero = ca.DM.zeros(layout.hooks)
     J = ca.substitute(ca.jacobian(r, eps), eps, zero)
-    return ca.Function(KERNEL_NAME, [pg, d], [ca.substitute(r, eps, zero), J])
+    return ca.Function(KERNEL_NAME, [pg, d, qv], [ca.substitute(r, eps, zero), J])
 
 
 def hooks_of(robot: Robot, basis, motor: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
     """The linear map (hooks x k) from a step basis' ``delta`` to the kernel's hooks, for
     the parts that do not depend on the pose: Adjoint errors, tool, offsets, pitches,
-    targets (ratios and couplings, a reading times a joint value's hook, are applied per
-    pose by :meth:`Kernel.jacobian`)."""
+    targets (ratios, couplings and compliance, a reading or a torque times a joint value's
+    hook, are applied per pose by :func:`~casadical.coordinates.jacobian.weighted_jacobian`)."""
     n = robot.n
     k = basis.k
     layout = Layout.of(robot)
@@ -256,16 +303,19 @@ class Kernel:
             if rows not in self._maps:
                 if len(self._maps) > 16:
                     self._maps.clear()
-                self._maps[rows] = ArrayFunction(self._fn.map(rows, [True, False], [False, False]))
+                self._maps[rows] = ArrayFunction(self._fn.map(rows, [True, False, False], [False, False]))
             return self._maps[rows]
 
-    def chunks(self, pg: NDArray[np.float64], D: NDArray[np.float64]) -> Iterator[tuple[slice, NDArray, NDArray]]:
-        """Per block of at most :data:`CHUNK` rows of ``D`` (d x N): the rows, their
-        residuals (rows, 6) and hook Jacobians (rows, 6, hooks)."""
+    def chunks(
+        self, pg: NDArray[np.float64], D: NDArray[np.float64], Q: NDArray[np.float64]
+    ) -> Iterator[tuple[slice, NDArray, NDArray]]:
+        """Per block of at most :data:`CHUNK` rows of ``D`` (d x N) and their joint values
+        ``Q`` (n x N): the rows, their residuals (rows, 6) and hook Jacobians (rows, 6,
+        hooks)."""
         N, K = D.shape[1], self.layout.hooks
         for s in range(0, N, CHUNK):
             e = min(N, s + CHUNK)
-            rr, JJ = self._mapped(e - s)(pg, D[:, s:e])
+            rr, JJ = self._mapped(e - s)(pg, D[:, s:e], Q[:, s:e])
             yield slice(s, e), rr.T, JJ.reshape(6, e - s, K).transpose(1, 0, 2)
 
 
@@ -275,7 +325,6 @@ def parameters(robot: Robot, problem: Problem) -> NDArray[np.float64]:
         [
             robot.twists.reshape(-1),
             robot.tool.T.reshape(-1),
-            robot.transmission.T.reshape(-1),
             problem.noise.position_whitening().T.reshape(-1),
             [1.0 / problem.noise.orientation_rad],
             *(t.offset.T.reshape(-1) for t in robot.resolved().targets),
@@ -294,7 +343,6 @@ def packed_rows(robot: Robot, problem: Problem) -> NDArray[np.float64]:
     data = problem.data
     w = problem.cost_weights
     cols = [
-        data.motor,
         data.position,
         np.swapaxes(data.rotation, 1, 2).reshape(data.n_poses, 9),
         data.has_orientation.astype(float),

@@ -37,6 +37,9 @@ class Measurements:
         several targets.
     target_names : tuple of str
         Names of the model's targets that the rows refer to.
+    payload : ndarray, shape (N,), or None
+        Payload mass per row, kg (a robot with a compliance deflects under it); None
+        when the data do not say (no payload).
     """
 
     motor: NDArray[np.float64]
@@ -45,11 +48,17 @@ class Measurements:
     has_orientation: NDArray[np.bool_]
     target: NDArray[np.int_] | None = None
     target_names: tuple[str, ...] = ()
+    payload: NDArray[np.float64] | None = None
 
     def __post_init__(self) -> None:
         N = self.motor.shape[0]
         if self.target is None:
             object.__setattr__(self, "target", np.full(N, -1, dtype=int))
+        if self.payload is not None:
+            pl = np.asarray(self.payload, dtype=float).reshape(-1)
+            if pl.shape != (N,) or not np.all(np.isfinite(pl)) or np.any(pl < 0):
+                raise CalibrationError(f"measurements.payload: expected {N} finite masses >= 0 (kg)")
+            object.__setattr__(self, "payload", pl)
         shapes = {
             "position": (self.position.shape, (N, 3)),
             "rotation": (self.rotation.shape, (N, 3, 3)),
@@ -92,6 +101,7 @@ class Measurements:
             self.has_orientation[index],
             self.target[index],
             self.target_names,
+            None if self.payload is None else self.payload[index],
         )
 
     def with_frame(self, T: NDArray[np.float64]) -> Measurements:
@@ -101,9 +111,11 @@ class Measurements:
         )
 
     def pose_groups(self) -> NDArray[np.int_]:
-        """A pose number per row: rows with equal readings are one pose (several targets
-        measured at one configuration), numbered in order of first appearance."""
-        _, first, inverse = np.unique(self.motor, axis=0, return_index=True, return_inverse=True)
+        """A pose number per row: rows with equal readings (and payloads) are one pose
+        (several targets measured at one configuration), numbered in order of first
+        appearance."""
+        key = self.motor if self.payload is None else np.column_stack([self.motor, self.payload])
+        _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
         order = np.argsort(np.argsort(first))
         return order[inverse.reshape(-1)]
 
@@ -130,10 +142,12 @@ def repeat_groups(
     from scipy.sparse.csgraph import connected_components
     from scipy.spatial import cKDTree
 
-    q = robot.joint_values(data.motor)
+    q = robot.commanded(data.motor)
     scale = np.array([tolerance[0] if j.rotational else tolerance[1] for j in robot.joints])
-    # one tree per target: rows of different targets are never one configuration's repeats
-    coords = np.concatenate([q / scale, 1e6 * (data.target[:, None] + 1.0)], axis=1)
+    # one tree per target (and payload): rows of different targets are never one
+    # configuration's repeats
+    pl = np.zeros(data.n_poses) if data.payload is None else data.payload
+    coords = np.concatenate([q / scale, 1e6 * (data.target[:, None] + 1.0), 1e9 * pl[:, None]], axis=1)
     pairs = cKDTree(coords).query_pairs(1.0, p=np.inf, output_type="ndarray")
     n = data.n_poses
     graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n)) if len(pairs) else None
@@ -155,7 +169,7 @@ def row_targets(robot: Robot, data: Measurements) -> NDArray[np.int_]:
 def row_poses(robot: Robot, data: Measurements, poses: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
     """The modelled pose of what each row measured: the tool pose times the row's target
     offset, shape (N, 4, 4)."""
-    g = robot.forward_kinematics(data.motor) if poses is None else poses
+    g = robot.forward_kinematics(data.motor, data.payload) if poses is None else poses
     if not data.uses_targets:
         return g
     return g @ robot.resolved().target_offsets()[row_targets(robot, data)]
@@ -238,15 +252,18 @@ def simulate(
     noise: NoiseModel | None = None,
     rng: np.random.Generator | None = None,
     targets: tuple[str, ...] = (),
+    payload: NDArray[np.float64] | float | None = None,
 ) -> Measurements:
     """Measurements of ``robot`` at the given motor readings, with optional noise.
 
     With ``targets`` (names of the robot's targets), each configuration is measured at
     every target, in turn (rows ``pose * len(targets) + k``); point targets give
-    position-only rows.
+    position-only rows. ``payload`` (kg, one per configuration or one for all) is
+    recorded in the rows and deflects a robot with a compliance.
     """
     motor = np.atleast_2d(np.asarray(motor, dtype=float))
-    poses = robot.forward_kinematics(motor)
+    pl = None if payload is None else np.broadcast_to(np.asarray(payload, dtype=float), (motor.shape[0],)).copy()
+    poses = robot.forward_kinematics(motor, pl)
     if targets:
         robot = robot.resolved()
         index = robot.target_index(tuple(targets))
@@ -261,9 +278,10 @@ def simulate(
             np.tile(frame, motor.shape[0]),
             np.tile(np.arange(k), motor.shape[0]),
             tuple(targets),
+            None if pl is None else np.repeat(pl, k),
         )
     else:
-        m = Measurements.from_poses(motor, poses)
+        m = dataclasses.replace(Measurements.from_poses(motor, poses), payload=pl)
     if noise is None or (noise.position_mm == 0 and noise.orientation_rad == 0):
         return m
     if rng is None:

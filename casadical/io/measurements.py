@@ -7,7 +7,9 @@ The orientation columns are one of: ``qw,qx,qy,qz`` (unit quaternion), ``rx,ry,r
 (rotation vector), ``a,b,c`` (Euler angles in a declared scipy convention), or none
 (a laser tracker's position-only file). Empty orientation cells mark a position-only
 row. An optional ``target`` column names the target each row measured; rows with equal
-readings are one pose measured at several targets. Lines starting with ``#`` are comments.
+readings are one pose measured at several targets. An optional ``payload`` column gives
+the payload mass of each row (kg, >= 0): a robot with a compliance deflects under it.
+Lines starting with ``#`` are comments.
 """
 
 from __future__ import annotations
@@ -73,11 +75,18 @@ def expected_header(n_joints: int) -> list[str]:
     return [f"q{i + 1}" for i in range(n_joints)] + ["x", "y", "z", "qw", "qx", "qy", "qz"]
 
 
+_EXTRA = ("target", "payload")
+"""Optional columns, anywhere in the header."""
+
+
 def _layout(p: Path, header: list[str], n_joints: int | None) -> tuple[int, str, int | None]:
     """Number of joints, orientation form and the target column's index of a header."""
     shown = ",".join(header)
+    for name in _EXTRA:
+        if header.count(name) > 1:
+            raise CalibrationError(f"{p}: line 1: column {name} appears {header.count(name)} times")
     target = header.index("target") if "target" in header else None
-    cols = [h for h in header if h != "target"]
+    cols = [h for h in header if h not in _EXTRA]
     n = 0
     while n < len(cols) and cols[n] == f"q{n + 1}":
         n += 1
@@ -88,7 +97,7 @@ def _layout(p: Path, header: list[str], n_joints: int | None) -> tuple[int, str,
     if n < 1 or form is None:
         raise CalibrationError(
             f"{p}: line 1: header {shown!r} is not q1,...,qn,x,y,z followed by qw,qx,qy,qz, rx,ry,rz, a,b,c "
-            "or nothing (and an optional target column)"
+            "or nothing (and optional target and payload columns)"
         )
     if n_joints is not None and n != n_joints:
         raise CalibrationError(f"{p}: line 1: {n} joint columns, the model has {n_joints} joints")
@@ -129,7 +138,8 @@ def load_measurements(
     if form == "euler" and opts.euler is None:
         raise CalibrationError(f"{p}: line 1: Euler columns a,b,c need their convention (--euler, e.g. zyx)")
     ocols = ORIENTATION_COLUMNS.get(form, ())
-    motor, pos, orient, full, names = [], [], [], [], []
+    pcol = header.index("payload") if "payload" in header else None
+    motor, pos, orient, full, names, payload = [], [], [], [], [], []
     for k, row in enumerate(rows[1:], start=2):
         if not row or all(not c.strip() for c in row):
             continue
@@ -155,6 +165,11 @@ def load_measurements(
                 raise CalibrationError(f"{p}: line {k}, column {name}: {cell!r} is not finite")
             if abs(v) > MAX_MAGNITUDE:
                 raise CalibrationError(f"{p}: line {k}, column {name}: {cell!r} is beyond {MAX_MAGNITUDE:g}")
+            if c == pcol:
+                if v < 0:
+                    raise CalibrationError(f"{p}: line {k}, column payload: {cell!r} is negative (kg)")
+                payload.append(v)
+                continue
             vals.append(v)
         o = np.array(vals[n + 3 :])
         missing = np.isnan(o)
@@ -181,10 +196,12 @@ def load_measurements(
     if opts.joint_unit == "deg":
         mask = np.ones(n, bool) if rotational is None else np.array(rotational, bool)
         m[:, mask] = np.radians(m[:, mask])
+    pl = None if pcol is None else np.array(payload)
     if tcol is None:
-        return Measurements(m, np.array(pos), rotation, has)
+        return Measurements(m, np.array(pos), rotation, has, payload=pl)
     order = list(dict.fromkeys(names))
-    return Measurements(m, np.array(pos), rotation, has, np.array([order.index(x) for x in names]), tuple(order))
+    index = np.array([order.index(x) for x in names])
+    return Measurements(m, np.array(pos), rotation, has, index, tuple(order), pl)
 
 
 def _rotations(o: np.ndarray, form: str, opts: ReadOptions) -> np.ndarray:
@@ -224,12 +241,14 @@ def save_measurements(
     w = csv.writer(buf, lineterminator="\n")
     targets = data.uses_targets
     header = expected_header(data.n_joints) if orientation else expected_header(data.n_joints)[:-4]
-    w.writerow(header + (["target"] if targets else []))
+    payload = data.payload is not None
+    w.writerow(header + (["target"] if targets else []) + (["payload"] if payload else []))
     for i in range(data.n_poses):
         qcells = [repr(float(v)) for v in quat[i]] if data.has_orientation[i] else [""] * 4
         tcell = [data.target_names[data.target[i]] if data.target[i] >= 0 else ""] if targets else []
+        pcell = [repr(float(data.payload[i]))] if payload else []
         numbers = [repr(float(v)) for v in motor[i]] + [repr(float(v)) for v in data.position[i]]
-        w.writerow(numbers + (qcells if orientation else []) + tcell)
+        w.writerow(numbers + (qcells if orientation else []) + tcell + pcell)
     write_text_atomic(path, buf.getvalue())
 
 

@@ -17,7 +17,9 @@ from typing import Any
 import numpy as np
 import tomli_w
 
+from casadical.analysis.compliance import ComplianceLeftOut, without_compliance_mm
 from casadical.errors import CalibrationError
+from casadical.io.compliance import compliance_document, read_compliance
 from casadical.io.dh import dh_table, joints_from_dh
 from casadical.io.files import read_text, write_text_atomic
 from casadical.io.reader import (
@@ -46,6 +48,7 @@ _TOP_KEYS = {
     "source",
     "base",
     "targets",
+    "compliance",
 }
 
 
@@ -216,6 +219,8 @@ def parse_robot(doc: Mapping[str, Any], source: str = "<model>") -> Robot:
     base = read_base(rd, doc["base"], L, A) if "base" in doc else np.eye(4)
     targets = read_targets(rd, doc.get("targets", []), L, A)
     robot = Robot(tuple(joints), tool, C, tuple(rels), name, tolerance, base, targets)
+    if "compliance" in doc:
+        robot = robot.replace(compliance=read_compliance(rd, doc["compliance"], robot, L))
     _check_physical(rd, robot)
     try:
         validate_relations(robot)
@@ -319,6 +324,7 @@ def robot_document(robot: Robot) -> dict[str, Any]:
     if robot.relations:
         doc["relations"] = [{"kind": r.kind, "joints": [j + 1 for j in r.joints]} for r in robot.relations]
     doc |= frames_document(robot)
+    doc |= compliance_document(robot)
     return doc
 
 
@@ -362,6 +368,27 @@ def _check_loads_back(doc: dict[str, Any], robot: Robot, form: str) -> None:
         raise CalibrationError(f"{what} reproduces the model only to {err:.2g} mm (1e-9 mm needed)")
 
 
+def warn_compliance_left_out(
+    robot: Robot, path: Path, data: tuple[np.ndarray, np.ndarray | None] | None = None
+) -> None:
+    """Warn that ``path``'s form cannot hold the robot's compliance, and what leaving it
+    out costs: over the ranges (no payload), and on ``data`` (readings, payloads) when
+    given."""
+    if robot.compliance is None or not np.any(robot.compliance.coefficients):
+        return
+    r = robot.ranges
+    q = np.random.default_rng(0).uniform(r[:, 0], r[:, 1], (500, robot.n)) / robot.ratios
+    rms, top = without_compliance_mm(robot, q)
+    text = (
+        f"{path}: this form cannot hold the joint compliance, which is left out: over the joint ranges that moves "
+        f"the tool by {rms:.3g} mm RMS, {top:.3g} mm at most"
+    )
+    if data is not None:
+        rms_d, top_d = without_compliance_mm(robot, *data)
+        text += f" ({rms_d:.3g} mm RMS, {top_d:.3g} mm at most on the calibration data)"
+    warnings.warn(text + "; keep the TOML model for the compliance", ComplianceLeftOut, stacklevel=3)
+
+
 def save_robot(
     robot: Robot,
     path: str | Path,
@@ -371,6 +398,7 @@ def save_robot(
     template: str | Path | None = None,
     base_link: str | None = None,
     tip_link: str | None = None,
+    data: tuple[np.ndarray, np.ndarray | None] | None = None,
 ) -> None:
     """Write a model file that :func:`load_robot` reads back to the same robot.
 
@@ -378,6 +406,8 @@ def save_robot(
     base and tool transforms, checked to reproduce the model to 1e-9 mm; refused where it
     cannot). A ``.json`` path writes the same document as JSON; a ``.urdf`` path writes
     the calibrated geometry into a copy of ``template`` (:func:`casadical.io.urdf.save_urdf`).
+    A form that cannot hold the robot's compliance (URDF, a DH table) warns what leaving it
+    out costs, also on ``data`` (the calibration's readings and payloads) when given.
     """
     p = Path(path)
     if form not in FORMS:
@@ -387,11 +417,14 @@ def save_robot(
             raise CalibrationError(f"{p}: a URDF is written into a template URDF (--template T.urdf)")
         from casadical.io.urdf import save_urdf
 
-        save_urdf(robot, p, template, base_link, tip_link)
+        warn_compliance_left_out(robot, p, data)
+        save_urdf(robot.replace(compliance=None), p, template, base_link, tip_link)
         return
     if template is not None:
         raise CalibrationError(f"{p}: --template is for writing a .urdf file")
     doc = model_document(robot, form)
+    if form != "twist":  # the file keeps [compliance]; a controller reading the table alone does not
+        warn_compliance_left_out(robot, p, data)
     if p.suffix.lower() == ".json":
         write_text_atomic(p, json.dumps(doc, indent=2) + "\n")
         return

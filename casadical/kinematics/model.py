@@ -6,7 +6,9 @@ Forward kinematics (paper eq. 1 and 33):
 
 with ``theta`` the motor readings, ``C`` the transmission (diagonal reduction ratios, plus
 coupling terms such as the ball-screw spline's ``h r4`` of eq. 46), ``q`` the joint values
-(rad, or mm for prismatic joints) and ``G`` the tool frame at home.
+(rad, or mm for prismatic joints) and ``G`` the tool frame at home; a robot with a
+compliance adds each joint's deflection under gravity to ``q``
+(:mod:`casadical.kinematics.compliance`).
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from casadical.errors import CalibrationError
+from casadical.kinematics.compliance import Compliance, deflections, gravity_torques
 from casadical.kinematics.lie import joint_exponentials
 
 JointType = Literal["revolute", "prismatic", "screw"]
@@ -131,6 +134,9 @@ class Robot:
         measured poses are ``base @ g(theta)``. Identity by default.
     targets : tuple of Target
         Points or frames on the tool that the measurements may name.
+    compliance : Compliance or None
+        Joint deflection under gravity (:mod:`casadical.kinematics.compliance`): the joint
+        values become ``q = C theta + dq(C theta, payload)``.
     """
 
     joints: tuple[Joint, ...]
@@ -141,6 +147,7 @@ class Robot:
     relation_tolerance: tuple[float, float] = (1e-6, 1e-4)
     base: NDArray[np.float64] = field(default_factory=lambda: np.eye(4))
     targets: tuple[Target, ...] = ()
+    compliance: Compliance | None = None
 
     def __post_init__(self) -> None:
         n = len(self.joints)
@@ -153,6 +160,8 @@ class Robot:
             object.__setattr__(self, "transmission", np.eye(n))
         if self.transmission.shape != (n, n):
             raise CalibrationError(f"transmission: shape {self.transmission.shape}, expected ({n}, {n})")
+        if self.compliance is not None:
+            self.compliance.check(tuple(j.rotational for j in self.joints))
 
     @property
     def n(self) -> int:
@@ -185,22 +194,52 @@ class Robot:
         """Joint-value ranges, shape (n, 2)."""
         return np.array([j.range for j in self.joints], dtype=float)
 
-    def joint_values(self, motor: ArrayLike) -> NDArray[np.float64]:
-        """Joint values ``q = C theta`` for motor readings of shape (..., n)."""
+    def commanded(self, motor: ArrayLike) -> NDArray[np.float64]:
+        """Joint values ``q = C theta`` without deflection, for readings of shape (..., n)."""
         return np.asarray(motor, dtype=float) @ self.transmission.T
 
-    def forward_kinematics(self, motor: ArrayLike) -> NDArray[np.float64]:
+    def joint_values(self, motor: ArrayLike, payload: ArrayLike | None = None) -> NDArray[np.float64]:
+        """Joint values ``q = C theta`` for motor readings of shape (..., n), plus the
+        deflection under gravity where the robot has a compliance (``payload``: kg per row)."""
+        q = self.commanded(motor)
+        if self.compliance is None or not self.compliance.terms:
+            return q
+        return q + self.deflections(q, payload).reshape(q.shape)
+
+    def deflections(self, q: ArrayLike, payload: ArrayLike | None = None) -> NDArray[np.float64]:
+        """Deflection under gravity at commanded joint values ``q`` (N, n); zeros without
+        a compliance."""
+        qq = np.atleast_2d(np.asarray(q, dtype=float))
+        if self.compliance is None:
+            return np.zeros_like(qq)
+        return deflections(self.twists, self.rotational, self.tool, qq, self.compliance, payload)
+
+    def gravity_torques(self, q: ArrayLike, payload: ArrayLike | None = None) -> NDArray[np.float64]:
+        """The compliance terms' gravity torques at commanded joint values ``q`` (N, m)."""
+        qq = np.atleast_2d(np.asarray(q, dtype=float))
+        if self.compliance is None:
+            return np.zeros((qq.shape[0], 0))
+        return gravity_torques(self.twists, self.rotational, self.tool, qq, self.compliance, payload)
+
+    @property
+    def rotational(self) -> tuple[bool, ...]:
+        """Per joint: revolute or screw (True), prismatic (False)."""
+        return tuple(j.rotational for j in self.joints)
+
+    def forward_kinematics(self, motor: ArrayLike, payload: ArrayLike | None = None) -> NDArray[np.float64]:
         """Tool pose for motor readings.
 
         Parameters
         ----------
         motor : array_like, shape (N, n) or (n,)
+        payload : array_like, shape (N,), optional
+            Payload mass per row (kg), for a robot with a compliance.
 
         Returns
         -------
         ndarray, shape (N, 4, 4) or (4, 4)
         """
-        q = self.joint_values(motor)
+        q = self.joint_values(motor, payload)
         g = product_of_exponentials(self.twists, q, self.tool)
         return g if _is_identity(self.base) else self.base @ g
 

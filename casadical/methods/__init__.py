@@ -72,7 +72,7 @@ class Method:
                 )
 
 
-_GEOMETRY = frozenset({"ratios", "couplings", "screw_pitch"})
+_GEOMETRY = frozenset({"ratios", "couplings", "screw_pitch", "compliance"})
 
 REGISTRY: dict[str, Method] = {
     "free": Method("free", free.solve, Options, False, False, _GEOMETRY | {"offsets"}),

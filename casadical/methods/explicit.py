@@ -40,7 +40,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from casadical.coordinates.compiled import compiled, compiled_or_building, compiler_available
-from casadical.coordinates.kernels import pose_residual
+from casadical.coordinates.kernels import deflection, pose_residual
 from casadical.errors import CalibrationError
 from casadical.kinematics import symbolic
 from casadical.kinematics.constraints import Structure, constrained_twists, constraint_arrays, constraint_set
@@ -91,6 +91,10 @@ class ExplicitSolver:
     options : ExplicitOptions
     targets : tuple of bool
         Per target: True for a frame (6 variables), False for a point (3).
+    compliance : tuple of (int, str)
+        The robot's compliance terms (joint, mass point): their coefficients are variables,
+        fixed by bounds unless ``unknowns.compliance``; the deflection is inside the
+        symbolic forward kinematics.
     """
 
     def __init__(
@@ -101,9 +105,12 @@ class ExplicitSolver:
         couplings: tuple[tuple[int, int], ...],
         options: ExplicitOptions,
         targets: tuple[bool, ...] = (),
+        compliance: tuple[tuple[int, str], ...] = (),
     ) -> None:
         self.structure = structure
         self.targets = targets
+        self.compliance = compliance
+        self.fit_compliance = unknowns.compliance
         self.cs = cs = constraint_set(structure)
         self.n = n = len(structure.types)
         self.n_poses = n_poses
@@ -113,15 +120,23 @@ class ExplicitSolver:
         nr = n if ratios else 0
         nc = len(couplings)
         nt = len(targets)
+        nm = len(compliance)
         self.n_target_vars = ntv = sum(6 if f else 3 for f in targets)
-        self.n_z = nz = cs.n_x + 6 + ntv + nr + nc
+        self.n_z = nz = cs.n_x + 6 + ntv + nr + nc + nm
+        rotational = tuple(t != "prismatic" for t in structure.types)
+        # a coefficient's variable is the deflection (mrad, or um of a prismatic joint) per
+        # kg at the robot's length scale: order one for IPOPT
+        self.compliance_scale = np.array(
+            [1e-3 / (9.80665 * L / 1000) if rotational[j] else 1e-3 * L / 9.80665 for j, _ in compliance]
+        )
         z = ca.SX.sym("z", nz)
         x = z[: cs.n_x]
         eta = ca.vertcat(z[cs.n_x : cs.n_x + 3] * L, z[cs.n_x + 3 : cs.n_x + 6])
         o_r = cs.n_x + 6 + ntv  # first ratio variable
         # global parameters: tool G0 (16), fixed transmission C0 (n*n), the position
-        # whitening S (9, column-major), 1/sigma_o, the targets' start offsets X0 (16 each)
-        n_pg = 16 + n * n + 10 + 16 * nt
+        # whitening S (9, column-major), 1/sigma_o, the targets' start offsets X0 (16 each),
+        # and with a compliance the gravity direction (3) and the payload point (3)
+        n_pg = 16 + n * n + 10 + 16 * nt + (6 if nm else 0)
         self._n_pg = n_pg
         pg = ca.SX.sym("pg", n_pg)
         G0 = ca.reshape(pg[:16], 4, 4)
@@ -134,8 +149,8 @@ class ExplicitSolver:
         for k, (i, j) in enumerate(couplings):
             C[i, j] = C[i, j] * z[o_r + nr + k]
         # per-pose data: motor (n), measured position (3), rotation (9, column-major), mask,
-        # the row's weight, and a one-hot choice of its target
-        self._n_d = n_d = n + 14 + nt
+        # the row's weight, a one-hot choice of its target, and with a compliance the payload
+        self._n_d = n_d = n + 14 + nt + (1 if nm else 0)
         d = ca.SX.sym("d", n_d)
         motor, pm, Rm, mask = d[:n], d[n : n + 3], ca.reshape(d[n + 3 : n + 12], 3, 3), d[n + 12]
         X = None
@@ -149,12 +164,29 @@ class ExplicitSolver:
                 e = ca.vertcat(z[o : o + 3] * L, z[o + 3 : o + 6] if is_frame else ca.SX.zeros(3))
                 o += k
                 X += d[n + 14 + t] * (X0 @ symbolic.transform_from_twist(e))
+        twists = cs.twists(x)
+        tool = symbolic.transform_from_twist(eta) @ G0
+        q = C @ motor
+        if nm:
+            o_c = o_r + nr + nc
+            o_g = 26 + n * n + 16 * nt
+            q = q + deflection(
+                rotational,
+                twists,
+                q,
+                tool,
+                compliance,
+                z[o_c : o_c + nm] * ca.DM(self.compliance_scale),
+                pg[o_g : o_g + 3],
+                pg[o_g + 3 : o_g + 6],
+                d[n + 14 + nt],
+            )
         # the one symbolic model every kernel is generated from, at this method's variables
         r = pose_residual(
-            tuple(t != "prismatic" for t in structure.types),
-            cs.twists(x),
-            C @ motor,
-            symbolic.transform_from_twist(eta) @ G0,
+            rotational,
+            twists,
+            q,
+            tool,
             X,
             (pm, Rm, mask, d[n + 13]),
             (wp, wo),
@@ -229,6 +261,8 @@ class ExplicitSolver:
         cols = [data.motor, data.position, Rm, data.has_orientation.astype(float), w]
         if self.targets:
             cols.append(np.eye(len(self.targets))[row_targets(nom, data)])
+        if self.compliance:
+            cols.append(np.zeros(data.n_poses) if data.payload is None else data.payload)
         D = np.column_stack(cols)
         pg = np.concatenate(
             [
@@ -237,14 +271,21 @@ class ExplicitSolver:
                 problem.noise.position_whitening().T.reshape(-1),
                 [1 / problem.noise.orientation_rad],
                 *(t.offset.T.reshape(-1) for t in nom.targets),
+                *((nom.compliance.gravity, nom.compliance.payload_point) if self.compliance else ()),
             ]
         )
         return np.concatenate([pg, D.reshape(-1)])
 
     def _start(self, robot: Robot) -> NDArray[np.float64]:
         nr = self.n if self.ratios else 0
+        c = robot.compliance.coefficients / self.compliance_scale if self.compliance else np.zeros(0)
         return np.concatenate(
-            [self.cs.x_from_twists(robot.twists), np.zeros(6 + self.n_target_vars), np.ones(nr + len(self.couplings))]
+            [
+                self.cs.x_from_twists(robot.twists),
+                np.zeros(6 + self.n_target_vars),
+                np.ones(nr + len(self.couplings)),
+                c,
+            ]
         )
 
     def robot_at(self, nominal: Robot, z: NDArray[np.float64]) -> Robot:
@@ -268,12 +309,16 @@ class ExplicitSolver:
             o += self.n
         for k, (i, j) in enumerate(self.couplings):
             C[i, j] *= z[o + k]
+        o += len(self.couplings)
+        compliance = nominal.compliance
+        if self.compliance:
+            compliance = compliance.replace(coefficients=z[o : o + len(self.compliance)] * self.compliance_scale)
         pitches = [
             float(tw[i, :3] @ tw[i, 3:]) if free else j.pitch
             for i, (free, j) in enumerate(zip(self.structure.screw_pitch or [False] * self.n, nominal.joints))
         ]
         return nominal.with_twists(tw, pitches).replace(
-            tool=transform_from_twist(eta) @ nominal.tool, transmission=C, targets=tuple(targets)
+            tool=transform_from_twist(eta) @ nominal.tool, transmission=C, targets=tuple(targets), compliance=compliance
         )
 
     def variable_names(self, robot: Robot | None = None) -> list[str]:
@@ -291,6 +336,7 @@ class ExplicitSolver:
         if self.ratios:
             names += [f"ratio{i + 1}/nominal" for i in range(self.n)]
         names += [f"coupling{i + 1},{j + 1}/nominal" for i, j in self.couplings]
+        names += [f"C{j + 1}.{p}" for j, p in self.compliance]
         return names
 
     def constraint_row_rank(self, z: NDArray[np.float64]) -> tuple[int, int]:
@@ -342,7 +388,9 @@ class ExplicitSolver:
         z0 = self._start(problem.nominal)
         f0 = float(self._cost(z0, pg, D))
         lbx, ubx = np.full(self.n_z, -np.inf), np.full(self.n_z, np.inf)
-        held = [k for k, nm in enumerate(self.variable_names(problem.nominal)) if nm in problem.hold]
+        names = self.variable_names(problem.nominal)
+        fixed = {f"C{j + 1}.{p}" for j, p in self.compliance} if not self.fit_compliance else set()
+        held = [k for k, nm in enumerate(names) if nm in problem.hold or nm in fixed]
         lbx[held] = ubx[held] = z0[held]
         # one solve at a time per solver: CasADi Functions share their work memory, and
         # stats() belongs to the last call
@@ -406,12 +454,16 @@ def solver_for(problem: Problem, options: ExplicitOptions | None = None) -> Expl
     structure = Structure.of(problem.nominal, problem.relations, screw_pitch=unknowns.screw_pitch)
     couplings = problem.nominal.couplings if unknowns.couplings else ()
     targets = tuple(t.frame for t in problem.nominal.targets)
-    key = (structure, problem.data.n_poses, unknowns, couplings, opts, targets)
+    c = problem.nominal.compliance
+    compliance = () if c is None else tuple((t.joint, t.point) for t in c.terms)
+    key = (structure, problem.data.n_poses, unknowns, couplings, opts, targets, compliance)
     with _LOCK:
         cached = _CACHE.get(key)
         if cached is None or (cached.pending is not None and cached.pending.exists()):
             # built now, or rebuilt on the library a background compile has just finished
-            _CACHE[key] = ExplicitSolver(structure, problem.data.n_poses, unknowns, couplings, opts, targets)
+            _CACHE[key] = ExplicitSolver(
+                structure, problem.data.n_poses, unknowns, couplings, opts, targets, compliance
+            )
         return _CACHE[key]
 
 
