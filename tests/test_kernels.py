@@ -16,6 +16,7 @@ from casadical.coordinates import kernels
 from casadical.coordinates.compiled import compiled
 from casadical.coordinates.jacobian import free_basis, numpy_weighted_jacobian, weighted_jacobian
 from casadical.coordinates.kernels import Layout, kernel_for
+from casadical.kinematics.compliance import Compliance, Term
 from casadical.methods.constrained import constrained_basis
 from casadical.problem import Problem
 from casadical.unknowns import TOOL_NAMES, Unknowns
@@ -60,6 +61,18 @@ def test_the_compiled_jacobian_is_the_numpy_one(name):
     assert _agree(robot, position_only, free_basis(robot, position_only)) < 1e-9
     if robot.relations and name.startswith(("robot6", "scara", "ur5")) and "relax" not in name:
         assert _agree(robot, problem, constrained_basis(robot, problem)) < 1e-9
+
+
+def test_a_compliance_with_payloads_agrees():
+    """The deflection comes in as joint values, its coefficients' columns per pose."""
+    robot = load_problem("heavy6_actual")
+    c = robot.compliance
+    robot = robot.replace(compliance=Compliance((*c.terms, Term(2, "payload")), np.r_[c.coefficients, 2e-5]))
+    rng = np.random.default_rng(6)
+    data = simulate(robot, sample_configurations(robot, 30, rng), NoiseModel(), rng, payload=rng.uniform(0, 150, 30))
+    problem = Problem(nominal=robot, data=data, unknowns=Unknowns(compliance=True))
+    assert _agree(robot, problem, free_basis(robot, problem)) < 1e-9
+    assert _agree(robot, problem, constrained_basis(robot, problem)) < 1e-9
 
 
 def test_targets_and_a_far_base_agree():

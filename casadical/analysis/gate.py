@@ -90,7 +90,11 @@ def _reference_jacobian(problem: Problem, orientation: bool, n: int, generic: bo
     robot = _generic(problem.nominal) if generic else problem.nominal
     problem = problem.replace(nominal=robot)
     motor = sample_configurations(robot, n, np.random.default_rng(20261214))
-    ref = simulate(robot, motor, targets=problem.data.target_names if problem.data.uses_targets else ())
+    # the data's payloads in turn: several payloads are part of the kind of data
+    payload = None if problem.data.payload is None else np.resize(problem.data.payload, n)
+    ref = simulate(
+        robot, motor, targets=problem.data.target_names if problem.data.uses_targets else (), payload=payload
+    )
     if not orientation:
         ref = dataclasses.replace(ref, has_orientation=np.zeros(ref.n_poses, bool))
     return free_jacobian(robot, problem.replace(data=ref, weights=None, repeats=None))[1]
@@ -130,6 +134,8 @@ def _reference(problem: Problem, orientation: bool, n_ref: int) -> tuple[NDArray
         n_ref,
         problem.data.target_names if problem.data.uses_targets else (),
         tuple((t.name, t.frame, t.offset.tobytes()) for t in robot.targets),
+        None if robot.compliance is None else (tuple(robot.compliance.names), robot.compliance.coefficients.tobytes()),
+        None if problem.data.payload is None else problem.data.payload.tobytes(),
     )
     if key in _REFERENCE:
         return _REFERENCE[key]

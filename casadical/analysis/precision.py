@@ -155,7 +155,8 @@ def predicted_precision(
     else:
         basis = free_basis(robot, problem.replace(unknowns=problem.unknowns.replace(hold=frozenset())))
         normal = rng.standard_normal((L.shape[1], draws))
-        errors = _largest_errors(robot, motor, basis, L, normal, Points.measured(robot, problem.data))
+        payload = None if problem.data.payload is None else np.resize(problem.data.payload, poses)
+        errors = _largest_errors(robot, motor, basis, L, normal, Points.measured(robot, problem.data), payload)
         median, p95 = (float(x) for x in np.percentile(errors, [50, 95]))
     return Precision(
         median_mm=median,
@@ -185,6 +186,7 @@ def _largest_errors(
     factor: NDArray[np.float64],
     draws: NDArray[np.float64],
     points: Points,
+    payload: NDArray[np.float64] | None = None,
 ) -> NDArray[np.float64]:
     """Per draw the largest error over the poses and points, to first order (as
     :func:`~casadical.analysis.accuracy.sampled_max_errors`). Points of the tool frame are
@@ -197,8 +199,8 @@ def _largest_errors(
         keep = sd >= SCREEN * sd.max(initial=0.0)
         moved = (A[keep].reshape(-1, factor.shape[1]) @ draws).reshape(-1, 3, draws.shape[1])
         return np.sqrt(np.einsum("pas,pas->ps", moved, moved)).max(axis=0)
-    P, poses = cumulative_adjoints(robot, motor)
-    J = twist_jacobian(robot, motor, P, basis) @ factor  # (N, 6, r): the tool frame's spatial twist
+    P, poses = cumulative_adjoints(robot, motor, payload)
+    J = twist_jacobian(robot, motor, P, basis, payload) @ factor  # (N, 6, r): the tool frame's spatial twist
     o = poses[:, :3, 3]
     # (v, w) moves a point x by v + w x x: at the tool origin a = v + w x o, elsewhere a + w x (x - o)
     A = np.concatenate([J[:, :3] - so3_hat(o) @ J[:, 3:], J[:, 3:]], axis=1)

@@ -56,6 +56,11 @@ def add_parsers(sub: Any) -> None:
         "--joint-unit", choices=["rad", "deg"], default="rad", help="unit of the rotational joints' readings written"
     )
     s.add_argument("--configurations", metavar="POSES.csv", help="measure these configurations (q1..qn) instead")
+    s.add_argument(
+        "--payload",
+        metavar="KG[,KG...]",
+        help="measure every configuration with each of these payloads (a payload column; a compliant model deflects)",
+    )
     s.add_argument("--output", required=True)
     s.set_defaults(func=cmd_simulate)
 
@@ -237,12 +242,29 @@ def cmd_simulate(args: argparse.Namespace) -> None:
     else:
         motor = sample_configurations(robot, args.poses, rng)
     targets = targets_from(args.targets, robot)
-    data = simulate(robot, motor, noise_from(args), rng, targets)
+    if args.payload:
+        masses = _payloads(args.payload)
+        motor = np.tile(motor, (len(masses), 1))
+        payload = np.repeat(masses, motor.shape[0] // len(masses))
+        data = simulate(robot, motor, noise_from(args), rng, targets, payload=payload)
+    else:
+        data = simulate(robot, motor, noise_from(args), rng, targets)
     if args.position_only:
         data = dataclasses.replace(data, has_orientation=np.zeros(data.n_poses, bool))
     rotational = tuple(j.rotational for j in robot.joints)
     save_measurements(data, args.output, joint_unit=args.joint_unit, rotational=rotational)
     print(f"wrote {motor.shape[0]} poses to {args.output}", file=sys.stderr)
+
+
+def _payloads(text: str) -> np.ndarray:
+    """The masses of ``--payload A,B``: finite numbers >= 0 (kg)."""
+    try:
+        masses = np.array([float(x) for x in text.split(",")])
+    except ValueError:
+        raise CalibrationError(f"--payload {text}: expected masses in kg, such as 0,165") from None
+    if not np.all(np.isfinite(masses)) or np.any(masses < 0):
+        raise CalibrationError(f"--payload {text}: expected finite masses >= 0 (kg)")
+    return masses
 
 
 # -------------------------------------------------------------------------- verify

@@ -88,9 +88,10 @@ def cumulative_adjoints(
 
     ``P`` is a view of a pose-major (N, 6, n+1, 6) array: the rows of every ``P_k`` of a
     pose side by side, so that :func:`twist_jacobian`'s sum over joints is one matrix
-    product without a copy.
+    product without a copy. At the deflected joint values of a robot with a compliance
+    (``payload``: kg per row).
     """
-    q = robot.joint_values(motor)
+    q = robot.joint_values(motor, payload)
     N = q.shape[0]
     exps = joint_exponentials(robot.twists, q)  # (N, n, 4, 4)
     g = np.empty((robot.n + 1, N, 4, 4))

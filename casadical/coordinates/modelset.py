@@ -125,6 +125,8 @@ def basis_coordinates(robot: Robot, basis: StepBasis, unknowns: Unknowns) -> NDA
         out.append(basis.ratio)
     if unknowns.couplings:
         out.append(basis.coupling)
+    if unknowns.compliance and robot.compliance is not None:
+        out.append(basis.compliance)
     if unknowns.screw_pitch:
         out.append(basis.pitch[screw_joints(robot)])
     return np.concatenate(out, axis=0)
@@ -188,6 +190,10 @@ def coordinates_of(robot: Robot, other: Robot, unknowns: Unknowns | None = None)
         out.append(other.ratios - robot.ratios)
     if unknowns.couplings:
         out.append(np.array([other.transmission[i, j] - robot.transmission[i, j] for i, j in robot.couplings]))
+    if unknowns.compliance and robot.compliance is not None:
+        mine = robot.compliance.coefficients
+        theirs = np.zeros_like(mine) if other.compliance is None else other.compliance.coefficients
+        out.append(theirs - mine)
     if unknowns.screw_pitch:
         out.append(dh[:, 0])
     return np.concatenate(out)

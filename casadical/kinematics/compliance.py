@@ -218,8 +218,9 @@ def lumped(
     payload point if ``payload``) and for each rotational joint's axis point beyond it,
     those only whose torque is not a combination of the ones before it and of a constant
     over the samples: a dependent term's coefficient would be no parameter (the same joint
-    motion), and a constant torque is a joint offset, which the geometry takes. A joint
-    whose axis is parallel to gravity feels no torque and gets no term."""
+    motion), and a constant torque is a joint offset, which the geometry takes (the payload
+    term is kept: data with several payloads separate it). A joint whose axis is parallel
+    to gravity feels no torque and gets no term."""
     xi = np.asarray(twists, dtype=float)
     q = np.atleast_2d(np.asarray(configurations, dtype=float))
     n = xi.shape[0]
@@ -236,6 +237,11 @@ def lumped(
         live = [c for c, t in enumerate(candidates) if t.joint == j and spread[c] > 1e-2 * spread.max()]
         basis = np.ones((q.shape[0], 1)) / np.sqrt(q.shape[0])
         for c in live:
+            if candidates[c].point == "payload":
+                # its torque is the tool's at a unit payload: the data's several payloads
+                # tell them apart, not the configurations
+                keep.append(candidates[c])
+                continue
             col = tau[:, c] - basis @ (basis.T @ tau[:, c])
             col -= basis @ (basis.T @ col)
             if np.linalg.norm(col) > 1e-6 * np.linalg.norm(tau[:, c]):

@@ -207,10 +207,13 @@ def constrained_basis_offsets(robot: Robot, problem: Problem) -> tuple[int, ...]
         problem.unknowns.replace(hold=frozenset()),
         robot.twists.tobytes(),
         robot.transmission.tobytes(),
+        None if robot.compliance is None else tuple(robot.compliance.names),
     )
     if key not in _OFFSET_CACHE:
-        # the rules concern the joints: check them on the tool alone (targets are free columns)
-        _OFFSET_CACHE[key] = _check(robot.replace(targets=()), problem.replace(data=_tool_only(problem.data)))
+        # the rules concern the joints: check them on the tool alone, without compliance
+        # (targets and compliance coefficients are free columns)
+        rigid = problem.replace(data=_tool_only(problem.data), unknowns=problem.unknowns.replace(compliance=False))
+        _OFFSET_CACHE[key] = _check(robot.replace(targets=(), compliance=None), rigid)
     return _OFFSET_CACHE[key]
 
 

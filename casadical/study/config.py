@@ -48,6 +48,8 @@ _KEYS = {
 }
 STUDY_UNKNOWNS = ("couplings", "ratios", "screw_pitch")
 """What a study may calibrate beside the geometry (offsets are the free method's alone)."""
+SPEC_UNKNOWNS = (*STUDY_UNKNOWNS, "compliance")
+"""What a method entry ``METHOD+FLAG`` may add to the study's unknowns for its rows alone."""
 POSE_SET_KINDS = ("random", "d", "a", "e", "o1", "metric")
 
 
@@ -63,6 +65,8 @@ class StudyConfig:
     actual : dict of str to str
         Actual robots by label (``strict``, ``relax``), model files.
     methods : tuple of str
+        The methods, each optionally with unknowns of its own: ``"free+compliance"`` is
+        the free method calibrating the compliance too (its rows are labelled so).
     calibration_poses, verification_poses, trials, seed : int
     noise_position_mm, noise_orientation_rad : float
     unknowns : Unknowns
@@ -107,6 +111,11 @@ class StudyConfig:
         if not self.pose_sets:
             return self.methods
         return tuple(f"{m}@{s}" for s in self.pose_sets for m in self.methods)
+
+    def spec(self, entry: str) -> tuple[str, Unknowns]:
+        """The method and the unknowns of a ``methods`` entry (``METHOD[+FLAG...]``)."""
+        method, *flags = entry.split("+")
+        return method, self.unknowns.replace(**{f: True for f in flags})
 
     @property
     def noise(self) -> NoiseModel:
@@ -218,8 +227,14 @@ def load_study(path: str | Path) -> StudyConfig:
     if not isinstance(methods, list) or not methods:
         raise fail("methods", "expected a non-empty list")
     for m in methods:
-        if not isinstance(m, str) or m not in METHODS:
-            raise fail("methods", f"unknown method {m!r} (expected some of: {', '.join(METHODS)})")
+        base, *flags = m.split("+") if isinstance(m, str) else (None,)
+        if base not in METHODS:
+            raise fail("methods", f"unknown method {m!r} (expected some of: {', '.join(METHODS)}, optionally +FLAG)")
+        for f in flags:
+            if f not in SPEC_UNKNOWNS:
+                raise fail("methods", f"{m!r}: unknown +{f} (allowed: {', '.join(SPEC_UNKNOWNS)})")
+    if len(set(methods)) != len(methods):
+        raise fail("methods", "a method is repeated")
     claims = doc.get("claims", [])
     if not isinstance(claims, list):
         raise fail("claims", f"expected a list, got {claims!r}")

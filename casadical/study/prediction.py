@@ -50,27 +50,29 @@ def predict(config: StudyConfig, samples: int = 400, trials: int = 4, seed: int 
     for k, (label, actual) in enumerate(actuals.items()):
         out["models"][label] = {}
         cache: dict[str, dict[str, Any]] = {}
-        for method in config.methods:
+        for entry in config.methods:
+            method, unknowns = config.spec(entry)
             kind = PREDICTABLE.get(method)
             if kind is None:
                 continue
-            if kind not in cache:
+            key = (kind, unknowns.flags)
+            if key not in cache:
                 errs, biases = [], []
                 for t in range(trials):
                     data, verify = trial_data(config, t, k, actual, nominal)
                     exact = simulate(actual, data.motor)  # noise-free poses: the estimator's limit
-                    center = calibrate(nominal, exact, kind, noise=config.noise, unknowns=config.unknowns).robot
+                    center = calibrate(nominal, exact, kind, noise=config.noise, unknowns=unknowns).robot
                     problem = Problem(
                         nominal=center,
                         data=data,
                         noise=config.noise,
-                        unknowns=config.unknowns,
+                        unknowns=unknowns,
                         relations=nominal.relations,
                     )
                     # the covariance on the method's model set, in the free basis' coordinates
                     basis = free_basis(center, problem)
                     rels = None if kind == "free" else nominal.relations
-                    T = model_set_basis(center, rels, config.unknowns)
+                    T = model_set_basis(center, rels, unknowns)
                     cov = SetFit.of(np.linalg.qr(free_jacobian(center, problem)[1])[1], T).covariance()
                     w, V = np.linalg.eigh(cov)
                     L = V * np.sqrt(np.clip(w, 0, None))
@@ -78,11 +80,11 @@ def predict(config: StudyConfig, samples: int = 400, trials: int = 4, seed: int 
                     draws = rng.standard_normal((samples // trials, L.shape[1])).T  # the draws one by one
                     errs += list(sampled_max_errors(center, verify, basis, L, draws, truth))
                     biases.append(float(tool_point_errors(truth, center, verify).max()))
-                cache[kind] = {
+                cache[key] = {
                     "max_mm": errs,
                     "median_max_mm": float(np.median(errs)),
                     "mean_max_mm": float(np.mean(errs)),
                     "bias_max_mm": float(np.mean(biases)),
                 }
-            out["models"][label][method] = cache[kind]
+            out["models"][label][entry] = cache[key]
     return out

@@ -17,6 +17,7 @@ from casadical.data.metrics import tool_point_errors
 from casadical.errors import CalibrationError
 from casadical.kinematics.model import Robot
 from casadical.problem import Problem, cost
+from casadical.result import Result
 from casadical.study.config import StudyConfig
 from casadical.threads import single_blas_thread
 
@@ -130,14 +131,15 @@ def run_trial(config: StudyConfig, trial: int) -> list[Row]:
 def _method_rows(config, trial, k, label, actual, nominal, data, verify, pose_set: str) -> list[Row]:  # noqa: PLR0913
     # verify: the verification configurations and the actual robot's poses at them
     rows = []
-    reference = None
-    # the free fit first: the other methods' relation tests are made against it
-    for method in sorted(config.methods, key=lambda m: m != "free"):
+    references: dict[tuple[str, ...], Result] = {}  # the free fit of each set of unknowns
+    # the free fits first: the other methods' relation tests are made against them
+    for entry in sorted(config.methods, key=lambda m: config.spec(m)[0] != "free"):
+        method, unknowns = config.spec(entry)
         if pose_set:
             data = _pose_set_data(config, trial, k, actual, nominal, pose_set, method)
             if method != "free" and not pose_set.startswith("random"):
-                reference = None  # the designed sets differ between the model sets
-        name = f"{method}@{pose_set}" if pose_set else method
+                references.clear()  # the designed sets differ between the model sets
+        name = f"{entry}@{pose_set}" if pose_set else entry
         t0 = time.perf_counter()
         try:
             res = calibrate(
@@ -145,13 +147,13 @@ def _method_rows(config, trial, k, label, actual, nominal, data, verify, pose_se
                 data,
                 method,
                 noise=config.noise,
-                unknowns=config.unknowns,
-                reference=reference,
+                unknowns=unknowns,
+                reference=references.get(unknowns.flags),
             )
             if method == "free":
-                reference = res
+                references[unknowns.flags] = res
         except CalibrationError as err:
-            raise CalibrationError(f"study {config.name}: method {method} on {label}: {err}") from None
+            raise CalibrationError(f"study {config.name}: method {entry} on {label}: {err}") from None
         dt = time.perf_counter() - t0
         e = tool_point_errors(verify[1], res.robot, verify[0])
         rows.append(
