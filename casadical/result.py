@@ -142,7 +142,11 @@ class PredictionTest:
     ``ratio = sqrt(statistic / dof)`` is to the prediction what ``sigma_ratio`` is to the
     fit; ``set_aside`` are held-out rows (0-based) a robust loss leaves out of the test;
     ``rms_mm`` is the RMS distance of the held-out positions from the model's (rows
-    counted).
+    counted). ``f_ratio = (statistic / dof) / (chi2 / dof)`` of the calibration's fit test
+    compares the held-out rows with what the model's own residuals predict, whatever the
+    stated noise: ``F(dof, f_dof)``-distributed for a model that predicts new poses as it
+    fits its own, with p-value ``f_p_value`` (its power grows with the held-out rows, where
+    the ratio's distance from 1 shrinks).
     """
 
     statistic: float
@@ -153,10 +157,16 @@ class PredictionTest:
     set_aside: list[int] = field(default_factory=list)
     with_covariance: bool = True
     rms_mm: float | None = None
+    f_ratio: float = float("nan")
+    f_dof: int = 0
+    f_p_value: float = float("nan")
 
     def as_dict(self) -> dict[str, Any]:
         return {
             "rms_mm": self.rms_mm,
+            "f_ratio": self.f_ratio,
+            "f_dof": self.f_dof,
+            "f_p_value": self.f_p_value,
             "statistic": self.statistic,
             "dof": self.dof,
             "p_value": self.p_value,
@@ -188,7 +198,7 @@ class Result:
     method : str
     robot : Robot
         The calibrated model (the start model when the verdict is ``unidentifiable``).
-    verdict : {"ok", "unidentifiable", "imprecise", "poor-fit", "relations-rejected", "not-converged"}
+    verdict : {"ok", "model-limited", "unidentifiable", "imprecise", "poor-fit", "relations-rejected", "not-converged"}
         Whether the answer can be trusted; ``message`` says why in words.
     converged : bool
         The model passed casadical's own optimality test: a Gauss-Newton step in the
@@ -241,6 +251,13 @@ class Result:
     undetermined : list of str
         Coordinates the data do not see at the solution's geometry; the front end holds
         them and solves again (they are then listed in ``unobserved``).
+    cross_validation : CrossValidation or None
+        The accuracy on new configurations, from the data's own folds
+        (:mod:`casadical.analysis.crossval`); None where the data are too few (the message
+        says so) or it was not asked for.
+    effects : list of Effect
+        For a fit above the stated noise: what its residuals follow
+        (:mod:`casadical.analysis.effects`).
     compliance : ComplianceReport or None
         With ``Unknowns(compliance=True)``: the coefficients, the deflections over the
         data and the nested test against the fit without compliance
@@ -278,6 +295,8 @@ class Result:
     unknowns: Unknowns = field(default_factory=Unknowns)
     precision: Any = None
     undetermined: list[str] = field(default_factory=list)
+    cross_validation: Any = None
+    effects: list = field(default_factory=list)
     compliance: Any = None
 
     def _finite(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -367,4 +386,12 @@ class Result:
             out["precision"] = self.precision.as_dict()
         if self.compliance is not None:
             out["compliance"] = self.compliance.as_dict()
+        out["cross_validation"] = None if self.cross_validation is None else self.cross_validation.as_dict()
+        out["effects"] = [e.as_dict() for e in self.effects]
         return out
+
+    @property
+    def usable(self) -> bool:
+        """The model can be used: ``ok``, or ``model-limited`` (its accuracy is the
+        cross-validated one)."""
+        return self.verdict in ("ok", "model-limited")

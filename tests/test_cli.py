@@ -4,6 +4,7 @@ to end on files."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -67,11 +68,14 @@ def test_cli_exit_status_and_output_follow_the_verdict(tmp_path) -> None:
     nominal = PROBLEMS / "robot6_nominal.toml"
     out = tmp_path / "cal.toml"
     out.write_text("# an earlier calibration\n")
+    noisy = measured(ACT, 60, seed=1, noise=NoiseModel(0.1, 0.001))
+    blunders = dataclasses.replace(noisy, position=noisy.position + np.isin(np.arange(60), [5, 17, 40])[:, None] * 30.0)
     cases = {
         "ok": (measured(ACT, 60, seed=1, noise=NoiseModel()), "explicit"),
         "unidentifiable": (measured(ACT, 3, seed=1, noise=NoiseModel()), "free"),
         "relations-rejected": (measured(RELAX, 60, seed=1, noise=NoiseModel()), "explicit"),
-        "poor-fit": (measured(ACT, 60, seed=1, noise=NoiseModel(0.1, 0.001)), "free"),
+        "model-limited": (noisy, "free"),
+        "poor-fit": (blunders, "free"),
     }
     for verdict, (data, method) in cases.items():
         save_measurements(data, tmp_path / "d.csv")
@@ -82,14 +86,16 @@ def test_cli_exit_status_and_output_follow_the_verdict(tmp_path) -> None:
             assert key in rep
         assert set(rep["fit"] or {}) >= ({"chi2", "dof", "p_value", "sigma_ratio"} if rep["fit"] else set())
         assert ("relations_test" in rep) == (method != "free" and verdict != "unidentifiable")
-        if verdict != "ok":  # a failing run leaves the earlier file as it was
+        if verdict not in ("ok", "model-limited"):  # a failing run leaves the earlier file as it was
             assert out.read_text() == "# an earlier calibration\n" and rep["output"] is None
-        else:
-            assert "verdict ok" in out.read_text()
+        else:  # a usable model is written
+            assert f"verdict {verdict}" in out.read_text()
             out.write_text("# an earlier calibration\n")
+        if verdict == "model-limited":
+            assert rep["cross_validation"]["position_mm"]["rms"] > 0.1
     r = run_cli("calibrate", nominal, tmp_path / "d.csv", "--output", out, "--save-anyway")
     assert r.returncode == EXIT_STATUS["poor-fit"] and "verdict poor-fit" in out.read_text()
-    assert set(EXIT_STATUS.values()) == {0, 3, 4, 5, 6, 7}
+    assert set(EXIT_STATUS.values()) == {0, 3, 4, 5, 6, 7, 8}
 
 
 def test_cli_checks_the_output_before_solving(tmp_path) -> None:

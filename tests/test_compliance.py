@@ -93,21 +93,24 @@ def test_noise_free_data_are_recovered_by_every_method(heavy, method):
     assert "default lumped model" in " ".join(lumped.notes)
 
 
-def test_without_compliance_the_fit_is_poor_and_far_from_the_truth(heavy):
-    """The geometric-only fit of the compliant arm's data is not ok, and its error over the
-    ranges is millimetres; with the compliance it is ok and within a tenth of a mm."""
+def test_without_compliance_the_fit_is_model_limited_and_far_from_the_truth(heavy):
+    """The geometric-only fit of the compliant arm's data is not ok but model-limited, its
+    residual following the gravity torques, and its error over the ranges is millimetres;
+    with the compliance it is ok and within a tenth of a mm."""
     nom, act = heavy
     rng = np.random.default_rng(4)
     data = simulate(act, sample_configurations(act, 50, rng), NOISE, rng)
     geometric = calibrate(nom, data, "free", noise=NOISE)
-    assert geometric.verdict == "poor-fit" and geometric.sigma_ratio > 5
+    assert geometric.verdict == "model-limited" and geometric.sigma_ratio > 5
+    assert geometric.effects and geometric.effects[0].kind == "gravity"
+    assert "a compliance model would help" in geometric.message
     assert max_error(act, geometric.robot) > 2.0
     fit = calibrate(nom, data, "free", noise=NOISE, unknowns=COMPLIANCE)
     assert fit.verdict == "ok", fit.message
     assert max_error(act, fit.robot) < 0.1
     t = fit.compliance.test
     assert t is not None and t.supported and t.p_value < 1e-10
-    assert fit.compliance.without["verdict"] == "poor-fit"
+    assert fit.compliance.without["verdict"] == "model-limited"
     assert "compliance supported by the data" in fit.message
 
 
@@ -306,5 +309,5 @@ def test_calibrate_cli_compliance_json(tmp_path):
     assert {t["name"] for t in c["terms"]} >= {"C2.tool", "C3.tool"}
     assert all(t["standard_deviation"] > 0 for t in c["terms"])
     assert 1.0 < c["rms_deflection"]["J2"] < 2.0 and c["test"]["supported"]
-    assert c["without"]["verdict"] == "poor-fit"
+    assert c["without"]["verdict"] == "model-limited"
     assert load_robot(tmp_path / "c.toml").compliance is not None

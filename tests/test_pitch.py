@@ -60,8 +60,9 @@ def test_a_changed_pitch_is_recovered(method) -> None:
     assert res.verdict == "ok" and pose_errors(actual, res.robot, verify).max() < 1e-6
     assert [j.pitch for j in res.robot.joints] == pytest.approx([j.pitch for j in actual.joints], abs=1e-9)
     assert "J2.pitch" in res.parameter_names
-    # held fixed, the same data cannot be fitted: the verdict says so
-    assert calibrate(nominal, data, method, relations=() if method == "explicit" else None).verdict == "poor-fit"
+    # held fixed, the same data cannot be fitted: the verdict says the model lacks something
+    held = calibrate(nominal, data, method, relations=() if method == "explicit" else None)
+    assert held.verdict == "model-limited" and held.sigma_ratio > 10
 
 
 def _as_screw(robot):

@@ -75,7 +75,9 @@ def test_per_axis_noise_is_weighed_in_the_measurement_frame():
     assert right.verdict == "ok" and abs(right.sigma_ratio - 1) < 0.15
     swapped = NoiseModel(position_axes_mm=(0.06, 0.015, 0.01), orientation_rad=1e-3)
     wrong = calibrate(start_model(), data, "free", noise=swapped, register=True)
-    assert wrong.verdict == "poor-fit" and wrong.sigma_ratio > 2.5
+    # the model is right and the noise wrong: usable, at the accuracy the data show, with
+    # the hint that the stated noise may be optimistic
+    assert wrong.verdict == "model-limited" and wrong.sigma_ratio > 2.5 and "noise may be optimistic" in wrong.message
     explicit = calibrate(start_model(), data, "explicit", noise=noise, register=True)
     constrained = calibrate(start_model(), data, "constrained", noise=noise, register=True)
     assert abs(explicit.cost_final - constrained.cost_final) < 1e-6 * constrained.cost_final

@@ -358,8 +358,14 @@ def test_scaled_covariance_corrects_a_wrong_stated_noise() -> None:
         free.append(calibrate(NOM, data, "free"))
         explicit.append(calibrate(NOM, data, "explicit", reference=free[-1]))
     for fits, dim in ((free, 30), (explicit, 21)):
-        assert all(r.verdict == "poor-fit" and 1.7 < r.sigma_ratio < 2.3 for r in fits)
-        assert "too optimistic" in fits[0].message
+        # a right model under an optimistic noise: usable at the accuracy the data show; the
+        # relation test (F form, the noise from the free fit) rejects true relations at its
+        # level, 1 % (at most 5 of 100: the binomial's 0.999 quantile is 5)
+        assert all(1.7 < r.sigma_ratio < 2.3 for r in fits)
+        verdicts = [r.verdict for r in fits]
+        assert verdicts.count("model-limited") + verdicts.count("relations-rejected") == 100
+        assert verdicts.count("relations-rejected") <= (5 if dim == 21 else 0)
+        assert "noise may be optimistic" in fits[0].message
         mean, _ = _chi2_mean(fits, ACT, scaled=True)
         assert abs(mean - dim) < 0.1 * dim, (dim, mean)
         assert _chi2_mean(fits, ACT)[0] > 3 * dim

@@ -17,6 +17,8 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.special import chdtrc
 
+from casadical.analysis.crossval import cross_validate
+from casadical.analysis.effects import residual_effects
 from casadical.analysis.fitstats import Own, SetFit, free_jacobian, relation_test
 from casadical.analysis.gate import Gate, holds_for_rank, unseen_holds
 from casadical.analysis.precision import predicted_precision
@@ -37,6 +39,20 @@ def _outliers(res: NDArray[np.float64], has_o: NDArray[np.bool_], options: Verdi
         return per, []
     z = 0.6745 * (per - med) / mad
     return per, [int(i) for i in np.flatnonzero((z > options.outlier_z) & (per > options.outlier_floor))]
+
+
+def _gross_outliers(per: NDArray[np.float64], options: VerdictOptions) -> list[int]:
+    """Poses whose normalised residual stands out on a log scale (robust z-score of its
+    logarithm above ``outlier_z``, and above ``outlier_floor``): where errors the model
+    lacks leave residuals well above the noise, their spread is multiplicative (the worst
+    poses a few times the median), a blunder's is not."""
+    lp = np.log(np.maximum(per, 1e-300))
+    med = float(np.median(lp))
+    mad = float(np.median(np.abs(lp - med)))
+    if mad <= 0:
+        return []
+    z = 0.6745 * (lp - med) / mad
+    return [int(i) for i in np.flatnonzero((z > options.outlier_z) & (per > options.outlier_floor))]
 
 
 def examine(
@@ -102,6 +118,13 @@ def examine(
             notes.append(why)
     if outliers:
         notes.append(f"suspected outliers: poses {', '.join(str(i) for i in outliers)} (0-based rows)")
+    # the residuals above the stated noise: where they come from, and how accurate the
+    # model is on new configurations (always, unless a study asks only where needed)
+    above = sigma_ratio > options.fit_threshold or free_sigma > options.fit_threshold
+    effects = residual_effects(problem, robot, J, r, T, dof, options.alpha) if above and stationary else []
+    cv, cv_note = None, ""
+    if options.folds and stationary and (above or options.cross_validate == "always"):
+        cv, cv_note = cross_validate(problem, robot, J, r, T, chi2_fit, dof, options.folds)
     if not solution.least_squares:
         notes.append(
             "no covariance: the projection method's model is a fixed point of step-and-project, not a "
@@ -145,6 +168,11 @@ def examine(
         outliers=outliers,
         precision=precision,
         undetermined=undetermined,
+        cross_validation=cv,
+        cross_validation_note=cv_note,
+        effects=effects,
+        gross_outliers=_gross_outliers(normres, options) if above else [],
+        repeat_spread=float(np.sqrt(problem.repeats.spread)) if problem.repeats and problem.repeats.excess else 0.0,
         notes=notes,
     )
 
@@ -197,6 +225,8 @@ def assess(
         unknowns=problem.unknowns,
         precision=found.precision,
         undetermined=found.undetermined,
+        cross_validation=found.cross_validation,
+        effects=list(found.effects),
     )
 
 

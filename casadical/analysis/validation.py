@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.special import chdtrc
+from scipy.special import chdtrc, fdtrc
 
 from casadical.analysis.robust import DOWNWEIGHTED, Loss
 from casadical.coordinates.jacobian import free_basis, weighted_jacobian
@@ -292,4 +292,9 @@ def held_out_test(
         unknowns=result.unknowns,
         loss=loss,
     )
+    fit = result.fit
+    if fit is not None and fit.dof > 0 and test.dof > 0:
+        # against the model's own residuals: the noise they show, not the stated one
+        f = (test.statistic / test.dof) / max(fit.chi2 / fit.dof, 1e-300)
+        test = dataclasses.replace(test, f_ratio=f, f_dof=fit.dof, f_p_value=float(fdtrc(test.dof, fit.dof, f)))
     return test, notes

@@ -17,15 +17,23 @@ Verdicts, in the order they are decided:
   more than ``stationarity`` times the cost, or the kept relations are broken beyond the
   model's tolerance, whatever the solver said.
 * ``poor-fit``: the residuals are more than ``fit_threshold`` times the stated noise
-  (``sigma_ratio``); tested on the free fit first when relations are tested, so that a
-  misfit that is not the relations' fault is called what it is.
+  (``sigma_ratio``; the free fit's where relations are tested, so that a misfit that is
+  not the relations' fault is called what it is) and some poses stand out (outliers).
 * ``relations-rejected``: the likelihood-ratio test of the kept relations against a free
-  fit of the same data (F form, noise estimated from the free fit) rejects them at level
-  ``alpha``; per-relation Wald tests at the free fit (Holm-corrected) name the ones the
-  data reject.
-* ``poor-fit`` also when held-out measurements were given and they are more than
-  ``fit_threshold`` times what the model predicts for them (:func:`judge_prediction`):
-  the model fits its own data but not new ones.
+  fit of the same data (F form, noise estimated from the free fit: valid whatever the
+  noise) rejects them at level ``alpha``; per-relation Wald tests at the free fit
+  (Holm-corrected) name the ones the data reject.
+* ``model-limited``: the residuals are above the stated noise and nothing else is wrong:
+  no outliers, the relations pass, and the cross-validation
+  (:mod:`casadical.analysis.crossval`) predicts new configurations as well as the
+  residuals say. The model is usable; its accuracy is the cross-validated one, and the
+  effects the residuals follow are named (:mod:`casadical.analysis.effects`).
+* ``poor-fit``: the residuals are above the stated noise and new configurations are
+  predicted worse than they say, or the data are too few to cross-validate.
+* ``imprecise``: the predicted error over the ranges exceeds the accuracy asked for.
+* ``poor-fit`` also when held-out measurements were given and the model predicts them
+  significantly worse than its own residuals say (:func:`judge_prediction`): the model
+  fits its own data but not new ones (a robot changed between sessions).
 * ``ok`` otherwise.
 """
 
@@ -37,6 +45,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from casadical.analysis.crossval import FOLDS, CrossValidation
 from casadical.analysis.gate import MIN_REDUNDANCY, Gate
 from casadical.analysis.precision import ACCURACY_SIGMAS, PRECISION_DRAWS, PRECISION_POSES, Precision
 from casadical.analysis.robust import MAX_SET_ASIDE
@@ -81,6 +90,16 @@ class VerdictOptions:
         The default accuracy in units of the stated position noise.
     precision_poses, precision_draws : int
         Configurations and covariance draws of the predicted error.
+    folds : int
+        Folds of the cross-validation (:mod:`casadical.analysis.crossval`); 0: none.
+    cross_validate : {"always", "needed"}
+        Cross-validate every fit, or only one the verdict needs it for (residuals above
+        the stated noise): a study's trials, which report no accuracy line.
+    held_out_ratio : float
+        The held-out residuals' variance, over what the model's own residuals predict for
+        them, that a significant difference (level ``alpha``) must also exceed to make a
+        model ``poor-fit`` (1.2: their RMS 10 % worse): huge held-out sets make trivial
+        differences significant.
     """
 
     fit_threshold: float = 1.5
@@ -95,8 +114,15 @@ class VerdictOptions:
     accuracy_sigmas: float = ACCURACY_SIGMAS
     precision_poses: int = PRECISION_POSES
     precision_draws: int = PRECISION_DRAWS
+    folds: int = FOLDS
+    cross_validate: str = "always"
+    held_out_ratio: float = 1.2
 
     def __post_init__(self) -> None:
+        if self.cross_validate not in ("always", "needed"):
+            raise CalibrationError(f"cross_validate: expected always or needed, got {self.cross_validate!r}")
+        if isinstance(self.folds, bool) or not isinstance(self.folds, int) or self.folds < 0 or self.folds == 1:
+            raise CalibrationError(f"folds: expected 0 (none) or a whole number >= 2, got {self.folds!r}")
         if self.accuracy_mm is not None and not (np.isfinite(self.accuracy_mm) and self.accuracy_mm > 0):
             raise CalibrationError(f"accuracy: expected a length in mm > 0, got {self.accuracy_mm!r}")
 
@@ -146,6 +172,20 @@ class Findings:
         Coordinates to hold because the data do not see them at the solution's geometry
         (a target on a joint's axis), though they did at the start: empty when the data
         determine the whole model set there.
+    cross_validation : CrossValidation or None
+        The accuracy on new configurations (None when not made or not possible).
+    cross_validation_note : str
+        Why there is none, where it was needed.
+    effects : list of Effect
+        Regressors that explain a significant share of the residuals
+        (:mod:`casadical.analysis.effects`), for a fit above the stated noise.
+    gross_outliers : list of int
+        For a fit above the stated noise: poses that stand out on a log scale (blunders,
+        not the spread an error the model lacks leaves).
+    repeat_spread : float
+        The repeats' spread about their configurations' means in units of the stated noise,
+        where it is significantly above it (0 otherwise): no model of the readings explains
+        it.
     notes : list of str
     """
 
@@ -166,6 +206,11 @@ class Findings:
     outliers: list[int]
     precision: Precision | None = None
     undetermined: list[str] = field(default_factory=list)
+    cross_validation: CrossValidation | None = None
+    cross_validation_note: str = ""
+    effects: list = field(default_factory=list)
+    gross_outliers: list[int] = field(default_factory=list)
+    repeat_spread: float = 0.0
     notes: list[str] = field(default_factory=list)
 
     @property
@@ -179,6 +224,59 @@ POOR_FIT_CAUSES = (
     "a declared relation is wrong, outliers, a local minimum (the start may be too far from the robot), "
     "or errors the model does not have (compliance, backlash, thermal drift)"
 )
+
+
+def _above_noise(found: Findings, options: VerdictOptions) -> float:
+    """The residuals' ratio to the stated noise that decides the fit test: the free fit's
+    where relations are tested (a misfit that is not the relations' fault), else the
+    method's; 0 when the fit matches the noise."""
+    if found.relations is not None and found.free_sigma > options.fit_threshold:
+        return found.free_sigma
+    if found.fit.sigma_ratio > options.fit_threshold:
+        return found.fit.sigma_ratio
+    return 0.0
+
+
+def _effects_text(found: Findings) -> str:
+    """The effects the residual follows, grouped by what would help."""
+    if not found.effects:
+        return ""
+    parts = []
+    for kind in dict.fromkeys(e.kind for e in found.effects):
+        group = [e for e in found.effects if e.kind == kind]
+        named = ", ".join(f"{e.name} ({100 * e.share:.0f} % of it, p = {e.p_value:.2g})" for e in group)
+        parts.append(f"{named}: {group[0].hint}")
+    return "; the residual follows " + "; and ".join(parts)
+
+
+_NO_EFFECT = (
+    "; no effect casadical tests for (gravity torques, periodic joint errors) explains the residual: the stated "
+    "noise may be optimistic (state the instrument's figures), or the error has another cause (thermal drift, "
+    "backlash)"
+)
+
+
+def _model_limited(found: Findings, ratio: float) -> tuple[bool, str]:
+    """Whether a fit above the stated noise is limited by what the model lacks and nothing
+    else: no outliers, and new configurations predicted as well as the residuals say."""
+    cv = found.cross_validation
+    if found.repeat_spread:
+        return False, (
+            f"repeated configurations disagree among themselves by {found.repeat_spread:.3g} times the stated "
+            "noise, which no model of the readings explains: the robot's repeatability (state it as the noise: "
+            "casadical repeatability DATA, calibrate --noise-repeatability) or rows that measure different points "
+            "under one name"
+        )
+    if found.gross_outliers:
+        return False, f"outliers (poses {', '.join(map(str, found.gross_outliers[:8]))} stand out)"
+    if cv is None:
+        return False, found.cross_validation_note or "no cross-validation"
+    if not cv.consistent:
+        return False, (
+            f"new configurations are predicted worse than the residuals say ({cv.line()}; consistency "
+            f"p = {cv.consistency_p:.2g})"
+        )
+    return True, ""
 
 
 def decide(found: Findings, options: VerdictOptions = VerdictOptions()) -> tuple[str, str]:
@@ -198,10 +296,13 @@ def decide(found: Findings, options: VerdictOptions = VerdictOptions()) -> tuple
             f"the kept relations are broken by up to {found.relation_angle_rad:.3g} rad and "
             f"{found.relation_distance_mm:.3g} mm"
         )
-    if rel_test is not None and found.free_sigma > options.fit_threshold:
+    above = _above_noise(found, options)
+    limited, why_not = _model_limited(found, above) if above else (False, "")
+    if above and not limited and (found.gross_outliers or found.repeat_spread):
+        # outliers spoil every later test, the relations' included
         return "poor-fit", (
-            f"even without the relations the residuals are {found.free_sigma:.3g} times the stated noise "
-            f"(threshold {options.fit_threshold:g}); usual causes: {POOR_FIT_CAUSES}"
+            f"the residuals are {above:.3g} times the stated noise (threshold {options.fit_threshold:g}) and "
+            f"{why_not}; usual causes: {POOR_FIT_CAUSES}"
         )
     if rel_test is not None and rel_test.rejects:
         joint = (
@@ -227,10 +328,20 @@ def decide(found: Findings, options: VerdictOptions = VerdictOptions()) -> tuple
             f"each by its own test, Holm-adjusted); "
             f"drop {'them' if several else 'it'} from the model, or calibrate with the free method"
         )
-    if sigma_ratio > options.fit_threshold:
+    if above and limited:
+        cv = found.cross_validation
+        assert cv is not None
+        return "model-limited", (
+            f"the model explains the data to {above:.3g} times the stated instrument noise and no better: "
+            f"errors it does not have remain (threshold {options.fit_threshold:g}); nothing else is wrong (no "
+            f"outliers, {'the relations pass at the residuals' + chr(39) + ' level, ' if rel_test else ''}new "
+            f"configurations predicted as the residuals say); its accuracy on new poses is the cross-validated "
+            f"one: {cv.line()}{_effects_text(found) or _NO_EFFECT}"
+        )
+    if above:
         return "poor-fit", (
-            f"the residuals are {sigma_ratio:.3g} times the stated noise (threshold {options.fit_threshold:g}); "
-            f"usual causes: {POOR_FIT_CAUSES}"
+            f"the residuals are {above:.3g} times the stated noise (threshold {options.fit_threshold:g}) and "
+            f"{why_not}{_effects_text(found)}; usual causes: {POOR_FIT_CAUSES}"
         )
     p = found.precision
     if p is not None and not p.precise:
@@ -273,20 +384,31 @@ PREDICTION_CAUSES = (
 
 
 def judge_prediction(result: Result, test: PredictionTest, options: VerdictOptions = VerdictOptions()) -> Result:
-    """``result`` with the held-out test attached; an ``ok`` model whose held-out rows are
-    more than ``fit_threshold`` times their prediction (or of which a robust loss sets
-    more than ``max_set_aside`` aside) becomes ``poor-fit``."""
+    """``result`` with the held-out test attached. A usable model (``ok``, ``model-limited``)
+    becomes ``poor-fit`` when its held-out rows are predicted significantly worse than its
+    own residuals say (the F form of :class:`~casadical.result.PredictionTest`, level
+    ``alpha``, whose power grows with the held-out rows) by more than ``held_out_ratio``,
+    or when a robust loss sets more than ``max_set_aside`` of them aside."""
     result = dataclasses.replace(result, prediction_test=test)
+    if not result.usable:
+        return result
     too_many = len(test.set_aside) > max(1, options.max_set_aside * test.rows)
-    if result.verdict != "ok" or not (too_many or not test.ratio <= options.fit_threshold):
+    worse = test.f_p_value < options.alpha and test.f_ratio > options.held_out_ratio
+    if not (too_many or worse or not np.isfinite(test.f_ratio)):
         return result
     if too_many:
         text = f"the robust loss sets aside {len(test.set_aside)} of the {test.rows} held-out rows"
     else:
         text = (
-            f"the held-out residuals are {test.ratio:.3g} times what the model and the stated noise predict "
-            f"(threshold {options.fit_threshold:g}; statistic {test.statistic:.4g} on {test.dof} dof)"
+            f"the held-out residuals are {np.sqrt(test.f_ratio):.3g} times what the model predicts from its own "
+            f"residuals (F = {test.f_ratio:.3g} on {test.dof} and {test.f_dof} dof, p = {test.f_p_value:.2g}; "
+            f"{test.ratio:.3g} times the stated noise's prediction)"
         )
+        cv = result.cross_validation
+        if cv is not None and test.rms_mm is not None:
+            text += (
+                f"; the held-out RMS {test.rms_mm:.3g} mm against the cross-validated {cv.position_mm['rms']:.3g} mm"
+            )
     own = result.message.split(": ", 1)[-1]
     message = f"poor-fit: {text}; usual causes: {PREDICTION_CAUSES}; on its own data: {own}"
     return dataclasses.replace(result, verdict="poor-fit", message=message)

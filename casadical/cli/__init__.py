@@ -16,7 +16,10 @@ from collections.abc import Sequence
 
 from casadical.cli import analysis, calibrate, design, models, study
 from casadical.cli.common import FORMATTER, MAX_POSES, Parser
-from casadical.errors import CalibrationError
+from casadical.errors import CalibrationError, MethodLimit
+
+METHOD_LIMIT_STATUS = 9
+"""Exit status of a method's own limit (a valid request it cannot honour)."""
 
 __all__ = ["MAX_POSES", "build_parser", "main"]
 
@@ -52,6 +55,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         warnings.showwarning = lambda m, c, f, lineno, file=None, line=None: print(f"warning: {m}", file=sys.stderr)
         try:
             status = args.func(args)
+        except MethodLimit as e:
+            print(f"casadical {args.command}: the method cannot: {e}", file=sys.stderr)
+            return METHOD_LIMIT_STATUS
         except CalibrationError as e:
             print(f"casadical {args.command}: error: {e}", file=sys.stderr)
             return 2

@@ -51,7 +51,7 @@ def add_parsers(sub: Any) -> None:
     s.add_argument(
         "--save-anyway",
         action="store_true",
-        help="write --output whatever the verdict (by default only for verdict ok)",
+        help="write --output whatever the verdict (by default only for verdicts ok and model-limited)",
     )
     s.add_argument(
         "--no-register",
@@ -138,7 +138,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     )
     # the fair baseline: the nominal model in the same registered frame
     registered = nominal.replace(base=res.robot.base)
-    written = res.ok or args.save_anyway
+    written = res.usable or args.save_anyway
     if written:
         header = f"Calibrated by casadical ({res.method}) from {args.nominal} and {args.data}.\nverdict {res.message}"
         save_robot(
@@ -196,6 +196,10 @@ def _calibrate_lines(res: Any, args: argparse.Namespace, written: bool, validati
             lines.append(f"  note: {note}")
     if res.precision is not None:
         lines.append(f"  precision: {res.precision.line()}")
+    if res.cross_validation is not None:
+        lines.append(f"  accuracy: {res.cross_validation.line()}")
+    for e in res.effects:
+        lines.append(f"  residual follows {e.line()}")
     if res.prediction_test is not None:
         lines.append(f"  prediction test: {res.prediction_test.line()}")
     if validation is not None:

@@ -23,8 +23,10 @@ EXIT_STATUS = {
     "relations-rejected": 5,
     "not-converged": 6,
     "imprecise": 7,
+    "model-limited": 8,
 }
-"""Exit status of ``casadical calibrate`` per verdict (2 is bad input, 130 an interrupt)."""
+"""Exit status of ``casadical calibrate`` per verdict (2 is bad input, 9 a method's own
+limit, 130 an interrupt)."""
 
 
 class Parser(argparse.ArgumentParser):

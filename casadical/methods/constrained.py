@@ -37,7 +37,7 @@ from casadical.coordinates.jacobian import (
     weighted_jacobian,
 )
 from casadical.data.measurements import Measurements, sample_configurations, simulate
-from casadical.errors import CalibrationError
+from casadical.errors import CalibrationError, MethodLimit
 from casadical.kinematics.constraints import Structure, UnionFind
 from casadical.kinematics.lie import normals_of
 from casadical.kinematics.model import Relation, Robot
@@ -147,7 +147,7 @@ def _check(robot: Robot, problem: Problem) -> tuple[int, ...]:
                 if basis.names[c].startswith("offset"):
                     bad_offsets.add(int(basis.names[c][6:]) - 1)
                     continue
-                raise CalibrationError(
+                raise MethodLimit(
                     f"method constrained: relation {e0.relation.label()} is not kept by the basis rules "
                     f"(parameter {basis.names[c]} breaks it); {_USE_EXPLICIT}"
                 )
@@ -165,7 +165,7 @@ def _check(robot: Robot, problem: Problem) -> tuple[int, ...]:
     if rank < need:
         culprit = _culprit(robot, problem, motor)
         which = f"relation {culprit.label()}" if culprit else "the relations " + ", ".join(r.label() for r in rels)
-        raise CalibrationError(
+        raise MethodLimit(
             f"method constrained: the basis rules reach {rank} of the {need} directions that keep the relations; "
             f"they cannot keep {which}; {_USE_EXPLICIT}"
         )

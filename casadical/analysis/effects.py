@@ -1,0 +1,133 @@
+"""Where the error a calibrated model leaves comes from: its residuals tested against the
+effects a user can act on.
+
+Each effect is a joint-value error of a known shape, ``dq_j = sum_c a_c f_c(q)``, whose
+columns in the weighted residuals are joint ``j``'s column times ``f_c`` per pose (as a
+compliance coefficient's are): the gravity torques of joint ``j``'s lumped mass points
+(:func:`casadical.kinematics.compliance.default_compliance`; a compliance the model lacks),
+and ``sin q_j, cos q_j, sin 2 q_j, cos 2 q_j`` (a periodic error of a rotational joint:
+gear or encoder eccentricity). The part of the columns the model's own directions cannot
+take is what the effect could explain beyond the fit; its share of the residuals is tested
+by the F test ``(d / q) / ((chi2 - d) / (dof - q))`` on ``q`` (its rank) and
+``dof - q`` degrees of freedom, Holm-adjusted over the effects. The effects that explain a
+significant share (and at least :data:`MIN_SHARE` of it) are named, largest first.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.special import fdtrc
+
+from casadical.coordinates.jacobian import free_basis, weighted_jacobian
+from casadical.kinematics.compliance import default_compliance
+from casadical.kinematics.model import Robot
+from casadical.problem import Problem
+
+MIN_SHARE = 0.1
+"""The smallest share of the residuals' chi-square an effect is named for."""
+
+
+@dataclass(frozen=True)
+class Effect:
+    """One effect the residuals follow.
+
+    Attributes
+    ----------
+    name : str
+        What it is, in words ("joint 2's gravity torque").
+    kind : {"gravity", "periodic"}
+    joint : int
+        1-based.
+    share : float
+        Fraction of the residuals' chi-square it explains beyond the fit.
+    p_value : float
+        Holm-adjusted over the effects tested.
+    """
+
+    name: str
+    kind: str
+    joint: int
+    share: float
+    p_value: float
+
+    @property
+    def hint(self) -> str:
+        if self.kind == "gravity":
+            return "a compliance model would help (calibrate --compliance)"
+        return "a periodic joint error (gear or encoder eccentricity), which casadical's model does not have"
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"name": self.name, "kind": self.kind, "joint": self.joint, "share": self.share, "p_value": self.p_value}
+
+    def line(self) -> str:
+        return f"{self.name} ({100 * self.share:.0f} % of it, p = {self.p_value:.2g}): {self.hint}"
+
+
+def _candidates(robot: Robot, problem: Problem) -> list[tuple[str, str, int, NDArray[np.float64]]]:
+    """(name, kind, joint, regressors (N, c)) of every effect to test."""
+    data = problem.data
+    q = robot.commanded(data.motor)
+    out = []
+    if not problem.unknowns.compliance:
+        c = default_compliance(robot.twists, robot.rotational, robot.tool, robot.ranges)
+        tau = robot.replace(compliance=c).gravity_torques(q, data.payload)
+        for j in c.joints:
+            cols = [k for k, t in enumerate(c.terms) if t.joint == j]
+            out.append((f"joint {j + 1}'s gravity torque", "gravity", j + 1, tau[:, cols]))
+    for j, joint in enumerate(robot.joints):
+        if joint.rotational and np.ptp(q[:, j]) > 0.1:
+            x = q[:, j]
+            f = np.column_stack([np.sin(x), np.cos(x), np.sin(2 * x), np.cos(2 * x)])
+            out.append((f"joint {j + 1}'s angle (once and twice a turn)", "periodic", j + 1, f))
+    return out
+
+
+def residual_effects(
+    problem: Problem,
+    robot: Robot,
+    J: NDArray[np.float64],
+    r: NDArray[np.float64],
+    T: NDArray[np.float64],
+    dof: int,
+    alpha: float = 0.01,
+) -> list[Effect]:
+    """The effects (module docstring) the residuals ``r`` (6N, weighted) of the fit
+    ``robot`` follow, beyond the model set ``T`` of its free-basis Jacobian ``J``."""
+    candidates = _candidates(robot, problem)
+    if not candidates or dof <= 1:
+        return []
+    n = robot.n
+    ob = free_basis(robot, problem, offsets=tuple(range(n)))
+    _, Jo = weighted_jacobian(robot, problem, ob)
+    N = problem.data.n_poses
+    joint_cols = Jo[:, ob.k - n :].reshape(N, 6, n)  # each joint's column: a unit joint-value change
+    A = J @ T
+    s = np.linalg.norm(A, axis=0)
+    live = s > 1e-12 * max(float(s.max(initial=0.0)), 1e-300)
+    U = np.linalg.svd(A[:, live] / s[live], full_matrices=False)[0]
+    chi2 = float(r @ r)
+    raw = []
+    for name, kind, joint, f in candidates:
+        E = (joint_cols[:, :, joint - 1, None] * f[:, None, :]).reshape(6 * N, -1)
+        E = E - U @ (U.T @ E)
+        norms = np.linalg.norm(E, axis=0)
+        if not np.any(norms > 0):
+            continue
+        Ue, se, _ = np.linalg.svd(E / np.where(norms > 0, norms, 1.0), full_matrices=False)
+        q = int(np.sum(se > 1e-8 * se[0]))
+        if q == 0 or dof - q <= 0:
+            continue
+        d = float(np.sum((Ue[:, :q].T @ r) ** 2))
+        F = (d / q) / max((chi2 - d) / (dof - q), 1e-300)
+        raw.append((name, kind, joint, d / max(chi2, 1e-300), float(fdtrc(q, dof - q, F))))
+    # Holm's step-down adjustment over the effects tested
+    out, running = [], 0.0
+    for i, (name, kind, joint, share, p) in enumerate(sorted(raw, key=lambda e: e[4])):
+        running = max(running, min(1.0, (len(raw) - i) * p))
+        if running < alpha and share >= MIN_SHARE:
+            out.append(Effect(name, kind, joint, share, running))
+    return sorted(out, key=lambda e: -e.share)
