@@ -145,8 +145,12 @@ class PredictionTest:
     counted). ``f_ratio = (statistic / dof) / (chi2 / dof)`` of the calibration's fit test
     compares the held-out rows with what the model's own residuals predict, whatever the
     stated noise: ``F(dof, f_dof)``-distributed for a model that predicts new poses as it
-    fits its own, with p-value ``f_p_value`` (its power grows with the held-out rows, where
-    the ratio's distance from 1 shrinks).
+    fits its own, with p-value ``f_p_value``. The statistic splits into the held-out rows'
+    own least-squares residual and ``systematic``: the parameter change those rows call
+    for against its spread, chi-square on ``systematic_dof`` (the directions they
+    determine); its F form ``systematic_f`` (p-value ``systematic_p_value``) is the test of
+    a changed robot whose power grows with the held-out rows, where the whole statistic's
+    ratio is diluted by them.
     """
 
     statistic: float
@@ -160,6 +164,10 @@ class PredictionTest:
     f_ratio: float = float("nan")
     f_dof: int = 0
     f_p_value: float = float("nan")
+    systematic: float = 0.0
+    systematic_dof: int = 0
+    systematic_f: float = float("nan")
+    systematic_p_value: float = 1.0
 
     def as_dict(self) -> dict[str, Any]:
         return {
@@ -167,6 +175,10 @@ class PredictionTest:
             "f_ratio": self.f_ratio,
             "f_dof": self.f_dof,
             "f_p_value": self.f_p_value,
+            "systematic": self.systematic,
+            "systematic_dof": self.systematic_dof,
+            "systematic_f": self.systematic_f,
+            "systematic_p_value": self.systematic_p_value,
             "statistic": self.statistic,
             "dof": self.dof,
             "p_value": self.p_value,

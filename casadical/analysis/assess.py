@@ -41,18 +41,25 @@ def _outliers(res: NDArray[np.float64], has_o: NDArray[np.bool_], options: Verdi
     return per, [int(i) for i in np.flatnonzero((z > options.outlier_z) & (per > options.outlier_floor))]
 
 
+GROSS_RATIO = 10.0
+"""A gross outlier's residual over the median pose's, beside standing out on a log scale:
+errors a model lacks leave the worst of 100 poses 3.5 to 7 times the median (gravity
+deflection and periodic joint errors, 80 simulated data sets), a blunder of a few mm more."""
+
+
 def _gross_outliers(per: NDArray[np.float64], options: VerdictOptions) -> list[int]:
     """Poses whose normalised residual stands out on a log scale (robust z-score of its
-    logarithm above ``outlier_z``, and above ``outlier_floor``): where errors the model
-    lacks leave residuals well above the noise, their spread is multiplicative (the worst
-    poses a few times the median), a blunder's is not."""
+    logarithm above ``outlier_z``) and is :data:`GROSS_RATIO` times the median pose's:
+    where errors the model lacks leave residuals well above the noise, their spread is
+    multiplicative and heavy-tailed, a blunder's is beyond it."""
     lp = np.log(np.maximum(per, 1e-300))
     med = float(np.median(lp))
     mad = float(np.median(np.abs(lp - med)))
     if mad <= 0:
         return []
     z = 0.6745 * (lp - med) / mad
-    return [int(i) for i in np.flatnonzero((z > options.outlier_z) & (per > options.outlier_floor))]
+    big = (per > GROSS_RATIO * np.exp(med)) & (per > options.outlier_floor)
+    return [int(i) for i in np.flatnonzero((z > options.outlier_z) & big)]
 
 
 def examine(

@@ -29,6 +29,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.special import fdtrc
 
+from casadical.analysis.gate import MIN_REDUNDANCY
 from casadical.analysis.robust import DOWNWEIGHTED
 from casadical.coordinates.jacobian import apply_step, free_basis
 from casadical.data.metrics import pose_residuals
@@ -166,6 +167,12 @@ def cross_validate(
         Af, rf = As[six], r[six]
         w, V = np.linalg.eigh(H - Af.T @ Af)
         live = w > 1e-10 * max(float(w.max(initial=0.0)), 1e-300)
+        equations = 3 * (data.n_poses - rows.size) + 3 * (data.has_orientation.sum() - data.has_orientation[rows].sum())
+        if equations < MIN_REDUNDANCY * rank:
+            return None, (
+                f"too few configurations to cross-validate: a fold of {k} leaves {equations} equations for "
+                f"{rank} directions (at least {MIN_REDUNDANCY:g} per direction)"
+            )
         if live.sum() < rank:
             return None, (
                 f"the configurations left out by a fold of {k} carry directions the others do not determine: "

@@ -231,6 +231,7 @@ def prediction_test(
     r, J = r[keep], J[keep]
     dof = int(components[counted].sum())
     statistic = float(r @ r)
+    systematic, systematic_dof = 0.0, 0
     with_covariance = covariance is not None and np.size(covariance) > 0
     if with_covariance:
         C = np.asarray(covariance, dtype=float)
@@ -241,8 +242,16 @@ def prediction_test(
         e, V = np.linalg.eigh(0.5 * (C + C.T))
         live = e > 1e-12 * max(float(e.max(initial=0.0)), 1e-300)
         A = J @ (V[:, live] * np.sqrt(e[live]))
-        b = A.T @ r
-        statistic -= float(b @ np.linalg.solve(np.eye(A.shape[1]) + A.T @ A, b))
+        # in the eigenbasis of A^T A (mu): the statistic is the residual of the held-out
+        # rows' own least-squares fit of a parameter change, plus that change's distance
+        # from zero against its spread, sum (v_i^T b)^2 / (mu_i (mu_i + 1)): the part a
+        # changed robot shows in, chi-square on the directions the rows determine
+        mu, W = np.linalg.eigh(A.T @ A)
+        c = W.T @ (A.T @ r)
+        seen = mu > 1e-9 * max(float(mu.max(initial=0.0)), 1e-300)
+        statistic -= float(np.sum(c**2 / (1.0 + mu)))
+        systematic = float(np.sum(c[seen] ** 2 / (mu[seen] * (mu[seen] + 1.0))))
+        systematic_dof = int(seen.sum())
     ratio = float(np.sqrt(statistic / dof)) if dof else float("nan")
     g = row_poses(robot, data)
     err = np.linalg.norm(g[:, :3, 3] - data.position, axis=1)[counted]
@@ -255,6 +264,8 @@ def prediction_test(
         set_aside=[int(i) for i in np.flatnonzero(~counted)],
         with_covariance=with_covariance,
         rms_mm=float(np.sqrt(np.mean(err**2))) if err.size else float("nan"),
+        systematic=systematic,
+        systematic_dof=systematic_dof,
     )
 
 
@@ -294,7 +305,17 @@ def held_out_test(
     )
     fit = result.fit
     if fit is not None and fit.dof > 0 and test.dof > 0:
-        # against the model's own residuals: the noise they show, not the stated one
-        f = (test.statistic / test.dof) / max(fit.chi2 / fit.dof, 1e-300)
-        test = dataclasses.replace(test, f_ratio=f, f_dof=fit.dof, f_p_value=float(fdtrc(test.dof, fit.dof, f)))
+        # against the model's own residuals: the noise they show, not the stated one; the
+        # whole statistic, and its systematic part alone, which does not dilute
+        s2 = max(fit.chi2 / fit.dof, 1e-300)
+        f = (test.statistic / test.dof) / s2
+        fs = (test.systematic / test.systematic_dof) / s2 if test.systematic_dof else float("nan")
+        test = dataclasses.replace(
+            test,
+            f_ratio=f,
+            f_dof=fit.dof,
+            f_p_value=float(fdtrc(test.dof, fit.dof, f)),
+            systematic_f=fs,
+            systematic_p_value=float(fdtrc(test.systematic_dof, fit.dof, fs)) if test.systematic_dof else 1.0,
+        )
     return test, notes

@@ -100,6 +100,12 @@ class VerdictOptions:
         them, that a significant difference (level ``alpha``) must also exceed to make a
         model ``poor-fit`` (1.2: their RMS 10 % worse): huge held-out sets make trivial
         differences significant.
+    systematic_ratio : float
+        The same floor for the held-out rows' systematic part (the parameter change they call
+        for, against its predicted spread): 4, a change twice its spread. Errors a model
+        lacks make the spread of its parameters larger than the residuals predict (about 2
+        in variance on 2000 held-out poses of the same deflecting arm, where a joint
+        re-zeroed by 1 mrad gives 18 on 10 poses and 119 on 2000).
     """
 
     fit_threshold: float = 1.5
@@ -117,6 +123,7 @@ class VerdictOptions:
     folds: int = FOLDS
     cross_validate: str = "always"
     held_out_ratio: float = 1.2
+    systematic_ratio: float = 4.0
 
     def __post_init__(self) -> None:
         if self.cross_validate not in ("always", "needed"):
@@ -387,17 +394,27 @@ def judge_prediction(result: Result, test: PredictionTest, options: VerdictOptio
     """``result`` with the held-out test attached. A usable model (``ok``, ``model-limited``)
     becomes ``poor-fit`` when its held-out rows are predicted significantly worse than its
     own residuals say (the F form of :class:`~casadical.result.PredictionTest`, level
-    ``alpha``, whose power grows with the held-out rows) by more than ``held_out_ratio``,
-    or when a robust loss sets more than ``max_set_aside`` of them aside."""
+    ``alpha``) by more than ``held_out_ratio``, when they call significantly for a change
+    of the model of more than ``systematic_ratio`` times its spread (the part whose power
+    grows with the held-out rows), or when a robust loss sets more than
+    ``max_set_aside`` of them aside."""
     result = dataclasses.replace(result, prediction_test=test)
     if not result.usable:
         return result
     too_many = len(test.set_aside) > max(1, options.max_set_aside * test.rows)
     worse = test.f_p_value < options.alpha and test.f_ratio > options.held_out_ratio
-    if not (too_many or worse or not np.isfinite(test.f_ratio)):
+    moved = test.systematic_p_value < options.alpha and test.systematic_f > options.systematic_ratio
+    if not (too_many or worse or moved or not np.isfinite(test.f_ratio)):
         return result
     if too_many:
         text = f"the robust loss sets aside {len(test.set_aside)} of the {test.rows} held-out rows"
+    elif moved and not worse:
+        text = (
+            f"the held-out residuals call for a change of the model {np.sqrt(test.systematic_f):.3g} times its "
+            f"predicted spread (F = {test.systematic_f:.3g} on {test.systematic_dof} and {test.f_dof} dof, p = "
+            f"{test.systematic_p_value:.2g}), though their RMS is only {np.sqrt(test.f_ratio):.3g} times what the "
+            "model's own residuals predict: the robot is not the one calibrated"
+        )
     else:
         text = (
             f"the held-out residuals are {np.sqrt(test.f_ratio):.3g} times what the model predicts from its own "

@@ -1,0 +1,173 @@
+"""Real-robot verdicts against ground truth: simulated arms with the non-geometric error
+real arms have (a gravity-torque joint deflection of 0.5 to 2 mrad, a periodic joint
+error), calibrated with the geometric model. The cross-validated accuracy against the
+truth over the joint ranges and against refits by the method; the model-limited verdict
+and the ones that must stay (outliers, false relations, a robot changed between
+sessions); the effects the residual follows; the held-out test at every size."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from casadical import NoiseModel, sample_configurations, simulate
+from casadical.analysis.crossval import FOLDS, configuration_groups
+from casadical.calibration import calibrate
+from casadical.data.metrics import pose_residuals
+from casadical.problem import Problem
+from tests.conftest import load_problem
+
+NOISE = NoiseModel()
+
+
+def compliant(scale: float = 0.4):
+    """The heavy arm with its compliance scaled: joint 2 deflects about 0.6 mrad RMS."""
+    act = load_problem("heavy6_actual")
+    return load_problem("heavy6_nominal"), act.replace(
+        compliance=act.compliance.replace(coefficients=scale * act.compliance.coefficients)
+    )
+
+
+def periodic(motor: np.ndarray, amplitude: float = 1e-3) -> np.ndarray:
+    """Joint values of an arm whose joints 2 and 3 turn by ``amplitude sin(q)`` and
+    ``amplitude cos(2 q)`` more than their readings say (gear eccentricity)."""
+    q = motor.copy()
+    q[:, 1] += amplitude * np.sin(motor[:, 1])
+    q[:, 2] += 0.7 * amplitude * np.cos(2 * motor[:, 2])
+    return q
+
+
+def periodic_data(actual, motor, rng):
+    data = simulate(actual, periodic(motor), NOISE, rng)
+    return dataclasses.replace(data, motor=motor)
+
+
+def true_rms(actual, model, joint_error=None, n: int = 2000) -> float:
+    """RMS over the joint ranges of the model's position error against the actual arm's
+    measured positions (the noise included, as a new measurement would have it)."""
+    motor = sample_configurations(actual, n, np.random.default_rng(77))
+    truth = actual.forward_kinematics(motor if joint_error is None else joint_error(motor))[:, :3, 3]
+    e2 = np.sum((model.forward_kinematics(motor)[:, :3, 3] - truth) ** 2, axis=1)
+    return float(np.sqrt(np.mean(e2) + 3 * NOISE.position_mm**2))
+
+
+@pytest.mark.parametrize("method", ["free", "explicit"])
+def test_gravity_deflection_is_model_limited_and_its_accuracy_is_the_truth(method):
+    """The verdict is model-limited, the cross-validated accuracy within 20 % of the true
+    one over the ranges, and the residual named as following joint 2's gravity torque."""
+    nom, act = compliant()
+    rng = np.random.default_rng(1)
+    data = simulate(act, sample_configurations(act, 100, rng), NOISE, rng)
+    res = calibrate(nom, data, method)
+    assert res.verdict == "model-limited", res.message
+    cv = res.cross_validation.position_mm["rms"]
+    truth = true_rms(act, res.robot)
+    assert abs(cv - truth) < 0.2 * truth, (cv, truth)
+    assert res.effects[0].name == "joint 2's gravity torque" and "compliance model would help" in res.message
+    assert "accuracy on new poses is the cross-validated one" in res.message
+
+
+def test_a_periodic_joint_error_is_model_limited_and_named():
+    nom, act = load_problem("ur5_nominal"), load_problem("ur5_actual")
+    rng = np.random.default_rng(2)
+    data = periodic_data(act, sample_configurations(act, 100, rng), rng)
+    res = calibrate(nom, data, "free")
+    assert res.verdict == "model-limited", res.message
+    cv = res.cross_validation.position_mm["rms"]
+    truth = true_rms(act, res.robot, periodic)
+    assert abs(cv - truth) < 0.2 * truth, (cv, truth)
+    named = {e.name for e in res.effects}
+    assert "joint 2's angle (once and twice a turn)" in named, res.message
+
+
+def test_the_one_step_refit_is_the_method_refit():
+    """Each fold's model from the full fit's normal equations against the method refitted
+    to the other folds from the nominal model: the same held-out errors to 2 %."""
+    nom, act = compliant()
+    rng = np.random.default_rng(3)
+    data = simulate(act, sample_configurations(act, 60, rng), NOISE, rng)
+    res = calibrate(nom, data, "free")
+    groups = configuration_groups(Problem(nominal=nom, data=data))
+    G = int(groups.max()) + 1
+    fold = (np.random.default_rng(0).permutation(G) % FOLDS)[groups]
+    errors = []
+    for f in range(FOLDS):
+        train, held = data.subset(np.flatnonzero(fold != f)), data.subset(np.flatnonzero(fold == f))
+        errors.append(pose_residuals(calibrate(nom, train, "free").robot, held)[0])
+    refit = float(np.sqrt(np.mean(np.concatenate(errors) ** 2)))
+    assert abs(res.cross_validation.position_mm["rms"] - refit) < 0.02 * refit
+
+
+def test_the_consistency_test_is_calibrated_and_dof_matter():
+    """Right model, right noise: the held-out statistic per dof over the fit's chi-square
+    per dof averages 1 over 150 data sets (to 0.03), and the consistency test rejects at
+    its level (at most 3 of 150 at 0.1 %... the binomial's 0.999 quantile is 2). Dividing
+    the chi-square by the residuals counted instead of the dof (a wrong dof) moves the
+    average by 11 %."""
+    nom, act = load_problem("robot6_nominal"), load_problem("robot6_strict")
+    F, F_wrong, rejects = [], [], 0
+    for k in range(150):
+        rng = np.random.default_rng(500 + k)
+        data = simulate(act, sample_configurations(act, 50, rng), NOISE, rng)
+        res = calibrate(nom, data, "free")
+        cv = res.cross_validation
+        F.append(cv.ratio**2 / cv.in_sample_ratio**2)
+        m = res.fit.dof + 30  # the free method's 30 coordinates
+        F_wrong.append(F[-1] * res.fit.dof / m)
+        rejects += not cv.consistent
+    assert abs(np.mean(F) - 1) < 0.03, np.mean(F)
+    assert abs(np.mean(F_wrong) - 1) > 0.05
+    assert rejects <= 3
+
+
+def test_outliers_and_false_relations_keep_their_verdicts():
+    nom, act = compliant()
+    rng = np.random.default_rng(4)
+    data = simulate(act, sample_configurations(act, 100, rng), NOISE, rng)
+    bad = np.isin(np.arange(100), [7, 31, 64])
+    blunders = dataclasses.replace(data, position=data.position + bad[:, None] * np.array([6.0, -5.0, 3.0]))
+    res = calibrate(nom, blunders, "free")
+    assert res.verdict == "poor-fit" and "stand out" in res.message, res.message
+    named = res.message.split("outliers (poses ")[1].split(" stand out")[0].split(", ")
+    assert set(map(int, named)) <= {7, 31, 64}
+    # a relax arm (relations broken like the paper's) with the same deflection
+    relax = load_problem("heavy6_actual")
+    tw = relax.twists.copy()
+    tw[2, 3:] = tw[2, 3:] + np.array([0.0, 0.0, 2e-3])  # joint 3 tilted off parallel(2, 3) by 2 mrad
+    tw[2, 3:] /= np.linalg.norm(tw[2, 3:])
+    tw[2, :3] -= (tw[2, :3] @ tw[2, 3:]) * tw[2, 3:]
+    tilted = act.with_twists(tw)
+    data = simulate(tilted, sample_configurations(act, 100, rng), NOISE, rng)
+    res = calibrate(nom, data, "explicit")
+    assert res.verdict == "relations-rejected" and "parallel(2, 3)" in res.message, res.message
+
+
+@pytest.mark.parametrize("held_out", [10, 100, 300, 2000])
+def test_a_robot_changed_between_sessions_is_poor_fit_at_every_held_out_size(held_out):
+    """Calibrated on one session of the deflecting arm (model-limited); held-out poses of
+    a second session after joint 2 was re-zeroed by 1 mrad: poor-fit at every size, while
+    poses of the same session are not."""
+    nom, act = compliant()
+    rng = np.random.default_rng(5)
+    data = simulate(act, sample_configurations(act, 100, rng), NOISE, rng)
+    motor = sample_configurations(act, held_out, rng)
+    same = simulate(act, motor, NOISE, rng)
+    shifted = motor.copy()
+    shifted[:, 1] += 1e-3
+    moved = dataclasses.replace(simulate(act, shifted, NOISE, rng), motor=motor)
+    ok = calibrate(nom, data, "free", validation=same)
+    assert ok.verdict == "model-limited", ok.message
+    changed = calibrate(nom, data, "free", validation=moved)
+    assert changed.verdict == "poor-fit" and "held-out residuals" in changed.message, changed.message
+    assert changed.prediction_test.systematic_p_value < 1e-10
+
+
+def test_too_few_configurations_to_cross_validate_are_said_to_be():
+    nom, act = compliant()
+    rng = np.random.default_rng(6)
+    data = simulate(act, sample_configurations(act, 11, rng), NOISE, rng)
+    res = calibrate(nom, data, "free")
+    assert res.cross_validation is None
+    assert res.verdict == "poor-fit" and "too few configurations" in res.message, res.message
