@@ -23,12 +23,12 @@ from casadical.analysis.validation import held_out_test
 from casadical.analysis.verdict import VerdictOptions, judge_prediction
 from casadical.coordinates import kernels
 from casadical.coordinates.modelset import independent_relations
-from casadical.data.frames import in_base_frame
+from casadical.data.frames import in_base_frame, registration
 from casadical.data.measurements import REPEAT_TOLERANCE, Measurements, NoiseModel, repeat_groups
 from casadical.errors import CalibrationError
 from casadical.kinematics.compliance import default_compliance
 from casadical.kinematics.constraints import project_onto_relations
-from casadical.kinematics.lie import rotvec_from_rotation
+from casadical.kinematics.lie import invert_transform, rotvec_from_rotation
 from casadical.kinematics.model import Relation, Robot
 from casadical.kinematics.relations import relation_errors, validate_relations
 from casadical.methods import Method, free
@@ -61,6 +61,7 @@ def calibrate(
     register: bool = False,
     loss: str | Loss = "linear",
     validation: Measurements | None = None,
+    validation_register: bool = False,
 ) -> Result:
     """Calibrate ``model`` against ``measurements``, and say whether to trust the answer.
 
@@ -105,6 +106,10 @@ def calibrate(
         Held-out measurements, in the frame of ``measurements``: the result's
         ``prediction_test`` compares them with what the calibrated model and its
         covariance predict, and an ``ok`` model that fails it is ``poor-fit``.
+    validation_register : bool
+        The held-out measurements are another session's (the instrument moved): their
+        frame is registered on its own to the calibrated model, and the prediction test
+        counts the six degrees of freedom of that frame out.
 
     Returns
     -------
@@ -124,7 +129,15 @@ def calibrate(
     unknowns = Unknowns() if unknowns is None else unknowns
     if not isinstance(unknowns, Unknowns):
         raise CalibrationError(f"unknowns: expected Unknowns, got {type(unknowns).__name__}")
-    kw = dict(noise=noise, relations=relations, options=options, verdict=verdict, register=register, loss=loss)
+    kw = dict(
+        noise=noise,
+        relations=relations,
+        options=options,
+        verdict=verdict,
+        register=register,
+        loss=loss,
+        validation_register=validation_register,
+    )
     if not unknowns.compliance:
         return _calibrate(model, measurements, method, unknowns, reference, validation, **kw)
     method_record(method).check(unknowns, options)
@@ -189,6 +202,7 @@ def _calibrate(
     verdict: VerdictOptions | None,
     register: bool,
     loss: str | Loss,
+    validation_register: bool,
 ) -> Result:
     record = method_record(method)
     record.check(unknowns, options)
@@ -201,7 +215,7 @@ def _calibrate(
     with single_blas_thread():
         framed = in_base_frame(model, measurements, register)
         noise = (noise or NoiseModel()).rotated(framed.base[:3, :3].T)  # per-axis noise follows the data
-        held_out = None if validation is None else framed.held_out(validation)
+        held_out = None if validation is None or validation_register else framed.held_out(validation)
         if isinstance(reference, Result):
             reference = dataclasses.replace(reference, robot=reference.robot.replace(base=np.eye(4)))
         keeps = record.keeps_relations and bool(rels)
@@ -257,8 +271,19 @@ def _calibrate(
                 + (f"rows {', '.join(map(str, downweighted))} down-weighted" if downweighted else "none down-weighted")
             )
             result = _too_many_set_aside(result, len(downweighted), framed.data.n_poses, vopts.max_set_aside)
+        if validation is not None and validation_register and result.verdict != "unidentifiable":
+            # another session: its own frame, registered to the calibrated model
+            session = framed.held_out(validation)
+            T = registration(result.robot, session)
+            held_out = session.with_frame(invert_transform(T))
+            front.append(
+                "the held-out measurements were registered on their own (another session): the prediction test "
+                "leaves their frame's 6 degrees of freedom out"
+            )
         if held_out is not None and result.verdict != "unidentifiable":
-            test, held_notes = held_out_test(result, framed.data, held_out, noise, loss=loss)
+            test, held_notes = held_out_test(
+                result, framed.data, held_out, noise, loss=loss, frame_dof=6 if validation_register else 0
+            )
             front += held_notes
             result = judge_prediction(result, test, vopts)
         return dataclasses.replace(

@@ -276,9 +276,11 @@ def held_out_test(
     noise: NoiseModel,
     *,
     loss: str | Loss = "linear",
+    frame_dof: int = 0,
 ) -> tuple[PredictionTest, list[str]]:
     """:func:`prediction_test` of a calibration ``result`` (fitted to ``data``) on
-    ``held``, all in the calibration's base frame, and notes on what it could not judge:
+    ``held``, all in the calibration's base frame (``frame_dof``: degrees of freedom a
+    registration of ``held`` of its own took), and notes on what it could not judge:
     held-out orientations when the data left the tool's orientation unobserved (they are
     left out), held-out rows that repeat calibration rows."""
     notes = []
@@ -303,6 +305,8 @@ def held_out_test(
         unknowns=result.unknowns,
         loss=loss,
     )
+    if frame_dof:
+        test = dataclasses.replace(test, dof=max(test.dof - frame_dof, 1))
     fit = result.fit
     if fit is not None and fit.dof > 0 and test.dof > 0:
         # against the model's own residuals: the noise they show, not the stated one; the

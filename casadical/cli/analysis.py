@@ -47,6 +47,17 @@ def add_parsers(sub: Any) -> None:
     json_argument(s)
     s.set_defaults(func=cmd_identify)
 
+    s = sub.add_parser(
+        "repeatability",
+        formatter_class=FORMATTER,
+        help="ISO 9283 pose repeatability of repeated configurations, and the noise it implies",
+    )
+    s.add_argument("data", help="a measurement file with repeated configurations")
+    s.add_argument("--model", help="the robot (for its joints' kinds and count; default: every joint rotational)")
+    reading_arguments(s)
+    json_argument(s)
+    s.set_defaults(func=cmd_repeatability)
+
     s = sub.add_parser("residuals", formatter_class=FORMATTER, help="how far a model is from measured poses")
     s.add_argument("model")
     s.add_argument("data")
@@ -206,6 +217,27 @@ def _identify_targets(args: argparse.Namespace, robot: Any, motor: np.ndarray, s
         )
 
     emit(out, args.json, text)
+
+
+# ------------------------------------------------------------------- repeatability
+
+
+def cmd_repeatability(args: argparse.Namespace) -> None:
+    from casadical.data.repeatability import repeatability
+    from casadical.io.measurements import ReadOptions, load_measurements
+
+    rotational = None
+    n = None
+    if args.model:
+        robot = load_model(args.model, args)
+        rotational, n = robot.rotational, robot.n
+    opts = ReadOptions(args.joint_unit, args.euler, args.orientation_unit)
+    data = load_measurements(args.data, n, opts, rotational)
+    try:
+        rep = repeatability(data, rotational)
+    except CalibrationError as e:
+        raise CalibrationError(f"{args.data}: {e}") from None
+    emit(rep.as_dict(), args.json, lambda r: "\n".join(rep.lines()))
 
 
 # ----------------------------------------------------------------------- residuals

@@ -4,6 +4,7 @@ trusted (or asked for), with held-out validation, a robust loss and a report."""
 from __future__ import annotations
 
 import argparse
+import dataclasses
 from pathlib import Path
 from typing import Any
 
@@ -60,6 +61,17 @@ def add_parsers(sub: Any) -> None:
     )
     s.add_argument("--validate", metavar="FILE.csv", help="validation statistics on these held-out measurements")
     s.add_argument(
+        "--validate-register",
+        action="store_true",
+        help="--validate's file is another session (the instrument moved): register its frame on its own",
+    )
+    s.add_argument(
+        "--noise-repeatability",
+        action="store_true",
+        help="take the position noise (and orientation noise, where measured) from the data's repeated "
+        "configurations (casadical repeatability), not from --noise-position",
+    )
+    s.add_argument(
         "--holdout", type=fraction, metavar="FRACTION", help="hold out this fraction of the poses for validation"
     )
     s.add_argument("--seed", type=SEED, default=0, help="random seed of --holdout")
@@ -104,6 +116,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         )
     if args.validate and args.holdout is not None:
         raise CalibrationError("--validate and --holdout: give one of them")
+    if args.validate_register and not args.validate:
+        raise CalibrationError("--validate-register: registers the --validate file; give one")
     check_writable(args.output)  # before the solve, not after it
     template = args.template
     if template is None and args.output.lower().endswith(".urdf") and args.nominal.lower().endswith(".urdf"):
@@ -123,6 +137,19 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     record = REGISTRY[args.method]
     options = None if args.max_iterations is None else record.options(max_iterations=args.max_iterations)
     noise = noise_from(args)
+    if args.noise_repeatability:
+        from casadical.data.repeatability import repeatability
+
+        try:
+            rep = repeatability(data, nominal.rotational)
+        except CalibrationError as e:
+            raise CalibrationError(f"--noise-repeatability: {args.data}: {e}") from None
+        noise = dataclasses.replace(
+            noise,
+            position_mm=rep.noise_position_mm,
+            position_axes_mm=None,
+            orientation_rad=rep.noise_orientation_rad or noise.orientation_rad,
+        )
     res = calibrate(
         nominal,
         data,
@@ -134,10 +161,10 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         register=not args.no_register,
         loss=Loss(args.loss, args.loss_scale),
         validation=held,
+        validation_register=args.validate_register,
         verdict=VerdictOptions(accuracy_mm=args.accuracy),
     )
-    # the fair baseline: the nominal model in the same registered frame
-    registered = nominal.replace(base=res.robot.base)
+    registered = baseline(nominal, data, noise, not args.no_register) if held is not None or args.report else None
     written = res.usable or args.save_anyway
     if written:
         header = f"Calibrated by casadical ({res.method}) from {args.nominal} and {args.data}.\nverdict {res.message}"
@@ -155,8 +182,15 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     out["output"] = args.output if written else None
     validation = None
     if held is not None:
-        validation = {"nominal": validate(registered, held), "calibrated": validate(res.robot, held)}
+        model, base_model = res.robot, registered
+        if args.validate_register:  # the session's own frame, for both
+            from casadical.data.frames import registration
+
+            model = res.robot.replace(base=registration(res.robot.replace(base=np.eye(4)), held))
+            base_model = registered.replace(base=registration(registered.replace(base=np.eye(4)), held))
+        validation = {"nominal": validate(base_model, held), "calibrated": validate(model, held)}
         out["validation"] = {k: v.as_dict() for k, v in validation.items()}
+        out["validation"]["nominal_is"] = BASELINE
     if args.report:
         from casadical.io.report import write_report
 
@@ -167,6 +201,37 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     else:
         print("\n".join(_calibrate_lines(res, args, written, validation)))
     return EXIT_STATUS[res.verdict]
+
+
+BASELINE = (
+    "the nominal joints with the base, the tool and the targets' offsets fitted to the calibration data: what a "
+    "user gets without calibrating the joints"
+)
+
+
+def baseline(nominal: Any, data: Any, noise: Any, register: bool, rounds: int = 8) -> Any:
+    """The fair baseline: the nominal geometry with the base, the tool and the targets'
+    offsets fitted to the same data (every joint coordinate held). The base is not a
+    coordinate of the fit (it is the joints' common motion), so frame and tool are fitted
+    in turn: the closed-form registration, then the tool and targets, until they settle."""
+    from casadical.analysis.verdict import VerdictOptions
+    from casadical.calibration import calibrate
+    from casadical.data.frames import registration
+    from casadical.unknowns import Unknowns, joint_coordinate_names
+
+    hold = frozenset(joint_coordinate_names(nominal))
+    robot = nominal
+    for _ in range(rounds if register else 1):
+        base = registration(robot.replace(base=np.eye(4)), data) if register else robot.base
+        fit = calibrate(
+            robot.replace(base=base), data, "free", noise=noise, unknowns=Unknowns(hold=hold),
+            verdict=VerdictOptions(folds=0),
+        )  # fmt: skip
+        moved = np.abs(fit.robot.tool - robot.tool).max()
+        robot = fit.robot.replace(base=base)
+        if moved < 1e-9:
+            break
+    return robot
 
 
 def _calibrate_lines(res: Any, args: argparse.Namespace, written: bool, validation: dict | None) -> list[str]:

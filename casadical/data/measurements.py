@@ -138,12 +138,24 @@ def repeat_groups(
     """A configuration number per row: rows of the same target whose joint values are all
     within ``tolerance`` of each other's (directly or through other rows) measure one
     configuration, numbered in order of first appearance, shape (N,)."""
+    return groups_by_readings(data, robot.commanded(data.motor), robot.rotational, tolerance)
+
+
+def groups_by_readings(
+    data: Measurements,
+    q: NDArray[np.float64] | None = None,
+    rotational: tuple[bool, ...] | None = None,
+    tolerance: tuple[float, float] = REPEAT_TOLERANCE,
+) -> NDArray[np.int_]:
+    """:func:`repeat_groups` from joint values ``q`` (default: the readings) and the
+    joints' kinds (default: all rotational), without a model."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
     from scipy.spatial import cKDTree
 
-    q = robot.commanded(data.motor)
-    scale = np.array([tolerance[0] if j.rotational else tolerance[1] for j in robot.joints])
+    q = data.motor if q is None else q
+    rot = (True,) * data.n_joints if rotational is None else rotational
+    scale = np.array([tolerance[0] if r else tolerance[1] for r in rot])
     # one tree per target (and payload): rows of different targets are never one
     # configuration's repeats
     pl = np.zeros(data.n_poses) if data.payload is None else data.payload

@@ -267,7 +267,8 @@ def broken_relations(robot: Robot) -> list[str]:
 
 
 def load_robot(path: str | Path, base_link: str | None = None, tip_link: str | None = None) -> Robot:
-    """Load and validate a model file; warn (:class:`RelationWarning`) for broken relations.
+    """Load and validate a model file; warn (:class:`RelationWarning`, once) for broken
+    relations, unless a free calibration wrote the file (which keeps none by design).
 
     ``.urdf`` files are read by :func:`casadical.io.urdf.load_urdf` (``base_link``,
     ``tip_link`` choose the chain), ``.json`` files hold the same document as the TOML
@@ -294,9 +295,21 @@ def load_robot(path: str | Path, base_link: str | None = None, tip_link: str | N
         except tomllib.TOMLDecodeError as e:
             raise CalibrationError(f"{p}: not valid TOML: {e}") from None
     robot = parse_robot(doc, str(p))
-    for line in broken_relations(robot):
-        warnings.warn(f"{p}: {line}", RelationWarning, stacklevel=2)
+    broken = broken_relations(robot)
+    if broken and not text.startswith(FREE_HEADER):
+        # once per file, not once per relation
+        warnings.warn(
+            f"{p}: the geometry breaks {len(broken)} of its {len(robot.relations)} declared relations: "
+            + "; ".join(broken),
+            RelationWarning,
+            stacklevel=2,
+        )
     return robot
+
+
+FREE_HEADER = "# Calibrated by casadical (free)"
+"""How a model file written by a free calibration begins: it keeps no relation, by design,
+and its loading warns of none."""
 
 
 def robot_document(robot: Robot) -> dict[str, Any]:

@@ -4,6 +4,7 @@ frames in the forms model files give them."""
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Mapping
 from typing import Any
 
@@ -75,6 +76,11 @@ class Reader:
         return value
 
 
+NEAR_RIGID = 1e-5
+"""A matrix rotation orthonormal to within this (a 6 to 8 digit export) is taken to be the
+nearest rotation, with a warning; beyond it the matrix is refused."""
+
+
 def read_frame(rd: Reader, doc: Mapping[str, Any], key: str, L: float, A: float) -> np.ndarray:
     """A rigid transform from ``twist``, ``matrix`` or ``translation`` + ``rotvec``."""
     rd.keys(doc, key, {"twist", "matrix", "translation", "rotvec"})
@@ -89,9 +95,20 @@ def read_frame(rd: Reader, doc: Mapping[str, Any], key: str, L: float, A: float)
             raise rd.fail(f"{key}.matrix", "expected 4 rows of 4 numbers")
         T = np.array([rd.vector(r, f"{key}.matrix[{i}]", 4) for i, r in enumerate(m)])
         R = T[:3, :3]
-        if np.abs(R.T @ R - np.eye(3)).max() > 1e-9 or np.abs(T[3] - [0, 0, 0, 1]).max() > 0:
+        off = float(np.abs(R.T @ R - np.eye(3)).max())
+        if off > NEAR_RIGID or np.abs(T[3] - [0, 0, 0, 1]).max() > 0 or np.linalg.det(R) <= 0:
             raise rd.fail(
-                f"{key}.matrix", "not a rigid transform (rotation not orthonormal to 1e-9, or last row not 0 0 0 1)"
+                f"{key}.matrix",
+                f"not a rigid transform (rotation not orthonormal to {NEAR_RIGID:g}, or last row not 0 0 0 1)",
+            )
+        if off > 1e-9:
+            # an instrument's export to 6-8 digits: the nearest rotation (polar factor)
+            U, _, Vt = np.linalg.svd(R)
+            T[:3, :3] = U @ Vt
+            warnings.warn(
+                f"{rd.source}: {key}.matrix: rotation orthonormal to {off:.2g} only (rounded digits): replaced by "
+                "the nearest rotation",
+                stacklevel=2,
             )
         T[:3, 3] *= L
         return T
