@@ -14,7 +14,7 @@ import sys
 import warnings
 from collections.abc import Sequence
 
-from casadical.cli import analysis, calibrate, design, models, study
+from casadical.cli import analysis, calibrate, compensate, design, models, study
 from casadical.cli.common import FORMATTER, MAX_POSES, Parser
 from casadical.errors import CalibrationError, MethodLimit
 
@@ -28,7 +28,7 @@ def build_parser() -> argparse.ArgumentParser:
     """The parser of every command."""
     p = Parser(prog="casadical", description="Kinematic calibration of serial robots (POE).", formatter_class=FORMATTER)
     sub = p.add_subparsers(dest="command", required=True, parser_class=Parser)
-    for family in (models, analysis, calibrate, design, study):
+    for family in (models, analysis, calibrate, compensate, design, study):
         family.add_parsers(sub)
     for command in sub.choices.values():
         if command.get_default("chain") is not False:  # every command that reads a model

@@ -1,0 +1,230 @@
+"""What reaches the controller: ``compensate`` (a corrected program), ``offsets`` (joint
+offsets, tool and base for a controller that takes nothing else) and ``forms`` (the
+held-out accuracy of each way a calibration can reach the robot)."""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from casadical.cli.common import (
+    FORMATTER,
+    emit,
+    json_argument,
+    load_model,
+    read_data,
+    reading_arguments,
+)
+from casadical.errors import CalibrationError
+
+NOT_REACHED_STATUS = 10
+"""Exit status of ``compensate`` when some rows could not be reached (they are named)."""
+
+
+def add_parsers(sub: Any) -> None:
+    """The parsers of the controller commands."""
+    s = sub.add_parser(
+        "compensate",
+        formatter_class=FORMATTER,
+        help="a program's readings corrected so that the calibrated model reaches its poses",
+    )
+    s.add_argument("model", help="the calibrated model (its [base] is the frame of the program's poses)")
+    s.add_argument(
+        "program",
+        help="a CSV of desired poses (a measurement file: q1..qn, the readings to start from, then x,y,z and the "
+        "orientation where given), or of readings q1..qn alone with --nominal",
+    )
+    s.add_argument("--nominal", help="the controller's nominal model: the program's readings mean its poses")
+    s.add_argument("--position-only", action="store_true", help="reach the positions, the orientation free")
+    s.add_argument("--output", required=True, metavar="CORRECTED.csv")
+    reading_arguments(s)
+    json_argument(s)
+    s.set_defaults(func=cmd_compensate)
+
+    s = sub.add_parser(
+        "offsets",
+        formatter_class=FORMATTER,
+        help="joint offsets (with tool and base) that best stand for a calibration, for a controller that takes "
+        "only offsets",
+    )
+    s.add_argument("nominal", help="the controller's nominal model")
+    s.add_argument(
+        "source", help="a calibrated model (offsets fitted to it over the joint ranges), or measurements (CSV)"
+    )
+    s.add_argument("--output", required=True, metavar="OFFSETS.toml|.yaml|.json")
+    s.add_argument("--no-register", action="store_true", help="measurements: take them in the nominal's [base] frame")
+    reading_arguments(s)
+    json_argument(s)
+    s.set_defaults(func=cmd_offsets)
+
+    s = sub.add_parser(
+        "forms",
+        formatter_class=FORMATTER,
+        help="held-out error of each way a calibration reaches the robot: nominal, offsets, geometry, compliance",
+    )
+    s.add_argument("nominal")
+    s.add_argument("calibrated")
+    s.add_argument("data", help="held-out measurements, in the calibrated model's [base] frame")
+    reading_arguments(s)
+    json_argument(s)
+    s.set_defaults(func=cmd_forms)
+
+
+# ------------------------------------------------------------------------ compensate
+
+
+def _program(path: str, robot: Any, args: argparse.Namespace) -> tuple[np.ndarray, np.ndarray | None, Any]:
+    """Readings, desired poses (None for readings alone) and payloads of a program file."""
+    from casadical.io.files import read_text
+    from casadical.io.measurements import load_configurations
+
+    header = read_text(Path(path)).lstrip().splitlines()[0] if Path(path).exists() else ""
+    if "x" in [h.strip() for h in header.split(",")]:
+        data = read_data(path, robot, args)
+        if data.uses_targets:
+            raise CalibrationError(f"{path}: a program of targets: compensate the tool's poses (no target column)")
+        poses = np.broadcast_to(np.eye(4), (data.n_poses, 4, 4)).copy()
+        poses[:, :3, :3] = data.rotation
+        poses[:, :3, 3] = data.position
+        return data.motor, poses, data
+    return load_configurations(path, robot.n, args.joint_unit, robot.rotational), None, None
+
+
+def cmd_compensate(args: argparse.Namespace) -> int:
+    from casadical.compensation import compensate
+    from casadical.io.files import check_writable, write_text_atomic
+
+    model = load_model(args.model, args)
+    nominal = load_model(args.nominal, args) if args.nominal else None
+    check_writable(args.output)
+    motor, desired, data = _program(args.program, model, args)
+    if desired is None and nominal is None:
+        raise CalibrationError(f"{args.program}: readings only: give --nominal, the model they were computed with")
+    orientation = not args.position_only
+    if desired is not None and orientation and not data.has_orientation.all():
+        raise CalibrationError(f"{args.program}: rows without an orientation: pass --position-only")
+    payload = None if data is None else data.payload
+    c = compensate(model, motor, desired, nominal=nominal, orientation=orientation, payload=payload)
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow([f"q{i + 1}" for i in range(model.n)] + ["reached", "nominal_error_mm", "residual_mm", "reason"])
+    for k in range(len(c.motor)):
+        w.writerow(
+            [repr(float(v)) for v in c.motor[k]]
+            + [str(bool(c.reached[k])).lower(), f"{c.nominal_error_mm[k]:.6g}", f"{c.residual_mm[k]:.3g}", c.reasons[k]]
+        )
+    write_text_atomic(args.output, f"# compensated by casadical with {args.model}\n" + buf.getvalue())
+    out = c.summary() | {"output": args.output}
+
+    def text(r: dict[str, Any]) -> str:
+        lines = [
+            f"{r['reached']} of {r['rows']} rows compensated into {args.output}: the uncorrected program would miss by "
+            f"{r['nominal_error_mm']['rms']:.4g} mm RMS ({r['nominal_error_mm']['max']:.4g} max) on the calibrated "
+            f"model; corrected, {r['residual_mm']['max']:.2g} mm at most"
+        ]
+        lines += [f"  row {i} (0-based) not reached: {why}" for i, why in r["not_reached"].items()]
+        return "\n".join(lines)
+
+    emit(out, args.json, text)
+    return 0 if c.complete else NOT_REACHED_STATUS
+
+
+# --------------------------------------------------------------------------- offsets
+
+
+def _offsets_text(fit: Any, nominal: Any, path: Path, source: str) -> str:
+    names = [j.name or f"joint{i + 1}" for i, j in enumerate(nominal.joints)]
+    suffix = path.suffix.lower()
+    if suffix == ".yaml":
+        # a ros2_control-style parameter file: one offset per joint (rad, mm for a prismatic one)
+        lines = [
+            f"# joint offsets by casadical from {source}: add each to the joint's reading",
+            f"# fitted with the tool and base below; RMS {fit.rms_mm:.4g} mm, max {fit.max_mm:.4g} mm",
+            "calibration:",
+            *[f"  {n}:\n    offset: {v!r}" for n, v in zip(names, fit.offsets.tolist())],
+            "tool:",
+            *[f"  - {row}" for row in fit.robot.tool.tolist()],
+            "base:",
+            *[f"  - {row}" for row in fit.robot.base.tolist()],
+        ]
+        return "\n".join(lines) + "\n"
+    doc = fit.as_dict(names) | {"source": source}
+    if suffix == ".json":
+        import json
+
+        return json.dumps(doc, indent=2) + "\n"
+    if suffix == ".toml":
+        import tomli_w
+
+        return f"# joint offsets by casadical from {source}\n" + tomli_w.dumps(doc)
+    raise CalibrationError(f"--output {path}: expected .toml, .yaml or .json")
+
+
+def cmd_offsets(args: argparse.Namespace) -> None:
+    from casadical.compensation import offsets_fit, offsets_of
+    from casadical.io.files import check_writable, write_text_atomic
+
+    nominal = load_model(args.nominal, args)
+    out_path = Path(args.output)
+    if out_path.suffix.lower() not in (".toml", ".yaml", ".json"):
+        raise CalibrationError(f"--output {args.output}: expected .toml, .yaml or .json")
+    check_writable(args.output)
+    if args.source.lower().endswith(".csv"):
+        data = read_data(args.source, nominal, args)
+        fit = offsets_fit(nominal, data, register=not args.no_register)
+        what = f"the measurements {args.source}"
+    else:
+        fit = offsets_of(load_model(args.source, args), nominal)
+        what = f"the calibrated model {args.source} over the joint ranges"
+    write_text_atomic(out_path, _offsets_text(fit, nominal, out_path, args.source))
+    names = [j.name or f"joint{i + 1}" for i, j in enumerate(nominal.joints)]
+    rep = fit.as_dict(names) | {"output": args.output}
+    emit(
+        rep,
+        args.json,
+        lambda r: "\n".join(
+            [f"offsets fitted to {what}, written to {args.output}:"]
+            + [f"  {k}: {v:.6g}" for k, v in r["offsets"].items()]
+            + [f"  with them the nominal model is off by {r['rms_mm']:.4g} mm RMS, {r['max_mm']:.4g} mm at most"]
+            + (
+                [f"  note: {', '.join(r['tied'])}: one motion with the base or the tool; their split is arbitrary"]
+                if r["tied"]
+                else []
+            )
+        ),
+    )
+
+
+# ----------------------------------------------------------------------------- forms
+
+
+def cmd_forms(args: argparse.Namespace) -> None:
+    from casadical.analysis.validation import validate
+    from casadical.cli.calibrate import baseline
+    from casadical.compensation import offsets_of
+
+    nominal = load_model(args.nominal, args)
+    calibrated = load_model(args.calibrated, args)
+    data = read_data(args.data, calibrated, args)
+
+    forms = {
+        "nominal (base and tool fitted)": baseline(nominal.replace(base=calibrated.base), data, None, False),
+        "offsets (with tool and base)": offsets_of(calibrated, nominal).robot,
+        "geometry (URDF, DH)": calibrated.replace(compliance=None),
+    }
+    if calibrated.compliance is not None:
+        forms["geometry and compliance (compensation)"] = calibrated
+    rows = {name: validate(model, data).as_dict() for name, model in forms.items()}
+
+    def text(r: dict[str, Any]) -> str:
+        lines = [f"held-out error of each form on {args.data} ({data.n_poses} rows), mm:", f"  {'form':<42} rms    max"]
+        for name, v in r.items():
+            lines.append(f"  {name:<42} {v['position_mm']['rms']:<6.4g} {v['position_mm']['max']:.4g}")
+        return "\n".join(lines)
+
+    emit(rows, args.json, text)

@@ -1,0 +1,323 @@
+"""From a calibrated model to a more accurate robot: compensated programs, and joint
+offsets for controllers that take nothing else.
+
+Most controllers keep their nominal kinematics. Two ways reach them:
+
+* **Compensation** (:func:`compensate`): for each row of a program (desired tool poses, or
+  joint values the controller computed with its nominal model), the readings at which the
+  calibrated model (geometry, ratios, couplings, compliance with the row's payload) reaches
+  the desired pose: damped Newton (Levenberg-Marquardt) from the program's own readings,
+  which keeps the solution on their branch, within the joint ranges. A row it cannot reach
+  to :data:`POSITION_TOLERANCE_MM` (out of reach, a limit in the way, a singularity) is
+  named with the reason and left as it was.
+* **Offsets** (:func:`offsets_fit`): the joint zero offsets, with the tool and the base
+  frame (which every controller takes), fitted to measurements or to a calibrated model
+  over the joint ranges, the rest of the nominal model held: what a controller that
+  accepts only offsets can get (:func:`with_offsets` is the equivalent model).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.optimize import least_squares
+
+from casadical.data.frames import registration
+from casadical.data.measurements import Measurements, NoiseModel, sample_configurations, simulate
+from casadical.errors import CalibrationError
+from casadical.kinematics.lie import (
+    adjoint_from_transform,
+    rotvec_from_rotation,
+    transform_from_twist,
+)
+from casadical.kinematics.model import Robot
+from casadical.problem import weighted_residuals
+
+POSITION_TOLERANCE_MM = 1e-6
+"""A compensated row reaches its desired position to this (and its orientation to
+:data:`ORIENTATION_TOLERANCE_RAD`), or it is named as not reached."""
+
+ORIENTATION_TOLERANCE_RAD = 1e-9
+
+MAX_ITERATIONS = 50
+
+
+def with_offsets(robot: Robot, offsets: NDArray[np.float64]) -> Robot:
+    """The robot whose joint ``i`` reads ``offsets[i]`` less than before for the same
+    motion (``q_true = q_read + offset``), in POE form: the distal twists and the tool
+    turned about each joint's axis by its offset."""
+    tw = robot.twists.copy()
+    tool = robot.tool.copy()
+    for i, d in enumerate(np.asarray(offsets, dtype=float)):
+        if d == 0:
+            continue
+        g = transform_from_twist(tw[i] * d)
+        tw[i + 1 :] = tw[i + 1 :] @ adjoint_from_transform(g).T
+        tool = g @ tool
+    return robot.with_twists(tw).replace(tool=tool)
+
+
+@dataclass(frozen=True)
+class OffsetsFit:
+    """Joint offsets with the tool and base frame they go with.
+
+    Attributes
+    ----------
+    offsets : ndarray, shape (n,)
+        Per joint, added to its reading (rad, or mm for a prismatic joint).
+    robot : Robot
+        The nominal model with the offsets, the tool and the base: what the controller
+        then has.
+    rms_mm, max_mm : float
+        Position error of that model on what it was fitted to.
+    tied : list of str
+        Offsets the data cannot tell from the base or the tool (a joint whose axis is the
+        base's vertical: its offset is a turn of the base): their split is arbitrary,
+        the pair is what counts.
+    """
+
+    offsets: NDArray[np.float64]
+    robot: Robot
+    rms_mm: float
+    max_mm: float
+    tied: list[str] = field(default_factory=list)
+
+    def as_dict(self, names: list[str] | None = None) -> dict[str, Any]:
+        names = names or [f"joint{i + 1}" for i in range(self.offsets.size)]
+        return {
+            "offsets": dict(zip(names, self.offsets.tolist())),
+            "tool": self.robot.tool.tolist(),
+            "base": self.robot.base.tolist(),
+            "rms_mm": self.rms_mm,
+            "max_mm": self.max_mm,
+            "tied": list(self.tied),
+        }
+
+
+def _moved(robot: Robot, x: NDArray[np.float64]) -> Robot:
+    n = robot.n
+    out = with_offsets(robot, x[:n])
+    return out.replace(
+        tool=out.tool @ transform_from_twist(x[n : n + 6]), base=robot.base @ transform_from_twist(x[n + 6 :])
+    )
+
+
+def offsets_fit(
+    nominal: Robot, data: Measurements, noise: NoiseModel | None = None, register: bool = True
+) -> OffsetsFit:
+    """The joint offsets, tool and base that fit ``data`` best with the rest of
+    ``nominal`` held (least squares of the weighted residuals, from the closed-form
+    registration)."""
+    noise = noise or NoiseModel()
+    start = nominal.replace(base=registration(nominal.replace(base=np.eye(4)), data) if register else nominal.base)
+    n = nominal.n
+    scale = np.r_[np.ones(n), np.full(3, 1000.0), np.ones(3), np.full(3, 1000.0), np.ones(3)]
+
+    def residuals(x: NDArray[np.float64]) -> NDArray[np.float64]:
+        # a faint pull to zero picks the smallest of equivalent answers (an offset of a
+        # joint whose axis passes through the base origin is a turn of the base)
+        r = weighted_residuals(_moved(start, x * scale), data, noise)[0].reshape(-1)
+        return np.r_[r, 1e-3 * x]
+
+    sol = least_squares(residuals, np.zeros(n + 12), method="lm", x_scale=1.0, xtol=1e-14, ftol=1e-14)
+    x = sol.x.copy()
+    # a revolute joint's offset is periodic: the same robot in (-pi, pi]
+    revolute = np.array([j.type == "revolute" for j in nominal.joints])
+    x[:n] = np.where(revolute, np.angle(np.exp(1j * x[:n])), x[:n])
+    robot = _moved(start, x * scale)
+    # offsets in directions the fit cannot see apart from base and tool
+    J = sol.jac[: -x.size]
+    _, sv, Vt = np.linalg.svd(J / np.maximum(np.linalg.norm(J, axis=0), 1e-300), full_matrices=False)
+    null = Vt[sv < 1e-6 * sv[0]]  # finite differences: a flat direction at 1e-8 or so
+    tied = [f"joint{i + 1}" for i in range(n) if null.size and np.abs(null[:, i]).max() > 1e-3]
+    g = robot.forward_kinematics(data.motor, data.payload)
+    e = np.linalg.norm(g[:, :3, 3] - data.position, axis=1) if not data.uses_targets else _target_errors(robot, data)
+    return OffsetsFit(x[:n] * scale[:n], robot, float(np.sqrt(np.mean(e**2))), float(e.max()), tied)
+
+
+def _target_errors(robot: Robot, data: Measurements) -> NDArray[np.float64]:
+    from casadical.data.metrics import pose_residuals
+
+    return pose_residuals(robot, data)[0]
+
+
+def offsets_of(calibrated: Robot, nominal: Robot, poses: int = 500, seed: int = 0) -> OffsetsFit:
+    """The best offsets-only approximation of a calibrated model: offsets, tool and base
+    of ``nominal`` fitted to the calibrated model's poses at ``poses`` configurations
+    drawn in the ranges (noise-free, full poses)."""
+    if calibrated.n != nominal.n:
+        raise CalibrationError(f"nominal: {nominal.n} joints, the calibrated model has {calibrated.n}")
+    motor = sample_configurations(nominal, poses, np.random.default_rng(seed))
+    target = simulate(calibrated.replace(targets=()), motor)
+    return offsets_fit(nominal.replace(targets=(), base=calibrated.base), target, NoiseModel(), register=False)
+
+
+# ------------------------------------------------------------------------ compensation
+
+
+@dataclass(frozen=True)
+class Compensation:
+    """A compensated program.
+
+    Attributes
+    ----------
+    motor : ndarray, shape (N, n)
+        The corrected readings (the program's, for rows not reached).
+    reached : ndarray of bool, shape (N,)
+    reasons : list of str
+        Per row: empty when reached, else why not.
+    correction : ndarray, shape (N, n)
+        Corrected minus programmed readings.
+    nominal_error_mm : ndarray, shape (N,)
+        How far the uncorrected readings put the calibrated model's tool from the desired
+        position: the error the compensation removes.
+    residual_mm : ndarray, shape (N,)
+        How far the corrected readings leave it.
+    """
+
+    motor: NDArray[np.float64]
+    reached: NDArray[np.bool_]
+    reasons: list[str]
+    correction: NDArray[np.float64]
+    nominal_error_mm: NDArray[np.float64]
+    residual_mm: NDArray[np.float64]
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def complete(self) -> bool:
+        """Every row reached."""
+        return bool(self.reached.all())
+
+    def summary(self) -> dict[str, Any]:
+        bad = np.flatnonzero(~self.reached)
+        return {
+            "rows": int(self.reached.size),
+            "reached": int(self.reached.sum()),
+            "not_reached": {int(i): self.reasons[i] for i in bad},
+            "nominal_error_mm": {"rms": _rms(self.nominal_error_mm), "max": float(self.nominal_error_mm.max())},
+            "residual_mm": {"rms": _rms(self.residual_mm[self.reached]), "max": _max(self.residual_mm[self.reached])},
+            "largest_correction": float(np.abs(self.correction).max()) if self.correction.size else 0.0,
+        }
+
+
+def _rms(x: NDArray[np.float64]) -> float:
+    return float(np.sqrt(np.mean(x**2))) if x.size else float("nan")
+
+
+def _max(x: NDArray[np.float64]) -> float:
+    return float(x.max()) if x.size else float("nan")
+
+
+def _pose_error(g: NDArray[np.float64], want: NDArray[np.float64], orientation: bool) -> NDArray[np.float64]:
+    """(position error, orientation error as a rotation vector), spatial, at the tool."""
+    dp = g[:3, 3] - want[:3, 3]
+    if not orientation:
+        return dp
+    return np.r_[dp, rotvec_from_rotation(g[:3, :3] @ want[:3, :3].T)]
+
+
+def _spatial_jacobian(robot: Robot, motor: NDArray[np.float64], payload: float | None) -> NDArray[np.float64]:
+    """d(tool position, spatial rotation)/d(readings), (6, n), at readings ``motor``: the
+    joints' spatial twists at the deflected joint values, through the transmission
+    (the deflection's own dependence on the readings left out: second order)."""
+    from casadical.coordinates.jacobian import cumulative_adjoints
+
+    pl = None if payload is None else np.array([payload])
+    P, g = cumulative_adjoints(robot, motor[None], pl)
+    xi = np.einsum("kab,kb->ka", P[:-1, 0], robot.twists)  # (n, 6): spatial twists (v, w)
+    p = g[0, :3, 3]
+    v = xi[:, :3] + np.cross(xi[:, 3:], p)  # the tool origin's velocity per unit joint value
+    Js = np.concatenate([v, xi[:, 3:]], axis=1).T  # (6, n)
+    full = Js @ robot.transmission
+    if not np.array_equal(robot.base, np.eye(4)):
+        R = robot.base[:3, :3]
+        full = np.concatenate([R @ full[:3], R @ full[3:]])
+    return full
+
+
+def compensate(
+    model: Robot,
+    motor: NDArray[np.float64],
+    desired: NDArray[np.float64] | None = None,
+    *,
+    nominal: Robot | None = None,
+    orientation: bool = True,
+    payload: NDArray[np.float64] | None = None,
+) -> Compensation:
+    """Compensate a program (module docstring).
+
+    Parameters
+    ----------
+    model : Robot
+        The calibrated model, in the frame of the desired poses (its ``base``).
+    motor : ndarray, shape (N, n)
+        The program's readings: the start of each row's solve (its branch).
+    desired : ndarray, shape (N, 4, 4), optional
+        The desired tool poses. Without them, ``nominal``'s poses at ``motor`` (what the
+        program meant on the controller's nominal model).
+    nominal : Robot, optional
+    orientation : bool
+        Reach the desired orientations too (False: positions only, the orientation free).
+    payload : ndarray, shape (N,), optional
+        Each row's payload (kg), for a model with a compliance.
+    """
+    motor = np.atleast_2d(np.asarray(motor, dtype=float))
+    if motor.shape[1] != model.n:
+        raise CalibrationError(f"program: {motor.shape[1]} joints per row, the model has {model.n}")
+    if desired is None:
+        if nominal is None:
+            raise CalibrationError("program: joint values only: give the nominal model they were computed with")
+        if nominal.n != model.n:
+            raise CalibrationError(f"nominal: {nominal.n} joints, the calibrated model has {model.n}")
+        desired = nominal.forward_kinematics(motor)
+    desired = np.asarray(desired, dtype=float).reshape(-1, 4, 4)
+    if desired.shape[0] != motor.shape[0]:
+        raise CalibrationError(f"program: {desired.shape[0]} poses for {motor.shape[0]} rows of readings")
+    lo, hi = (model.ranges / model.ratios[:, None]).min(axis=1), (model.ranges / model.ratios[:, None]).max(axis=1)
+    out = motor.copy()
+    reached = np.zeros(len(motor), bool)
+    reasons = [""] * len(motor)
+    before = np.linalg.norm(model.forward_kinematics(motor, payload)[:, :3, 3] - desired[:, :3, 3], axis=1)
+    after = before.copy()
+    for k in range(len(motor)):
+        pl = None if payload is None else float(payload[k])
+        theta = motor[k].copy()
+        g = model.forward_kinematics(theta, None if pl is None else np.array([pl]))
+        e = _pose_error(g, desired[k], orientation)
+        lam = 1e-6
+        why = "no convergence in 50 steps"
+        for _ in range(MAX_ITERATIONS):
+            if np.linalg.norm(e[:3]) <= POSITION_TOLERANCE_MM and (
+                not orientation or np.linalg.norm(e[3:]) <= ORIENTATION_TOLERANCE_RAD
+            ):
+                why = ""
+                break
+            J = _spatial_jacobian(model, theta, pl)[: 6 if orientation else 3]
+            W = np.r_[np.ones(3), np.full(3, 1000.0)][: J.shape[0]]  # a mrad weighs like a mm
+            A, b = J * W[:, None], -e * W
+            H = A.T @ A
+            step = np.linalg.solve(H + lam * (np.trace(H) / H.shape[0] + 1e-12) * np.eye(model.n), A.T @ b)
+            trial = np.clip(theta + step, lo, hi)
+            gt = model.forward_kinematics(trial, None if pl is None else np.array([pl]))
+            et = _pose_error(gt, desired[k], orientation)
+            if np.linalg.norm(et * W) < np.linalg.norm(e * W):
+                theta, g, e = trial, gt, et
+                lam = max(lam / 10, 1e-9)
+            else:
+                lam *= 10
+                if lam > 1e6:
+                    why = "out of reach or at a singularity (no step lowers the error)"
+                    break
+        after[k] = float(np.linalg.norm(e[:3]))
+        at_limit = np.flatnonzero(np.isclose(theta, lo, atol=1e-9) | np.isclose(theta, hi, atol=1e-9))
+        if why and at_limit.size:
+            why = f"a joint limit is in the way (joint {int(at_limit[0]) + 1} at the end of its range)"
+        if why:
+            reasons[k] = f"{why}; left as programmed ({after[k]:.3g} mm from the pose where it stopped)"
+        else:
+            out[k], reached[k] = theta, True
+    after = np.where(reached, after, before)
+    return Compensation(out, reached, reasons, out - motor, before, after)

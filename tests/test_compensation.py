@@ -1,0 +1,159 @@
+"""What reaches the controller, against ground truth: a program compensated with the
+calibrated model of the deflecting heavy arm lands, on the actual arm, within the
+calibration's predicted accuracy; offsets-only fits; the accuracy of each form; every
+output read back."""
+
+from __future__ import annotations
+
+import json
+import tomllib
+
+import numpy as np
+import pytest
+
+from casadical import NoiseModel, sample_configurations, simulate
+from casadical.calibration import calibrate
+from casadical.compensation import compensate, offsets_fit, offsets_of, with_offsets
+from casadical.io import save_measurements, save_robot
+from casadical.io.measurements import load_configurations, save_configurations
+from casadical.unknowns import Unknowns
+from tests.conftest import PROBLEMS, load_problem, one_line_error, run_cli
+
+NOM, ACT = load_problem("heavy6_nominal"), load_problem("heavy6_actual")
+
+
+@pytest.fixture(scope="module")
+def calibrated():
+    rng = np.random.default_rng(0)
+    data = simulate(ACT, sample_configurations(ACT, 100, rng), NoiseModel(), rng)
+    return calibrate(NOM, data, "free", unknowns=Unknowns(compliance=True)), data
+
+
+def _inner(n: int, seed: int) -> np.ndarray:
+    """Program readings a little inside the ranges (a program near a limit may need the
+    correction to cross it: its own test)."""
+    r = NOM.ranges
+    span = r[:, 1] - r[:, 0]
+    lo, hi = r[:, 0] + 0.1 * span, r[:, 1] - 0.1 * span
+    return np.random.default_rng(seed).uniform(lo, hi, (n, NOM.n))
+
+
+def test_a_compensated_program_lands_within_the_predicted_accuracy(calibrated):
+    """200 programmed poses (the nominal model's at the program's readings): uncorrected,
+    the actual arm misses them by the nominal error (tens of mm); corrected with the
+    calibrated model (geometry and compliance), by no more than the calibration's
+    predicted largest error over the ranges (its 95th percentile), every row reached."""
+    res, _ = calibrated
+    prog = _inner(200, 1)
+    desired = NOM.forward_kinematics(prog)
+    miss = np.linalg.norm(ACT.forward_kinematics(prog)[:, :3, 3] - desired[:, :3, 3], axis=1)
+    assert miss.mean() > 10
+    c = compensate(res.robot, prog, desired)
+    assert c.complete, [r for r in c.reasons if r]
+    land = np.linalg.norm(ACT.forward_kinematics(c.motor)[:, :3, 3] - desired[:, :3, 3], axis=1)
+    assert land.max() < res.precision.p95_mm, (land.max(), res.precision.p95_mm)
+    # the program's branch: small corrections, but near the wrist's singularity (joint 5 at
+    # zero), where joints 4 and 6 trade large opposite turns
+    assert np.percentile(np.abs(c.correction).max(axis=1), 95) < 0.1
+    assert c.residual_mm.max() < 1e-6
+    # the geometric model alone leaves the deflection: millimetres
+    geo = compensate(res.robot.replace(compliance=None), prog, desired)
+    land_geo = np.linalg.norm(ACT.forward_kinematics(geo.motor)[:, :3, 3] - desired[:, :3, 3], axis=1)
+    assert land_geo.mean() > 20 * land.mean()
+
+
+def test_rows_that_cannot_be_reached_are_named_and_kept(calibrated):
+    res, _ = calibrated
+    prog = _inner(3, 2)
+    desired = NOM.forward_kinematics(prog)
+    desired[1, :3, 3] += [10_000.0, 0, 0]  # 10 m out of reach
+    edge = prog[2].copy()
+    edge[1] = NOM.ranges[1, 0]  # joint 2 at its limit
+    prog[2] = edge
+    desired[2] = NOM.forward_kinematics(edge)
+    desired[2, 2, 3] -= 30.0  # 30 mm lower: beyond the limit
+    c = compensate(res.robot, prog, desired)
+    assert c.reached.tolist() == [True, False, False]
+    assert "out of reach" in c.reasons[1] or "limit" in c.reasons[1]
+    assert "limit is in the way (joint 2" in c.reasons[2], c.reasons[2]
+    assert np.array_equal(c.motor[1:], prog[1:])  # left as programmed
+
+
+def test_position_only_programs_leave_the_orientation_free(calibrated):
+    res, _ = calibrated
+    prog = _inner(20, 3)
+    desired = NOM.forward_kinematics(prog)
+    c = compensate(res.robot, prog, desired, orientation=False)
+    assert c.complete
+    land = res.robot.forward_kinematics(c.motor)
+    assert np.abs(land[:, :3, 3] - desired[:, :3, 3]).max() < 1e-6
+
+
+def test_offsets_of_a_model_match_offsets_of_its_data(calibrated):
+    """The offsets-only approximation of the calibrated model, and offsets fitted to the
+    calibration data themselves, predict held-out poses alike (within 3 %), and far worse
+    than the full model: the geometry the offsets cannot take."""
+    res, data = calibrated
+    held = simulate(ACT, sample_configurations(ACT, 100, np.random.default_rng(4)))
+    of_model = offsets_of(res.robot, NOM)
+    of_data = offsets_fit(NOM, data, register=False)
+
+    def rms(robot):
+        return float(np.sqrt(np.mean(np.sum((robot.forward_kinematics(held.motor)[:, :3, 3] - held.position) ** 2, 1))))
+
+    a, b = rms(of_model.robot), rms(of_data.robot)
+    assert abs(a - b) < 0.03 * b, (a, b)
+    assert rms(res.robot) < 0.02 * a
+    assert "joint1" in of_model.tied  # joint 1's axis is the base's vertical
+
+
+def test_with_offsets_is_reading_plus_offset():
+    delta = np.array([0.01, -0.02, 0.005, 0.03, -0.01, 0.02])
+    q = sample_configurations(NOM, 30, np.random.default_rng(5))
+    a = with_offsets(NOM, delta).forward_kinematics(q)
+    b = NOM.forward_kinematics(q + delta)
+    assert np.abs(a - b).max() < 1e-9
+
+
+def test_commands_and_their_outputs_round_trip(tmp_path, calibrated):
+    res, data = calibrated
+    save_robot(res.robot, tmp_path / "c.toml", "Calibrated by casadical (free) from the test's data.")
+    prog = _inner(30, 6)
+    save_configurations(prog, tmp_path / "prog.csv")
+    r = run_cli("compensate", tmp_path / "c.toml", tmp_path / "prog.csv", "--nominal", PROBLEMS / "heavy6_nominal.toml",
+                "--output", tmp_path / "out.csv", "--json")  # fmt: skip
+    out = json.loads(r.stdout)
+    assert r.returncode == 0 and out["reached"] == 30, r.stderr
+    corrected = load_configurations(tmp_path / "out.csv", 6)
+    land = ACT.forward_kinematics(corrected)[:, :3, 3]
+    assert np.abs(land - NOM.forward_kinematics(prog)[:, :3, 3]).max() < res.precision.p95_mm
+    # desired poses as a measurement file, one of them out of reach: status 10, the row named
+    poses = simulate(NOM, prog)
+    poses = type(poses)(poses.motor, poses.position + np.isin(np.arange(30), [4])[:, None] * 5000.0, poses.rotation,
+                        poses.has_orientation)  # fmt: skip
+    save_measurements(poses, tmp_path / "poses.csv")
+    r = run_cli("compensate", tmp_path / "c.toml", tmp_path / "poses.csv", "--output", tmp_path / "o2.csv", "--json")
+    assert r.returncode == 10 and list(json.loads(r.stdout)["not_reached"]) == ["4"], r.stdout
+    one_line_error(run_cli("compensate", tmp_path / "c.toml", tmp_path / "prog.csv", "--output", tmp_path / "x.csv"),
+                   "--nominal")  # fmt: skip
+    for suffix in (".toml", ".json", ".yaml"):
+        r = run_cli(
+            "offsets", PROBLEMS / "heavy6_nominal.toml", tmp_path / "c.toml", "--output", tmp_path / f"o{suffix}"
+        )
+        assert r.returncode == 0, r.stderr
+    doc = tomllib.loads((tmp_path / "o.toml").read_text())
+    assert doc["offsets"] == json.loads((tmp_path / "o.json").read_text())["offsets"]
+    assert f"offset: {doc['offsets']['joint2']!r}" in (tmp_path / "o.yaml").read_text()
+    one_line_error(run_cli("offsets", PROBLEMS / "heavy6_nominal.toml", tmp_path / "c.toml", "--output",
+                           tmp_path / "o.txt"), "expected .toml, .yaml or .json")  # fmt: skip
+
+
+def test_the_accuracy_of_each_form(tmp_path, calibrated):
+    """nominal > offsets > geometry > geometry and compliance, on held-out poses."""
+    res, _ = calibrated
+    save_robot(res.robot, tmp_path / "c.toml", "Calibrated by casadical (free) from the test's data.")
+    save_measurements(simulate(ACT, sample_configurations(ACT, 60, np.random.default_rng(7))), tmp_path / "h.csv")
+    r = run_cli("forms", PROBLEMS / "heavy6_nominal.toml", tmp_path / "c.toml", tmp_path / "h.csv", "--json")
+    rms = [v["position_mm"]["rms"] for v in json.loads(r.stdout).values()]
+    assert len(rms) == 4 and rms == sorted(rms, reverse=True), rms
+    assert rms[-1] < 0.1
