@@ -22,7 +22,7 @@ FLOORS: list[tuple[str, ...]] = [
     ("methods",),
     ("analysis",),
     ("calibration",),
-    ("design",),
+    ("design", "compensation"),
     ("io",),
     ("study",),
     ("cli",),

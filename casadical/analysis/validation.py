@@ -53,17 +53,26 @@ def _stats(x: NDArray[np.float64]) -> dict[str, float]:
 
 
 def _pairs(data: Measurements, rng: np.random.Generator) -> tuple[NDArray[np.int_], NDArray[np.int_]]:
-    """Pairs of rows (i < j) that measured the same target, at most :data:`MAX_PAIRS`."""
-    first, second = [], []
-    for t in np.unique(data.target):
-        rows = np.flatnonzero(data.target == t)
-        i, j = np.triu_indices(rows.size, 1)
-        first.append(rows[i])
-        second.append(rows[j])
-    a, b = np.concatenate(first), np.concatenate(second)
-    if a.size > MAX_PAIRS:
-        keep = rng.choice(a.size, MAX_PAIRS, replace=False)
-        a, b = a[keep], b[keep]
+    """Pairs of rows (i < j) that measured the same target, at most :data:`MAX_PAIRS`: all
+    of them where they are fewer, else a seeded sample drawn without forming them all
+    (2 000 000 rows have 2e12 pairs)."""
+    groups = [np.flatnonzero(data.target == t) for t in np.unique(data.target)]
+    sizes = np.array([g.size * (g.size - 1) // 2 for g in groups], dtype=float)
+    if sizes.sum() <= MAX_PAIRS:
+        first, second = [], []
+        for rows in groups:
+            i, j = np.triu_indices(rows.size, 1)
+            first.append(rows[i])
+            second.append(rows[j])
+        return np.concatenate(first), np.concatenate(second)
+    # a sample: per pair, a target in proportion to its pairs, then two of its rows
+    which = rng.choice(len(groups), MAX_PAIRS, p=sizes / sizes.sum())
+    a, b = np.empty(MAX_PAIRS, int), np.empty(MAX_PAIRS, int)
+    for t in np.unique(which):
+        rows, k = groups[t], np.flatnonzero(which == t)
+        i = rng.integers(0, rows.size, k.size)
+        j = (i + rng.integers(1, rows.size, k.size)) % rows.size  # never i itself
+        a[k], b[k] = rows[np.minimum(i, j)], rows[np.maximum(i, j)]
     return a, b
 
 

@@ -294,6 +294,12 @@ def cmd_validate(args: argparse.Namespace) -> None:
     model = load_model(args.model, args)
     data = read_data(args.data, model, args)
     if args.register:
+        poses = int(np.unique(data.pose_groups()).size)
+        if poses < 3:
+            raise CalibrationError(
+                f"--register: {args.data} has {poses} pose(s): the registration (6 directions) would absorb them "
+                "whole and any model would look exact; give at least 3 poses, better many"
+            )
         model = model.replace(base=registration(model, data))
     v = validate(model, data)
     emit(v.as_dict(), args.json, "\n".join(v.lines()))

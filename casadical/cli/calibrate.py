@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 from pathlib import Path
 from typing import Any
 
@@ -81,7 +82,7 @@ def add_parsers(sub: Any) -> None:
         default="linear",
         help="robust loss (scipy.optimize.least_squares' names), by iteratively reweighted least squares",
     )
-    s.add_argument("--loss-scale", type=positive, default=3.0, metavar="C", help="the loss' scale, in noise units")
+    s.add_argument("--loss-scale", type=positive, default=None, metavar="C", help="the loss' scale, in noise units (3)")
     s.add_argument(
         "--accuracy",
         type=positive,
@@ -116,6 +117,10 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         )
     if args.validate and args.holdout is not None:
         raise CalibrationError("--validate and --holdout: give one of them")
+    if args.loss_scale is not None and args.loss == "linear":
+        raise CalibrationError("--loss-scale: scales a robust --loss (cauchy, huber, ...); the linear loss has none")
+    if args.loss_scale is not None and not args.loss_scale <= 1e6:
+        raise CalibrationError(f"--loss-scale {args.loss_scale:g}: expected a scale in noise units up to 1e6")
     if args.validate_register and not args.validate:
         raise CalibrationError("--validate-register: registers the --validate file; give one")
     check_writable(args.output)  # before the solve, not after it
@@ -124,10 +129,24 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         template = args.nominal
     if args.output.lower().endswith(".urdf") and template is None:
         raise CalibrationError(f"--output {args.output}: a URDF is written into a template URDF (--template T.urdf)")
-    if args.report:
+    if template is not None:  # read now: a template that cannot be read must not waste the solve
+        from casadical.io.files import read_text
+        from casadical.io.urdf import check_structure
+
+        check_structure(Path(template), read_text(template))
+    if args.report is not None:
         report_dir = Path(args.report)
+        if not args.report.strip():
+            raise CalibrationError("--report: an empty folder name")
         if report_dir.exists() and not report_dir.is_dir():
             raise CalibrationError(f"--report {args.report}: exists and is not a folder")
+        if report_dir.resolve() == Path(args.output).resolve():
+            raise CalibrationError(f"--report {args.report}: is the --output path")
+        parent = report_dir if report_dir.exists() else report_dir.parent
+        while not parent.exists() and parent != parent.parent:
+            parent = parent.parent
+        if not os.access(parent, os.W_OK | os.X_OK):
+            raise CalibrationError(f"--report {args.report}: cannot be created in {parent}")
     held = None
     if args.validate:
         held = read_data(args.validate, nominal, args)
@@ -159,25 +178,13 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         relations=relations,
         options=options,
         register=not args.no_register,
-        loss=Loss(args.loss, args.loss_scale),
+        loss=Loss(args.loss, 3.0 if args.loss_scale is None else args.loss_scale),
         validation=held,
         validation_register=args.validate_register,
         verdict=VerdictOptions(accuracy_mm=args.accuracy),
     )
     registered = baseline(nominal, data, noise, not args.no_register) if held is not None or args.report else None
     written = res.usable or args.save_anyway
-    if written:
-        header = f"Calibrated by casadical ({res.method}) from {args.nominal} and {args.data}.\nverdict {res.message}"
-        save_robot(
-            res.robot,
-            args.output,
-            header,
-            form=args.form,
-            template=template,
-            base_link=args.base_link,
-            tip_link=args.tip_link,
-            data=(data.motor, data.payload),
-        )
     out = res.summary()
     out["output"] = args.output if written else None
     validation = None
@@ -196,6 +203,19 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
         files = write_report(Path(args.report), nominal, registered, res, data, held, validation, noise)
         out["report"] = [str(f) for f in files]
+    # the model last: a failing report leaves an existing output as it was
+    if written:
+        header = f"Calibrated by casadical ({res.method}) from {args.nominal} and {args.data}.\nverdict {res.message}"
+        save_robot(
+            res.robot,
+            args.output,
+            header,
+            form=args.form,
+            template=template,
+            base_link=args.base_link,
+            tip_link=args.tip_link,
+            data=(data.motor, data.payload),
+        )
     if args.json:
         emit(out, True, "")
     else:

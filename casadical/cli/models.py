@@ -45,7 +45,7 @@ def add_parsers(sub: Any) -> None:
 
     s = sub.add_parser("simulate", formatter_class=FORMATTER, help="simulate a measurement file from a model")
     s.add_argument("robot")
-    s.add_argument("--poses", type=POSES, default=100, help="number of poses")
+    s.add_argument("--poses", type=POSES, default=None, help="number of poses (100)")
     noise_arguments(s, zero_ok=True)
     s.add_argument("--seed", type=SEED, default=0, help="random seed (a whole number >= 0)")
     s.add_argument("--position-only", action="store_true", help="leave the quaternion cells empty")
@@ -235,12 +235,14 @@ def cmd_simulate(args: argparse.Namespace) -> None:
 
     robot = load_model(args.robot, args)
     rng = np.random.default_rng(args.seed)
+    if args.configurations and args.poses is not None:
+        raise CalibrationError("--poses: --configurations gives the poses; give one of them")
     if args.configurations:
         from casadical.io.measurements import load_configurations
 
         motor = load_configurations(args.configurations, robot.n)
     else:
-        motor = sample_configurations(robot, args.poses, rng)
+        motor = sample_configurations(robot, 100 if args.poses is None else args.poses, rng)
     targets = targets_from(args.targets, robot)
     if args.payload:
         masses = _payloads(args.payload)

@@ -8,6 +8,7 @@ import hashlib
 import logging
 import os
 import platform
+import shlex
 import shutil
 import subprocess
 import sys
@@ -149,7 +150,30 @@ def cached(names: list[str], identity: bytes) -> list[ca.Function] | None:
 
 
 STALE_BUILD_S = 600.0
-"""A background build whose lock is older than this (s) is taken to have died."""
+"""A background build whose lock is older than this (s) is taken to have died, whatever
+its pid says (a pid can be reused)."""
+
+
+def _build_alive(lock: Path) -> bool:
+    """Whether the build that holds ``lock`` still runs: its pid (written by the builder)
+    is a live process, and the lock is younger than :data:`STALE_BUILD_S`; a lock without a
+    pid yet counts for a few seconds (the builder is starting)."""
+    try:
+        age = time.time() - lock.stat().st_mtime
+        text = lock.read_text().strip()
+    except OSError:
+        return False
+    if age >= STALE_BUILD_S:
+        return False
+    if not text:
+        return age < 5.0
+    try:
+        os.kill(int(text), 0)
+    except (ValueError, ProcessLookupError):
+        return False
+    except PermissionError:  # alive, another user's
+        return True
+    return True
 
 
 def compiled_or_building(
@@ -181,12 +205,9 @@ def compiled_or_building(
         if sh is None:
             return compiled(functions, identity=identity, adjoint=adjoint, what=what), lib
         lock = lib.with_name(f".{lib.stem}.building")
-        try:
-            if time.time() - lock.stat().st_mtime < STALE_BUILD_S:
-                return None, lib  # another process is building it
-            lock.unlink(missing_ok=True)
-        except FileNotFoundError:
-            pass
+        if lock.exists() and _build_alive(lock):
+            return None, lib  # another process is building it
+        lock.unlink(missing_ok=True)
         try:
             fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
         except FileExistsError:
@@ -195,7 +216,12 @@ def compiled_or_building(
         src = lib.with_name(f".{lib.stem}.c")
         shutil.copyfile(source, src)
     part = lib.with_name(f".{lib.stem}.{os.getpid()}.part")
-    script = f'"$0" {" ".join(_FLAGS)} "$1" -o "$2" -lm && mv -f "$2" "$3"; rm -f "$1" "$2" "$4"'
+    # the builder writes its pid into the lock: a build that died (killed, the machine
+    # restarted) is seen at once, not after STALE_BUILD_S
+    inner = f'echo $$ > "$4"; "$0" {" ".join(_FLAGS)} "$1" -o "$2" -lm && mv -f "$2" "$3"; rm -f "$1" "$2" "$4"'
+    script = f"{shlex.quote(sh)} -c {shlex.quote(inner)} " + " ".join(
+        shlex.quote(x) for x in (cc, str(src), str(part), str(lib), str(lock))
+    )
     LOG.info(
         "compiling %s for this robot structure in the background (once per machine, a few seconds); "
         "pure CasADi or numpy until it is ready, into %s",
@@ -205,7 +231,7 @@ def compiled_or_building(
     # the shell starts the build in a subshell and returns at once: the build outlives this
     # process (and its Ctrl-C, in a session of its own), and no child is left to wait for
     subprocess.run(
-        [sh, "-c", f"({script}) &", cc, str(src), str(part), str(lib), str(lock)],
+        [sh, "-c", f"{script} &"],
         stdin=subprocess.DEVNULL,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,

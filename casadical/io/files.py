@@ -13,11 +13,25 @@ from pathlib import Path
 from casadical.errors import CalibrationError
 
 
+def _umask_mode() -> int:
+    """The mode a new file gets under the process' umask (``0o666 & ~umask``): a temporary
+    file is created 0600, and its mode would survive the rename."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
 def check_writable(path: str | Path) -> Path:
     """Raise :class:`CalibrationError` naming ``path`` when it cannot be written (checked
-    before any work starts, so that a long computation does not end in a write error)."""
+    before any work starts, so that a long computation does not end in a write error):
+    also a special file (a FIFO, a device) or a symbolic link, which the atomic rename
+    would replace by a regular file."""
     p = Path(path)
     folder = p.parent if str(p.parent) else Path(".")
+    if p.is_symlink():
+        raise CalibrationError(f"{p}: is a symbolic link; name the file itself")
+    if p.exists() and not p.is_file() and not p.is_dir():
+        raise CalibrationError(f"{p}: is a special file (a FIFO or a device), expected a regular file")
     if p.is_dir():
         raise CalibrationError(f"{p}: is a folder, expected a file name")
     if not folder.is_dir():
@@ -36,6 +50,7 @@ def write_text_atomic(path: str | Path, text: str) -> None:
             f.write(text)
             f.flush()
             os.fsync(f.fileno())
+        os.chmod(tmp, _umask_mode())
         os.replace(tmp, p)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -72,6 +87,7 @@ def atomic_target(path: str | Path) -> Iterator[Path]:
     os.close(fd)
     try:
         yield Path(tmp)
+        os.chmod(tmp, _umask_mode())
         os.replace(tmp, p)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

@@ -425,6 +425,10 @@ def save_robot(
     p = Path(path)
     if form not in FORMS:
         raise CalibrationError(f"form: unknown form {form!r} (expected one of: {', '.join(FORMS)})")
+    if p.suffix.lower() not in (".toml", ".json", ".urdf"):
+        raise CalibrationError(f"{p}: a model file is .toml, .json or .urdf (got {p.suffix or 'no suffix'!r})")
+    if p.suffix.lower() == ".urdf" and form != "twist":
+        raise CalibrationError(f"{p}: --form {form} is for TOML and JSON outputs; a URDF holds its own form")
     if p.suffix.lower() == ".urdf":
         if template is None:
             raise CalibrationError(f"{p}: a URDF is written into a template URDF (--template T.urdf)")

@@ -38,22 +38,148 @@ from casadical.kinematics.model import Joint, Robot
 MOVABLE = ("revolute", "continuous", "prismatic")
 
 
+MAX_URDF_JOINTS = 200
+"""The longest URDF (joints of every kind) casadical reads: the relation detection on a
+chain grows with its square."""
+
+
+def _numbers(path: Path, element: ET.Element, attr: str, count: int, what: str) -> np.ndarray:
+    text = element.get(attr)
+    if text is None:
+        return np.zeros(count)
+    try:
+        values = np.array([float(x) for x in text.split()])
+    except ValueError:
+        raise CalibrationError(f"{path}: {what}: {attr}={text!r} is not {count} numbers") from None
+    if values.size != count or not np.all(np.isfinite(values)):
+        raise CalibrationError(f"{path}: {what}: {attr}={text!r} is not {count} finite numbers")
+    return values
+
+
+def check_structure(path: Path, text: str) -> None:
+    """The URDF's tree checked before anything walks it, as strictly as a model file:
+    well-formed XML with a ``robot`` root, unique link and joint names, every joint's
+    parent and child declared, one parent per link, no cycle, origins and axes of three
+    finite numbers within the model files' bounds, limits finite and ordered; xacro is
+    refused with the advice to expand it. One line names the file and the element."""
+    from casadical.io.reader import MAX_ANGLE_RAD, MAX_LENGTH_MM
+
+    xacro = CalibrationError(f"{path}: a xacro file: expand it first (xacro {path.name} > robot.urdf)")
+    if path.name.lower().endswith(".xacro"):
+        raise xacro
+    if "<!ENTITY" in text or "<!DOCTYPE" in text:
+        raise CalibrationError(f"{path}: a URDF with a DOCTYPE or entities is not read (nothing is expanded)")
+    try:
+        root = ET.fromstring(text)
+    except ET.ParseError as e:
+        if "<xacro:" in text:
+            raise xacro from None
+        raise CalibrationError(f"{path}: not well-formed XML: {e}") from None
+    # an expanded URDF may keep the namespace declaration; macros, includes and ${...} are xacro's
+    for element in root.iter():
+        if "xacro" in str(element.tag) or any("${" in v or "$(" in v for v in element.attrib.values()):
+            raise xacro
+    if root.tag != "robot":
+        raise CalibrationError(f"{path}: the root element is <{root.tag}>, not <robot>")
+    links = [link.get("name") for link in root.findall("link")]
+    if None in links or "" in links:
+        raise CalibrationError(f"{path}: a <link> without a name")
+    dup = sorted({x for x in links if links.count(x) > 1})
+    if dup:
+        raise CalibrationError(f"{path}: link {dup[0]!r} is declared twice")
+    joints = root.findall("joint")
+    if len(joints) > MAX_URDF_JOINTS:
+        raise CalibrationError(f"{path}: {len(joints)} joints; casadical reads chains of at most {MAX_URDF_JOINTS}")
+    names, parent_of = [], {}
+    for j in joints:
+        name = j.get("name")
+        what = f"joint {name!r}"
+        if not name:
+            raise CalibrationError(f"{path}: a <joint> without a name")
+        if name in names:
+            raise CalibrationError(f"{path}: {what} is declared twice")
+        names.append(name)
+        parent, child = j.find("parent"), j.find("child")
+        if parent is None or child is None or not parent.get("link") or not child.get("link"):
+            raise CalibrationError(f"{path}: {what}: needs <parent link=...> and <child link=...>")
+        for end, link in (("parent", parent.get("link")), ("child", child.get("link"))):
+            if link not in links:
+                raise CalibrationError(f"{path}: {what}: its {end} link {link!r} is not declared")
+        c = child.get("link")
+        if c in parent_of:
+            raise CalibrationError(f"{path}: link {c!r} has two parents (joints {parent_of[c][1]!r} and {name!r})")
+        parent_of[c] = (parent.get("link"), name)
+        origin = j.find("origin")
+        if origin is not None:
+            xyz = _numbers(path, origin, "xyz", 3, f"{what} origin")
+            rpy = _numbers(path, origin, "rpy", 3, f"{what} origin")
+            if np.abs(xyz).max() * 1000.0 > MAX_LENGTH_MM or np.abs(rpy).max() > MAX_ANGLE_RAD:
+                raise CalibrationError(
+                    f"{path}: {what} origin: beyond {MAX_LENGTH_MM / 1000:g} m or {MAX_ANGLE_RAD:g} rad"
+                )
+        kind = j.get("type")
+        axis = j.find("axis")
+        if axis is not None:
+            a = _numbers(path, axis, "xyz", 3, f"{what} axis")
+            if kind in MOVABLE and np.linalg.norm(a) < 1e-9:
+                raise CalibrationError(f"{path}: {what} axis: zero")
+        limit = j.find("limit")
+        if limit is not None:  # numbers wherever given, within bounds; ordered where they count
+            lo, hi = (_numbers(path, limit, k, 1, f"{what} limit")[0] for k in ("lower", "upper"))
+            if max(abs(lo), abs(hi)) > MAX_ANGLE_RAD:
+                raise CalibrationError(f"{path}: {what} limit: beyond {MAX_ANGLE_RAD:g}")
+        if limit is not None and kind in ("revolute", "prismatic"):
+            bound = MAX_ANGLE_RAD if kind == "revolute" else MAX_LENGTH_MM / 1000.0
+            if max(abs(lo), abs(hi)) > bound or lo >= hi:
+                raise CalibrationError(
+                    f"{path}: {what} limit: lower {lo:g} and upper {hi:g} must be ordered, within {bound:g}"
+                )
+    for k, origin in enumerate(root.iter("origin")):  # every origin, the visuals' too, bounded alike
+        xyz = _numbers(path, origin, "xyz", 3, f"<origin> number {k + 1}")
+        rpy = _numbers(path, origin, "rpy", 3, f"<origin> number {k + 1}")
+        if np.abs(xyz).max() * 1000.0 > MAX_LENGTH_MM or np.abs(rpy).max() > MAX_ANGLE_RAD:
+            raise CalibrationError(
+                f"{path}: <origin> number {k + 1}: beyond {MAX_LENGTH_MM / 1000:g} m or {MAX_ANGLE_RAD:g} rad"
+            )
+    for link in parent_of:  # no cycle: every walk up ends at a root within as many steps as links
+        seen, x = set(), link
+        while x in parent_of:
+            if x in seen:
+                raise CalibrationError(f"{path}: the joints form a cycle through link {x!r}")
+            seen.add(x)
+            x = parent_of[x][0]
+
+
 def _parse(path: Path) -> Any:
+    import contextlib
+    import io
+    import logging
+
+    from casadical.io.files import read_text
+
+    check_structure(path, read_text(path))
     try:
         import yourdfpy
     except ImportError:  # pragma: no cover - a dependency
         raise CalibrationError("URDF files need the yourdfpy package: pip install yourdfpy") from None
+    # the parser's chatter ("Using different parsing approach.") stays off stderr
+    quiet = logging.getLogger("yourdfpy")
+    level = quiet.level
+    quiet.setLevel(logging.CRITICAL)
     try:
-        return yourdfpy.URDF.load(
-            str(path),
-            build_scene_graph=False,
-            load_meshes=False,
-            build_collision_scene_graph=False,
-            load_collision_meshes=False,
-        )
+        with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+            return yourdfpy.URDF.load(
+                str(path),
+                build_scene_graph=False,
+                load_meshes=False,
+                build_collision_scene_graph=False,
+                load_collision_meshes=False,
+            )
     except Exception as e:  # the parser's own errors are many (lxml, its schema checks): one line here
         first = str(e).splitlines()[0] if str(e) else type(e).__name__
         raise CalibrationError(f"{path}: not a URDF file that loads: {first}") from None
+    finally:
+        quiet.setLevel(level)
 
 
 def chain(urdf: Any, path: Path, base_link: str | None, tip_link: str | None) -> list[Any]:

@@ -1,0 +1,122 @@
+"""The new surfaces hardened: outputs planned before the work and written with the
+umask's permissions, special files refused, a stale compile lock taken over by its pid,
+options that would do nothing refused, registration that would absorb everything refused,
+the distance statistics sampled without forming every pair."""
+
+from __future__ import annotations
+
+import os
+import stat
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from casadical import NoiseModel, sample_configurations, save_measurements, simulate
+from casadical.analysis.validation import MAX_PAIRS, _pairs
+from casadical.data.measurements import Measurements
+from casadical.io import save_robot
+from tests.conftest import PROBLEMS, load_problem, one_line_error, run_cli
+
+ACT = load_problem("robot6_strict")
+
+
+@pytest.fixture
+def data_file(tmp_path):
+    rng = np.random.default_rng(0)
+    save_measurements(simulate(ACT, sample_configurations(ACT, 40, rng), NoiseModel(), rng), tmp_path / "d.csv")
+    return tmp_path / "d.csv"
+
+
+def test_files_get_the_umask_permissions(tmp_path):
+    old = os.umask(0o022)
+    try:
+        save_robot(ACT, tmp_path / "m.toml")
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE((tmp_path / "m.toml").stat().st_mode) == 0o644
+
+
+def test_special_files_and_links_at_the_output_are_refused(tmp_path, data_file):
+    os.mkfifo(tmp_path / "fifo.toml")
+    (tmp_path / "real.toml").write_text("# mine\n")
+    os.symlink(tmp_path / "real.toml", tmp_path / "link.toml")
+    for name, words in (("fifo.toml", "special file"), ("link.toml", "symbolic link")):
+        r = run_cli("calibrate", PROBLEMS / "robot6_nominal.toml", data_file, "--output", tmp_path / name)
+        one_line_error(r, name, words)
+    assert (tmp_path / "real.toml").read_text() == "# mine\n"
+
+
+def test_report_problems_are_found_before_the_solve(tmp_path, data_file):
+    out = tmp_path / "c.toml"
+    out.write_text("# earlier\n")
+    one_line_error(run_cli("calibrate", PROBLEMS / "robot6_nominal.toml", data_file, "--output", out, "--report", out),
+                   "--report", "exists and is not a folder")  # fmt: skip
+    one_line_error(run_cli("calibrate", PROBLEMS / "robot6_nominal.toml", data_file, "--output", out, "--report", ""),
+                   "--report", "empty")  # fmt: skip
+    if os.geteuid() != 0:  # root may write anywhere
+        locked = tmp_path / "locked"
+        locked.mkdir(mode=0o500)
+        one_line_error(run_cli("calibrate", PROBLEMS / "robot6_nominal.toml", data_file, "--output", out, "--report",
+                               locked / "r"), "cannot be created")  # fmt: skip
+    assert out.read_text() == "# earlier\n"
+
+
+def test_options_that_would_do_nothing_are_refused(tmp_path, data_file):
+    one_line_error(run_cli("calibrate", PROBLEMS / "robot6_nominal.toml", data_file, "--output", tmp_path / "c.toml",
+                           "--loss-scale", 2), "--loss-scale", "robust")  # fmt: skip
+    one_line_error(run_cli("calibrate", PROBLEMS / "robot6_nominal.toml", data_file, "--output", tmp_path / "c.toml",
+                           "--loss", "cauchy", "--loss-scale", "1e300"), "--loss-scale")  # fmt: skip
+    one_line_error(run_cli("convert", PROBLEMS / "robot6_nominal.toml", tmp_path / "m.yaml"), "m.yaml", ".toml, .json")
+    one_line_error(run_cli("simulate", PROBLEMS / "robot6_nominal.toml", "--configurations", data_file, "--poses", 5,
+                           "--output", tmp_path / "s.csv"), "--poses")  # fmt: skip
+
+
+def test_registering_one_pose_is_refused(tmp_path):
+    save_measurements(simulate(ACT, sample_configurations(ACT, 1, np.random.default_rng(1))), tmp_path / "one.csv")
+    one_line_error(run_cli("validate", PROBLEMS / "robot6_nominal.toml", tmp_path / "one.csv", "--register"),
+                   "--register", "1 pose")  # fmt: skip
+
+
+def test_distance_pairs_are_sampled_without_forming_them_all():
+    N = 3000  # 4.5 million pairs: sampled
+    data = Measurements(np.zeros((N, 6)), np.zeros((N, 3)), np.broadcast_to(np.eye(3), (N, 3, 3)), np.ones(N, bool))
+    a, b = _pairs(data, np.random.default_rng(0))
+    assert a.size == MAX_PAIRS and np.all(a < b) and b.max() < N
+    small = Measurements(
+        np.zeros((10, 6)), np.zeros((10, 3)), np.broadcast_to(np.eye(3), (10, 3, 3)), np.ones(10, bool)
+    )
+    assert _pairs(small, np.random.default_rng(0))[0].size == 45
+
+
+def test_a_stale_compile_lock_is_taken_over_by_its_pid(tmp_path):
+    """A lock whose builder is gone (its pid dead) is taken over at once; a live one is
+    respected."""
+    code = """
+import sys, casadi as ca
+from casadical.coordinates.compiled import compiled_or_building
+x = ca.SX.sym("x", 2)
+built, lib = compiled_or_building([ca.Function("pose_cost", [x], [ca.sumsqr(x) + 7.0])])
+print(lib)
+"""
+    env = dict(os.environ, CASADICAL_CACHE=str(tmp_path))
+    lib = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True
+    ).stdout.strip()
+
+    for _ in range(200):
+        if os.path.exists(lib):
+            break
+        time.sleep(0.1)
+    os.unlink(lib)
+    lock = tmp_path / f".{os.path.basename(lib)[:-3]}.building"
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    lock.write_text(dead.stdout)  # a builder that died
+    subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    for _ in range(200):
+        if os.path.exists(lib):
+            break
+        time.sleep(0.1)
+    assert os.path.exists(lib)  # rebuilt at once, not after ten minutes
