@@ -142,12 +142,13 @@ class PredictionTest:
     ``ratio = sqrt(statistic / dof)`` is to the prediction what ``sigma_ratio`` is to the
     fit; ``set_aside`` are held-out rows (0-based) a robust loss leaves out of the test;
     ``rms_mm`` is the RMS distance of the held-out positions from the model's (rows
-    counted). ``f_ratio = (statistic / dof) / (chi2 / dof)`` of the calibration's fit test
-    compares the held-out rows with what the model's own residuals predict, whatever the
-    stated noise: ``F(dof, f_dof)``-distributed for a model that predicts new poses as it
-    fits its own, with p-value ``f_p_value``. The statistic splits into the held-out rows'
-    own least-squares residual and ``systematic``: the parameter change those rows call
-    for against its spread, chi-square on ``systematic_dof`` (the directions they
+    counted). ``f_ratio = (statistic / dof) / (reference / f_dof)`` compares the held-out
+    rows with what the model's own data predict for new poses, whatever the stated noise
+    (the reference: the cross-validation's held-out statistic, or the fit test's chi-square
+    without one): ``F(dof, f_dof)``-distributed for a model that predicts the held-out poses
+    as it predicts its own left-out configurations, with p-value ``f_p_value``. The
+    statistic splits into the held-out rows' own least-squares residual and
+    ``systematic``: the parameter change those rows call for against its spread, chi-square on ``systematic_dof`` (the directions they
     determine); its F form ``systematic_f`` (p-value ``systematic_p_value``) is the test of
     a changed robot whose power grows with the held-out rows, where the whole statistic's
     ratio is diluted by them.

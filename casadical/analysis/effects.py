@@ -9,8 +9,11 @@ and ``sin q_j, cos q_j, sin 2 q_j, cos 2 q_j`` (a periodic error of a rotational
 gear or encoder eccentricity). The part of the columns the model's own directions cannot
 take is what the effect could explain beyond the fit; its share of the residuals is tested
 by the F test ``(d / q) / ((chi2 - d) / (dof - q))`` on ``q`` (its rank) and
-``dof - q`` degrees of freedom, Holm-adjusted over the effects. The effects that explain a
-significant share (and at least :data:`MIN_SHARE` of it) are named, largest first.
+``dof - q`` degrees of freedom. The effects are taken by forward selection: the one that
+explains most beyond the model and the effects already taken, while it is significant
+(Holm-adjusted over the effects left) and explains at least :data:`MIN_SHARE` of the
+residuals: a joint's gravity torque and its periodic error overlap, and only the one the
+residual follows more is named for the shared part.
 """
 
 from __future__ import annotations
@@ -110,24 +113,43 @@ def residual_effects(
     live = s > 1e-12 * max(float(s.max(initial=0.0)), 1e-300)
     U = np.linalg.svd(A[:, live] / s[live], full_matrices=False)[0]
     chi2 = float(r @ r)
-    raw = []
+    cols = {}
     for name, kind, joint, f in candidates:
         E = (joint_cols[:, :, joint - 1, None] * f[:, None, :]).reshape(6 * N, -1)
-        E = E - U @ (U.T @ E)
         norms = np.linalg.norm(E, axis=0)
-        if not np.any(norms > 0):
-            continue
-        Ue, se, _ = np.linalg.svd(E / np.where(norms > 0, norms, 1.0), full_matrices=False)
-        q = int(np.sum(se > 1e-8 * se[0]))
-        if q == 0 or dof - q <= 0:
-            continue
-        d = float(np.sum((Ue[:, :q].T @ r) ** 2))
-        F = (d / q) / max((chi2 - d) / (dof - q), 1e-300)
-        raw.append((name, kind, joint, d / max(chi2, 1e-300), float(fdtrc(q, dof - q, F))))
-    # Holm's step-down adjustment over the effects tested
-    out, running = [], 0.0
-    for i, (name, kind, joint, share, p) in enumerate(sorted(raw, key=lambda e: e[4])):
-        running = max(running, min(1.0, (len(raw) - i) * p))
-        if running < alpha and share >= MIN_SHARE:
-            out.append(Effect(name, kind, joint, share, running))
+        if np.any(norms > 0):
+            cols[(name, kind, joint)] = E / np.where(norms > 0, norms, 1.0)
+    # forward selection: the effect that explains most beyond the model and the effects
+    # already named, tested by F on what is left, Holm-adjusted over the effects not yet
+    # taken (gravity torques and a joint's periodic error overlap: the one is not also
+    # the other)
+    out: list[Effect] = []
+    explained, used = 0.0, 0
+    while cols:
+        best = None
+        for key, E in cols.items():
+            Eo = E - U @ (U.T @ E)
+            Ue, se, _ = np.linalg.svd(Eo, full_matrices=False)
+            q = int(np.sum(se > 1e-8 * max(se[0], 1e-300))) if se.size else 0
+            if q == 0:
+                continue
+            d = float(np.sum((Ue[:, :q].T @ r) ** 2))
+            if best is None or d > best[1]:
+                best = (key, d, q, Ue[:, :q])
+        if best is None:
+            break
+        key, d, q, Ue = best
+        rest = chi2 - explained - d
+        dof_rest = dof - used - q
+        if dof_rest <= 0:
+            break
+        F = (d / q) / max(rest / dof_rest, 1e-300)
+        p = min(1.0, len(cols) * float(fdtrc(q, dof_rest, F)))
+        if p >= alpha or d / max(chi2, 1e-300) < MIN_SHARE:
+            break
+        out.append(Effect(key[0], key[1], key[2], d / max(chi2, 1e-300), p))
+        U = np.column_stack([U, Ue])
+        explained += d
+        used += q
+        del cols[key]
     return sorted(out, key=lambda e: -e.share)

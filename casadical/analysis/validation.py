@@ -316,19 +316,22 @@ def held_out_test(
     )
     if frame_dof:
         test = dataclasses.replace(test, dof=max(test.dof - frame_dof, 1))
-    fit = result.fit
+    fit, cv = result.fit, result.cross_validation
     if fit is not None and fit.dof > 0 and test.dof > 0:
-        # against the model's own residuals: the noise they show, not the stated one; the
-        # whole statistic, and its systematic part alone, which does not dilute
-        s2 = max(fit.chi2 / fit.dof, 1e-300)
+        # against what the model's own data say of new poses, not the stated noise: the
+        # cross-validation's held-out statistic where there is one (errors a model lacks
+        # make new poses worse than its residuals), else the fit's; the whole statistic,
+        # and its systematic part alone, which does not dilute
+        ref, ref_dof = (cv.statistic, cv.dof) if cv is not None else (fit.chi2, fit.dof)
+        s2 = max(ref / ref_dof, 1e-300)
         f = (test.statistic / test.dof) / s2
         fs = (test.systematic / test.systematic_dof) / s2 if test.systematic_dof else float("nan")
         test = dataclasses.replace(
             test,
             f_ratio=f,
-            f_dof=fit.dof,
-            f_p_value=float(fdtrc(test.dof, fit.dof, f)),
+            f_dof=ref_dof,
+            f_p_value=float(fdtrc(test.dof, ref_dof, f)),
             systematic_f=fs,
-            systematic_p_value=float(fdtrc(test.systematic_dof, fit.dof, fs)) if test.systematic_dof else 1.0,
+            systematic_p_value=float(fdtrc(test.systematic_dof, ref_dof, fs)) if test.systematic_dof else 1.0,
         )
     return test, notes

@@ -413,12 +413,12 @@ def judge_prediction(result: Result, test: PredictionTest, options: VerdictOptio
             f"the held-out residuals call for a change of the model {np.sqrt(test.systematic_f):.3g} times its "
             f"predicted spread (F = {test.systematic_f:.3g} on {test.systematic_dof} and {test.f_dof} dof, p = "
             f"{test.systematic_p_value:.2g}), though their RMS is only {np.sqrt(test.f_ratio):.3g} times what the "
-            "model's own residuals predict: the robot is not the one calibrated"
+            "model's own data predict: the robot is not the one calibrated"
         )
     else:
         text = (
-            f"the held-out residuals are {np.sqrt(test.f_ratio):.3g} times what the model predicts from its own "
-            f"residuals (F = {test.f_ratio:.3g} on {test.dof} and {test.f_dof} dof, p = {test.f_p_value:.2g}; "
+            f"the held-out residuals are {np.sqrt(test.f_ratio):.3g} times what the model's own data predict for "
+            f"new poses (F = {test.f_ratio:.3g} on {test.dof} and {test.f_dof} dof, p = {test.f_p_value:.2g}; "
             f"{test.ratio:.3g} times the stated noise's prediction)"
         )
         cv = result.cross_validation
