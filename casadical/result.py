@@ -148,10 +148,11 @@ class PredictionTest:
     without one): ``F(dof, f_dof)``-distributed for a model that predicts the held-out poses
     as it predicts its own left-out configurations, with p-value ``f_p_value``. The
     statistic splits into the held-out rows' own least-squares residual and
-    ``systematic``: the parameter change those rows call for against its spread, chi-square on ``systematic_dof`` (the directions they
-    determine); its F form ``systematic_f`` (p-value ``systematic_p_value``) is the test of
-    a changed robot whose power grows with the held-out rows, where the whole statistic's
-    ratio is diluted by them.
+    ``systematic``: the parameter change those rows call for against its spread,
+    chi-square on ``systematic_dof`` (the directions they determine); its F form
+    ``systematic_f`` (p-value ``systematic_p_value``) is the test of a changed robot whose
+    power grows with the held-out rows, where the whole statistic's ratio is diluted by
+    them.
     """
 
     statistic: float
