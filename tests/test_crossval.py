@@ -66,6 +66,8 @@ def test_gravity_deflection_is_model_limited_and_its_accuracy_is_the_truth(metho
     truth = true_rms(act, res.robot)
     assert abs(cv - truth) < 0.2 * truth, (cv, truth)
     assert res.effects[0].name == "joint 2's gravity torque" and "compliance model would help" in res.message
+    # a periodic error of joint 2 overlaps its gravity torque: not named for the same residual
+    assert all(e.kind == "gravity" for e in res.effects), [e.name for e in res.effects]
     assert "accuracy on new poses is the cross-validated one" in res.message
 
 

@@ -128,9 +128,11 @@ def examine(
     # the residuals above the stated noise: where they come from, and how accurate the
     # model is on new configurations (always, unless a study asks only where needed)
     above = sigma_ratio > options.fit_threshold or free_sigma > options.fit_threshold
-    effects = residual_effects(problem, robot, J, r, T, dof, options.alpha) if above and stationary else []
+    # a rejected relation set decides the verdict: what the residuals follow is the relations
+    needed = above and stationary and not (rel_test is not None and rel_test.rejects)
+    effects = residual_effects(problem, robot, J, r, T, dof, options.alpha) if needed else []
     cv, cv_note = None, ""
-    if options.folds and stationary and (above or options.cross_validate == "always"):
+    if options.folds and stationary and (needed or options.cross_validate == "always"):
         cv, cv_note = cross_validate(problem, robot, J, r, T, chi2_fit, dof, options.folds)
     if not solution.least_squares:
         notes.append(

@@ -25,6 +25,7 @@ from __future__ import annotations
 import dataclasses
 import re
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -260,6 +261,17 @@ def default_compliance(
 ) -> Compliance:
     """:func:`lumped` over 500 joint values drawn uniformly in ``ranges`` (n, 2), seeded:
     the same terms every time for the same robot."""
-    r = np.asarray(ranges, dtype=float)
-    q = np.random.default_rng(0).uniform(r[:, 0], r[:, 1], size=(500, r.shape[0]))
-    return lumped(twists, rotational, tool, q, gravity, payload)
+    xi, G, r = (np.asarray(a, dtype=float) for a in (twists, tool, ranges))
+    g = np.asarray(gravity, dtype=float)
+    return _default(xi.tobytes(), G.tobytes(), r.tobytes(), g.tobytes(), tuple(rotational), payload, xi.shape[0])
+
+
+@lru_cache(maxsize=64)
+def _default(
+    xi: bytes, G: bytes, r: bytes, g: bytes, rotational: tuple[bool, ...], payload: bool, n: int
+) -> Compliance:
+    """:func:`default_compliance`, cached by geometry: a study asks for it in every trial."""
+    ranges = np.frombuffer(r).reshape(n, 2)
+    q = np.random.default_rng(0).uniform(ranges[:, 0], ranges[:, 1], size=(500, n))
+    twists, tool = np.frombuffer(xi).reshape(n, 6), np.frombuffer(G).reshape(4, 4)
+    return lumped(twists, rotational, tool, q, np.frombuffer(g), payload)

@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from casadical.analysis.verdict import VerdictOptions
 from casadical.calibration import calibrate
 from casadical.coordinates import kernels
 from casadical.data.measurements import sample_configurations, simulate
@@ -112,6 +113,11 @@ def _pose_set_data(config: StudyConfig, trial: int, k: int, actual: Robot, nomin
     return simulate(actual, motor, config.noise, rng)
 
 
+STUDY_VERDICT = VerdictOptions(cross_validate="needed")
+"""A trial's verdicts: cross-validated only where the verdict needs it (a fit above the
+stated noise); the rows report no accuracy line, and the verdicts are the same."""
+
+
 def run_trial(config: StudyConfig, trial: int) -> list[Row]:
     """All rows of one trial: for each actual model, the nominal model and every method,
     on the same data (a paired comparison); with pose sets, every method on every set."""
@@ -149,6 +155,7 @@ def _method_rows(config, trial, k, label, actual, nominal, data, verify, pose_se
                 noise=config.noise,
                 unknowns=unknowns,
                 reference=references.get(unknowns.flags),
+                verdict=STUDY_VERDICT,
             )
             if method == "free":
                 references[unknowns.flags] = res
