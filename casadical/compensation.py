@@ -155,6 +155,35 @@ def offsets_of(calibrated: Robot, nominal: Robot, poses: int = 500, seed: int = 
     return offsets_fit(nominal.replace(targets=(), base=calibrated.base), target, NoiseModel(), register=False)
 
 
+def forms(calibrated: Robot, nominal: Robot, nominal_fitted: Robot) -> dict[str, Robot]:
+    """Each way a calibration can reach a controller, as the model the robot then follows.
+
+    Parameters
+    ----------
+    calibrated : Robot
+        The calibrated model.
+    nominal : Robot
+        The nominal model it was calibrated from (offsets are fitted to it).
+    nominal_fitted : Robot
+        The nominal model with the base and tool fitted: what the robot does uncalibrated.
+
+    Returns
+    -------
+    dict
+        ``name -> Robot``: nominal, offsets only (with tool and base), the geometry (what a
+        URDF or a DH table keeps) and, for a model with compliance, geometry and compliance
+        (what only compensation applies).
+    """
+    out = {
+        "nominal (base and tool fitted)": nominal_fitted,
+        "offsets (with tool and base)": offsets_of(calibrated, nominal).robot,
+        "geometry (URDF, DH)": calibrated.replace(compliance=None),
+    }
+    if calibrated.compliance is not None:
+        out["geometry and compliance (compensation)"] = calibrated
+    return out
+
+
 # ------------------------------------------------------------------------ compensation
 
 

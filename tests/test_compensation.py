@@ -158,3 +158,21 @@ def test_the_accuracy_of_each_form(tmp_path, calibrated):
     rms = [v["position_mm"]["rms"] for v in json.loads(r.stdout).values()]
     assert len(rms) == 4 and rms == sorted(rms, reverse=True), rms
     assert rms[-1] < 0.1
+
+
+def test_the_report_has_the_accuracy_of_each_form(tmp_path, calibrated):
+    """``calibrate --validate --report``: the same four forms in the JSON and the report, in
+    the order of their accuracy, the compensated form at the calibration's accuracy."""
+    _, data = calibrated
+    save_measurements(data, tmp_path / "d.csv")
+    save_measurements(simulate(ACT, sample_configurations(ACT, 60, np.random.default_rng(7))), tmp_path / "h.csv")
+    out = ["--report", tmp_path / "rep", "--output", tmp_path / "c.toml", "--json"]
+    r = run_cli("calibrate", PROBLEMS / "heavy6_nominal.toml", tmp_path / "d.csv", "--compliance", "--validate",
+                tmp_path / "h.csv", *out)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    forms = json.loads(r.stdout)["forms"]
+    rms = [v["position_mm"]["rms"] for v in forms.values()]
+    assert len(rms) == 4 and rms == sorted(rms, reverse=True) and rms[-1] < 0.1, forms
+    text = (tmp_path / "rep" / "report.md").read_text()
+    table = text[text.index("## What reaches the controller") :].split("\n## ")[0]
+    assert all(f"| {name} | {v['position_mm']['rms']:.4g} |" in table for name, v in forms.items()), table

@@ -187,7 +187,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     written = res.usable or args.save_anyway
     out = res.summary()
     out["output"] = args.output if written else None
-    validation = None
+    validation = forms_held = None
     if held is not None:
         model, base_model = res.robot, registered
         if args.validate_register:  # the session's own frame, for both
@@ -198,10 +198,14 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         validation = {"nominal": validate(base_model, held), "calibrated": validate(model, held)}
         out["validation"] = {k: v.as_dict() for k, v in validation.items()}
         out["validation"]["nominal_is"] = BASELINE
+        forms_held = _forms_held(res.robot, nominal, registered, held, args.validate_register)
+        out["forms"] = {k: v.as_dict() for k, v in forms_held.items()}
     if args.report:
         from casadical.io.report import write_report
 
-        files = write_report(Path(args.report), nominal, registered, res, data, held, validation, noise)
+        files = write_report(
+            Path(args.report), nominal, registered, res, data, held, validation, noise, forms_held if held else None
+        )
         out["report"] = [str(f) for f in files]
     # the model last: a failing report leaves an existing output as it was
     if written:
@@ -221,6 +225,21 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     else:
         print("\n".join(_calibrate_lines(res, args, written, validation)))
     return EXIT_STATUS[res.verdict]
+
+
+def _forms_held(calibrated: Any, nominal: Any, fitted: Any, held: Any, register: bool) -> dict[str, Any]:
+    """The held-out accuracy of each way the result reaches a controller (each form in the
+    held-out session's own frame with ``--validate-register``)."""
+    from casadical.analysis.validation import validate
+    from casadical.compensation import forms
+    from casadical.data.frames import registration
+
+    out = {}
+    for name, m in forms(calibrated, nominal, fitted).items():
+        if register:
+            m = m.replace(base=registration(m.replace(base=np.eye(4)), held))
+        out[name] = validate(m, held)
+    return out
 
 
 BASELINE = (

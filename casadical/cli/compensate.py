@@ -206,20 +206,14 @@ def cmd_offsets(args: argparse.Namespace) -> None:
 def cmd_forms(args: argparse.Namespace) -> None:
     from casadical.analysis.validation import validate
     from casadical.cli.calibrate import baseline
-    from casadical.compensation import offsets_of
+    from casadical.compensation import forms
 
     nominal = load_model(args.nominal, args)
     calibrated = load_model(args.calibrated, args)
     data = read_data(args.data, calibrated, args)
-
-    forms = {
-        "nominal (base and tool fitted)": baseline(nominal.replace(base=calibrated.base), data, None, False),
-        "offsets (with tool and base)": offsets_of(calibrated, nominal).robot,
-        "geometry (URDF, DH)": calibrated.replace(compliance=None),
-    }
-    if calibrated.compliance is not None:
-        forms["geometry and compliance (compensation)"] = calibrated
-    rows = {name: validate(model, data).as_dict() for name, model in forms.items()}
+    fitted = baseline(nominal.replace(base=calibrated.base), data, None, False)
+    models = forms(calibrated, nominal, fitted)
+    rows = {name: validate(model, data).as_dict() for name, model in models.items()}
 
     def text(r: dict[str, Any]) -> str:
         lines = [f"held-out error of each form on {args.data} ({data.n_poses} rows), mm:", f"  {'form':<42} rms    max"]

@@ -127,9 +127,16 @@ def _table(rows: list[list[str]]) -> list[str]:
 
 
 def report_text(
-    nominal: Robot, result: Result, data: Measurements, validation: dict | None, noise: NoiseModel, figures: list[str]
+    nominal: Robot,
+    result: Result,
+    data: Measurements,
+    validation: dict | None,
+    noise: NoiseModel,
+    figures: list[str],
+    forms: dict | None = None,
 ) -> str:
-    """The Markdown of the report."""
+    """The Markdown of the report (``forms``: the held-out validation of each form the
+    result can reach a controller in, by name)."""
     lines = [f"# Calibration report: {nominal.name or 'robot'}", ""]
     lines += [f"**Verdict: {result.verdict}.** {result.message}", ""]
     lines += [
@@ -181,6 +188,13 @@ def report_text(
                 + [f"{v.distance_mm['rms']:.4g}"]
             )
         lines += _table(rows)
+    if forms:
+        lines += ["", "## What reaches the controller", ""]
+        lines.append("Held-out position error of each way the calibration can reach the robot.")
+        lines.append("")
+        rows = [["form", "rms mm", "p95 mm", "max mm"]]
+        rows += [[k, *(f"{v.position_mm[s]:.4g}" for s in ("rms", "p95", "max"))] for k, v in forms.items()]
+        lines += _table(rows)
     lines += ["", "## Figures", ""] + [f"![{Path(f).stem}]({Path(f).name})" for f in figures]
     sd = result.standard_deviations()
     sds = result.standard_deviations(scaled=True)
@@ -206,10 +220,11 @@ def write_report(
     held: Measurements | None,
     validation: dict | None,
     noise: NoiseModel,
+    forms: dict | None = None,
 ) -> list[Path]:
     """Write ``report.md`` and the figures into ``folder`` (created if missing)."""
     folder.mkdir(parents=True, exist_ok=True)
     figures = residual_figures(folder, registered, result, data, held)
     md = folder / "report.md"
-    write_text_atomic(md, report_text(nominal, result, data, validation, noise, [str(f) for f in figures]))
+    write_text_atomic(md, report_text(nominal, result, data, validation, noise, [str(f) for f in figures], forms))
     return [md, *figures]
