@@ -259,6 +259,13 @@ def _calibrate(
                 "the tool frame is held at its start value: beside the targets' offsets it is not identifiable, "
                 "and the offsets carry its error"
             )
+        carried = framed.carried(validation) if validation is not None else ()
+        if carried:
+            front.append(
+                f"test points {', '.join(carried)}, given by their home position, are carried with the calibrated "
+                "targets' rigid home correction; their held-out rows are validated but left out of the prediction "
+                "test (no calibrated offset to predict)"
+            )
         downweighted: list[int] = []
         if loss.robust and result.verdict != "unidentifiable":
 
@@ -271,16 +278,16 @@ def _calibrate(
                 + (f"rows {', '.join(map(str, downweighted))} down-weighted" if downweighted else "none down-weighted")
             )
             result = _too_many_set_aside(result, len(downweighted), framed.data.n_poses, vopts.max_set_aside)
-        if validation is not None and validation_register and result.verdict != "unidentifiable":
+        session = framed.held_out(validation) if validation is not None and validation_register else None
+        if session is not None and session.n_poses and result.verdict != "unidentifiable":
             # another session: its own frame, registered to the calibrated model
-            session = framed.held_out(validation)
             T = registration(result.robot, session)
             held_out = session.with_frame(invert_transform(T))
             front.append(
                 "the held-out measurements were registered on their own (another session): the prediction test "
                 "leaves their frame's 6 degrees of freedom out"
             )
-        if held_out is not None and result.verdict != "unidentifiable":
+        if held_out is not None and held_out.n_poses and result.verdict != "unidentifiable":
             test, held_notes = held_out_test(
                 result, framed.data, held_out, noise, loss=loss, frame_dof=6 if validation_register else 0
             )

@@ -15,8 +15,9 @@ from casadical.data.measurements import NoiseModel, sample_configurations, simul
 from casadical.io import load_measurements, save_measurements, save_robot
 from casadical.io.measurements import ReadOptions
 from casadical.io.models import load_robot
+from casadical.kinematics.lie import transform_from_twist
 from casadical.kinematics.model import Target
-from tests.instruments import NOISE, frame, instrument, point, start_model, target_points
+from tests.instruments import NOISE, REFLECTORS, frame, instrument, point, start_model, target_points
 
 METHODS = ["free", "constrained", "explicit"]
 
@@ -171,3 +172,51 @@ def test_holdout_keeps_the_targets_of_a_pose_together():
     groups = data.pose_groups()
     assert set(groups[fit]).isdisjoint(groups[held]) and len(set(groups[held])) == 5
     assert fit.size + held.size == data.n_poses
+
+
+@pytest.mark.parametrize("home_noise", [0.0, 0.03])
+def test_test_points_given_at_home_are_carried_with_the_calibrated_reflectors(home_noise):
+    """The small-arm protocol: three reflectors calibrated, two test points measured only at
+    home and in the held-out poses. Every home measurement was taken in a frame 0.25 mm and
+    0.2 mrad off the calibration session's (the tracker settled): the calibrated reflectors
+    sit that rigid motion away from their home measurements, and a test point taken at its
+    home measurement misses by it (0.5 mm at the robot, the frame being 4 m away). Carried
+    with the reflectors' rigid home correction, the test points are where the actual ones
+    are over the joint ranges: exact home measurements to the reflectors' own accuracy,
+    noisy ones (0.03 mm) to that and their noise; their held-out rows are validated but not
+    in the prediction test."""
+    rng = np.random.default_rng(21)
+    actual, data = instrument(rng)
+    tests = {"T1": [30.0, 40.0, 150.0], "T2": [-50.0, 20.0, 120.0]}
+    truth = actual.replace(targets=actual.targets + tuple(point(k, v) for k, v in tests.items()))
+    names = (*REFLECTORS, *tests)
+    shift = transform_from_twist(np.r_[0.15, -0.1, 0.17, 1e-4, -1.5e-4, 0.5e-4])  # the home session's frame
+    noise = NoiseModel(home_noise, 1e-3) if home_noise else None
+    homes = np.array([simulate(truth, np.zeros((1, 6)), noise, rng, targets=(nm,)).position[0] for nm in names])
+    homes = homes @ shift[:3, :3].T + shift[:3, 3]
+    start = start_model().replace(targets=tuple(Target(nm, np.eye(4), False, h) for nm, h in zip(names, homes)))
+    held = simulate(truth, sample_configurations(actual, 30, rng), NOISE, rng, targets=tuple(tests))
+    res = calibrate(start, data, "free", noise=NOISE, register=True, validation=held)
+    assert res.verdict == "ok", res.message
+    assert any("test points T1, T2, given by their home position, are carried" in n for n in res.notes)
+    over = sample_configurations(actual, 300, np.random.default_rng(4))
+
+    def error(model, names):
+        return np.linalg.norm(
+            simulate(model, over, targets=names).position - simulate(truth, over, targets=names).position, axis=1
+        )
+
+    carried, reflectors = error(res.robot, tuple(tests)), error(res.robot, tuple(REFLECTORS))
+    # the same test points at their home measurement on the calibrated model: the shift
+    missed = error(res.robot.replace(targets=res.robot.targets[:3] + start.targets[3:]), tuple(tests))
+    assert np.median(missed) > 0.4
+    if home_noise:
+        assert np.median(carried) < np.median(missed) / 3 and carried.max() < 0.2, (carried, missed)
+    else:
+        assert np.median(carried) < 1.5 * np.median(reflectors) and carried.max() < 0.1, (carried, reflectors)
+    assert validate(res.robot, held).position_mm["rms"] < 0.15
+    assert res.prediction_test is None  # every held-out row is a test point's
+    # a target neither calibrated nor given at home has no offset: refused
+    other = start.replace(targets=start.targets[:3] + (point("T1", tests["T1"]), point("T2", tests["T2"])))
+    with pytest.raises(Exception, match="target T1, T2 is not in the calibration data"):
+        calibrate(other, data, "free", noise=NOISE, register=True, validation=held)

@@ -118,11 +118,23 @@ class Framed:
     base: NDArray[np.float64]
     held: frozenset[str]
     unused: tuple
+    homes: dict = dataclasses.field(default_factory=dict)
+
+    def carried(self, validation: Measurements) -> tuple[str, ...]:
+        """The targets ``validation`` names that the calibration data do not measure but
+        that are given by their home position: test points, carried with the calibrated
+        reflectors (:meth:`calibrated`), validated but not part of the prediction test."""
+        if not validation.uses_targets:
+            return ()
+        known = {t.name for t in self.robot.targets}
+        named = {validation.target_names[k] for k in np.unique(validation.target[validation.target >= 0])}
+        return tuple(sorted(nm for nm in named - known if nm in self.homes))
 
     def held_out(self, validation: Measurements) -> Measurements:
         """Held-out measurements (in the frame of the calibration's) moved into the base
-        frame; their joints and targets must be the calibration's: a target the
-        calibration data do not measure has no calibrated offset."""
+        frame, without the rows of :meth:`carried` test points; their joints and targets
+        must be the calibration's: any other target the calibration data do not measure has
+        no calibrated offset."""
         if validation.n_joints != self.robot.n:
             raise CalibrationError(
                 f"validation: {validation.n_joints} joint readings per pose, the model has {self.robot.n} joints"
@@ -130,17 +142,77 @@ class Framed:
         if validation.uses_targets != self.data.uses_targets:
             raise CalibrationError("validation: name targets in both data sets or in neither")
         known = {t.name for t in self.robot.targets}
-        missing = sorted(set(validation.target_names) - known) if validation.uses_targets else []
+        carried = self.carried(validation)
+        named = (
+            {validation.target_names[k] for k in np.unique(validation.target[validation.target >= 0])}
+            if validation.uses_targets
+            else set()
+        )
+        missing = sorted(named - known - set(carried))
         if missing:
             raise CalibrationError(
-                f"validation: target {', '.join(missing)} is not in the calibration data: its offset is not calibrated"
+                f"validation: target {', '.join(missing)} is not in the calibration data: its offset is not "
+                "calibrated (a test point given by its home position is carried with the calibrated ones)"
             )
+        if carried:
+            keep = np.array([validation.target_names[k] in known for k in validation.target])
+            validation = validation.subset(np.flatnonzero(keep))
         return validation.with_frame(invert_transform(self.base))
 
     def calibrated(self, robot: Robot) -> Robot:
-        """A solved model back with its base and every target (unused ones unchanged
-        relative to the tool: it is held when targets are calibrated)."""
-        return robot.replace(base=self.base.copy(), targets=tuple(robot.targets) + self.unused)
+        """A solved model back with its base and every target: unused ones unchanged
+        relative to the tool (it is held when targets are calibrated), but for those given
+        by their home position, which are carried with the calibrated reflectors' rigid home
+        correction (:func:`carried_targets`)."""
+        unused = carried_targets(robot, self.unused, self.homes)
+        return robot.replace(base=self.base.copy(), targets=tuple(robot.targets) + unused)
+
+
+def carried_targets(robot: Robot, unused: tuple, homes: dict) -> tuple:
+    """Targets given by their home measurement, moved with the calibrated ones.
+
+    A calibration re-estimates the reflectors' offsets; their calibrated positions at home
+    differ from their home measurements by, mostly, one rigid motion (the measurement of
+    the home pose and the fit share it). A test point measured at home the same way is
+    moved by that motion, fitted to the calibrated home-defined targets (three or more not
+    on a line; fewer, or on a line: its translation only).
+
+    Parameters
+    ----------
+    robot : Robot
+        The solved model in its base frame (identity base), with its calibrated targets.
+    unused : tuple of Target
+        The targets the calibration data did not measure (resolved offsets).
+    homes : dict
+        ``name -> home measurement`` (3,), in the base frame, of every home-defined target.
+
+    Returns
+    -------
+    tuple of Target
+        ``unused`` with the home-defined ones' offsets carried.
+    """
+    ref = [t for t in robot.targets if t.name in homes]
+    if not ref or not any(t.name in homes for t in unused):
+        return unused
+    home = robot.forward_kinematics(np.zeros((1, robot.n)))[0]
+    p = np.array([(home @ t.offset)[:3, 3] for t in ref])
+    h = np.array([homes[t.name] for t in ref])
+    try:
+        T = rigid_fit(h, p) if len(ref) >= 3 else None
+    except CalibrationError:  # on a line: the rotation about it is undetermined
+        T = None
+    if T is None:
+        T = np.eye(4)
+        T[:3, 3] = (p - h).mean(axis=0)
+    inv = invert_transform(home)
+    out = []
+    for t in unused:
+        if t.name in homes:
+            off = np.eye(4)
+            off[:3, 3] = inv[:3, :3] @ (T[:3, :3] @ homes[t.name] + T[:3, 3]) + inv[:3, 3]
+            t = dataclasses.replace(t, offset=off, home=None)
+        out.append(t)
+    return tuple(out)
 
 
 def in_base_frame(robot: Robot, data: Measurements, register: bool) -> Framed:
@@ -152,6 +224,13 @@ def in_base_frame(robot: Robot, data: Measurements, register: bool) -> Framed:
             "(a target with translation [0, 0, 0])"
         )
     base = registration(robot, data) if register else robot.base
+    to_base = invert_transform(base)
+    # the home measurements in the base frame: test points are carried with them later
+    homes = {
+        t.name: to_base[:3, :3] @ np.asarray(t.home, dtype=float) + to_base[:3, 3]
+        for t in robot.targets
+        if t.home is not None
+    }
     robot = robot.replace(base=base).resolved()
     moved = data.with_frame(invert_transform(base))
     held: frozenset[str] = frozenset()
@@ -170,4 +249,4 @@ def in_base_frame(robot: Robot, data: Measurements, register: bool) -> Framed:
     else:
         unused = robot.targets
         robot = robot.replace(targets=())
-    return Framed(robot.replace(base=np.eye(4)), moved, base, held, unused)
+    return Framed(robot.replace(base=np.eye(4)), moved, base, held, unused, homes)
