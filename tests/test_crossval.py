@@ -173,3 +173,25 @@ def test_too_few_configurations_to_cross_validate_are_said_to_be():
     res = calibrate(nom, data, "free")
     assert res.cross_validation is None
     assert res.verdict == "poor-fit" and "too few configurations" in res.message, res.message
+
+
+def test_a_projection_fixed_point_above_the_noise_is_the_methods_fault_not_the_models():
+    """On the strict Panda the projection method's fixed point fits about a fifth of the
+    data sets worse than the stated noise while the free fit of the same data matches it:
+    that is the method's bias, reported as ``poor-fit`` naming the method, never as a
+    model-limited model whose accuracy is what the robot can get."""
+    nom, act = load_problem("panda_nominal"), load_problem("panda_actual")
+    seen = 0
+    for seed in range(40):
+        rng = np.random.default_rng(seed)
+        data = simulate(act, sample_configurations(act, 100, rng), NOISE, rng)
+        res = calibrate(nom, data, "projection")
+        if res.fit.sigma_ratio <= 1.5:
+            continue
+        seen += 1
+        assert res.verdict == "poor-fit" and "the projection method's own" in res.message, res.message
+        free = calibrate(nom, data, "free")
+        assert free.verdict == "ok" and free.fit.sigma_ratio < 1.5
+        if seen == 2:
+            break
+    assert seen == 2

@@ -263,10 +263,17 @@ _NO_EFFECT = (
 )
 
 
-def _model_limited(found: Findings, ratio: float) -> tuple[bool, str]:
+def _model_limited(found: Findings, ratio: float, threshold: float) -> tuple[bool, str]:
     """Whether a fit above the stated noise is limited by what the model lacks and nothing
-    else: no outliers, and new configurations predicted as well as the residuals say."""
+    else: no outliers, a method that fits by least squares where the free fit matches the
+    noise, and new configurations predicted as well as the residuals say."""
     cv = found.cross_validation
+    if not found.least_squares and found.free_sigma <= threshold:
+        return False, (
+            f"the free fit of the same data matches the noise (sigma ratio {found.free_sigma:.3g}): the excess is "
+            f"the {found.method} method's own, whose fixed point is no least-squares fit (the explicit method "
+            "fits the same relations by least squares)"
+        )
     if found.repeat_spread:
         return False, (
             f"repeated configurations disagree among themselves by {found.repeat_spread:.3g} times the stated "
@@ -304,7 +311,7 @@ def decide(found: Findings, options: VerdictOptions = VerdictOptions()) -> tuple
             f"{found.relation_distance_mm:.3g} mm"
         )
     above = _above_noise(found, options)
-    limited, why_not = _model_limited(found, above) if above else (False, "")
+    limited, why_not = _model_limited(found, above, options.fit_threshold) if above else (False, "")
     if above and not limited and (found.gross_outliers or found.repeat_spread):
         # outliers spoil every later test, the relations' included
         return "poor-fit", (
