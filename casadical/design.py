@@ -32,6 +32,8 @@ until it has full rank.
 from __future__ import annotations
 
 import dataclasses
+import os
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -219,16 +221,67 @@ def _best(B, M, Minv, criterion: str, Q, taken) -> int:
     return int(np.argmax(g))
 
 
+MAX_WORK = 50_000_000
+"""The largest poses times candidates :func:`select` takes on: its time grows with the
+product (8 to 13 us per pair on a 2-core machine for the 6-DoF robot, exchange passes
+included: about 7 to 11 minutes here)."""
+
+BYTES_PER_CANDIDATE_PARAMETER = 200
+"""Peak memory of the design per candidate and calibrated parameter (the Jacobian's six
+rows and the information blocks, with their temporaries): 7.3 GB for a million candidates
+of the 6-DoF robot's 42."""
+
+
+def check_size(candidates: int, poses: int, parameters: int) -> None:
+    """Refuse, before any work, a design beyond :data:`MAX_WORK` or beyond the machine's memory.
+
+    Raises
+    ------
+    CalibrationError
+        With the time or the memory it would need.
+    """
+    if poses * candidates > MAX_WORK:
+        raise CalibrationError(
+            f"design: {poses} poses from {candidates} candidates is {poses * candidates:.3g} pose-candidate "
+            f"pairs, beyond {MAX_WORK:.0e} (about {poses * candidates * 10e-6 / 3600:.2g} h at 10 us a pair); "
+            "fewer candidates or poses"
+        )
+    need = candidates * parameters * BYTES_PER_CANDIDATE_PARAMETER
+    total = _physical_memory()
+    if total is not None and need > 0.8 * total:
+        raise CalibrationError(
+            f"design: {candidates} candidates need about {need / 1e9:.3g} GB, more than this machine's "
+            f"{total / 1e9:.3g} GB allow; fewer candidates"
+        )
+
+
+def _physical_memory() -> int | None:
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
 def select(
-    space: DesignSpace, k: int, criterion: str = "d", exchange: bool = True, max_passes: int = 5
+    space: DesignSpace,
+    k: int,
+    criterion: str = "d",
+    exchange: bool = True,
+    max_passes: int = 5,
+    progress: Callable[[str, int, int], None] | None = None,
 ) -> NDArray[np.int_]:
-    """Indices of ``k`` candidates (distinct) chosen by greedy selection and exchange."""
+    """Indices of ``k`` candidates (distinct) chosen by greedy selection and exchange.
+
+    ``progress(phase, done, total)`` is called after every pose of each phase ("choosing",
+    then "exchange pass 1", ...)."""
     if criterion not in CRITERIA:
         raise CalibrationError(f"criterion: unknown criterion {criterion!r} (expected one of: {', '.join(CRITERIA)})")
     B, Q = space.blocks, space.Q
     N, r, d = B.shape
     if not 0 < k <= N:
         raise CalibrationError(f"design: {k} poses from {N} candidates")
+    check_size(N, k, space.T.shape[0])
+    tell = progress or (lambda phase, done, total: None)
     ridge = 1e-9  # the whitened average information is the identity
     M = ridge * np.eye(d)
     Minv = np.eye(d) / ridge
@@ -241,11 +294,13 @@ def select(
         taken[c] = True
         M = M + B[c].T @ B[c]
         Minv = _add(Minv, B[c])
+        tell("choosing", len(chosen), k)
     if exchange:
         base = criterion_value(M, criterion, Q)
-        for _ in range(max_passes):
+        for npass in range(max_passes):
             improved = False
             for pos in range(k):
+                tell(f"exchange pass {npass + 1}", pos + 1, k)
                 old = chosen[pos]
                 M_out = M - B[old].T @ B[old]
                 taken[old] = False

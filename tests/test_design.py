@@ -212,3 +212,26 @@ def test_bad_pose_sets_are_named(tmp_path):
         _design_study(tmp_path, '["best:12"]')
     with pytest.raises(Exception, match="repeated"):
         _design_study(tmp_path, '["d:12", "d:12"]')
+
+
+def test_long_designs_show_progress_and_too_large_ones_are_refused_first(monkeypatch):
+    """Every pose of every phase is reported (the phases in order, the selection the same
+    as without the callback); poses times candidates beyond the bound, and candidates
+    beyond the machine's memory, are refused with what they would need, before any work."""
+    from casadical import design as dsg
+    from tests.conftest import one_line_error, run_cli
+
+    sp = space_of("robot6_nominal", n=300)
+    calls = []
+    index = select(sp, 12, "d", progress=lambda phase, done, total: calls.append((phase, done, total)))
+    assert np.array_equal(index, select(sp, 12, "d"))
+    assert calls[:12] == [("choosing", k, 12) for k in range(1, 13)]
+    passes = [c[0] for c in calls[12:]]
+    assert passes and passes[0] == "exchange pass 1" and len(passes) % 12 == 0
+    assert all(c[1] == (i % 12) + 1 for i, c in enumerate(calls[12:]))
+    nominal = PROBLEMS / "robot6_nominal.toml"
+    r = run_cli("design", nominal, "--poses", "20000", "--candidates", "40000", "--output", "x.csv")
+    one_line_error(r, "8e+08 pose-candidate pairs", "h at 10 us a pair")
+    monkeypatch.setattr(dsg, "_physical_memory", lambda: 10**9)
+    with pytest.raises(dsg.CalibrationError, match=r"need about 8.4 GB"):
+        dsg.check_size(1_000_000, 10, 42)

@@ -5,6 +5,7 @@ the distance statistics sampled without forming every pair."""
 
 from __future__ import annotations
 
+import json
 import os
 import stat
 import subprocess
@@ -14,7 +15,7 @@ import time
 import numpy as np
 import pytest
 
-from casadical import NoiseModel, sample_configurations, save_measurements, simulate
+from casadical import NoiseModel, load_robot, sample_configurations, save_measurements, simulate
 from casadical.analysis.validation import MAX_PAIRS, _pairs
 from casadical.data.measurements import Measurements
 from casadical.io import save_robot
@@ -120,3 +121,53 @@ print(lib)
             break
         time.sleep(0.1)
     assert os.path.exists(lib)  # rebuilt at once, not after ten minutes
+
+
+def test_relation_tolerances_are_validated_and_a_written_model_says_how_far_it_moved(tmp_path):
+    """nan, inf, a tolerance so loose that parallel and perpendicular cannot be told apart,
+    and a negative one are refused by name; ``--write`` states how far the model it wrote
+    is from the input (checked against the two models' forward kinematics)."""
+    for value in ("nan", "inf", "3", "-1", "0"):
+        one_line_error(run_cli("relations", PROBLEMS / "robot6_nominal.toml", "--tolerance-angle", value),
+                       "--tolerance-angle", "expected a tolerance in (0, 0.1] rad")  # fmt: skip
+    one_line_error(run_cli("relations", PROBLEMS / "robot6_nominal.toml", "--tolerance-distance", "-1"),
+                   "--tolerance-distance")  # fmt: skip
+    r = run_cli("relations", PROBLEMS / "robot6_relax.toml", "--tolerance-angle", "0.001", "--tolerance-distance",
+                "0.1", "--write", tmp_path / "w.toml", "--json")  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    moved = json.loads(r.stdout)["moved_mm"]
+    relax, written = load_problem("robot6_relax"), load_robot(tmp_path / "w.toml")
+    q = sample_configurations(relax, 2000, np.random.default_rng(5))
+    truth = np.linalg.norm(relax.forward_kinematics(q)[:, :3, 3] - written.forward_kinematics(q)[:, :3, 3], axis=1)
+    assert 0.05 < moved <= truth.max() * 1.0001 and moved > 0.9 * truth.max(), (moved, truth.max())
+
+
+def test_chains_longer_than_the_limit_are_refused_in_one_line(tmp_path):
+    """A model file of 201 joints is refused by name before anything walks it (as a URDF
+    of 201 is); 200 load."""
+    from casadical.kinematics.model import MAX_JOINTS
+
+    def chain(n: int) -> str:
+        joint = '[[joints]]\ntype = "revolute"\ntwist = [0.0, 0.0, 0.0, 0.0, 0.0, 1.0]\nrange = [-1.0, 1.0]\n'
+        return "[tool]\nmatrix = [[1,0,0,100],[0,1,0,0],[0,0,1,0],[0,0,0,1]]\n" + joint * n
+
+    (tmp_path / "long.toml").write_text(chain(MAX_JOINTS + 1))
+    one_line_error(run_cli("show", tmp_path / "long.toml"), "long.toml", f"at most {MAX_JOINTS}")
+    (tmp_path / "ok.toml").write_text(chain(MAX_JOINTS))
+    assert load_robot(tmp_path / "ok.toml").n == MAX_JOINTS
+
+
+def test_more_rows_than_the_limit_are_refused_before_any_work(tmp_path, data_file, monkeypatch):
+    """A measurement file beyond the documented number of poses is refused in one line with
+    the memory it would take (the limit lowered here: a million rows is the real one), and
+    pose counts beyond it are refused by the option's name."""
+    import casadical.io.measurements as m
+    from casadical import CalibrationError, load_measurements
+
+    monkeypatch.setattr(m, "MAX_POSES", 39)
+    with pytest.raises(CalibrationError, match=r"d.csv: 40 rows; casadical calibrates at most 39 \(about 0 GB"):
+        load_measurements(data_file)
+    monkeypatch.setattr(m, "MAX_POSES", 40)
+    assert load_measurements(data_file).n_poses == 40
+    r = run_cli("simulate", PROBLEMS / "robot6_strict.toml", "--poses", "1000001", "--output", tmp_path / "s.csv")
+    one_line_error(r, "--poses", "1000000")

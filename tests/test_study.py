@@ -191,3 +191,45 @@ def test_cli_study_writes_everything(study_file: Path, tmp_path: Path) -> None:
     named = out.stderr.strip().splitlines()[-1].split(": ", 1)[1].split(", ")
     on_disk = sorted(p.name for p in (tmp_path / "s").iterdir())
     assert sorted(named) == on_disk, (named, on_disk)
+
+
+def test_resume_refuses_rows_the_study_would_not_write(study_file: Path, tmp_path: Path) -> None:
+    """A row edited by hand (the first and the last recorded trial are run again and
+    compared), a plausible duplicate ahead of the real row, a figure that is not a number,
+    and another study's rows under this study's state file: refused, the rows left as they
+    were; the untouched rows resume."""
+    cfg = load_study(study_file).with_trials(2)
+    run_study(cfg, tmp_path / "ref", workers=1)
+    good = (tmp_path / "ref" / ROWS_FILE).read_text().splitlines(keepends=True)
+    state = (tmp_path / "ref" / "study.json").read_text()
+    other = tmp_path / "other"
+    run_study(replace(cfg, seed=99), other, workers=1)
+    foreign = (other / ROWS_FILE).read_text().splitlines(keepends=True)
+
+    def edited(line: str, factor: float) -> str:
+        p = line.split(",")
+        p[3] = repr(float(p[3]) * factor)
+        return ",".join(p)
+
+    k = next(i for i, line in enumerate(good) if line.startswith("1,strict,free,"))
+    cases = {
+        "edited": (good[:k] + [edited(good[k], 1.01)] + good[k + 1 :], "is not what this study gives"),
+        "duplicate": (good[:1] + [edited(good[k], 0.99)] + good[1:], "appears twice with different figures"),
+        "nan": (good[:k] + [edited(good[k], float("nan"))] + good[k + 1 :], "not a number"),
+        "foreign": (foreign, "is not what this study gives"),
+    }
+    for name, (lines, words) in cases.items():
+        out = tmp_path / name
+        out.mkdir()
+        (out / ROWS_FILE).write_text("".join(lines))
+        (out / "study.json").write_text(state)
+        with pytest.raises(CalibrationError, match=words):
+            run_study(cfg.with_trials(3), out, workers=1, resume=True)
+        assert (out / ROWS_FILE).read_text() == "".join(lines), name
+    # an identical duplicate is the row once, and the study resumes
+    out = tmp_path / "same"
+    out.mkdir()
+    (out / ROWS_FILE).write_text("".join(good + good[1:3]))
+    (out / "study.json").write_text(state)
+    rows = run_study(cfg.with_trials(3), out, workers=1, resume=True)
+    assert len(rows) == 3 * 2 * 5 and len({r.key() for r in rows}) == len(rows)

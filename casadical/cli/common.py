@@ -11,10 +11,8 @@ from collections.abc import Callable
 from typing import Any, NoReturn
 
 from casadical.errors import CalibrationError
+from casadical.io.measurements import MAX_POSES
 from casadical.unknowns import Unknowns
-
-MAX_POSES = 2_000_000
-"""Most poses a command accepts: about 4 KB each in a calibration, 8 GB in all."""
 
 EXIT_STATUS = {
     "ok": 0,

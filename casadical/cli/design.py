@@ -21,6 +21,7 @@ from casadical.cli.common import (
     unknowns_from,
     whole,
 )
+from casadical.errors import CalibrationError
 
 
 def add_parsers(sub: Any) -> None:
@@ -52,6 +53,30 @@ def add_parsers(sub: Any) -> None:
     s.set_defaults(func=cmd_design)
 
 
+LONG_WORK = 2_000_000
+"""Poses times candidates from which ``design`` shows its progress (about 20 s here)."""
+
+
+class _PhaseProgress:
+    """A progress bar per phase of the selection, on stderr."""
+
+    def __init__(self) -> None:
+        self.phase, self.bar = "", None
+
+    def __call__(self, phase: str, done: int, total: int) -> None:
+        from casadical.study.runner import Progress
+
+        if phase != self.phase:
+            self.close()
+            self.phase, self.bar = phase, Progress(total, 0, f"design: {phase}", unit="poses")
+        self.bar.update(done - self.bar.done)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
+
+
 def cmd_design(args: argparse.Namespace) -> None:
     from casadical import design as dsg
     from casadical.analysis.gate import MIN_REDUNDANCY
@@ -71,6 +96,9 @@ def cmd_design(args: argparse.Namespace) -> None:
         source = f"{cand.shape[0]} random candidates (seed {args.seed}, margin {args.margin:g})"
     targets = tuple(x.strip() for x in args.targets.split(",")) if args.targets else ()
     noise = noise_from(args)
+    if args.poses > cand.shape[0]:
+        raise CalibrationError(f"--poses: {args.poses} poses from {cand.shape[0]} candidates")
+    dsg.check_size(cand.shape[0], args.poses, 6 * (robot.n + 1))
     t0 = time.perf_counter()
     space = dsg.design_space(
         robot,
@@ -82,7 +110,12 @@ def cmd_design(args: argparse.Namespace) -> None:
         targets=targets,
         seed=args.seed,
     )
-    index = dsg.select(space, args.poses, args.criterion)
+    bar = _PhaseProgress() if args.poses * cand.shape[0] >= LONG_WORK else None
+    try:
+        index = dsg.select(space, args.poses, args.criterion, progress=bar)
+    finally:
+        if bar is not None:
+            bar.close()
     elapsed = time.perf_counter() - t0
     chosen = dsg.describe(space, index, args.criterion)
     random_index = rng.choice(cand.shape[0], args.poses, replace=False)

@@ -196,6 +196,12 @@ def cmd_relations(args: argparse.Namespace) -> None:
     from casadical.io.files import check_writable
     from casadical.kinematics.constraints import project_onto_relations
 
+    # a relation that holds only to more than these is no relation (and at pi/4 a pair of
+    # axes would be parallel and perpendicular at once)
+    bounds = (("angle", args.tolerance_angle, 0.1, "rad"), ("distance", args.tolerance_distance, 10.0, "mm"))
+    for name, v, top, unit in bounds:
+        if not (math.isfinite(v) and 0 < v <= top):
+            raise CalibrationError(f"--tolerance-{name}: expected a tolerance in (0, {top:g}] {unit}, got {v!r}")
     robot = load_model(args.robot, args)
     if args.write:
         check_writable(args.write)
@@ -213,6 +219,7 @@ def cmd_relations(args: argparse.Namespace) -> None:
         model = project_onto_relations(robot.replace(relations=tuple(kept)))
         save_robot(model, args.write, f"{args.robot} with the relations its geometry keeps (casadical relations).")
         out["written"] = args.write
+        out["moved_mm"] = _moved_mm(robot, model)
 
     def text(r: dict[str, Any]) -> str:
         lines = [f"{r['robot']}: {len(r['relations'])} independent relations kept at every configuration"]
@@ -220,10 +227,21 @@ def cmd_relations(args: argparse.Namespace) -> None:
         if r["implied"]:
             lines.append("implied by those: " + ", ".join(r["implied"]))
         if "written" in r:
-            lines.append(f"wrote {r['written']}")
+            lines.append(
+                f"wrote {r['written']}: made to keep them exactly, its tool moves by up to {r['moved_mm']:.3g} mm "
+                "over the joint ranges (500 configurations)"
+            )
         return "\n".join(lines)
 
     emit(out, args.json, text)
+
+
+def _moved_mm(a: Any, b: Any) -> float:
+    """The largest tool-position difference of two models over 500 configurations in the ranges."""
+    from casadical.data.measurements import sample_configurations
+
+    q = sample_configurations(a, 500, np.random.default_rng(0))
+    return float(np.linalg.norm(a.forward_kinematics(q)[:, :3, 3] - b.forward_kinematics(q)[:, :3, 3], axis=1).max())
 
 
 # ------------------------------------------------------------------------ simulate

@@ -70,6 +70,14 @@ class ReadOptions:
                 )
 
 
+MAX_POSES = 1_000_000
+"""Most rows a measurement file, and most poses a command, may have."""
+
+BYTES_PER_POSE = 9_000
+"""Peak memory of a calibration per pose, the file's reading included (measured at 200 000
+poses of the 6-DoF robot: 1.70 GB free, 1.83 GB explicit, with the verdict's cross-validation)."""
+
+
 def expected_header(n_joints: int) -> list[str]:
     """The header of a measurement file for ``n_joints`` joints (quaternion form)."""
     return [f"q{i + 1}" for i in range(n_joints)] + ["x", "y", "z", "qw", "qx", "qy", "qz"]
@@ -133,6 +141,11 @@ def load_measurements(
     rows = [r for r in rows if not (r and r[0].lstrip().startswith("#"))]  # comment lines
     if not rows:
         raise CalibrationError(f"{p}: empty file, expected a header line")
+    if len(rows) - 1 > MAX_POSES:
+        raise CalibrationError(
+            f"{p}: {len(rows) - 1} rows; casadical calibrates at most {MAX_POSES} (about "
+            f"{MAX_POSES * BYTES_PER_POSE / 1e9:.0f} GB at {BYTES_PER_POSE / 1e3:.0f} KB a pose)"
+        )
     header = [h.strip() for h in rows[0]]
     n, form, tcol = _layout(p, header, n_joints)
     if form == "euler" and opts.euler is None:

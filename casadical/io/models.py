@@ -33,7 +33,7 @@ from casadical.io.reader import (
 )
 from casadical.io.targets import frames_document, read_base, read_targets
 from casadical.kinematics.lie import twist_from_line
-from casadical.kinematics.model import JOINT_TYPES, RELATION_KINDS, Joint, Relation, Robot
+from casadical.kinematics.model import JOINT_TYPES, MAX_JOINTS, RELATION_KINDS, Joint, Relation, Robot
 from casadical.kinematics.relations import relation_errors, validate_relations
 
 _TOP_KEYS = {
@@ -204,6 +204,8 @@ def parse_robot(doc: Mapping[str, Any], source: str = "<model>") -> Robot:
             raise rd.fail("tool", "missing table [tool]")
         tool = read_frame(rd, rd.table(doc["tool"], "tool"), "tool", L, A)
     n = len(joints)
+    if n > MAX_JOINTS:
+        raise rd.fail("joints", f"{n} joints; casadical reads chains of at most {MAX_JOINTS}")
     C = _transmission(rd, doc["transmission"], n) if "transmission" in doc else np.eye(n)
     rels = _relations(rd, doc.get("relations", []), n)
     tol = rd.table(doc.get("tolerance", {}), "tolerance")

@@ -39,8 +39,8 @@ MOVABLE = ("revolute", "continuous", "prismatic")
 
 
 MAX_URDF_JOINTS = 200
-"""The longest URDF (joints of every kind) casadical reads: the relation detection on a
-chain grows with its square."""
+"""The longest URDF (joints of every kind, fixed ones too) casadical reads; its movable
+joints are within :data:`~casadical.kinematics.model.MAX_JOINTS` then."""
 
 
 def _numbers(path: Path, element: ET.Element, attr: str, count: int, what: str) -> np.ndarray:

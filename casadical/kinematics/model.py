@@ -38,6 +38,11 @@ RELATION_KINDS: dict[str, tuple[int, int | None]] = {
 }
 
 
+MAX_JOINTS = 200
+"""The longest chain casadical reads (model files, DH tables, URDF): the relation
+detection grows with the square of the joints (200 joints: 8 to 16 s, under 400 MB)."""
+
+
 @dataclass(frozen=True, eq=False)
 class Joint:
     """One joint: its type, its twist at home and its range.

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import io
 import json
+import math
 import os
 import socket
 from collections.abc import Iterable, Iterator
@@ -137,6 +138,21 @@ def prepare_output(config: StudyConfig, output: Path, resume: bool) -> list[Row]
             f"{rows_path}: {len(foreign)} rows name models or methods this study does not have "
             f"(first: trial {r.trial}, {r.model}, {r.method}); not resuming over them"
         )
+    nonfinite = [r for r in rows if not all(math.isfinite(v) for v in (r.max_mm, r.mean_mm, r.cost, r.time_s))]
+    if nonfinite:
+        r = nonfinite[0]
+        raise CalibrationError(
+            f"{rows_path}: {len(nonfinite)} rows hold a figure that is not a number (first: trial {r.trial}, "
+            f"{r.model}, {r.method}); not resuming over them"
+        )
+    first: dict[tuple[int, str, str], Row] = {}
+    for r in rows:
+        seen_row = first.setdefault(r.key(), r)
+        if _content(seen_row) != _content(r):
+            raise CalibrationError(
+                f"{rows_path}: trial {r.trial}, {r.model}, {r.method} appears twice with different figures; "
+                "not resuming over them"
+            )
     beyond = max((r.trial for r in rows), default=-1)
     if beyond >= config.trials:
         raise CalibrationError(
@@ -156,6 +172,41 @@ def prepare_output(config: StudyConfig, output: Path, resume: bool) -> list[Row]
             unique.append(r)
     write_rows(rows_path, unique)
     return unique
+
+
+def _content(r: Row) -> tuple:
+    """A row's figures without its timing (the same trial takes a different time each run)."""
+    return (r.max_mm, r.mean_mm, r.converged, r.iterations, r.cost, r.verdict)
+
+
+RERUN_RELATIVE = 1e-6
+"""How close a re-run trial's figures must be to the recorded ones (the same code and
+seed give the same rows; the numbers may differ in the last digits when the compiled and
+the numpy kernels meet, as when a build landed between the two runs)."""
+
+
+def check_rerun(rows_path: Path, recorded: list[Row], rerun: list[Row]) -> None:
+    """Refuse to resume when a recorded trial's rows are not what the study produces for
+    that trial's seed: another study's rows, or rows edited by hand.
+
+    Raises
+    ------
+    CalibrationError
+        Naming the first row that differs.
+    """
+    want = {r.key(): r for r in rerun}
+    for r in recorded:
+        w = want.get(r.key())
+        same = w is not None and (w.verdict, w.converged) == (r.verdict, r.converged)
+        same = same and all(
+            abs(a - b) <= RERUN_RELATIVE * max(abs(a), abs(b), 1e-12)
+            for a, b in ((w.max_mm, r.max_mm), (w.mean_mm, r.mean_mm), (w.cost, r.cost))
+        )
+        if not same:
+            raise CalibrationError(
+                f"{rows_path}: trial {r.trial}, {r.model}, {r.method} is not what this study gives for that trial "
+                f"(run again: {format_row(w).strip() if w else 'no such row'}); not resuming over it"
+            )
 
 
 LOCK_FILE = "study.lock"

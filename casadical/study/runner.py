@@ -16,15 +16,17 @@ from pathlib import Path
 
 from casadical.errors import CalibrationError
 from casadical.study.config import StudyConfig
-from casadical.study.folder import ROWS_FILE, format_row, locked, prepare_output, write_rows
+from casadical.study.folder import ROWS_FILE, check_rerun, format_row, locked, prepare_output, write_rows
 from casadical.study.trial import Row, run_trial, run_trials
 
 
 class Progress:
     """A one-line progress bar on a stream: trials done, rate, time left."""
 
-    def __init__(self, total: int, done: int, label: str, stream=sys.stderr, every: float = 0.25) -> None:
-        self.total, self.done, self.start_done = total, done, done
+    def __init__(
+        self, total: int, done: int, label: str, stream=sys.stderr, every: float = 0.25, unit: str = "trials"
+    ) -> None:
+        self.total, self.done, self.start_done, self.unit = total, done, done, unit
         self.label, self.stream, self.every = label, stream, every
         self.t0 = self.last = time.perf_counter()
         self._base = done
@@ -45,7 +47,7 @@ class Progress:
             width = 30
             fill = int(width * self.done / max(self.total, 1))
             self.stream.write(
-                f"\r{self.label} [{'#' * fill}{'.' * (width - fill)}] {self.done}/{self.total} trials "
+                f"\r{self.label} [{'#' * fill}{'.' * (width - fill)}] {self.done}/{self.total} {self.unit} "
                 f"{rate:6.1f}/s  left {eta}"
             )
             self.stream.flush()
@@ -102,6 +104,9 @@ def _run_locked(
 ) -> list[Row]:
     client = _dask_client(scheduler, timeout) if scheduler else None
     rows = prepare_output(config, out, resume)
+    if rows:  # a sample of what is there, run again: the first and the last recorded trial
+        for t in sorted({rows[0].trial, rows[-1].trial}):
+            check_rerun(out / ROWS_FILE, [r for r in rows if r.trial == t], run_trial(config, t))
     done = {r.trial for r in rows}
     todo = [t for t in range(config.trials) if t not in done]
     bar = progress(config.trials, config.trials - len(todo)) if progress else None
