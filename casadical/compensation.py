@@ -176,7 +176,8 @@ def forms(calibrated: Robot, nominal: Robot, nominal_fitted: Robot) -> dict[str,
     """
     out = {
         "nominal (base and tool fitted)": nominal_fitted,
-        "offsets (with tool and base)": offsets_of(calibrated, nominal).robot,
+        # the calibrated targets ride on the fitted tool, as on the calibrated one
+        "offsets (with tool and base)": offsets_of(calibrated, nominal).robot.replace(targets=calibrated.targets),
         "geometry (URDF, DH)": calibrated.replace(compliance=None),
     }
     if calibrated.compliance is not None:

@@ -13,7 +13,16 @@ from casadical.kinematics.model import Robot
 from casadical.unknowns import Unknowns
 
 Verdict = Literal["ok", "unidentifiable", "imprecise", "poor-fit", "relations-rejected", "not-converged"]
-VERDICTS: tuple[str, ...] = ("ok", "unidentifiable", "imprecise", "poor-fit", "relations-rejected", "not-converged")
+VERDICTS: tuple[str, ...] = (
+    "ok",
+    "model-limited",
+    "unidentifiable",
+    "imprecise",
+    "poor-fit",
+    "relations-rejected",
+    "not-converged",
+)
+"""Every verdict a result can carry, in the order summaries list them."""
 
 
 @dataclass(frozen=True, eq=False, kw_only=True)

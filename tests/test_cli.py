@@ -267,6 +267,10 @@ def test_tracker_workflow_on_the_command_line(tmp_path):
         assert set(v[model_name]["distance_mm"]) == {"mean", "rms", "max", "pairs"}
     assert v["nominal"]["poses"] == v["calibrated"]["poses"] == 10
     assert v["calibrated"]["position_mm"]["rms"] < 0.1 < v["nominal"]["position_mm"]["rms"]
+    # each form with the reflectors on it: the geometry is the calibrated model itself
+    forms = {k: f["position_mm"]["rms"] for k, f in rep["forms"].items()}
+    assert list(forms) == ["nominal (base and tool fitted)", "offsets (with tool and base)", "geometry (URDF, DH)"]
+    assert forms["geometry (URDF, DH)"] == v["calibrated"]["position_mm"]["rms"] < forms["offsets (with tool and base)"]
     assert (report / "report.md").exists() and (report / "residuals.png").exists()
     assert "Verdict: ok" in (report / "report.md").read_text()
     cal = load_robot(out)

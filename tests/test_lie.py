@@ -46,10 +46,13 @@ def test_exp_matches_matrix_series(scale: float) -> None:
 
 def test_joint_exponentials_match_the_matrix_exponential() -> None:
     """Revolute, screw (pitch 7 mm/rad), prismatic and non-unit omegas, joint values from
-    0 through 1e-9 to several turns, against scipy's expm of the 4x4 twist."""
-    w = RNG.normal(size=(3, 3))
+    0 through 1e-9 to several turns, against scipy's expm of the 4x4 twist (its own seed:
+    the module's generator depends on which tests ran before in the process; translations
+    of thousands of mm are compared relative to their size)."""
+    rng = np.random.default_rng(47)
+    w = rng.normal(size=(3, 3))
     w[0] /= np.linalg.norm(w[0])
-    point = RNG.normal(size=(3, 3)) * 400
+    point = rng.normal(size=(3, 3)) * 400
     twists = np.array(
         [
             lie.twist_from_line(w[0], point[0]),
@@ -58,13 +61,15 @@ def test_joint_exponentials_match_the_matrix_exponential() -> None:
             0.3 * lie.twist_from_line(w[2], point[2]),
         ]
     )
-    q = np.concatenate([RNG.uniform(-20, 20, (8, 4)), np.zeros((1, 4)), np.full((1, 4), 1e-9)])
+    q = np.concatenate([rng.uniform(-20, 20, (8, 4)), np.zeros((1, 4)), np.full((1, 4), 1e-9)])
     got = lie.joint_exponentials(twists, q)
     assert got.shape == (10, 4, 4, 4)
     for a in range(q.shape[0]):
         for i in range(4):
             want = expm(lie.se3_hat(twists[i] * q[a, i]))
-            assert np.allclose(got[a, i], want, rtol=1e-12, atol=1e-9), (a, i)
+            # expm's scaling and squaring loses digits at tens of radians: over 300 seeds the
+            # two differ by at most 3.3e-10 of the entries' size
+            assert np.allclose(got[a, i], want, rtol=1e-12, atol=1e-9 * max(1.0, np.abs(want).max())), (a, i)
 
 
 def test_exp_pure_translation() -> None:

@@ -233,3 +233,18 @@ def test_resume_refuses_rows_the_study_would_not_write(study_file: Path, tmp_pat
     (out / "study.json").write_text(state)
     rows = run_study(cfg.with_trials(3), out, workers=1, resume=True)
     assert len(rows) == 3 * 2 * 5 and len({r.key() for r in rows}) == len(rows)
+
+
+def test_the_summary_counts_every_verdict(study_file: Path) -> None:
+    """Each method's verdict shares sum to one, model-limited and any verdict the summary does
+    not know included (a verdict added later must not vanish from the recorded shares)."""
+    cfg = load_study(study_file)
+    rows = [
+        Row(t, model, method, 0.1, 0.05, True, 1, 0.0, 0.0, verdict)
+        for t, verdict in enumerate(["ok", "model-limited", "model-limited", "surprise"])
+        for model in ("strict", "relax")
+        for method in ("nominal", "free", "constrained", "projection", "explicit")
+    ]
+    s = summary(rows, cfg)
+    assert s["strict"]["free"]["verdicts"] == {"ok": 0.25, "model-limited": 0.5, "surprise": 0.25}
+    assert all(sum(s[m][k]["verdicts"].values()) == pytest.approx(1.0) for m in s for k in s[m] if k != "nominal")

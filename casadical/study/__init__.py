@@ -64,12 +64,13 @@ def _design_outputs(
 ) -> dict[str, Any]:
     """The outputs of a pose-design study: the summary, the paired comparisons (in
     ``claims.json``), the prediction, the figure and the report."""
-    from casadical.study.design_analysis import comparisons, design_figure, design_report, prediction
+    from casadical.study.design_analysis import comparisons, design_figure, design_report, prediction, term_comparisons
 
     comp = comparisons(rows, config)
+    terms = term_comparisons(rows, config)
     pred = prediction(config) if predict_accuracy else None
     write_text_atomic(out / "summary.json", json.dumps(summ, indent=2))
-    write_text_atomic(out / "claims.json", json.dumps(comp, indent=2))
+    write_text_atomic(out / "claims.json", json.dumps(comp | ({"terms": terms} if terms else {}), indent=2))
     if pred is not None:
         write_text_atomic(out / "prediction.json", json.dumps(pred, indent=2))
     design_figure(rows, config, out)
@@ -78,7 +79,7 @@ def _design_outputs(
     head = head.split("## The paper's claims")[0].replace(
         f"{config.calibration_poses} calibration and", f"the pose sets {', '.join(config.pose_sets)} to calibrate, and"
     )
-    write_text_atomic(out / "report.md", head + "\n".join(design_report(config, comp, pred, summ)) + "\n")
+    write_text_atomic(out / "report.md", head + "\n".join(design_report(config, comp, pred, summ, terms)) + "\n")
     return summ
 
 

@@ -45,7 +45,9 @@ def summary(rows: list[Row], config: StudyConfig) -> dict[str, dict[str, dict[st
                 "converged_fraction": float(np.mean([r.converged for r in sel])),
             }
             if method != "nominal":
-                share = {v: float(np.mean([r.verdict == v for r in sel])) for v in VERDICTS}
+                # every verdict the rows hold, the known ones first: none dropped from the sum
+                names = VERDICTS + tuple(sorted({r.verdict for r in sel} - set(VERDICTS)))
+                share = {v: float(np.mean([r.verdict == v for r in sel])) for v in names}
                 out[model][method]["verdicts"] = {v: f for v, f in share.items() if f > 0}
     return out
 

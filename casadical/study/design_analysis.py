@@ -4,6 +4,7 @@ robot and verification poses; the designed set fixed, its noise drawn anew)."""
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Any
 
@@ -64,13 +65,25 @@ def _median(rows: list[Row], model: str, label: str) -> float:
 
 def prediction(config: StudyConfig, samples: int = 200) -> dict[str, Any]:
     """The Cramer-Rao prediction of the median per-trial max error of every designed set,
-    at the actual robot, for the methods that have one; the verification poses of trial 0."""
+    at the actual robot, for the methods that have one (the verification poses of trial
+    0), and of every random set (pooled over the first trials' poses)."""
     from casadical.design import design_space, predicted_metric
+    from casadical.study.prediction import predict
 
     nominal, actuals = config.robots()
     out: dict[str, Any] = {}
+    # a random set is drawn anew each trial: the Fig. 4 prediction, pooled over the first
+    # trials' poses, for every predictable method (with the terms it calibrates)
+    random = {
+        ps: predict(dataclasses.replace(config, pose_sets=(), calibration_poses=int(ps.partition(":")[2])))
+        for ps in config.pose_sets
+        if ps.startswith("random:")
+    }
     for k_model, (label, actual) in enumerate(actuals.items()):
         out[label] = {}
+        for ps, pred in random.items():
+            for method, p in pred["models"][label].items():
+                out[label][f"{method}@{ps}"] = {"median_mm": p["median_max_mm"], "bias_max_mm": p["bias_max_mm"]}
         _, verify = trial_data(config, 0, k_model, actual, nominal)
         for method in config.methods:
             if method not in PREDICTED_SETS:
@@ -103,6 +116,8 @@ def design_figure(rows: list[Row], config: StudyConfig, output: Path) -> list[Pa
 
     sizes, kinds = _sets(config)
     models = list(config.actual)
+    if not kinds:
+        return _methods_figure(rows, config, output, sizes)
     fig, axes = plt.subplots(len(models), len(config.methods), figsize=(5.2 * len(config.methods), 4 * len(models)))
     axes = np.atleast_2d(axes).reshape(len(models), len(config.methods))
     colors = {"random": "0.3", "d": "#1b9e77", "a": "#d95f02", "e": "#7570b3", "o1": "#66a61e", "metric": "#e7298a"}
@@ -146,9 +161,48 @@ def design_figure(rows: list[Row], config: StudyConfig, output: Path) -> list[Pa
     return save_figure(fig, output)
 
 
-def design_report(config: StudyConfig, comp: dict[str, Any], pred: dict[str, Any] | None, summ: dict) -> list[str]:
-    """Markdown lines: the paired comparisons and the prediction against the Monte Carlo."""
-    lines = ["## Designed against random pose sets", ""]
+def term_comparisons(rows: list[Row], config: StudyConfig) -> list[dict[str, Any]]:
+    """Per model and pose set, every method that calibrates more terms (``free+compliance``)
+    against the same method without them (``free``), paired by trial (Wilcoxon)."""
+    out = []
+    for model in config.actual:
+        for pose_set in config.pose_sets:
+            for entry in config.methods:
+                base = entry.split("+")[0]
+                if entry == base or base not in config.methods:
+                    continue
+                a, b = f"{entry}@{pose_set}", f"{base}@{pose_set}"
+                out.append(paired(rows, model, a, b).as_dict() | {"pose_set": pose_set})
+    return out
+
+
+def design_report(
+    config: StudyConfig, comp: dict[str, Any], pred: dict[str, Any] | None, summ: dict, terms: list | None = None
+) -> list[str]:
+    """Markdown lines: the paired comparisons (designed against random sets; more terms
+    against fewer) and the prediction against the Monte Carlo."""
+    lines: list[str] = []
+    if terms:
+        lines += ["## More terms against fewer", ""]
+        lines.append(
+            "Paired by trial: the same data calibrated with the terms and without. Negative differences: the terms "
+            "make the model more accurate."
+        )
+        lines += [
+            "",
+            "| model | pose set | with | without | median(with - without) mm | relative | with wins | Wilcoxon p |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        for p in terms:
+            lines.append(
+                f"| {p['model']} | {p['pose_set']} | {p['a'].split('@')[0]} | {p['b'].split('@')[0]} | "
+                f"{p['median_difference_mm']:.4g} | {p['relative_median_difference']:+.1%} | {p['a_wins']:.1%} | "
+                f"{p['p_value']:.2g} |"
+            )
+        lines.append("")
+    if not any(e["paired"] for by in comp.values() for e in by.values()):
+        return lines + _prediction_lines(pred, summ)
+    lines += ["## Designed against random pose sets", ""]
     lines.append(
         "Paired by trial: the same actual robot and verification poses; a designed set is fixed and its noise "
         "drawn anew, a random set drawn anew. Negative differences: the designed set is more accurate."
@@ -175,11 +229,54 @@ def design_report(config: StudyConfig, comp: dict[str, Any], pred: dict[str, Any
                     + (f"{got} poses" if got else "none of the sizes run")
                     + f" (random {m['random_poses']}: median {m['random_median_max_mm']:.4g} mm)"
                 )
-    if pred:
-        lines += ["", "## Predicted (Cramer-Rao, at the actual robot) against Monte Carlo medians", ""]
-        lines += ["| model | set | predicted median (mm) | Monte Carlo median (mm) | ratio |", "|---|---|---|---|---|"]
-        for model, by in pred.items():
-            for label, p in by.items():
-                mc = summ[model][label]["median_max_mm"]
-                lines.append(f"| {model} | {label} | {p['median_mm']:.4g} | {mc:.4g} | {mc / p['median_mm']:.3f} |")
+    return lines + _prediction_lines(pred, summ)
+
+
+def _prediction_lines(pred: dict[str, Any] | None, summ: dict) -> list[str]:
+    if not pred:
+        return []
+    lines = ["", "## Predicted (Cramer-Rao, at the actual robot) against Monte Carlo medians", ""]
+    lines += ["| model | set | predicted median (mm) | Monte Carlo median (mm) | ratio |", "|---|---|---|---|---|"]
+    for model, by in pred.items():
+        for label, p in by.items():
+            mc = summ[model][label]["median_max_mm"]
+            lines.append(f"| {model} | {label} | {p['median_mm']:.4g} | {mc:.4g} | {mc / p['median_mm']:.3f} |")
     return lines
+
+
+def _methods_figure(rows: list[Row], config: StudyConfig, output: Path, sizes: list[int]) -> list[Path]:
+    """Random pose sets only: per actual model, every method's median per-trial max error
+    (interquartile range as bars) against the number of poses, on one log scale."""
+    import matplotlib.pyplot as plt
+    from matplotlib.ticker import NullFormatter, ScalarFormatter
+
+    from casadical.study.plots import save_figure  # sets the Agg backend
+
+    models = list(config.actual)
+    fig, axes = plt.subplots(1, len(models), figsize=(6.5 * len(models), 4.8), sharey=True, squeeze=False)
+    for ax, model in zip(axes[0], models):
+        for n, method in enumerate(config.methods):
+            pts = []
+            for k in sizes:
+                v = [r.max_mm for r in rows if r.model == model and r.method == f"{method}@random:{k}"]
+                if v:
+                    pts.append((k, *np.percentile(v, [25, 50, 75])))
+            if not pts:
+                continue
+            k, lo, med, hi = map(np.array, zip(*pts))
+            shift = 1 + 0.025 * (n - len(config.methods) / 2)  # side by side
+            ax.errorbar(k * shift, med, yerr=[med - lo, hi - med], fmt="o-" if "+" in method else "s--",
+                        capsize=3, lw=1.2, label=method)  # fmt: skip
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xticks(sizes)
+        ax.xaxis.set_major_formatter(ScalarFormatter())
+        ax.xaxis.set_minor_formatter(NullFormatter())
+        ax.yaxis.set_major_formatter(ScalarFormatter())
+        ax.set_xlabel("calibration poses (random)")
+        ax.set_title(f"{model} actual robot")
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=8)
+    axes[0, 0].set_ylabel("per-trial max error (mm), median and IQR")
+    fig.suptitle(f"{config.title}: {len({r.trial for r in rows})} trials")
+    return save_figure(fig, output)
