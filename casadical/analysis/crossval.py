@@ -31,6 +31,7 @@ from scipy.special import fdtrc
 
 from casadical.analysis.gate import MIN_REDUNDANCY
 from casadical.analysis.robust import DOWNWEIGHTED
+from casadical.analysis.validation import error_stats
 from casadical.coordinates.jacobian import apply_step, free_basis
 from casadical.data.metrics import pose_residuals
 from casadical.kinematics.model import Robot
@@ -41,16 +42,6 @@ FOLDS = 5
 
 CV_ALPHA = 1e-3
 """Level of the consistency test (held-out against in-sample)."""
-
-
-def _stats(x: NDArray[np.float64]) -> dict[str, float]:
-    return {
-        "mean": float(x.mean()),
-        "rms": float(np.sqrt(np.mean(x * x))),
-        "std": float(x.std(ddof=1)) if x.size > 1 else 0.0,
-        "p95": float(np.percentile(x, 95)),
-        "max": float(x.max()),
-    }
 
 
 @dataclass(frozen=True)
@@ -203,8 +194,8 @@ def cross_validate(
     cv = CrossValidation(
         folds=k,
         rows=int(dp.size),
-        position_mm=_stats(dp),
-        orientation_mrad=_stats(dr) if dr.size else None,
+        position_mm=error_stats(dp),
+        orientation_mrad=error_stats(dr) if dr.size else None,
         statistic=statistic,
         dof=dof,
         ratio=ratio,

@@ -34,7 +34,8 @@ MAX_PAIRS = 200_000
 """Most pairs the distance error uses; beyond it a seeded random sample of pairs."""
 
 
-def _stats(x: NDArray[np.float64]) -> dict[str, float]:
+def error_stats(x: NDArray[np.float64]) -> dict[str, float]:
+    """Mean, rms, std, 95th percentile and max of errors ``x`` (N,), NaN for none."""
     if x.size == 0:
         return {
             "mean": float("nan"),
@@ -149,8 +150,8 @@ def validate(model: Robot, data: Measurements, seed: int = 0) -> Validation:
     return Validation(
         int(np.unique(data.pose_groups()).size),
         data.n_poses,
-        _stats(dp),
-        _stats(o) if o.size else None,
+        error_stats(dp),
+        error_stats(o) if o.size else None,
         distance,
         dp,
     )

@@ -110,7 +110,7 @@ def design_figure(rows: list[Row], config: StudyConfig, output: Path) -> list[Pa
     """Median per-trial max error against the number of poses, random and each criterion,
     per method (interquartile range as bars)."""
     import matplotlib.pyplot as plt
-    from matplotlib.ticker import NullFormatter, ScalarFormatter
+    from matplotlib.ticker import ScalarFormatter
 
     from casadical.study.plots import save_figure  # sets the Agg backend
 
@@ -125,14 +125,10 @@ def design_figure(rows: list[Row], config: StudyConfig, output: Path) -> list[Pa
         for j, method in enumerate(config.methods):
             ax = axes[i, j]
             for n, kind in enumerate(["random", *kinds]):
-                pts = []
-                for k in sizes:
-                    v = [r.max_mm for r in rows if r.model == model and r.method == f"{method}@{kind}:{k}"]
-                    if v:
-                        pts.append((k, *np.percentile(v, [25, 50, 75])))
-                if not pts:
+                pts = _quartiles(rows, model, method, kind, sizes)
+                if pts is None:
                     continue
-                k, lo, med, hi = map(np.array, zip(*pts))
+                k, lo, med, hi = pts
                 shift = 1 + 0.02 * (n - len(kinds) / 2)  # side by side, not on top of each other
                 ax.errorbar(
                     k * shift,
@@ -144,12 +140,7 @@ def design_figure(rows: list[Row], config: StudyConfig, output: Path) -> list[Pa
                     lw=1.2,
                     label="random" if kind == "random" else f"{kind}-optimal",
                 )
-            ax.set_xscale("log")
-            ax.set_yscale("log")
-            ax.set_xticks(sizes)
-            ax.xaxis.set_major_formatter(ScalarFormatter())
-            ax.xaxis.set_minor_formatter(NullFormatter())
-            ax.yaxis.set_major_formatter(ScalarFormatter())
+            _log_axes(ax, sizes)
             ax.yaxis.set_minor_formatter(ScalarFormatter())
             ax.tick_params(axis="y", which="minor", labelsize=7)
             ax.set_xlabel("calibration poses")
@@ -244,11 +235,32 @@ def _prediction_lines(pred: dict[str, Any] | None, summ: dict) -> list[str]:
     return lines
 
 
+def _quartiles(rows: list[Row], model: str, method: str, kind: str, sizes: list[int]):
+    """Sizes run and the per-trial max error's quartiles there (arrays), or None."""
+    pts = []
+    for k in sizes:
+        v = [r.max_mm for r in rows if r.model == model and r.method == f"{method}@{kind}:{k}"]
+        if v:
+            pts.append((k, *np.percentile(v, [25, 50, 75])))
+    return tuple(map(np.array, zip(*pts))) if pts else None
+
+
+def _log_axes(ax: Any, sizes: list[int]) -> None:
+    """Both axes logarithmic, the sizes run as plain ticks."""
+    from matplotlib.ticker import NullFormatter, ScalarFormatter
+
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xticks(sizes)
+    ax.xaxis.set_major_formatter(ScalarFormatter())
+    ax.xaxis.set_minor_formatter(NullFormatter())
+    ax.yaxis.set_major_formatter(ScalarFormatter())
+
+
 def _methods_figure(rows: list[Row], config: StudyConfig, output: Path, sizes: list[int]) -> list[Path]:
     """Random pose sets only: per actual model, every method's median per-trial max error
     (interquartile range as bars) against the number of poses, on one log scale."""
     import matplotlib.pyplot as plt
-    from matplotlib.ticker import NullFormatter, ScalarFormatter
 
     from casadical.study.plots import save_figure  # sets the Agg backend
 
@@ -256,23 +268,14 @@ def _methods_figure(rows: list[Row], config: StudyConfig, output: Path, sizes: l
     fig, axes = plt.subplots(1, len(models), figsize=(6.5 * len(models), 4.8), sharey=True, squeeze=False)
     for ax, model in zip(axes[0], models):
         for n, method in enumerate(config.methods):
-            pts = []
-            for k in sizes:
-                v = [r.max_mm for r in rows if r.model == model and r.method == f"{method}@random:{k}"]
-                if v:
-                    pts.append((k, *np.percentile(v, [25, 50, 75])))
-            if not pts:
+            pts = _quartiles(rows, model, method, "random", sizes)
+            if pts is None:
                 continue
-            k, lo, med, hi = map(np.array, zip(*pts))
+            k, lo, med, hi = pts
             shift = 1 + 0.025 * (n - len(config.methods) / 2)  # side by side
             ax.errorbar(k * shift, med, yerr=[med - lo, hi - med], fmt="o-" if "+" in method else "s--",
                         capsize=3, lw=1.2, label=method)  # fmt: skip
-        ax.set_xscale("log")
-        ax.set_yscale("log")
-        ax.set_xticks(sizes)
-        ax.xaxis.set_major_formatter(ScalarFormatter())
-        ax.xaxis.set_minor_formatter(NullFormatter())
-        ax.yaxis.set_major_formatter(ScalarFormatter())
+        _log_axes(ax, sizes)
         ax.set_xlabel("calibration poses (random)")
         ax.set_title(f"{model} actual robot")
         ax.grid(True, which="both", alpha=0.3)
