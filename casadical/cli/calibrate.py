@@ -203,9 +203,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     if args.report:
         from casadical.io.report import write_report
 
-        files = write_report(
-            Path(args.report), nominal, registered, res, data, held, validation, noise, forms_held if held else None
-        )
+        files = write_report(Path(args.report), nominal, registered, res, data, held, validation, noise, forms_held)
         out["report"] = [str(f) for f in files]
     # the model last: a failing report leaves an existing output as it was
     if written:
