@@ -220,3 +220,8 @@ def test_test_points_given_at_home_are_carried_with_the_calibrated_reflectors(ho
     other = start.replace(targets=start.targets[:3] + (point("T1", tests["T1"]), point("T2", tests["T2"])))
     with pytest.raises(Exception, match="target T1, T2 is not in the calibration data"):
         calibrate(other, data, "free", noise=NOISE, register=True, validation=held)
+    # nor is a home-defined test point when no calibrated target was given at home: there
+    # is nothing to carry it with
+    drawn = start.replace(targets=start_model().targets + start.targets[3:])
+    with pytest.raises(Exception, match="target T1, T2 is not in the calibration data"):
+        calibrate(drawn, data, "free", noise=NOISE, register=True, validation=held)

@@ -124,9 +124,9 @@ class Framed:
         """The targets ``validation`` names that the calibration data do not measure but
         that are given by their home position: test points, carried with the calibrated
         reflectors (:meth:`calibrated`), validated but not part of the prediction test."""
-        if not validation.uses_targets:
-            return ()
         known = {t.name for t in self.robot.targets}
+        if not validation.uses_targets or not known & set(self.homes):
+            return ()  # nothing calibrated to carry them with
         named = {validation.target_names[k] for k in np.unique(validation.target[validation.target >= 0])}
         return tuple(sorted(nm for nm in named - known if nm in self.homes))
 
@@ -152,7 +152,8 @@ class Framed:
         if missing:
             raise CalibrationError(
                 f"validation: target {', '.join(missing)} is not in the calibration data: its offset is not "
-                "calibrated (a test point given by its home position is carried with the calibrated ones)"
+                "calibrated (a test point given by its home position is carried with calibrated targets given "
+                "by theirs)"
             )
         if carried:
             keep = np.array([validation.target_names[k] in known for k in validation.target])
