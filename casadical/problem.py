@@ -181,7 +181,7 @@ def weighted_residuals(
     dp = (g[:, :3, 3] - data.position) @ noise.position_whitening().T
     phi = rotvec_from_rotation(g[:, :3, :3] @ np.swapaxes(data.rotation, 1, 2))
     phi = np.where(data.has_orientation[:, None], phi, 0.0)
-    r = np.concatenate([dp, phi / noise.orientation_rad], 1)
+    r = np.concatenate([dp, phi @ noise.orientation_whitening().T], 1)
     if weights is not None:
         r = r * np.sqrt(weights)[:, None]
     return r, phi

@@ -119,3 +119,15 @@ def test_a_structure_is_compiled_only_once_it_is_asked_for_again(monkeypatch, tm
     monkeypatch.setattr(kernels, "_KERNELS", {})
     monkeypatch.setattr(kernels, "_ASKED", {})
     assert isinstance(kernel_for(scara), kernels.Kernel) and len(started) == 2
+
+
+def test_anisotropic_noise_reaches_the_compiled_kernel():
+    """Per-axis position and orientation noise along turned axes: the compiled residuals
+    and Jacobian are the numpy ones."""
+    robot = load_problem("robot6_strict")
+    axes = tuple(np.linalg.qr(np.random.default_rng(1).normal(size=(3, 3)))[0].reshape(-1))
+    noise = NoiseModel(position_axes_mm=(0.01, 0.02, 0.05), orientation_axes_rad=(1e-4, 3e-4, 2e-3), axes=axes)
+    rng = np.random.default_rng(4)
+    data = simulate(robot, sample_configurations(robot, 40, rng), noise, rng)
+    problem = Problem(nominal=robot, data=data, noise=noise)
+    assert _agree(robot, problem, free_basis(robot, problem)) < 1e-9

@@ -10,8 +10,9 @@ import pytest
 
 from casadical.calibration import calibrate
 from casadical.data.measurements import NoiseModel, sample_configurations, simulate
-from tests.conftest import load_problem
-from tests.instruments import NOISE, REFLECTORS, instrument, start_model, target_points
+from casadical.kinematics.lie import rotvec_from_rotation
+from tests.conftest import load_problem, max_error
+from tests.instruments import NOISE, REFLECTORS, frame, instrument, start_model, target_points
 
 
 def _held_out_rms(res, actual, rng_seed=14):
@@ -120,3 +121,34 @@ def test_true_relations_are_kept_at_the_tests_size_with_five_blunders(loss):
         p.append(res.relations_test.p_value)
     # uniform under the null: about one in ten below 0.1 (binomial: more than 3 of 12 in 2.6 %)
     assert sum(x < 0.01 for x in p) <= 1 and sum(x < 0.1 for x in p) <= 3 and np.median(p) > 0.3, p
+
+
+def test_per_axis_orientation_noise_is_weighed_in_the_measurement_frame():
+    """A camera-like instrument 4 m away and turned: the rotation about its line of sight
+    (its z axis) 20 times less precise than across it. The simulation has the stated
+    spread about each axis; the right weights fit at sigma ratio 1 in every method (the
+    registration turns the axes with the data), the swapped ones do not; and the right
+    weights predict held-out poses better than one figure of the same mean variance."""
+    noise = NoiseModel(0.02, orientation_axes_rad=(1e-4, 1e-4, 2e-3))
+    nominal, actual = load_problem("robot6_nominal"), load_problem("robot6_strict").replace(base=frame(170.0, 4000.0))
+    rng = np.random.default_rng(31)
+    motor = sample_configurations(actual, 60, rng)
+    data = simulate(actual, motor, noise, rng)
+    exact = simulate(actual, motor)
+    phi = rotvec_from_rotation(data.rotation @ np.swapaxes(exact.rotation, 1, 2))  # spatial, measurement frame
+    assert np.allclose(phi.std(axis=0), [1e-4, 1e-4, 2e-3], rtol=0.2), phi.std(axis=0)
+    for method in ("free", "constrained", "explicit"):
+        right = calibrate(nominal, data, method, noise=noise, register=True)
+        assert right.verdict == "ok" and abs(right.sigma_ratio - 1) < 0.15, (method, right.message)
+    swapped = NoiseModel(0.02, orientation_axes_rad=(2e-3, 1e-4, 1e-4))
+    wrong = calibrate(nominal, data, "free", noise=swapped, register=True)
+    assert wrong.verdict != "ok" and wrong.sigma_ratio > 2.5, wrong.message
+    flat = NoiseModel(0.02, float(noise.orientation_rad))
+    gains = []
+    for seed in range(6):
+        rng = np.random.default_rng(200 + seed)
+        d = simulate(actual, sample_configurations(actual, 30, rng), noise, rng)
+        a = calibrate(nominal, d, "free", noise=noise, register=True)
+        b = calibrate(nominal, d, "free", noise=flat, register=True)
+        gains.append(max_error(actual, b.robot) / max_error(actual, a.robot))
+    assert np.median(gains) > 2.0, gains

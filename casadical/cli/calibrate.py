@@ -168,6 +168,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
             position_mm=rep.noise_position_mm,
             position_axes_mm=None,
             orientation_rad=rep.noise_orientation_rad or noise.orientation_rad,
+            orientation_axes_rad=None if rep.noise_orientation_rad else noise.orientation_axes_rad,
         )
     res = calibrate(
         nominal,

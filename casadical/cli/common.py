@@ -125,7 +125,7 @@ def json_argument(s: argparse.ArgumentParser) -> None:
 
 
 def noise_arguments(s: argparse.ArgumentParser, zero_ok: bool = False, per_axis: bool = False) -> None:
-    """``--noise-position``, ``--noise-orientation`` (and ``--noise-position-axes``)."""
+    """``--noise-position``, ``--noise-orientation`` (and their per-axis forms)."""
     for flag, default, unit, what in (
         ("--noise-position", 0.02, "MM", "position"),
         ("--noise-orientation", 0.0002, "RAD", "orientation"),
@@ -140,13 +140,24 @@ def noise_arguments(s: argparse.ArgumentParser, zero_ok: bool = False, per_axis:
             metavar="SX,SY,SZ",
             help="per-axis position noise (mm) along the measurement frame's axes; replaces --noise-position",
         )
+        s.add_argument(
+            "--noise-orientation-axes",
+            type=axes,
+            metavar="RX,RY,RZ",
+            help="per-axis orientation noise (rad) about the measurement frame's axes; replaces --noise-orientation",
+        )
 
 
 def noise_from(args: argparse.Namespace) -> Any:
     """The :class:`~casadical.data.measurements.NoiseModel` of the noise arguments."""
     from casadical.data.measurements import NoiseModel
 
-    return NoiseModel(args.noise_position, args.noise_orientation, getattr(args, "noise_position_axes", None))
+    return NoiseModel(
+        args.noise_position,
+        args.noise_orientation,
+        getattr(args, "noise_position_axes", None),
+        orientation_axes_rad=getattr(args, "noise_orientation_axes", None),
+    )
 
 
 def reading_arguments(s: argparse.ArgumentParser) -> None:

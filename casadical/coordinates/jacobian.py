@@ -111,7 +111,7 @@ def tool_point_weighting(poses: NDArray[np.float64], noise: NoiseModel) -> NDArr
     S = noise.position_whitening()
     W[:, :3, :3] = S
     W[:, :3, 3:] = -S @ so3_hat(poses[:, :3, 3])
-    W[:, 3:, 3:] = np.eye(3) / noise.orientation_rad
+    W[:, 3:, 3:] = noise.orientation_whitening()
     return W
 
 
@@ -341,9 +341,11 @@ def weighted_jacobian(
     D = packed_rows(robot, problem)
     Q = np.ascontiguousarray(robot.joint_values(data.motor, data.payload).T)
     # the rows' angles, to hand rotations near pi to the numpy kernels (module kernels)
-    unweigh = problem.noise.orientation_rad / np.sqrt(np.where(D[13] > 0, D[13], 1.0))
+    unweigh = 1.0 / np.sqrt(np.where(D[13] > 0, D[13], 1.0))
+    So_inv = np.linalg.inv(problem.noise.orientation_whitening())
     for rows, rr, Jh in kernel.chunks(parameters(robot, problem), D, Q):
-        if np.any(np.einsum("ij,ij->i", rr[:, 3:], rr[:, 3:]) * unweigh[rows] ** 2 > NEAR_PI**2):
+        angle = (rr[:, 3:] @ So_inv.T) * unweigh[rows, None]
+        if np.any(np.einsum("ij,ij->i", angle, angle) > NEAR_PI**2):
             return numpy_weighted_jacobian(robot, problem, basis)
         r[rows] = rr
         np.matmul(Jh.reshape(-1, Jh.shape[-1]), H, out=J[rows].reshape(-1, basis.k))
@@ -458,7 +460,7 @@ def _weighted_block(
         J[on] += adjoint_from_transform(poses[on]) @ basis.target[idx[on]]
     W = tool_point_weighting(poses, noise)
     # exact derivative of log(R R_meas^T) under a left perturbation of R
-    W[:, 3:, 3:] = so3_left_jacobian_inv(phi) / noise.orientation_rad
+    W[:, 3:, 3:] = noise.orientation_whitening() @ so3_left_jacobian_inv(phi)
     W[~data.has_orientation, 3:, :] = 0.0
     if weights is not None:
         w = np.sqrt(weights)

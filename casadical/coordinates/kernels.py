@@ -186,14 +186,14 @@ def pose_residual(
     data : (position, rotation, mask, weight)
         Measured position (3), rotation (3 x 3), 1 where an orientation is measured, and
         the row's weight of the cost.
-    whitening : (S, 1 / sigma_o)
-        Position whitening (3 x 3) and the inverse orientation noise.
+    whitening : (S, So)
+        Position and orientation whitening (3 x 3 each).
     joint_update : list of SX, optional
         Per joint a 4 x 4 ``U_i``: the joint's factor becomes ``U_i exp(xi_i q_i) U_i^-1``
         (an Adjoint error of the axis).
     """
     pm, Rm, mask, weight = data
-    S, wo = whitening
+    S, So = whitening
     g = tool
     for i in range(len(rotational) - 1, -1, -1):
         E = _exp_unit(twists[:, i], q[i], rotational[i])
@@ -203,7 +203,7 @@ def pose_residual(
         g = E @ g
     if target is not None:
         g = g @ target
-    return ca.sqrt(weight) * ca.vertcat(S @ (g[0:3, 3] - pm), small_rotvec(g[0:3, 0:3] @ Rm.T) * (wo * mask))
+    return ca.sqrt(weight) * ca.vertcat(S @ (g[0:3, 3] - pm), (So @ small_rotvec(g[0:3, 0:3] @ Rm.T)) * mask)
 
 
 def _first_order(e: ca.SX) -> tuple[ca.SX, ca.SX]:
@@ -216,23 +216,23 @@ def kernel_function(layout: Layout) -> ca.Function:
     """``kernel(pg, d, q) -> (r, J)`` per row: the weighted residual (6) and its derivative
     (6 x hooks) with respect to the hooks of the module docstring, at zero.
 
-    ``pg``: twists (6 n, column-major), tool (16), whitening (9), inverse orientation
-    noise, the targets' offsets (16 each). ``d``: measured position (3), rotation (9,
+    ``pg``: twists (6 n, column-major), tool (16), position and orientation whitening
+    (9 each, column-major), the targets' offsets (16 each). ``d``: measured position (3), rotation (9,
     column-major), orientation mask, weight, target one-hot. ``q``: the row's joint values
     (the transmission's and a compliance's work, done outside: they change no shape).
     """
     n, nt = layout.n, len(layout.frames)
     screws = [i for i, s in enumerate(layout.screw) if s]
     eps = ca.SX.sym("eps", layout.hooks)
-    pg = ca.SX.sym("pg", 6 * n + 16 + 10 + 16 * nt)
+    pg = ca.SX.sym("pg", 6 * n + 16 + 18 + 16 * nt)
     d = ca.SX.sym("d", 14 + nt)
     qv = ca.SX.sym("q", n)
     o = 6 * n
     twists = ca.reshape(pg[:o], 6, n)
     G = ca.reshape(pg[o : o + 16], 4, 4)
     o += 16
-    S, wo = ca.reshape(pg[o : o + 9], 3, 3), pg[o + 9]
-    o += 10
+    S, So = ca.reshape(pg[o : o + 9], 3, 3), ca.reshape(pg[o + 9 : o + 18], 3, 3)
+    o += 18
     pm, Rm, mask, weight = d[0:3], ca.reshape(d[3:12], 3, 3), d[12], d[13]
     # the hooks
     eta = [eps[6 * i : 6 * i + 6] for i in range(n)]
@@ -261,7 +261,7 @@ def kernel_function(layout: Layout) -> ca.Function:
         tool,
         target,
         (pm, Rm, mask, weight),
-        (S, wo),
+        (S, So),
         [_first_order(e) for e in eta],
     )
     zero = ca.DM.zeros(layout.hooks)
@@ -326,7 +326,7 @@ def parameters(robot: Robot, problem: Problem) -> NDArray[np.float64]:
             robot.twists.reshape(-1),
             robot.tool.T.reshape(-1),
             problem.noise.position_whitening().T.reshape(-1),
-            [1.0 / problem.noise.orientation_rad],
+            problem.noise.orientation_whitening().T.reshape(-1),
             *(t.offset.T.reshape(-1) for t in robot.resolved().targets),
         ]
     )

@@ -215,6 +215,11 @@ class NoiseModel:
     position_axes_mm : (float, float, float), optional
         Per-axis standard deviations where the instrument states them (a tracker is
         less precise across the beam than along it); they replace ``position_mm``.
+    orientation_axes_rad : (float, float, float), optional
+        Per-axis standard deviations of the rotation error about the same axes (a
+        camera turns a target about its line of sight less precisely than across it);
+        they replace ``orientation_rad``, and the error is then the spatial rotation
+        vector's, in those axes.
     axes : tuple of 9 floats, optional
         The directions of those axes (columns of a rotation, row-major) in the frame of
         the data; the identity (the measurement frame's own axes) by default.
@@ -224,6 +229,7 @@ class NoiseModel:
     orientation_rad: float = 0.0002
     position_axes_mm: tuple[float, float, float] | None = None
     axes: tuple[float, ...] | None = None
+    orientation_axes_rad: tuple[float, float, float] | None = None
 
     def __post_init__(self) -> None:
         for name in ("position_mm", "orientation_rad"):
@@ -237,11 +243,26 @@ class NoiseModel:
             object.__setattr__(self, "position_axes_mm", s)
             # the scalar stands for the whole where one number is needed (a summary)
             object.__setattr__(self, "position_mm", float(np.sqrt(np.mean(np.square(s)))))
+        if self.orientation_axes_rad is not None:
+            s = tuple(float(x) for x in self.orientation_axes_rad)
+            if len(s) != 3 or not all(np.isfinite(x) and x > 0 for x in s):
+                raise CalibrationError(f"noise orientation_axes_rad: expected three values > 0, got {s}")
+            object.__setattr__(self, "orientation_axes_rad", s)
+            object.__setattr__(self, "orientation_rad", float(np.sqrt(np.mean(np.square(s)))))
 
     @property
     def anisotropic(self) -> bool:
         """True when per-axis position noise is given."""
         return self.position_axes_mm is not None
+
+    def _axes(self) -> NDArray[np.float64]:
+        return np.eye(3) if self.axes is None else np.array(self.axes, dtype=float).reshape(3, 3)
+
+    def orientation_whitening(self) -> NDArray[np.float64]:
+        """``So`` (3, 3) with ``So phi`` the rotation error ``phi`` in units of the noise."""
+        if self.orientation_axes_rad is None:
+            return np.eye(3) / self.orientation_rad
+        return np.diag(1.0 / np.array(self.orientation_axes_rad)) @ self._axes().T
 
     def position_whitening(self) -> NDArray[np.float64]:
         """``S`` (3, 3) with ``S e`` the position error ``e`` in units of the noise."""
@@ -252,7 +273,7 @@ class NoiseModel:
 
     def rotated(self, R: NDArray[np.float64]) -> NoiseModel:
         """The same noise seen from data moved by the rotation ``R`` (``e -> R e``)."""
-        if self.position_axes_mm is None:
+        if self.position_axes_mm is None and self.orientation_axes_rad is None:
             return self
         A = np.eye(3) if self.axes is None else np.array(self.axes, dtype=float).reshape(3, 3)
         return dataclasses.replace(self, axes=tuple((R @ A).reshape(-1).tolist()))
@@ -302,5 +323,8 @@ def simulate(
     dp = rng.normal(0.0, noise.position_mm, size=(N, 3))
     if noise.anisotropic:  # S e = z with z standard normal
         dp = rng.normal(size=(N, 3)) @ np.linalg.inv(noise.position_whitening()).T
+    if noise.orientation_axes_rad is not None:  # spatial: So phi = z with z standard normal
+        phi = rng.normal(size=(N, 3)) @ np.linalg.inv(noise.orientation_whitening()).T
+        return dataclasses.replace(m, position=m.position + dp, rotation=rotation_from_rotvec(phi) @ m.rotation)
     dr = rng.normal(0.0, noise.orientation_rad, size=(N, 3))
     return dataclasses.replace(m, position=m.position + dp, rotation=m.rotation @ rotation_from_rotvec(dr))

@@ -92,7 +92,7 @@ def normalized_residuals(model: Robot, data: Measurements, noise: NoiseModel) ->
     (position over ``sigma_p``, orientation over ``sigma_o``), shape (N,)."""
     g = row_poses(model, data)
     dp = (g[:, :3, 3] - data.position) @ noise.position_whitening().T
-    phi = rotvec_from_rotation(g[:, :3, :3] @ np.swapaxes(data.rotation, 1, 2)) / noise.orientation_rad
+    phi = rotvec_from_rotation(g[:, :3, :3] @ np.swapaxes(data.rotation, 1, 2)) @ noise.orientation_whitening().T
     phi = np.where(data.has_orientation[:, None], phi, 0.0)
     return per_pose_rms(np.concatenate([dp, phi], axis=1), data.has_orientation)
 

@@ -134,14 +134,14 @@ class ExplicitSolver:
         eta = ca.vertcat(z[cs.n_x : cs.n_x + 3] * L, z[cs.n_x + 3 : cs.n_x + 6])
         o_r = cs.n_x + 6 + ntv  # first ratio variable
         # global parameters: tool G0 (16), fixed transmission C0 (n*n), the position
-        # whitening S (9, column-major), 1/sigma_o, the targets' start offsets X0 (16 each),
+        # and orientation whitening (9 each, column-major), the targets' start offsets X0 (16 each),
         # and with a compliance the gravity direction (3) and the payload point (3)
-        n_pg = 16 + n * n + 10 + 16 * nt + (6 if nm else 0)
+        n_pg = 16 + n * n + 18 + 16 * nt + (6 if nm else 0)
         self._n_pg = n_pg
         pg = ca.SX.sym("pg", n_pg)
         G0 = ca.reshape(pg[:16], 4, 4)
         C = ca.reshape(pg[16 : 16 + n * n], n, n)
-        wp, wo = ca.reshape(pg[16 + n * n : 25 + n * n], 3, 3), pg[25 + n * n]
+        wp, wo = ca.reshape(pg[16 + n * n : 25 + n * n], 3, 3), ca.reshape(pg[25 + n * n : 34 + n * n], 3, 3)
         # calibrated entries are relative to their nominal value: well scaled for IPOPT
         C = ca.SX(C)
         for i in range(nr):
@@ -159,7 +159,7 @@ class ExplicitSolver:
             X = ca.SX.zeros(4, 4)
             o = cs.n_x + 6
             for t, is_frame in enumerate(targets):
-                X0 = ca.reshape(pg[26 + n * n + 16 * t : 42 + n * n + 16 * t], 4, 4)
+                X0 = ca.reshape(pg[34 + n * n + 16 * t : 50 + n * n + 16 * t], 4, 4)
                 k = 6 if is_frame else 3
                 e = ca.vertcat(z[o : o + 3] * L, z[o + 3 : o + 6] if is_frame else ca.SX.zeros(3))
                 o += k
@@ -169,7 +169,7 @@ class ExplicitSolver:
         q = C @ motor
         if nm:
             o_c = o_r + nr + nc
-            o_g = 26 + n * n + 16 * nt
+            o_g = 34 + n * n + 16 * nt
             q = q + deflection(
                 rotational,
                 twists,
@@ -269,7 +269,7 @@ class ExplicitSolver:
                 nom.tool.T.reshape(-1),
                 nom.transmission.T.reshape(-1),
                 problem.noise.position_whitening().T.reshape(-1),
-                [1 / problem.noise.orientation_rad],
+                problem.noise.orientation_whitening().T.reshape(-1),
                 *(t.offset.T.reshape(-1) for t in nom.targets),
                 *((nom.compliance.gravity, nom.compliance.payload_point) if self.compliance else ()),
             ]
