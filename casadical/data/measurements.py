@@ -236,19 +236,15 @@ class NoiseModel:
             v = getattr(self, name)
             if not np.isfinite(v) or v < 0:
                 raise CalibrationError(f"noise {name}: expected a finite value >= 0, got {v}")
-        if self.position_axes_mm is not None:
-            s = tuple(float(x) for x in self.position_axes_mm)
+        for per_axis, scalar in (("position_axes_mm", "position_mm"), ("orientation_axes_rad", "orientation_rad")):
+            if getattr(self, per_axis) is None:
+                continue
+            s = tuple(float(x) for x in getattr(self, per_axis))
             if len(s) != 3 or not all(np.isfinite(x) and x > 0 for x in s):
-                raise CalibrationError(f"noise position_axes_mm: expected three values > 0, got {s}")
-            object.__setattr__(self, "position_axes_mm", s)
+                raise CalibrationError(f"noise {per_axis}: expected three values > 0, got {s}")
+            object.__setattr__(self, per_axis, s)
             # the scalar stands for the whole where one number is needed (a summary)
-            object.__setattr__(self, "position_mm", float(np.sqrt(np.mean(np.square(s)))))
-        if self.orientation_axes_rad is not None:
-            s = tuple(float(x) for x in self.orientation_axes_rad)
-            if len(s) != 3 or not all(np.isfinite(x) and x > 0 for x in s):
-                raise CalibrationError(f"noise orientation_axes_rad: expected three values > 0, got {s}")
-            object.__setattr__(self, "orientation_axes_rad", s)
-            object.__setattr__(self, "orientation_rad", float(np.sqrt(np.mean(np.square(s)))))
+            object.__setattr__(self, scalar, float(np.sqrt(np.mean(np.square(s)))))
 
     @property
     def anisotropic(self) -> bool:
@@ -268,15 +264,13 @@ class NoiseModel:
         """``S`` (3, 3) with ``S e`` the position error ``e`` in units of the noise."""
         if self.position_axes_mm is None:
             return np.eye(3) / self.position_mm
-        A = np.eye(3) if self.axes is None else np.array(self.axes, dtype=float).reshape(3, 3)
-        return np.diag(1.0 / np.array(self.position_axes_mm)) @ A.T
+        return np.diag(1.0 / np.array(self.position_axes_mm)) @ self._axes().T
 
     def rotated(self, R: NDArray[np.float64]) -> NoiseModel:
         """The same noise seen from data moved by the rotation ``R`` (``e -> R e``)."""
         if self.position_axes_mm is None and self.orientation_axes_rad is None:
             return self
-        A = np.eye(3) if self.axes is None else np.array(self.axes, dtype=float).reshape(3, 3)
-        return dataclasses.replace(self, axes=tuple((R @ A).reshape(-1).tolist()))
+        return dataclasses.replace(self, axes=tuple((R @ self._axes()).reshape(-1).tolist()))
 
 
 def simulate(
