@@ -18,6 +18,7 @@ from casadical.analysis.assess import assess, refused
 from casadical.analysis.compliance import compliance_report
 from casadical.analysis.fitstats import predicted_cost
 from casadical.analysis.gate import Gate, gate
+from casadical.analysis.mistakes import diagnose
 from casadical.analysis.robust import DOWNWEIGHTED, Loss
 from casadical.analysis.validation import held_out_test
 from casadical.analysis.verdict import VerdictOptions, judge_prediction
@@ -278,6 +279,8 @@ def _calibrate(
                 + (f"rows {', '.join(map(str, downweighted))} down-weighted" if downweighted else "none down-weighted")
             )
             result = _too_many_set_aside(result, len(downweighted), framed.data.n_poses, vopts.max_set_aside)
+        if result.implausible:  # residuals no unmodelled effect leaves: look for the mistake
+            result = diagnose(result, problem, vopts.plausible_mm)
         session = framed.held_out(validation) if validation is not None and validation_register else None
         if session is not None and session.n_poses and result.verdict != "unidentifiable":
             # another session: its own frame, registered to the calibrated model

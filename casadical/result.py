@@ -281,6 +281,12 @@ class Result:
     effects : list of Effect
         For a fit above the stated noise: what its residuals follow
         (:mod:`casadical.analysis.effects`).
+    implausible : bool
+        The residuals are beyond what errors a model lacks produce
+        (:data:`casadical.analysis.mistakes.PLAUSIBLE_MM`): a mistake in the input.
+    mistakes : list of Mistake
+        For such a fit, the bookkeeping mistakes whose correction the data bear out
+        (:mod:`casadical.analysis.mistakes`), best first.
     compliance : ComplianceReport or None
         With ``Unknowns(compliance=True)``: the coefficients, the deflections over the
         data and the nested test against the fit without compliance
@@ -320,6 +326,8 @@ class Result:
     undetermined: list[str] = field(default_factory=list)
     cross_validation: Any = None
     effects: list = field(default_factory=list)
+    implausible: bool = False
+    mistakes: list = field(default_factory=list)
     compliance: Any = None
 
     def _finite(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -411,6 +419,8 @@ class Result:
             out["compliance"] = self.compliance.as_dict()
         out["cross_validation"] = None if self.cross_validation is None else self.cross_validation.as_dict()
         out["effects"] = [e.as_dict() for e in self.effects]
+        out["implausible"] = self.implausible
+        out["mistakes"] = [m.as_dict() for m in self.mistakes]
         return out
 
     @property

@@ -21,8 +21,9 @@ from casadical.analysis.crossval import cross_validate
 from casadical.analysis.effects import residual_effects
 from casadical.analysis.fitstats import Own, SetFit, free_jacobian, relation_test
 from casadical.analysis.gate import Gate, holds_for_rank, unseen_holds
+from casadical.analysis.mistakes import excess, off_size, size_ratio
 from casadical.analysis.precision import predicted_precision
-from casadical.analysis.verdict import Findings, VerdictOptions, decide, refusal
+from casadical.analysis.verdict import Findings, VerdictOptions, above_noise, decide, refusal
 from casadical.coordinates.modelset import model_set_basis
 from casadical.data.metrics import per_pose_rms, pose_residuals
 from casadical.kinematics.relations import relation_errors
@@ -115,6 +116,9 @@ def examine(
         stationary = solution.solver_converged
     kept = angle <= tol[0] and dist <= tol[1]
     normres, outliers = _outliers(res, data.has_orientation, options)
+    dp, dr = pose_residuals(robot, data)
+    exc_mm, exc_mrad = excess(dp, dr, problem.noise)
+    size = size_ratio(robot, problem.nominal, data)
     notes: list[str] = []
     rel_test, free_sigma = None, float("nan")
     if keeps_relations and rels and stationary and kept:
@@ -123,6 +127,8 @@ def examine(
         rel_test, free_sigma, why = relation_test(problem, chi2, rq, R, fit, free_fit, options.alpha, own, T)
         if why:
             notes.append(why)
+        free_mm, free_mrad = excess(*pose_residuals(free_fit.robot, data), problem.noise)
+        exc_mm, exc_mrad = min(exc_mm, free_mm), min(exc_mrad, free_mrad)
     if outliers:
         notes.append(f"suspected outliers: poses {', '.join(str(i) for i in outliers)} (0-based rows)")
     # the residuals above the stated noise: where they come from, and how accurate the
@@ -141,15 +147,24 @@ def examine(
         )
     # how accurate these data make the model over the ranges: the set's covariance (also for
     # the projection method, whose own answer has none), scaled up by the residuals' noise
+    scale = max(1.0, sigma_ratio) if np.isfinite(sigma_ratio) else 1.0
+    accuracy, model_error = options.accuracy(problem.noise.position_mm), 0.0
+    if above and cv is not None and max(exc_mm, exc_mrad) <= options.plausible_mm:
+        # a model-limited fit: judged at the noise its folds show, with what it cannot remove
+        scale = max(scale, cv.ratio)
+        model_error = cv.position_mm["p95"]
+        if options.accuracy_mm is None:
+            accuracy *= scale
     precision = predicted_precision(
         robot,
         problem,
         fit.covariance(),
-        accuracy_mm=options.accuracy(problem.noise.position_mm),
-        noise_scale=max(1.0, sigma_ratio) if np.isfinite(sigma_ratio) else 1.0,
+        accuracy_mm=accuracy,
+        noise_scale=scale,
         poses=options.precision_poses,
         draws=options.precision_draws,
     )
+    precision = dataclasses.replace(precision, model_error_mm=model_error)
     if gate_ is not None:
         precision = dataclasses.replace(precision, weak=list(gate_.weak), weakest=gate_.weakest)
     # directions these data do not see at the solution (a target point on a joint's axis):
@@ -182,6 +197,9 @@ def examine(
         effects=effects,
         gross_outliers=_gross_outliers(normres, options) if above else [],
         repeat_spread=float(np.sqrt(problem.repeats.spread)) if problem.repeats and problem.repeats.excess else 0.0,
+        excess_mm=exc_mm,
+        excess_mrad=exc_mrad,
+        size_ratio=size,
         notes=notes,
     )
 
@@ -206,6 +224,7 @@ def assess(
         message += "; " + "; ".join(all_notes)
     robot = solution.robot
     dp, dr = pose_residuals(robot, problem.data)
+    above = above_noise(found, options) > 0
     return Result(
         method=solution.method,
         robot=robot,
@@ -236,6 +255,7 @@ def assess(
         undetermined=found.undetermined,
         cross_validation=found.cross_validation,
         effects=list(found.effects),
+        implausible=bool((above and found.implausible(options)) or off_size(found.size_ratio)),
     )
 
 

@@ -16,7 +16,12 @@ the draws. A result whose 95th percentile exceeds the accuracy asked for
 
 The covariance is the stated noise's, scaled up by the residuals' own noise where that is
 larger (``sigma_ratio`` above 1): a fit that shows more noise than stated is no more
-precise than its residuals say.
+precise than its residuals say. A model-limited fit (errors the model lacks above the
+noise) is judged the same way at the noise its folds show: the covariance scaled by the
+larger of the sigma ratio and the cross-validated ratio, the error it cannot remove (the
+cross-validated 95th percentile, :attr:`Precision.model_error_mm`) added to the predicted
+error, and, unless an accuracy is asked for, the default accuracy scaled with that noise:
+the figure a user who stated the residuals' noise would get.
 """
 
 from __future__ import annotations
@@ -83,13 +88,20 @@ class Precision:
     poses: int
     draws: int
     noise_scale: float = 1.0
+    model_error_mm: float = 0.0
     weak: list[str] = field(default_factory=list)
     weakest: float = 1.0
 
     @property
+    def total_p95_mm(self) -> float:
+        """The 95th percentile plus the error the model cannot remove."""
+        return self.p95_mm + self.model_error_mm
+
+    @property
     def precise(self) -> bool:
-        """The 95th percentile is within the accuracy asked for."""
-        return bool(self.p95_mm <= self.accuracy_mm)
+        """The 95th percentile, with the error the model cannot remove, is within the
+        accuracy asked for."""
+        return bool(self.total_p95_mm <= self.accuracy_mm)
 
     def as_dict(self) -> dict[str, Any]:
         return {
@@ -101,6 +113,7 @@ class Precision:
             "poses": self.poses,
             "draws": self.draws,
             "noise_scale": self.noise_scale,
+            "model_error_mm": self.model_error_mm,
             "weak": list(self.weak),
             "weakest": self.weakest,
         }
@@ -111,6 +124,10 @@ class Precision:
             f"predicted largest error over the joint ranges {self.median_mm:.3g} mm (median; 95th percentile "
             f"{self.p95_mm:.3g} mm, accuracy asked {self.accuracy_mm:.3g} mm) at {self.points}"
         )
+        if self.model_error_mm:
+            out += (
+                f", plus the {self.model_error_mm:.3g} mm (cross-validated 95th percentile) the model cannot remove"
+            )
         if self.weak:
             out += f"; poorly determined: {', '.join(self.weak[:8])}{' ...' if len(self.weak) > 8 else ''}"
         return out

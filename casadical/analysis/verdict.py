@@ -16,6 +16,9 @@ Verdicts, in the order they are decided:
 * ``not-converged``: a Gauss-Newton step in the model set would still lower the cost by
   more than ``stationarity`` times the cost, or the kept relations are broken beyond the
   model's tolerance, whatever the solver said.
+* ``poor-fit``: the residuals are beyond what errors a model lacks produce (more than
+  ``plausible_mm`` RMS above the stated noise, :mod:`casadical.analysis.mistakes`): a
+  mistake in the input, which the front end then looks for by refitting.
 * ``poor-fit``: the residuals are more than ``fit_threshold`` times the stated noise
   (``sigma_ratio``; the free fit's where relations are tested, so that a misfit that is
   not the relations' fault is called what it is) and some poses stand out (outliers).
@@ -30,7 +33,9 @@ Verdicts, in the order they are decided:
   effects the residuals follow are named (:mod:`casadical.analysis.effects`).
 * ``poor-fit``: the residuals are above the stated noise and new configurations are
   predicted worse than they say, or the data are too few to cross-validate.
-* ``imprecise``: the predicted error over the ranges exceeds the accuracy asked for.
+* ``imprecise``: the predicted error over the ranges exceeds the accuracy asked for; for a
+  model-limited fit too, where the prediction carries the residuals' noise and the
+  cross-validated error (:mod:`casadical.analysis.precision`).
 * ``poor-fit`` also when held-out measurements were given and the model predicts them
   significantly worse than its own residuals say (:func:`judge_prediction`): the model
   fits its own data but not new ones (a robot changed between sessions).
@@ -47,6 +52,7 @@ from numpy.typing import NDArray
 
 from casadical.analysis.crossval import FOLDS, CrossValidation
 from casadical.analysis.gate import MIN_REDUNDANCY, Gate
+from casadical.analysis.mistakes import PLAUSIBLE_MM, SIZE_LIMIT, off_size
 from casadical.analysis.precision import ACCURACY_SIGMAS, PRECISION_DRAWS, PRECISION_POSES, Precision
 from casadical.analysis.robust import MAX_SET_ASIDE
 from casadical.errors import CalibrationError
@@ -100,6 +106,11 @@ class VerdictOptions:
         them, that a significant difference (level ``alpha``) must also exceed to make a
         model ``poor-fit`` (1.2: their RMS 10 % worse): huge held-out sets make trivial
         differences significant.
+    plausible_mm : float
+        The RMS position error beyond the stated noise (mm; orientation: the same figure in
+        mrad) up to which residuals may be errors the model lacks
+        (:data:`casadical.analysis.mistakes.PLAUSIBLE_MM`); beyond it the fit is
+        ``poor-fit``, a mistake in the input.
     systematic_ratio : float
         The same floor for the held-out rows' systematic part (the parameter change they call
         for, against its predicted spread): 4, a change twice its spread. Errors a model
@@ -124,6 +135,7 @@ class VerdictOptions:
     cross_validate: str = "always"
     held_out_ratio: float = 1.2
     systematic_ratio: float = 4.0
+    plausible_mm: float = PLAUSIBLE_MM
 
     def __post_init__(self) -> None:
         if self.cross_validate not in ("always", "needed"):
@@ -132,6 +144,8 @@ class VerdictOptions:
             raise CalibrationError(f"folds: expected 0 (none) or a whole number >= 2, got {self.folds!r}")
         if self.accuracy_mm is not None and not (np.isfinite(self.accuracy_mm) and self.accuracy_mm > 0):
             raise CalibrationError(f"accuracy: expected a length in mm > 0, got {self.accuracy_mm!r}")
+        if not (np.isfinite(self.plausible_mm) and self.plausible_mm > 0):
+            raise CalibrationError(f"plausible_mm: expected a length in mm > 0, got {self.plausible_mm!r}")
 
     def accuracy(self, noise_mm: float) -> float:
         """The accuracy asked for, in mm, for a stated position noise ``noise_mm``."""
@@ -193,6 +207,11 @@ class Findings:
         The repeats' spread about their configurations' means in units of the stated noise,
         where it is significantly above it (0 otherwise): no model of the readings explains
         it.
+    excess_mm, excess_mrad : float
+        The RMS position (mm) and orientation (mrad) error beyond the stated noise of the
+        better of the method's fit and the free fit (:func:`casadical.analysis.mistakes.excess`).
+    size_ratio : float
+        The calibrated robot's size over the nominal's (:func:`casadical.analysis.mistakes.size_ratio`).
     notes : list of str
     """
 
@@ -218,12 +237,19 @@ class Findings:
     effects: list = field(default_factory=list)
     gross_outliers: list[int] = field(default_factory=list)
     repeat_spread: float = 0.0
+    excess_mm: float = 0.0
+    excess_mrad: float = 0.0
+    size_ratio: float = 1.0
     notes: list[str] = field(default_factory=list)
 
     @property
     def converged(self) -> bool:
         """At an optimum of the model set, and the kept relations hold."""
         return self.stationary and self.kept
+
+    def implausible(self, options: VerdictOptions) -> bool:
+        """The residuals are beyond what errors a model lacks produce."""
+        return max(self.excess_mm, self.excess_mrad) > options.plausible_mm
 
 
 POOR_FIT_CAUSES = (
@@ -233,7 +259,7 @@ POOR_FIT_CAUSES = (
 )
 
 
-def _above_noise(found: Findings, options: VerdictOptions) -> float:
+def above_noise(found: Findings, options: VerdictOptions) -> float:
     """The residuals' ratio to the stated noise that decides the fit test: the free fit's
     where relations are tested (a misfit that is not the relations' fault), else the
     method's; 0 when the fit matches the noise."""
@@ -310,7 +336,20 @@ def decide(found: Findings, options: VerdictOptions = VerdictOptions()) -> tuple
             f"the kept relations are broken by up to {found.relation_angle_rad:.3g} rad and "
             f"{found.relation_distance_mm:.3g} mm"
         )
-    above = _above_noise(found, options)
+    if off_size(found.size_ratio):
+        return "poor-fit", (
+            f"the calibrated robot is {found.size_ratio:.3g} times the size of the nominal (limit {SIZE_LIMIT:g} "
+            "either way): a geometric model fits a scaled robot as well as the robot, so positions in another "
+            "unit than mm (or a model file's lengths in another) fit, and only the size shows it"
+        )
+    above = above_noise(found, options)
+    if above and found.implausible(options):
+        return "poor-fit", (
+            f"the residuals are {above:.3g} times the stated noise, {found.excess_mm:.3g} mm RMS beyond it"
+            + (f" ({found.excess_mrad:.3g} mrad in orientation)" if found.excess_mrad > found.excess_mm else "")
+            + f": more than errors a model lacks leave (compliance, gear and thermal errors: a few mm at the tool; "
+            f"limit {options.plausible_mm:g} mm RMS), a mistake in the input, not an unmodelled effect"
+        )
     limited, why_not = _model_limited(found, above, options.fit_threshold) if above else (False, "")
     if above and not limited and (found.gross_outliers or found.repeat_spread):
         # outliers spoil every later test, the relations' included
@@ -345,6 +384,14 @@ def decide(found: Findings, options: VerdictOptions = VerdictOptions()) -> tuple
     if above and limited:
         cv = found.cross_validation
         assert cv is not None
+        p = found.precision
+        if p is not None and not p.precise:
+            return "imprecise", (
+                f"the model explains the data to {above:.3g} times the stated noise (its accuracy on new poses of "
+                f"the data's region: {cv.line()}), but these data determine it too poorly over the joint ranges: "
+                f"{p.line()}; measure more poses, spread over the "
+                "ranges (casadical design chooses them), or state the accuracy you need (--accuracy)"
+            )
         return "model-limited", (
             f"the model explains the data to {above:.3g} times the stated instrument noise and no better: "
             f"errors it does not have remain (threshold {options.fit_threshold:g}); nothing else is wrong (no "

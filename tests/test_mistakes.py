@@ -1,0 +1,194 @@
+"""Gross mistakes are never ``model-limited``: readings in degrees, a joint reading the other
+way, swapped columns, swapped target labels and positions in metres are ``poor-fit`` naming
+the mistake (each found by refitting with it undone); a fit that cannot state its accuracy
+over the ranges is ``imprecise`` whatever else is true; plausible unmodelled errors stay
+``model-limited``."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from casadical import NoiseModel, sample_configurations, save_measurements, simulate
+from casadical.analysis.mistakes import PLAUSIBLE_MM, bookkeeping_mistakes, excess
+from casadical.analysis.verdict import VerdictOptions
+from casadical.calibration import calibrate
+from casadical.problem import Problem
+from tests.conftest import PROBLEMS, load_problem, run_cli
+from tests.instruments import NOISE as TRACKER
+from tests.instruments import instrument, start_model
+
+NOISE = NoiseModel()
+
+
+def _data(actual: str, n: int, seed: int):
+    act = load_problem(actual)
+    rng = np.random.default_rng(seed)
+    return act, simulate(act, sample_configurations(act, n, rng), NOISE, rng)
+
+
+def test_readings_in_degrees_through_the_command_line(tmp_path):
+    """The user's path: a file in degrees calibrated without --joint-unit deg, the default
+    registration on: poor-fit (exit 4), the unit named with its remedy, no model written;
+    with the flag the same file is ok."""
+    r = run_cli("simulate", PROBLEMS / "robot6_strict.toml", "--poses", 60, "--seed", 3, "--joint-unit", "deg",
+                "--output", tmp_path / "deg.csv")  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    args = ("calibrate", PROBLEMS / "robot6_nominal.toml", tmp_path / "deg.csv", "--output", tmp_path / "c.toml")
+    r = run_cli(*args, "--json")
+    out = json.loads(r.stdout)
+    assert r.returncode == 4 and out["verdict"] == "poor-fit", out["message"]
+    assert out["implausible"] and "more than errors a model lacks leave" in out["message"]
+    assert out["mistakes"][0]["name"] == "the joint readings are in degrees, read as radians"
+    assert "--joint-unit deg" in out["message"] and out["mistakes"][0]["rms_mm"] < 0.1
+    assert not (tmp_path / "c.toml").exists()
+    r = run_cli(*args, "--joint-unit", "deg", "--json")
+    assert r.returncode == 0, r.stdout
+
+
+@pytest.mark.parametrize(("nominal", "actual", "joint"), [("ur5_nominal", "ur5_actual", 4),
+                                                          ("heavy6_nominal", "heavy6_rigid", 6)])  # fmt: skip
+def test_a_negated_axis_in_the_model_file_is_named(nominal, actual, joint):
+    act, data = _data(actual, 80, joint)
+    nom = load_problem(nominal)
+    tw = nom.twists.copy()
+    tw[joint - 1] = -tw[joint - 1]
+    res = calibrate(nom.with_twists(tw), data, "free", register=True)
+    assert res.verdict == "poor-fit" and res.implausible, res.message
+    # (three parallel axes: the UR5's joints 3 and 4 reversed explain the data alike, both named)
+    tied = [m.name for m in res.mistakes if m.rms_mm <= 1.5 * res.mistakes[0].rms_mm]
+    assert f"joint {joint}'s reading runs the other way from its axis in the model" in tied, res.message
+    assert f"joint {joint}'s reading runs the other way" in res.message
+    assert not any("periodic" in e.name for e in res.effects)
+
+
+def test_swapped_columns_are_named_by_the_explicit_method_not_blamed_on_relations():
+    """The explicit method's relation test would reject the relations: the free fit of the
+    same data is beyond any unmodelled effect, so the relations are not what is wrong."""
+    act, data = _data("robot6_strict", 100, 1)
+    swapped = dataclasses.replace(data, motor=data.motor[:, [1, 0, 2, 3, 4, 5]])
+    res = calibrate(load_problem("robot6_nominal"), swapped, "explicit")
+    assert res.verdict == "poor-fit", res.message
+    assert res.mistakes[0].name == "the columns of joints 1 and 2 are swapped", res.message
+
+
+@pytest.mark.parametrize("method", ["free", "constrained", "projection", "explicit"])
+def test_swapped_target_labels_are_named_with_their_rows(method):
+    """A tracker 4 m away, three reflectors: A and B swapped in 11 of 40 poses."""
+    rng = np.random.default_rng(1)
+    _, data = instrument(rng)
+    target = data.target.copy()
+    poses = np.random.default_rng(9).choice(40, 11, replace=False)
+    for p in poses:
+        target[[3 * p, 3 * p + 1]] = target[[3 * p + 1, 3 * p]]
+    res = calibrate(start_model(), dataclasses.replace(data, target=target), method, noise=TRACKER, register=True)
+    assert res.verdict == "poor-fit", res.message
+    m = res.mistakes[0]
+    assert m.name == "the target labels A/B are swapped in 22 rows", res.message
+    assert set(m.rows) == {int(3 * p + k) for p in poses for k in (0, 1)}
+    assert m.rms_mm < 3 * TRACKER.position_mm
+
+
+def test_positions_in_metres_are_named(tmp_path):
+    """A tracker file whose positions are in metres (a unit the reader cannot see)."""
+    act, data = _data("iiwa14_actual", 60, 2)
+    save_measurements(dataclasses.replace(data, position=data.position / 1000.0), tmp_path / "m.csv")
+    r = run_cli("calibrate", PROBLEMS / "iiwa14_nominal.toml", tmp_path / "m.csv", "--output", tmp_path / "c.toml",
+                "--json")  # fmt: skip
+    out = json.loads(r.stdout)
+    assert r.returncode == 4 and out["mistakes"][0]["name"].startswith("the measured positions are in metres")
+
+
+def test_no_mistake_is_named_where_none_explains_it():
+    """Readings of another program beside the measured positions: beyond the bound, and no
+    bookkeeping candidate explains it; the message says so and names the other causes."""
+    act, data = _data("ur5_actual", 80, 5)
+    other = sample_configurations(act, 80, np.random.default_rng(55))
+    res = calibrate(load_problem("ur5_nominal"), dataclasses.replace(data, motor=other), "free", register=True)
+    assert res.verdict in ("poor-fit", "not-converged") and res.implausible, res.message
+    assert res.mistakes == [] and "none of the bookkeeping mistakes tested" in res.message
+
+
+def test_plausible_unmodelled_errors_stay_model_limited_and_the_bound_is_what_decides():
+    """The compliant heavy arm (2 mm RMS, within the bound) is model-limited; with the bound
+    set below its excess, poor-fit, and the bound is the excess the verdict reports."""
+    act = load_problem("heavy6_actual")
+    rng = np.random.default_rng(7)
+    data = simulate(act, sample_configurations(act, 80, rng), NoiseModel(0.025, 1e-4), rng)
+    nom = load_problem("heavy6_nominal")
+    res = calibrate(nom, data, "free", noise=NoiseModel(0.025, 1e-4))
+    assert res.verdict == "model-limited" and not res.implausible, res.message
+    exc = excess(res.residual_position_mm, res.residual_orientation_rad, NoiseModel(0.025, 1e-4))[0]
+    assert 0.5 < exc < PLAUSIBLE_MM
+    tight = calibrate(nom, data, "free", noise=NoiseModel(0.025, 1e-4), verdict=VerdictOptions(plausible_mm=exc / 2))
+    assert tight.verdict == "poor-fit" and tight.implausible, tight.message
+    # nothing to undo: every candidate's refit is worse than the data as given
+    assert bookkeeping_mistakes(Problem(nominal=nom, data=data, noise=NoiseModel(0.025, 1e-4)), res.robot) == []
+
+
+def test_a_model_limited_fit_measured_in_a_small_region_is_imprecise():
+    """The heavy arm measured within +-0.3 rad of one configuration: its folds predict the
+    region to 0.1-0.3 mm, but over the ranges the model is mm wrong (the truth below); the
+    precision gate, at the noise the folds show, says so."""
+    act, nom = load_problem("heavy6_actual"), load_problem("heavy6_nominal")
+    rng = np.random.default_rng(1)
+    centre = sample_configurations(act, 1, rng)
+    motor = centre + rng.uniform(-0.3, 0.3, (100, 6))
+    noise = NoiseModel(0.025, 1e-4)
+    res = calibrate(nom, simulate(act, motor, noise, rng), "free", noise=noise)
+    assert res.verdict == "imprecise", res.message
+    p = res.precision
+    assert p.noise_scale >= res.fit.sigma_ratio > 1.5 and p.model_error_mm > 0
+    assert p.accuracy_mm == pytest.approx(10 * 0.025 * p.noise_scale)
+    far = sample_configurations(act, 500, np.random.default_rng(2))
+    truth = np.linalg.norm(act.forward_kinematics(far)[:, :3, 3] - res.robot.forward_kinematics(far)[:, :3, 3], axis=1)
+    assert truth.max() > p.accuracy_mm  # the truth: the model is not accurate over the ranges
+    assert res.cross_validation.position_mm["max"] < truth.max() / 3  # and the folds cannot see it
+
+
+def test_the_precision_carries_the_residuals_noise():
+    """A fit 1.4 times above the stated noise (within the fit threshold, ok): its predicted
+    error is the stated noise's prediction scaled by the sigma ratio, as a fit of the same
+    data at the residuals' noise predicts it."""
+    act, nom = load_problem("robot6_strict"), load_problem("robot6_nominal")
+    rng = np.random.default_rng(3)
+    data = simulate(act, sample_configurations(act, 100, rng), NoiseModel(0.028, 2.8e-4), rng)
+    stated = calibrate(nom, data, "free")
+    assert stated.verdict == "ok" and 1.2 < stated.fit.sigma_ratio < 1.5
+    own = calibrate(nom, data, "free", noise=NoiseModel(0.028, 2.8e-4))
+    s = stated.fit.sigma_ratio
+    assert stated.precision.noise_scale == pytest.approx(s) and own.fit.sigma_ratio == pytest.approx(s / 1.4)
+    # both noise statements weigh the same residuals (1.4 apart in both parts): the
+    # covariances are 1.4^2 apart, and each prediction is scaled by its own max(1, sigma)
+    expected = (0.02 * s) / (0.028 * max(1.0, s / 1.4))
+    assert stated.precision.p95_mm / own.precision.p95_mm == pytest.approx(expected, rel=1e-3)
+
+
+def test_mistake_rows_and_the_report_file(tmp_path):
+    """The JSON names the rows of swapped labels by their place in the file (comment lines
+    and the header are not rows)."""
+    rng = np.random.default_rng(4)
+    _, data = instrument(rng, n_poses=30)
+    target = data.target.copy()
+    for p in (2, 5, 11, 17, 23):
+        target[[3 * p + 1, 3 * p + 2]] = target[[3 * p + 2, 3 * p + 1]]
+    save_measurements(dataclasses.replace(data, target=target), tmp_path / "t.csv")
+    text = (tmp_path / "t.csv").read_text()
+    (tmp_path / "t.csv").write_text("# tracker session 1\n" + text)
+    model = tmp_path / "m.toml"
+    from casadical.io import save_robot
+
+    save_robot(start_model(), model)
+    r = run_cli("calibrate", model, tmp_path / "t.csv", "--noise-position", 0.03, "--noise-orientation", 1e-3,
+                "--output", tmp_path / "c.toml", "--json")  # fmt: skip
+    out = json.loads(r.stdout)
+    assert r.returncode == 4, out["message"]
+    m = out["mistakes"][0]
+    assert m["name"] == "the target labels B/C are swapped in 10 rows"
+    rows = list(csv.DictReader(line for line in (tmp_path / "t.csv").read_text().splitlines() if line[:1] != "#"))
+    assert sorted(m["rows"]) == sorted(3 * p + k for p in (2, 5, 11, 17, 23) for k in (1, 2))
+    assert {rows[i]["target"] for i in m["rows"]} == {"B", "C"}
