@@ -102,26 +102,44 @@ def test_the_one_step_refit_is_the_method_refit():
     assert abs(res.cross_validation.position_mm["rms"] - refit) < 0.02 * refit
 
 
-def test_the_consistency_test_is_calibrated_and_dof_matter():
-    """Right model, right noise: the held-out statistic per dof over the fit's chi-square
-    per dof averages 1 over 150 data sets (to 0.03), and the consistency test rejects at
-    its level (at most 3 of 150 at 0.1 %... the binomial's 0.999 quantile is 2). Dividing
-    the chi-square by the residuals counted instead of the dof (a wrong dof) moves the
-    average by 11 %."""
-    nom, act = load_problem("robot6_nominal"), load_problem("robot6_strict")
-    F, F_wrong, rejects = [], [], 0
-    for k in range(150):
-        rng = np.random.default_rng(500 + k)
-        data = simulate(act, sample_configurations(act, 50, rng), NOISE, rng)
-        res = calibrate(nom, data, "free")
-        cv = res.cross_validation
-        F.append(cv.ratio**2 / cv.in_sample_ratio**2)
-        m = res.fit.dof + 30  # the free method's 30 coordinates
-        F_wrong.append(F[-1] * res.fit.dof / m)
-        rejects += not cv.consistent
-    assert abs(np.mean(F) - 1) < 0.03, np.mean(F)
-    assert abs(np.mean(F_wrong) - 1) > 0.05
-    assert rejects <= 3
+def _p_values(nominal, actual, poses, sets, position_only=False, seed=500):
+    nom, act = load_problem(nominal), load_problem(actual)
+    out = []
+    for k in range(sets):
+        rng = np.random.default_rng(seed + k)
+        data = simulate(act, sample_configurations(act, poses, rng), NOISE, rng)
+        if position_only:
+            data = dataclasses.replace(data, has_orientation=np.zeros(poses, bool))
+        out.append(calibrate(nom, data, "free").cross_validation.consistency_p)
+    return np.array(out)
+
+
+@pytest.mark.parametrize(("poses", "sets", "position_only"), [(30, 120, True), (50, 120, False), (200, 60, False)])
+def test_the_consistency_test_has_uniform_p_values_under_a_right_model(poses, sets, position_only):
+    """Right model, right noise: the p-values of the folds' consistency test are uniform, at
+    several pose counts (the shares below 0.1, 0.5 and 0.9 within 3.5 binomial standard
+    deviations, both sides). An F reference that treats the held-out statistic and the
+    chi-square as independent (what the code did) puts every p-value between 0.3 and 0.6
+    and fails the 0.1 and 0.9 shares; a null of the wrong width fails one of them."""
+    p = _p_values("robot6_nominal", "robot6_strict", poses, sets, position_only)
+    for q in (0.1, 0.5, 0.9):
+        sd = np.sqrt(q * (1 - q) / sets)
+        assert abs(np.mean(p < q) - q) < 3.5 * sd, (q, np.mean(p < q), np.sort(p))
+
+
+def test_the_consistency_test_sees_a_systematic_excess():
+    """Power: a deflecting arm's excess over the noise is systematic, and the test says so
+    (p below 1e-3 in most data sets), while the verdict stays model-limited: the accuracy
+    reported is the cross-validated one, honest for new configurations either way."""
+    nom, act = compliant()
+    rejected = 0
+    for k in range(8):
+        rng = np.random.default_rng(900 + k)
+        res = calibrate(nom, simulate(act, sample_configurations(act, 100, rng), NOISE, rng), "free")
+        assert res.verdict == "model-limited", res.message
+        rejected += res.cross_validation.consistency_p < 1e-3
+        assert ("the excess is systematic" in res.message) == (res.cross_validation.consistency_p < 1e-3)
+    assert rejected >= 5
 
 
 def test_outliers_and_false_relations_keep_their_verdicts():

@@ -13,11 +13,19 @@ stated noise predict (:func:`casadical.analysis.validation.prediction_test`'s st
 
 Two numbers come out: the accuracy on new poses (the errors' RMS, 95th percentile and
 maximum, as ``casadical validate`` words them), and whether it is consistent with the
-in-sample residuals: the F test of the held-out statistic per degree of freedom against the
-fit's chi-square per degree of freedom, ``F(dof_cv, dof_fit)`` when the residuals are what
-the model's error is (noise or not). A model that predicts new configurations much worse
-than its residuals say (too many parameters for the data, an effect tied to single
-configurations) fails it.
+in-sample residuals: the ratio ``R`` of the held-out statistic to the fit's chi-square
+(:func:`consistency_p_value`).
+
+The two share the data: to first order the held-out statistic is
+``chi2 + sum_f y_f^T (I - C_f)^{-1} y_f`` with ``y_f = Q_f^T r_f`` (``Q`` an orthonormal
+basis of the fit's weighted Jacobian, ``Q_f`` its rows in fold ``f``, ``C_f = Q_f^T Q_f``),
+so ``R - 1`` is a ratio of two quadratic forms in the same residuals, not an F ratio of
+independent ones (an F reference is 5 to 12 times too wide and never rejects). Its null
+distribution, for residuals that are Gaussian noise of any level about a right model, is
+derived exactly (module :func:`consistency_p_value`: the eigenvalues of the folds'
+``k p x k p`` covariance of ``y`` and Imhof's formula), so that its p-values are uniform.
+A model that predicts new configurations worse than its residuals say (too many parameters
+for the data, an effect tied to single configurations, a fit pulled by a few) fails it.
 """
 
 from __future__ import annotations
@@ -27,7 +35,7 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.special import fdtrc
+from scipy.integrate import quad
 
 from casadical.analysis.gate import MIN_REDUNDANCY
 from casadical.analysis.robust import DOWNWEIGHTED
@@ -112,11 +120,74 @@ class CrossValidation:
         return out + f" ({self.ratio:.3g} times what the stated noise predicts)"
 
 
+def _imhof_sf(lams: NDArray[np.float64], mult: NDArray[np.float64]) -> float:
+    """``P(sum_i lams_i chi2(mult_i) > 0)`` by Imhof's (1961) inversion formula."""
+
+    def integrand(u: float) -> float:
+        theta = 0.5 * float(np.sum(mult * np.arctan(lams * u)))
+        log_rho = 0.25 * float(np.sum(mult * np.log1p((lams * u) ** 2)))
+        return np.sin(theta) / (u * np.exp(log_rho))
+
+    val, _ = quad(integrand, 0.0, np.inf, limit=400)
+    return float(min(max(0.5 + val / np.pi, 0.0), 1.0))
+
+
+def consistency_p_value(Q: NDArray[np.float64], folds: list[NDArray[np.int_]], excess: float, m: int) -> float:
+    """The probability, for Gaussian residuals about a right model, that the held-out
+    statistic exceeds the fit's chi-square by the fraction ``excess`` or more.
+
+    Parameters
+    ----------
+    Q : ndarray, shape (M, p)
+        Orthonormal basis of the fit's weighted Jacobian (in the model set).
+    folds : list of ndarray of int
+        Each fold's rows of ``Q`` (its residual components).
+    excess : float
+        ``R - 1`` observed: held-out statistic over the fit's chi-square, less one.
+    m : int
+        Degrees of freedom of the chi-square (``M - p``).
+
+    Notes
+    -----
+    ``R - 1 = y^T G y / |r|^2`` with ``y = (Q_f^T r_f)_f``, ``G = diag((I - C_f)^{-1})``
+    and ``r = P e`` the residuals (``P = I - Q Q^T``). Under the null ``e`` is white, so
+    ``cov(y) = Z^T P Z = diag(C_f) - [C_f][C_g]^T`` (``Z`` the folds' rows of ``Q``); with
+    ``mu`` the eigenvalues of ``G^(1/2) cov(y) G^(1/2)`` (at most ``k p`` of them), the
+    event ``R - 1 > t`` is ``sum_j (mu_j - t) u_j^2 - t chi2(m - k p) > 0``: a weighted sum
+    of chi-squares, evaluated by Imhof's formula. Exact for a linear model; to first order
+    for the fit's Jacobian.
+    """
+    p = Q.shape[1]
+    C = [Q[rows].T @ Q[rows] for rows in folds]
+    k = len(C)
+    M = -np.vstack(C) @ np.vstack(C).T
+    Gh = np.zeros((k * p, k * p))
+    for f, Cf in enumerate(C):
+        blk = slice(f * p, (f + 1) * p)
+        M[blk, blk] += Cf
+        w, V = np.linalg.eigh(np.eye(p) - Cf)
+        Gh[blk, blk] = (V / np.sqrt(np.maximum(w, 1e-12))) @ V.T  # (I - C_f)^(-1/2)
+    # the form lives on the m-dimensional range of P: at most m of the k p eigenvalues are
+    # not zero, and the directions beyond them carry -excess alone
+    mu = np.sort(np.linalg.eigvalsh(Gh @ M @ Gh))[::-1][: max(m, 0)]
+    rest = m - mu.size
+    lams = np.concatenate([mu - excess, [-excess] if rest > 0 else []])
+    mult = np.concatenate([np.ones(mu.size), [rest] if rest > 0 else []])
+    if excess <= 0:
+        return 1.0
+    return _imhof_sf(lams, mult)
+
+
 def configuration_groups(problem: Problem) -> NDArray[np.int_]:
     """A configuration number per row: repeats and the targets of one pose together."""
     if problem.repeats is not None:
         return problem.repeats.group
     return problem.data.pose_groups()
+
+
+def _empty(data) -> int:
+    """Residual components that are always zero (the orientation of position-only rows)."""
+    return 3 * int(np.sum(~data.has_orientation))
 
 
 def cross_validate(
@@ -145,16 +216,18 @@ def cross_validate(
     s = np.where(s > 1e-12 * max(float(s.max(initial=0.0)), 1e-300), s, np.inf)
     As = A / s
     H, g = As.T @ As, As.T @ r
-    w_full = np.linalg.eigvalsh(H)
-    rank = int(np.sum(w_full > 1e-10 * max(float(w_full.max(initial=0.0)), 1e-300)))
+    w_full, V_full = np.linalg.eigh(H)
+    w_live = w_full > 1e-10 * max(float(w_full.max(initial=0.0)), 1e-300)
+    rank = int(np.sum(w_live))
     basis = free_basis(robot, problem)
     data, noise = problem.data, problem.noise
     counted = np.ones(data.n_poses, bool) if problem.weights is None else problem.weights >= DOWNWEIGHTED
-    statistic, dof = 0.0, 0
-    dps, drs = [], []
+    statistic, dof, chi2_counted = 0.0, 0, 0.0
+    dps, drs, components = [], [], []
     for f in range(k):
         rows = np.flatnonzero(row_fold == f)
         six = (6 * rows[:, None] + np.arange(6)).reshape(-1)
+        components.append(six)
         Af, rf = As[six], r[six]
         w, V = np.linalg.eigh(H - Af.T @ Af)
         live = w > 1e-10 * max(float(w.max(initial=0.0)), 1e-300)
@@ -182,6 +255,8 @@ def cross_validate(
         B = Af[keep] @ (Vl / np.sqrt(wl))
         b = B.T @ rr
         statistic += float(rr @ rr) - float(b @ np.linalg.solve(np.eye(B.shape[1]) + B.T @ B, b))
+        own = r[six][keep]
+        chi2_counted += float(own @ own)
         dof += int(3 * held.n_poses + 3 * held.has_orientation.sum())
         dp, dr = pose_residuals(model, held)
         dps.append(dp)
@@ -190,7 +265,9 @@ def cross_validate(
         return None, "no held-out row to evaluate"
     dp, dr = np.concatenate(dps), np.concatenate(drs) * 1e3
     ratio = float(np.sqrt(statistic / dof))
-    F = (statistic / dof) / max(chi2_fit / dof_fit, 1e-300)
+    Q = As @ (V_full[:, w_live] / np.sqrt(w_full[w_live]))  # orthonormal basis of the fit's Jacobian
+    # the held-out statistic against the fit's chi-square of the same (counted) rows
+    excess = statistic / max(chi2_counted, 1e-300) - 1.0
     cv = CrossValidation(
         folds=k,
         rows=int(dp.size),
@@ -200,6 +277,6 @@ def cross_validate(
         dof=dof,
         ratio=ratio,
         in_sample_ratio=float(np.sqrt(chi2_fit / dof_fit)),
-        consistency_p=float(fdtrc(dof, dof_fit, F)),
+        consistency_p=consistency_p_value(Q, components, excess, int(r.size) - Q.shape[1] - _empty(data)),
     )
     return cv, ""

@@ -125,9 +125,7 @@ class Precision:
             f"{self.p95_mm:.3g} mm, accuracy asked {self.accuracy_mm:.3g} mm) at {self.points}"
         )
         if self.model_error_mm:
-            out += (
-                f", plus the {self.model_error_mm:.3g} mm (cross-validated 95th percentile) the model cannot remove"
-            )
+            out += f", plus the {self.model_error_mm:.3g} mm (cross-validated 95th percentile) the model cannot remove"
         if self.weak:
             out += f"; poorly determined: {', '.join(self.weak[:8])}{' ...' if len(self.weak) > 8 else ''}"
         return out

@@ -27,12 +27,14 @@ Verdicts, in the order they are decided:
   noise) rejects them at level ``alpha``; per-relation Wald tests at the free fit
   (Holm-corrected) name the ones the data reject.
 * ``model-limited``: the residuals are above the stated noise and nothing else is wrong:
-  no outliers, the relations pass, and the cross-validation
-  (:mod:`casadical.analysis.crossval`) predicts new configurations as well as the
-  residuals say. The model is usable; its accuracy is the cross-validated one, and the
-  effects the residuals follow are named (:mod:`casadical.analysis.effects`).
-* ``poor-fit``: the residuals are above the stated noise and new configurations are
-  predicted worse than they say, or the data are too few to cross-validate.
+  residuals within the plausibility bound, no outliers, the relations pass, and the data
+  can be cross-validated (:mod:`casadical.analysis.crossval`). The model is usable; its
+  accuracy is the cross-validated one, the folds' consistency test says whether the
+  excess is systematic (an error the model lacks) or noise-like (an optimistic noise
+  figure), and the effects the residuals follow are named
+  (:mod:`casadical.analysis.effects`).
+* ``poor-fit``: the residuals are above the stated noise and the data are too few to
+  cross-validate.
 * ``imprecise``: the predicted error over the ranges exceeds the accuracy asked for; for a
   model-limited fit too, where the prediction carries the residuals' noise and the
   cross-validated error (:mod:`casadical.analysis.precision`).
@@ -270,6 +272,19 @@ def above_noise(found: Findings, options: VerdictOptions) -> float:
     return 0.0
 
 
+def _kind_text(cv: CrossValidation) -> str:
+    """What the folds' consistency test says of the excess."""
+    if cv.consistent:
+        return (
+            f"the folds predict new configurations as noise of that level would (consistency p = "
+            f"{cv.consistency_p:.2g})"
+        )
+    return (
+        f"the folds predict new configurations worse than the residuals (consistency p = {cv.consistency_p:.2g}): "
+        "the excess is systematic, an error the model lacks"
+    )
+
+
 def _effects_text(found: Findings) -> str:
     """The effects the residual follows, grouped by what would help."""
     if not found.effects:
@@ -311,11 +326,10 @@ def _model_limited(found: Findings, ratio: float, threshold: float) -> tuple[boo
         return False, f"outliers (poses {', '.join(map(str, found.gross_outliers[:8]))} stand out)"
     if cv is None:
         return False, found.cross_validation_note or "no cross-validation"
-    if not cv.consistent:
-        return False, (
-            f"new configurations are predicted worse than the residuals say ({cv.line()}; consistency "
-            f"p = {cv.consistency_p:.2g})"
-        )
+    # the folds' consistency test asks whether the excess is noise of a larger level (its
+    # null); an error the model lacks is systematic and rejects it, which is no fault: the
+    # accuracy reported is the cross-validated one, honest for new configurations either
+    # way. Mistakes (beyond the plausibility bound) were refused before.
     return True, ""
 
 
@@ -393,11 +407,12 @@ def decide(found: Findings, options: VerdictOptions = VerdictOptions()) -> tuple
                 "ranges (casadical design chooses them), or state the accuracy you need (--accuracy)"
             )
         return "model-limited", (
-            f"the model explains the data to {above:.3g} times the stated instrument noise and no better: "
-            f"errors it does not have remain (threshold {options.fit_threshold:g}); nothing else is wrong (no "
-            f"outliers, {'the relations pass at the residuals' + chr(39) + ' level, ' if rel_test else ''}new "
-            f"configurations predicted as the residuals say); its accuracy on new poses is the cross-validated "
-            f"one: {cv.line()}{_effects_text(found) or _NO_EFFECT}"
+            f"the model explains the data to {above:.3g} times the stated instrument noise and no better "
+            f"(threshold {options.fit_threshold:g}; {found.excess_mm:.3g} mm RMS beyond it, within what errors a "
+            f"model lacks leave); nothing else is wrong (no outliers, no bookkeeping mistake"
+            f"{', the relations pass at the residuals' + chr(39) + ' level' if rel_test else ''}); "
+            f"{_kind_text(cv)}; its accuracy on new poses is the cross-validated one: {cv.line()}"
+            f"{_effects_text(found) or _NO_EFFECT}"
         )
     if above:
         return "poor-fit", (
