@@ -181,7 +181,7 @@ def test_a_robot_changed_between_sessions_is_poor_fit_at_every_held_out_size(hel
     assert ok.verdict == "model-limited", ok.message
     changed = calibrate(nom, data, "free", validation=moved)
     assert changed.verdict == "poor-fit" and "held-out residuals" in changed.message, changed.message
-    assert changed.prediction_test.systematic_p_value < 1e-10
+    assert changed.prediction_test.systematic_p_value < 1e-6  # effective dof: the folds' dispersion
 
 
 def test_too_few_configurations_to_cross_validate_are_said_to_be():
@@ -213,3 +213,23 @@ def test_a_projection_fixed_point_above_the_noise_is_the_methods_fault_not_the_m
         if seen == 2:
             break
     assert seen == 2
+
+
+def test_same_session_held_out_poses_of_a_model_limited_fit_keep_the_tests_level():
+    """The deflecting arm, model-limited, 150 calibrations each with 30 held-out poses of
+    the same session: poor-fit at most 6 times (the 1 % level's binomial 0.9995 quantile;
+    the F reference with the components as degrees of freedom gave 5-30 %), and the
+    held-out F test's p-values are spread, not piled at 0 or 1 (median within 0.25-0.75).
+    Taking the reference from the fit's own chi-square (in-sample, too small for new
+    poses) rejects far more often and fails."""
+    nom, act = compliant()
+    poor, p = 0, []
+    for k in range(150):
+        rng = np.random.default_rng(3000 + k)
+        data = simulate(act, sample_configurations(act, 100, rng), NOISE, rng)
+        held = simulate(act, sample_configurations(act, 30, rng), NOISE, rng)
+        res = calibrate(nom, data, "free", validation=held)
+        poor += res.verdict == "poor-fit"
+        p.append(res.prediction_test.f_p_value)
+    assert poor <= 6, poor
+    assert 0.25 < np.median(p) < 0.75, np.sort(p)

@@ -76,7 +76,16 @@ class CrossValidation:
     in_sample_ratio : float
         The fit's sigma ratio.
     consistency_p : float
-        The F test's p-value of the held-out ratio against the in-sample one.
+        The p-value of the held-out statistic's excess over the fit's chi-square
+        (:func:`consistency_p_value`).
+    dispersion : float
+        The spread of the held-out statistic's per-configuration parts over what noise of
+        its level gives (1 for noise; errors a model lacks vary between configurations):
+        the held-out test counts ``dof / dispersion`` effective degrees of freedom.
+    inflation : float
+        The excess over its null mean (at least 1): how much more the folds' models move
+        than noise of the residuals' level moves them, the factor by which errors a
+        model lacks widen its parameters' spread.
     """
 
     folds: int
@@ -88,6 +97,8 @@ class CrossValidation:
     ratio: float
     in_sample_ratio: float
     consistency_p: float
+    dispersion: float = 1.0
+    inflation: float = 1.0
 
     @property
     def consistent(self) -> bool:
@@ -106,6 +117,8 @@ class CrossValidation:
             "in_sample_ratio": self.in_sample_ratio,
             "consistency_p": self.consistency_p,
             "consistent": self.consistent,
+            "dispersion": self.dispersion,
+            "inflation": self.inflation,
         }
 
     def line(self) -> str:
@@ -126,15 +139,18 @@ def _imhof_sf(lams: NDArray[np.float64], mult: NDArray[np.float64]) -> float:
     def integrand(u: float) -> float:
         theta = 0.5 * float(np.sum(mult * np.arctan(lams * u)))
         log_rho = 0.25 * float(np.sum(mult * np.log1p((lams * u) ** 2)))
-        return np.sin(theta) / (u * np.exp(log_rho))
+        return float(np.sin(theta) * np.exp(-log_rho) / u)  # exp(-x): no overflow far out
 
     val, _ = quad(integrand, 0.0, np.inf, limit=400)
     return float(min(max(0.5 + val / np.pi, 0.0), 1.0))
 
 
-def consistency_p_value(Q: NDArray[np.float64], folds: list[NDArray[np.int_]], excess: float, m: int) -> float:
+def consistency_p_value(
+    Q: NDArray[np.float64], folds: list[NDArray[np.int_]], excess: float, m: int
+) -> tuple[float, float]:
     """The probability, for Gaussian residuals about a right model, that the held-out
-    statistic exceeds the fit's chi-square by the fraction ``excess`` or more.
+    statistic exceeds the fit's chi-square by the fraction ``excess`` or more, and the
+    excess expected then (its null mean).
 
     Parameters
     ----------
@@ -146,6 +162,10 @@ def consistency_p_value(Q: NDArray[np.float64], folds: list[NDArray[np.int_]], e
         ``R - 1`` observed: held-out statistic over the fit's chi-square, less one.
     m : int
         Degrees of freedom of the chi-square (``M - p``).
+
+    Returns
+    -------
+    p_value, null_mean : float
 
     Notes
     -----
@@ -173,9 +193,10 @@ def consistency_p_value(Q: NDArray[np.float64], folds: list[NDArray[np.int_]], e
     rest = m - mu.size
     lams = np.concatenate([mu - excess, [-excess] if rest > 0 else []])
     mult = np.concatenate([np.ones(mu.size), [rest] if rest > 0 else []])
+    null_mean = float(mu.sum()) / max(m, 1)
     if excess <= 0:
-        return 1.0
-    return _imhof_sf(lams, mult)
+        return 1.0, null_mean
+    return _imhof_sf(lams, mult), null_mean
 
 
 def configuration_groups(problem: Problem) -> NDArray[np.int_]:
@@ -183,6 +204,22 @@ def configuration_groups(problem: Problem) -> NDArray[np.int_]:
     if problem.repeats is not None:
         return problem.repeats.group
     return problem.data.pose_groups()
+
+
+def _dispersion(parts: list[tuple[NDArray[np.float64], NDArray[np.float64]]]) -> float:
+    """The variance of the held-out statistic's level (its sum over its components),
+    estimated from the configurations' parts, over what noise of that level gives
+    (``2 level^2 / components``): a design effect, 1 for noise, at least 1."""
+    s = np.sum([p[0] for p in parts], axis=0)
+    d = np.sum([p[1] for p in parts], axis=0)
+    live = d > 0
+    s, d = s[live], d[live]
+    G = s.size
+    if G < 2:
+        return 1.0
+    level = s.sum() / d.sum()
+    var = G / (G - 1) * np.sum((s - level * d) ** 2) / d.sum() ** 2
+    return float(max(1.0, var / (2 * level**2 / d.sum())))
 
 
 def _empty(data) -> int:
@@ -223,7 +260,7 @@ def cross_validate(
     data, noise = problem.data, problem.noise
     counted = np.ones(data.n_poses, bool) if problem.weights is None else problem.weights >= DOWNWEIGHTED
     statistic, dof, chi2_counted = 0.0, 0, 0.0
-    dps, drs, components = [], [], []
+    dps, drs, components, parts = [], [], [], []
     for f in range(k):
         rows = np.flatnonzero(row_fold == f)
         six = (6 * rows[:, None] + np.arange(6)).reshape(-1)
@@ -254,7 +291,14 @@ def cross_validate(
         keep = np.repeat(counted[rows], 6)
         B = Af[keep] @ (Vl / np.sqrt(wl))
         b = B.T @ rr
-        statistic += float(rr @ rr) - float(b @ np.linalg.solve(np.eye(B.shape[1]) + B.T @ B, b))
+        z = rr - B @ np.linalg.solve(np.eye(B.shape[1]) + B.T @ B, b)  # (I + B B^T)^-1 rr
+        statistic += float(rr @ z)
+        # each configuration's part of it (rows' rr z summed), with its components
+        per_row = (rr * z).reshape(-1, 6).sum(axis=1)
+        kept = rows[counted[rows]]
+        g_of = groups[kept]
+        n_comp = 3 + 3 * data.has_orientation[kept].astype(int)
+        parts.append((np.bincount(g_of, per_row, G), np.bincount(g_of, n_comp, G)))
         own = r[six][keep]
         chi2_counted += float(own @ own)
         dof += int(3 * held.n_poses + 3 * held.has_orientation.sum())
@@ -268,6 +312,7 @@ def cross_validate(
     Q = As @ (V_full[:, w_live] / np.sqrt(w_full[w_live]))  # orthonormal basis of the fit's Jacobian
     # the held-out statistic against the fit's chi-square of the same (counted) rows
     excess = statistic / max(chi2_counted, 1e-300) - 1.0
+    p_value, null_mean = consistency_p_value(Q, components, excess, int(r.size) - Q.shape[1] - _empty(data))
     cv = CrossValidation(
         folds=k,
         rows=int(dp.size),
@@ -277,6 +322,8 @@ def cross_validate(
         dof=dof,
         ratio=ratio,
         in_sample_ratio=float(np.sqrt(chi2_fit / dof_fit)),
-        consistency_p=consistency_p_value(Q, components, excess, int(r.size) - Q.shape[1] - _empty(data)),
+        consistency_p=p_value,
+        dispersion=_dispersion(parts),
+        inflation=max(1.0, excess / null_mean) if null_mean > 0 else 1.0,
     )
     return cv, ""

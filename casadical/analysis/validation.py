@@ -325,14 +325,21 @@ def held_out_test(
         # and its systematic part alone, which does not dilute
         ref, ref_dof = (cv.statistic, cv.dof) if cv is not None else (fit.chi2, fit.dof)
         s2 = max(ref / ref_dof, 1e-300)
+        # the reference is an estimate: where errors a model lacks vary between
+        # configurations, both levels have fewer effective degrees of freedom than
+        # components (the folds' dispersion), and the parameters a set of held-out rows
+        # calls for spread wider than noise of that level makes them (the folds' inflation)
+        phi = cv.dispersion if cv is not None else 1.0
+        kappa = cv.inflation if cv is not None else 1.0
+        nu_ref, nu_test = ref_dof / phi, test.dof / phi
         f = (test.statistic / test.dof) / s2
-        fs = (test.systematic / test.systematic_dof) / s2 if test.systematic_dof else float("nan")
+        fs = (test.systematic / test.systematic_dof) / s2 / kappa if test.systematic_dof else float("nan")
         test = dataclasses.replace(
             test,
             f_ratio=f,
             f_dof=ref_dof,
-            f_p_value=float(fdtrc(test.dof, ref_dof, f)),
+            f_p_value=float(fdtrc(nu_test, nu_ref, f)),
             systematic_f=fs,
-            systematic_p_value=float(fdtrc(test.systematic_dof, ref_dof, fs)) if test.systematic_dof else 1.0,
+            systematic_p_value=float(fdtrc(test.systematic_dof / phi, nu_ref, fs)) if test.systematic_dof else 1.0,
         )
     return test, notes
