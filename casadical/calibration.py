@@ -15,7 +15,7 @@ import numpy as np
 from scipy.special import chdtrc
 
 from casadical.analysis.assess import assess, refused
-from casadical.analysis.compliance import compliance_report
+from casadical.analysis.compliance import compliance_report, decline_reason
 from casadical.analysis.fitstats import predicted_cost
 from casadical.analysis.gate import Gate, gate
 from casadical.analysis.mistakes import diagnose
@@ -183,6 +183,7 @@ def calibrate(
         held,
         (verdict or VerdictOptions()).alpha,
         None if fit.prediction_test is None else fit.prediction_test.rms_mm,
+        decline_reason(geometric.effects, fit.cross_validation, geometric.cross_validation),
     )
     return dataclasses.replace(
         fit, compliance=report, message=f"{fit.message}; {report.sentence()}", notes=notes + list(fit.notes)

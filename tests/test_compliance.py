@@ -311,3 +311,26 @@ def test_calibrate_cli_compliance_json(tmp_path):
     assert 1.0 < c["rms_deflection"]["J2"] < 2.0 and c["test"]["supported"]
     assert c["without"]["verdict"] == "model-limited"
     assert load_robot(tmp_path / "c.toml").compliance is not None
+
+
+def test_a_periodic_joint_error_is_not_called_compliance():
+    """A rigid arm (the heavy arm's geometry, no deflection) whose joints 2 and 3 carry a
+    0.3 mrad periodic error: the compliance terms lower the cost (they correlate with it),
+    but the fit without them follows the joints' angles, not a gravity torque, so the report
+    declines them in every draw; the deflecting arm's compliance stays supported."""
+    import dataclasses
+
+    nom, rigid, act = load_problem("heavy6_nominal"), load_problem("heavy6_rigid"), load_problem("heavy6_actual")
+    for k in range(6):
+        rng = np.random.default_rng(40 + k)
+        motor = sample_configurations(rigid, 100, rng)
+        q = motor.copy()
+        q[:, 1] += 3e-4 * np.sin(motor[:, 1] + 0.3)
+        q[:, 2] += 3e-4 * np.sin(motor[:, 2] + 1.0)
+        data = dataclasses.replace(simulate(rigid, q, NOISE, rng), motor=motor)
+        rep = calibrate(nom, data, "free", noise=NOISE, unknowns=COMPLIANCE).compliance
+        assert rep.test.supported and not rep.supported, rep.sentence()
+        assert "rather than a gravity torque" in rep.declined and rep.as_dict()["supported"] is False
+        deflecting = simulate(act, motor, NOISE, rng)
+        rep = calibrate(nom, deflecting, "free", noise=NOISE, unknowns=COMPLIANCE).compliance
+        assert rep.supported, rep.sentence()

@@ -54,3 +54,16 @@ def test_a_periodic_error_is_named_for_its_joint(joint):
     res = calibrate(nom, dataclasses.replace(data, motor=motor), "free")
     assert res.verdict == "model-limited", res.message
     assert res.effects and res.effects[0].joint == joint and res.effects[0].kind == "periodic", res.message
+
+
+def test_noise_stronger_along_one_axis_is_not_an_effect():
+    """An instrument three times noisier along x than stated (30 poses, a right model, 120
+    data sets): an effect is named at most at the 1 % level (4 of 120, its binomial 3 sd);
+    without whitening by the residuals' own per-axis spread 6 of 120 named a joint's angle."""
+    nom, act = load_problem("robot6_nominal"), load_problem("robot6_strict")
+    noise = NoiseModel(position_axes_mm=(0.06, 0.02, 0.02), orientation_rad=2e-4)
+    named = 0
+    for k in range(120):
+        rng = np.random.default_rng(9000 + k)
+        named += bool(calibrate(nom, simulate(act, sample_configurations(act, 30, rng), noise, rng), "free").effects)
+    assert named <= 4, named

@@ -11,6 +11,14 @@ is F(q, nu_1)-distributed when the terms are zero, whatever the noise (it is est
 the larger model's residuals: real arms leave more than the instrument's noise, and the
 question is whether the terms explain more than the rest of what is left). The
 chi-square form ``chi2_0 - chi2_1 ~ chi2(q)`` trusts the stated noise and is reported too.
+
+A significant drop is not yet compliance: any error the geometry lacks that correlates with
+the gravity torques (a joint's periodic error does) lowers the cost too. The terms are
+*supported* only when, beside the nested test, (a) the fit without them, where it is above
+the noise, follows a gravity torque more than the other effects tested
+(:mod:`casadical.analysis.effects`' forward selection names a gravity torque), and (b)
+they predict new configurations better: the cross-validated RMS with them is below the one
+without. Otherwise the report says why it declines them (:func:`decline_reason`).
 """
 
 from __future__ import annotations
@@ -109,6 +117,9 @@ class ComplianceReport:
         Terms the data do not determine, held at their start values.
     held_out_rms_mm : float or None
         With held-out data: the RMS distance of their positions from the model's.
+    declined : str
+        Why the terms are not supported although the nested test finds them significant
+        (empty: not declined).
     """
 
     names: list[str]
@@ -121,6 +132,12 @@ class ComplianceReport:
     without: dict[str, Any] = field(default_factory=dict)
     held: list[str] = field(default_factory=list)
     held_out_rms_mm: float | None = None
+    declined: str = ""
+
+    @property
+    def supported(self) -> bool:
+        """The nested test finds the terms significant and nothing declines them."""
+        return self.test is not None and self.test.supported and not self.declined
 
     def as_dict(self) -> dict[str, Any]:
         return {
@@ -135,6 +152,8 @@ class ComplianceReport:
             "without": self.without,
             "held": list(self.held),
             "held_out_rms_mm": self.held_out_rms_mm,
+            "supported": self.supported,
+            "declined": self.declined,
         }
 
     def sentence(self) -> str:
@@ -143,10 +162,15 @@ class ComplianceReport:
         t = self.test
         if t is None:
             head = "compliance: the data determine no compliance term beyond the geometry"
-        elif t.supported:
+        elif self.supported:
             head = (
                 f"compliance supported by the data (F test against the fit without it: p = {t.p_value:.3g} "
                 f"on {t.dof} dof)"
+            )
+        elif t.supported:
+            head = (
+                f"compliance not supported: the terms lower the cost (p = {t.p_value:.3g} on {t.dof} dof), but "
+                f"{self.declined}; prefer the geometric model"
             )
         else:
             head = (
@@ -162,6 +186,20 @@ class ComplianceReport:
             if "held_out_rms_mm" in w:
                 tail += f", held-out RMS {w['held_out_rms_mm']:.4g} mm"
         return head + tail
+
+
+def decline_reason(effects_without: list, cv_with: Any, cv_without: Any) -> str:
+    """Why terms the nested test finds significant are not compliance (module docstring),
+    or "": from the effects the fit without them follows and the two fits'
+    cross-validations (:class:`~casadical.analysis.crossval.CrossValidation` or None)."""
+    if effects_without and not any(e.kind == "gravity" for e in effects_without):
+        named = ", ".join(e.name for e in effects_without[:3])
+        return f"the fit without them follows {named} rather than a gravity torque"
+    if cv_with is not None and cv_without is not None:
+        a, b = cv_with.position_mm["rms"], cv_without.position_mm["rms"]
+        if a >= b:
+            return f"they predict new configurations no better (cross-validated RMS {a:.3g} mm against {b:.3g} mm)"
+    return ""
 
 
 def deflection_statistics(robot: Robot, data: Measurements) -> tuple[dict[str, float], dict[str, float]]:
@@ -188,6 +226,7 @@ def compliance_report(
     held: list[str],
     alpha: float = 0.01,
     held_out_rms_mm: float | None = None,
+    declined: str = "",
 ) -> ComplianceReport:
     """The report of a fit with compliance (``robot``, its fit test and standard
     deviations) against the fit without (its fit test and summary)."""
@@ -197,7 +236,9 @@ def compliance_report(
     rms, top = deflection_statistics(robot, data)
     sd = np.array([standard_deviations.get(n, np.nan) if n not in held else np.nan for n in c.names])
     units = ["rad/(N m)" if robot.joints[t.joint].rotational else "mm/N" for t in c.terms]
-    return ComplianceReport(c.names, c.coefficients.copy(), sd, units, rms, top, test, without, held, held_out_rms_mm)
+    return ComplianceReport(
+        c.names, c.coefficients.copy(), sd, units, rms, top, test, without, held, held_out_rms_mm, declined
+    )
 
 
 def without_compliance_mm(

@@ -89,6 +89,21 @@ def _candidates(robot: Robot, problem: Problem) -> list[tuple[str, str, int, NDA
     return out
 
 
+def _residual_whitening(rows: NDArray[np.float64]) -> NDArray[np.float64]:
+    """A (6, 6) block-diagonal map that makes the position and the orientation residuals'
+    own 3 x 3 covariances multiples of the identity (their mean variance kept); the
+    identity for a block that is all zero (positions only) or singular."""
+    W = np.eye(6)
+    for blk in (slice(0, 3), slice(3, 6)):
+        x = rows[:, blk]
+        S = x.T @ x / max(len(x), 1)
+        w, V = np.linalg.eigh(S)
+        if not x.size or w.min() <= 1e-12 * max(float(w.max()), 1e-300):
+            continue
+        W[blk, blk] = (V * np.sqrt(w.mean() / w)) @ V.T
+    return W
+
+
 def residual_effects(
     problem: Problem,
     robot: Robot,
@@ -107,11 +122,19 @@ def residual_effects(
     ob = free_basis(robot, problem, offsets=tuple(range(n)))
     _, Jo = weighted_jacobian(robot, problem, ob)
     N = problem.data.n_poses
+    # the F tests assume residual components of one variance: where the residuals' own
+    # per-axis spread differs (an instrument noisier along one axis than stated), they are
+    # whitened by it first, so that an effect loading that axis is not named for its noise
+    W = _residual_whitening(r.reshape(N, 6))
+    r = (r.reshape(N, 6) @ W.T).reshape(-1)
+    J = np.einsum("ab,nbk->nak", W, J.reshape(N, 6, -1)).reshape(6 * N, -1)
+    Jo = np.einsum("ab,nbk->nak", W, Jo.reshape(N, 6, -1)).reshape(6 * N, -1)
     joint_cols = Jo[:, ob.k - n :].reshape(N, 6, n)  # each joint's column: a unit joint-value change
     A = J @ T
     s = np.linalg.norm(A, axis=0)
     live = s > 1e-12 * max(float(s.max(initial=0.0)), 1e-300)
     U = np.linalg.svd(A[:, live] / s[live], full_matrices=False)[0]
+    r = r - U @ (U.T @ r)  # the fit in the whitened metric, to first order
     chi2 = float(r @ r)
     cols = {}
     for name, kind, joint, f in candidates:
