@@ -94,7 +94,10 @@ class RelationTest:
     the p-value Holm-adjusted over the relations), and ``rejected`` the relations whose own
     adjusted p-value is below ``alpha``: it may be empty while the set is rejected
     (:attr:`jointly_only`), for the relations' statistics are correlated and do not add up
-    to the joint one.
+    to the joint one. Where the free fit is above the noise and follows an effect
+    (:mod:`casadical.analysis.effects`), the test is made again with that effect in both
+    models (``p_value_with_effects``); if it then passes, the misfit is the effect's, not
+    the relations', and ``explained_by`` names it.
     """
 
     statistic: float
@@ -104,11 +107,14 @@ class RelationTest:
     per_relation: dict[str, tuple[float, int, float, float]]
     rejected: list[str]
     alpha: float = 0.01
+    explained_by: tuple[str, ...] = ()
+    p_value_with_effects: float = float("nan")
 
     @property
     def rejects(self) -> bool:
-        """The data reject the kept relations as a set."""
-        return bool(self.p_value < self.alpha)
+        """The data reject the kept relations as a set, and no effect the residual follows
+        explains the rejection (:attr:`explained_by`)."""
+        return bool(self.p_value < self.alpha) and not self.explained_by
 
     @property
     def jointly_only(self) -> bool:
@@ -124,6 +130,8 @@ class RelationTest:
             "alpha": self.alpha,
             "rejects": self.rejects,
             "rejected": list(self.rejected),
+            "explained_by": list(self.explained_by),
+            "p_value_with_effects": self.p_value_with_effects,
             "per_relation": {
                 k: {"statistic": s, "dof": d, "p_value": p, "p_adjusted": a}
                 for k, (s, d, p, a) in self.per_relation.items()

@@ -14,6 +14,7 @@ import pytest
 
 from casadical import NoiseModel, sample_configurations, simulate
 from casadical.analysis.crossval import FOLDS, configuration_groups
+from casadical.analysis.verdict import VerdictOptions
 from casadical.calibration import calibrate
 from casadical.data.metrics import pose_residuals
 from casadical.problem import Problem
@@ -233,3 +234,24 @@ def test_same_session_held_out_poses_of_a_model_limited_fit_keep_the_tests_level
         p.append(res.prediction_test.f_p_value)
     assert poor <= 6, poor
     assert 0.25 < np.median(p) < 0.75, np.sort(p)
+
+
+def test_a_deflection_seen_in_a_small_region_is_not_blamed_on_the_relations():
+    """The deflecting arm measured within +-0.5 rad of one configuration: a deflection
+    there looks like tilted axes, and the explicit method's relation test rejects the arm's
+    true relations in 2 of these 6 data sets (the issue's 4 of 6 with other sets). Tested
+    again beside the effect the residual follows (joint 2's gravity torque), the relations
+    pass in all but one, and where they pass the message says why. (A relation that is
+    really broken in deflecting data stays rejected: the test above.)"""
+    nom, act = compliant(1.0)
+    rejected = 0
+    for k in range(6):
+        rng = np.random.default_rng(60 + k)
+        motor = sample_configurations(act, 1, rng) + rng.uniform(-0.5, 0.5, (100, 6))
+        res = calibrate(nom, simulate(act, motor, NOISE, rng), "explicit", verdict=VerdictOptions(accuracy_mm=1e3))
+        t = res.relations_test
+        rejected += res.verdict == "relations-rejected"
+        if t.explained_by:
+            assert res.verdict == "model-limited" and "not beside joint 2's gravity torque" in res.message
+            assert t.p_value < 0.01 <= t.p_value_with_effects
+    assert rejected <= 1

@@ -18,7 +18,7 @@ from numpy.typing import NDArray
 from scipy.special import chdtrc
 
 from casadical.analysis.crossval import cross_validate
-from casadical.analysis.effects import residual_effects
+from casadical.analysis.effects import relations_beside_effects, residual_effects
 from casadical.analysis.fitstats import Own, SetFit, free_jacobian, relation_test
 from casadical.analysis.gate import Gate, holds_for_rank, unseen_holds
 from casadical.analysis.mistakes import excess, off_size, size_ratio
@@ -127,6 +127,10 @@ def examine(
         rel_test, free_sigma, why = relation_test(problem, chi2, rq, R, fit, free_fit, options.alpha, own, T)
         if why:
             notes.append(why)
+        if rel_test is not None and rel_test.rejects and free_sigma > options.fit_threshold:
+            # an effect the free fit's residual follows may be what the relations are blamed for
+            T_free = model_set_basis(robot, None, problem.unknowns)
+            rel_test = relations_beside_effects(problem, robot, J, r, T, T_free, rel_test, options.alpha)
         free_mm, free_mrad = excess(*pose_residuals(free_fit.robot, data), problem.noise)
         exc_mm, exc_mrad = min(exc_mm, free_mm), min(exc_mrad, free_mrad)
     if outliers:

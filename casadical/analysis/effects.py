@@ -18,6 +18,7 @@ residual follows more is named for the shared part.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
@@ -29,6 +30,7 @@ from casadical.coordinates.jacobian import free_basis, weighted_jacobian
 from casadical.kinematics.compliance import default_compliance
 from casadical.kinematics.model import Robot
 from casadical.problem import Problem
+from casadical.result import RelationTest
 
 MIN_SHARE = 0.1
 """The smallest share of the residuals' chi-square an effect is named for."""
@@ -89,6 +91,66 @@ def _candidates(robot: Robot, problem: Problem) -> list[tuple[str, str, int, NDA
     return out
 
 
+def _columns(problem: Problem, robot: Robot) -> dict[tuple[str, str, int], NDArray[np.float64]]:
+    """Each effect's columns (6N, c) in the weighted residuals, unit-norm, keyed by
+    (name, kind, joint)."""
+    candidates = _candidates(robot, problem)
+    if not candidates:
+        return {}
+    n, N = robot.n, problem.data.n_poses
+    ob = free_basis(robot, problem, offsets=tuple(range(n)))
+    _, Jo = weighted_jacobian(robot, problem, ob)
+    joint_cols = Jo[:, ob.k - n :].reshape(N, 6, n)  # each joint's column: a unit joint-value change
+    cols = {}
+    for name, kind, joint, f in candidates:
+        E = (joint_cols[:, :, joint - 1, None] * f[:, None, :]).reshape(6 * N, -1)
+        norms = np.linalg.norm(E, axis=0)
+        if np.any(norms > 0):
+            cols[(name, kind, joint)] = E / np.where(norms > 0, norms, 1.0)
+    return cols
+
+
+def relations_beside_effects(
+    problem: Problem,
+    robot: Robot,
+    J: NDArray[np.float64],
+    r: NDArray[np.float64],
+    T_set: NDArray[np.float64],
+    T_free: NDArray[np.float64],
+    test: RelationTest,
+    alpha: float = 0.01,
+) -> RelationTest:
+    """The relation test ``test`` of the fit ``robot`` (weighted residuals ``r``, free-basis
+    Jacobian ``J``, the method's model set ``T_set``, the free one ``T_free``) made again
+    with the effects the free fit's residual follows in both models (linearised at the
+    fit): a deflection that a small region of data shows as tilted axes is not the
+    relations' fault. Unchanged where no effect is named."""
+    m = problem.n_residuals
+    A_free = J @ T_free
+    p_free = int(np.linalg.matrix_rank(A_free / np.maximum(np.linalg.norm(A_free, axis=0), 1e-300), tol=1e-9))
+    found = residual_effects(problem, robot, J, r, T_free, m - p_free, alpha)
+    if not found:
+        return test
+    cols = _columns(problem, robot)
+    E = np.column_stack([cols[(e.name, e.kind, e.joint)] for e in found])
+
+    def left(A: NDArray[np.float64]) -> tuple[float, int]:
+        M = np.column_stack([A / np.maximum(np.linalg.norm(A, axis=0), 1e-300), E])
+        U, sv, _ = np.linalg.svd(M, full_matrices=False)
+        rank = int(np.sum(sv > 1e-9 * sv[0]))
+        return float(r @ r) - float(np.sum((U[:, :rank].T @ r) ** 2)), rank
+
+    c_set, _ = left(J @ T_set)
+    c_free, rank_free = left(A_free)
+    nu = m - rank_free
+    if nu <= 0 or test.dof <= 0:
+        return test
+    lr = max(c_set - c_free, 0.0)
+    p = float(fdtrc(test.dof, nu, lr / test.dof / max(c_free / nu, 1e-300)))
+    names = tuple(e.name for e in found)
+    return dataclasses.replace(test, p_value_with_effects=p, explained_by=names if p >= alpha else ())
+
+
 def _residual_whitening(rows: NDArray[np.float64]) -> NDArray[np.float64]:
     """A (6, 6) block-diagonal map that makes the position and the orientation residuals'
     own 3 x 3 covariances multiples of the identity (their mean variance kept); the
@@ -115,33 +177,27 @@ def residual_effects(
 ) -> list[Effect]:
     """The effects (module docstring) the residuals ``r`` (6N, weighted) of the fit
     ``robot`` follow, beyond the model set ``T`` of its free-basis Jacobian ``J``."""
-    candidates = _candidates(robot, problem)
-    if not candidates or dof <= 1:
-        return []
-    n = robot.n
-    ob = free_basis(robot, problem, offsets=tuple(range(n)))
-    _, Jo = weighted_jacobian(robot, problem, ob)
     N = problem.data.n_poses
+    if dof <= 1:
+        return []
+    cols = _columns(problem, robot)
+    if not cols:
+        return []
     # the F tests assume residual components of one variance: where the residuals' own
     # per-axis spread differs (an instrument noisier along one axis than stated), they are
     # whitened by it first, so that an effect loading that axis is not named for its noise
     W = _residual_whitening(r.reshape(N, 6))
     r = (r.reshape(N, 6) @ W.T).reshape(-1)
     J = np.einsum("ab,nbk->nak", W, J.reshape(N, 6, -1)).reshape(6 * N, -1)
-    Jo = np.einsum("ab,nbk->nak", W, Jo.reshape(N, 6, -1)).reshape(6 * N, -1)
-    joint_cols = Jo[:, ob.k - n :].reshape(N, 6, n)  # each joint's column: a unit joint-value change
+    for key, E in cols.items():
+        E = np.einsum("ab,nbk->nak", W, E.reshape(N, 6, -1)).reshape(6 * N, -1)
+        cols[key] = E / np.maximum(np.linalg.norm(E, axis=0), 1e-300)
     A = J @ T
     s = np.linalg.norm(A, axis=0)
     live = s > 1e-12 * max(float(s.max(initial=0.0)), 1e-300)
     U = np.linalg.svd(A[:, live] / s[live], full_matrices=False)[0]
     r = r - U @ (U.T @ r)  # the fit in the whitened metric, to first order
     chi2 = float(r @ r)
-    cols = {}
-    for name, kind, joint, f in candidates:
-        E = (joint_cols[:, :, joint - 1, None] * f[:, None, :]).reshape(6 * N, -1)
-        norms = np.linalg.norm(E, axis=0)
-        if np.any(norms > 0):
-            cols[(name, kind, joint)] = E / np.where(norms > 0, norms, 1.0)
     # forward selection: the effect that explains most beyond the model and the effects
     # already named, tested by F on what is left, Holm-adjusted over the effects not yet
     # taken (gravity torques and a joint's periodic error overlap: the one is not also

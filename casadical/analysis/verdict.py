@@ -272,6 +272,17 @@ def above_noise(found: Findings, options: VerdictOptions) -> float:
     return 0.0
 
 
+def _beside_text(test: RelationTest | None) -> str:
+    """Where the relations pass only beside the effects the residual follows, that said."""
+    if test is None or not test.explained_by:
+        return ""
+    return (
+        f"the relation test rejects the relations alone (p = {test.p_value:.2g}) but not beside "
+        f"{', '.join(test.explained_by)} (p = {test.p_value_with_effects:.2g}): the misfit is that effect's, not "
+        "the relations'; "
+    )
+
+
 def _kind_text(cv: CrossValidation) -> str:
     """What the folds' consistency test says of the excess."""
     if cv.consistent:
@@ -411,6 +422,7 @@ def decide(found: Findings, options: VerdictOptions = VerdictOptions()) -> tuple
             f"(threshold {options.fit_threshold:g}; {found.excess_mm:.3g} mm RMS beyond it, within what errors a "
             f"model lacks leave); nothing else is wrong (no outliers, no bookkeeping mistake"
             f"{', the relations pass at the residuals' + chr(39) + ' level' if rel_test else ''}); "
+            f"{_beside_text(rel_test)}"
             f"{_kind_text(cv)}; its accuracy on new poses is the cross-validated one: {cv.line()}"
             f"{_effects_text(found) or _NO_EFFECT}"
         )
