@@ -42,7 +42,17 @@ POSITION_TOLERANCE_MM = 1e-6
 
 ORIENTATION_TOLERANCE_RAD = 1e-9
 
-MAX_ITERATIONS = 50
+MAX_ITERATIONS = 100
+
+
+def robot_frame(calibrated: Robot) -> Robot:
+    """A calibrated model in the robot's own base frame, the frame a controller and its
+    programs use: the frame rule. A calibrated model's ``base`` is the instrument's
+    registration (where the robot stood in the tracker's frame), never part of what a
+    controller gets; the joints and the tool are in the robot's frame (the registered one:
+    the frame in which the nominal model fitted the data best; the model's own where the
+    data were not registered)."""
+    return calibrated.replace(base=np.eye(4))
 
 
 def with_offsets(robot: Robot, offsets: NDArray[np.float64]) -> Robot:
@@ -279,75 +289,173 @@ def compensate(
 ) -> Compensation:
     """Compensate a program (module docstring).
 
+    Frames: a program's poses are in the robot's base frame, the frame of the model's
+    joints and tool. A calibrated model's ``base`` is the instrument's registration (where
+    the robot stood in the tracker's frame), which no controller has: it is left out here,
+    of ``model`` and of ``nominal`` alike.
+
     Parameters
     ----------
     model : Robot
-        The calibrated model, in the frame of the desired poses (its ``base``).
+        The calibrated model.
     motor : ndarray, shape (N, n)
         The program's readings: the start of each row's solve (its branch).
     desired : ndarray, shape (N, 4, 4), optional
-        The desired tool poses. Without them, ``nominal``'s poses at ``motor`` (what the
-        program meant on the controller's nominal model).
+        The desired tool poses, in the robot's base frame. Without them, ``nominal``'s
+        poses at ``motor`` (what the program meant on the controller's nominal model).
     nominal : Robot, optional
+        The controller's nominal model: for readings alone, its poses (its base left out
+        too) are the desired ones.
     orientation : bool
         Reach the desired orientations too (False: positions only, the orientation free).
     payload : ndarray, shape (N,), optional
         Each row's payload (kg), for a model with a compliance.
+
+    Returns
+    -------
+    Compensation
+        Each row corrected by the smallest joint motion that reaches its pose (damped
+        minimum-norm Gauss-Newton steps from the program's readings; directions a
+        singularity leaves without effect are not moved), or named: out of reach, a joint
+        limit in the way, or a correction that would turn a joint far more than the
+        error it removes warrants (:data:`TURN_PER_MM`).
     """
     motor = np.atleast_2d(np.asarray(motor, dtype=float))
     if motor.shape[1] != model.n:
         raise CalibrationError(f"program: {motor.shape[1]} joints per row, the model has {model.n}")
+    robot = robot_frame(model)  # the robot's own frame: the registration is the instrument's
     if desired is None:
         if nominal is None:
             raise CalibrationError("program: joint values only: give the nominal model they were computed with")
         if nominal.n != model.n:
             raise CalibrationError(f"nominal: {nominal.n} joints, the calibrated model has {model.n}")
-        desired = nominal.forward_kinematics(motor)
+        desired = nominal.replace(base=np.eye(4)).forward_kinematics(motor)
     desired = np.asarray(desired, dtype=float).reshape(-1, 4, 4)
     if desired.shape[0] != motor.shape[0]:
         raise CalibrationError(f"program: {desired.shape[0]} poses for {motor.shape[0]} rows of readings")
-    lo, hi = (model.ranges / model.ratios[:, None]).min(axis=1), (model.ranges / model.ratios[:, None]).max(axis=1)
+    bounds = robot.ranges / robot.ratios[:, None]
+    lo, hi = bounds.min(axis=1), bounds.max(axis=1)
     out = motor.copy()
     reached = np.zeros(len(motor), bool)
     reasons = [""] * len(motor)
-    before = np.linalg.norm(model.forward_kinematics(motor, payload)[:, :3, 3] - desired[:, :3, 3], axis=1)
+    start = robot.forward_kinematics(motor, payload)
+    before = np.linalg.norm(start[:, :3, 3] - desired[:, :3, 3], axis=1)
+    # the error a row's correction removes, a mrad counted as a mm (a point 1 m out)
+    turned = np.linalg.norm(rotvec_from_rotation(start[:, :3, :3] @ np.swapaxes(desired[:, :3, :3], 1, 2)), axis=1)
+    size = before + (1e3 * turned if orientation else 0.0)
     after = before.copy()
     for k in range(len(motor)):
         pl = None if payload is None else float(payload[k])
-        theta = motor[k].copy()
-        g = model.forward_kinematics(theta, None if pl is None else np.array([pl]))
-        e = _pose_error(g, desired[k], orientation)
-        lam = 1e-6
-        why = "no convergence in 50 steps"
-        for _ in range(MAX_ITERATIONS):
-            if np.linalg.norm(e[:3]) <= POSITION_TOLERANCE_MM and (
-                not orientation or np.linalg.norm(e[3:]) <= ORIENTATION_TOLERANCE_RAD
-            ):
-                why = ""
-                break
-            J = _spatial_jacobian(model, theta, pl)[: 6 if orientation else 3]
-            W = np.r_[np.ones(3), np.full(3, 1000.0)][: J.shape[0]]  # a mrad weighs like a mm
-            A, b = J * W[:, None], -e * W
-            H = A.T @ A
-            step = np.linalg.solve(H + lam * (np.trace(H) / H.shape[0] + 1e-12) * np.eye(model.n), A.T @ b)
-            trial = np.clip(theta + step, lo, hi)
-            gt = model.forward_kinematics(trial, None if pl is None else np.array([pl]))
-            et = _pose_error(gt, desired[k], orientation)
-            if np.linalg.norm(et * W) < np.linalg.norm(e * W):
-                theta, g, e = trial, gt, et
-                lam = max(lam / 10, 1e-9)
-            else:
-                lam *= 10
-                if lam > 1e6:
-                    why = "out of reach or at a singularity (no step lowers the error)"
-                    break
-        after[k] = float(np.linalg.norm(e[:3]))
-        at_limit = np.flatnonzero(np.isclose(theta, lo, atol=1e-9) | np.isclose(theta, hi, atol=1e-9))
-        if why and at_limit.size:
-            why = f"a joint limit is in the way (joint {int(at_limit[0]) + 1} at the end of its range)"
+        theta, why, left = _reach(robot, motor[k], desired[k], orientation, pl, lo, hi)
+        after[k] = left
+        turn = np.abs(theta - motor[k])
+        allowed = TURN_PER_MM * size[k] + TURN_FLOOR_RAD
+        rot = np.array([j.rotational for j in robot.joints])
+        if not why and np.any(rot & (turn > allowed)):
+            j = int(np.argmax(np.where(rot, turn - allowed, -np.inf)))
+            why = (
+                f"joint {j + 1} would turn {turn[j]:.3g} rad to remove {before[k]:.3g} mm and "
+                f"{1e3 * turned[k]:.3g} mrad (at most {allowed:.3g} rad for that: near a singularity, where joints "
+                "trade large turns)"
+            )
+        if why.startswith("out of reach"):
+            # the first step says how far the nearest solution is: near a singularity, far
+            first = _first_step(robot, motor[k], desired[k], orientation, pl)
+            if np.any(rot & (np.abs(first) > allowed)):
+                j = int(np.argmax(np.where(rot, np.abs(first), -np.inf)))
+                why = (
+                    f"near a singularity: removing {before[k]:.3g} mm and {1e3 * turned[k]:.3g} mrad would turn joint "
+                    f"{j + 1} by about {abs(first[j]):.3g} rad (at most {allowed:.3g} rad for that), and no nearby "
+                    "readings reach the pose"
+                )
         if why:
-            reasons[k] = f"{why}; left as programmed ({after[k]:.3g} mm from the pose where it stopped)"
+            reasons[k] = f"{why}; left as programmed ({left:.3g} mm from the pose where it stopped)"
         else:
             out[k], reached[k] = theta, True
     after = np.where(reached, after, before)
     return Compensation(out, reached, reasons, out - motor, before, after)
+
+
+TURN_PER_MM = 0.01
+"""A compensated row may turn a rotational joint by at most this many rad per mm of the
+error it removes (a mrad of orientation counting as a mm; plus :data:`TURN_FLOOR_RAD`): ten
+times what a point a metre from the joint needs. A larger turn is a singularity's trade
+(joints 4 and 6 of a wrist turning opposite ways), which a controller would run for
+nothing: such rows are named."""
+
+TURN_FLOOR_RAD = 1e-3
+
+MAX_STEP = 0.05
+"""The largest joint change of one step (rad, or mm): a correction is small, and long
+steps through a curved map jump branches."""
+
+SINGULAR = 1e-6
+"""Singular values of the weighted Jacobian below this fraction of the largest are left out
+of a step: directions a singularity gives no effect are not moved."""
+
+
+def _first_step(
+    robot: Robot, start: NDArray[np.float64], want: NDArray[np.float64], orientation: bool, payload: float | None
+) -> NDArray[np.float64]:
+    """The minimum-norm Gauss-Newton step from ``start`` towards ``want`` (rad, or mm)."""
+    pl = None if payload is None else np.array([payload])
+    W = np.r_[np.ones(3), np.full(3, 1000.0)][: 6 if orientation else 3]
+    e = _pose_error(robot.forward_kinematics(start, pl), want, orientation)
+    A = _spatial_jacobian(robot, start, payload)[: W.size] * W[:, None]
+    return np.linalg.lstsq(A, -e * W, rcond=SINGULAR)[0]
+
+
+def _reach(
+    robot: Robot,
+    start: NDArray[np.float64],
+    want: NDArray[np.float64],
+    orientation: bool,
+    payload: float | None,
+    lo: NDArray[np.float64],
+    hi: NDArray[np.float64],
+) -> tuple[NDArray[np.float64], str, float]:
+    """One row: the readings that reach ``want`` from ``start``, why not (empty when
+    reached), and the position error left (mm)."""
+    pl = None if payload is None else np.array([payload])
+    W = np.r_[np.ones(3), np.full(3, 1000.0)][: 6 if orientation else 3]  # a mrad weighs like a mm
+    theta = np.clip(start.copy(), lo, hi)
+    e = _pose_error(robot.forward_kinematics(theta, pl), want, orientation)
+    free = np.ones(robot.n, bool)
+    damping = 0.0
+    for _ in range(MAX_ITERATIONS):
+        if np.linalg.norm(e[:3]) <= POSITION_TOLERANCE_MM and (
+            not orientation or np.linalg.norm(e[3:]) <= ORIENTATION_TOLERANCE_RAD
+        ):
+            return theta, "", float(np.linalg.norm(e[:3]))
+        if not free.any():
+            break
+        A = (_spatial_jacobian(robot, theta, payload)[: W.size] * W[:, None])[:, free]
+        b = -e * W
+        U, sv, Vt = np.linalg.svd(A, full_matrices=False)
+        live = sv > SINGULAR * max(float(sv[0]), 1e-300)
+        mu2 = (damping * sv[0]) ** 2
+        gain = np.where(live, sv / (sv**2 + mu2), 0.0)
+        step = np.zeros(robot.n)
+        step[free] = Vt.T @ (gain * (U.T @ b))  # the minimum-norm (damped) step
+        step *= min(1.0, MAX_STEP / max(float(np.abs(step).max()), 1e-300))  # stay on the branch
+        trial = theta + step
+        outside = (trial < lo) | (trial > hi)
+        if outside.any():
+            # a joint at its limit stays there; the others reach what they can
+            theta = np.clip(trial, lo, hi)
+            free &= ~outside
+            e = _pose_error(robot.forward_kinematics(theta, pl), want, orientation)
+            continue
+        et = _pose_error(robot.forward_kinematics(trial, pl), want, orientation)
+        if np.linalg.norm(et * W) < np.linalg.norm(e * W):
+            theta, e = trial, et
+            damping = damping / 10 if damping > 1e-6 else 0.0
+        else:
+            damping = max(10 * damping, 1e-4)
+            if damping > 1e3:
+                break
+    left = float(np.linalg.norm(e[:3]))
+    pinned = np.flatnonzero(~free)
+    if pinned.size:
+        return theta, f"a joint limit is in the way (joint {int(pinned[0]) + 1} at the end of its range)", left
+    return theta, "out of reach or at a singularity (no step lowers the error)", left

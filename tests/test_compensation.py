@@ -49,18 +49,25 @@ def test_a_compensated_program_lands_within_the_predicted_accuracy(calibrated):
     miss = np.linalg.norm(ACT.forward_kinematics(prog)[:, :3, 3] - desired[:, :3, 3], axis=1)
     assert miss.mean() > 10
     c = compensate(res.robot, prog, desired)
-    assert c.complete, [r for r in c.reasons if r]
+    # every row is reached but those near the wrist's singularity (joint 5 near zero),
+    # where joints 4 and 6 would trade large opposite turns: named with the joint and turn
+    wrist = np.abs(np.sin(prog[:, 4])) < 0.2
+    assert np.all(c.reached | wrist), [r for r, w in zip(c.reasons, wrist) if r and not w]
+    for i in np.flatnonzero(~c.reached):
+        assert "singularity" in c.reasons[i] and "would turn joint" in c.reasons[i] or "would turn" in c.reasons[i]
     land = np.linalg.norm(ACT.forward_kinematics(c.motor)[:, :3, 3] - desired[:, :3, 3], axis=1)
-    assert land.max() < res.precision.p95_mm, (land.max(), res.precision.p95_mm)
-    # the program's branch: small corrections, but near the wrist's singularity (joint 5 at
-    # zero), where joints 4 and 6 trade large opposite turns
-    largest = np.abs(c.correction).max(axis=1)
-    assert np.median(largest) < 0.1 and np.all(largest[np.abs(prog[:, 4]) > 0.2] < 0.5)
-    assert c.residual_mm.max() < 1e-6
+    assert land[c.reached].max() < res.precision.p95_mm, (land.max(), res.precision.p95_mm)
+    # the program's branch: the minimum-norm correction, no joint turned more than 10 mrad
+    # per mm (a mrad counted as a mm) of the error removed
+    largest = np.abs(c.correction[c.reached]).max(axis=1)
+    removed = c.nominal_error_mm[c.reached]
+    assert np.median(largest) < 0.1 and np.all(largest < 0.01 * (removed + 1e3 * 0.1) + 1e-3)
+    assert c.residual_mm[c.reached].max() < 1e-6
     # the geometric model alone leaves the deflection: millimetres
     geo = compensate(res.robot.replace(compliance=None), prog, desired)
     land_geo = np.linalg.norm(ACT.forward_kinematics(geo.motor)[:, :3, 3] - desired[:, :3, 3], axis=1)
-    assert land_geo.mean() > 20 * land.mean()
+    both = c.reached & geo.reached
+    assert land_geo[both].mean() > 20 * land[both].mean()
 
 
 def test_rows_that_cannot_be_reached_are_named_and_kept(calibrated):
@@ -176,3 +183,114 @@ def test_the_report_has_the_accuracy_of_each_form(tmp_path, calibrated):
     text = (tmp_path / "rep" / "report.md").read_text()
     table = text[text.index("## What reaches the controller") :].split("\n## ")[0]
     assert all(f"| {name} | {v['position_mm']['rms']:.4g} |" in table for name, v in forms.items()), table
+
+
+def _ur5_registered(tmp_path):
+    """The README's tracker workflow on the UR5: data 4 m from the base and turned 170
+    degrees, calibrated through the command line's default registration."""
+    from tests.instruments import frame
+
+    nom, act = load_problem("ur5_nominal"), load_problem("ur5_actual")
+    T = frame(170.0, 4000.0)
+    rng = np.random.default_rng(1)
+    save_measurements(simulate(act.replace(base=T), sample_configurations(act, 100, rng), NoiseModel(), rng),
+                      tmp_path / "d.csv")  # fmt: skip
+    r = run_cli("calibrate", PROBLEMS / "ur5_nominal.toml", tmp_path / "d.csv", "--output", tmp_path / "c.toml")
+    assert r.returncode == 0, r.stdout + r.stderr
+    from casadical.io import load_robot
+
+    return nom, act, T, load_robot(tmp_path / "c.toml")
+
+
+def test_a_registered_calibration_compensates_in_the_robots_frame(tmp_path):
+    """The program's poses are in the robot's base frame, not the tracker's: the registration
+    in the calibrated file's [base] is left out (before, 0 of 200 rows: 'would miss by
+    853 mm'). The reached rows land on the actual arm (seen from the calibrated robot's
+    frame) within 0.05 mm median and 0.2 mm max; every row away from the limits and the
+    singularities (elbow straight, wrist aligned) but a few is reached; the rest are named."""
+    nom, act, T, cal = _ur5_registered(tmp_path)
+    prog = sample_configurations(nom, 200, np.random.default_rng(2))
+    save_configurations(prog, tmp_path / "prog.csv")
+    r = run_cli("compensate", tmp_path / "c.toml", tmp_path / "prog.csv", "--nominal", PROBLEMS / "ur5_nominal.toml",
+                "--output", tmp_path / "out.csv", "--json")  # fmt: skip
+    out = json.loads(r.stdout)
+    assert r.returncode in (0, 10) and out["nominal_error_mm"]["max"] < 100, out["nominal_error_mm"]
+    rows = load_configurations(tmp_path / "out.csv", 6)
+    reached = np.ones(200, bool)
+    reached[[int(k) for k in out["not_reached"]]] = False
+    seen = act.replace(base=np.linalg.inv(cal.base) @ T)  # the actual arm in the calibrated robot's frame
+    land = np.linalg.norm(seen.forward_kinematics(rows)[:, :3, 3] - nom.forward_kinematics(prog)[:, :3, 3], axis=1)
+    assert np.median(land[reached]) < 0.05 and land[reached].max() < 0.2, (np.median(land[reached]), land.max())
+    lo, hi = nom.ranges[:, 0], nom.ranges[:, 1]
+    away = (np.minimum(prog - lo, hi - prog).min(axis=1) > 0.3) & (np.abs(np.sin(prog[:, 2])) > 0.3)
+    away &= np.abs(np.sin(prog[:, 4])) > 0.3
+    assert reached[away].mean() > 0.85, reached[away].mean()
+    kinds = ("joint limit", "singularity", "out of reach")
+    assert all(any(k in why for k in kinds) for why in out["not_reached"].values()), out["not_reached"]
+
+
+def test_program_files_read_like_measurement_files_and_keep_their_unit(tmp_path):
+    """A pose program with a comment line first is read as the file says (before: the
+    nominal's poses, 44.6 mm off, every row 'reached'); a program in degrees is written back
+    in degrees and says so; bad programs are refused in one line."""
+    nom, act, T, cal = _ur5_registered(tmp_path)
+    prog = sample_configurations(nom, 20, np.random.default_rng(3))
+    poses = simulate(nom, prog)
+    save_measurements(poses, tmp_path / "p.csv")
+    (tmp_path / "p.csv").write_text("# cell 3, program 12\n" + (tmp_path / "p.csv").read_text())
+    r = run_cli("compensate", tmp_path / "c.toml", tmp_path / "p.csv", "--output", tmp_path / "o.csv", "--json")
+    assert r.returncode in (0, 10), r.stderr
+    rows = load_configurations(tmp_path / "o.csv", 6)
+    ok = np.array([str(i) not in json.loads(r.stdout)["not_reached"] for i in range(20)])
+    got = cal.replace(base=np.eye(4)).forward_kinematics(rows[ok])[:, :3, 3]
+    assert np.abs(got - poses.position[ok]).max() < 1e-5
+    # degrees in, degrees out
+    deg = tmp_path / "deg.csv"
+    deg.write_text("q1,q2,q3,q4,q5,q6\n" + "\n".join(",".join(repr(float(v)) for v in np.degrees(q)) for q in prog))
+    r = run_cli("compensate", tmp_path / "c.toml", deg, "--nominal", PROBLEMS / "ur5_nominal.toml", "--joint-unit",
+                "deg", "--output", tmp_path / "od.csv", "--json")  # fmt: skip
+    assert json.loads(r.stdout)["joint_unit"] == "deg"
+    text = (tmp_path / "od.csv").read_text()
+    assert "# joint unit: deg" in text
+    back = load_configurations(tmp_path / "od.csv", 6, "deg")
+    assert np.abs(back - prog).max() < 1.0  # corrections, not a factor 57
+    # refused in one line, before any work
+    (tmp_path / "seven.csv").write_text("q1,q2,q3,q4,q5,q6,q7\n" + "0,0,0,0,0,0,0\n")
+    (tmp_path / "payload.csv").write_text("q1,q2,q3,q4,q5,q6,payload\n" + "0,0,0,0,0,0,200\n")
+    (tmp_path / "empty.csv").write_text("# nothing\n")
+    nominal = ("--nominal", PROBLEMS / "ur5_nominal.toml")
+    for name, words in (("seven.csv", "7 joint columns"), ("payload.csv", "payload"), ("empty.csv", "empty program")):
+        one_line_error(run_cli("compensate", tmp_path / "c.toml", tmp_path / name, *nominal, "--output",
+                               tmp_path / "x.csv"), name, words)  # fmt: skip
+    one_line_error(run_cli("compensate", tmp_path / "c.toml", deg, *nominal, "--output", tmp_path / "x.toml"),
+                   "is a CSV")  # fmt: skip
+
+
+def test_a_reflector_calibrated_arm_compensates_its_tcp(tmp_path):
+    """Calibrated with three reflectors (the tool held, the reflectors' offsets calibrated);
+    a program of the TCP target's poses (a target column naming one target) is compensated
+    for that target: the reflector lands where the program says on the actual arm."""
+    from casadical.kinematics.model import Target
+    from tests.instruments import NOISE as TRACKER
+    from tests.instruments import instrument, start_model
+
+    rng = np.random.default_rng(5)
+    actual, data = instrument(rng)
+    res = calibrate(start_model(), data, "free", noise=TRACKER, register=True)
+    save_robot(res.robot, tmp_path / "c.toml")
+    prog = sample_configurations(actual, 20, np.random.default_rng(6))
+    nominal_a = start_model().replace(base=np.eye(4))
+    want = simulate(nominal_a, prog, targets=("A",))
+    save_measurements(want, tmp_path / "tcp.csv")
+    r = run_cli("compensate", tmp_path / "c.toml", tmp_path / "tcp.csv", "--position-only", "--output",
+                tmp_path / "o.csv", "--json")  # fmt: skip
+    out = json.loads(r.stdout)
+    # (the 6-DoF robot's nominal is 274 mm off: a row near a limit may need to cross it)
+    assert r.returncode in (0, 10) and out["reached"] >= 18, out
+    assert all("joint limit" in why for why in out["not_reached"].values()), out
+    rows = load_configurations(tmp_path / "o.csv", 6)
+    ok = np.array([str(i) not in out["not_reached"] for i in range(20)])
+    seen = actual.replace(base=np.linalg.inv(res.robot.base) @ actual.base)
+    land = simulate(seen, rows, targets=("A",)).position
+    assert np.abs(land - want.position)[ok].max() < 0.1
+    assert isinstance(res.robot.targets[0], Target)

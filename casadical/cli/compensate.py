@@ -33,13 +33,20 @@ def add_parsers(sub: Any) -> None:
         formatter_class=FORMATTER,
         help="a program's readings corrected so that the calibrated model reaches its poses",
     )
-    s.add_argument("model", help="the calibrated model (its [base] is the frame of the program's poses)")
+    s.add_argument(
+        "model",
+        help="the calibrated model (its [base], the instrument's registration, is left out: programs are in the "
+        "robot's base frame)",
+    )
     s.add_argument(
         "program",
         help="a CSV of desired poses (a measurement file: q1..qn, the readings to start from, then x,y,z and the "
         "orientation where given), or of readings q1..qn alone with --nominal",
     )
-    s.add_argument("--nominal", help="the controller's nominal model: the program's readings mean its poses")
+    s.add_argument(
+        "--nominal",
+        help="the controller's nominal model: a program of readings means its poses",
+    )
     s.add_argument("--position-only", action="store_true", help="reach the positions, the orientation free")
     s.add_argument("--output", required=True, metavar="CORRECTED.csv")
     reading_arguments(s)
@@ -78,48 +85,89 @@ def add_parsers(sub: Any) -> None:
 # ------------------------------------------------------------------------ compensate
 
 
-def _program(path: str, robot: Any, args: argparse.Namespace) -> tuple[np.ndarray, np.ndarray | None, Any]:
-    """Readings, desired poses (None for readings alone) and payloads of a program file."""
+def _program(path: str, robot: Any, args: argparse.Namespace) -> tuple[Any, np.ndarray, np.ndarray | None, Any]:
+    """The model to compensate with, the readings, the desired poses (None for readings
+    alone) and the payloads (or None) of a program file. A program of a target's poses (a
+    target column naming one target) is compensated for that target: the model's tool is
+    moved onto it."""
     from casadical.io.files import read_text
-    from casadical.io.measurements import load_configurations
+    from casadical.io.measurements import MAX_POSES, load_configurations
 
-    header = read_text(Path(path)).lstrip().splitlines()[0] if Path(path).exists() else ""
-    if "x" in [h.strip() for h in header.split(",")]:
+    text = read_text(Path(path))
+    lines = [ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
+    if not lines:
+        raise CalibrationError(f"{path}: empty program, expected a header line and rows")
+    if len(lines) - 1 > MAX_POSES:
+        raise CalibrationError(f"{path}: {len(lines) - 1} rows, at most {MAX_POSES} in one program")
+    header = [h.strip() for h in next(csv.reader([lines[0]]))]
+    if "x" in header:
         data = read_data(path, robot, args)
         if data.uses_targets:
-            raise CalibrationError(f"{path}: a program of targets: compensate the tool's poses (no target column)")
+            named = sorted({data.target_names[k] for k in np.unique(data.target)})
+            if len(named) > 1:
+                raise CalibrationError(
+                    f"{path}: a program names the targets {', '.join(named)}: one program, one TCP (the target that "
+                    "is the tool's working point)"
+                )
+            tcp = robot.resolved().targets[robot.target_index(tuple(named))[named[0]]]
+            robot = robot.resolved().replace(tool=robot.resolved().tool @ tcp.offset, targets=())
         poses = np.broadcast_to(np.eye(4), (data.n_poses, 4, 4)).copy()
         poses[:, :3, :3] = data.rotation
         poses[:, :3, 3] = data.position
-        return data.motor, poses, data
-    return load_configurations(path, robot.n, args.joint_unit, robot.rotational), None, None
+        return robot, data.motor, poses, data
+    joints = [h for h in header if len(h) > 1 and h[0] == "q" and h[1:].isdigit()]
+    if len(joints) != robot.n:
+        raise CalibrationError(
+            f"{path}: line 1: {len(joints)} joint columns ({','.join(joints)}), the model has {robot.n}"
+        )
+    extra = [h for h in header if h not in joints]
+    if extra:
+        raise CalibrationError(
+            f"{path}: line 1: column {extra[0]!r} in a program of readings (q1..q{robot.n} only; a payload needs the "
+            "desired poses: give x,y,z and the orientation as in a measurement file)"
+        )
+    return robot, load_configurations(path, robot.n, args.joint_unit, robot.rotational), None, None
 
 
 def cmd_compensate(args: argparse.Namespace) -> int:
     from casadical.compensation import compensate
     from casadical.io.files import check_writable, write_text_atomic
 
+    if Path(args.output).suffix.lower() != ".csv":
+        raise CalibrationError(f"--output {args.output}: a compensated program is a CSV (.csv)")
     model = load_model(args.model, args)
     nominal = load_model(args.nominal, args) if args.nominal else None
     check_writable(args.output)
-    motor, desired, data = _program(args.program, model, args)
+    model, motor, desired, data = _program(args.program, model, args)
     if desired is None and nominal is None:
         raise CalibrationError(f"{args.program}: readings only: give --nominal, the model they were computed with")
+    if nominal is not None and nominal.n != model.n:
+        raise CalibrationError(f"--nominal {args.nominal}: {nominal.n} joints, the calibrated model has {model.n}")
     orientation = not args.position_only
     if desired is not None and orientation and not data.has_orientation.all():
         raise CalibrationError(f"{args.program}: rows without an orientation: pass --position-only")
     payload = None if data is None else data.payload
     c = compensate(model, motor, desired, nominal=nominal, orientation=orientation, payload=payload)
+    # the program's unit on output, as on input
+    shown = c.motor.copy()
+    rot = np.array(model.rotational, bool)
+    if args.joint_unit == "deg":
+        shown[:, rot] = np.degrees(shown[:, rot])
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow([f"q{i + 1}" for i in range(model.n)] + ["reached", "nominal_error_mm", "residual_mm", "reason"])
     for k in range(len(c.motor)):
         w.writerow(
-            [repr(float(v)) for v in c.motor[k]]
+            [repr(float(v)) for v in shown[k]]
             + [str(bool(c.reached[k])).lower(), f"{c.nominal_error_mm[k]:.6g}", f"{c.residual_mm[k]:.3g}", c.reasons[k]]
         )
-    write_text_atomic(args.output, f"# compensated by casadical with {args.model}\n" + buf.getvalue())
-    out = c.summary() | {"output": args.output}
+    unit = "deg" if args.joint_unit == "deg" else "rad"
+    head = (
+        f"# compensated by casadical with {args.model}, in the robot's base frame (the registration left out)"
+        + f"\n# joint unit: {unit} (prismatic joints: mm)\n"
+    )
+    write_text_atomic(args.output, head + buf.getvalue())
+    out = c.summary() | {"output": args.output, "joint_unit": unit}
 
     def text(r: dict[str, Any]) -> str:
         lines = [
