@@ -72,21 +72,35 @@ def with_offsets(robot: Robot, offsets: NDArray[np.float64]) -> Robot:
 
 @dataclass(frozen=True)
 class OffsetsFit:
-    """Joint offsets with the tool and base frame they go with.
+    """Joint offsets with the tool and base corrections they go with.
 
     Attributes
     ----------
     offsets : ndarray, shape (n,)
         Per joint, added to its reading (rad, or mm for a prismatic joint).
     robot : Robot
-        The nominal model with the offsets, the tool and the base: what the controller
-        then has.
+        The nominal model with the offsets and the corrections: what the controller then
+        has (in the frame of what it was fitted to: the instrument's where fitted to
+        measurements, whose registration is then its ``base``).
     rms_mm, max_mm : float
         Position error of that model on what it was fitted to.
     tied : list of str
-        Offsets the data cannot tell from the base or the tool (a joint whose axis is the
-        base's vertical: its offset is a turn of the base): their split is arbitrary,
-        the pair is what counts.
+        Joints whose offset the data cannot tell from the base or the tool (a joint whose
+        axis is the base's vertical: its offset is a turn of the base). By the convention
+        of :func:`offsets_fit` they are held at the nominal's zero, and the base or tool
+        correction carries the motion: no value in the file is arbitrary.
+    tool, base : ndarray, shape (4, 4)
+        The tool correction in the nominal tool frame (the new TCP is the nominal's times
+        it) and the base correction in the nominal base frame (identity where the base is
+        the instrument's registration, which then defines the robot's frame).
+    registration : ndarray, shape (4, 4), or None
+        Fitted to measurements: the instrument's frame (the robot's base in it), for the
+        record, never for a controller.
+    nominal_rms_mm : float
+        The nominal model's error on the same data with only the base and tool fitted: the
+        offsets must not be worse.
+    names : list of str
+        The joints' names.
     """
 
     offsets: NDArray[np.float64]
@@ -94,17 +108,58 @@ class OffsetsFit:
     rms_mm: float
     max_mm: float
     tied: list[str] = field(default_factory=list)
+    tool: NDArray[np.float64] = field(default_factory=lambda: np.eye(4))
+    base: NDArray[np.float64] = field(default_factory=lambda: np.eye(4))
+    registration: NDArray[np.float64] | None = None
+    nominal_rms_mm: float = float("nan")
+    names: list[str] = field(default_factory=list)
 
     def as_dict(self, names: list[str] | None = None) -> dict[str, Any]:
-        names = names or [f"joint{i + 1}" for i in range(self.offsets.size)]
-        return {
+        """The document every offsets file holds (units named; tool and base in the
+        conventions of the common controllers)."""
+        names = names or self.names or [f"joint{i + 1}" for i in range(self.offsets.size)]
+        out: dict[str, Any] = {
+            "units": {
+                "offsets": "rad (mm for a prismatic joint), added to the joint's reading",
+                "lengths": "mm",
+                "angles": "deg",
+            },
+            "convention": (
+                "offsets tied to the base or the tool are held at the nominal's zero, the base or tool correction "
+                "carrying the motion; tool: correction in the nominal tool frame (TCP_new = TCP_nominal * tool); "
+                "base: correction in the nominal base frame"
+            ),
             "offsets": dict(zip(names, self.offsets.tolist())),
-            "tool": self.robot.tool.tolist(),
-            "base": self.robot.base.tolist(),
+            "tied": list(self.tied),
+            "tool": frame_conventions(self.tool),
+            "base": frame_conventions(self.base),
             "rms_mm": self.rms_mm,
             "max_mm": self.max_mm,
-            "tied": list(self.tied),
+            "nominal_rms_mm": self.nominal_rms_mm,
         }
+        if self.registration is not None:
+            out["instrument_registration"] = {
+                "note": "the robot's base in the instrument's frame, for the record: not for a controller",
+                "matrix": self.registration.tolist(),
+            }
+        return out
+
+
+def frame_conventions(T: NDArray[np.float64]) -> dict[str, Any]:
+    """A rigid transform as the common controllers take it: position (mm), KUKA A, B, C
+    (Z-Y-X Euler angles, deg), an ABB quaternion (w first), Fanuc W, P, R (fixed X-Y-Z,
+    deg), and the matrix."""
+    from scipy.spatial.transform import Rotation
+
+    r = Rotation.from_matrix(T[:3, :3])
+    x, y, z, w = r.as_quat()
+    return {
+        "xyz_mm": T[:3, 3].tolist(),
+        "kuka_abc_deg": r.as_euler("ZYX", degrees=True).tolist(),
+        "abb_quaternion_wxyz": [float(w), float(x), float(y), float(z)],
+        "fanuc_wpr_deg": r.as_euler("xyz", degrees=True).tolist(),
+        "matrix": T.tolist(),
+    }
 
 
 def _moved(robot: Robot, x: NDArray[np.float64]) -> Robot:
@@ -115,57 +170,104 @@ def _moved(robot: Robot, x: NDArray[np.float64]) -> Robot:
     )
 
 
+OFFSET_REDUNDANCY = 2.0
+"""Equations per unknown (offsets, tool, base) below which offsets are not fitted."""
+
+
+def joint_names(robot: Robot) -> list[str]:
+    """Each joint's name, ``joint<i>`` where it has none."""
+    return [j.name or f"joint{i + 1}" for i, j in enumerate(robot.joints)]
+
+
 def offsets_fit(
     nominal: Robot, data: Measurements, noise: NoiseModel | None = None, register: bool = True
 ) -> OffsetsFit:
     """The joint offsets, tool and base that fit ``data`` best with the rest of
     ``nominal`` held (least squares of the weighted residuals, from the closed-form
-    registration)."""
+    registration). Offsets the data cannot tell from the base or the tool are held at
+    the nominal's zero (the corrections carry their motion); the fit is refused where the
+    data give fewer than :data:`OFFSET_REDUNDANCY` equations per unknown."""
     noise = noise or NoiseModel()
-    start = nominal.replace(base=registration(nominal.replace(base=np.eye(4)), data) if register else nominal.base)
     n = nominal.n
+    equations = 3 * data.n_poses + 3 * int(data.has_orientation.sum())
+    if equations < OFFSET_REDUNDANCY * (n + 12):
+        raise CalibrationError(
+            f"offsets: {data.n_poses} poses give {equations} equations for {n + 12} unknowns ({n} offsets, tool and "
+            f"base): at least {OFFSET_REDUNDANCY * (n + 12):g} are needed to check them"
+        )
+    start = nominal.replace(base=registration(nominal.replace(base=np.eye(4)), data) if register else nominal.base)
     scale = np.r_[np.ones(n), np.full(3, 1000.0), np.ones(3), np.full(3, 1000.0), np.ones(3)]
 
-    def residuals(x: NDArray[np.float64]) -> NDArray[np.float64]:
-        # a faint pull to zero picks the smallest of equivalent answers (an offset of a
-        # joint whose axis passes through the base origin is a turn of the base)
-        r = weighted_residuals(_moved(start, x * scale), data, noise)[0].reshape(-1)
-        return np.r_[r, 1e-3 * x]
+    def solve(free: NDArray[np.bool_]) -> tuple[NDArray[np.float64], Any]:
+        def residuals(y: NDArray[np.float64]) -> NDArray[np.float64]:
+            x = np.zeros(n + 12)
+            x[free] = y
+            # a faint pull to zero picks the smallest of equivalent answers
+            r = weighted_residuals(_moved(start, x * scale), data, noise)[0].reshape(-1)
+            return np.r_[r, 1e-3 * y]
 
-    sol = least_squares(residuals, np.zeros(n + 12), method="lm", x_scale=1.0, xtol=1e-14, ftol=1e-14)
-    x = sol.x.copy()
+        sol = least_squares(residuals, np.zeros(int(free.sum())), method="lm", x_scale=1.0, xtol=1e-14, ftol=1e-14)
+        x = np.zeros(n + 12)
+        x[free] = sol.x
+        return x, sol
+
+    every = np.ones(n + 12, bool)
+    x, sol = solve(every)
+    # offsets in directions the fit cannot see apart from base and tool
+    J = sol.jac[: -sol.x.size]
+    _, sv, Vt = np.linalg.svd(J / np.maximum(np.linalg.norm(J, axis=0), 1e-300), full_matrices=False)
+    null = Vt[sv < 1e-6 * sv[0]]  # finite differences: a flat direction at 1e-8 or so
+    tied_idx = [i for i in range(n) if null.size and np.abs(null[:, i]).max() > 1e-3]
+    if tied_idx:  # the convention: held at the nominal's zero
+        keep = every.copy()
+        keep[tied_idx] = False
+        x, _ = solve(keep)
     # a revolute joint's offset is periodic: the same robot in (-pi, pi]
     revolute = np.array([j.type == "revolute" for j in nominal.joints])
     x[:n] = np.where(revolute, np.angle(np.exp(1j * x[:n])), x[:n])
     robot = _moved(start, x * scale)
-    # offsets in directions the fit cannot see apart from base and tool
-    J = sol.jac[: -x.size]
-    _, sv, Vt = np.linalg.svd(J / np.maximum(np.linalg.norm(J, axis=0), 1e-300), full_matrices=False)
-    null = Vt[sv < 1e-6 * sv[0]]  # finite differences: a flat direction at 1e-8 or so
-    tied = [f"joint{i + 1}" for i in range(n) if null.size and np.abs(null[:, i]).max() > 1e-3]
-    g = robot.forward_kinematics(data.motor, data.payload)
-    e = np.linalg.norm(g[:, :3, 3] - data.position, axis=1) if not data.uses_targets else _target_errors(robot, data)
-    return OffsetsFit(x[:n] * scale[:n], robot, float(np.sqrt(np.mean(e**2))), float(e.max()), tied)
+    base_only = every.copy()
+    base_only[:n] = False
+    xb, _ = solve(base_only)
+    names = joint_names(nominal)
+    return OffsetsFit(
+        x[:n] * scale[:n],
+        robot,
+        *_errors(robot, data),
+        [names[i] for i in tied_idx],
+        tool=transform_from_twist(x[n : n + 6] * scale[n : n + 6]),
+        base=np.eye(4) if register else transform_from_twist(x[n + 6 :] * scale[n + 6 :]),
+        registration=robot.base.copy() if register else None,
+        nominal_rms_mm=_errors(_moved(start, xb * scale), data)[0],
+        names=names,
+    )
 
 
-def _target_errors(robot: Robot, data: Measurements) -> NDArray[np.float64]:
+def _errors(robot: Robot, data: Measurements) -> tuple[float, float]:
     from casadical.data.metrics import pose_residuals
 
-    return pose_residuals(robot, data)[0]
+    e = pose_residuals(robot, data)[0]
+    return float(np.sqrt(np.mean(e**2))), float(e.max())
 
 
-def offsets_of(calibrated: Robot, nominal: Robot, poses: int = 500, seed: int = 0) -> OffsetsFit:
-    """The best offsets-only approximation of a calibrated model: offsets, tool and base
-    of ``nominal`` fitted to the calibrated model's poses at ``poses`` configurations
-    drawn in the ranges (noise-free, full poses)."""
+def offsets_of(
+    calibrated: Robot, nominal: Robot, poses: int = 500, seed: int = 0, motor: NDArray[np.float64] | None = None
+) -> OffsetsFit:
+    """The best offsets-only approximation of a calibrated model in the robot's frame (its
+    registration left out: :func:`robot_frame`): offsets, tool and base of ``nominal``
+    fitted to the calibrated model's poses at ``motor`` (the region the data cover), or
+    at ``poses`` configurations drawn in the ranges (noise-free, full poses)."""
     if calibrated.n != nominal.n:
         raise CalibrationError(f"nominal: {nominal.n} joints, the calibrated model has {calibrated.n}")
-    motor = sample_configurations(nominal, poses, np.random.default_rng(seed))
-    target = simulate(calibrated.replace(targets=()), motor)
-    return offsets_fit(nominal.replace(targets=(), base=calibrated.base), target, NoiseModel(), register=False)
+    if motor is None:
+        motor = sample_configurations(nominal, poses, np.random.default_rng(seed))
+    target = simulate(robot_frame(calibrated).replace(targets=()), motor)
+    return offsets_fit(nominal.replace(targets=(), base=np.eye(4)), target, NoiseModel(), register=False)
 
 
-def forms(calibrated: Robot, nominal: Robot, nominal_fitted: Robot) -> dict[str, Robot]:
+def forms(
+    calibrated: Robot, nominal: Robot, nominal_fitted: Robot, region: NDArray[np.float64] | None = None
+) -> dict[str, Robot]:
     """Each way a calibration can reach a controller, as the model the robot then follows.
 
     Parameters
@@ -176,6 +278,9 @@ def forms(calibrated: Robot, nominal: Robot, nominal_fitted: Robot) -> dict[str,
         The nominal model it was calibrated from (offsets are fitted to it).
     nominal_fitted : Robot
         The nominal model with the base and tool fitted: what the robot does uncalibrated.
+    region : ndarray, shape (M, n), optional
+        Readings of the region the forms are judged in: the offsets are fitted there (over
+        the joint ranges without it).
 
     Returns
     -------
@@ -187,12 +292,18 @@ def forms(calibrated: Robot, nominal: Robot, nominal_fitted: Robot) -> dict[str,
     out = {
         "nominal (base and tool fitted)": nominal_fitted,
         # the calibrated targets ride on the fitted tool, as on the calibrated one
-        "offsets (with tool and base)": offsets_of(calibrated, nominal).robot.replace(targets=calibrated.targets),
+        "offsets (with tool and base)": _in_instrument(offsets_of(calibrated, nominal, motor=region).robot, calibrated),
         "geometry (URDF, DH)": calibrated.replace(compliance=None),
     }
     if calibrated.compliance is not None:
         out["geometry and compliance (compensation)"] = calibrated
     return out
+
+
+def _in_instrument(robot: Robot, calibrated: Robot) -> Robot:
+    """A robot-frame model back in the calibrated model's instrument frame, with its
+    calibrated targets riding on the tool (as on the calibrated one)."""
+    return robot.replace(base=calibrated.base @ robot.base, targets=calibrated.targets)
 
 
 # ------------------------------------------------------------------------ compensation

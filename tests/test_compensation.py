@@ -151,7 +151,10 @@ def test_commands_and_their_outputs_round_trip(tmp_path, calibrated):
         assert r.returncode == 0, r.stderr
     doc = tomllib.loads((tmp_path / "o.toml").read_text())
     assert doc["offsets"] == json.loads((tmp_path / "o.json").read_text())["offsets"]
-    assert f"offset: {doc['offsets']['joint2']!r}" in (tmp_path / "o.yaml").read_text()
+    import yaml
+
+    assert yaml.safe_load((tmp_path / "o.yaml").read_text())["offsets"] == doc["offsets"]
+    assert doc["units"]["lengths"] == "mm" and set(doc["tool"]) >= {"kuka_abc_deg", "abb_quaternion_wxyz"}
     one_line_error(run_cli("offsets", PROBLEMS / "heavy6_nominal.toml", tmp_path / "c.toml", "--output",
                            tmp_path / "o.txt"), "expected .toml, .yaml or .json")  # fmt: skip
 
@@ -294,3 +297,50 @@ def test_a_reflector_calibrated_arm_compensates_its_tcp(tmp_path):
     land = simulate(seen, rows, targets=("A",)).position
     assert np.abs(land - want.position)[ok].max() < 0.1
     assert isinstance(res.robot.targets[0], Target)
+
+
+def test_offsets_of_a_registered_calibration_hold_no_arbitrary_value(tmp_path):
+    """The UR5 calibrated through the default registration: the offsets are fitted in the
+    robot's frame (the registration out of the file's base), joint 1's offset, a turn of the
+    base (and joint 6's, a turn of the tool), is held at the nominal's zero with the base
+    (tool) correction carrying it (before: 0.630
+    rad with a base turned 143 degrees), the tied list names the joints, the offsets are no
+    worse than none on what they were fitted to, and the file names its units."""
+    import dataclasses
+
+    import yaml
+
+    nom, act, T, cal = _ur5_registered(tmp_path)
+    named = nom.replace(joints=tuple(dataclasses.replace(j, name=f"j{i + 1}: {{offset: 99}}") for i, j in
+                                     enumerate(nom.joints)))  # fmt: skip
+    save_robot(named, tmp_path / "named.toml")
+    for suffix in (".yaml", ".toml", ".json"):
+        r = run_cli("offsets", tmp_path / "named.toml", tmp_path / "c.toml", "--output", tmp_path / f"o{suffix}",
+                    "--json")  # fmt: skip
+        assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    # joint 1's offset is a turn of the base about its axis, joint 6's a turn of the tool
+    tied = ["j1: {offset: 99}", "j6: {offset: 99}"]
+    assert out["tied"] == tied and all(out["offsets"][k] == 0.0 for k in tied)
+    assert out["rms_mm"] <= out["nominal_rms_mm"] + 1e-9
+    assert np.linalg.norm(out["base"]["xyz_mm"]) < 100  # a correction, not the tracker 4 m away
+    doc = yaml.safe_load((tmp_path / "o.yaml").read_text())
+    assert list(doc["offsets"]) == [f"j{i}: {{offset: 99}}" for i in range(1, 7)]  # quoted, not injected
+    assert doc["offsets"] == out["offsets"] and doc["units"]["offsets"].startswith("rad")
+    # the controller conventions agree with the matrix
+    from scipy.spatial.transform import Rotation
+
+    M = np.array(doc["tool"]["matrix"])
+    A, B, C = doc["tool"]["kuka_abc_deg"]
+    assert np.allclose(Rotation.from_euler("ZYX", [A, B, C], degrees=True).as_matrix(), M[:3, :3], atol=1e-12)
+    w, x, y, z = doc["tool"]["abb_quaternion_wxyz"]
+    assert np.allclose(Rotation.from_quat([x, y, z, w]).as_matrix(), M[:3, :3], atol=1e-12)
+    W, P, R = doc["tool"]["fanuc_wpr_deg"]
+    Rx, Ry, Rz = (Rotation.from_euler(a, v, degrees=True).as_matrix() for a, v in (("x", W), ("y", P), ("z", R)))
+    assert np.allclose(Rz @ Ry @ Rx, M[:3, :3], atol=1e-12)
+    # too few poses to determine 18 unknowns: refused (before: "off by 6e-14 mm RMS")
+    save_measurements(simulate(act, sample_configurations(act, 2, np.random.default_rng(1))), tmp_path / "two.csv")
+    one_line_error(run_cli("offsets", PROBLEMS / "ur5_nominal.toml", tmp_path / "two.csv", "--output",
+                           tmp_path / "t.toml"), "12 equations for 18 unknowns")  # fmt: skip
+    one_line_error(run_cli("offsets", PROBLEMS / "ur5_nominal.toml", tmp_path / "c.toml", "--no-register", "--output",
+                           tmp_path / "t.toml"), "--no-register")  # fmt: skip

@@ -65,6 +65,13 @@ def add_parsers(sub: Any) -> None:
     )
     s.add_argument("--output", required=True, metavar="OFFSETS.toml|.yaml|.json")
     s.add_argument("--no-register", action="store_true", help="measurements: take them in the nominal's [base] frame")
+    s.add_argument(
+        "--configurations",
+        metavar="F.csv",
+        help="a calibrated model: fit the offsets at these readings (the region the data cover; q1..qn columns, "
+        "a measurement file will do) instead of over the joint ranges",
+    )
+    s.add_argument("--save-anyway", action="store_true", help="write offsets that are worse than none")
     reading_arguments(s)
     json_argument(s)
     s.set_defaults(func=cmd_offsets)
@@ -76,7 +83,13 @@ def add_parsers(sub: Any) -> None:
     )
     s.add_argument("nominal")
     s.add_argument("calibrated")
-    s.add_argument("data", help="held-out measurements, in the calibrated model's [base] frame")
+    s.add_argument("data", help="held-out measurements, in the calibrated model's [base] frame (or see --register)")
+    s.add_argument(
+        "--register",
+        action="store_true",
+        help="the held-out file is another session's (the instrument moved): register its frame to the calibrated "
+        "model first",
+    )
     reading_arguments(s)
     json_argument(s)
     s.set_defaults(func=cmd_forms)
@@ -185,23 +198,16 @@ def cmd_compensate(args: argparse.Namespace) -> int:
 # --------------------------------------------------------------------------- offsets
 
 
-def _offsets_text(fit: Any, nominal: Any, path: Path, source: str) -> str:
-    names = [j.name or f"joint{i + 1}" for i, j in enumerate(nominal.joints)]
+def _offsets_text(fit: Any, path: Path, source: str) -> str:
+    """The offsets document in the file's format, written by the format's own library
+    (names quoted as it quotes them)."""
+    doc = fit.as_dict() | {"source": source}
     suffix = path.suffix.lower()
-    if suffix == ".yaml":
-        # a ros2_control-style parameter file: one offset per joint (rad, mm for a prismatic one)
-        lines = [
-            f"# joint offsets by casadical from {source}: add each to the joint's reading",
-            f"# fitted with the tool and base below; RMS {fit.rms_mm:.4g} mm, max {fit.max_mm:.4g} mm",
-            "calibration:",
-            *[f"  {n}:\n    offset: {v!r}" for n, v in zip(names, fit.offsets.tolist())],
-            "tool:",
-            *[f"  - {row}" for row in fit.robot.tool.tolist()],
-            "base:",
-            *[f"  - {row}" for row in fit.robot.base.tolist()],
-        ]
-        return "\n".join(lines) + "\n"
-    doc = fit.as_dict(names) | {"source": source}
+    head = f"joint offsets by casadical from {source}: add each to the joint's reading"
+    if suffix in (".yaml", ".yml"):
+        import yaml
+
+        return f"# {head}\n" + yaml.safe_dump(doc, sort_keys=False, allow_unicode=True)
     if suffix == ".json":
         import json
 
@@ -209,38 +215,60 @@ def _offsets_text(fit: Any, nominal: Any, path: Path, source: str) -> str:
     if suffix == ".toml":
         import tomli_w
 
-        return f"# joint offsets by casadical from {source}\n" + tomli_w.dumps(doc)
+        return f"# {head}\n" + tomli_w.dumps(doc)
     raise CalibrationError(f"--output {path}: expected .toml, .yaml or .json")
 
 
 def cmd_offsets(args: argparse.Namespace) -> None:
     from casadical.compensation import offsets_fit, offsets_of
     from casadical.io.files import check_writable, write_text_atomic
+    from casadical.io.measurements import load_configurations
 
     nominal = load_model(args.nominal, args)
     out_path = Path(args.output)
-    if out_path.suffix.lower() not in (".toml", ".yaml", ".json"):
+    if out_path.suffix.lower() not in (".toml", ".yaml", ".yml", ".json"):
         raise CalibrationError(f"--output {args.output}: expected .toml, .yaml or .json")
+    measured = args.source.lower().endswith(".csv")
+    if not measured and args.no_register:
+        raise CalibrationError("--no-register: applies to measurements only (a model's registration is left out)")
+    if measured and args.configurations:
+        raise CalibrationError("--configurations: applies to a calibrated model (measurements give their own)")
     check_writable(args.output)
-    if args.source.lower().endswith(".csv"):
+    if measured:
         data = read_data(args.source, nominal, args)
         fit = offsets_fit(nominal, data, register=not args.no_register)
         what = f"the measurements {args.source}"
     else:
-        fit = offsets_of(load_model(args.source, args), nominal)
-        what = f"the calibrated model {args.source} over the joint ranges"
-    write_text_atomic(out_path, _offsets_text(fit, nominal, out_path, args.source))
-    names = [j.name or f"joint{i + 1}" for i, j in enumerate(nominal.joints)]
-    rep = fit.as_dict(names) | {"output": args.output}
+        motor = (
+            load_configurations(args.configurations, nominal.n, args.joint_unit, nominal.rotational)
+            if args.configurations
+            else None
+        )
+        fit = offsets_of(load_model(args.source, args), nominal, motor=motor)
+        region = f"at the configurations of {args.configurations}" if args.configurations else "over the joint ranges"
+        what = f"the calibrated model {args.source} {region}"
+    if fit.rms_mm > fit.nominal_rms_mm * (1 + 1e-6) + 1e-9 and not args.save_anyway:
+        raise CalibrationError(
+            f"offsets: with them the nominal is off by {fit.rms_mm:.4g} mm RMS on {what}, worse than without them "
+            f"({fit.nominal_rms_mm:.4g} mm, base and tool fitted); not written (--save-anyway writes them)"
+        )
+    write_text_atomic(out_path, _offsets_text(fit, out_path, args.source))
+    rep = fit.as_dict() | {"output": args.output}
     emit(
         rep,
         args.json,
         lambda r: "\n".join(
             [f"offsets fitted to {what}, written to {args.output}:"]
             + [f"  {k}: {v:.6g}" for k, v in r["offsets"].items()]
-            + [f"  with them the nominal model is off by {r['rms_mm']:.4g} mm RMS, {r['max_mm']:.4g} mm at most"]
+            + [
+                f"  with them the nominal model is off by {r['rms_mm']:.4g} mm RMS, {r['max_mm']:.4g} mm at most "
+                f"(base and tool fitted alone: {r['nominal_rms_mm']:.4g} mm RMS)"
+            ]
             + (
-                [f"  note: {', '.join(r['tied'])}: one motion with the base or the tool; their split is arbitrary"]
+                [
+                    f"  {', '.join(r['tied'])}: one motion with the base or the tool, held at the nominal's zero (the "
+                    "base or tool correction carries it)"
+                ]
                 if r["tied"]
                 else []
             )
@@ -255,12 +283,18 @@ def cmd_forms(args: argparse.Namespace) -> None:
     from casadical.analysis.validation import validate
     from casadical.cli.calibrate import baseline
     from casadical.compensation import forms
+    from casadical.data.frames import registration
+    from casadical.kinematics.lie import invert_transform
 
     nominal = load_model(args.nominal, args)
     calibrated = load_model(args.calibrated, args)
     data = read_data(args.data, calibrated, args)
+    if args.register:
+        # another session's file: its frame registered on its own to the calibrated model
+        B = registration(calibrated.replace(base=np.eye(4)), data)
+        data = data.with_frame(calibrated.base @ invert_transform(B))
     fitted = baseline(nominal.replace(base=calibrated.base), data, None, False)
-    models = forms(calibrated, nominal, fitted)
+    models = forms(calibrated, nominal, fitted, region=data.motor)
     rows = {name: validate(model, data).as_dict() for name, model in models.items()}
 
     def text(r: dict[str, Any]) -> str:
