@@ -280,3 +280,20 @@ def test_tracker_workflow_on_the_command_line(tmp_path):
     assert json.loads(r.stdout)["rows"] == data.n_poses
     r = run_cli("calibrate", model, csv, "--output", tmp_path / "x.toml", "--holdout", "1.5")
     assert r.returncode == 2 and "--holdout" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_relations_can_be_dropped_by_name(tmp_path):
+    """The message names a relation to drop; the command line drops it by that name, before
+    the solve; a name the model does not declare is refused with the declared ones."""
+    import json as _json
+
+    r = run_cli("simulate", PROBLEMS / "robot6_strict.toml", "--poses", 60, "--seed", 2, "--output", tmp_path / "d.csv")
+    assert r.returncode == 0
+    args = ("calibrate", PROBLEMS / "robot6_nominal.toml", tmp_path / "d.csv", "--method", "explicit", "--output",
+            tmp_path / "c.toml", "--json")  # fmt: skip
+    full = _json.loads(run_cli(*args).stdout)
+    assert "parallel(2, 3)" in full["relations"]
+    out = _json.loads(run_cli(*args, "--drop-relation", "parallel(2, 3)").stdout)
+    assert "parallel(2, 3)" not in out["relations"] and len(out["relations"]) < len(full["relations"])
+    bad = run_cli(*args, "--drop-relation", "parallel(1, 6)")
+    assert bad.returncode == 2 and "not a declared relation" in bad.stderr and "parallel(2, 3)" in bad.stderr

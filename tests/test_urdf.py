@@ -262,3 +262,39 @@ def test_damaged_urdf_files_give_one_line_errors(tmp_path):
             continue
         q = random_q(robot, n=3)
         assert np.all(np.isfinite(robot.forward_kinematics(q)))
+
+
+def test_the_urdf_route_has_no_dead_end(tmp_path):
+    """A URDF converted to TOML (its relations edited there), calibrated, and written back
+    into the URDF template with the chain flags: the flags choose the template's chain
+    (before: refused, 'chain flags apply to URDF files only'); the calibrated URDF loads in
+    the independent parser and agrees with casadical's model to 1e-9 mm; a template chain
+    that does not fit is refused before the solve, in one line."""
+    path, base, tip = description("ur5")
+    chain = ["--base-link", base, "--tip-link", tip]
+    assert run_cli("convert", path, tmp_path / "ur5.toml", *chain).returncode == 0
+    nominal = load_robot(tmp_path / "ur5.toml")
+    actual = perturbed(nominal, seed=21)
+    rng = np.random.default_rng(22)
+    from casadical.io import save_measurements
+
+    save_measurements(simulate(actual, sample_configurations(nominal, 60, rng), NoiseModel(), rng), tmp_path / "d.csv")
+    out = tmp_path / "cal.urdf"
+    r = run_cli("calibrate", tmp_path / "ur5.toml", tmp_path / "d.csv", "--template", path, *chain, "--output", out,
+                "--json")  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    cal = load_robot(tmp_path / "ur5.toml")
+    q = random_q(nominal, seed=23)
+    fit = calibrate(cal, load_measurements_for(tmp_path / "d.csv"), "free", register=True).robot.replace(base=np.eye(4))
+    assert np.abs(urdf_poses(out, q, base, tip) - fit.forward_kinematics(q)).max() < MM
+    bad = run_cli("calibrate", tmp_path / "ur5.toml", tmp_path / "d.csv", "--template", path, "--base-link", base,
+                  "--tip-link", "wrist_2_link", "--output", tmp_path / "bad.urdf")  # fmt: skip
+    assert bad.returncode == 2 and "joints, the model 6" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
+    stray = run_cli("show", tmp_path / "ur5.toml", "--tip-link", tip)
+    assert stray.returncode == 2 and "chain in a URDF file" in stray.stderr
+
+
+def load_measurements_for(p):
+    from casadical.io import load_measurements
+
+    return load_measurements(p, 6)

@@ -17,6 +17,7 @@ from casadical.cli.common import (
     EXIT_STATUS,
     FORMATTER,
     SEED,
+    check_template,
     emit,
     fraction,
     json_argument,
@@ -46,6 +47,14 @@ def add_parsers(sub: Any) -> None:
         choices=["declared", "none"],
         default="declared",
         help="explicit method: keep the declared relations, or only the per-joint constraints",
+    )
+    s.add_argument(
+        "--drop-relation",
+        action="append",
+        default=[],
+        metavar="LABEL",
+        help="a declared relation not to keep, as the model and the messages name it ('parallel(2, 3)'); "
+        "repeat for several",
     )
     noise_arguments(s, per_axis=True)
     s.add_argument("--output", required=True, metavar="CALIBRATED.toml")
@@ -111,6 +120,18 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     nominal = load_model(args.nominal, args)
     data = read_data(args.data, nominal, args)
     relations = () if args.relations == "none" else None
+    if args.drop_relation:
+        if args.relations == "none":
+            raise CalibrationError("--drop-relation with --relations none: none is kept already")
+        declared = {r.label().replace(" ", ""): r for r in nominal.relations}
+        unknown = [d for d in args.drop_relation if d.replace(" ", "") not in declared]
+        if unknown:
+            raise CalibrationError(
+                f"--drop-relation {unknown[0]!r}: not a declared relation of {args.nominal} (declared: "
+                f"{'; '.join(r.label() for r in nominal.relations) or 'none'})"
+            )
+        dropped = {d.replace(" ", "") for d in args.drop_relation}
+        relations = tuple(r for k, r in declared.items() if k not in dropped)
     if args.relations == "none" and args.method != "explicit":
         raise CalibrationError(
             "--relations none: only the explicit method takes it (the free method keeps no relation)"
@@ -130,10 +151,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     if args.output.lower().endswith(".urdf") and template is None:
         raise CalibrationError(f"--output {args.output}: a URDF is written into a template URDF (--template T.urdf)")
     if template is not None:  # read now: a template that cannot be read must not waste the solve
-        from casadical.io.files import read_text
-        from casadical.io.urdf import check_structure
-
-        check_structure(Path(template), read_text(template))
+        check_template(template, nominal, args)
     if args.report is not None:
         report_dir = Path(args.report)
         if not args.report.strip():

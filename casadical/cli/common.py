@@ -8,6 +8,7 @@ import argparse
 import json
 import math
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any, NoReturn
 
 from casadical.errors import CalibrationError
@@ -228,4 +229,26 @@ def load_model(path: str, args: argparse.Namespace) -> Any:
     """A model file (TOML, JSON, URDF with the chain options)."""
     from casadical.io import load_robot
 
-    return load_robot(path, getattr(args, "base_link", None), getattr(args, "tip_link", None))
+    base_link, tip_link = getattr(args, "base_link", None), getattr(args, "tip_link", None)
+    if not str(path).lower().endswith(".urdf"):
+        # the chain flags then choose the chain of a URDF template or output, if any
+        urdf_out = str(getattr(args, "output", "") or "").lower().endswith(".urdf")
+        if (base_link or tip_link) and not (getattr(args, "template", None) or urdf_out):
+            raise CalibrationError(
+                f"{path}: --base-link and --tip-link choose a chain in a URDF file (the model or a URDF output's "
+                "template) only"
+            )
+        base_link = tip_link = None
+    return load_robot(path, base_link, tip_link)
+
+
+def check_template(template: str, robot: Any, args: argparse.Namespace) -> None:
+    """A URDF template read and its chain chosen before any work: it must parse, and its
+    chain must have the model's joints."""
+    from casadical.io.files import read_text
+    from casadical.io.urdf import check_structure, load_urdf
+
+    check_structure(Path(template), read_text(template))
+    chain = load_urdf(template, getattr(args, "base_link", None), getattr(args, "tip_link", None))
+    if chain.n != robot.n:
+        raise CalibrationError(f"--template {template}: its chain has {chain.n} joints, the model {robot.n}")

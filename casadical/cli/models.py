@@ -14,6 +14,7 @@ from casadical.cli.common import (
     FORMATTER,
     POSES,
     SEED,
+    check_template,
     emit,
     json_argument,
     load_model,
@@ -315,6 +316,8 @@ def cmd_convert(args: argparse.Namespace) -> None:
     template = args.template
     if template is None and str(args.output).lower().endswith(".urdf") and str(args.model).lower().endswith(".urdf"):
         template = args.model
+    if template is not None:
+        check_template(template, robot, args)
     save_robot(
         robot,
         args.output,
