@@ -273,14 +273,21 @@ def load_robot(path: str | Path, base_link: str | None = None, tip_link: str | N
     relations, unless a free calibration wrote the file (which keeps none by design).
 
     ``.urdf`` files are read by :func:`casadical.io.urdf.load_urdf` (``base_link``,
-    ``tip_link`` choose the chain), ``.json`` files hold the same document as the TOML
-    form, anything else is TOML.
+    ``tip_link`` choose the chain), ``.yaml`` files are a UR description's kinematics
+    (:mod:`casadical.io.ur`), ``.json`` files hold the same document as the TOML form,
+    anything else is TOML.
     """
     p = Path(path)
     if p.suffix.lower() == ".urdf":
         from casadical.io.urdf import load_urdf
 
         return load_urdf(p, base_link, tip_link)
+    if p.suffix.lower() in (".yaml", ".yml"):
+        from casadical.io.ur import load_ur_kinematics
+
+        if base_link is not None or tip_link is not None:
+            raise CalibrationError(f"{p}: --base-link and --tip-link choose a chain in a URDF file only")
+        return load_ur_kinematics(p)
     if base_link is not None or tip_link is not None:
         raise CalibrationError(f"{p}: --base-link and --tip-link choose a chain in a URDF file only")
     text = read_text(p)
@@ -427,8 +434,19 @@ def save_robot(
     p = Path(path)
     if form not in FORMS:
         raise CalibrationError(f"form: unknown form {form!r} (expected one of: {', '.join(FORMS)})")
-    if p.suffix.lower() not in (".toml", ".json", ".urdf"):
-        raise CalibrationError(f"{p}: a model file is .toml, .json or .urdf (got {p.suffix or 'no suffix'!r})")
+    if p.suffix.lower() not in (".toml", ".json", ".urdf", ".yaml", ".yml"):
+        raise CalibrationError(
+            f"{p}: a model file is .toml, .json, .urdf or .yaml (UR kinematics) (got {p.suffix or 'no suffix'!r})"
+        )
+    if p.suffix.lower() in (".yaml", ".yml"):
+        if form != "twist" or template is not None:
+            raise CalibrationError(f"{p}: a UR kinematics YAML holds its own form (no --form, no --template)")
+        from casadical.io.ur import ur_kinematics_text
+
+        warn_compliance_left_out(robot, p, data)
+        source = header.splitlines()[0] if header else ""
+        write_text_atomic(p, ur_kinematics_text(robot.replace(base=np.eye(4)), source))
+        return
     if p.suffix.lower() == ".urdf" and form != "twist":
         raise CalibrationError(f"{p}: --form {form} is for TOML and JSON outputs; a URDF holds its own form")
     if p.suffix.lower() == ".urdf":
