@@ -18,6 +18,7 @@ Most controllers keep their nominal kinematics. Two ways reach them:
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -35,6 +36,8 @@ from casadical.kinematics.lie import (
 )
 from casadical.kinematics.model import Robot
 from casadical.problem import weighted_residuals
+
+LOG = logging.getLogger("casadical")
 
 POSITION_TOLERANCE_MM = 1e-6
 """A compensated row reaches its desired position to this (and its orientation to
@@ -444,6 +447,12 @@ def compensate(
     desired = np.asarray(desired, dtype=float).reshape(-1, 4, 4)
     if desired.shape[0] != motor.shape[0]:
         raise CalibrationError(f"program: {desired.shape[0]} poses for {motor.shape[0]} rows of readings")
+    if orientation and _directions(robot) < 6:
+        raise CalibrationError(
+            f"program: the model's {robot.n} joints move the tool in {_directions(robot)} directions, a full pose "
+            "has 6: compensate the positions (--position-only)"
+        )
+    Tm = _transmission(robot)
     bounds = robot.ranges / robot.ratios[:, None]
     lo, hi = bounds.min(axis=1), bounds.max(axis=1)
     out = motor.copy()
@@ -457,9 +466,16 @@ def compensate(
     after = before.copy()
     for k in range(len(motor)):
         pl = None if payload is None else float(payload[k])
+        if k and k % PROGRESS_ROWS == 0:  # long programs say how far they are
+            LOG.info("compensated %d of %d rows", k, len(motor))
         theta, why, left = _reach(robot, motor[k], desired[k], orientation, pl, lo, hi)
+        if why.startswith("a joint limit"):
+            # a limit is to blame only where the pose is reached without it
+            free_theta, free_why, _ = _reach(robot, motor[k], desired[k], orientation, pl, lo - np.inf, hi + np.inf)
+            if free_why:
+                why = "out of reach or at a singularity (no step lowers the error, with or without the limits)"
         after[k] = left
-        turn = np.abs(theta - motor[k])
+        turn = np.abs(Tm @ (theta - motor[k]))  # the joints' own motion
         allowed = TURN_PER_MM * size[k] + TURN_FLOOR_RAD
         rot = np.array([j.rotational for j in robot.joints])
         if not why and np.any(rot & (turn > allowed)):
@@ -472,7 +488,8 @@ def compensate(
         if why.startswith("out of reach"):
             # the first step says how far the nearest solution is: near a singularity, far
             first = _first_step(robot, motor[k], desired[k], orientation, pl)
-            if np.any(rot & (np.abs(first) > allowed)):
+            # a singularity where the solve got well on its way; far out of reach otherwise
+            if left < 0.5 * before[k] and np.any(rot & (np.abs(first) > allowed)):
                 j = int(np.argmax(np.where(rot, np.abs(first), -np.inf)))
                 why = (
                     f"near a singularity: removing {before[k]:.3g} mm and {1e3 * turned[k]:.3g} mrad would turn joint "
@@ -497,12 +514,34 @@ nothing: such rows are named."""
 TURN_FLOOR_RAD = 1e-3
 
 MAX_STEP = 0.05
-"""The largest joint change of one step (rad, or mm): a correction is small, and long
-steps through a curved map jump branches."""
+"""The largest joint turn of one step (rad): a correction is small, and long steps through
+a curved map jump branches."""
+
+MAX_STEP_MM = 5.0
+"""The same for a prismatic joint (mm)."""
 
 SINGULAR = 1e-6
 """Singular values of the weighted Jacobian below this fraction of the largest are left out
 of a step: directions a singularity gives no effect are not moved."""
+
+
+PROGRESS_ROWS = 10_000
+"""Rows between two progress lines (``casadical`` logger, INFO)."""
+
+
+def _transmission(robot: Robot) -> NDArray[np.float64]:
+    """Joint values per reading (n, n): the transmission, identity where there is none."""
+    T = np.asarray(robot.transmission, dtype=float)
+    return T if T.size else np.eye(robot.n)
+
+
+def _directions(robot: Robot) -> int:
+    """How many directions of the tool's pose the joints move (the spatial Jacobian's rank
+    at random configurations)."""
+    motor = sample_configurations(robot, 3, np.random.default_rng(0))
+    W = np.r_[np.ones(3), np.full(3, 1000.0)]
+    ranks = [np.linalg.matrix_rank(_spatial_jacobian(robot, m, None) * W[:, None], tol=1e-6) for m in motor]
+    return int(max(ranks))
 
 
 def _first_step(
@@ -512,8 +551,8 @@ def _first_step(
     pl = None if payload is None else np.array([payload])
     W = np.r_[np.ones(3), np.full(3, 1000.0)][: 6 if orientation else 3]
     e = _pose_error(robot.forward_kinematics(start, pl), want, orientation)
-    A = _spatial_jacobian(robot, start, payload)[: W.size] * W[:, None]
-    return np.linalg.lstsq(A, -e * W, rcond=SINGULAR)[0]
+    A = (_spatial_jacobian(robot, start, payload)[: W.size] * W[:, None]) @ np.linalg.inv(_transmission(robot))
+    return np.linalg.lstsq(A, -e * W, rcond=SINGULAR)[0]  # joint motion
 
 
 def _reach(
@@ -530,6 +569,11 @@ def _reach(
     pl = None if payload is None else np.array([payload])
     W = np.r_[np.ones(3), np.full(3, 1000.0)][: 6 if orientation else 3]  # a mrad weighs like a mm
     theta = np.clip(start.copy(), lo, hi)
+    # a step's largest change of each reading: MAX_STEP of the joint's own motion
+    rot = np.array([j.rotational for j in robot.joints])
+    Tm = _transmission(robot)
+    Tinv = np.linalg.inv(Tm)
+    cap = np.abs(Tinv) @ np.where(rot, MAX_STEP, MAX_STEP_MM)  # a joint motion of MAX_STEP, as readings
     e = _pose_error(robot.forward_kinematics(theta, pl), want, orientation)
     free = np.ones(robot.n, bool)
     damping = 0.0
@@ -540,15 +584,17 @@ def _reach(
             return theta, "", float(np.linalg.norm(e[:3]))
         if not free.any():
             break
-        A = (_spatial_jacobian(robot, theta, payload)[: W.size] * W[:, None])[:, free]
+        # in the joints' own motion (readings through the transmission): the smallest joint motion
+        A = ((_spatial_jacobian(robot, theta, payload)[: W.size] * W[:, None]) @ Tinv)[:, free]
         b = -e * W
         U, sv, Vt = np.linalg.svd(A, full_matrices=False)
         live = sv > SINGULAR * max(float(sv[0]), 1e-300)
         mu2 = (damping * sv[0]) ** 2
         gain = np.where(live, sv / (sv**2 + mu2), 0.0)
-        step = np.zeros(robot.n)
-        step[free] = Vt.T @ (gain * (U.T @ b))  # the minimum-norm (damped) step
-        step *= min(1.0, MAX_STEP / max(float(np.abs(step).max()), 1e-300))  # stay on the branch
+        dj = np.zeros(robot.n)
+        dj[free] = Vt.T @ (gain * (U.T @ b))  # the minimum-norm (damped) joint motion ...
+        step = Tinv @ dj  # ... as readings
+        step *= min(1.0, float(np.min(cap / np.maximum(np.abs(step), 1e-300))))  # stay on the branch
         trial = theta + step
         outside = (trial < lo) | (trial > hi)
         if outside.any():

@@ -82,7 +82,8 @@ def test_rows_that_cannot_be_reached_are_named_and_kept(calibrated):
     desired[2, 2, 3] -= 30.0  # 30 mm lower: beyond the limit
     c = compensate(res.robot, prog, desired)
     assert c.reached.tolist() == [True, False, False]
-    assert "out of reach" in c.reasons[1] or "limit" in c.reasons[1]
+    # 10 m away: out of reach, not blamed on the limit a joint ran into on the way
+    assert "out of reach" in c.reasons[1] and "limit is in the way" not in c.reasons[1], c.reasons[1]
     assert "limit is in the way (joint 2" in c.reasons[2], c.reasons[2]
     assert np.array_equal(c.motor[1:], prog[1:])  # left as programmed
 
@@ -344,3 +345,17 @@ def test_offsets_of_a_registered_calibration_hold_no_arbitrary_value(tmp_path):
                            tmp_path / "t.toml"), "12 equations for 18 unknowns")  # fmt: skip
     one_line_error(run_cli("offsets", PROBLEMS / "ur5_nominal.toml", tmp_path / "c.toml", "--no-register", "--output",
                            tmp_path / "t.toml"), "--no-register")  # fmt: skip
+
+
+def test_a_scara_program_of_full_poses_is_refused_with_the_remedy():
+    """Four joints move a SCARA's tool in four directions: a program of full poses cannot be
+    reached (before: rows 'out of reach ... 1.7e-13 mm from the pose'); refused, naming
+    --position-only; positions are compensated."""
+    from casadical.errors import CalibrationError
+
+    nom, act = load_problem("scara_nominal"), load_problem("scara_strict")
+    prog = sample_configurations(nom, 10, np.random.default_rng(1))
+    with pytest.raises(CalibrationError, match="4 directions.*--position-only"):
+        compensate(act, prog, nominal=nom)
+    c = compensate(act, prog, nominal=nom, orientation=False)
+    assert c.reached.sum() >= 8, c.reasons
