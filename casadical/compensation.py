@@ -296,7 +296,11 @@ def forms(
         "nominal (base and tool fitted)": nominal_fitted,
         # the calibrated targets ride on the fitted tool, as on the calibrated one
         "offsets (with tool and base)": _in_instrument(offsets_of(calibrated, nominal, motor=region).robot, calibrated),
-        "geometry (URDF, DH)": calibrated.replace(compliance=None),
+        # a compliance model's geometry alone is no geometric calibration (which fits the
+        # geometry to what the deflection leaves): named for what it is
+        ("geometry (URDF, DH)" if calibrated.compliance is None else "geometry of the compliance model, without it"): (
+            calibrated.replace(compliance=None)
+        ),
     }
     if calibrated.compliance is not None:
         out["geometry and compliance (compensation)"] = calibrated

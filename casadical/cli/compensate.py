@@ -152,6 +152,11 @@ def cmd_compensate(args: argparse.Namespace) -> int:
     nominal = load_model(args.nominal, args) if args.nominal else None
     check_writable(args.output)
     model, motor, desired, data = _program(args.program, model, args)
+    if desired is not None and nominal is not None:
+        raise CalibrationError(
+            f"--nominal: {args.program} gives the desired poses; the nominal only stands for them in a program of "
+            "readings"
+        )
     if desired is None and nominal is None:
         raise CalibrationError(f"{args.program}: readings only: give --nominal, the model they were computed with")
     if nominal is not None and nominal.n != model.n:
