@@ -255,3 +255,33 @@ def test_a_deflection_seen_in_a_small_region_is_not_blamed_on_the_relations():
             assert res.verdict == "model-limited" and "not beside joint 2's gravity torque" in res.message
             assert t.p_value < 0.01 <= t.p_value_with_effects
     assert rejected <= 1
+
+
+def test_folds_keep_a_configuration_whole_across_reflectors_and_repeats():
+    """The deflecting heavy arm seen by three reflectors, each of 24 configurations measured
+    10 times: every row of a configuration (all reflectors, all repeats) lands in one fold,
+    and the cross-validated RMS is within 15 % of refits by the method on those folds
+    (measured: to 0.1 %). Folds formed per reflector leaked a configuration's other
+    reflectors into the training folds: RMS 1.67 mm against 2.20 mm honest."""
+    from tests.instruments import REFLECTORS, point
+
+    rng = np.random.default_rng(0)
+    act = load_problem("heavy6_actual")
+    act = act.replace(targets=tuple(point(k, np.add(v, rng.uniform(-1.5, 1.5, 3))) for k, v in REFLECTORS.items()))
+    start = load_problem("heavy6_nominal").replace(targets=tuple(point(k, v) for k, v in REFLECTORS.items()))
+    motor = np.repeat(sample_configurations(act, 24, rng), 10, axis=0)
+    motor = motor + rng.normal(0, 1e-6, motor.shape)  # encoder jitter of the repeats
+    noise = NoiseModel(0.01, 1e-4)
+    data = simulate(act, motor, noise, rng, targets=tuple(REFLECTORS))
+    res = calibrate(start, data, "free", noise=noise)
+    groups = configuration_groups(Problem(nominal=start, data=data))
+    # an independent grouping: the readings rounded to a mrad, whatever the reflector
+    _, own = np.unique(np.round(data.motor / 1e-3), axis=0, return_inverse=True)
+    assert int(groups.max()) + 1 == 24 and all(np.unique(groups[own.ravel() == g]).size == 1 for g in range(24))
+    fold = (np.random.default_rng(0).permutation(24) % FOLDS)[groups]
+    errors = []
+    for f in range(FOLDS):
+        train, held = data.subset(np.flatnonzero(fold != f)), data.subset(np.flatnonzero(fold == f))
+        errors.append(pose_residuals(calibrate(start, train, "free", noise=noise).robot, held)[0])
+    honest = float(np.sqrt(np.mean(np.concatenate(errors) ** 2)))
+    assert abs(res.cross_validation.position_mm["rms"] - honest) < 0.15 * honest, (res.cross_validation, honest)

@@ -41,6 +41,7 @@ from casadical.analysis.gate import MIN_REDUNDANCY
 from casadical.analysis.robust import DOWNWEIGHTED
 from casadical.analysis.validation import error_stats
 from casadical.coordinates.jacobian import apply_step, free_basis
+from casadical.data.measurements import groups_by_readings
 from casadical.data.metrics import pose_residuals
 from casadical.kinematics.model import Robot
 from casadical.problem import Problem, weighted_residuals
@@ -200,10 +201,11 @@ def consistency_p_value(
 
 
 def configuration_groups(problem: Problem) -> NDArray[np.int_]:
-    """A configuration number per row: repeats and the targets of one pose together."""
-    if problem.repeats is not None:
-        return problem.repeats.group
-    return problem.data.pose_groups()
+    """A configuration number per row: every row at one configuration's readings (all its
+    targets, all its repeats) together, so that no fold holds part of a configuration its
+    other folds have seen (a leak that makes the folds too optimistic)."""
+    robot = problem.nominal
+    return groups_by_readings(problem.data, robot.commanded(problem.data.motor), robot.rotational, by_target=False)
 
 
 def _dispersion(parts: list[tuple[NDArray[np.float64], NDArray[np.float64]]]) -> float:

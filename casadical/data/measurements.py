@@ -146,9 +146,12 @@ def groups_by_readings(
     q: NDArray[np.float64] | None = None,
     rotational: tuple[bool, ...] | None = None,
     tolerance: tuple[float, float] = REPEAT_TOLERANCE,
+    by_target: bool = True,
 ) -> NDArray[np.int_]:
     """:func:`repeat_groups` from joint values ``q`` (default: the readings) and the
-    joints' kinds (default: all rotational), without a model."""
+    joints' kinds (default: all rotational), without a model; ``by_target=False``: the
+    rows of every target at one configuration together (a configuration, whatever
+    reflector a row measures)."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
     from scipy.spatial import cKDTree
@@ -159,7 +162,8 @@ def groups_by_readings(
     # one tree per target (and payload): rows of different targets are never one
     # configuration's repeats
     pl = np.zeros(data.n_poses) if data.payload is None else data.payload
-    coords = np.concatenate([q / scale, 1e6 * (data.target[:, None] + 1.0), 1e9 * pl[:, None]], axis=1)
+    target = data.target[:, None] + 1.0 if by_target else np.zeros((data.n_poses, 1))
+    coords = np.concatenate([q / scale, 1e6 * target, 1e9 * pl[:, None]], axis=1)
     pairs = cKDTree(coords).query_pairs(1.0, p=np.inf, output_type="ndarray")
     n = data.n_poses
     graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n)) if len(pairs) else None
