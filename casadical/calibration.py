@@ -26,6 +26,7 @@ from casadical.coordinates import kernels
 from casadical.coordinates.modelset import independent_relations
 from casadical.data.frames import in_base_frame, registration
 from casadical.data.measurements import REPEAT_TOLERANCE, Measurements, NoiseModel, repeat_groups
+from casadical.data.repeatability import robust_spread
 from casadical.errors import CalibrationError
 from casadical.kinematics.compliance import default_compliance
 from casadical.kinematics.constraints import project_onto_relations
@@ -338,9 +339,16 @@ def _weigh_repeats(problem: Problem, g: Gate, robot: Robot) -> tuple[Problem, Ga
     rows, _ = weighted_residuals(robot, problem.data, problem.noise)
     dev = rows - rep.means(rows)[rep.group]
     components = 3 + 3 * problem.data.has_orientation.astype(int)
-    first = np.unique(rep.group, return_index=True)[1]
-    dof = float(components.sum() - components[first].sum())  # (R - 1) components per configuration
-    s2 = float(np.sum(dev * dev) / dof) if dof > 0 else 1.0
+    # per configuration: its sum of squares on (R - 1) of its rows' components; the spread
+    # pooled without the configurations that stand out (blunders: named, not pooled)
+    ss = np.bincount(rep.group, np.sum(dev * dev, axis=1), rep.configurations)
+    comp = np.bincount(rep.group, components, rep.configurations)
+    per = comp / np.maximum(rep.count, 1)
+    gdof = np.where(rep.count > 1, comp - per, 0.0)
+    s2, bad = robust_spread(ss, gdof)
+    dof = float(gdof[~bad].sum())
+    if dof <= 0:
+        s2 = 1.0
     p_more = float(chdtrc(dof, s2 * dof)) if dof > 0 else 1.0
     excess = p_more < 0.01
     n, G = problem.data.n_poses, rep.configurations
@@ -354,6 +362,13 @@ def _weigh_repeats(problem: Problem, g: Gate, robot: Robot) -> tuple[Problem, Ga
             "stated noise"
             if excess
             else " (what of the stated noise the repeats share counts once)"
+        )
+        + (
+            f"; configurations {', '.join(str(int(g)) for g in np.flatnonzero(bad)[:8])} (rows "
+            f"{', '.join(str(int(i)) for i in np.flatnonzero(bad[rep.group])[:12])}) spread far beyond the others' "
+            "and are left out of it: blunders"
+            if bad.any()
+            else ""
         )
     )
     return problem.replace(repeats=dataclasses.replace(rep, spread=s2, excess=excess)), dataclasses.replace(

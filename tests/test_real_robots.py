@@ -146,3 +146,34 @@ def test_a_method_limit_has_its_own_exit_status(tmp_path):
                 "--output", tmp_path / "c.toml")  # fmt: skip
     assert r.returncode == METHOD_LIMIT_STATUS == 9 and "the method cannot" in r.stderr, r.stderr
     assert "--method explicit" in r.stderr
+
+
+def test_a_few_blunder_groups_do_not_decide_the_repeatability(tmp_path):
+    """40 configurations measured 6 times at 0.05 mm, two of them with one repeat 1 mm off
+    (a blunder): the spread, the noise it implies and RP are the simulated ones (within 10
+    %; the blunders alone would double the noise figure), the two configurations are named
+    with their rows; with the noise taken from the repeats, calibrate's repeat test passes
+    and names the same rows."""
+    import dataclasses
+
+    data = _repeated(0.05)
+    position = data.position.copy()
+    position[6 * 3 + 2] += [1.0, 0.0, 0.0]
+    position[6 * 17 + 4] += [0.0, -0.7, 0.7]
+    bad = dataclasses.replace(data, position=position)
+    rep = repeatability(bad)
+    assert abs(rep.noise_position_mm / 0.05 - 1) < 0.1, rep.noise_position_mm
+    assert sorted(map(sorted, rep.blunders)) == [list(range(18, 24)), list(range(102, 108))]
+    clean = repeatability(data)
+    assert abs(rep.rp_mm["median"] / clean.rp_mm["median"] - 1) < 0.1
+    out = rep.as_dict()
+    assert set(out["rp_mm"]) == {"median", "max", "per_target"}
+    save_measurements(bad, tmp_path / "r.csv")
+    r = run_cli("calibrate", PROBLEMS / "robot6_nominal.toml", tmp_path / "r.csv", "--output", tmp_path / "b.toml",
+                "--noise-repeatability", "--json")  # fmt: skip
+    msg = json.loads(r.stdout)["message"] + " ".join(json.loads(r.stdout)["notes"])
+    assert "disagree among themselves" not in msg, msg
+    assert "blunders" in msg and "18" in msg.split("blunders")[0], msg
+    # the robust pooling keeps its level (0.1 % family-wise): on 100 clean sets of repeats at
+    # most 2 name a group (measured: 1 of 200)
+    assert sum(bool(repeatability(_repeated(0.05, seed=s)).blunders) for s in range(100)) <= 2

@@ -9,11 +9,18 @@ the distance of repeat ``j`` from the repeats' barycentre, ``l_mean`` their mean
 configurations (``sum (x - x_mean)^2 / sum (n - 1)``), and its RMS over the axes is the
 noise figure the repeats imply for one position component: what a calibration of that
 robot can be judged against (``calibrate --noise-repeatability``).
+
+One blunder group (a repeat that measured something else) must not decide the spread:
+:func:`robust_spread` pools the configurations' sums of squares leaving out those whose own
+spread stands out from the others' (an F test per configuration, Bonferroni over them, at
+:data:`BLUNDER_ALPHA`), and names them. The same pooling decides the calibration's repeat
+test (:func:`casadical.calibration.calibrate`), so that ``--noise-repeatability`` passes its
+own test on data whose repeats are the noise.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -22,6 +29,44 @@ from numpy.typing import NDArray
 from casadical.data.measurements import Measurements, groups_by_readings
 from casadical.errors import CalibrationError
 from casadical.kinematics.lie import rotvec_from_rotation
+
+BLUNDER_ALPHA = 1e-3
+"""Family-wise level at which a configuration's repeats are named as a blunder group."""
+
+
+def robust_spread(
+    ss: NDArray[np.float64], dof: NDArray[np.float64], alpha: float = BLUNDER_ALPHA
+) -> tuple[float, NDArray[np.bool_]]:
+    """The pooled variance of groups with sums of squares ``ss`` on ``dof`` degrees of
+    freedom each, without the groups whose variance stands out from the rest's (F test,
+    Bonferroni-adjusted over the groups, iterated until the set settles); and those
+    groups' mask. Groups with no degree of freedom take no part."""
+    from scipy.special import fdtrc
+
+    ss, dof = np.asarray(ss, float), np.asarray(dof, float)
+    live = dof > 0
+    out = np.zeros(ss.size, bool)
+    G = int(live.sum())
+    if G == 0:
+        return 1.0, out
+    for _ in range(10):
+        keep = live & ~out
+        rest_ss, rest_dof = ss[keep].sum(), dof[keep].sum()
+        if rest_dof <= 0:
+            break
+        pooled = rest_ss / rest_dof
+        # each group against the others (leave-one-out), so a blunder does not hide itself
+        others_ss = rest_ss - np.where(keep, ss, 0.0)
+        others_dof = rest_dof - np.where(keep, dof, 0.0)
+        ratio = (ss / np.maximum(dof, 1e-300)) / np.maximum(others_ss / np.maximum(others_dof, 1e-300), 1e-300)
+        p = np.where(live & (others_dof > 0), fdtrc(np.maximum(dof, 1e-300), np.maximum(others_dof, 1e-300), ratio), 1)
+        new = live & (p * G < alpha)
+        if np.array_equal(new, out):
+            break
+        out = new
+    keep = live & ~out
+    pooled = float(ss[keep].sum() / dof[keep].sum()) if dof[keep].sum() > 0 else float(ss[live].sum() / dof[live].sum())
+    return pooled, out
 
 
 @dataclass(frozen=True)
@@ -74,17 +119,29 @@ class Repeatability:
         The pooled per-axis spread's RMS over the axes and targets: one position
         component's noise.
     noise_orientation_rad : float or None
+    blunders : list of list of int
+        Configurations (their rows, 0-based) whose repeats spread far beyond the others'
+        (:func:`robust_spread`): left out of the figures, named.
     """
 
     targets: list[TargetRepeatability]
     noise_position_mm: float
     noise_orientation_rad: float | None
+    blunders: list[list[int]] = field(default_factory=list)
+
+    @property
+    def rp_mm(self) -> dict[str, float]:
+        """The robot's RP: the median and the largest over every target's configurations."""
+        rp = np.concatenate([t.rp_mm for t in self.targets])
+        return {"median": float(np.median(rp)), "max": float(rp.max())}
 
     def as_dict(self) -> dict[str, Any]:
         return {
+            "rp_mm": self.rp_mm | {"per_target": {t.target: float(np.median(t.rp_mm)) for t in self.targets}},
             "targets": [t.as_dict() for t in self.targets],
             "noise_position_mm": self.noise_position_mm,
             "noise_orientation_rad": self.noise_orientation_rad,
+            "blunders": [list(b) for b in self.blunders],
         }
 
     def lines(self) -> list[str]:
@@ -105,24 +162,43 @@ class Repeatability:
             + (f", {o:.3g} rad per orientation component" if o is not None else "")
             + " (calibrate --noise-repeatability uses it)"
         )
+        rp = self.rp_mm
+        out.insert(0, f"robot: RP median {rp['median']:.4g} mm, max {rp['max']:.4g} mm over every target")
+        for rows in self.blunders:
+            shown = ", ".join(map(str, rows[:8])) + (" ..." if len(rows) > 8 else "")
+            out.append(
+                f"left out: rows {shown} (0-based), one configuration whose repeats spread far beyond the others'"
+            )
         return out
 
 
 def repeatability(data: Measurements, rotational: tuple[bool, ...] | None = None) -> Repeatability:
     """:class:`Repeatability` of the data's repeated configurations (module docstring);
-    a :class:`CalibrationError` when no configuration is repeated."""
+    a :class:`CalibrationError` when no configuration is repeated. Configurations whose
+    repeats spread far beyond the others' (:func:`robust_spread`) are left out of the
+    spread and the RP figures, and named (:attr:`Repeatability.blunders`)."""
     groups = groups_by_readings(data, rotational=rotational)
     count = np.bincount(groups)
     out, sq, dof, osq, odof = [], 0.0, 0, 0.0, 0
+    blunders: list[list[int]] = []
     names = list(data.target_names) + ["tool"]
     for t in np.unique(data.target):
-        rp, sums, n_cfg, n_rows, o_sum, o_dof = [], np.zeros(3), 0, 0, 0.0, 0
-        for g in np.unique(groups[data.target == t]):
+        cfg = [g for g in np.unique(groups[data.target == t]) if count[g] >= 2]
+        if not cfg:
+            continue
+        parts = []
+        for g in cfg:
             rows = np.flatnonzero(groups == g)
-            if count[g] < 2:
+            d = data.position[rows] - data.position[rows].mean(axis=0)
+            parts.append((rows, d))
+        ss = np.array([float(np.sum(d * d)) for _, d in parts])
+        df = np.array([3.0 * (rows.size - 1) for rows, _ in parts])
+        _, bad = robust_spread(ss, df)
+        blunders += [[int(r) for r in parts[i][0]] for i in np.flatnonzero(bad)]
+        rp, sums, n_cfg, n_rows, o_sum, o_dof = [], np.zeros(3), 0, 0, 0.0, 0
+        for i, (rows, d) in enumerate(parts):
+            if bad[i]:
                 continue
-            x = data.position[rows]
-            d = x - x.mean(axis=0)
             l = np.linalg.norm(d, axis=1)
             rp.append(l.mean() + 3 * l.std(ddof=1))
             sums += np.sum(d * d, axis=0)
@@ -151,4 +227,4 @@ def repeatability(data: Measurements, rotational: tuple[bool, ...] | None = None
         raise CalibrationError(
             "repeatability: no configuration is measured twice (the same target, readings within 0.001 rad)"
         )
-    return Repeatability(out, float(np.sqrt(sq / dof)), float(np.sqrt(osq / odof)) if odof else None)
+    return Repeatability(out, float(np.sqrt(sq / dof)), float(np.sqrt(osq / odof)) if odof else None, blunders)
