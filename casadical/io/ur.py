@@ -124,6 +124,19 @@ def ur_kinematics_text(robot: Robot, source: str = "") -> str:
     return head + yaml.safe_dump(ur_kinematics(robot), sort_keys=False)
 
 
+def _numbers(entry: Any, keys: tuple[str, ...], where: str, path: str | Path) -> NDArray[np.float64]:
+    """The values of ``keys`` in a table of the file: numbers, finite, lengths within 100 m."""
+    if not isinstance(entry, dict) or any(k not in entry for k in keys):
+        raise CalibrationError(f"{path}: {where}: expected the keys {', '.join(keys)}")
+    try:
+        v = np.array([float(entry[k]) for k in keys])
+    except (TypeError, ValueError):
+        raise CalibrationError(f"{path}: {where}: every value must be a number") from None
+    if not np.all(np.isfinite(v)) or np.abs(v[:3]).max() > 100.0:
+        raise CalibrationError(f"{path}: {where}: not finite, or beyond 100 m")
+    return v
+
+
 def robot_from_ur_kinematics(doc: Any, path: str | Path = "UR kinematics") -> Robot:
     """A 6R model from a UR kinematics document (``casadical_tcp`` applied where given)."""
     if not isinstance(doc, dict) or not isinstance(doc.get("kinematics"), dict):
@@ -131,29 +144,12 @@ def robot_from_ur_kinematics(doc: Any, path: str | Path = "UR kinematics") -> Ro
     kin = doc["kinematics"]
     T, joints = BASE_TO_KINEMATICS, []
     for name, jn in zip(JOINTS, NAMES):
-        entry = kin.get(name)
-        if not isinstance(entry, dict) or any(k not in entry for k in KEYS):
-            raise CalibrationError(f"{path}: kinematics.{name}: expected the keys {', '.join(KEYS)}")
-        try:
-            v = np.array([float(entry[k]) for k in KEYS])
-        except (TypeError, ValueError):
-            raise CalibrationError(f"{path}: kinematics.{name}: every value must be a number") from None
-        if not np.all(np.isfinite(v)) or np.abs(v[:3]).max() > 100.0:
-            raise CalibrationError(f"{path}: kinematics.{name}: not finite, or beyond 100 m")
+        v = _numbers(kin.get(name), KEYS, f"kinematics.{name}", path)
         T = T @ _frame(rotation_from_rpy(*v[3:]), v[:3] * 1000.0)
         joints.append(Joint("revolute", twist_from_line(T[:3, 2], T[:3, 3]), RANGES[len(joints)], name=jn))
     tool = T @ WRIST3_TO_TOOL0
-    tcp = doc.get("casadical_tcp")
-    if tcp is not None:
-        keys = ("x", "y", "z", "rx", "ry", "rz")
-        if not isinstance(tcp, dict) or any(k not in tcp for k in keys):
-            raise CalibrationError(f"{path}: casadical_tcp: expected the keys {', '.join(keys)}")
-        try:
-            c = np.array([float(tcp[k]) for k in keys])
-        except (TypeError, ValueError):
-            raise CalibrationError(f"{path}: casadical_tcp: every value must be a number") from None
-        if not np.all(np.isfinite(c)) or np.abs(c[:3]).max() > 100.0:
-            raise CalibrationError(f"{path}: casadical_tcp: not finite, or beyond 100 m")
+    if doc.get("casadical_tcp") is not None:
+        c = _numbers(doc["casadical_tcp"], ("x", "y", "z", "rx", "ry", "rz"), "casadical_tcp", path)
         tool = tool @ _frame(rotation_from_rotvec(c[3:]), c[:3] * 1000.0)
     return Robot(tuple(joints), tool, name=f"UR kinematics {kin.get('hash', '')}".strip())
 
