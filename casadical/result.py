@@ -16,6 +16,7 @@ Verdict = Literal["ok", "unidentifiable", "imprecise", "poor-fit", "relations-re
 VERDICTS: tuple[str, ...] = (
     "ok",
     "model-limited",
+    "unvalidated",
     "unidentifiable",
     "imprecise",
     "poor-fit",
@@ -433,6 +434,6 @@ class Result:
 
     @property
     def usable(self) -> bool:
-        """The model can be used: ``ok``, or ``model-limited`` (its accuracy is the
-        cross-validated one)."""
-        return self.verdict in ("ok", "model-limited")
+        """The model can be used: ``ok``, ``model-limited`` (its accuracy is the
+        cross-validated one) or ``unvalidated`` (too few configurations to say)."""
+        return self.verdict in ("ok", "model-limited", "unvalidated")

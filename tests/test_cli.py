@@ -95,7 +95,7 @@ def test_cli_exit_status_and_output_follow_the_verdict(tmp_path) -> None:
             assert rep["cross_validation"]["position_mm"]["rms"] > 0.1
     r = run_cli("calibrate", nominal, tmp_path / "d.csv", "--output", out, "--save-anyway")
     assert r.returncode == EXIT_STATUS["poor-fit"] and "verdict poor-fit" in out.read_text()
-    assert set(EXIT_STATUS.values()) == {0, 3, 4, 5, 6, 7, 8}
+    assert set(EXIT_STATUS.values()) == {0, 3, 4, 5, 6, 7, 8, 11}  # 10 is compensate's (rows not reached)
 
 
 def test_cli_checks_the_output_before_solving(tmp_path) -> None:

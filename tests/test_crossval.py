@@ -185,13 +185,29 @@ def test_a_robot_changed_between_sessions_is_poor_fit_at_every_held_out_size(hel
     assert changed.prediction_test.systematic_p_value < 1e-6  # effective dof: the folds' dispersion
 
 
-def test_too_few_configurations_to_cross_validate_are_said_to_be():
+def test_too_few_configurations_to_cross_validate_are_said_to_be(tmp_path):
+    """11 configurations of the deflecting arm: nothing is wrong but the folds cannot be
+    made; the verdict says so (``unvalidated``, exit 11, the model written), no accuracy
+    figure, and how many configurations would do (before: ``poor-fit``)."""
+    from casadical.analysis.crossval import configurations_needed
+    from casadical.io import save_measurements
+    from tests.conftest import PROBLEMS, run_cli
+
     nom, act = compliant()
     rng = np.random.default_rng(6)
     data = simulate(act, sample_configurations(act, 11, rng), NOISE, rng)
-    res = calibrate(nom, data, "free")
+    res = calibrate(nom, data, "free", verdict=VerdictOptions(accuracy_mm=100.0))
     assert res.cross_validation is None
-    assert res.verdict == "poor-fit" and "too few configurations" in res.message, res.message
+    assert res.verdict == "unvalidated" and "cannot be estimated" in res.message, res.message
+    need = int(res.message.split("about ")[1].split(" ")[0])
+    assert need == configurations_needed(30, 6.0) and need > 11
+    # enough configurations by that count: the folds are made
+    more = simulate(act, sample_configurations(act, need, rng), NOISE, rng)
+    assert calibrate(nom, more, "free").cross_validation is not None
+    save_measurements(data, tmp_path / "d.csv")
+    r = run_cli("calibrate", PROBLEMS / "heavy6_nominal.toml", tmp_path / "d.csv", "--no-register",
+                "--accuracy", 100, "--output", tmp_path / "c.toml")  # fmt: skip
+    assert r.returncode == 11 and (tmp_path / "c.toml").exists(), r.stdout + r.stderr
 
 
 def test_a_projection_fixed_point_above_the_noise_is_the_methods_fault_not_the_models():

@@ -153,10 +153,12 @@ def examine(
     # the projection method, whose own answer has none), scaled up by the residuals' noise
     scale = max(1.0, sigma_ratio) if np.isfinite(sigma_ratio) else 1.0
     accuracy, model_error = options.accuracy(problem.noise.position_mm), 0.0
-    if above and cv is not None and max(exc_mm, exc_mrad) <= options.plausible_mm:
-        # a model-limited fit: judged at the noise its folds show, with what it cannot remove
-        scale = max(scale, cv.ratio)
-        model_error = cv.position_mm["p95"]
+    if above and max(exc_mm, exc_mrad) <= options.plausible_mm:
+        # a model-limited fit: judged at the noise its folds show (its residuals' where there
+        # are too few to fold), with what it cannot remove
+        if cv is not None:
+            scale = max(scale, cv.ratio)
+            model_error = cv.position_mm["p95"]
         if options.accuracy_mm is None:
             accuracy *= scale
     precision = predicted_precision(

@@ -52,6 +52,19 @@ FOLDS = 5
 CV_ALPHA = 1e-3
 """Level of the consistency test (held-out against in-sample)."""
 
+TOO_FEW = "too few configurations to cross-validate"
+"""How a note begins where the data are too few to cross-validate (the verdict's cue)."""
+
+
+def configurations_needed(rank: int, equations_per_configuration: float, folds: int = FOLDS) -> int:
+    """The fewest configurations whose folds each leave :data:`MIN_REDUNDANCY` equations a
+    direction of a model set of ``rank`` directions (and every direction seen twice)."""
+    e = max(equations_per_configuration, 1e-300)
+    G = folds
+    while G - -(-G // folds) < MIN_REDUNDANCY * rank / e or G < 2 * folds:
+        G += 1
+    return G
+
 
 @dataclass(frozen=True)
 class CrossValidation:
@@ -246,8 +259,10 @@ def cross_validate(
     groups = configuration_groups(problem)
     G = int(groups.max()) + 1 if groups.size else 0
     k = min(folds, G)
+    per = (3 * problem.data.n_poses + 3 * int(problem.data.has_orientation.sum())) / max(G, 1)
     if k < 2 or dof_fit <= 0:
-        return None, f"too few configurations ({G}) to cross-validate"
+        need = configurations_needed(T.shape[1], per, folds)
+        return None, f"{TOO_FEW}: {G} configurations, about {need} would do"
     fold_of = np.random.default_rng(seed).permutation(G) % k
     row_fold = fold_of[groups]
     A = J @ T
@@ -273,13 +288,14 @@ def cross_validate(
         equations = 3 * (data.n_poses - rows.size) + 3 * (data.has_orientation.sum() - data.has_orientation[rows].sum())
         if equations < MIN_REDUNDANCY * rank:
             return None, (
-                f"too few configurations to cross-validate: a fold of {k} leaves {equations} equations for "
-                f"{rank} directions (at least {MIN_REDUNDANCY:g} per direction)"
+                f"{TOO_FEW}: a fold of {k} leaves {equations} equations for {rank} directions (at least "
+                f"{MIN_REDUNDANCY:g} per direction); {G} configurations, about "
+                f"{configurations_needed(rank, per, folds)} would do"
             )
         if live.sum() < rank:
             return None, (
-                f"the configurations left out by a fold of {k} carry directions the others do not determine: "
-                "too few configurations to cross-validate"
+                f"{TOO_FEW}: the configurations left out by a fold of {k} carry directions the others do not "
+                f"determine; {G} configurations, about {configurations_needed(rank, per, folds)} would do"
             )
         Vl, wl = V[:, live], w[live]
         step = -(Vl @ ((Vl.T @ (g - Af.T @ rf)) / wl))

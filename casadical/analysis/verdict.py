@@ -33,8 +33,9 @@ Verdicts, in the order they are decided:
   excess is systematic (an error the model lacks) or noise-like (an optimistic noise
   figure), and the effects the residuals follow are named
   (:mod:`casadical.analysis.effects`).
-* ``poor-fit``: the residuals are above the stated noise and the data are too few to
-  cross-validate.
+* ``unvalidated``: the residuals are above the stated noise, nothing else is wrong, but the
+  data are too few to cross-validate: the model is usable (and written), its accuracy on
+  new poses cannot be estimated, and the message says how many configurations would.
 * ``imprecise``: the predicted error over the ranges exceeds the accuracy asked for; for a
   model-limited fit too, where the prediction carries the residuals' noise and the
   cross-validated error (:mod:`casadical.analysis.precision`).
@@ -52,7 +53,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from casadical.analysis.crossval import FOLDS, CrossValidation
+from casadical.analysis.crossval import FOLDS, TOO_FEW, CrossValidation
 from casadical.analysis.gate import MIN_REDUNDANCY, Gate
 from casadical.analysis.mistakes import PLAUSIBLE_MM, SIZE_LIMIT, off_size
 from casadical.analysis.precision import ACCURACY_SIGMAS, PRECISION_DRAWS, PRECISION_POSES, Precision
@@ -425,6 +426,20 @@ def decide(found: Findings, options: VerdictOptions = VerdictOptions()) -> tuple
             f"{_beside_text(rel_test)}"
             f"{_kind_text(cv)}; its accuracy on new poses is the cross-validated one: {cv.line()}"
             f"{_effects_text(found) or _NO_EFFECT}"
+        )
+    if above and found.cross_validation is None and found.cross_validation_note.startswith(TOO_FEW):
+        p = found.precision
+        if p is not None and not p.precise:
+            return "imprecise", (
+                f"the model explains the data to {above:.3g} times the stated noise, and these data determine it "
+                f"too poorly over the joint ranges: {p.line()}; measure more poses, spread over the ranges"
+            )
+        return "unvalidated", (
+            f"the model explains the data to {above:.3g} times the stated noise ({found.excess_mm:.3g} mm RMS beyond "
+            f"it) and nothing else is wrong (no outliers, no bookkeeping mistake), but its accuracy on new poses "
+            f"cannot be estimated: {found.cross_validation_note.split(': ', 1)[-1]} (every fold must leave "
+            f"{MIN_REDUNDANCY:g} equations a direction){_effects_text(found)}; the model is usable, its residuals "
+            "the only measure of it"
         )
     if above:
         return "poor-fit", (

@@ -23,6 +23,7 @@ EXIT_STATUS = {
     "not-converged": 6,
     "imprecise": 7,
     "model-limited": 8,
+    "unvalidated": 11,
 }
 """Exit status of ``casadical calibrate`` per verdict (2 is bad input, 9 a method's own
 limit, 130 an interrupt)."""
