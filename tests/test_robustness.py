@@ -171,3 +171,25 @@ def test_more_rows_than_the_limit_are_refused_before_any_work(tmp_path, data_fil
     assert load_measurements(data_file).n_poses == 40
     r = run_cli("simulate", PROBLEMS / "robot6_strict.toml", "--poses", "1000001", "--output", tmp_path / "s.csv")
     one_line_error(r, "--poses", "1000000")
+
+
+def test_more_bad_inputs_give_one_line_errors(tmp_path):
+    """Cases that gave tracebacks or read wrongly (issue 35): a noise figure so small the
+    weights overflow, TOML and JSON nested thousands deep, a xacro file, digit separators in
+    a CSV cell (``1_0`` read as 10)."""
+    r = run_cli("simulate", PROBLEMS / "robot6_strict.toml", "--poses", 20, "--seed", 1, "--output", tmp_path / "d.csv")
+    assert r.returncode == 0
+    one_line_error(run_cli("calibrate", PROBLEMS / "robot6_nominal.toml", tmp_path / "d.csv", "--output",
+                           tmp_path / "c.toml", "--noise-orientation-axes", "1e-300,1e-4,1e-4"),
+                   "orientation_axes", "from 1e-09 to 1000")  # fmt: skip
+    (tmp_path / "deep.toml").write_text("a = " + "[" * 5000 + "]" * 5000 + "\n")
+    (tmp_path / "deep.json").write_text('{"a":' * 5000 + "1" + "}" * 5000)
+    for name in ("deep.toml", "deep.json"):
+        one_line_error(run_cli("show", tmp_path / name), name, "nested too deep")
+    (tmp_path / "arm.xacro").write_text((PROBLEMS / "robot6_nominal.toml").read_text())
+    one_line_error(run_cli("show", tmp_path / "arm.xacro"), "arm.xacro", "expand a xacro")
+    lines = (tmp_path / "d.csv").read_text().splitlines()
+    head = [ln for ln in lines if not ln.startswith("#")]
+    (tmp_path / "u.csv").write_text("\n".join([head[0], "1_0" + head[1][1:]] + head[2:]) + "\n")
+    one_line_error(run_cli("residuals", PROBLEMS / "robot6_nominal.toml", tmp_path / "u.csv"), "u.csv", "line 2",
+                   "not a number")  # fmt: skip

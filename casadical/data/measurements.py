@@ -206,6 +206,13 @@ def sample_configurations(robot: Robot, n_poses: int, rng: np.random.Generator) 
     return q / robot.ratios
 
 
+MIN_NOISE = 1e-9
+"""The smallest per-axis standard deviation (mm or rad): below it the weights overflow."""
+
+MAX_NOISE = 1000.0
+"""The largest (mm or rad)."""
+
+
 @dataclass(frozen=True)
 class NoiseModel:
     """Gaussian measurement noise: ``p + N(0, s_p^2 I)``, ``R exp(N(0, s_o^2 I)^)``.
@@ -244,8 +251,11 @@ class NoiseModel:
             if getattr(self, per_axis) is None:
                 continue
             s = tuple(float(x) for x in getattr(self, per_axis))
-            if len(s) != 3 or not all(np.isfinite(x) and x > 0 for x in s):
-                raise CalibrationError(f"noise {per_axis}: expected three values > 0, got {s}")
+            if len(s) != 3 or not all(np.isfinite(x) and MIN_NOISE <= x <= MAX_NOISE for x in s):
+                raise CalibrationError(
+                    f"noise {per_axis}: expected three standard deviations from {MIN_NOISE:g} to {MAX_NOISE:g}, got "
+                    f"{', '.join(f'{x:g}' for x in s)}"
+                )
             object.__setattr__(self, per_axis, s)
             # the scalar stands for the whole where one number is needed (a summary)
             object.__setattr__(self, scalar, float(np.sqrt(np.mean(np.square(s)))))

@@ -171,7 +171,7 @@ def load_measurements(
                 vals.append(math.nan)
                 continue
             try:
-                v = float(cell)
+                v = _number(cell)
             except ValueError:
                 shown = cell if len(cell) <= 40 else cell[:40] + "..."
                 raise CalibrationError(f"{p}: line {k}, column {name}: {shown!r} is not a number") from None
@@ -266,6 +266,14 @@ def save_measurements(
     write_text_atomic(path, buf.getvalue())
 
 
+def _number(cell: str) -> float:
+    """A CSV cell as a number, as a spreadsheet writes one: Python's digit separators
+    (``1_0`` is 10 to ``float``) are no number here."""
+    if "_" in cell:
+        raise ValueError(cell)
+    return float(cell)
+
+
 def load_configurations(
     path: str | Path, n_joints: int, joint_unit: str = "rad", rotational: tuple[bool, ...] | None = None
 ) -> np.ndarray:
@@ -288,7 +296,7 @@ def load_configurations(
         vals = []
         for name, cell in zip(want, row):
             try:
-                v = float(cell)
+                v = _number(cell)
             except ValueError:
                 raise CalibrationError(f"{p}: line {k}, column {name}: {cell.strip()[:40]!r} is not a number") from None
             if not math.isfinite(v) or abs(v) > MAX_MAGNITUDE:

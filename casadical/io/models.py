@@ -291,11 +291,15 @@ def load_robot(path: str | Path, base_link: str | None = None, tip_link: str | N
     if base_link is not None or tip_link is not None:
         raise CalibrationError(f"{p}: --base-link and --tip-link choose a chain in a URDF file only")
     text = read_text(p)
+    if p.suffix.lower() in (".xacro", ".sdf", ".xml"):
+        raise CalibrationError(f"{p}: a {p.suffix} file is not read (expand a xacro into a .urdf first)")
     if p.suffix.lower() == ".json":
         try:
             doc = json.loads(text)
         except json.JSONDecodeError as e:
             raise CalibrationError(f"{p}: not valid JSON: {e}") from None
+        except RecursionError:
+            raise CalibrationError(f"{p}: nested too deep to be a model file") from None
         if not isinstance(doc, dict):
             raise CalibrationError(f"{p}: expected a JSON object")
     else:
@@ -303,6 +307,8 @@ def load_robot(path: str | Path, base_link: str | None = None, tip_link: str | N
             doc = tomllib.loads(text)
         except tomllib.TOMLDecodeError as e:
             raise CalibrationError(f"{p}: not valid TOML: {e}") from None
+        except RecursionError:
+            raise CalibrationError(f"{p}: nested too deep to be a model file") from None
     robot = parse_robot(doc, str(p))
     broken = broken_relations(robot)
     if broken and not text.startswith(FREE_HEADER):
