@@ -334,3 +334,22 @@ def test_a_periodic_joint_error_is_not_called_compliance():
         deflecting = simulate(act, motor, NOISE, rng)
         rep = calibrate(nom, deflecting, "free", noise=NOISE, unknowns=COMPLIANCE).compliance
         assert rep.supported, rep.sentence()
+
+
+def test_terms_that_predict_new_configurations_no_better_are_declined():
+    """The cross-validated branch of the decline: the same nested test, but the folds'
+    RMS with the terms no lower than without them: declined with both figures; lower:
+    supported. A fit without them that follows a gravity torque is no reason to decline."""
+    from casadical.analysis.compliance import decline_reason
+    from casadical.analysis.crossval import CrossValidation
+    from casadical.analysis.effects import Effect
+
+    def cv(rms):
+        return CrossValidation(5, 100, {"mean": rms, "rms": rms, "std": 0, "p95": rms, "max": rms}, None, 1, 1, 1, 1, 1)
+
+    gravity = [Effect("joint 2's gravity torque", "gravity", 2, 0.9, 1e-9)]
+    assert decline_reason(gravity, cv(0.31), cv(0.29)).startswith("they predict new configurations no better")
+    assert "0.31 mm against 0.29 mm" in decline_reason(gravity, cv(0.31), cv(0.29))
+    assert decline_reason(gravity, cv(0.05), cv(1.9)) == ""
+    periodic = [Effect("joint 2's angle (once and twice a turn)", "periodic", 2, 0.9, 1e-9)]
+    assert "rather than a gravity torque" in decline_reason(periodic, cv(0.05), cv(1.9))
