@@ -193,3 +193,17 @@ def test_more_bad_inputs_give_one_line_errors(tmp_path):
     (tmp_path / "u.csv").write_text("\n".join([head[0], "1_0" + head[1][1:]] + head[2:]) + "\n")
     one_line_error(run_cli("residuals", PROBLEMS / "robot6_nominal.toml", tmp_path / "u.csv"), "u.csv", "line 2",
                    "not a number")  # fmt: skip
+
+
+def test_terminal_escape_sequences_in_a_name_are_shown_not_acted_on(tmp_path):
+    """A model named with a terminal escape sequence (issue 35): ``show`` prints it as
+    ``\\x1b``, so the terminal does not act on it; ``--json`` keeps the name as it is."""
+    text = (PROBLEMS / "robot6_nominal.toml").read_text()
+    head, sep, rest = text.partition("\n[")
+    lines = [ln for ln in head.splitlines() if not ln.startswith("name")]
+    (tmp_path / "m.toml").write_text("\n".join(lines) + '\nname = "arm \\u001b[2J\\u001b[31mred"\n' + sep + rest)
+    r = run_cli("show", tmp_path / "m.toml")
+    assert r.returncode == 0, r.stderr
+    assert "\x1b" not in r.stdout and "\\x1b[2J" in r.stdout
+    out = json.loads(run_cli("show", tmp_path / "m.toml", "--json").stdout)
+    assert "\x1b" in json.dumps(out, ensure_ascii=False) or "\\u001b" in json.dumps(out)

@@ -44,7 +44,16 @@ def emit(obj: dict[str, Any], as_json: bool, text: str | Callable[[dict[str, Any
     if as_json:
         print(json.dumps(obj, indent=2, default=float))
     else:
-        print(text(obj) if callable(text) else text)
+        print(terminal_safe(text(obj) if callable(text) else text))
+
+
+_CONTROL = {c: f"\\x{c:02x}" for c in range(32) if c not in (9, 10)} | {127: "\\x7f"}
+
+
+def terminal_safe(text: str) -> str:
+    """``text`` with control characters (a name's terminal escape sequences) shown as
+    ``\\xNN`` instead of acted on by the terminal; tabs and newlines kept."""
+    return text.translate(_CONTROL)
 
 
 # ------------------------------------------------------------------ argument types
