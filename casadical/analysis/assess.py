@@ -206,6 +206,8 @@ def examine(
         excess_mm=exc_mm,
         excess_mrad=exc_mrad,
         size_ratio=size,
+        pose_position_mm=dp,
+        pose_orientation_rad=dr,
         notes=notes,
     )
 
@@ -229,7 +231,6 @@ def assess(
     if all_notes:
         message += "; " + "; ".join(all_notes)
     robot = solution.robot
-    dp, dr = pose_residuals(robot, problem.data)
     above = above_noise(found, options) > 0
     return Result(
         method=solution.method,
@@ -241,8 +242,8 @@ def assess(
         iterations=solution.iterations,
         cost_initial=solution.cost_initial,
         cost_final=0.5 * found.chi2,
-        residual_position_mm=dp,
-        residual_orientation_rad=dr,
+        residual_position_mm=found.pose_position_mm,
+        residual_orientation_rad=found.pose_orientation_rad,
         normalized_residuals=found.normalized_residuals,
         outliers=found.outliers,
         relation_angle_rad=found.relation_angle_rad,

@@ -215,6 +215,8 @@ class Findings:
         better of the method's fit and the free fit (:func:`casadical.analysis.mistakes.excess`).
     size_ratio : float
         The calibrated robot's size over the nominal's (:func:`casadical.analysis.mistakes.size_ratio`).
+    pose_position_mm, pose_orientation_rad : ndarray, shape (N,)
+        The method's per-pose residual norms (orientation NaN where not measured).
     notes : list of str
     """
 
@@ -243,6 +245,8 @@ class Findings:
     excess_mm: float = 0.0
     excess_mrad: float = 0.0
     size_ratio: float = 1.0
+    pose_position_mm: NDArray[np.float64] = field(default_factory=lambda: np.zeros(0))
+    pose_orientation_rad: NDArray[np.float64] = field(default_factory=lambda: np.zeros(0))
     notes: list[str] = field(default_factory=list)
 
     @property
@@ -281,6 +285,15 @@ def _beside_text(test: RelationTest | None) -> str:
         f"the relation test rejects the relations alone (p = {test.p_value:.2g}) but not beside "
         f"{', '.join(test.explained_by)} (p = {test.p_value_with_effects:.2g}): the misfit is that effect's, not "
         "the relations'; "
+    )
+
+
+def _imprecise_above(above: float, p: Precision, context: str) -> str:
+    """The ``imprecise`` message of a fit above the stated noise that nothing else fails."""
+    return (
+        f"the model explains the data to {above:.3g} times the stated noise ({context}), but these data determine "
+        f"it too poorly over the joint ranges: {p.line()}; measure more poses, spread over the ranges (casadical "
+        "design chooses them), or state the accuracy you need (--accuracy)"
     )
 
 
@@ -410,14 +423,9 @@ def decide(found: Findings, options: VerdictOptions = VerdictOptions()) -> tuple
     if above and limited:
         cv = found.cross_validation
         assert cv is not None
-        p = found.precision
-        if p is not None and not p.precise:
-            return "imprecise", (
-                f"the model explains the data to {above:.3g} times the stated noise (its accuracy on new poses of "
-                f"the data's region: {cv.line()}), but these data determine it too poorly over the joint ranges: "
-                f"{p.line()}; measure more poses, spread over the "
-                "ranges (casadical design chooses them), or state the accuracy you need (--accuracy)"
-            )
+        if found.precision is not None and not found.precision.precise:
+            return "imprecise", _imprecise_above(above, found.precision, f"its accuracy on new poses of the data's "
+                                                 f"region: {cv.line()}")  # fmt: skip
         return "model-limited", (
             f"the model explains the data to {above:.3g} times the stated instrument noise and no better "
             f"(threshold {options.fit_threshold:g}; {found.excess_mm:.3g} mm RMS beyond it, within what errors a "
@@ -427,13 +435,11 @@ def decide(found: Findings, options: VerdictOptions = VerdictOptions()) -> tuple
             f"{_kind_text(cv)}; its accuracy on new poses is the cross-validated one: {cv.line()}"
             f"{_effects_text(found) or _NO_EFFECT}"
         )
-    if above and found.cross_validation is None and found.cross_validation_note.startswith(TOO_FEW):
-        p = found.precision
-        if p is not None and not p.precise:
-            return "imprecise", (
-                f"the model explains the data to {above:.3g} times the stated noise, and these data determine it "
-                f"too poorly over the joint ranges: {p.line()}; measure more poses, spread over the ranges"
-            )
+    # too few configurations to fold, and that the only reason the fit is not model-limited
+    too_few = found.cross_validation is None and found.cross_validation_note.startswith(TOO_FEW)
+    if above and too_few and why_not == found.cross_validation_note:
+        if found.precision is not None and not found.precision.precise:
+            return "imprecise", _imprecise_above(above, found.precision, "too few configurations to cross-validate")
         return "unvalidated", (
             f"the model explains the data to {above:.3g} times the stated noise ({found.excess_mm:.3g} mm RMS beyond "
             f"it) and nothing else is wrong (no outliers, no bookkeeping mistake), but its accuracy on new poses "
