@@ -18,7 +18,7 @@ from casadical.analysis.assess import assess, refused
 from casadical.analysis.compliance import compliance_report, decline_reason
 from casadical.analysis.fitstats import predicted_cost
 from casadical.analysis.gate import Gate, gate
-from casadical.analysis.mistakes import diagnose
+from casadical.analysis.mistakes import diagnose, excess
 from casadical.analysis.robust import DOWNWEIGHTED, Loss
 from casadical.analysis.validation import held_out_test
 from casadical.analysis.verdict import VerdictOptions, judge_prediction
@@ -280,7 +280,7 @@ def _calibrate(
                 f"robust loss {loss.name} (scale {loss.scale:g} sigma) by {rounds} reweighting rounds; "
                 + (f"rows {', '.join(map(str, downweighted))} down-weighted" if downweighted else "none down-weighted")
             )
-            result = _too_many_set_aside(result, len(downweighted), framed.data.n_poses, vopts.max_set_aside)
+            result = _too_many_set_aside(result, len(downweighted), framed.data.n_poses, vopts, problem.noise)
         if result.implausible:  # residuals no unmodelled effect leaves: look for the mistake
             result = diagnose(result, problem, vopts.plausible_mm)
         session = framed.held_out(validation) if validation is not None and validation_register else None
@@ -602,16 +602,25 @@ def _reweighted(
     return result, down, rounds
 
 
-def _too_many_set_aside(result: Result, down: int, rows: int, limit: float) -> Result:
-    """A robust fit that fits only part of the data is no fit of the data."""
-    if result.verdict != "ok" or down <= max(1, limit * rows):
+def _too_many_set_aside(result: Result, down: int, rows: int, vopts: VerdictOptions, noise: NoiseModel) -> Result:
+    """A robust fit that fits only part of the data is no fit of the data, whatever its
+    own verdict (a loss that sets every row aside leaves no fit test); where all its rows
+    together are beyond the plausibility bound, the front end then looks for the mistake."""
+    limit = vopts.max_set_aside
+    if result.verdict in ("unidentifiable", "not-converged", "poor-fit") or down <= max(1, limit * rows):
         return result
     text = (
         f"poor-fit: the robust loss set aside {down} of {rows} rows (more than {limit:.0%}); a blunder is "
         "a few rows, this many is a model the data do not fit: compliance, a wrong relation, a wrong target, "
         "or readings in the wrong unit"
     )
-    return dataclasses.replace(result, verdict="poor-fit", message=text + "; " + result.message.split("; ", 1)[-1])
+    implausible = max(excess(result.residual_position_mm, result.residual_orientation_rad, noise)) > vopts.plausible_mm
+    return dataclasses.replace(
+        result,
+        verdict="poor-fit",
+        message=f"{text}; the fit of the rows it kept: {result.message}",
+        implausible=result.implausible or implausible,
+    )
 
 
 def _registration_note(base: np.ndarray) -> str:

@@ -359,3 +359,26 @@ def test_a_scara_program_of_full_poses_is_refused_with_the_remedy():
         compensate(act, prog, nominal=nom)
     c = compensate(act, prog, nominal=nom, orientation=False)
     assert c.reached.sum() >= 8, c.reasons
+
+
+def test_forms_register_another_sessions_file(tmp_path, calibrated):
+    """A held-out file of another session (the instrument 3 m away and turned): without
+    --register every form is metres off (before: 2379 mm, exit 0); with it the forms are
+    the same figures as on the calibration's own frame."""
+    from casadical.kinematics.lie import rotation_from_rotvec
+
+    res, _ = calibrated
+    save_robot(res.robot, tmp_path / "c.toml")
+    held = simulate(ACT, sample_configurations(ACT, 60, np.random.default_rng(7)))
+    save_measurements(held, tmp_path / "h.csv")
+    T = np.eye(4)
+    T[:3, :3] = rotation_from_rotvec([0.1, -0.3, 0.2])
+    T[:3, 3] = [3000.0, -800.0, 400.0]
+    save_measurements(held.with_frame(T), tmp_path / "other.csv")
+    args = ("forms", PROBLEMS / "heavy6_nominal.toml", tmp_path / "c.toml")
+    same = json.loads(run_cli(*args, tmp_path / "h.csv", "--json").stdout)
+    moved = json.loads(run_cli(*args, tmp_path / "other.csv", "--json").stdout)
+    fixed = json.loads(run_cli(*args, tmp_path / "other.csv", "--register", "--json").stdout)
+    comp = "geometry and compliance (compensation)"
+    assert moved[comp]["position_mm"]["rms"] > 100
+    assert fixed[comp]["position_mm"]["rms"] < 2 * same[comp]["position_mm"]["rms"] + 0.01

@@ -192,3 +192,13 @@ def test_mistake_rows_and_the_report_file(tmp_path):
     rows = list(csv.DictReader(line for line in (tmp_path / "t.csv").read_text().splitlines() if line[:1] != "#"))
     assert sorted(m["rows"]) == sorted(3 * p + k for p in (2, 5, 11, 17, 23) for k in (1, 2))
     assert {rows[i]["target"] for i in m["rows"]} == {"B", "C"}
+
+
+def test_a_robust_loss_does_not_hide_a_mistake():
+    """Readings in degrees under a Cauchy loss: the loss sets every row aside, which left no
+    fit test and the verdict ``imprecise``; now ``poor-fit``, the degrees named."""
+    act, data = _data("robot6_strict", 50, 11)
+    res = calibrate(load_problem("robot6_nominal"), dataclasses.replace(data, motor=np.degrees(data.motor)), "free",
+                    loss="cauchy")  # fmt: skip
+    assert res.verdict == "poor-fit" and "set aside" in res.message, res.message
+    assert res.mistakes and res.mistakes[0].name == "the joint readings are in degrees, read as radians"
