@@ -268,8 +268,33 @@ def offsets_of(
     return offsets_fit(nominal.replace(targets=(), base=np.eye(4)), target, NoiseModel(), register=False)
 
 
+def geometry_of(calibrated: Robot, motor: NDArray[np.float64], payload: NDArray[np.float64] | None = None) -> Robot:
+    """The geometric model (no compliance) that best stands for a compliance model at the
+    readings ``motor`` (with their payloads): what a geometric calibration of noise-free
+    data from it gives, by the free method. A URDF or DH table can hold it; the
+    compliance model's geometry alone is no such model (it leaves the deflection out).
+
+    Returns
+    -------
+    Robot
+        In the calibrated model's frame (its ``base`` and targets kept).
+    """
+    from casadical.methods import free
+    from casadical.problem import Problem
+
+    rigid = robot_frame(calibrated).replace(targets=())
+    target = simulate(rigid, motor, payload=payload)
+    start = rigid.replace(compliance=None)
+    fit = free.solve(Problem(nominal=start, data=target, noise=NoiseModel())).robot
+    return fit.replace(base=calibrated.base @ fit.base, targets=calibrated.targets)
+
+
 def forms(
-    calibrated: Robot, nominal: Robot, nominal_fitted: Robot, region: NDArray[np.float64] | None = None
+    calibrated: Robot,
+    nominal: Robot,
+    nominal_fitted: Robot,
+    region: NDArray[np.float64] | None = None,
+    payload: NDArray[np.float64] | None = None,
 ) -> dict[str, Robot]:
     """Each way a calibration can reach a controller, as the model the robot then follows.
 
@@ -282,15 +307,19 @@ def forms(
     nominal_fitted : Robot
         The nominal model with the base and tool fitted: what the robot does uncalibrated.
     region : ndarray, shape (M, n), optional
-        Readings of the region the forms are judged in: the offsets are fitted there (over
-        the joint ranges without it).
+        Readings of the region the forms are judged in: the offsets (and, for a compliance
+        model, the geometry a URDF can hold) are fitted there (over the joint ranges
+        without it).
+    payload : ndarray, shape (M,), optional
+        The payload at each of those readings (kg).
 
     Returns
     -------
     dict
         ``name -> Robot``: nominal, offsets only (with tool and base), the geometry (what a
-        URDF or a DH table keeps) and, for a model with compliance, geometry and compliance
-        (what only compensation applies).
+        URDF or a DH table keeps) and, for a model with compliance, its geometry alone, the
+        geometry fitted to it over the region (what a geometric calibration gives: the
+        URDF's figure) and geometry and compliance (what only compensation applies).
     """
     out = {
         "nominal (base and tool fitted)": nominal_fitted,
@@ -303,6 +332,10 @@ def forms(
         ),
     }
     if calibrated.compliance is not None:
+        motor = region if region is not None else sample_configurations(nominal, 200, np.random.default_rng(0))
+        out["geometry fitted to it (URDF, DH)"] = geometry_of(
+            calibrated, motor, payload if region is not None else None
+        )
         out["geometry and compliance (compensation)"] = calibrated
     return out
 
@@ -581,10 +614,15 @@ def _reach(
     e = _pose_error(robot.forward_kinematics(theta, pl), want, orientation)
     free = np.ones(robot.n, bool)
     damping = 0.0
+
+    def there(e: NDArray[np.float64]) -> bool:
+        return bool(
+            np.linalg.norm(e[:3]) <= POSITION_TOLERANCE_MM
+            and (not orientation or np.linalg.norm(e[3:]) <= ORIENTATION_TOLERANCE_RAD)
+        )
+
     for _ in range(MAX_ITERATIONS):
-        if np.linalg.norm(e[:3]) <= POSITION_TOLERANCE_MM and (
-            not orientation or np.linalg.norm(e[3:]) <= ORIENTATION_TOLERANCE_RAD
-        ):
+        if there(e):
             return theta, "", float(np.linalg.norm(e[:3]))
         if not free.any():
             break
@@ -616,6 +654,8 @@ def _reach(
             if damping > 1e3:
                 break
     left = float(np.linalg.norm(e[:3]))
+    if there(e):  # the last step got there
+        return theta, "", left
     pinned = np.flatnonzero(~free)
     if pinned.size:
         return theta, f"a joint limit is in the way (joint {int(pinned[0]) + 1} at the end of its range)", left

@@ -161,19 +161,23 @@ def test_commands_and_their_outputs_round_trip(tmp_path, calibrated):
 
 
 def test_the_accuracy_of_each_form(tmp_path, calibrated):
-    """nominal > offsets > geometry > geometry and compliance, on held-out poses."""
+    """nominal > offsets > the compliance model's geometry alone > the geometry fitted to it
+    (what a URDF holds) > geometry and compliance, on held-out poses."""
     res, _ = calibrated
     save_robot(res.robot, tmp_path / "c.toml", "Calibrated by casadical (free) from the test's data.")
     save_measurements(simulate(ACT, sample_configurations(ACT, 60, np.random.default_rng(7))), tmp_path / "h.csv")
     r = run_cli("forms", PROBLEMS / "heavy6_nominal.toml", tmp_path / "c.toml", tmp_path / "h.csv", "--json")
     rms = [v["position_mm"]["rms"] for v in json.loads(r.stdout).values()]
-    assert len(rms) == 4 and rms == sorted(rms, reverse=True), rms
+    assert len(rms) == 5 and rms == sorted(rms, reverse=True), rms
     assert rms[-1] < 0.1
 
 
 def test_the_report_has_the_accuracy_of_each_form(tmp_path, calibrated):
-    """``calibrate --validate --report``: the same four forms in the JSON and the report, in
-    the order of their accuracy, the compensated form at the calibration's accuracy."""
+    """``calibrate --validate --report``: the same five forms in the JSON and the report, in
+    the order of their accuracy, the compensated form at the calibration's accuracy, and the
+    URDF's row (the geometry fitted to the compliance model over the data's region) at a
+    geometric calibration's own held-out figure (before: the compliance model's geometry
+    alone, 2-3 times worse)."""
     _, data = calibrated
     save_measurements(data, tmp_path / "d.csv")
     save_measurements(simulate(ACT, sample_configurations(ACT, 60, np.random.default_rng(7))), tmp_path / "h.csv")
@@ -183,7 +187,13 @@ def test_the_report_has_the_accuracy_of_each_form(tmp_path, calibrated):
     assert r.returncode == 0, r.stderr
     forms = json.loads(r.stdout)["forms"]
     rms = [v["position_mm"]["rms"] for v in forms.values()]
-    assert len(rms) == 4 and rms == sorted(rms, reverse=True) and rms[-1] < 0.1, forms
+    assert len(rms) == 5 and rms == sorted(rms, reverse=True) and rms[-1] < 0.1, forms
+    r = run_cli("calibrate", PROBLEMS / "heavy6_nominal.toml", tmp_path / "d.csv", "--validate", tmp_path / "h.csv",
+                "--output", tmp_path / "g.toml", "--json")  # fmt: skip
+    geometric = json.loads(r.stdout)["forms"]["geometry (URDF, DH)"]["position_mm"]["rms"]
+    urdf = forms["geometry fitted to it (URDF, DH)"]["position_mm"]["rms"]
+    assert abs(urdf - geometric) < 0.02 * geometric, (urdf, geometric)
+    assert forms["geometry of the compliance model, without it"]["position_mm"]["rms"] > 1.5 * geometric
     text = (tmp_path / "rep" / "report.md").read_text()
     table = text[text.index("## What reaches the controller") :].split("\n## ")[0]
     assert all(f"| {name} | {v['position_mm']['rms']:.4g} |" in table for name, v in forms.items()), table
@@ -231,6 +241,23 @@ def test_a_registered_calibration_compensates_in_the_robots_frame(tmp_path):
     assert reached[away].mean() > 0.85, reached[away].mean()
     kinds = ("joint limit", "singularity", "out of reach")
     assert all(any(k in why for k in kinds) for why in out["not_reached"].values()), out["not_reached"]
+    # the truth: a row named out of reach or singular cannot be reached by the actual arm near
+    # its program's readings either (an independent solver, scipy's LM, on the actual arm)
+    from scipy.optimize import least_squares
+    from scipy.spatial.transform import Rotation
+
+    want = nom.forward_kinematics(prog)
+
+    def miss(q, k):
+        g = seen.forward_kinematics(q)
+        turn = Rotation.from_matrix(g[:3, :3] @ want[k, :3, :3].T).as_rotvec()
+        return np.r_[g[:3, 3] - want[k, :3, 3], 1e3 * turn]
+
+    named = [int(k) for k, why in out["not_reached"].items() if "joint limit" not in why]
+    assert named
+    for k in named:
+        s = least_squares(miss, prog[k], args=(k,), method="lm", xtol=1e-15, ftol=1e-15)
+        assert np.linalg.norm(s.fun) > 1e-3 or np.abs(s.x - prog[k]).max() > 0.3, (k, out["not_reached"][str(k)])
 
 
 def test_program_files_read_like_measurement_files_and_keep_their_unit(tmp_path):
@@ -382,3 +409,75 @@ def test_forms_register_another_sessions_file(tmp_path, calibrated):
     comp = "geometry and compliance (compensation)"
     assert moved[comp]["position_mm"]["rms"] > 100
     assert fixed[comp]["position_mm"]["rms"] < 2 * same[comp]["position_mm"]["rms"] + 0.01
+
+
+def _rot(axis: int, deg: float) -> np.ndarray:
+    """A rotation about x, y or z by ``deg`` degrees, written out (an independent reference)."""
+    c, s = np.cos(np.radians(deg)), np.sin(np.radians(deg))
+    i, j = [(1, 2), (2, 0), (0, 1)][axis]
+    R = np.eye(3)
+    R[i, i], R[i, j], R[j, i], R[j, j] = c, -s, s, c
+    return R
+
+
+def test_programs_in_joint_names_and_controller_conventions(tmp_path):
+    """A program whose columns are the joints' names (a controller's log) is read and written
+    back with those names and its unit; desired poses given as KUKA A,B,C (Rz(A) Ry(B) Rx(C),
+    degrees) or Fanuc W,P,R (Rz(R) Ry(P) Rx(W), degrees) are reached as the controller means
+    them."""
+    import dataclasses
+
+    from casadical.io.measurements import load_measurements
+
+    names = ("shoulder_pan", "shoulder_lift", "elbow", "wrist_1", "wrist_2", "wrist_3")
+    nom = load_problem("ur5_nominal")
+    nom = nom.replace(joints=tuple(dataclasses.replace(j, name=n) for j, n in zip(nom.joints, names)))
+    save_robot(nom, tmp_path / "named.toml")
+    act = load_problem("ur5_actual")
+    cal = calibrate(nom, simulate(act, sample_configurations(act, 60, np.random.default_rng(8))), "free")
+    save_robot(cal.robot.replace(joints=tuple(dataclasses.replace(j, name=n) for j, n in zip(cal.robot.joints, names))),
+               tmp_path / "c.toml")  # fmt: skip
+    prog = _inner_of(nom, 12, 9)
+    text = ",".join(names) + "\n" + "\n".join(",".join(repr(float(v)) for v in np.degrees(q)) for q in prog)
+    (tmp_path / "named.csv").write_text("# a controller's log\n" + text + "\n")
+    r = run_cli("compensate", tmp_path / "c.toml", tmp_path / "named.csv", "--nominal", tmp_path / "named.toml",
+                "--joint-unit", "deg", "--output", tmp_path / "o.csv", "--json")  # fmt: skip
+    assert r.returncode in (0, 10), r.stderr
+    body = [ln for ln in (tmp_path / "o.csv").read_text().splitlines() if not ln.startswith("#")]
+    assert body[0].split(",")[:6] == list(names)
+    back = load_configurations(tmp_path / "o.csv", 6, "deg", joints=names)
+    assert np.abs(back - prog).max() < 1.0  # degrees read back as degrees: corrections, not a factor 57
+    # a measurement file with named joint columns reads as one with q1..qn
+    poses = simulate(nom, prog)
+    save_measurements(poses, tmp_path / "q.csv")
+    lines = (tmp_path / "q.csv").read_text().splitlines()
+    lines[0] = lines[0].replace("q1,q2,q3,q4,q5,q6", ",".join(names))
+    (tmp_path / "n.csv").write_text("\n".join(lines) + "\n")
+    assert np.array_equal(load_measurements(tmp_path / "n.csv", 6, joints=names).motor, poses.motor)
+    swapped = ",".join((names[1], names[0], *names[2:]))  # names out of the model's order: refused
+    (tmp_path / "swapped.csv").write_text(swapped + "\n" + text.split("\n", 1)[1] + "\n")
+    one_line_error(run_cli("compensate", tmp_path / "c.toml", tmp_path / "swapped.csv", "--nominal",
+                           tmp_path / "named.toml", "--output", tmp_path / "x.csv"), "joint columns")  # fmt: skip
+    # the controllers' own Cartesian conventions
+    want = nom.forward_kinematics(prog)
+    rng = np.random.default_rng(10)
+    abc = rng.uniform([-180, -80, -180], [180, 80, 180], (12, 3))
+    for cols, R in (("A,B,C", lambda a: _rot(2, a[0]) @ _rot(1, a[1]) @ _rot(0, a[2])),
+                    ("W,P,R", lambda a: _rot(2, a[2]) @ _rot(1, a[1]) @ _rot(0, a[0]))):  # fmt: skip
+        rows = []
+        for k in range(12):
+            a = abc[k]
+            want[k, :3, :3] = R(a)  # the pose the controller means by those angles
+            rows.append(",".join(repr(float(v)) for v in [*prog[k], *nom.forward_kinematics(prog[k])[:3, 3], *a]))
+        f = tmp_path / f"{cols[0]}.csv"
+        f.write_text("q1,q2,q3,q4,q5,q6,x,y,z," + cols + "\n" + "\n".join(rows) + "\n")
+        data = load_measurements(f, 6)
+        assert np.abs(data.rotation - want[:, :3, :3]).max() < 1e-12, cols
+    one_line_error(run_cli("compensate", tmp_path / "c.toml", tmp_path / "A.csv", "--euler", "zyx", "--output",
+                           tmp_path / "x.csv"), "KUKA")  # fmt: skip
+
+
+def _inner_of(robot, n: int, seed: int) -> np.ndarray:
+    r = robot.ranges
+    span = r[:, 1] - r[:, 0]
+    return np.random.default_rng(seed).uniform(r[:, 0] + 0.1 * span, r[:, 1] - 0.1 * span, (n, robot.n))

@@ -15,6 +15,7 @@ from casadical.cli.common import (
     emit,
     json_argument,
     load_model,
+    named_joints,
     noise_arguments,
     noise_from,
     read_data,
@@ -228,11 +229,12 @@ def cmd_repeatability(args: argparse.Namespace) -> None:
 
     rotational = None
     n = None
+    names = None
     if args.model:
         robot = load_model(args.model, args)
-        rotational, n = robot.rotational, robot.n
+        rotational, n, names = robot.rotational, robot.n, named_joints(robot)
     opts = ReadOptions(args.joint_unit, args.euler, args.orientation_unit)
-    data = load_measurements(args.data, n, opts, rotational)
+    data = load_measurements(args.data, n, opts, rotational, names)
     try:
         rep = repeatability(data, rotational)
     except CalibrationError as e:

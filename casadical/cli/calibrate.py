@@ -217,7 +217,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         validation = {"nominal": validate(base_model, held), "calibrated": validate(model, held)}
         out["validation"] = {k: v.as_dict() for k, v in validation.items()}
         out["validation"]["nominal_is"] = BASELINE
-        forms_held = _forms_held(res.robot, nominal, registered, held, args.validate_register, data.motor)
+        forms_held = _forms_held(res.robot, nominal, registered, held, args.validate_register, data.motor, data.payload)
         out["forms"] = {k: v.as_dict() for k, v in forms_held.items()}
     if args.report:
         from casadical.io.report import write_report
@@ -245,7 +245,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
 
 def _forms_held(
-    calibrated: Any, nominal: Any, fitted: Any, held: Any, register: bool, region: Any = None
+    calibrated: Any, nominal: Any, fitted: Any, held: Any, register: bool, region: Any = None, payload: Any = None
 ) -> dict[str, Any]:
     """The held-out accuracy of each way the result reaches a controller (each form in the
     held-out session's own frame with ``--validate-register``; the offsets fitted over the
@@ -255,7 +255,7 @@ def _forms_held(
     from casadical.data.frames import registration
 
     out = {}
-    for name, m in forms(calibrated, nominal, fitted, region=region).items():
+    for name, m in forms(calibrated, nominal, fitted, region=region, payload=payload).items():
         if register:
             m = m.replace(base=registration(m.replace(base=np.eye(4)), held))
         out[name] = validate(m, held)

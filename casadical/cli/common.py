@@ -219,6 +219,13 @@ def targets_from(text: str | None, robot: Any, option: str = "--targets") -> tup
     return names
 
 
+def named_joints(robot: Any) -> tuple[str, ...] | None:
+    """The model's joint names where every joint has a distinct one (a file's joint columns
+    may then carry them), else None."""
+    names = tuple(j.name for j in robot.joints)
+    return names if all(names) and len(set(names)) == len(names) else None
+
+
 def read_data(path: str, robot: Any, args: argparse.Namespace) -> Any:
     """A measurement file read with the command's units and Euler convention."""
     from casadical.io.measurements import ReadOptions, load_measurements
@@ -226,7 +233,7 @@ def read_data(path: str, robot: Any, args: argparse.Namespace) -> Any:
     opts = ReadOptions(
         getattr(args, "joint_unit", "rad"), getattr(args, "euler", None), getattr(args, "orientation_unit", "rad")
     )
-    data = load_measurements(path, robot.n, opts, tuple(j.rotational for j in robot.joints))
+    data = load_measurements(path, robot.n, opts, tuple(j.rotational for j in robot.joints), named_joints(robot))
     if data.target_names:
         try:
             robot.target_index(data.target_names)

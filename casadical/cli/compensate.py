@@ -17,6 +17,7 @@ from casadical.cli.common import (
     emit,
     json_argument,
     load_model,
+    named_joints,
     read_data,
     reading_arguments,
 )
@@ -104,7 +105,7 @@ def _program(path: str, robot: Any, args: argparse.Namespace) -> tuple[Any, np.n
     target column naming one target) is compensated for that target: the model's tool is
     moved onto it."""
     from casadical.io.files import read_text
-    from casadical.io.measurements import MAX_POSES, load_configurations
+    from casadical.io.measurements import MAX_POSES, joint_columns, load_configurations
 
     text = read_text(Path(path))
     lines = [ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
@@ -128,18 +129,33 @@ def _program(path: str, robot: Any, args: argparse.Namespace) -> tuple[Any, np.n
         poses[:, :3, :3] = data.rotation
         poses[:, :3, 3] = data.position
         return robot, data.motor, poses, data
-    joints = [h for h in header if len(h) > 1 and h[0] == "q" and h[1:].isdigit()]
-    if len(joints) != robot.n:
+    names = named_joints(robot)
+    n = joint_columns(header, names)
+    joints = header[:n] if n else [h for h in header if len(h) > 1 and h[0] == "q" and h[1:].isdigit()]
+    if len(joints) != robot.n or n != robot.n:
         raise CalibrationError(
             f"{path}: line 1: {len(joints)} joint columns ({','.join(joints)}), the model has {robot.n}"
+            + (f" ({','.join(names)})" if names else "")
         )
     extra = [h for h in header if h not in joints]
     if extra:
         raise CalibrationError(
-            f"{path}: line 1: column {extra[0]!r} in a program of readings (q1..q{robot.n} only; a payload needs the "
+            f"{path}: line 1: column {extra[0]!r} in a program of readings (joint columns only; a payload needs the "
             "desired poses: give x,y,z and the orientation as in a measurement file)"
         )
-    return robot, load_configurations(path, robot.n, args.joint_unit, robot.rotational), None, None
+    return robot, load_configurations(path, robot.n, args.joint_unit, robot.rotational, names), None, None
+
+
+def _joint_header(path: str, robot: Any) -> list[str]:
+    """The program's own joint columns (the model's joint names or q1..qn), for its output."""
+    from casadical.io.files import read_text
+
+    names = named_joints(robot)
+    lines = (ln for ln in read_text(Path(path)).splitlines() if ln.strip() and not ln.lstrip().startswith("#"))
+    header = [h.strip() for h in next(csv.reader([next(lines)]))]
+    if names and header[: robot.n] == list(names):
+        return list(names)
+    return [f"q{i + 1}" for i in range(robot.n)]
 
 
 def cmd_compensate(args: argparse.Namespace) -> int:
@@ -173,7 +189,7 @@ def cmd_compensate(args: argparse.Namespace) -> int:
         shown[:, rot] = np.degrees(shown[:, rot])
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow([f"q{i + 1}" for i in range(model.n)] + ["reached", "nominal_error_mm", "residual_mm", "reason"])
+    w.writerow(_joint_header(args.program, model) + ["reached", "nominal_error_mm", "residual_mm", "reason"])
     for k in range(len(c.motor)):
         w.writerow(
             [repr(float(v)) for v in shown[k]]
@@ -299,13 +315,17 @@ def cmd_forms(args: argparse.Namespace) -> None:
         B = registration(calibrated.replace(base=np.eye(4)), data)
         data = data.with_frame(calibrated.base @ invert_transform(B))
     fitted = baseline(nominal.replace(base=calibrated.base), data, None, False)
-    models = forms(calibrated, nominal, fitted, region=data.motor)
+    models = forms(calibrated, nominal, fitted, region=data.motor, payload=data.payload)
     rows = {name: validate(model, data).as_dict() for name, model in models.items()}
 
     def text(r: dict[str, Any]) -> str:
-        lines = [f"held-out error of each form on {args.data} ({data.n_poses} rows), mm:", f"  {'form':<42} rms    max"]
+        wide = max(len(name) for name in r) + 1
+        lines = [
+            f"held-out error of each form on {args.data} ({data.n_poses} rows), mm:",
+            f"  {'form':<{wide}} rms     max",
+        ]
         for name, v in r.items():
-            lines.append(f"  {name:<42} {v['position_mm']['rms']:<6.4g} {v['position_mm']['max']:.4g}")
+            lines.append(f"  {name:<{wide}} {v['position_mm']['rms']:<7.4g} {v['position_mm']['max']:.4g}")
         return "\n".join(lines)
 
     emit(rows, args.json, text)

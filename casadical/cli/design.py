@@ -15,6 +15,7 @@ from casadical.cli.common import (
     SEED,
     json_argument,
     load_model,
+    named_joints,
     noise_arguments,
     noise_from,
     unknowns_arguments,
@@ -89,7 +90,7 @@ def cmd_design(args: argparse.Namespace) -> None:
     rng = np.random.default_rng(args.seed)
     rotational = tuple(j.rotational for j in robot.joints)
     if args.candidate_file:
-        cand = load_configurations(args.candidate_file, robot.n, args.joint_unit, rotational)
+        cand = load_configurations(args.candidate_file, robot.n, args.joint_unit, rotational, named_joints(robot))
         source = f"{cand.shape[0]} candidates of {args.candidate_file}"
     else:
         cand = dsg.candidates(robot, args.candidates, rng, args.margin)

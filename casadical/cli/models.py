@@ -18,6 +18,7 @@ from casadical.cli.common import (
     emit,
     json_argument,
     load_model,
+    named_joints,
     noise_arguments,
     noise_from,
     targets_from,
@@ -259,7 +260,7 @@ def cmd_simulate(args: argparse.Namespace) -> None:
     if args.configurations:
         from casadical.io.measurements import load_configurations
 
-        motor = load_configurations(args.configurations, robot.n)
+        motor = load_configurations(args.configurations, robot.n, joints=named_joints(robot))
     else:
         motor = sample_configurations(robot, 100 if args.poses is None else args.poses, rng)
     targets = targets_from(args.targets, robot)

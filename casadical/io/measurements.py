@@ -1,11 +1,14 @@
 """Measurement files: CSV with header ``q1,...,qn,x,y,z`` then the orientation, one row per
-measurement.
+measurement. The joint columns may carry the model's joint names instead, in the model's
+order (``shoulder_pan_joint,...``), as a controller's log does.
 
 Joint readings are motor angles where the model has a transmission, otherwise joint values
 (rad, or degrees with ``joint_unit="deg"``; mm for prismatic joints); position in mm.
 The orientation columns are one of: ``qw,qx,qy,qz`` (unit quaternion), ``rx,ry,rz``
-(rotation vector), ``a,b,c`` (Euler angles in a declared scipy convention), or none
-(a laser tracker's position-only file). Empty orientation cells mark a position-only
+(rotation vector), ``a,b,c`` (Euler angles in a declared scipy convention), a controller's
+own: ``A,B,C`` (KUKA: Z-Y-X Euler angles, degrees) or ``W,P,R`` (Fanuc: fixed X-Y-Z,
+degrees), or none (a laser tracker's position-only file). ABB's quaternion is
+``qw,qx,qy,qz`` (w first). Empty orientation cells mark a position-only
 row. An optional ``target`` column names the target each row measured; rows with equal
 readings are one pose measured at several targets. An optional ``payload`` column gives
 the payload mass of each row (kg, >= 0): a robot with a compliance deflects under it.
@@ -35,7 +38,18 @@ MAX_MAGNITUDE = 1e9
 """Largest magnitude of a reading or coordinate (mm, rad) accepted in a measurement file."""
 
 
-ORIENTATION_COLUMNS = {"quaternion": ("qw", "qx", "qy", "qz"), "rotvec": ("rx", "ry", "rz"), "euler": ("a", "b", "c")}
+ORIENTATION_COLUMNS = {
+    "quaternion": ("qw", "qx", "qy", "qz"),
+    "rotvec": ("rx", "ry", "rz"),
+    "euler": ("a", "b", "c"),
+    "kuka": ("A", "B", "C"),
+    "fanuc": ("W", "P", "R"),
+}
+
+CONTROLLER_EULER = {"kuka": "ZYX", "fanuc": "xyz"}
+"""The Euler conventions of the controllers' own orientation columns (always degrees):
+KUKA A, B, C turn about Z, then the new Y, then the new X; Fanuc W, P, R about the fixed X,
+Y, Z."""
 
 
 @dataclass(frozen=True)
@@ -88,7 +102,20 @@ _EXTRA = ("target", "payload")
 """Optional columns, anywhere in the header."""
 
 
-def _layout(p: Path, header: list[str], n_joints: int | None) -> tuple[int, str, int | None]:
+def joint_columns(header: list[str], names: tuple[str, ...] | None = None) -> int:
+    """How many leading columns of ``header`` are joint readings: ``q1,q2,...``, or the
+    model's joint ``names`` in its order."""
+    if names and len(set(names)) == len(names) and header[: len(names)] == list(names):
+        return len(names)
+    n = 0
+    while n < len(header) and header[n] == f"q{n + 1}":
+        n += 1
+    return n
+
+
+def _layout(
+    p: Path, header: list[str], n_joints: int | None, names: tuple[str, ...] | None = None
+) -> tuple[int, str, int | None]:
     """Number of joints, orientation form and the target column's index of a header."""
     shown = ",".join(header)
     for name in _EXTRA:
@@ -96,17 +123,15 @@ def _layout(p: Path, header: list[str], n_joints: int | None) -> tuple[int, str,
             raise CalibrationError(f"{p}: line 1: column {name} appears {header.count(name)} times")
     target = header.index("target") if "target" in header else None
     cols = [h for h in header if h not in _EXTRA]
-    n = 0
-    while n < len(cols) and cols[n] == f"q{n + 1}":
-        n += 1
+    n = joint_columns(cols, names)
     rest = cols[n:]
     form = next((f for f, c in ORIENTATION_COLUMNS.items() if rest == ["x", "y", "z", *c]), None)
     if rest == ["x", "y", "z"]:
         form = "none"
     if n < 1 or form is None:
         raise CalibrationError(
-            f"{p}: line 1: header {shown!r} is not q1,...,qn,x,y,z followed by qw,qx,qy,qz, rx,ry,rz, a,b,c "
-            "or nothing (and optional target and payload columns)"
+            f"{p}: line 1: header {shown!r} is not q1,...,qn (or the joints' names),x,y,z followed by qw,qx,qy,qz, "
+            "rx,ry,rz, a,b,c, A,B,C (KUKA), W,P,R (Fanuc) or nothing (and optional target and payload columns)"
         )
     if n_joints is not None and n != n_joints:
         raise CalibrationError(f"{p}: line 1: {n} joint columns, the model has {n_joints} joints")
@@ -118,6 +143,7 @@ def load_measurements(
     n_joints: int | None = None,
     options: ReadOptions | None = None,
     rotational: tuple[bool, ...] | None = None,
+    joints: tuple[str, ...] | None = None,
 ) -> Measurements:
     """Read a measurement file, rejecting bad rows with their row and column named.
 
@@ -130,6 +156,8 @@ def load_measurements(
     rotational : tuple of bool, optional
         Which joints are rotational (their readings take ``options.joint_unit``); all
         of them by default.
+    joints : tuple of str, optional
+        The model's joint names: joint columns so named are read like ``q1..qn``.
     """
     p = Path(path)
     opts = options or ReadOptions()
@@ -148,9 +176,15 @@ def load_measurements(
             f"{MAX_POSES * BYTES_PER_POSE / 1e9:.0f} GB at {BYTES_PER_POSE / 1e3:.0f} KB a pose)"
         )
     header = [h.strip() for h in rows[0]]
-    n, form, tcol = _layout(p, header, n_joints)
+    n, form, tcol = _layout(p, header, n_joints, joints)
     if form == "euler" and opts.euler is None:
         raise CalibrationError(f"{p}: line 1: Euler columns a,b,c need their convention (--euler, e.g. zyx)")
+    if form in CONTROLLER_EULER and opts.euler is not None:
+        cols = ",".join(ORIENTATION_COLUMNS[form])
+        raise CalibrationError(
+            f"{p}: line 1: columns {cols} are {form.upper() if form == 'kuka' else form.capitalize()}'s own "
+            f"convention ({CONTROLLER_EULER[form]}, degrees); --euler applies to a,b,c columns"
+        )
     ocols = ORIENTATION_COLUMNS.get(form, ())
     pcol = header.index("payload") if "payload" in header else None
     motor, pos, orient, full, names, payload = [], [], [], [], [], []
@@ -221,6 +255,8 @@ def load_measurements(
 def _rotations(o: np.ndarray, form: str, opts: ReadOptions) -> np.ndarray:
     if form == "quaternion":
         return rotation_from_quaternion(o / np.linalg.norm(o, axis=1, keepdims=True))
+    if form in CONTROLLER_EULER:
+        return Rotation.from_euler(CONTROLLER_EULER[form], o, degrees=True).as_matrix()
     deg = opts.angle_unit == "deg"
     if form == "rotvec":
         return Rotation.from_rotvec(o, degrees=deg).as_matrix()
@@ -275,18 +311,26 @@ def _number(cell: str) -> float:
 
 
 def load_configurations(
-    path: str | Path, n_joints: int, joint_unit: str = "rad", rotational: tuple[bool, ...] | None = None
+    path: str | Path,
+    n_joints: int,
+    joint_unit: str = "rad",
+    rotational: tuple[bool, ...] | None = None,
+    joints: tuple[str, ...] | None = None,
 ) -> np.ndarray:
-    """Readings only: a CSV whose header starts ``q1,...,qn`` (further columns, such as a
-    measurement file's, are ignored), one configuration per row; shape (N, n)."""
+    """Readings only: a CSV whose header starts ``q1,...,qn`` or the model's joint names
+    ``joints`` (further columns, such as a measurement file's, are ignored), one
+    configuration per row; shape (N, n)."""
     p = Path(path)
     rows = [r for r in csv.reader(io.StringIO(read_text(p), newline="")) if r and not r[0].lstrip().startswith("#")]
     if not rows:
         raise CalibrationError(f"{p}: empty file, expected a header line")
     header = [h.strip() for h in rows[0]]
     want = [f"q{i + 1}" for i in range(n_joints)]
+    if joints and len(joints) == n_joints and joint_columns(header, joints) == n_joints:
+        want = list(joints)
     if header[:n_joints] != want:
-        raise CalibrationError(f"{p}: line 1: header {','.join(header)!r} does not start with {','.join(want)}")
+        named = f" (or {','.join(joints)})" if joints else ""
+        raise CalibrationError(f"{p}: line 1: header {','.join(header)!r} does not start with {','.join(want)}{named}")
     out = []
     for k, row in enumerate(rows[1:], start=2):
         if all(not c.strip() for c in row):
