@@ -298,9 +298,11 @@ def _calibrate(
             )
             front += held_notes
             result = judge_prediction(result, test, vopts)
+        # where the model holds: the readings its data covered
+        region = np.array([measurements.motor.min(axis=0), measurements.motor.max(axis=0)])
         return dataclasses.replace(
             result,
-            robot=framed.calibrated(result.robot),
+            robot=framed.calibrated(result.robot).replace(region=region),
             notes=front + list(result.notes),
             downweighted=downweighted,
             loss=loss.name,

@@ -258,10 +258,13 @@ def offsets_of(
 ) -> OffsetsFit:
     """The best offsets-only approximation of a calibrated model in the robot's frame (its
     registration left out: :func:`robot_frame`): offsets, tool and base of ``nominal``
-    fitted to the calibrated model's poses at ``motor`` (the region the data cover), or
-    at ``poses`` configurations drawn in the ranges (noise-free, full poses)."""
+    fitted to the calibrated model's poses at ``motor``, else at ``poses`` configurations
+    drawn in the calibrated model's :attr:`~Robot.region` (the readings its data covered),
+    else in the ranges (noise-free, full poses)."""
     if calibrated.n != nominal.n:
         raise CalibrationError(f"nominal: {nominal.n} joints, the calibrated model has {calibrated.n}")
+    if motor is None:
+        motor = calibrated.region_samples(poses, seed)
     if motor is None:
         motor = sample_configurations(nominal, poses, np.random.default_rng(seed))
     target = simulate(robot_frame(calibrated).replace(targets=()), motor)
@@ -308,8 +311,8 @@ def forms(
         The nominal model with the base and tool fitted: what the robot does uncalibrated.
     region : ndarray, shape (M, n), optional
         Readings of the region the forms are judged in: the offsets (and, for a compliance
-        model, the geometry a URDF can hold) are fitted there (over the joint ranges
-        without it).
+        model, the geometry a URDF can hold) are fitted there (without it, in the
+        calibrated model's :attr:`~Robot.region`, else over the joint ranges).
     payload : ndarray, shape (M,), optional
         The payload at each of those readings (kg).
 
@@ -332,7 +335,9 @@ def forms(
         ),
     }
     if calibrated.compliance is not None:
-        motor = region if region is not None else sample_configurations(nominal, 200, np.random.default_rng(0))
+        motor = region if region is not None else calibrated.region_samples()
+        if motor is None:
+            motor = sample_configurations(nominal, 200, np.random.default_rng(0))
         out["geometry fitted to it (URDF, DH)"] = geometry_of(
             calibrated, motor, payload if region is not None else None
         )
@@ -367,6 +372,10 @@ class Compensation:
         position: the error the compensation removes.
     residual_mm : ndarray, shape (N,)
         How far the corrected readings leave it.
+    beyond_region : ndarray of bool, shape (N,)
+        Rows whose corrected readings lie outside the calibrated model's region (the
+        readings its data covered): the model is extrapolated there, its stated accuracy
+        not established.
     """
 
     motor: NDArray[np.float64]
@@ -376,6 +385,7 @@ class Compensation:
     nominal_error_mm: NDArray[np.float64]
     residual_mm: NDArray[np.float64]
     notes: list[str] = field(default_factory=list)
+    beyond_region: NDArray[np.bool_] = field(default_factory=lambda: np.zeros(0, bool))
 
     @property
     def complete(self) -> bool:
@@ -388,6 +398,7 @@ class Compensation:
             "rows": int(self.reached.size),
             "reached": int(self.reached.sum()),
             "not_reached": {int(i): self.reasons[i] for i in bad},
+            "beyond_region": [int(i) for i in np.flatnonzero(self.beyond_region)],
             "nominal_error_mm": {"rms": _rms(self.nominal_error_mm), "max": float(self.nominal_error_mm.max())},
             "residual_mm": {"rms": _rms(self.residual_mm[self.reached]), "max": _max(self.residual_mm[self.reached])},
             "largest_correction": float(np.abs(self.correction).max()) if self.correction.size else 0.0,
@@ -538,7 +549,12 @@ def compensate(
         else:
             out[k], reached[k] = theta, True
     after = np.where(reached, after, before)
-    return Compensation(out, reached, reasons, out - motor, before, after)
+    if model.region is None:
+        beyond = np.zeros(len(motor), bool)
+    else:
+        lo_r, hi_r = np.asarray(model.region)
+        beyond = np.any((out < lo_r - 1e-9) | (out > hi_r + 1e-9), axis=1)
+    return Compensation(out, reached, reasons, out - motor, before, after, beyond_region=beyond)
 
 
 TURN_PER_MM = 0.01

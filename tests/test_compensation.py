@@ -481,3 +481,59 @@ def _inner_of(robot, n: int, seed: int) -> np.ndarray:
     r = robot.ranges
     span = r[:, 1] - r[:, 0]
     return np.random.default_rng(seed).uniform(r[:, 0] + 0.1 * span, r[:, 1] - 0.1 * span, (n, robot.n))
+
+
+def test_a_model_calibrated_in_a_region_keeps_it_and_its_forms_are_fitted_there(tmp_path):
+    """A calibration of a heavy arm measured within +-0.4 rad of one configuration writes the
+    readings its data covered ([region]); ``offsets`` of that file are fitted there by
+    default (before: over the full ranges, worse than the nominal in the region) and are no
+    worse than none on held-out poses of the region; ``compensate`` names rows beyond the
+    region as extrapolated; a file whose region is malformed is refused in one line."""
+    from casadical.io import load_robot
+
+    rng = np.random.default_rng(21)
+    centre = _inner(1, 22)[0]
+    motor = centre + rng.uniform(-0.4, 0.4, (80, 6))
+    save_measurements(simulate(ACT, motor, NoiseModel(), rng), tmp_path / "d.csv")
+    r = run_cli("calibrate", PROBLEMS / "heavy6_nominal.toml", tmp_path / "d.csv", "--output", tmp_path / "c.toml",
+                "--save-anyway")  # fmt: skip
+    cal = load_robot(tmp_path / "c.toml")
+    assert np.allclose(cal.region, [motor.min(axis=0), motor.max(axis=0)])
+    held = centre + rng.uniform(-0.4, 0.4, (60, 6))
+    save_measurements(simulate(ACT, held), tmp_path / "h.csv")  # the calibration's instrument frame
+    r = run_cli("offsets", PROBLEMS / "heavy6_nominal.toml", tmp_path / "c.toml", "--output", tmp_path / "o.json",
+                "--json")  # fmt: skip
+    assert (
+        r.returncode == 0
+        and "region its data covered"
+        in run_cli(
+            "offsets", PROBLEMS / "heavy6_nominal.toml", tmp_path / "c.toml", "--output", tmp_path / "o2.json"
+        ).stdout
+    )
+    r = run_cli("forms", PROBLEMS / "heavy6_nominal.toml", tmp_path / "c.toml", tmp_path / "h.csv", "--json")
+    rows = {k: v["position_mm"]["rms"] for k, v in json.loads(r.stdout).items()}
+    assert rows["offsets (with tool and base)"] <= rows["nominal (base and tool fitted)"], rows
+    full = offsets_of(cal.replace(region=None), NOM)  # over the ranges: the old default
+    in_region = offsets_of(cal, NOM)
+    from casadical.analysis.validation import validate
+
+    seen = ACT.replace(base=np.linalg.inv(cal.base) @ ACT.base)  # the actual arm in the robot's frame
+    held_data = simulate(seen, held)
+    err = [validate(f.robot, held_data).as_dict()["position_mm"]["rms"] for f in (full, in_region)]
+    assert err[1] < err[0], err
+    # compensation beyond the region: named
+    far = np.r_[centre + rng.uniform(-0.1, 0.1, (3, 6)), _inner(3, 23)]
+    save_configurations(far, tmp_path / "far.csv")
+    r = run_cli("compensate", tmp_path / "c.toml", tmp_path / "far.csv", "--nominal", PROBLEMS / "heavy6_nominal.toml",
+                "--output", tmp_path / "fo.csv", "--json")  # fmt: skip
+    out = json.loads(r.stdout)
+    lo, hi = cal.region
+    outside = np.any((far < lo) | (far > hi), axis=1)
+    assert set(out["beyond_region"]) >= set(np.flatnonzero(outside[3:]) + 3) and not set(out["beyond_region"]) & {
+        0,
+        1,
+        2,
+    }
+    text = (tmp_path / "c.toml").read_text()
+    (tmp_path / "bad.toml").write_text(text.replace("[region]", "[region]\nextra = 1"))
+    one_line_error(run_cli("show", tmp_path / "bad.toml"), "bad.toml", "region")

@@ -210,6 +210,11 @@ def cmd_compensate(args: argparse.Namespace) -> int:
             f"model; corrected, {r['residual_mm']['max']:.2g} mm at most"
         ]
         lines += [f"  row {i} (0-based) not reached: {why}" for i, why in r["not_reached"].items()]
+        if r["beyond_region"]:
+            lines.append(
+                f"  {len(r['beyond_region'])} rows lie beyond the readings the calibration data covered (the model's "
+                "[region]): the model is extrapolated there, its accuracy not established (--json: beyond_region)"
+            )
         return "\n".join(lines)
 
     emit(out, args.json, text)
@@ -266,7 +271,13 @@ def cmd_offsets(args: argparse.Namespace) -> None:
             else None
         )
         fit = offsets_of(load_model(args.source, args), nominal, motor=motor)
-        region = f"at the configurations of {args.configurations}" if args.configurations else "over the joint ranges"
+        region = (
+            f"at the configurations of {args.configurations}"
+            if args.configurations
+            else "in the region its data covered ([region])"
+            if load_model(args.source, args).region is not None
+            else "over the joint ranges"
+        )
         what = f"the calibrated model {args.source} {region}"
     if fit.rms_mm > fit.nominal_rms_mm * (1 + 1e-6) + 1e-9 and not args.save_anyway:
         raise CalibrationError(

@@ -49,6 +49,7 @@ _TOP_KEYS = {
     "base",
     "targets",
     "compliance",
+    "region",
 }
 
 
@@ -223,12 +224,29 @@ def parse_robot(doc: Mapping[str, Any], source: str = "<model>") -> Robot:
     robot = Robot(tuple(joints), tool, C, tuple(rels), name, tolerance, base, targets)
     if "compliance" in doc:
         robot = robot.replace(compliance=read_compliance(rd, doc["compliance"], robot, L))
+    if "region" in doc:
+        robot = robot.replace(region=_region(rd, doc["region"], robot, L, A))
     _check_physical(rd, robot)
     try:
         validate_relations(robot)
     except CalibrationError as e:
         raise CalibrationError(f"{source}: {e}") from None
     return robot
+
+
+def _region(rd: Reader, doc: Any, robot: Robot, L: float, A: float) -> np.ndarray:
+    """``[region]``: the lowest and highest readings of the calibration data (the file's
+    angle unit for rotational joints, its length unit for prismatic ones)."""
+    t = rd.table(doc, "region")
+    rd.keys(t, "region", {"lower", "upper"})
+    unit = np.where(np.array(robot.rotational), A, L)
+    for key in ("lower", "upper"):
+        if key not in t:
+            raise rd.fail(f"region.{key}", "missing: give the lowest and the highest reading of each joint")
+    lo, hi = (rd.vector(t[k], f"region.{k}", robot.n) * unit for k in ("lower", "upper"))
+    if np.any(lo > hi):
+        raise rd.fail("region", f"lower above upper at joint {int(np.argmax(lo > hi)) + 1}")
+    return np.array([lo, hi])
 
 
 def _check_physical(rd: Reader, robot: Robot) -> None:
@@ -353,6 +371,8 @@ def robot_document(robot: Robot) -> dict[str, Any]:
         doc["relations"] = [{"kind": r.kind, "joints": [j + 1 for j in r.joints]} for r in robot.relations]
     doc |= frames_document(robot)
     doc |= compliance_document(robot)
+    if robot.region is not None:
+        doc["region"] = {"lower": robot.region[0].tolist(), "upper": robot.region[1].tolist()}
     return doc
 
 

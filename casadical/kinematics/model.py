@@ -142,6 +142,10 @@ class Robot:
     compliance : Compliance or None
         Joint deflection under gravity (:mod:`casadical.kinematics.compliance`): the joint
         values become ``q = C theta + dq(C theta, payload)``.
+    region : ndarray, shape (2, n), or None
+        The lowest and highest readings of the data a calibrated model was determined from:
+        where its accuracy holds (offsets and forms are fitted there by default; a program
+        beyond it is an extrapolation). None for a model not calibrated.
     """
 
     joints: tuple[Joint, ...]
@@ -153,9 +157,14 @@ class Robot:
     base: NDArray[np.float64] = field(default_factory=lambda: np.eye(4))
     targets: tuple[Target, ...] = ()
     compliance: Compliance | None = None
+    region: NDArray[np.float64] | None = None
 
     def __post_init__(self) -> None:
         n = len(self.joints)
+        if self.region is not None:
+            r = np.asarray(self.region, dtype=float)
+            if r.shape != (2, n) or not np.all(np.isfinite(r)) or np.any(r[0] > r[1]):
+                raise CalibrationError(f"region: expected lower and upper readings, shape (2, {n}), lower <= upper")
         if np.shape(self.base) != (4, 4):
             raise CalibrationError(f"base: shape {np.shape(self.base)}, expected (4, 4)")
         names = [t.name for t in self.targets]
@@ -286,6 +295,13 @@ class Robot:
     def replace(self, **changes: object) -> Robot:
         """A copy with some fields changed (``dataclasses.replace``)."""
         return dataclasses.replace(self, **changes)
+
+    def region_samples(self, count: int = 200, seed: int = 0) -> NDArray[np.float64] | None:
+        """``count`` readings drawn uniformly in :attr:`region` (seeded), or None without one."""
+        if self.region is None:
+            return None
+        lo, hi = np.asarray(self.region, dtype=float)
+        return np.random.default_rng(seed).uniform(lo, hi, (count, self.n))
 
     def with_twists(self, twists: ArrayLike, pitches: ArrayLike | None = None) -> Robot:
         """A copy with new joint twists (shape (n, 6)); types and ranges kept, and the
