@@ -170,7 +170,10 @@ class PredictionTest:
     chi-square on ``systematic_dof`` (the directions they determine); its F form
     ``systematic_f`` (p-value ``systematic_p_value``) is the test of a changed robot whose
     power grows with the held-out rows, where the whole statistic's ratio is diluted by
-    them.
+    them. ``parts`` are the statistic per residual component of each held-out
+    configuration; ``rank_p_value`` the one-sided rank test (Mann-Whitney) of them against
+    the cross-validation's own (:attr:`CrossValidation.parts`): exact whatever the spread
+    of the errors a model lacks over its configurations.
     """
 
     statistic: float
@@ -188,10 +191,13 @@ class PredictionTest:
     systematic_dof: int = 0
     systematic_f: float = float("nan")
     systematic_p_value: float = 1.0
+    parts: NDArray[np.float64] | None = None
+    rank_p_value: float = float("nan")
 
     def as_dict(self) -> dict[str, Any]:
         return {
             "rms_mm": self.rms_mm,
+            "rank_p_value": self.rank_p_value,
             "f_ratio": self.f_ratio,
             "f_dof": self.f_dof,
             "f_p_value": self.f_p_value,

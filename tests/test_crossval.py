@@ -14,6 +14,7 @@ import pytest
 
 from casadical import NoiseModel, sample_configurations, simulate
 from casadical.analysis.crossval import FOLDS, configuration_groups
+from casadical.analysis.validation import rank_p_value
 from casadical.analysis.verdict import VerdictOptions
 from casadical.calibration import calibrate
 from casadical.data.metrics import pose_residuals
@@ -235,10 +236,11 @@ def test_a_projection_fixed_point_above_the_noise_is_the_methods_fault_not_the_m
 def test_same_session_held_out_poses_of_a_model_limited_fit_keep_the_tests_level():
     """The deflecting arm, model-limited, 150 calibrations each with 30 held-out poses of
     the same session: poor-fit at most 6 times (the 1 % level's binomial 0.9995 quantile;
-    the F reference with the components as degrees of freedom gave 5-30 %), and the
-    held-out F test's p-values are spread, not piled at 0 or 1 (median within 0.25-0.75).
-    Taking the reference from the fit's own chi-square (in-sample, too small for new
-    poses) rejects far more often and fails."""
+    the F reference with the components as degrees of freedom gave 5-30 %), and the rank
+    test of the held-out configurations against the cross-validation's has uniform
+    p-values: the shares below 0.1 and 0.5 within 3.5 binomial sd of them, both sides.
+    (The verdict tests the held-out parts against ``held_out_ratio`` times the folds':
+    their level is an estimate, some 6 % optimistic on this arm.)"""
     nom, act = compliant()
     poor, p = 0, []
     for k in range(150):
@@ -247,9 +249,12 @@ def test_same_session_held_out_poses_of_a_model_limited_fit_keep_the_tests_level
         held = simulate(act, sample_configurations(act, 30, rng), NOISE, rng)
         res = calibrate(nom, data, "free", validation=held)
         poor += res.verdict == "poor-fit"
-        p.append(res.prediction_test.f_p_value)
+        p.append(rank_p_value(res.prediction_test.parts, res.cross_validation.parts))
     assert poor <= 6, poor
-    assert 0.25 < np.median(p) < 0.75, np.sort(p)
+    p = np.array(p)
+    for level in (0.1, 0.5):
+        sd = np.sqrt(level * (1 - level) / p.size)
+        assert abs(np.mean(p < level) - level) < 3.5 * sd, (level, np.mean(p < level), np.sort(p))
 
 
 def test_a_deflection_seen_in_a_small_region_is_not_blamed_on_the_relations():

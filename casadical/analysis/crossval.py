@@ -100,6 +100,9 @@ class CrossValidation:
         The excess over its null mean (at least 1): how much more the folds' models move
         than noise of the residuals' level moves them, the factor by which errors a
         model lacks widen its parameters' spread.
+    parts : ndarray, shape (G,)
+        The held-out statistic per residual component of each configuration: what a new
+        configuration's part is compared with (the held-out test's rank test).
     """
 
     folds: int
@@ -113,6 +116,7 @@ class CrossValidation:
     consistency_p: float
     dispersion: float = 1.0
     inflation: float = 1.0
+    parts: NDArray[np.float64] | None = None
 
     @property
     def consistent(self) -> bool:
@@ -237,6 +241,13 @@ def _dispersion(parts: list[tuple[NDArray[np.float64], NDArray[np.float64]]]) ->
     return float(max(1.0, var / (2 * level**2 / d.sum())))
 
 
+def _configuration_parts(parts: list[tuple[NDArray[np.float64], NDArray[np.float64]]]) -> NDArray[np.float64]:
+    """Each configuration's part of the held-out statistic per residual component."""
+    s = np.sum([p[0] for p in parts], axis=0)
+    d = np.sum([p[1] for p in parts], axis=0)
+    return s[d > 0] / d[d > 0]
+
+
 def _empty(data) -> int:
     """Residual components that are always zero (the orientation of position-only rows)."""
     return 3 * int(np.sum(~data.has_orientation))
@@ -342,6 +353,7 @@ def cross_validate(
         in_sample_ratio=float(np.sqrt(chi2_fit / dof_fit)),
         consistency_p=p_value,
         dispersion=_dispersion(parts),
+        parts=_configuration_parts(parts),
         inflation=max(1.0, excess / null_mean) if null_mean > 0 else 1.0,
     )
     return cv, ""

@@ -22,7 +22,7 @@ from scipy.special import chdtrc, fdtrc
 
 from casadical.analysis.robust import DOWNWEIGHTED, Loss
 from casadical.coordinates.jacobian import free_basis, weighted_jacobian
-from casadical.data.measurements import Measurements, NoiseModel, row_poses
+from casadical.data.measurements import Measurements, NoiseModel, groups_by_readings, row_poses
 from casadical.data.metrics import pose_residuals
 from casadical.errors import CalibrationError
 from casadical.kinematics.model import Robot
@@ -242,6 +242,7 @@ def prediction_test(
     dof = int(components[counted].sum())
     statistic = float(r @ r)
     systematic, systematic_dof = 0.0, 0
+    z = r  # (I + J C J^T)^-1 r: r^T z is the statistic, row by row
     with_covariance = covariance is not None and np.size(covariance) > 0
     if with_covariance:
         C = np.asarray(covariance, dtype=float)
@@ -262,7 +263,9 @@ def prediction_test(
         statistic -= float(np.sum(c**2 / (1.0 + mu)))
         systematic = float(np.sum(c[seen] ** 2 / (mu[seen] * (mu[seen] + 1.0))))
         systematic_dof = int(seen.sum())
+        z = r - A @ (W @ (c / (1.0 + mu)))
     ratio = float(np.sqrt(statistic / dof)) if dof else float("nan")
+    parts = configuration_parts(robot, data.subset(np.flatnonzero(counted)), (r * z).reshape(-1, 6).sum(axis=1))
     g = row_poses(robot, data)
     err = np.linalg.norm(g[:, :3, 3] - data.position, axis=1)[counted]
     return PredictionTest(
@@ -276,7 +279,31 @@ def prediction_test(
         rms_mm=float(np.sqrt(np.mean(err**2))) if err.size else float("nan"),
         systematic=systematic,
         systematic_dof=systematic_dof,
+        parts=parts,
     )
+
+
+def configuration_parts(robot: Robot, data: Measurements, per_row: NDArray[np.float64]) -> NDArray[np.float64]:
+    """A statistic's part per residual component of each configuration of ``data`` (the
+    rows of every target and every repeat of one configuration together), from its part
+    per row ``per_row`` (N,)."""
+    if data.n_poses == 0:
+        return np.zeros(0)
+    groups = groups_by_readings(data, robot.commanded(data.motor), robot.rotational, by_target=False)
+    components = 3 + 3 * data.has_orientation.astype(int)
+    return np.bincount(groups, per_row) / np.bincount(groups, components)
+
+
+def rank_p_value(held: NDArray[np.float64], reference: NDArray[np.float64], ratio: float = 1.0) -> float:
+    """One-sided p-value that ``held`` configurations' parts are larger than ``ratio``
+    times the ``reference``'s (the Mann-Whitney rank test): exact under exchangeable
+    configurations at ``ratio`` 1, whatever the distribution of a part; ``ratio`` above
+    1 tests for parts worse than the reference by more than that factor."""
+    if held.size == 0 or reference.size == 0:
+        return float("nan")
+    from scipy.stats import mannwhitneyu
+
+    return float(mannwhitneyu(held, ratio * reference, alternative="greater").pvalue)
 
 
 def held_out_test(

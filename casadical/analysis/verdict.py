@@ -58,6 +58,7 @@ from casadical.analysis.gate import MIN_REDUNDANCY, Gate
 from casadical.analysis.mistakes import PLAUSIBLE_MM, SIZE_LIMIT, off_size
 from casadical.analysis.precision import ACCURACY_SIGMAS, PRECISION_DRAWS, PRECISION_POSES, Precision
 from casadical.analysis.robust import MAX_SET_ASIDE
+from casadical.analysis.validation import rank_p_value
 from casadical.errors import CalibrationError
 from casadical.problem import Problem
 from casadical.result import FitTest, PredictionTest, RelationTest, Result
@@ -500,12 +501,24 @@ def judge_prediction(result: Result, test: PredictionTest, options: VerdictOptio
     of the model of more than ``systematic_ratio`` times its spread (the part whose power
     grows with the held-out rows), or when a robust loss sets more than
     ``max_set_aside`` of them aside."""
+    cv = result.cross_validation
+    if cv is not None and cv.parts is not None and test.parts is not None:
+        # the held-out configurations against the folds' own, by rank: worse than them by
+        # more than held_out_ratio (the folds' level is an estimate, a few % optimistic)
+        test = dataclasses.replace(test, rank_p_value=rank_p_value(test.parts, cv.parts, options.held_out_ratio))
     result = dataclasses.replace(result, prediction_test=test)
     if not result.usable:
         return result
     too_many = len(test.set_aside) > max(1, options.max_set_aside * test.rows)
-    worse = test.f_p_value < options.alpha and test.f_ratio > options.held_out_ratio
-    moved = test.systematic_p_value < options.alpha and test.systematic_f > options.systematic_ratio
+    # two tests of one question at level alpha together (Bonferroni): the held-out
+    # configurations against the cross-validation's own by rank where there is one
+    # (exact whatever the spread of what the model lacks), else by F; and the change of
+    # the model they call for
+    level = options.alpha / 2
+    ranked = np.isfinite(test.rank_p_value)
+    p_worse = test.rank_p_value if ranked else test.f_p_value
+    worse = p_worse < level and (ranked or test.f_ratio > options.held_out_ratio)
+    moved = test.systematic_p_value < level and test.systematic_f > options.systematic_ratio
     if not (too_many or worse or moved or not np.isfinite(test.f_ratio)):
         return result
     if too_many:
@@ -520,8 +533,14 @@ def judge_prediction(result: Result, test: PredictionTest, options: VerdictOptio
     else:
         text = (
             f"the held-out residuals are {np.sqrt(test.f_ratio):.3g} times what the model's own data predict for "
-            f"new poses (F = {test.f_ratio:.3g} on {test.dof} and {test.f_dof} dof, p = {test.f_p_value:.2g}; "
-            f"{test.ratio:.3g} times the stated noise's prediction)"
+            f"new poses ("
+            + (
+                f"rank test of the held-out configurations against {options.held_out_ratio:g} times the "
+                f"cross-validation's, p = {p_worse:.2g}"
+                if np.isfinite(test.rank_p_value)
+                else f"F = {test.f_ratio:.3g} on {test.dof} and {test.f_dof} dof, p = {test.f_p_value:.2g}"
+            )
+            + f"; {test.ratio:.3g} times the stated noise's prediction)"
         )
         cv = result.cross_validation
         if cv is not None and test.rms_mm is not None:
