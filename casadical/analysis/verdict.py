@@ -106,10 +106,11 @@ class VerdictOptions:
         Cross-validate every fit, or only one the verdict needs it for (residuals above
         the stated noise): a study's trials, which report no accuracy line.
     held_out_ratio : float
-        The held-out residuals' variance, over what the model's own residuals predict for
-        them, that a significant difference (level ``alpha``) must also exceed to make a
-        model ``poor-fit`` (1.2: their RMS 10 % worse): huge held-out sets make trivial
-        differences significant.
+        How much worse than the folds' left-out configurations the held-out ones must be,
+        significantly (the rank test at level ``alpha / 2``), to make a model ``poor-fit``
+        (1.2: their RMS 10 % worse; without folds, the F ratio against the fit's own that a
+        significant F must also exceed): the folds' level is an estimate, and huge
+        held-out sets make trivial differences significant.
     plausible_mm : float
         The RMS position error beyond the stated noise (mm; orientation: the same figure in
         mrad) up to which residuals may be errors the model lacks
