@@ -67,3 +67,44 @@ def test_noise_stronger_along_one_axis_is_not_an_effect():
         rng = np.random.default_rng(9000 + k)
         named += bool(calibrate(nom, simulate(act, sample_configurations(act, 30, rng), noise, rng), "free").effects)
     assert named <= 4, named
+
+
+def test_the_first_effects_p_value_is_the_f_test_on_what_is_left():
+    """Exact algebra: the first effect named on the UR5 with a periodic error of joint 2 has
+    the p-value of the F test of its columns beyond the model, computed here by least
+    squares in the residuals' whitened metric: ``(d / q) / ((chi2 - d) / (dof - q))`` on
+    ``q`` and ``dof - q`` degrees of freedom, times the number of effects tested (Holm's
+    first step). The degrees of freedom left unreduced by the effect's columns, or another
+    multiplicity, change it and fail."""
+    from scipy.special import fdtrc
+
+    nom, act = load_problem("ur5_nominal"), load_problem("ur5_actual")
+    rng = np.random.default_rng(2)
+    motor = sample_configurations(act, 100, rng)
+    q = motor.copy()
+    q[:, 1] += 1e-4 * np.sin(motor[:, 1])
+    import dataclasses
+
+    data = dataclasses.replace(simulate(act, q, NoiseModel(), rng), motor=motor)
+    robot = calibrate(nom, data, "free").robot
+    problem = Problem(nominal=robot, data=data)
+    r, J = free_jacobian(robot, problem)
+    T = model_set_basis(robot, None, problem.unknowns)
+    dof = problem.n_residuals - np.linalg.matrix_rank(J @ T)
+    found = effects.residual_effects(problem, robot, J, r, T, dof, alpha=1.0)
+    assert found and 1e-200 < found[0].p_value < 0.5, found  # a p-value the dof can move
+    # the reference, by least squares
+    N = data.n_poses
+    cols = effects._columns(problem, robot)
+    W = effects._residual_whitening(r.reshape(N, 6))
+    rw = (r.reshape(N, 6) @ W.T).reshape(-1)
+    A = np.einsum("ab,nbk->nak", W, J.reshape(N, 6, -1)).reshape(6 * N, -1) @ T
+    E = cols[(found[0].name, found[0].kind, found[0].joint)]
+    E = np.einsum("ab,nbk->nak", W, E.reshape(N, 6, -1)).reshape(6 * N, -1)
+    left = rw - A @ np.linalg.lstsq(A, rw, rcond=None)[0]
+    both = np.column_stack([A, E])
+    rest = rw - both @ np.linalg.lstsq(both, rw, rcond=None)[0]
+    chi2, d, qe = left @ left, left @ left - rest @ rest, E.shape[1]
+    F = (d / qe) / ((chi2 - d) / (dof - qe))
+    assert np.isclose(found[0].p_value, min(1.0, len(cols) * fdtrc(qe, dof - qe, F)), rtol=1e-6, atol=1e-300)
+    assert np.isclose(found[0].share, d / chi2, rtol=1e-6)
