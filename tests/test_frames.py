@@ -81,3 +81,57 @@ def test_without_registration_the_frame_goes_into_the_joints():
     assert np.linalg.norm(plain.robot.joints[0].moment) > 1000  # joint 1 now sits in the tracker frame
     motor = sample_configurations(actual, 100, np.random.default_rng(8))
     assert np.abs(target_points(plain.robot, motor) - target_points(registered.robot, motor)).max() < 1e-6
+
+
+def test_what_positions_do_not_see_is_held_in_the_measurement_frame(tmp_path):
+    """Positions only of the 6-DoF strict arm (its nominal 274 mm off): the command line's
+    default registration and the library without one give one model, full poses included
+    (before: the unseen tool orientation turned with the registration, 21-35 mrad off the
+    truth against 0.14-0.47 mrad without it); the orientation predicted is the library's."""
+    import dataclasses
+
+    from casadical import NoiseModel, simulate
+    from casadical.io import load_robot, save_measurements
+    from casadical.kinematics.lie import rotvec_from_rotation
+    from tests.conftest import PROBLEMS, load_problem, run_cli
+
+    nom, act = load_problem("robot6_nominal"), load_problem("robot6_strict")
+    rng = np.random.default_rng(0)
+    data = simulate(act, sample_configurations(act, 100, rng), NoiseModel(0.02, 2e-4), rng)
+    data = dataclasses.replace(data, has_orientation=np.zeros(data.n_poses, bool))
+    save_measurements(data, tmp_path / "d.csv")
+    r = run_cli("calibrate", PROBLEMS / "robot6_nominal.toml", tmp_path / "d.csv", "--output", tmp_path / "c.toml")
+    assert r.returncode == 0, r.stdout + r.stderr
+    registered = load_robot(tmp_path / "c.toml")
+    library = calibrate(nom, data, "free").robot
+    test = sample_configurations(act, 200, np.random.default_rng(9))
+    a, b, truth = (m.forward_kinematics(test) for m in (registered, library, act))
+    turn = [np.linalg.norm(rotvec_from_rotation(x[:3, :3] @ y[:3, :3].T)) for x, y in zip(a, b)]
+    assert np.abs(a[:, :3, 3] - b[:, :3, 3]).max() < 1e-4 and max(turn) < 1e-6, (max(turn),)
+    off = [np.linalg.norm(rotvec_from_rotation(x[:3, :3] @ y[:3, :3].T)) for x, y in zip(a, truth)]
+    assert np.median(off) < 1e-3, np.median(off)
+
+
+def test_a_compliances_gravity_stays_the_measurement_frames_through_a_registration(tmp_path):
+    """Noise-free data of the deflecting heavy arm through the command line's default
+    registration with --compliance: the written model's gravity, seen through its [base],
+    is the measurement frame's -z (the arm's), not the registered frame's, and the model
+    is within 2e-3 mm of the arm (before: 0.023 mm; without registration 1e-10 mm: the
+    rest is the axis mass points, defined nearest the robot frame's origin, which the
+    registration moves by the nominal's error)."""
+    from casadical import simulate
+    from casadical.io import load_robot, save_measurements
+    from tests.conftest import PROBLEMS, load_problem, run_cli
+
+    act = load_problem("heavy6_actual")
+    motor = sample_configurations(act, 100, np.random.default_rng(3))
+    save_measurements(simulate(act, motor), tmp_path / "d.csv")
+    r = run_cli("calibrate", PROBLEMS / "heavy6_nominal.toml", tmp_path / "d.csv", "--compliance", "--output",
+                tmp_path / "c.toml")  # fmt: skip
+    assert r.returncode == 0, r.stdout + r.stderr
+    cal = load_robot(tmp_path / "c.toml")
+    assert not np.allclose(cal.base[:3, :3], np.eye(3), atol=1e-4)  # registered: a turned frame
+    assert np.allclose(cal.base[:3, :3] @ cal.compliance.gravity, [0, 0, -1], atol=1e-12)
+    test = sample_configurations(act, 300, np.random.default_rng(4))
+    err = np.linalg.norm(cal.forward_kinematics(test)[:, :3, 3] - act.forward_kinematics(test)[:, :3, 3], axis=1)
+    assert np.sqrt(np.mean(err**2)) < 2e-3, np.sqrt(np.mean(err**2))

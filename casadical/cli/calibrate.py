@@ -268,29 +268,11 @@ BASELINE = (
 )
 
 
-def baseline(nominal: Any, data: Any, noise: Any, register: bool, rounds: int = 8) -> Any:
-    """The fair baseline: the nominal geometry with the base, the tool and the targets'
-    offsets fitted to the same data (every joint coordinate held). The base is not a
-    coordinate of the fit (it is the joints' common motion), so frame and tool are fitted
-    in turn: the closed-form registration, then the tool and targets, until they settle."""
-    from casadical.analysis.verdict import VerdictOptions
-    from casadical.calibration import calibrate
-    from casadical.data.frames import registration
-    from casadical.unknowns import Unknowns, joint_coordinate_names
+def baseline(nominal: Any, data: Any, noise: Any, register: bool) -> Any:
+    """The fair baseline (:func:`casadical.analysis.baseline.fair_baseline`)."""
+    from casadical.analysis.baseline import fair_baseline
 
-    hold = frozenset(joint_coordinate_names(nominal))
-    robot = nominal
-    for _ in range(rounds if register else 1):
-        base = registration(robot.replace(base=np.eye(4)), data) if register else robot.base
-        fit = calibrate(
-            robot.replace(base=base), data, "free", noise=noise, unknowns=Unknowns(hold=hold),
-            verdict=VerdictOptions(folds=0),
-        )  # fmt: skip
-        moved = np.abs(fit.robot.tool - robot.tool).max()
-        robot = fit.robot.replace(base=base)
-        if moved < 1e-9:
-            break
-    return robot
+    return fair_baseline(nominal, data, noise, register)
 
 
 def _calibrate_lines(res: Any, args: argparse.Namespace, written: bool, validation: dict | None) -> list[str]:

@@ -216,6 +216,36 @@ def carried_targets(robot: Robot, unused: tuple, homes: dict) -> tuple:
     return tuple(out)
 
 
+NEAR_BASE_RAD = 0.1
+"""A registration turned less than this from the model's own ``[base]`` is that base seen
+through the nominal's error (a nominal tens of mm off turns it by a degree or two): the
+data are in the frame the ``[base]`` states, and what they cannot see is held there
+(:func:`unseen_in_measurement_frame`). Turned further, the measurement frame says nothing
+of the robot's (a tracker set up anywhere), and the registered frame is the robot's."""
+
+
+def unseen_in_measurement_frame(robot: Robot, base: NDArray[np.float64]) -> Robot:
+    """``robot`` to be calibrated in the registered frame ``base``, with what data may not
+    see kept where its own ``[base]`` puts it in the measurement frame: the tool's
+    orientation (held at its start where only positions are measured) and the direction
+    of gravity of its compliance. A registration moves the robot's frame to where the
+    nominal fits the data best, off the robot's own by the nominal's error; without this,
+    those held quantities would turn with it (a positions-only calibration's tool 1.6
+    degrees off, a compliance's gravity off by as much). The same rule as a calibration
+    without registration, so both give one model; only for a registration within
+    :data:`NEAR_BASE_RAD` of the model's ``[base]``."""
+    turn = base[:3, :3].T @ robot.base[:3, :3]  # the model's base directions, in the registered frame
+    angle = float(np.arccos(np.clip((np.trace(turn) - 1) / 2, -1.0, 1.0)))
+    if angle < 1e-15 or angle > NEAR_BASE_RAD:
+        return robot
+    tool = robot.tool.copy()
+    tool[:3, :3] = turn @ tool[:3, :3]
+    robot = robot.replace(tool=tool)
+    if robot.compliance is not None:
+        robot = robot.replace(compliance=robot.compliance.replace(gravity=turn @ robot.compliance.gravity))
+    return robot
+
+
 def in_base_frame(robot: Robot, data: Measurements, register: bool) -> Framed:
     """Prepare a calibration: register (or take the model's ``[base]``), move the data into
     the base frame, and pick the targets the data name."""
@@ -225,6 +255,8 @@ def in_base_frame(robot: Robot, data: Measurements, register: bool) -> Framed:
             "(a target with translation [0, 0, 0])"
         )
     base = registration(robot, data) if register else robot.base
+    if register:
+        robot = unseen_in_measurement_frame(robot, base)
     to_base = invert_transform(base)
     # the home measurements in the base frame: test points are carried with them later
     homes = {
