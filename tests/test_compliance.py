@@ -353,3 +353,42 @@ def test_terms_that_predict_new_configurations_no_better_are_declined():
     assert decline_reason(gravity, cv(0.05), cv(1.9)) == ""
     periodic = [Effect("joint 2's angle (once and twice a turn)", "periodic", 2, 0.9, 1e-9)]
     assert "rather than a gravity torque" in decline_reason(periodic, cv(0.05), cv(1.9))
+
+
+@pytest.mark.parametrize("name", ["heavy6_actual", "iiwa14_nominal", "ur5_nominal"])
+def test_mass_points_and_torques_are_free_of_the_base_frame(name):
+    """The same arm described in another base frame (its twists, tool and gravity moved by
+    a rigid motion 2 m away and turned): every default term's gravity torque is the same,
+    to 1e-9 of its size (the old axis points, nearest the frame's origin, moved with it)."""
+    from casadical.kinematics.lie import adjoint_from_transform, transform_from_twist
+
+    robot = load_problem(name)
+    c = default_compliance(robot.twists, robot.rotational, robot.tool, robot.ranges)
+    q = sample_configurations(robot, 50, np.random.default_rng(1))
+    T = transform_from_twist([1500.0, -800.0, 1200.0, 0.3, -0.2, 0.9])
+    moved = robot.twists @ adjoint_from_transform(T).T
+    c2 = c.replace(gravity=T[:3, :3] @ c.gravity)
+    a = gravity_torques(robot.twists, robot.rotational, robot.tool, q, c)
+    b = gravity_torques(moved, robot.rotational, T @ robot.tool, q, c2)
+    assert np.abs(a - b).max() < 1e-9 * np.abs(a).max()
+
+
+def test_a_spherical_wrists_mass_points_are_its_centre():
+    """The heavy arm's J4, J5 and J6 are one point, the wrist centre (where axes 4, 5 and 6
+    meet), and the iiwa's J3 is its elbow (where axes 3 and 4 meet), not the base."""
+    from casadical.kinematics.compliance import axis_partner, axis_point_at_home
+
+    def point(robot, k):
+        m = axis_partner(robot.twists, robot.rotational, k - 1)
+        return axis_point_at_home(robot.twists[k - 1], None if m is None else robot.twists[m])
+
+    heavy = load_problem("heavy6_nominal")
+    w = [point(heavy, k) for k in (4, 5, 6)]
+    assert np.allclose(w[0], w[1], atol=1e-9) and np.allclose(w[1], w[2], atol=1e-9)
+    home = heavy.twists  # the wrist centre lies on axes 4, 5 and 6
+    for k in (3, 4, 5):
+        d = home[k, 3:] / np.linalg.norm(home[k, 3:])
+        on = np.cross(d, home[k, :3]) / 1.0
+        assert np.linalg.norm(np.cross(w[0] - on, d)) < 1e-9
+    iiwa = load_problem("iiwa14_nominal")
+    assert np.linalg.norm(point(iiwa, 3)) > 500  # the elbow, 780 mm up, not the base

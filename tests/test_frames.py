@@ -116,9 +116,9 @@ def test_a_compliances_gravity_stays_the_measurement_frames_through_a_registrati
     """Noise-free data of the deflecting heavy arm through the command line's default
     registration with --compliance: the written model's gravity, seen through its [base],
     is the measurement frame's -z (the arm's), not the registered frame's, and the model
-    is within 2e-3 mm of the arm (before: 0.023 mm; without registration 1e-10 mm: the
-    rest is the axis mass points, defined nearest the robot frame's origin, which the
-    registration moves by the nominal's error)."""
+    is the arm to 1e-6 mm (before: 0.023 mm; 6e-4 mm with gravity alone kept, while the
+    axis mass points were the points nearest the frame's origin, which the registration
+    moves; now the feet of the axes' common normals, free of any frame)."""
     from casadical import simulate
     from casadical.io import load_robot, save_measurements
     from tests.conftest import PROBLEMS, load_problem, run_cli
@@ -134,4 +134,4 @@ def test_a_compliances_gravity_stays_the_measurement_frames_through_a_registrati
     assert np.allclose(cal.base[:3, :3] @ cal.compliance.gravity, [0, 0, -1], atol=1e-12)
     test = sample_configurations(act, 300, np.random.default_rng(4))
     err = np.linalg.norm(cal.forward_kinematics(test)[:, :3, 3] - act.forward_kinematics(test)[:, :3, 3], axis=1)
-    assert np.sqrt(np.mean(err**2)) < 2e-3, np.sqrt(np.mean(err**2))
+    assert np.sqrt(np.mean(err**2)) < 1e-6, np.sqrt(np.mean(err**2))

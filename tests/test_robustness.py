@@ -207,3 +207,45 @@ def test_terminal_escape_sequences_in_a_name_are_shown_not_acted_on(tmp_path):
     assert "\x1b" not in r.stdout and "\\x1b[2J" in r.stdout
     out = json.loads(run_cli("show", tmp_path / "m.toml", "--json").stdout)
     assert "\x1b" in json.dumps(out, ensure_ascii=False) or "\\u001b" in json.dumps(out)
+
+
+def test_a_huge_field_is_one_line_error_in_every_file_with_joint_columns(tmp_path):
+    """A field over the CSV module's 128 KB default in a configuration, candidate or
+    program file: one line naming the file, the cell shown cut to 40 characters (before:
+    `_csv.Error`, or the whole cell printed)."""
+    big = tmp_path / "big.csv"
+    big.write_text("q1,q2,q3,q4,q5,q6\n" + ",".join(["0"] * 5 + ["1" * 200_000]) + "\n")
+    huge = tmp_path / "huge.csv"
+    huge.write_text("q1,q2,q3,q4,q5,q6\n" + ",".join(["0"] * 5 + ["1" * 2_000_000]) + "\n")
+    nominal = PROBLEMS / "heavy6_nominal.toml"
+    for f in (big, huge):
+        for args in (("design", nominal, "--candidate-file", f, "--poses", "10", "--output", tmp_path / "d.csv"),
+                     ("compensate", nominal, f, "--nominal", nominal, "--output", tmp_path / "x.csv")):  # fmt: skip
+            r = run_cli(*args)
+            one_line_error(r, f.name)
+            assert len(r.stderr) < 300, r.stderr
+
+
+def test_a_full_disk_and_a_longest_name_are_one_line_and_keep_the_file(tmp_path):
+    """A file size limit (as a full disk: EFBIG, like ENOSPC) while simulate writes (every
+    writer goes through the same atomic write: compensate, calibrate --report): one line
+    naming the file, the existing output kept, no temporary left; an output name of 255
+    bytes, the file system's most, is written (its temporary was longer than that)."""
+    import resource
+    import subprocess
+    import sys
+
+    keep = tmp_path / "keep.csv"
+    keep.write_text("old\n")
+    cmd = [sys.executable, "-m", "casadical.cli", "simulate", str(PROBLEMS / "heavy6_actual.toml"), "--poses", "500",
+           "--output", str(keep)]  # fmt: skip
+
+    def limit() -> None:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (1024, 1024))
+
+    r = subprocess.run(cmd, capture_output=True, text=True, preexec_fn=limit)
+    one_line_error(r, "keep.csv", "cannot write")
+    assert keep.read_text() == "old\n" and not [f for f in tmp_path.iterdir() if f.name.startswith(".")]
+    name = tmp_path / ("a" * 251 + ".csv")
+    r = run_cli("simulate", PROBLEMS / "heavy6_actual.toml", "--poses", "5", "--output", name)
+    assert r.returncode == 0 and name.exists(), r.stderr

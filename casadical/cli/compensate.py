@@ -113,7 +113,7 @@ def _program(path: str, robot: Any, args: argparse.Namespace) -> tuple[Any, np.n
         raise CalibrationError(f"{path}: empty program, expected a header line and rows")
     if len(lines) - 1 > MAX_POSES:
         raise CalibrationError(f"{path}: {len(lines) - 1} rows, at most {MAX_POSES} in one program")
-    header = [h.strip() for h in next(csv.reader([lines[0]]))]
+    header = [h.strip() for h in _header(path, lines[0])]
     if "x" in header:
         data = read_data(path, robot, args)
         if data.uses_targets:
@@ -146,13 +146,22 @@ def _program(path: str, robot: Any, args: argparse.Namespace) -> tuple[Any, np.n
     return robot, load_configurations(path, robot.n, args.joint_unit, robot.rotational, names), None, None
 
 
+def _header(path: str, line: str) -> list[str]:
+    """A program's header line's cells (a malformed line: one line's error)."""
+    csv.field_size_limit(1 << 20)
+    try:
+        return next(csv.reader([line]))
+    except csv.Error as e:
+        raise CalibrationError(f"{path}: line 1: not a CSV header: {e}") from None
+
+
 def _joint_header(path: str, robot: Any) -> list[str]:
     """The program's own joint columns (the model's joint names or q1..qn), for its output."""
     from casadical.io.files import read_text
 
     names = named_joints(robot)
     lines = (ln for ln in read_text(Path(path)).splitlines() if ln.strip() and not ln.lstrip().startswith("#"))
-    header = [h.strip() for h in next(csv.reader([next(lines)]))]
+    header = [h.strip() for h in _header(path, next(lines))]
     if names and header[: robot.n] == list(names):
         return list(names)
     return [f"q{i + 1}" for i in range(robot.n)]

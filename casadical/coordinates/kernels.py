@@ -121,7 +121,7 @@ def deflection(
     twists: ca.SX,
     q: ca.SX,
     tool: ca.SX,
-    terms: tuple[tuple[int, str], ...],
+    terms: tuple[tuple[int, str, int | None], ...],
     coefficients: ca.SX,
     gravity: ca.SX,
     payload_point: ca.SX,
@@ -129,7 +129,9 @@ def deflection(
 ) -> ca.SX:
     """Each joint's deflection under gravity (n) at commanded joint values ``q``: the
     symbolic form of :func:`casadical.kinematics.compliance.deflections` (terms as
-    ``(joint, point)``, gravity a unit 3-vector, the payload point in the tool frame, mm,
+    ``(joint, point, partner)``, the partner axis of an axis point as
+    :func:`~casadical.kinematics.compliance.axis_partner` chose it on the start model,
+    gravity a unit 3-vector, the payload point in the tool frame, mm,
     the row's payload mass, kg), so that a compliance is a few lines of the one model."""
     n = len(rotational)
     g = [ca.SX.eye(4)]
@@ -138,7 +140,7 @@ def deflection(
     end = g[n] @ tool
     F = 9.80665 * gravity
     dq = [ca.SX(0) for _ in range(n)]
-    for c, (j, point) in enumerate(terms):
+    for c, (j, point, partner) in enumerate(terms):
         R, p0 = g[j][0:3, 0:3], g[j][0:3, 3]
         w = R @ twists[3:6, j]
         v = R @ twists[0:3, j] + ca.cross(p0, w)
@@ -148,7 +150,13 @@ def deflection(
             p = end[0:3, 0:3] @ payload_point + end[0:3, 3]
         else:
             k = int(point[1:]) - 1
-            a = ca.cross(twists[3:6, k], twists[0:3, k]) / ca.sumsqr(twists[3:6, k])
+            w1 = twists[3:6, k]
+            a = ca.cross(w1, twists[0:3, k]) / ca.sumsqr(w1)
+            if partner is not None:  # the foot of the common normal with the partner axis
+                w2 = twists[3:6, partner]
+                a2 = ca.cross(w2, twists[0:3, partner]) / ca.sumsqr(w2)
+                nn = ca.cross(w1, w2)
+                a = a + ca.dot(ca.cross(a2 - a, w2), nn) / ca.sumsqr(nn) * w1
             p = g[k][0:3, 0:3] @ a + g[k][0:3, 3]
         tau = ca.dot(v + ca.cross(w, p), F)
         if rotational[j]:

@@ -41,10 +41,21 @@ def check_writable(path: str | Path) -> Path:
     return p
 
 
+def _temporary(p: Path, suffix: str) -> tuple[int, str]:
+    """A temporary file beside ``p``, its name short enough for any file system that takes
+    ``p``'s (a 255-byte name leaves no room for a prefix and a suffix)."""
+    try:
+        return tempfile.mkstemp(prefix=f".{p.name[:40]}.", suffix=suffix, dir=p.parent if str(p.parent) else ".")
+    except OSError as e:
+        raise CalibrationError(f"{p}: cannot write beside it: {e.strerror or e}") from None
+
+
 def write_text_atomic(path: str | Path, text: str) -> None:
-    """Write ``text`` (UTF-8) to ``path`` atomically."""
+    """Write ``text`` (UTF-8) to ``path`` atomically: a file that cannot be written (a full
+    disk, a file size limit) is a :class:`CalibrationError` naming it, and ``path`` keeps
+    what it held."""
     p = check_writable(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".part", dir=p.parent if str(p.parent) else ".")
+    fd, tmp = _temporary(p, ".part")
     try:
         with os.fdopen(fd, "w", encoding="utf-8", newline="") as f:
             f.write(text)
@@ -52,6 +63,9 @@ def write_text_atomic(path: str | Path, text: str) -> None:
             os.fsync(f.fileno())
         os.chmod(tmp, _umask_mode())
         os.replace(tmp, p)
+    except OSError as e:
+        Path(tmp).unlink(missing_ok=True)
+        raise CalibrationError(f"{p}: cannot write: {e.strerror or e} (the file keeps what it held)") from None
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
@@ -83,12 +97,15 @@ def atomic_target(path: str | Path) -> Iterator[Path]:
     """A temporary path beside ``path`` to write to (for writers that take a file name,
     such as matplotlib's ``savefig``); renamed onto ``path`` when the block succeeds."""
     p = check_writable(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.stem}.", suffix=p.suffix, dir=p.parent if str(p.parent) else ".")
+    fd, tmp = _temporary(p, p.suffix[:16])
     os.close(fd)
     try:
         yield Path(tmp)
         os.chmod(tmp, _umask_mode())
         os.replace(tmp, p)
+    except OSError as e:
+        Path(tmp).unlink(missing_ok=True)
+        raise CalibrationError(f"{p}: cannot write: {e.strerror or e} (the file keeps what it held)") from None
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise

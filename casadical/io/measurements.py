@@ -162,11 +162,7 @@ def load_measurements(
     p = Path(path)
     opts = options or ReadOptions()
     text = read_text(p)
-    csv.field_size_limit(1 << 20)
-    try:
-        rows = list(csv.reader(io.StringIO(text, newline="")))
-    except csv.Error as e:
-        raise CalibrationError(f"{p}: not a CSV file: {e}") from None
+    rows = _csv_rows(p, text)
     rows = [r for r in rows if not (r and r[0].lstrip().startswith("#"))]  # comment lines
     if not rows:
         raise CalibrationError(f"{p}: empty file, expected a header line")
@@ -210,12 +206,12 @@ def load_measurements(
                 shown = cell if len(cell) <= 40 else cell[:40] + "..."
                 raise CalibrationError(f"{p}: line {k}, column {name}: {shown!r} is not a number") from None
             if not math.isfinite(v):
-                raise CalibrationError(f"{p}: line {k}, column {name}: {cell!r} is not finite")
+                raise CalibrationError(f"{p}: line {k}, column {name}: {_shown(cell)!r} is not finite")
             if abs(v) > MAX_MAGNITUDE:
-                raise CalibrationError(f"{p}: line {k}, column {name}: {cell!r} is beyond {MAX_MAGNITUDE:g}")
+                raise CalibrationError(f"{p}: line {k}, column {name}: {_shown(cell)!r} is beyond {MAX_MAGNITUDE:g}")
             if c == pcol:
                 if v < 0:
-                    raise CalibrationError(f"{p}: line {k}, column payload: {cell!r} is negative (kg)")
+                    raise CalibrationError(f"{p}: line {k}, column payload: {_shown(cell)!r} is negative (kg)")
                 payload.append(v)
                 continue
             vals.append(v)
@@ -302,6 +298,21 @@ def save_measurements(
     write_text_atomic(path, buf.getvalue())
 
 
+def _shown(cell: str) -> str:
+    """A cell as an error shows it: 40 characters at most."""
+    return cell if len(cell) <= 40 else cell[:40] + "..."
+
+
+def _csv_rows(p: Path, text: str) -> list[list[str]]:
+    """The rows of a CSV text; a field too long for a number or a malformed file is one
+    line's error naming the file."""
+    csv.field_size_limit(1 << 20)
+    try:
+        return list(csv.reader(io.StringIO(text, newline="")))
+    except csv.Error as e:
+        raise CalibrationError(f"{p}: not a CSV file: {e}") from None
+
+
 def _number(cell: str) -> float:
     """A CSV cell as a number, as a spreadsheet writes one: Python's digit separators
     (``1_0`` is 10 to ``float``) are no number here."""
@@ -321,7 +332,7 @@ def load_configurations(
     ``joints`` (further columns, such as a measurement file's, are ignored), one
     configuration per row; shape (N, n)."""
     p = Path(path)
-    rows = [r for r in csv.reader(io.StringIO(read_text(p), newline="")) if r and not r[0].lstrip().startswith("#")]
+    rows = [r for r in _csv_rows(p, read_text(p)) if r and not r[0].lstrip().startswith("#")]
     if not rows:
         raise CalibrationError(f"{p}: empty file, expected a header line")
     header = [h.strip() for h in rows[0]]
@@ -344,7 +355,9 @@ def load_configurations(
             except ValueError:
                 raise CalibrationError(f"{p}: line {k}, column {name}: {cell.strip()[:40]!r} is not a number") from None
             if not math.isfinite(v) or abs(v) > MAX_MAGNITUDE:
-                raise CalibrationError(f"{p}: line {k}, column {name}: {cell.strip()!r} is not a finite reading")
+                raise CalibrationError(
+                    f"{p}: line {k}, column {name}: {_shown(cell.strip())!r} is not a finite reading"
+                )
             vals.append(v)
         out.append(vals)
     if not out:

@@ -6,8 +6,12 @@ value, the sum over its terms ``t``: the gravity torque ``tau_t`` about joint ``
 ``c_t`` (rad per N m; mm per N for a prismatic joint, whose "torque" is the force along
 it). The mass points are defined from the geometry, so that they move with the model:
 
-* ``J<m>``: the point of joint ``m``'s axis nearest the base origin at home, carried by
-  the joints before ``m`` (it must lie beyond ``j``: ``m > j``, and ``m`` rotational);
+* ``J<m>``: a point of joint ``m``'s axis where the arm carries mass, carried by the
+  joints before ``m`` (it must lie beyond ``j``: ``m > j``, and ``m`` rotational): at home,
+  the foot of the common normal with the next rotational axis not parallel to it (the
+  last earlier one where every later axis is parallel; the point nearest the origin where
+  none is), so that a spherical wrist's points are its centre, an elbow's the elbow, and
+  no point depends on where the base frame is (:func:`axis_partner`);
 * ``tool``: the tool frame's origin;
 * ``payload``: the payload point (in the tool frame), times the row's payload mass (kg,
   the measurements' ``payload`` column), so that data taken with two payloads separate
@@ -128,10 +132,40 @@ class Compliance:
                     raise CalibrationError(f"{where}: joint {k + 1} is prismatic and has no axis point")
 
 
-def axis_point_at_home(twist: NDArray[np.float64]) -> NDArray[np.float64]:
-    """The point of a rotational joint's axis nearest the origin, ``w x v / |w|^2``."""
+PARALLEL_SIN = 0.1
+"""Two axes whose directions' cross product is shorter than this (about 6 degrees) are
+parallel for the choice of :func:`axis_partner` (a structure: real arms' axes are parallel
+or far from it)."""
+
+
+def axis_partner(twists: NDArray[np.float64], rotational: tuple[bool, ...], k: int) -> int | None:
+    """The axis whose common normal with axis ``k`` places ``J<k+1>``'s mass point: the
+    first later rotational axis not parallel to it, else the last earlier one, else None
+    (the point nearest the origin)."""
+    w = np.asarray(twists, dtype=float)[:, 3:]
+    u = w[k] / np.linalg.norm(w[k])
+
+    def apart(m: int) -> bool:
+        return bool(rotational[m] and np.linalg.norm(np.cross(u, w[m] / np.linalg.norm(w[m]))) > PARALLEL_SIN)
+
+    later = [m for m in range(k + 1, len(w)) if apart(m)]
+    if later:
+        return later[0]
+    earlier = [m for m in range(k) if apart(m)]
+    return earlier[-1] if earlier else None
+
+
+def axis_point_at_home(twist: NDArray[np.float64], partner: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
+    """The point of a rotational joint's axis (twist ``(v, w)``) at the foot of its common
+    normal with the ``partner`` axis, or nearest the origin (``w x v / |w|^2``) without one."""
     w, v = twist[3:], twist[:3]
-    return np.cross(w, v) / float(w @ w)
+    p = np.cross(w, v) / float(w @ w)
+    if partner is None:
+        return p
+    w2 = partner[3:]
+    p2 = np.cross(w2, partner[:3]) / float(w2 @ w2)
+    n = np.cross(w, w2)
+    return p + (np.cross(p2 - p, w2) @ n) / float(n @ n) * w
 
 
 def gravity_torques(
@@ -179,7 +213,8 @@ def gravity_torques(
             p = end[:, :3, :3] @ compliance.payload_point + end[:, :3, 3]
         else:
             k = int(t.point[1:]) - 1
-            a = axis_point_at_home(xi[k])
+            m = axis_partner(xi, rotational, k)
+            a = axis_point_at_home(xi[k], None if m is None else xi[m])
             p = g[k][:, :3, :3] @ a + g[k][:, :3, 3]
         tau = (s[:, :3] + np.cross(s[:, 3:], p)) @ F
         out[:, c] = tau / 1000.0 if rotational[t.joint] else tau  # N mm -> N m

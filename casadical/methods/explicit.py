@@ -43,6 +43,7 @@ from casadical.coordinates.compiled import compiled, compiled_or_building, compi
 from casadical.coordinates.kernels import deflection, pose_residual
 from casadical.errors import CalibrationError
 from casadical.kinematics import symbolic
+from casadical.kinematics.compliance import axis_partner
 from casadical.kinematics.constraints import Structure, constrained_twists, constraint_arrays, constraint_set
 from casadical.kinematics.lie import transform_from_twist
 from casadical.kinematics.model import Relation, Robot
@@ -447,6 +448,13 @@ _CACHE: dict[tuple, ExplicitSolver] = {}
 _LOCK = threading.Lock()
 
 
+def _partner(robot: Robot, point: str) -> int | None:
+    """The partner axis of an axis mass point ``J<m>`` on ``robot`` (None otherwise)."""
+    if not point.startswith("J"):
+        return None
+    return axis_partner(robot.twists, robot.rotational, int(point[1:]) - 1)
+
+
 def solver_for(problem: Problem, options: ExplicitOptions | None = None) -> ExplicitSolver:
     """The cached solver for a problem's structure (built on first use)."""
     opts = options or ExplicitOptions()
@@ -455,7 +463,7 @@ def solver_for(problem: Problem, options: ExplicitOptions | None = None) -> Expl
     couplings = problem.nominal.couplings if unknowns.couplings else ()
     targets = tuple(t.frame for t in problem.nominal.targets)
     c = problem.nominal.compliance
-    compliance = () if c is None else tuple((t.joint, t.point) for t in c.terms)
+    compliance = () if c is None else tuple((t.joint, t.point, _partner(problem.nominal, t.point)) for t in c.terms)
     key = (structure, problem.data.n_poses, unknowns, couplings, opts, targets, compliance)
     with _LOCK:
         cached = _CACHE.get(key)
