@@ -92,8 +92,9 @@ class ExplicitSolver:
     options : ExplicitOptions
     targets : tuple of bool
         Per target: True for a frame (6 variables), False for a point (3).
-    compliance : tuple of (int, str)
-        The robot's compliance terms (joint, mass point): their coefficients are variables,
+    compliance : tuple of (int, str, int or None)
+        The robot's compliance terms (joint, mass point, the axis point's partner axis):
+        their coefficients are variables,
         fixed by bounds unless ``unknowns.compliance``; the deflection is inside the
         symbolic forward kinematics.
     """
@@ -106,7 +107,7 @@ class ExplicitSolver:
         couplings: tuple[tuple[int, int], ...],
         options: ExplicitOptions,
         targets: tuple[bool, ...] = (),
-        compliance: tuple[tuple[int, str], ...] = (),
+        compliance: tuple[tuple[int, str, int | None], ...] = (),
     ) -> None:
         self.structure = structure
         self.targets = targets
@@ -128,7 +129,7 @@ class ExplicitSolver:
         # a coefficient's variable is the deflection (mrad, or um of a prismatic joint) per
         # kg at the robot's length scale: order one for IPOPT
         self.compliance_scale = np.array(
-            [1e-3 / (9.80665 * L / 1000) if rotational[j] else 1e-3 * L / 9.80665 for j, _ in compliance]
+            [1e-3 / (9.80665 * L / 1000) if rotational[j] else 1e-3 * L / 9.80665 for j, _, _ in compliance]
         )
         z = ca.SX.sym("z", nz)
         x = z[: cs.n_x]
@@ -337,7 +338,7 @@ class ExplicitSolver:
         if self.ratios:
             names += [f"ratio{i + 1}/nominal" for i in range(self.n)]
         names += [f"coupling{i + 1},{j + 1}/nominal" for i, j in self.couplings]
-        names += [f"C{j + 1}.{p}" for j, p in self.compliance]
+        names += [f"C{j + 1}.{p}" for j, p, _ in self.compliance]
         return names
 
     def constraint_row_rank(self, z: NDArray[np.float64]) -> tuple[int, int]:
@@ -390,7 +391,7 @@ class ExplicitSolver:
         f0 = float(self._cost(z0, pg, D))
         lbx, ubx = np.full(self.n_z, -np.inf), np.full(self.n_z, np.inf)
         names = self.variable_names(problem.nominal)
-        fixed = {f"C{j + 1}.{p}" for j, p in self.compliance} if not self.fit_compliance else set()
+        fixed = {f"C{j + 1}.{p}" for j, p, _ in self.compliance} if not self.fit_compliance else set()
         held = [k for k, nm in enumerate(names) if nm in problem.hold or nm in fixed]
         lbx[held] = ubx[held] = z0[held]
         # one solve at a time per solver: CasADi Functions share their work memory, and
