@@ -249,3 +249,18 @@ def test_a_full_disk_and_a_longest_name_are_one_line_and_keep_the_file(tmp_path)
     name = tmp_path / ("a" * 251 + ".csv")
     r = run_cli("simulate", PROBLEMS / "heavy6_actual.toml", "--poses", "5", "--output", name)
     assert r.returncode == 0 and name.exists(), r.stderr
+
+
+def test_a_cache_that_cannot_be_a_folder_is_one_warning(tmp_path, data_file):
+    """``CASADICAL_CACHE`` naming a file: the calibration runs and says once that it
+    compiles elsewhere (before: FileExistsError, a regression of one warning)."""
+    import os
+
+    from tests.conftest import run_cli_process
+
+    (tmp_path / "a_file").write_text("")
+    env = dict(os.environ, CASADICAL_CACHE=str(tmp_path / "a_file"))
+    r = run_cli_process("calibrate", PROBLEMS / "robot6_nominal.toml", data_file, "--output", tmp_path / "c.toml",
+                        env=env)  # fmt: skip
+    assert r.returncode in (0, 8), r.stderr
+    assert "Traceback" not in r.stderr and r.stderr.count("is not usable") == 1, r.stderr

@@ -32,9 +32,24 @@ def _on_path(cc: str) -> bool:
 
 def _cache_dir() -> Path:
     root = os.environ.get("CASADICAL_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "casadical")
+    return _usable_cache(root)
+
+
+@lru_cache(maxsize=4)
+def _usable_cache(root: str) -> Path:
+    """The cache folder ``root``, made if need be; where it cannot be (a file of that name,
+    a folder no one may write), one warning and a folder of this process's own, so that
+    nothing fails for want of a cache."""
     d = Path(root)
-    d.mkdir(parents=True, exist_ok=True)
-    return d
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+        if not os.access(d, os.W_OK):
+            raise PermissionError(f"{d} is not writable")
+        return d
+    except OSError as e:
+        own = Path(tempfile.mkdtemp(prefix="casadical-cache-"))
+        LOG.warning("compiled kernels: the cache %s is not usable (%s); this run compiles into %s", d, e, own)
+        return own
 
 
 _FLAGS = ("-O1", "-fPIC", "-shared")
