@@ -196,8 +196,8 @@ def test_cli_study_writes_everything(study_file: Path, tmp_path: Path) -> None:
 def test_resume_refuses_rows_the_study_would_not_write(study_file: Path, tmp_path: Path) -> None:
     """A row edited by hand (the first and the last recorded trial are run again and
     compared), a plausible duplicate ahead of the real row, a figure that is not a number,
-    and another study's rows under this study's state file: refused, the rows left as they
-    were; the untouched rows resume."""
+    a trial numbered -1 (before: ValueError) and another study's rows under this study's
+    state file: refused, the rows left as they were; the untouched rows resume."""
     cfg = load_study(study_file).with_trials(2)
     run_study(cfg, tmp_path / "ref", workers=1)
     good = (tmp_path / "ref" / ROWS_FILE).read_text().splitlines(keepends=True)
@@ -217,6 +217,7 @@ def test_resume_refuses_rows_the_study_would_not_write(study_file: Path, tmp_pat
         "duplicate": (good[:1] + [edited(good[k], 0.99)] + good[1:], "appears twice with different figures"),
         "nan": (good[:k] + [edited(good[k], float("nan"))] + good[k + 1 :], "not a number"),
         "foreign": (foreign, "is not what this study gives"),
+        "trial -1": (good[:k] + ["-1" + good[k][1:]] + good[k + 1 :], "are not rows of this study"),
     }
     for name, (lines, words) in cases.items():
         out = tmp_path / name

@@ -47,7 +47,7 @@ def _parse(line: str) -> Row | None:
     if not line.endswith("\n") or len(parts) != len(ROW_FIELDS):
         return None  # a line cut short by a kill
     try:
-        return Row(
+        row = Row(
             int(parts[0]),
             parts[1],
             parts[2],
@@ -61,6 +61,9 @@ def _parse(line: str) -> Row | None:
         )
     except ValueError:
         return None
+    if row.trial < 0 or row.iterations < 0:
+        return None  # no trial or iteration count of a study
+    return row
 
 
 def rows_per_trial(config: StudyConfig) -> int:
