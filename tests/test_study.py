@@ -249,3 +249,18 @@ def test_the_summary_counts_every_verdict(study_file: Path) -> None:
     s = summary(rows, cfg)
     assert s["strict"]["free"]["verdicts"] == {"ok": 0.25, "model-limited": 0.5, "surprise": 0.25}
     assert all(sum(s[m][k]["verdicts"].values()) == pytest.approx(1.0) for m in s for k in s[m] if k != "nominal")
+
+
+def test_a_model_name_with_dollars_is_drawn_as_written(tmp_path: Path, one_worker_rows) -> None:
+    """An [actual] key such as ``s$\\sqrt{$`` is a name, not mathtext: the figure is drawn
+    (before: matplotlib's ParseSyntaxException after every trial had run)."""
+    name = "s$\\sqrt{$"
+    text = STUDY.replace("strict = ", '"s$\\\\sqrt{$" = ').replace('"strict_constrained_best"', "")
+    (tmp_path / "d.toml").write_text(text)
+    cfg = load_study(tmp_path / "d.toml")
+    assert name in cfg.actual
+    rows = [replace(r, model=name) if r.model == "strict" else r for r in one_worker_rows]
+    out = tmp_path / "out"
+    out.mkdir()
+    write_outputs(cfg, rows, out, predict_accuracy=False)
+    assert (out / "figure.png").stat().st_size > 0 and name in (out / "report.md").read_text()

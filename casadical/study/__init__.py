@@ -8,6 +8,8 @@ figure, the report and the predicted accuracy.
 from __future__ import annotations
 
 import json
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -16,6 +18,16 @@ from casadical.study.analysis import median_times_ms, report_markdown, summary, 
 from casadical.study.config import StudyConfig, load_study
 from casadical.study.runner import run_study
 from casadical.study.trial import Row, run_trial
+
+
+@contextmanager
+def plain_text() -> Iterator[None]:
+    """Figures whose labels are the study's names as written: a ``$`` in a model's name is
+    a dollar sign, not the start of mathtext (``s$\\sqrt{$`` failed after every trial)."""
+    import matplotlib
+
+    with matplotlib.rc_context({"text.parse_math": False}):
+        yield
 
 
 def write_outputs(
@@ -51,7 +63,8 @@ def write_outputs(
     )
     if pred is not None:
         write_text_atomic(out / "prediction.json", json.dumps(pred, indent=2))
-    study_figure(rows, config, out, pred)
+    with plain_text():
+        study_figure(rows, config, out, pred)
     trials = len({r.trial for r in rows})
     write_text_atomic(
         out / "report.md", report_markdown(config, summ, vs, trials, wall_s, pred, "figure.png", median_times_ms(rows))
@@ -73,7 +86,8 @@ def _design_outputs(
     write_text_atomic(out / "claims.json", json.dumps(comp | ({"terms": terms} if terms else {}), indent=2))
     if pred is not None:
         write_text_atomic(out / "prediction.json", json.dumps(pred, indent=2))
-    design_figure(rows, config, out)
+    with plain_text():
+        design_figure(rows, config, out)
     trials = len({r.trial for r in rows})
     head = report_markdown(config, summ, [], trials, wall_s, None, "figure.png", median_times_ms(rows))
     head = head.split("## The paper's claims")[0].replace(
