@@ -264,3 +264,25 @@ def test_a_cache_that_cannot_be_a_folder_is_one_warning(tmp_path, data_file):
                         env=env)  # fmt: skip
     assert r.returncode in (0, 8), r.stderr
     assert "Traceback" not in r.stderr and r.stderr.count("is not usable") == 1, r.stderr
+
+
+def test_row_limits_hold_through_multipliers(tmp_path, monkeypatch):
+    """simulate refuses, before any work, rows that only the multipliers make too many
+    (1000 poses x 1001 payloads) and a payload every reader would refuse (1e300 kg); a
+    configuration file of more rows than a measurement file may hold is refused when read
+    (before: 51 s and 7.4 GB to a late refusal)."""
+    from casadical import CalibrationError
+    from casadical.io import measurements
+
+    robot = PROBLEMS / "heavy6_actual.toml"
+    many = ",".join(["1"] * 1001)
+    one_line_error(run_cli("simulate", robot, "--poses", "1000", "--payload", many, "--output", tmp_path / "x.csv"),
+                   "1001000 rows")  # fmt: skip
+    one_line_error(run_cli("simulate", robot, "--poses", "5", "--payload", "1e300", "--output", tmp_path / "x.csv"),
+                   "--payload")  # fmt: skip
+    monkeypatch.setattr(measurements, "MAX_POSES", 39)  # the limit scaled down, as its twin test does
+    big = tmp_path / "big.csv"
+    big.write_text("q1,q2,q3,q4,q5,q6\n" + "0,0,0,0,0,0\n" * 40)
+    with pytest.raises(CalibrationError, match="40 rows; a configuration file holds at most 39"):
+        measurements.load_configurations(big, 6)
+    assert not (tmp_path / "x.csv").exists()

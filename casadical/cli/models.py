@@ -24,6 +24,7 @@ from casadical.cli.common import (
     targets_from,
 )
 from casadical.errors import CalibrationError
+from casadical.io.measurements import MAX_POSES, load_configurations
 
 
 def add_parsers(sub: Any) -> None:
@@ -258,14 +259,18 @@ def cmd_simulate(args: argparse.Namespace) -> None:
     if args.configurations and args.poses is not None:
         raise CalibrationError("--poses: --configurations gives the poses; give one of them")
     if args.configurations:
-        from casadical.io.measurements import load_configurations
-
         motor = load_configurations(args.configurations, robot.n, joints=named_joints(robot))
     else:
         motor = sample_configurations(robot, 100 if args.poses is None else args.poses, rng)
     targets = targets_from(args.targets, robot)
+    masses = _payloads(args.payload) if args.payload else np.zeros(1)
+    rows = motor.shape[0] * max(len(targets), 1) * len(masses)
+    if rows > MAX_POSES:
+        raise CalibrationError(
+            f"simulate: {motor.shape[0]} poses x {max(len(targets), 1)} targets x {len(masses)} payloads = {rows} "
+            f"rows; a measurement file holds at most {MAX_POSES}"
+        )
     if args.payload:
-        masses = _payloads(args.payload)
         motor = np.tile(motor, (len(masses), 1))
         payload = np.repeat(masses, motor.shape[0] // len(masses))
         data = simulate(robot, motor, noise_from(args), rng, targets, payload=payload)
@@ -284,9 +289,14 @@ def _payloads(text: str) -> np.ndarray:
         masses = np.array([float(x) for x in text.split(",")])
     except ValueError:
         raise CalibrationError(f"--payload {text}: expected masses in kg, such as 0,165") from None
-    if not np.all(np.isfinite(masses)) or np.any(masses < 0):
-        raise CalibrationError(f"--payload {text}: expected finite masses >= 0 (kg)")
+    if not np.all(np.isfinite(masses)) or np.any(masses < 0) or np.any(masses > MAX_PAYLOAD_KG):
+        raise CalibrationError(f"--payload {text}: expected masses from 0 to {MAX_PAYLOAD_KG:g} kg")
     return masses
+
+
+MAX_PAYLOAD_KG = 1e6
+"""The largest payload ``--payload`` takes (kg): a thousand times the heaviest arm's, and
+far within what every reader of a measurement file accepts."""
 
 
 # -------------------------------------------------------------------------- verify

@@ -335,6 +335,8 @@ def load_configurations(
     rows = [r for r in _csv_rows(p, read_text(p)) if r and not r[0].lstrip().startswith("#")]
     if not rows:
         raise CalibrationError(f"{p}: empty file, expected a header line")
+    if len(rows) - 1 > MAX_POSES:
+        raise CalibrationError(f"{p}: {len(rows) - 1} rows; a configuration file holds at most {MAX_POSES}")
     header = [h.strip() for h in rows[0]]
     want = [f"q{i + 1}" for i in range(n_joints)]
     if joints and len(joints) == n_joints and joint_columns(header, joints) == n_joints:
