@@ -84,13 +84,16 @@ def check_structure(path: Path, text: str) -> None:
     links = [link.get("name") for link in root.findall("link")]
     if None in links or "" in links:
         raise CalibrationError(f"{path}: a <link> without a name")
-    dup = sorted({x for x in links if links.count(x) > 1})
+    from collections import Counter
+
+    dup = sorted(x for x, c in Counter(links).items() if c > 1)
     if dup:
         raise CalibrationError(f"{path}: link {dup[0]!r} is declared twice")
+    declared = set(links)  # the checks below in linear time: a 50 MB file is read in seconds
     joints = root.findall("joint")
     if len(joints) > MAX_URDF_JOINTS:
         raise CalibrationError(f"{path}: {len(joints)} joints; casadical reads chains of at most {MAX_URDF_JOINTS}")
-    names, parent_of = [], {}
+    names, parent_of = set(), {}
     for j in joints:
         name = j.get("name")
         what = f"joint {name!r}"
@@ -98,12 +101,12 @@ def check_structure(path: Path, text: str) -> None:
             raise CalibrationError(f"{path}: a <joint> without a name")
         if name in names:
             raise CalibrationError(f"{path}: {what} is declared twice")
-        names.append(name)
+        names.add(name)
         parent, child = j.find("parent"), j.find("child")
         if parent is None or child is None or not parent.get("link") or not child.get("link"):
             raise CalibrationError(f"{path}: {what}: needs <parent link=...> and <child link=...>")
         for end, link in (("parent", parent.get("link")), ("child", child.get("link"))):
-            if link not in links:
+            if link not in declared:
                 raise CalibrationError(f"{path}: {what}: its {end} link {link!r} is not declared")
         c = child.get("link")
         if c in parent_of:
@@ -141,13 +144,16 @@ def check_structure(path: Path, text: str) -> None:
             raise CalibrationError(
                 f"{path}: <origin> number {k + 1}: beyond {MAX_LENGTH_MM / 1000:g} m or {MAX_ANGLE_RAD:g} rad"
             )
-    for link in parent_of:  # no cycle: every walk up ends at a root within as many steps as links
-        seen, x = set(), link
-        while x in parent_of:
-            if x in seen:
+    rooted: set[str] = set()  # links whose walk up is known to end at a root
+    for link in parent_of:  # no cycle: every walk up ends at a root, each link walked once
+        walk: set[str] = set()
+        x = link
+        while x in parent_of and x not in rooted:
+            if x in walk:
                 raise CalibrationError(f"{path}: the joints form a cycle through link {x!r}")
-            seen.add(x)
+            walk.add(x)
             x = parent_of[x][0]
+        rooted |= walk
 
 
 def _parse(path: Path) -> Any:
