@@ -298,3 +298,30 @@ def load_measurements_for(p):
     from casadical.io import load_measurements
 
     return load_measurements(p, 6)
+
+
+def test_a_chain_too_long_for_relation_finding_is_taken_without_them(tmp_path):
+    """A 200-joint chain whose axes cycle z, y, x (before: `show` out of memory at 8 GB):
+    loaded without relations and with a warning that says why; a chain within the bound
+    keeps the relations its geometry has."""
+    from casadical.analysis.detection import MAX_DETECT_JOINTS
+    from casadical.io.urdf import load_urdf
+
+    def chain(n: int) -> Path:
+        axes = ["0 0 1", "0 1 0", "1 0 0"]
+        parts = ['<robot name="chain">'] + [f'<link name="l{i}"/>' for i in range(n + 1)]
+        parts += [
+            f'<joint name="j{i}" type="revolute"><parent link="l{i}"/><child link="l{i + 1}"/>'
+            f'<origin xyz="0 0 0.05"/><axis xyz="{axes[i % 3]}"/>'
+            '<limit lower="-3" upper="3" effort="1" velocity="1"/></joint>'
+            for i in range(n)
+        ]
+        p = tmp_path / f"c{n}.urdf"
+        p.write_text("\n".join(parts + ["</robot>"]))
+        return p
+
+    with pytest.warns(UserWarning, match="taken without relations"):
+        long = load_urdf(chain(200))
+    assert long.n == 200 and long.relations == ()
+    short = load_urdf(chain(6))
+    assert short.n == 6 and short.relations and 6 <= MAX_DETECT_JOINTS

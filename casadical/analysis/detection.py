@@ -10,6 +10,7 @@ axes 1, 2 and 3 meet in one point at every configuration: that is one.
 
 from __future__ import annotations
 
+import warnings
 from itertools import combinations
 
 import numpy as np
@@ -20,6 +21,12 @@ from casadical.kinematics.constraints import UnionFind, project_onto_relations
 from casadical.kinematics.lie import adjoint_from_transform, transform_from_twist
 from casadical.kinematics.model import Relation, Robot
 from casadical.kinematics.relations import relation_errors
+
+MAX_DETECT_JOINTS = 24
+"""The longest chain whose relations are found: finding an independent set rebuilds the
+constraint set once per relation, work that grows with the square of the chain (a
+30-joint chain 8 s, 60 joints 33 s and 1.1 GB, 200 joints out of memory). Real arms have
+at most a dozen joints; a longer chain is taken without relations, with a warning."""
 
 SAMPLES = 6
 """Random configurations (besides home) at which a relation must hold."""
@@ -66,6 +73,14 @@ def detect_relations(
     implied : list of Relation
         Relations that hold too but follow from ``relations``.
     """
+    if robot.n > MAX_DETECT_JOINTS:
+        warnings.warn(
+            f"relations: a chain of {robot.n} joints; relations are found for chains of at most {MAX_DETECT_JOINTS} "
+            "(the work grows with the square of the chain): this one is taken without relations (declare them in a "
+            "TOML model to keep them)",
+            stacklevel=2,
+        )
+        return [], []
     tol = (angle_tol, distance_tol)
     poses = _configurations(robot, seed)
     rot = [j.rotational for j in robot.joints]
