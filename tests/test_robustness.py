@@ -286,3 +286,30 @@ def test_row_limits_hold_through_multipliers(tmp_path, monkeypatch):
     with pytest.raises(CalibrationError, match="40 rows; a configuration file holds at most 39"):
         measurements.load_configurations(big, 6)
     assert not (tmp_path / "x.csv").exists()
+
+
+def test_sigterm_while_writing_removes_the_temporary_and_keeps_the_output(tmp_path):
+    """A real SIGTERM sent while ``simulate`` writes its file (the temporary seen on disk):
+    exit 143, "terminated", the temporary removed, the existing output as it was (before:
+    the `.NAME.XXXX.part` file stayed)."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "out.csv"
+    out.write_text("old\n")
+    cmd = [sys.executable, "-m", "casadical.cli", "simulate", str(PROBLEMS / "heavy6_actual.toml"), "--poses", "200000",
+           "--output", str(out)]  # fmt: skip
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    seen = False
+    while proc.poll() is None:
+        if list(tmp_path.glob(".out.csv.*")):
+            proc.send_signal(signal.SIGTERM)
+            seen = True
+            break
+        time.sleep(0.01)
+    _, err = proc.communicate(timeout=120)
+    assert seen, "the write ended before its temporary was seen"
+    assert proc.returncode == 143 and "terminated" in err, (proc.returncode, err)
+    assert out.read_text() == "old\n" and not list(tmp_path.glob(".*"))

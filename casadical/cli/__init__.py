@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import argparse
 import logging
+import signal
 import sys
+import threading
 import warnings
 from collections.abc import Sequence
 
@@ -41,9 +43,30 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where the process is, so that every ``finally`` and every atomic
+    write's cleanup runs (a temporary file removed, the output as it was)."""
+
+
+def _terminate(signum: int, frame: object) -> None:
+    raise Terminated()
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``casadical`` console script."""
     args = build_parser().parse_args(argv)
+    if threading.current_thread() is threading.main_thread():
+        previous = signal.signal(signal.SIGTERM, _terminate)
+    else:
+        previous = None
+    try:
+        return _run(args)
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _run(args: argparse.Namespace) -> int:
     log = logging.getLogger("casadical")  # progress of long steps (compiling), to stderr
     if not log.handlers:
         handler = logging.StreamHandler(sys.stderr)
@@ -63,6 +86,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 2
         except BrokenPipeError:  # output piped into head and the like
             return 0
+        except Terminated:
+            print(f"casadical {args.command}: terminated", file=sys.stderr)
+            return 143
         except KeyboardInterrupt:
             print(f"casadical {args.command}: interrupted", file=sys.stderr)
             return 130
