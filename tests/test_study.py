@@ -264,3 +264,13 @@ def test_a_model_name_with_dollars_is_drawn_as_written(tmp_path: Path, one_worke
     out.mkdir()
     write_outputs(cfg, rows, out, predict_accuracy=False)
     assert (out / "figure.png").stat().st_size > 0 and name in (out / "report.md").read_text()
+
+
+def test_a_study_name_is_a_folder_not_a_path(tmp_path: Path) -> None:
+    """``name = "../../escaped"`` would put the default output outside ``study-out/``:
+    refused in one line, naming the key (the output root stays empty)."""
+    for bad in ("../../escaped", "a/b", "..", "x\\n"):
+        (tmp_path / "s.toml").write_text(STUDY.replace('name = "mini"', f"name = {json.dumps(bad)}"))
+        with pytest.raises(CalibrationError, match="name"):
+            load_study(tmp_path / "s.toml")
+    assert not (tmp_path.parent / "escaped").exists()

@@ -6,6 +6,7 @@ import dataclasses
 import hashlib
 import json
 import math
+import re
 import tomllib
 import warnings
 from dataclasses import asdict, dataclass, field
@@ -280,8 +281,12 @@ def load_study(path: str | Path) -> StudyConfig:
     candidates = design.get("candidates", 2000)
     if isinstance(candidates, bool) or not isinstance(candidates, int) or not 1 <= candidates <= 10**6:
         raise fail("design.candidates", f"expected a whole number from 1 to 1000000, got {candidates!r}")
+    name = text("name", p.parent.name)
+    if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]{0,99}", name) or ".." in name:
+        # the name is the default output folder (study-out/NAME): one folder, never a path
+        raise fail("name", f"{name!r}: expected letters, digits, '.', '_' and '-' (up to 100), not a path")
     cfg = StudyConfig(
-        name=text("name", p.parent.name),
+        name=name,
         title=text("title", text("name", p.parent.name)),
         nominal=model_path(doc["nominal"], "nominal"),
         actual=actual,
