@@ -313,3 +313,26 @@ def test_sigterm_while_writing_removes_the_temporary_and_keeps_the_output(tmp_pa
     assert seen, "the write ended before its temporary was seen"
     assert proc.returncode == 143 and "terminated" in err, (proc.returncode, err)
     assert out.read_text() == "old\n" and not list(tmp_path.glob(".*"))
+
+
+def test_the_solver_cache_loads_only_this_users_own_libraries(tmp_path, monkeypatch):
+    """A cache others may write to is made this user's alone; a library in it that others
+    may change (or that another user owns) is never loaded: it is rebuilt (before: any
+    `pose_<hash>.so` was loaded, 777 under umask 000)."""
+    import os
+
+    from casadical.coordinates import compiled
+
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    cache.chmod(0o777)
+    monkeypatch.setenv("CASADICAL_CACHE", str(cache))
+    compiled._usable_cache.cache_clear()
+    assert compiled._cache_dir() == cache and not cache.stat().st_mode & 0o022
+    lib = cache / "pose_planted.so"
+    lib.write_bytes(b"not a library")
+    lib.chmod(0o777)
+    assert not compiled._own(lib)
+    lib.chmod(0o700)
+    assert compiled._own(lib) and lib.stat().st_uid == os.getuid()
+    compiled._usable_cache.cache_clear()

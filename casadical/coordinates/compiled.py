@@ -42,9 +42,15 @@ def _usable_cache(root: str) -> Path:
     nothing fails for want of a cache."""
     d = Path(root)
     try:
-        d.mkdir(parents=True, exist_ok=True)
+        d.mkdir(mode=0o700, parents=True, exist_ok=True)
         if not os.access(d, os.W_OK):
             raise PermissionError(f"{d} is not writable")
+        st = d.stat()
+        if st.st_uid != os.getuid():
+            # a library loaded from here runs as this user: no one else may put it there
+            raise PermissionError(f"{d} belongs to user {st.st_uid}")
+        if st.st_mode & 0o022:
+            d.chmod(st.st_mode & 0o755)  # others may not write here (each library is checked too)
         return d
     except OSError as e:
         own = Path(tempfile.mkdtemp(prefix="casadical-cache-"))
@@ -76,6 +82,7 @@ def _build(source: Path, lib: Path, cc: str) -> None:
     os.close(fd)
     try:
         subprocess.run([cc, *_FLAGS, str(source), "-o", part, "-lm"], check=True, capture_output=True)
+        os.chmod(part, 0o700)  # this user's alone, whatever the umask: the only kind loaded
         os.replace(part, lib)
     finally:
         Path(part).unlink(missing_ok=True)
@@ -116,7 +123,18 @@ def _source_and_library(
     return source, _library(source.read_bytes() if identity is None else identity)
 
 
+def _own(lib: Path) -> bool:
+    """A library this user wrote and no one else may change: the only kind loaded."""
+    try:
+        st = lib.stat()
+    except OSError:
+        return False
+    return st.st_uid == os.getuid() and not st.st_mode & 0o022
+
+
 def _load(functions: list[ca.Function], lib: Path) -> list[ca.Function]:
+    if not _own(lib):
+        raise RuntimeError(f"{lib} is not this user's own library")
     return [ca.external(fn.name(), str(lib)) for fn in functions]  # adj1_* is found by name
 
 
@@ -156,7 +174,7 @@ def cached(names: list[str], identity: bytes) -> list[ca.Function] | None:
     """The functions of these names from their library if it is in the cache (nothing is
     generated to look), else None."""
     lib = _library(identity)
-    if not lib.exists():
+    if not lib.exists() or not _own(lib):
         return None
     try:
         return [ca.external(name, str(lib)) for name in names]
