@@ -143,7 +143,7 @@ def calibrate(
     if not unknowns.compliance:
         return _calibrate(model, measurements, method, unknowns, reference, validation, **kw)
     method_record(method).check(unknowns, options)
-    _check_inputs(model, measurements, validation)
+    _check_inputs(model, measurements, validation, validation_register)
     notes = []
     if model.compliance is None or not model.compliance.terms:
         payload = measurements.payload is not None and bool(np.any(measurements.payload > 0))
@@ -209,7 +209,7 @@ def _calibrate(
 ) -> Result:
     record = method_record(method)
     record.check(unknowns, options)
-    _check_inputs(model, measurements, validation)
+    _check_inputs(model, measurements, validation, validation_register)
     loss = Loss.of(loss)
     rels = _relations(model, relations)
     if record.needs_relations and not rels:
@@ -378,7 +378,9 @@ def _weigh_repeats(problem: Problem, g: Gate, robot: Robot) -> tuple[Problem, Ga
     )
 
 
-def _check_inputs(model: Robot, measurements: Measurements, validation: Measurements | None) -> None:
+def _check_inputs(
+    model: Robot, measurements: Measurements, validation: Measurements | None, registered: bool = False
+) -> None:
     if not isinstance(model, Robot):
         raise CalibrationError(f"model: expected a Robot, got {type(model).__name__}")
     if not isinstance(measurements, Measurements):
@@ -397,6 +399,11 @@ def _check_inputs(model: Robot, measurements: Measurements, validation: Measurem
         for name in ("motor", "position", "rotation"):
             if not np.all(np.isfinite(getattr(given, name))):
                 raise CalibrationError(f"{label}.{name}: contains NaN or inf")
+    if validation is not None and registered and np.unique(validation.pose_groups()).size < 3:
+        raise CalibrationError(
+            "validation_register: the held-out data have fewer than 3 poses: their own registration (6 directions) "
+            "would absorb them whole and any model would look exact; give at least 3 poses, better many"
+        )
 
 
 def _relations(model: Robot, relations: tuple[Relation, ...] | None) -> tuple[Relation, ...]:

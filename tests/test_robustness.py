@@ -336,3 +336,21 @@ def test_the_solver_cache_loads_only_this_users_own_libraries(tmp_path, monkeypa
     lib.chmod(0o700)
     assert compiled._own(lib) and lib.stat().st_uid == os.getuid()
     compiled._usable_cache.cache_clear()
+
+
+def test_a_held_out_file_registered_on_its_own_needs_three_poses(tmp_path, data_file):
+    """``calibrate --validate-register`` with 1 or 2 held-out poses (before: both models
+    validated at 1e-13 mm): refused before the solve, as ``validate --register`` refuses;
+    the library refuses it too, naming the parameter."""
+    from casadical import CalibrationError, calibrate, load_measurements
+
+    data = load_measurements(data_file)
+    for n in (1, 2):
+        save_measurements(data.subset(np.arange(n)), tmp_path / f"h{n}.csv")
+        one_line_error(run_cli("calibrate", PROBLEMS / "robot6_nominal.toml", data_file, "--validate",
+                               tmp_path / f"h{n}.csv", "--validate-register", "--output", tmp_path / "c.toml"),
+                       "--validate-register", f"{n} pose(s)")  # fmt: skip
+    assert not (tmp_path / "c.toml").exists()
+    with pytest.raises(CalibrationError, match="validation_register"):
+        calibrate(load_robot(PROBLEMS / "robot6_nominal.toml"), data, "free", validation=data.subset(np.arange(2)),
+                  validation_register=True)  # fmt: skip

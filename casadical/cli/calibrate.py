@@ -168,6 +168,12 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     held = None
     if args.validate:
         held = read_data(args.validate, nominal, args)
+        poses = int(np.unique(held.pose_groups()).size)
+        if args.validate_register and poses < 3:
+            raise CalibrationError(
+                f"--validate-register: {args.validate} has {poses} pose(s): its own registration (6 directions) "
+                "would absorb them whole and any model would look exact; give at least 3 poses, better many"
+            )
     elif args.holdout is not None:
         fit_rows, held_rows = holdout_split(data, args.holdout, np.random.default_rng(args.seed))
         data, held = data.subset(fit_rows), data.subset(held_rows)
