@@ -354,3 +354,26 @@ def test_a_held_out_file_registered_on_its_own_needs_three_poses(tmp_path, data_
     with pytest.raises(CalibrationError, match="validation_register"):
         calibrate(load_robot(PROBLEMS / "robot6_nominal.toml"), data, "free", validation=data.subset(np.arange(2)),
                   validation_register=True)  # fmt: skip
+
+
+def test_noise_forms_that_would_do_nothing_are_refused(tmp_path, data_file):
+    """As the README says: ``--noise-orientation`` beside ``--noise-orientation-axes`` (and
+    the position forms), ``--noise-position`` beside ``--noise-repeatability``, and
+    ``--noise-orientation-axes`` on positions-only data (before: all accepted, ignored)."""
+    import dataclasses
+
+    from casadical import load_measurements
+
+    nominal, out = PROBLEMS / "robot6_nominal.toml", ("--output", tmp_path / "c.toml")
+    cases = [
+        (("--noise-orientation", "1e-4", "--noise-orientation-axes", "1e-4,1e-4,1e-4"), "--noise-orientation"),
+        (("--noise-position", "0.02", "--noise-position-axes", "0.02,0.02,0.02"), "--noise-position"),
+        (("--noise-position", "0.02", "--noise-repeatability"), "--noise-repeatability"),
+    ]
+    for extra, words in cases:
+        one_line_error(run_cli("calibrate", nominal, data_file, *extra, *out), words)
+    data = load_measurements(data_file)
+    save_measurements(dataclasses.replace(data, has_orientation=np.zeros(data.n_poses, bool)), tmp_path / "p.csv")
+    one_line_error(run_cli("calibrate", nominal, tmp_path / "p.csv", "--noise-orientation-axes", "1e-4,1e-4,1e-4",
+                           *out), "positions only")  # fmt: skip
+    assert not (tmp_path / "c.toml").exists()

@@ -180,6 +180,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     record = REGISTRY[args.method]
     options = None if args.max_iterations is None else record.options(max_iterations=args.max_iterations)
     noise = noise_from(args)
+    if args.noise_orientation_axes is not None and not data.has_orientation.any():
+        raise CalibrationError(f"--noise-orientation-axes: {args.data} has no orientation to weigh (positions only)")
     if args.noise_repeatability:
         from casadical.data.repeatability import repeatability
 

@@ -142,7 +142,11 @@ def noise_arguments(s: argparse.ArgumentParser, zero_ok: bool = False, per_axis:
         ("--noise-orientation", 0.0002, "RAD", "orientation"),
     ):
         s.add_argument(
-            flag, type=sigma(zero_ok), default=default, metavar=unit, help=f"{what} noise (standard deviation per axis)"
+            flag,
+            type=sigma(zero_ok),
+            default=None,
+            metavar=unit,
+            help=f"{what} noise (standard deviation per axis; default {default:g})",
         )
     if per_axis:
         s.add_argument(
@@ -159,15 +163,30 @@ def noise_arguments(s: argparse.ArgumentParser, zero_ok: bool = False, per_axis:
         )
 
 
+NOISE_DEFAULTS = (0.02, 0.0002)
+"""``--noise-position`` (mm) and ``--noise-orientation`` (rad) where neither they nor their
+per-axis forms are given."""
+
+
 def noise_from(args: argparse.Namespace) -> Any:
-    """The :class:`~casadical.data.measurements.NoiseModel` of the noise arguments."""
+    """The :class:`~casadical.data.measurements.NoiseModel` of the noise arguments; a form
+    that another given one replaces is refused (it would do nothing)."""
     from casadical.data.measurements import NoiseModel
 
+    p_axes, o_axes = getattr(args, "noise_position_axes", None), getattr(args, "noise_orientation_axes", None)
+    for scalar, per_axis, name in (
+        (args.noise_position, p_axes, "position"),
+        (args.noise_orientation, o_axes, "orientation"),
+    ):
+        if scalar is not None and per_axis is not None:
+            raise CalibrationError(f"--noise-{name}: --noise-{name}-axes replaces it; give one of them")
+    if getattr(args, "noise_repeatability", False) and (args.noise_position is not None or p_axes is not None):
+        raise CalibrationError("--noise-position: --noise-repeatability takes the position noise from the repeats")
     return NoiseModel(
-        args.noise_position,
-        args.noise_orientation,
-        getattr(args, "noise_position_axes", None),
-        orientation_axes_rad=getattr(args, "noise_orientation_axes", None),
+        NOISE_DEFAULTS[0] if args.noise_position is None else args.noise_position,
+        NOISE_DEFAULTS[1] if args.noise_orientation is None else args.noise_orientation,
+        p_axes,
+        orientation_axes_rad=o_axes,
     )
 
 
