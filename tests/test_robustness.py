@@ -70,6 +70,9 @@ def test_options_that_would_do_nothing_are_refused(tmp_path, data_file):
                            "--loss-scale", 2), "--loss-scale", "robust")  # fmt: skip
     one_line_error(run_cli("calibrate", PROBLEMS / "robot6_nominal.toml", data_file, "--output", tmp_path / "c.toml",
                            "--loss", "cauchy", "--loss-scale", "1e300"), "--loss-scale")  # fmt: skip
+    # a scale of 1e-300 noise units makes every row an outlier: the option's mistake, not the data's
+    one_line_error(run_cli("calibrate", PROBLEMS / "robot6_nominal.toml", data_file, "--output", tmp_path / "c.toml",
+                           "--loss", "cauchy", "--loss-scale", "1e-300"), "--loss-scale", "0.1")  # fmt: skip
     one_line_error(run_cli("convert", PROBLEMS / "robot6_nominal.toml", tmp_path / "m.txt"), "m.txt", ".toml, .json")
     one_line_error(run_cli("simulate", PROBLEMS / "robot6_nominal.toml", "--configurations", data_file, "--poses", 5,
                            "--output", tmp_path / "s.csv"), "--poses")  # fmt: skip

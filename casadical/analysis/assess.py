@@ -15,7 +15,7 @@ import dataclasses
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.special import chdtrc
+from scipy.special import chdtrc, chdtri
 
 from casadical.analysis.crossval import cross_validate
 from casadical.analysis.effects import relations_beside_effects, residual_effects
@@ -33,13 +33,22 @@ from casadical.result import FitTest, Result, Solution
 
 
 def _outliers(res: NDArray[np.float64], has_o: NDArray[np.bool_], options: VerdictOptions):
+    """Per-pose normalised residuals, and the poses suspected as outliers: each pose's sum
+    of squares against its chi-square (3 or 6 components) at the residuals' own level (the
+    median pose's, robust to the outliers themselves), beyond the quantile that clean
+    poses pass with probability ``outlier_alpha`` over all N rows together: the rate of a
+    false suspicion is the same for 100 poses as for 100 000 (a fixed robust z-score named
+    53 of 100 000 clean poses)."""
     per = per_pose_rms(res, has_o)
-    med = float(np.median(per))
-    mad = float(np.median(np.abs(per - med)))
-    if mad <= 0:
+    if per.size == 0:
         return per, []
-    z = 0.6745 * (per - med) / mad
-    return per, [int(i) for i in np.flatnonzero((z > options.outlier_z) & (per > options.outlier_floor))]
+    k = np.where(has_o, 6.0, 3.0)
+    s = per**2 * k  # each pose's sum of squares
+    level = float(np.median(s / chdtri(k, 0.5)))  # the residuals' variance per component
+    if level <= 0:
+        return per, []
+    limit = chdtri(k, options.outlier_alpha / per.size)  # chi-square upper quantiles
+    return per, [int(i) for i in np.flatnonzero((s / level > limit) & (per > options.outlier_floor))]
 
 
 GROSS_RATIO = 10.0

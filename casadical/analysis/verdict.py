@@ -76,9 +76,13 @@ class VerdictOptions:
         few poses, and inside what a noise figure that is 1.5 times too optimistic gives.
     alpha : float
         Level of the relation tests.
+    outlier_alpha : float
+        The chance that a clean data set of any size has a pose listed as a suspected
+        outlier (its sum of squares beyond its chi-square's ``outlier_alpha / N`` quantile
+        at the median pose's level) ...
     outlier_z : float
-        Robust (median/MAD) z-score of a pose's normalised residual above which it is
-        listed as a suspected outlier ...
+        Robust (median/MAD) z-score, on a log scale, beyond which a pose far above the
+        median (:data:`~casadical.analysis.assess.GROSS_RATIO`) is a gross outlier ...
     outlier_floor : float
         ... provided its normalised residual is also above this many stated sigmas.
     stationarity : float
@@ -126,6 +130,7 @@ class VerdictOptions:
 
     fit_threshold: float = 1.5
     alpha: float = 0.01
+    outlier_alpha: float = 0.01
     outlier_z: float = 3.5
     outlier_floor: float = 2.0
     stationarity: float = 1e-6

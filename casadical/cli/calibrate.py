@@ -140,8 +140,9 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         raise CalibrationError("--validate and --holdout: give one of them")
     if args.loss_scale is not None and args.loss == "linear":
         raise CalibrationError("--loss-scale: scales a robust --loss (cauchy, huber, ...); the linear loss has none")
-    if args.loss_scale is not None and not args.loss_scale <= 1e6:
-        raise CalibrationError(f"--loss-scale {args.loss_scale:g}: expected a scale in noise units up to 1e6")
+    if args.loss_scale is not None and not 0.1 <= args.loss_scale <= 1e6:
+        # below a tenth of the noise every row would be an outlier: a mistake of the option, not of the data
+        raise CalibrationError(f"--loss-scale {args.loss_scale:g}: expected a scale in noise units from 0.1 to 1e6")
     if args.validate_register and not args.validate:
         raise CalibrationError("--validate-register: registers the --validate file; give one")
     check_writable(args.output)  # before the solve, not after it
