@@ -297,3 +297,26 @@ def test_relations_can_be_dropped_by_name(tmp_path):
     assert "parallel(2, 3)" not in out["relations"] and len(out["relations"]) < len(full["relations"])
     bad = run_cli(*args, "--drop-relation", "parallel(1, 6)")
     assert bad.returncode == 2 and "not a declared relation" in bad.stderr and "parallel(2, 3)" in bad.stderr
+
+
+def test_validate_says_when_the_frames_differ(tmp_path):
+    """A calibrated model without its registration (as a URDF holds it) validated against
+    the instrument's measurements: positions metres off, distances exact; the output says
+    the frames differ and names --register (before: 857 mm and no hint); a model that is
+    wrong in itself gets no such hint."""
+    from casadical import NoiseModel, sample_configurations, simulate
+    from casadical.io import save_measurements, save_robot
+    from tests.instruments import frame
+
+    act = load_problem("ur5_actual")
+    rng = np.random.default_rng(2)
+    save_measurements(simulate(act.replace(base=frame(170.0, 4000.0)), sample_configurations(act, 30, rng),
+                               NoiseModel(), rng), tmp_path / "d.csv")  # fmt: skip
+    save_robot(act, tmp_path / "frameless.toml")
+    r = run_cli("validate", tmp_path / "frameless.toml", tmp_path / "d.csv")
+    assert r.returncode == 0 and "--register fits the frame first" in r.stdout, r.stdout
+    r = run_cli("validate", tmp_path / "frameless.toml", tmp_path / "d.csv", "--register")
+    assert "--register fits" not in r.stdout and float(r.stdout.split("rms ")[1].split(",")[0]) < 0.1, r.stdout
+    save_measurements(simulate(act, sample_configurations(act, 30, rng), NoiseModel(), rng), tmp_path / "same.csv")
+    r = run_cli("validate", PROBLEMS / "ur5_nominal.toml", tmp_path / "same.csv")
+    assert "--register fits" not in r.stdout, r.stdout

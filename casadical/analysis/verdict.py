@@ -554,7 +554,13 @@ def judge_prediction(result: Result, test: PredictionTest, options: VerdictOptio
                 f"; the held-out RMS {test.rms_mm:.3g} mm against the cross-validated {cv.position_mm['rms']:.3g} mm"
             )
     own = result.message.split(": ", 1)[-1]
-    message = f"poor-fit: {text}; usual causes: {PREDICTION_CAUSES}; on its own data: {own}"
+    chance = (
+        ""
+        if too_many
+        else f"; chance alone gives this to about {100 * options.alpha:.2g} % of held-out sets of an unchanged robot "
+        "(measure another set to tell)"
+    )
+    message = f"poor-fit: {text}{chance}; usual causes: {PREDICTION_CAUSES}; on its own data: {own}"
     return dataclasses.replace(result, verdict="poor-fit", message=message)
 
 

@@ -304,4 +304,13 @@ def cmd_validate(args: argparse.Namespace) -> None:
             )
         model = model.replace(base=registration(model, data))
     v = validate(model, data)
-    emit(v.as_dict(), args.json, "\n".join(v.lines()))
+    lines = v.lines()
+    rms, pairs = v.position_mm["rms"], v.distance_mm["rms"]
+    if not args.register and rms > 1.0 and rms > 10 * pairs:
+        # distances between poses need no frame: positions far worse than them are a frame's
+        lines.append(
+            f"  the poses' distances agree to {pairs:.3g} mm RMS while their positions are {rms:.4g} mm off: the "
+            "model's frame is not the measurements' (a URDF or a model without the instrument's [base]); "
+            "--register fits the frame first"
+        )
+    emit(v.as_dict(), args.json, "\n".join(lines))

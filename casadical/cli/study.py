@@ -71,7 +71,10 @@ def cmd_study(args: argparse.Namespace) -> int:
     written += [] if args.no_prediction else ["prediction.json"]
     written += ["figure.png", "figure.pdf", "report.md"]
     print(
-        f"{config.trials - before} trials run in {wall:.1f} s{note}; wrote in {output}/: {', '.join(written)}",
+        f"{config.trials - before} trials run in {wall:.1f} s{note}; wrote in {output}/: {', '.join(written)}\n"
+        f"next: open {output}/report.md (the figure beside it); more trials into the same folder with --trials N "
+        "--resume; your own robot: casadical calibrate NOMINAL.toml MEASUREMENTS.csv --output calibrated.toml "
+        "(the README's section 'Real measurements')",
         file=sys.stderr,
     )
     emit(
