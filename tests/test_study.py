@@ -187,10 +187,11 @@ def test_cli_study_writes_everything(study_file: Path, tmp_path: Path) -> None:
     assert summ["strict"]["constrained"]["trials"] == 2
     assert (tmp_path / "s" / "prediction.json").exists()
     assert "Predicted accuracy" in (tmp_path / "s" / "report.md").read_text()
-    # the last line names every file the study wrote, and only those
-    named = out.stderr.strip().splitlines()[-1].split(": ", 1)[1].split(", ")
+    # the "wrote in" line names every file the study wrote, and only those; the next line what to do next
+    named = next(ln for ln in out.stderr.splitlines() if "wrote in" in ln).split(": ", 1)[1].split(", ")
     on_disk = sorted(p.name for p in (tmp_path / "s").iterdir())
     assert sorted(named) == on_disk, (named, on_disk)
+    assert "next: open" in out.stderr and "report.md" in out.stderr.splitlines()[-1]
 
 
 def test_resume_refuses_rows_the_study_would_not_write(study_file: Path, tmp_path: Path) -> None:
