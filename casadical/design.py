@@ -385,14 +385,64 @@ def predicted_metric(
     return {"median_mm": float(np.median(errs)), "p90_mm": float(np.percentile(errs, 90))}
 
 
-def candidates(robot: Robot, n: int, rng: np.random.Generator, margin: float = 0.0) -> NDArray[np.float64]:
-    """``n`` configurations uniform in the joint ranges, each range narrowed by ``margin``
-    (a fraction) at both ends."""
+def candidates(
+    robot: Robot,
+    n: int,
+    rng: np.random.Generator,
+    margin: float = 0.0,
+    ranges: NDArray[np.float64] | None = None,
+    floor_mm: float | None = None,
+) -> NDArray[np.float64]:
+    """``n`` configurations uniform in the joint ranges (or the sub-ranges ``ranges``, (n, 2)
+    joint values, where the arm may be measured), each range narrowed by ``margin`` (a
+    fraction) at both ends; with ``floor_mm``, only configurations whose joints and tool
+    stay above the plane ``z = floor_mm`` of the base frame (:func:`above_floor`)."""
     if not 0 <= margin < 0.5:
         raise CalibrationError(f"margin: expected a fraction from 0 to 0.5, got {margin}")
-    r = robot.ranges.copy()
+    r = robot.ranges.copy() if ranges is None else np.asarray(ranges, dtype=float).copy()
+    if r.shape != (robot.n, 2) or np.any(r[:, 0] >= r[:, 1]):
+        raise CalibrationError(f"ranges: expected {robot.n} ordered (lower, upper) pairs")
     span = r[:, 1] - r[:, 0]
     r[:, 0] += margin * span
     r[:, 1] -= margin * span
-    q = rng.uniform(r[:, 0], r[:, 1], size=(n, robot.n))
+    if floor_mm is None:
+        return rng.uniform(r[:, 0], r[:, 1], size=(n, robot.n)) / robot.ratios
+    kept: list[NDArray[np.float64]] = []
+    drawn = 0
+    while sum(len(k) for k in kept) < n and drawn < FLOOR_DRAWS * n:
+        q = rng.uniform(r[:, 0], r[:, 1], size=(n, robot.n))
+        drawn += n
+        kept.append(q[above_floor(robot, q / robot.ratios, floor_mm)])
+    q = np.concatenate(kept)[:n]
+    if len(q) < n:
+        raise CalibrationError(
+            f"floor: only {len(q)} of {drawn} configurations keep the joints and the tool above z = {floor_mm:g} mm; "
+            "lower the floor or widen the ranges"
+        )
     return q / robot.ratios
+
+
+FLOOR_DRAWS = 50
+"""Configurations drawn per candidate wanted, at most, above a floor."""
+
+
+def above_floor(robot: Robot, motor: NDArray[np.float64], floor_mm: float) -> NDArray[np.bool_]:
+    """Per configuration (readings, (N, n)): whether every moving joint's axis point (the
+    point nearest the origin at home, carried by the joints before it; the first joint's,
+    on the base, does not move) and the tool origin are above ``z = floor_mm`` in the
+    robot's base frame (the model's, its ``[base]`` left out): the arm clear of a floor or
+    a table."""
+    from casadical.kinematics.lie import joint_exponentials
+
+    xi = robot.twists
+    q = robot.joint_values(motor)
+    exps = joint_exponentials(xi, q)
+    g = np.broadcast_to(np.eye(4), (len(q), 4, 4)).copy()
+    ok = np.ones(len(q), bool)
+    for k in range(robot.n):
+        w, v = xi[k, 3:], xi[k, :3]
+        a = np.cross(w, v) / float(w @ w) if robot.joints[k].rotational else np.zeros(3)
+        if k:
+            ok &= (g[:, :3, :3] @ a + g[:, :3, 3])[:, 2] > floor_mm
+        g = g @ exps[:, k]
+    return ok & ((g @ robot.tool)[:, 2, 3] > floor_mm)

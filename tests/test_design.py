@@ -26,7 +26,7 @@ from casadical.design import (
     select,
 )
 from casadical.unknowns import Unknowns
-from tests.conftest import PROBLEMS, load_problem
+from tests.conftest import PROBLEMS, load_problem, one_line_error, run_cli
 
 ALL = sorted(p.stem for p in PROBLEMS.glob("*.toml"))
 
@@ -235,3 +235,37 @@ def test_long_designs_show_progress_and_too_large_ones_are_refused_first(monkeyp
     monkeypatch.setattr(dsg, "_physical_memory", lambda: 10**9)
     with pytest.raises(dsg.CalibrationError, match=r"need about 8.4 GB"):
         dsg.check_size(1_000_000, 10, 42)
+
+
+def test_design_keeps_to_the_workspace_it_is_given(tmp_path):
+    """The UR5 with its +-2 pi ranges: ``--ranges`` (degrees) and ``--floor`` keep every
+    designed pose in the sub-ranges with the tool and every joint above the floor (before:
+    the shoulder at up to +-250 degrees, the arm through the table); a named model's poses carry
+    its joint names; a sub-range outside a joint's range is refused in one line."""
+    import dataclasses
+
+    from casadical.io import load_robot, save_robot
+    from casadical.io.measurements import load_configurations
+
+    nom = load_robot(PROBLEMS / "ur5_nominal.toml")
+    names = ("shoulder_pan", "shoulder_lift", "elbow", "wrist_1", "wrist_2", "wrist_3")
+    named = nom.replace(joints=tuple(dataclasses.replace(j, name=n) for j, n in zip(nom.joints, names)))
+    save_robot(named, tmp_path / "ur5.toml")
+    ranges = "-90:90,-180:0,-150:150,-,-,-"
+    r = run_cli("design", tmp_path / "ur5.toml", "--poses", "20", "--candidates", "300", f"--ranges={ranges}",
+                "--joint-unit", "deg", "--floor", "0", "--output", tmp_path / "p.csv")  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    header = [ln for ln in (tmp_path / "p.csv").read_text().splitlines() if not ln.startswith("#")][0]
+    assert header.split(",") == list(names)
+    q = load_configurations(tmp_path / "p.csv", 6, joints=names)
+    deg = np.degrees(q)
+    assert np.all((deg[:, 0] >= -90) & (deg[:, 0] <= 90) & (deg[:, 1] >= -180) & (deg[:, 1] <= 0))
+    assert np.all(np.abs(deg[:, 2]) <= 150)
+    assert np.all(named.forward_kinematics(q)[:, 2, 3] > 0)  # the tool above the table
+    for k in range(1, 6):  # every moving joint above it too (its axis point, carried)
+        sub = named.replace(joints=named.joints[:k], tool=np.eye(4), transmission=np.eye(k), relations=())
+        w, v = named.twists[k, 3:], named.twists[k, :3]
+        a = np.r_[np.cross(w, v) / (w @ w), 1.0]
+        assert np.all((sub.forward_kinematics(q[:, :k]) @ a)[:, 2] > 0)
+    one_line_error(run_cli("design", tmp_path / "ur5.toml", "--poses", "5", "--ranges=-400:0,-,-,-,-,-",
+                           "--joint-unit", "deg", "--output", tmp_path / "x.csv"), "--ranges", "joint 1")  # fmt: skip

@@ -45,6 +45,20 @@ def add_parsers(sub: Any) -> None:
     s.add_argument(
         "--margin", type=float, default=0.0, metavar="F", help="fraction of each joint range kept clear at both ends"
     )
+    s.add_argument(
+        "--ranges",
+        metavar="LO:HI,...",
+        help="the joint sub-ranges where the arm may be measured, one LO:HI per joint in --joint-unit (a joint "
+        "given as '-' keeps its range; write --ranges=... where the first is negative): random candidates are "
+        "drawn there",
+    )
+    s.add_argument(
+        "--floor",
+        type=float,
+        metavar="Z_MM",
+        help="random candidates keep every joint and the tool above the plane z = Z_MM of the robot's base frame "
+        "(a floor or a table)",
+    )
     s.add_argument("--seed", type=SEED, default=0, help="random seed (a whole number >= 0)")
     s.add_argument("--curve", metavar="FIG.png", help="predicted error against the number of poses: figure and table")
     noise_arguments(s)
@@ -78,6 +92,31 @@ class _PhaseProgress:
             self.bar = None
 
 
+def _ranges(text: str, robot: Any, unit: str) -> np.ndarray:
+    """The joint sub-ranges of ``--ranges LO:HI,...`` (joint values, rad or mm), each within
+    the joint's own range."""
+    parts = [x.strip() for x in text.split(",")]
+    if len(parts) != robot.n:
+        raise CalibrationError(f"--ranges: {len(parts)} ranges for {robot.n} joints (one LO:HI or '-' per joint)")
+    out = robot.ranges.copy()
+    for i, part in enumerate(parts):
+        if part == "-":
+            continue
+        try:
+            lo, hi = (float(x) for x in part.split(":"))
+        except ValueError:
+            raise CalibrationError(f"--ranges: joint {i + 1}: {part!r} is not LO:HI") from None
+        if unit == "deg" and robot.joints[i].rotational:
+            lo, hi = np.radians(lo), np.radians(hi)
+        own = robot.ranges[i]
+        if not (np.isfinite(lo) and np.isfinite(hi) and own[0] - 1e-12 <= lo < hi <= own[1] + 1e-12):
+            raise CalibrationError(
+                f"--ranges: joint {i + 1}: {part} is not an ordered sub-range of its range {own[0]:.4g}:{own[1]:.4g}"
+            )
+        out[i] = (lo, hi)
+    return out
+
+
 def cmd_design(args: argparse.Namespace) -> None:
     from casadical import design as dsg
     from casadical.analysis.gate import MIN_REDUNDANCY
@@ -89,12 +128,20 @@ def cmd_design(args: argparse.Namespace) -> None:
     check_writable(args.output)
     rng = np.random.default_rng(args.seed)
     rotational = tuple(j.rotational for j in robot.joints)
+    if args.candidate_file and (args.ranges or args.floor is not None):
+        raise CalibrationError("--ranges, --floor: shape random candidates; a --candidate-file gives its own")
     if args.candidate_file:
         cand = load_configurations(args.candidate_file, robot.n, args.joint_unit, rotational, named_joints(robot))
         source = f"{cand.shape[0]} candidates of {args.candidate_file}"
     else:
-        cand = dsg.candidates(robot, args.candidates, rng, args.margin)
-        source = f"{cand.shape[0]} random candidates (seed {args.seed}, margin {args.margin:g})"
+        ranges = _ranges(args.ranges, robot, args.joint_unit) if args.ranges else None
+        if args.floor is not None and not np.isfinite(args.floor):
+            raise CalibrationError(f"--floor {args.floor}: expected a height in mm")
+        cand = dsg.candidates(robot, args.candidates, rng, args.margin, ranges, args.floor)
+        source = f"{cand.shape[0]} random candidates (seed {args.seed}, margin {args.margin:g}"
+        source += (", sub-ranges" if ranges is not None else "") + (
+            f", above z = {args.floor:g} mm)" if args.floor is not None else ")"
+        )
     targets = tuple(x.strip() for x in args.targets.split(",")) if args.targets else ()
     noise = noise_from(args)
     if args.poses > cand.shape[0]:
@@ -156,6 +203,7 @@ def cmd_design(args: argparse.Namespace) -> None:
         chosen.motor,
         args.output,
         f"{args.poses} poses chosen by casadical design ({args.criterion}) from {source} for {args.robot}",
+        named_joints(robot),
     )
     if args.json:
         print(json.dumps(out, indent=2, default=float))

@@ -371,13 +371,16 @@ def load_configurations(
     return q
 
 
-def save_configurations(motor: np.ndarray, path: str | Path, comment: str = "") -> None:
-    """Write readings (rad, mm) as a CSV with header ``q1,...,qn``."""
+def save_configurations(
+    motor: np.ndarray, path: str | Path, comment: str = "", joints: tuple[str, ...] | None = None
+) -> None:
+    """Write readings (rad, mm) as a CSV with header ``q1,...,qn``, or the joints' names
+    ``joints`` where given."""
     buf = io.StringIO()
     for line in comment.splitlines():
         buf.write(f"# {line}\n")
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow([f"q{i + 1}" for i in range(motor.shape[1])])
+    w.writerow(list(joints) if joints else [f"q{i + 1}" for i in range(motor.shape[1])])
     for row in motor:
         w.writerow([repr(float(v)) for v in row])
     write_text_atomic(path, buf.getvalue())
