@@ -120,7 +120,15 @@ class Problem:
         if self.weights is not None and np.shape(self.weights) != (self.data.n_poses,):
             raise CalibrationError(f"weights: shape {np.shape(self.weights)}, expected ({self.data.n_poses},)")
         if self.data.target_names:
-            self.nominal.target_index(self.data.target_names)  # every named target is declared
+            index = self.nominal.target_index(self.data.target_names)  # every named target is declared
+            for k, nm in enumerate(self.data.target_names):
+                if not self.nominal.targets[index[nm]].frame and np.any(
+                    self.data.has_orientation & (self.data.target == k)
+                ):
+                    raise CalibrationError(
+                        f"measurements: rows give an orientation for point target {nm!r}: a point has none (leave "
+                        "it out, or declare the target a frame)"
+                    )
         if self.data.n_joints != self.nominal.n:
             raise CalibrationError(
                 f"measurements: {self.data.n_joints} joint readings per pose, the model has {self.nominal.n} joints"

@@ -225,3 +225,24 @@ def test_test_points_given_at_home_are_carried_with_the_calibrated_reflectors(ho
     drawn = start.replace(targets=start_model().targets + start.targets[3:])
     with pytest.raises(Exception, match="target T1, T2 is not in the calibration data"):
         calibrate(drawn, data, "free", noise=NOISE, register=True, validation=held)
+
+
+def test_an_orientation_given_for_a_point_target_is_refused(tmp_path):
+    """Reflector rows that also carry quaternions (a tracker exporting a made-up
+    orientation): refused in one line naming the file and the target, in the library
+    too (before: fitted, 4 560 times the noise, `model-limited` and written)."""
+    import dataclasses
+
+    from casadical.errors import CalibrationError
+    from casadical.io import save_measurements, save_robot
+    from tests.conftest import one_line_error, run_cli
+
+    _, data = instrument(np.random.default_rng(2))
+    rot = np.broadcast_to(np.eye(3), (data.n_poses, 3, 3)).copy()
+    bad = dataclasses.replace(data, rotation=rot, has_orientation=np.ones(data.n_poses, bool))
+    save_measurements(bad, tmp_path / "d.csv")
+    save_robot(start_model(), tmp_path / "m.toml")
+    one_line_error(run_cli("calibrate", tmp_path / "m.toml", tmp_path / "d.csv", "--output", tmp_path / "c.toml"),
+                   "d.csv", "point target 'A'")  # fmt: skip
+    with pytest.raises(CalibrationError, match="point target"):
+        calibrate(start_model(), bad, "free", noise=NOISE, register=True)
