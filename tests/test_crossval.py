@@ -307,3 +307,24 @@ def test_folds_keep_a_configuration_whole_across_reflectors_and_repeats():
         errors.append(pose_residuals(calibrate(start, train, "free", noise=noise).robot, held)[0])
     honest = float(np.sqrt(np.mean(np.concatenate(errors) ** 2)))
     assert abs(res.cross_validation.position_mm["rms"] - honest) < 0.15 * honest, (res.cross_validation, honest)
+
+
+def test_held_out_repeats_count_each_configuration_once():
+    """Held-out sets of 30 configurations measured 10 times each (the same session of the
+    deflecting arm): the parameter change they call for is judged with each configuration
+    counted once, so at most 2 of 20 sets are poor-fit (counted as 300 independent rows:
+    5 of 20, the systematic F's median 2.9); the same sets after joint 2 was re-zeroed by
+    1 mrad are poor-fit every time."""
+    nom, act = compliant()
+    poor = 0
+    for k in range(20):
+        rng = np.random.default_rng(4000 + k)
+        data = simulate(act, sample_configurations(act, 100, rng), NOISE, rng)
+        motor = np.repeat(sample_configurations(act, 30, rng), 10, axis=0)
+        poor += calibrate(nom, data, "free", validation=simulate(act, motor, NOISE, rng)).verdict == "poor-fit"
+        if k < 3:
+            shifted = motor.copy()
+            shifted[:, 1] += 1e-3
+            moved = dataclasses.replace(simulate(act, shifted, NOISE, rng), motor=motor)
+            assert calibrate(nom, data, "free", validation=moved).verdict == "poor-fit"
+    assert poor <= 2, poor

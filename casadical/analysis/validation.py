@@ -261,9 +261,17 @@ def prediction_test(
         c = W.T @ (A.T @ r)
         seen = mu > 1e-9 * max(float(mu.max(initial=0.0)), 1e-300)
         statistic -= float(np.sum(c**2 / (1.0 + mu)))
+        z = r - A @ (W @ (c / (1.0 + mu)))
+        # the parameter change the rows call for, with each repeated configuration counted
+        # once: its repeats share what the model lacks there, which noise-like weighting
+        # would count ten times over ten repeats (25 % of same-session sets poor-fit)
+        once = np.repeat(1.0 / np.sqrt(_repeat_counts(robot, data.subset(np.flatnonzero(counted)))), 6)
+        if np.any(once < 1.0):
+            mu, W = np.linalg.eigh((A * once[:, None]).T @ (A * once[:, None]))
+            c = W.T @ ((A * once[:, None]).T @ (r * once))
+            seen = mu > 1e-9 * max(float(mu.max(initial=0.0)), 1e-300)
         systematic = float(np.sum(c[seen] ** 2 / (mu[seen] * (mu[seen] + 1.0))))
         systematic_dof = int(seen.sum())
-        z = r - A @ (W @ (c / (1.0 + mu)))
     ratio = float(np.sqrt(statistic / dof)) if dof else float("nan")
     parts = configuration_parts(robot, data.subset(np.flatnonzero(counted)), (r * z).reshape(-1, 6).sum(axis=1))
     g = row_poses(robot, data)
@@ -281,6 +289,14 @@ def prediction_test(
         systematic_dof=systematic_dof,
         parts=parts,
     )
+
+
+def _repeat_counts(robot: Robot, data: Measurements) -> NDArray[np.float64]:
+    """Per row, how many rows repeat its configuration and target (1 for a row of its own)."""
+    if data.n_poses == 0:
+        return np.ones(0)
+    groups = groups_by_readings(data, robot.commanded(data.motor), robot.rotational)
+    return np.bincount(groups)[groups].astype(float)
 
 
 def configuration_parts(robot: Robot, data: Measurements, per_row: NDArray[np.float64]) -> NDArray[np.float64]:
