@@ -392,3 +392,27 @@ def test_a_spherical_wrists_mass_points_are_its_centre():
         assert np.linalg.norm(np.cross(w[0] - on, d)) < 1e-9
     iiwa = load_problem("iiwa14_nominal")
     assert np.linalg.norm(point(iiwa, 3)) > 500  # the elbow, 780 mm up, not the base
+
+
+def test_the_one_step_cross_validation_is_the_refit_with_compliance_on_few_configurations():
+    """The heavy arm with --compliance on 20 configurations: the folds' one-step refits
+    give the cross-validated RMS of honest refits by the method on the same folds to 1 %
+    (measured: to 4 digits at 20, 30 and 60 configurations), so real refits are not
+    needed there."""
+    from casadical.analysis.verdict import VerdictOptions
+    from casadical.data.metrics import pose_residuals
+
+    nom, act = load_problem("heavy6_nominal"), load_problem("heavy6_actual")
+    rng = np.random.default_rng(0)
+    data = simulate(act, sample_configurations(act, 20, rng), NoiseModel(), rng)
+    res = calibrate(nom, data, "free", unknowns=Unknowns(compliance=True))
+    cv = res.cross_validation
+    fold_of = np.random.default_rng(0).permutation(20) % cv.folds  # the folds' own assignment (seed 0)
+    errs = []
+    for f in range(cv.folds):
+        train, test = np.flatnonzero(fold_of != f), np.flatnonzero(fold_of == f)
+        refit = calibrate(nom, data.subset(train), "free", unknowns=Unknowns(compliance=True),
+                          verdict=VerdictOptions(folds=0))  # fmt: skip
+        errs.append(pose_residuals(refit.robot, data.subset(test))[0])
+    honest = float(np.sqrt(np.mean(np.concatenate(errs) ** 2)))
+    assert abs(cv.position_mm["rms"] - honest) < 0.01 * honest, (cv.position_mm["rms"], honest)
