@@ -137,9 +137,15 @@ def test_resume_refuses_what_is_not_this_studys(tmp_path) -> None:
     run_study(cfg, out, workers=1)
     rows = out / ROWS_FILE
     good = rows.read_text()
-    # a row of another model
-    rows.write_text(good + "0,relax,free,1.0,0.5,1,5,100.0,0.01,ok\n")
+    # a row of another model, its check made for this study (a hand-written one fails the check)
+    from casadical.study.folder import format_row
+    from casadical.study.trial import Row
+
+    rows.write_text(good + format_row(Row(0, "relax", "free", 1.0, 0.5, True, 5, 100.0, 0.01), cfg.fingerprint()))
     with pytest.raises(CalibrationError, match="models or methods this study does not have"):
+        run_study(cfg, out, workers=1, resume=True)
+    rows.write_text(good + "0,relax,free,1.0,0.5,1,5,100.0,0.01,ok,0123456789abcdef\n")
+    with pytest.raises(CalibrationError, match="check does not match"):
         run_study(cfg, out, workers=1, resume=True)
     # a line that does not parse
     rows.write_text(good + "garbage,line\n")

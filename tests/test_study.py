@@ -16,7 +16,7 @@ import pytest
 from casadical import CalibrationError
 from casadical.study import load_study, run_study, write_outputs
 from casadical.study.analysis import summary, verdicts
-from casadical.study.folder import ROWS_FILE, read_rows
+from casadical.study.folder import ROWS_FILE, _check, read_rows
 from casadical.study.trial import Row
 from tests.conftest import PROBLEMS, run_cli
 
@@ -198,7 +198,11 @@ def test_resume_refuses_rows_the_study_would_not_write(study_file: Path, tmp_pat
     """A row edited by hand (the first and the last recorded trial are run again and
     compared), a plausible duplicate ahead of the real row, a figure that is not a number,
     a trial numbered -1 (before: ValueError) and another study's rows under this study's
-    state file: refused, the rows left as they were; the untouched rows resume."""
+    state file: refused, the rows left as they were; the untouched rows resume. Every row
+    carries a check of the study's fingerprint and its text, so an edit by hand of any row
+    (a middle trial's max tripled: before, folded into the summary, only the first and last
+    trials being run again) is refused with its line named; edits that forge the check
+    still meet the guards behind it."""
     cfg = load_study(study_file).with_trials(2)
     run_study(cfg, tmp_path / "ref", workers=1)
     good = (tmp_path / "ref" / ROWS_FILE).read_text().splitlines(keepends=True)
@@ -207,17 +211,25 @@ def test_resume_refuses_rows_the_study_would_not_write(study_file: Path, tmp_pat
     run_study(replace(cfg, seed=99), other, workers=1)
     foreign = (other / ROWS_FILE).read_text().splitlines(keepends=True)
 
-    def edited(line: str, factor: float) -> str:
-        p = line.split(",")
+    fingerprint = cfg.fingerprint()
+
+    def edited(line: str, factor: float, checked: bool = True) -> str:
+        """The line with its max multiplied, its check made anew (an edit that forges it,
+        for the guards behind the check) or left (an edit by hand)."""
+        p = line.rstrip("\n").split(",")[:-1]
         p[3] = repr(float(p[3]) * factor)
-        return ",".join(p)
+        content = ",".join(p)
+        return f"{content},{_check(fingerprint, content) if checked else line.rstrip().rsplit(',', 1)[1]}\n"
 
     k = next(i for i, line in enumerate(good) if line.startswith("1,strict,free,"))
+    middle = next(i for i, line in enumerate(good) if line.startswith("0,relax,constrained,"))
     cases = {
+        "by hand": (good[:k] + [edited(good[k], 1.01, False)] + good[k + 1 :], "line.* check does not match"),
+        "middle row": (good[:middle] + [edited(good[middle], 3.0, False)] + good[middle + 1 :], "check does not"),
         "edited": (good[:k] + [edited(good[k], 1.01)] + good[k + 1 :], "is not what this study gives"),
         "duplicate": (good[:1] + [edited(good[k], 0.99)] + good[1:], "appears twice with different figures"),
         "nan": (good[:k] + [edited(good[k], float("nan"))] + good[k + 1 :], "not a number"),
-        "foreign": (foreign, "is not what this study gives"),
+        "foreign": (foreign, "check does not match"),
         "trial -1": (good[:k] + ["-1" + good[k][1:]] + good[k + 1 :], "are not rows of this study"),
     }
     for name, (lines, words) in cases.items():

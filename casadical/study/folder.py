@@ -8,6 +8,7 @@ holds the pid and host of the run writing to the folder.
 
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 import math
@@ -26,7 +27,14 @@ ROWS_FILE = "rows.csv"
 STATE_FILE = "study.json"
 
 
-def format_row(row: Row) -> str:
+def _check(fingerprint: str, content: str) -> str:
+    """A row's check: a hash of the study's fingerprint and the row's own text, so that a
+    row edited by hand, or brought from another study, is known on resume."""
+    return hashlib.sha256(f"{fingerprint}|{content}".encode()).hexdigest()[:16]
+
+
+def format_row(row: Row, fingerprint: str = "") -> str:
+    """A row's line: its fields and its check (:func:`_check`)."""
     vals = [
         str(row.trial),
         row.model,
@@ -39,13 +47,24 @@ def format_row(row: Row) -> str:
         repr(row.time_s),
         row.verdict,
     ]
-    return ",".join(vals) + "\n"
+    content = ",".join(vals)
+    return f"{content},{_check(fingerprint, content)}\n"
 
 
-def _parse(line: str) -> Row | None:
+HEADER = ",".join(ROW_FIELDS) + ",check\n"
+"""The rows file's first line."""
+
+
+def _parse(line: str, fingerprint: str | None = None) -> Row | None:
+    """The row of a line, or None for a line that is none (cut short, malformed, or, with
+    ``fingerprint``, whose check is not this study's: edited by hand or another's)."""
     parts = line.rstrip("\n").split(",")
-    if not line.endswith("\n") or len(parts) != len(ROW_FIELDS):
+    if not line.endswith("\n") or len(parts) != len(ROW_FIELDS) + 1:
         return None  # a line cut short by a kill
+    content, check = line.rstrip("\n").rsplit(",", 1)
+    if fingerprint is not None and check != _check(fingerprint, content):
+        return None
+    parts = parts[:-1]
     try:
         row = Row(
             int(parts[0]),
@@ -77,15 +96,16 @@ def read_rows(path: Path) -> list[Row]:
     return _read(path)[0]
 
 
-def _read(path: Path) -> tuple[list[Row], list[int]]:
-    """The rows of a rows file and the numbers of the lines that do not parse (a last line
-    without its newline, cut short by a kill, is not counted)."""
+def _read(path: Path, fingerprint: str | None = None) -> tuple[list[Row], list[int]]:
+    """The rows of a rows file and the numbers of the lines that do not parse, or (with
+    ``fingerprint``) whose check is not this study's (a last line without its newline, cut
+    short by a kill, is not counted)."""
     if not path.exists():
         return [], []
     lines = io.StringIO(read_text(path)).readlines()
     rows, bad = [], []
     for k, line in enumerate(lines[1:], start=2):
-        r = _parse(line)
+        r = _parse(line, fingerprint)
         if r is not None:
             rows.append(r)
         elif line.endswith("\n"):
@@ -93,9 +113,9 @@ def _read(path: Path) -> tuple[list[Row], list[int]]:
     return rows, bad
 
 
-def write_rows(path: Path, rows: Iterable[Row]) -> None:
+def write_rows(path: Path, rows: Iterable[Row], fingerprint: str = "") -> None:
     """Replace the rows file atomically."""
-    write_text_atomic(path, ",".join(ROW_FIELDS) + "\n" + "".join(format_row(r) for r in rows))
+    write_text_atomic(path, HEADER + "".join(format_row(r, fingerprint) for r in rows))
 
 
 def prepare_output(config: StudyConfig, output: Path, resume: bool) -> list[Row]:
@@ -129,10 +149,13 @@ def prepare_output(config: StudyConfig, output: Path, resume: bool) -> list[Row]
         state_path,
         json.dumps({"name": config.name, "source": config.source, "fingerprint": fingerprint}, indent=2),
     )
-    rows, bad = _read(rows_path)
+    rows, bad = _read(rows_path, fingerprint)
     if bad:
         shown = ", ".join(map(str, bad[:5])) + (" ..." if len(bad) > 5 else "")
-        raise CalibrationError(f"{rows_path}: lines {shown} are not rows of this study; not resuming over them")
+        raise CalibrationError(
+            f"{rows_path}: lines {shown} are not rows of this study (malformed, edited by hand, or another study's: "
+            "their check does not match); not resuming over them"
+        )
     models, methods = set(config.actual), {"nominal", *config.labels}
     foreign = [r for r in rows if r.model not in models or r.method not in methods]
     if foreign:
@@ -173,7 +196,7 @@ def prepare_output(config: StudyConfig, output: Path, resume: bool) -> list[Row]
         if r.key() not in seen:
             seen.add(r.key())
             unique.append(r)
-    write_rows(rows_path, unique)
+    write_rows(rows_path, unique, fingerprint)
     return unique
 
 

@@ -111,11 +111,12 @@ def _run_locked(
     todo = [t for t in range(config.trials) if t not in done]
     bar = progress(config.trials, config.trials - len(todo)) if progress else None
     rows_path = out / ROWS_FILE
+    fingerprint = config.fingerprint()  # each row's check ties it to this study
     try:
         with rows_path.open("a", encoding="utf-8") as f:
 
             def record(new: list[Row]) -> None:
-                f.write("".join(format_row(r) for r in new))
+                f.write("".join(format_row(r, fingerprint) for r in new))
                 f.flush()
                 os.fsync(f.fileno())
                 rows.extend(new)
@@ -141,7 +142,7 @@ def _run_locked(
         if bar:
             bar.close()
     rows = sorted(rows, key=Row.key)
-    write_rows(rows_path, rows)
+    write_rows(rows_path, rows, fingerprint)
     return rows
 
 
