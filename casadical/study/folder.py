@@ -59,9 +59,11 @@ def _parse(line: str, fingerprint: str | None = None) -> Row | None:
     """The row of a line, or None for a line that is none (cut short, malformed, or, with
     ``fingerprint``, whose check is not this study's: edited by hand or another's)."""
     parts = line.rstrip("\n").split(",")
+    if fingerprint is None and len(parts) == len(ROW_FIELDS) and line.endswith("\n"):
+        parts.append("")  # read only, not resumed: rows written before rows carried a check
     if not line.endswith("\n") or len(parts) != len(ROW_FIELDS) + 1:
         return None  # a line cut short by a kill
-    content, check = line.rstrip("\n").rsplit(",", 1)
+    content, check = line.rstrip("\n").rsplit(",", 1) if fingerprint is not None else ("", "")
     if fingerprint is not None and check != _check(fingerprint, content):
         return None
     parts = parts[:-1]
