@@ -380,3 +380,30 @@ def test_noise_forms_that_would_do_nothing_are_refused(tmp_path, data_file):
     one_line_error(run_cli("calibrate", nominal, tmp_path / "p.csv", "--noise-orientation-axes", "1e-4,1e-4,1e-4",
                            *out), "positions only")  # fmt: skip
     assert not (tmp_path / "c.toml").exists()
+
+
+def test_a_report_interrupted_while_drawing_leaves_the_folder_as_it_was(tmp_path, monkeypatch, data_file):
+    """Ctrl-C (or SIGTERM, which stops the same way) after the first figure is drawn: the
+    report folder keeps its old report, gets no new figure without its report, and no
+    temporary folder is left beside it (before: the figures without report.md)."""
+    from casadical.io import report
+
+    rep = tmp_path / "rep"
+    r = run_cli("calibrate", PROBLEMS / "robot6_nominal.toml", data_file, "--output", tmp_path / "c.toml",
+                "--report", rep)  # fmt: skip
+    assert r.returncode in (0, 8) and (rep / "report.md").exists(), r.stderr
+    before = {f.name: f.read_bytes() for f in rep.iterdir()}
+    drawn = report.residual_figures
+
+    def interrupted(folder, *args):
+        drawn(folder, *args)  # every figure drawn into the folder it is given ...
+        raise KeyboardInterrupt  # ... and the user presses Ctrl-C before the report
+
+    monkeypatch.setattr(report, "residual_figures", interrupted)
+    rng = np.random.default_rng(7)  # other data: other figures, had they reached the folder
+    save_measurements(simulate(ACT, sample_configurations(ACT, 40, rng), NoiseModel(), rng), tmp_path / "d2.csv")
+    r = run_cli("calibrate", PROBLEMS / "robot6_nominal.toml", tmp_path / "d2.csv", "--output", tmp_path / "c2.toml",
+                "--report", rep)  # fmt: skip
+    assert r.returncode == 130 and "interrupted" in r.stderr, (r.returncode, r.stderr)
+    assert {f.name: f.read_bytes() for f in rep.iterdir()} == before
+    assert [f.name for f in tmp_path.iterdir() if f.name.startswith(".")] == []

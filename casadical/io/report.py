@@ -8,6 +8,7 @@ joint, backlash flips sign with the direction of motion).
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Any
 
@@ -222,9 +223,23 @@ def write_report(
     noise: NoiseModel,
     forms: dict | None = None,
 ) -> list[Path]:
-    """Write ``report.md`` and the figures into ``folder`` (created if missing)."""
+    """Write ``report.md`` and the figures into ``folder`` (created if missing), whole or
+    not at all: everything is made in a temporary folder beside it and moved in at the end,
+    so an interrupt (Ctrl-C, SIGTERM) or a failure while drawing leaves ``folder`` as it
+    was, never new figures without their report."""
+    import shutil
+    import tempfile
+
     folder.mkdir(parents=True, exist_ok=True)
-    figures = residual_figures(folder, registered, result, data, held)
-    md = folder / "report.md"
-    write_text_atomic(md, report_text(nominal, result, data, validation, noise, [str(f) for f in figures], forms))
-    return [md, *figures]
+    staging = Path(tempfile.mkdtemp(prefix=f".{folder.name[:40]}.", dir=folder.parent))
+    try:
+        figures = residual_figures(staging, registered, result, data, held)
+        md = staging / "report.md"
+        write_text_atomic(md, report_text(nominal, result, data, validation, noise, [str(f) for f in figures], forms))
+        written = []
+        for f in [*figures, md]:  # the report last: it names the figures
+            os.replace(f, folder / f.name)
+            written.append(folder / f.name)
+        return [written[-1], *written[:-1]]
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
