@@ -25,7 +25,7 @@ from casadical.analysis.verdict import VerdictOptions, judge_prediction
 from casadical.coordinates import kernels
 from casadical.coordinates.modelset import independent_relations
 from casadical.data.frames import in_base_frame, registration
-from casadical.data.measurements import REPEAT_TOLERANCE, Measurements, NoiseModel, repeat_groups
+from casadical.data.measurements import REPEAT_TOLERANCE, Measurements, NoiseModel, readings_warnings, repeat_groups
 from casadical.data.repeatability import robust_spread
 from casadical.errors import CalibrationError
 from casadical.kinematics.compliance import default_compliance
@@ -460,29 +460,8 @@ def _parallel_meet(rel: Relation, relations: tuple[Relation, ...]) -> bool:
 
 
 def _warn_outside_ranges(problem: Problem) -> None:
-    model, measurements = problem.nominal, problem.data
-    q = model.joint_values(measurements.motor)
-    lo, hi = model.ranges[:, 0], model.ranges[:, 1]
-    margin = 0.25 * (hi - lo)  # far outside: a wrong unit, not a tight range
-    outside = np.any((q < lo - margin) | (q > hi + margin), axis=1)
-    if outside.any():
-        warnings.warn(
-            f"measurements: {int(outside.sum())} of {measurements.n_poses} poses have joint values outside the "
-            "model's joint ranges (by more than a quarter of a range); are the readings in the model's units?",
-            stacklevel=3,
-        )
-    # small motions in degrees stay within a quarter of a range, but no joint whose range
-    # lies within +-pi reads beyond pi in radians
-    rotational = np.array([j.rotational for j in model.joints])
-    within_pi = rotational & (np.abs(model.ranges).max(axis=1) <= np.pi * (1 + 1e-9))
-    beyond = within_pi & (np.abs(q).max(axis=0, initial=0.0) > np.pi * (1 + 1e-9))
-    if beyond.any() and not outside.any():
-        joints = ", ".join(f"{i + 1} (up to {np.abs(q[:, i]).max():.3g})" for i in np.flatnonzero(beyond))
-        warnings.warn(
-            f"measurements: joint {joints} reads beyond pi while its range lies within +-pi: are the readings in "
-            "degrees (--joint-unit deg)?",
-            stacklevel=3,
-        )
+    for message in readings_warnings(problem.nominal, problem.data):
+        warnings.warn(message, stacklevel=4)
 
 
 def _free_reference(problem: Problem, reference: Result | None) -> Solution | None:

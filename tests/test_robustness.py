@@ -407,3 +407,13 @@ def test_a_report_interrupted_while_drawing_leaves_the_folder_as_it_was(tmp_path
     assert r.returncode == 130 and "interrupted" in r.stderr, (r.returncode, r.stderr)
     assert {f.name: f.read_bytes() for f in rep.iterdir()} == before
     assert [f.name for f in tmp_path.iterdir() if f.name.startswith(".")] == []
+
+
+def test_residuals_of_readings_in_another_unit_say_so(tmp_path):
+    """``residuals`` of a row whose joint 1 reads 1000 (rad): the same warning as calibrate
+    gives, that the readings are far outside the model's ranges (before: metres of
+    residuals and no word on why)."""
+    f = tmp_path / "q.csv"
+    f.write_text("q1,q2,q3,q4,q5,q6,x,y,z\n1000,0,0,0,0,0,1,2,3\n")
+    r = run_cli("residuals", PROBLEMS / "heavy6_nominal.toml", f)
+    assert r.returncode == 0 and "outside the model's joint ranges" in r.stderr, r.stderr

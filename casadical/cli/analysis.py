@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import argparse
+import warnings
 from typing import Any
 
 import numpy as np
@@ -246,10 +247,13 @@ def cmd_repeatability(args: argparse.Namespace) -> None:
 
 
 def cmd_residuals(args: argparse.Namespace) -> None:
+    from casadical.data.measurements import readings_warnings
     from casadical.data.metrics import residual_stats
 
     model = load_model(args.model, args)
     data = read_data(args.data, model, args)
+    for message in readings_warnings(model, data):  # residuals of readings in another unit mean nothing
+        warnings.warn(message, stacklevel=2)
     s = residual_stats(model, data)
     rep: dict[str, Any] = {
         "poses": s.poses,

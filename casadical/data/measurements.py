@@ -336,3 +336,31 @@ def simulate(
         return dataclasses.replace(m, position=m.position + dp, rotation=rotation_from_rotvec(phi) @ m.rotation)
     dr = rng.normal(0.0, noise.orientation_rad, size=(N, 3))
     return dataclasses.replace(m, position=m.position + dp, rotation=m.rotation @ rotation_from_rotvec(dr))
+
+
+def readings_warnings(model: Robot, data: Measurements) -> list[str]:
+    """What the readings suggest about their unit, in words (empty when nothing): joint
+    values far outside the model's ranges (a wrong unit, not a tight range), or a joint
+    whose range lies within +-pi reading beyond pi (degrees read as radians)."""
+    out = []
+    q = model.joint_values(data.motor)
+    lo, hi = model.ranges[:, 0], model.ranges[:, 1]
+    margin = 0.25 * (hi - lo)
+    outside = np.any((q < lo - margin) | (q > hi + margin), axis=1)
+    if outside.any():
+        out.append(
+            f"measurements: {int(outside.sum())} of {data.n_poses} poses have joint values outside the "
+            "model's joint ranges (by more than a quarter of a range); are the readings in the model's units?"
+        )
+    # small motions in degrees stay within a quarter of a range, but no joint whose range
+    # lies within +-pi reads beyond pi in radians
+    rotational = np.array([j.rotational for j in model.joints])
+    within_pi = rotational & (np.abs(model.ranges).max(axis=1) <= np.pi * (1 + 1e-9))
+    beyond = within_pi & (np.abs(q).max(axis=0, initial=0.0) > np.pi * (1 + 1e-9))
+    if beyond.any() and not outside.any():
+        joints = ", ".join(f"{i + 1} (up to {np.abs(q[:, i]).max():.3g})" for i in np.flatnonzero(beyond))
+        out.append(
+            f"measurements: joint {joints} reads beyond pi while its range lies within +-pi: are the readings in "
+            "degrees (--joint-unit deg)?"
+        )
+    return out
