@@ -417,3 +417,26 @@ def test_residuals_of_readings_in_another_unit_say_so(tmp_path):
     f.write_text("q1,q2,q3,q4,q5,q6,x,y,z\n1000,0,0,0,0,0,1,2,3\n")
     r = run_cli("residuals", PROBLEMS / "heavy6_nominal.toml", f)
     assert r.returncode == 0 and "outside the model's joint ranges" in r.stderr, r.stderr
+
+
+def test_a_killed_writes_temporary_is_named_and_removed_on_the_next_write(tmp_path):
+    """SIGKILL leaves ``.NAME.XXXX.part`` beside the output; the next write of that file
+    removes it and says so (a temporary an hour old is no live write's); a fresh one, a
+    write that may be under way, is left alone."""
+    import os
+    import time
+    import warnings
+
+    from casadical.io.files import write_text_atomic
+
+    out = tmp_path / "out.csv"
+    old = tmp_path / ".out.csv.abc123.part"
+    old.write_text("half")
+    os.utime(old, (time.time() - 7200, time.time() - 7200))
+    fresh = tmp_path / ".out.csv.def456.part"
+    fresh.write_text("under way")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        write_text_atomic(out, "new\n")
+    assert out.read_text() == "new\n" and not old.exists() and fresh.exists()
+    assert any("killed earlier write" in str(w.message) and old.name in str(w.message) for w in caught)

@@ -69,6 +69,36 @@ def write_text_atomic(path: str | Path, text: str) -> None:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+    _remove_stale(p, ".part")
+
+
+STALE_S = 3600.0
+"""A temporary of a file's earlier write older than this (s) is a killed run's (SIGKILL,
+a power cut): no write of one file lasts that long."""
+
+
+def _remove_stale(p: Path, suffix: str) -> None:
+    """Remove, naming them in a warning, the temporaries an earlier write of ``p`` left
+    when it was killed (SIGKILL leaves no chance to clean up)."""
+    import glob
+    import time
+    import warnings
+
+    now = time.time()
+    stale = []
+    for f in p.parent.glob(f".{glob.escape(p.name[:40])}.*{suffix}"):
+        try:
+            if now - f.stat().st_mtime > STALE_S:
+                f.unlink()
+                stale.append(f.name)
+        except OSError:
+            continue
+    if stale:
+        warnings.warn(
+            f"{p}: removed {len(stale)} temporary file(s) a killed earlier write left beside it: "
+            + ", ".join(stale[:3]),
+            stacklevel=3,
+        )
 
 
 def read_text(path: str | Path) -> str:
