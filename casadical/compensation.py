@@ -264,11 +264,16 @@ def offsets_of(
     if calibrated.n != nominal.n:
         raise CalibrationError(f"nominal: {nominal.n} joints, the calibrated model has {calibrated.n}")
     if motor is None:
-        motor = calibrated.region_samples(poses, seed)
-    if motor is None:
-        motor = sample_configurations(nominal, poses, np.random.default_rng(seed))
+        motor = _where_it_holds(calibrated, nominal, poses, seed)
     target = simulate(robot_frame(calibrated).replace(targets=()), motor)
     return offsets_fit(nominal.replace(targets=(), base=np.eye(4)), target, NoiseModel(), register=False)
+
+
+def _where_it_holds(calibrated: Robot, nominal: Robot, count: int, seed: int) -> NDArray[np.float64]:
+    """``count`` readings (seeded) in the calibrated model's region, or over the nominal's
+    joint ranges where it records none."""
+    motor = calibrated.region_samples(count, seed)
+    return motor if motor is not None else sample_configurations(nominal, count, np.random.default_rng(seed))
 
 
 def geometry_of(calibrated: Robot, motor: NDArray[np.float64], payload: NDArray[np.float64] | None = None) -> Robot:
@@ -335,9 +340,7 @@ def forms(
         ),
     }
     if calibrated.compliance is not None:
-        motor = region if region is not None else calibrated.region_samples()
-        if motor is None:
-            motor = sample_configurations(nominal, 200, np.random.default_rng(0))
+        motor = region if region is not None else _where_it_holds(calibrated, nominal, 200, 0)
         out["geometry fitted to it (URDF, DH)"] = geometry_of(
             calibrated, motor, payload if region is not None else None
         )

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from casadical.data.measurements import Measurements, NoiseModel, row_poses, row_targets
+from casadical.data.measurements import Measurements, NoiseModel, oriented_point_rows, row_poses, row_targets
 from casadical.errors import CalibrationError
 from casadical.kinematics.lie import rotvec_from_rotation
 from casadical.kinematics.model import Relation, Robot
@@ -120,15 +120,14 @@ class Problem:
         if self.weights is not None and np.shape(self.weights) != (self.data.n_poses,):
             raise CalibrationError(f"weights: shape {np.shape(self.weights)}, expected ({self.data.n_poses},)")
         if self.data.target_names:
-            index = self.nominal.target_index(self.data.target_names)  # every named target is declared
-            for k, nm in enumerate(self.data.target_names):
-                if not self.nominal.targets[index[nm]].frame and np.any(
-                    self.data.has_orientation & (self.data.target == k)
-                ):
-                    raise CalibrationError(
-                        f"measurements: rows give an orientation for point target {nm!r}: a point has none (leave "
-                        "it out, or declare the target a frame)"
-                    )
+            self.nominal.target_index(self.data.target_names)  # every named target is declared
+            bad = oriented_point_rows(self.nominal, self.data)
+            if bad.size:
+                raise CalibrationError(
+                    f"measurements: {bad.size} rows give an orientation for point target "
+                    f"{self.data.target_names[self.data.target[bad[0]]]!r} (first: row {bad[0]}): a point has none "
+                    "(leave it out, or declare the target a frame)"
+                )
         if self.data.n_joints != self.nominal.n:
             raise CalibrationError(
                 f"measurements: {self.data.n_joints} joint readings per pose, the model has {self.nominal.n} joints"

@@ -17,16 +17,22 @@ from casadical.problem import Problem
 from tests.conftest import load_problem
 
 
-def _first_p(seed: int, poses: int = 40) -> float:
-    nom, act = load_problem("robot6_nominal"), load_problem("robot6_strict")
-    rng = np.random.default_rng(seed)
-    data = simulate(act, sample_configurations(act, poses, rng), NoiseModel(0.04, 4e-4), rng)
+def _effects(nom, data):
+    """The effects (every one, alpha 1) the free fit's residuals follow, with the fit's
+    problem, weighted residuals, Jacobian, model set and dof."""
     robot = calibrate(nom, data, "free").robot
     problem = Problem(nominal=robot, data=data)
     r, J = free_jacobian(robot, problem)
     T = model_set_basis(robot, None, problem.unknowns)
     dof = problem.n_residuals - np.linalg.matrix_rank(J @ T)
-    found = effects.residual_effects(problem, robot, J, r, T, dof, alpha=1.0)
+    return effects.residual_effects(problem, robot, J, r, T, dof, alpha=1.0), problem, robot, r, J, T, dof
+
+
+def _first_p(seed: int, poses: int = 40) -> float:
+    nom, act = load_problem("robot6_nominal"), load_problem("robot6_strict")
+    rng = np.random.default_rng(seed)
+    data = simulate(act, sample_configurations(act, poses, rng), NoiseModel(0.04, 4e-4), rng)
+    found = _effects(nom, data)[0]
     return found[0].p_value if found else 1.0
 
 
@@ -86,12 +92,7 @@ def test_the_first_effects_p_value_is_the_f_test_on_what_is_left():
     import dataclasses
 
     data = dataclasses.replace(simulate(act, q, NoiseModel(), rng), motor=motor)
-    robot = calibrate(nom, data, "free").robot
-    problem = Problem(nominal=robot, data=data)
-    r, J = free_jacobian(robot, problem)
-    T = model_set_basis(robot, None, problem.unknowns)
-    dof = problem.n_residuals - np.linalg.matrix_rank(J @ T)
-    found = effects.residual_effects(problem, robot, J, r, T, dof, alpha=1.0)
+    found, problem, robot, r, J, T, dof = _effects(nom, data)
     assert found and 1e-200 < found[0].p_value < 0.5, found  # a p-value the dof can move
     # the reference, by least squares
     N = data.n_poses

@@ -242,6 +242,7 @@ def prediction_test(
     dof = int(components[counted].sum())
     statistic = float(r @ r)
     systematic, systematic_dof = 0.0, 0
+    kept = data.subset(np.flatnonzero(counted))  # the rows the test counts
     z = r  # (I + J C J^T)^-1 r: r^T z is the statistic, row by row
     with_covariance = covariance is not None and np.size(covariance) > 0
     if with_covariance:
@@ -265,7 +266,7 @@ def prediction_test(
         # the parameter change the rows call for, with each repeated configuration counted
         # once: its repeats share what the model lacks there, which noise-like weighting
         # would count ten times over ten repeats (25 % of same-session sets poor-fit)
-        once = np.repeat(1.0 / np.sqrt(_repeat_counts(robot, data.subset(np.flatnonzero(counted)))), 6)
+        once = np.repeat(1.0 / np.sqrt(_repeat_counts(robot, kept)), 6)
         if np.any(once < 1.0):
             mu, W = np.linalg.eigh((A * once[:, None]).T @ (A * once[:, None]))
             c = W.T @ ((A * once[:, None]).T @ (r * once))
@@ -273,7 +274,7 @@ def prediction_test(
         systematic = float(np.sum(c[seen] ** 2 / (mu[seen] * (mu[seen] + 1.0))))
         systematic_dof = int(seen.sum())
     ratio = float(np.sqrt(statistic / dof)) if dof else float("nan")
-    parts = configuration_parts(robot, data.subset(np.flatnonzero(counted)), (r * z).reshape(-1, 6).sum(axis=1))
+    parts = configuration_parts(robot, kept, (r * z).reshape(-1, 6).sum(axis=1))
     g = row_poses(robot, data)
     err = np.linalg.norm(g[:, :3, 3] - data.position, axis=1)[counted]
     return PredictionTest(

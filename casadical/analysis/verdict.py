@@ -543,7 +543,7 @@ def judge_prediction(result: Result, test: PredictionTest, options: VerdictOptio
             + (
                 f"rank test of the held-out configurations against {options.held_out_ratio:g} times the "
                 f"cross-validation's, p = {p_worse:.2g}"
-                if np.isfinite(test.rank_p_value)
+                if ranked
                 else f"F = {test.f_ratio:.3g} on {test.dof} and {test.f_dof} dof, p = {test.f_p_value:.2g}"
             )
             + f"; {test.ratio:.3g} times the stated noise's prediction)"

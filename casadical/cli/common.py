@@ -254,14 +254,12 @@ def read_data(path: str, robot: Any, args: argparse.Namespace) -> Any:
     )
     data = load_measurements(path, robot.n, opts, tuple(j.rotational for j in robot.joints), named_joints(robot))
     if data.target_names:
-        import numpy as np
+        from casadical.data.measurements import oriented_point_rows
 
         try:
-            index = robot.target_index(data.target_names)
+            bad = oriented_point_rows(robot, data)
         except CalibrationError as e:
             raise CalibrationError(f"{path}: {e}") from None
-        points = np.array([not robot.targets[index[nm]].frame for nm in data.target_names])
-        bad = np.flatnonzero(data.has_orientation & (data.target >= 0) & points[np.maximum(data.target, 0)])
         if bad.size:
             nm = data.target_names[data.target[bad[0]]]
             raise CalibrationError(

@@ -99,9 +99,12 @@ def add_parsers(sub: Any) -> None:
 # ------------------------------------------------------------------------ compensate
 
 
-def _program(path: str, robot: Any, args: argparse.Namespace) -> tuple[Any, np.ndarray, np.ndarray | None, Any]:
+def _program(
+    path: str, robot: Any, args: argparse.Namespace
+) -> tuple[Any, np.ndarray, np.ndarray | None, Any, list[str]]:
     """The model to compensate with, the readings, the desired poses (None for readings
-    alone) and the payloads (or None) of a program file. A program of a target's poses (a
+    alone), the measurements (or None) and the joint columns (the model's joint names or
+    q1..qn, as the file gives them) of a program file. A program of a target's poses (a
     target column naming one target) is compensated for that target: the model's tool is
     moved onto it."""
     from casadical.io.files import read_text
@@ -114,6 +117,8 @@ def _program(path: str, robot: Any, args: argparse.Namespace) -> tuple[Any, np.n
     if len(lines) - 1 > MAX_POSES:
         raise CalibrationError(f"{path}: {len(lines) - 1} rows, at most {MAX_POSES} in one program")
     header = [h.strip() for h in _header(path, lines[0])]
+    names = named_joints(robot)
+    columns = list(names) if names and header[: robot.n] == list(names) else [f"q{i + 1}" for i in range(robot.n)]
     if "x" in header:
         data = read_data(path, robot, args)
         if data.uses_targets:
@@ -128,8 +133,7 @@ def _program(path: str, robot: Any, args: argparse.Namespace) -> tuple[Any, np.n
         poses = np.broadcast_to(np.eye(4), (data.n_poses, 4, 4)).copy()
         poses[:, :3, :3] = data.rotation
         poses[:, :3, 3] = data.position
-        return robot, data.motor, poses, data
-    names = named_joints(robot)
+        return robot, data.motor, poses, data, columns
     n = joint_columns(header, names)
     joints = header[:n] if n else [h for h in header if len(h) > 1 and h[0] == "q" and h[1:].isdigit()]
     if len(joints) != robot.n or n != robot.n:
@@ -143,7 +147,7 @@ def _program(path: str, robot: Any, args: argparse.Namespace) -> tuple[Any, np.n
             f"{path}: line 1: column {extra[0]!r} in a program of readings (joint columns only; a payload needs the "
             "desired poses: give x,y,z and the orientation as in a measurement file)"
         )
-    return robot, load_configurations(path, robot.n, args.joint_unit, robot.rotational, names), None, None
+    return robot, load_configurations(path, robot.n, args.joint_unit, robot.rotational, names), None, None, columns
 
 
 def _header(path: str, line: str) -> list[str]:
@@ -155,18 +159,6 @@ def _header(path: str, line: str) -> list[str]:
         raise CalibrationError(f"{path}: line 1: not a CSV header: {e}") from None
 
 
-def _joint_header(path: str, robot: Any) -> list[str]:
-    """The program's own joint columns (the model's joint names or q1..qn), for its output."""
-    from casadical.io.files import read_text
-
-    names = named_joints(robot)
-    lines = (ln for ln in read_text(Path(path)).splitlines() if ln.strip() and not ln.lstrip().startswith("#"))
-    header = [h.strip() for h in _header(path, next(lines))]
-    if names and header[: robot.n] == list(names):
-        return list(names)
-    return [f"q{i + 1}" for i in range(robot.n)]
-
-
 def cmd_compensate(args: argparse.Namespace) -> int:
     from casadical.compensation import compensate
     from casadical.io.files import check_writable, write_text_atomic
@@ -176,7 +168,7 @@ def cmd_compensate(args: argparse.Namespace) -> int:
     model = load_model(args.model, args)
     nominal = load_model(args.nominal, args) if args.nominal else None
     check_writable(args.output)
-    model, motor, desired, data = _program(args.program, model, args)
+    model, motor, desired, data, columns = _program(args.program, model, args)
     if desired is not None and nominal is not None:
         raise CalibrationError(
             f"--nominal: {args.program} gives the desired poses; the nominal only stands for them in a program of "
@@ -198,7 +190,7 @@ def cmd_compensate(args: argparse.Namespace) -> int:
         shown[:, rot] = np.degrees(shown[:, rot])
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(_joint_header(args.program, model) + ["reached", "nominal_error_mm", "residual_mm", "reason"])
+    w.writerow(columns + ["reached", "nominal_error_mm", "residual_mm", "reason"])
     for k in range(len(c.motor)):
         w.writerow(
             [repr(float(v)) for v in shown[k]]
@@ -279,12 +271,13 @@ def cmd_offsets(args: argparse.Namespace) -> None:
             if args.configurations
             else None
         )
-        fit = offsets_of(load_model(args.source, args), nominal, motor=motor)
+        calibrated = load_model(args.source, args)
+        fit = offsets_of(calibrated, nominal, motor=motor)
         region = (
             f"at the configurations of {args.configurations}"
             if args.configurations
             else "in the region its data covered ([region])"
-            if load_model(args.source, args).region is not None
+            if calibrated.region is not None
             else "over the joint ranges"
         )
         what = f"the calibrated model {args.source} {region}"

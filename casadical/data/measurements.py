@@ -364,3 +364,13 @@ def readings_warnings(model: Robot, data: Measurements) -> list[str]:
             "degrees (--joint-unit deg)?"
         )
     return out
+
+
+def oriented_point_rows(model: Robot, data: Measurements) -> NDArray[np.int_]:
+    """Rows (0-based) that give an orientation for a target the model declares a point
+    (a reflector has none): a mistake of the file, never data to fit."""
+    if not data.target_names:
+        return np.zeros(0, int)
+    index = model.target_index(data.target_names)
+    points = np.array([not model.targets[index[nm]].frame for nm in data.target_names])
+    return np.flatnonzero(data.has_orientation & (data.target >= 0) & points[np.maximum(data.target, 0)])
