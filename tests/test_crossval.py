@@ -183,7 +183,9 @@ def test_a_robot_changed_between_sessions_is_poor_fit_at_every_held_out_size(hel
     assert ok.verdict == "model-limited", ok.message
     changed = calibrate(nom, data, "free", validation=moved)
     assert changed.verdict == "poor-fit" and "held-out residuals" in changed.message, changed.message
-    assert "chance alone gives this to about 1 % of held-out sets" in changed.message  # how often by chance
+    # how often chance alone gives it: the deciding p-value, twice (two tests)
+    p = min(changed.prediction_test.systematic_p_value, changed.prediction_test.rank_p_value)
+    assert f"chance alone gives a difference this large to {min(1.0, 2 * p):.2g} of held-out sets" in changed.message
     assert changed.prediction_test.systematic_p_value < 1e-6  # effective dof: the folds' dispersion
 
 

@@ -554,11 +554,14 @@ def judge_prediction(result: Result, test: PredictionTest, options: VerdictOptio
                 f"; the held-out RMS {test.rms_mm:.3g} mm against the cross-validated {cv.position_mm['rms']:.3g} mm"
             )
     own = result.message.split(": ", 1)[-1]
+    # the chance of so large a difference on an unchanged robot: the deciding test's
+    # p-value, times the two tests asked (their level is alpha together)
+    p_decided = min([p for p, hit in ((p_worse, worse), (test.systematic_p_value, moved)) if hit], default=1.0)
     chance = (
         ""
         if too_many
-        else f"; chance alone gives this to about {100 * options.alpha:.2g} % of held-out sets of an unchanged robot "
-        "(measure another set to tell)"
+        else f"; chance alone gives a difference this large to {min(1.0, 2 * p_decided):.2g} of held-out sets of an "
+        f"unchanged robot (the test's level: {options.alpha:g}; measure another set to tell)"
     )
     message = f"poor-fit: {text}{chance}; usual causes: {PREDICTION_CAUSES}; on its own data: {own}"
     return dataclasses.replace(result, verdict="poor-fit", message=message)
