@@ -330,3 +330,32 @@ def test_held_out_repeats_count_each_configuration_once():
             moved = dataclasses.replace(simulate(act, shifted, NOISE, rng), motor=motor)
             assert calibrate(nom, data, "free", validation=moved).verdict == "poor-fit"
     assert poor <= 2, poor
+
+
+@pytest.mark.parametrize("weighted", [False, True])
+def test_the_folds_rows_made_fold_by_fold_are_the_held_jacobians(weighted):
+    """Cross-validation from each fold's Jacobian rows made when the fold is left out (the
+    verdict's default, no Jacobian held) against the rows of the whole Jacobian: the same
+    numbers to 1e-9, with cost weights (a robust loss' and repeats') and positions-only rows."""
+    from casadical.analysis.crossval import cross_validate
+    from casadical.analysis.fitstats import free_jacobian, triangular
+    from casadical.coordinates.modelset import model_set_basis
+
+    nom, act = compliant()
+    rng = np.random.default_rng(8)
+    data = simulate(act, sample_configurations(act, 90, rng), NOISE, rng)
+    data = dataclasses.replace(data, has_orientation=np.arange(90) % 3 > 0)
+    w = rng.uniform(0.2, 1.0, 90) if weighted else None
+    problem = Problem(nominal=nom, data=data, weights=w)
+    robot = calibrate(nom, data, "free").robot
+    r, J = free_jacobian(robot, problem)
+    R, rq = triangular(J, r)
+    T = model_set_basis(robot, None, problem.unknowns)
+    dof = problem.n_residuals - T.shape[1]
+    args = (r, T, float(r @ r), dof)
+    held, _ = cross_validate(problem, robot, J, *args, R=R, rq=rq)
+    made, _ = cross_validate(problem, robot, None, *args, R=R, rq=rq)
+    assert held is not None and made is not None
+    for key in ("statistic", "ratio", "consistency_p", "inflation"):
+        assert getattr(made, key) == pytest.approx(getattr(held, key), rel=1e-9, abs=1e-12)
+    assert made.position_mm == pytest.approx(held.position_mm, rel=1e-9)

@@ -57,6 +57,9 @@ BAD_CSV = [
     (HEADER + "0,0,1,2,3,1.001,0,0,0\n", "line 2, columns qw..qz: quaternion norm 1.001"),
     (HEADER + "0,0,1,2,3,1,,0,0\n", "line 2: give all 4 orientation cells or none"),
     (HEADER, "no data rows"),
+    # the line of the file, comment lines counted (they were not: "line 3")
+    ("# tracker session 2\n# mm\n" + HEADER + "0,0,1,2,3,1,0,0,0\n0,zero,1,2,3,1,0,0,0\n", "line 5, column q2:"),
+    (HEADER + "0,0,1,2,3,1,0,0,0\n# a remark\n\n0,0,1,2,x,1,0,0,0\n", "line 5, column z: 'x'"),
 ]
 
 

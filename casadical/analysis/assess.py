@@ -19,7 +19,7 @@ from scipy.special import chdtrc, chdtri
 
 from casadical.analysis.crossval import cross_validate
 from casadical.analysis.effects import relations_beside_effects, residual_effects
-from casadical.analysis.fitstats import Own, SetFit, free_jacobian, relation_test, triangular
+from casadical.analysis.fitstats import Own, SetFit, free_jacobian, free_triangular, relation_test
 from casadical.analysis.gate import Gate, holds_for_rank, unseen_holds
 from casadical.analysis.mistakes import excess, off_size, size_ratio
 from casadical.analysis.precision import predicted_precision
@@ -88,8 +88,16 @@ def examine(
     robot = solution.robot
     data = problem.data
     rels = tuple(problem.relations or ()) if keeps_relations else ()
-    r, J = free_jacobian(robot, problem)
-    R, rq = triangular(J, r)  # every test below needs only R and Q^T r
+    # every test needs only R and Q^T r, taken block by block; the Jacobian itself is made
+    # where a test reads its rows (the effects behind residuals above the noise)
+    r, R, rq = free_triangular(robot, problem)
+    held: list[NDArray[np.float64]] = []
+
+    def jacobian() -> NDArray[np.float64]:
+        if not held:
+            held.append(free_jacobian(robot, problem)[1])
+        return held[0]
+
     T = model_set_basis(robot, rels if keeps_relations else None, problem.unknowns)
     fit = SetFit.of(R, T)
     chi2 = float(r @ r)
@@ -138,7 +146,7 @@ def examine(
         if rel_test is not None and rel_test.rejects and free_sigma > options.fit_threshold:
             # an effect the free fit's residual follows may be what the relations are blamed for
             T_free = model_set_basis(robot, None, problem.unknowns)
-            rel_test = relations_beside_effects(problem, robot, J, r, T, T_free, rel_test, options.alpha)
+            rel_test = relations_beside_effects(problem, robot, jacobian(), r, T, T_free, rel_test, options.alpha)
         free_mm, free_mrad = excess(*pose_residuals(free_fit.robot, data), problem.noise)
         exc_mm, exc_mrad = min(exc_mm, free_mm), min(exc_mrad, free_mrad)
     if outliers:
@@ -148,10 +156,12 @@ def examine(
     above = sigma_ratio > options.fit_threshold or free_sigma > options.fit_threshold
     # a rejected relation set decides the verdict: what the residuals follow is the relations
     needed = above and stationary and not (rel_test is not None and rel_test.rejects)
-    effects = residual_effects(problem, robot, J, r, T, dof, options.alpha) if needed else []
+    effects = residual_effects(problem, robot, jacobian(), r, T, dof, options.alpha) if needed else []
     cv, cv_note = None, ""
     if options.folds and stationary and (needed or options.cross_validate == "always"):
-        cv, cv_note = cross_validate(problem, robot, J, r, T, chi2_fit, dof, options.folds, R=R, rq=rq)
+        cv, cv_note = cross_validate(
+            problem, robot, held[0] if held else None, r, T, chi2_fit, dof, options.folds, R=R, rq=rq
+        )
     if not solution.least_squares:
         notes.append(
             "no covariance: the projection method's model is a fixed point of step-and-project, not a "

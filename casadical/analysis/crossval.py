@@ -40,7 +40,7 @@ from scipy.integrate import quad
 from casadical.analysis.gate import MIN_REDUNDANCY
 from casadical.analysis.robust import DOWNWEIGHTED
 from casadical.analysis.validation import error_stats
-from casadical.coordinates.jacobian import apply_step, free_basis
+from casadical.coordinates.jacobian import StepBasis, apply_step, free_basis, weighted_jacobian_times
 from casadical.data.measurements import groups_by_readings
 from casadical.data.metrics import pose_residuals
 from casadical.kinematics.model import Robot
@@ -250,10 +250,27 @@ def _empty(data) -> int:
     return 3 * int(np.sum(~data.has_orientation))
 
 
+def _fold_product(
+    problem: Problem, robot: Robot, basis: StepBasis, rows: NDArray[np.int_], M: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """The weighted free-basis Jacobian's rows (6 per pose) of some poses times ``M``, with
+    the problem's cost weights, as :func:`weighted_jacobian_times` makes them for all."""
+    w = problem.cost_weights
+    part = Problem(
+        nominal=problem.nominal,
+        data=problem.data.subset(rows),
+        noise=problem.noise,
+        unknowns=problem.unknowns,
+        relations=(),
+        weights=None if w is None else w[rows],
+    )
+    return weighted_jacobian_times(robot, part, basis, M)
+
+
 def cross_validate(
     problem: Problem,
     robot: Robot,
-    J: NDArray[np.float64],
+    J: NDArray[np.float64] | None,
     r: NDArray[np.float64],
     T: NDArray[np.float64],
     chi2_fit: float,
@@ -267,7 +284,8 @@ def cross_validate(
     """The cross-validation of the fit ``robot`` (module docstring), from its weighted
     residuals ``r`` (6N) and free-basis Jacobian ``J`` (6N, k) with its triangular factor
     ``R`` and ``Q^T r`` (``rq``), the model set ``T`` (k, d) and the fit test's chi-square
-    and dof; or None and why."""
+    and dof; or None and why. ``J`` None: each fold's rows of it are made when the fold is
+    left out (one fold's rows held at a time, each row evaluated once)."""
     groups = configuration_groups(problem)
     G = int(groups.max()) + 1 if groups.size else 0
     k = min(folds, G)
@@ -295,7 +313,8 @@ def cross_validate(
     for f in range(k):
         rows = np.flatnonzero(row_fold == f)
         six = (6 * rows[:, None] + np.arange(6)).reshape(-1)
-        Af, rf = (J[six] @ T) / s, r[six]
+        Af = _fold_product(problem, robot, basis, rows, T / s) if J is None else (J[six] @ T) / s
+        rf = r[six]
         grams.append(Af.T @ Af)
         w, V = np.linalg.eigh(H - grams[-1])
         live = w > 1e-10 * max(float(w.max(initial=0.0)), 1e-300)
@@ -316,14 +335,18 @@ def cross_validate(
         model = apply_step(robot, basis, T @ (step / s))
         held = data.subset(rows[counted[rows]])
         if held.n_poses == 0:
+            del Af
             continue
         res, _ = weighted_residuals(model, held, noise)
         rr = res.reshape(-1)
         # the prediction: the stated noise plus the fold model's uncertainty, A_f C A_f^T
         keep = np.repeat(counted[rows], 6)
-        B = Af[keep] @ (Vl / np.sqrt(wl))
-        b = B.T @ rr
-        z = rr - B @ np.linalg.solve(np.eye(B.shape[1]) + B.T @ B, b)  # (I + B B^T)^-1 rr
+        # with B = A_k X, X = V_l / sqrt(w_l): (I + B B^T)^-1 rr = rr - B (I + B^T B)^-1 B^T rr,
+        # from A_k's Gram matrix and products with it (B itself is never formed)
+        Ak = Af if keep.all() else Af[keep]
+        X = Vl / np.sqrt(wl)
+        BtB = X.T @ ((grams[-1] if Ak is Af else Ak.T @ Ak) @ X)
+        z = rr - Ak @ (X @ np.linalg.solve(np.eye(X.shape[1]) + BtB, X.T @ (Ak.T @ rr)))
         statistic += float(rr @ z)
         # each configuration's part of it (rows' rr z summed), with its components
         per_row = (rr * z).reshape(-1, 6).sum(axis=1)
@@ -337,6 +360,7 @@ def cross_validate(
         dp, dr = pose_residuals(model, held)
         dps.append(dp)
         drs.append(dr[held.has_orientation])
+        del Af, Ak, z  # one fold's rows at a time
     if dof == 0:
         return None, "no held-out row to evaluate"
     dp, dr = np.concatenate(dps), np.concatenate(drs) * 1e3

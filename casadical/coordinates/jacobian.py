@@ -323,7 +323,7 @@ def apply_step(robot: Robot, basis: StepBasis, delta: NDArray[np.float64]) -> Ro
 Block = tuple[slice, NDArray[np.float64], NDArray[np.float64]]
 """Poses (a slice), their weighted residuals (6m,) and Jacobian rows (6m, k)."""
 
-CHUNK_POSES = 4096
+CHUNK_POSES = 2048
 """Poses per block of :func:`weighted_jacobian`: the memory beyond its result stays that of
 one block, whatever the number of poses."""
 
@@ -397,6 +397,22 @@ def weighted_jacobian(
         return r, J
 
     return _fold(robot, problem, basis, assemble)
+
+
+def weighted_jacobian_times(
+    robot: Robot, problem: Problem, basis: StepBasis, M: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """``J M`` (6N, d) for a matrix ``M`` (k, d), block by block: the Jacobian itself is
+    never held beyond one block (a model set's columns, ``d`` below ``k``)."""
+    N = problem.data.n_poses
+
+    def product(blocks: Iterator[Block]) -> NDArray[np.float64]:
+        out = np.empty((6 * N, M.shape[1]))
+        for rows, _, Jb in blocks:
+            np.matmul(Jb, M, out=out[6 * rows.start : 6 * rows.stop])
+        return out
+
+    return _fold(robot, problem, basis, product)
 
 
 def weighted_triangular(

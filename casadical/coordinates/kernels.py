@@ -57,7 +57,7 @@ NEAR_PI = NEAR_PI_
 
 KERNEL_NAME = "casadical_kernel"
 
-CHUNK = 4096
+CHUNK = 2048
 """Poses per call of the mapped kernel: the memory beyond the result stays one chunk's."""
 
 

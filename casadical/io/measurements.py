@@ -21,6 +21,7 @@ import csv
 import io
 import math
 import re
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -88,10 +89,11 @@ class ReadOptions:
 MAX_POSES = 1_000_000
 """Most rows a measurement file, and most poses a command, may have."""
 
-BYTES_PER_POSE = 6_000
+BYTES_PER_POSE = 4_000
 """Peak memory of a calibration per pose, the file's reading included (measured on the 6-DoF
-robot with every verdict step, the whole process: 200 000 poses 1.03 GB free, 1.15 GB
-explicit; 1 000 000 poses 4.32 GB free)."""
+robot with every verdict step, the whole process's peak RSS: 200 000 poses 0.36 GB free and
+constrained, 0.74 GB explicit, whose IPOPT problem holds its Jacobian; 1 000 000 poses
+1.43 GB free)."""
 
 
 def expected_header(n_joints: int) -> list[str]:
@@ -163,13 +165,13 @@ def load_measurements(
     p = Path(path)
     opts = options or ReadOptions()
     text = read_text(p)
-    _check_row_count(p, _data_lines(text) - 1, MEASUREMENT_LIMIT)  # before parsing: see _data_lines
-    rows = _csv_rows(p, text)
-    rows = [r for r in rows if not (r and r[0].lstrip().startswith("#"))]  # comment lines
-    if not rows:
+    bound = _data_lines(text) - 1
+    _check_row_count(p, bound, MEASUREMENT_LIMIT)  # before parsing: see _data_lines
+    records = _csv_records(p, text)
+    first = next(records, None)
+    if first is None:
         raise CalibrationError(f"{p}: empty file, expected a header line")
-    _check_row_count(p, len(rows) - 1, MEASUREMENT_LIMIT)
-    header = [h.strip() for h in rows[0]]
+    header = [h.strip() for h in first[1]]
     n, form, tcol = _layout(p, header, n_joints, joints)
     if form == "euler" and opts.euler is None:
         raise CalibrationError(f"{p}: line 1: Euler columns a,b,c need their convention (--euler, e.g. zyx)")
@@ -181,13 +183,20 @@ def load_measurements(
         )
     ocols = ORIENTATION_COLUMNS.get(form, ())
     pcol = header.index("payload") if "payload" in header else None
-    motor, pos, orient, full, names, payload = [], [], [], [], [], []
-    for k, row in enumerate(rows[1:], start=2):
+    # the rows go straight into arrays (lists of a million rows' cells take ten times the
+    # file's size): at most ``bound`` rows, trimmed to the ones read
+    n_o = len(ocols)
+    values = np.empty((max(bound, 0), n + 3 + n_o))
+    payload = np.empty(max(bound, 0)) if pcol is not None else None
+    names: list[str] = []
+    count = 0
+    for k, row in records:
         if not row or all(not c.strip() for c in row):
             continue
         if len(row) != len(header):
             raise CalibrationError(f"{p}: line {k}: {len(row)} columns, expected {len(header)}")
-        vals = []
+        vals = values[count]
+        j = 0
         for c, (name, cell) in enumerate(zip(header, row)):
             cell = cell.strip()
             if c == tcol:
@@ -196,7 +205,8 @@ def load_measurements(
                 names.append(cell)
                 continue
             if cell == "" and name in ocols:
-                vals.append(math.nan)
+                vals[j] = math.nan
+                j += 1
                 continue
             try:
                 v = _number(cell)
@@ -210,13 +220,14 @@ def load_measurements(
             if c == pcol:
                 if v < 0:
                     raise CalibrationError(f"{p}: line {k}, column payload: {_shown(cell)!r} is negative (kg)")
-                payload.append(v)
+                payload[count] = v
                 continue
-            vals.append(v)
-        o = np.array(vals[n + 3 :])
+            vals[j] = v
+            j += 1
+        o = vals[n + 3 :]
         missing = np.isnan(o)
         if missing.any() and not missing.all():
-            raise CalibrationError(f"{p}: line {k}: give all {len(ocols)} orientation cells or none")
+            raise CalibrationError(f"{p}: line {k}: give all {n_o} orientation cells or none")
         if form == "quaternion" and o.size and not missing.any():
             norm = float(np.linalg.norm(o))
             if abs(norm - 1) > QUATERNION_NORM_TOLERANCE:
@@ -224,26 +235,27 @@ def load_measurements(
                     f"{p}: line {k}, columns qw..qz: quaternion norm {norm:.9g} is not 1 "
                     f"(tolerance {QUATERNION_NORM_TOLERANCE:g})"
                 )
-        motor.append(vals[:n])
-        pos.append(vals[n : n + 3])
-        orient.append(o)
-        full.append(o.size > 0 and not missing.any())
-    if not motor:
+        count += 1
+    if not count:
         raise CalibrationError(f"{p}: no data rows")
-    has = np.array(full)
-    rotation = np.broadcast_to(np.eye(3), (len(motor), 3, 3)).copy()
+    values = values[:count]
+    orient = values[:, n + 3 :]
+    has = np.zeros(count, bool) if n_o == 0 else ~np.isnan(orient[:, 0])
+    rotation = np.broadcast_to(np.eye(3), (count, 3, 3)).copy()
     if has.any():
-        rotation[has] = _rotations(np.array([o for o, f in zip(orient, full) if f]), form, opts)
-    m = np.array(motor)
+        rotation[has] = _rotations(orient[has], form, opts)
+    m = values[:, :n].copy()
     if opts.joint_unit == "deg":
         mask = np.ones(n, bool) if rotational is None else np.array(rotational, bool)
         m[:, mask] = np.radians(m[:, mask])
-    pl = None if pcol is None else np.array(payload)
+    pos = values[:, n : n + 3].copy()
+    pl = None if payload is None else payload[:count].copy()
     if tcol is None:
-        return Measurements(m, np.array(pos), rotation, has, payload=pl)
+        return Measurements(m, pos, rotation, has, payload=pl)
     order = list(dict.fromkeys(names))
-    index = np.array([order.index(x) for x in names])
-    return Measurements(m, np.array(pos), rotation, has, index, tuple(order), pl)
+    lookup = {x: i for i, x in enumerate(order)}
+    index = np.array([lookup[x] for x in names])
+    return Measurements(m, pos, rotation, has, index, tuple(order), pl)
 
 
 def _rotations(o: np.ndarray, form: str, opts: ReadOptions) -> np.ndarray:
@@ -327,6 +339,23 @@ def _csv_rows(p: Path, text: str) -> list[list[str]]:
         return list(csv.reader(io.StringIO(text, newline="")))
     except csv.Error as e:
         raise CalibrationError(f"{p}: not a CSV file: {e}") from None
+
+
+def _csv_records(p: Path, text: str) -> Iterator[tuple[int, list[str]]]:
+    """The rows of a CSV text that are not comment lines, one at a time, each with the
+    line of the file it ends on; a malformed file is one line's error naming the file."""
+    csv.field_size_limit(1 << 20)
+    reader = csv.reader(io.StringIO(text, newline=""))
+    while True:
+        try:
+            row = next(reader)
+        except StopIteration:
+            return
+        except csv.Error as e:
+            raise CalibrationError(f"{p}: not a CSV file: line {reader.line_num}: {e}") from None
+        if row and row[0].lstrip().startswith("#"):
+            continue
+        yield reader.line_num, row
 
 
 def _number(cell: str) -> float:

@@ -331,8 +331,24 @@ def product_of_exponentials(twists: ArrayLike, q: ArrayLike, tool: ArrayLike) ->
     """
     xi = np.asarray(twists, dtype=float)
     qq = np.asarray(q, dtype=float)
-    exps = joint_exponentials(xi, qq)  # (..., n, 4, 4)
-    g = np.broadcast_to(np.eye(4), qq.shape[:-1] + (4, 4))
+    G = np.asarray(tool, dtype=float)
+    flat = qq.reshape(-1, xi.shape[0])
+    if flat.shape[0] <= _POE_CHUNK:
+        return _poe(xi, flat, G).reshape(qq.shape[:-1] + (4, 4))
+    # in chunks of poses: the joints' exponentials (n of them a pose) are one chunk's
+    out = np.empty((flat.shape[0], 4, 4))
+    for s in range(0, flat.shape[0], _POE_CHUNK):
+        out[s : s + _POE_CHUNK] = _poe(xi, flat[s : s + _POE_CHUNK], G)
+    return out.reshape(qq.shape[:-1] + (4, 4))
+
+
+_POE_CHUNK = 8192
+"""Poses per batch of :func:`product_of_exponentials`."""
+
+
+def _poe(xi: NDArray[np.float64], q: NDArray[np.float64], tool: NDArray[np.float64]) -> NDArray[np.float64]:
+    exps = joint_exponentials(xi, q)  # (M, n, 4, 4)
+    g = np.broadcast_to(np.eye(4), q.shape[:-1] + (4, 4))
     for i in range(xi.shape[0]):
         g = g @ exps[..., i, :, :]
-    return g @ np.asarray(tool, dtype=float)
+    return g @ tool
