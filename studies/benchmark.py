@@ -220,6 +220,80 @@ print(json.dumps({"import_s": t_import, "first_s": first, "compiled_after_s": re
 """
 
 
+_LIBRARY_MEMORY_CHILD = """
+import json, sys, time, tracemalloc, warnings
+import numpy as np
+warnings.simplefilter("ignore")
+from casadical import NoiseModel, load_robot, sample_configurations, simulate
+from casadical.calibration import calibrate
+from casadical.threads import single_blas_thread
+root, n = sys.argv[1], int(sys.argv[2])
+nominal = load_robot(root + "/problems/robot6_nominal.toml")
+actual = load_robot(root + "/problems/robot6_strict.toml")
+rng = np.random.default_rng(0)
+data = simulate(actual, sample_configurations(actual, n, rng), NoiseModel(), rng)
+with single_blas_thread():
+    calibrate(nominal, data.subset(slice(0, 200)), "free")  # kernels built, imports done
+    t0 = time.perf_counter()
+    tracemalloc.start()
+    res = calibrate(nominal, data, "free")
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+print(json.dumps({"poses": n, "s": time.perf_counter() - t0, "kb_per_pose": peak / n / 1024,
+                  "verdict": res.verdict}))
+"""
+
+_CLI_MEMORY_CHILD = """
+import json, resource, sys, time
+from casadical.cli import main
+t0 = time.perf_counter()
+try:
+    main(sys.argv[1:])
+except SystemExit as e:
+    if e.code:
+        raise
+print(json.dumps({"s": time.perf_counter() - t0,
+                  "rss_kb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}))
+"""
+
+
+def memory(library_poses: int = 100_000, cli_poses: int = 1_000_000) -> dict[str, dict[str, Any]]:
+    """Peak memory per pose: the library's ``calibrate(free)`` of ``library_poses`` (what
+    the call allocates through Python and numpy, tracemalloc, each fresh process) and the
+    whole ``casadical calibrate`` process of a ``cli_poses``-row file (peak RSS, the file's
+    reading and every verdict step included)."""
+    import subprocess
+    import sys
+    import tempfile
+
+    lib = subprocess.run(
+        [sys.executable, "-c", _LIBRARY_MEMORY_CHILD, str(ROOT), str(library_poses)],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    out: dict[str, dict[str, Any]] = {"library": json.loads(lib.stdout.strip().splitlines()[-1])}
+    with tempfile.TemporaryDirectory() as tmp:
+        csv_path, model = Path(tmp) / "m.csv", Path(tmp) / "model.toml"
+        nominal, actual = str(ROOT / "problems/robot6_nominal.toml"), str(ROOT / "problems/robot6_strict.toml")
+        subprocess.run(
+            [sys.executable, "-c", _CLI_MEMORY_CHILD, "simulate", actual, "--poses", str(cli_poses)]
+            + ["--output", str(csv_path)],
+            capture_output=True,
+            check=True,
+        )
+        res = subprocess.run(
+            [sys.executable, "-c", _CLI_MEMORY_CHILD, "calibrate", nominal, str(csv_path), "--output", str(model)],
+            capture_output=True,
+            text=True,
+            check=True,
+        )
+        cli = json.loads(res.stdout.strip().splitlines()[-1])
+    cli.update(poses=cli_poses, kb_per_pose=cli["rss_kb"] * 1024 / cli_poses / 1000)
+    out["cli"] = cli
+    return out
+
+
 def cold_start() -> dict[str, dict[str, float]]:
     """The first explicit ``calibrate`` of the 6-DoF robot in a fresh process with an empty
     solver cache (wall time), by default (the compiler in the background) and waiting for
@@ -500,6 +574,11 @@ def _main() -> None:
     ap.add_argument("--poses", type=int, default=100)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", action="store_true")
+    ap.add_argument(
+        "--no-memory",
+        action="store_true",
+        help="leave out the peak memory of 100 000 poses (library) and 1 000 000 (command line): about 2 min",
+    )
     ap.add_argument("--scaling", action="store_true", help="also time 100 to 100 000 poses per method (a few minutes)")
     ap.add_argument(
         "--against",
@@ -558,6 +637,8 @@ def _main() -> None:
     report["cold_start"] = cold_start()
     report["crawl"] = crawl()
     report["import_cli_cpu_s"] = cli_import_s()
+    if not args.no_memory:
+        report["memory"] = memory()
     if args.scaling:
         report["scaling"] = scaling()
     if args.against:
@@ -610,6 +691,13 @@ def _main() -> None:
         verdicts = sorted({r["verdict"] for r in rows})
         print(f"  {name:<12} {its}  (max {max(r['iterations'] for r in rows)}; cost within {worst:.1e}; {verdicts})")
     print(f"import casadical.cli: {report['import_cli_cpu_s']:.3f} s CPU beyond a bare interpreter")
+    if "memory" in report:
+        lib, cli = report["memory"]["library"], report["memory"]["cli"]
+        print(
+            f"peak memory: library calibrate(free) of {lib['poses']} poses {lib['kb_per_pose']:.2f} KB a pose "
+            f"(tracemalloc, {lib['s']:.1f} s, {lib['verdict']}); casadical calibrate of {cli['poses']} poses "
+            f"{cli['kb_per_pose']:.2f} KB a pose (peak RSS {cli['rss_kb'] / 1e6:.2f} GB, {cli['s']:.0f} s)"
+        )
     cs = report["cold_start"]
     print(
         f"cold start, first explicit calibrate with an empty cache: {cs['background']['first_s']:.2f} s "

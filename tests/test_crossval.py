@@ -359,3 +359,25 @@ def test_the_folds_rows_made_fold_by_fold_are_the_held_jacobians(weighted):
     for key in ("statistic", "ratio", "consistency_p", "inflation"):
         assert getattr(made, key) == pytest.approx(getattr(held, key), rel=1e-9, abs=1e-12)
     assert made.position_mm == pytest.approx(held.position_mm, rel=1e-9)
+
+
+@pytest.mark.parametrize("method", ["free", "explicit"])
+def test_the_verdict_of_many_poses_without_a_held_jacobian_is_the_verdict_with_one(monkeypatch, method):
+    """Beyond a block of poses the verdict's tests take R block by block and make the
+    Jacobian only where a test reads it; on a model-limited fit (effects and the folds'
+    rows read) that path, forced here at 100 poses, gives the held path's result."""
+    import casadical.analysis.assess as assess
+
+    nom, act = compliant()
+    rng = np.random.default_rng(1)
+    data = simulate(act, sample_configurations(act, 100, rng), NOISE, rng)
+    held = calibrate(nom, data, method)
+    monkeypatch.setattr(assess, "CHUNK_POSES", 10)
+    made = calibrate(nom, data, method)
+    assert held.verdict == made.verdict == "model-limited", made.message
+    assert made.message == held.message
+    assert [e.name for e in made.effects] == [e.name for e in held.effects]
+    for key in ("statistic", "ratio", "consistency_p"):
+        a, b = getattr(made.cross_validation, key), getattr(held.cross_validation, key)
+        assert a == pytest.approx(b, rel=1e-8), key
+    assert np.allclose(made.covariance, held.covariance, rtol=1e-8, atol=1e-14)

@@ -19,11 +19,12 @@ from scipy.special import chdtrc, chdtri
 
 from casadical.analysis.crossval import cross_validate
 from casadical.analysis.effects import relations_beside_effects, residual_effects
-from casadical.analysis.fitstats import Own, SetFit, free_jacobian, free_triangular, relation_test
+from casadical.analysis.fitstats import Own, SetFit, free_jacobian, free_triangular, relation_test, triangular
 from casadical.analysis.gate import Gate, holds_for_rank, unseen_holds
 from casadical.analysis.mistakes import excess, off_size, size_ratio
 from casadical.analysis.precision import predicted_precision
 from casadical.analysis.verdict import Findings, VerdictOptions, above_noise, decide, refusal
+from casadical.coordinates.jacobian import CHUNK_POSES
 from casadical.coordinates.modelset import model_set_basis
 from casadical.data.metrics import per_pose_rms, pose_residuals
 from casadical.kinematics.relations import relation_errors
@@ -88,10 +89,17 @@ def examine(
     robot = solution.robot
     data = problem.data
     rels = tuple(problem.relations or ()) if keeps_relations else ()
-    # every test needs only R and Q^T r, taken block by block; the Jacobian itself is made
-    # where a test reads its rows (the effects behind residuals above the noise)
-    r, R, rq = free_triangular(robot, problem)
+    # every test needs only R and Q^T r, taken block by block beyond a block of poses; the
+    # Jacobian itself is then made where a test reads its rows (the effects behind
+    # residuals above the noise; cross-validation fold by fold), and held for a few poses,
+    # where that is cheaper than making it again
     held: list[NDArray[np.float64]] = []
+    if problem.data.n_poses <= CHUNK_POSES:
+        r, J = free_jacobian(robot, problem)
+        R, rq = triangular(J, r)
+        held.append(J)
+    else:
+        r, R, rq = free_triangular(robot, problem)
 
     def jacobian() -> NDArray[np.float64]:
         if not held:
