@@ -25,7 +25,15 @@ from casadical.analysis.verdict import VerdictOptions, judge_prediction
 from casadical.coordinates import kernels
 from casadical.coordinates.modelset import independent_relations
 from casadical.data.frames import in_base_frame, registration
-from casadical.data.measurements import REPEAT_TOLERANCE, Measurements, NoiseModel, readings_warnings, repeat_groups
+from casadical.data.instruments import check_contacts, contacts_note
+from casadical.data.measurements import (
+    REPEAT_TOLERANCE,
+    Measurements,
+    NoiseModel,
+    readings_warnings,
+    repeat_groups,
+    row_poses,
+)
 from casadical.data.repeatability import robust_spread
 from casadical.errors import CalibrationError
 from casadical.kinematics.constraints import project_onto_relations
@@ -167,13 +175,16 @@ def _calibrate(
     validation_register: bool,
 ) -> Result:
     record = method_record(method)
-    record.check(unknowns, options)
+    record.check(unknowns, options, measurements.contacts)
     _check_inputs(model, measurements, validation, validation_register)
     loss = Loss.of(loss)
     rels = _relations(model, relations)
     if record.needs_relations and not rels:
         raise CalibrationError(f"method {record.name}: the model declares no relations to keep (use method='free')")
     vopts = verdict or VerdictOptions()
+    # contacts carry their own geometry: the measurement frame is registered on the
+    # measured poses, and without any the model's own base frame is the instruments'
+    register = register and not (measurements.contacts and np.all(measurements.instrument >= 0))
     with single_blas_thread():
         framed = in_base_frame(model, measurements, register)
         noise = (noise or NoiseModel()).rotated(framed.base[:3, :3].T)  # per-axis noise follows the data
@@ -216,6 +227,8 @@ def _calibrate(
         front: list[str] = []
         if register:
             front.append(_registration_note(framed.base))
+        if measurements.contacts:
+            front.append(contacts_note(framed.data.instruments, framed.data.instrument_rows()))
         if framed.held:
             front.append(
                 "the tool frame is held at its start value: beside the targets' offsets it is not identifiable, "
@@ -299,7 +312,7 @@ def _weigh_repeats(problem: Problem, g: Gate, robot: Robot) -> tuple[Problem, Ga
     assert rep is not None
     rows, _ = weighted_residuals(robot, problem.data, problem.noise)
     dev = rows - rep.means(rows)[rep.group]
-    components = 3 + 3 * problem.data.has_orientation.astype(int)
+    components = problem.data.components
     # per configuration: its sum of squares on (R - 1) of its rows' components; the spread
     # pooled without the configurations that stand out (blunders: named, not pooled)
     ss = np.bincount(rep.group, np.sum(dev * dev, axis=1), rep.configurations)
@@ -358,6 +371,15 @@ def _check_inputs(
         for name in ("motor", "position", "rotation"):
             if not np.all(np.isfinite(getattr(given, name))):
                 raise CalibrationError(f"{label}.{name}: contains NaN or inf")
+    if measurements.contacts:
+        check_contacts(
+            model,
+            measurements.instruments,
+            measurements.instrument_rows(),
+            row_poses(model.replace(base=np.eye(4)), measurements)[:, :3, 3],
+        )
+    if validation is not None and validation.contacts:
+        raise CalibrationError("validation: contact rows cannot be held out yet; validate on measured poses")
     if validation is not None and registered and np.unique(validation.pose_groups()).size < 3:
         raise CalibrationError(
             "validation_register: the held-out data have fewer than 3 poses: their own registration (6 directions) "
@@ -530,7 +552,7 @@ def _reweighted(
     """Iteratively reweighted least squares from the linear fit: the robust fit, the rows it
     down-weights, and the number of rounds."""
     data = problem.data
-    components = 3 + 3 * data.has_orientation.astype(int)
+    components = data.components
     result, weights, rounds = first, None, 0
     while rounds < 50:
         rounds += 1

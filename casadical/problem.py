@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from casadical.data.instruments import contacts_at
 from casadical.data.measurements import Measurements, NoiseModel, oriented_point_rows, row_poses, row_targets
 from casadical.errors import CalibrationError
 from casadical.kinematics.lie import rotvec_from_rotation
@@ -163,12 +164,15 @@ class Problem:
 
     @property
     def n_residuals(self) -> int:
-        """Number of scalar residuals that carry information (repeats of a configuration
-        count as one)."""
+        """Number of scalar residuals that carry information about the robot (repeats of a
+        configuration count as one; the unknowns of the instruments' geometry, fitted with
+        every model, are taken off)."""
+        k = self.data.components
+        taken = sum(i.unknowns for i, rows in zip(self.data.instruments, self.data.instrument_rows()) if rows.size)
         if self.repeats is not None:
             first = np.unique(self.repeats.group, return_index=True)[1]
-            return 3 * first.size + 3 * int(self.data.has_orientation[first].sum())
-        return 3 * self.data.n_poses + 3 * int(self.data.has_orientation.sum())
+            return int(k[first].sum()) - taken
+        return int(k.sum()) - taken
 
 
 def weighted_residuals(
@@ -177,12 +181,16 @@ def weighted_residuals(
     noise: NoiseModel,
     poses: NDArray[np.float64] | None = None,
     weights: NDArray[np.float64] | None = None,
+    geometries: list[NDArray[np.float64]] | None = None,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Weighted residuals (N, 6) of a model, and the orientation errors' rotation vectors
     (N, 3) (model minus measured, spatial), which the Jacobian needs.
 
     ``poses`` are the tool poses (computed when not given); each row's target offset is
-    applied here. ``weights`` (N,) multiply each row's squared residual.
+    applied here. ``weights`` (N,) multiply each row's squared residual. A contact row's
+    residual fills its first components (:mod:`casadical.data.instruments`), its
+    instrument's geometry fitted to its rows at this model (``geometries``: given per
+    instrument instead).
     """
     g = row_poses(robot, data, poses)
     dp = (g[:, :3, 3] - data.position) @ noise.position_whitening().T
@@ -191,6 +199,12 @@ def weighted_residuals(
     r = np.concatenate([dp, phi @ noise.orientation_whitening().T], 1)
     if weights is not None:
         r = r * np.sqrt(weights)[:, None]
+    if data.contacts:
+        # a contact row's residual in its first components (the instrument's geometry
+        # fitted at this model), the others zero
+        for c in contacts_at(data.instruments, data.instrument_rows(), g[:, :3, 3], weights, geometries):
+            r[c.rows] = 0.0
+            r[c.rows, : c.residuals.shape[1]] = c.residuals
     return r, phi
 
 

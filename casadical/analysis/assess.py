@@ -33,17 +33,18 @@ from casadical.problem import Problem
 from casadical.result import FitTest, Result, Solution
 
 
-def _outliers(res: NDArray[np.float64], has_o: NDArray[np.bool_], options: VerdictOptions):
+def _outliers(res: NDArray[np.float64], components: NDArray[np.int_], options: VerdictOptions):
     """Per-pose normalised residuals, and the poses suspected as outliers: each pose's sum
-    of squares against its chi-square (3 or 6 components) at the residuals' own level (the
+    of squares against its chi-square (its 3 or 6 components, a contact's own) at the
+    residuals' own level (the
     median pose's, robust to the outliers themselves), beyond the quantile that clean
     poses pass with probability ``outlier_alpha`` over all N rows together: the rate of a
     false suspicion is the same for 100 poses as for 100 000 (a fixed robust z-score named
     53 of 100 000 clean poses)."""
-    per = per_pose_rms(res, has_o)
+    per = per_pose_rms(res, components)
     if per.size == 0:
         return per, []
-    k = np.where(has_o, 6.0, 3.0)
+    k = components.astype(float)
     s = per**2 * k  # each pose's sum of squares
     level = float(np.median(s / chdtri(k, 0.5)))  # the residuals' variance per component
     if level <= 0:
@@ -139,7 +140,7 @@ def examine(
     else:
         stationary = solution.solver_converged
     kept = angle <= tol[0] and dist <= tol[1]
-    normres, outliers = _outliers(res, data.has_orientation, options)
+    normres, outliers = _outliers(res, data.components, options)
     dp, dr = pose_residuals(robot, data)
     exc_mm, exc_mrad = excess(dp, dr, problem.noise)
     size = size_ratio(robot, problem.nominal, data)
@@ -314,7 +315,7 @@ def refused(problem: Problem, method: str, gate_: Gate, keeps_relations: bool, n
         cost_final=0.5 * float(r @ r),
         residual_position_mm=dp,
         residual_orientation_rad=dr,
-        normalized_residuals=per_pose_rms(res, problem.data.has_orientation),
+        normalized_residuals=per_pose_rms(res, problem.data.components),
         outliers=[],
         relation_angle_rad=0.0,
         relation_distance_mm=0.0,

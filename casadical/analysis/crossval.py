@@ -41,7 +41,8 @@ from casadical.analysis.gate import MIN_REDUNDANCY
 from casadical.analysis.robust import DOWNWEIGHTED
 from casadical.analysis.validation import error_stats
 from casadical.coordinates.jacobian import StepBasis, apply_step, free_basis, weighted_jacobian_times
-from casadical.data.measurements import groups_by_readings
+from casadical.data.instruments import fitted_geometry
+from casadical.data.measurements import groups_by_readings, row_poses
 from casadical.data.metrics import pose_residuals
 from casadical.kinematics.model import Robot
 from casadical.problem import Problem, weighted_residuals
@@ -246,8 +247,10 @@ def _configuration_parts(parts: list[tuple[NDArray[np.float64], NDArray[np.float
 
 
 def _empty(data) -> int:
-    """Residual components that are always zero (the orientation of position-only rows)."""
-    return 3 * int(np.sum(~data.has_orientation))
+    """Residual components that are always zero (the orientation of position-only rows, a
+    contact's beyond its own) and the instruments' unknowns fitted with every model."""
+    taken = sum(i.unknowns for i, rows in zip(data.instruments, data.instrument_rows()) if rows.size)
+    return 6 * data.n_poses - int(data.components.sum()) + taken
 
 
 def _fold_product(
@@ -265,6 +268,20 @@ def _fold_product(
         weights=None if w is None else w[rows],
     )
     return weighted_jacobian_times(robot, part, basis, M)
+
+
+def _trained_geometry(problem: Problem, model: Robot, train: NDArray[np.int_]) -> list[NDArray[np.float64]]:
+    """Each instrument's geometry fitted at ``model`` to the training rows (its held rows
+    are then predicted, not fitted); an instrument without training rows keeps its fit to
+    all rows."""
+    data, w = problem.data, problem.cost_weights
+    points = row_poses(model, data)[:, :3, 3]
+    groups = data.instrument_rows()
+    out = []
+    for inst, rows in zip(data.instruments, groups):
+        use = np.intersect1d(rows, train) if np.intersect1d(rows, train).size >= 4 else rows
+        out.append(fitted_geometry(inst, points[use], None if w is None else w[use]) if rows.size else np.zeros(0))
+    return out
 
 
 def cross_validate(
@@ -289,7 +306,7 @@ def cross_validate(
     groups = configuration_groups(problem)
     G = int(groups.max()) + 1 if groups.size else 0
     k = min(folds, G)
-    per = (3 * problem.data.n_poses + 3 * int(problem.data.has_orientation.sum())) / max(G, 1)
+    per = int(problem.data.components.sum()) / max(G, 1)
     if k < 2 or dof_fit <= 0:
         need = configurations_needed(T.shape[1], per, folds)
         return None, f"{TOO_FEW}: {G} configurations, about {need} would do"
@@ -318,7 +335,7 @@ def cross_validate(
         grams.append(Af.T @ Af)
         w, V = np.linalg.eigh(H - grams[-1])
         live = w > 1e-10 * max(float(w.max(initial=0.0)), 1e-300)
-        equations = 3 * (data.n_poses - rows.size) + 3 * (data.has_orientation.sum() - data.has_orientation[rows].sum())
+        equations = int(data.components.sum() - data.components[rows].sum())
         if equations < MIN_REDUNDANCY * rank:
             return None, (
                 f"{TOO_FEW}: a fold of {k} leaves {equations} equations for {rank} directions (at least "
@@ -337,7 +354,9 @@ def cross_validate(
         if held.n_poses == 0:
             del Af
             continue
-        res, _ = weighted_residuals(model, held, noise)
+        # a held contact is judged against its instrument as the other folds' rows put it
+        geos = _trained_geometry(problem, model, np.flatnonzero(row_fold != f)) if data.contacts else None
+        res, _ = weighted_residuals(model, held, noise, geometries=geos)
         rr = res.reshape(-1)
         # the prediction: the stated noise plus the fold model's uncertainty, A_f C A_f^T
         keep = np.repeat(counted[rows], 6)
@@ -352,12 +371,12 @@ def cross_validate(
         per_row = (rr * z).reshape(-1, 6).sum(axis=1)
         kept = rows[counted[rows]]
         g_of = groups[kept]
-        n_comp = 3 + 3 * data.has_orientation[kept].astype(int)
+        n_comp = data.components[kept]
         parts.append((np.bincount(g_of, per_row, G), np.bincount(g_of, n_comp, G)))
         own = r[six][keep]
         chi2_counted += float(own @ own)
-        dof += int(3 * held.n_poses + 3 * held.has_orientation.sum())
-        dp, dr = pose_residuals(model, held)
+        dof += int(held.components.sum())
+        dp, dr = pose_residuals(model, held, geos)
         dps.append(dp)
         drs.append(dr[held.has_orientation])
         del Af, Ak, z  # one fold's rows at a time

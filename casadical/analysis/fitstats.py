@@ -169,18 +169,23 @@ class Own:
         if problem.repeats is None or problem.repeats.excess:
             keep = np.repeat(counted, 6)
             e, Je = r[keep], J[keep]
-            m = int(3 * counted.sum() + 3 * (counted & data.has_orientation).sum())
+            m = int(data.components[counted].sum()) - _instrument_unknowns(data)
         else:
             rep = problem.repeats
             present = np.bincount(rep.group[counted], minlength=rep.configurations) > 0
             scale = 1.0 / np.sqrt(rep.mean_variance()[present])[:, None]
             e = (rep.means(rows, counted)[present] * scale).reshape(-1)
             Je = (rep.means(J.reshape(-1, 6, k), counted)[present] * scale[:, :, None]).reshape(-1, k)
-            oriented = np.zeros(rep.configurations, bool)
-            np.logical_or.at(oriented, rep.group, data.has_orientation)
-            m = int(3 * present.sum() + 3 * (present & oriented).sum())
+            comps = np.zeros(rep.configurations, int)
+            np.maximum.at(comps, rep.group, data.components)
+            m = int(comps[present].sum()) - _instrument_unknowns(data)
         R, eq = triangular(Je, e)
         return Own(R, eq, float(e @ e), m, rows)
+
+
+def _instrument_unknowns(data) -> int:
+    """The unknowns of the instruments' geometry (fitted with every model)."""
+    return sum(i.unknowns for i, rows in zip(data.instruments, data.instrument_rows()) if rows.size)
 
 
 def relation_test(
@@ -256,3 +261,24 @@ def relation_test(
         alpha=alpha,
     )
     return test, float(np.sqrt(s2)), ""
+
+
+def holds_for_rank(
+    names: list[str], J: NDArray[np.float64], hold: frozenset[str], from_start: bool = False
+) -> list[str]:
+    """Coordinates to hold, beside ``hold``, so that the weighted Jacobian ``J`` (k columns,
+    or its triangular factor) determines every free coordinate: taken from the end (the
+    tool, ratios and couplings before the joints; ``from_start``: the first joint's first),
+    each one only where holding it loses no direction the data see."""
+    eye = np.eye(len(names))
+    keep = [k for k, nm in enumerate(names) if nm not in hold]
+    rank = SetFit.of(J, eye[:, keep]).rank
+    out: list[str] = []
+    for c in list(keep) if from_start else reversed(list(keep)):
+        if len(keep) <= rank:
+            break
+        trial = [k for k in keep if k != c]
+        if SetFit.of(J, eye[:, trial]).rank == rank:
+            keep = trial
+            out.insert(0, names[c])
+    return out

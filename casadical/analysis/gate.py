@@ -10,7 +10,8 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.linalg import qr
 
-from casadical.analysis.fitstats import SetFit, free_jacobian, free_triangular
+from casadical.analysis.contacts import contact_reference, gauge_and_length
+from casadical.analysis.fitstats import SetFit, free_jacobian, free_triangular, holds_for_rank
 from casadical.analysis.identifiability import degenerate_data_notes
 from casadical.analysis.precision import WEAK_RATIO, weak_directions
 from casadical.coordinates.modelset import model_set_basis
@@ -89,6 +90,9 @@ def _generic(robot: Robot) -> Robot:
 def _reference_jacobian(problem: Problem, orientation: bool, n: int, generic: bool = False) -> NDArray[np.float64]:
     robot = _generic(problem.nominal) if generic else problem.nominal
     problem = problem.replace(nominal=robot)
+    if problem.data.contacts:
+        ref = contact_reference(problem, orientation, n)
+        return free_jacobian(robot, problem.replace(data=ref, weights=None, repeats=None))[1]
     motor = sample_configurations(robot, n, np.random.default_rng(20261214))
     # the data's payloads in turn: several payloads are part of the kind of data
     payload = problem.data.payloads_spread(n)
@@ -116,12 +120,13 @@ def _unidentifiable_names(
     return [nm for nm, row in zip(names, share) if row.max() > 0.2]
 
 
-_REFERENCE: dict[tuple, tuple[NDArray[np.float64], list[str]]] = {}
+_REFERENCE: dict[tuple, tuple[NDArray[np.float64], list[str], tuple[list[str], list[str], int]]] = {}
 
 
-def _reference(problem: Problem, orientation: bool, n_ref: int) -> tuple[NDArray[np.float64], list[str]]:
-    """The reference Jacobian of this kind of data and the unobserved coordinates, cached
-    per start geometry (a study calibrates from one start many times)."""
+def _reference(problem: Problem, orientation: bool, n_ref: int) -> tuple[NDArray[np.float64], list[str], list[str]]:
+    """The reference Jacobian of this kind of data, the unobserved coordinates and what to
+    say where the data fall short of it (contacts without a length), cached per start
+    geometry (a study calibrates from one start many times)."""
     robot = problem.nominal
     key = (
         robot.twists.tobytes(),
@@ -136,6 +141,10 @@ def _reference(problem: Problem, orientation: bool, n_ref: int) -> tuple[NDArray
         tuple((t.name, t.frame, t.offset.tobytes()) for t in robot.targets),
         None if robot.compliance is None else (tuple(robot.compliance.names), robot.compliance.coefficients.tobytes()),
         None if problem.data.payload is None else problem.data.payload.tobytes(),
+        # contacts: the instruments, which rows touch them and where (their fitted geometry)
+        None
+        if not problem.data.contacts
+        else (problem.data.instruments, problem.data.instrument.tobytes(), problem.data.motor.tobytes()),
     )
     if key in _REFERENCE:
         return _REFERENCE[key]
@@ -143,31 +152,18 @@ def _reference(problem: Problem, orientation: bool, n_ref: int) -> tuple[NDArray
     J_kind = _reference_jacobian(problem, orientation, n_ref)
     # what no data of this kind see (positions only: the tool's orientation; one target
     # point: ...), at a generic geometry, beside what is held already (the tool beside targets)
-    J_gen = _reference_jacobian(problem, orientation, n_ref, generic=True)
-    unobserved = holds_for_rank(names, J_gen, problem.hold)
+    if problem.data.contacts:
+        # the instruments' unknown geometry takes the robot's place (a gauge, held at the
+        # first axes) and, without a known length, its size (undetermined)
+        J_kind, unobserved, short = gauge_and_length(problem, _generic(robot), orientation, n_ref, J_kind)
+    else:
+        short = ([], [], 0)
+        J_gen = _reference_jacobian(problem, orientation, n_ref, generic=True)
+        unobserved = holds_for_rank(names, J_gen, problem.hold)
     if len(_REFERENCE) > 32:
         _REFERENCE.clear()
-    _REFERENCE[key] = (np.linalg.qr(J_kind, mode="r"), unobserved)
+    _REFERENCE[key] = (np.linalg.qr(J_kind, mode="r"), unobserved, short)
     return _REFERENCE[key]
-
-
-def holds_for_rank(names: list[str], J: NDArray[np.float64], hold: frozenset[str]) -> list[str]:
-    """Coordinates to hold, beside ``hold``, so that the weighted Jacobian ``J`` (k columns,
-    or its triangular factor) determines every free coordinate: taken from the end (the
-    tool, ratios and couplings before the joints), each one only where holding it loses no
-    direction the data see."""
-    eye = np.eye(len(names))
-    keep = [k for k, nm in enumerate(names) if nm not in hold]
-    rank = SetFit.of(J, eye[:, keep]).rank
-    out: list[str] = []
-    for c in reversed(list(keep)):
-        if len(keep) <= rank:
-            break
-        trial = [k for k in keep if k != c]
-        if SetFit.of(J, eye[:, trial]).rank == rank:
-            keep = trial
-            out.insert(0, names[c])
-    return out
 
 
 UNSEEN_RATIO = 1e-8
@@ -232,7 +228,7 @@ def gate(
     names = problem.coordinate_names()
     n_ref = max(reference_poses, len(names))
     orientation = bool(problem.data.has_orientation.any())
-    J_kind, unobserved = _reference(problem, orientation, n_ref)
+    J_kind, unobserved, (open_, short, n_open) = _reference(problem, orientation, n_ref)
     hold = frozenset(unobserved) | problem.hold
     T = model_set_basis(robot, problem.relations if keeps_relations else None, problem.unknowns.holding(hold))
     J = free_triangular(robot, problem)[1]
@@ -250,6 +246,12 @@ def gate(
         unidentified = unidentified or ["(a combination of parameters)"]
         d = problem.data
         notes += degenerate_data_notes(robot, d.motor, T.shape[1], d.has_orientation)
+    if open_:
+        # directions no contacts of this kind determine (their size): whatever the start's
+        # misfit seems to see
+        unidentified = list(dict.fromkeys(unidentified + open_))
+        rank = min(rank, expected - n_open)
+        notes += short
     needed = int(np.ceil(min_redundancy * expected))
     weak, weakest = [], 1.0
     if rank == expected:

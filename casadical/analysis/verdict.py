@@ -570,7 +570,7 @@ def judge_prediction(result: Result, test: PredictionTest, options: VerdictOptio
 def refusal(problem: Problem, method: str, gate_: Gate) -> str:
     """The message of a calibration the gate refuses (verdict ``unidentifiable``)."""
     if gate_.too_few:
-        per_pose = 6 if problem.data.has_orientation.all() else 3
+        per_pose = int(problem.data.components.min())
         return (
             f"unidentifiable: these data give {gate_.equations} equations for the {gate_.expected} directions the "
             f"{method} method calibrates, too few to check a fit (at least {gate_.needed}: about "

@@ -31,6 +31,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from casadical.coordinates.kernels import NEAR_PI, hooks_of, kernel_for, packed_rows, parameters
+from casadical.data.instruments import contacts_at
 from casadical.data.measurements import Measurements, NoiseModel
 from casadical.kinematics.lie import (
     adjoint_from_transform,
@@ -371,7 +372,52 @@ def _numpy_blocks(robot: Robot, problem: Problem, basis: StepBasis) -> Iterator[
 
 def _fold(robot: Robot, problem: Problem, basis: StepBasis, fold):
     """``fold(blocks)`` over the compiled kernels' blocks where they are built (the numpy
-    kernels' where not, or where a row's rotation is near pi)."""
+    kernels' where not, or where a row's rotation is near pi); with contact rows, over one
+    block of every row, their instruments' geometry eliminated (:func:`contact_block`)."""
+    if problem.data.contacts:
+        return fold(iter([contact_block(robot, problem, basis)]))
+    return _fold_poses(robot, problem, basis, fold)
+
+
+def contact_block(robot: Robot, problem: Problem, basis: StepBasis) -> Block:
+    """Every row's weighted residuals and Jacobian, a contact row's in its first
+    components: the derivative of its residual with respect to the measured point times
+    the point's Jacobian (a position row's, unweighted), and the directions of each unknown
+    instrument geometry projected out of its rows (variable projection: the Gauss-Newton
+    step and the covariance of the robot's parameters with the geometry fitted at every
+    model, ``J_g <- (I - Q_g Q_g^T) J_g`` for ``Q_g`` an orthonormal basis of the rows'
+    derivatives with respect to the geometry)."""
+    data = problem.data
+    N = data.n_poses
+
+    def assemble(blocks: Iterator[Block]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        r = np.empty(6 * N)
+        J = np.empty((6 * N, basis.k))
+        for rows, rb, Jb in blocks:
+            r[6 * rows.start : 6 * rows.stop], J[6 * rows.start : 6 * rows.stop] = rb, Jb
+        return r, J
+
+    _, J = _fold_poses(robot, problem, basis, assemble)
+    r, _ = weighted_residuals(robot, data, problem.noise, weights=problem.cost_weights)
+    r = r.reshape(-1)
+    J = J.reshape(N, 6, basis.k)
+    points = row_poses(robot, data)[:, :3, 3]
+    S_inv = np.linalg.inv(problem.noise.position_whitening())
+    for c in contacts_at(data.instruments, data.instrument_rows(), points, problem.cost_weights):
+        m = c.residuals.shape[1]
+        Jp = np.einsum("ab,nbk->nak", S_inv, J[c.rows, :3])  # sqrt(w) dp/d delta
+        J[c.rows] = 0.0
+        J[c.rows, :m] = np.einsum("nca,nak->nck", c.point_derivative, Jp)
+        if c.parameter_derivative.shape[2]:
+            A = c.parameter_derivative.reshape(-1, c.parameter_derivative.shape[2])
+            U, sv, _ = np.linalg.svd(A, full_matrices=False)
+            Q = U[:, sv > 1e-12 * max(float(sv.max(initial=0.0)), 1e-300)]
+            Jg = J[c.rows, :m].reshape(-1, basis.k)
+            J[c.rows, :m] = (Jg - Q @ (Q.T @ Jg)).reshape(-1, m, basis.k)
+    return slice(0, N), r, J.reshape(6 * N, basis.k)
+
+
+def _fold_poses(robot: Robot, problem: Problem, basis: StepBasis, fold):
     kernel = kernel_for(robot, problem.data.n_poses)
     if kernel is not None:
         try:

@@ -254,7 +254,9 @@ def in_base_frame(robot: Robot, data: Measurements, register: bool) -> Framed:
             "measurements.target: some rows name a target and some do not; name the tool origin too "
             "(a target with translation [0, 0, 0])"
         )
-    base = registration(robot, data) if register else robot.base
+    # contact rows carry no measured pose: the frame is registered on the rows that do
+    posed = data if not data.contacts else data.subset(np.flatnonzero(data.instrument < 0))
+    base = registration(robot, posed) if register else robot.base
     if register:
         robot = unseen_in_measurement_frame(robot, base)
     to_base = invert_transform(base)

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from casadical.data.instruments import Instrument, moved_instrument
 from casadical.errors import CalibrationError
 from casadical.kinematics.lie import rotation_from_rotvec
 from casadical.kinematics.model import Robot
@@ -40,6 +41,11 @@ class Measurements:
     payload : ndarray, shape (N,), or None
         Payload mass per row, kg (a robot with a compliance deflects under it); None
         when the data do not say (no payload).
+    instrument : ndarray of int, shape (N,), or None
+        Per row, the index in ``instruments`` of the instrument it touched (a contact row:
+        its position and orientation cells are not read), or -1 for a measured pose.
+    instruments : tuple of Instrument
+        The instruments the contact rows refer to (:mod:`casadical.data.instruments`).
     """
 
     motor: NDArray[np.float64]
@@ -49,11 +55,20 @@ class Measurements:
     target: NDArray[np.int_] | None = None
     target_names: tuple[str, ...] = ()
     payload: NDArray[np.float64] | None = None
+    instrument: NDArray[np.int_] | None = None
+    instruments: tuple[Instrument, ...] = ()
 
     def __post_init__(self) -> None:
         N = self.motor.shape[0]
         if self.target is None:
             object.__setattr__(self, "target", np.full(N, -1, dtype=int))
+        if self.instrument is not None:
+            ins = np.asarray(self.instrument, dtype=int).reshape(-1)
+            if ins.shape != (N,) or (N and (ins.min() < -1 or ins.max() >= len(self.instruments))):
+                raise CalibrationError(f"measurements.instrument: expected {N} indices into the instruments, or -1")
+            object.__setattr__(self, "instrument", ins)
+            if np.any(self.has_orientation[ins >= 0]):
+                raise CalibrationError("measurements: a contact row has no orientation")
         if self.payload is not None:
             pl = np.asarray(self.payload, dtype=float).reshape(-1)
             if pl.shape != (N,) or not np.all(np.isfinite(pl)) or np.any(pl < 0):
@@ -81,6 +96,27 @@ class Measurements:
         """Number of joint readings per pose."""
         return self.motor.shape[1]
 
+    @property
+    def contacts(self) -> bool:
+        """True when some row is a contact with an instrument."""
+        return self.instrument is not None and bool(np.any(self.instrument >= 0))
+
+    @property
+    def components(self) -> NDArray[np.int_]:
+        """Residual components per row, shape (N,): 6 for a pose, 3 for a position, an
+        instrument's own for a contact (1 on a plane or a sphere, 3 at a point)."""
+        k = 3 + 3 * self.has_orientation.astype(int)
+        if not self.contacts:
+            return k
+        per = np.array([i.components for i in self.instruments] + [0])
+        return np.where(self.instrument >= 0, per[self.instrument], k)
+
+    def instrument_rows(self) -> list[NDArray[np.int_]]:
+        """The rows of each instrument (empty without contacts)."""
+        if not self.contacts:
+            return [np.zeros(0, int) for _ in self.instruments]
+        return [np.flatnonzero(self.instrument == g) for g in range(len(self.instruments))]
+
     @staticmethod
     def from_poses(motor: NDArray[np.float64], poses: NDArray[np.float64]) -> Measurements:
         """Full-pose measurements from transforms of shape (N, 4, 4)."""
@@ -102,12 +138,18 @@ class Measurements:
             self.target[index],
             self.target_names,
             None if self.payload is None else self.payload[index],
+            None if self.instrument is None else self.instrument[index],
+            self.instruments,
         )
 
     def with_frame(self, T: NDArray[np.float64]) -> Measurements:
-        """The same measurements expressed in another frame: ``T @ pose`` for every row."""
+        """The same measurements expressed in another frame: ``T @ pose`` for every row, and
+        the instruments' known geometry moved with them."""
         return dataclasses.replace(
-            self, position=self.position @ T[:3, :3].T + T[:3, 3], rotation=T[:3, :3] @ self.rotation
+            self,
+            position=self.position @ T[:3, :3].T + T[:3, 3],
+            rotation=T[:3, :3] @ self.rotation,
+            instruments=tuple(moved_instrument(i, T) for i in self.instruments),
         )
 
     def payloads_spread(self, n: int) -> NDArray[np.float64] | None:

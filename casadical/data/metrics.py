@@ -7,6 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from casadical.data.instruments import contacts_at
 from casadical.data.measurements import Measurements, NoiseModel, row_poses
 from casadical.kinematics.lie import rotvec_from_rotation
 from casadical.kinematics.model import Robot
@@ -64,12 +65,19 @@ class ResidualStats:
     max_orientation_rad: float
 
 
-def pose_residuals(model: Robot, data: Measurements) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+def pose_residuals(
+    model: Robot, data: Measurements, geometries: list[NDArray[np.float64]] | None = None
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Position (mm) and orientation (rad) residual norms per pose, model minus measured;
-    the orientation is NaN for position-only rows."""
+    the orientation is NaN for position-only rows. A contact row's position residual is
+    its distance from its instrument's geometry (fitted to its rows at this model, or
+    ``geometries``), mm."""
     g = row_poses(model, data)
     dp = np.linalg.norm(g[:, :3, 3] - data.position, axis=1)
     dr = np.linalg.norm(rotvec_from_rotation(g[:, :3, :3] @ np.swapaxes(data.rotation, 1, 2)), axis=1)
+    if data.contacts:
+        for c in contacts_at(data.instruments, data.instrument_rows(), g[:, :3, 3], geometries=geometries):
+            dp[c.rows] = np.linalg.norm(c.residuals, axis=1) * data.instruments[c.index].noise_mm
     return dp, np.where(data.has_orientation, dr, np.nan)
 
 
@@ -94,10 +102,19 @@ def normalized_residuals(model: Robot, data: Measurements, noise: NoiseModel) ->
     dp = (g[:, :3, 3] - data.position) @ noise.position_whitening().T
     phi = rotvec_from_rotation(g[:, :3, :3] @ np.swapaxes(data.rotation, 1, 2)) @ noise.orientation_whitening().T
     phi = np.where(data.has_orientation[:, None], phi, 0.0)
-    return per_pose_rms(np.concatenate([dp, phi], axis=1), data.has_orientation)
+    r = np.concatenate([dp, phi], axis=1)
+    if data.contacts:
+        for c in contacts_at(data.instruments, data.instrument_rows(), g[:, :3, 3]):
+            r[c.rows] = 0.0
+            r[c.rows, : c.residuals.shape[1]] = c.residuals
+    return per_pose_rms(r, data.components)
 
 
-def per_pose_rms(weighted: NDArray[np.float64], has_orientation: NDArray[np.bool_]) -> NDArray[np.float64]:
-    """Per pose, the RMS of its weighted residuals (N, 6): over 6 components, or 3 for a
-    position-only pose (whose orientation part is zero)."""
-    return np.sqrt(np.sum(weighted * weighted, axis=1) / np.where(has_orientation, 6.0, 3.0))
+def per_pose_rms(
+    weighted: NDArray[np.float64], components: NDArray[np.bool_] | NDArray[np.int_]
+) -> NDArray[np.float64]:
+    """Per pose, the RMS of its weighted residuals (N, 6) over its ``components``
+    (:attr:`~casadical.data.measurements.Measurements.components`; or, as booleans, whether
+    a pose has an orientation: 6 components, or 3 for a position-only pose)."""
+    k = np.where(components, 6.0, 3.0) if np.asarray(components).dtype == bool else np.asarray(components, float)
+    return np.sqrt(np.sum(weighted * weighted, axis=1) / k)

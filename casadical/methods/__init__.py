@@ -42,6 +42,9 @@ class Method:
         The optional unknowns (:data:`casadical.unknowns.Unknowns.FLAGS`) it can solve for.
     least_squares : bool
         Its answer is a least-squares optimum of its model set (so it has a covariance).
+    contacts : bool
+        It takes contact rows (planes, spheres, points: :mod:`casadical.data.instruments`),
+        their instruments' geometry eliminated from its steps.
     """
 
     name: str
@@ -51,14 +54,21 @@ class Method:
     needs_relations: bool
     calibrates: frozenset[str]
     least_squares: bool = True
+    contacts: bool = True
 
     def __call__(self, problem: Problem, options: Any = None) -> Solution:
         """``solve(problem, options)``."""
         return self.solve(problem) if options is None else self.solve(problem, options)
 
-    def check(self, unknowns: Unknowns, options: Any) -> None:
-        """Raise :class:`CalibrationError` for options of another method or an unknown this
-        method cannot solve for."""
+    def check(self, unknowns: Unknowns, options: Any, contacts: bool = False) -> None:
+        """Raise :class:`CalibrationError` for options of another method, an unknown this
+        method cannot solve for, or contact rows (``contacts``) it does not take."""
+        if contacts and not self.contacts:
+            able = [m.name for m in REGISTRY.values() if m.contacts]
+            raise CalibrationError(
+                f"method {self.name}: it does not take contact rows (planes, spheres, points) yet; methods that "
+                f"do: {', '.join(able)}"
+            )
         if options is not None and not isinstance(options, self.options):
             raise CalibrationError(
                 f"options: the {self.name} method takes {self.options.__name__}, got {type(options).__name__}"
@@ -78,7 +88,7 @@ REGISTRY: dict[str, Method] = {
     "free": Method("free", free.solve, Options, False, False, _GEOMETRY | {"offsets"}),
     "constrained": Method("constrained", constrained.solve, Options, True, True, _GEOMETRY),
     "projection": Method("projection", projection.solve, ProjectionOptions, True, True, _GEOMETRY, False),
-    "explicit": Method("explicit", explicit.solve, ExplicitOptions, True, False, _GEOMETRY),
+    "explicit": Method("explicit", explicit.solve, ExplicitOptions, True, False, _GEOMETRY, contacts=False),
 }
 
 

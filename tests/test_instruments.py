@@ -1,0 +1,272 @@
+"""Contacts with instruments beside the tracker (planes, spheres, fixed points), against
+ground truth: simulated arms touching simulated instruments whose geometry the calibration
+does not know. Noise-free recovery by every method that takes contacts, on two robots (one
+whose nominal is hundreds of mm off); what a set of instruments cannot see (the robot's place,
+a gauge held at the first axes; its size without a known length, refused); the Jacobian
+against finite differences of the eliminated residual; the covariance and the fit test
+against a Monte Carlo spread; a mixed file; bad input."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from casadical import NoiseModel, sample_configurations, simulate
+from casadical.analysis.contacts import NO_LENGTH
+from casadical.calibration import calibrate
+from casadical.coordinates.jacobian import apply_step, free_basis, weighted_jacobian
+from casadical.data.frames import rigid_fit
+from casadical.data.instruments import Instrument, contact_residuals, touching
+from casadical.data.measurements import Measurements
+from casadical.errors import CalibrationError
+from casadical.methods.lm import Options
+from casadical.problem import Problem, weighted_residuals
+from tests.conftest import load_problem
+
+PAIRS = {"ur5": ("ur5_nominal", "ur5_actual"), "robot6": ("robot6_nominal", "robot6_strict")}
+
+
+def instruments_about(actual, kinds: str, noise: float = 0.01, rng=None):
+    """Instruments placed about the middle of the arm's workspace: unknown planes facing z, x
+    and y through its mean tool point, a datum sphere of known radius 25 mm (centre unknown)
+    and a pivot point, each through a tool point the arm reaches."""
+    p = actual.forward_kinematics(sample_configurations(actual, 400, np.random.default_rng(11)))[:, :3, 3]
+    c = p.mean(axis=0)
+    reached = p[np.argsort(np.linalg.norm(p - c, axis=1))[:10]]  # reachable points near the middle
+    normals = iter([np.r_[0, 0, 1.0], np.r_[1.0, 0, 0], np.r_[0, 1.0, 0]])
+    out = []
+    for k, kind in enumerate(kinds.split(",")):
+        if kind == "plane":
+            n = next(normals)
+            out.append((Instrument(f"plane{k}", "plane", noise), np.r_[n, n @ c]))
+        elif kind == "sphere":
+            out.append(
+                (Instrument(f"sphere{k}", "sphere", noise, radius=25.0), np.r_[reached[k] + [0, 0, -25.0], 25.0])
+            )
+        else:
+            out.append((Instrument(f"point{k}", "point", noise), reached[k]))
+    return out
+
+
+def contact_data(actual, placed, per: int = 40, rng=None, seed: int = 3) -> Measurements:
+    """``per`` contact rows of each instrument, at random configurations whose tool origin
+    is within 300 mm of it, moved to touch it (with its noise when ``rng`` is given)."""
+    pick = np.random.default_rng(seed)
+    motors, index = [], []
+    for g, (inst, geo) in enumerate(placed):
+        q = sample_configurations(actual, 8000, pick)
+        near = np.abs(contact_residuals(inst, geo, actual.forward_kinematics(q)[:, :3, 3])[0]).max(axis=1) < 300
+        m = touching(actual, q[near][: 8 * per], inst, geo, rng=rng)[:per]
+        assert len(m) == per
+        motors.append(m)
+        index += [g] * per
+    motor = np.concatenate(motors)
+    N = len(motor)
+    return Measurements(
+        motor,
+        np.zeros((N, 3)),
+        np.broadcast_to(np.eye(3), (N, 3, 3)).copy(),
+        np.zeros(N, bool),
+        instrument=np.array(index),
+        instruments=tuple(i for i, _ in placed),
+    )
+
+
+def aligned_error(actual, model, n: int = 500) -> float:
+    """The largest tool-origin error over the ranges after the best rigid motion: the
+    robot's place in the instruments' frame is a gauge the contacts do not fix."""
+    q = sample_configurations(actual, n, np.random.default_rng(5))
+    pa, pm = actual.forward_kinematics(q)[:, :3, 3], model.forward_kinematics(q)[:, :3, 3]
+    T = rigid_fit(pm, pa)
+    return float(np.linalg.norm(pm @ T[:3, :3].T + T[:3, 3] - pa, axis=1).max())
+
+
+@pytest.mark.parametrize(
+    ("robot", "method"),
+    [("ur5", "free"), ("ur5", "constrained"), ("ur5", "projection"), ("robot6", "free")],
+)
+def test_noise_free_contacts_recover_the_robot(robot, method):
+    """Three unknown planes, a sphere of known radius and a pivot, touched 40 times each:
+    every method that takes contacts recovers the arm to 1e-6 mm over its ranges (up to the
+    rigid motion the instruments' unknown geometry takes), with the gauge held at the first
+    axes and the tool's orientation (no contact sees it) held at its start; the paper's
+    robot from a nominal 264 mm off."""
+    nom, act = (load_problem(x) for x in PAIRS[robot])
+    data = contact_data(act, instruments_about(act, "plane,plane,plane,sphere,point"))
+    res = calibrate(nom, data, method)
+    assert res.verdict in ("ok", "imprecise"), res.message
+    assert aligned_error(act, res.robot) < 1e-6
+    assert {"tool.wx", "tool.wy", "tool.wz", "J1.rot_n1", "J1.rot_n2", "J1.trans_n1", "J1.trans_n2"} <= set(
+        res.unobserved
+    )
+    said = "; ".join(res.notes)
+    assert "contacts: plane0 (plane, 40 rows" in said and "radius 25 mm given" in said
+
+
+@pytest.mark.parametrize("kinds", ["plane,plane,plane", "point", "plane"])
+def test_contacts_without_a_length_are_refused_by_name(kinds):
+    """Unknown planes and pivots map onto themselves under a scaling of the robot: no data of
+    theirs fix its size, which is no gauge (a model of the wrong size is wrong everywhere: the
+    three planes' exact fit was 960 mm off before this refusal): unidentifiable, with the
+    fix named."""
+    nom, act = (load_problem(x) for x in PAIRS["ur5"])
+    res = calibrate(nom, contact_data(act, instruments_about(act, kinds)), "free")
+    assert res.verdict == "unidentifiable", res.message
+    assert NO_LENGTH in res.message
+    assert res.robot is not None and aligned_error(act, res.robot) == pytest.approx(aligned_error(act, nom))
+
+
+def test_known_planes_state_a_length_only_two_parallel_ones_apart():
+    """A known plane (a fixture measured once in the robot's frame) keeps a scaling about a
+    point on it: still no length, refused; two parallel known planes 100 mm apart state one,
+    and the arm is recovered."""
+    nom, act = (load_problem(x) for x in PAIRS["ur5"])
+    placed = instruments_about(act, "plane,plane,plane")
+    inst, geo = placed[0]
+    placed[0] = (dataclasses.replace(inst, geometry=tuple(geo)), geo)
+    res = calibrate(nom, contact_data(act, placed), "free")
+    assert res.verdict == "unidentifiable" and NO_LENGTH in res.message, res.message
+    top = np.r_[geo[:3], geo[3] + 100.0]
+    placed.append((Instrument("top", "plane", 0.01, geometry=tuple(top)), top))
+    # the length through a 100 mm lever: a long valley the solver takes 116 iterations along
+    # (the crawl of issue 36), beyond the default 100
+    res = calibrate(nom, contact_data(act, placed), "free", options=Options(max_iterations=300))
+    assert res.verdict in ("ok", "imprecise"), res.message
+    assert aligned_error(act, res.robot) < 1e-6
+
+
+def test_a_contacts_fit_from_a_far_start_is_good_only_where_it_is_exact():
+    """The paper's robot from its nominal 264 mm off, by the constrained method: a local
+    minimum is possible from so far (measured: poor-fit, 61 times the noise); whatever the
+    method reaches, a verdict of ok or imprecise only for the recovered arm."""
+    nom, act = (load_problem(x) for x in PAIRS["robot6"])
+    data = contact_data(act, instruments_about(act, "plane,plane,plane,sphere,point"))
+    for method in ("constrained", "projection"):
+        res = calibrate(nom, data, method)
+        if res.verdict in ("ok", "imprecise"):
+            assert aligned_error(act, res.robot) < 1e-6, (method, res.message)
+        else:
+            assert res.verdict in ("poor-fit", "not-converged"), res.message
+
+
+def test_the_jacobian_is_the_eliminated_residuals_derivative_at_an_exact_fit():
+    """At the true arm (every contact exact) the Jacobian with the instruments' geometry
+    projected out is the derivative of the residuals with the geometry fitted at every model
+    (variable projection), by central differences to 1e-6; away from it the gradient still is."""
+    nom, act = (load_problem(x) for x in PAIRS["ur5"])
+    data = contact_data(act, instruments_about(act, "plane,plane,sphere,point"), per=15)
+    for robot, tol in ((act, 1e-6), (nom, None)):
+        problem = Problem(nominal=robot, data=data)
+        B = free_basis(robot, problem)
+        r, J = weighted_jacobian(robot, problem, B)
+        h = 1e-6
+        fd = np.column_stack(
+            [
+                (
+                    weighted_residuals(apply_step(robot, B, h * e), data, problem.noise)[0].reshape(-1)
+                    - weighted_residuals(apply_step(robot, B, -h * e), data, problem.noise)[0].reshape(-1)
+                )
+                / (2 * h)
+                for e in np.eye(B.k)
+            ]
+        )
+        if tol is not None:
+            assert np.abs(J - fd).max() < tol * np.abs(fd).max()
+        g, g_fd = J.T @ r, fd.T @ r
+        assert np.abs(g - g_fd).max() < 1e-6 * max(np.abs(g_fd).max(), 1.0)
+
+
+def test_the_covariance_and_the_fit_test_match_a_monte_carlo_spread():
+    """60 noisy contact sets (0.01 mm) of the same configurations: the spread of the calibrated
+    tool origin at test configurations against the covariance's prediction (within 20 %),
+    and the mean chi-square per degree of freedom against 1 (within 3 %: the instruments'
+    13 unknowns taken off the degrees of freedom, 5 % of them)."""
+    nom, act = (load_problem(x) for x in PAIRS["ur5"])
+    placed = instruments_about(act, "plane,plane,plane,sphere,point")
+    clean = contact_data(act, placed)
+    test_q = sample_configurations(act, 8, np.random.default_rng(21))
+    points, predicted, ratios = [], None, []
+    for k in range(60):
+        rng = np.random.default_rng(100 + k)
+        noisy = _with_noise(act, clean, placed, rng)
+        res = calibrate(nom, noisy, "free")
+        assert res.verdict in ("ok", "imprecise"), res.message
+        ratios.append(res.fit.chi2 / res.fit.dof)
+        points.append(res.robot.forward_kinematics(test_q)[:, :3, 3])
+        if predicted is None:
+            predicted = _predicted_variance(res, test_q)
+    spread = np.var(np.array(points), axis=0, ddof=1).sum(axis=1)  # (8,) mm^2
+    assert np.mean(spread) == pytest.approx(np.mean(predicted), rel=0.2)
+    assert np.mean(ratios) == pytest.approx(1.0, abs=0.03)
+
+
+def _with_noise(actual, clean: Measurements, placed, rng) -> Measurements:
+    """The clean rows' configurations moved by each instrument's noise along its residual."""
+    motor = clean.motor.copy()
+    for g, (inst, geo) in enumerate(placed):
+        rows = np.flatnonzero(clean.instrument == g)
+        motor[rows] = touching(actual, clean.motor[rows], inst, geo, rng=rng)
+    return dataclasses.replace(clean, motor=motor)
+
+
+def _predicted_variance(res, q: np.ndarray) -> np.ndarray:
+    """Each test configuration's tool-origin variance (mm^2) from the result's covariance."""
+    robot = res.robot.replace(base=np.eye(4))
+    rows = simulate(robot, q)
+    rows = dataclasses.replace(rows, has_orientation=np.zeros(len(q), bool))
+    problem = Problem(nominal=robot, data=rows, noise=NoiseModel(1.0, 1.0), unknowns=res.unknowns)
+    J = weighted_jacobian(robot, problem, free_basis(robot, problem))[1].reshape(len(q), 6, -1)[:, :3]
+    return np.einsum("nak,kl,nal->n", J, res.covariance, J)
+
+
+def test_a_file_mixing_tracker_positions_and_contacts_registers_on_the_positions():
+    """Tracker positions in a frame metres away beside plane contacts: the frame registered on
+    the positions, the instruments fitted beside, the arm recovered exactly (the tracker's
+    positions fix the size and the place)."""
+    nom, act = (load_problem(x) for x in PAIRS["ur5"])
+    contacts = contact_data(act, instruments_about(act, "plane,plane"), per=30)
+    tracker = simulate(act, sample_configurations(act, 30, np.random.default_rng(4)))
+    T = np.eye(4)
+    T[:3, :3] = np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1.0]])
+    T[:3, 3] = [3000.0, -1500.0, 200.0]
+    tracker = dataclasses.replace(tracker.with_frame(T), has_orientation=np.zeros(30, bool))
+    N = tracker.n_poses + contacts.n_poses
+    mixed = Measurements(
+        np.concatenate([tracker.motor, contacts.motor]),
+        np.concatenate([tracker.position, contacts.position]),
+        np.concatenate([tracker.rotation, contacts.rotation]),
+        np.zeros(N, bool),
+        instrument=np.r_[np.full(tracker.n_poses, -1), contacts.instrument],
+        instruments=contacts.instruments,
+    )
+    res = calibrate(nom, mixed, "free", register=True)
+    assert res.verdict in ("ok", "imprecise"), res.message
+    assert any("registered the measurement frame" in x for x in res.notes)
+    q = sample_configurations(act, 300, np.random.default_rng(8))
+    err = np.linalg.norm(res.robot.forward_kinematics(q)[:, :3, 3] - (T @ act.forward_kinematics(q))[:, :3, 3], axis=1)
+    assert err.max() < 1e-6
+
+
+def test_bad_contacts_are_refused_in_one_line_before_any_work():
+    nom, act = (load_problem(x) for x in PAIRS["ur5"])
+    placed = instruments_about(act, "plane,sphere")
+    data = contact_data(act, placed, per=20)
+    one = dataclasses.replace(data, instrument=np.r_[0, np.ones(data.n_poses - 1, int)])
+    with pytest.raises(CalibrationError, match="instrument 'plane0': 1 contact rows; an unknown plane needs at"):
+        calibrate(nom, one, "free")
+    q = data.motor.copy()
+    q[:20] = q[0]  # the plane touched 20 times at one place
+    with pytest.raises(CalibrationError, match="instrument 'plane0': the contacts lie on a line"):
+        calibrate(nom, dataclasses.replace(data, motor=q), "free")
+    with pytest.raises(CalibrationError, match="method explicit: it does not take contact rows"):
+        calibrate(nom, data, "explicit")
+    bad = data.motor.copy()
+    bad[3, 2] = np.nan
+    with pytest.raises(CalibrationError, match="measurements.motor: contains NaN"):
+        calibrate(nom, dataclasses.replace(data, motor=bad), "free")
+    with pytest.raises(CalibrationError, match="measurements.instrument"):
+        dataclasses.replace(data, instrument=np.full(data.n_poses, 5))
+    with pytest.raises(CalibrationError, match="kind 'cylinder'"):
+        Instrument("c", "cylinder")
