@@ -16,6 +16,7 @@ from scipy.special import chdtrc
 
 from casadical.analysis.assess import assess, refused
 from casadical.analysis.compliance import fit_with_compliance
+from casadical.analysis.contacts import check_contacts, geometry_note
 from casadical.analysis.fitstats import predicted_cost
 from casadical.analysis.gate import Gate, gate
 from casadical.analysis.mistakes import diagnose, excess
@@ -25,15 +26,8 @@ from casadical.analysis.verdict import VerdictOptions, judge_prediction
 from casadical.coordinates import kernels
 from casadical.coordinates.modelset import independent_relations
 from casadical.data.frames import in_base_frame, registration
-from casadical.data.instruments import check_contacts, contacts_note
-from casadical.data.measurements import (
-    REPEAT_TOLERANCE,
-    Measurements,
-    NoiseModel,
-    readings_warnings,
-    repeat_groups,
-    row_poses,
-)
+from casadical.data.instruments import contacts_note
+from casadical.data.measurements import REPEAT_TOLERANCE, Measurements, NoiseModel, readings_warnings, repeat_groups
 from casadical.data.repeatability import robust_spread
 from casadical.errors import CalibrationError
 from casadical.kinematics.constraints import project_onto_relations
@@ -270,6 +264,8 @@ def _calibrate(
             )
             front += held_notes
             result = judge_prediction(result, test, vopts)
+        if measurements.contacts and result.verdict != "unidentifiable":
+            front.append(geometry_note(framed.data, result.robot, problem.cost_weights))
         # where the model holds: the readings its data covered
         region = np.array([measurements.motor.min(axis=0), measurements.motor.max(axis=0)])
         return dataclasses.replace(
@@ -372,12 +368,7 @@ def _check_inputs(
             if not np.all(np.isfinite(getattr(given, name))):
                 raise CalibrationError(f"{label}.{name}: contains NaN or inf")
     if measurements.contacts:
-        check_contacts(
-            model,
-            measurements.instruments,
-            measurements.instrument_rows(),
-            row_poses(model.replace(base=np.eye(4)), measurements)[:, :3, 3],
-        )
+        check_contacts(model, measurements)
     if validation is not None and validation.contacts:
         raise CalibrationError("validation: contact rows cannot be held out yet; validate on measured poses")
     if validation is not None and registered and np.unique(validation.pose_groups()).size < 3:

@@ -23,7 +23,7 @@ from casadical.data.measurements import Measurements
 from casadical.errors import CalibrationError
 from casadical.methods.lm import Options
 from casadical.problem import Problem, weighted_residuals
-from tests.conftest import load_problem
+from tests.conftest import load_problem, one_line_error, run_cli
 
 PAIRS = {"ur5": ("ur5_nominal", "ur5_actual"), "robot6": ("robot6_nominal", "robot6_strict")}
 
@@ -270,3 +270,134 @@ def test_bad_contacts_are_refused_in_one_line_before_any_work():
         dataclasses.replace(data, instrument=np.full(data.n_poses, 5))
     with pytest.raises(CalibrationError, match="kind 'cylinder'"):
         Instrument("c", "cylinder")
+
+
+INSTRUMENTS_TOML = """
+# the touch probe's fixtures
+[[instrument]]
+name = "plane0"
+kind = "plane"
+noise_mm = 0.01
+
+[[instrument]]
+name = "plane1"
+kind = "plane"
+
+[[instrument]]
+name = "plane2"
+kind = "plane"
+
+[[instrument]]
+name = "sphere3"
+kind = "sphere"
+radius = 25.0
+
+[[instrument]]
+name = "point4"
+kind = "point"
+"""
+
+
+def test_the_command_line_calibrates_a_contacts_file_with_its_instruments_file(tmp_path):
+    """A touch probe's file as a user writes it (a comment line, joint columns and the
+    instrument column only, 0.01 mm noise) and an instruments file: exit 0, the fit at the
+    stated noise, the instruments' geometry said, the arm recovered to the noise's level."""
+    from casadical.io import load_robot, save_measurements
+
+    nom, act = (load_problem(x) for x in PAIRS["ur5"])
+    placed = instruments_about(act, "plane,plane,plane,sphere,point")
+    data = contact_data(act, placed, rng=np.random.default_rng(1))
+    save_measurements(data, tmp_path / "probe.csv", orientation=False, comment="touch probe, session 1")
+    assert (tmp_path / "probe.csv").read_text().splitlines()[1] == "q1,q2,q3,q4,q5,q6,instrument"
+    (tmp_path / "fixtures.toml").write_text(INSTRUMENTS_TOML)
+    r = run_cli(
+        "calibrate",
+        "problems/ur5_nominal.toml",
+        tmp_path / "probe.csv",
+        "--instruments",
+        tmp_path / "fixtures.toml",
+        "--output",
+        tmp_path / "ur5.toml",
+    )
+    assert r.returncode == 0, r.stderr
+    assert "verdict ok" in r.stdout and "instruments at the calibrated model" in r.stdout
+    assert "place the robot in the instruments' frame" in r.stdout
+    assert aligned_error(act, load_robot(tmp_path / "ur5.toml")) < 0.1
+
+
+@pytest.mark.parametrize(
+    ("csv", "toml", "words"),
+    [
+        ("q1,q2,q3,q4,q5,q6,instrument\n0,0,0,0,0,0,wall\n", INSTRUMENTS_TOML, ("line 2, column instrument: 'wall'",)),
+        (
+            "q1,q2,q3,q4,q5,q6,x,y,z,instrument\n0,0,0,0,0,0,1,2,3,plane0\n",
+            INSTRUMENTS_TOML,
+            ("line 2, column x: a contact row (instrument 'plane0') has no measured pose",),
+        ),
+        ("q1,q2,q3,q4,q5,q6,instrument\n0,0,0,0,0,0,plane0\n", None, ("give their file (--instruments)",)),
+        ("q1,q2,q3,q4,q5,q6,instrument\n0,0,0,0,0,0,\n", INSTRUMENTS_TOML, ("line 2, column instrument: empty",)),
+        ("q1,q2,q3,q4,q5,q6,instrument\n0,0,nan,0,0,0,plane0\n", INSTRUMENTS_TOML, ("line 2, column q3", "not finite")),
+        (
+            "q1,q2,q3,q4,q5,q6,instrument\n0,0,0,0,0,0,plane0\n",
+            '[[instrument]]\nname="plane0"\nkind="cone"\n',
+            ("instrument 'plane0': kind 'cone'",),
+        ),
+        (
+            "q1,q2,q3,q4,q5,q6,instrument\n0,0,0,0,0,0,plane0\n",
+            '[[instrument]]\nname="plane0"\nkind="plane"\nnormal=[0,0,1]\n',
+            ("a known plane needs both normal and offset",),
+        ),
+        (
+            "q1,q2,q3,q4,q5,q6,instrument\n0,0,0,0,0,0,plane0\n",
+            '[[instrument]]\nname="plane0"\nkind="plane"\nradius=3\n',
+            ("a plane has no radius",),
+        ),
+        (
+            "q1,q2,q3,q4,q5,q6,instrument\n0,0,0,0,0,0,plane0\n",
+            '[[instrument]]\nname="plane0"\nkind="plane"\nsize=3\n',
+            ("unknown key 'size'",),
+        ),
+        (
+            "q1,q2,q3,q4,q5,q6,instrument\n" + "0,0,0,0,0,0,plane0\n" * 30,
+            INSTRUMENTS_TOML,
+            ("instrument 'plane0': the contacts lie on a line",),
+        ),
+    ],
+)
+def test_bad_contact_files_are_one_line_errors(tmp_path, csv, toml, words):
+    (tmp_path / "m.csv").write_text(csv)
+    args = ["calibrate", "problems/ur5_nominal.toml", tmp_path / "m.csv", "--output", tmp_path / "o.toml"]
+    if toml is not None:
+        (tmp_path / "i.toml").write_text(toml)
+        args += ["--instruments", tmp_path / "i.toml"]
+    r = run_cli(*args)
+    one_line_error(r, *words)
+    assert not (tmp_path / "o.toml").exists()
+
+
+def test_a_mixed_file_round_trips():
+    """Poses and contacts in one file: saved and read back to the same rows."""
+    import tempfile
+    from pathlib import Path
+
+    from casadical.io import load_measurements, save_measurements
+
+    nom, act = (load_problem(x) for x in PAIRS["ur5"])
+    placed = instruments_about(act, "plane,point")
+    contacts = contact_data(act, placed, per=5)
+    poses = simulate(act, sample_configurations(act, 4, np.random.default_rng(2)))
+    N = poses.n_poses + contacts.n_poses
+    mixed = Measurements(
+        np.concatenate([poses.motor, contacts.motor]),
+        np.concatenate([poses.position, contacts.position]),
+        np.concatenate([poses.rotation, contacts.rotation]),
+        np.r_[np.ones(4, bool), np.zeros(contacts.n_poses, bool)],
+        instrument=np.r_[np.full(4, -1), contacts.instrument],
+        instruments=contacts.instruments,
+    )
+    with tempfile.TemporaryDirectory() as tmp:
+        save_measurements(mixed, Path(tmp) / "m.csv")
+        back = load_measurements(Path(tmp) / "m.csv", 6, instruments=contacts.instruments)
+    assert back.n_poses == N and np.array_equal(back.instrument, mixed.instrument)
+    assert np.allclose(back.motor, mixed.motor, atol=0) and np.allclose(back.position[:4], mixed.position[:4])
+    assert np.array_equal(back.has_orientation, mixed.has_orientation)

@@ -19,7 +19,14 @@ import numpy as np
 from numpy.typing import NDArray
 
 from casadical.analysis.fitstats import free_jacobian, holds_for_rank
-from casadical.data.instruments import contacts_at, fitted_geometry, held_at_fit, touching
+from casadical.data.instruments import (
+    check_geometry,
+    contacts_at,
+    fitted_geometry,
+    geometry_words,
+    held_at_fit,
+    touching,
+)
 from casadical.data.measurements import Measurements, row_poses, row_targets, sample_configurations, simulate
 from casadical.kinematics.lie import adjoint_from_transform, transform_from_twist
 from casadical.kinematics.model import Robot
@@ -125,14 +132,15 @@ def gauge_and_length(
     orientation: bool,
     n: int,
     J_kind: NDArray[np.float64],
-) -> tuple[NDArray[np.float64], list[str], tuple[list[str], list[str], int]]:
+) -> tuple[NDArray[np.float64], list[str], tuple[list[str], list[str], int, list[str]]]:
     """For data with contacts: the reference Jacobian of this kind with the rows a known
     length would add, the coordinates to hold (what no measurement of the same points sees,
     from the end: a position's orientation is the tool's; then the rigid motion the
     instruments' unknown geometry takes, from the first axes), the coordinates of the
     directions no contacts of this kind determine beyond those (a length: the robot's size),
-    what to say of them and their number. Those directions are open at an exact fit whatever the data
-    (at the start, the nominal's misfit may seem to see them)."""
+    what to say of them, their number, and which held coordinates are the gauge. Those
+    directions are open at an exact fit whatever the data (at the start, the nominal's
+    misfit may seem to see them)."""
     names = problem.coordinate_names()
     gen = problem.replace(nominal=generic)
     # what no measurement of the same points sees (positions: the tool's orientation) is
@@ -179,4 +187,17 @@ def gauge_and_length(
         weight = np.abs(extra) * np.linalg.norm(J_points, axis=0)[:, None] * free_[:, None]
         share = weight / np.maximum(weight.max(axis=0, keepdims=True), 1e-300)
         open_names = [nm for nm, row in zip(names, share) if row.max() > 0.2]
-    return np.vstack([J_kind, rows]), first + gauge, (open_names, notes, extra.shape[1])
+    return np.vstack([J_kind, rows]), first + gauge, (open_names, notes, extra.shape[1], gauge)
+
+
+def check_contacts(robot: Robot, data: Measurements) -> None:
+    """Raise :class:`~casadical.errors.CalibrationError` naming an instrument whose contact
+    rows cannot fix its unknown geometry, at the start model (in its own base frame)."""
+    check_geometry(data.instruments, data.instrument_rows(), row_poses(robot.replace(base=np.eye(4)), data)[:, :3, 3])
+
+
+def geometry_note(data: Measurements, robot: Robot, weights: NDArray[np.float64] | None = None) -> str:
+    """The instruments' geometry at ``robot``, fitted to the contact rows of ``data`` with
+    their ``weights``, in words."""
+    points = row_poses(robot, data)[:, :3, 3]
+    return geometry_words(contacts_at(data.instruments, data.instrument_rows(), points, weights), data.instruments)

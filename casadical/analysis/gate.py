@@ -120,7 +120,8 @@ def _unidentifiable_names(
     return [nm for nm, row in zip(names, share) if row.max() > 0.2]
 
 
-_REFERENCE: dict[tuple, tuple[NDArray[np.float64], list[str], tuple[list[str], list[str], int]]] = {}
+_Reference = tuple[NDArray[np.float64], list[str], tuple[list[str], list[str], int, list[str]]]
+_REFERENCE: dict[tuple, _Reference] = {}
 
 
 def _reference(problem: Problem, orientation: bool, n_ref: int) -> tuple[NDArray[np.float64], list[str], list[str]]:
@@ -157,7 +158,7 @@ def _reference(problem: Problem, orientation: bool, n_ref: int) -> tuple[NDArray
         # first axes) and, without a known length, its size (undetermined)
         J_kind, unobserved, short = gauge_and_length(problem, _generic(robot), orientation, n_ref, J_kind)
     else:
-        short = ([], [], 0)
+        short = ([], [], 0, [])
         J_gen = _reference_jacobian(problem, orientation, n_ref, generic=True)
         unobserved = holds_for_rank(names, J_gen, problem.hold)
     if len(_REFERENCE) > 32:
@@ -228,18 +229,25 @@ def gate(
     names = problem.coordinate_names()
     n_ref = max(reference_poses, len(names))
     orientation = bool(problem.data.has_orientation.any())
-    J_kind, unobserved, (open_, short, n_open) = _reference(problem, orientation, n_ref)
+    J_kind, unobserved, (open_, short, n_open, gauge) = _reference(problem, orientation, n_ref)
     hold = frozenset(unobserved) | problem.hold
     T = model_set_basis(robot, problem.relations if keeps_relations else None, problem.unknowns.holding(hold))
     J = free_triangular(robot, problem)[1]
     expected = SetFit.of(J_kind, T).rank
     rank = SetFit.of(J, T).rank
     notes = []
-    if unobserved:
+    unseen = [nm for nm in unobserved if nm not in gauge]
+    if unseen:
         notes.append(
-            f"{', '.join(unobserved)} cannot be seen by this kind of measurement"
+            f"{', '.join(unseen)} cannot be seen by this kind of measurement"
             + (" (positions only)" if not orientation else "")
             + " and are held at their start values"
+        )
+    if gauge:
+        notes.append(
+            f"{', '.join(gauge)} place the robot in the instruments' frame, which their unknown geometry takes (a "
+            "gauge, as a tracker's registration): held at their start values, the instruments' geometry fitted in "
+            "that frame"
         )
     unidentified = _unidentifiable_names(names, T, J, J_kind) if rank < expected else []
     if rank < expected:

@@ -230,6 +230,15 @@ def reading_arguments(s: argparse.ArgumentParser) -> None:
     )
 
 
+def instruments_argument(s: argparse.ArgumentParser) -> None:
+    """The instruments a measurement file's contact rows name."""
+    s.add_argument(
+        "--instruments",
+        metavar="INSTRUMENTS.toml",
+        help="the planes, spheres and points the file's instrument column names (contact rows: a touch probe)",
+    )
+
+
 _UNKNOWN_HELP = {
     "ratios": "also calibrate the reduction ratios (the transmission's diagonal)",
     "couplings": "also calibrate the transmission's coupling terms (a decomposed screw's pitch, eq. 46)",
@@ -279,7 +288,14 @@ def read_data(path: str, robot: Any, args: argparse.Namespace) -> Any:
     opts = ReadOptions(
         getattr(args, "joint_unit", "rad"), getattr(args, "euler", None), getattr(args, "orientation_unit", "rad")
     )
-    data = load_measurements(path, robot.n, opts, tuple(j.rotational for j in robot.joints), named_joints(robot))
+    instruments = ()
+    if getattr(args, "instruments", None):
+        from casadical.io.instruments import load_instruments
+
+        instruments = load_instruments(args.instruments)
+    data = load_measurements(
+        path, robot.n, opts, tuple(j.rotational for j in robot.joints), named_joints(robot), instruments
+    )
     if data.target_names:
         from casadical.data.measurements import oriented_point_rows
 

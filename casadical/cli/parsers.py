@@ -15,6 +15,7 @@ from casadical.cli.common import (
     POSES,
     SEED,
     fraction,
+    instruments_argument,
     json_argument,
     noise_arguments,
     positive,
@@ -232,6 +233,7 @@ def _calibrate(sub: Any) -> None:
         "--template", metavar="T.urdf", help="a .urdf output: the URDF to write into (default: a URDF nominal)"
     )
     reading_arguments(s)
+    instruments_argument(s)
     json_argument(s)
     s.set_defaults(func="calibrate.cmd_calibrate")
 

@@ -343,10 +343,10 @@ def held_at_fit(
     return tuple(out)
 
 
-def check_contacts(robot: Robot, instruments: tuple[Instrument, ...], groups: list[NDArray[np.int_]], points) -> None:
-    """Raise :class:`CalibrationError` naming an instrument whose rows cannot fix its unknown
-    geometry (too few, or on a line: a plane touched along one line turns about it), at the
-    start model's ``points`` (N, 3) of every row."""
+def check_geometry(instruments: tuple[Instrument, ...], groups: list[NDArray[np.int_]], points) -> None:
+    """Raise :class:`CalibrationError` naming an instrument whose rows ``groups[g]`` cannot
+    fix its unknown geometry (too few, or on a line: a plane touched along one line turns
+    about it), at the modelled ``points`` (N, 3) of every row."""
     for inst, rows in zip(instruments, groups):
         if rows.size == 0 or inst.unknowns == 0:
             continue
@@ -372,3 +372,23 @@ def contacts_note(instruments: tuple[Instrument, ...], groups: list[NDArray[np.i
             how = f"radius {inst.radius:g} mm given, centre fitted with the model"
         parts.append(f"{inst.name} ({inst.kind}, {rows.size} rows, noise {inst.noise_mm:g} mm, {how})")
     return "contacts: " + "; ".join(parts) + " (geometry in the robot's base frame)"
+
+
+def geometry_words(contacts: list[Contacts], instruments: tuple[Instrument, ...]) -> str:
+    """The instruments' geometry of :func:`contacts_at`, in words (mm)."""
+
+    def v(x: NDArray[np.float64], digits: int = 3) -> str:
+        return "(" + ", ".join(f"{t:.{digits}f}" for t in x) + ")"
+
+    parts = []
+    for c in contacts:
+        inst, g = instruments[c.index], c.geometry
+        how = "given" if inst.geometry is not None else "fitted"
+        if inst.kind == "plane":
+            parts.append(f"{inst.name} normal {v(g[:3], 6)} offset {g[3]:.3f} ({how})")
+        elif inst.kind == "sphere":
+            how = "centre fitted, radius given" if inst.geometry is None and inst.radius is not None else how
+            parts.append(f"{inst.name} centre {v(g[:3])} radius {g[3]:.3f} ({how})")
+        else:
+            parts.append(f"{inst.name} at {v(g)} ({how})")
+    return "instruments at the calibrated model (mm, the robot's base frame): " + "; ".join(parts)

@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from casadical.data.instruments import Instrument
 from casadical.data.measurements import Measurements
 from casadical.errors import CalibrationError
 from casadical.io.files import read_text, write_text_atomic
@@ -101,7 +102,7 @@ def expected_header(n_joints: int) -> list[str]:
     return [f"q{i + 1}" for i in range(n_joints)] + ["x", "y", "z", "qw", "qx", "qy", "qz"]
 
 
-_EXTRA = ("target", "payload")
+_EXTRA = ("target", "payload", "instrument")
 """Optional columns, anywhere in the header."""
 
 
@@ -131,10 +132,13 @@ def _layout(
     form = next((f for f, c in ORIENTATION_COLUMNS.items() if rest == ["x", "y", "z", *c]), None)
     if rest == ["x", "y", "z"]:
         form = "none"
+    if not rest and "instrument" in header:
+        form = "contacts"  # every row touches an instrument: no measured pose
     if n < 1 or form is None:
         raise CalibrationError(
             f"{p}: line 1: header {shown!r} is not q1,...,qn (or the joints' names),x,y,z followed by qw,qx,qy,qz, "
-            "rx,ry,rz, a,b,c, A,B,C (KUKA), W,P,R (Fanuc) or nothing (and optional target and payload columns)"
+            "rx,ry,rz, a,b,c, A,B,C (KUKA), W,P,R (Fanuc) or nothing (and optional target, payload and instrument "
+            "columns; an instrument column alone: contacts)"
         )
     if n_joints is not None and n != n_joints:
         raise CalibrationError(f"{p}: line 1: {n} joint columns, the model has {n_joints} joints")
@@ -147,6 +151,7 @@ def load_measurements(
     options: ReadOptions | None = None,
     rotational: tuple[bool, ...] | None = None,
     joints: tuple[str, ...] | None = None,
+    instruments: tuple[Instrument, ...] = (),
 ) -> Measurements:
     """Read a measurement file, rejecting bad rows with their row and column named.
 
@@ -161,6 +166,9 @@ def load_measurements(
         of them by default.
     joints : tuple of str, optional
         The model's joint names: joint columns so named are read like ``q1..qn``.
+    instruments : tuple of Instrument
+        The instruments an ``instrument`` column may name (a contact row: its pose cells
+        empty, or absent: :mod:`casadical.io.instruments`).
     """
     p = Path(path)
     opts = options or ReadOptions()
@@ -183,6 +191,11 @@ def load_measurements(
         )
     ocols = ORIENTATION_COLUMNS.get(form, ())
     pcol = header.index("payload") if "payload" in header else None
+    icol = header.index("instrument") if "instrument" in header else None
+    known = {i.name: g for g, i in enumerate(instruments)}
+    if icol is not None and not instruments:
+        raise CalibrationError(f"{p}: line 1: an instrument column names instruments: give their file (--instruments)")
+    touched: list[int] = []
     # the rows go straight into arrays (lists of a million rows' cells take ten times the
     # file's size): at most ``bound`` rows, trimmed to the ones read
     n_o = len(ocols)
@@ -197,8 +210,32 @@ def load_measurements(
             raise CalibrationError(f"{p}: line {k}: {len(row)} columns, expected {len(header)}")
         vals = values[count]
         j = 0
+        contact = icol is not None and bool(row[icol].strip())
+        if icol is not None:
+            name_ = row[icol].strip()
+            if contact and name_ not in known:
+                raise CalibrationError(
+                    f"{p}: line {k}, column instrument: {_shown(name_)!r} is not in the instruments file "
+                    f"({', '.join(known)})"
+                )
+            if not contact and form == "contacts":
+                raise CalibrationError(f"{p}: line {k}, column instrument: empty; a file without x,y,z is contacts")
+            touched.append(known[name_] if contact else -1)
+        if form == "contacts":
+            vals[n : n + 3] = 0.0  # no position columns: a contact's are never read
         for c, (name, cell) in enumerate(zip(header, row)):
             cell = cell.strip()
+            if c == icol:
+                continue
+            if contact and (name in ("x", "y", "z") or name in ocols):
+                if cell:
+                    raise CalibrationError(
+                        f"{p}: line {k}, column {name}: a contact row (instrument {row[icol].strip()!r}) has no "
+                        "measured pose; leave its cells empty"
+                    )
+                vals[j] = 0.0 if name in ("x", "y", "z") else math.nan
+                j += 1
+                continue
             if c == tcol:
                 if not cell:
                     raise CalibrationError(f"{p}: line {k}, column target: empty; name the target")
@@ -250,12 +287,13 @@ def load_measurements(
         m[:, mask] = np.radians(m[:, mask])
     pos = values[:, n : n + 3].copy()
     pl = None if payload is None else payload[:count].copy()
+    contacts = {} if icol is None else {"instrument": np.array(touched, dtype=int), "instruments": tuple(instruments)}
     if tcol is None:
-        return Measurements(m, pos, rotation, has, payload=pl)
+        return Measurements(m, pos, rotation, has, payload=pl, **contacts)
     order = list(dict.fromkeys(names))
     lookup = {x: i for i, x in enumerate(order)}
     index = np.array([lookup[x] for x in names])
-    return Measurements(m, pos, rotation, has, index, tuple(order), pl)
+    return Measurements(m, pos, rotation, has, index, tuple(order), pl, **contacts)
 
 
 def _rotations(o: np.ndarray, form: str, opts: ReadOptions) -> np.ndarray:
@@ -296,15 +334,25 @@ def save_measurements(
         buf.write(f"# {line}\n")
     w = csv.writer(buf, lineterminator="\n")
     targets = data.uses_targets
+    # contacts only: no pose columns; beside poses: their cells left empty
+    posed = not data.contacts or bool(np.any(data.instrument < 0))
     header = expected_header(data.n_joints) if orientation else expected_header(data.n_joints)[:-4]
+    header = header if posed else header[: data.n_joints]
     payload = data.payload is not None
-    w.writerow(header + (["target"] if targets else []) + (["payload"] if payload else []))
+    names = [i.name for i in data.instruments]
+    extra = (
+        (["target"] if targets else []) + (["payload"] if payload else []) + (["instrument"] if data.contacts else [])
+    )
+    w.writerow(header + extra)
     for i in range(data.n_poses):
+        touch = data.contacts and data.instrument[i] >= 0
         qcells = [repr(float(v)) for v in quat[i]] if data.has_orientation[i] else [""] * 4
         tcell = [data.target_names[data.target[i]] if data.target[i] >= 0 else ""] if targets else []
         pcell = [repr(float(data.payload[i]))] if payload else []
-        numbers = [repr(float(v)) for v in motor[i]] + [repr(float(v)) for v in data.position[i]]
-        w.writerow(numbers + (qcells if orientation else []) + tcell + pcell)
+        icell = [names[data.instrument[i]] if touch else ""] if data.contacts else []
+        pose = [""] * 3 if touch else [repr(float(v)) for v in data.position[i]]
+        numbers = [repr(float(v)) for v in motor[i]] + (pose + (qcells if orientation else []) if posed else [])
+        w.writerow(numbers + tcell + pcell + icell)
     write_text_atomic(path, buf.getvalue())
 
 
