@@ -18,8 +18,8 @@ from casadical.analysis.contacts import NO_LENGTH
 from casadical.calibration import calibrate
 from casadical.coordinates.jacobian import apply_step, free_basis, weighted_jacobian
 from casadical.data.frames import rigid_fit
-from casadical.data.instruments import Instrument, contact_residuals, touching
-from casadical.data.measurements import Measurements
+from casadical.data.instruments import Instrument, touching
+from casadical.data.measurements import Measurements, simulate_contacts
 from casadical.errors import CalibrationError
 from casadical.methods.lm import Options
 from casadical.problem import Problem, weighted_residuals
@@ -51,27 +51,8 @@ def instruments_about(actual, kinds: str, noise: float = 0.01, rng=None):
 
 
 def contact_data(actual, placed, per: int = 40, rng=None, seed: int = 3) -> Measurements:
-    """``per`` contact rows of each instrument, at random configurations whose tool origin
-    is within 300 mm of it, moved to touch it (with its noise when ``rng`` is given)."""
-    pick = np.random.default_rng(seed)
-    motors, index = [], []
-    for g, (inst, geo) in enumerate(placed):
-        q = sample_configurations(actual, 8000, pick)
-        near = np.abs(contact_residuals(inst, geo, actual.forward_kinematics(q)[:, :3, 3])[0]).max(axis=1) < 300
-        m = touching(actual, q[near][: 8 * per], inst, geo, rng=rng)[:per]
-        assert len(m) == per
-        motors.append(m)
-        index += [g] * per
-    motor = np.concatenate(motors)
-    N = len(motor)
-    return Measurements(
-        motor,
-        np.zeros((N, 3)),
-        np.broadcast_to(np.eye(3), (N, 3, 3)).copy(),
-        np.zeros(N, bool),
-        instrument=np.array(index),
-        instruments=tuple(i for i, _ in placed),
-    )
+    """``per`` contact rows of each instrument (:func:`simulate_contacts`)."""
+    return simulate_contacts(actual, placed, per, np.random.default_rng(seed), rng)
 
 
 def aligned_error(actual, model, n: int = 500) -> float:
@@ -401,3 +382,19 @@ def test_a_mixed_file_round_trips():
     assert back.n_poses == N and np.array_equal(back.instrument, mixed.instrument)
     assert np.allclose(back.motor, mixed.motor, atol=0) and np.allclose(back.position[:4], mixed.position[:4])
     assert np.array_equal(back.has_orientation, mixed.has_orientation)
+
+
+def test_contacts_alone_above_their_noise_are_poor_fit_not_model_limited():
+    """Contacts of an arm whose joints 2 and 3 turn 3 mrad more than their readings say (a
+    periodic error the model lacks): residuals above the noise, which contacts cannot tell
+    from a far start's local minimum; the verdict is poor-fit and says why, never
+    model-limited (the rule a tracker's rows earn)."""
+    nom, act = (load_problem(x) for x in PAIRS["ur5"])
+    data = contact_data(act, instruments_about(act, "plane,plane,plane,sphere,point"))
+    q = data.motor.copy()
+    q[:, 1] -= 3e-3 * np.sin(q[:, 1])
+    q[:, 2] -= 2e-3 * np.cos(2 * q[:, 2])
+    res = calibrate(nom, dataclasses.replace(data, motor=q), "free")
+    assert res.fit.sigma_ratio > 3, res.message
+    assert res.verdict == "poor-fit", res.message
+    assert "contacts alone above their noise" in res.message

@@ -224,6 +224,8 @@ class Findings:
         The calibrated robot's size over the nominal's (:func:`casadical.analysis.mistakes.size_ratio`).
     pose_position_mm, pose_orientation_rad : ndarray, shape (N,)
         The method's per-pose residual norms (orientation NaN where not measured).
+    contacts_only : bool
+        Every row is a contact with an instrument: nothing measures where the arm is.
     notes : list of str
     """
 
@@ -254,6 +256,7 @@ class Findings:
     size_ratio: float = 1.0
     pose_position_mm: NDArray[np.float64] = field(default_factory=lambda: np.zeros(0))
     pose_orientation_rad: NDArray[np.float64] = field(default_factory=lambda: np.zeros(0))
+    contacts_only: bool = False
     notes: list[str] = field(default_factory=list)
 
     @property
@@ -356,6 +359,15 @@ def _model_limited(found: Findings, ratio: float, threshold: float) -> tuple[boo
         )
     if found.gross_outliers:
         return False, f"outliers (poses {', '.join(map(str, found.gross_outliers[:8]))} stand out)"
+    if found.contacts_only:
+        # contacts fit distances from planes and spheres: a far start's local minimum fits
+        # them to a few mm with the arm 100 mm and more wrong elsewhere (the paper's robot
+        # from its nominal, by the constrained method), and folds of contacts see no more
+        return False, (
+            "contacts alone above their noise: a local minimum or an error the model lacks, which contacts cannot "
+            "tell apart (they see distances from the instruments, not where the arm is); start from a nearer "
+            "model, or add measured poses"
+        )
     if cv is None:
         return False, found.cross_validation_note or "no cross-validation"
     # the folds' consistency test asks whether the excess is noise of a larger level (its

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from casadical.data.instruments import Instrument, moved_instrument
+from casadical.data.instruments import Instrument, contact_residuals, moved_instrument, touching
 from casadical.errors import CalibrationError
 from casadical.kinematics.lie import rotation_from_rotvec
 from casadical.kinematics.model import Robot
@@ -386,6 +386,45 @@ def simulate(
         return dataclasses.replace(m, position=m.position + dp, rotation=rotation_from_rotvec(phi) @ m.rotation)
     dr = rng.normal(0.0, noise.orientation_rad, size=(N, 3))
     return dataclasses.replace(m, position=m.position + dp, rotation=m.rotation @ rotation_from_rotvec(dr))
+
+
+def simulate_contacts(
+    robot: Robot,
+    placed: list[tuple[Instrument, NDArray[np.float64]]],
+    per: int,
+    pick: np.random.Generator,
+    rng: np.random.Generator | None = None,
+    reach_mm: float = 300.0,
+):
+    """Measurements of ``per`` contacts with each instrument of ``placed`` (an instrument and
+    its true geometry): random configurations in the ranges whose tool origin is within
+    ``reach_mm`` of it (drawn by ``pick``), moved to touch it (:func:`touching`, with the
+    instrument's noise drawn by ``rng`` when given).
+
+    Raises
+    ------
+    CalibrationError
+        When fewer than ``per`` configurations reach an instrument.
+    """
+    motors, index = [], []
+    for g, (inst, geo) in enumerate(placed):
+        q = sample_configurations(robot, max(8000, 200 * per), pick)
+        near = np.abs(contact_residuals(inst, geo, robot.forward_kinematics(q)[:, :3, 3])[0]).max(axis=1) < reach_mm
+        m = touching(robot, q[near][: 8 * per], inst, geo, rng=rng)[:per]
+        if len(m) < per:
+            raise CalibrationError(f"instrument {inst.name!r}: {len(m)} of {per} configurations reach it")
+        motors.append(m)
+        index += [g] * per
+    motor = np.concatenate(motors)
+    N = len(motor)
+    return Measurements(
+        motor,
+        np.zeros((N, 3)),
+        np.broadcast_to(np.eye(3), (N, 3, 3)).copy(),
+        np.zeros(N, bool),
+        instrument=np.array(index),
+        instruments=tuple(i for i, _ in placed),
+    )
 
 
 def readings_warnings(model: Robot, data: Measurements) -> list[str]:

@@ -1,0 +1,187 @@
+"""Which instrument calibrates how well: a tracker's full poses, its positions only, a touch
+probe on three planes and a datum sphere, a ballbar about a pivot with a datum sphere, on the
+paper's 6-DoF robot and the UR5, by every method that takes the instrument.
+
+    python studies/instruments/compare.py [--draws 30] [--out study-out/instruments]
+
+Each instrument measures the same number of rows at configurations fixed per robot and
+instrument (a designed set, the same in every draw); each draw adds the instrument's noise
+(tracker 0.02 mm and 0.0002 rad, probe 0.01 mm, ballbar 0.005 mm) and calibrates from the
+nominal model. Per instrument and method, over the draws:
+
+* ``held_out_mm``: the RMS over 500 configurations in the ranges of the calibrated model's tool
+  origin against the actual robot's, after the best rigid motion (an instrument whose
+  geometry is unknown leaves the robot's place in its frame a gauge, held at the first axes);
+* ``spread_mm``: the RMS over those configurations of the calibrated tool origins' spread
+  across draws (all in the same gauge), against ``predicted_mm``, the Cramer-Rao prediction
+  from the first draw's covariance (the fit's own: ``sqrt(mean trace(J C J^T))``): their
+  ratio is 1 when the stated covariance is the true one.
+
+Writes ``instruments.csv`` (one row per robot, instrument and method) and ``instruments.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from casadical import NoiseModel, load_robot, sample_configurations, simulate
+from casadical.calibration import calibrate
+from casadical.coordinates.jacobian import free_basis, weighted_jacobian
+from casadical.data.frames import rigid_fit
+from casadical.data.instruments import Instrument, touching
+from casadical.data.measurements import Measurements, simulate_contacts
+from casadical.problem import Problem
+
+ROOT = Path(__file__).resolve().parents[2]
+ROBOTS = {"robot6": ("robot6_nominal", "robot6_strict"), "ur5": ("ur5_nominal", "ur5_actual")}
+ROWS = 160
+"""Rows per instrument set (the tracker's poses, the contacts over all instruments)."""
+
+
+def placed_instruments(actual, kind: str) -> list[tuple[Instrument, np.ndarray]]:
+    """The instruments of a kind of set, about the middle of the workspace, with their true
+    geometry (unknown to the calibration but for the sphere's radius and the ballbar's
+    length)."""
+    p = actual.forward_kinematics(sample_configurations(actual, 400, np.random.default_rng(11)))[:, :3, 3]
+    c = p.mean(axis=0)
+    reached = p[np.argsort(np.linalg.norm(p - c, axis=1))[:10]]
+    if kind == "probe":
+        planes = [(f"plane {a}", n) for a, n in zip("zxy", np.eye(3)[[2, 0, 1]])]
+        out = [(Instrument(nm, "plane", 0.01), np.r_[n, n @ c]) for nm, n in planes]
+        return out + [(Instrument("datum sphere", "sphere", 0.01, radius=25.0), np.r_[reached[0] - [0, 0, 25.0], 25.0])]
+    # a ballbar of 150 mm about a pivot (its length known), and a datum sphere beside it
+    return [
+        (Instrument("ballbar", "sphere", 0.005, radius=150.0), np.r_[reached[1] - [0, 0, 150.0], 150.0]),
+        (Instrument("datum sphere", "sphere", 0.01, radius=25.0), np.r_[reached[0] - [0, 0, 25.0], 25.0]),
+    ]
+
+
+def data_for(actual, kind: str, noisy: np.random.Generator | None) -> Measurements:
+    """One draw of an instrument set's rows (configurations fixed by the kind and robot)."""
+    pick = np.random.default_rng(7)
+    if kind in ("tracker", "positions"):
+        motor = sample_configurations(actual, ROWS, pick)
+        data = simulate(actual, motor, NoiseModel() if noisy else None, noisy)
+        return data if kind == "tracker" else dataclasses.replace(data, has_orientation=np.zeros(ROWS, bool))
+    placed = placed_instruments(actual, kind)
+    clean = simulate_contacts(actual, placed, ROWS // len(placed), pick)
+    if noisy is None:
+        return clean
+    motor = clean.motor.copy()
+    for g, (inst, geo) in enumerate(placed):
+        rows = np.flatnonzero(clean.instrument == g)
+        motor[rows] = touching(actual, clean.motor[rows], inst, geo, rng=noisy)
+    return dataclasses.replace(clean, motor=motor)
+
+
+def aligned_rms(actual, model, q: np.ndarray) -> float:
+    pa, pm = actual.forward_kinematics(q)[:, :3, 3], model.forward_kinematics(q)[:, :3, 3]
+    T = rigid_fit(pm, pa)
+    return float(np.sqrt(np.mean(np.sum((pm @ T[:3, :3].T + T[:3, 3] - pa) ** 2, axis=1))))
+
+
+def predicted_rms(res, q: np.ndarray) -> float:
+    """The Cramer-Rao RMS of the tool origin over ``q`` from a result's covariance."""
+    robot = res.robot.replace(base=np.eye(4))
+    rows = dataclasses.replace(simulate(robot, q), has_orientation=np.zeros(len(q), bool))
+    problem = Problem(nominal=robot, data=rows, noise=NoiseModel(1.0, 1.0), unknowns=res.unknowns)
+    J = weighted_jacobian(robot, problem, free_basis(robot, problem))[1].reshape(len(q), 6, -1)[:, :3]
+    return float(np.sqrt(np.mean(np.einsum("nak,kl,nal->n", J, res.covariance, J))))
+
+
+def run(draws: int) -> list[dict]:
+    q = None
+    out = []
+    for robot, (nominal, actual) in ROBOTS.items():
+        nom, act = (load_robot(ROOT / "problems" / f"{x}.toml") for x in (nominal, actual))
+        q = sample_configurations(act, 500, np.random.default_rng(5))
+        for kind in ("tracker", "positions", "probe", "ballbar"):
+            methods = ["free", "constrained", "projection"] + (["explicit"] if kind in ("tracker", "positions") else [])
+            for method in methods:
+                errors, points, verdicts, predicted = [], [], [], float("nan")
+                for k in range(draws):
+                    data = data_for(act, kind, np.random.default_rng(1000 + k))
+                    with warnings.catch_warnings():
+                        warnings.simplefilter("ignore")
+                        res = calibrate(nom, data, method)
+                    verdicts.append(res.verdict)
+                    if res.verdict in ("unidentifiable", "not-converged"):
+                        continue
+                    errors.append(aligned_rms(act, res.robot, q))
+                    points.append(res.robot.forward_kinematics(q)[:, :3, 3])
+                    if not np.isfinite(predicted) and res.covariance.size:
+                        predicted = predicted_rms(res, q)
+                spread = (
+                    float(np.sqrt(np.mean(np.var(np.array(points), axis=0, ddof=1).sum(axis=1))))
+                    if len(points) > 2
+                    else float("nan")
+                )
+                row = {
+                    "robot": robot,
+                    "instrument": kind,
+                    "method": method,
+                    "draws": draws,
+                    "verdicts": " ".join(f"{v}:{verdicts.count(v)}" for v in sorted(set(verdicts))),
+                    "held_out_mm": float(np.sqrt(np.mean(np.square(errors)))) if errors else float("nan"),
+                    "spread_mm": spread,
+                    "predicted_mm": predicted,
+                    "spread_over_predicted": spread / predicted if predicted > 0 else float("nan"),
+                }
+                out.append(row)
+                print(
+                    f"{robot:<7} {kind:<10} {method:<12} held-out {row['held_out_mm']:.4f} mm  spread "
+                    f"{spread:.4f} predicted {predicted:.4f} ({row['spread_over_predicted']:.3f})  {row['verdicts']}",
+                    file=sys.stderr,
+                    flush=True,
+                )
+    return out
+
+
+def plot(rows: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), sharey=True)
+    for ax, robot in zip(axes, ROBOTS):
+        mine = [r for r in rows if r["robot"] == robot and r["method"] == "free"]
+        x = np.arange(len(mine))
+        ax.bar(x - 0.2, [r["spread_mm"] for r in mine], 0.4, label="Monte Carlo spread")
+        ax.bar(x + 0.2, [r["predicted_mm"] for r in mine], 0.4, label="Cramer-Rao prediction")
+        ax.plot(x, [r["held_out_mm"] for r in mine], "kD", label="held-out error vs truth (aligned)")
+        ax.set_xticks(x, [r["instrument"] for r in mine])
+        ax.set_yscale("log")
+        ax.set_title(f"{robot}, free method, {ROWS} rows")
+        ax.grid(True, which="both", axis="y", alpha=0.3)
+    axes[0].set_ylabel("tool-origin RMS over the ranges (mm)")
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--draws", type=int, default=30)
+    ap.add_argument("--out", default="study-out/instruments")
+    args = ap.parse_args()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    rows = run(args.draws)
+    with open(out / "instruments.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    plot(rows, out / "instruments.png")
+    print(f"wrote {out / 'instruments.csv'} and {out / 'instruments.png'}")
+
+
+if __name__ == "__main__":
+    main()
