@@ -11,7 +11,10 @@ nominal model. Per instrument and method, over the draws:
 
 * ``held_out_mm``: the RMS over 500 configurations in the ranges of the calibrated model's tool
   origin against the actual robot's, after the best rigid motion (an instrument whose
-  geometry is unknown leaves the robot's place in its frame a gauge, held at the first axes);
+  geometry is unknown leaves the robot's place in its frame a gauge, held at the first axes),
+  over the draws that reached an optimum (every verdict but unidentifiable and not-converged),
+  and ``held_out_accepted_max_mm`` its largest over the draws given ok, imprecise or
+  model-limited;
 * ``spread_mm``: the RMS over those configurations of the calibrated tool origins' spread
   across draws (all in the same gauge), against ``predicted_mm``, the Cramer-Rao prediction
   from the first draw's covariance (the fit's own: ``sqrt(mean trace(J C J^T))``): their
@@ -105,7 +108,7 @@ def run(draws: int) -> list[dict]:
         for kind in ("tracker", "positions", "probe", "ballbar"):
             methods = ["free", "constrained", "projection"] + (["explicit"] if kind in ("tracker", "positions") else [])
             for method in methods:
-                errors, points, verdicts, predicted = [], [], [], float("nan")
+                errors, accepted, points, verdicts, predicted = [], [], [], [], float("nan")
                 for k in range(draws):
                     data = data_for(act, kind, np.random.default_rng(1000 + k))
                     with warnings.catch_warnings():
@@ -115,6 +118,8 @@ def run(draws: int) -> list[dict]:
                     if res.verdict in ("unidentifiable", "not-converged"):
                         continue
                     errors.append(aligned_rms(act, res.robot, q))
+                    if res.verdict in ("ok", "imprecise", "model-limited"):
+                        accepted.append(errors[-1])
                     points.append(res.robot.forward_kinematics(q)[:, :3, 3])
                     if not np.isfinite(predicted) and res.covariance.size:
                         predicted = predicted_rms(res, q)
@@ -130,6 +135,7 @@ def run(draws: int) -> list[dict]:
                     "draws": draws,
                     "verdicts": " ".join(f"{v}:{verdicts.count(v)}" for v in sorted(set(verdicts))),
                     "held_out_mm": float(np.sqrt(np.mean(np.square(errors)))) if errors else float("nan"),
+                    "held_out_accepted_max_mm": max(accepted) if accepted else float("nan"),
                     "spread_mm": spread,
                     "predicted_mm": predicted,
                     "spread_over_predicted": spread / predicted if predicted > 0 else float("nan"),
