@@ -16,7 +16,7 @@ from scipy.special import chdtrc
 
 from casadical.analysis.assess import assess, refused
 from casadical.analysis.compliance import fit_with_compliance
-from casadical.analysis.contacts import check_contacts, geometry_note
+from casadical.analysis.contacts import check_contacts, geometry_note, hidden_by_contacts
 from casadical.analysis.fitstats import predicted_cost
 from casadical.analysis.gate import Gate, gate
 from casadical.analysis.mistakes import diagnose, excess
@@ -212,7 +212,9 @@ def _calibrate(
                     second, cost_initial=first.cost_initial, iterations=first.iterations + second.iterations
                 )
 
-            if result.undetermined:
+            if result.undetermined and problem.data.contacts and np.all(problem.data.instrument >= 0):
+                result = hidden_by_contacts(result)
+            elif result.undetermined:
                 problem, g = _hold_unseen(problem, g, result.undetermined)
                 result = again(problem, g, result)
             if problem.repeats is not None:

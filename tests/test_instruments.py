@@ -398,3 +398,19 @@ def test_contacts_alone_above_their_noise_are_poor_fit_not_model_limited():
     assert res.fit.sigma_ratio > 3, res.message
     assert res.verdict == "poor-fit", res.message
     assert "contacts alone above their noise" in res.message
+
+
+def test_a_contacts_fit_that_hides_what_the_start_saw_is_not_converged():
+    """The paper's robot from its nominal 264 mm off, by the constrained method, on noisy
+    contacts with three planes and a sphere: it reaches a geometry 122 mm wrong where
+    directions the start saw cannot be seen. Held there and refitted (as a target on an axis
+    is, for a tracker), this draw ended poor-fit, and one draw of the instruments study ok at
+    0.30 mm RMS against a predicted 0.03 mm; contacts alone cannot tell such a minimum from
+    the arm's: not-converged, and why (without the rule this draw is poor-fit)."""
+    nom, act = (load_problem(x) for x in PAIRS["robot6"])
+    placed = instruments_about(act, "plane,plane,plane,sphere")
+    noisy = _with_noise(act, contact_data(act, placed), placed, np.random.default_rng(100))
+    res = calibrate(nom, noisy, "constrained")
+    assert aligned_error(act, res.robot) > 10.0  # the other minimum
+    assert res.verdict == "not-converged", res.message
+    assert "cannot be seen, which the start saw" in res.message

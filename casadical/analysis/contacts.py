@@ -31,6 +31,7 @@ from casadical.data.measurements import Measurements, row_poses, row_targets, sa
 from casadical.kinematics.lie import adjoint_from_transform, transform_from_twist
 from casadical.kinematics.model import Robot
 from casadical.problem import Problem, weighted_residuals
+from casadical.result import Result
 
 NO_LENGTH = (
     "the contacts state no length: a robot of another size, scaled about a point every plane passes through, "
@@ -201,3 +202,18 @@ def geometry_note(data: Measurements, robot: Robot, weights: NDArray[np.float64]
     their ``weights``, in words."""
     points = row_poses(robot, data)[:, :3, 3]
     return geometry_words(contacts_at(data.instruments, data.instrument_rows(), points, weights), data.instruments)
+
+
+def hidden_by_contacts(result: Result) -> Result:
+    """A contacts-only fit that reached a geometry hiding directions the start saw
+    (``result.undetermined``): another minimum, which contacts alone cannot tell from the
+    arm's (the paper's robot from 264 mm off, held there and refitted as for a target on an
+    axis, was given ok at 0.30 mm RMS against a predicted 0.03 mm): not-converged."""
+    return dataclasses.replace(
+        result,
+        verdict="not-converged",
+        message=f"not-converged: the fit reached a geometry where {', '.join(result.undetermined)} cannot be seen, "
+        "which the start saw: another minimum, or a probe tip on a joint's axis the start puts off it, which contacts "
+        "alone cannot tell apart; start from a nearer model (the tip where it is), or add measured poses; "
+        + result.message,
+    )
