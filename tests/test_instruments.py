@@ -414,3 +414,24 @@ def test_a_contacts_fit_that_hides_what_the_start_saw_is_not_converged():
     assert aligned_error(act, res.robot) > 10.0  # the other minimum
     assert res.verdict == "not-converged", res.message
     assert "cannot be seen, which the start saw" in res.message
+
+
+def test_a_contacts_offset_is_its_residual_as_a_vector():
+    """What the report draws for a contact: the point minus its nearest point of the
+    instrument, whose length is the contact's distance (pose_residuals) and which, added
+    back, lands on the instrument (a plane's offset along its normal, a sphere's along its
+    radius, a pivot's whole)."""
+    from casadical.data.instruments import contact_offsets, contact_residuals, contacts_at
+    from casadical.data.metrics import pose_residuals
+
+    nom, act = (load_problem(x) for x in PAIRS["ur5"])
+    placed = instruments_about(act, "plane,sphere,point")
+    data = contact_data(act, placed, per=10)
+    points = nom.forward_kinematics(data.motor)[:, :3, 3]
+    dp, _ = pose_residuals(nom, data)
+    for c in contacts_at(data.instruments, data.instrument_rows(), points):
+        inst = data.instruments[c.index]
+        off = contact_offsets(c, inst)
+        assert np.allclose(np.linalg.norm(off, axis=1), dp[c.rows], rtol=1e-12)
+        back = contact_residuals(inst, c.geometry, points[c.rows] - off)[0]
+        assert np.abs(back).max() < 1e-9

@@ -392,3 +392,13 @@ def geometry_words(contacts: list[Contacts], instruments: tuple[Instrument, ...]
         else:
             parts.append(f"{inst.name} at {v(g)} ({how})")
     return "instruments at the calibrated model (mm, the robot's base frame): " + "; ".join(parts)
+
+
+def contact_offsets(c: Contacts, inst: Instrument) -> NDArray[np.float64]:
+    """Each contact row's point minus its nearest point of the instrument, mm, (m, 3): along
+    a plane's normal or a sphere's radius, or the whole offset from a point (a residual as a
+    vector, to draw beside measured positions')."""
+    r = c.residuals * inst.noise_mm  # mm (unweighted contacts)
+    if inst.kind == "point":
+        return r
+    return r[:, :1] * (c.point_derivative[:, 0, :] * inst.noise_mm)  # unit normal or radius

@@ -18,6 +18,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from casadical.data.instruments import contact_offsets, contacts_at  # noqa: E402
 from casadical.data.measurements import Measurements, NoiseModel, row_poses  # noqa: E402
 from casadical.data.metrics import pose_residuals  # noqa: E402
 from casadical.io.files import atomic_target, write_text_atomic  # noqa: E402
@@ -35,9 +36,9 @@ def _save(fig: Any, path: Path) -> Path:
     return path
 
 
-def _bars(ax: Any, before: np.ndarray, after: np.ndarray, unit: str, what: str, marks: list[int]) -> None:
+def _bars(ax: Any, before: np.ndarray, after: np.ndarray, unit: str, what: str, marks: list[int], start: str) -> None:
     x = np.arange(before.size)
-    ax.bar(x - 0.2, before, 0.4, color=BEFORE, label=f"nominal, registered (rms {np.sqrt(np.mean(before**2)):.3g})")
+    ax.bar(x - 0.2, before, 0.4, color=BEFORE, label=f"{start} (rms {np.sqrt(np.mean(before**2)):.3g})")
     ax.bar(x + 0.2, after, 0.4, color=AFTER, label=f"calibrated (rms {np.sqrt(np.mean(after**2)):.3g})")
     ax.set_yscale("log")
     for m in marks:
@@ -57,6 +58,8 @@ def residual_figures(
     dp0, dr0 = pose_residuals(registered, data)
     dp1, dr1 = pose_residuals(result.robot, data)
     orient = bool(data.has_orientation.any())
+    # contacts: the distances from the instruments, fitted to the nominal as to the calibration
+    start = "nominal, its instruments fitted" if data.contacts else "nominal, registered"
     sets = [("calibration data", dp0, dp1, dr0, dr1, data, result.outliers)]
     if held is not None:
         h0, r0 = pose_residuals(registered, held)
@@ -66,12 +69,12 @@ def residual_figures(
     fig, axes = plt.subplots(rows, 1, figsize=(12, 3.2 * rows), squeeze=False)
     k = 0
     for title, b, a, ob, oa, d, marks in sets:
-        _bars(axes[k, 0], b, a, "mm", "position", marks)
+        _bars(axes[k, 0], b, a, "mm", "position", marks, start)
         axes[k, 0].set_title(f"Position error per row, {title}")
         k += 1
         if orient:
             m = d.has_orientation
-            _bars(axes[k, 0], ob[m] * 1e3, oa[m] * 1e3, "mrad", "orientation", [])
+            _bars(axes[k, 0], ob[m] * 1e3, oa[m] * 1e3, "mrad", "orientation", [], start)
             axes[k, 0].set_title(f"Orientation error per row, {title}")
             k += 1
     paths.append(_save(fig, folder / "residuals.png"))
@@ -81,7 +84,7 @@ def residual_figures(
         both = np.concatenate([b, a])
         both = both[both > 0]
         bins = np.logspace(np.log10(both.min() * 0.9), np.log10(both.max() * 1.1), 40)
-        ax.hist(b, bins=bins, color=BEFORE, alpha=0.7, label="nominal, registered")
+        ax.hist(b, bins=bins, color=BEFORE, alpha=0.7, label=start)
         ax.hist(a, bins=bins, color=AFTER, alpha=0.7, label="calibrated")
         ax.set_xscale("log")
         ax.set_xlabel("position error (mm, log scale)")
@@ -96,7 +99,11 @@ def residual_figures(
     fig, axes = plt.subplots(r, cols, figsize=(4.2 * cols, 3.0 * r), squeeze=False)
     # in the robot's base frame (the tracker's axes mean nothing to the joints); the rows
     # the verdict or the loss set apart are drawn at the edge, so they do not set the scale
-    e = (row_poses(result.robot, data)[:, :3, 3] - data.position) @ result.robot.base[:3, :3]
+    points = row_poses(result.robot, data)[:, :3, 3]
+    e = points - data.position
+    for c in contacts_at(data.instruments, data.instrument_rows(), points) if data.contacts else []:
+        e[c.rows] = contact_offsets(c, data.instruments[c.index])  # from the instrument, not the origin
+    e = e @ result.robot.base[:3, :3]
     apart = np.zeros(data.n_poses, bool)
     apart[list(result.outliers) + list(result.downweighted)] = True
     lim = 1.3 * float(np.abs(e[~apart]).max()) if (~apart).any() else float(np.abs(e).max())
