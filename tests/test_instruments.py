@@ -435,3 +435,28 @@ def test_a_contacts_offset_is_its_residual_as_a_vector():
         assert np.allclose(np.linalg.norm(off, axis=1), dp[c.rows], rtol=1e-12)
         back = contact_residuals(inst, c.geometry, points[c.rows] - off)[0]
         assert np.abs(back).max() < 1e-9
+
+
+def test_contacts_read_in_the_wrong_unit_are_refused_with_the_unit_named(tmp_path):
+    """A probe's readings in degrees read as radians (the default): a degenerate robot fits
+    the contacts whatever the mistake (one with joints 1 and 6 swapped was named before), so
+    no mistake is named; the fit is refused, nothing written, the unit and columns to check
+    named."""
+    from casadical.io import save_measurements
+
+    nom, act = (load_problem(x) for x in PAIRS["ur5"])
+    data = contact_data(act, instruments_about(act, "plane,plane,plane,sphere,point"))
+    save_measurements(data, tmp_path / "probe.csv", orientation=False, joint_unit="deg")
+    (tmp_path / "fixtures.toml").write_text(INSTRUMENTS_TOML)
+    args = [
+        "calibrate",
+        "problems/ur5_nominal.toml",
+        tmp_path / "probe.csv",
+        "--instruments",
+        tmp_path / "fixtures.toml",
+    ]
+    r = run_cli(*args, "--output", tmp_path / "ur5.toml")
+    assert r.returncode not in (0, 2), r.stdout
+    assert not (tmp_path / "ur5.toml").exists()
+    assert "check the readings' unit (--joint-unit)" in r.stdout
+    assert "the data point to a mistake" not in r.stdout

@@ -296,6 +296,16 @@ def bookkeeping_mistakes(problem: Problem, fitted: Robot, plausible_mm: float = 
 def diagnose(result: Result, problem: Problem, plausible_mm: float = PLAUSIBLE_MM) -> Result:
     """``result`` (a fit beyond :data:`PLAUSIBLE_MM`) with the bookkeeping mistakes the data
     point to named in its message and listed in ``mistakes``."""
+    data = problem.data
+    if data.contacts and np.all(data.instrument >= 0):
+        # contacts are fitted to their noise by degenerate robots whatever the mistake (one
+        # with joints 1 and 6 swapped fitted readings in degrees to 1e-11 mm): no mistake named
+        text = (
+            "; contacts alone cannot tell a bookkeeping mistake apart (a degenerate robot fits them whatever the "
+            "mistake): check the readings' unit (--joint-unit) and the joint columns' order"
+        )
+        head, sep, tail = result.message.partition("; solver: ")
+        return dataclasses.replace(result, message=head + text + sep + tail)
     found = bookkeeping_mistakes(problem, result.robot, plausible_mm)
     if found:
         text = "; the data point to a mistake: " + found[0].line()
@@ -311,11 +321,12 @@ def diagnose(result: Result, problem: Problem, plausible_mm: float = PLAUSIBLE_M
     head, sep, tail = result.message.partition("; solver: ")
     verdict = result.verdict
     if found and verdict != "poor-fit":  # an optimum of mistaken data is no calibration either
-        verdict, head = (
-            "poor-fit",
-            (
-                f"poor-fit: the residuals are {result.rms_position_mm:.3g} mm RMS, more than errors a model lacks "
-                f"leave (limit {plausible_mm:g} mm RMS beyond the noise), a mistake in the input ({head})"
-            ),
+        # implausible by its residuals, or (residuals small: contacts a collapsed robot fits) by its size
+        why = (
+            f"the residuals are {result.rms_position_mm:.3g} mm RMS, more than errors a model lacks leave (limit "
+            f"{plausible_mm:g} mm RMS beyond the noise)"
+            if result.rms_position_mm > plausible_mm
+            else "the calibrated robot's size is off the nominal's by more than a factor 2"
         )
+        verdict, head = "poor-fit", f"poor-fit: {why}, a mistake in the input ({head})"
     return dataclasses.replace(result, verdict=verdict, mistakes=found, message=head + text + sep + tail)
