@@ -460,3 +460,40 @@ def test_contacts_read_in_the_wrong_unit_are_refused_with_the_unit_named(tmp_pat
     assert not (tmp_path / "ur5.toml").exists()
     assert "check the readings' unit (--joint-unit)" in r.stdout
     assert "the data point to a mistake" not in r.stdout
+
+
+def test_a_known_plane_is_read_in_the_tracker_frame_of_a_mixed_file():
+    """A plane known in the tracker's frame (measured there), touched beside the tracker's
+    positions: moved into the robot's base frame with the registration, the arm recovered
+    exactly; the same plane given in the robot's base frame instead is off by the tracker's
+    placement and the fit is poor."""
+    from casadical.data.instruments import moved_geometry
+
+    nom, act = (load_problem(x) for x in PAIRS["ur5"])
+    placed = instruments_about(act, "plane,plane")
+    contacts = contact_data(act, placed, per=30)
+    T = np.eye(4)
+    T[:3, :3] = np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1.0]])
+    T[:3, 3] = [3000.0, -1500.0, 200.0]
+    tracker = simulate(act, sample_configurations(act, 30, np.random.default_rng(4))).with_frame(T)
+    tracker = dataclasses.replace(tracker, has_orientation=np.zeros(30, bool))
+
+    def mixed(geometry):
+        inst = dataclasses.replace(contacts.instruments[0], geometry=tuple(geometry))
+        return Measurements(
+            np.concatenate([tracker.motor, contacts.motor]),
+            np.concatenate([tracker.position, contacts.position]),
+            np.concatenate([tracker.rotation, contacts.rotation]),
+            np.zeros(tracker.n_poses + contacts.n_poses, bool),
+            instrument=np.r_[np.full(30, -1), contacts.instrument],
+            instruments=(inst,) + contacts.instruments[1:],
+        )
+
+    geo = placed[0][1]
+    res = calibrate(nom, mixed(moved_geometry("plane", geo, T)), "free", register=True)
+    assert res.verdict in ("ok", "imprecise"), res.message
+    q = sample_configurations(act, 300, np.random.default_rng(8))
+    err = np.linalg.norm(res.robot.forward_kinematics(q)[:, :3, 3] - (T @ act.forward_kinematics(q))[:, :3, 3], axis=1)
+    assert err.max() < 1e-6
+    wrong = calibrate(nom, mixed(geo), "free", register=True)
+    assert wrong.verdict not in ("ok", "imprecise", "model-limited"), wrong.message

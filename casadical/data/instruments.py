@@ -12,7 +12,8 @@ distance from that geometry, in mm:
 * ``point``: ``p - c`` (three components), a fixed point touched in several orientations
   (a pivot: a cone the probe tip sits in).
 
-An instrument's geometry is given (known, in the robot's base frame) or unknown; an unknown
+An instrument's geometry is given (known, in the frame of the measurements: the robot's base
+frame, unless the model states a ``[base]`` or a tracker's rows are registered) or unknown; an unknown
 geometry is fitted to the modelled points at every model (planes by the weighted total least
 squares of their points, spheres by Levenberg-Marquardt from an algebraic start, points by their weighted mean)
 and its directions are eliminated from the robot's Jacobian (variable projection), so every
@@ -52,7 +53,8 @@ class Instrument:
     noise_mm : float
         Standard deviation of one residual component, mm.
     geometry : tuple of float, optional
-        The known geometry in the robot's base frame: a plane's unit normal and offset
+        The known geometry in the frame of the measurements (the robot's base frame unless the
+        model states a ``[base]``, a tracker's where its rows are registered): a plane's unit normal and offset
         ``(nx, ny, nz, d)``, a sphere's centre and radius ``(cx, cy, cz, r)``, a point
         ``(cx, cy, cz)``; None: unknown, fitted with every model.
     radius : float, optional
@@ -371,7 +373,7 @@ def contacts_note(instruments: tuple[Instrument, ...], groups: list[NDArray[np.i
         if inst.kind == "sphere" and inst.geometry is None and inst.radius is not None:
             how = f"radius {inst.radius:g} mm given, centre fitted with the model"
         parts.append(f"{inst.name} ({inst.kind}, {rows.size} rows, noise {inst.noise_mm:g} mm, {how})")
-    return "contacts: " + "; ".join(parts) + " (geometry in the robot's base frame)"
+    return "contacts: " + "; ".join(parts)
 
 
 def geometry_words(contacts: list[Contacts], instruments: tuple[Instrument, ...]) -> str:

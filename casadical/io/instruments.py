@@ -7,7 +7,8 @@
     kind = "plane"          # plane, sphere or point
     noise_mm = 0.01         # the probe's standard deviation along the residual
     # normal = [0, 0, 1]    # a known plane: its normal and offset (n . p = offset),
-    # offset = 831.0        #   in the robot's base frame; unknown when left out
+    # offset = 831.0        #   in the measurements' frame (the robot's base frame unless
+    #                       #   the model states a [base]); unknown when left out
 
     [[instrument]]
     name = "datum sphere"
