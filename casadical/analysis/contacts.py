@@ -14,6 +14,7 @@ then refuses, naming the fix.
 from __future__ import annotations
 
 import dataclasses
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
@@ -40,17 +41,17 @@ NO_LENGTH = (
 )
 
 
-def contact_reference(problem: Problem, orientation: bool, n: int, known: bool = False) -> Measurements:
+def contact_reference(problem: Problem, orientation: bool, n: int) -> Measurements:
     """Generic rows of data with contacts: the data's instruments in the data's proportions,
     each touched at random configurations (a pivot is seen from every orientation, a plane
     all over) where the data put its geometry at the start (held there, its directions
-    still eliminated; ``known``: given there), at the point the data's rows touch it with;
+    still eliminated), at the point the data's rows touch it with;
     measured poses at random configurations."""
     robot, data = problem.nominal, problem.data
     rng = np.random.default_rng(20261214)
     spread = data.instrument[(np.arange(n) * data.n_poses) // n]
     points = row_poses(robot, data)[:, :3, 3]
-    held = held_at_fit(data.instruments, contacts_at(data.instruments, data.instrument_rows(), points), known=known)
+    held = held_at_fit(data.instruments, contacts_at(data.instruments, data.instrument_rows(), points))
     targets = row_targets(robot, data)
     parts = []
     for g in np.unique(spread):
@@ -114,6 +115,28 @@ def motion_directions(problem: Problem, robot: Robot, n: int = 40) -> NDArray[np
     return np.array(cols).T
 
 
+@dataclass(frozen=True)
+class Limits:
+    """What contacts of a set of instruments leave to the gate.
+
+    Attributes
+    ----------
+    gauge : list of str
+        The held coordinates that place the robot in the instruments' frame.
+    open : list of str
+        The coordinates of the directions no contacts of this kind determine (a length).
+    n_open : int
+        Their number.
+    notes : list of str
+        What to say of them.
+    """
+
+    gauge: list[str] = field(default_factory=list)
+    open: list[str] = field(default_factory=list)
+    n_open: int = 0
+    notes: list[str] = field(default_factory=list)
+
+
 def _null(J: NDArray[np.float64]) -> tuple[NDArray[np.float64], float]:
     """An orthonormal basis (k, d) of the directions ``J`` does not see, at the scale of its
     columns' norms, and its largest column-scaled singular value."""
@@ -133,7 +156,7 @@ def gauge_and_length(
     orientation: bool,
     n: int,
     J_kind: NDArray[np.float64],
-) -> tuple[NDArray[np.float64], list[str], tuple[list[str], list[str], int, list[str]]]:
+) -> tuple[NDArray[np.float64], list[str], Limits]:
     """For data with contacts: the reference Jacobian of this kind with the rows a known
     length would add, the coordinates to hold (what no measurement of the same points sees,
     from the end: a position's orientation is the tool's; then the rigid motion the
@@ -188,7 +211,7 @@ def gauge_and_length(
         weight = np.abs(extra) * np.linalg.norm(J_points, axis=0)[:, None] * free_[:, None]
         share = weight / np.maximum(weight.max(axis=0, keepdims=True), 1e-300)
         open_names = [nm for nm, row in zip(names, share) if row.max() > 0.2]
-    return np.vstack([J_kind, rows]), first + gauge, (open_names, notes, extra.shape[1], gauge)
+    return np.vstack([J_kind, rows]), first + gauge, Limits(gauge, open_names, extra.shape[1], notes)
 
 
 def check_contacts(robot: Robot, data: Measurements) -> None:

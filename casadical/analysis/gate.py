@@ -10,7 +10,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.linalg import qr
 
-from casadical.analysis.contacts import contact_reference, gauge_and_length
+from casadical.analysis.contacts import Limits, contact_reference, gauge_and_length
 from casadical.analysis.fitstats import SetFit, free_jacobian, free_triangular, holds_for_rank
 from casadical.analysis.identifiability import degenerate_data_notes
 from casadical.analysis.precision import WEAK_RATIO, weak_directions
@@ -120,11 +120,10 @@ def _unidentifiable_names(
     return [nm for nm, row in zip(names, share) if row.max() > 0.2]
 
 
-_Reference = tuple[NDArray[np.float64], list[str], tuple[list[str], list[str], int, list[str]]]
-_REFERENCE: dict[tuple, _Reference] = {}
+_REFERENCE: dict[tuple, tuple[NDArray[np.float64], list[str], Limits]] = {}
 
 
-def _reference(problem: Problem, orientation: bool, n_ref: int) -> tuple[NDArray[np.float64], list[str], list[str]]:
+def _reference(problem: Problem, orientation: bool, n_ref: int) -> tuple[NDArray[np.float64], list[str], Limits]:
     """The reference Jacobian of this kind of data, the unobserved coordinates and what to
     say where the data fall short of it (contacts without a length), cached per start
     geometry (a study calibrates from one start many times)."""
@@ -156,14 +155,14 @@ def _reference(problem: Problem, orientation: bool, n_ref: int) -> tuple[NDArray
     if problem.data.contacts:
         # the instruments' unknown geometry takes the robot's place (a gauge, held at the
         # first axes) and, without a known length, its size (undetermined)
-        J_kind, unobserved, short = gauge_and_length(problem, _generic(robot), orientation, n_ref, J_kind)
+        J_kind, unobserved, limits = gauge_and_length(problem, _generic(robot), orientation, n_ref, J_kind)
     else:
-        short = ([], [], 0, [])
+        limits = Limits()
         J_gen = _reference_jacobian(problem, orientation, n_ref, generic=True)
         unobserved = holds_for_rank(names, J_gen, problem.hold)
     if len(_REFERENCE) > 32:
         _REFERENCE.clear()
-    _REFERENCE[key] = (np.linalg.qr(J_kind, mode="r"), unobserved, short)
+    _REFERENCE[key] = (np.linalg.qr(J_kind, mode="r"), unobserved, limits)
     return _REFERENCE[key]
 
 
@@ -229,37 +228,37 @@ def gate(
     names = problem.coordinate_names()
     n_ref = max(reference_poses, len(names))
     orientation = bool(problem.data.has_orientation.any())
-    J_kind, unobserved, (open_, short, n_open, gauge) = _reference(problem, orientation, n_ref)
+    J_kind, unobserved, limits = _reference(problem, orientation, n_ref)
     hold = frozenset(unobserved) | problem.hold
     T = model_set_basis(robot, problem.relations if keeps_relations else None, problem.unknowns.holding(hold))
     J = free_triangular(robot, problem)[1]
     expected = SetFit.of(J_kind, T).rank
     rank = SetFit.of(J, T).rank
     notes = []
-    unseen = [nm for nm in unobserved if nm not in gauge]
+    unseen = [nm for nm in unobserved if nm not in limits.gauge]
     if unseen:
         notes.append(
             f"{', '.join(unseen)} cannot be seen by this kind of measurement"
             + (" (positions only)" if not orientation else "")
             + " and are held at their start values"
         )
-    if gauge:
+    if limits.gauge:
         notes.append(
-            f"{', '.join(gauge)} place the robot in the instruments' frame, which their unknown geometry takes (a "
-            "gauge, as a tracker's registration): held at their start values, the instruments' geometry fitted in "
-            "that frame"
+            f"{', '.join(limits.gauge)} place the robot in the instruments' frame, which their unknown geometry "
+            "takes (a gauge, as a tracker's registration): held at their start values, the instruments' geometry "
+            "fitted in that frame"
         )
     unidentified = _unidentifiable_names(names, T, J, J_kind) if rank < expected else []
     if rank < expected:
         unidentified = unidentified or ["(a combination of parameters)"]
         d = problem.data
         notes += degenerate_data_notes(robot, d.motor, T.shape[1], d.has_orientation)
-    if open_:
+    if limits.open:
         # directions no contacts of this kind determine (their size): whatever the start's
         # misfit seems to see
-        unidentified = list(dict.fromkeys(unidentified + open_))
-        rank = min(rank, expected - n_open)
-        notes += short
+        unidentified = list(dict.fromkeys(unidentified + limits.open))
+        rank = min(rank, expected - limits.n_open)
+        notes += limits.notes
     needed = int(np.ceil(min_redundancy * expected))
     weak, weakest = [], 1.0
     if rank == expected:

@@ -389,23 +389,15 @@ def contact_block(robot: Robot, problem: Problem, basis: StepBasis) -> Block:
     derivatives with respect to the geometry)."""
     data = problem.data
     N = data.n_poses
-
-    def assemble(blocks: Iterator[Block]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        r = np.empty(6 * N)
-        J = np.empty((6 * N, basis.k))
-        for rows, rb, Jb in blocks:
-            r[6 * rows.start : 6 * rows.stop], J[6 * rows.start : 6 * rows.stop] = rb, Jb
-        return r, J
-
-    _, J = _fold_poses(robot, problem, basis, assemble)
-    r, _ = weighted_residuals(robot, data, problem.noise, weights=problem.cost_weights)
-    r = r.reshape(-1)
-    J = J.reshape(N, 6, basis.k)
+    r, J = _fold_poses(robot, problem, basis, _assembled(N, basis.k))
+    r, J = r.reshape(N, 6), J.reshape(N, 6, basis.k)
     points = row_poses(robot, data)[:, :3, 3]
     S_inv = np.linalg.inv(problem.noise.position_whitening())
     for c in contacts_at(data.instruments, data.instrument_rows(), points, problem.cost_weights):
         m = c.residuals.shape[1]
         Jp = np.einsum("ab,nbk->nak", S_inv, J[c.rows, :3])  # sqrt(w) dp/d delta
+        r[c.rows] = 0.0
+        r[c.rows, :m] = c.residuals
         J[c.rows] = 0.0
         J[c.rows, :m] = np.einsum("nca,nak->nck", c.point_derivative, Jp)
         if c.parameter_derivative.shape[2]:
@@ -414,7 +406,7 @@ def contact_block(robot: Robot, problem: Problem, basis: StepBasis) -> Block:
             Q = U[:, sv > 1e-12 * max(float(sv.max(initial=0.0)), 1e-300)]
             Jg = J[c.rows, :m].reshape(-1, basis.k)
             J[c.rows, :m] = (Jg - Q @ (Q.T @ Jg)).reshape(-1, m, basis.k)
-    return slice(0, N), r, J.reshape(6 * N, basis.k)
+    return slice(0, N), r.reshape(-1), J.reshape(6 * N, basis.k)
 
 
 def _fold_poses(robot: Robot, problem: Problem, basis: StepBasis, fold):
@@ -433,16 +425,21 @@ def weighted_jacobian(
     """Weighted residuals (6N,) and their Jacobian (6N, k) with respect to ``delta``: the
     compiled kernel's (:mod:`casadical.coordinates.kernels`) where it is built, the numpy
     reference's (:func:`numpy_weighted_jacobian`) otherwise."""
-    N = problem.data.n_poses
+    return _fold(robot, problem, basis, _assembled(problem.data.n_poses, basis.k))
+
+
+def _assembled(N: int, k: int):
+    """A fold that writes the blocks' residuals (6N,) and Jacobian rows (6N, k) into whole
+    arrays."""
 
     def assemble(blocks: Iterator[Block]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         r = np.empty(6 * N)
-        J = np.empty((6 * N, basis.k))
+        J = np.empty((6 * N, k))
         for rows, rb, Jb in blocks:
             r[6 * rows.start : 6 * rows.stop], J[6 * rows.start : 6 * rows.stop] = rb, Jb
         return r, J
 
-    return _fold(robot, problem, basis, assemble)
+    return assemble
 
 
 def weighted_jacobian_times(
@@ -536,12 +533,7 @@ def numpy_weighted_jacobian(
     """Weighted residuals (6N,) and their Jacobian (6N, k) with respect to ``delta``, in
     numpy (the reference the compiled kernels are tested against), assembled in blocks of
     :data:`CHUNK_POSES` poses."""
-    N = problem.data.n_poses
-    r = np.empty(6 * N)
-    J = np.empty((6 * N, basis.k))
-    for rows, rb, Jb in _numpy_blocks(robot, problem, basis):
-        r[6 * rows.start : 6 * rows.stop], J[6 * rows.start : 6 * rows.stop] = rb, Jb
-    return r, J
+    return _assembled(problem.data.n_poses, basis.k)(_numpy_blocks(robot, problem, basis))
 
 
 def twist_jacobian(

@@ -330,19 +330,15 @@ def touching(
     return motor[reached & inside]
 
 
-def held_at_fit(
-    data_instruments: tuple[Instrument, ...], contacts: list[Contacts], known: bool = False
-) -> tuple[Instrument, ...]:
+def held_at_fit(data_instruments: tuple[Instrument, ...], contacts: list[Contacts]) -> tuple[Instrument, ...]:
     """The instruments with each unknown geometry held at its fit, its directions still
-    eliminated (``known``: given there, as if known): what rows other than the data's,
-    generic rows of the same kind, are judged against."""
+    eliminated: what rows other than the data's, generic rows of the same kind, are judged
+    against."""
     fitted = {c.index: tuple(c.geometry.tolist()) for c in contacts}
-    out = []
-    for g, inst in enumerate(data_instruments):
-        if inst.geometry is None and g in fitted:
-            inst = dataclasses.replace(inst, geometry=fitted[g]) if known else dataclasses.replace(inst, held=fitted[g])
-        out.append(inst)
-    return tuple(out)
+    return tuple(
+        dataclasses.replace(inst, held=fitted[g]) if inst.geometry is None and g in fitted else inst
+        for g, inst in enumerate(data_instruments)
+    )
 
 
 def check_geometry(instruments: tuple[Instrument, ...], groups: list[NDArray[np.int_]], points) -> None:
