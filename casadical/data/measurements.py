@@ -410,7 +410,12 @@ def simulate_contacts(
     for g, (inst, geo) in enumerate(placed):
         q = sample_configurations(robot, max(8000, 200 * per), pick)
         near = np.abs(contact_residuals(inst, geo, robot.forward_kinematics(q)[:, :3, 3])[0]).max(axis=1) < reach_mm
-        m = touching(robot, q[near][: 8 * per], inst, geo, rng=rng)[:per]
+        starts, reached = q[near], []
+        for s in range(0, len(starts), 4 * per):  # batches, until enough reach it
+            reached.append(touching(robot, starts[s : s + 4 * per], inst, geo, rng=rng))
+            if sum(len(x) for x in reached) >= per:
+                break
+        m = np.concatenate(reached)[:per] if reached else np.zeros((0, robot.n))
         if len(m) < per:
             raise CalibrationError(f"instrument {inst.name!r}: {len(m)} of {per} configurations reach it")
         motors.append(m)
