@@ -16,7 +16,7 @@ from scipy.special import chdtrc
 
 from casadical.analysis.assess import assess, refused
 from casadical.analysis.compliance import fit_with_compliance
-from casadical.analysis.contacts import check_contacts, geometry_note, hidden_by_contacts
+from casadical.analysis.contacts import camera_start, check_contacts, geometry_note, hidden_by_contacts
 from casadical.analysis.fitstats import predicted_cost
 from casadical.analysis.gate import Gate, gate
 from casadical.analysis.mistakes import diagnose, excess
@@ -28,6 +28,7 @@ from casadical.coordinates.modelset import independent_relations
 from casadical.data.frames import in_base_frame, registration
 from casadical.data.instruments import contacts_note
 from casadical.data.measurements import REPEAT_TOLERANCE, Measurements, NoiseModel, readings_warnings, repeat_groups
+from casadical.data.metrics import residual_unit
 from casadical.data.repeatability import robust_spread
 from casadical.errors import CalibrationError
 from casadical.kinematics.constraints import project_onto_relations
@@ -187,6 +188,8 @@ def _calibrate(
             reference = dataclasses.replace(reference, robot=reference.robot.replace(base=np.eye(4)))
         keeps = record.keeps_relations and bool(rels)
         start, notes = framed.robot, []
+        if measurements.contacts and not any(nm.startswith("tool.") for nm in unknowns.hold):
+            start = camera_start(start, framed.data, notes)
         if keeps:
             start, rels = _prepare_relations(start, rels, notes)
         problem = Problem(
@@ -276,6 +279,7 @@ def _calibrate(
             notes=front + list(result.notes),
             downweighted=downweighted,
             loss=loss.name,
+            residual_unit=residual_unit(measurements),
         )
 
 

@@ -202,7 +202,7 @@ def weighted_residuals(
     if data.contacts:
         # a contact row's residual in its first components (the instrument's geometry
         # fitted at this model), the others zero
-        for c in contacts_at(data.instruments, data.instrument_rows(), g[:, :3, 3], weights, geometries):
+        for c in contacts_at(data.instruments, data.instrument_rows(), g, weights, geometries, data.position):
             r[c.rows] = 0.0
             r[c.rows, : c.residuals.shape[1]] = c.residuals
     return r, phi

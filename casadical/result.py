@@ -278,6 +278,8 @@ class Result:
         Rows (0-based) the robust loss down-weighted (final weight below 0.5).
     loss : str
         The loss the fit minimised (``"linear"``: least squares).
+    residual_unit : str
+        The unit of the position residuals: mm, or px for a camera's rows.
     prediction_test : PredictionTest or None
         The test on held-out measurements, when ``calibrate`` was given some
         (``validation=``); a model that fails it is ``poor-fit``.
@@ -335,6 +337,7 @@ class Result:
     notes: list[str] = field(default_factory=list)
     downweighted: list[int] = field(default_factory=list)
     loss: str = "linear"
+    residual_unit: str = "mm"
     prediction_test: PredictionTest | None = None
     unknowns: Unknowns = field(default_factory=Unknowns)
     precision: Any = None

@@ -20,6 +20,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from casadical.analysis.fitstats import free_jacobian, holds_for_rank
+from casadical.data.camera import hand_eye_tool
 from casadical.data.instruments import (
     check_geometry,
     contacts_at,
@@ -28,8 +29,16 @@ from casadical.data.instruments import (
     held_at_fit,
     touching,
 )
-from casadical.data.measurements import Measurements, row_poses, row_targets, sample_configurations, simulate
-from casadical.kinematics.lie import adjoint_from_transform, transform_from_twist
+from casadical.data.measurements import (
+    Measurements,
+    NoiseModel,
+    row_poses,
+    row_targets,
+    sample_configurations,
+    simulate,
+)
+from casadical.errors import CalibrationError
+from casadical.kinematics.lie import adjoint_from_transform, rotvec_from_rotation, transform_from_twist
 from casadical.kinematics.model import Robot
 from casadical.problem import Problem, weighted_residuals
 from casadical.result import Result
@@ -50,8 +59,11 @@ def contact_reference(problem: Problem, orientation: bool, n: int) -> Measuremen
     robot, data = problem.nominal, problem.data
     rng = np.random.default_rng(20261214)
     spread = data.instrument[(np.arange(n) * data.n_poses) // n]
-    points = row_poses(robot, data)[:, :3, 3]
-    held = held_at_fit(data.instruments, contacts_at(data.instruments, data.instrument_rows(), points))
+    frames = row_poses(robot, data)
+    points = frames[:, :3, 3]
+    held = held_at_fit(
+        data.instruments, contacts_at(data.instruments, data.instrument_rows(), frames, observed=data.position)
+    )
     targets = row_targets(robot, data)
     parts = []
     for g in np.unique(spread):
@@ -60,6 +72,13 @@ def contact_reference(problem: Problem, orientation: bool, n: int) -> Measuremen
         if g < 0:
             one = simulate(robot, sample_configurations(robot, count, rng))
             has = one.has_orientation & orientation
+        elif held[g].kind == "camera":
+            # a camera sees what its images saw: the data's own rows, spread over them (the
+            # pixels do not enter the Jacobian)
+            rows = np.flatnonzero(data.instrument == g)
+            rows = rows[np.linspace(0, rows.size - 1, max(count, 1)).round().astype(int)]
+            one = dataclasses.replace(simulate(robot, data.motor[rows]), position=data.position[rows].copy())
+            has = np.zeros(one.n_poses, bool)
         else:
             inst = held[g]
             tip = None if t < 0 else robot.targets[t].offset[:3, 3]
@@ -223,8 +242,48 @@ def check_contacts(robot: Robot, data: Measurements) -> None:
 def geometry_note(data: Measurements, robot: Robot, weights: NDArray[np.float64] | None = None) -> str:
     """The instruments' geometry at ``robot``, fitted to the contact rows of ``data`` with
     their ``weights``, in words."""
-    points = row_poses(robot, data)[:, :3, 3]
-    return geometry_words(contacts_at(data.instruments, data.instrument_rows(), points, weights), data.instruments)
+    frames = row_poses(robot, data)
+    return geometry_words(
+        contacts_at(data.instruments, data.instrument_rows(), frames, weights, observed=data.position), data.instruments
+    )
+
+
+def _misfit(robot: Robot, data: Measurements) -> float:
+    try:
+        return float(np.sum(weighted_residuals(robot, data, NoiseModel())[0] ** 2))
+    except CalibrationError:
+        return np.inf
+
+
+def camera_start(robot: Robot, data: Measurements, notes: list[str]) -> Robot:
+    """The start with its tool (a camera on the flange, or the board on it) from the
+    hand-eye equation where that fits the images better than the model's own tool (a tool
+    stated by a ruler, tens of degrees off, is beyond where the joint fit converges); said in
+    ``notes``."""
+    for inst, rows in zip(data.instruments, data.instrument_rows()):
+        if inst.kind != "camera" or not rows.size or inst.geometry is not None:
+            continue
+        sub = data.subset(rows)
+        obs = sub.position
+        X = hand_eye_tool(inst.camera, row_poses(robot.replace(tool=np.eye(4)), sub), obs[:, 2].astype(int), obs[:, :2])
+        if X is None:
+            continue
+        # the closed form's rotation is robust; its translation, from the images' small turns
+        # of the wrist and a model tens of mm off, may be worse than the model's own
+        turned = X.copy()
+        turned[:3, 3] = robot.tool[:3, 3]
+        candidate = min((robot.replace(tool=X), robot.replace(tool=turned)), key=lambda r: _misfit(r, sub))
+        if _misfit(candidate, sub) < _misfit(robot, sub):
+            d = candidate.tool[:3, 3] - robot.tool[:3, 3]
+            turn = np.degrees(np.linalg.norm(rotvec_from_rotation(robot.tool[:3, :3].T @ candidate.tool[:3, :3])))
+            what = "camera" if inst.camera.mount == "hand" else "board"
+            notes.append(
+                f"the tool (the {what} on the flange) started from the hand-eye equation of the images (Park and "
+                f"Martin): {np.linalg.norm(d):.1f} mm and {turn:.1f} deg from the model's, which fitted them worse"
+            )
+            robot = candidate
+        break  # the tool is one: the first camera's
+    return robot
 
 
 def hidden_by_contacts(result: Result) -> Result:

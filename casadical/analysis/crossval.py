@@ -43,7 +43,8 @@ from casadical.analysis.validation import error_stats
 from casadical.coordinates.jacobian import StepBasis, apply_step, free_basis, weighted_jacobian_times
 from casadical.data.instruments import fitted_geometry
 from casadical.data.measurements import groups_by_readings, row_poses
-from casadical.data.metrics import pose_residuals
+from casadical.data.metrics import pose_residuals, residual_unit
+from casadical.errors import CalibrationError
 from casadical.kinematics.model import Robot
 from casadical.problem import Problem, weighted_residuals
 
@@ -118,6 +119,7 @@ class CrossValidation:
     dispersion: float = 1.0
     inflation: float = 1.0
     parts: NDArray[np.float64] | None = None
+    unit: str = "mm"
 
     @property
     def consistent(self) -> bool:
@@ -144,8 +146,8 @@ class CrossValidation:
         """The accuracy in words."""
         p = self.position_mm
         out = (
-            f"cross-validated ({self.folds} folds by configuration) position error RMS {p['rms']:.3g} mm, "
-            f"p95 {p['p95']:.3g} mm, max {p['max']:.3g} mm"
+            f"cross-validated ({self.folds} folds by configuration) position error RMS {p['rms']:.3g} {self.unit}, "
+            f"p95 {p['p95']:.3g} {self.unit}, max {p['max']:.3g} {self.unit}"
         )
         if self.orientation_mrad is not None:
             out += f", orientation RMS {self.orientation_mrad['rms']:.3g} mrad"
@@ -275,12 +277,18 @@ def _trained_geometry(problem: Problem, model: Robot, train: NDArray[np.int_]) -
     are then predicted, not fitted); an instrument without training rows keeps its fit to
     all rows."""
     data, w = problem.data, problem.cost_weights
-    points = row_poses(model, data)[:, :3, 3]
+    frames = row_poses(model, data)
     groups = data.instrument_rows()
     out = []
     for inst, rows in zip(data.instruments, groups):
         use = np.intersect1d(rows, train) if np.intersect1d(rows, train).size >= 4 else rows
-        out.append(fitted_geometry(inst, points[use], None if w is None else w[use]) if rows.size else np.zeros(0))
+        if not rows.size:
+            out.append(np.zeros(0))
+            continue
+        try:
+            out.append(fitted_geometry(inst, frames[use], None if w is None else w[use], data.position[use]))
+        except CalibrationError:  # a camera whose training rows hold no whole image
+            out.append(fitted_geometry(inst, frames[rows], None if w is None else w[rows], data.position[rows]))
     return out
 
 
@@ -403,5 +411,6 @@ def cross_validate(
         dispersion=_dispersion(parts),
         parts=_configuration_parts(parts),
         inflation=max(1.0, excess / null_mean) if null_mean > 0 else 1.0,
+        unit=residual_unit(data),
     )
     return cv, ""

@@ -186,7 +186,7 @@ def unseen_holds(
     if s[-1] > 1e-4 * s[0] or gate_ is None or gate_.weakest < WEAK_RATIO:
         return []  # well conditioned, or weak from the start: the precision gate's to judge
     names = problem.coordinate_names()
-    orientation = bool(problem.data.has_orientation.any())
+    orientation = problem.data.sees_orientation
     n_ref = max(REFERENCE_POSES, len(names))
     at = problem.replace(nominal=robot)
     J_ref = np.linalg.qr(_reference_jacobian(at, orientation, n_ref, generic=True), mode="r")
@@ -227,7 +227,7 @@ def gate(
     robot = problem.nominal
     names = problem.coordinate_names()
     n_ref = max(reference_poses, len(names))
-    orientation = bool(problem.data.has_orientation.any())
+    orientation = problem.data.sees_orientation
     J_kind, unobserved, limits = _reference(problem, orientation, n_ref)
     hold = frozenset(unobserved) | problem.hold
     T = model_set_basis(robot, problem.relations if keeps_relations else None, problem.unknowns.holding(hold))

@@ -253,7 +253,8 @@ def _calibrate_lines(
     lines = [
         f"{res.method}: verdict {res.verdict}{solved}",
         f"  {res.message}",
-        f"  cost {res.cost_initial:.6g} -> {res.cost_final:.6g}; position rms {res.rms_position_mm:.4g} mm"
+        f"  cost {res.cost_initial:.6g} -> {res.cost_final:.6g}; "
+        f"position rms {res.rms_position_mm:.4g} {res.residual_unit}"
         + _without_downweighted(res)
         + (
             f", orientation rms {res.rms_orientation_rad:.4g} rad"

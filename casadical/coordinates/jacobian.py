@@ -391,15 +391,23 @@ def contact_block(robot: Robot, problem: Problem, basis: StepBasis) -> Block:
     N = data.n_poses
     r, J = _fold_poses(robot, problem, basis, _assembled(N, basis.k))
     r, J = r.reshape(N, 6), J.reshape(N, 6, basis.k)
-    points = row_poses(robot, data)[:, :3, 3]
+    frames = row_poses(robot, data)
     S_inv = np.linalg.inv(problem.noise.position_whitening())
-    for c in contacts_at(data.instruments, data.instrument_rows(), points, problem.cost_weights):
+    groups = data.instrument_rows()
+    for c in contacts_at(data.instruments, groups, frames, problem.cost_weights, observed=data.position):
         m = c.residuals.shape[1]
-        Jp = np.einsum("ab,nbk->nak", S_inv, J[c.rows, :3])  # sqrt(w) dp/d delta
+        if c.by_frame:
+            # a camera's pixels move with the whole frame: its spatial twist's Jacobian (the
+            # weights are in the contact's derivative)
+            Jt = frame_twist_jacobian(robot, data.subset(c.rows), basis)
+            Jrow = np.einsum("nca,nak->nck", c.point_derivative, Jt)
+        else:
+            Jp = np.einsum("ab,nbk->nak", S_inv, J[c.rows, :3])  # sqrt(w) dp/d delta
+            Jrow = np.einsum("nca,nak->nck", c.point_derivative, Jp)
         r[c.rows] = 0.0
         r[c.rows, :m] = c.residuals
         J[c.rows] = 0.0
-        J[c.rows, :m] = np.einsum("nca,nak->nck", c.point_derivative, Jp)
+        J[c.rows, :m] = Jrow
         if c.parameter_derivative.shape[2]:
             A = c.parameter_derivative.reshape(-1, c.parameter_derivative.shape[2])
             U, sv, _ = np.linalg.svd(A, full_matrices=False)
@@ -407,6 +415,18 @@ def contact_block(robot: Robot, problem: Problem, basis: StepBasis) -> Block:
             Jg = J[c.rows, :m].reshape(-1, basis.k)
             J[c.rows, :m] = (Jg - Q @ (Q.T @ Jg)).reshape(-1, m, basis.k)
     return slice(0, N), r.reshape(-1), J.reshape(6 * N, basis.k)
+
+
+def frame_twist_jacobian(robot: Robot, data: Measurements, basis: StepBasis) -> NDArray[np.float64]:
+    """The spatial twist of each row's measured frame (the tool's, or its target's) per unit
+    ``delta``, (N, 6, k), unweighted."""
+    P, poses = cumulative_adjoints(robot, data.motor, data.payload)
+    J = twist_jacobian(robot, data.motor, P, basis, data.payload)
+    if basis.target.size and basis.target.any():
+        idx = row_targets(robot, data)
+        on = idx >= 0
+        J[on] += adjoint_from_transform(row_poses(robot, data, poses)[on]) @ basis.target[idx[on]]
+    return J
 
 
 def _fold_poses(robot: Robot, problem: Problem, basis: StepBasis, fold):

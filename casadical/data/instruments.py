@@ -10,7 +10,10 @@ distance from that geometry, in mm:
   probe-tip-corrected radius ``r``; a ballbar or a wire-draw sensor about a pivot ``c`` with
   its length ``r`` is the same residual;
 * ``point``: ``p - c`` (three components), a fixed point touched in several orientations
-  (a pivot: a cone the probe tip sits in).
+  (a pivot: a cone the probe tip sits in);
+* ``camera``: a board point's pixel in one image (two components, pixels), the camera on the
+  flange or fixed (:mod:`casadical.data.camera`); the row's position cells hold the pixel
+  ``(u, v)`` and the board point's index.
 
 An instrument's geometry is given (known, in the frame of the measurements: the robot's base
 frame, unless the model states a ``[base]`` or a tracker's rows are registered) or unknown; an unknown
@@ -30,15 +33,17 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from casadical.data.camera import Camera, camera_residuals, fitted_fixed_pose
 from casadical.errors import CalibrationError
-from casadical.kinematics.lie import normals_of
+from casadical.kinematics.lie import normals_of, rotvec_from_rotation
 from casadical.kinematics.model import Robot
 
-KINDS = {"plane": 1, "sphere": 1, "point": 3}
-"""Residual components per contact row, by instrument kind."""
+KINDS = {"plane": 1, "sphere": 1, "point": 3, "camera": 2}
+"""Residual components per row, by instrument kind."""
 
-SIZES = {"plane": 4, "sphere": 4, "point": 3}
-"""Parameters of each kind: plane ``(n, d)``, sphere ``(c, r)``, point ``c``."""
+SIZES = {"plane": 4, "sphere": 4, "point": 3, "camera": 12}
+"""Parameters of each kind: plane ``(n, d)``, sphere ``(c, r)``, point ``c``, camera the
+fixed frame's pose (rotation by rows, then translation: :mod:`casadical.data.camera`)."""
 
 
 @dataclass(frozen=True)
@@ -49,9 +54,9 @@ class Instrument:
     ----------
     name : str
         How rows and reports name it.
-    kind : {"plane", "sphere", "point"}
+    kind : {"plane", "sphere", "point", "camera"}
     noise_mm : float
-        Standard deviation of one residual component, mm.
+        Standard deviation of one residual component, mm (pixels for a camera).
     geometry : tuple of float, optional
         The known geometry in the frame of the measurements (the robot's base frame unless the
         model states a ``[base]``, a tracker's where its rows are registered): a plane's unit normal and offset
@@ -62,6 +67,8 @@ class Instrument:
     held : tuple of float, optional
         Parameters at which an unknown geometry is held rather than fitted, its directions
         still eliminated (the gate's generic rows of this kind; not for users).
+    camera : Camera, optional
+        A camera's intrinsics, board and mount (for ``kind="camera"`` only).
     """
 
     name: str
@@ -70,6 +77,7 @@ class Instrument:
     geometry: tuple[float, ...] | None = None
     radius: float | None = None
     held: tuple[float, ...] | None = None
+    camera: Camera | None = None
 
     def __post_init__(self) -> None:
         where = f"instrument {self.name!r}"
@@ -77,6 +85,8 @@ class Instrument:
             raise CalibrationError(f"{where}: kind {self.kind!r}; expected one of {', '.join(KINDS)}")
         if not (np.isfinite(self.noise_mm) and 1e-9 <= self.noise_mm <= 1000):
             raise CalibrationError(f"{where}: noise {self.noise_mm!r} mm; expected from 1e-9 to 1000")
+        if (self.kind == "camera") != (self.camera is not None):
+            raise CalibrationError(f"{where}: a camera needs its intrinsics and board, no other kind has them")
         if self.geometry is not None:
             g = tuple(float(x) for x in self.geometry)
             if len(g) != SIZES[self.kind] or not all(np.isfinite(g)):
@@ -105,7 +115,12 @@ class Instrument:
         """Parameters fitted with the model (eliminated from the robot's Jacobian)."""
         if self.geometry is not None:
             return 0
-        return {"plane": 3, "sphere": 3 if self.radius is not None else 4, "point": 3}[self.kind]
+        return {"plane": 3, "sphere": 3 if self.radius is not None else 4, "point": 3, "camera": 6}[self.kind]
+
+    @property
+    def unit(self) -> str:
+        """The unit of its residuals."""
+        return "px" if self.kind == "camera" else "mm"
 
 
 def moved_geometry(kind: str, geometry: NDArray[np.float64], T: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -116,7 +131,16 @@ def moved_geometry(kind: str, geometry: NDArray[np.float64], T: NDArray[np.float
         return np.r_[n, geometry[3] + n @ t]
     if kind == "sphere":
         return np.r_[R @ geometry[:3] + t, geometry[3]]
+    if kind == "camera":
+        return (T @ pose_of(geometry))[:3].reshape(-1)
     return R @ geometry + t
+
+
+def pose_of(geometry: NDArray[np.float64]) -> NDArray[np.float64]:
+    """A camera's fixed pose (4, 4) from its 12 parameters (the rows of ``[R | t]``)."""
+    T = np.eye(4)
+    T[:3] = np.asarray(geometry, float).reshape(3, 4)
+    return T
 
 
 def moved_instrument(inst: Instrument, T: NDArray[np.float64]) -> Instrument:
@@ -130,11 +154,15 @@ def moved_instrument(inst: Instrument, T: NDArray[np.float64]) -> Instrument:
 
 
 def fitted_geometry(
-    inst: Instrument, points: NDArray[np.float64], weights: NDArray[np.float64] | None = None
+    inst: Instrument,
+    points: NDArray[np.float64],
+    weights: NDArray[np.float64] | None = None,
+    observed: NDArray[np.float64] | None = None,
 ) -> NDArray[np.float64]:
-    """The instrument's parameters (plane ``(n, d)``, sphere ``(c, r)``, point ``c``) that
-    best fit the modelled ``points`` (m, 3) in the weighted least squares of its
-    residuals: the known geometry where it is given.
+    """The instrument's parameters (plane ``(n, d)``, sphere ``(c, r)``, point ``c``, a
+    camera's fixed pose) that best fit the modelled ``points`` (m, 3), or frames (m, 4, 4),
+    in the weighted least squares of its residuals: the known geometry where it is given.
+    A camera needs the rows' frames and their ``observed`` cells (m, 3: pixel, board point).
 
     Raises
     ------
@@ -146,6 +174,12 @@ def fitted_geometry(
         return np.array(inst.geometry)
     if inst.held is not None:
         return np.array(inst.held)
+    if inst.kind == "camera":
+        if observed is None or points.ndim != 3:
+            raise CalibrationError(f"instrument {inst.name!r}: a camera's pose is fitted to frames and pixels")
+        pose = fitted_fixed_pose(inst.camera, points, observed[:, 2].astype(int), observed[:, :2], weights)
+        return pose[:3].reshape(-1)
+    points = points[:, :3, 3] if points.ndim == 3 else points
     w = np.ones(len(points)) if weights is None else np.asarray(weights, float)
     need = {"plane": 3, "sphere": 3 if inst.radius is not None else 4, "point": 1}[inst.kind]
     if int(np.sum(w > 0)) < need:
@@ -259,29 +293,50 @@ class Contacts:
     rows: NDArray[np.int_]
     geometry: NDArray[np.float64]
     residuals: NDArray[np.float64]  # (m, c)
-    point_derivative: NDArray[np.float64]  # (m, c, 3)
+    point_derivative: NDArray[np.float64]  # (m, c, 3); a camera's (m, 2, 6): by its frame's twist
     parameter_derivative: NDArray[np.float64]  # (m, c, q)
+
+    @property
+    def by_frame(self) -> bool:
+        """True when the derivative is by the row frame's spatial twist (a camera's)."""
+        return self.point_derivative.shape[2] == 6
 
 
 def contacts_at(
     instruments: tuple[Instrument, ...],
     groups: list[NDArray[np.int_]],
-    points: NDArray[np.float64],
+    poses: NDArray[np.float64],
     weights: NDArray[np.float64] | None = None,
     geometries: list[NDArray[np.float64]] | None = None,
+    observed: NDArray[np.float64] | None = None,
 ) -> list[Contacts]:
-    """Every instrument's :class:`Contacts` at the modelled ``points`` (N, 3) of all rows,
-    its rows ``groups[g]``; its geometry fitted to them with the rows' ``weights`` (or the
-    given ``geometries``: a fold's, fitted to the other rows)."""
+    """Every instrument's :class:`Contacts` at the modelled ``poses`` (N, 4, 4) of all rows
+    (or their points, (N, 3), without cameras), its rows ``groups[g]``; its geometry fitted
+    to them with the rows' ``weights`` (or the given ``geometries``: a fold's, fitted to the
+    other rows). ``observed`` (N, 3): the rows' position cells, which hold a camera row's
+    pixel and board point."""
+    points = poses[:, :3, 3] if poses.ndim == 3 else poses
     out = []
     for g, (inst, rows) in enumerate(zip(instruments, groups)):
         if rows.size == 0:
             continue
         w = None if weights is None else weights[rows]
-        geo = fitted_geometry(inst, points[rows], w) if geometries is None else geometries[g]
-        res, dp, dq = contact_residuals(inst, geo, points[rows])
         scale = (np.ones(rows.size) if w is None else np.sqrt(w))[:, None] / inst.noise_mm
-        out.append(Contacts(g, rows, geo, res * scale, dp / inst.noise_mm, dq * scale[..., None]))
+        if inst.kind == "camera":
+            if observed is None or poses.ndim != 3:
+                raise CalibrationError(f"instrument {inst.name!r}: a camera's rows need their frames and pixels")
+            obs = observed[rows]
+            geo = fitted_geometry(inst, poses[rows], w, obs) if geometries is None else geometries[g]
+            fixed = pose_of(geo)
+            res, dp, dq = camera_residuals(inst.camera, fixed, poses[rows], obs[:, 2].astype(int), obs[:, :2])
+            dp = dp * scale[..., None]
+            if inst.geometry is not None:
+                dq = dq[:, :, :0]
+        else:
+            geo = fitted_geometry(inst, points[rows], w) if geometries is None else geometries[g]
+            res, dp, dq = contact_residuals(inst, geo, points[rows])
+            dp = dp / inst.noise_mm
+        out.append(Contacts(g, rows, geo, res * scale, dp, dq * scale[..., None]))
     return out
 
 
@@ -346,8 +401,8 @@ def check_geometry(instruments: tuple[Instrument, ...], groups: list[NDArray[np.
     fix its unknown geometry (too few, or on a line: a plane touched along one line turns
     about it), at the modelled ``points`` (N, 3) of every row."""
     for inst, rows in zip(instruments, groups):
-        if rows.size == 0 or inst.unknowns == 0:
-            continue
+        if rows.size == 0 or inst.unknowns == 0 or inst.kind == "camera":
+            continue  # a camera's images each fix its pose (checked with its pixels)
         geo = fitted_geometry(inst, points[rows])
         _, _, dq = contact_residuals(inst, geo, points[rows])
         A = dq.reshape(-1, dq.shape[2])
@@ -368,7 +423,10 @@ def contacts_note(instruments: tuple[Instrument, ...], groups: list[NDArray[np.i
         how = "given" if inst.geometry is not None else "fitted with the model"
         if inst.kind == "sphere" and inst.geometry is None and inst.radius is not None:
             how = f"radius {inst.radius:g} mm given, centre fitted with the model"
-        parts.append(f"{inst.name} ({inst.kind}, {rows.size} rows, noise {inst.noise_mm:g} mm, {how})")
+        what = inst.kind
+        if inst.kind == "camera":
+            what = "camera on the flange" if inst.camera.mount == "hand" else "camera, fixed"
+        parts.append(f"{inst.name} ({what}, {rows.size} rows, noise {inst.noise_mm:g} {inst.unit}, {how})")
     return "contacts: " + "; ".join(parts)
 
 
@@ -387,6 +445,11 @@ def geometry_words(contacts: list[Contacts], instruments: tuple[Instrument, ...]
         elif inst.kind == "sphere":
             how = "centre fitted, radius given" if inst.geometry is None and inst.radius is not None else how
             parts.append(f"{inst.name} centre {v(g[:3])} radius {g[3]:.3f} ({how})")
+        elif inst.kind == "camera":
+            T = pose_of(g)
+            what = "board" if inst.camera.mount == "hand" else "camera"
+            deg = np.degrees(rotvec_from_rotation(T[:3, :3]))
+            parts.append(f"{inst.name}: the {what} at {v(T[:3, 3])}, rotation vector {v(deg, 4)} deg ({how})")
         else:
             parts.append(f"{inst.name} at {v(g)} ({how})")
     return "instruments at the calibrated model (mm, the robot's base frame): " + "; ".join(parts)
@@ -397,6 +460,8 @@ def contact_offsets(c: Contacts, inst: Instrument) -> NDArray[np.float64]:
     a plane's normal or a sphere's radius, or the whole offset from a point (a residual as a
     vector, to draw beside measured positions')."""
     r = c.residuals * inst.noise_mm  # mm (unweighted contacts)
+    if inst.kind == "camera":
+        return np.zeros((len(r), 3))  # pixels, not a displacement of the tool
     if inst.kind == "point":
         return r
     return r[:, :1] * (c.point_derivative[:, 0, :] * inst.noise_mm)  # unit normal or radius

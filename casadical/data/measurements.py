@@ -111,6 +111,20 @@ class Measurements:
         per = np.array([i.components for i in self.instruments] + [0])
         return np.where(self.instrument >= 0, per[self.instrument], k)
 
+    def camera_rows(self) -> NDArray[np.bool_]:
+        """Which rows are a camera's (N,): their position cells hold a pixel and a board point."""
+        if not self.contacts:
+            return np.zeros(self.n_poses, bool)
+        return np.array([i.kind == "camera" for i in self.instruments] + [False])[self.instrument]
+
+    @property
+    def sees_orientation(self) -> bool:
+        """True when some row sees the tool's orientation: a measured orientation, or a
+        camera's image (which sees the camera's or the board's whole pose)."""
+        if self.has_orientation.any():
+            return True
+        return any(i.kind == "camera" and rows.size for i, rows in zip(self.instruments, self.instrument_rows()))
+
     def instrument_rows(self) -> list[NDArray[np.int_]]:
         """The rows of each instrument (empty without contacts)."""
         if not self.contacts:
@@ -145,9 +159,12 @@ class Measurements:
     def with_frame(self, T: NDArray[np.float64]) -> Measurements:
         """The same measurements expressed in another frame: ``T @ pose`` for every row, and
         the instruments' known geometry moved with them."""
+        moved = self.position @ T[:3, :3].T + T[:3, 3]
+        cams = self.camera_rows()
+        moved[cams] = self.position[cams]  # a camera row's cells are its pixel and board point
         return dataclasses.replace(
             self,
-            position=self.position @ T[:3, :3].T + T[:3, 3],
+            position=moved,
             rotation=T[:3, :3] @ self.rotation,
             instruments=tuple(moved_instrument(i, T) for i in self.instruments),
         )
@@ -213,7 +230,12 @@ def groups_by_readings(
     # configuration's repeats
     pl = np.zeros(data.n_poses) if data.payload is None else data.payload
     target = data.target[:, None] + 1.0 if by_target else np.zeros((data.n_poses, 1))
-    coords = np.concatenate([q / scale, 1e6 * target, 1e9 * pl[:, None]], axis=1)
+    # a camera's rows of one image are its board points: each its own, as a target's
+    feature = np.zeros((data.n_poses, 1))
+    if by_target and data.contacts:
+        cams = data.camera_rows()
+        feature[cams, 0] = 1.0 + data.instrument[cams] * 1e5 + data.position[cams, 2]
+    coords = np.concatenate([q / scale, 1e6 * target, 1e6 * feature, 1e9 * pl[:, None]], axis=1)
     pairs = cKDTree(coords).query_pairs(1.0, p=np.inf, output_type="ndarray")
     n = data.n_poses
     graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n)) if len(pairs) else None
@@ -468,3 +490,51 @@ def oriented_point_rows(model: Robot, data: Measurements) -> NDArray[np.int_]:
     index = model.target_index(data.target_names)
     points = np.array([not model.targets[index[nm]].frame for nm in data.target_names])
     return np.flatnonzero(data.has_orientation & (data.target >= 0) & points[np.maximum(data.target, 0)])
+
+
+def simulate_images(
+    robot: Robot,
+    motor: NDArray[np.float64],
+    inst: Instrument,
+    fixed: NDArray[np.float64],
+    rng: np.random.Generator | None = None,
+    min_points: int = 6,
+) -> Measurements:
+    """A camera's rows (:mod:`casadical.data.camera`): at each configuration of ``motor``
+    (M, n), every board point in front of the camera and inside its image, its pixel
+    projected by ``robot`` with the ``fixed`` pose (4, 4: the board's for a camera on the
+    flange, the camera's for a fixed one), and with ``rng`` the camera's noise (pixels)
+    added; configurations whose image shows fewer than ``min_points`` points are left out."""
+    from casadical.data.camera import camera_and_board, projected
+
+    cam = inst.camera
+    frames = robot.forward_kinematics(motor)
+    P = len(cam.board)
+    motors, cells = [], []
+    for m, F in zip(motor, frames):
+        C, B = camera_and_board(cam, F[None], fixed)
+        x = (cam.board @ B[0, :3, :3].T + B[0, :3, 3] - C[0, :3, 3]) @ C[0, :3, :3]
+        front = x[:, 2] > 1.0
+        uv = np.full((P, 2), -1.0)
+        uv[front] = projected(cam, x[front])[0]
+        if rng is not None:
+            uv[front] += rng.normal(0.0, inst.noise_mm, (int(front.sum()), 2))
+        w, h = cam.size
+        seen = front & (uv[:, 0] >= 0) & (uv[:, 0] <= w) & (uv[:, 1] >= 0) & (uv[:, 1] <= h)
+        if seen.sum() < min_points:
+            continue
+        idx = np.flatnonzero(seen)
+        motors.append(np.repeat(m[None], idx.size, 0))
+        cells.append(np.column_stack([uv[idx], idx]))
+    if not motors:
+        raise CalibrationError(f"instrument {inst.name!r}: no configuration shows {min_points} board points")
+    motor_rows = np.concatenate(motors)
+    N = len(motor_rows)
+    return Measurements(
+        motor_rows,
+        np.concatenate(cells),
+        np.broadcast_to(np.eye(3), (N, 3, 3)).copy(),
+        np.zeros(N, bool),
+        instrument=np.zeros(N, int),
+        instruments=(inst,),
+    )

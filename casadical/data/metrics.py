@@ -76,9 +76,17 @@ def pose_residuals(
     dp = np.linalg.norm(g[:, :3, 3] - data.position, axis=1)
     dr = np.linalg.norm(rotvec_from_rotation(g[:, :3, :3] @ np.swapaxes(data.rotation, 1, 2)), axis=1)
     if data.contacts:
-        for c in contacts_at(data.instruments, data.instrument_rows(), g[:, :3, 3], geometries=geometries):
+        groups = data.instrument_rows()
+        for c in contacts_at(data.instruments, groups, g, geometries=geometries, observed=data.position):
             dp[c.rows] = np.linalg.norm(c.residuals, axis=1) * data.instruments[c.index].noise_mm
     return dp, np.where(data.has_orientation, dr, np.nan)
+
+
+def residual_unit(data: Measurements) -> str:
+    """The unit of the data's position residuals: mm, px where every row is a camera's (a
+    pixel's distance), or both."""
+    cams = data.camera_rows()
+    return "mm" if not cams.any() else "px" if cams.all() else "mm (px on the camera's rows)"
 
 
 def residual_stats(model: Robot, data: Measurements) -> ResidualStats:
@@ -104,7 +112,7 @@ def normalized_residuals(model: Robot, data: Measurements, noise: NoiseModel) ->
     phi = np.where(data.has_orientation[:, None], phi, 0.0)
     r = np.concatenate([dp, phi], axis=1)
     if data.contacts:
-        for c in contacts_at(data.instruments, data.instrument_rows(), g[:, :3, 3]):
+        for c in contacts_at(data.instruments, data.instrument_rows(), g, observed=data.position):
             r[c.rows] = 0.0
             r[c.rows, : c.residuals.shape[1]] = c.residuals
     return per_pose_rms(r, data.components)

@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from casadical.data.camera import check_pixels
 from casadical.data.instruments import Instrument
 from casadical.data.measurements import Measurements
 from casadical.errors import CalibrationError
@@ -102,7 +103,7 @@ def expected_header(n_joints: int) -> list[str]:
     return [f"q{i + 1}" for i in range(n_joints)] + ["x", "y", "z", "qw", "qx", "qy", "qz"]
 
 
-_EXTRA = ("target", "payload", "instrument")
+_EXTRA = ("target", "payload", "instrument", "point", "u", "v")
 """Optional columns, anywhere in the header."""
 
 
@@ -134,6 +135,9 @@ def _layout(
         form = "none"
     if not rest and "instrument" in header:
         form = "contacts"  # every row touches an instrument: no measured pose
+    pixel = [c for c in ("point", "u", "v") if c in header]
+    if pixel and (len(pixel) < 3 or "instrument" not in header):
+        raise CalibrationError(f"{p}: line 1: a camera's rows need an instrument column and all of point, u and v")
     if n < 1 or form is None:
         raise CalibrationError(
             f"{p}: line 1: header {shown!r} is not q1,...,qn (or the joints' names),x,y,z followed by qw,qx,qy,qz, "
@@ -195,6 +199,7 @@ def load_measurements(
     known = {i.name: g for g, i in enumerate(instruments)}
     if icol is not None and not instruments:
         raise CalibrationError(f"{p}: line 1: an instrument column names instruments: give their file (--instruments)")
+    camera_cols = [header.index(c) for c in ("u", "v", "point")] if "point" in header else []
     touched: list[int] = []
     # the rows go straight into arrays (lists of a million rows' cells take ten times the
     # file's size): at most ``bound`` rows, trimmed to the ones read
@@ -223,9 +228,13 @@ def load_measurements(
             touched.append(known[name_] if contact else -1)
         if form == "contacts":
             vals[n : n + 3] = 0.0  # no position columns: a contact's are never read
+        camera = contact and instruments[known[row[icol].strip()]].kind == "camera"
+        if camera_cols:
+            inst = instruments[touched[-1]] if camera else None
+            vals[n : n + 3] = _pixel_cells(p, k, header, row, camera_cols, inst)
         for c, (name, cell) in enumerate(zip(header, row)):
             cell = cell.strip()
-            if c == icol:
+            if c == icol or c in camera_cols:
                 continue
             if contact and (name in ("x", "y", "z") or name in ocols):
                 if cell:
@@ -296,6 +305,33 @@ def load_measurements(
     return Measurements(m, pos, rotation, has, index, tuple(order), pl, **contacts)
 
 
+def _pixel_cells(p: Path, k: int, header: list[str], row: list[str], cols: list[int], inst) -> list[float]:
+    """A row's u, v and point cells: a camera row's pixel and board point (checked against its
+    image and board), empty on any other row."""
+    cells = [row[c].strip() for c in cols]
+    if inst is None:
+        full = next((header[c] for c, cell in zip(cols, cells) if cell), None)
+        if full:
+            raise CalibrationError(f"{p}: line {k}, column {full}: only a camera's row has a pixel; leave it empty")
+        return [0.0, 0.0, 0.0]
+    out = []
+    for c, cell in zip(cols, cells):
+        try:
+            v = _number(cell)
+        except ValueError:
+            raise CalibrationError(f"{p}: line {k}, column {header[c]}: {_shown(cell)!r} is not a number") from None
+        if not math.isfinite(v):
+            raise CalibrationError(f"{p}: line {k}, column {header[c]}: {_shown(cell)!r} is not finite")
+        out.append(v)
+    if out[2] != int(out[2]):
+        raise CalibrationError(f"{p}: line {k}, column point: {_shown(cells[2])!r} is not a board point's index")
+    try:
+        check_pixels(inst.camera, np.array([int(out[2])]), np.array([out[:2]]), f"{p}: line {k}")
+    except CalibrationError as e:
+        raise CalibrationError(str(e)) from None
+    return out
+
+
 def _rotations(o: np.ndarray, form: str, opts: ReadOptions) -> np.ndarray:
     if form == "quaternion":
         return rotation_from_quaternion(o / np.linalg.norm(o, axis=1, keepdims=True))
@@ -340,8 +376,12 @@ def save_measurements(
     header = header if posed else header[: data.n_joints]
     payload = data.payload is not None
     names = [i.name for i in data.instruments]
+    cams = data.camera_rows()
     extra = (
-        (["target"] if targets else []) + (["payload"] if payload else []) + (["instrument"] if data.contacts else [])
+        (["target"] if targets else [])
+        + (["payload"] if payload else [])
+        + (["instrument"] if data.contacts else [])
+        + (["point", "u", "v"] if cams.any() else [])
     )
     w.writerow(header + extra)
     for i in range(data.n_poses):
@@ -352,7 +392,11 @@ def save_measurements(
         icell = [names[data.instrument[i]] if touch else ""] if data.contacts else []
         pose = [""] * 3 if touch else [repr(float(v)) for v in data.position[i]]
         numbers = [repr(float(v)) for v in motor[i]] + (pose + (qcells if orientation else []) if posed else [])
-        w.writerow(numbers + tcell + pcell + icell)
+        ccell = []
+        if cams.any():
+            u, v, j = data.position[i]
+            ccell = [str(int(j)), repr(float(u)), repr(float(v))] if cams[i] else [""] * 3
+        w.writerow(numbers + tcell + pcell + icell + ccell)
     write_text_atomic(path, buf.getvalue())
 
 

@@ -99,9 +99,11 @@ def residual_figures(
     fig, axes = plt.subplots(r, cols, figsize=(4.2 * cols, 3.0 * r), squeeze=False)
     # in the robot's base frame (the tracker's axes mean nothing to the joints); the rows
     # the verdict or the loss set apart are drawn at the edge, so they do not set the scale
-    points = row_poses(result.robot, data)[:, :3, 3]
+    frames = row_poses(result.robot, data)
+    points = frames[:, :3, 3]
     e = points - data.position
-    for c in contacts_at(data.instruments, data.instrument_rows(), points) if data.contacts else []:
+    groups = data.instrument_rows()
+    for c in contacts_at(data.instruments, groups, frames, observed=data.position) if data.contacts else []:
         e[c.rows] = contact_offsets(c, data.instruments[c.index])  # from the instrument, not the origin
     e = e @ result.robot.base[:3, :3]
     apart = np.zeros(data.n_poses, bool)
