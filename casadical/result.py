@@ -417,6 +417,7 @@ class Result:
             "cost_final": self.cost_final,
             "rms_position_mm": self.rms_position_mm,
             "max_position_mm": self.max_position_mm,
+            "residual_unit": self.residual_unit,
             "rms_orientation_rad": self.rms_orientation_rad,
             "max_orientation_rad": self.max_orientation_rad,
             "relation_angle_rad": self.relation_angle_rad,

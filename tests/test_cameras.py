@@ -356,3 +356,74 @@ def test_bad_camera_entries_are_one_line_errors(tmp_path, entry, words):
     csv.write_text("q1,q2,q3,q4,q5,q6,instrument,point,u,v\n0,0,0,0,0,0,cam,0,10,10\n")
     r = run_cli("calibrate", "problems/ur5_nominal.toml", csv, "--instruments", toml, "--output", tmp_path / "o.toml")
     one_line_error(r, words, str(toml))
+
+
+def test_identify_says_what_images_and_contacts_determine_and_names_the_fix(tmp_path):
+    """``identify --data --instruments``: a camera's images determine every direction (the
+    board's place held as the gauge, named); three unknown planes leave the robot's size
+    open and name the fix (a known length); the same answers as the verdict's gate."""
+    from tests.test_instruments import contact_data, instruments_about
+
+    nom, act = (load_problem(x) for x in PAIRS["ur5"])
+    data, _ = images(act, camera("hand"), configurations=30)
+    csv = tmp_path / "pixels.csv"
+    save_measurements(data, csv, orientation=False)
+    toml = tmp_path / "cam.toml"
+    toml.write_text(
+        '[[instrument]]\nname = "cam"\nkind = "camera"\nmount = "hand"\nnoise_px = 0.5\n'
+        "matrix = [900, 905, 640, 480]\ndistortion = [-0.1, 0.02, 0.001, -0.0005, 0]\nimage_size = [1280, 960]\n"
+        "board = { columns = 9, rows = 6, square_mm = 30.0 }\n"
+    )
+    r = run_cli("identify", "problems/ur5_nominal.toml", "--data", csv, "--instruments", toml)
+    assert r.returncode == 0, r.stderr
+    assert "24 of the 24 directions" in r.stdout and "a gauge" in r.stdout and "not determined" not in r.stdout
+    planes = contact_data(act, instruments_about(act, "plane,plane,plane"))
+    csv2 = tmp_path / "planes.csv"
+    save_measurements(planes, csv2, orientation=False)
+    toml2 = tmp_path / "planes.toml"
+    toml2.write_text("".join(f'[[instrument]]\nname = "plane{k}"\nkind = "plane"\nnoise_mm = 0.01\n' for k in range(3)))
+    r = run_cli("identify", "problems/ur5_nominal.toml", "--data", csv2, "--instruments", toml2)
+    assert r.returncode == 0, r.stderr
+    assert "not determined" in r.stdout and "give one length" in r.stdout, r.stdout
+    one_line_error(run_cli("identify", "problems/ur5_nominal.toml", "--instruments", toml2), "name the data file")
+
+
+@pytest.mark.parametrize("mount", ["hand", "fixed"])
+def test_intrinsics_off_are_poor_fit_and_fitted_with_the_arm_are_recovered(mount):
+    """The instruments file's intrinsics 2 % off in focal length, 6 px off in the principal
+    point and with half the radial distortion: taken as known, the fit is not called good
+    (poor-fit, or the relations rejected); fitted with the arm (``fit_intrinsics``), the arm
+    is recovered to 1e-6 mm and the intrinsics to 1e-6 of the truth."""
+    nom, act = (load_problem(x) for x in PAIRS["ur5"])
+    inst = camera(mount)
+    data, _ = images(act, inst)
+    true = inst.camera.intrinsics
+    wrong = inst.camera.with_intrinsics(
+        true * np.r_[1.02, 0.985, 1, 1, 0.5, 1, 1, 1, 1] + np.r_[0, 0, 6, -4, 0, 0, 0, 0, 0]
+    )
+    for fit in (False, True):
+        cam = dataclasses.replace(wrong, fit_intrinsics=fit)
+        res = calibrate(nom, dataclasses.replace(data, instruments=(dataclasses.replace(inst, camera=cam),)), "free")
+        if not fit:
+            assert res.verdict in ("poor-fit", "relations-rejected"), res.message
+            continue
+        assert res.verdict in ("ok", "imprecise"), res.message
+        assert aligned_error(act, res.robot) < 1e-6
+        note = next(n for n in res.notes if "intrinsics fx, fy, cx, cy" in n)
+        assert "(900.00, 905.00, 640.00, 480.00) px" in note and "(-0.10000, 0.02000, 0.00100, -0.00050" in note
+
+
+def test_the_intrinsics_derivative_against_finite_differences():
+    """The pixels' derivative by each of the nine intrinsics, against central differences."""
+    from casadical.data.camera import intrinsics_derivative
+
+    rng = np.random.default_rng(2)
+    cam = camera("hand").camera
+    x = np.column_stack([rng.uniform(-300, 300, (20, 2)), rng.uniform(400, 900, 20)])
+    D = intrinsics_derivative(cam, x)
+    for k in range(9):
+        e = np.zeros(9)
+        e[k] = 1e-6
+        up = projected(cam.with_intrinsics(cam.intrinsics + e), x)[0]
+        down = projected(cam.with_intrinsics(cam.intrinsics - e), x)[0]
+        assert np.abs((up - down) / 2e-6 - D[:, :, k]).max() < 1e-6 * max(np.abs(D[:, :, k]).max(), 1.0)

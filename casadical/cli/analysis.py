@@ -33,6 +33,52 @@ def _convention(robot: Any, Aw: Any, params: list, args: argparse.Namespace) -> 
     return in_file_terms(args.robot, "parameters", compute)
 
 
+def _identify_instruments(args: argparse.Namespace, robot: Any, data: Any) -> None:
+    """``identify`` of a file with instruments' rows (contacts, a camera's pixels): the
+    verdict's own identifiability (the gate), with the gauge the instruments' unknown
+    geometry takes, what this kind of rows cannot see and the fix named."""
+    from casadical.analysis.contacts import check_contacts
+    from casadical.analysis.gate import gate
+    from casadical.problem import Problem
+
+    if args.constrained or args.targets:
+        raise CalibrationError("--constrained and --targets: not with an instruments' file (identify it free)")
+    robot = robot.replace(base=np.eye(4))  # contacts carry their own frame: the model's own base
+    check_contacts(robot, data)
+    problem = Problem(nominal=robot, data=data, noise=noise_from(args), unknowns=unknowns_from(args))
+    g = gate(problem, False)
+    counts = {i.name: int(rows.size) for i, rows in zip(data.instruments, data.instrument_rows()) if rows.size}
+    out = {
+        "robot": args.robot,
+        "data": f"{data.n_poses} rows of {args.data}",
+        "instruments": counts,
+        "rank": g.rank,
+        "expected": g.expected,
+        "held": sorted(g.hold),
+        "unidentifiable": g.unidentified,
+        "weak": g.weak,
+        "equations": g.equations,
+        "needed": g.needed,
+        "notes": g.notes,
+    }
+
+    def text(r: dict[str, Any]) -> str:
+        lines = [
+            f"{r['robot']}: {r['data']} ("
+            + ", ".join(f"{k}: {v} rows" for k, v in r["instruments"].items())
+            + f"); {r['rank']} of the {r['expected']} directions this kind of rows can determine"
+            + (f"; not determined: {', '.join(r['unidentifiable'])}" if r["unidentifiable"] else "")
+        ]
+        if r["equations"] < r["needed"]:
+            lines.append(f"too few: {r['equations']} residuals, at least {r['needed']} to check a fit")
+        if r["weak"]:
+            lines.append(f"weakly determined: {', '.join(r['weak'])}")
+        lines += [f"note: {n}" for n in r["notes"]]
+        return "\n".join(lines)
+
+    emit(out, args.json, text)
+
+
 def cmd_identify(args: argparse.Namespace) -> None:
     from casadical.analysis import identifiability as idf
     from casadical.coordinates.constrained import constrained_jacobian
@@ -41,8 +87,12 @@ def cmd_identify(args: argparse.Namespace) -> None:
 
     robot = load_model(args.robot, args)
     payload = None
+    if getattr(args, "instruments", None) and not args.data:
+        raise CalibrationError("--instruments: name the data file its rows are in (--data)")
     if args.data:
         data = read_data(args.data, robot, args)
+        if data.contacts:
+            return _identify_instruments(args, robot, data)
         motor, has_o, payload = data.motor, data.has_orientation, data.payload
         source = f"{data.n_poses} poses of {args.data}"
     elif args.strategy == "eq16":

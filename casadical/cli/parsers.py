@@ -121,6 +121,7 @@ def _analysis(sub: Any) -> None:
     )
     reading_arguments(s)
     noise_arguments(s)
+    instruments_argument(s)
     json_argument(s)
     s.set_defaults(func="analysis.cmd_identify")
 

@@ -19,6 +19,7 @@ own board poses, then Gauss-Newton on every row) and eliminated like a plane's g
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -47,6 +48,9 @@ class Camera:
         Image width and height, pixels: a pixel outside is refused.
     board : ndarray, shape (P, 3)
         The board's points in its own frame, mm; a row names one by its index.
+    fit_intrinsics : bool
+        Fit the matrix and the distortion with the model (from these values), beside the
+        fixed pose; False: they are known.
     """
 
     mount: str
@@ -54,6 +58,7 @@ class Camera:
     distortion: tuple[float, ...]
     size: tuple[int, int]
     board: NDArray[np.float64]
+    fit_intrinsics: bool = False
 
     def __post_init__(self) -> None:
         if self.mount not in MOUNTS:
@@ -76,6 +81,21 @@ class Camera:
         object.__setattr__(self, "board", board)
 
     @property
+    def intrinsics(self) -> NDArray[np.float64]:
+        """``(fx, fy, cx, cy, k1, k2, p1, p2, k3)``, (9,)."""
+        return np.array(self.matrix + self.distortion)
+
+    def with_intrinsics(self, values: NDArray[np.float64]) -> Camera:
+        """The camera with other intrinsics (9 values, :attr:`intrinsics`' order)."""
+        v = [float(x) for x in values]
+        return dataclasses.replace(self, matrix=tuple(v[:4]), distortion=tuple(v[4:9]))
+
+    @property
+    def unknowns(self) -> int:
+        """Parameters fitted with the model: the fixed pose's 6, and the intrinsics' 9 when fitted."""
+        return 6 + (9 if self.fit_intrinsics else 0)
+
+    @property
     def planar(self) -> bool:
         """True when the board's points lie in its z = 0 plane (a chessboard, a marker grid)."""
         return bool(np.all(np.abs(self.board[:, 2]) < 1e-9))
@@ -88,6 +108,26 @@ def chessboard(columns: int, rows: int, square_mm: float) -> NDArray[np.float64]
         raise CalibrationError("board: expected at least 2 columns and 2 rows, and a square size > 0 (mm)")
     i = np.arange(columns * rows)
     return np.column_stack([(i % columns) * square_mm, (i // columns) * square_mm, np.zeros(i.size)])
+
+
+def intrinsics_derivative(cam: Camera, x: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The pixels' derivative (m, 2, 9) with respect to the intrinsics
+    ``(fx, fy, cx, cy, k1, k2, p1, p2, k3)`` at points ``x`` (m, 3) in the camera frame."""
+    fx, fy, _, _ = cam.matrix
+    k1, k2, p1, p2, k3 = cam.distortion
+    a, b = x[:, 0] / x[:, 2], x[:, 1] / x[:, 2]
+    r2 = a * a + b * b
+    rad = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    D = np.zeros((len(x), 2, 9))
+    D[:, 0, 0] = a * rad + 2 * p1 * a * b + p2 * (r2 + 2 * a * a)
+    D[:, 1, 1] = b * rad + p1 * (r2 + 2 * b * b) + 2 * p2 * a * b
+    D[:, 0, 2] = D[:, 1, 3] = 1.0
+    for k, power in ((4, 1), (5, 2), (8, 3)):
+        D[:, 0, k] = fx * a * r2**power
+        D[:, 1, k] = fy * b * r2**power
+    D[:, 0, 6], D[:, 1, 6] = fx * 2 * a * b, fy * (r2 + 2 * b * b)
+    D[:, 0, 7], D[:, 1, 7] = fx * (r2 + 2 * a * a), fy * 2 * a * b
+    return D
 
 
 def projected(cam: Camera, x: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -210,7 +250,8 @@ def camera_residuals(
 ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
     """Pixel residuals (m, 2), model minus measured, their derivative with respect to each
     row's moving frame under a spatial twist ``(v, w)`` (m, 2, 6), and with respect to the
-    fixed pose's spatial twist (m, 2, 6)."""
+    fixed pose's spatial twist, then (where the camera fits them) the intrinsics,
+    (m, 2, 6 or 15)."""
     C, B = camera_and_board(cam, frames, fixed)
     Pb = np.einsum("mab,mb->ma", B[:, :3, :3], cam.board[points]) + B[:, :3, 3]  # in the base
     Rt = np.swapaxes(C[:, :3, :3], 1, 2)
@@ -220,7 +261,10 @@ def camera_residuals(
     M = np.concatenate([Rt, -Rt @ so3_hat(Pb)], axis=2)  # (m, 3, 6)
     dB = dx @ M
     sign = -1.0 if cam.mount == "hand" else 1.0
-    return pix - uv, sign * dB, -sign * dB
+    dq = -sign * dB
+    if cam.fit_intrinsics:
+        dq = np.concatenate([dq, intrinsics_derivative(cam, x)], axis=2)
+    return pix - uv, sign * dB, dq
 
 
 def _mean_pose(T: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -237,11 +281,12 @@ def fitted_fixed_pose(
     points: NDArray[np.int_],
     uv: NDArray[np.float64],
     weights: NDArray[np.float64] | None = None,
-) -> NDArray[np.float64]:
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """The pose of what does not move (4, 4) that best fits the rows in the weighted least
     squares of their pixels: the board's in the base frame (``hand``) or the camera's
-    (``fixed``). Started from the mean of every image's own (:func:`board_in_camera`),
-    then Levenberg-Marquardt.
+    (``fixed``), and the intrinsics (9,: fitted with it where the camera fits them, else its
+    own). Started from the mean of every image's own (:func:`board_in_camera`), then
+    Levenberg-Marquardt.
 
     Raises
     ------
@@ -264,28 +309,33 @@ def fitted_fixed_pose(
         raise CalibrationError("no image has enough board points for its pose")
     T = _mean_pose(np.array(guesses))
     sw = np.sqrt(w)[:, None]
+    k = cam.unknowns
 
-    def at(T: NDArray[np.float64]):
-        r, _, dq = camera_residuals(cam, T, frames, points, uv)
-        return (r * sw).reshape(-1), (dq * sw[..., None]).reshape(-1, 6)
+    def at(T: NDArray[np.float64], c: Camera):
+        r, _, dq = camera_residuals(c, T, frames, points, uv)
+        return (r * sw).reshape(-1), (dq * sw[..., None]).reshape(-1, k)
 
-    r, J = at(T)
+    c = cam
+    r, J = at(T, c)
     lam = 1e-6
-    for _ in range(100):
+    for _ in range(200):
         A, g = J.T @ J, J.T @ r
         step = np.linalg.solve(A + lam * np.diag(np.diag(A) + 1e-300), -g)
-        trial = transform_from_twist(step) @ T
-        tr, tJ = at(trial)
-        if tr @ tr <= r @ r:
-            done = np.abs(step).max() < 1e-13 * max(1.0, float(np.abs(T[:3, 3]).max()))
-            T, r, J, lam = trial, tr, tJ, max(lam / 10, 1e-15)
+        trial = transform_from_twist(step[:6]) @ T
+        tc = c.with_intrinsics(c.intrinsics + step[6:]) if k > 6 else c
+        tr, tJ = at(trial, tc)
+        if np.all(np.isfinite(tr)) and tr @ tr <= r @ r:
+            done = (r @ r - tr @ tr) <= 1e-15 * (r @ r) or np.abs(step[:6]).max() < 1e-13 * max(
+                1.0, float(np.abs(T[:3, 3]).max())
+            )
+            T, c, r, J, lam = trial, tc, tr, tJ, max(lam / 10, 1e-15)
             if done:
                 break
         else:
             lam *= 10
             if lam > 1e10:
                 break
-    return T
+    return T, c.intrinsics
 
 
 def hand_eye(A: NDArray[np.float64], B: NDArray[np.float64]) -> NDArray[np.float64]:

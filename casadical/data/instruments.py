@@ -115,7 +115,9 @@ class Instrument:
         """Parameters fitted with the model (eliminated from the robot's Jacobian)."""
         if self.geometry is not None:
             return 0
-        return {"plane": 3, "sphere": 3 if self.radius is not None else 4, "point": 3, "camera": 6}[self.kind]
+        if self.kind == "camera":
+            return self.camera.unknowns
+        return {"plane": 3, "sphere": 3 if self.radius is not None else 4, "point": 3}[self.kind]
 
     @property
     def unit(self) -> str:
@@ -131,15 +133,15 @@ def moved_geometry(kind: str, geometry: NDArray[np.float64], T: NDArray[np.float
         return np.r_[n, geometry[3] + n @ t]
     if kind == "sphere":
         return np.r_[R @ geometry[:3] + t, geometry[3]]
-    if kind == "camera":
-        return (T @ pose_of(geometry))[:3].reshape(-1)
+    if kind == "camera":  # the pose moves; fitted intrinsics after it do not
+        return np.r_[(T @ pose_of(geometry[:12]))[:3].reshape(-1), geometry[12:]]
     return R @ geometry + t
 
 
 def pose_of(geometry: NDArray[np.float64]) -> NDArray[np.float64]:
     """A camera's fixed pose (4, 4) from its 12 parameters (the rows of ``[R | t]``)."""
     T = np.eye(4)
-    T[:3] = np.asarray(geometry, float).reshape(3, 4)
+    T[:3] = np.asarray(geometry, float)[:12].reshape(3, 4)
     return T
 
 
@@ -177,8 +179,8 @@ def fitted_geometry(
     if inst.kind == "camera":
         if observed is None or points.ndim != 3:
             raise CalibrationError(f"instrument {inst.name!r}: a camera's pose is fitted to frames and pixels")
-        pose = fitted_fixed_pose(inst.camera, points, observed[:, 2].astype(int), observed[:, :2], weights)
-        return pose[:3].reshape(-1)
+        pose, intrinsics = fitted_fixed_pose(inst.camera, points, observed[:, 2].astype(int), observed[:, :2], weights)
+        return np.r_[pose[:3].reshape(-1), intrinsics if inst.camera.fit_intrinsics else []]
     points = points[:, :3, 3] if points.ndim == 3 else points
     w = np.ones(len(points)) if weights is None else np.asarray(weights, float)
     need = {"plane": 3, "sphere": 3 if inst.radius is not None else 4, "point": 1}[inst.kind]
@@ -327,8 +329,8 @@ def contacts_at(
                 raise CalibrationError(f"instrument {inst.name!r}: a camera's rows need their frames and pixels")
             obs = observed[rows]
             geo = fitted_geometry(inst, poses[rows], w, obs) if geometries is None else geometries[g]
-            fixed = pose_of(geo)
-            res, dp, dq = camera_residuals(inst.camera, fixed, poses[rows], obs[:, 2].astype(int), obs[:, :2])
+            cam = inst.camera.with_intrinsics(geo[12:]) if inst.camera.fit_intrinsics else inst.camera
+            res, dp, dq = camera_residuals(cam, pose_of(geo[:12]), poses[rows], obs[:, 2].astype(int), obs[:, :2])
             dp = dp * scale[..., None]
             if inst.geometry is not None:
                 dq = dq[:, :, :0]
@@ -449,7 +451,10 @@ def geometry_words(contacts: list[Contacts], instruments: tuple[Instrument, ...]
             T = pose_of(g)
             what = "board" if inst.camera.mount == "hand" else "camera"
             deg = np.degrees(rotvec_from_rotation(T[:3, :3]))
-            parts.append(f"{inst.name}: the {what} at {v(T[:3, 3])}, rotation vector {v(deg, 4)} deg ({how})")
+            words = f"{inst.name}: the {what} at {v(T[:3, 3])}, rotation vector {v(deg, 4)} deg ({how})"
+            if inst.camera.fit_intrinsics:
+                words += f", intrinsics fx, fy, cx, cy {v(g[12:16], 2)} px, distortion {v(g[16:], 5)} (fitted)"
+            parts.append(words)
         else:
             parts.append(f"{inst.name} at {v(g)} ({how})")
     return "instruments at the calibrated model (mm, the robot's base frame): " + "; ".join(parts)

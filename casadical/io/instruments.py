@@ -32,6 +32,7 @@
                                  #   distortion = [k1, k2, p1, p2, k3], image_size = [w, h]
     board = { columns = 9, rows = 6, square_mm = 25.0 }   # inner corners, OpenCV's order;
                                  #   or points = [[x, y, z], ...] (mm, the board's frame)
+    # fit_intrinsics = true      # refine the matrix and distortion with the arm (from these)
 """
 
 from __future__ import annotations
@@ -51,6 +52,7 @@ _KEYS = {"name", "kind", "noise_mm", "normal", "offset", "centre", "radius"}
 _CAMERA_KEYS = {"name", "kind", "mount", "noise_px", "intrinsics", "matrix", "distortion", "image_size"} | {
     "board",
     "points",
+    "fit_intrinsics",
 }
 
 
@@ -181,7 +183,10 @@ def _camera(p: Path, k: int, e: dict) -> Instrument:
     if size != tuple(int(x) for x in size):
         raise CalibrationError(f"{p}: {where}.image_size: expected whole pixels")
     try:
-        cam = Camera(mount, matrix, distortion, (int(size[0]), int(size[1])), board)
+        fit = e.get("fit_intrinsics", False)
+        if not isinstance(fit, bool):
+            raise CalibrationError(f"{p}: {where}.fit_intrinsics: expected true or false")
+        cam = Camera(mount, matrix, distortion, (int(size[0]), int(size[1])), board, fit)
         return Instrument(name.strip(), "camera", noise, camera=cam)
     except CalibrationError as err:
         raise CalibrationError(f"{p}: {where}: {err}") from None

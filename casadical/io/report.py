@@ -20,7 +20,7 @@ import numpy as np  # noqa: E402
 
 from casadical.data.instruments import contact_offsets, contacts_at  # noqa: E402
 from casadical.data.measurements import Measurements, NoiseModel, row_poses  # noqa: E402
-from casadical.data.metrics import pose_residuals  # noqa: E402
+from casadical.data.metrics import pose_residuals, residual_unit  # noqa: E402
 from casadical.io.files import atomic_target, write_text_atomic  # noqa: E402
 from casadical.kinematics.model import Robot  # noqa: E402
 from casadical.result import Result  # noqa: E402
@@ -68,8 +68,10 @@ def residual_figures(
     rows = len(sets) * (2 if orient else 1)
     fig, axes = plt.subplots(rows, 1, figsize=(12, 3.2 * rows), squeeze=False)
     k = 0
+    unit = residual_unit(data)
+    unit = "mm, px on a camera's rows" if unit.startswith("mm (") else unit
     for title, b, a, ob, oa, d, marks in sets:
-        _bars(axes[k, 0], b, a, "mm", "position", marks, start)
+        _bars(axes[k, 0], b, a, unit, "position", marks, start)
         axes[k, 0].set_title(f"Position error per row, {title}")
         k += 1
         if orient:
@@ -87,12 +89,15 @@ def residual_figures(
         ax.hist(b, bins=bins, color=BEFORE, alpha=0.7, label=start)
         ax.hist(a, bins=bins, color=AFTER, alpha=0.7, label="calibrated")
         ax.set_xscale("log")
-        ax.set_xlabel("position error (mm, log scale)")
+        ax.set_xlabel(f"position error ({unit}, log scale)")
         ax.set_ylabel("rows")
         ax.set_title(f"Position errors, {title}")
         ax.legend(fontsize=8)
     paths.append(_save(fig, folder / "histogram.png"))
 
+    shown = ~data.camera_rows()  # a camera's residuals are pixels, not a tool displacement
+    if not shown.any():
+        return paths
     n = data.n_joints
     cols = min(n, 3)
     r = int(np.ceil(n / cols))
@@ -108,6 +113,7 @@ def residual_figures(
     e = e @ result.robot.base[:3, :3]
     apart = np.zeros(data.n_poses, bool)
     apart[list(result.outliers) + list(result.downweighted)] = True
+    e, apart, x_all = e[shown], apart[shown], data.motor[shown]
     lim = 1.3 * float(np.abs(e[~apart]).max()) if (~apart).any() else float(np.abs(e).max())
     for i in range(r * cols):
         ax = axes[i // cols, i % cols]
@@ -115,7 +121,7 @@ def residual_figures(
             ax.axis("off")
             continue
         unit = "deg" if result.robot.joints[i].rotational else "mm"
-        x = np.degrees(data.motor[:, i]) if unit == "deg" else data.motor[:, i]
+        x = np.degrees(x_all[:, i]) if unit == "deg" else x_all[:, i]
         for a, c in zip(range(3), ("#1f77b4", "#ff7f0e", "#2ca02c")):
             ax.plot(x[~apart], e[~apart, a], ".", ms=3, color=c, label="xyz"[a])
         if apart.any():
@@ -157,9 +163,10 @@ def report_text(
         f"{result.time_s * 1e3:.1f} ms.",
         f"- Data: {data.n_poses} rows at {int(np.unique(data.pose_groups()).size)} poses"
         + (f", targets {', '.join(data.target_names)}" if data.uses_targets else ", the tool origin")
-        + ("" if data.has_orientation.any() else ", positions only")
+        + ("" if data.sees_orientation else ", positions only")
         + f"; stated noise {noise.position_mm:g} mm, {noise.orientation_rad:g} rad.",
-        f"- Residuals after: position rms {result.rms_position_mm:.4g} mm (max {result.max_position_mm:.4g}"
+        f"- Residuals after: position rms {result.rms_position_mm:.4g} {result.residual_unit} "
+        f"(max {result.max_position_mm:.4g}"
         + (
             f"; {result.rms_position_kept_mm:.4g} mm without the {len(result.downweighted)} down-weighted row(s))"
             if result.downweighted

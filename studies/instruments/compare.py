@@ -1,8 +1,13 @@
 """Which instrument calibrates how well: a tracker's full poses, its positions only, a touch
-probe on three planes and a datum sphere, a ballbar about a pivot with a datum sphere, on the
-paper's 6-DoF robot and the UR5, by every method that takes the instrument.
+probe on three planes and a datum sphere, a ballbar about a pivot with a datum sphere, an
+eye-in-hand camera seeing a chessboard, on the paper's 6-DoF robot and the UR5, by every
+method that takes the instrument.
 
-    python studies/instruments/compare.py [--draws 30] [--out study-out/instruments]
+    python studies/instruments/compare.py [--draws 30] [--kinds camera,...] [--out study-out/instruments]
+
+The camera: 30 images, each of at least 30 corners of a 9 x 6 chessboard of 40 mm squares
+about 1 m from a 1280 x 960 camera (f = 900 px, with distortion), 1 px noise per coordinate;
+the board's pose unknown, the camera's on the flange the model's tool.
 
 Each instrument measures the same number of rows at configurations fixed per robot and
 instrument (a designed set, the same in every draw); each draw adds the instrument's noise
@@ -37,15 +42,27 @@ import numpy as np
 from casadical import NoiseModel, load_robot, sample_configurations, simulate
 from casadical.calibration import calibrate
 from casadical.coordinates.jacobian import free_basis, weighted_jacobian
+from casadical.data.camera import Camera, chessboard
 from casadical.data.frames import rigid_fit
 from casadical.data.instruments import Instrument, touching
-from casadical.data.measurements import Measurements, simulate_contacts
+from casadical.data.measurements import Measurements, simulate_contacts, simulate_images
+from casadical.kinematics.lie import transform_from_twist
 from casadical.problem import Problem
 
 ROOT = Path(__file__).resolve().parents[2]
 ROBOTS = {"robot6": ("robot6_nominal", "robot6_strict"), "ur5": ("ur5_nominal", "ur5_actual")}
 ROWS = 160
 """Rows per instrument set (the tracker's poses, the contacts over all instruments)."""
+KINDS = ("tracker", "positions", "probe", "ballbar", "camera")
+IMAGES = 30
+"""Images per camera set."""
+SIZE = {False: f"{ROWS} rows", True: f"{IMAGES} images"}
+CAMERA = Instrument(
+    "camera",
+    "camera",
+    1.0,
+    camera=Camera("hand", (900.0, 900.0, 640.0, 480.0), (-0.1, 0.02, 0, 0, 0), (1280, 960), chessboard(9, 6, 40.0)),
+)
 
 
 def placed_instruments(actual, kind: str) -> list[tuple[Instrument, np.ndarray]]:
@@ -66,9 +83,21 @@ def placed_instruments(actual, kind: str) -> list[tuple[Instrument, np.ndarray]]
     ]
 
 
+def camera_images(actual, noisy: np.random.Generator | None) -> Measurements:
+    """The camera's images: the board 1 m along the camera's view at a first configuration,
+    then the first of random configurations that see at least 30 of its corners."""
+    motor = sample_configurations(actual, 20000, np.random.default_rng(7))
+    board = actual.forward_kinematics(motor[:1])[0] @ transform_from_twist(np.r_[-160.0, -100.0, 1000.0, 0, 0, 0])
+    seen = simulate_images(actual, motor, CAMERA, board, min_points=30)
+    first = np.unique(seen.pose_groups(), return_index=True)[1][:IMAGES]
+    return simulate_images(actual, seen.motor[np.sort(first)], CAMERA, board, noisy, min_points=1)
+
+
 def data_for(actual, kind: str, noisy: np.random.Generator | None) -> Measurements:
     """One draw of an instrument set's rows (configurations fixed by the kind and robot)."""
     pick = np.random.default_rng(7)
+    if kind == "camera":
+        return camera_images(actual, noisy)
     if kind in ("tracker", "positions"):
         motor = sample_configurations(actual, ROWS, pick)
         data = simulate(actual, motor, NoiseModel() if noisy else None, noisy)
@@ -99,13 +128,13 @@ def predicted_rms(res, q: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.einsum("nak,kl,nal->n", J, res.covariance, J))))
 
 
-def run(draws: int) -> list[dict]:
+def run(draws: int, kinds: tuple[str, ...] = KINDS) -> list[dict]:
     q = None
     out = []
     for robot, (nominal, actual) in ROBOTS.items():
         nom, act = (load_robot(ROOT / "problems" / f"{x}.toml") for x in (nominal, actual))
         q = sample_configurations(act, 500, np.random.default_rng(5))
-        for kind in ("tracker", "positions", "probe", "ballbar"):
+        for kind in kinds:
             methods = ["free", "constrained", "projection"] + (["explicit"] if kind in ("tracker", "positions") else [])
             for method in methods:
                 errors, accepted, points, verdicts, predicted = [], [], [], [], float("nan")
@@ -163,9 +192,9 @@ def plot(rows: list[dict], path: Path) -> None:
         ax.bar(x - 0.2, [r["spread_mm"] for r in mine], 0.4, label="Monte Carlo spread")
         ax.bar(x + 0.2, [r["predicted_mm"] for r in mine], 0.4, label="Cramer-Rao prediction")
         ax.plot(x, [r["held_out_mm"] for r in mine], "kD", label="held-out error vs truth (aligned)")
-        ax.set_xticks(x, [r["instrument"] for r in mine])
+        ax.set_xticks(x, [f"{r['instrument']}\n({SIZE[r['instrument'] == 'camera']})" for r in mine])
         ax.set_yscale("log")
-        ax.set_title(f"{robot}, free method, {ROWS} rows")
+        ax.set_title(f"{robot}, free method")
         ax.grid(True, which="both", axis="y", alpha=0.3)
     axes[0].set_ylabel("tool-origin RMS over the ranges (mm)")
     axes[0].legend(fontsize=8)
@@ -176,11 +205,15 @@ def plot(rows: list[dict], path: Path) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--draws", type=int, default=30)
+    ap.add_argument("--kinds", default=",".join(KINDS), help="instrument sets, comma-separated")
     ap.add_argument("--out", default="study-out/instruments")
     args = ap.parse_args()
+    kinds = tuple(args.kinds.split(","))
+    if not set(kinds) <= set(KINDS):
+        ap.error(f"--kinds: expected some of {', '.join(KINDS)}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    rows = run(args.draws)
+    rows = run(args.draws, kinds)
     with open(out / "instruments.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
         w.writeheader()
