@@ -68,7 +68,10 @@ def aligned_error(actual, model, n: int = 300) -> float:
         ("ur5", "hand", "projection"),
         ("ur5", "fixed", "free"),
         ("ur5", "fixed", "constrained"),
+        ("ur5", "hand", "explicit"),
+        ("ur5", "fixed", "explicit"),
         ("robot6", "hand", "free"),
+        ("robot6", "hand", "constrained"),
     ],
 )
 def test_noise_free_images_recover_the_robot(robot, mount, method):
@@ -427,3 +430,15 @@ def test_the_intrinsics_derivative_against_finite_differences():
         up = projected(cam.with_intrinsics(cam.intrinsics + e), x)[0]
         down = projected(cam.with_intrinsics(cam.intrinsics - e), x)[0]
         assert np.abs((up - down) / 2e-6 - D[:, :, k]).max() < 1e-6 * max(np.abs(D[:, :, k]).max(), 1.0)
+
+
+def test_an_axis_along_a_coordinate_axis_keeps_its_normals_under_a_tiny_move():
+    """The normals of an axis along y (two zero components, a tie) are the same after a move
+    of 1e-8: they were swapped, which turned the held gauge coordinates into others and made
+    an explicit fit's model, equal to the constrained one's to 3e-8, lose a direction."""
+    from casadical.kinematics.lie import normals_of
+
+    a = normals_of(np.array([0.0, 1.0, 0.0]))
+    for tiny in ([1e-8, 0, 0], [2e-8, 0, 1e-8], [0, 0, 1e-9]):
+        b = normals_of(np.array([0.0, 1.0, 0.0]) + tiny)
+        assert np.abs(np.array(a) - np.array(b)).max() < 1e-7

@@ -241,8 +241,6 @@ def test_bad_contacts_are_refused_in_one_line_before_any_work():
     q[:20] = q[0]  # the plane touched 20 times at one place
     with pytest.raises(CalibrationError, match="instrument 'plane0': the contacts lie on a line"):
         calibrate(nom, dataclasses.replace(data, motor=q), "free")
-    with pytest.raises(CalibrationError, match="method explicit: it does not take contact rows"):
-        calibrate(nom, data, "explicit")
     bad = data.motor.copy()
     bad[3, 2] = np.nan
     with pytest.raises(CalibrationError, match="measurements.motor: contains NaN"):
@@ -401,19 +399,53 @@ def test_contacts_alone_above_their_noise_are_poor_fit_not_model_limited():
 
 
 def test_a_contacts_fit_that_hides_what_the_start_saw_is_not_converged():
-    """The paper's robot from its nominal 264 mm off, by the constrained method, on noisy
-    contacts with three planes and a sphere: it reaches a geometry 122 mm wrong where
-    directions the start saw cannot be seen. Held there and refitted (as a target on an axis
-    is, for a tracker), this draw ended poor-fit, and one draw of the instruments study ok at
-    0.30 mm RMS against a predicted 0.03 mm; contacts alone cannot tell such a minimum from
-    the arm's: not-converged, and why (without the rule this draw is poor-fit)."""
-    nom, act = (load_problem(x) for x in PAIRS["robot6"])
+    """The probe tip on the actual arm's axis 6, the nominal's 2 mm off it: the fit reaches a
+    geometry where a direction the start saw cannot be seen. Contacts alone cannot tell such
+    a geometry from another minimum (the paper's robot from 264 mm off once reached one, 122
+    mm wrong, given ok at 0.30 mm RMS against a predicted 0.03 mm, before the axes' normals
+    were made stable): not-converged, and why, by the free and the constrained method
+    (without the rule this draw is imprecise)."""
+    from casadical.kinematics.lie import point_on_twist_axis
+
+    nom, act = (load_problem(x) for x in PAIRS["ur5"])
+    w, c = act.twists[5, 3:], point_on_twist_axis(act.twists[5])
+    tool = act.tool.copy()
+    tool[:3, 3] = c + w * np.dot(act.tool[:3, 3] - c, w)
+    act = act.replace(tool=tool)
     placed = instruments_about(act, "plane,plane,plane,sphere")
     noisy = _with_noise(act, contact_data(act, placed), placed, np.random.default_rng(100))
-    res = calibrate(nom, noisy, "constrained")
-    assert aligned_error(act, res.robot) > 10.0  # the other minimum
-    assert res.verdict == "not-converged", res.message
-    assert "cannot be seen, which the start saw" in res.message
+    for method in ("free", "constrained"):
+        res = calibrate(nom, noisy, method)
+        assert res.verdict == "not-converged", res.message
+        assert "cannot be seen, which the start saw" in res.message and res.undetermined[0].startswith("J6.")
+
+
+def test_the_constrained_method_reaches_the_paper_robot_from_264_mm_on_contacts():
+    """Three unknown planes and a sphere, noisy, from the paper's robot's nominal 264 mm off:
+    the constrained method reaches the arm (0.02-0.19 mm over the ranges in 12 draws, and
+    every one imprecise or ok); before the axes' normals were made stable (a nominal axis
+    along a coordinate axis had its normals swapped by a fit's 1e-8 move), it stopped in
+    other minima, 122 mm wrong."""
+    nom, act = (load_problem(x) for x in PAIRS["robot6"])
+    placed = instruments_about(act, "plane,plane,plane,sphere")
+    clean = contact_data(act, placed)
+    for seed in (100, 101, 102):
+        res = calibrate(nom, _with_noise(act, clean, placed, np.random.default_rng(seed)), "constrained")
+        assert res.verdict in ("ok", "imprecise"), res.message
+        assert aligned_error(act, res.robot) < 0.5
+
+
+@pytest.mark.parametrize("method", ["explicit"])
+def test_noise_free_contacts_recover_the_robot_by_the_explicit_method(method):
+    """The instruments' unknown geometry as IPOPT's variables beside the robot's: the same
+    exact recovery as the methods that eliminate it (1e-6 mm), the gauge placed back where
+    they hold it (the first axes at their start)."""
+    nom, act = (load_problem(x) for x in PAIRS["ur5"])
+    data = contact_data(act, instruments_about(act, "plane,plane,plane,sphere,point"))
+    res = calibrate(nom, data, method)
+    assert res.verdict in ("ok", "imprecise"), res.message
+    assert aligned_error(act, res.robot) < 1e-6
+    assert np.abs(res.robot.twists[0] - nom.twists[0]).max() < 1e-6  # axis 1 where the nominal has it
 
 
 def test_a_contacts_offset_is_its_residual_as_a_vector():

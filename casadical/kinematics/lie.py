@@ -314,11 +314,14 @@ def normals_of(directions: ArrayLike) -> tuple[FloatArray, FloatArray]:
     """Two unit vectors normal to each direction and to each other, (..., 3) each.
 
     The first is ``d x e`` for the coordinate axis ``e`` least aligned with ``d``, so the
-    choice is smooth while that axis does not change.
+    choice is smooth while that axis does not change; components within 1e-6 of the least
+    are a tie, the first of them taken (a nominal axis along a coordinate axis has two zero
+    components, and a fit that moves it by 1e-8 must not swap its normals).
     """
     d = np.asarray(directions, dtype=float)
     d = d / np.linalg.norm(d, axis=-1, keepdims=True)
-    e = np.eye(3)[np.argmin(np.abs(d), axis=-1)]
+    a = np.abs(d)
+    e = np.eye(3)[np.argmax(a <= a.min(axis=-1, keepdims=True) + 1e-6, axis=-1)]
     u1 = cross(d, e)
     u1 = u1 / np.linalg.norm(u1, axis=-1, keepdims=True)
     return u1, cross(d, u1)

@@ -88,7 +88,7 @@ REGISTRY: dict[str, Method] = {
     "free": Method("free", free.solve, Options, False, False, _GEOMETRY | {"offsets"}),
     "constrained": Method("constrained", constrained.solve, Options, True, True, _GEOMETRY),
     "projection": Method("projection", projection.solve, ProjectionOptions, True, True, _GEOMETRY, False),
-    "explicit": Method("explicit", explicit.solve, ExplicitOptions, True, False, _GEOMETRY, contacts=False),
+    "explicit": Method("explicit", explicit.solve, ExplicitOptions, True, False, _GEOMETRY),
 }
 
 

@@ -47,6 +47,14 @@ from casadical.kinematics.compliance import axis_partner
 from casadical.kinematics.constraints import Structure, constrained_twists, constraint_arrays, constraint_set
 from casadical.kinematics.lie import transform_from_twist
 from casadical.kinematics.model import Relation, Robot
+from casadical.methods.explicit_rows import (
+    RowsSpec,
+    placed_in_gauge,
+    row_frame,
+    row_residual,
+    start_geometries,
+    start_parameters,
+)
 from casadical.problem import Problem, row_targets
 from casadical.result import Solution
 from casadical.unknowns import COMPONENTS, Unknowns, target_columns
@@ -97,6 +105,9 @@ class ExplicitSolver:
         their coefficients are variables,
         fixed by bounds unless ``unknowns.compliance``; the deflection is inside the
         symbolic forward kinematics.
+    instruments : tuple of RowsSpec
+        The instruments whose rows the data have (:mod:`casadical.methods.explicit_rows`):
+        their unknown geometry is variables after the robot's.
     """
 
     def __init__(
@@ -108,8 +119,10 @@ class ExplicitSolver:
         options: ExplicitOptions,
         targets: tuple[bool, ...] = (),
         compliance: tuple[tuple[int, str, int | None], ...] = (),
+        instruments: tuple[RowsSpec, ...] = (),
     ) -> None:
         self.structure = structure
+        self.instruments = instruments
         self.targets = targets
         self.compliance = compliance
         self.fit_compliance = unknowns.compliance
@@ -194,6 +207,7 @@ class ExplicitSolver:
             (wp, wo),
         )
         J = ca.jacobian(r, z)
+        inst_fns = self._instrument_functions(z, pg, d, rotational, twists, q, tool, X, L)
         # three per-pose functions, so that IPOPT's cost evaluations in the line search do
         # not pay for the Hessian
         pose_fns = [
@@ -221,12 +235,38 @@ class ExplicitSolver:
         h_fun = ca.Function("h", [x], [h])
         self.n_h = h.shape[0]
 
-        Z = ca.MX.sym("z", nz)
-        P = ca.MX.sym("p", n_pg + n_d * n_poses)
-        PG, D = P[:n_pg], ca.reshape(P[n_pg:], n_d, n_poses)
+        self.n_robot = nz
+        nw = sum(s.n_vars for s in instruments)
+        self.n_z = nz + nw
+        n_pi = sum(s.n_params + n_d * s.rows for s in instruments)
+        Zall = ca.MX.sym("z", nz + nw)
+        Z = Zall[:nz]
+        P = ca.MX.sym("p", n_pg + n_d * n_poses + n_pi)
+        PG, D = P[:n_pg], ca.reshape(P[n_pg : n_pg + n_d * n_poses], n_d, n_poses)
         f = cost_map(Z, PG, D)
         fg, grad = grad_map(Z, PG, D)
         H = hess_map(Z, PG, D)
+        if instruments:
+            grad = ca.vertcat(grad, ca.MX(nw, 1))
+            H = ca.diagcat(H, ca.MX(nw, nw))
+            o, ow = n_pg + n_d * n_poses, 0
+            for spec, fns in zip(instruments, inst_fns):
+                Pi = P[o : o + spec.n_params]
+                Di = ca.reshape(P[o + spec.n_params : o + spec.n_params + n_d * spec.rows], n_d, spec.rows)
+                o += spec.n_params + n_d * spec.rows
+                W = Zall[nz + ow : nz + ow + spec.n_vars]
+                # the instrument's own variables' place among all (a selection, so that
+                # an upper triangle stays one)
+                sel = np.r_[np.arange(nz), nz + ow + np.arange(spec.n_vars)]
+                E = ca.DM(ca.Sparsity.triplet(nz + nw, sel.size, sel.tolist(), list(range(sel.size))), 1.0)
+                ow += spec.n_vars
+                maps = [fn.map(spec.rows, [True, True, True, True, False], [True] * fn.n_out()) for fn in fns]
+                f = f + maps[0](Z, W, PG, Pi, Di)
+                fg_i, grad_i = maps[1](Z, W, PG, Pi, Di)
+                fg = fg + fg_i
+                grad = grad + ca.mtimes(E, grad_i)
+                H = H + ca.mtimes(E, ca.mtimes(maps[2](Z, W, PG, Pi, Di), E.T))
+        Z = Zall
         G = h_fun(Z[: cs.n_x])
         lam_f = ca.MX.sym("lam_f")
         lam_g = ca.MX.sym("lam_g", self.n_h)
@@ -249,10 +289,36 @@ class ExplicitSolver:
             {"grad_f": grad_f, "hess_lag": hess, "ipopt": ipopt, "print_time": False, "calc_lam_p": False},
         )
         self._cost, self._grad, self._hess = cost_map, grad_map, hess_map
+        self._total_cost = ca.Function("total_cost", [Z, P], [f])
         self._lock = threading.Lock()
         self.compiled = compile_
         self._h = h_fun
         self._jh = constraint_arrays(structure)["Jh"]
+
+    def _instrument_functions(self, z, pg, d, rotational, twists, q, tool, X, L) -> list[list[ca.Function]]:
+        """Per instrument, its rows' cost, gradient and Gauss-Newton Hessian (upper
+        triangle) with respect to the robot's variables and its own, as functions of
+        ``(z, w, pg, pi, d)``."""
+        out = []
+        n = self.n
+        frame = row_frame(rotational, twists, q, tool, X)
+        for spec in self.instruments:
+            w = ca.SX.sym("w", spec.n_vars)
+            pi = ca.SX.sym("pi", spec.n_params)
+            # a row's weight (a robust loss' or the repeats') and its observed cells; a
+            # camera's board point in the rotation's first cells
+            r = ca.sqrt(d[n + 13]) * row_residual(spec, w, pi, frame, d[n : n + 3], d[n + 3 : n + 6], L)
+            zw = ca.vertcat(z, w)
+            J = ca.jacobian(r, zw)
+            c = 0.5 * ca.sumsqr(r)
+            out.append(
+                [
+                    ca.Function("row_cost", [z, w, pg, pi, d], [c]),
+                    ca.Function("row_grad", [z, w, pg, pi, d], [c, ca.gradient(c, zw)]),
+                    ca.Function("row_hess", [z, w, pg, pi, d], [ca.triu(J.T @ J)]),
+                ]
+            )
+        return out
 
     # ------------------------------------------------------------------ data in, model out
 
@@ -276,7 +342,25 @@ class ExplicitSolver:
                 *((nom.compliance.gravity, nom.compliance.payload_point) if self.compliance else ()),
             ]
         )
-        return np.concatenate([pg, D.reshape(-1)])
+        parts = [pg]
+        if self.instruments:
+            live = [
+                (g, inst, rows)
+                for g, (inst, rows) in enumerate(zip(data.instruments, data.instrument_rows()))
+                if rows.size
+            ]
+            geometries = start_geometries(nom, data, problem.cost_weights)
+            Dp = D.copy()
+            Dp[data.instrument >= 0, self.n + 13] = 0.0  # an instrument's row is not a pose
+            parts.append(Dp.reshape(-1))
+            for spec, (g, inst, rows) in zip(self.instruments, live):
+                Di = D[rows].copy()
+                if inst.kind == "camera":
+                    Di[:, self.n + 3 : self.n + 6] = inst.camera.board[data.position[rows, 2].astype(int)]
+                parts += [start_parameters(spec, inst, geometries[g]), Di.reshape(-1)]
+        else:
+            parts.append(D.reshape(-1))
+        return np.concatenate(parts)
 
     def _start(self, robot: Robot) -> NDArray[np.float64]:
         nr = self.n if self.ratios else 0
@@ -287,6 +371,7 @@ class ExplicitSolver:
                 np.zeros(6 + self.n_target_vars),
                 np.ones(nr + len(self.couplings)),
                 c,
+                np.zeros(self.n_z - self.n_robot),
             ]
         )
 
@@ -339,6 +424,8 @@ class ExplicitSolver:
             names += [f"ratio{i + 1}/nominal" for i in range(self.n)]
         names += [f"coupling{i + 1},{j + 1}/nominal" for i, j in self.couplings]
         names += [f"C{j + 1}.{p}" for j, p, _ in self.compliance]
+        for g, spec in enumerate(self.instruments):
+            names += spec.names(f"instrument{g + 1}")
         return names
 
     def constraint_row_rank(self, z: NDArray[np.float64]) -> tuple[int, int]:
@@ -351,6 +438,8 @@ class ExplicitSolver:
         Returns a dict with ``x0``, ``fun``, ``grad``, ``hess`` (Gauss-Newton, full
         matrix), ``constraints`` and ``constraints_jacobian`` (with respect to all of z).
         """
+        if self.instruments:
+            raise CalibrationError("explicit callbacks: not for data with instruments' rows")
         _, pg, D = self._data(problem)
         nx = self.cs.n_x
         return {
@@ -366,7 +455,7 @@ class ExplicitSolver:
         """The solver's parameter vector, and its global and per-pose parts."""
         p = self._parameters(problem)
         k = self._n_pg
-        return p, p[:k], p[k:].reshape(self.n_poses, -1).T
+        return p, p[:k], p[k : k + self._n_d * self.n_poses].reshape(self.n_poses, -1).T
 
     def _full_hessian(
         self, z: NDArray[np.float64], pg: NDArray[np.float64], D: NDArray[np.float64]
@@ -388,7 +477,7 @@ class ExplicitSolver:
         t0 = time.perf_counter()
         p, pg, D = self._data(problem)
         z0 = self._start(problem.nominal)
-        f0 = float(self._cost(z0, pg, D))
+        f0 = float(self._total_cost(z0, p))
         lbx, ubx = np.full(self.n_z, -np.inf), np.full(self.n_z, np.inf)
         names = self.variable_names(problem.nominal)
         fixed = {f"C{j + 1}.{p}" for j, p, _ in self.compliance} if not self.fit_compliance else set()
@@ -406,9 +495,12 @@ class ExplicitSolver:
         lam = np.array(sol["lam_g"]).ravel()
         # IPOPT's status is reported as it is; whether the point is an optimum is the
         # verdict's to say ("acceptable level" and "search direction too small" included)
+        robot = self.robot_at(problem.nominal, z)
+        if self.instruments:
+            robot = placed_in_gauge(robot, problem.nominal, problem.hold, problem.unknowns)
         return Solution(
             method="explicit",
-            robot=self.robot_at(problem.nominal, z),
+            robot=robot,
             solver_converged=status == "Solve_Succeeded",
             status=status,
             message=f"IPOPT: {status.replace('_', ' ').lower()}",
@@ -465,13 +557,17 @@ def solver_for(problem: Problem, options: ExplicitOptions | None = None) -> Expl
     targets = tuple(t.frame for t in problem.nominal.targets)
     c = problem.nominal.compliance
     compliance = () if c is None else tuple((t.joint, t.point, _partner(problem.nominal, t.point)) for t in c.terms)
-    key = (structure, problem.data.n_poses, unknowns, couplings, opts, targets, compliance)
+    data = problem.data
+    instruments = tuple(
+        RowsSpec.of(inst, rows.size) for inst, rows in zip(data.instruments, data.instrument_rows()) if rows.size
+    )
+    key = (structure, problem.data.n_poses, unknowns, couplings, opts, targets, compliance, instruments)
     with _LOCK:
         cached = _CACHE.get(key)
         if cached is None or (cached.pending is not None and cached.pending.exists()):
             # built now, or rebuilt on the library a background compile has just finished
             _CACHE[key] = ExplicitSolver(
-                structure, problem.data.n_poses, unknowns, couplings, opts, targets, compliance
+                structure, problem.data.n_poses, unknowns, couplings, opts, targets, compliance, instruments
             )
         return _CACHE[key]
 

@@ -135,7 +135,7 @@ def run(draws: int, kinds: tuple[str, ...] = KINDS) -> list[dict]:
         nom, act = (load_robot(ROOT / "problems" / f"{x}.toml") for x in (nominal, actual))
         q = sample_configurations(act, 500, np.random.default_rng(5))
         for kind in kinds:
-            methods = ["free", "constrained", "projection"] + (["explicit"] if kind in ("tracker", "positions") else [])
+            methods = ["free", "constrained", "projection", "explicit"]
             for method in methods:
                 errors, accepted, points, verdicts, predicted = [], [], [], [], float("nan")
                 for k in range(draws):
