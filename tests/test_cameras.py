@@ -28,7 +28,11 @@ from casadical.problem import Problem, weighted_residuals
 from tests.conftest import load_problem, one_line_error, run_cli
 from tests.test_instruments import _predicted_variance
 
-PAIRS = {"ur5": ("ur5_nominal", "ur5_actual"), "robot6": ("robot6_nominal", "robot6_strict")}
+PAIRS = {
+    "ur5": ("ur5_nominal", "ur5_actual"),
+    "robot6": ("robot6_nominal", "robot6_strict"),
+    "panda": ("panda_nominal", "panda_actual"),
+}
 DISTORTION = (-0.1, 0.02, 1e-3, -5e-4, 0.0)
 
 
@@ -72,13 +76,15 @@ def aligned_error(actual, model, n: int = 300) -> float:
         ("ur5", "fixed", "explicit"),
         ("robot6", "hand", "free"),
         ("robot6", "hand", "constrained"),
+        ("panda", "hand", "explicit"),
     ],
 )
 def test_noise_free_images_recover_the_robot(robot, mount, method):
-    """Noise-free images of a board: every method that takes them recovers the arm and its
-    tool (the camera, or the board on the flange) to 1e-6 mm over the ranges, up to the rigid
-    motion the unknown board's (or camera's) pose takes (held at the first axes); the tool's
-    orientation is calibrated (the hand-eye rotation), not held."""
+    """Noise-free images of a board: every method recovers the arm and its tool (the camera,
+    or the board on the flange) to 1e-6 mm over the ranges, up to the rigid motion the unknown
+    board's (or camera's) pose takes (held at the first axes); the tool's orientation is
+    calibrated (the hand-eye rotation), not held. The Panda, whose intersecting(1, 2) the
+    constrained method's rules cannot keep, by the explicit method with every relation kept."""
     nom, act = (load_problem(x) for x in PAIRS[robot])
     data, _ = images(act, camera(mount))
     res = calibrate(nom, data, method)

@@ -87,6 +87,8 @@ class Instrument:
             raise CalibrationError(f"{where}: noise {self.noise_mm!r} mm; expected from 1e-9 to 1000")
         if (self.kind == "camera") != (self.camera is not None):
             raise CalibrationError(f"{where}: a camera needs its intrinsics and board, no other kind has them")
+        if self.camera is not None and self.camera.fit_intrinsics and self.geometry is not None:
+            raise CalibrationError(f"{where}: intrinsics are fitted with the camera's pose, not beside a known one")
         if self.geometry is not None:
             g = tuple(float(x) for x in self.geometry)
             if len(g) != SIZES[self.kind] or not all(np.isfinite(g)):
