@@ -270,7 +270,7 @@ def _calibrate(
             front += held_notes
             result = judge_prediction(result, test, vopts)
         if measurements.contacts and result.verdict != "unidentifiable":
-            front.append(geometry_note(framed.data, result.robot, problem.cost_weights))
+            front += [n for n in [geometry_note(framed.data, result.robot, problem.cost_weights)] if n]
         # where the model holds: the readings its data covered
         region = np.array([measurements.motor.min(axis=0), measurements.motor.max(axis=0)])
         return dataclasses.replace(

@@ -205,6 +205,8 @@ def weighted_residuals(
         for c in contacts_at(data.instruments, data.instrument_rows(), g, weights, geometries, data.position):
             r[c.rows] = 0.0
             r[c.rows, : c.residuals.shape[1]] = c.residuals
+            if c.partners is not None:
+                r[c.partners] = 0.0
     return r, phi
 
 

@@ -21,6 +21,7 @@ from casadical.data.frames import rigid_fit
 from casadical.data.instruments import Instrument, touching
 from casadical.data.measurements import Measurements, simulate_contacts
 from casadical.errors import CalibrationError
+from casadical.io.measurements import save_measurements
 from casadical.methods.lm import Options
 from casadical.problem import Problem, weighted_residuals
 from tests.conftest import load_problem, one_line_error, run_cli
@@ -529,3 +530,115 @@ def test_a_known_plane_is_read_in_the_tracker_frame_of_a_mixed_file():
     assert err.max() < 1e-6
     wrong = calibrate(nom, mixed(geo), "free", register=True)
     assert wrong.verdict not in ("ok", "imprecise", "model-limited"), wrong.message
+
+
+def _bar_data(actual, pairs: int = 80, rng=None, length: float = 400.0):
+    from casadical.data.measurements import simulate_lengths
+
+    bar = Instrument("bar", "length", 0.005, radius=length)
+    return simulate_lengths(actual, bar, pairs, np.random.default_rng(3), rng)
+
+
+@pytest.mark.parametrize(
+    ("robot", "method"), [("ur5", "free"), ("ur5", "constrained"), ("ur5", "projection"), ("robot6", "free")]
+)
+def test_a_length_bar_between_pairs_of_poses_recovers_the_robot(robot, method):
+    """A 400 mm bar put at 80 places, its two nests touched in turn (pairs of rows): the
+    distance between the pair's tool points is its length; noise-free, every method that
+    takes it recovers the arm to 1e-6 mm over the ranges, the robot's whole place a gauge
+    (held at the first axes) and the tool's orientation unseen (held); the paper's robot
+    from its nominal 264 mm off."""
+    nom, act = (load_problem(x) for x in PAIRS[robot])
+    res = calibrate(nom, _bar_data(act), method)
+    assert res.verdict in ("ok", "imprecise"), res.message
+    assert aligned_error(act, res.robot) < 1e-6
+    assert {"tool.wx", "J1.rot_n1", "J1.trans_n1", "J2.rot_n1"} <= set(res.unobserved)
+    assert "bar (length, 160 rows, noise 0.005 mm, 80 pairs, length 400 mm)" in "; ".join(res.notes)
+
+
+def test_a_length_bars_covariance_and_fit_test_match_a_monte_carlo_spread():
+    """40 noisy bar sets (0.005 mm along each pair's distance): the spread of the calibrated
+    tool origin at test configurations against the covariance's prediction (within 30 %: 40
+    draws), and the mean chi-square per degree of freedom against 1 (within 3 %: one
+    component per pair, none on its second row)."""
+    nom, act = (load_problem(x) for x in PAIRS["ur5"])
+    test_q = sample_configurations(act, 8, np.random.default_rng(21))
+    points, predicted, ratios = [], None, []
+    for k in range(40):
+        res = calibrate(nom, _bar_data(act, rng=np.random.default_rng(100 + k)), "free")
+        assert res.verdict in ("ok", "imprecise"), res.message
+        ratios.append(res.fit.chi2 / res.fit.dof)
+        points.append(res.robot.forward_kinematics(test_q)[:, :3, 3])
+        if predicted is None:
+            predicted = _predicted_variance(res, test_q)
+            assert res.fit.dof == 80 - (len(res.parameter_names) - len(res.unobserved))
+    spread = np.var(np.array(points), axis=0, ddof=1).sum(axis=1)
+    assert np.mean(spread) == pytest.approx(np.mean(predicted), rel=0.3)
+    assert np.mean(ratios) == pytest.approx(1.0, abs=0.03)
+
+
+def test_a_length_bar_file_through_the_command_line(tmp_path):
+    """The bar's rows in a contacts file (readings in degrees, a comment line), its length in
+    the instruments file: calibrated through the command line's defaults; an odd number of
+    its rows and the explicit method are refused in one line."""
+    nom, act = (load_problem(x) for x in PAIRS["ur5"])
+    data = _bar_data(act, rng=np.random.default_rng(5))
+    csv = tmp_path / "bar.csv"
+    save_measurements(data, csv, orientation=False, joint_unit="deg", comment="a 400 mm scale bar, nests A then B")
+    toml = tmp_path / "bar.toml"
+    toml.write_text('[[instrument]]\nname = "bar"\nkind = "length"\nlength_mm = 400.0\nnoise_mm = 0.005\n')
+    out = tmp_path / "calibrated.toml"
+    run = run_cli(
+        "calibrate", "problems/ur5_nominal.toml", csv, "--instruments", toml, "--joint-unit", "deg", "--output", out
+    )
+    assert run.returncode == 0, run.stderr
+    assert "verdict" in run.stdout and "80 pairs, length 400 mm" in run.stdout, run.stdout
+    odd = tmp_path / "odd.csv"
+    odd.write_text("\n".join(csv.read_text().splitlines()[:-1]) + "\n")
+    one_line_error(
+        run_cli(
+            "calibrate", "problems/ur5_nominal.toml", odd, "--instruments", toml, "--joint-unit", "deg", "--output", out
+        ),
+        "a length's rows come in pairs",
+    )
+    one_line_error(
+        run_cli(
+            "calibrate",
+            "problems/ur5_nominal.toml",
+            csv,
+            "--instruments",
+            toml,
+            "--joint-unit",
+            "deg",
+            "--method",
+            "explicit",
+            "--output",
+            out,
+        ),
+        "does not take a length bar's pairs",
+    )
+
+
+def test_an_explicit_solve_whose_iterates_leave_the_numbers_is_not_converged(monkeypatch):
+    """IPOPT stopping with an invalid number (measured on the paper's robot from 264 mm off, a
+    ballbar and a datum sphere: the 18th draw of the instruments study, whose free reference
+    solve then raised a LinAlgError on the returned model): the start returned,
+    not-converged, said; injected here as IPOPT's answer."""
+    from casadical.methods import explicit
+
+    nom, act = (load_problem(x) for x in PAIRS["ur5"])
+    data = contact_data(act, instruments_about(act, "plane,plane,plane,sphere"), per=20)
+    problem = Problem(nominal=nom, data=data)
+    solver = explicit.solver_for(problem)
+
+    class Broken:
+        def __call__(self, **kw):
+            return {"x": np.full(solver.n_z, np.nan), "f": 0.0, "lam_g": np.zeros(solver.n_h)}
+
+        def stats(self):
+            return {"return_status": "Invalid_Number_Detected", "iter_count": 7}
+
+    monkeypatch.setattr(solver, "solver", Broken())
+    res = calibrate(nom, data, "explicit")
+    assert res.verdict == "not-converged", res.message
+    assert "non-finite" in res.message

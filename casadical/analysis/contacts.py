@@ -72,11 +72,15 @@ def contact_reference(problem: Problem, orientation: bool, n: int) -> Measuremen
         if g < 0:
             one = simulate(robot, sample_configurations(robot, count, rng))
             has = one.has_orientation & orientation
-        elif held[g].kind == "camera":
-            # a camera sees what its images saw: the data's own rows, spread over them (the
-            # pixels do not enter the Jacobian)
+        elif held[g].kind in ("camera", "length"):
+            # a camera sees what its images saw, a length bar the pairs it was put at: the
+            # data's own rows, spread over them (the measured cells do not enter the Jacobian)
             rows = np.flatnonzero(data.instrument == g)
-            rows = rows[np.linspace(0, rows.size - 1, max(count, 1)).round().astype(int)]
+            if held[g].kind == "length":
+                pairs = rows.reshape(-1, 2)
+                rows = pairs[np.linspace(0, len(pairs) - 1, max(count // 2, 1)).round().astype(int)].reshape(-1)
+            else:
+                rows = rows[np.linspace(0, rows.size - 1, max(count, 1)).round().astype(int)]
             one = dataclasses.replace(simulate(robot, data.motor[rows]), position=data.position[rows].copy())
             has = np.zeros(one.n_poses, bool)
         else:

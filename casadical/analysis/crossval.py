@@ -222,7 +222,15 @@ def configuration_groups(problem: Problem) -> NDArray[np.int_]:
     targets, all its repeats) together, so that no fold holds part of a configuration its
     other folds have seen (a leak that makes the folds too optimistic)."""
     robot = problem.nominal
-    return groups_by_readings(problem.data, robot.commanded(problem.data.motor), robot.rotational, by_target=False)
+    data = problem.data
+    groups = groups_by_readings(data, robot.commanded(data.motor), robot.rotational, by_target=False)
+    # a length's pair is one measurement: its two configurations in one fold
+    for g, inst in enumerate(data.instruments):
+        if inst.kind == "length":
+            for a, b in np.flatnonzero(data.instrument == g).reshape(-1, 2):
+                groups[groups == groups[b]] = groups[a]
+    _, groups = np.unique(groups, return_inverse=True)
+    return groups.reshape(-1)
 
 
 def _dispersion(parts: list[tuple[NDArray[np.float64], NDArray[np.float64]]]) -> float:

@@ -403,6 +403,15 @@ def contact_block(robot: Robot, problem: Problem, basis: StepBasis) -> Block:
             Jrow = np.einsum("nca,nak->nck", c.point_derivative, Jt)
         else:
             Jp = np.einsum("ab,nbk->nak", S_inv, J[c.rows, :3])  # sqrt(w) dp/d delta
+            if c.partners is not None:
+                # a length: the pair's two points move apart (the first row's weight for both)
+                Jq = np.einsum("ab,nbk->nak", S_inv, J[c.partners, :3])
+                w = problem.cost_weights
+                if w is not None:
+                    Jq = Jq * np.sqrt(w[c.rows] / np.where(w[c.partners] > 0, w[c.partners], 1.0))[:, None, None]
+                Jp = Jp - Jq
+                r[c.partners] = 0.0
+                J[c.partners] = 0.0
             Jrow = np.einsum("nca,nak->nck", c.point_derivative, Jp)
         r[c.rows] = 0.0
         r[c.rows, :m] = c.residuals

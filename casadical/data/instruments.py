@@ -11,6 +11,9 @@ distance from that geometry, in mm:
   its length ``r`` is the same residual;
 * ``point``: ``p - c`` (three components), a fixed point touched in several orientations
   (a pivot: a cone the probe tip sits in);
+* ``length``: a bar of known length ``L`` (a scale bar with two nests, a ballbar between two
+  poses), its ends touched by two rows in turn: the pair's distance less ``L`` (one component
+  on the pair's first row, none on its second); the rows of one bar pair up in file order;
 * ``camera``: a board point's pixel in one image (two components, pixels), the camera on the
   flange or fixed (:mod:`casadical.data.camera`); the row's position cells hold the pixel
   ``(u, v)`` and the board point's index.
@@ -38,10 +41,10 @@ from casadical.errors import CalibrationError
 from casadical.kinematics.lie import normals_of, rotvec_from_rotation
 from casadical.kinematics.model import Robot
 
-KINDS = {"plane": 1, "sphere": 1, "point": 3, "camera": 2}
-"""Residual components per row, by instrument kind."""
+KINDS = {"plane": 1, "sphere": 1, "point": 3, "camera": 2, "length": 1}
+"""Residual components per row (a length's per pair), by instrument kind."""
 
-SIZES = {"plane": 4, "sphere": 4, "point": 3, "camera": 12}
+SIZES = {"plane": 4, "sphere": 4, "point": 3, "camera": 12, "length": 1}
 """Parameters of each kind: plane ``(n, d)``, sphere ``(c, r)``, point ``c``, camera the
 fixed frame's pose (rotation by rows, then translation: :mod:`casadical.data.camera`)."""
 
@@ -54,7 +57,7 @@ class Instrument:
     ----------
     name : str
         How rows and reports name it.
-    kind : {"plane", "sphere", "point", "camera"}
+    kind : {"plane", "sphere", "point", "camera", "length"}
     noise_mm : float
         Standard deviation of one residual component, mm (pixels for a camera).
     geometry : tuple of float, optional
@@ -63,7 +66,8 @@ class Instrument:
         ``(nx, ny, nz, d)``, a sphere's centre and radius ``(cx, cy, cz, r)``, a point
         ``(cx, cy, cz)``; None: unknown, fitted with every model.
     radius : float, optional
-        A sphere's known radius (or a ballbar's length) with its centre unknown.
+        A sphere's known radius (or a ballbar's length) with its centre unknown; a length
+        bar's length (mm), which it always states.
     held : tuple of float, optional
         Parameters at which an unknown geometry is held rather than fitted, its directions
         still eliminated (the gate's generic rows of this kind; not for users).
@@ -101,8 +105,10 @@ class Instrument:
             if self.kind == "sphere" and g[3] <= 0:
                 raise CalibrationError(f"{where}: the sphere's radius must be > 0")
             object.__setattr__(self, "geometry", g)
+        if self.kind == "length" and (self.radius is None or self.geometry is not None):
+            raise CalibrationError(f"{where}: a length bar states its length (mm), nothing else")
         if self.radius is not None:
-            if self.kind != "sphere":
+            if self.kind not in ("sphere", "length"):
                 raise CalibrationError(f"{where}: only a sphere has a radius")
             if not (np.isfinite(self.radius) and self.radius > 0):
                 raise CalibrationError(f"{where}: radius {self.radius!r}; expected a length > 0 (mm)")
@@ -119,6 +125,8 @@ class Instrument:
             return 0
         if self.kind == "camera":
             return self.camera.unknowns
+        if self.kind == "length":
+            return 0
         return {"plane": 3, "sphere": 3 if self.radius is not None else 4, "point": 3}[self.kind]
 
     @property
@@ -178,6 +186,8 @@ def fitted_geometry(
         return np.array(inst.geometry)
     if inst.held is not None:
         return np.array(inst.held)
+    if inst.kind == "length":
+        return np.array([inst.radius])  # nothing to fit: its length
     if inst.kind == "camera":
         if observed is None or points.ndim != 3:
             raise CalibrationError(f"instrument {inst.name!r}: a camera's pose is fitted to frames and pixels")
@@ -299,6 +309,7 @@ class Contacts:
     residuals: NDArray[np.float64]  # (m, c)
     point_derivative: NDArray[np.float64]  # (m, c, 3); a camera's (m, 2, 6): by its frame's twist
     parameter_derivative: NDArray[np.float64]  # (m, c, q)
+    partners: NDArray[np.int_] | None = None  # a length's: each pair's second row (no residual of its own)
 
     @property
     def by_frame(self) -> bool:
@@ -326,6 +337,26 @@ def contacts_at(
             continue
         w = None if weights is None else weights[rows]
         scale = (np.ones(rows.size) if w is None else np.sqrt(w))[:, None] / inst.noise_mm
+        if inst.kind == "length":
+            pairs = rows.reshape(-1, 2) if rows.size % 2 == 0 else None
+            if pairs is None:
+                raise CalibrationError(f"instrument {inst.name!r}: {rows.size} rows; a length's rows come in pairs")
+            e = points[pairs[:, 0]] - points[pairs[:, 1]]
+            dist = np.linalg.norm(e, axis=1)
+            u = e / np.maximum(dist, 1e-300)[:, None]
+            s = scale[0::2]
+            out.append(
+                Contacts(
+                    g,
+                    pairs[:, 0],
+                    np.array([inst.radius]),
+                    (dist - inst.radius)[:, None] * s,
+                    (u / inst.noise_mm)[:, None, :],
+                    np.zeros((len(pairs), 1, 0)),
+                    pairs[:, 1],
+                )
+            )
+            continue
         if inst.kind == "camera":
             if observed is None or poses.ndim != 3:
                 raise CalibrationError(f"instrument {inst.name!r}: a camera's rows need their frames and pixels")
@@ -405,6 +436,8 @@ def check_geometry(instruments: tuple[Instrument, ...], groups: list[NDArray[np.
     fix its unknown geometry (too few, or on a line: a plane touched along one line turns
     about it), at the modelled ``points`` (N, 3) of every row."""
     for inst, rows in zip(instruments, groups):
+        if inst.kind == "length" and rows.size % 2:
+            raise CalibrationError(f"instrument {inst.name!r}: {rows.size} rows; a length's rows come in pairs")
         if rows.size == 0 or inst.unknowns == 0 or inst.kind == "camera":
             continue  # a camera's images each fix its pose (checked with its pixels)
         geo = fitted_geometry(inst, points[rows])
@@ -427,6 +460,8 @@ def contacts_note(instruments: tuple[Instrument, ...], groups: list[NDArray[np.i
         how = "given" if inst.geometry is not None else "fitted with the model"
         if inst.kind == "sphere" and inst.geometry is None and inst.radius is not None:
             how = f"radius {inst.radius:g} mm given, centre fitted with the model"
+        if inst.kind == "length":
+            how = f"{rows.size // 2} pairs, length {inst.radius:g} mm"
         what = inst.kind
         if inst.kind == "camera":
             what = "camera on the flange" if inst.camera.mount == "hand" else "camera, fixed"
@@ -449,6 +484,8 @@ def geometry_words(contacts: list[Contacts], instruments: tuple[Instrument, ...]
         elif inst.kind == "sphere":
             how = "centre fitted, radius given" if inst.geometry is None and inst.radius is not None else how
             parts.append(f"{inst.name} centre {v(g[:3])} radius {g[3]:.3f} ({how})")
+        elif inst.kind == "length":
+            continue  # nothing fitted
         elif inst.kind == "camera":
             T = pose_of(g)
             what = "board" if inst.camera.mount == "hand" else "camera"
@@ -459,6 +496,8 @@ def geometry_words(contacts: list[Contacts], instruments: tuple[Instrument, ...]
             parts.append(words)
         else:
             parts.append(f"{inst.name} at {v(g)} ({how})")
+    if not parts:
+        return ""
     return "instruments at the calibrated model (mm, the robot's base frame): " + "; ".join(parts)
 
 
@@ -467,7 +506,7 @@ def contact_offsets(c: Contacts, inst: Instrument) -> NDArray[np.float64]:
     a plane's normal or a sphere's radius, or the whole offset from a point (a residual as a
     vector, to draw beside measured positions')."""
     r = c.residuals * inst.noise_mm  # mm (unweighted contacts)
-    if inst.kind == "camera":
+    if inst.kind in ("camera", "length"):
         return np.zeros((len(r), 3))  # pixels, not a displacement of the tool
     if inst.kind == "point":
         return r

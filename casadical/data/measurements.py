@@ -109,7 +109,11 @@ class Measurements:
         if not self.contacts:
             return k
         per = np.array([i.components for i in self.instruments] + [0])
-        return np.where(self.instrument >= 0, per[self.instrument], k)
+        out = np.where(self.instrument >= 0, per[self.instrument], k)
+        for g, inst in enumerate(self.instruments):
+            if inst.kind == "length":
+                out[np.flatnonzero(self.instrument == g)[1::2]] = 0  # a pair's residual is on its first row
+        return out
 
     def camera_rows(self) -> NDArray[np.bool_]:
         """Which rows are a camera's (N,): their position cells hold a pixel and a board point."""
@@ -533,6 +537,36 @@ def simulate_images(
     return Measurements(
         motor_rows,
         np.concatenate(cells),
+        np.broadcast_to(np.eye(3), (N, 3, 3)).copy(),
+        np.zeros(N, bool),
+        instrument=np.zeros(N, int),
+        instruments=(inst,),
+    )
+
+
+def simulate_lengths(
+    robot: Robot,
+    inst: Instrument,
+    pairs: int,
+    pick: np.random.Generator,
+    rng: np.random.Generator | None = None,
+) -> Measurements:
+    """A length bar's rows (``inst.kind == "length"``): ``pairs`` placements, each a random
+    configuration in the ranges and one near another random one whose tool origin is the
+    bar's length from the first's (:func:`touching` on the sphere about the first point, with
+    the bar's noise drawn by ``rng`` when given), the two rows in turn."""
+    motors = []
+    sphere = Instrument("end", "sphere", inst.noise_mm, radius=inst.radius)
+    while len(motors) < 2 * pairs:
+        a = sample_configurations(robot, 1, pick)
+        p = robot.forward_kinematics(a)[0, :3, 3]
+        b = touching(robot, sample_configurations(robot, 16, pick), sphere, np.r_[p, inst.radius], rng=rng)
+        if len(b):
+            motors += [a[0], b[0]]
+    N = len(motors)
+    return Measurements(
+        np.array(motors),
+        np.zeros((N, 3)),
         np.broadcast_to(np.eye(3), (N, 3, 3)).copy(),
         np.zeros(N, bool),
         instrument=np.zeros(N, int),

@@ -79,6 +79,8 @@ def pose_residuals(
         groups = data.instrument_rows()
         for c in contacts_at(data.instruments, groups, g, geometries=geometries, observed=data.position):
             dp[c.rows] = np.linalg.norm(c.residuals, axis=1) * data.instruments[c.index].noise_mm
+            if c.partners is not None:
+                dp[c.partners] = dp[c.rows]  # a pair's distance error, shown on both its rows
     return dp, np.where(data.has_orientation, dr, np.nan)
 
 
@@ -115,6 +117,8 @@ def normalized_residuals(model: Robot, data: Measurements, noise: NoiseModel) ->
         for c in contacts_at(data.instruments, data.instrument_rows(), g, observed=data.position):
             r[c.rows] = 0.0
             r[c.rows, : c.residuals.shape[1]] = c.residuals
+            if c.partners is not None:
+                r[c.partners] = 0.0
     return per_pose_rms(r, data.components)
 
 
@@ -125,4 +129,4 @@ def per_pose_rms(
     (:attr:`~casadical.data.measurements.Measurements.components`; or, as booleans, whether
     a pose has an orientation: 6 components, or 3 for a position-only pose)."""
     k = np.where(components, 6.0, 3.0) if np.asarray(components).dtype == bool else np.asarray(components, float)
-    return np.sqrt(np.sum(weighted * weighted, axis=1) / k)
+    return np.sqrt(np.sum(weighted * weighted, axis=1) / np.maximum(k, 1.0))  # a pair's second row: none

@@ -22,6 +22,12 @@
     kind = "point"          # a fixed point touched in several orientations (a pivot)
 
     [[instrument]]
+    name = "scale bar"
+    kind = "length"         # a bar's two nests touched in turn: its rows pair up in file order
+    length_mm = 500.0       # its calibrated length
+    noise_mm = 0.005
+
+    [[instrument]]
     name = "wrist camera"
     kind = "camera"         # rows: a board point's pixel in one image (point, u, v columns)
     mount = "hand"          # hand: on the flange (the model's tool is the camera's optical
@@ -48,7 +54,7 @@ from casadical.data.instruments import KINDS, Instrument
 from casadical.errors import CalibrationError
 from casadical.io.files import read_text
 
-_KEYS = {"name", "kind", "noise_mm", "normal", "offset", "centre", "radius"}
+_KEYS = {"name", "kind", "noise_mm", "normal", "offset", "centre", "radius", "length_mm"}
 _CAMERA_KEYS = {"name", "kind", "mount", "noise_px", "intrinsics", "matrix", "distortion", "image_size"} | {
     "board",
     "points",
@@ -117,10 +123,16 @@ def load_instruments(path: str | Path) -> tuple[Instrument, ...]:
                 if "radius" not in e:
                     raise CalibrationError(f"{p}: {where}: a known centre needs the radius too")
                 geometry += (_number(p, f"{where}.radius", e["radius"]),)
-        bad = [key for key in ("normal", "offset", "centre", "radius") if key in e and not _allowed(kind, key)]
+        bad = [
+            key for key in ("normal", "offset", "centre", "radius", "length_mm") if key in e and not _allowed(kind, key)
+        ]
         if bad:
             raise CalibrationError(f"{p}: {where}: a {kind} has no {bad[0]}")
         radius = _number(p, f"{where}.radius", e["radius"]) if kind == "sphere" and "radius" in e else None
+        if kind == "length":
+            if "length_mm" not in e:
+                raise CalibrationError(f"{p}: {where}: a length bar states its length_mm")
+            radius = _number(p, f"{where}.length_mm", e["length_mm"])
         noise = _number(p, f"{where}.noise_mm", e.get("noise_mm", 0.01))
         try:
             out.append(Instrument(name.strip(), kind, noise, geometry, None if geometry is not None else radius))
@@ -134,7 +146,13 @@ def load_instruments(path: str | Path) -> tuple[Instrument, ...]:
 
 
 def _allowed(kind: str, key: str) -> bool:
-    return {"plane": {"normal", "offset"}, "sphere": {"centre", "radius"}, "point": {"centre"}}[kind].__contains__(key)
+    allowed = {
+        "plane": {"normal", "offset"},
+        "sphere": {"centre", "radius"},
+        "point": {"centre"},
+        "length": {"length_mm"},
+    }
+    return key in allowed[kind]
 
 
 def _camera(p: Path, k: int, e: dict) -> Instrument:

@@ -495,6 +495,24 @@ class ExplicitSolver:
         lam = np.array(sol["lam_g"]).ravel()
         # IPOPT's status is reported as it is; whether the point is an optimum is the
         # verdict's to say ("acceptable level" and "search direction too small" included)
+        if (
+            status == "Invalid_Number_Detected"
+            or not np.all(np.isfinite(z))
+            or not np.isfinite(float(self._total_cost(z, p)))
+        ):
+            # IPOPT's iterates left the finite numbers (a far start's step through a
+            # singular point): no model, the start returned as not solved
+            return Solution(
+                method="explicit",
+                robot=problem.nominal,
+                solver_converged=False,
+                status="not_finite",
+                message=f"IPOPT: the iterates became non-finite ({status.replace('_', ' ').lower()})",
+                iterations=int(stats["iter_count"]),
+                cost_initial=f0,
+                cost_final=f0,
+                time_s=time.perf_counter() - t0,
+            )
         robot = self.robot_at(problem.nominal, z)
         if self.instruments:
             robot = placed_in_gauge(robot, problem.nominal, problem.hold, problem.unknowns)
@@ -574,6 +592,11 @@ def solver_for(problem: Problem, options: ExplicitOptions | None = None) -> Expl
 
 def solve(problem: Problem, options: ExplicitOptions | None = None) -> Solution:
     """Calibrate by the explicit method (IPOPT on the constrained problem)."""
+    if any(i.kind == "length" for i in problem.data.instruments):
+        raise CalibrationError(
+            "method explicit: it does not take a length bar's pairs of rows yet; methods that do: free, "
+            "constrained, projection"
+        )
     for k, rel in enumerate(problem.relations or ()):
         if not isinstance(rel, Relation):
             raise CalibrationError(f"relations[{k}]: expected a Relation, got {type(rel).__name__}")

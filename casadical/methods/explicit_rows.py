@@ -111,7 +111,7 @@ def row_residual(spec: RowsSpec, w: ca.SX, pi: ca.SX, frame: ca.SX, d_obs: ca.SX
             if not spec.radius_known:
                 r = r + L * w[3]
         e = p - c
-        return (ca.sqrt(ca.dot(e, e)) - r) / noise
+        return (ca.sqrt(ca.dot(e, e) + 1e-24) - r) / noise  # smooth where a point reaches the centre
     if spec.kind == "point":
         c = pi[0:3] + (L * w[0:3] if spec.unknown else 0)
         return (p - c) / noise
