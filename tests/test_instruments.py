@@ -642,3 +642,25 @@ def test_an_explicit_solve_whose_iterates_leave_the_numbers_is_not_converged(mon
     res = calibrate(nom, data, "explicit")
     assert res.verdict == "not-converged", res.message
     assert "non-finite" in res.message
+
+
+def test_an_explicit_fit_drifted_along_the_gauge_is_placed_back():
+    """IPOPT lets the robot drift along the gauge the instruments' unknown geometry leaves
+    (measured: one draw of the paper's robot with a ballbar placed 2.9 m from the others, a
+    half turn about axis 1, which first-order coordinates read as none): a calibrated model
+    turned by half a turn about axis 1, moved 500 mm along it and tilted, is put back where the
+    held first axes say, to 1e-6 mm at the tool."""
+    from casadical.kinematics.lie import adjoint_from_transform, transform_from_twist
+    from casadical.methods.explicit_rows import placed_in_gauge
+
+    nom, act = (load_problem(x) for x in PAIRS["ur5"])
+    data = contact_data(act, instruments_about(act, "plane,plane,plane,sphere"), per=20)
+    res = calibrate(nom, data, "constrained")
+    h = transform_from_twist(np.r_[0.0, 0.0, 500.0, 0.0, 0.0, np.pi]) @ transform_from_twist(
+        np.r_[3.0, -2.0, 1.0, 0.01, -0.02, 0.0]
+    )
+    r = res.robot.replace(base=np.eye(4))
+    drifted = r.with_twists(r.twists @ adjoint_from_transform(h).T).replace(tool=h @ r.tool)
+    back = placed_in_gauge(drifted, nom, frozenset(res.unobserved), res.unknowns)
+    q = sample_configurations(act, 50, np.random.default_rng(9))
+    assert np.abs(back.forward_kinematics(q)[:, :3, 3] - r.forward_kinematics(q)[:, :3, 3]).max() < 1e-6

@@ -179,30 +179,65 @@ def placed_in_gauge(robot, nominal, hold: frozenset[str], unknowns) -> object:
     """``robot`` moved rigidly so that its held coordinates that a rigid motion changes (the
     first axes an instrument's unknown geometry leaves as a gauge) are back at ``nominal``'s:
     where the other methods hold them, IPOPT lets them drift along the flat gauge (the
-    instruments' geometry follows; the cost does not change). Gauss-Newton on the motion's
-    twist, its Jacobian by differences."""
+    instruments' geometry follows; the cost does not change), by metres and half turns. First
+    axis 1 laid on the nominal's exactly, then the turn about it (searched over the whole turn:
+    half a turn reads as none to first order) and the move along it, then Gauss-Newton on all
+    six, the coordinates' Jacobian by differences."""
     from casadical.coordinates.modelset import coordinates_of
-    from casadical.kinematics.lie import adjoint_from_transform, transform_from_twist
+    from casadical.kinematics.lie import adjoint_from_transform, point_on_twist_axis, transform_from_twist
 
     names = unknowns.coordinate_names(nominal)
     idx = [k for k, nm in enumerate(names) if nm in hold and not nm.startswith("tool.")]
     if not idx:
         return robot
+    turn = np.where([names[k].split(".")[1].startswith("rot") for k in idx], 1000.0, 1.0)
 
-    def moved(xi: NDArray[np.float64]):
-        h = transform_from_twist(xi)
-        return robot.with_twists(robot.twists @ adjoint_from_transform(h).T).replace(tool=h @ robot.tool)
+    def moved(r, h: NDArray[np.float64]):
+        return r.with_twists(r.twists @ adjoint_from_transform(h).T).replace(tool=h @ r.tool)
 
-    def held(xi: NDArray[np.float64]) -> NDArray[np.float64]:
-        c = coordinates_of(nominal, moved(xi), unknowns)
-        return c[idx] * np.where([names[k].split(".")[1].startswith("rot") for k in idx], 1000.0, 1.0)
+    def held(r) -> NDArray[np.float64]:
+        return coordinates_of(nominal, r, unknowns)[idx] * turn
 
+    if robot.joints[0].rotational and nominal.joints[0].rotational:
+        # axis 1 onto the nominal's: the least rotation of its direction, then its point
+        a, b = robot.twists[0, 3:], nominal.twists[0, 3:]
+        v, c = np.cross(a, b), float(a @ b)
+        R = np.eye(3) + _hat(v) + _hat(v) @ _hat(v) / (1.0 + c) if c > -1 + 1e-12 else _half_turn(a)
+        h = np.eye(4)
+        h[:3, :3] = R
+        robot = moved(robot, h)
+        h = np.eye(4)
+        h[:3, 3] = point_on_twist_axis(nominal.twists[0]) - point_on_twist_axis(robot.twists[0])
+        robot = moved(robot, h)
+        about = nominal.twists[0]
+        best = min(
+            (moved(robot, transform_from_twist(about * t)) for t in np.linspace(0, 2 * np.pi, 72, endpoint=False)),
+            key=lambda r: float(np.sum(held(r) ** 2)),
+        )
+        robot = best
     xi = np.zeros(6)
     for _ in range(20):
-        e = held(xi)
-        J = np.column_stack([(held(xi + s) - held(xi - s)) / 2e-6 for s in 1e-6 * np.eye(6)])
+        e = held(moved(robot, transform_from_twist(xi)))
+        J = np.column_stack(
+            [
+                (held(moved(robot, transform_from_twist(xi + s))) - held(moved(robot, transform_from_twist(xi - s))))
+                / 2e-6
+                for s in 1e-6 * np.eye(6)
+            ]
+        )
         step = -np.linalg.lstsq(J, e, rcond=None)[0]
         xi = xi + step
         if np.abs(step).max() < 1e-12:
             break
-    return moved(xi)
+    return moved(robot, transform_from_twist(xi))
+
+
+def _hat(v: NDArray[np.float64]) -> NDArray[np.float64]:
+    return np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+
+
+def _half_turn(a: NDArray[np.float64]) -> NDArray[np.float64]:
+    """A half turn that reverses ``a``: about a normal of it."""
+    n = np.cross(a, np.eye(3)[int(np.argmin(np.abs(a)))])
+    n /= np.linalg.norm(n)
+    return 2 * np.outer(n, n) - np.eye(3)
