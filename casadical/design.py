@@ -45,6 +45,7 @@ from casadical.analysis.gate import gate
 from casadical.analysis.identifiability import observability_indices
 from casadical.coordinates.jacobian import free_basis
 from casadical.coordinates.modelset import model_set_basis
+from casadical.data.instruments import Instrument
 from casadical.data.measurements import NoiseModel, sample_configurations, simulate
 from casadical.data.metrics import TOOL_POINTS_MM
 from casadical.errors import CalibrationError
@@ -139,6 +140,57 @@ def design_space(
     blocks = blocks @ whiten
     Q = _verification_information(robot, problem, T @ whiten, verification, seed)
     return DesignSpace(robot, motor, blocks, T, whiten, Q, g.hold, problem)
+
+
+def image_design_space(
+    robot: Robot,
+    motor: NDArray[np.float64],
+    camera: Instrument,
+    fixed: NDArray[np.float64],
+    *,
+    constrained: bool = False,
+    unknowns: Unknowns | None = None,
+    min_points: int = 30,
+    verification: int = 500,
+    seed: int = 0,
+) -> DesignSpace:
+    """:func:`design_space` of a camera's images: the candidates of ``motor`` whose image of
+    the board shows at least ``min_points`` of its points (the board's, or the fixed
+    camera's, approximate pose ``fixed`` (4, 4) in the base frame), each image's block its
+    pixels' Jacobian with the unknown pose projected out over the candidates (the design's
+    approximation: the chosen images fit it among themselves), compressed to its 12 leading
+    rows (an image sees the frame's 6 directions and the pose's)."""
+    from casadical.data.measurements import simulate_images
+
+    unknowns = unknowns or Unknowns()
+    motor = np.atleast_2d(np.asarray(motor, dtype=float))
+    if constrained and not robot.relations:
+        raise CalibrationError("design --constrained: the model declares no relations")
+    data = simulate_images(robot, motor, camera, fixed, min_points=min_points)
+    image = data.pose_groups()
+    first = np.unique(image, return_index=True)[1]
+    rels = robot.relations if constrained else ()
+    problem = Problem(nominal=robot, data=data, noise=NoiseModel(), unknowns=unknowns, relations=rels)
+    g = gate(problem, constrained)
+    problem = problem.replace(unknowns=unknowns.holding(g.hold))
+    T = model_set_basis(robot, rels if constrained else None, problem.unknowns)
+    _, J = free_jacobian(robot, problem)
+    rows = (J.reshape(data.n_poses, 6, -1)[:, :2] @ T).reshape(data.n_poses, 2, T.shape[1])
+    r = min(12, T.shape[1])
+    blocks = np.zeros((first.size, r, T.shape[1]))
+    for c in range(first.size):
+        _, s, Vt = np.linalg.svd(rows[image == c].reshape(-1, T.shape[1]), full_matrices=False)
+        blocks[c, : min(r, s.size)] = (s[:, None] * Vt)[:r]
+    M_avg = np.einsum("nrd,nre->de", blocks, blocks) / first.size
+    w, V = np.linalg.eigh(M_avg)
+    if w[0] <= 1e-12 * w[-1]:
+        raise CalibrationError(
+            f"design: the camera's candidate images do not determine the model set (rank "
+            f"{int(np.sum(w > 1e-12 * w[-1]))} of {w.size}); give candidates that turn the wrist more"
+        )
+    whiten = V / np.sqrt(w)
+    Q = _verification_information(robot, problem, T @ whiten, verification, seed)
+    return DesignSpace(robot, data.motor[first], blocks @ whiten, T, whiten, Q, g.hold, problem)
 
 
 def _verification_information(

@@ -448,3 +448,36 @@ def test_an_axis_along_a_coordinate_axis_keeps_its_normals_under_a_tiny_move():
     for tiny in ([1e-8, 0, 0], [2e-8, 0, 1e-8], [0, 0, 1e-9]):
         b = normals_of(np.array([0.0, 1.0, 0.0]) + tiny)
         assert np.abs(np.array(a) - np.array(b)).max() < 1e-7
+
+
+def test_designed_images_calibrate_better_than_random_ones():
+    """Fifteen images chosen by D-optimality among the candidates that see the board (416 of
+    6000 random configurations) against fifteen random ones of those: a larger log det, and
+    the arm calibrated from noisy images (1 px, 6 draws) closer to the truth (measured: median
+    largest error 0.36 mm designed, 1.33 mm random)."""
+    from casadical.design import image_design_space, information, select
+
+    nom, act = (load_problem(x) for x in PAIRS["ur5"])
+    inst = camera("hand", noise=1.0)
+    motor = sample_configurations(nom, 6000, np.random.default_rng(2))
+    fixed = nom.forward_kinematics(motor[:1])[0] @ transform_from_twist(np.r_[-120.0, -75.0, 600.0, 0, 0, 0])
+    space = image_design_space(nom, motor, inst, fixed)
+    designed = select(space, 15, "d")
+    random = np.random.default_rng(0).choice(space.motor.shape[0], 15, replace=False)
+    assert np.linalg.slogdet(information(space, designed))[1] > np.linalg.slogdet(information(space, random))[1]
+    errors = {}
+    for label, idx in (("designed", designed), ("random", random)):
+        errors[label] = np.median(
+            [
+                aligned_error(
+                    act,
+                    calibrate(
+                        nom,
+                        simulate_images(act, space.motor[idx], inst, fixed, np.random.default_rng(50 + k), 1),
+                        "free",
+                    ).robot,
+                )
+                for k in range(6)
+            ]
+        )
+    assert errors["designed"] < errors["random"], errors
