@@ -481,3 +481,33 @@ def test_designed_images_calibrate_better_than_random_ones():
             ]
         )
     assert errors["designed"] < errors["random"], errors
+
+
+def test_the_command_line_designs_a_cameras_images(tmp_path):
+    """``casadical design --instruments --board-pose``: the candidates that see the board, the
+    designed images written as configurations, their predicted error below random images'; a
+    missing board pose and a malformed one are one-line errors."""
+    from casadical.io.measurements import load_configurations
+    from casadical.kinematics.lie import rotvec_from_rotation
+
+    nom = load_problem("ur5_nominal")
+    first = sample_configurations(nom, 1, np.random.default_rng(2))
+    F = nom.forward_kinematics(first)[0] @ transform_from_twist(np.r_[-120.0, -75.0, 600.0, 0, 0, 0])
+    pose = ",".join(f"{x:.6f}" for x in np.r_[F[:3, 3], np.degrees(rotvec_from_rotation(F[:3, :3]))])
+    toml = tmp_path / "cam.toml"
+    toml.write_text(
+        '[[instrument]]\nname = "cam"\nkind = "camera"\nmount = "hand"\nnoise_px = 1.0\n'
+        "matrix = [900, 905, 640, 480]\nimage_size = [1280, 960]\nboard = { columns = 9, rows = 6, square_mm = 30.0 }\n"
+    )
+    out = tmp_path / "images.csv"
+    args = ("design", "problems/ur5_nominal.toml", "--poses", 15, "--candidates", 6000, "--instruments", toml)
+    r = run_cli(*args, f"--board-pose={pose}", "--output", out, "--json")
+    assert r.returncode == 0, r.stderr
+    import json
+
+    rep = json.loads(r.stdout)
+    assert "see the board" in rep["candidates"]
+    assert rep["predicted"]["median_mm"] < rep["random_predicted"]["median_mm"]
+    assert load_configurations(out, 6).shape == (15, 6)
+    one_line_error(run_cli(*args, "--output", out), "designed with both")
+    one_line_error(run_cli(*args, "--board-pose", "1,2,3", "--output", out), "six finite numbers")

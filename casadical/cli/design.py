@@ -67,6 +67,40 @@ def _ranges(text: str, robot: Any, unit: str) -> np.ndarray:
     return out
 
 
+def _image_space(args: argparse.Namespace, robot: Any, cand: np.ndarray, targets: tuple[str, ...]) -> Any:
+    """The design space of a camera's images (``--instruments`` with ``--board-pose``)."""
+    from casadical import design as dsg
+    from casadical.io.instruments import load_instruments
+    from casadical.kinematics.lie import transform_from_twist
+
+    if not (args.instruments and args.board_pose):
+        raise CalibrationError("--instruments and --board-pose: a camera's images are designed with both")
+    if targets or args.position_only:
+        raise CalibrationError("--targets, --position-only: not with a camera's images")
+    cams = [i for i in load_instruments(args.instruments) if i.kind == "camera"]
+    if len(cams) != 1:
+        raise CalibrationError(f"{args.instruments}: {len(cams)} camera entries; the images' design takes one")
+    try:
+        pose = [float(x) for x in args.board_pose.split(",")]
+    except ValueError:
+        raise CalibrationError(f"--board-pose: {args.board_pose!r} is not six numbers") from None
+    if len(pose) != 6 or not np.all(np.isfinite(pose)):
+        raise CalibrationError(f"--board-pose: {args.board_pose!r} is not six finite numbers (mm, deg)")
+    fixed = transform_from_twist(np.r_[0, 0, 0, np.radians(pose[3:])])
+    fixed[:3, 3] = pose[:3]
+    points = min(30, len(cams[0].camera.board))
+    return dsg.image_design_space(
+        robot,
+        cand,
+        cams[0],
+        fixed,
+        constrained=args.constrained,
+        unknowns=unknowns_from(args),
+        min_points=points,
+        seed=args.seed,
+    )
+
+
 def cmd_design(args: argparse.Namespace) -> None:
     from casadical import design as dsg
     from casadical.analysis.gate import MIN_REDUNDANCY
@@ -98,16 +132,23 @@ def cmd_design(args: argparse.Namespace) -> None:
         raise CalibrationError(f"--poses: {args.poses} poses from {cand.shape[0]} candidates")
     dsg.check_size(cand.shape[0], args.poses, 6 * (robot.n + 1))
     t0 = time.perf_counter()
-    space = dsg.design_space(
-        robot,
-        cand,
-        noise=noise,
-        constrained=args.constrained,
-        unknowns=unknowns_from(args),
-        position_only=args.position_only,
-        targets=targets,
-        seed=args.seed,
-    )
+    if args.instruments or args.board_pose:
+        space = _image_space(args, robot, cand, targets)
+        source += f"; {space.motor.shape[0]} of them see the board"
+        cand = space.motor
+        if args.poses > cand.shape[0]:
+            raise CalibrationError(f"--poses: {args.poses} images from {cand.shape[0]} candidates that see the board")
+    else:
+        space = dsg.design_space(
+            robot,
+            cand,
+            noise=noise,
+            constrained=args.constrained,
+            unknowns=unknowns_from(args),
+            position_only=args.position_only,
+            targets=targets,
+            seed=args.seed,
+        )
     bar = _PhaseProgress() if args.poses * cand.shape[0] >= LONG_WORK else None
     try:
         index = dsg.select(space, args.poses, args.criterion, progress=bar)

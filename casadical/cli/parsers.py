@@ -342,6 +342,18 @@ def _design(sub: Any) -> None:
     )
     s.add_argument("--seed", type=SEED, default=0, help="random seed (a whole number >= 0)")
     s.add_argument("--curve", metavar="FIG.png", help="predicted error against the number of poses: figure and table")
+    s.add_argument(
+        "--instruments",
+        metavar="FILE.toml",
+        help="design a camera's images: its instruments file (a camera entry); the candidates kept are those whose "
+        "image shows the board (--board-pose)",
+    )
+    s.add_argument(
+        "--board-pose",
+        metavar="X,Y,Z,RX,RY,RZ",
+        help="with --instruments: the board's rough pose in the robot's base frame (a camera on the flange; the "
+        "camera's for a fixed one), mm and a rotation vector in degrees",
+    )
     noise_arguments(s)
     s.add_argument("--joint-unit", choices=["rad", "deg"], default="rad", help="unit of a candidate file's readings")
     s.add_argument("--output", required=True, metavar="POSES.csv")
