@@ -540,14 +540,16 @@ def _bar_data(actual, pairs: int = 80, rng=None, length: float = 400.0):
 
 
 @pytest.mark.parametrize(
-    ("robot", "method"), [("ur5", "free"), ("ur5", "constrained"), ("ur5", "projection"), ("robot6", "free")]
+    ("robot", "method"),
+    [("ur5", "free"), ("ur5", "constrained"), ("ur5", "projection"), ("ur5", "explicit"), ("robot6", "free")],
 )
 def test_a_length_bar_between_pairs_of_poses_recovers_the_robot(robot, method):
     """A 400 mm bar put at 80 places, its two nests touched in turn (pairs of rows): the
     distance between the pair's tool points is its length; noise-free, every method that
     takes it recovers the arm to 1e-6 mm over the ranges, the robot's whole place a gauge
     (held at the first axes) and the tool's orientation unseen (held); the paper's robot
-    from its nominal 264 mm off."""
+    from its nominal 264 mm off. The explicit method's term is the pair (both configurations'
+    rows in one function)."""
     nom, act = (load_problem(x) for x in PAIRS[robot])
     res = calibrate(nom, _bar_data(act), method)
     assert res.verdict in ("ok", "imprecise"), res.message
@@ -579,8 +581,8 @@ def test_a_length_bars_covariance_and_fit_test_match_a_monte_carlo_spread():
 
 def test_a_length_bar_file_through_the_command_line(tmp_path):
     """The bar's rows in a contacts file (readings in degrees, a comment line), its length in
-    the instruments file: calibrated through the command line's defaults; an odd number of
-    its rows and the explicit method are refused in one line."""
+    the instruments file: calibrated through the command line's defaults and by the explicit
+    method; an odd number of its rows is refused in one line."""
     nom, act = (load_problem(x) for x in PAIRS["ur5"])
     data = _bar_data(act, rng=np.random.default_rng(5))
     csv = tmp_path / "bar.csv"
@@ -588,35 +590,15 @@ def test_a_length_bar_file_through_the_command_line(tmp_path):
     toml = tmp_path / "bar.toml"
     toml.write_text('[[instrument]]\nname = "bar"\nkind = "length"\nlength_mm = 400.0\nnoise_mm = 0.005\n')
     out = tmp_path / "calibrated.toml"
-    run = run_cli(
-        "calibrate", "problems/ur5_nominal.toml", csv, "--instruments", toml, "--joint-unit", "deg", "--output", out
-    )
+    tail = ("--instruments", toml, "--joint-unit", "deg", "--output", out)
+    run = run_cli("calibrate", "problems/ur5_nominal.toml", csv, *tail)
     assert run.returncode == 0, run.stderr
     assert "verdict" in run.stdout and "80 pairs, length 400 mm" in run.stdout, run.stdout
+    run = run_cli("calibrate", "problems/ur5_nominal.toml", csv, *tail, "--method", "explicit")
+    assert run.returncode == 0 and "explicit: verdict" in run.stdout, run.stdout + run.stderr
     odd = tmp_path / "odd.csv"
     odd.write_text("\n".join(csv.read_text().splitlines()[:-1]) + "\n")
-    one_line_error(
-        run_cli(
-            "calibrate", "problems/ur5_nominal.toml", odd, "--instruments", toml, "--joint-unit", "deg", "--output", out
-        ),
-        "a length's rows come in pairs",
-    )
-    one_line_error(
-        run_cli(
-            "calibrate",
-            "problems/ur5_nominal.toml",
-            csv,
-            "--instruments",
-            toml,
-            "--joint-unit",
-            "deg",
-            "--method",
-            "explicit",
-            "--output",
-            out,
-        ),
-        "does not take a length bar's pairs",
-    )
+    one_line_error(run_cli("calibrate", "problems/ur5_nominal.toml", odd, *tail), "a length's rows come in pairs")
 
 
 def test_an_explicit_solve_whose_iterates_leave_the_numbers_is_not_converged(monkeypatch):

@@ -238,7 +238,7 @@ class ExplicitSolver:
         self.n_robot = nz
         nw = sum(s.n_vars for s in instruments)
         self.n_z = nz + nw
-        n_pi = sum(s.n_params + n_d * s.rows for s in instruments)
+        n_pi = sum(s.n_params + n_d * s.width * s.rows for s in instruments)
         Zall = ca.MX.sym("z", nz + nw)
         Z = Zall[:nz]
         P = ca.MX.sym("p", n_pg + n_d * n_poses + n_pi)
@@ -252,8 +252,9 @@ class ExplicitSolver:
             o, ow = n_pg + n_d * n_poses, 0
             for spec, fns in zip(instruments, inst_fns):
                 Pi = P[o : o + spec.n_params]
-                Di = ca.reshape(P[o + spec.n_params : o + spec.n_params + n_d * spec.rows], n_d, spec.rows)
-                o += spec.n_params + n_d * spec.rows
+                size = n_d * spec.width
+                Di = ca.reshape(P[o + spec.n_params : o + spec.n_params + size * spec.rows], size, spec.rows)
+                o += spec.n_params + size * spec.rows
                 W = Zall[nz + ow : nz + ow + spec.n_vars]
                 # the instrument's own variables' place among all (a selection, so that
                 # an upper triangle stays one)
@@ -305,17 +306,27 @@ class ExplicitSolver:
         for spec in self.instruments:
             w = ca.SX.sym("w", spec.n_vars)
             pi = ca.SX.sym("pi", spec.n_params)
-            # a row's weight (a robust loss' or the repeats') and its observed cells; a
-            # camera's board point in the rotation's first cells
-            r = ca.sqrt(d[n + 13]) * row_residual(spec, w, pi, frame, d[n : n + 3], d[n + 3 : n + 6], L)
+            if spec.kind == "length":
+                # a pair: both configurations' rows, the first one's weight
+                dd = ca.SX.sym("dd", 2 * self._n_d)
+                pa = ca.substitute(frame, d, dd[: self._n_d])[0:3, 3]
+                pb = ca.substitute(frame, d, dd[self._n_d :])[0:3, 3]
+                e = pa - pb
+                r = ca.sqrt(dd[n + 13]) * (ca.sqrt(ca.dot(e, e) + 1e-24) - pi[0]) / pi[1]
+                dv = dd
+            else:
+                # a row's weight (a robust loss' or the repeats') and its observed cells; a
+                # camera's board point in the rotation's first cells
+                r = ca.sqrt(d[n + 13]) * row_residual(spec, w, pi, frame, d[n : n + 3], d[n + 3 : n + 6], L)
+                dv = d
             zw = ca.vertcat(z, w)
             J = ca.jacobian(r, zw)
             c = 0.5 * ca.sumsqr(r)
             out.append(
                 [
-                    ca.Function("row_cost", [z, w, pg, pi, d], [c]),
-                    ca.Function("row_grad", [z, w, pg, pi, d], [c, ca.gradient(c, zw)]),
-                    ca.Function("row_hess", [z, w, pg, pi, d], [ca.triu(J.T @ J)]),
+                    ca.Function("row_cost", [z, w, pg, pi, dv], [c]),
+                    ca.Function("row_grad", [z, w, pg, pi, dv], [c, ca.gradient(c, zw)]),
+                    ca.Function("row_hess", [z, w, pg, pi, dv], [ca.triu(J.T @ J)]),
                 ]
             )
         return out
@@ -354,6 +365,13 @@ class ExplicitSolver:
             Dp[data.instrument >= 0, self.n + 13] = 0.0  # an instrument's row is not a pose
             parts.append(Dp.reshape(-1))
             for spec, (g, inst, rows) in zip(self.instruments, live):
+                if inst.kind == "length":
+                    pairs = rows.reshape(-1, 2)
+                    parts += [
+                        start_parameters(spec, inst, geometries[g]),
+                        np.hstack([D[pairs[:, 0]], D[pairs[:, 1]]]).reshape(-1),
+                    ]
+                    continue
                 Di = D[rows].copy()
                 if inst.kind == "camera":
                     Di[:, self.n + 3 : self.n + 6] = inst.camera.board[data.position[rows, 2].astype(int)]
@@ -592,11 +610,6 @@ def solver_for(problem: Problem, options: ExplicitOptions | None = None) -> Expl
 
 def solve(problem: Problem, options: ExplicitOptions | None = None) -> Solution:
     """Calibrate by the explicit method (IPOPT on the constrained problem)."""
-    if any(i.kind == "length" for i in problem.data.instruments):
-        raise CalibrationError(
-            "method explicit: it does not take a length bar's pairs of rows yet; methods that do: free, "
-            "constrained, projection"
-        )
     for k, rel in enumerate(problem.relations or ()):
         if not isinstance(rel, Relation):
             raise CalibrationError(f"relations[{k}]: expected a Relation, got {type(rel).__name__}")

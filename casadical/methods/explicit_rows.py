@@ -9,7 +9,8 @@ variable is a change from the geometry fitted at the start, scaled to order one 
 * sphere: the centre (and the radius where it is unknown);
 * point: the point;
 * camera: the fixed pose's left update ``exp(zeta^) F0``, and with ``fit_intrinsics`` the
-  intrinsics (focal lengths relative, principal point in 100 px, distortion as it is).
+  intrinsics (focal lengths relative, principal point in 100 px, distortion as it is);
+* length: none (its length is known); a term is a pair of rows, both configurations' data.
 
 The rigid motion the unknown geometry takes is a gauge here too; IPOPT's regularisation of
 the flat Hessian keeps it near the start.
@@ -46,7 +47,7 @@ class RowsSpec:
         cam = inst.camera
         return RowsSpec(
             inst.kind,
-            rows,
+            rows // 2 if inst.kind == "length" else rows,
             inst.geometry is None,
             inst.radius is not None,
             "" if cam is None else cam.mount,
@@ -54,8 +55,13 @@ class RowsSpec:
         )
 
     @property
+    def width(self) -> int:
+        """Rows per term: a length's pair is two."""
+        return 2 if self.kind == "length" else 1
+
+    @property
     def n_vars(self) -> int:
-        if not self.unknown:
+        if not self.unknown or self.kind == "length":
             return 0
         if self.kind == "camera":
             return 6 + (9 if self.fit_intrinsics else 0)
@@ -65,15 +71,15 @@ class RowsSpec:
     def n_params(self) -> int:
         """The start geometry's parameters: plane ``n0, t1, t2, d0``; sphere ``c0, r0``;
         point ``c0``; camera ``F0`` (16) and the intrinsics (9); then the noise."""
-        return {"plane": 10, "sphere": 4, "point": 3, "camera": 25}[self.kind] + 1
+        return {"plane": 10, "sphere": 4, "point": 3, "camera": 25, "length": 1}[self.kind] + 1
 
     @property
     def components(self) -> int:
-        return {"plane": 1, "sphere": 1, "point": 3, "camera": 2}[self.kind]
+        return {"plane": 1, "sphere": 1, "point": 3, "camera": 2, "length": 1}[self.kind]
 
     def names(self, name: str) -> list[str]:
         """The variables' names (none of them a coordinate a hold could name)."""
-        if not self.unknown:
+        if not self.unknown or self.kind == "length":
             return []
         if self.kind == "plane":
             return [f"{name}.tilt1", f"{name}.tilt2", f"{name}.offset"]
@@ -153,6 +159,8 @@ def start_parameters(spec: RowsSpec, inst: Instrument, geometry: NDArray[np.floa
     from casadical.kinematics.lie import normals_of
 
     g = np.asarray(geometry, float)
+    if spec.kind == "length":
+        return np.r_[inst.radius, inst.noise_mm]
     if spec.kind == "plane":
         t1, t2 = normals_of(g[:3])
         out = np.r_[g[:3], t1, t2, g[3]]
