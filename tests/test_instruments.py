@@ -626,16 +626,20 @@ def test_an_explicit_solve_whose_iterates_leave_the_numbers_is_not_converged(mon
     assert "non-finite" in res.message
 
 
-def test_an_explicit_fit_drifted_along_the_gauge_is_placed_back():
+@pytest.mark.parametrize("robot", ["ur5", "robot6"])
+def test_an_explicit_fit_drifted_along_the_gauge_is_placed_back(robot):
     """IPOPT lets the robot drift along the gauge the instruments' unknown geometry leaves
     (measured: one draw of the paper's robot with a ballbar placed 2.9 m from the others, a
     half turn about axis 1, which first-order coordinates read as none): a calibrated model
     turned by half a turn about axis 1, moved 500 mm along it and tilted, is put back where the
-    held first axes say, to 1e-6 mm at the tool."""
+    held first axes say, to 1e-6 mm at the tool. The paper's robot's axis 2 meets axis 1 at a
+    right angle: the half turn maps it onto its own line, reversed, which its held
+    coordinates do not see (a length bar's explicit fit was put 2.9 m off before the turn was
+    chosen by every axis)."""
     from casadical.kinematics.lie import adjoint_from_transform, transform_from_twist
     from casadical.methods.explicit_rows import placed_in_gauge
 
-    nom, act = (load_problem(x) for x in PAIRS["ur5"])
+    nom, act = (load_problem(x) for x in PAIRS[robot])
     data = contact_data(act, instruments_about(act, "plane,plane,plane,sphere"), per=20)
     res = calibrate(nom, data, "constrained")
     h = transform_from_twist(np.r_[0.0, 0.0, 500.0, 0.0, 0.0, np.pi]) @ transform_from_twist(
@@ -646,3 +650,19 @@ def test_an_explicit_fit_drifted_along_the_gauge_is_placed_back():
     back = placed_in_gauge(drifted, nom, frozenset(res.unobserved), res.unknowns)
     q = sample_configurations(act, 50, np.random.default_rng(9))
     assert np.abs(back.forward_kinematics(q)[:, :3, 3] - r.forward_kinematics(q)[:, :3, 3]).max() < 1e-6
+
+
+def test_a_length_bars_explicit_fit_from_far_is_in_the_free_fits_gauge():
+    """The paper's robot from its nominal 264 mm off, a 400 mm bar at 80 places, the draw of
+    the instruments study whose explicit fit was ok but put half a turn about axis 1 away,
+    2.9 m at the tool: now in the gauge of the free method's fit (its first axes held)."""
+    from casadical.data.measurements import simulate_lengths
+
+    nom, act = (load_problem(x) for x in PAIRS["robot6"])
+    bar = Instrument("scale bar", "length", 0.005, radius=400.0)
+    data = simulate_lengths(act, bar, 80, np.random.default_rng(7), np.random.default_rng(1012))
+    explicit, free = calibrate(nom, data, "explicit"), calibrate(nom, data, "free")
+    assert explicit.verdict == "ok", explicit.message
+    q = sample_configurations(act, 50, np.random.default_rng(9))
+    gap = explicit.robot.forward_kinematics(q)[:, :3, 3] - free.robot.forward_kinematics(q)[:, :3, 3]
+    assert np.abs(gap).max() < 1.0

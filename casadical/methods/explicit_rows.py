@@ -217,12 +217,20 @@ def placed_in_gauge(robot, nominal, hold: frozenset[str], unknowns) -> object:
         h = np.eye(4)
         h[:3, 3] = point_on_twist_axis(nominal.twists[0]) - point_on_twist_axis(robot.twists[0])
         robot = moved(robot, h)
+        # the turn that brings every axis nearest the start's (a half turn maps an axis that
+        # meets axis 1 at a right angle onto its own line, reversed: its held coordinates,
+        # about normals of it, do not see that)
         about = nominal.twists[0]
-        best = min(
+        scale = max(float(np.abs(nominal.twists[:, :3]).max()), 1.0)
+
+        def apart(r) -> float:
+            d = r.twists - nominal.twists
+            return float(np.sum(d[:, 3:] ** 2) + np.sum((d[:, :3] / scale) ** 2))
+
+        robot = min(
             (moved(robot, transform_from_twist(about * t)) for t in np.linspace(0, 2 * np.pi, 72, endpoint=False)),
-            key=lambda r: float(np.sum(held(r) ** 2)),
+            key=apart,
         )
-        robot = best
     xi = np.zeros(6)
     for _ in range(20):
         e = held(moved(robot, transform_from_twist(xi)))

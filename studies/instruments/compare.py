@@ -5,6 +5,7 @@ method that takes the instrument.
 
     python studies/instruments/compare.py [--draws 30] [--kinds camera,...] [--out study-out/instruments]
 
+The scale bar: a 400 mm bar at 80 places, its nests touched in turn (160 rows), 0.005 mm.
 The camera: 30 images, each of at least 30 corners of a 9 x 6 chessboard of 40 mm squares
 about 1 m from a 1280 x 960 camera (f = 900 px, with distortion), 1 px noise per coordinate;
 the board's pose unknown, the camera's on the flange the model's tool.
@@ -45,7 +46,7 @@ from casadical.coordinates.jacobian import free_basis, weighted_jacobian
 from casadical.data.camera import Camera, chessboard
 from casadical.data.frames import rigid_fit
 from casadical.data.instruments import Instrument, touching
-from casadical.data.measurements import Measurements, simulate_contacts, simulate_images
+from casadical.data.measurements import Measurements, simulate_contacts, simulate_images, simulate_lengths
 from casadical.kinematics.lie import transform_from_twist
 from casadical.problem import Problem
 
@@ -53,7 +54,7 @@ ROOT = Path(__file__).resolve().parents[2]
 ROBOTS = {"robot6": ("robot6_nominal", "robot6_strict"), "ur5": ("ur5_nominal", "ur5_actual")}
 ROWS = 160
 """Rows per instrument set (the tracker's poses, the contacts over all instruments)."""
-KINDS = ("tracker", "positions", "probe", "ballbar", "camera")
+KINDS = ("tracker", "positions", "probe", "ballbar", "bar", "camera")
 IMAGES = 30
 """Images per camera set."""
 SIZE = {False: f"{ROWS} rows", True: f"{IMAGES} images"}
@@ -98,6 +99,10 @@ def data_for(actual, kind: str, noisy: np.random.Generator | None) -> Measuremen
     pick = np.random.default_rng(7)
     if kind == "camera":
         return camera_images(actual, noisy)
+    if kind == "bar":
+        # a 400 mm scale bar at 80 places, its two nests touched in turn, 0.005 mm
+        bar = Instrument("scale bar", "length", 0.005, radius=400.0)
+        return simulate_lengths(actual, bar, ROWS // 2, pick, noisy)
     if kind in ("tracker", "positions"):
         motor = sample_configurations(actual, ROWS, pick)
         data = simulate(actual, motor, NoiseModel() if noisy else None, noisy)
