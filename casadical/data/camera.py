@@ -232,6 +232,25 @@ def _images(frames: NDArray[np.float64]) -> list[NDArray[np.int_]]:
     return [np.flatnonzero(inverse.reshape(-1) == k) for k in range(inverse.max() + 1)]
 
 
+def image_poses(
+    cam: Camera, frames: NDArray[np.float64], points: NDArray[np.int_], uv: NDArray[np.float64], keep=None
+) -> tuple[list[NDArray[np.float64]], list[NDArray[np.float64]]]:
+    """Each image's frame and its board pose in the camera (:func:`board_in_camera`), for the
+    images of rows ``keep`` (a mask; all rows by default) with enough points and not
+    degenerate."""
+    F, T = [], []
+    for rows in _images(frames):
+        rows = rows if keep is None else rows[keep[rows]]
+        if len(rows) < (4 if cam.planar else 6):
+            continue
+        try:
+            T.append(board_in_camera(cam, points[rows], uv[rows]))
+        except CalibrationError:
+            continue
+        F.append(frames[rows[0]])
+    return F, T
+
+
 def camera_and_board(
     cam: Camera, frames: NDArray[np.float64], fixed: NDArray[np.float64]
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -294,17 +313,10 @@ def fitted_fixed_pose(
         When no image has enough points for its board pose.
     """
     w = np.ones(len(points)) if weights is None else np.asarray(weights, float)
-    guesses = []
-    for rows in _images(frames):
-        rows = rows[w[rows] > 0]
-        if len(rows) < (4 if cam.planar else 6):
-            continue
-        try:
-            Tcb = board_in_camera(cam, points[rows], uv[rows])
-        except CalibrationError:
-            continue
-        F = frames[rows[0]]
-        guesses.append(F @ Tcb if cam.mount == "hand" else F @ invert_transform(Tcb))
+    guesses = [
+        F @ Tcb if cam.mount == "hand" else F @ invert_transform(Tcb)
+        for F, Tcb in zip(*image_poses(cam, frames, points, uv, w > 0))
+    ]
     if not guesses:
         raise CalibrationError("no image has enough board points for its pose")
     T = _mean_pose(np.array(guesses))
@@ -368,15 +380,7 @@ def hand_eye_tool(
     out) and their pixels: each image's board pose (:func:`board_in_camera`) and the
     hand-eye equation between consecutive images (:func:`hand_eye`); None when fewer than
     three images give a pose."""
-    F, T = [], []
-    for rows in _images(flanges):
-        if len(rows) < (4 if cam.planar else 6):
-            continue
-        try:
-            T.append(board_in_camera(cam, points[rows], uv[rows]))
-        except CalibrationError:
-            continue
-        F.append(flanges[rows[0]])
+    F, T = image_poses(cam, flanges, points, uv)
     if len(F) < 3:
         return None
     F, T = np.array(F), np.array(T)
