@@ -604,26 +604,45 @@ def test_a_length_bar_file_through_the_command_line(tmp_path):
 def test_an_explicit_solve_whose_iterates_leave_the_numbers_is_not_converged(monkeypatch):
     """IPOPT stopping with an invalid number (measured on the paper's robot from 264 mm off, a
     ballbar and a datum sphere: the 18th draw of the instruments study, whose free reference
-    solve then raised a LinAlgError on the returned model): the start returned,
-    not-converged, said; injected here as IPOPT's answer."""
+    solve then raised a LinAlgError on the returned model), injected here as IPOPT's answer:
+    on a tracker's positions the start returned, not-converged, said; on contacts alone,
+    where a relation-keeping fit that fails is solved again from the free fit projected onto
+    the relations, that second solve's answer (IPOPT answering again), the failure said."""
     from casadical.methods import explicit
 
     nom, act = (load_problem(x) for x in PAIRS["ur5"])
-    data = contact_data(act, instruments_about(act, "plane,plane,plane,sphere"), per=20)
-    problem = Problem(nominal=nom, data=data)
-    solver = explicit.solver_for(problem)
+    tracker = simulate(act, sample_configurations(act, 30, np.random.default_rng(2)))
+    contacts = contact_data(act, instruments_about(act, "plane,plane,plane,sphere"), per=20)
+    for data, breaks in ((tracker, 10**6), (contacts, 1)):
+        solver = explicit.solver_for(Problem(nominal=nom, data=data))
+        broken = _BrokenFirst(solver, breaks)
+        monkeypatch.setattr(solver, "solver", broken)
+        res = calibrate(nom, data, "explicit")
+        if data is tracker:
+            assert res.verdict == "not-converged", res.message
+            assert "non-finite" in res.message
+        else:
+            assert broken.calls > 1, res.message
+            assert res.verdict in ("ok", "imprecise"), res.message
+            assert "solved again from the free fit" in res.message and aligned_error(act, res.robot) < 1e-6
 
-    class Broken:
-        def __call__(self, **kw):
-            return {"x": np.full(solver.n_z, np.nan), "f": 0.0, "lam_g": np.zeros(solver.n_h)}
 
-        def stats(self):
-            return {"return_status": "Invalid_Number_Detected", "iter_count": 7}
+class _BrokenFirst:
+    """IPOPT answering with non-finite numbers ``breaks`` times, then as itself."""
 
-    monkeypatch.setattr(solver, "solver", Broken())
-    res = calibrate(nom, data, "explicit")
-    assert res.verdict == "not-converged", res.message
-    assert "non-finite" in res.message
+    def __init__(self, solver, breaks: int):
+        self.real, self.solver, self.breaks, self.calls = solver.solver, solver, breaks, 0
+
+    def __call__(self, **kw):
+        self.calls += 1
+        if self.calls > self.breaks:
+            return self.real(**kw)
+        return {"x": np.full(self.solver.n_z, np.nan), "f": 0.0, "lam_g": np.zeros(self.solver.n_h)}
+
+    def stats(self):
+        if self.calls > self.breaks:
+            return self.real.stats()
+        return {"return_status": "Invalid_Number_Detected", "iter_count": 7}
 
 
 @pytest.mark.parametrize("robot", ["ur5", "robot6"])
@@ -666,3 +685,29 @@ def test_a_length_bars_explicit_fit_from_far_is_in_the_free_fits_gauge():
     q = sample_configurations(act, 50, np.random.default_rng(9))
     gap = explicit.robot.forward_kinematics(q)[:, :3, 3] - free.robot.forward_kinematics(q)[:, :3, 3]
     assert np.abs(gap).max() < 1.0
+
+
+def test_a_relation_keeping_fit_of_contacts_that_folds_the_arm_is_solved_again_from_the_free_fit():
+    """Three unknown planes through the workspace's middle and a datum sphere beside it, noisy,
+    from the paper's robot's nominal 264 mm off (the instruments study's probe set): the
+    constrained method folds the arm to a point that fits every unknown plane and the sphere
+    (cost 4e-12, 932 mm wrong, in every one of 30 draws), where the free method does not.
+    Solved again from the free fit projected onto the relations it reaches the arm in the
+    draw measured here (in 1 of 8 draws; the others stall near the tip on axis 6 and stay
+    not-converged, said), and says so; without the second solve it is not-converged. The
+    explicit method, the relations' curvature in its Hessian, reaches the arm directly in
+    every draw (it was not-converged in 23 of 30)."""
+    nom, act = (load_problem(x) for x in PAIRS["robot6"])
+    p = act.forward_kinematics(sample_configurations(act, 400, np.random.default_rng(11)))[:, :3, 3]
+    c = p.mean(axis=0)
+    near = p[np.argmin(np.linalg.norm(p - c, axis=1))]
+    placed = [(Instrument(f"plane {a}", "plane", 0.01), np.r_[n, n @ c]) for a, n in zip("zxy", np.eye(3)[[2, 0, 1]])]
+    placed.append((Instrument("datum sphere", "sphere", 0.01, radius=25.0), np.r_[near - [0, 0, 25.0], 25.0]))
+    clean = contact_data(act, placed, seed=7)
+    for seed, methods in ((1005, ("constrained", "explicit")), (1000, ("explicit",))):
+        noisy = _with_noise(act, clean, placed, np.random.default_rng(seed))
+        for method in methods:
+            res = calibrate(nom, noisy, method)
+            assert res.verdict == "imprecise", (method, res.message)
+            assert aligned_error(act, res.robot) < 0.5, method
+            assert ("solved again from the free fit" in res.message) == (method == "constrained"), res.message

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import re
 from pathlib import Path
@@ -205,3 +206,31 @@ def test_every_registered_method_on_the_canonical_cases(method, nominal, actual,
     res = calibrate(nom, noisy, method, **kw)
     # at the optimum 0.5 * chi^2 is about (6N - parameters) / 2 = 285 for 100 poses
     assert res.converged and 200 < res.cost_final < 400
+
+
+def test_positions_only_with_an_error_the_model_lacks_no_longer_crawl():
+    """The crawl of issue 36 (the benchmark's case: the paper's robot perturbed, its readings
+    with a 3 mrad periodic error, 21 configurations, positions only), its two worst draws:
+    64 and 88 free iterations before the steps tilted axis 6 about the tool point's foot (a
+    direction the data barely see, exactly unseen at the nominal's tip on the axis); now
+    within 40 (measured 31 and 36; the issue's target is 15), at the cost of a tight
+    reference solve to 1e-9."""
+    from casadical.data.measurements import simulate
+
+    nominal = load_problem("robot6_nominal")
+    for seed in (4, 5):
+        rng = np.random.default_rng(seed)
+        tw = nominal.twists.copy()
+        for i in range(nominal.n):
+            eta = np.r_[rng.normal(0, 0.6, 3), rng.normal(0, 6e-4, 3)]
+            tw[i] = adjoint_from_transform(transform_from_twist(eta)) @ tw[i]
+        tool = transform_from_twist(np.r_[rng.normal(0, 1.2, 3), rng.normal(0, 1e-3, 3)]) @ nominal.tool
+        actual = nominal.with_twists(tw).replace(tool=tool)
+        motor = sample_configurations(actual, 21, rng)
+        phase = rng.uniform(0, 2 * np.pi, nominal.n)
+        data = simulate(actual, motor + 3e-3 * (np.sin(motor + phase) + np.sin(2 * motor)), NoiseModel(), rng)
+        data = dataclasses.replace(data, motor=motor, has_orientation=np.zeros(data.n_poses, bool))
+        res = calibrate(nominal, data, "free")
+        tight = calibrate(nominal, data, "free", options=Options(2000, 1e-14, 1e-14))
+        assert res.converged and res.iterations <= 40, res.iterations
+        assert res.cost_final == pytest.approx(tight.cost_final, rel=1e-9)

@@ -268,6 +268,31 @@ def axis_points(robot: Robot) -> NDArray[np.float64]:
     return np.where(rot[:, None], cross(w, tw[:, :3]) / np.where(rot, ww, 1.0)[:, None], 0.0)
 
 
+TIP_NEAR_MM = 10.0
+"""An axis that passes this near the tool point sees its tilt about the point through a lever
+this short: a direction positions barely determine (its information goes with the lever's
+square), whose valley the free method's steps follow in the chart of :func:`tip_pivots`."""
+
+
+def tip_pivots(robot: Robot, hold: frozenset[str] = frozenset()) -> NDArray[np.float64]:
+    """:func:`axis_points`, but for a rotational joint whose axis passes within
+    :data:`TIP_NEAR_MM` of the tool point (at home) the axis' point nearest the tool point:
+    tilting such an axis about that point barely moves the tool point, a direction the data
+    scarcely see, which the step then takes as one rotation (a straight line of the chart)
+    rather than a rotation and a translation that part at the first step's length. A joint
+    with a held coordinate keeps its pivot (the held values are of that chart)."""
+    pivots = axis_points(robot)
+    tip = robot.tool[:3, 3]
+    for i, j in enumerate(robot.joints):
+        if not j.rotational or any(nm.startswith(f"J{i + 1}.") for nm in hold):
+            continue
+        w = robot.twists[i, 3:] / np.linalg.norm(robot.twists[i, 3:])
+        foot = pivots[i] + w * (w @ (tip - pivots[i]))
+        if np.linalg.norm(tip - foot) < TIP_NEAR_MM:
+            pivots[i] = foot
+    return pivots
+
+
 def apply_step(robot: Robot, basis: StepBasis, delta: NDArray[np.float64]) -> Robot:
     """The robot after the step ``delta``: valid joints by construction."""
     n = robot.n

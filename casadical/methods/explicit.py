@@ -15,8 +15,14 @@ Formulation (:class:`ExplicitSolver`):
 
 Speed: a small SX function per pose returns its cost, gradient and Gauss-Newton Hessian
 ``J^T J``; ``map`` sums them over the poses; IPOPT gets that gradient and ``J^T J`` as the
-Hessian of the Lagrangian (the constraints' curvature is left out on purpose: with it the
-bilinear perpendicularity rows make IPOPT regularise and crawl). The solver is built once
+Hessian of the Lagrangian. The relations' own curvature is left out there: beside ``J^T J``
+it left IPOPT at its iteration limit on residuals far above the noise (an error the model
+lacks, positions only), and the poses' exact Hessian that mends it doubles the solve.
+Instruments' rows (planes, spheres, lengths) give their exact Hessian, and with them the
+relations' curvature enters: without it IPOPT's restoration stalled on the curved constraint
+set contacts reach from a far start (the paper's robot, 23 of 30 draws). A camera's rows
+keep ``J^T J``: their distorted projection's second derivatives cost six times their solve.
+The solver is built once
 per structure (robot structure, relations, number of poses, what is calibrated), compiled
 with the C compiler where one is found (pure CasADi otherwise), and reused with the data
 passed as parameters.
@@ -272,8 +278,13 @@ class ExplicitSolver:
         lam_f = ca.MX.sym("lam_f")
         lam_g = ca.MX.sym("lam_g", self.n_h)
         grad_f = ca.Function("nlp_grad_f", [Z, P], [fg, grad], ["x", "p"], ["f", "grad_f_x"])
+        # with instruments' rows the relations' own curvature too (see the module's note)
+        if instruments:
+            H = lam_f * H + ca.triu(ca.hessian(ca.dot(lam_g, G), Z)[0])
+        else:
+            H = lam_f * H
         hess = ca.Function(
-            "nlp_hess_l", [Z, P, lam_f, lam_g], [lam_f * H], ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"]
+            "nlp_hess_l", [Z, P, lam_f, lam_g], [H], ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"]
         )
         ipopt = {
             "print_level": 0,
@@ -297,7 +308,7 @@ class ExplicitSolver:
         self._jh = constraint_arrays(structure)["Jh"]
 
     def _instrument_functions(self, z, pg, d, rotational, twists, q, tool, X, L) -> list[list[ca.Function]]:
-        """Per instrument, its rows' cost, gradient and Gauss-Newton Hessian (upper
+        """Per instrument, its rows' cost, gradient and Hessian (exact but a camera's; upper
         triangle) with respect to the robot's variables and its own, as functions of
         ``(z, w, pg, pi, d)``."""
         out = []
@@ -322,11 +333,13 @@ class ExplicitSolver:
             zw = ca.vertcat(z, w)
             J = ca.jacobian(r, zw)
             c = 0.5 * ca.sumsqr(r)
+            # the rows' exact curvature, a camera's Gauss-Newton one (the module's note)
+            curvature = J.T @ J if spec.kind == "camera" else ca.hessian(c, zw)[0]
             out.append(
                 [
                     ca.Function("row_cost", [z, w, pg, pi, dv], [c]),
                     ca.Function("row_grad", [z, w, pg, pi, dv], [c, ca.gradient(c, zw)]),
-                    ca.Function("row_hess", [z, w, pg, pi, dv], [ca.triu(J.T @ J)]),
+                    ca.Function("row_hess", [z, w, pg, pi, dv], [ca.triu(curvature)]),
                 ]
             )
         return out

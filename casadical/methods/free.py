@@ -8,11 +8,12 @@ Jacobian has full column rank 4r + 2t + 6 (+ ratios, couplings) on generic data.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import numpy as np
 
-from casadical.coordinates.jacobian import free_basis, weighted_jacobian
+from casadical.coordinates.jacobian import free_basis, tip_pivots, weighted_jacobian
 from casadical.methods.lm import Options, levenberg_marquardt
 from casadical.problem import Problem
 from casadical.result import Solution
@@ -49,5 +50,11 @@ def solve(problem: Problem, options: Options | None = None) -> Solution:
                 + ", ".join(str(i + 1) for i in dropped)
                 + " depend on the Adjoint errors (eq. 7) and were not calibrated"
             )
-    out = levenberg_marquardt(problem, lambda r: free_basis(r, problem, offsets), options=options or Options())
+    # the steps tilt an axis that passes by the tool point about the point nearest it: a
+    # straight line of the chart along the direction the data scarcely see
+    out = levenberg_marquardt(
+        problem,
+        lambda r: dataclasses.replace(free_basis(r, problem, offsets), pivot=tip_pivots(r, problem.hold)),
+        options=options or Options(),
+    )
     return out.solution("free", t0, note)

@@ -3,7 +3,8 @@ probe on three planes and a datum sphere, a ballbar about a pivot with a datum s
 eye-in-hand camera seeing a chessboard, on the paper's 6-DoF robot and the UR5, by every
 method that takes the instrument.
 
-    python studies/instruments/compare.py [--draws 30] [--kinds camera,...] [--out study-out/instruments]
+    python studies/instruments/compare.py [--draws 30] [--kinds camera,...] [--robots ur5,...]
+        [--methods free,...] [--out study-out/instruments]
 
 The scale bar: a 400 mm bar at 80 places, its nests touched in turn (160 rows), 0.005 mm.
 The camera: 30 images, each of at least 30 corners of a 9 x 6 chessboard of 40 mm squares
@@ -22,9 +23,10 @@ nominal model. Per instrument and method, over the draws:
   and ``held_out_accepted_max_mm`` its largest over the draws given ok, imprecise or
   model-limited;
 * ``spread_mm``: the RMS over those configurations of the calibrated tool origins' spread
-  across draws (all in the same gauge), against ``predicted_mm``, the Cramer-Rao prediction
-  from the first draw's covariance (the fit's own: ``sqrt(mean trace(J C J^T))``): their
-  ratio is 1 when the stated covariance is the true one.
+  across draws (all in the same gauge), against ``predicted_mm``, the Cramer-Rao prediction:
+  the RMS over those draws of each one's own (from its fit's covariance,
+  ``sqrt(mean trace(J C J^T))``; ``predicted_min_mm`` and ``predicted_max_mm`` the smallest
+  and largest of them): their ratio is 1 when the stated covariance is the true one.
 
 Writes ``instruments.csv`` (one row per robot, instrument and method) and ``instruments.png``.
 """
@@ -55,6 +57,7 @@ ROBOTS = {"robot6": ("robot6_nominal", "robot6_strict"), "ur5": ("ur5_nominal", 
 ROWS = 160
 """Rows per instrument set (the tracker's poses, the contacts over all instruments)."""
 KINDS = ("tracker", "positions", "probe", "ballbar", "bar", "camera")
+METHODS = ("free", "constrained", "projection", "explicit")
 IMAGES = 30
 """Images per camera set."""
 SIZE = {False: f"{ROWS} rows", True: f"{IMAGES} images"}
@@ -133,16 +136,21 @@ def predicted_rms(res, q: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.einsum("nak,kl,nal->n", J, res.covariance, J))))
 
 
-def run(draws: int, kinds: tuple[str, ...] = KINDS) -> list[dict]:
+def run(
+    draws: int,
+    kinds: tuple[str, ...] = KINDS,
+    robots: tuple[str, ...] = tuple(ROBOTS),
+    methods: tuple[str, ...] = METHODS,
+) -> list[dict]:
     q = None
     out = []
-    for robot, (nominal, actual) in ROBOTS.items():
+    for robot in robots:
+        nominal, actual = ROBOTS[robot]
         nom, act = (load_robot(ROOT / "problems" / f"{x}.toml") for x in (nominal, actual))
         q = sample_configurations(act, 500, np.random.default_rng(5))
         for kind in kinds:
-            methods = ["free", "constrained", "projection", "explicit"]
             for method in methods:
-                errors, accepted, points, verdicts, predicted = [], [], [], [], float("nan")
+                errors, accepted, points, verdicts, predictions = [], [], [], [], []
                 for k in range(draws):
                     data = data_for(act, kind, np.random.default_rng(1000 + k))
                     with warnings.catch_warnings():
@@ -155,13 +163,15 @@ def run(draws: int, kinds: tuple[str, ...] = KINDS) -> list[dict]:
                     if res.verdict in ("ok", "imprecise", "model-limited"):
                         accepted.append(errors[-1])
                     points.append(res.robot.forward_kinematics(q)[:, :3, 3])
-                    if not np.isfinite(predicted) and res.covariance.size:
-                        predicted = predicted_rms(res, q)
+                    if res.covariance.size:
+                        predictions.append(predicted_rms(res, q))
                 spread = (
                     float(np.sqrt(np.mean(np.var(np.array(points), axis=0, ddof=1).sum(axis=1))))
                     if len(points) > 2
                     else float("nan")
                 )
+                # each draw's own prediction, their RMS: a covariance varies with its fit
+                predicted = float(np.sqrt(np.mean(np.square(predictions)))) if predictions else float("nan")
                 row = {
                     "robot": robot,
                     "instrument": kind,
@@ -172,12 +182,15 @@ def run(draws: int, kinds: tuple[str, ...] = KINDS) -> list[dict]:
                     "held_out_accepted_max_mm": max(accepted) if accepted else float("nan"),
                     "spread_mm": spread,
                     "predicted_mm": predicted,
+                    "predicted_min_mm": min(predictions, default=float("nan")),
+                    "predicted_max_mm": max(predictions, default=float("nan")),
                     "spread_over_predicted": spread / predicted if predicted > 0 else float("nan"),
                 }
                 out.append(row)
                 print(
                     f"{robot:<7} {kind:<10} {method:<12} held-out {row['held_out_mm']:.4f} mm  spread "
-                    f"{spread:.4f} predicted {predicted:.4f} ({row['spread_over_predicted']:.3f})  {row['verdicts']}",
+                    f"{spread:.4f} predicted {predicted:.4f} ({row['spread_over_predicted']:.3f}; "
+                    f"{row['predicted_min_mm']:.4f}-{row['predicted_max_mm']:.4f})  {row['verdicts']}",
                     file=sys.stderr,
                     flush=True,
                 )
@@ -193,6 +206,8 @@ def plot(rows: list[dict], path: Path) -> None:
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), sharey=True)
     for ax, robot in zip(axes, ROBOTS):
         mine = [r for r in rows if r["robot"] == robot and r["method"] == "free"]
+        if not mine:
+            continue
         x = np.arange(len(mine))
         ax.bar(x - 0.2, [r["spread_mm"] for r in mine], 0.4, label="Monte Carlo spread")
         ax.bar(x + 0.2, [r["predicted_mm"] for r in mine], 0.4, label="Cramer-Rao prediction")
@@ -211,14 +226,18 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--draws", type=int, default=30)
     ap.add_argument("--kinds", default=",".join(KINDS), help="instrument sets, comma-separated")
+    ap.add_argument("--robots", default=",".join(ROBOTS), help="robots, comma-separated")
+    ap.add_argument("--methods", default=",".join(METHODS), help="methods, comma-separated")
     ap.add_argument("--out", default="study-out/instruments")
     args = ap.parse_args()
-    kinds = tuple(args.kinds.split(","))
-    if not set(kinds) <= set(KINDS):
-        ap.error(f"--kinds: expected some of {', '.join(KINDS)}")
+    chosen = {}
+    for flag, allowed in (("kinds", KINDS), ("robots", tuple(ROBOTS)), ("methods", METHODS)):
+        chosen[flag] = tuple(getattr(args, flag).split(","))
+        if not set(chosen[flag]) <= set(allowed):
+            ap.error(f"--{flag}: expected some of {', '.join(allowed)}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    rows = run(args.draws, kinds)
+    rows = run(args.draws, chosen["kinds"], chosen["robots"], chosen["methods"])
     with open(out / "instruments.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
         w.writeheader()
