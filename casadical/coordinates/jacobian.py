@@ -274,22 +274,26 @@ this short: a direction positions barely determine (its information goes with th
 square), whose valley the free method's steps follow in the chart of :func:`tip_pivots`."""
 
 
-def tip_pivots(robot: Robot, hold: frozenset[str] = frozenset()) -> NDArray[np.float64]:
-    """:func:`axis_points`, but for a rotational joint whose axis passes within
+def tip_pivots(
+    robot: Robot, pivots: NDArray[np.float64] | None = None, keep: NDArray[np.bool_] | None = None
+) -> NDArray[np.float64]:
+    """:func:`axis_points` (or ``pivots``, (n, 3), those points), but for a rotational joint whose axis passes within
     :data:`TIP_NEAR_MM` of the tool point (at home) the axis' point nearest the tool point:
     tilting such an axis about that point barely moves the tool point, a direction the data
     scarcely see, which the step then takes as one rotation (a straight line of the chart)
-    rather than a rotation and a translation that part at the first step's length. A joint
-    with a held coordinate keeps its pivot (the held values are of that chart)."""
-    pivots = axis_points(robot)
-    tip = robot.tool[:3, 3]
-    for i, j in enumerate(robot.joints):
-        if not j.rotational or any(nm.startswith(f"J{i + 1}.") for nm in hold):
-            continue
-        w = robot.twists[i, 3:] / np.linalg.norm(robot.twists[i, 3:])
-        foot = pivots[i] + w * (w @ (tip - pivots[i]))
-        if np.linalg.norm(tip - foot) < TIP_NEAR_MM:
-            pivots[i] = foot
+    rather than a rotation and a translation that part at the first step's length. Joints
+    marked in ``keep`` (n,) keep their points (a held coordinate's values are of that chart)."""
+    pivots = axis_points(robot) if pivots is None else pivots.copy()
+    w = robot.twists[:, 3:]
+    norm = np.linalg.norm(w, axis=1)
+    rot = np.array([j.rotational for j in robot.joints]) & (norm > 0)
+    w = w / np.where(rot, norm, 1.0)[:, None]
+    d = robot.tool[:3, 3] - pivots
+    foot = pivots + w * np.einsum("ij,ij->i", w, d)[:, None]
+    near = rot & (np.linalg.norm(robot.tool[:3, 3] - foot, axis=1) < TIP_NEAR_MM)
+    if keep is not None:
+        near &= ~keep
+    pivots[near] = foot[near]
     return pivots
 
 

@@ -8,12 +8,12 @@ Jacobian has full column rank 4r + 2t + 6 (+ ratios, couplings) on generic data.
 
 from __future__ import annotations
 
-import dataclasses
 import time
 
 import numpy as np
 
-from casadical.coordinates.jacobian import free_basis, tip_pivots, weighted_jacobian
+from casadical.coordinates.jacobian import StepBasis, free_basis, tip_pivots, weighted_jacobian
+from casadical.kinematics.model import Robot
 from casadical.methods.lm import Options, levenberg_marquardt
 from casadical.problem import Problem
 from casadical.result import Solution
@@ -52,9 +52,12 @@ def solve(problem: Problem, options: Options | None = None) -> Solution:
             )
     # the steps tilt an axis that passes by the tool point about the point nearest it: a
     # straight line of the chart along the direction the data scarcely see
-    out = levenberg_marquardt(
-        problem,
-        lambda r: dataclasses.replace(free_basis(r, problem, offsets), pivot=tip_pivots(r, problem.hold)),
-        options=options or Options(),
-    )
+    keep = np.array([any(nm.startswith(f"J{i + 1}.") for nm in problem.hold) for i in range(problem.nominal.n)])
+
+    def basis_at(r: Robot) -> StepBasis:
+        b = free_basis(r, problem, offsets)
+        b.pivot[:] = tip_pivots(r, b.pivot, keep)  # a fresh basis: its own arrays
+        return b
+
+    out = levenberg_marquardt(problem, basis_at, options=options or Options())
     return out.solution("free", t0, note)
