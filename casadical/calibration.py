@@ -16,7 +16,13 @@ from scipy.special import chdtrc
 
 from casadical.analysis.assess import assess, refused
 from casadical.analysis.compliance import fit_with_compliance
-from casadical.analysis.contacts import camera_start, check_contacts, geometry_note, hidden_by_contacts
+from casadical.analysis.contacts import (
+    camera_start,
+    check_contacts,
+    geometry_note,
+    hidden_by_contacts,
+    solved_again_from_free_fit,
+)
 from casadical.analysis.fitstats import predicted_cost
 from casadical.analysis.gate import Gate, gate
 from casadical.analysis.mistakes import diagnose, excess
@@ -206,7 +212,6 @@ def _calibrate(
         if g.unidentified or g.too_few:
             result = refused(problem, record.name, g, keeps, notes)
         else:
-            posed = problem
             problem = problem.replace(unknowns=problem.unknowns.holding(g.hold))
             result = _solve(problem, record, options, vopts, g, keeps, notes, _free_reference(problem, reference))
 
@@ -218,7 +223,11 @@ def _calibrate(
 
             contacts_only = problem.data.contacts and np.all(problem.data.instrument >= 0)
             if contacts_only and keeps and (result.undetermined or result.verdict == "not-converged"):
-                result = _from_free_fit(posed, record, options, vopts, g, notes, result)
+
+                def solve(p: Problem, said: list[str]) -> Result:
+                    return _solve(p, record, options, vopts, g, True, notes + said)
+
+                result = solved_again_from_free_fit(problem, result, solve)
             if result.undetermined and contacts_only:
                 result = hidden_by_contacts(result)
             elif result.undetermined:
@@ -536,34 +545,6 @@ def _solve(
     elif best_free is free_fit:
         return result
     return assess(problem, solution, g, keeps, notes, vopts, best_free)
-
-
-def _from_free_fit(
-    posed: Problem, record: Method, options: Any, vopts: VerdictOptions, g: Gate, notes: list[str], first: Result
-) -> Result:
-    """A relation-keeping fit of contacts alone that failed or reached a geometry hiding
-    directions the start saw (the arm folded so that every contact is one point fits every
-    unknown plane and sphere, at a cost far below the noise's), solved once more from the free
-    fit (which the fold does not draw) projected onto the relations; kept where that answer
-    converged and sees every direction."""
-    held = posed.replace(unknowns=posed.unknowns.holding(g.hold))
-    try:
-        restart = project_onto_relations(free.solve(held.replace(relations=())).robot, posed.relations or ())
-    except CalibrationError:
-        return first
-    what = (
-        f"reached a geometry where {', '.join(first.undetermined)} cannot be seen"
-        if first.undetermined
-        else "did not converge"
-    )
-    note = (
-        f"the first solve {what} (cost {first.cost_final:.3g}); solved again from the free fit projected onto the "
-        "relations"
-    )
-    second = _solve(held.replace(nominal=restart), record, options, vopts, g, True, notes + [note])
-    if second.undetermined or second.verdict == "not-converged":
-        return first
-    return dataclasses.replace(second, cost_initial=first.cost_initial, iterations=first.iterations + second.iterations)
 
 
 def _gap(a: Robot, b: Robot, problem: Problem) -> float:

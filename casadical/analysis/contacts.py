@@ -14,6 +14,7 @@ then refuses, naming the fix.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -38,8 +39,10 @@ from casadical.data.measurements import (
     simulate,
 )
 from casadical.errors import CalibrationError
+from casadical.kinematics.constraints import project_onto_relations
 from casadical.kinematics.lie import adjoint_from_transform, rotvec_from_rotation, transform_from_twist
 from casadical.kinematics.model import Robot
+from casadical.methods import free
 from casadical.problem import Problem, weighted_residuals
 from casadical.result import Result
 
@@ -288,6 +291,33 @@ def camera_start(robot: Robot, data: Measurements, notes: list[str]) -> Robot:
             robot = candidate
         break  # the tool is one: the first camera's
     return robot
+
+
+def solved_again_from_free_fit(
+    problem: Problem, first: Result, solve: Callable[[Problem, list[str]], Result]
+) -> Result:
+    """A relation-keeping fit of contacts alone that failed or reached a geometry hiding
+    directions the start saw (the arm folded so that every contact is one point fits every
+    unknown plane and sphere, at a cost far below the noise's), solved once more by ``solve``
+    (the method, with a note) from the free fit of ``problem`` (which the fold does not draw)
+    projected onto its relations; kept where that answer converged and sees every direction."""
+    try:
+        restart = project_onto_relations(free.solve(problem.replace(relations=())).robot, problem.relations or ())
+    except CalibrationError:
+        return first
+    what = (
+        f"reached a geometry where {', '.join(first.undetermined)} cannot be seen"
+        if first.undetermined
+        else "did not converge"
+    )
+    note = (
+        f"the first solve {what} (cost {first.cost_final:.3g}); solved again from the free fit projected onto the "
+        "relations"
+    )
+    second = solve(problem.replace(nominal=restart), [note])
+    if second.undetermined or second.verdict == "not-converged":
+        return first
+    return dataclasses.replace(second, cost_initial=first.cost_initial, iterations=first.iterations + second.iterations)
 
 
 def hidden_by_contacts(result: Result) -> Result:
