@@ -129,6 +129,21 @@ def test_the_consistency_test_has_uniform_p_values_under_a_right_model(poses, se
         assert abs(np.mean(p < q) - q) < 3.5 * sd, (q, np.mean(p < q), np.sort(p))
 
 
+@pytest.mark.parametrize(("a", "b"), [(2, 600), (5, 100), (6, 6), (30, 420), (40, 40), (150, 420), (100, 10)])
+def test_imhofs_integral_is_the_f_distributions_tail(a, b):
+    """The consistency p-value's integral against an exact reference: ``chi2(a) / a -
+    t chi2(b) / b > 0`` is ``F(a, b) > t``, from p near 1 down to 1e-12, to 1e-12. Dropping
+    the half in Imhof's angle or the interval map's Jacobian fails every pair; the middle
+    Gauss weight 10 % off (the error estimate stops the refinement early) fails three."""
+    from scipy.stats import f as f_dist
+
+    from casadical.analysis.crossval import _imhof_sf
+
+    for t in (0.3, 0.8, 1.0, 1.3, 2.0, 3.0, 5.0):
+        lams, mult = np.array([1.0 / a, -t / b]), np.array([a, b], float)
+        assert abs(_imhof_sf(lams, mult) - f_dist.sf(t, a, b)) < 1e-12, t
+
+
 def test_the_consistency_test_sees_a_systematic_excess():
     """Power: a deflecting arm's excess over the noise is systematic, and the test says so
     (p below 1e-3 in most data sets), while the verdict stays model-limited: the accuracy

@@ -154,13 +154,100 @@ class CrossValidation:
         return out + f" ({self.ratio:.3g} times what the stated noise predicts)"
 
 
-def _imhof_sf(lams: NDArray[np.float64], mult: NDArray[np.float64]) -> float:
-    """``P(sum_i lams_i chi2(mult_i) > 0)`` by Imhof's (1961) inversion formula."""
+# Gauss-Kronrod 7/15 (QUADPACK's qk15): the Kronrod nodes on [0, 1] from the middle out,
+# the 15-point weights, and the 7-point Gauss weights at the odd ones
+_XK = np.array(
+    [
+        0.991455371120812639206854697526329,
+        0.949107912342758524526189684047851,
+        0.864864423359769072789712788640926,
+        0.741531185599394439863864773280788,
+        0.586087235467691130294144838258730,
+        0.405845151377397166906606412076961,
+        0.207784955007898467600689403773245,
+    ]
+)
+_WK = np.array(
+    [
+        0.022935322010529224963732008058970,
+        0.063092092629978553290700663189204,
+        0.104790010322250183839876322541518,
+        0.140653259715525918745189590510238,
+        0.169004726639267902826583426598550,
+        0.190350578064785409913256402421014,
+        0.204432940075298892414161999234649,
+    ]
+)
+_WK0 = 0.209482141084727828012999174891714
+_WG = np.array(
+    [
+        0.129484966168869693270611432679082,
+        0.279705391489276667901467771423780,
+        0.381830050505118944950369775488975,
+    ]
+)
+_WG0 = 0.417959183673469387755102040816327
+KRONROD_NODES = np.concatenate([-_XK, [0.0], _XK[::-1]])
+"""The 15 nodes of the Gauss-Kronrod rule on [-1, 1], ascending."""
+KRONROD_WEIGHTS = np.concatenate([_WK, [_WK0], _WK[::-1]])
+"""Their 15-point weights."""
+GAUSS_WEIGHTS = np.zeros(15)
+"""The embedded 7-point Gauss rule's weights on the same nodes (zero at the Kronrod-only ones)."""
+GAUSS_WEIGHTS[[1, 3, 5]] = _WG
+GAUSS_WEIGHTS[7] = _WG0
+GAUSS_WEIGHTS[[13, 11, 9]] = _WG
+
+
+def _imhof_integrand(u: NDArray[np.float64], lams: NDArray[np.float64], mult: NDArray[np.float64]):
+    """Imhof's ``sin(theta(u)) / (u rho(u))`` at the points ``u`` (> 0), all at once."""
+    lu = u[:, None] * lams[None, :]
+    theta = 0.5 * (np.arctan(lu) @ mult)
+    log_rho = 0.25 * (np.log1p(lu * lu) @ mult)
+    return np.sin(theta) * np.exp(-log_rho) / u  # exp(-x): no overflow far out
+
+
+def _imhof_sf(lams: NDArray[np.float64], mult: NDArray[np.float64], tol: float = 1e-11) -> float:
+    """``P(sum_i lams_i chi2(mult_i) > 0)`` by Imhof's (1961) inversion formula.
+
+    The integral over ``u`` in ``[0, inf)`` is taken on ``u = s t / (1 - t)``, ``t`` in
+    ``[0, 1)`` (``s`` the weights' RMS reciprocal: where the integrand changes), by an
+    adaptive Gauss-Kronrod 7/15 rule that evaluates every interval of a round in one call
+    (a Python call a point cost most of a cross-validation), to ``tol`` absolute; a
+    form of few degrees of freedom (a slow tail) or a round limit hands it to QUADPACK.
+    """
+    total_mult = float(mult.sum())
+    if total_mult < 6 or not np.any(lams):
+        return _imhof_sf_quad(lams, mult)
+    s = 1.0 / np.sqrt(float(mult @ lams**2) / total_mult)
+    lo = np.linspace(0.0, 1.0, 9)[:-1]
+    width = np.full(8, 0.125)
+    value = error = 0.0
+    for _ in range(40):
+        half = 0.5 * width
+        t = (lo + half)[:, None] + half[:, None] * KRONROD_NODES[None, :]  # (intervals, 15)
+        u = s * t / (1.0 - t)
+        g = (_imhof_integrand(u.reshape(-1), lams, mult) * (s / (1.0 - t.reshape(-1)) ** 2)).reshape(t.shape)
+        K, G = half * (g @ KRONROD_WEIGHTS), half * (g @ GAUSS_WEIGHTS)
+        err = np.abs(K - G)
+        if error + err.sum() <= tol:
+            value += K.sum()
+            return float(min(max(0.5 + value / np.pi, 0.0), 1.0))
+        # intervals whose error is within their share of the tolerance are kept; the others halved
+        split = err > 0.5 * tol * width
+        value += K[~split].sum()
+        error += err[~split].sum()
+        lo = np.concatenate([lo[split], lo[split] + half[split]])
+        width = np.concatenate([half[split], half[split]])
+        if lo.size > 4096:
+            break
+    return _imhof_sf_quad(lams, mult)
+
+
+def _imhof_sf_quad(lams: NDArray[np.float64], mult: NDArray[np.float64]) -> float:
+    """:func:`_imhof_sf` by QUADPACK's infinite-range rule, one point at a time."""
 
     def integrand(u: float) -> float:
-        theta = 0.5 * float(np.sum(mult * np.arctan(lams * u)))
-        log_rho = 0.25 * float(np.sum(mult * np.log1p((lams * u) ** 2)))
-        return float(np.sin(theta) * np.exp(-log_rho) / u)  # exp(-x): no overflow far out
+        return float(_imhof_integrand(np.array([u]), lams, mult)[0])
 
     val, _ = quad(integrand, 0.0, np.inf, limit=400)
     return float(min(max(0.5 + val / np.pi, 0.0), 1.0))
@@ -372,7 +459,8 @@ def cross_validate(
             continue
         # a held contact is judged against its instrument as the other folds' rows put it
         geos = _trained_geometry(problem, model, np.flatnonzero(row_fold != f)) if data.contacts else None
-        res, _ = weighted_residuals(model, held, noise, geometries=geos)
+        tool = model.forward_kinematics(held.motor, held.payload)  # once for both residuals
+        res, _ = weighted_residuals(model, held, noise, poses=tool, geometries=geos)
         rr = res.reshape(-1)
         # the prediction: the stated noise plus the fold model's uncertainty, A_f C A_f^T
         keep = np.repeat(counted[rows], 6)
@@ -392,7 +480,7 @@ def cross_validate(
         own = r[six][keep]
         chi2_counted += float(own @ own)
         dof += int(held.components.sum())
-        dp, dr = pose_residuals(model, held, geos)
+        dp, dr = pose_residuals(model, held, geos, tool)
         dps.append(dp)
         drs.append(dr[held.has_orientation])
         del Af, Ak, z  # one fold's rows at a time

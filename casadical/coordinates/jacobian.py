@@ -335,7 +335,7 @@ def apply_step(robot: Robot, basis: StepBasis, delta: NDArray[np.float64]) -> Ro
     w /= np.where(rot, np.sqrt(np.einsum("ij,ij->i", w, w)), 1.0)[:, None]
     v += np.where(rot, pitches - np.einsum("ij,ij->i", v, w), 0.0)[:, None] * w
     v /= np.where(rot, 1.0, np.sqrt(np.einsum("ij,ij->i", v, v)))[:, None]
-    out = robot.with_twists(tw, pitches).replace(tool=tool, transmission=C)
+    out = robot.with_twists(tw, pitches, tool=tool, transmission=C)
     if robot.compliance is not None and basis.compliance.size:
         dc = basis.compliance @ delta
         if dc.any():

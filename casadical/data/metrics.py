@@ -66,13 +66,17 @@ class ResidualStats:
 
 
 def pose_residuals(
-    model: Robot, data: Measurements, geometries: list[NDArray[np.float64]] | None = None
+    model: Robot,
+    data: Measurements,
+    geometries: list[NDArray[np.float64]] | None = None,
+    poses: NDArray[np.float64] | None = None,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Position (mm) and orientation (rad) residual norms per pose, model minus measured;
     the orientation is NaN for position-only rows. A contact row's position residual is
     its distance from its instrument's geometry (fitted to its rows at this model, or
-    ``geometries``), mm."""
-    g = row_poses(model, data)
+    ``geometries``), mm. ``poses``: the model's tool poses at the rows, (N, 4, 4), where
+    known."""
+    g = row_poses(model, data, poses)
     dp = np.linalg.norm(g[:, :3, 3] - data.position, axis=1)
     dr = np.linalg.norm(rotvec_from_rotation(g[:, :3, :3] @ np.swapaxes(data.rotation, 1, 2)), axis=1)
     if data.contacts:

@@ -149,12 +149,32 @@ def transform_from_twist(xi: ArrayLike) -> FloatArray:
     return out
 
 
+_CONSTANTS: dict[bytes, tuple[FloatArray, ...]] = {}
+_CONSTANTS_KEPT = 256
+"""Twist sets whose constants are remembered: a solve evaluates a few models many times."""
+
+
 def joint_exponential_constants(twists: ArrayLike) -> tuple[FloatArray, ...]:
-    """The per-joint constants of :func:`joint_exponentials` (a robot computes them once):
-    ``U`` and ``U^2`` flattened (n, 9), ``U (u x v')``, ``U^2 (u x v')`` and the
-    translation rate along the axis (n, 3), and the angle rate ``|omega|`` (0 for
-    prismatic joints), (n,)."""
-    xi = np.asarray(twists, dtype=float)
+    """The per-joint constants of :func:`joint_exponentials`: ``U`` and ``U^2`` flattened
+    (n, 9), ``U (u x v')``, ``U^2 (u x v')`` and the translation rate along the axis (n, 3),
+    and the angle rate ``|omega|`` (0 for prismatic joints), (n,). Remembered for the last
+    twist sets met (read-only arrays): the same model's kinematics is evaluated by every
+    test of a fit."""
+    xi = np.ascontiguousarray(twists, dtype=float)
+    key = xi.tobytes() + bytes(str(xi.shape), "ascii")
+    hit = _CONSTANTS.get(key)
+    if hit is not None:
+        return hit
+    if len(_CONSTANTS) >= _CONSTANTS_KEPT:
+        _CONSTANTS.clear()
+    out = _exponential_constants(xi)
+    for a in out:
+        a.setflags(write=False)
+    _CONSTANTS[key] = out
+    return out
+
+
+def _exponential_constants(xi: FloatArray) -> tuple[FloatArray, ...]:
     w, v = xi[:, 3:], xi[:, :3]
     norm = np.sqrt(np.einsum("ij,ij->i", w, w))
     rot = norm > 0

@@ -303,13 +303,14 @@ class Robot:
         lo, hi = np.asarray(self.region, dtype=float)
         return np.random.default_rng(seed).uniform(lo, hi, (count, self.n))
 
-    def with_twists(self, twists: ArrayLike, pitches: ArrayLike | None = None) -> Robot:
+    def with_twists(self, twists: ArrayLike, pitches: ArrayLike | None = None, **changes: object) -> Robot:
         """A copy with new joint twists (shape (n, 6)); types and ranges kept, and the
-        pitches too unless new ones (shape (n,)) are given."""
-        t = np.asarray(twists, dtype=float)
-        h = [j.pitch for j in self.joints] if pitches is None else [float(x) for x in np.asarray(pitches)]
-        joints = tuple(dataclasses.replace(j, twist=t[i].copy(), pitch=h[i]) for i, j in enumerate(self.joints))
-        return self.replace(joints=joints)
+        pitches too unless new ones (shape (n,)) are given; ``changes``: other fields
+        changed in the same copy (as :meth:`replace`)."""
+        t = np.array(twists, dtype=float)  # a copy: each joint's twist a row of it
+        h = [j.pitch for j in self.joints] if pitches is None else np.asarray(pitches, dtype=float).tolist()
+        joints = tuple(Joint(j.type, t[i], j.range, h[i], j.name) for i, j in enumerate(self.joints))
+        return self.replace(joints=joints, **changes)
 
 
 def _is_identity(T: NDArray[np.float64]) -> bool:

@@ -212,6 +212,16 @@ def levenberg_marquardt(
     while it < options.max_iterations:
         it += 1
         delta, lam = trust_step(A, g, radius)
+        if after_step is None and lam == 0.0:
+            # the Gauss-Newton step's own prediction: a step that would change the cost by
+            # a ten-thousandth of the tolerance (the model by a hundredth of a step at it)
+            # is not worth the evaluation that would confirm it
+            gain_gn = -float(g @ delta) - 0.5 * float(delta @ A @ delta)
+            if gain_gn < 1e-4 * options.cost_tolerance * c:
+                it -= 1  # no step taken
+                converged, status = True, "converged"
+                message = f"the next step would lower the cost by {gain_gn / max(c, 1e-300):.2g} (below tolerance)"
+                break
         if np.isfinite(radius):
             delta = delta + geodesic_correction(
                 A,
