@@ -22,6 +22,7 @@ from casadical.analysis.contacts import (
     geometry_note,
     hidden_by_contacts,
     solved_again_from_free_fit,
+    wants_free_start,
 )
 from casadical.analysis.fitstats import predicted_cost
 from casadical.analysis.gate import Gate, gate
@@ -222,7 +223,7 @@ def _calibrate(
                 )
 
             contacts_only = problem.data.contacts and np.all(problem.data.instrument >= 0)
-            if contacts_only and keeps and (result.undetermined or result.verdict == "not-converged"):
+            if contacts_only and keeps and wants_free_start(problem, result):
 
                 def solve(p: Problem, said: list[str]) -> Result:
                     return _solve(p, record, options, vopts, g, True, notes + said)

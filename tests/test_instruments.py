@@ -693,10 +693,14 @@ def test_a_relation_keeping_fit_of_contacts_that_folds_the_arm_is_solved_again_f
     constrained method folds the arm to a point that fits every unknown plane and the sphere
     (cost 4e-12, 932 mm wrong, in every one of 30 draws), where the free method does not.
     Solved again from the free fit projected onto the relations it reaches the arm in the
-    draw measured here (in 1 of 8 draws; the others stall near the tip on axis 6 and stay
-    not-converged, said), and says so; without the second solve it is not-converged. The
-    explicit method, the relations' curvature in its Hessian, reaches the arm directly in
-    every draw (it was not-converged in 23 of 30)."""
+    draws measured here (all of 1000-1011), and says so; without the second solve it is
+    not-converged, or poor-fit where the fold is what the size check sees (draw 1006: 3e-7 of
+    the nominal's size), which asks for the second solve too. Before the axes' normals were
+    kept under a fit's tilt it reached the arm in 1 of 8 (the start's axis 2, tilted 7
+    microradians, had its normals swapped, the held gauge no longer held the move along axis
+    1, and the second solve drifted 563 m along it, said not-converged). The explicit method,
+    the relations' curvature in its Hessian, reaches the arm directly in every draw (it was
+    not-converged in 23 of 30)."""
     nom, act = (load_problem(x) for x in PAIRS["robot6"])
     p = act.forward_kinematics(sample_configurations(act, 400, np.random.default_rng(11)))[:, :3, 3]
     c = p.mean(axis=0)
@@ -704,7 +708,12 @@ def test_a_relation_keeping_fit_of_contacts_that_folds_the_arm_is_solved_again_f
     placed = [(Instrument(f"plane {a}", "plane", 0.01), np.r_[n, n @ c]) for a, n in zip("zxy", np.eye(3)[[2, 0, 1]])]
     placed.append((Instrument("datum sphere", "sphere", 0.01, radius=25.0), np.r_[near - [0, 0, 25.0], 25.0]))
     clean = contact_data(act, placed, seed=7)
-    for seed, methods in ((1005, ("constrained", "explicit")), (1000, ("explicit",))):
+    for seed, methods in (
+        (1005, ("constrained", "explicit")),
+        (1000, ("constrained", "explicit")),
+        (1003, ("constrained",)),
+        (1006, ("constrained",)),
+    ):
         noisy = _with_noise(act, clean, placed, np.random.default_rng(seed))
         for method in methods:
             res = calibrate(nom, noisy, method)

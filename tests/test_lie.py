@@ -212,3 +212,22 @@ def test_array_functions_equal_casadi_calls() -> None:
             assert np.array_equal(o, w)
     with pytest.raises(ValueError, match="argument 1"):
         af(np.zeros(3), np.zeros(5))
+
+
+def test_an_axis_near_a_coordinate_axis_keeps_its_normals_however_a_fit_tilts_it():
+    """Axes along x, y and z tilted by up to 10 mrad in random directions (a calibrated
+    model's, or a start from an earlier calibration) keep the normals of the exact axis to
+    the tilt's size, and stay normal to the axis and to each other: a held coordinate holds
+    the same direction at the start and at the solution. Choosing the least component (the
+    rule before) swapped them at a tilt of a microradian, and the held rigid motion of a
+    contacts fit with them (the paper's robot drifted 563 m along axis 1)."""
+    rng = np.random.default_rng(3)
+    for e in np.eye(3):
+        a = np.array(lie.normals_of(e))
+        for _ in range(200):
+            d = e + rng.normal(0.0, 1.0, 3) * rng.uniform(1e-7, 1e-2)
+            b = np.array(lie.normals_of(d))
+            d /= np.linalg.norm(d)
+            assert np.abs(b - a).max() < 3 * np.abs(d - e).max() + 1e-12
+            assert np.abs(b @ d).max() < 1e-12 and abs(b[0] @ b[1]) < 1e-12
+            assert np.allclose(np.linalg.norm(b, axis=1), 1.0)

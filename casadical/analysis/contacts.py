@@ -21,6 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from casadical.analysis.fitstats import free_jacobian, holds_for_rank
+from casadical.analysis.mistakes import off_size, size_ratio
 from casadical.data.camera import hand_eye_tool
 from casadical.data.instruments import (
     check_geometry,
@@ -293,6 +294,16 @@ def camera_start(robot: Robot, data: Measurements, notes: list[str]) -> Robot:
     return robot
 
 
+def wants_free_start(problem: Problem, result: Result) -> bool:
+    """Whether a relation-keeping fit of contacts alone failed, hides directions the start saw,
+    or folded the arm (its size beyond :data:`~casadical.analysis.mistakes.SIZE_LIMIT` of the
+    start's: every contact one point, which unknown planes and spheres fit at no cost): the
+    cases :func:`solved_again_from_free_fit` solves once more."""
+    if result.undetermined or result.verdict == "not-converged":
+        return True
+    return off_size(size_ratio(result.robot, problem.nominal, problem.data))
+
+
 def solved_again_from_free_fit(
     problem: Problem, first: Result, solve: Callable[[Problem, list[str]], Result]
 ) -> Result:
@@ -309,13 +320,15 @@ def solved_again_from_free_fit(
         f"reached a geometry where {', '.join(first.undetermined)} cannot be seen"
         if first.undetermined
         else "did not converge"
+        if first.verdict == "not-converged"
+        else f"folded the arm ({size_ratio(first.robot, problem.nominal, problem.data):.3g} times the start's size)"
     )
     note = (
         f"the first solve {what} (cost {first.cost_final:.3g}); solved again from the free fit projected onto the "
         "relations"
     )
     second = solve(problem.replace(nominal=restart), [note])
-    if second.undetermined or second.verdict == "not-converged":
+    if second.undetermined or second.verdict == "not-converged" or wants_free_start(problem, second):
         return first
     return dataclasses.replace(second, cost_initial=first.cost_initial, iterations=first.iterations + second.iterations)
 

@@ -330,18 +330,25 @@ def adjoint_of_twist(xi: ArrayLike) -> FloatArray:
     return out
 
 
+NORMAL_FROM = 0.65
+"""The size of a direction's component below which its coordinate axis may make its normals
+(:func:`normals_of`): above ``1/sqrt 3`` so that one always does, below a 45-degree axis'
+``0.707`` so that such an axis does not sit at the switch."""
+
+
 def normals_of(directions: ArrayLike) -> tuple[FloatArray, FloatArray]:
     """Two unit vectors normal to each direction and to each other, (..., 3) each.
 
-    The first is ``d x e`` for the coordinate axis ``e`` least aligned with ``d``, so the
-    choice is smooth while that axis does not change; components within 1e-6 of the least
-    are a tie, the first of them taken (a nominal axis along a coordinate axis has two zero
-    components, and a fit that moves it by 1e-8 must not swap its normals).
+    The first is ``d x e`` for the first coordinate axis ``e`` whose component of ``d`` is
+    at most :data:`NORMAL_FROM` in size (one always is: the least is at most ``1/sqrt 3``),
+    so the choice is smooth while no component crosses that level: an axis near a
+    coordinate axis keeps its normals however a fit tilts it (choosing the least component
+    swapped them at a tilt of a microradian, and with them what a held coordinate holds).
     """
     d = np.asarray(directions, dtype=float)
     d = d / np.linalg.norm(d, axis=-1, keepdims=True)
     a = np.abs(d)
-    e = np.eye(3)[np.argmax(a <= a.min(axis=-1, keepdims=True) + 1e-6, axis=-1)]
+    e = np.eye(3)[np.argmax(a <= NORMAL_FROM, axis=-1)]
     u1 = cross(d, e)
     u1 = u1 / np.linalg.norm(u1, axis=-1, keepdims=True)
     return u1, cross(d, u1)
