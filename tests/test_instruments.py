@@ -687,31 +687,51 @@ def test_a_length_bars_explicit_fit_from_far_is_in_the_free_fits_gauge():
     assert np.abs(gap).max() < 1.0
 
 
-def test_a_relation_keeping_fit_of_contacts_that_folds_the_arm_is_solved_again_from_the_free_fit():
-    """Three unknown planes through the workspace's middle and a datum sphere beside it, noisy,
-    from the paper's robot's nominal 264 mm off (the instruments study's probe set): the
-    constrained method folds the arm to a point that fits every unknown plane and the sphere
-    (cost 4e-12, 932 mm wrong, in every one of 30 draws), where the free method does not.
-    Solved again from the free fit projected onto the relations it reaches the arm in the
-    draws measured here (all of 1000-1011), and says so; without the second solve it is
-    not-converged, or poor-fit where the fold is what the size check sees (draw 1006: 3e-7 of
-    the nominal's size), which asks for the second solve too. Before the axes' normals were
-    kept under a fit's tilt it reached the arm in 1 of 8 (the start's axis 2, tilted 7
-    microradians, had its normals swapped, the held gauge no longer held the move along axis
-    1, and the second solve drifted 563 m along it, said not-converged). The explicit method,
-    the relations' curvature in its Hessian, reaches the arm directly in every draw (it was
-    not-converged in 23 of 30)."""
-    nom, act = (load_problem(x) for x in PAIRS["robot6"])
+def _probe_study_set(act):
+    """The instruments study's probe set: three unknown planes through the workspace's middle
+    and a datum sphere beside it, 40 contacts each, noise-free."""
     p = act.forward_kinematics(sample_configurations(act, 400, np.random.default_rng(11)))[:, :3, 3]
     c = p.mean(axis=0)
     near = p[np.argmin(np.linalg.norm(p - c, axis=1))]
     placed = [(Instrument(f"plane {a}", "plane", 0.01), np.r_[n, n @ c]) for a, n in zip("zxy", np.eye(3)[[2, 0, 1]])]
     placed.append((Instrument("datum sphere", "sphere", 0.01, radius=25.0), np.r_[near - [0, 0, 25.0], 25.0]))
-    clean = contact_data(act, placed, seed=7)
+    return placed, contact_data(act, placed, seed=7)
+
+
+def test_a_relation_keeping_fit_of_contacts_that_folds_the_arm_is_solved_again_from_the_free_fit():
+    """The instruments study's probe set, noisy, from the paper's robot's nominal 264 mm off,
+    by the constrained method with a first Gauss-Newton step unbounded (``first_radius=inf``,
+    the only start before contacts got a first trust radius): it folds the arm to a point that
+    fits every unknown plane and the sphere (cost 4e-12, 932 mm wrong; in every one of 30
+    draws). Solved again from the free fit projected onto the relations it reaches the arm in
+    the draws measured here (all of 1000-1011), and says so; without the second solve it is
+    not-converged, or poor-fit where the fold is what the size check sees (draw 1006: 3e-7 of
+    the nominal's size), which asks for the second solve too. Before the axes' normals were
+    kept under a fit's tilt it reached the arm in 1 of 8 (the start's axis 2, tilted 7
+    microradians, had its normals swapped, the held gauge no longer held the move along axis
+    1, and the second solve drifted 563 m along it, said not-converged)."""
+    from casadical.methods.lm import Options
+
+    nom, act = (load_problem(x) for x in PAIRS["robot6"])
+    placed, clean = _probe_study_set(act)
+    for seed in (1005, 1000, 1003, 1006):
+        noisy = _with_noise(act, clean, placed, np.random.default_rng(seed))
+        res = calibrate(nom, noisy, "constrained", options=Options(first_radius=np.inf))
+        assert res.verdict == "imprecise", res.message
+        assert aligned_error(act, res.robot) < 0.5
+        assert "solved again from the free fit" in res.message, res.message
+
+
+def test_contacts_from_far_reach_the_arm_without_a_second_solve():
+    """The same set and draws by the command line's defaults: the first trust radius keeps
+    the constrained fit out of the fold, and it reaches the arm directly (11 iterations where
+    the fold and the second solve took 40 to 70); the explicit method, the relations'
+    curvature in its Hessian, does too (it was not-converged in 23 of 30 draws)."""
+    nom, act = (load_problem(x) for x in PAIRS["robot6"])
+    placed, clean = _probe_study_set(act)
     for seed, methods in (
         (1005, ("constrained", "explicit")),
         (1000, ("constrained", "explicit")),
-        (1003, ("constrained",)),
         (1006, ("constrained",)),
     ):
         noisy = _with_noise(act, clean, placed, np.random.default_rng(seed))
@@ -719,4 +739,4 @@ def test_a_relation_keeping_fit_of_contacts_that_folds_the_arm_is_solved_again_f
             res = calibrate(nom, noisy, method)
             assert res.verdict == "imprecise", (method, res.message)
             assert aligned_error(act, res.robot) < 0.5, method
-            assert ("solved again from the free fit" in res.message) == (method == "constrained"), res.message
+            assert "solved again" not in res.message and res.iterations < 20, (res.iterations, res.message)

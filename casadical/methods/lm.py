@@ -23,6 +23,7 @@ from casadical.coordinates.jacobian import (
 )
 from casadical.coordinates.modelset import held_basis as held_basis_
 from casadical.coordinates.modelset import restore_held
+from casadical.errors import CalibrationError
 from casadical.kinematics.model import Robot
 from casadical.problem import Problem
 from casadical.result import Solution
@@ -42,12 +43,30 @@ class Options:
     accept_rise : float
         Accept a step that raises the cost by at most this fraction (0: a descent
         method). The projection method, a fixed-point iteration, jitters at this level.
+    first_radius : float or None
+        The first trust radius on the column-scaled step (``inf``: Gauss-Newton until a
+        step fails). None: ``inf``, but for data of contacts alone
+        :data:`CONTACTS_FIRST_RADIUS` times the weighted residuals' norm.
     """
 
     max_iterations: int = 100
     step_tolerance: float = 1e-10
     cost_tolerance: float = 1e-10
     accept_rise: float = 0.0
+    first_radius: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.first_radius is not None and not self.first_radius > 0:
+            raise CalibrationError(f"first_radius: expected a positive number or None, got {self.first_radius!r}")
+
+
+CONTACTS_FIRST_RADIUS = 2.0
+"""The first trust radius of a fit of contacts alone, in units of its weighted residuals'
+norm. Their unknown planes and spheres fit an arm folded to a point at no cost; from a start
+hundreds of mm off, a first Gauss-Newton step 40 times that norm long (the contacts barely
+determine some directions there) landed in the fold (the paper's robot on three planes and a
+sphere, by the constrained method: in every one of 30 draws; a designed probe set on the UR5
+by the free method)."""
 
 
 def column_scales(A: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -205,7 +224,9 @@ def levenberg_marquardt(
     # fit whose steps all succeed is Gauss-Newton's), then set by how well the linear
     # model predicted each step (a damping restarted at 1e-4 after every failure and cut
     # tenfold after every success crept along a curved valley for up to 100 iterations)
-    radius = np.inf
+    radius = np.inf if options.first_radius is None else options.first_radius
+    if options.first_radius is None and problem.data.contacts and np.all(problem.data.instrument >= 0):
+        radius = CONTACTS_FIRST_RADIUS * np.sqrt(2.0 * c)
     ceiling = np.inf  # the length of the last step that failed: growth stays below it
     status, message, converged = "max_iterations", f"iteration limit {options.max_iterations} reached", False
     it = 0
