@@ -38,6 +38,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.linalg import qr
 
 from casadical.analysis.accuracy import sampled_max_errors
 from casadical.analysis.fitstats import free_jacobian
@@ -193,6 +194,102 @@ def image_design_space(
     return DesignSpace(robot, data.motor[first], blocks @ whiten, T, whiten, Q, g.hold, problem)
 
 
+def contact_design_space(
+    robot: Robot,
+    motor: NDArray[np.float64],
+    placed: list[tuple[Instrument, NDArray[np.float64]]],
+    *,
+    constrained: bool = False,
+    unknowns: Unknowns | None = None,
+    reach_mm: float = 300.0,
+    verification: int = 500,
+    seed: int = 0,
+) -> DesignSpace:
+    """:func:`design_space` of contacts with instruments at their approximate geometry
+    (``placed``: each instrument, a plane, sphere or point, and its rough geometry in the base
+    frame, as :attr:`Instrument.geometry` lays it out): the candidates of ``motor`` whose tool
+    origin comes within ``reach_mm`` of an instrument, moved to touch it within the joints'
+    ranges (:func:`~casadical.data.instruments.touching`: the instrument's reachable part),
+    each contact's block its residual's row with every unknown geometry projected out over
+    the candidates (the design's approximation, as the images': the chosen contacts fit it
+    among themselves). ``space.problem.data.instrument`` says which instrument each
+    candidate touches."""
+    from casadical.data.instruments import contact_residuals, touching
+    from casadical.data.measurements import contact_rows
+
+    unknowns = unknowns or Unknowns()
+    motor = np.atleast_2d(np.asarray(motor, dtype=float))
+    if constrained and not robot.relations:
+        raise CalibrationError("design --constrained: the model declares no relations")
+    points = robot.forward_kinematics(motor)[:, :3, 3]
+    motors = []
+    for inst, geo in placed:
+        if inst.kind not in ("plane", "sphere", "point"):
+            raise CalibrationError(
+                f"design: instrument {inst.name!r} ({inst.kind}): contacts are with planes, spheres and points"
+            )
+        near = np.abs(contact_residuals(inst, geo, points)[0]).max(axis=1) < reach_mm
+        motors.append(touching(robot, motor[near], inst, geo))
+        if len(motors[-1]) < 2:
+            raise CalibrationError(
+                f"design: {len(motors[-1])} of the candidates reach instrument {inst.name!r} within the joints' ranges "
+                f"(from {int(near.sum())} within {reach_mm:g} mm of it); check its geometry, or give more candidates"
+            )
+    data = contact_rows([i for i, _ in placed], motors)
+    rels = robot.relations if constrained else ()
+    problem = Problem(nominal=robot, data=data, noise=NoiseModel(), unknowns=unknowns, relations=rels)
+    # the gate on up to 60 candidates an instrument, spread over its list: on every
+    # candidate of exact contacts it found directions unseen that 200 an instrument see
+    few = np.concatenate([np.linspace(0, len(m) - 1, min(60, len(m))).astype(int) + o for m, o in _starts(motors)])
+    g = gate(problem.replace(data=data.subset(few)), constrained)
+    if g.unidentified or g.too_few:
+        raise CalibrationError(f"design: the candidate contacts do not determine the model: {'; '.join(g.notes)}")
+    hold = g.hold
+    r = max(i.components for i, _ in placed)
+    for _ in range(2):
+        problem = problem.replace(unknowns=unknowns.holding(hold))
+        T = model_set_basis(robot, rels if constrained else None, problem.unknowns)
+        _, J = free_jacobian(robot, problem)
+        blocks = (J.reshape(data.n_poses, 6, -1)[:, :r] @ T).reshape(data.n_poses, r, T.shape[1])
+        M_avg = np.einsum("nrd,nre->de", blocks, blocks) / data.n_poses
+        w, V = np.linalg.eigh(M_avg)
+        unseen = w <= 1e-10 * w[-1]
+        if not unseen.any() or hold is not g.hold:
+            break
+        # what the nominal itself cannot show by contacts (its tool point on a joint's axis,
+        # as a drawing has it; the arm's a fraction of a mm off it sees it barely): held,
+        # the coordinates that carry those directions most independently
+        K = T @ V[:, unseen]
+        names = problem.coordinate_names()
+        pivots = qr(K.T, pivoting=True, mode="r")[1]
+        hold = hold | frozenset(names[i] for i in pivots[: int(unseen.sum())])
+    if w[0] <= 1e-12 * w[-1]:
+        raise CalibrationError(
+            f"design: the candidate contacts do not determine the model set (rank {int(np.sum(w > 1e-12 * w[-1]))} "
+            f"of {w.size}); add an instrument or give candidates over more of the ranges"
+        )
+    whiten = V / np.sqrt(w)
+    Q = _verification_information(robot, problem, T @ whiten, verification, seed)
+    return DesignSpace(robot, data.motor, blocks @ whiten, T, whiten, Q, hold, problem)
+
+
+def contact_floors(space: DesignSpace) -> tuple[NDArray[np.int_], NDArray[np.int_]]:
+    """Each candidate's instrument and, per instrument, the fewest contacts a design keeps:
+    twice the numbers of its unknown geometry, in residual components (a plane's three: 6
+    contacts; a point's three: 2), none for a known one. Projected out over all candidates,
+    an instrument's geometry looks free to the criterion, which then may pick one contact of
+    it: a row its own fit takes whole."""
+    data = space.problem.data
+    floors = [-(-2 * i.unknowns // i.components) for i in data.instruments]
+    return data.instrument, np.array(floors, dtype=int)
+
+
+def _starts(motors: list[NDArray[np.float64]]) -> list[tuple[NDArray[np.float64], int]]:
+    """Each block of rows with the index of its first row among all."""
+    offsets = np.cumsum([0] + [len(m) for m in motors])
+    return list(zip(motors, offsets[:-1].tolist()))
+
+
 def _verification_information(
     robot: Robot, problem: Problem, TW: NDArray[np.float64], n: int, seed: int
 ) -> NDArray[np.float64]:
@@ -321,11 +418,15 @@ def select(
     exchange: bool = True,
     max_passes: int = 5,
     progress: Callable[[str, int, int], None] | None = None,
+    groups: NDArray[np.int_] | None = None,
+    floors: NDArray[np.int_] | None = None,
 ) -> NDArray[np.int_]:
     """Indices of ``k`` candidates (distinct) chosen by greedy selection and exchange.
 
     ``progress(phase, done, total)`` is called after every pose of each phase ("choosing",
-    then "exchange pass 1", ...)."""
+    then "exchange pass 1", ...). With ``groups`` (each candidate's, N) and ``floors`` (per
+    group) the selection holds at least ``floors[g]`` candidates of group ``g`` (an unknown
+    instrument's contacts fit its own geometry first)."""
     if criterion not in CRITERIA:
         raise CalibrationError(f"criterion: unknown criterion {criterion!r} (expected one of: {', '.join(CRITERIA)})")
     B, Q = space.blocks, space.Q
@@ -333,15 +434,25 @@ def select(
     if not 0 < k <= N:
         raise CalibrationError(f"design: {k} poses from {N} candidates")
     check_size(N, k, space.T.shape[0])
+    group = np.zeros(N, int) if groups is None else np.asarray(groups)
+    floor = np.zeros(group.max() + 1, int) if floors is None else np.asarray(floors)
+    if floor.sum() > k:
+        raise CalibrationError(f"design: {k} poses, fewer than the {int(floor.sum())} the instruments need at least")
     tell = progress or (lambda phase, done, total: None)
     ridge = 1e-9  # the whitened average information is the identity
     M = ridge * np.eye(d)
     Minv = np.eye(d) / ridge
     chosen: list[int] = []
     taken = np.zeros(N, bool)
+
+    def barred(picked: list[int], left: int) -> NDArray[np.bool_]:
+        # where the picks left are the groups' shortfall, only those groups may be picked
+        short = np.maximum(floor - np.bincount(group[picked], minlength=floor.size), 0)
+        return taken | ~(short[group] > 0) if short.sum() >= left else taken
+
     for _ in range(k):
         # below full rank every criterion but D is flat: grow the rank first
-        c = _best(B, M, Minv, criterion if len(chosen) * r >= d else "d", Q, taken)
+        c = _best(B, M, Minv, criterion if len(chosen) * r >= d else "d", Q, barred(chosen, k - len(chosen)))
         chosen.append(c)
         taken[c] = True
         M = M + B[c].T @ B[c]
@@ -356,7 +467,14 @@ def select(
                 old = chosen[pos]
                 M_out = M - B[old].T @ B[old]
                 taken[old] = False
-                c = _best(B, M_out, np.linalg.inv(M_out + 1e-12 * np.eye(d)), criterion, Q, taken)
+                c = _best(
+                    B,
+                    M_out,
+                    np.linalg.inv(M_out + 1e-12 * np.eye(d)),
+                    criterion,
+                    Q,
+                    barred(chosen[:pos] + chosen[pos + 1 :], 1),
+                )
                 M_new = M_out + B[c].T @ B[c]
                 value = criterion_value(M_new, criterion, Q)
                 if c != old and value > base * (1 + 1e-12) + 1e-12 * abs(base):

@@ -269,3 +269,162 @@ def test_design_keeps_to_the_workspace_it_is_given(tmp_path):
         assert np.all((sub.forward_kinematics(q[:, :k]) @ a)[:, 2] > 0)
     one_line_error(run_cli("design", tmp_path / "ur5.toml", "--poses", "5", "--ranges=-400:0,-,-,-,-,-",
                            "--joint-unit", "deg", "--output", tmp_path / "x.csv"), "--ranges", "joint 1")  # fmt: skip
+
+
+PROBE_TOML = """
+[[instrument]]
+name = "table"
+kind = "plane"
+noise_mm = 0.01
+
+[[instrument]]
+name = "wall"
+kind = "plane"
+
+[[instrument]]
+name = "side"
+kind = "plane"
+
+[[instrument]]
+name = "datum sphere"
+kind = "sphere"
+radius = 25.0
+"""
+
+
+def _probe_set(robot):
+    """Three planes facing z, x and y through the middle of the arm's workspace and a datum
+    sphere (radius 25 mm) near it: ``(Instrument, geometry)`` pairs, the geometry as a
+    ``--geometry`` gives it (a sphere's centre)."""
+    from casadical.io.instruments import load_instruments
+
+    p = robot.forward_kinematics(sample_configurations(robot, 400, np.random.default_rng(11)))[:, :3, 3]
+    c = p.mean(axis=0)
+    near = p[np.argmin(np.linalg.norm(p - c, axis=1))]
+    geometry = [np.r_[0, 0, 1.0, c[2]], np.r_[1.0, 0, 0, c[0]], np.r_[0, 1.0, 0, c[1]], near - [0, 0, 25.0]]
+    return load_instruments, geometry
+
+
+def test_contacts_designed_beat_random_ones_and_touch_their_instruments(tmp_path):
+    """A touch probe's contacts designed on the UR5's nominal (three unknown planes and a datum
+    sphere where they roughly are): every candidate touches its instrument within the joints'
+    ranges; the designed 60 (at least 6 an instrument, which the criterion alone does not keep)
+    beat 60 random contacts in the criterion and the predicted error; contacts at them on the
+    actual arm (43 mm from the nominal) calibrate it exactly; the file names each row's
+    instrument, and too few contacts for the geometry they fit are warned of."""
+    from casadical.data.frames import rigid_fit
+    from casadical.data.instruments import contact_residuals, touching
+    from casadical.data.measurements import contact_rows
+    from casadical.design import contact_design_space, contact_floors
+    from casadical.io.measurements import load_configurations
+
+    nom, act = load_problem("ur5_nominal"), load_problem("ur5_actual")
+    load_instruments, geometry = _probe_set(act)
+    path = tmp_path / "probe.toml"
+    path.write_text(PROBE_TOML)
+    insts = load_instruments(path)
+    placed = [(i, np.r_[g, 25.0] if i.kind == "sphere" else g) for i, g in zip(insts, geometry)]
+    cand = candidates(nom, 2000, np.random.default_rng(0))
+    space = contact_design_space(nom, cand, placed)
+    data = space.problem.data
+    points = nom.forward_kinematics(space.motor)[:, :3, 3]
+    for g, (inst, geo) in enumerate(placed):
+        rows = data.instrument == g
+        assert rows.sum() > 40 and np.abs(contact_residuals(inst, geo, points[rows])[0]).max() < 1e-8
+    groups, floors = contact_floors(space)
+    assert floors.tolist() == [6, 6, 6, 6]  # three plane numbers, a centre's three, each twice
+    assert np.bincount(groups[select(space, 60, "d")], minlength=4).min() < 6  # the criterion alone
+    index = select(space, 60, "d", groups=groups, floors=floors)
+    assert np.bincount(groups[index], minlength=4).min() >= 6
+    rnd = np.random.default_rng(1).choice(space.motor.shape[0], 60, replace=False)
+    verify = sample_configurations(nom, 500, np.random.default_rng(2))
+    assert describe(space, index, "d").value > describe(space, rnd, "d").value
+    designed, random = (predicted_metric(space, i, verify)["median_mm"] for i in (index, rnd))
+    assert designed < 0.8 * random, (designed, random)
+    # the arm itself touches the instruments near the designed configurations
+    chosen = [
+        touching(act, space.motor[index][data.instrument[index] == g], inst, geo)
+        for g, (inst, geo) in enumerate(placed)
+    ]
+    res = calibrate(nom, contact_rows(insts, chosen), "free")
+    assert res.verdict in ("ok", "imprecise"), res.message
+    q = sample_configurations(act, 300, np.random.default_rng(5))
+    pa, pm = act.forward_kinematics(q)[:, :3, 3], res.robot.forward_kinematics(q)[:, :3, 3]
+    T = rigid_fit(pm, pa)
+    assert np.linalg.norm(pm @ T[:3, :3].T + T[:3, 3] - pa, axis=1).max() < 1e-6
+    # through the command line: the chosen rows with their instruments
+    out = tmp_path / "contacts.csv"
+    flags = [
+        f"--geometry={n}={','.join(map(str, g))}" for n, g in zip(("table", "wall", "side", "datum sphere"), geometry)
+    ]
+    r = run_cli(
+        "design", PROBLEMS / "ur5_nominal.toml", "--instruments", path, *flags, "--poses", "60", "--output", out
+    )
+    assert r.returncode == 0, r.stderr
+    lines = [x for x in out.read_text().splitlines() if not x.startswith("#")]
+    assert lines[0].endswith(",instrument") and len(lines) == 61
+    assert {x.rsplit(",", 1)[1] for x in lines[1:]} <= {"table", "wall", "side", "datum sphere"}
+    assert load_configurations(out, 6).shape == (60, 6)
+
+
+def test_a_contact_design_names_what_it_lacks(tmp_path):
+    """Bad input to a contact design: an unknown instrument without ``--geometry``, a name not
+    in the file, a plane given three numbers, ``--geometry`` without ``--instruments``: one
+    line each, naming it, and no file written."""
+    path = tmp_path / "probe.toml"
+    path.write_text(PROBE_TOML)
+    out = tmp_path / "c.csv"
+    base = ["design", PROBLEMS / "ur5_nominal.toml", "--poses", "30", "--output", out]
+    g = ["--geometry=table=0,0,1,95", "--geometry=wall=1,0,0,1", "--geometry=side=0,1,0,27"]
+    one_line_error(run_cli(*base, "--instruments", path, *g), "datum sphere", "roughly")
+    one_line_error(run_cli(*base, "--instruments", path, *g, "--geometry=roof=0,0,1,9"), "roof", "no such instrument")
+    one_line_error(run_cli(*base, "--instruments", path, "--geometry=table=0,0,1"), "table", "takes 4")
+    one_line_error(run_cli(*base, "--geometry=table=0,0,1,95"), "--geometry", "--instruments")
+    assert not out.exists()
+
+
+def test_designed_contacts_calibrate_the_arm_better_than_random_ones(tmp_path):
+    """Sixty designed contacts against sixty random ones of the same candidates (each
+    instrument at least six), the arm touching them with 0.01 mm noise, 4 draws, the free
+    method from the UR5's nominal 43 mm off: every fit reaches the arm, and the designed sets'
+    median RMS error over the ranges is less than half the random ones' (measured over 8 draws:
+    0.055 mm against 0.176 mm; the constrained method 0.047 against 0.183). Before contacts got
+    a first trust radius the free fit folded the arm on the designed sets."""
+    from casadical.data.frames import rigid_fit
+    from casadical.data.instruments import touching
+    from casadical.data.measurements import contact_rows
+    from casadical.design import contact_design_space, contact_floors
+
+    nom, act = load_problem("ur5_nominal"), load_problem("ur5_actual")
+    load_instruments, geometry = _probe_set(act)
+    path = tmp_path / "probe.toml"
+    path.write_text(PROBE_TOML)
+    insts = load_instruments(path)
+    placed = [(i, np.r_[g, 25.0] if i.kind == "sphere" else g) for i, g in zip(insts, geometry)]
+    space = contact_design_space(nom, candidates(nom, 2000, np.random.default_rng(0)), placed)
+    which = space.problem.data.instrument
+    groups, floors = contact_floors(space)
+    designed = select(space, 60, "d", groups=groups, floors=floors)
+    q = sample_configurations(act, 300, np.random.default_rng(5))
+    pa = act.forward_kinematics(q)[:, :3, 3]
+
+    def rms(index, k):
+        noisy = np.random.default_rng(1000 + k)
+        rows = [
+            touching(act, space.motor[index][which[index] == g], i, geo, rng=noisy) for g, (i, geo) in enumerate(placed)
+        ]
+        res = calibrate(nom, contact_rows(insts, rows), "free")
+        assert res.verdict in ("ok", "imprecise"), res.message
+        pm = res.robot.forward_kinematics(q)[:, :3, 3]
+        T = rigid_fit(pm, pa)
+        return float(np.sqrt(np.mean(np.sum((pm @ T[:3, :3].T + T[:3, 3] - pa) ** 2, axis=1))))
+
+    out = {"designed": [], "random": []}
+    for k in range(4):
+        rng = np.random.default_rng(200 + k)
+        random = rng.choice(len(space.motor), 60, replace=False)
+        while np.bincount(which[random], minlength=4).min() < 6:
+            random = rng.choice(len(space.motor), 60, replace=False)
+        out["designed"].append(rms(designed, k))
+        out["random"].append(rms(random, k))
+    assert np.median(out["designed"]) < 0.5 * np.median(out["random"]), out

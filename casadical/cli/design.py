@@ -101,6 +101,65 @@ def _image_space(args: argparse.Namespace, robot: Any, cand: np.ndarray, targets
     )
 
 
+def _has_camera(args: argparse.Namespace) -> bool:
+    from casadical.io.instruments import load_instruments
+
+    return any(i.kind == "camera" for i in load_instruments(args.instruments))
+
+
+def _contact_space(args: argparse.Namespace, robot: Any, cand: np.ndarray, targets: tuple[str, ...]) -> Any:
+    """The design space of contacts with an instruments file's planes, spheres and points
+    (``--instruments`` with ``--geometry`` for each unknown one)."""
+    from casadical import design as dsg
+    from casadical.io.instruments import load_instruments
+
+    if targets or args.position_only:
+        raise CalibrationError("--targets, --position-only: not with contacts (they touch with the tool origin)")
+    insts = load_instruments(args.instruments)
+    given: dict[str, np.ndarray] = {}
+    for item in args.geometry:
+        name, eq, values = item.rpartition("=")
+        try:
+            v = np.array([float(x) for x in values.split(",")])
+        except ValueError:
+            v = np.zeros(0)
+        if not eq or not name.strip() or v.size == 0 or not np.all(np.isfinite(v)):
+            raise CalibrationError(f"--geometry {item!r}: expected NAME=V,... with finite numbers")
+        given[name.strip()] = v
+    names = [i.name for i in insts]
+    for name in given:
+        if name not in names:
+            raise CalibrationError(f"--geometry {name}: no such instrument in {args.instruments} ({', '.join(names)})")
+    placed = []
+    for inst in insts:
+        if inst.kind not in ("plane", "sphere", "point"):
+            raise CalibrationError(
+                f"{args.instruments}: instrument {inst.name!r} ({inst.kind}): a contact design takes planes, spheres "
+                "and points (a camera's images are designed on their own, with --board-pose)"
+            )
+        geo = np.asarray(inst.geometry, float) if inst.geometry is not None else given.get(inst.name)
+        if geo is None:
+            raise CalibrationError(
+                f"--geometry: instrument {inst.name!r} is unknown in {args.instruments}; give where it roughly is"
+            )
+        want = {"plane": 4, "sphere": 3, "point": 3}[inst.kind]
+        if inst.geometry is None and geo.size != want:
+            raise CalibrationError(f"--geometry {inst.name}: {geo.size} numbers; a {inst.kind} takes {want}")
+        if inst.kind == "plane" and inst.geometry is None:
+            norm = np.linalg.norm(geo[:3])
+            if norm < 1e-9:
+                raise CalibrationError(f"--geometry {inst.name}: the plane's normal is zero")
+            geo = np.r_[geo[:3] / norm, geo[3] / norm]
+        if inst.kind == "sphere" and inst.geometry is None:
+            if inst.radius is None:
+                raise CalibrationError(f"{args.instruments}: sphere {inst.name!r}: its radius is needed to design")
+            geo = np.r_[geo, inst.radius]
+        placed.append((inst, geo))
+    return dsg.contact_design_space(
+        robot, cand, placed, constrained=args.constrained, unknowns=unknowns_from(args), seed=args.seed
+    )
+
+
 def cmd_design(args: argparse.Namespace) -> None:
     from casadical import design as dsg
     from casadical.analysis.gate import MIN_REDUNDANCY
@@ -132,7 +191,16 @@ def cmd_design(args: argparse.Namespace) -> None:
         raise CalibrationError(f"--poses: {args.poses} poses from {cand.shape[0]} candidates")
     dsg.check_size(cand.shape[0], args.poses, 6 * (robot.n + 1))
     t0 = time.perf_counter()
-    if args.instruments or args.board_pose:
+    contacts = bool(args.instruments) and not args.board_pose and (bool(args.geometry) or not _has_camera(args))
+    if args.geometry and not args.instruments:
+        raise CalibrationError("--geometry: with --instruments (the contact instruments it places)")
+    if contacts:
+        space = _contact_space(args, robot, cand, targets)
+        source += f"; {space.motor.shape[0]} contacts where they reach an instrument"
+        cand = space.motor
+        if args.poses > cand.shape[0]:
+            raise CalibrationError(f"--poses: {args.poses} contacts from {cand.shape[0]} that reach an instrument")
+    elif args.instruments or args.board_pose:
         space = _image_space(args, robot, cand, targets)
         source += f"; {space.motor.shape[0]} of them see the board"
         cand = space.motor
@@ -151,7 +219,8 @@ def cmd_design(args: argparse.Namespace) -> None:
         )
     bar = _PhaseProgress() if args.poses * cand.shape[0] >= LONG_WORK else None
     try:
-        index = dsg.select(space, args.poses, args.criterion, progress=bar)
+        groups, floors = dsg.contact_floors(space) if contacts else (None, None)
+        index = dsg.select(space, args.poses, args.criterion, progress=bar, groups=groups, floors=floors)
     finally:
         if bar is not None:
             bar.close()
@@ -178,11 +247,14 @@ def cmd_design(args: argparse.Namespace) -> None:
     }
     # calibrate refuses fewer than two equations per direction (casadical.analysis.gate.MIN_REDUNDANCY)
     rows = space.blocks.shape[1]
-    needed = int(np.ceil(MIN_REDUNDANCY * chosen.dimension))
+    # an unknown instrument's geometry takes its own equations first
+    own = sum(i.unknowns for i in space.problem.data.instruments) if contacts else 0
+    needed = int(np.ceil(MIN_REDUNDANCY * chosen.dimension)) + own
     if args.poses * rows < needed:
         out["warning"] = (
-            f"{args.poses} poses give {args.poses * rows} equations for {chosen.dimension} directions: calibrate "
-            f"refuses fewer than {needed} (verdict unidentifiable); design at least {-(-needed // rows)} poses"
+            f"{args.poses} poses give {args.poses * rows - own} equations for {chosen.dimension} directions: "
+            f"calibrate refuses fewer than {needed - own} (verdict unidentifiable); design at least "
+            f"{-(-needed // rows)} poses"
         )
     if chosen.rank == chosen.dimension:
         out["predicted"] = dsg.predicted_metric(space, index, verify, seed=args.seed)
@@ -190,11 +262,14 @@ def cmd_design(args: argparse.Namespace) -> None:
         out["random_predicted"] = dsg.predicted_metric(space, random_index, verify, seed=args.seed)
     if args.curve:
         out["curve"] = _curve(space, args, verify, rng)
+    data = space.problem.data
     save_configurations(
         chosen.motor,
         args.output,
         f"{args.poses} poses chosen by casadical design ({args.criterion}) from {source} for {args.robot}",
         named_joints(robot),
+        # each contact's instrument: touch it there
+        [data.instruments[g].name for g in data.instrument[index]] if contacts else None,
     )
     if args.json:
         print(json.dumps(out, indent=2, default=float))

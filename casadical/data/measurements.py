@@ -432,8 +432,8 @@ def simulate_contacts(
     CalibrationError
         When fewer than ``per`` configurations reach an instrument.
     """
-    motors, index = [], []
-    for g, (inst, geo) in enumerate(placed):
+    motors = []
+    for inst, geo in placed:
         q = sample_configurations(robot, max(8000, 200 * per), pick)
         near = np.abs(contact_residuals(inst, geo, robot.forward_kinematics(q)[:, :3, 3])[0]).max(axis=1) < reach_mm
         starts, reached = q[near], []
@@ -445,7 +445,12 @@ def simulate_contacts(
         if len(m) < per:
             raise CalibrationError(f"instrument {inst.name!r}: {len(m)} of {per} configurations reach it")
         motors.append(m)
-        index += [g] * per
+    return contact_rows([i for i, _ in placed], motors)
+
+
+def contact_rows(instruments: list[Instrument], motors: list[NDArray[np.float64]]) -> Measurements:
+    """Contact rows of each instrument at its configurations ``motors[g]`` (M_g, n), in turn
+    (a contact's row carries its configuration and instrument only)."""
     motor = np.concatenate(motors)
     N = len(motor)
     return Measurements(
@@ -453,8 +458,8 @@ def simulate_contacts(
         np.zeros((N, 3)),
         np.broadcast_to(np.eye(3), (N, 3, 3)).copy(),
         np.zeros(N, bool),
-        instrument=np.array(index),
-        instruments=tuple(i for i, _ in placed),
+        instrument=np.repeat(np.arange(len(motors)), [len(m) for m in motors]),
+        instruments=tuple(instruments),
     )
 
 

@@ -510,15 +510,21 @@ def load_configurations(
 
 
 def save_configurations(
-    motor: np.ndarray, path: str | Path, comment: str = "", joints: tuple[str, ...] | None = None
+    motor: np.ndarray,
+    path: str | Path,
+    comment: str = "",
+    joints: tuple[str, ...] | None = None,
+    instruments: list[str] | None = None,
 ) -> None:
     """Write readings (rad, mm) as a CSV with header ``q1,...,qn``, or the joints' names
-    ``joints`` where given."""
+    ``joints`` where given, and with ``instruments`` an ``instrument`` column (the one each
+    row touches)."""
     buf = io.StringIO()
     for line in comment.splitlines():
         buf.write(f"# {line}\n")
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(list(joints) if joints else [f"q{i + 1}" for i in range(motor.shape[1])])
-    for row in motor:
-        w.writerow([repr(float(v)) for v in row])
+    head = list(joints) if joints else [f"q{i + 1}" for i in range(motor.shape[1])]
+    w.writerow(head + (["instrument"] if instruments is not None else []))
+    for k, row in enumerate(motor):
+        w.writerow([repr(float(v)) for v in row] + ([instruments[k]] if instruments is not None else []))
     write_text_atomic(path, buf.getvalue())
