@@ -229,7 +229,7 @@ def contact_design_space(
                 f"design: instrument {inst.name!r} ({inst.kind}): contacts are with planes, spheres and points"
             )
         near = np.abs(contact_residuals(inst, geo, points)[0]).max(axis=1) < reach_mm
-        motors.append(touching(robot, motor[near], inst, geo))
+        motors.append(touching(robot, motor[near], inst, geo) if near.sum() >= 2 else motor[near])
         if len(motors[-1]) < 2:
             raise CalibrationError(
                 f"design: {len(motors[-1])} of the candidates reach instrument {inst.name!r} within the joints' ranges "

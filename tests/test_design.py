@@ -369,8 +369,9 @@ def test_contacts_designed_beat_random_ones_and_touch_their_instruments(tmp_path
 
 def test_a_contact_design_names_what_it_lacks(tmp_path):
     """Bad input to a contact design: an unknown instrument without ``--geometry``, a name not
-    in the file, a plane given three numbers, ``--geometry`` without ``--instruments``: one
-    line each, naming it, and no file written."""
+    in the file, a plane given three numbers, ``--geometry`` without ``--instruments``, a plane
+    out of the arm's reach (it was a traceback): one line each, naming it, and no file
+    written."""
     path = tmp_path / "probe.toml"
     path.write_text(PROBE_TOML)
     out = tmp_path / "c.csv"
@@ -380,6 +381,9 @@ def test_a_contact_design_names_what_it_lacks(tmp_path):
     one_line_error(run_cli(*base, "--instruments", path, *g, "--geometry=roof=0,0,1,9"), "roof", "no such instrument")
     one_line_error(run_cli(*base, "--instruments", path, "--geometry=table=0,0,1"), "table", "takes 4")
     one_line_error(run_cli(*base, "--geometry=table=0,0,1,95"), "--geometry", "--instruments")
+    # a plane no candidate reaches (5 m up): named, not a traceback
+    far = ["--geometry=table=0,0,1,5000", *g[1:], "--geometry=datum sphere=6,-30,104"]
+    one_line_error(run_cli(*base, "--instruments", path, *far), "table", "reach")
     assert not out.exists()
 
 

@@ -740,3 +740,17 @@ def test_contacts_from_far_reach_the_arm_without_a_second_solve():
             assert res.verdict == "imprecise", (method, res.message)
             assert aligned_error(act, res.robot) < 0.5, method
             assert "solved again" not in res.message and res.iterations < 20, (res.iterations, res.message)
+
+
+def test_an_instrument_the_start_cannot_reach_is_judged_not_a_crash():
+    """A datum sphere touched three times only (its centre fitted from three contacts, at the
+    nominal 264 mm off, lies where the nominal barely reaches: the gate's reference contacts
+    with it came out empty and ``calibrate`` raised a ValueError): a verdict, with what the
+    data lack said."""
+    nom, act = (load_problem(x) for x in PAIRS["robot6"])
+    placed, clean = _probe_study_set(act)
+    sphere = np.flatnonzero(clean.instrument == 3)
+    keep = np.r_[np.flatnonzero(clean.instrument != 3), sphere[:3]]
+    res = calibrate(nom, clean.subset(keep), "free")
+    assert res.verdict == "unidentifiable", res.message
+    assert "no length" in res.message

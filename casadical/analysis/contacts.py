@@ -92,6 +92,12 @@ def contact_reference(problem: Problem, orientation: bool, n: int) -> Measuremen
             tip = None if t < 0 else robot.targets[t].offset[:3, 3]
             motor = sample_configurations(robot, 4 * count, rng)
             motor = touching(robot, motor, inst, fitted_geometry(inst, points), target=tip)[:count]
+            if len(motor) < max(count // 2, 1):
+                # the start, far from the arm, puts the instrument where it barely reaches it
+                # (the paper's robot 264 mm off, a sphere fitted above its reach): the data's
+                # own configurations, spread over them, stand for its contacts
+                rows = np.flatnonzero(data.instrument == g)
+                motor = data.motor[rows[np.linspace(0, rows.size - 1, max(count, 1)).round().astype(int)]]
             one = simulate(robot, motor)
             has = np.zeros(one.n_poses, bool)
         parts.append((one, has, np.full(one.n_poses, g), np.full(one.n_poses, t)))
