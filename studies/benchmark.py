@@ -679,7 +679,10 @@ def _main() -> None:
             v = a[what]
             old = ", ".join(f"{x:.1f}" for x in v["old_ms"])
             new = ", ".join(f"{x:.1f}" for x in v["new_ms"])
-            print(f"{label}: {v['new_over_old']:.2f} of {a['commit']}'s (CPU ms, alternated: {old} against {new})")
+            print(
+                f"{label}: {v['new_over_old']:.2f} of {a['commit']}'s (CPU ms, alternated: this tree {new} against "
+                f"{a['commit']} {old})"
+            )
     if report["compiled_kernel"]:
         print(f"compiled kernel of this structure built or loaded in {report['kernel_build_s']:.1f} s")
     else:
