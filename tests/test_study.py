@@ -305,3 +305,23 @@ def test_an_output_that_is_a_file_is_refused_in_one_line(study_file: Path, tmp_p
     one_line_error(run_cli("study", study_file, "--output", f, "--trials", "1"), "afile", "is a file")
     one_line_error(run_cli("study", study_file, "--output", f / "sub", "--trials", "1"), "cannot create")
     assert f.read_text() == "kept"
+
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.parametrize("study", ["fig4", "fig6", "arms/ur5", "arms/panda", "arms/iiwa14", "compliance"])
+def test_every_recorded_study_runs_a_trial_through_the_command_line(study: str, tmp_path: Path) -> None:
+    """Each recorded study (but the designed-pose ones, a minute a trial) runs one trial with
+    its prediction as the docs say to run it: the compliance study had stopped with "reference:
+    it solved for the geometry only" (the rigid arm's free+compliance fit keeps no compliance,
+    and was handed on as the compliance fits' reference) and then in the prediction (a
+    compliance asked of that model)."""
+    out = tmp_path / "out"
+    r = run_cli("study", ROOT / "studies" / study, "--trials", "1", "--output", out)
+    assert r.returncode == 0, r.stderr
+    config = load_study(ROOT / "studies" / study)
+    rows = read_rows(out / ROWS_FILE)
+    labels = len(config.robots()[1])
+    assert len(rows) == labels * (1 + len(config.methods) * max(1, len(config.pose_sets or ())))
+    assert (out / "prediction.json").exists() and (out / "report.md").exists()

@@ -62,11 +62,10 @@ class Options:
 
 CONTACTS_FIRST_RADIUS = 2.0
 """The first trust radius of a fit of contacts alone, in units of its weighted residuals'
-norm. Their unknown planes and spheres fit an arm folded to a point at no cost; from a start
-hundreds of mm off, a first Gauss-Newton step 40 times that norm long (the contacts barely
-determine some directions there) landed in the fold (the paper's robot on three planes and a
-sphere, by the constrained method: in every one of 30 draws; a designed probe set on the UR5
-by the free method)."""
+norm. Their unknown planes and spheres fit an arm folded to a point at no cost, and unbounded
+first Gauss-Newton steps landed there (the paper's robot, 264 mm off, on three planes and a
+sphere by the constrained method: in every one of 30 draws; a designed probe set of the UR5 by
+the free method, whose first step was 44 times that norm long)."""
 
 
 def column_scales(A: NDArray[np.float64]) -> NDArray[np.float64]:

@@ -61,18 +61,22 @@ def predict(config: StudyConfig, samples: int = 400, trials: int = 4, seed: int 
                 for t in range(trials):
                     data, verify = trial_data(config, t, k, actual, nominal)
                     exact = simulate(actual, data.motor)  # noise-free poses: the estimator's limit
-                    center = calibrate(nominal, exact, kind, noise=config.noise, unknowns=unknowns).robot
+                    fit = calibrate(nominal, exact, kind, noise=config.noise, unknowns=unknowns)
+                    center = fit.robot
+                    # what the fit solved for: a compliance its nested test does not keep (an
+                    # arm that does not deflect) is not in the model it returns
+                    solved = unknowns.replace(**{f: False for f in unknowns.flags if f not in fit.unknowns.flags})
                     problem = Problem(
                         nominal=center,
                         data=data,
                         noise=config.noise,
-                        unknowns=unknowns,
+                        unknowns=solved,
                         relations=nominal.relations,
                     )
                     # the covariance on the method's model set, in the free basis' coordinates
                     basis = free_basis(center, problem)
                     rels = None if kind == "free" else nominal.relations
-                    T = model_set_basis(center, rels, unknowns)
+                    T = model_set_basis(center, rels, solved)
                     cov = SetFit.of(free_triangular(center, problem)[1], T).covariance()
                     w, V = np.linalg.eigh(cov)
                     L = V * np.sqrt(np.clip(w, 0, None))

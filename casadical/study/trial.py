@@ -158,7 +158,9 @@ def _method_rows(config, trial, k, label, actual, nominal, data, verify, pose_se
                 verdict=STUDY_VERDICT,
             )
             if method == "free":
-                references[unknowns.flags] = res
+                # under the unknowns it solved for: a compliance the nested test does not
+                # keep leaves the geometry's fit, no reference for a compliance fit
+                references[res.unknowns.flags] = res
         except CalibrationError as err:
             raise CalibrationError(f"study {config.name}: method {entry} on {label}: {err}") from None
         dt = time.perf_counter() - t0
