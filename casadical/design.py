@@ -182,16 +182,44 @@ def image_design_space(
     for c in range(first.size):
         _, s, Vt = np.linalg.svd(rows[image == c].reshape(-1, T.shape[1]), full_matrices=False)
         blocks[c, : min(r, s.size)] = (s[:, None] * Vt)[:r]
-    M_avg = np.einsum("nrd,nre->de", blocks, blocks) / first.size
-    w, V = np.linalg.eigh(M_avg)
+    w, V = np.linalg.eigh(np.einsum("nrd,nre->de", blocks, blocks) / first.size)
+    return _whitened_space(
+        robot,
+        problem,
+        data.motor[first],
+        blocks,
+        T,
+        (w, V),
+        g.hold,
+        (verification, seed),
+        "the camera's candidate images",
+        "give candidates that turn the wrist more",
+    )
+
+
+def _whitened_space(
+    robot: Robot,
+    problem: Problem,
+    motor: NDArray[np.float64],
+    blocks: NDArray[np.float64],
+    T: NDArray[np.float64],
+    eigen: tuple[NDArray[np.float64], NDArray[np.float64]],
+    hold: frozenset[str],
+    verifying: tuple[int, int],
+    what: str,
+    fix: str,
+) -> DesignSpace:
+    """The design space of candidate ``blocks`` (N, r, d) on the model set ``T``, whitened by
+    the eigen-decomposition ``eigen`` of their average information; refused, naming ``what``
+    the candidates are and the ``fix``, where that information is rank-deficient."""
+    w, V = eigen
     if w[0] <= 1e-12 * w[-1]:
         raise CalibrationError(
-            f"design: the camera's candidate images do not determine the model set (rank "
-            f"{int(np.sum(w > 1e-12 * w[-1]))} of {w.size}); give candidates that turn the wrist more"
+            f"design: {what} do not determine the model set (rank {int(np.sum(w > 1e-12 * w[-1]))} of {w.size}); {fix}"
         )
     whiten = V / np.sqrt(w)
-    Q = _verification_information(robot, problem, T @ whiten, verification, seed)
-    return DesignSpace(robot, data.motor[first], blocks @ whiten, T, whiten, Q, g.hold, problem)
+    Q = _verification_information(robot, problem, T @ whiten, *verifying)
+    return DesignSpace(robot, motor, blocks @ whiten, T, whiten, Q, hold, problem)
 
 
 def contact_design_space(
@@ -263,14 +291,18 @@ def contact_design_space(
         names = problem.coordinate_names()
         pivots = qr(K.T, pivoting=True, mode="r")[1]
         hold = hold | frozenset(names[i] for i in pivots[: int(unseen.sum())])
-    if w[0] <= 1e-12 * w[-1]:
-        raise CalibrationError(
-            f"design: the candidate contacts do not determine the model set (rank {int(np.sum(w > 1e-12 * w[-1]))} "
-            f"of {w.size}); add an instrument or give candidates over more of the ranges"
-        )
-    whiten = V / np.sqrt(w)
-    Q = _verification_information(robot, problem, T @ whiten, verification, seed)
-    return DesignSpace(robot, data.motor, blocks @ whiten, T, whiten, Q, hold, problem)
+    return _whitened_space(
+        robot,
+        problem,
+        data.motor,
+        blocks,
+        T,
+        (w, V),
+        hold,
+        (verification, seed),
+        "the candidate contacts",
+        "add an instrument or give candidates over more of the ranges",
+    )
 
 
 def contact_floors(space: DesignSpace) -> tuple[NDArray[np.int_], NDArray[np.int_]]:

@@ -305,6 +305,22 @@ def _probe_set(robot):
     return load_instruments, geometry
 
 
+def _ur5_probe_space(tmp_path):
+    """The UR5 (nominal, actual), the probe set's instruments read from a file, each with
+    its geometry (a sphere's radius appended), the geometry as ``--geometry`` gives it, and
+    the contact design space of 2000 candidates on the nominal."""
+    from casadical.design import contact_design_space
+
+    nom, act = load_problem("ur5_nominal"), load_problem("ur5_actual")
+    load_instruments, geometry = _probe_set(act)
+    path = tmp_path / "probe.toml"
+    path.write_text(PROBE_TOML)
+    insts = load_instruments(path)
+    placed = [(i, np.r_[g, 25.0] if i.kind == "sphere" else g) for i, g in zip(insts, geometry)]
+    space = contact_design_space(nom, candidates(nom, 2000, np.random.default_rng(0)), placed)
+    return nom, act, insts, placed, geometry, space
+
+
 def test_contacts_designed_beat_random_ones_and_touch_their_instruments(tmp_path):
     """A touch probe's contacts designed on the UR5's nominal (three unknown planes and a datum
     sphere where they roughly are): every candidate touches its instrument within the joints'
@@ -315,17 +331,10 @@ def test_contacts_designed_beat_random_ones_and_touch_their_instruments(tmp_path
     from casadical.data.frames import rigid_fit
     from casadical.data.instruments import contact_residuals, touching
     from casadical.data.measurements import contact_rows
-    from casadical.design import contact_design_space, contact_floors
+    from casadical.design import contact_floors
     from casadical.io.measurements import load_configurations
 
-    nom, act = load_problem("ur5_nominal"), load_problem("ur5_actual")
-    load_instruments, geometry = _probe_set(act)
-    path = tmp_path / "probe.toml"
-    path.write_text(PROBE_TOML)
-    insts = load_instruments(path)
-    placed = [(i, np.r_[g, 25.0] if i.kind == "sphere" else g) for i, g in zip(insts, geometry)]
-    cand = candidates(nom, 2000, np.random.default_rng(0))
-    space = contact_design_space(nom, cand, placed)
+    nom, act, insts, placed, geometry, space = _ur5_probe_space(tmp_path)
     data = space.problem.data
     points = nom.forward_kinematics(space.motor)[:, :3, 3]
     for g, (inst, geo) in enumerate(placed):
@@ -358,7 +367,15 @@ def test_contacts_designed_beat_random_ones_and_touch_their_instruments(tmp_path
         f"--geometry={n}={','.join(map(str, g))}" for n, g in zip(("table", "wall", "side", "datum sphere"), geometry)
     ]
     r = run_cli(
-        "design", PROBLEMS / "ur5_nominal.toml", "--instruments", path, *flags, "--poses", "60", "--output", out
+        "design",
+        PROBLEMS / "ur5_nominal.toml",
+        "--instruments",
+        tmp_path / "probe.toml",
+        *flags,
+        "--poses",
+        "60",
+        "--output",
+        out,
     )
     assert r.returncode == 0, r.stderr
     lines = [x for x in out.read_text().splitlines() if not x.startswith("#")]
@@ -397,15 +414,9 @@ def test_designed_contacts_calibrate_the_arm_better_than_random_ones(tmp_path):
     from casadical.data.frames import rigid_fit
     from casadical.data.instruments import touching
     from casadical.data.measurements import contact_rows
-    from casadical.design import contact_design_space, contact_floors
+    from casadical.design import contact_floors
 
-    nom, act = load_problem("ur5_nominal"), load_problem("ur5_actual")
-    load_instruments, geometry = _probe_set(act)
-    path = tmp_path / "probe.toml"
-    path.write_text(PROBE_TOML)
-    insts = load_instruments(path)
-    placed = [(i, np.r_[g, 25.0] if i.kind == "sphere" else g) for i, g in zip(insts, geometry)]
-    space = contact_design_space(nom, candidates(nom, 2000, np.random.default_rng(0)), placed)
+    nom, act, insts, placed, _, space = _ur5_probe_space(tmp_path)
     which = space.problem.data.instrument
     groups, floors = contact_floors(space)
     designed = select(space, 60, "d", groups=groups, floors=floors)
