@@ -186,7 +186,7 @@ def _calibrate(
     vopts = verdict or VerdictOptions()
     # contacts carry their own geometry: the measurement frame is registered on the
     # measured poses, and without any the model's own base frame is the instruments'
-    register = register and not (measurements.contacts and np.all(measurements.instrument >= 0))
+    register = register and not measurements.contacts_only
     with single_blas_thread():
         framed = in_base_frame(model, measurements, register)
         noise = (noise or NoiseModel()).rotated(framed.base[:3, :3].T)  # per-axis noise follows the data
@@ -222,7 +222,7 @@ def _calibrate(
                     second, cost_initial=first.cost_initial, iterations=first.iterations + second.iterations
                 )
 
-            contacts_only = problem.data.contacts and np.all(problem.data.instrument >= 0)
+            contacts_only = problem.data.contacts_only
             if contacts_only and keeps and wants_free_start(problem, result):
 
                 def solve(p: Problem, said: list[str]) -> Result:

@@ -235,7 +235,7 @@ def examine(
         size_ratio=size,
         pose_position_mm=dp,
         pose_orientation_rad=dr,
-        contacts_only=bool(data.contacts and np.all(data.instrument >= 0)),
+        contacts_only=data.contacts_only,
         notes=notes,
     )
 

@@ -334,7 +334,7 @@ def solved_again_from_free_fit(
         "relations"
     )
     second = solve(problem.replace(nominal=restart), [note])
-    if second.undetermined or second.verdict == "not-converged" or wants_free_start(problem, second):
+    if wants_free_start(problem, second):
         return first
     return dataclasses.replace(second, cost_initial=first.cost_initial, iterations=first.iterations + second.iterations)
 

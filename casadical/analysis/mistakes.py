@@ -297,7 +297,7 @@ def diagnose(result: Result, problem: Problem, plausible_mm: float = PLAUSIBLE_M
     """``result`` (a fit beyond :data:`PLAUSIBLE_MM`) with the bookkeeping mistakes the data
     point to named in its message and listed in ``mistakes``."""
     data = problem.data
-    if data.contacts and np.all(data.instrument >= 0):
+    if data.contacts_only:
         # contacts are fitted to their noise by degenerate robots whatever the mistake (one
         # with joints 1 and 6 swapped fitted readings in degrees to 1e-11 mm): no mistake named
         text = (

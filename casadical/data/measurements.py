@@ -102,6 +102,12 @@ class Measurements:
         return self.instrument is not None and bool(np.any(self.instrument >= 0))
 
     @property
+    def contacts_only(self) -> bool:
+        """True when every row is an instrument's (no measured pose places the robot: its
+        place is a gauge the instruments' unknown geometry takes)."""
+        return self.instrument is not None and bool(np.all(self.instrument >= 0)) and self.n_poses > 0
+
+    @property
     def components(self) -> NDArray[np.int_]:
         """Residual components per row, shape (N,): 6 for a pose, 3 for a position, an
         instrument's own for a contact (1 on a plane or a sphere, 3 at a point)."""

@@ -224,7 +224,7 @@ def levenberg_marquardt(
     # model predicted each step (a damping restarted at 1e-4 after every failure and cut
     # tenfold after every success crept along a curved valley for up to 100 iterations)
     radius = np.inf if options.first_radius is None else options.first_radius
-    if options.first_radius is None and problem.data.contacts and np.all(problem.data.instrument >= 0):
+    if options.first_radius is None and problem.data.contacts_only:
         radius = CONTACTS_FIRST_RADIUS * np.sqrt(2.0 * c)
     ceiling = np.inf  # the length of the last step that failed: growth stays below it
     status, message, converged = "max_iterations", f"iteration limit {options.max_iterations} reached", False
