@@ -43,14 +43,16 @@ def camera(mount: str, noise: float = 0.5) -> Instrument:
 
 
 def images(actual, inst: Instrument, configurations: int = 60, rng=None, seed: int = 2):
-    """The images of the board at configurations within 400 mm of a first one, the board (or
-    the camera) 600 mm along its tool axis there."""
+    """The first ``configurations`` images of the board at configurations within 400 mm of a
+    first one that see it within the camera's view angle, the board (or the camera) 600 mm
+    along its tool axis there."""
     motor = sample_configurations(actual, 4000, np.random.default_rng(seed))
     F = actual.forward_kinematics(motor)
     view = transform_from_twist(np.r_[-120.0, -75.0, 600.0, 0, 0, 0])
     fixed = F[0] @ (view if inst.camera.mount == "hand" else invert_transform(view))
-    near = motor[np.linalg.norm(F[:, :3, 3] - F[0, :3, 3], axis=1) < 400][:configurations]
-    return simulate_images(actual, near, inst, fixed, rng), fixed
+    near = motor[np.linalg.norm(F[:, :3, 3] - F[0, :3, 3], axis=1) < 400]
+    data = simulate_images(actual, near, inst, fixed, rng)
+    return data.subset(np.flatnonzero(data.pose_groups() < configurations)), fixed
 
 
 def aligned_error(actual, model, n: int = 300) -> float:
@@ -99,22 +101,64 @@ def test_noise_free_images_recover_the_robot(robot, mount, method):
     assert f"contacts: cam ({on}, {data.n_poses} rows, noise 0.5 px" in said
 
 
-@pytest.mark.parametrize(("mount", "degrees"), [("hand", 45), ("fixed", 60)])
+@pytest.mark.parametrize(("mount", "degrees"), [("hand", 60), ("hand", 150), ("fixed", 60), ("fixed", 150)])
 def test_a_tool_tens_of_degrees_off_is_calibrated(mount, degrees):
-    """A camera (or board) stated tens of degrees and 150 mm from where it is: the arm
-    recovered to 1e-6 mm; the board on the flange from the hand-eye start (Park and Martin),
-    which says so (from the model's tool at 60 degrees the fit did not converge: 100
-    iterations, 6 m off). A camera on the flange converges from its model's tool to 45 degrees;
-    at 60 the closed form, from a nominal 42 mm off and images that turn the wrist little, is
-    142 mm and 7.6 degrees from the truth and the fit stops not-converged (measured, not
-    asserted)."""
+    """A camera (or board) stated tens of degrees and 150 mm from where it is, eleven images
+    of the UR5 (42 mm off): the arm recovered to 1e-6 mm from the hand-eye start (Park and
+    Martin), which says so. From the model's tool at 60 degrees the fit did not converge
+    (100 iterations, 6 m off); the closed form from consecutive images alone, 142 mm and 7.6
+    degrees from the truth with a camera on the flange, ended not-converged 244 mm off from 60
+    and 150 degrees: every pair of images gives the start that fits (measured, not asserted)."""
     nom, act = (load_problem(x) for x in PAIRS["ur5"])
-    data, _ = images(act, camera(mount))
+    data, _ = images(act, camera(mount), configurations=11)
     off = transform_from_twist(np.r_[90.0, -120.0, 0.0, np.radians(degrees) * np.array([1, 2, -1]) / np.sqrt(6)])
     res = calibrate(nom.replace(tool=nom.tool @ off), data, "free")
     assert res.verdict in ("ok", "imprecise"), res.message
     assert aligned_error(act, res.robot) < 1e-6
-    assert any("started from the hand-eye equation" in n for n in res.notes) == (mount == "fixed")
+    assert any("started from the hand-eye equation" in n for n in res.notes)
+
+
+def test_simulated_and_designed_images_keep_the_board_within_the_view_angle(tmp_path):
+    """A board seen more obliquely than the camera's ``max_view_deg`` is no image (a detector
+    loses its corners): the simulated images and the design's candidates keep it within the
+    angle, fewer of them at a tighter one; the instruments file states the angle, and a bad
+    one is refused naming the file and the key."""
+    from casadical.data.camera import camera_and_board, view_angle_deg
+    from casadical.design import image_design_space
+
+    act = load_problem(PAIRS["ur5"][1])
+    motor = sample_configurations(act, 4000, np.random.default_rng(2))
+    F = act.forward_kinematics(motor)
+    fixed = invert_transform(F[0] @ transform_from_twist(np.r_[-120.0, -75.0, 600.0, 0, 0, 0]))
+    near = motor[np.linalg.norm(F[:, :3, 3] - F[0, :3, 3], axis=1) < 400]
+    counts = {}
+    for limit in (90.0, 60.0, 40.0):
+        inst = camera("fixed")
+        inst = dataclasses.replace(inst, camera=dataclasses.replace(inst.camera, max_view_deg=limit))
+        data = simulate_images(act, near, inst, fixed)
+        first = np.unique(data.pose_groups(), return_index=True)[1]
+        C, B = camera_and_board(inst.camera, act.forward_kinematics(data.motor[first]), fixed)
+        assert view_angle_deg(inst.camera, C, B).max() <= limit
+        counts[limit] = first.size
+        if limit == 40.0:
+            space = image_design_space(act, near, inst, fixed, min_points=6)
+            C, B = camera_and_board(inst.camera, act.forward_kinematics(space.motor), fixed)
+            assert space.motor.shape[0] == first.size and view_angle_deg(inst.camera, C, B).max() <= limit
+    # measured: 225, 101 and 42 images of the 301 configurations near the first
+    assert counts[90.0] > counts[60.0] > counts[40.0] > 0, counts
+    toml = tmp_path / "cam.toml"
+    entry = (
+        '[[instrument]]\nname = "cam"\nkind = "camera"\nmount = "fixed"\nmatrix = [900, 905, 640, 480]\n'
+        "image_size = [1280, 960]\nboard = { columns = 9, rows = 6, square_mm = 30.0 }\n"
+    )
+    toml.write_text(entry)
+    assert load_instruments(toml)[0].camera.max_view_deg == 60.0
+    toml.write_text(entry + "max_view_angle_deg = 45\n")
+    assert load_instruments(toml)[0].camera.max_view_deg == 45.0
+    for bad in ("0", "120", '"steep"'):
+        toml.write_text(entry + f"max_view_angle_deg = {bad}\n")
+        with pytest.raises(CalibrationError, match=r"cam\.toml.*max_view_angle_deg"):
+            load_instruments(toml)
 
 
 def test_hand_eye_solves_ax_xb_and_refuses_one_axis():
@@ -451,10 +495,10 @@ def test_an_axis_along_a_coordinate_axis_keeps_its_normals_under_a_tiny_move():
 
 
 def test_designed_images_calibrate_better_than_random_ones():
-    """Fifteen images chosen by D-optimality among the candidates that see the board (416 of
-    6000 random configurations) against fifteen random ones of those: a larger log det, and
-    the arm calibrated from noisy images (1 px, 6 draws) closer to the truth (measured: median
-    largest error 0.36 mm designed, 1.33 mm random)."""
+    """Fifteen images chosen by D-optimality among the candidates that see the board within
+    60 degrees of the line of sight (345 of 6000 random configurations) against fifteen random
+    ones of those: a larger log det, and the arm calibrated from noisy images (1 px, 6 draws)
+    closer to the truth (measured: median largest error 0.49 mm designed, 1.63 mm random)."""
     from casadical.design import image_design_space, information, select
 
     nom, act = (load_problem(x) for x in PAIRS["ur5"])

@@ -22,7 +22,7 @@ from numpy.typing import NDArray
 
 from casadical.analysis.fitstats import free_jacobian, holds_for_rank
 from casadical.analysis.mistakes import off_size, size_ratio
-from casadical.data.camera import hand_eye_tool
+from casadical.data.camera import hand_eye_tools
 from casadical.data.instruments import (
     check_geometry,
     contacts_at,
@@ -279,14 +279,18 @@ def camera_start(robot: Robot, data: Measurements, notes: list[str]) -> Robot:
             continue
         sub = data.subset(rows)
         obs = sub.position
-        X = hand_eye_tool(inst.camera, row_poses(robot.replace(tool=np.eye(4)), sub), obs[:, 2].astype(int), obs[:, :2])
-        if X is None:
+        flanges = row_poses(robot.replace(tool=np.eye(4)), sub)
+        tools = hand_eye_tools(inst.camera, flanges, obs[:, 2].astype(int), obs[:, :2])
+        if not tools:
             continue
         # the closed form's rotation is robust; its translation, from the images' small turns
         # of the wrist and a model tens of mm off, may be worse than the model's own
-        turned = X.copy()
-        turned[:3, 3] = robot.tool[:3, 3]
-        candidate = min((robot.replace(tool=X), robot.replace(tool=turned)), key=lambda r: _misfit(r, sub))
+        starts = []
+        for X in tools:
+            turned = X.copy()
+            turned[:3, 3] = robot.tool[:3, 3]
+            starts += [robot.replace(tool=X), robot.replace(tool=turned)]
+        candidate = min(starts, key=lambda r: _misfit(r, sub))
         if _misfit(candidate, sub) < _misfit(robot, sub):
             d = candidate.tool[:3, 3] - robot.tool[:3, 3]
             turn = np.degrees(np.linalg.norm(rotvec_from_rotation(robot.tool[:3, :3].T @ candidate.tool[:3, :3])))

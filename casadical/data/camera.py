@@ -51,6 +51,11 @@ class Camera:
     fit_intrinsics : bool
         Fit the matrix and the distortion with the model (from these values), beside the
         fixed pose; False: they are known.
+    max_view_deg : float
+        The most a planar board's normal may turn from the line of sight to its centre in an
+        image that is simulated or designed (a board detector loses the corners of a board
+        seen more obliquely; OpenCV's chessboard detector beyond about 60 to 70 degrees).
+        Measured images are not judged by it.
     """
 
     mount: str
@@ -59,8 +64,11 @@ class Camera:
     size: tuple[int, int]
     board: NDArray[np.float64]
     fit_intrinsics: bool = False
+    max_view_deg: float = 60.0
 
     def __post_init__(self) -> None:
+        if not 0 < float(self.max_view_deg) <= 90:
+            raise CalibrationError(f"camera max_view_angle_deg: {self.max_view_deg!r}; expected above 0 and at most 90")
         if self.mount not in MOUNTS:
             raise CalibrationError(f"camera mount {self.mount!r}; expected one of {', '.join(MOUNTS)}")
         m = tuple(float(x) for x in self.matrix)
@@ -99,6 +107,18 @@ class Camera:
     def planar(self) -> bool:
         """True when the board's points lie in its z = 0 plane (a chessboard, a marker grid)."""
         return bool(np.all(np.abs(self.board[:, 2]) < 1e-9))
+
+
+def view_angle_deg(cam: Camera, C: NDArray[np.float64], B: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The angle, degrees, between a planar board's normal and the line of sight from its
+    points' centre to the camera, (M,), for the camera's poses ``C`` and the board's ``B``
+    (M, 4, 4) in one frame; 0 for a board that is not planar (no normal to judge)."""
+    if not cam.planar:
+        return np.zeros(len(C))
+    centre = B[:, :3, :3] @ cam.board.mean(axis=0) + B[:, :3, 3]
+    sight = C[:, :3, 3] - centre
+    cos = np.abs(np.einsum("mi,mi->m", B[:, :3, 2], sight)) / np.maximum(np.linalg.norm(sight, axis=1), 1e-300)
+    return np.degrees(np.arccos(np.clip(cos, 0.0, 1.0)))
 
 
 def chessboard(columns: int, rows: int, square_mm: float) -> NDArray[np.float64]:
@@ -369,30 +389,36 @@ def hand_eye(A: NDArray[np.float64], B: NDArray[np.float64]) -> NDArray[np.float
     return X
 
 
-def hand_eye_tool(
+def hand_eye_tools(
     cam: Camera,
     flanges: NDArray[np.float64],
     points: NDArray[np.int_],
     uv: NDArray[np.float64],
-) -> NDArray[np.float64] | None:
-    """The tool (the camera's or the board's pose in the flange frame, (4, 4)) in closed form
-    from the rows' modelled ``flanges`` (m, 4, 4: the flange's pose at each row, the tool left
-    out) and their pixels: each image's board pose (:func:`board_in_camera`) and the
-    hand-eye equation between consecutive images (:func:`hand_eye`); None when fewer than
-    three images give a pose."""
+) -> list[NDArray[np.float64]]:
+    """Closed forms of the tool (the camera's or the board's pose in the flange frame,
+    (4, 4)) from the rows' modelled ``flanges`` (m, 4, 4: the flange's pose at each row, the
+    tool left out) and their pixels: each image's board pose (:func:`board_in_camera`) and
+    the hand-eye equation (:func:`hand_eye`) between consecutive images, and between every
+    pair of images; none when fewer than three images give a pose, or their motions turn
+    about one axis.
+
+    The two differ where the flanges are modelled tens of mm off: on the UR5 (42 mm off),
+    11 images of a camera on the flange gave 142 mm and 7.6 degrees from consecutive images,
+    78 mm and 17 degrees from every pair; 43 images 18 mm and 7.9 against 3.5 mm and 1.0. The
+    caller keeps the one that fits the images best."""
     F, T = image_poses(cam, flanges, points, uv)
     if len(F) < 3:
-        return None
+        return []
     F, T = np.array(F), np.array(T)
-    A = np.array([invert_transform(F[j]) @ F[i] for i, j in zip(range(len(F) - 1), range(1, len(F)))])
-    if cam.mount == "hand":
-        B = np.array([T[j] @ invert_transform(T[i]) for i, j in zip(range(len(F) - 1), range(1, len(F)))])
-    else:
-        B = np.array([invert_transform(T[j]) @ T[i] for i, j in zip(range(len(F) - 1), range(1, len(F)))])
-    try:
-        return hand_eye(A, B)
-    except CalibrationError:
-        return None
+    out = []
+    for i, j in ((np.arange(len(F) - 1), np.arange(1, len(F))), np.triu_indices(len(F), 1)):
+        A = invert_transform(F[j]) @ F[i]
+        B = T[j] @ invert_transform(T[i]) if cam.mount == "hand" else invert_transform(T[j]) @ T[i]
+        try:
+            out.append(hand_eye(A, B))
+        except CalibrationError:
+            continue
+    return out
 
 
 def check_pixels(cam: Camera, points: NDArray[np.int_], uv: NDArray[np.float64], where: str) -> None:

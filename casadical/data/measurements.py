@@ -519,8 +519,9 @@ def simulate_images(
     (M, n), every board point in front of the camera and inside its image, its pixel
     projected by ``robot`` with the ``fixed`` pose (4, 4: the board's for a camera on the
     flange, the camera's for a fixed one), and with ``rng`` the camera's noise (pixels)
-    added; configurations whose image shows fewer than ``min_points`` points are left out."""
-    from casadical.data.camera import camera_and_board, projected
+    added; configurations whose image shows fewer than ``min_points`` points, or a planar
+    board turned more than the camera's ``max_view_deg`` from the line of sight, are left out."""
+    from casadical.data.camera import camera_and_board, projected, view_angle_deg
 
     cam = inst.camera
     frames = robot.forward_kinematics(motor)
@@ -528,6 +529,8 @@ def simulate_images(
     motors, cells = [], []
     for m, F in zip(motor, frames):
         C, B = camera_and_board(cam, F[None], fixed)
+        if view_angle_deg(cam, C, B)[0] > cam.max_view_deg:
+            continue
         x = (cam.board @ B[0, :3, :3].T + B[0, :3, 3] - C[0, :3, 3]) @ C[0, :3, :3]
         front = x[:, 2] > 1.0
         uv = np.full((P, 2), -1.0)
@@ -542,7 +545,10 @@ def simulate_images(
         motors.append(np.repeat(m[None], idx.size, 0))
         cells.append(np.column_stack([uv[idx], idx]))
     if not motors:
-        raise CalibrationError(f"instrument {inst.name!r}: no configuration shows {min_points} board points")
+        raise CalibrationError(
+            f"instrument {inst.name!r}: no configuration shows {min_points} board points within "
+            f"{cam.max_view_deg:g} degrees of the line of sight"
+        )
     motor_rows = np.concatenate(motors)
     N = len(motor_rows)
     return Measurements(

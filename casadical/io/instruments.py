@@ -39,6 +39,8 @@
     board = { columns = 9, rows = 6, square_mm = 25.0 }   # inner corners, OpenCV's order;
                                  #   or points = [[x, y, z], ...] (mm, the board's frame)
     # fit_intrinsics = true      # refine the matrix and distortion with the arm (from these)
+    # max_view_angle_deg = 60    # designed and simulated images: the board's normal at most
+                                 #   this far from the line of sight (default 60)
 """
 
 from __future__ import annotations
@@ -59,6 +61,7 @@ _CAMERA_KEYS = {"name", "kind", "mount", "noise_px", "intrinsics", "matrix", "di
     "board",
     "points",
     "fit_intrinsics",
+    "max_view_angle_deg",
 }
 
 
@@ -204,7 +207,8 @@ def _camera(p: Path, k: int, e: dict) -> Instrument:
         fit = e.get("fit_intrinsics", False)
         if not isinstance(fit, bool):
             raise CalibrationError(f"{p}: {where}.fit_intrinsics: expected true or false")
-        cam = Camera(mount, matrix, distortion, (int(size[0]), int(size[1])), board, fit)
+        view = _number(p, f"{where}.max_view_angle_deg", e.get("max_view_angle_deg", 60.0))
+        cam = Camera(mount, matrix, distortion, (int(size[0]), int(size[1])), board, fit, view)
         return Instrument(name.strip(), "camera", noise, camera=cam)
     except CalibrationError as err:
         raise CalibrationError(f"{p}: {where}: {err}") from None
