@@ -76,9 +76,10 @@ def contact_reference(problem: Problem, orientation: bool, n: int) -> Measuremen
         if g < 0:
             one = simulate(robot, sample_configurations(robot, count, rng))
             has = one.has_orientation & orientation
-        elif held[g].kind in ("camera", "length"):
-            # a camera sees what its images saw, a length bar the pairs it was put at: the
-            # data's own rows, spread over them (the measured cells do not enter the Jacobian)
+        elif held[g].kind in ("camera", "length", "distance"):
+            # a camera sees what its images saw, a length bar the pairs it was put at, a
+            # distance sensor the points it measured (its reach): the data's own rows, spread
+            # over them (the measured cells do not enter the Jacobian)
             rows = np.flatnonzero(data.instrument == g)
             if held[g].kind == "length":
                 pairs = rows.reshape(-1, 2)
@@ -250,7 +251,8 @@ def gauge_and_length(
 def check_contacts(robot: Robot, data: Measurements) -> None:
     """Raise :class:`~casadical.errors.CalibrationError` naming an instrument whose contact
     rows cannot fix its unknown geometry, at the start model (in its own base frame)."""
-    check_geometry(data.instruments, data.instrument_rows(), row_poses(robot.replace(base=np.eye(4)), data)[:, :3, 3])
+    points = row_poses(robot.replace(base=np.eye(4)), data)[:, :3, 3]
+    check_geometry(data.instruments, data.instrument_rows(), points, data.position)
 
 
 def geometry_note(data: Measurements, robot: Robot, weights: NDArray[np.float64] | None = None) -> str:

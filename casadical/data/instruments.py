@@ -14,6 +14,11 @@ distance from that geometry, in mm:
 * ``length``: a bar of known length ``L`` (a scale bar with two nests, a ballbar between two
   poses), its ends touched by two rows in turn: the pair's distance less ``L`` (one component
   on the pair's first row, none on its second); the rows of one bar pair up in file order;
+  without a known ``L`` each pair's first row states the distance measured between the two
+  poses (an interferometer, a laser distance meter) in its ``distance`` cell;
+* ``distance``: the distance from a fixed pivot measured at each row (a wire-draw sensor, a
+  laser distance meter), its ``distance`` cell: ``|p - c| - d`` (one component), the pivot
+  ``c`` given or unknown;
 * ``camera``: a board point's pixel in one image (two components, pixels), the camera on the
   flange or fixed (:mod:`casadical.data.camera`); the row's position cells hold the pixel
   ``(u, v)`` and the board point's index.
@@ -41,12 +46,17 @@ from casadical.errors import CalibrationError
 from casadical.kinematics.lie import normals_of, rotvec_from_rotation
 from casadical.kinematics.model import Robot
 
-KINDS = {"plane": 1, "sphere": 1, "point": 3, "camera": 2, "length": 1}
+KINDS = {"plane": 1, "sphere": 1, "point": 3, "camera": 2, "length": 1, "distance": 1}
 """Residual components per row (a length's per pair), by instrument kind."""
 
-SIZES = {"plane": 4, "sphere": 4, "point": 3, "camera": 12, "length": 1}
+SIZES = {"plane": 4, "sphere": 4, "point": 3, "camera": 12, "length": 1, "distance": 3}
 """Parameters of each kind: plane ``(n, d)``, sphere ``(c, r)``, point ``c``, camera the
-fixed frame's pose (rotation by rows, then translation: :mod:`casadical.data.camera`)."""
+fixed frame's pose (rotation by rows, then translation: :mod:`casadical.data.camera`), a
+distance sensor's pivot ``c``."""
+
+MEASURED_DISTANCE = 0
+"""The position cell of a row that holds its measured distance, mm (a ``distance`` row's, a
+``length`` pair's first row's where the bar's length is not given)."""
 
 
 @dataclass(frozen=True)
@@ -57,17 +67,17 @@ class Instrument:
     ----------
     name : str
         How rows and reports name it.
-    kind : {"plane", "sphere", "point", "camera", "length"}
+    kind : {"plane", "sphere", "point", "camera", "length", "distance"}
     noise_mm : float
         Standard deviation of one residual component, mm (pixels for a camera).
     geometry : tuple of float, optional
         The known geometry in the frame of the measurements (the robot's base frame unless the
         model states a ``[base]``, a tracker's where its rows are registered): a plane's unit normal and offset
-        ``(nx, ny, nz, d)``, a sphere's centre and radius ``(cx, cy, cz, r)``, a point
-        ``(cx, cy, cz)``; None: unknown, fitted with every model.
+        ``(nx, ny, nz, d)``, a sphere's centre and radius ``(cx, cy, cz, r)``, a point or a
+        distance sensor's pivot ``(cx, cy, cz)``; None: unknown, fitted with every model.
     radius : float, optional
         A sphere's known radius (or a ballbar's length) with its centre unknown; a length
-        bar's length (mm), which it always states.
+        bar's length (mm); None for a length: each pair's first row states its distance.
     held : tuple of float, optional
         Parameters at which an unknown geometry is held rather than fitted, its directions
         still eliminated (the gate's generic rows of this kind; not for users).
@@ -105,7 +115,7 @@ class Instrument:
             if self.kind == "sphere" and g[3] <= 0:
                 raise CalibrationError(f"{where}: the sphere's radius must be > 0")
             object.__setattr__(self, "geometry", g)
-        if self.kind == "length" and (self.radius is None or self.geometry is not None):
+        if self.kind == "length" and self.geometry is not None:
             raise CalibrationError(f"{where}: a length bar states its length (mm), nothing else")
         if self.radius is not None:
             if self.kind not in ("sphere", "length"):
@@ -127,7 +137,12 @@ class Instrument:
             return self.camera.unknowns
         if self.kind == "length":
             return 0
-        return {"plane": 3, "sphere": 3 if self.radius is not None else 4, "point": 3}[self.kind]
+        return {"plane": 3, "sphere": 3 if self.radius is not None else 4, "point": 3, "distance": 3}[self.kind]
+
+    @property
+    def measures_distance(self) -> bool:
+        """True when its rows state a measured distance (:data:`MEASURED_DISTANCE`'s cell)."""
+        return self.kind == "distance" or (self.kind == "length" and self.radius is None)
 
     @property
     def unit(self) -> str:
@@ -187,7 +202,7 @@ def fitted_geometry(
     if inst.held is not None:
         return np.array(inst.held)
     if inst.kind == "length":
-        return np.array([inst.radius])  # nothing to fit: its length
+        return np.array([np.nan if inst.radius is None else inst.radius])  # nothing to fit: its length
     if inst.kind == "camera":
         if observed is None or points.ndim != 3:
             raise CalibrationError(f"instrument {inst.name!r}: a camera's pose is fitted to frames and pixels")
@@ -195,7 +210,8 @@ def fitted_geometry(
         return np.r_[pose[:3].reshape(-1), intrinsics if inst.camera.fit_intrinsics else []]
     points = points[:, :3, 3] if points.ndim == 3 else points
     w = np.ones(len(points)) if weights is None else np.asarray(weights, float)
-    need = {"plane": 3, "sphere": 3 if inst.radius is not None else 4, "point": 1}[inst.kind]
+    # three distances leave a pivot's mirror image through their plane: four
+    need = {"plane": 3, "sphere": 3 if inst.radius is not None else 4, "point": 1, "distance": 4}[inst.kind]
     if int(np.sum(w > 0)) < need:
         raise CalibrationError(
             f"instrument {inst.name!r}: {int(np.sum(w > 0))} contact rows; an unknown {inst.kind} needs at least {need}"
@@ -212,28 +228,37 @@ def fitted_geometry(
         n = vecs[:, 0]
         n = n if n[np.argmax(np.abs(n))] > 0 else -n  # a fixed sign: the largest component positive
         return np.r_[n, n @ mean]
+    if inst.kind == "distance":
+        if observed is None:
+            raise CalibrationError(f"instrument {inst.name!r}: a distance sensor's pivot is fitted to its distances")
+        return _fitted_sphere(inst, points, w, mean, observed[:, MEASURED_DISTANCE])[:3]
     return _fitted_sphere(inst, points, w, mean)
 
 
 def _fitted_sphere(
-    inst: Instrument, points: NDArray[np.float64], w: NDArray[np.float64], mean: NDArray[np.float64]
+    inst: Instrument,
+    points: NDArray[np.float64],
+    w: NDArray[np.float64],
+    mean: NDArray[np.float64],
+    distances: NDArray[np.float64] | None = None,
 ) -> NDArray[np.float64]:
-    # algebraic start (|p|^2 = 2 c . p + k, linear in c and k), then the geometric
-    # residuals |p - c| - r
+    # algebraic start (|p|^2 - d^2 = 2 c . p + k, linear in c and k; d = 0 where the radius
+    # is one unknown), then the geometric residuals |p - c| - r (each row's measured d)
     A = np.column_stack([2 * points, np.ones(len(points))])
-    b = np.sum(points * points, axis=1)
+    b = np.sum(points * points, axis=1) - (0.0 if distances is None else distances**2)
     sw = np.sqrt(w)
     sol = np.linalg.lstsq(A * sw[:, None], b * sw, rcond=None)[0]
     c = sol[:3] if np.all(np.isfinite(sol)) else mean
     r = float(np.sqrt(max(sol[3] + c @ c, 1e-12))) if inst.radius is None else inst.radius
-    x = np.r_[c, r]
-    free = 3 if inst.radius is not None else 4
+    x = np.r_[c, 0.0 if distances is not None else r]
+    free = 3 if inst.radius is not None or distances is not None else 4
+    radii = 0.0 if distances is None else distances
 
     def cost_jac(x: NDArray[np.float64]):
         d = points - x[:3]
         dist = np.linalg.norm(d, axis=1)
         u = d / np.maximum(dist, 1e-300)[:, None]
-        res = (dist - x[3]) * sw
+        res = (dist - x[3] - radii) * sw
         J = np.column_stack([-u, -np.ones(len(points))])[:, :free] * sw[:, None]
         return res, J
 
@@ -260,14 +285,27 @@ def _fitted_sphere(
     return x
 
 
-def contact_residuals(inst: Instrument, geometry: NDArray[np.float64], points: NDArray[np.float64]):
+def contact_residuals(
+    inst: Instrument,
+    geometry: NDArray[np.float64],
+    points: NDArray[np.float64],
+    distances: NDArray[np.float64] | None = None,
+):
     """Residuals (m, c) in mm of the points against the geometry, their derivative with
     respect to the points (m, c, 3), and with respect to the unknown parameters in local
     coordinates (m, c, q): a plane's two tilts about the normals of ``n`` (mm per mrad
     of lever, in rad) and its offset; a sphere's centre and radius; a point's
-    coordinates."""
+    coordinates; a distance sensor's pivot (its rows' measured ``distances``, (m,))."""
     m = len(points)
     q = inst.unknowns
+    if inst.kind == "distance":
+        if distances is None:
+            raise CalibrationError(f"instrument {inst.name!r}: a distance sensor's rows need their distances")
+        d = points - geometry[:3]
+        dist = np.linalg.norm(d, axis=1)
+        u = d / np.maximum(dist, 1e-300)[:, None]
+        dq = -u[:, None, :] if q else np.zeros((m, 1, 0))
+        return (dist - distances)[:, None], u[:, None, :], dq
     if inst.kind == "plane":
         n, d = geometry[:3], geometry[3]
         r = (points @ n - d)[:, None]
@@ -345,12 +383,18 @@ def contacts_at(
             dist = np.linalg.norm(e, axis=1)
             u = e / np.maximum(dist, 1e-300)[:, None]
             s = scale[0::2]
+            if inst.radius is not None:
+                length = np.full(len(pairs), inst.radius)
+            elif observed is None:
+                raise CalibrationError(f"instrument {inst.name!r}: its pairs' distances are in their rows")
+            else:
+                length = observed[pairs[:, 0], MEASURED_DISTANCE]
             out.append(
                 Contacts(
                     g,
                     pairs[:, 0],
-                    np.array([inst.radius]),
-                    (dist - inst.radius)[:, None] * s,
+                    np.array([np.nan if inst.radius is None else inst.radius]),
+                    (dist - length)[:, None] * s,
                     (u / inst.noise_mm)[:, None, :],
                     np.zeros((len(pairs), 1, 0)),
                     pairs[:, 1],
@@ -368,8 +412,9 @@ def contacts_at(
             if inst.geometry is not None:
                 dq = dq[:, :, :0]
         else:
-            geo = fitted_geometry(inst, points[rows], w) if geometries is None else geometries[g]
-            res, dp, dq = contact_residuals(inst, geo, points[rows])
+            obs = None if observed is None else observed[rows]
+            geo = fitted_geometry(inst, points[rows], w, obs) if geometries is None else geometries[g]
+            res, dp, dq = contact_residuals(inst, geo, points[rows], None if obs is None else obs[:, MEASURED_DISTANCE])
             dp = dp / inst.noise_mm
         out.append(Contacts(g, rows, geo, res * scale, dp, dq * scale[..., None]))
     return out
@@ -431,17 +476,23 @@ def held_at_fit(data_instruments: tuple[Instrument, ...], contacts: list[Contact
     )
 
 
-def check_geometry(instruments: tuple[Instrument, ...], groups: list[NDArray[np.int_]], points) -> None:
+def check_geometry(
+    instruments: tuple[Instrument, ...],
+    groups: list[NDArray[np.int_]],
+    points: NDArray[np.float64],
+    observed: NDArray[np.float64],
+) -> None:
     """Raise :class:`CalibrationError` naming an instrument whose rows ``groups[g]`` cannot
     fix its unknown geometry (too few, or on a line: a plane touched along one line turns
-    about it), at the modelled ``points`` (N, 3) of every row."""
+    about it), at the modelled ``points`` (N, 3) of every row and their ``observed`` cells
+    (N, 3: a distance sensor's distances)."""
     for inst, rows in zip(instruments, groups):
         if inst.kind == "length" and rows.size % 2:
             raise CalibrationError(f"instrument {inst.name!r}: {rows.size} rows; a length's rows come in pairs")
         if rows.size == 0 or inst.unknowns == 0 or inst.kind == "camera":
             continue  # a camera's images each fix its pose (checked with its pixels)
-        geo = fitted_geometry(inst, points[rows])
-        _, _, dq = contact_residuals(inst, geo, points[rows])
+        geo = fitted_geometry(inst, points[rows], observed=observed[rows])
+        _, _, dq = contact_residuals(inst, geo, points[rows], observed[rows, MEASURED_DISTANCE])
         A = dq.reshape(-1, dq.shape[2])
         sv = np.linalg.svd(A, compute_uv=False)
         if A.shape[0] < A.shape[1] or sv[-1] <= 1e-9 * max(float(sv[0]), 1e-300):
@@ -461,7 +512,11 @@ def contacts_note(instruments: tuple[Instrument, ...], groups: list[NDArray[np.i
         if inst.kind == "sphere" and inst.geometry is None and inst.radius is not None:
             how = f"radius {inst.radius:g} mm given, centre fitted with the model"
         if inst.kind == "length":
-            how = f"{rows.size // 2} pairs, length {inst.radius:g} mm"
+            how = f"{rows.size // 2} pairs, " + (
+                "each its measured distance" if inst.radius is None else f"length {inst.radius:g} mm"
+            )
+        if inst.kind == "distance":
+            how = "each row its measured distance, pivot " + ("given" if inst.geometry is not None else "fitted")
         what = inst.kind
         if inst.kind == "camera":
             what = "camera on the flange" if inst.camera.mount == "hand" else "camera, fixed"
@@ -495,7 +550,7 @@ def geometry_words(contacts: list[Contacts], instruments: tuple[Instrument, ...]
                 words += f", intrinsics fx, fy, cx, cy {v(g[12:16], 2)} px, distortion {v(g[16:], 5)} (fitted)"
             parts.append(words)
         else:
-            parts.append(f"{inst.name} at {v(g)} ({how})")
+            parts.append(f"{inst.name} {'pivot ' if inst.kind == 'distance' else ''}at {v(g)} ({how})")
     if not parts:
         return ""
     return "instruments at the calibrated model (mm, the robot's base frame): " + "; ".join(parts)
@@ -510,4 +565,4 @@ def contact_offsets(c: Contacts, inst: Instrument) -> NDArray[np.float64]:
         return np.zeros((len(r), 3))  # pixels, not a displacement of the tool
     if inst.kind == "point":
         return r
-    return r[:, :1] * (c.point_derivative[:, 0, :] * inst.noise_mm)  # unit normal or radius
+    return r[:, :1] * (c.point_derivative[:, 0, :] * inst.noise_mm)  # unit normal or radius (or sight line)

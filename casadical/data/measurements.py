@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from casadical.data.instruments import Instrument, contact_residuals, moved_instrument, touching
+from casadical.data.instruments import MEASURED_DISTANCE, Instrument, contact_residuals, moved_instrument, touching
 from casadical.errors import CalibrationError
 from casadical.kinematics.lie import rotation_from_rotvec
 from casadical.kinematics.model import Robot
@@ -240,11 +240,19 @@ def groups_by_readings(
     # configuration's repeats
     pl = np.zeros(data.n_poses) if data.payload is None else data.payload
     target = data.target[:, None] + 1.0 if by_target else np.zeros((data.n_poses, 1))
-    # a camera's rows of one image are its board points: each its own, as a target's
+    # an instrument's rows are never another's repeats (a wire sensor and an interferometer
+    # read at one configuration); a camera's rows of one image are its board points, each its
+    # own, as a target's; a length's pairs each their own (pairs from one reference pose
+    # share their first rows' readings, not their measurement)
     feature = np.zeros((data.n_poses, 1))
     if by_target and data.contacts:
+        touch = data.instrument >= 0
+        feature[touch, 0] = 1.0 + data.instrument[touch] * 1e7
         cams = data.camera_rows()
-        feature[cams, 0] = 1.0 + data.instrument[cams] * 1e5 + data.position[cams, 2]
+        feature[cams, 0] += data.position[cams, 2]
+        for inst, rows in zip(data.instruments, data.instrument_rows()):
+            if inst.kind == "length":
+                feature[rows, 0] += 1 + np.arange(rows.size) // 2
     coords = np.concatenate([q / scale, 1e6 * target, 1e6 * feature, 1e9 * pl[:, None]], axis=1)
     pairs = cKDTree(coords).query_pairs(1.0, p=np.inf, output_type="ndarray")
     n = data.n_poses
@@ -559,6 +567,37 @@ def simulate_images(
         instrument=np.zeros(N, int),
         instruments=(inst,),
     )
+
+
+def simulate_distances(
+    robot: Robot,
+    motor: NDArray[np.float64],
+    inst: Instrument,
+    pivot: NDArray[np.float64] | None = None,
+    rng: np.random.Generator | None = None,
+) -> Measurements:
+    """Rows of an instrument that measures distances (:attr:`Instrument.measures_distance`)
+    at the configurations ``motor`` (M, n), the tool origin's distance in each row's
+    distance cell with the instrument's noise drawn by ``rng`` when given: a ``distance``
+    sensor's from its ``pivot`` (3,) at every row; a measured ``length``'s between the two
+    rows of each pair (M even, the rows in turn), on the pair's first row."""
+    if not inst.measures_distance:
+        raise CalibrationError(f"instrument {inst.name!r}: its rows state no distance")
+    motor = np.atleast_2d(np.asarray(motor, dtype=float))
+    data = contact_rows([inst], [motor])
+    p = robot.forward_kinematics(motor)[:, :3, 3]
+    if inst.kind == "distance":
+        d = np.linalg.norm(p - np.asarray(pivot, float), axis=1)
+        rows = np.arange(len(p))
+    else:
+        if len(p) % 2:
+            raise CalibrationError(f"instrument {inst.name!r}: {len(p)} rows; a length's rows come in pairs")
+        d = np.linalg.norm(p[0::2] - p[1::2], axis=1)
+        rows = np.arange(0, len(p), 2)
+    if rng is not None:
+        d = d + rng.normal(0.0, inst.noise_mm, d.shape)
+    data.position[rows, MEASURED_DISTANCE] = d
+    return data
 
 
 def simulate_lengths(

@@ -24,8 +24,14 @@
     [[instrument]]
     name = "scale bar"
     kind = "length"         # a bar's two nests touched in turn: its rows pair up in file order
-    length_mm = 500.0       # its calibrated length
-    noise_mm = 0.005
+    length_mm = 500.0       # its calibrated length; without it, each pair's first row states
+    noise_mm = 0.005        #   the distance measured between the two poses (distance column)
+
+    [[instrument]]
+    name = "wire sensor"
+    kind = "distance"       # each row's distance from a fixed pivot (a wire-draw sensor, a
+    noise_mm = 0.02         #   laser distance meter), its distance column; the pivot unknown
+    # centre = [x, y, z]    #   or given
 
     [[instrument]]
     name = "wrist camera"
@@ -120,7 +126,7 @@ def load_instruments(path: str | Path) -> tuple[Instrument, ...]:
             if not ("normal" in e and "offset" in e):
                 raise CalibrationError(f"{p}: {where}: a known plane needs both normal and offset")
             geometry = _numbers(p, f"{where}.normal", e["normal"], 3) + (_number(p, f"{where}.offset", e["offset"]),)
-        elif kind in ("sphere", "point") and "centre" in e:
+        elif kind in ("sphere", "point", "distance") and "centre" in e:
             geometry = _numbers(p, f"{where}.centre", e["centre"], 3)
             if kind == "sphere":
                 if "radius" not in e:
@@ -132,9 +138,7 @@ def load_instruments(path: str | Path) -> tuple[Instrument, ...]:
         if bad:
             raise CalibrationError(f"{p}: {where}: a {kind} has no {bad[0]}")
         radius = _number(p, f"{where}.radius", e["radius"]) if kind == "sphere" and "radius" in e else None
-        if kind == "length":
-            if "length_mm" not in e:
-                raise CalibrationError(f"{p}: {where}: a length bar states its length_mm")
+        if kind == "length" and "length_mm" in e:
             radius = _number(p, f"{where}.length_mm", e["length_mm"])
         noise = _number(p, f"{where}.noise_mm", e.get("noise_mm", 0.01))
         try:
@@ -154,6 +158,7 @@ def _allowed(kind: str, key: str) -> bool:
         "sphere": {"centre", "radius"},
         "point": {"centre"},
         "length": {"length_mm"},
+        "distance": {"centre"},
     }
     return key in allowed[kind]
 

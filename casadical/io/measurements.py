@@ -29,7 +29,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from casadical.data.camera import check_pixels
-from casadical.data.instruments import Instrument
+from casadical.data.instruments import MEASURED_DISTANCE, Instrument
 from casadical.data.measurements import Measurements
 from casadical.errors import CalibrationError
 from casadical.io.files import read_text, write_text_atomic
@@ -103,7 +103,7 @@ def expected_header(n_joints: int) -> list[str]:
     return [f"q{i + 1}" for i in range(n_joints)] + ["x", "y", "z", "qw", "qx", "qy", "qz"]
 
 
-_EXTRA = ("target", "payload", "instrument", "point", "u", "v")
+_EXTRA = ("target", "payload", "instrument", "point", "u", "v", "distance")
 """Optional columns, anywhere in the header."""
 
 
@@ -135,6 +135,10 @@ def _layout(
         form = "none"
     if not rest and "instrument" in header:
         form = "contacts"  # every row touches an instrument: no measured pose
+    if "distance" in header and "instrument" not in header:
+        raise CalibrationError(
+            f"{p}: line 1: a distance column is a distance sensor's or a length's: it needs an instrument column"
+        )
     pixel = [c for c in ("point", "u", "v") if c in header]
     if pixel and (len(pixel) < 3 or "instrument" not in header):
         raise CalibrationError(f"{p}: line 1: a camera's rows need an instrument column and all of point, u and v")
@@ -200,6 +204,8 @@ def load_measurements(
     if icol is not None and not instruments:
         raise CalibrationError(f"{p}: line 1: an instrument column names instruments: give their file (--instruments)")
     camera_cols = [header.index(c) for c in ("u", "v", "point")] if "point" in header else []
+    dcol = header.index("distance") if "distance" in header else None
+    paired = np.zeros(len(instruments), int)  # each measured length's rows so far: pairs' first rows state it
     touched: list[int] = []
     # the rows go straight into arrays (lists of a million rows' cells take ten times the
     # file's size): at most ``bound`` rows, trimmed to the ones read
@@ -234,7 +240,7 @@ def load_measurements(
             vals[n : n + 3] = _pixel_cells(p, k, header, row, camera_cols, inst)
         for c, (name, cell) in enumerate(zip(header, row)):
             cell = cell.strip()
-            if c == icol or c in camera_cols:
+            if c == icol or c in camera_cols or c == dcol:
                 continue
             if contact and (name in ("x", "y", "z") or name in ocols):
                 if cell:
@@ -270,6 +276,22 @@ def load_measurements(
                 continue
             vals[j] = v
             j += 1
+        if contact and instruments[touched[-1]].measures_distance:
+            inst = instruments[touched[-1]]
+            first = inst.kind == "distance" or paired[touched[-1]] % 2 == 0
+            paired[touched[-1]] += 1
+            if first:
+                vals[n + MEASURED_DISTANCE] = _distance_cell(p, k, row, dcol, inst)
+            elif dcol is not None and row[dcol].strip():
+                raise CalibrationError(
+                    f"{p}: line {k}, column distance: the second row of a pair of {inst.name!r}; its distance is "
+                    "on the pair's first row: leave this cell empty"
+                )
+        elif dcol is not None and row[dcol].strip():
+            raise CalibrationError(
+                f"{p}: line {k}, column distance: only a distance sensor's or a measured length's row has a "
+                "distance; leave it empty"
+            )
         o = vals[n + 3 :]
         missing = np.isnan(o)
         if missing.any() and not missing.all():
@@ -303,6 +325,23 @@ def load_measurements(
     lookup = {x: i for i, x in enumerate(order)}
     index = np.array([lookup[x] for x in names])
     return Measurements(m, pos, rotation, has, index, tuple(order), pl, **contacts)
+
+
+def _distance_cell(p: Path, k: int, row: list[str], col: int | None, inst: Instrument) -> float:
+    """A distance sensor's (or a measured length's first) row's distance cell, mm: a
+    positive finite number."""
+    if col is None:
+        raise CalibrationError(
+            f"{p}: line {k}: instrument {inst.name!r} measures distances: the file needs a distance column"
+        )
+    cell = row[col].strip()
+    try:
+        v = _number(cell)
+    except ValueError:
+        raise CalibrationError(f"{p}: line {k}, column distance: {_shown(cell)!r} is not a number (mm)") from None
+    if not (math.isfinite(v) and 0 < v <= MAX_MAGNITUDE):
+        raise CalibrationError(f"{p}: line {k}, column distance: {_shown(cell)!r} is not a positive finite length (mm)")
+    return v
 
 
 def _pixel_cells(p: Path, k: int, header: list[str], row: list[str], cols: list[int], inst) -> list[float]:
@@ -377,11 +416,17 @@ def save_measurements(
     payload = data.payload is not None
     names = [i.name for i in data.instruments]
     cams = data.camera_rows()
+    # the rows that state a distance: a sensor's every row, a measured length's pairs' first
+    stated = np.zeros(data.n_poses, bool)
+    for inst, rows in zip(data.instruments, data.instrument_rows()) if data.contacts else ():
+        if inst.measures_distance:
+            stated[rows if inst.kind == "distance" else rows[0::2]] = True
     extra = (
         (["target"] if targets else [])
         + (["payload"] if payload else [])
         + (["instrument"] if data.contacts else [])
         + (["point", "u", "v"] if cams.any() else [])
+        + (["distance"] if stated.any() else [])
     )
     w.writerow(header + extra)
     for i in range(data.n_poses):
@@ -396,7 +441,8 @@ def save_measurements(
         if cams.any():
             u, v, j = data.position[i]
             ccell = [str(int(j)), repr(float(u)), repr(float(v))] if cams[i] else [""] * 3
-        w.writerow(numbers + tcell + pcell + icell + ccell)
+        dcell = ([repr(float(data.position[i, MEASURED_DISTANCE]))] if stated[i] else [""]) if stated.any() else []
+        w.writerow(numbers + tcell + pcell + icell + ccell + dcell)
     write_text_atomic(path, buf.getvalue())
 
 

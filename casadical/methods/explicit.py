@@ -323,7 +323,8 @@ class ExplicitSolver:
                 pa = ca.substitute(frame, d, dd[: self._n_d])[0:3, 3]
                 pb = ca.substitute(frame, d, dd[self._n_d :])[0:3, 3]
                 e = pa - pb
-                r = ca.sqrt(dd[n + 13]) * (ca.sqrt(ca.dot(e, e) + 1e-24) - pi[0]) / pi[1]
+                length = dd[n] if spec.measured else pi[0]  # the pair's first row's distance cell
+                r = ca.sqrt(dd[n + 13]) * (ca.sqrt(ca.dot(e, e) + 1e-24) - length) / pi[1]
                 dv = dd
             else:
                 # a row's weight (a robust loss' or the repeats') and its observed cells; a

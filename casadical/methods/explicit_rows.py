@@ -10,7 +10,9 @@ variable is a change from the geometry fitted at the start, scaled to order one 
 * point: the point;
 * camera: the fixed pose's left update ``exp(zeta^) F0``, and with ``fit_intrinsics`` the
   intrinsics (focal lengths relative, principal point in 100 px, distortion as it is);
-* length: none (its length is known); a term is a pair of rows, both configurations' data.
+* length: none (its length is known, or each pair's first row states it); a term is a pair of
+  rows, both configurations' data;
+* distance: the pivot; each row its measured distance.
 
 The rigid motion the unknown geometry takes is a gauge here too; IPOPT's regularisation of
 the flat Hessian keeps it near the start.
@@ -41,6 +43,7 @@ class RowsSpec:
     radius_known: bool = False
     mount: str = ""
     fit_intrinsics: bool = False
+    measured: bool = False
 
     @staticmethod
     def of(inst: Instrument, rows: int) -> RowsSpec:
@@ -52,6 +55,7 @@ class RowsSpec:
             inst.radius is not None,
             "" if cam is None else cam.mount,
             bool(cam is not None and cam.fit_intrinsics),
+            inst.measures_distance,
         )
 
     @property
@@ -65,17 +69,17 @@ class RowsSpec:
             return 0
         if self.kind == "camera":
             return 6 + (9 if self.fit_intrinsics else 0)
-        return {"plane": 3, "sphere": 3 if self.radius_known else 4, "point": 3}[self.kind]
+        return {"plane": 3, "sphere": 3 if self.radius_known else 4, "point": 3, "distance": 3}[self.kind]
 
     @property
     def n_params(self) -> int:
         """The start geometry's parameters: plane ``n0, t1, t2, d0``; sphere ``c0, r0``;
         point ``c0``; camera ``F0`` (16) and the intrinsics (9); then the noise."""
-        return {"plane": 10, "sphere": 4, "point": 3, "camera": 25, "length": 1}[self.kind] + 1
+        return {"plane": 10, "sphere": 4, "point": 3, "camera": 25, "length": 1, "distance": 3}[self.kind] + 1
 
     @property
     def components(self) -> int:
-        return {"plane": 1, "sphere": 1, "point": 3, "camera": 2, "length": 1}[self.kind]
+        return {"plane": 1, "sphere": 1, "point": 3, "camera": 2, "length": 1, "distance": 1}[self.kind]
 
     def names(self, name: str) -> list[str]:
         """The variables' names (none of them a coordinate a hold could name)."""
@@ -83,9 +87,9 @@ class RowsSpec:
             return []
         if self.kind == "plane":
             return [f"{name}.tilt1", f"{name}.tilt2", f"{name}.offset"]
-        if self.kind in ("sphere", "point"):
+        if self.kind in ("sphere", "point", "distance"):
             return [f"{name}.c{a}" for a in "xyz"] + (
-                [] if self.kind == "point" or self.radius_known else [f"{name}.r"]
+                [] if self.kind != "sphere" or self.radius_known else [f"{name}.r"]
             )
         out = [f"{name}.pose.{a}" for a in ("vx", "vy", "vz", "wx", "wy", "wz")]
         return out + (
@@ -121,6 +125,9 @@ def row_residual(spec: RowsSpec, w: ca.SX, pi: ca.SX, frame: ca.SX, d_obs: ca.SX
     if spec.kind == "point":
         c = pi[0:3] + (L * w[0:3] if spec.unknown else 0)
         return (p - c) / noise
+    if spec.kind == "distance":
+        e = p - (pi[0:3] + (L * w[0:3] if spec.unknown else 0))
+        return (ca.sqrt(ca.dot(e, e) + 1e-24) - d_obs[0]) / noise
     F = ca.reshape(pi[0:16], 4, 4)
     intr = pi[16:25]
     if spec.unknown:
@@ -160,13 +167,13 @@ def start_parameters(spec: RowsSpec, inst: Instrument, geometry: NDArray[np.floa
 
     g = np.asarray(geometry, float)
     if spec.kind == "length":
-        return np.r_[inst.radius, inst.noise_mm]
+        return np.r_[0.0 if inst.radius is None else inst.radius, inst.noise_mm]
     if spec.kind == "plane":
         t1, t2 = normals_of(g[:3])
         out = np.r_[g[:3], t1, t2, g[3]]
     elif spec.kind == "sphere":
         out = g[:4]
-    elif spec.kind == "point":
+    elif spec.kind in ("point", "distance"):
         out = g[:3]
     else:
         F = np.eye(4)
