@@ -204,6 +204,8 @@ def plot(rows: list[dict], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), sharey=True)
+    shown = [r[k] for r in rows if r["method"] == "free" for k in ("spread_mm", "predicted_mm", "held_out_mm")]
+    shown = [v for v in shown if np.isfinite(v) and v > 0]
     for ax, robot in zip(axes, ROBOTS):
         mine = [r for r in rows if r["robot"] == robot and r["method"] == "free"]
         if not mine:
@@ -216,8 +218,12 @@ def plot(rows: list[dict], path: Path) -> None:
         ax.set_yscale("log")
         ax.set_title(f"{robot}, free method")
         ax.grid(True, which="both", axis="y", alpha=0.3)
+    if shown:
+        # a decade below the least bar and above the largest: on a log axis a bar's height
+        # is read from its foot, and the legend above the bars
+        axes[0].set_ylim(min(shown) / 10, max(shown) * 10)
     axes[0].set_ylabel("tool-origin RMS over the ranges (mm)")
-    axes[0].legend(fontsize=8)
+    axes[0].legend(fontsize=8, loc="upper left")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
 
