@@ -234,15 +234,17 @@ def contact_design_space(
     seed: int = 0,
 ) -> DesignSpace:
     """:func:`design_space` of contacts with instruments at their approximate geometry
-    (``placed``: each instrument, a plane, sphere or point, and its rough geometry in the base
-    frame, as :attr:`Instrument.geometry` lays it out): the candidates of ``motor`` whose tool
-    origin comes within ``reach_mm`` of an instrument, moved to touch it within the joints'
-    ranges (:func:`~casadical.data.instruments.touching`: the instrument's reachable part),
+    (``placed``: each instrument, a plane, sphere, point or distance sensor, and its rough
+    geometry in the base frame, as :attr:`Instrument.geometry` lays it out: a distance
+    sensor's pivot): the candidates of ``motor`` whose tool origin comes within ``reach_mm``
+    of an instrument, moved to touch it within the joints' ranges
+    (:func:`~casadical.data.instruments.touching`: the instrument's reachable part), and for
+    a distance sensor every candidate (its wire reaches them: its range is the user's to say),
     each contact's block its residual's row with every unknown geometry projected out over
     the candidates (the design's approximation, as the images': the chosen contacts fit it
     among themselves). ``space.problem.data.instrument`` says which instrument each
     candidate touches."""
-    from casadical.data.instruments import contact_residuals, touching
+    from casadical.data.instruments import MEASURED_DISTANCE, contact_residuals, touching
     from casadical.data.measurements import contact_rows
 
     unknowns = unknowns or Unknowns()
@@ -252,9 +254,13 @@ def contact_design_space(
     points = robot.forward_kinematics(motor)[:, :3, 3]
     motors = []
     for inst, geo in placed:
+        if inst.kind == "distance":
+            motors.append(motor)
+            continue
         if inst.kind not in ("plane", "sphere", "point"):
             raise CalibrationError(
-                f"design: instrument {inst.name!r} ({inst.kind}): contacts are with planes, spheres and points"
+                f"design: instrument {inst.name!r} ({inst.kind}): contacts are with planes, spheres, points and "
+                "distance sensors"
             )
         near = np.abs(contact_residuals(inst, geo, points)[0]).max(axis=1) < reach_mm
         motors.append(touching(robot, motor[near], inst, geo) if near.sum() >= 2 else motor[near])
@@ -264,6 +270,10 @@ def contact_design_space(
                 f"(from {int(near.sum())} within {reach_mm:g} mm of it); check its geometry, or give more candidates"
             )
     data = contact_rows([i for i, _ in placed], motors)
+    for (inst, geo), rows in zip(placed, data.instrument_rows()):
+        if inst.kind == "distance":  # the nominal's distances: the pivot fits where it was placed
+            p = robot.forward_kinematics(data.motor[rows])[:, :3, 3]
+            data.position[rows, MEASURED_DISTANCE] = np.linalg.norm(p - geo[:3], axis=1)
     rels = robot.relations if constrained else ()
     problem = Problem(nominal=robot, data=data, noise=NoiseModel(), unknowns=unknowns, relations=rels)
     # the gate on up to 60 candidates an instrument, spread over its list: on every

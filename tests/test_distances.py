@@ -181,3 +181,51 @@ def test_a_distance_sensor_needs_four_rows_and_its_rows_their_distances():
         calibrate(nom, data, "free")
     with pytest.raises(CalibrationError, match="its rows state no distance"):
         simulate_distances(act, data.motor, Instrument("plane", "plane", 0.01), np.zeros(3))
+
+
+def test_a_wire_sensors_poses_designed_beat_random_ones(tmp_path):
+    """Eighty rows of a wire sensor designed on the UR5's nominal (its pivot where it roughly
+    is) for the error over the ranges against eighty random ones of the same 2000
+    candidates: a smaller predicted error, and the arm (43 mm from the nominal) calibrated
+    from them with 0.02 mm noise, the pivot 6 mm from where it was placed, closer to the truth
+    (median over 20 draws; measured over 30: 0.31 mm against 0.38-0.40 for two random sets,
+    the prediction 0.75 against 1.21; D-optimal rows gave 0.49, worse than random: the pivot's
+    three numbers take what D-optimality weighs most); through the command line the designed
+    configurations are written with the instrument's name."""
+    from casadical.design import candidates, contact_design_space, contact_floors, predicted_metric, select
+    from casadical.io.measurements import load_configurations
+
+    nom, act = (load_problem(x) for x in PAIRS["ur5"])
+    cand = candidates(nom, 2000, np.random.default_rng(0))
+    pivot = nom.forward_kinematics(cand)[:, :3, 3].mean(axis=0) - [0.0, 0.0, 300.0]
+    space = contact_design_space(nom, cand, [(WIRE, pivot)])
+    groups, floors = contact_floors(space)
+    assert floors.tolist() == [6]
+    index = select(space, 80, "metric", groups=groups, floors=floors)
+    rnd = np.random.default_rng(1).choice(space.motor.shape[0], 80, replace=False)
+    verify = sample_configurations(nom, 500, np.random.default_rng(2))
+    designed, random = (predicted_metric(space, i, verify)["median_mm"] for i in (index, rnd))
+    assert designed < 0.8 * random, (designed, random)
+    errors = {}
+    for label, idx in (("designed", index), ("random", rnd)):
+        errs = []
+        for k in range(20):
+            data = simulate_distances(
+                act, space.motor[idx], WIRE, pivot + [5.0, -3.0, 2.0], np.random.default_rng(40 + k)
+            )
+            res = calibrate(nom, data, "free")
+            assert res.verdict in ("ok", "imprecise"), res.message
+            errs.append(aligned_error(act, res.robot))
+        errors[label] = float(np.median(errs))
+    assert errors["designed"] < errors["random"], errors
+    toml = tmp_path / "wire.toml"
+    toml.write_text('[[instrument]]\nname = "wire"\nkind = "distance"\nnoise_mm = 0.02\n')
+    out = tmp_path / "poses.csv"
+    geometry = "--geometry=wire=" + ",".join(f"{x:.3f}" for x in pivot)
+    args = ("--poses", 60, "--candidates", 1000, "--criterion", "metric", "--instruments", toml, geometry)
+    run = run_cli("design", "problems/ur5_nominal.toml", *args, "--output", out)
+    assert run.returncode == 0, run.stderr
+    lines = [x for x in out.read_text().splitlines() if not x.startswith("#")]
+    assert (
+        load_configurations(out, 6).shape == (60, 6) and lines[0].endswith(",instrument") and lines[1].endswith(",wire")
+    )

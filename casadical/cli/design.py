@@ -108,8 +108,8 @@ def _has_camera(args: argparse.Namespace) -> bool:
 
 
 def _contact_space(args: argparse.Namespace, robot: Any, cand: np.ndarray, targets: tuple[str, ...]) -> Any:
-    """The design space of contacts with an instruments file's planes, spheres and points
-    (``--instruments`` with ``--geometry`` for each unknown one)."""
+    """The design space of contacts with an instruments file's planes, spheres, points and
+    distance sensors (``--instruments`` with ``--geometry`` for each unknown one)."""
     from casadical import design as dsg
     from casadical.io.instruments import load_instruments
 
@@ -132,17 +132,17 @@ def _contact_space(args: argparse.Namespace, robot: Any, cand: np.ndarray, targe
             raise CalibrationError(f"--geometry {name}: no such instrument in {args.instruments} ({', '.join(names)})")
     placed = []
     for inst in insts:
-        if inst.kind not in ("plane", "sphere", "point"):
+        if inst.kind not in ("plane", "sphere", "point", "distance"):
             raise CalibrationError(
-                f"{args.instruments}: instrument {inst.name!r} ({inst.kind}): a contact design takes planes, spheres "
-                "and points (a camera's images are designed on their own, with --board-pose)"
+                f"{args.instruments}: instrument {inst.name!r} ({inst.kind}): a contact design takes planes, spheres, "
+                "points and distance sensors (a camera's images are designed on their own, with --board-pose)"
             )
         geo = np.asarray(inst.geometry, float) if inst.geometry is not None else given.get(inst.name)
         if geo is None:
             raise CalibrationError(
                 f"--geometry: instrument {inst.name!r} is unknown in {args.instruments}; give where it roughly is"
             )
-        want = {"plane": 4, "sphere": 3, "point": 3}[inst.kind]
+        want = {"plane": 4, "sphere": 3, "point": 3, "distance": 3}[inst.kind]
         if inst.geometry is None and geo.size != want:
             raise CalibrationError(f"--geometry {inst.name}: {geo.size} numbers; a {inst.kind} takes {want}")
         if inst.kind == "plane" and inst.geometry is None:

@@ -346,8 +346,8 @@ def _design(sub: Any) -> None:
         "--instruments",
         metavar="FILE.toml",
         help="design a camera's images (a camera entry; the candidates kept are those whose image shows the board, "
-        "--board-pose) or contacts with planes, spheres and points (the candidates moved to touch each where it "
-        "is, --geometry): its instruments file",
+        "--board-pose) or contacts with planes, spheres, points and distance sensors (the candidates moved to touch "
+        "each where it is, --geometry; a distance sensor's wire reaches every candidate): its instruments file",
     )
     s.add_argument(
         "--geometry",
@@ -355,8 +355,8 @@ def _design(sub: Any) -> None:
         action="append",
         default=[],
         help="with --instruments: an unknown contact instrument's rough geometry in the robot's base frame, as a "
-        "known one states it (a plane's normal and offset nx,ny,nz,d; a sphere's centre cx,cy,cz; a point "
-        "cx,cy,cz; mm), once per instrument",
+        "known one states it (a plane's normal and offset nx,ny,nz,d; a sphere's centre cx,cy,cz; a point or a "
+        "distance sensor's pivot cx,cy,cz; mm), once per instrument",
     )
     s.add_argument(
         "--board-pose",
