@@ -1,12 +1,14 @@
 """Which instrument calibrates how well: a tracker's full poses, its positions only, a touch
-probe on three planes and a datum sphere, a ballbar about a pivot with a datum sphere, an
-eye-in-hand camera seeing a chessboard, on the paper's 6-DoF robot and the UR5, by every
-method that takes the instrument.
+probe on three planes and a datum sphere, a ballbar about a pivot with a datum sphere, a scale
+bar, a wire-draw sensor, an eye-in-hand camera seeing a chessboard, on the paper's 6-DoF robot
+and the UR5, by every method that takes the instrument.
 
     python studies/instruments/compare.py [--draws 30] [--kinds camera,...] [--robots ur5,...]
         [--methods free,...] [--out study-out/instruments]
 
 The scale bar: a 400 mm bar at 80 places, its nests touched in turn (160 rows), 0.005 mm.
+The wire: a wire-draw sensor's distances from an unknown pivot 300 mm below the rows' points
+(160 rows), 0.02 mm.
 The camera: 30 images, each of at least 30 corners of a 9 x 6 chessboard of 40 mm squares
 about 1 m from a 1280 x 960 camera (f = 900 px, with distortion), 1 px noise per coordinate;
 the board's pose unknown, the camera's on the flange the model's tool.
@@ -48,7 +50,13 @@ from casadical.coordinates.jacobian import free_basis, weighted_jacobian
 from casadical.data.camera import Camera, chessboard
 from casadical.data.frames import rigid_fit
 from casadical.data.instruments import Instrument, touching
-from casadical.data.measurements import Measurements, simulate_contacts, simulate_images, simulate_lengths
+from casadical.data.measurements import (
+    Measurements,
+    simulate_contacts,
+    simulate_distances,
+    simulate_images,
+    simulate_lengths,
+)
 from casadical.kinematics.lie import transform_from_twist
 from casadical.problem import Problem
 
@@ -56,7 +64,7 @@ ROOT = Path(__file__).resolve().parents[2]
 ROBOTS = {"robot6": ("robot6_nominal", "robot6_strict"), "ur5": ("ur5_nominal", "ur5_actual")}
 ROWS = 160
 """Rows per instrument set (the tracker's poses, the contacts over all instruments)."""
-KINDS = ("tracker", "positions", "probe", "ballbar", "bar", "camera")
+KINDS = ("tracker", "positions", "probe", "ballbar", "bar", "wire", "camera")
 METHODS = ("free", "constrained", "projection", "explicit")
 IMAGES = 30
 """Images per camera set."""
@@ -102,6 +110,12 @@ def data_for(actual, kind: str, noisy: np.random.Generator | None) -> Measuremen
     pick = np.random.default_rng(7)
     if kind == "camera":
         return camera_images(actual, noisy)
+    if kind == "wire":
+        # a wire-draw sensor's distances from an unknown pivot 300 mm below the points' centre,
+        # at 160 random configurations, 0.02 mm
+        motor = sample_configurations(actual, ROWS, pick)
+        pivot = actual.forward_kinematics(motor)[:, :3, 3].mean(axis=0) - [0.0, 0.0, 300.0]
+        return simulate_distances(actual, motor, Instrument("wire", "distance", 0.02), pivot, noisy)
     if kind == "bar":
         # a 400 mm scale bar at 80 places, its two nests touched in turn, 0.005 mm
         bar = Instrument("scale bar", "length", 0.005, radius=400.0)
