@@ -217,7 +217,7 @@ def plot(rows: list[dict], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), sharey=True)
+    fig, axes = plt.subplots(1, 2, figsize=(13, 4.4), sharey=True)
     shown = [r[k] for r in rows if r["method"] == "free" for k in ("spread_mm", "predicted_mm", "held_out_mm")]
     shown = [v for v in shown if np.isfinite(v) and v > 0]
     for ax, robot in zip(axes, ROBOTS):
@@ -229,6 +229,7 @@ def plot(rows: list[dict], path: Path) -> None:
         ax.bar(x + 0.2, [r["predicted_mm"] for r in mine], 0.4, label="Cramer-Rao prediction")
         ax.plot(x, [r["held_out_mm"] for r in mine], "kD", label="held-out error vs truth (aligned)")
         ax.set_xticks(x, [f"{r['instrument']}\n({SIZE[r['instrument'] == 'camera']})" for r in mine])
+        ax.tick_params(axis="x", labelsize=8)
         ax.set_yscale("log")
         ax.set_title(f"{robot}, free method")
         ax.grid(True, which="both", axis="y", alpha=0.3)
