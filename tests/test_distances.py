@@ -229,3 +229,32 @@ def test_a_wire_sensors_poses_designed_beat_random_ones(tmp_path):
     assert (
         load_configurations(out, 6).shape == (60, 6) and lines[0].endswith(",instrument") and lines[1].endswith(",wire")
     )
+
+
+def test_rows_of_two_instruments_or_pairs_from_one_reference_pose_are_not_repeats():
+    """A wire sensor and an interferometer read at the same configurations, and an
+    interferometer's pairs all from one reference pose (their first rows' readings equal):
+    no row is another's repeat (before, the shared readings were counted as 200 repeated
+    configurations, each by its mean, and the explicit method rejected the relations); every
+    pair and row counts in the fit test, and the arm is recovered."""
+    nom, act = (load_problem(x) for x in PAIRS["ur5"])
+    wire, _ = wire_data(act, 120, seed=3)
+    both = wire.__class__(
+        np.r_[wire.motor, wire.motor],
+        np.r_[wire.position, simulate_distances(act, wire.motor, PAIRED).position],
+        np.r_[wire.rotation, wire.rotation],
+        np.r_[wire.has_orientation, wire.has_orientation],
+        instrument=np.r_[wire.instrument, wire.instrument + 1],
+        instruments=(WIRE, PAIRED),
+    )
+    reference = wire.motor[0]
+    motor = np.empty((2 * 100, 6))
+    motor[0::2] = reference
+    motor[1::2] = sample_configurations(act, 100, np.random.default_rng(9))
+    fan = simulate_distances(act, motor, PAIRED)
+    for data, components in ((both, 120 + 60), (fan, 100)):
+        res = calibrate(nom, data, "free")
+        assert res.verdict in ("ok", "imprecise"), res.message
+        assert not any("repeat a configuration" in n for n in res.notes), res.notes
+        assert res.fit.dof == components - (3 if data is both else 0) - (len(res.parameter_names) - len(res.unobserved))
+        assert aligned_error(act, res.robot) < 1e-6
