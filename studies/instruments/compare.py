@@ -1,7 +1,7 @@
 """Which instrument calibrates how well: a tracker's full poses, its positions only, a touch
-probe on three planes and a datum sphere, a ballbar about a pivot with a datum sphere, a scale
-bar, a wire-draw sensor, an eye-in-hand camera seeing a chessboard, on the paper's 6-DoF robot
-and the UR5, by every method that takes the instrument.
+probe on three planes and a datum sphere, a pivot cone with a datum sphere, a ballbar about a
+pivot with a datum sphere, a scale bar, a wire-draw sensor, an eye-in-hand camera seeing a
+chessboard, on the paper's 6-DoF robot and the UR5, by every method that takes the instrument.
 
     python studies/instruments/compare.py [--draws 30] [--kinds camera,...] [--robots ur5,...]
         [--methods free,...] [--out study-out/instruments]
@@ -64,7 +64,7 @@ ROOT = Path(__file__).resolve().parents[2]
 ROBOTS = {"robot6": ("robot6_nominal", "robot6_strict"), "ur5": ("ur5_nominal", "ur5_actual")}
 ROWS = 160
 """Rows per instrument set (the tracker's poses, the contacts over all instruments)."""
-KINDS = ("tracker", "positions", "probe", "ballbar", "bar", "wire", "camera")
+KINDS = ("tracker", "positions", "probe", "pivot", "ballbar", "bar", "wire", "camera")
 METHODS = ("free", "constrained", "projection", "explicit")
 IMAGES = 30
 """Images per camera set."""
@@ -88,6 +88,13 @@ def placed_instruments(actual, kind: str) -> list[tuple[Instrument, np.ndarray]]
         planes = [(f"plane {a}", n) for a, n in zip("zxy", np.eye(3)[[2, 0, 1]])]
         out = [(Instrument(nm, "plane", 0.01), np.r_[n, n @ c]) for nm, n in planes]
         return out + [(Instrument("datum sphere", "sphere", 0.01, radius=25.0), np.r_[reached[0] - [0, 0, 25.0], 25.0])]
+    if kind == "pivot":
+        # a pivot cone the probe tip sits in, touched in many orientations, and a datum sphere
+        # beside it (a pivot states no length: the sphere's radius does)
+        return [
+            (Instrument("pivot cone", "point", 0.01), reached[2]),
+            (Instrument("datum sphere", "sphere", 0.01, radius=25.0), np.r_[reached[0] - [0, 0, 25.0], 25.0]),
+        ]
     # a ballbar of 150 mm about a pivot (its length known), and a datum sphere beside it
     return [
         (Instrument("ballbar", "sphere", 0.005, radius=150.0), np.r_[reached[1] - [0, 0, 150.0], 150.0]),
