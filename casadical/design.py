@@ -244,8 +244,8 @@ def contact_design_space(
     the candidates (the design's approximation, as the images': the chosen contacts fit it
     among themselves). ``space.problem.data.instrument`` says which instrument each
     candidate touches."""
-    from casadical.data.instruments import MEASURED_DISTANCE, contact_residuals, touching
-    from casadical.data.measurements import contact_rows
+    from casadical.data.instruments import contact_residuals, touching
+    from casadical.data.measurements import contact_rows, simulate_distances
 
     unknowns = unknowns or Unknowns()
     motor = np.atleast_2d(np.asarray(motor, dtype=float))
@@ -272,8 +272,7 @@ def contact_design_space(
     data = contact_rows([i for i, _ in placed], motors)
     for (inst, geo), rows in zip(placed, data.instrument_rows()):
         if inst.kind == "distance":  # the nominal's distances: the pivot fits where it was placed
-            p = robot.forward_kinematics(data.motor[rows])[:, :3, 3]
-            data.position[rows, MEASURED_DISTANCE] = np.linalg.norm(p - geo[:3], axis=1)
+            data.position[rows] = simulate_distances(robot, data.motor[rows], inst, geo[:3]).position
     rels = robot.relations if constrained else ()
     problem = Problem(nominal=robot, data=data, noise=NoiseModel(), unknowns=unknowns, relations=rels)
     # the gate on up to 60 candidates an instrument, spread over its list: on every

@@ -12,7 +12,7 @@ import pytest
 from casadical import sample_configurations
 from casadical.calibration import calibrate
 from casadical.data.instruments import Instrument
-from casadical.data.measurements import simulate_distances
+from casadical.data.measurements import Measurements, simulate_distances
 from casadical.errors import CalibrationError
 from casadical.io.instruments import load_instruments
 from casadical.io.measurements import load_measurements, save_measurements
@@ -119,7 +119,7 @@ def test_distances_through_the_command_line_and_refused_in_one_line(tmp_path):
     nom, act = (load_problem(x) for x in PAIRS["ur5"])
     wire, _ = wire_data(act, 200, np.random.default_rng(7))
     pairs = pair_data(act, 100, np.random.default_rng(8))
-    data = wire.__class__(
+    data = Measurements(
         np.r_[wire.motor, pairs.motor],
         np.r_[wire.position, pairs.position],
         np.r_[wire.rotation, pairs.rotation],
@@ -239,7 +239,7 @@ def test_rows_of_two_instruments_or_pairs_from_one_reference_pose_are_not_repeat
     pair and row counts in the fit test, and the arm is recovered."""
     nom, act = (load_problem(x) for x in PAIRS["ur5"])
     wire, _ = wire_data(act, 120, seed=3)
-    both = wire.__class__(
+    both = Measurements(
         np.r_[wire.motor, wire.motor],
         np.r_[wire.position, simulate_distances(act, wire.motor, PAIRED).position],
         np.r_[wire.rotation, wire.rotation],
