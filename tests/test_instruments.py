@@ -9,6 +9,7 @@ against a Monte Carlo spread; a mixed file; bad input."""
 from __future__ import annotations
 
 import dataclasses
+import warnings
 
 import numpy as np
 import pytest
@@ -655,8 +656,8 @@ def test_an_explicit_fit_drifted_along_the_gauge_is_placed_back(robot):
     right angle: the half turn maps it onto its own line, reversed, which its held
     coordinates do not see (a length bar's explicit fit was put 2.9 m off before the turn was
     chosen by every axis)."""
+    from casadical.coordinates.modelset import placed_in_gauge
     from casadical.kinematics.lie import adjoint_from_transform, transform_from_twist
-    from casadical.methods.explicit_rows import placed_in_gauge
 
     nom, act = (load_problem(x) for x in PAIRS[robot])
     data = contact_data(act, instruments_about(act, "plane,plane,plane,sphere"), per=20)
@@ -754,3 +755,27 @@ def test_an_instrument_the_start_cannot_reach_is_judged_not_a_crash():
     res = calibrate(nom, clean.subset(keep), "free")
     assert res.verdict == "unidentifiable", res.message
     assert "no length" in res.message
+
+
+def test_step_and_project_stays_in_the_gauge_and_reaches_its_fixed_point():
+    """A pivot touched 80 times and a datum sphere 80 times, 0.01 mm, on the UR5 (43 mm
+    off): a projection moves the held first axes, and where the instruments' unknown geometry
+    takes the robot's place step-and-project walked along that gauge without end (measured:
+    59 mm at the tool over 900 iterations, the residuals changing by 7e-5 of the noise at
+    every one, so the 100-iteration limit ended every draw not-converged). Put back in the
+    gauge after each projection, it reaches its fixed point with the first axis where the
+    nominal has it."""
+    nom, act = (load_problem(x) for x in PAIRS["ur5"])
+    rng = np.random.default_rng(1000)
+    placed = instruments_about(act, "point,sphere")
+    clean = contact_data(act, placed, per=80)
+    motor = clean.motor.copy()
+    for g, (inst, geo) in enumerate(placed):
+        rows = np.flatnonzero(clean.instrument == g)
+        motor[rows] = touching(act, clean.motor[rows], inst, geo, rng=rng)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = calibrate(nom, dataclasses.replace(clean, motor=motor), "projection")
+    assert res.converged and res.verdict != "not-converged", res.message
+    assert res.iterations < 50
+    assert np.abs(res.robot.twists[0] - nom.twists[0]).max() < 1e-6

@@ -24,12 +24,16 @@ from numpy.typing import NDArray
 from casadical.coordinates.jacobian import StepBasis
 from casadical.kinematics.constraints import Structure, constraint_arrays, constraint_set
 from casadical.kinematics.lie import (
+    adjoint_from_transform,
     adjoint_of_twist,
     cross,
     invert_transform,
     normals_of,
+    point_on_twist_axis,
     rotation_from_rotvec,
     rotvec_from_rotation,
+    so3_hat,
+    transform_from_twist,
     twist_from_transform,
 )
 from casadical.kinematics.model import Relation, Robot
@@ -293,3 +297,72 @@ def independent_relations(robot: Robot, relations: Sequence[Relation]) -> tuple[
         _INDEPENDENT[key] = tuple(keep)
     keep_t = _INDEPENDENT[key]
     return [rels[i] for i in keep_t], [r for i, r in enumerate(rels) if i not in keep_t]
+
+
+def placed_in_gauge(robot: Robot, nominal: Robot, hold: frozenset[str], unknowns: Unknowns) -> Robot:
+    """``robot`` moved rigidly so that its held coordinates that a rigid motion changes (the
+    first axes an instrument's unknown geometry leaves as a gauge) are back at ``nominal``'s:
+    where the other methods hold them, IPOPT lets them drift along the flat gauge (the
+    instruments' geometry follows; the cost does not change), by metres and half turns. First
+    axis 1 laid on the nominal's exactly, then the turn about it (searched over the whole turn:
+    half a turn reads as none to first order) and the move along it, then Gauss-Newton on all
+    six, the coordinates' Jacobian by differences."""
+    names = unknowns.coordinate_names(nominal)
+    idx = [k for k, nm in enumerate(names) if nm in hold and not nm.startswith("tool.")]
+    if not idx:
+        return robot
+    turn = np.where([names[k].split(".")[1].startswith("rot") for k in idx], 1000.0, 1.0)
+
+    def moved(r, h: NDArray[np.float64]):
+        return r.with_twists(r.twists @ adjoint_from_transform(h).T).replace(tool=h @ r.tool)
+
+    def held(r) -> NDArray[np.float64]:
+        return coordinates_of(nominal, r, unknowns)[idx] * turn
+
+    if robot.joints[0].rotational and nominal.joints[0].rotational:
+        # axis 1 onto the nominal's: the least rotation of its direction, then its point
+        a, b = robot.twists[0, 3:], nominal.twists[0, 3:]
+        v, c = np.cross(a, b), float(a @ b)
+        R = np.eye(3) + so3_hat(v) + so3_hat(v) @ so3_hat(v) / (1.0 + c) if c > -1 + 1e-12 else _half_turn(a)
+        h = np.eye(4)
+        h[:3, :3] = R
+        robot = moved(robot, h)
+        h = np.eye(4)
+        h[:3, 3] = point_on_twist_axis(nominal.twists[0]) - point_on_twist_axis(robot.twists[0])
+        robot = moved(robot, h)
+        # the turn that brings every axis nearest the start's (a half turn maps an axis that
+        # meets axis 1 at a right angle onto its own line, reversed: its held coordinates,
+        # about normals of it, do not see that)
+        about = nominal.twists[0]
+        scale = max(float(np.abs(nominal.twists[:, :3]).max()), 1.0)
+
+        def apart(r) -> float:
+            d = r.twists - nominal.twists
+            return float(np.sum(d[:, 3:] ** 2) + np.sum((d[:, :3] / scale) ** 2))
+
+        robot = min(
+            (moved(robot, transform_from_twist(about * t)) for t in np.linspace(0, 2 * np.pi, 72, endpoint=False)),
+            key=apart,
+        )
+    xi = np.zeros(6)
+    for _ in range(20):
+        e = held(moved(robot, transform_from_twist(xi)))
+        J = np.column_stack(
+            [
+                (held(moved(robot, transform_from_twist(xi + s))) - held(moved(robot, transform_from_twist(xi - s))))
+                / 2e-6
+                for s in 1e-6 * np.eye(6)
+            ]
+        )
+        step = -np.linalg.lstsq(J, e, rcond=None)[0]
+        xi = xi + step
+        if np.abs(step).max() < 1e-12:
+            break
+    return moved(robot, transform_from_twist(xi))
+
+
+def _half_turn(a: NDArray[np.float64]) -> NDArray[np.float64]:
+    """A half turn that reverses ``a``: about a normal of it."""
+    n = np.cross(a, np.eye(3)[int(np.argmin(np.abs(a)))])
+    n /= np.linalg.norm(n)
+    return 2 * np.outer(n, n) - np.eye(3)

@@ -47,6 +47,7 @@ from numpy.typing import NDArray
 
 from casadical.coordinates.compiled import compiled, compiled_or_building, compiler_available
 from casadical.coordinates.kernels import deflection, pose_residual
+from casadical.coordinates.modelset import placed_in_gauge
 from casadical.errors import CalibrationError
 from casadical.kinematics import symbolic
 from casadical.kinematics.compliance import axis_partner
@@ -55,7 +56,6 @@ from casadical.kinematics.lie import transform_from_twist
 from casadical.kinematics.model import Relation, Robot
 from casadical.methods.explicit_rows import (
     RowsSpec,
-    placed_in_gauge,
     row_frame,
     row_residual,
     start_geometries,

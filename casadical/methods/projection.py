@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from casadical.coordinates.jacobian import apply_step, free_basis, weighted_jacobian
-from casadical.coordinates.modelset import held_basis, restore_held
+from casadical.coordinates.modelset import held_basis, placed_in_gauge, restore_held
 from casadical.errors import CalibrationError
 from casadical.kinematics.constraints import project_onto_relations
 from casadical.methods.lm import Outcome, damped_step
@@ -52,14 +52,23 @@ def solve(problem: Problem, options: ProjectionOptions | None = None) -> Solutio
         r, J = weighted_jacobian(robot, problem, basis)
         return robot, basis, r, J, 0.5 * float(r @ r)
 
-    robot, basis, r, J, c = evaluate(project_onto_relations(problem.nominal, rels))
+    def projected(robot):
+        # a projection moves the held first axes too; where the instruments' unknown geometry
+        # takes the robot's place (a gauge), the model is put back in it, or step-and-project
+        # walks along the gauge without end (metres over a few hundred iterations, the
+        # residuals changing by 1e-4 of the noise at each: no fixed point to stop at)
+        out = project_onto_relations(robot, rels)
+        return placed_in_gauge(out, problem.nominal, problem.hold, problem.unknowns) if gauge else out
+
+    gauge = problem.data.contacts_only
+    robot, basis, r, J, c = evaluate(projected(problem.nominal))
     c0 = cost(problem.nominal, problem)
     lam, it = 0.0, 0
     converged, status, message = False, "max_iterations", f"iteration limit {opts.max_iterations} reached"
     while it < opts.max_iterations:
         it += 1
         stepped = restore_held(apply_step(robot, basis, damped_step(J, r, lam)), problem.nominal, problem.hold)
-        trial = evaluate(project_onto_relations(stepped, rels))
+        trial = evaluate(projected(stepped))
         if trial[4] > c * (1 + opts.divergence):
             lam = max(1e-4, 10 * lam)
             continue
