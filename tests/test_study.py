@@ -11,11 +11,12 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from casadical import CalibrationError
 from casadical.study import load_study, run_study, write_outputs
-from casadical.study.analysis import summary, verdicts
+from casadical.study.analysis import spread_dof, spread_ratio_range, summary, verdicts
 from casadical.study.folder import ROWS_FILE, _check, read_rows
 from casadical.study.trial import Row
 from tests.conftest import PROBLEMS, run_cli
@@ -325,3 +326,20 @@ def test_every_recorded_study_runs_a_trial_through_the_command_line(study: str, 
     labels = len(config.robots()[1])
     assert len(rows) == labels * (1 + len(config.methods) * max(1, len(config.pose_sets or ())))
     assert (out / "prediction.json").exists() and (out / "report.md").exists()
+
+
+@pytest.mark.parametrize("variances", [[25.0, 2.0, 0.5, 0.5, 0.1], [1.0] * 6])
+def test_spread_ratio_range_covers_a_right_prediction_as_often_as_stated(variances):
+    # Monte Carlo of the studies' check: draws of a Gaussian point set whose covariance has
+    # these eigenvalues (one dominant direction, or six equal), the spread's RMS over the
+    # predicted RMS; the 95 % range must hold it in 95 % of runs (4 sd of 4000 runs: 1.4 %).
+    # A prediction from a covariance 4 times the true one halves the ratio: out of the range
+    # in nearly every run.
+    lam = np.array(variances)
+    draws, runs = 30, 4000
+    x = np.random.default_rng(3).normal(size=(runs, draws, lam.size)) * np.sqrt(lam)
+    ratio = np.sqrt(x.var(axis=1, ddof=1).sum(axis=1) / lam.sum())
+    lo, hi = spread_ratio_range(lam, draws)
+    assert abs(np.mean((ratio >= lo) & (ratio <= hi)) - 0.95) < 0.014
+    assert np.mean((ratio / 2 >= lo) & (ratio / 2 <= hi)) < 0.05
+    assert spread_dof(lam, draws) == pytest.approx(29 * lam.sum() ** 2 / np.sum(lam**2))

@@ -171,6 +171,32 @@ def verdicts(rows: list[Row], config: StudyConfig) -> list[Verdict]:
     return out
 
 
+def spread_dof(variances: np.ndarray, draws: int) -> float:
+    """Degrees of freedom of a Monte Carlo spread's square: the sum of the sample variances
+    of ``draws`` draws of a Gaussian vector whose covariance has the eigenvalues
+    ``variances`` (k,) is a weighted sum of chi-squares, taken as one chi-square of the same
+    mean and variance (Satterthwaite): ``(draws - 1) (sum l)^2 / sum l^2``. One dominant
+    direction leaves about ``draws - 1`` of them, however many directions there are."""
+    lam = np.clip(np.asarray(variances, dtype=float), 0.0, None)
+    total = float(lam.sum())
+    return (draws - 1) * total**2 / float(np.sum(lam**2)) if total > 0 else math.nan
+
+
+def spread_ratio_range(variances: np.ndarray, draws: int, level: float = 0.95) -> tuple[float, float]:
+    """Where a Monte Carlo spread (the RMS of ``draws`` draws' sample standard deviations)
+    over its predicted RMS falls with probability ``level`` when the prediction is right:
+    ``sqrt(chi2_d(p) / d)`` at the two tails, ``d`` of :func:`spread_dof`. A ratio outside
+    says the covariance is not the draws'; a range wider than a target says the draws are
+    too few to tell."""
+    from scipy.stats import chi2  # here: scipy.stats costs a study's workers 0.7 s of import
+
+    d = spread_dof(variances, draws)
+    if not np.isfinite(d):
+        return math.nan, math.nan
+    tail = (1.0 - level) / 2.0
+    return float(np.sqrt(chi2.ppf(tail, d) / d)), float(np.sqrt(chi2.ppf(1.0 - tail, d) / d))
+
+
 def median_times_ms(rows: list[Row]) -> dict[tuple[str, str], float]:
     """Median solve time per (model, method), ms: kept out of the summary, which must not
     depend on the machine or the number of workers."""

@@ -4,7 +4,7 @@ pivot with a datum sphere, a scale bar, a wire-draw sensor, an eye-in-hand camer
 chessboard, on the paper's 6-DoF robot and the UR5, by every method that takes the instrument.
 
     python studies/instruments/compare.py [--draws 30] [--kinds camera,...] [--robots ur5,...]
-        [--methods free,...] [--out study-out/instruments]
+        [--methods free,...] [--ratio-within 0.1 [--max-draws 400]] [--out study-out/instruments]
 
 The scale bar: a 400 mm bar at 80 places, its nests touched in turn (160 rows), 0.005 mm.
 The wire: a wire-draw sensor's distances from an unknown pivot 300 mm below the rows' points
@@ -29,6 +29,11 @@ nominal model. Per instrument and method, over the draws:
   the RMS over those draws of each one's own (from its fit's covariance,
   ``sqrt(mean trace(J C J^T))``; ``predicted_min_mm`` and ``predicted_max_mm`` the smallest
   and largest of them): their ratio is 1 when the stated covariance is the true one.
+  ``ratio_low`` and ``ratio_high`` bound where a right prediction puts the ratio over these
+  draws (95 %; ``spread_dof`` degrees of freedom, Satterthwaite's, from how the predicted
+  spread is shared between directions): a spread along one direction needs about 160 draws
+  for a range of 1 +- 0.1, one over many directions far fewer. ``--ratio-within 0.1`` draws on
+  past ``--draws`` until the range is that narrow (at most ``--max-draws``).
 
 Writes ``instruments.csv`` (one row per robot, instrument and method) and ``instruments.png``.
 """
@@ -59,6 +64,7 @@ from casadical.data.measurements import (
 )
 from casadical.kinematics.lie import transform_from_twist
 from casadical.problem import Problem
+from casadical.study.analysis import spread_dof, spread_ratio_range
 
 ROOT = Path(__file__).resolve().parents[2]
 ROBOTS = {"robot6": ("robot6_nominal", "robot6_strict"), "ur5": ("ur5_nominal", "ur5_actual")}
@@ -148,13 +154,27 @@ def aligned_rms(actual, model, q: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.sum((pm @ T[:3, :3].T + T[:3, 3] - pa) ** 2, axis=1))))
 
 
-def predicted_rms(res, q: np.ndarray) -> float:
-    """The Cramer-Rao RMS of the tool origin over ``q`` from a result's covariance."""
+def predicted_rms(res, q: np.ndarray) -> tuple[float, np.ndarray]:
+    """The Cramer-Rao RMS of the tool origin over ``q`` from a result's covariance, and the
+    eigenvalues (descending) of the tool origins' predicted covariance over ``q`` divided
+    by ``len(q)``: how the spread's square is shared between directions."""
     robot = res.robot.replace(base=np.eye(4))
     rows = dataclasses.replace(simulate(robot, q), has_orientation=np.zeros(len(q), bool))
     problem = Problem(nominal=robot, data=rows, noise=NoiseModel(1.0, 1.0), unknowns=res.unknowns)
     J = weighted_jacobian(robot, problem, free_basis(robot, problem))[1].reshape(len(q), 6, -1)[:, :3]
-    return float(np.sqrt(np.mean(np.einsum("nak,kl,nal->n", J, res.covariance, J))))
+    w, V = np.linalg.eigh(res.covariance)
+    JS = J.reshape(-1, w.size) @ (V * np.sqrt(np.clip(w, 0.0, None)))  # J C^(1/2)
+    shares = np.linalg.eigvalsh(JS.T @ JS)[::-1] / len(q)
+    return float(np.sqrt(shares.sum())), shares
+
+
+def _range_wider(shares: list[np.ndarray], used: int, within: float | None) -> bool:
+    """Whether a right prediction's 95 % range of the spread over prediction, over ``used``
+    draws, reaches further than ``within`` from 1 (never, without ``within``)."""
+    if within is None or not shares or used < 3:
+        return within is not None
+    lo, hi = spread_ratio_range(np.mean(shares, axis=0), used)
+    return max(hi - 1.0, 1.0 - lo) > within
 
 
 def run(
@@ -162,7 +182,13 @@ def run(
     kinds: tuple[str, ...] = KINDS,
     robots: tuple[str, ...] = tuple(ROBOTS),
     methods: tuple[str, ...] = METHODS,
+    ratio_within: float | None = None,
+    max_draws: int = 400,
 ) -> list[dict]:
+    """Every row of the study; with ``ratio_within``, a row's draws go on past ``draws`` (to
+    ``max_draws``) until the range a right prediction puts its spread over prediction in
+    (95 %) is at most that wide on either side: a row whose spread lies along one
+    direction needs several times the draws of one spread over many."""
     q = None
     out = []
     for robot in robots:
@@ -171,9 +197,11 @@ def run(
         q = sample_configurations(act, 500, np.random.default_rng(5))
         for kind in kinds:
             for method in methods:
-                errors, accepted, points, verdicts, predictions = [], [], [], [], []
-                for k in range(draws):
-                    data = data_for(act, kind, np.random.default_rng(1000 + k))
+                errors, accepted, points, verdicts, predictions, shares = [], [], [], [], [], []
+                k = 0
+                while k < draws or _range_wider(shares, len(points), ratio_within) and k < max_draws:
+                    k += 1
+                    data = data_for(act, kind, np.random.default_rng(1000 + k - 1))
                     with warnings.catch_warnings():
                         warnings.simplefilter("ignore")
                         res = calibrate(nom, data, method)
@@ -185,7 +213,9 @@ def run(
                         accepted.append(errors[-1])
                     points.append(res.robot.forward_kinematics(q)[:, :3, 3])
                     if res.covariance.size:
-                        predictions.append(predicted_rms(res, q))
+                        rms, share = predicted_rms(res, q)
+                        predictions.append(rms)
+                        shares.append(share)
                 spread = (
                     float(np.sqrt(np.mean(np.var(np.array(points), axis=0, ddof=1).sum(axis=1))))
                     if len(points) > 2
@@ -193,11 +223,17 @@ def run(
                 )
                 # each draw's own prediction, their RMS: a covariance varies with its fit
                 predicted = float(np.sqrt(np.mean(np.square(predictions)))) if predictions else float("nan")
+                # where a right prediction puts the ratio (95 %): the draws' luck, stated
+                low, high = (
+                    spread_ratio_range(np.mean(shares, axis=0), len(points))
+                    if shares and len(points) > 2
+                    else (float("nan"), float("nan"))
+                )
                 row = {
                     "robot": robot,
                     "instrument": kind,
                     "method": method,
-                    "draws": draws,
+                    "draws": k,
                     "verdicts": " ".join(f"{v}:{verdicts.count(v)}" for v in sorted(set(verdicts))),
                     "held_out_mm": float(np.sqrt(np.mean(np.square(errors)))) if errors else float("nan"),
                     "held_out_accepted_max_mm": max(accepted) if accepted else float("nan"),
@@ -206,12 +242,15 @@ def run(
                     "predicted_min_mm": min(predictions, default=float("nan")),
                     "predicted_max_mm": max(predictions, default=float("nan")),
                     "spread_over_predicted": spread / predicted if predicted > 0 else float("nan"),
+                    "spread_dof": spread_dof(np.mean(shares, axis=0), len(points)) if shares else float("nan"),
+                    "ratio_low": low,
+                    "ratio_high": high,
                 }
                 out.append(row)
                 print(
                     f"{robot:<7} {kind:<10} {method:<12} held-out {row['held_out_mm']:.4f} mm  spread "
-                    f"{spread:.4f} predicted {predicted:.4f} ({row['spread_over_predicted']:.3f}; "
-                    f"{row['predicted_min_mm']:.4f}-{row['predicted_max_mm']:.4f})  {row['verdicts']}",
+                    f"{spread:.4f} predicted {predicted:.4f} ({row['spread_over_predicted']:.3f}, a right "
+                    f"prediction {low:.3f}-{high:.3f}; {k} draws)  {row['verdicts']}",
                     file=sys.stderr,
                     flush=True,
                 )
@@ -230,10 +269,14 @@ def plot(rows: list[dict], path: Path) -> None:
     for ax, robot in zip(axes, ROBOTS):
         mine = [r for r in rows if r["robot"] == robot and r["method"] == "free"]
         if not mine:
+            ax.set_visible(False)
             continue
         x = np.arange(len(mine))
         ax.bar(x - 0.2, [r["spread_mm"] for r in mine], 0.4, label="Monte Carlo spread")
-        ax.bar(x + 0.2, [r["predicted_mm"] for r in mine], 0.4, label="Cramer-Rao prediction")
+        pred = np.array([r["predicted_mm"] for r in mine])
+        # the whisker: where the spread falls (95 %) over these draws if the prediction is right
+        whisker = np.abs(pred * np.array([[r["ratio_low"] for r in mine], [r["ratio_high"] for r in mine]]) - pred)
+        ax.bar(x + 0.2, pred, 0.4, yerr=whisker, capsize=2, label="Cramer-Rao prediction, 95 % range")
         ax.plot(x, [r["held_out_mm"] for r in mine], "kD", label="held-out error vs truth (aligned)")
         ax.set_xticks(x, [f"{r['instrument']}\n({SIZE[r['instrument'] == 'camera']})" for r in mine])
         ax.tick_params(axis="x", labelsize=8)
@@ -244,8 +287,10 @@ def plot(rows: list[dict], path: Path) -> None:
         # a decade below the least bar and above the largest: on a log axis a bar's height
         # is read from its foot, and the legend above the bars
         axes[0].set_ylim(min(shown) / 10, max(shown) * 10)
-    axes[0].set_ylabel("tool-origin RMS over the ranges (mm)")
-    axes[0].legend(fontsize=8, loc="upper left")
+    drawn = [ax for ax in axes if ax.has_data()]  # a run of one robot leaves the other empty
+    if drawn:
+        drawn[0].set_ylabel("tool-origin RMS over the ranges (mm)")
+        drawn[0].legend(fontsize=8, loc="upper left")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
 
@@ -256,6 +301,13 @@ def main() -> None:
     ap.add_argument("--kinds", default=",".join(KINDS), help="instrument sets, comma-separated")
     ap.add_argument("--robots", default=",".join(ROBOTS), help="robots, comma-separated")
     ap.add_argument("--methods", default=",".join(METHODS), help="methods, comma-separated")
+    ap.add_argument(
+        "--ratio-within",
+        type=float,
+        metavar="F",
+        help="draw on past --draws until a right prediction's 95 %% range of spread over prediction is within 1 +- F",
+    )
+    ap.add_argument("--max-draws", type=int, default=400, help="the most draws --ratio-within takes for a row")
     ap.add_argument("--out", default="study-out/instruments")
     args = ap.parse_args()
     chosen = {}
@@ -265,7 +317,7 @@ def main() -> None:
             ap.error(f"--{flag}: expected some of {', '.join(allowed)}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    rows = run(args.draws, chosen["kinds"], chosen["robots"], chosen["methods"])
+    rows = run(args.draws, chosen["kinds"], chosen["robots"], chosen["methods"], args.ratio_within, args.max_draws)
     with open(out / "instruments.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
         w.writeheader()
