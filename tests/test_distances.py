@@ -158,7 +158,7 @@ def test_distances_through_the_command_line_and_refused_in_one_line(tmp_path):
         ("", "is not a number"),
         ("far", "is not a number"),
         ("-3", "not a positive"),
-        ("nan", "not a positive"),
+        ("nan", "is not finite"),
     ):
         one_line_error(run_cli("calibrate", "problems/ur5_nominal.toml", broken(first, cell, "bad"), *tail), said)
     one_line_error(

@@ -260,15 +260,7 @@ def load_measurements(
                 vals[j] = math.nan
                 j += 1
                 continue
-            try:
-                v = _number(cell)
-            except ValueError:
-                shown = cell if len(cell) <= 40 else cell[:40] + "..."
-                raise CalibrationError(f"{p}: line {k}, column {name}: {shown!r} is not a number") from None
-            if not math.isfinite(v):
-                raise CalibrationError(f"{p}: line {k}, column {name}: {_shown(cell)!r} is not finite")
-            if abs(v) > MAX_MAGNITUDE:
-                raise CalibrationError(f"{p}: line {k}, column {name}: {_shown(cell)!r} is beyond {MAX_MAGNITUDE:g}")
+            v = _cell_value(p, k, name, cell)
             if c == pcol:
                 if v < 0:
                     raise CalibrationError(f"{p}: line {k}, column payload: {_shown(cell)!r} is negative (kg)")
@@ -335,12 +327,9 @@ def _distance_cell(p: Path, k: int, row: list[str], col: int | None, inst: Instr
             f"{p}: line {k}: instrument {inst.name!r} measures distances: the file needs a distance column"
         )
     cell = row[col].strip()
-    try:
-        v = _number(cell)
-    except ValueError:
-        raise CalibrationError(f"{p}: line {k}, column distance: {_shown(cell)!r} is not a number (mm)") from None
-    if not (math.isfinite(v) and 0 < v <= MAX_MAGNITUDE):
-        raise CalibrationError(f"{p}: line {k}, column distance: {_shown(cell)!r} is not a positive finite length (mm)")
+    v = _cell_value(p, k, "distance", cell, " (mm)")
+    if v <= 0:
+        raise CalibrationError(f"{p}: line {k}, column distance: {_shown(cell)!r} is not a positive length (mm)")
     return v
 
 
@@ -353,15 +342,7 @@ def _pixel_cells(p: Path, k: int, header: list[str], row: list[str], cols: list[
         if full:
             raise CalibrationError(f"{p}: line {k}, column {full}: only a camera's row has a pixel; leave it empty")
         return [0.0, 0.0, 0.0]
-    out = []
-    for c, cell in zip(cols, cells):
-        try:
-            v = _number(cell)
-        except ValueError:
-            raise CalibrationError(f"{p}: line {k}, column {header[c]}: {_shown(cell)!r} is not a number") from None
-        if not math.isfinite(v):
-            raise CalibrationError(f"{p}: line {k}, column {header[c]}: {_shown(cell)!r} is not finite")
-        out.append(v)
+    out = [_cell_value(p, k, header[c], cell) for c, cell in zip(cols, cells)]
     if out[2] != int(out[2]):
         raise CalibrationError(f"{p}: line {k}, column point: {_shown(cells[2])!r} is not a board point's index")
     try:
@@ -496,6 +477,20 @@ def _csv_records(p: Path, text: str) -> Iterator[tuple[int, list[str]]]:
         yield reader.line_num, row
 
 
+def _cell_value(p: Path, k: int, column: str, cell: str, unit: str = "") -> float:
+    """A number cell of line ``k``, finite and within :data:`MAX_MAGNITUDE`; anything else is
+    the one line's error naming the file, line and column (``unit`` appended, as " (mm)")."""
+    try:
+        v = _number(cell)
+    except ValueError:
+        raise CalibrationError(f"{p}: line {k}, column {column}: {_shown(cell)!r} is not a number{unit}") from None
+    if not math.isfinite(v):
+        raise CalibrationError(f"{p}: line {k}, column {column}: {_shown(cell)!r} is not finite{unit}")
+    if abs(v) > MAX_MAGNITUDE:
+        raise CalibrationError(f"{p}: line {k}, column {column}: {_shown(cell)!r} is beyond {MAX_MAGNITUDE:g}{unit}")
+    return v
+
+
 def _number(cell: str) -> float:
     """A CSV cell as a number, as a spreadsheet writes one: Python's digit separators
     (``1_0`` is 10 to ``float``) are no number here."""
@@ -534,18 +529,7 @@ def load_configurations(
             continue
         if len(row) < n_joints:
             raise CalibrationError(f"{p}: line {k}: {len(row)} columns, expected at least {n_joints}")
-        vals = []
-        for name, cell in zip(want, row):
-            try:
-                v = _number(cell)
-            except ValueError:
-                raise CalibrationError(f"{p}: line {k}, column {name}: {cell.strip()[:40]!r} is not a number") from None
-            if not math.isfinite(v) or abs(v) > MAX_MAGNITUDE:
-                raise CalibrationError(
-                    f"{p}: line {k}, column {name}: {_shown(cell.strip())!r} is not a finite reading"
-                )
-            vals.append(v)
-        out.append(vals)
+        out.append([_cell_value(p, k, name, cell.strip()) for name, cell in zip(want, row)])
     if not out:
         raise CalibrationError(f"{p}: no configurations")
     q = np.array(out)
