@@ -170,9 +170,12 @@ def predicted_rms(res, q: np.ndarray) -> tuple[float, np.ndarray]:
 
 def _range_wider(shares: list[np.ndarray], used: int, within: float | None) -> bool:
     """Whether a right prediction's 95 % range of the spread over prediction, over ``used``
-    draws, reaches further than ``within`` from 1 (never, without ``within``)."""
-    if within is None or not shares or used < 3:
-        return within is not None
+    draws, reaches further than ``within`` from 1 (never without ``within``, nor for a method
+    with no covariance: the projection method's rows keep ``--draws``)."""
+    if within is None or not shares:
+        return False
+    if used < 3:
+        return True
     lo, hi = spread_ratio_range(np.mean(shares, axis=0), used)
     return max(hi - 1.0, 1.0 - lo) > within
 
