@@ -79,6 +79,10 @@ class DesignSpace:
         Coordinates held (the unobserved ones, the tool beside targets).
     problem : Problem
         The noise-free problem of the candidates (its basis maps coordinates to models).
+    partner : ndarray, shape (N, n), or None
+        A length's candidate is a pair of configurations, the bar's or the measured
+        length's two ends: the second one's readings (NaN for a candidate of one row). A
+        design writes it after the first.
     """
 
     robot: Robot
@@ -89,6 +93,7 @@ class DesignSpace:
     Q: NDArray[np.float64]
     hold: frozenset[str]
     problem: Problem
+    partner: NDArray[np.float64] | None = None
 
 
 def design_space(
@@ -234,16 +239,18 @@ def contact_design_space(
     seed: int = 0,
 ) -> DesignSpace:
     """:func:`design_space` of contacts with instruments at their approximate geometry
-    (``placed``: each instrument, a plane, sphere, point or distance sensor, and its rough
-    geometry in the base frame, as :attr:`Instrument.geometry` lays it out: a distance
-    sensor's pivot): the candidates of ``motor`` whose tool origin comes within ``reach_mm``
-    of an instrument, moved to touch it within the joints' ranges
-    (:func:`~casadical.data.instruments.touching`: the instrument's reachable part), and for
-    a distance sensor every candidate (its wire reaches them: its range is the user's to say),
-    each contact's block its residual's row with every unknown geometry projected out over
-    the candidates (the design's approximation, as the images': the chosen contacts fit it
-    among themselves). ``space.problem.data.instrument`` says which instrument each
-    candidate touches."""
+    (``placed``: each instrument, a plane, sphere, point, distance sensor or length, and its
+    rough geometry in the base frame, as :attr:`Instrument.geometry` lays it out: a distance
+    sensor's pivot; a length's is empty): the candidates of ``motor`` whose tool origin comes
+    within ``reach_mm`` of an instrument, moved to touch it within the joints' ranges
+    (:func:`~casadical.data.instruments.touching`: the instrument's reachable part); for a
+    distance sensor every candidate (its wire reaches them: its range is the user's to say);
+    for a length, pairs: each candidate with another one, for a bar of known length moved
+    until its tool origin is the bar's length from the first's (the bar's two ends), for a
+    measured length as it is (``space.partner`` the second). Each contact's block is its
+    residual's row with every unknown geometry projected out over the candidates (the
+    design's approximation, as the images': the chosen contacts fit it among themselves).
+    ``space.problem.data.instrument`` says which instrument each candidate touches."""
     from casadical.data.instruments import contact_residuals, touching
     from casadical.data.measurements import contact_rows, simulate_distances
 
@@ -257,10 +264,13 @@ def contact_design_space(
         if inst.kind == "distance":
             motors.append(motor)
             continue
+        if inst.kind == "length":
+            motors.append(_length_pairs(robot, motor, points, inst, seed))
+            continue
         if inst.kind not in ("plane", "sphere", "point"):
             raise CalibrationError(
-                f"design: instrument {inst.name!r} ({inst.kind}): contacts are with planes, spheres, points and "
-                "distance sensors"
+                f"design: instrument {inst.name!r} ({inst.kind}): contacts are with planes, spheres, points, "
+                "distance sensors and lengths"
             )
         near = np.abs(contact_residuals(inst, geo, points)[0]).max(axis=1) < reach_mm
         motors.append(touching(robot, motor[near], inst, geo) if near.sum() >= 2 else motor[near])
@@ -271,24 +281,36 @@ def contact_design_space(
             )
     data = contact_rows([i for i, _ in placed], motors)
     for (inst, geo), rows in zip(placed, data.instrument_rows()):
-        if inst.kind == "distance":  # the nominal's distances: the pivot fits where it was placed
-            data.position[rows] = simulate_distances(robot, data.motor[rows], inst, geo[:3]).position
+        if inst.measures_distance:  # the nominal's distances: a pivot fits where it was placed
+            pivot = geo[:3] if inst.kind == "distance" else None
+            data.position[rows] = simulate_distances(robot, data.motor[rows], inst, pivot).position
     rels = robot.relations if constrained else ()
     problem = Problem(nominal=robot, data=data, noise=NoiseModel(), unknowns=unknowns, relations=rels)
-    # the gate on up to 60 candidates an instrument, spread over its list: on every
-    # candidate of exact contacts it found directions unseen that 200 an instrument see
-    few = np.concatenate([np.linspace(0, len(m) - 1, min(60, len(m))).astype(int) + o for m, o in _starts(motors)])
+    # the gate on up to 60 candidates an instrument, spread over its list (a length's: its
+    # pairs whole): on every candidate of exact contacts it found directions unseen that 200
+    # an instrument see
+    starts = zip(placed, _starts(motors))
+    few = np.concatenate([_spread_rows(len(m), i.kind == "length") + o for (i, _), (m, o) in starts])
     g = gate(problem.replace(data=data.subset(few)), constrained)
     if g.unidentified or g.too_few:
         raise CalibrationError(f"design: the candidate contacts do not determine the model: {'; '.join(g.notes)}")
     hold = g.hold
     r = max(i.components for i, _ in placed)
+    # a length pair's residual is on its first row, the second's is empty: the pair is one
+    # candidate, the first row's block, its second configuration the partner
+    second = np.zeros(data.n_poses, bool)
+    for (inst, _), rows in zip(placed, data.instrument_rows()):
+        if inst.kind == "length":
+            second[rows[1::2]] = True
+    partner = np.full_like(data.motor, np.nan)
+    partner[np.flatnonzero(second) - 1] = data.motor[second]
+    keep = ~second
     for _ in range(2):
         problem = problem.replace(unknowns=unknowns.holding(hold))
         T = model_set_basis(robot, rels if constrained else None, problem.unknowns)
         _, J = free_jacobian(robot, problem)
-        blocks = (J.reshape(data.n_poses, 6, -1)[:, :r] @ T).reshape(data.n_poses, r, T.shape[1])
-        M_avg = np.einsum("nrd,nre->de", blocks, blocks) / data.n_poses
+        blocks = (J.reshape(data.n_poses, 6, -1)[:, :r] @ T).reshape(data.n_poses, r, T.shape[1])[keep]
+        M_avg = np.einsum("nrd,nre->de", blocks, blocks) / len(blocks)
         w, V = np.linalg.eigh(M_avg)
         unseen = w <= 1e-10 * w[-1]
         if not unseen.any() or hold is not g.hold:
@@ -300,10 +322,10 @@ def contact_design_space(
         names = problem.coordinate_names()
         pivots = qr(K.T, pivoting=True, mode="r")[1]
         hold = hold | frozenset(names[i] for i in pivots[: int(unseen.sum())])
-    return _whitened_space(
+    space = _whitened_space(
         robot,
-        problem,
-        data.motor,
+        problem.replace(data=data.subset(np.flatnonzero(keep))),
+        data.motor[keep],
         blocks,
         T,
         (w, V),
@@ -312,6 +334,44 @@ def contact_design_space(
         "the candidate contacts",
         "add an instrument or give candidates over more of the ranges",
     )
+    return dataclasses.replace(space, partner=partner[keep]) if second.any() else space
+
+
+def _spread_rows(m: int, pairs: bool) -> NDArray[np.int_]:
+    """Up to 60 of ``m`` rows spread over them; of pairs, up to 60 pairs whole (a pair is one
+    equation)."""
+    if not pairs:
+        return np.linspace(0, m - 1, min(60, m)).astype(int)
+    first = 2 * np.unique(np.linspace(0, m // 2 - 1, min(60, m // 2)).astype(int))
+    return np.sort(np.r_[first, first + 1])
+
+
+def _length_pairs(
+    robot: Robot, motor: NDArray[np.float64], points: NDArray[np.float64], inst: Instrument, seed: int
+) -> NDArray[np.float64]:
+    """A length's candidate pairs, the rows in turn (2P, n): each candidate with another one
+    at random, for a bar of known length that one moved until its tool origin is the bar's
+    length from the first's (:func:`~casadical.data.instruments.touching_rows` on the
+    sphere about it), pairs that cannot be left out; a measured length's pairs as drawn."""
+    from casadical.data.instruments import touching_rows
+
+    other = np.random.default_rng(seed).permutation(len(motor))
+    other = np.where(other == np.arange(len(motor)), (other + 1) % len(motor), other)
+    second = motor[other]
+    if inst.radius is None:
+        ok = np.linalg.norm(points - points[other], axis=1) > 1.0  # a pair's points apart
+    else:
+        end = Instrument("far end", "sphere", inst.noise_mm, radius=inst.radius)
+        second, ok = touching_rows(robot, second, end, np.c_[points, np.full(len(points), inst.radius)])
+    if ok.sum() < 2:
+        apart = "apart" if inst.radius is None else f"{inst.radius:g} mm away within the joints' ranges"
+        raise CalibrationError(
+            f"design: {int(ok.sum())} of the candidates have a second configuration {apart} for length "
+            f"{inst.name!r}; give more candidates"
+        )
+    out = np.empty((2 * int(ok.sum()), motor.shape[1]))
+    out[0::2], out[1::2] = motor[ok], second[ok]
+    return out
 
 
 def contact_floors(space: DesignSpace) -> tuple[NDArray[np.int_], NDArray[np.int_]]:

@@ -258,3 +258,72 @@ def test_rows_of_two_instruments_or_pairs_from_one_reference_pose_are_not_repeat
         assert not any("repeat a configuration" in n for n in res.notes), res.notes
         assert res.fit.dof == components - (3 if data is both else 0) - (len(res.parameter_names) - len(res.unobserved))
         assert aligned_error(act, res.robot) < 1e-6
+
+
+@pytest.mark.parametrize("length_mm", [None, 400.0])
+def test_a_lengths_pairs_designed_beat_random_ones(tmp_path, length_mm):
+    """Sixty pairs of an interferometer (each pair's distance measured) or of a 400 mm scale
+    bar (its two nests touched in turn), designed on the UR5's nominal for the error over the
+    ranges, against sixty random pairs of the same candidates (each candidate with another,
+    the bar's second end moved until it is 400 mm from the first): a smaller predicted error,
+    and the arm (43 mm from the nominal) calibrated from them with 0.005 mm noise closer to the
+    truth (median RMS over the ranges of 10 draws); through the command line the pairs are
+    written in turn, the bar's two ends 400 mm apart on the nominal."""
+    from casadical.data.frames import rigid_fit
+    from casadical.data.instruments import touching_rows
+    from casadical.data.measurements import contact_rows
+    from casadical.design import candidates, contact_design_space, contact_floors, predicted_metric, select
+    from casadical.io.measurements import load_configurations
+
+    nom, act = (load_problem(x) for x in PAIRS["ur5"])
+    inst = Instrument("bar", "length", 0.005, radius=length_mm)
+    space = contact_design_space(nom, candidates(nom, 2000, np.random.default_rng(0)), [(inst, np.zeros(0))])
+    a, b = nom.forward_kinematics(space.motor)[:, :3, 3], nom.forward_kinematics(space.partner)[:, :3, 3]
+    if length_mm is not None:
+        assert np.allclose(np.linalg.norm(a - b, axis=1), length_mm, atol=1e-6)
+    groups, floors = contact_floors(space)
+    index = select(space, 60, "metric", groups=groups, floors=floors)
+    rnd = np.random.default_rng(1).choice(space.motor.shape[0], 60, replace=False)
+    verify = sample_configurations(nom, 500, np.random.default_rng(2))
+    designed, random = (predicted_metric(space, i, verify)["median_mm"] for i in (index, rnd))
+    assert designed < 0.8 * random, (designed, random)
+    q = sample_configurations(act, 300, np.random.default_rng(5))
+    pa = act.forward_kinematics(q)[:, :3, 3]
+    errors = {}
+    for label, idx in (("designed", index), ("random", rnd)):
+        errs = []
+        for k in range(10):
+            rng = np.random.default_rng(40 + k)
+            first, second = space.motor[idx], space.partner[idx]
+            if length_mm is None:
+                data = simulate_distances(act, np.stack([first, second], 1).reshape(-1, 6), inst, rng=rng)
+            else:
+                # the actual arm in the bar's far nest: length_mm from its first point, with noise
+                p = act.forward_kinematics(first)[:, :3, 3]
+                end = Instrument("far end", "sphere", inst.noise_mm, radius=length_mm)
+                second, ok = touching_rows(act, second, end, np.c_[p, np.full(len(p), length_mm)], rng=rng)
+                data = contact_rows([inst], [np.stack([first[ok], second[ok]], 1).reshape(-1, 6)])
+            res = calibrate(nom, data, "free")
+            assert res.verdict in ("ok", "imprecise"), res.message
+            pm = res.robot.forward_kinematics(q)[:, :3, 3]
+            T = rigid_fit(pm, pa)
+            errs.append(float(np.sqrt(np.mean(np.sum((pm @ T[:3, :3].T + T[:3, 3] - pa) ** 2, axis=1)))))
+        errors[label] = float(np.median(errs))
+    assert errors["designed"] < errors["random"], errors
+    toml = tmp_path / "bar.toml"
+    toml.write_text(
+        '[[instrument]]\nname = "bar"\nkind = "length"\nnoise_mm = 0.005\n'
+        + ("" if length_mm is None else f"length_mm = {length_mm}\n")
+    )
+    out = tmp_path / "pairs.csv"
+    args = ("--poses", 40, "--candidates", 500, "--criterion", "metric", "--instruments", toml)
+    run = run_cli("design", "problems/ur5_nominal.toml", *args, "--output", out)
+    assert run.returncode == 0, run.stderr
+    motor = load_configurations(out, 6)
+    lines = [x for x in out.read_text().splitlines() if not x.startswith("#")]
+    assert motor.shape == (80, 6) and lines[0].endswith(",instrument") and all(x.endswith(",bar") for x in lines[1:])
+    if length_mm is not None:
+        p = nom.forward_kinematics(motor)[:, :3, 3]
+        assert np.allclose(np.linalg.norm(p[0::2] - p[1::2], axis=1), length_mm, atol=1e-6)
+    refused = run_cli("design", "problems/ur5_nominal.toml", *args, "--geometry=bar=1,2,3", "--output", out)
+    one_line_error(refused, "a length has no place to give")

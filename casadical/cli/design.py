@@ -108,8 +108,9 @@ def _has_camera(args: argparse.Namespace) -> bool:
 
 
 def _contact_space(args: argparse.Namespace, robot: Any, cand: np.ndarray, targets: tuple[str, ...]) -> Any:
-    """The design space of contacts with an instruments file's planes, spheres, points and
-    distance sensors (``--instruments`` with ``--geometry`` for each unknown one)."""
+    """The design space of contacts with an instruments file's planes, spheres, points,
+    distance sensors and lengths (``--instruments`` with ``--geometry`` for each unknown
+    one; a length takes none: its pairs are drawn from the candidates)."""
     from casadical import design as dsg
     from casadical.io.instruments import load_instruments
 
@@ -132,11 +133,16 @@ def _contact_space(args: argparse.Namespace, robot: Any, cand: np.ndarray, targe
             raise CalibrationError(f"--geometry {name}: no such instrument in {args.instruments} ({', '.join(names)})")
     placed = []
     for inst in insts:
-        if inst.kind not in ("plane", "sphere", "point", "distance"):
+        if inst.kind not in ("plane", "sphere", "point", "distance", "length"):
             raise CalibrationError(
                 f"{args.instruments}: instrument {inst.name!r} ({inst.kind}): a contact design takes planes, spheres, "
-                "points and distance sensors (a camera's images are designed on their own, with --board-pose)"
+                "points, distance sensors and lengths (a camera's images are designed on their own, with --board-pose)"
             )
+        if inst.kind == "length":
+            if inst.name in given:
+                raise CalibrationError(f"--geometry {inst.name}: a length has no place to give; its pairs are designed")
+            placed.append((inst, np.zeros(0)))
+            continue
         geo = np.asarray(inst.geometry, float) if inst.geometry is not None else given.get(inst.name)
         if geo is None:
             raise CalibrationError(
@@ -196,7 +202,8 @@ def cmd_design(args: argparse.Namespace) -> None:
         raise CalibrationError("--geometry: with --instruments (the contact instruments it places)")
     if contacts:
         space = _contact_space(args, robot, cand, targets)
-        source += f"; {space.motor.shape[0]} contacts where they reach an instrument"
+        paired = "" if space.partner is None else " (a length's: pairs)"
+        source += f"; {space.motor.shape[0]} contacts{paired} where they reach an instrument"
         cand = space.motor
         if args.poses > cand.shape[0]:
             raise CalibrationError(f"--poses: {args.poses} contacts from {cand.shape[0]} that reach an instrument")
@@ -263,13 +270,23 @@ def cmd_design(args: argparse.Namespace) -> None:
     if args.curve:
         out["curve"] = _curve(space, args, verify, rng)
     data = space.problem.data
+    motor, named = chosen.motor, [data.instruments[g].name for g in data.instrument[index]] if contacts else None
+    what = f"{args.poses} poses"
+    if space.partner is not None:
+        # a length's pick is a pair: its second configuration follows the first
+        pairs = np.isfinite(space.partner[index, 0])
+        rows = zip(chosen.motor, space.partner[index], pairs, named)
+        ends = [(m, nm) for a, b, p, nm in rows for m in (a, b)[: 1 + p]]
+        motor, named = np.array([m for m, _ in ends]), [nm for _, nm in ends]
+        what += f" ({int(pairs.sum())} of them pairs of a length, two rows each: {len(motor)} rows)"
+        out["rows"] = len(motor)
     save_configurations(
-        chosen.motor,
+        motor,
         args.output,
-        f"{args.poses} poses chosen by casadical design ({args.criterion}) from {source} for {args.robot}",
+        f"{what} chosen by casadical design ({args.criterion}) from {source} for {args.robot}",
         named_joints(robot),
         # each contact's instrument: touch it there
-        [data.instruments[g].name for g in data.instrument[index]] if contacts else None,
+        named,
     )
     if args.json:
         print(json.dumps(out, indent=2, default=float))
@@ -289,7 +306,8 @@ def cmd_design(args: argparse.Namespace) -> None:
         lines.append(f"  curve: {args.curve}")
     if "warning" in out:
         lines.append(f"  warning: {out['warning']}")
-    lines.append(f"  wrote {args.output}")
+    turn = f" ({out['rows']} rows: a length's pairs in turn)" if "rows" in out else ""
+    lines.append(f"  wrote {args.output}{turn}")
     print("\n".join(lines))
 
 

@@ -346,8 +346,9 @@ def _design(sub: Any) -> None:
         "--instruments",
         metavar="FILE.toml",
         help="design a camera's images (a camera entry; the candidates kept are those whose image shows the board, "
-        "--board-pose) or contacts with planes, spheres, points and distance sensors (the candidates moved to touch "
-        "each where it is, --geometry; a distance sensor's wire reaches every candidate): its instruments file",
+        "--board-pose) or contacts with planes, spheres, points, distance sensors and lengths (the candidates moved "
+        "to touch each where it is, --geometry; a distance sensor's wire reaches every candidate; a length's picks "
+        "are pairs, written in turn, a bar's two ends its length apart): its instruments file",
     )
     s.add_argument(
         "--geometry",

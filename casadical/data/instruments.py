@@ -319,7 +319,8 @@ def contact_residuals(
             dq[:, 0, 2] = -1.0
         return r, dp, dq
     if inst.kind == "sphere":
-        c, rad = geometry[:3], geometry[3]
+        # (4,), or (m, 4): a sphere per point (a bar's far end about each near one)
+        c, rad = geometry[..., :3], geometry[..., 3]
         d = points - c
         dist = np.linalg.norm(d, axis=1)
         u = d / np.maximum(dist, 1e-300)[:, None]
@@ -434,6 +435,20 @@ def touching(
     each), and with ``rng`` the instrument's noise as the contact's residual (a simulated
     measurement). Configurations that do not reach the geometry in 60 steps, or only outside
     the joints' ranges, are left out, shape (M', n)."""
+    moved, reached = touching_rows(robot, motor, inst, geometry, rng, target)
+    return moved[reached]
+
+
+def touching_rows(
+    robot: Robot,
+    motor: NDArray[np.float64],
+    inst: Instrument,
+    geometry: NDArray[np.float64],
+    rng: np.random.Generator | None = None,
+    target: NDArray[np.float64] | None = None,
+) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+    """:func:`touching` row by row: every row's moved readings (M, n) and whether it reached
+    the geometry within the ranges (M,); a sphere's ``geometry`` may be one per row (M, 4)."""
     motor = np.array(motor, dtype=float)
     M, n = motor.shape
     goal = np.zeros((M, inst.components)) if rng is None else rng.normal(0.0, inst.noise_mm, (M, inst.components))
@@ -462,7 +477,7 @@ def touching(
     motor[:, turn] = np.mod(motor[:, turn] + np.pi, 2 * np.pi) - np.pi
     q = robot.joint_values(motor)
     inside = np.all((q >= robot.ranges[:, 0]) & (q <= robot.ranges[:, 1]), axis=1)
-    return motor[reached & inside]
+    return motor, reached & inside
 
 
 def held_at_fit(data_instruments: tuple[Instrument, ...], contacts: list[Contacts]) -> tuple[Instrument, ...]:
