@@ -318,6 +318,10 @@ def main() -> None:
         chosen[flag] = tuple(getattr(args, flag).split(","))
         if not set(chosen[flag]) <= set(allowed):
             ap.error(f"--{flag}: expected some of {', '.join(allowed)}")
+    if args.ratio_within is not None and not 0 < args.ratio_within < 1:
+        ap.error(f"--ratio-within {args.ratio_within}: expected a fraction between 0 and 1")
+    if args.draws < 3 or args.max_draws < args.draws:
+        ap.error(f"--draws {args.draws}, --max-draws {args.max_draws}: at least 3 draws, and no more than the most")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     rows = run(args.draws, chosen["kinds"], chosen["robots"], chosen["methods"], args.ratio_within, args.max_draws)
