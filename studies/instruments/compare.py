@@ -281,7 +281,9 @@ def plot(rows: list[dict], path: Path) -> None:
         whisker = np.abs(pred * np.array([[r["ratio_low"] for r in mine], [r["ratio_high"] for r in mine]]) - pred)
         ax.bar(x + 0.2, pred, 0.4, yerr=whisker, capsize=2, label="Cramer-Rao prediction, 95 % range")
         ax.plot(x, [r["held_out_mm"] for r in mine], "kD", label="held-out error vs truth (aligned)")
-        ax.set_xticks(x, [f"{r['instrument']}\n({SIZE[r['instrument'] == 'camera']})" for r in mine])
+        ax.set_xticks(
+            x, [f"{r['instrument']}\n({SIZE[r['instrument'] == 'camera']},\n{r['draws']} draws)" for r in mine]
+        )
         ax.tick_params(axis="x", labelsize=8)
         ax.set_yscale("log")
         ax.set_title(f"{robot}, free method")
