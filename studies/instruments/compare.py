@@ -5,6 +5,7 @@ chessboard, on the paper's 6-DoF robot and the UR5, by every method that takes t
 
     python studies/instruments/compare.py [--draws 30] [--kinds camera,...] [--robots ur5,...]
         [--methods free,...] [--ratio-within 0.1 [--max-draws 400]] [--out study-out/instruments]
+    python studies/instruments/compare.py --merge A/instruments.csv B/instruments.csv [--out ...]
 
 The scale bar: a 400 mm bar at 80 places, its nests touched in turn (160 rows), 0.005 mm.
 The wire: a wire-draw sensor's distances from an unknown pivot 300 mm below the rows' points
@@ -313,8 +314,18 @@ def main() -> None:
         help="draw on past --draws until a right prediction's 95 %% range of spread over prediction is within 1 +- F",
     )
     ap.add_argument("--max-draws", type=int, default=400, help="the most draws --ratio-within takes for a row")
+    ap.add_argument(
+        "--merge",
+        nargs="+",
+        metavar="CSV",
+        help="no run: the rows of earlier runs' instruments.csv (robots or methods run apart), in one table and figure",
+    )
     ap.add_argument("--out", default="study-out/instruments")
     args = ap.parse_args()
+    if args.merge:
+        rows = [_typed(r) for path in args.merge for r in _read_rows(Path(path))]
+        _write(rows, Path(args.out))
+        return
     chosen = {}
     for flag, allowed in (("kinds", KINDS), ("robots", tuple(ROBOTS)), ("methods", METHODS)):
         chosen[flag] = tuple(getattr(args, flag).split(","))
@@ -324,9 +335,26 @@ def main() -> None:
         ap.error(f"--ratio-within {args.ratio_within}: expected a fraction between 0 and 1")
     if args.draws < 3 or args.max_draws < args.draws:
         ap.error(f"--draws {args.draws}, --max-draws {args.max_draws}: at least 3 draws, and no more than the most")
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     rows = run(args.draws, chosen["kinds"], chosen["robots"], chosen["methods"], args.ratio_within, args.max_draws)
+    _write(rows, Path(args.out))
+
+
+def _read_rows(path: Path) -> list[dict]:
+    try:
+        with open(path, newline="") as f:
+            return list(csv.DictReader(f))
+    except OSError as e:
+        sys.exit(f"compare.py: --merge {path}: {e.strerror}")
+
+
+def _typed(row: dict) -> dict:
+    """A CSV row with its numbers as numbers (the figure reads them)."""
+    text = ("robot", "instrument", "method", "verdicts")
+    return {k: v if k in text else int(v) if k == "draws" else float(v) for k, v in row.items()}
+
+
+def _write(rows: list[dict], out: Path) -> None:
+    out.mkdir(parents=True, exist_ok=True)
     with open(out / "instruments.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
         w.writeheader()
