@@ -757,15 +757,19 @@ def test_an_instrument_the_start_cannot_reach_is_judged_not_a_crash():
     assert "no length" in res.message
 
 
-def test_step_and_project_stays_in_the_gauge_and_reaches_its_fixed_point():
-    """A pivot touched 80 times and a datum sphere 80 times, 0.01 mm, on the UR5 (43 mm
-    off): a projection moves the held first axes, and where the instruments' unknown geometry
-    takes the robot's place step-and-project walked along that gauge without end (measured:
-    59 mm at the tool over 900 iterations, the residuals changing by 7e-5 of the noise at
-    every one, so the 100-iteration limit ended every draw not-converged). Put back in the
-    gauge after each projection, it reaches its fixed point with the first axis where the
-    nominal has it."""
-    nom, act = (load_problem(x) for x in PAIRS["ur5"])
+@pytest.mark.parametrize("robot", ["ur5", "robot6"])
+def test_step_and_project_stays_in_the_gauge_and_reaches_its_fixed_point(robot):
+    """A pivot touched 80 times and a datum sphere 80 times, 0.01 mm: a projection moves the
+    held first axes, and where the instruments' unknown geometry takes the robot's place
+    step-and-project walked along that gauge without end (measured on the UR5, 43 mm off: 59
+    mm at the tool over 900 iterations, the residuals changing by 7e-5 of the noise at every
+    one, so the 100-iteration limit ended every draw not-converged). Put back in the gauge
+    after each projection, it reaches its fixed point with the first axis where the nominal
+    has it. From the paper's robot's nominal (264 mm off) it cycles between two models and is
+    solved again from the free fit projected onto the relations: that start is put back in the
+    gauge too (measured: before, each restarted draw had a gauge of its own, the calibrated
+    tool origins 3.4 mm apart across draws)."""
+    nom, act = (load_problem(x) for x in PAIRS[robot])
     rng = np.random.default_rng(1000)
     placed = instruments_about(act, "point,sphere")
     clean = contact_data(act, placed, per=80)
@@ -777,5 +781,6 @@ def test_step_and_project_stays_in_the_gauge_and_reaches_its_fixed_point():
         warnings.simplefilter("ignore")
         res = calibrate(nom, dataclasses.replace(clean, motor=motor), "projection")
     assert res.converged and res.verdict != "not-converged", res.message
-    assert res.iterations < 50
+    restarted = any("solved again" in n for n in res.notes)
+    assert restarted if robot == "robot6" else res.iterations < 50
     assert np.abs(res.robot.twists[0] - nom.twists[0]).max() < 1e-6

@@ -22,6 +22,7 @@ from numpy.typing import NDArray
 
 from casadical.analysis.fitstats import free_jacobian, holds_for_rank
 from casadical.analysis.mistakes import off_size, size_ratio
+from casadical.coordinates.modelset import placed_in_gauge
 from casadical.data.camera import hand_eye_tools
 from casadical.data.instruments import (
     check_geometry,
@@ -328,6 +329,10 @@ def solved_again_from_free_fit(
         restart = project_onto_relations(free.solve(problem.replace(relations=())).robot, problem.relations or ())
     except CalibrationError:
         return first
+    # the projection moved the held first axes: back in the start's gauge, or every restarted
+    # draw is in a gauge of its own (the paper's robot's pivot set by the projection method:
+    # the calibrated tool origins 3.4 mm apart across draws, 0.31 mm from the arm's)
+    restart = placed_in_gauge(restart, problem.nominal, problem.hold, problem.unknowns)
     what = (
         f"reached a geometry where {', '.join(first.undetermined)} cannot be seen"
         if first.undetermined
