@@ -34,7 +34,8 @@ nominal model. Per instrument and method, over the draws:
   draws (95 %; ``spread_dof`` degrees of freedom, Satterthwaite's, from how the predicted
   spread is shared between directions): a spread along one direction needs about 160 draws
   for a range of 1 +- 0.1, one over many directions far fewer. ``--ratio-within 0.1`` draws on
-  past ``--draws`` until the range is that narrow (at most ``--max-draws``).
+  past ``--draws`` until the range is that narrow (at most ``--max-draws``). ``restarted``:
+  the draws a relation-keeping fit of contacts solved again from the free fit.
 
 Writes ``instruments.csv`` (one row per robot, instrument and method) and ``instruments.png``.
 """
@@ -202,6 +203,7 @@ def run(
         for kind in kinds:
             for method in methods:
                 errors, accepted, points, verdicts, predictions, shares = [], [], [], [], [], []
+                restarted = 0
                 k = 0
                 while k < draws or _range_wider(shares, len(points), ratio_within) and k < max_draws:
                     k += 1
@@ -210,6 +212,7 @@ def run(
                         warnings.simplefilter("ignore")
                         res = calibrate(nom, data, method)
                     verdicts.append(res.verdict)
+                    restarted += any("solved again from the free fit" in n for n in res.notes)
                     if res.verdict in ("unidentifiable", "not-converged"):
                         continue
                     errors.append(aligned_rms(act, res.robot, q))
@@ -239,6 +242,7 @@ def run(
                     "method": method,
                     "draws": k,
                     "verdicts": " ".join(f"{v}:{verdicts.count(v)}" for v in sorted(set(verdicts))),
+                    "restarted": restarted,
                     "held_out_mm": float(np.sqrt(np.mean(np.square(errors)))) if errors else float("nan"),
                     "held_out_accepted_max_mm": max(accepted) if accepted else float("nan"),
                     "spread_mm": spread,
@@ -254,7 +258,7 @@ def run(
                 print(
                     f"{robot:<7} {kind:<10} {method:<12} held-out {row['held_out_mm']:.4f} mm  spread "
                     f"{spread:.4f} predicted {predicted:.4f} ({row['spread_over_predicted']:.3f}, a right "
-                    f"prediction {low:.3f}-{high:.3f}; {k} draws)  {row['verdicts']}",
+                    f"prediction {low:.3f}-{high:.3f}; {k} draws, {restarted} solved again)  {row['verdicts']}",
                     file=sys.stderr,
                     flush=True,
                 )
@@ -350,7 +354,7 @@ def _read_rows(path: Path) -> list[dict]:
 def _typed(row: dict) -> dict:
     """A CSV row with its numbers as numbers (the figure reads them)."""
     text = ("robot", "instrument", "method", "verdicts")
-    return {k: v if k in text else int(v) if k == "draws" else float(v) for k, v in row.items()}
+    return {k: v if k in text else int(v) if k in ("draws", "restarted") else float(v) for k, v in row.items()}
 
 
 def _write(rows: list[dict], out: Path) -> None:
