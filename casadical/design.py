@@ -352,7 +352,8 @@ def _length_pairs(
     """A length's candidate pairs, the rows in turn (2P, n): each candidate with another one
     at random, for a bar of known length that one moved until its tool origin is the bar's
     length from the first's (:func:`~casadical.data.instruments.touching_rows` on the
-    sphere about it), pairs that cannot be left out; a measured length's pairs as drawn."""
+    sphere about it; a pair whose second end is not reached within the ranges is left out); a
+    measured length's pairs as drawn (but a pair of one point)."""
     from casadical.data.instruments import touching_rows
 
     other = np.random.default_rng(seed).permutation(len(motor))
