@@ -302,7 +302,8 @@ def independent_relations(robot: Robot, relations: Sequence[Relation]) -> tuple[
 def placed_in_gauge(robot: Robot, nominal: Robot, hold: frozenset[str], unknowns: Unknowns) -> Robot:
     """``robot`` moved rigidly so that its held coordinates that a rigid motion changes (the
     first axes an instrument's unknown geometry leaves as a gauge) are back at ``nominal``'s:
-    where the other methods hold them, IPOPT lets them drift along the flat gauge (the
+    where a step holds them, IPOPT (the explicit method) and a projection onto the relations
+    (the projection method, a restart from the free fit) move them along the flat gauge (the
     instruments' geometry follows; the cost does not change), by metres and half turns. First
     axis 1 laid on the nominal's exactly, then the turn about it (searched over the whole turn:
     half a turn reads as none to first order) and the move along it, then Gauss-Newton on all
