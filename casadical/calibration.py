@@ -45,7 +45,7 @@ from casadical.kinematics.relations import relation_errors, validate_relations
 from casadical.methods import Method, free
 from casadical.methods import method as method_record
 from casadical.methods.lm import Options
-from casadical.problem import Problem, Repeats, cost, weighted_residuals
+from casadical.problem import LARGE_POSES, Problem, Repeats, cost, weighted_residuals
 from casadical.result import Result, Solution
 from casadical.threads import single_blas_thread
 from casadical.unknowns import Unknowns
@@ -54,8 +54,6 @@ _START_TOLERANCE = (1e-10, 1e-8)
 """Relation errors (rad, mm) of a start below which it is not projected first."""
 
 LOG = logging.getLogger("casadical")
-LARGE_POSES = 10_000
-"""From this many poses the front end logs (INFO, ``casadical`` logger) each solve it starts."""
 
 
 def calibrate(

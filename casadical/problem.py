@@ -26,6 +26,10 @@ from casadical.kinematics.lie import rotvec_from_rotation
 from casadical.kinematics.model import Relation, Robot
 from casadical.unknowns import Unknowns
 
+LARGE_POSES = 10_000
+"""From this many poses long work says what it is doing (INFO, ``casadical`` logger): the
+front end each solve it starts, the explicit method when IPOPT starts iterating."""
+
 __all__ = ["Problem", "cost", "row_poses", "row_targets", "weighted_residuals"]
 
 

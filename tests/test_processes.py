@@ -59,12 +59,14 @@ def test_ctrl_c_inside_ipopt_exits_130_and_leaves_the_output(tmp_path) -> None:
         text=True,
         preexec_fn=_default_sigint,
     )
-    # wait until the solve runs: the front end says so for large problems
+    # wait until IPOPT iterates: the explicit method says so for large problems (the front
+    # end's "solving" comes before the solver's build, a C++ call that a signal waits out:
+    # measured 2.3 s on a loaded machine, 0.16 s once IPOPT runs)
     lines: list[str] = []
     reader = threading.Thread(target=lambda: lines.extend(iter(proc.stderr.readline, "")), daemon=True)
     reader.start()
     t0 = time.perf_counter()
-    while not any("solving 20000 poses by the explicit method" in ln for ln in lines):
+    while not any("IPOPT iterating on 20000 poses" in ln for ln in lines):
         assert proc.poll() is None and time.perf_counter() - t0 < 120, lines
         time.sleep(0.02)
     time.sleep(0.3)  # into IPOPT's iterations

@@ -31,6 +31,7 @@ passed as parameters.
 from __future__ import annotations
 
 import dataclasses
+import logging
 import signal
 import subprocess
 import threading
@@ -61,9 +62,11 @@ from casadical.methods.explicit_rows import (
     start_geometries,
     start_parameters,
 )
-from casadical.problem import Problem, row_targets
+from casadical.problem import LARGE_POSES, Problem, row_targets
 from casadical.result import Solution
 from casadical.unknowns import COMPONENTS, Unknowns, target_columns
+
+LOG = logging.getLogger("casadical")
 
 
 @dataclass(frozen=True)
@@ -518,6 +521,8 @@ class ExplicitSolver:
         # one solve at a time per solver: CasADi Functions share their work memory, and
         # stats() belongs to the last call
         with self._lock, _noting_interrupts() as interrupted:
+            if problem.data.n_poses >= LARGE_POSES:  # after the solver's build: Ctrl-C stops IPOPT at once
+                LOG.info("IPOPT iterating on %d poses", problem.data.n_poses)
             sol = self.solver(x0=z0, p=p, lbg=0.0, ubg=0.0, lbx=lbx, ubx=ubx)
             stats = self.solver.stats()
         if interrupted:
