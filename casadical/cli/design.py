@@ -283,7 +283,8 @@ def cmd_design(args: argparse.Namespace) -> None:
     save_configurations(
         motor,
         args.output,
-        f"{what} chosen by casadical design ({args.criterion}) from {source} for {args.robot}",
+        # the readings are written in rad whatever --joint-unit (the candidates' unit) says
+        f"{what} chosen by casadical design ({args.criterion}) from {source} for {args.robot}; readings in rad",
         named_joints(robot),
         # each contact's instrument: touch it there
         named,
