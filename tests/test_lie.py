@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import casadi as ca
 import numpy as np
 import pytest
@@ -88,6 +90,13 @@ def test_log_round_trip_random_and_edges() -> None:
         assert np.allclose(lie.rotation_from_rotvec(w2), R, atol=1e-12)
         if np.linalg.norm(w) < np.pi - 1e-6:
             assert np.allclose(w2, w, atol=1e-12)
+    # the edges in one batch (the identity beside rotations near pi): the same logarithms,
+    # without a warning (the near-pi branch divided by zero at the identity's row)
+    Rs = np.array([lie.rotation_from_rotvec(w) for w in EDGE_ROTVECS])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        batch = lie.rotvec_from_rotation(Rs)
+    assert np.allclose(batch, [lie.rotvec_from_rotation(R) for R in Rs], atol=1e-15)
 
 
 def test_log_matches_scipy_logm() -> None:

@@ -253,7 +253,9 @@ def rotvec_from_rotation(R: ArrayLike) -> FloatArray:
     near_pi = theta > _NEAR_PI
     if np.any(near_pi):
         sym = 0.5 * (m + np.swapaxes(m, -1, -2))
-        kk = (sym - cos_t[..., None, None] * np.eye(3)) / (1 - cos_t)[..., None, None]
+        # the others' rows are computed too and discarded: a denominator of 1 keeps an
+        # identity rotation among them from dividing by zero (a warning to the user)
+        kk = (sym - cos_t[..., None, None] * np.eye(3)) / np.where(near_pi, 1 - cos_t, 1.0)[..., None, None]
         diag = np.diagonal(kk, axis1=-2, axis2=-1)
         j = np.argmax(diag, axis=-1)
         col = np.take_along_axis(kk, j[..., None, None].repeat(3, -2), -1)[..., 0]
