@@ -44,7 +44,7 @@ from casadical.analysis.accuracy import sampled_max_errors
 from casadical.analysis.fitstats import free_jacobian
 from casadical.analysis.gate import gate
 from casadical.analysis.identifiability import observability_indices
-from casadical.coordinates.jacobian import free_basis
+from casadical.coordinates.jacobian import TIP_NEAR_MM, axis_feet, free_basis
 from casadical.coordinates.modelset import model_set_basis
 from casadical.data.instruments import Instrument
 from casadical.data.measurements import NoiseModel, sample_configurations, simulate
@@ -96,6 +96,21 @@ class DesignSpace:
     partner: NDArray[np.float64] | None = None
 
 
+def points_near_the_last_axis(robot: Robot, targets: tuple[str, ...] = ()) -> list[tuple[str, float]]:
+    """The measured points (the targets named, else the tool origin) within
+    :data:`~casadical.coordinates.jacobian.TIP_NEAR_MM` of the last rotational joint's axis
+    and their distances from it (mm, at home; no joint after it moves a point off it).
+    Positions of such points see that axis' direction only through that lever."""
+    last = [i for i, j in enumerate(robot.joints) if j.rotational]
+    if not last:
+        return []
+    r = robot.resolved()
+    named = [(t.name, (r.tool @ t.offset)[:3, 3]) for t in r.targets if t.name in targets] if targets else []
+    points = named or [("the tool origin", r.tool[:3, 3])]
+    distances = [(name, float(np.linalg.norm(x - axis_feet(r, x)[0][last[-1]]))) for name, x in points]
+    return [(name, d) for name, d in distances if d < TIP_NEAR_MM]
+
+
 def design_space(
     robot: Robot,
     motor: NDArray[np.float64],
@@ -138,9 +153,18 @@ def design_space(
     M_avg = np.einsum("nrd,nre->de", blocks, blocks) / motor.shape[0]
     w, V = np.linalg.eigh(M_avg)
     if w[0] <= 1e-12 * w[-1]:
+        # a measured point on the last axis: positions of it never see that axis' direction
+        near = points_near_the_last_axis(robot, targets) if position_only else []
+        said = ", ".join(f"{name} {'on' if d < 1e-6 else f'{d:.3g} mm from'}" for name, d in near)
+        why = (
+            f": {said} axis {robot.n}, whose direction positions of it cannot see; measure a point 50 mm or more off "
+            "that axis (--targets), several points, or full poses"
+            if near
+            else "; widen the ranges or give other candidates"
+        )
         raise CalibrationError(
             "design: the candidates do not determine the model set (its information has rank "
-            f"{int(np.sum(w > 1e-12 * w[-1]))} of {w.size}); widen the ranges or give other candidates"
+            f"{int(np.sum(w > 1e-12 * w[-1]))} of {w.size}){why}"
         )
     whiten = V / np.sqrt(w)  # M_avg^-1/2: whitened coordinates
     blocks = blocks @ whiten

@@ -25,6 +25,7 @@ from casadical.design import (
     predicted_metric,
     select,
 )
+from casadical.errors import CalibrationError
 from casadical.unknowns import Unknowns
 from tests.conftest import PROBLEMS, load_problem, one_line_error, run_cli
 
@@ -257,7 +258,7 @@ def test_design_keeps_to_the_workspace_it_is_given(tmp_path):
     assert r.returncode == 0, r.stderr
     header = [ln for ln in (tmp_path / "p.csv").read_text().splitlines() if not ln.startswith("#")][0]
     assert header.split(",") == list(names)
-    q = load_configurations(tmp_path / "p.csv", 6, joints=names)
+    q = load_configurations(tmp_path / "p.csv", 6, "deg", joints=names)  # written in --joint-unit
     deg = np.degrees(q)
     assert np.all((deg[:, 0] >= -90) & (deg[:, 0] <= 90) & (deg[:, 1] >= -180) & (deg[:, 1] <= 0))
     assert np.all(np.abs(deg[:, 2]) <= 150)
@@ -443,3 +444,87 @@ def test_designed_contacts_calibrate_the_arm_better_than_random_ones(tmp_path):
         out["designed"].append(rms(designed, k))
         out["random"].append(rms(random, k))
     assert np.median(out["designed"]) < 0.5 * np.median(out["random"]), out
+
+
+def test_designed_poses_are_written_in_the_users_unit_and_read_back_only_in_it(tmp_path):
+    """``--joint-unit deg``: the designed poses are written in degrees (the file goes to a
+    controller that takes degrees; it was rad whatever the flag), the file says so in a
+    comment line, ``simulate --configurations`` reads it in that unit and a reader told
+    another unit refuses it in one line naming the file, the line and the fix. The SCARA's
+    prismatic joint stays in mm; an undeclared file is read as before (rad)."""
+    from casadical.io import load_measurements, load_robot
+    from casadical.io.measurements import load_configurations
+
+    for name, rot in (("robot6_nominal", (True,) * 6), ("scara_nominal", None)):
+        nom = load_robot(PROBLEMS / f"{name}.toml")
+        rot = tuple(j.rotational for j in nom.joints)
+        out = {u: tmp_path / f"{name}_{u}.csv" for u in ("rad", "deg")}
+        for u, f in out.items():
+            r = run_cli("design", PROBLEMS / f"{name}.toml", "--poses", "12", "--candidates", "200", "--joint-unit", u,
+                        "--output", f)  # fmt: skip
+            assert r.returncode == 0, r.stderr
+        rad = load_configurations(out["rad"], nom.n, "rad", rot)
+        deg = load_configurations(out["deg"], nom.n, "deg", rot)
+        np.testing.assert_allclose(deg, rad, rtol=1e-13, atol=1e-13)  # the same poses, the same seed
+        lines = out["deg"].read_text().splitlines()
+        cells = np.array([[float(c) for c in ln.split(",")] for ln in lines[3:]])  # a comment, the unit, the header
+        np.testing.assert_allclose(cells[:, list(rot)], np.degrees(rad[:, list(rot)]), rtol=1e-13)
+        np.testing.assert_allclose(cells[:, [not x for x in rot]], rad[:, [not x for x in rot]], rtol=1e-13)
+        assert lines[1] == "# joint unit: deg (prismatic joints: mm)" and lines[2].startswith("q1,")
+        assert np.any(np.abs(cells[:, list(rot)]) > 2 * np.pi)  # degrees indeed
+        again = run_cli("design", PROBLEMS / f"{name}.toml", "--poses", "12", "--candidate-file", out["deg"],
+                        "--output", tmp_path / "again.csv")  # fmt: skip
+        one_line_error(again, str(out["deg"]), "line 2", "--joint-unit deg")
+        assert not (tmp_path / "again.csv").exists()
+        # simulate reads the file in its declared unit and writes in its own --joint-unit
+        meas = tmp_path / f"{name}_measured.csv"
+        r = run_cli("simulate", PROBLEMS / f"{name}.toml", "--configurations", out["deg"], "--noise-position", "0",
+                    "--noise-orientation", "0", "--output", meas)  # fmt: skip
+        assert r.returncode == 0, r.stderr
+        data = load_measurements(meas, nom.n)
+        np.testing.assert_allclose(data.motor, rad, atol=1e-12)
+        np.testing.assert_allclose(data.position, nom.forward_kinematics(rad)[:, :3, 3], atol=1e-9)
+    # a file without the comment line (written before it, or by hand) is read as rad
+    plain = tmp_path / "plain.csv"
+    plain.write_text("q1,q2,q3,q4,q5,q6\n" + ",".join(["0.5"] * 6) + "\n")
+    np.testing.assert_allclose(load_configurations(plain, 6, None), 0.5)
+    np.testing.assert_allclose(load_configurations(plain, 6, "deg"), np.radians(0.5))
+    # a bad cell past comment lines is named by its line in the file (data rows were counted)
+    plain.write_text("# a comment\n# joint unit: rad\nq1,q2,q3,q4,q5,q6\n" + ",".join(["0.5"] * 5) + ",x\n")
+    with pytest.raises(CalibrationError, match=r"plain.csv: line 4\b"):
+        load_configurations(plain, 6)
+
+
+def test_design_says_when_positions_of_the_point_cannot_see_the_last_axis(tmp_path):
+    """Positions only of a point on axis 6 (the paper's robot's tool origin, the UR5's
+    flange centre) or 1 mm off it: refused in one line that says why and what to measure
+    (it said "widen the ranges"); 5 mm off, designed with a warning naming the distance
+    (calibrate would hold that axis at the start's); 100 mm off, or full poses, nothing."""
+    from casadical.io import load_robot, save_robot
+    from casadical.kinematics.lie import transform_from_twist
+
+    for name in ("robot6_nominal", "ur5_nominal"):
+        r = run_cli("design", PROBLEMS / f"{name}.toml", "--poses", "30", "--candidates", "300", "--position-only",
+                    "--output", tmp_path / "p.csv")  # fmt: skip
+        one_line_error(r, "the tool origin on axis 6", "--targets", "full poses")
+        assert not (tmp_path / "p.csv").exists()
+    nom = load_robot(PROBLEMS / "robot6_nominal.toml")
+    w = nom.twists[5, 3:] / np.linalg.norm(nom.twists[5, 3:])
+    normal = np.cross(w, [0.0, 1.0, 0.0] if abs(w[1]) < 0.9 else [1.0, 0.0, 0.0])
+    normal /= np.linalg.norm(normal)
+    save_robot(nom.replace(tool=transform_from_twist(np.r_[normal, 0, 0, 0]) @ nom.tool), tmp_path / "m1.toml")
+    r = run_cli("design", tmp_path / "m1.toml", "--poses", "30", "--candidates", "300", "--position-only",
+                "--output", tmp_path / "p1.csv")  # fmt: skip
+    one_line_error(r, "the tool origin 1 mm from axis 6", "--targets")  # its information 1e-12 of the rest
+    for lever, warned in ((5.0, True), (100.0, False)):
+        save_robot(
+            nom.replace(tool=transform_from_twist(np.r_[lever * normal, 0, 0, 0]) @ nom.tool), tmp_path / "m.toml"
+        )
+        r = run_cli("design", tmp_path / "m.toml", "--poses", "30", "--candidates", "300", "--position-only",
+                    "--output", tmp_path / f"p{lever:g}.csv", "--json")  # fmt: skip
+        assert r.returncode == 0, r.stderr
+        rep = json.loads(r.stdout)
+        assert ("within 10 mm of axis 6: the tool origin (5 mm)" in rep.get("warning", "")) == warned, rep
+    r = run_cli("design", PROBLEMS / "robot6_nominal.toml", "--poses", "30", "--candidates", "300", "--json",
+                "--output", tmp_path / "full.csv")  # fmt: skip
+    assert r.returncode == 0 and "warning" not in json.loads(r.stdout), r.stderr

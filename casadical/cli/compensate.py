@@ -90,6 +90,7 @@ def _header(path: str, line: str) -> list[str]:
 def cmd_compensate(args: argparse.Namespace) -> int:
     from casadical.compensation import compensate
     from casadical.io.files import check_writable, write_text_atomic
+    from casadical.io.measurements import joint_unit_comment
 
     if Path(args.output).suffix.lower() != ".csv":
         raise CalibrationError(f"--output {args.output}: a compensated program is a CSV (.csv)")
@@ -127,7 +128,8 @@ def cmd_compensate(args: argparse.Namespace) -> int:
     unit = "deg" if args.joint_unit == "deg" else "rad"
     head = (
         f"# compensated by casadical with {args.model}, in the robot's base frame (the registration left out)"
-        + f"\n# joint unit: {unit} (prismatic joints: mm)\n"
+        + "\n"
+        + joint_unit_comment(unit)
     )
     write_text_atomic(args.output, head + buf.getvalue())
     out = c.summary() | {"output": args.output, "joint_unit": unit}

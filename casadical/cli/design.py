@@ -263,6 +263,16 @@ def cmd_design(args: argparse.Namespace) -> None:
             f"calibrate refuses fewer than {needed - own} (verdict unidentifiable); design at least "
             f"{-(-needed // rows)} poses"
         )
+    near = dsg.points_near_the_last_axis(robot, targets) if args.position_only else []
+    if near:
+        # calibrate holds such an axis at the start's; better measured (tests/test_precision.py)
+        said = ", ".join(f"{name} ({d:.3g} mm)" for name, d in near)
+        warn = (
+            f"positions only of points within {dsg.TIP_NEAR_MM:g} mm of axis {robot.n}: {said}; they barely see its "
+            "direction (calibrate then holds it at the start's): measure a point 50 mm or more from that axis, "
+            "several points, or full poses"
+        )
+        out["warning"] = f"{out['warning']}; {warn}" if "warning" in out else warn
     if chosen.rank == chosen.dimension:
         out["predicted"] = dsg.predicted_metric(space, index, verify, seed=args.seed)
     if random.rank == random.dimension:
@@ -283,11 +293,13 @@ def cmd_design(args: argparse.Namespace) -> None:
     save_configurations(
         motor,
         args.output,
-        # the readings are written in rad whatever --joint-unit (the candidates' unit) says
-        f"{what} chosen by casadical design ({args.criterion}) from {source} for {args.robot}; readings in rad",
+        f"{what} chosen by casadical design ({args.criterion}) from {source} for {args.robot}",
         named_joints(robot),
         # each contact's instrument: touch it there
         named,
+        # in the user's unit, as the candidates and --ranges: the file goes to the controller
+        joint_unit=args.joint_unit,
+        rotational=rotational,
     )
     if args.json:
         print(json.dumps(out, indent=2, default=float))

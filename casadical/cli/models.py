@@ -191,7 +191,9 @@ def cmd_simulate(args: argparse.Namespace) -> None:
     if args.configurations and args.poses is not None:
         raise CalibrationError("--poses: --configurations gives the poses; give one of them")
     if args.configurations:
-        motor = load_configurations(args.configurations, robot.n, joints=named_joints(robot))
+        # in the unit the file declares (casadical design's, in its --joint-unit), rad where
+        # it declares none; --joint-unit is the unit written
+        motor = load_configurations(args.configurations, robot.n, None, robot.rotational, named_joints(robot))
     else:
         motor = sample_configurations(robot, 100 if args.poses is None else args.poses, rng)
     targets = targets_from(args.targets, robot)

@@ -72,7 +72,12 @@ def _models(sub: Any) -> None:
     s.add_argument(
         "--joint-unit", choices=["rad", "deg"], default="rad", help="unit of the rotational joints' readings written"
     )
-    s.add_argument("--configurations", metavar="POSES.csv", help="measure these configurations (q1..qn) instead")
+    s.add_argument(
+        "--configurations",
+        metavar="POSES.csv",
+        help="measure these configurations (q1..qn) instead, in the unit the file declares ('# joint unit: deg', as "
+        "casadical design writes), rad where it declares none",
+    )
     s.add_argument(
         "--payload",
         metavar="KG[,KG...]",
@@ -366,7 +371,12 @@ def _design(sub: Any) -> None:
         "camera's for a fixed one), mm and a rotation vector in degrees",
     )
     noise_arguments(s)
-    s.add_argument("--joint-unit", choices=["rad", "deg"], default="rad", help="unit of a candidate file's readings")
+    s.add_argument(
+        "--joint-unit",
+        choices=["rad", "deg"],
+        default="rad",
+        help="unit of the rotational joints' readings: --ranges, a candidate file and the poses written",
+    )
     s.add_argument("--output", required=True, metavar="POSES.csv")
     json_argument(s)
     s.set_defaults(func="design.cmd_design")

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
 from casadical.data.camera import check_pixels
@@ -499,32 +500,70 @@ def _number(cell: str) -> float:
     return float(cell)
 
 
+JOINT_UNIT_COMMENT = re.compile(r"#\s*joint unit:\s*(rad|deg)\b")
+"""The comment line by which a file of configurations says its rotational joints' unit
+(``# joint unit: deg``, then anything): :func:`joint_unit_comment` writes it,
+:func:`load_configurations` holds a reader to it."""
+
+
+def joint_unit_comment(unit: str) -> str:
+    """The comment line (with its newline) that declares a file's joint unit."""
+    return f"# joint unit: {unit} (prismatic joints: mm)\n"
+
+
+def declared_joint_unit(text: str) -> tuple[str, int] | None:
+    """The unit a file's ``# joint unit: ...`` comment line declares and that line's
+    number (from 1), or None."""
+    for k, line in enumerate(text.splitlines(), start=1):
+        m = JOINT_UNIT_COMMENT.match(line.strip())
+        if m:
+            return m.group(1), k
+    return None
+
+
 def load_configurations(
     path: str | Path,
     n_joints: int,
-    joint_unit: str = "rad",
+    joint_unit: str | None = "rad",
     rotational: tuple[bool, ...] | None = None,
     joints: tuple[str, ...] | None = None,
 ) -> np.ndarray:
     """Readings only: a CSV whose header starts ``q1,...,qn`` or the model's joint names
     ``joints`` (further columns, such as a measurement file's, are ignored), one
-    configuration per row; shape (N, n)."""
+    configuration per row; shape (N, n), in rad and mm.
+
+    ``joint_unit`` is the rotational joints' unit in the file; a file that declares
+    another (``# joint unit: deg``, as :func:`save_configurations` writes) is refused: read
+    in the wrong unit, every pose is another. None: the unit the file declares, rad where
+    it declares none.
+    """
     p = Path(path)
     text = read_text(p)
     _check_row_count(p, _data_lines(text) - 1, CONFIGURATION_LIMIT)
-    rows = [r for r in _csv_rows(p, text) if r and not r[0].lstrip().startswith("#")]
-    if not rows:
+    declared = declared_joint_unit(text)
+    if joint_unit is None:
+        joint_unit = "rad" if declared is None else declared[0]
+    if declared is not None and declared[0] != joint_unit:
+        raise CalibrationError(
+            f"{p}: line {declared[1]}: its readings are in {declared[0]}, read here as {joint_unit}: "
+            f"give --joint-unit {declared[0]}"
+        )
+    records = [(k, r) for k, r in _csv_records(p, text) if r]
+    if not records:
         raise CalibrationError(f"{p}: empty file, expected a header line")
-    _check_row_count(p, len(rows) - 1, CONFIGURATION_LIMIT)
-    header = [h.strip() for h in rows[0]]
+    _check_row_count(p, len(records) - 1, CONFIGURATION_LIMIT)
+    line, first = records[0]
+    header = [h.strip() for h in first]
     want = [f"q{i + 1}" for i in range(n_joints)]
     if joints and len(joints) == n_joints and joint_columns(header, joints) == n_joints:
         want = list(joints)
     if header[:n_joints] != want:
         named = f" (or {','.join(joints)})" if joints else ""
-        raise CalibrationError(f"{p}: line 1: header {','.join(header)!r} does not start with {','.join(want)}{named}")
+        raise CalibrationError(
+            f"{p}: line {line}: header {','.join(header)!r} does not start with {','.join(want)}{named}"
+        )
     out = []
-    for k, row in enumerate(rows[1:], start=2):
+    for k, row in records[1:]:
         if all(not c.strip() for c in row):
             continue
         if len(row) < n_joints:
@@ -534,9 +573,13 @@ def load_configurations(
         raise CalibrationError(f"{p}: no configurations")
     q = np.array(out)
     if joint_unit == "deg":
-        mask = np.ones(n_joints, bool) if rotational is None else np.array(rotational, bool)
+        mask = _rotational_mask(n_joints, rotational)
         q[:, mask] = np.radians(q[:, mask])
     return q
+
+
+def _rotational_mask(n_joints: int, rotational: tuple[bool, ...] | None) -> NDArray[np.bool_]:
+    return np.ones(n_joints, bool) if rotational is None else np.array(rotational, bool)
 
 
 def save_configurations(
@@ -545,13 +588,24 @@ def save_configurations(
     comment: str = "",
     joints: tuple[str, ...] | None = None,
     instruments: list[str] | None = None,
+    joint_unit: str = "rad",
+    rotational: tuple[bool, ...] | None = None,
 ) -> None:
-    """Write readings (rad, mm) as a CSV with header ``q1,...,qn``, or the joints' names
-    ``joints`` where given, and with ``instruments`` an ``instrument`` column (the one each
-    row touches)."""
+    """Write readings ``motor`` (rad, mm; shape (N, n)) as a CSV with header ``q1,...,qn``,
+    or the joints' names ``joints`` where given, and with ``instruments`` an ``instrument``
+    column (the one each row touches). The rotational joints (``rotational``; all where
+    None) are written in ``joint_unit``, which a comment line declares
+    (:data:`JOINT_UNIT_COMMENT`) for :func:`load_configurations` to check."""
+    if joint_unit not in ("rad", "deg"):
+        raise CalibrationError(f"joint_unit: expected 'rad' or 'deg', got {joint_unit!r}")
+    motor = np.array(motor, dtype=float)
+    if joint_unit == "deg":
+        mask = _rotational_mask(motor.shape[1], rotational)
+        motor[:, mask] = np.degrees(motor[:, mask])
     buf = io.StringIO()
     for line in comment.splitlines():
         buf.write(f"# {line}\n")
+    buf.write(joint_unit_comment(joint_unit))
     w = csv.writer(buf, lineterminator="\n")
     head = list(joints) if joints else [f"q{i + 1}" for i in range(motor.shape[1])]
     w.writerow(head + (["instrument"] if instruments is not None else []))
