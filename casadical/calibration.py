@@ -25,7 +25,7 @@ from casadical.analysis.contacts import (
     wants_free_start,
 )
 from casadical.analysis.fitstats import predicted_cost
-from casadical.analysis.gate import Gate, gate
+from casadical.analysis.gate import Gate, gate, held_loose_axes, held_unseen
 from casadical.analysis.mistakes import diagnose, excess
 from casadical.analysis.robust import DOWNWEIGHTED, Loss
 from casadical.analysis.validation import held_out_test
@@ -217,7 +217,10 @@ def _calibrate(
             def again(p: Problem, gate_: Gate, first: Result) -> Result:
                 second = _solve(p.replace(nominal=first.robot), record, options, vopts, gate_, keeps, notes)
                 return dataclasses.replace(
-                    second, cost_initial=first.cost_initial, iterations=first.iterations + second.iterations
+                    second,
+                    cost_initial=first.cost_initial,
+                    iterations=first.iterations + second.iterations,
+                    time_s=first.time_s + second.time_s,
                 )
 
             contacts_only = problem.data.contacts_only
@@ -230,8 +233,14 @@ def _calibrate(
             if result.undetermined and contacts_only:
                 result = hidden_by_contacts(result)
             elif result.undetermined:
-                problem, g = _hold_unseen(problem, g, result.undetermined)
+                problem, g = held_unseen(problem, g, result.undetermined)
                 result = again(problem, g, result)
+            # a model worth writing whose free axes are loose (the relations of a kept set
+            # would break if one turned alone; a wrong fit's mistake is said, not mended)
+            worth = result.usable or result.verdict == "imprecise"
+            if result.loose_axes and record.holds_axes and not keeps and not contacts_only and worth:
+                problem, g, restart = held_loose_axes(problem, g, result)
+                result = again(problem, g, dataclasses.replace(result, robot=restart))
             if problem.repeats is not None:
                 problem, g = _weigh_repeats(problem, g, result.robot)
                 result = again(problem, g, result)
@@ -300,22 +309,6 @@ def _repeats(robot: Robot, data: Measurements) -> Repeats | None:
     group = repeat_groups(robot, data)
     count = np.bincount(group)
     return Repeats(group, count) if count.size < data.n_poses else None
-
-
-def _hold_unseen(problem: Problem, g: Gate, names: list[str]) -> tuple[Problem, Gate]:
-    """Directions the data see at the start but not at the solution (a target on a joint's
-    axis): held there and listed, for the method to solve again without them."""
-    g = dataclasses.replace(
-        g,
-        hold=g.hold | frozenset(names),
-        unobserved=list(g.unobserved) + list(names),
-        notes=list(g.notes)
-        + [
-            f"{', '.join(names)} cannot be seen by these data at the calibrated geometry (a target on a joint's "
-            "axis, say) and are held at the first solution's values"
-        ],
-    )
-    return problem.replace(unknowns=problem.unknowns.holding(frozenset(names))), g
 
 
 def _weigh_repeats(problem: Problem, g: Gate, robot: Robot) -> tuple[Problem, Gate]:

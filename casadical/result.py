@@ -291,6 +291,11 @@ class Result:
     undetermined : list of str
         Coordinates the data do not see at the solution's geometry; the front end holds
         them and solves again (they are then listed in ``unobserved``).
+    loose_axes : dict of int to float
+        Joints (0-based) whose axis direction the data determine worse than
+        :data:`~casadical.analysis.precision.LOOSE_AXIS_RAD`, and that standard deviation
+        (rad, at the residuals' noise); the front end turns them back to the start's
+        directions, holds them and solves again where the method can hold them.
     cross_validation : CrossValidation or None
         The accuracy on new configurations, from the data's own folds
         (:mod:`casadical.analysis.crossval`); None where the data are too few (the message
@@ -342,6 +347,7 @@ class Result:
     unknowns: Unknowns = field(default_factory=Unknowns)
     precision: Any = None
     undetermined: list[str] = field(default_factory=list)
+    loose_axes: dict[int, float] = field(default_factory=dict)
     cross_validation: Any = None
     effects: list = field(default_factory=list)
     implausible: bool = False

@@ -114,3 +114,116 @@ def test_the_command_line_refuses_an_imprecise_model_and_takes_an_accuracy(tmp_p
     assert r.returncode == 0 and "precision: predicted largest error" in r.stdout, r.stdout
     r = run_cli("calibrate", model, data, "--output", tmp_path / "c.toml", "--accuracy", "0")
     assert r.returncode == 2 and "--accuracy" in r.stderr
+
+
+def _reflector_near_axis_6(seed: int, lever_mm: float):
+    """The crawl case: the actual arm a revolute perturbation of the nominal (axes turned
+    about 1 mrad, moved about 1 mm, the tool 2 mm), its readings with an unmodelled periodic
+    error of 3 mrad, 21 random configurations, positions only at 0.02 mm; one reflector
+    ``lever_mm`` from axis 6 (0: where the nominal puts the tool, on the axis)."""
+    import dataclasses
+
+    from casadical.kinematics.lie import adjoint_from_transform, transform_from_twist
+
+    w = NOM.twists[5, 3:] / np.linalg.norm(NOM.twists[5, 3:])
+    normal = np.cross(w, [0.0, 1.0, 0.0] if abs(w[1]) < 0.9 else [1.0, 0.0, 0.0])
+    nominal = NOM.replace(
+        tool=transform_from_twist(np.r_[lever_mm * normal / np.linalg.norm(normal), 0, 0, 0]) @ NOM.tool
+    )
+    rng = np.random.default_rng(seed)
+    tw = nominal.twists.copy()
+    for i in range(nominal.n):
+        tw[i] = (
+            adjoint_from_transform(transform_from_twist(np.r_[rng.normal(0, 0.6, 3), rng.normal(0, 6e-4, 3)])) @ tw[i]
+        )
+    tool = transform_from_twist(np.r_[rng.normal(0, 1.2, 3), rng.normal(0, 1e-3, 3)]) @ nominal.tool
+    actual = nominal.with_twists(tw).replace(tool=tool)
+    motor = sample_configurations(actual, 21, rng)
+    true_q = motor + 3e-3 * (np.sin(motor + rng.uniform(0, 2 * np.pi, 6)) + np.sin(2 * motor))
+    data = simulate(actual, true_q, NOISE, rng)
+    return nominal, actual, dataclasses.replace(data, motor=motor, has_orientation=np.zeros(data.n_poses, bool))
+
+
+def test_an_axis_the_measured_point_barely_sees_is_held_at_the_start_and_named():
+    """One reflector a millimetre from axis 6, positions only, an unmodelled joint error
+    (the crawl case): the free method alone puts axis 6 wherever the residuals push it,
+    0.13 to 1.1 rad from the actual axis in ten draws, while the precision, the measured
+    point's, calls it precise, and a tool mounted elsewhere would inherit it. ``calibrate``
+    now names the axis with its standard deviation at the residuals' noise, turns it back
+    to the start's direction and holds it there (the start is within 2 mrad of the actual
+    axis here), every draw; the relation-keeping fit (axis 6 within 0.03 rad), a reflector
+    100 mm from the axis (within 0.05 rad) and 60 full poses get no such note. Fails with
+    the covariance unscaled by the residuals' noise (0.01 rad: no note, the axis left
+    where the free fit put it) and with the bound ten times looser."""
+    import warnings
+
+    from casadical.methods import REGISTRY
+    from casadical.problem import Problem
+
+    def axis6(r):
+        return r.twists[5, 3:] / np.linalg.norm(r.twists[5, 3:])
+
+    def loose(res):
+        return [n for n in res.notes if "direction is determined only to" in n]
+
+    for seed in range(10):
+        nominal, actual, data = _reflector_near_axis_6(seed, 0.0)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            raw = REGISTRY["free"](Problem(nominal=nominal, data=data, noise=NOISE))
+            free = calibrate(nominal, data, "free", noise=NOISE)
+            kept = calibrate(nominal, data, "constrained", noise=NOISE)
+        off = np.arccos(min(1.0, abs(axis6(raw.robot) @ axis6(actual))))
+        assert off > 0.1  # the danger is real: the method alone puts the axis that far off
+        said = loose(free)
+        assert len(said) == 1 and said[0].startswith("axis 6's direction"), free.notes
+        sd = float(said[0].split("determined only to ")[1].split(" rad")[0])
+        assert 0.1 < sd and off < 3 * sd  # the stated looseness is of the error's size
+        start_off = np.arccos(min(1.0, abs(axis6(nominal) @ axis6(actual))))
+        assert start_off < 2e-3 and abs(axis6(free.robot) @ axis6(nominal)) > 1 - 1e-12  # held at the start's
+        assert free.verdict == "unvalidated" and free.loose_axes == {}  # the second solve's axis is held
+        assert np.arccos(min(1.0, abs(axis6(kept.robot) @ axis6(actual)))) < 0.05 and not loose(kept)
+        nominal, actual, data = _reflector_near_axis_6(seed, 100.0)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            far = calibrate(nominal, data, "free", noise=NOISE)
+        assert not loose(far) and np.arccos(min(1.0, abs(axis6(far.robot) @ axis6(actual)))) < 0.05
+    full = calibrate(NOM, simulate(ACT, sample_configurations(ACT, 60, np.random.default_rng(3)), NOISE,
+                                   np.random.default_rng(4)), "free")  # fmt: skip
+    assert full.verdict == "ok" and not loose(full)
+
+
+def test_axes_turned_back_keep_their_point_nearest_the_tool_and_their_twist_form():
+    """:func:`axes_turned_to` on the UR5 (revolute) and the SCARA (a prismatic joint):
+    each named axis gets the start's direction exactly, through the point of its own axis
+    nearest the tool point (a revolute twist stays a unit line: ``|w| = 1``, ``w.v = 0``);
+    the other joints are untouched. Seeded round trip against the turned model."""
+    from casadical.coordinates.modelset import axes_turned_to
+    from casadical.kinematics.lie import adjoint_from_transform, transform_from_twist
+
+    for name in ("ur5_nominal", "scara_nominal"):
+        start = load_problem(name)
+        rng = np.random.default_rng(11)
+        tw = start.twists.copy()
+        for i in range(start.n):
+            tw[i] = (
+                adjoint_from_transform(transform_from_twist(np.r_[rng.normal(0, 5, 3), rng.normal(0, 0.3, 3)])) @ tw[i]
+            )
+        turned = start.with_twists(tw)
+        joints = list(range(0, start.n, 2)) + [2]
+        back = axes_turned_to(turned, start, joints)
+        tip = turned.tool[:3, 3]
+        for i, j in enumerate(start.joints):
+            if i not in joints:
+                np.testing.assert_array_equal(back.twists[i], turned.twists[i])
+                continue
+            k = slice(3, 6) if j.rotational else slice(0, 3)
+            d0, d1 = start.twists[i, k], back.twists[i, k]
+            assert abs(abs(d0 @ d1) / np.linalg.norm(d0) / np.linalg.norm(d1) - 1) < 1e-14
+            if j.rotational:
+                w, v = back.twists[i, 3:], back.twists[i, :3]
+                assert abs(w @ w - 1) < 1e-12 and abs(w @ v) < 1e-9
+                w0, v0 = turned.twists[i, 3:], turned.twists[i, :3]
+                q0 = np.cross(w0, v0)  # the turned axis' point nearest the origin (|w0| = 1)
+                foot = q0 + w0 * (w0 @ (tip - q0))
+                np.testing.assert_allclose(np.cross(foot, w), v, atol=1e-9)  # the foot is on the new axis

@@ -22,7 +22,7 @@ from casadical.analysis.effects import relations_beside_effects, residual_effect
 from casadical.analysis.fitstats import Own, SetFit, free_jacobian, free_triangular, relation_test, triangular
 from casadical.analysis.gate import Gate, holds_for_rank, unseen_holds
 from casadical.analysis.mistakes import excess, off_size, size_ratio
-from casadical.analysis.precision import predicted_precision
+from casadical.analysis.precision import loose_axes, loose_axis_words, predicted_precision
 from casadical.analysis.verdict import Findings, VerdictOptions, above_noise, decide, refusal
 from casadical.coordinates.jacobian import CHUNK_POSES
 from casadical.coordinates.modelset import model_set_basis
@@ -200,6 +200,15 @@ def examine(
     precision = dataclasses.replace(precision, model_error_mm=model_error)
     if gate_ is not None:
         precision = dataclasses.replace(precision, weak=list(gate_.weak), weakest=gate_.weakest)
+    # the precision is the measured points'; an axis they barely see is not, and a tool
+    # elsewhere inherits it (the front end holds it at the start's where the method can)
+    loose = loose_axes(problem.coordinate_names(), fit.covariance(), scale) if solution.least_squares else {}
+    for i, sd in loose.items():
+        notes.append(
+            f"{loose_axis_words(i, sd)}: the measured points barely see it, and a tool mounted elsewhere would "
+            "inherit that error; measure a point farther from the axis, or keep the joint relations (the constrained "
+            "or explicit method)"
+        )
     # directions these data do not see at the solution (a target point on a joint's axis):
     # the covariance's pseudo-inverse would call them exactly known, so they are named to
     # be held
@@ -225,6 +234,7 @@ def examine(
         outliers=outliers,
         precision=precision,
         undetermined=undetermined,
+        loose_axes=loose,
         cross_validation=cv,
         cross_validation_note=cv_note,
         effects=effects,
@@ -288,6 +298,7 @@ def assess(
         unknowns=problem.unknowns,
         precision=found.precision,
         undetermined=found.undetermined,
+        loose_axes=dict(found.loose_axes),
         cross_validation=found.cross_validation,
         effects=list(found.effects),
         implausible=bool((above and found.implausible(options)) or off_size(found.size_ratio)),

@@ -347,7 +347,12 @@ def solved_again_from_free_fit(
     second = solve(problem.replace(nominal=restart), [note])
     if wants_free_start(problem, second):
         return first
-    return dataclasses.replace(second, cost_initial=first.cost_initial, iterations=first.iterations + second.iterations)
+    return dataclasses.replace(
+        second,
+        cost_initial=first.cost_initial,
+        iterations=first.iterations + second.iterations,
+        time_s=first.time_s + second.time_s,
+    )
 
 
 def hidden_by_contacts(result: Result) -> Result:

@@ -13,12 +13,13 @@ from scipy.linalg import qr
 from casadical.analysis.contacts import Limits, contact_reference, gauge_and_length
 from casadical.analysis.fitstats import SetFit, free_jacobian, free_triangular, holds_for_rank
 from casadical.analysis.identifiability import degenerate_data_notes
-from casadical.analysis.precision import WEAK_RATIO, weak_directions
-from casadical.coordinates.modelset import model_set_basis
+from casadical.analysis.precision import WEAK_RATIO, loose_axis_words, weak_directions
+from casadical.coordinates.modelset import axes_turned_to, model_set_basis
 from casadical.data.measurements import sample_configurations, simulate
 from casadical.kinematics.lie import adjoint_from_transform, transform_from_twist
 from casadical.kinematics.model import Robot
 from casadical.problem import Problem
+from casadical.result import Result
 
 REFERENCE_POSES = 60
 """Random poses of the start model that stand for "generic data of this kind"."""
@@ -277,3 +278,36 @@ def gate(
         weak=weak,
         weakest=weakest,
     )
+
+
+def held_unseen(problem: Problem, g: Gate, names: list[str]) -> tuple[Problem, Gate]:
+    """Directions the data see at the start but not at the solution (a target on a joint's
+    axis): held there and listed, for the method to solve again without them."""
+    g = dataclasses.replace(
+        g,
+        hold=g.hold | frozenset(names),
+        unobserved=list(g.unobserved) + list(names),
+        notes=list(g.notes)
+        + [
+            f"{', '.join(names)} cannot be seen by these data at the calibrated geometry (a target on a joint's "
+            "axis, say) and are held at the first solution's values"
+        ],
+    )
+    return problem.replace(unknowns=problem.unknowns.holding(frozenset(names))), g
+
+
+def held_loose_axes(problem: Problem, g: Gate, result: Result) -> tuple[Problem, Gate, Robot]:
+    """Axes whose direction the data determine worse than a tenth of a radian (a point on
+    or near the axis measured): turned back to the start's directions and held, for the
+    method to solve again from there (a fitted direction is wherever the residuals' errors
+    put it, up to a radian off, and a tool mounted elsewhere inherits it)."""
+    names = frozenset(f"J{i + 1}.{c}" for i in result.loose_axes for c in ("rot_n1", "rot_n2"))
+    said = [
+        f"{loose_axis_words(i, sd)}: the measured points barely see it, so it is turned back to the start's and held "
+        "there (a tool mounted elsewhere gets the start's axis, not a fitted one); measure a point farther from the "
+        "axis to calibrate it"
+        for i, sd in result.loose_axes.items()
+    ]
+    g = dataclasses.replace(g, hold=g.hold | names, notes=list(g.notes) + said)
+    restart = axes_turned_to(result.robot, problem.nominal, result.loose_axes)
+    return problem.replace(unknowns=problem.unknowns.holding(names)), g, restart

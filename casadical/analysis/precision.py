@@ -51,6 +51,12 @@ over."""
 PRECISION_DRAWS = 100
 """Draws from the covariance behind the median and the 95th percentile."""
 
+LOOSE_AXIS_RAD = 0.1
+"""A joint axis whose direction's standard deviation, at the noise the residuals show,
+exceeds this (rad) is named: first order no longer describes it, and the measured points,
+which barely see it, hide an error that a tool mounted elsewhere inherits (one reflector a
+millimetre from axis 6, positions only, an unmodelled joint error: 0.7 rad)."""
+
 WEAK_RATIO = 1e-2
 """A direction whose information per pose is below this fraction of what poses spread over
 the ranges give (its standard deviation per pose 10 times theirs) is named as poorly
@@ -275,3 +281,33 @@ def weak_directions(
     weight = np.abs(K) * np.linalg.norm(J_ref, axis=0)[:, None]
     share = weight / np.maximum(weight.max(axis=0, keepdims=True), 1e-300)
     return [nm for nm, row in zip(names, share) if row.max() > 0.2], weakest
+
+
+def loose_axes(
+    names: list[str], covariance: NDArray[np.float64], noise_scale: float = 1.0, bound: float = LOOSE_AXIS_RAD
+) -> dict[int, float]:
+    """The joints (0-based) whose axis direction is determined worse than ``bound`` (rad):
+    the larger of the standard deviations of its two tilts (``Ji.rot_n1``, ``Ji.rot_n2``
+    of ``names``, the coordinates of ``covariance`` (k, k)) times ``noise_scale``."""
+    sd = np.sqrt(np.clip(np.diag(covariance), 0.0, None)) * noise_scale if covariance.size else []
+    out: dict[int, float] = {}
+    for name, s in zip(names, sd):
+        joint, _, part = name.partition(".")
+        if part in ("rot_n1", "rot_n2") and joint[1:].isdigit() and s > bound:
+            i = int(joint[1:]) - 1
+            out[i] = max(out.get(i, 0.0), float(s))
+    return out
+
+
+def loose_axis_words(joint: int, sd: float) -> str:
+    """How loose joint ``joint``'s (0-based) axis is, in words: a first-order standard
+    deviation beyond a quarter turn says no more than that the data do not determine it."""
+    if sd > np.pi / 2:
+        return (
+            f"axis {joint + 1}'s direction is not determined by these data (its standard deviation at the residuals' "
+            f"noise, to first order, is {sd:.2g} rad)"
+        )
+    return (
+        f"axis {joint + 1}'s direction is determined only to {sd:.2g} rad by these data (its standard deviation at "
+        "the residuals' noise)"
+    )

@@ -246,6 +246,7 @@ class Findings:
     outliers: list[int]
     precision: Precision | None = None
     undetermined: list[str] = field(default_factory=list)
+    loose_axes: dict[int, float] = field(default_factory=dict)
     cross_validation: CrossValidation | None = None
     cross_validation_note: str = ""
     effects: list = field(default_factory=list)

@@ -274,6 +274,21 @@ this short: a direction positions barely determine (its information goes with th
 square), whose valley the free method's steps follow in the chart of :func:`tip_pivots`."""
 
 
+def axis_feet(
+    robot: Robot, point: NDArray[np.float64], pivots: NDArray[np.float64] | None = None
+) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+    """The point of each rotational joint's axis nearest ``point`` (3,), (n, 3), and which
+    joints are rotational, (n,); a prismatic joint's entry is its ``pivots`` row (those
+    points on the axes, (n, 3); :func:`axis_points` where None)."""
+    pivots = axis_points(robot) if pivots is None else pivots
+    w = robot.twists[:, 3:]
+    norm = np.linalg.norm(w, axis=1)
+    rot = np.array([j.rotational for j in robot.joints]) & (norm > 0)
+    u = w / np.where(rot, norm, 1.0)[:, None]
+    feet = pivots + u * np.einsum("ij,ij->i", u, point - pivots)[:, None]
+    return np.where(rot[:, None], feet, pivots), rot
+
+
 def tip_pivots(
     robot: Robot, pivots: NDArray[np.float64] | None = None, keep: NDArray[np.bool_] | None = None
 ) -> NDArray[np.float64]:
@@ -284,12 +299,7 @@ def tip_pivots(
     rather than a rotation and a translation that part at the first step's length. Joints
     marked in ``keep`` (n,) keep their points (a held coordinate's values are of that chart)."""
     pivots = axis_points(robot) if pivots is None else pivots.copy()
-    w = robot.twists[:, 3:]
-    norm = np.linalg.norm(w, axis=1)
-    rot = np.array([j.rotational for j in robot.joints]) & (norm > 0)
-    w = w / np.where(rot, norm, 1.0)[:, None]
-    d = robot.tool[:3, 3] - pivots
-    foot = pivots + w * np.einsum("ij,ij->i", w, d)[:, None]
+    foot, rot = axis_feet(robot, robot.tool[:3, 3], pivots)
     near = rot & (np.linalg.norm(robot.tool[:3, 3] - foot, axis=1) < TIP_NEAR_MM)
     if keep is not None:
         near &= ~keep

@@ -16,12 +16,12 @@ the joint's moving directions (exact for a change that keeps the joint valid).
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
 
-from casadical.coordinates.jacobian import StepBasis
+from casadical.coordinates.jacobian import StepBasis, axis_feet
 from casadical.kinematics.constraints import Structure, constraint_arrays, constraint_set
 from casadical.kinematics.lie import (
     adjoint_from_transform,
@@ -367,3 +367,24 @@ def _half_turn(a: NDArray[np.float64]) -> NDArray[np.float64]:
     n = np.cross(a, np.eye(3)[int(np.argmin(np.abs(a)))])
     n /= np.linalg.norm(n)
     return 2 * np.outer(n, n) - np.eye(3)
+
+
+def axes_turned_to(robot: Robot, start: Robot, joints: Iterable[int]) -> Robot:
+    """``robot`` with the axes of ``joints`` (0-based) turned back to ``start``'s
+    directions: a rotational joint's about its axis' point nearest the tool point (the
+    point the data measured barely moves), a prismatic joint's direction alone; each
+    twist's length and pitch kept."""
+    tw = robot.twists.copy()
+    feet, _ = axis_feet(robot, robot.tool[:3, 3])
+    for i in joints:
+        joint = robot.joints[i]
+        if joint.rotational:
+            w = tw[i, 3:]
+            u0 = start.twists[i, 3:] / np.linalg.norm(start.twists[i, 3:])
+            w_new = np.linalg.norm(w) * (u0 if u0 @ w >= 0 else -u0)
+            tw[i] = np.r_[np.cross(feet[i], w_new) + joint.pitch * w_new, w_new]
+        else:
+            v = tw[i, :3]
+            u0 = start.twists[i, :3] / np.linalg.norm(start.twists[i, :3])
+            tw[i, :3] = np.linalg.norm(v) * (u0 if u0 @ v >= 0 else -u0)
+    return robot.with_twists(tw)

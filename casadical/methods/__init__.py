@@ -45,6 +45,10 @@ class Method:
     contacts : bool
         It takes contact rows (planes, spheres, points: :mod:`casadical.data.instruments`),
         their instruments' geometry eliminated from its steps.
+    holds_axes : bool
+        It holds a joint axis' direction named in the problem's hold (``Ji.rot_n1``,
+        ``Ji.rot_n2``: a step basis' coordinates; the explicit method's variables are the
+        axes' directions themselves).
     """
 
     name: str
@@ -55,6 +59,7 @@ class Method:
     calibrates: frozenset[str]
     least_squares: bool = True
     contacts: bool = True
+    holds_axes: bool = True
 
     def __call__(self, problem: Problem, options: Any = None) -> Solution:
         """``solve(problem, options)``."""
@@ -88,7 +93,7 @@ REGISTRY: dict[str, Method] = {
     "free": Method("free", free.solve, Options, False, False, _GEOMETRY | {"offsets"}),
     "constrained": Method("constrained", constrained.solve, Options, True, True, _GEOMETRY),
     "projection": Method("projection", projection.solve, ProjectionOptions, True, True, _GEOMETRY, False),
-    "explicit": Method("explicit", explicit.solve, ExplicitOptions, True, False, _GEOMETRY),
+    "explicit": Method("explicit", explicit.solve, ExplicitOptions, True, False, _GEOMETRY, holds_axes=False),
 }
 
 
