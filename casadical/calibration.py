@@ -25,7 +25,7 @@ from casadical.analysis.contacts import (
     wants_free_start,
 )
 from casadical.analysis.fitstats import predicted_cost
-from casadical.analysis.gate import Gate, gate, held_loose_axes, held_unseen
+from casadical.analysis.gate import Gate, LooseAxisWatch, gate, held_loose_axes, held_unseen
 from casadical.analysis.mistakes import diagnose, excess
 from casadical.analysis.robust import DOWNWEIGHTED, Loss
 from casadical.analysis.validation import held_out_test
@@ -212,9 +212,9 @@ def _calibrate(
             result = refused(problem, record.name, g, keeps, notes)
         else:
             problem = problem.replace(unknowns=problem.unknowns.holding(g.hold))
-            result = _solve(problem, record, options, vopts, g, keeps, notes, _free_reference(problem, reference))
+            contacts_only = problem.data.contacts_only
 
-            def again(p: Problem, gate_: Gate, first: Result) -> Result:
+            def again(p: Problem, gate_: Gate, first: Result | Solution) -> Result:
                 second = _solve(p.replace(nominal=first.robot), record, options, vopts, gate_, keeps, notes)
                 return dataclasses.replace(
                     second,
@@ -223,7 +223,24 @@ def _calibrate(
                     time_s=first.time_s + second.time_s,
                 )
 
-            contacts_only = problem.data.contacts_only
+            # a fit that may hold axes is watched: a walk along a loose axis' valley stops
+            # where the axis is found, to hold it there (kept where the held fit is worth
+            # writing; a wrong fit's mistake is said, not mended: it goes on unheld)
+            first, watch, result = None, LooseAxisWatch(problem), None
+            if record.holds_axes and not keeps and not contacts_only and issubclass(record.options, Options):
+                first = _run(problem, record, dataclasses.replace(options or Options(), stop_when=watch))
+            if first is not None and first.status == "stopped" and watch.found:
+                p, h, restart = held_loose_axes(problem, g, watch.found, first.robot)
+                result = again(p, h, dataclasses.replace(first, robot=restart))
+                if result.usable or result.verdict == "imprecise":
+                    problem, g = p, h
+                else:
+                    tried = dataclasses.replace(first, iterations=result.iterations, time_s=result.time_s)
+                    result = again(problem, g, tried)
+            if result is None:
+                ref = _free_reference(problem, reference)
+                result = _solve(problem, record, options, vopts, g, keeps, notes, ref, first)
+
             if contacts_only and keeps and wants_free_start(problem, result):
 
                 def solve(p: Problem, said: list[str]) -> Result:
@@ -239,7 +256,7 @@ def _calibrate(
             # would break if one turned alone; a wrong fit's mistake is said, not mended)
             worth = result.usable or result.verdict == "imprecise"
             if result.loose_axes and record.holds_axes and not keeps and not contacts_only and worth:
-                problem, g, restart = held_loose_axes(problem, g, result)
+                problem, g, restart = held_loose_axes(problem, g, result.loose_axes, result.robot)
                 result = again(problem, g, dataclasses.replace(result, robot=restart))
             if problem.repeats is not None:
                 problem, g = _weigh_repeats(problem, g, result.robot)
@@ -475,6 +492,13 @@ def _free_reference(problem: Problem, reference: Result | None) -> Solution | No
     )
 
 
+def _run(problem: Problem, record: Method, options: Any) -> Solution:
+    """The method's solution (long work says what it is doing)."""
+    if problem.data.n_poses >= LARGE_POSES:
+        LOG.info("solving %d poses by the %s method", problem.data.n_poses, record.name)
+    return record(problem, options)
+
+
 def _solve(
     problem: Problem,
     record: Method,
@@ -484,16 +508,15 @@ def _solve(
     keeps: bool,
     notes: list[str],
     reference: Solution | None = None,
+    solution: Solution | None = None,
 ) -> Result:
-    """Solve by the method, judge the answer and, where a relation-keeping fit fails from a
-    local minimum, restart it once."""
+    """Solve by the method (or take its ``solution``), judge the answer and, where a
+    relation-keeping fit fails from a local minimum, restart it once."""
 
     def run(p: Problem) -> Solution:
-        if p.data.n_poses >= LARGE_POSES:  # long work says what it is doing
-            LOG.info("solving %d poses by the %s method", p.data.n_poses, record.name)
-        return record(p, options)
+        return _run(p, record, options)
 
-    solution = run(problem)
+    solution = run(problem) if solution is None else solution
     if not keeps:
         return assess(problem, solution, g, keeps, notes, vopts)
     free_fit = reference or free.solve(problem.replace(nominal=solution.robot, relations=()))

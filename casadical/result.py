@@ -38,7 +38,8 @@ class Solution:
     solver_converged : bool
         The solver's own stopping rule was met.
     status : str
-        The solver's status (``"converged"``, ``"max_iterations"``, IPOPT's return status).
+        The solver's status (``"converged"``, ``"max_iterations"``, ``"stopped"`` by a
+        stopping rule of the caller's, IPOPT's return status).
     message : str
     iterations : int
     cost_initial, cost_final : float

@@ -41,6 +41,7 @@ from casadical.kinematics.lie import adjoint_from_transform, se3_left_jacobian, 
 from casadical.methods import REGISTRY
 from casadical.problem import Problem, weighted_residuals
 from casadical.threads import single_blas_thread
+from casadical.unknowns import Unknowns
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -148,6 +149,7 @@ from casadical import NoiseModel, load_robot, sample_configurations, simulate
 from casadical.methods import REGISTRY
 from casadical.problem import Problem
 from casadical.threads import single_blas_thread
+from casadical.unknowns import Unknowns
 root, method, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
 nominal = load_robot(root + "/problems/robot6_nominal.toml")
 actual = load_robot(root + "/problems/robot6_strict.toml")
@@ -227,6 +229,7 @@ warnings.simplefilter("ignore")
 from casadical import NoiseModel, load_robot, sample_configurations, simulate
 from casadical.calibration import calibrate
 from casadical.threads import single_blas_thread
+from casadical.unknowns import Unknowns
 root, n = sys.argv[1], int(sys.argv[2])
 nominal = load_robot(root + "/problems/robot6_nominal.toml")
 actual = load_robot(root + "/problems/robot6_strict.toml")
@@ -377,7 +380,7 @@ def crawl(draws: int = 10) -> dict[str, Any]:
     readings carrying an unmodelled periodic error of 3 mrad, 21 random configurations,
     positions only, 0.02 mm noise; per draw and method the iterations, the verdict and the
     cost over that of a tight reference solve by the same method (2000 iterations,
-    tolerances 1e-14; IPOPT's 1e-12)."""
+    tolerances 1e-14; IPOPT's 1e-12) that holds from the start the axes the fit held."""
     import dataclasses
 
     from casadical.kinematics.lie import transform_from_twist
@@ -408,7 +411,10 @@ def crawl(draws: int = 10) -> dict[str, Any]:
             warnings.simplefilter("ignore")
             for name in out:
                 res = calibrate(nominal, data, name, noise=noise)
-                tight = calibrate(nominal, data, name, noise=noise, options=tight_options[name])
+                # the reference holds from the start what the fit held (a loose axis), so
+                # that it takes no path of the fit's own
+                held = Unknowns(hold=frozenset(h for h in res.unknowns.hold if ".rot_n" in h))
+                tight = calibrate(nominal, data, name, noise=noise, options=tight_options[name], unknowns=held)
                 ratio = res.cost_final / tight.cost_final
                 out[name].append({"iterations": res.iterations, "verdict": res.verdict, "cost_ratio": ratio})
     return out
@@ -495,6 +501,7 @@ from casadical import NoiseModel, load_robot, sample_configurations, simulate
 from casadical.calibration import calibrate
 from casadical.coordinates.kernels import ensure
 from casadical.threads import single_blas_thread
+from casadical.unknowns import Unknowns
 with single_blas_thread():
     if what == "calibrate":
         nom = load_robot(root + "/problems/robot6_nominal.toml")

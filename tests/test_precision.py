@@ -154,8 +154,15 @@ def test_an_axis_the_measured_point_barely_sees_is_held_at_the_start_and_named()
     axis here), every draw; the relation-keeping fit (axis 6 within 0.03 rad), a reflector
     100 mm from the axis (within 0.05 rad) and 60 full poses get no such note. Fails with
     the covariance unscaled by the residuals' noise (0.01 rad: no note, the axis left
-    where the free fit put it) and with the bound ten times looser."""
+    where the free fit put it) and with the bound ten times looser; with the watch off the
+    fits take up to 40 iterations."""
     import warnings
+
+    from casadical.methods.lm import Options
+    from casadical.unknowns import Unknowns
+
+    held6 = frozenset({"J6.rot_n1", "J6.rot_n2"})
+    tight_options = Options(max_iterations=2000, step_tolerance=1e-14, cost_tolerance=1e-14)
 
     from casadical.methods import REGISTRY
     from casadical.problem import Problem
@@ -180,8 +187,12 @@ def test_an_axis_the_measured_point_barely_sees_is_held_at_the_start_and_named()
         sd = float(said[0].split("determined only to ")[1].split(" rad")[0])
         assert 0.1 < sd and off < 3 * sd  # the stated looseness is of the error's size
         start_off = np.arccos(min(1.0, abs(axis6(nominal) @ axis6(actual))))
-        assert start_off < 2e-3 and abs(axis6(free.robot) @ axis6(nominal)) > 1 - 1e-12  # held at the start's
+        assert start_off < 2e-3 and axis6(free.robot) @ axis6(nominal) > 1 - 1e-12  # held at the start's, not reversed
         assert free.verdict == "unvalidated" and free.loose_axes == {}  # the second solve's axis is held
+        # found loose on the way and held there: no walk along its valley (34 to 38 steps
+        # alone), and the optimum of a tight solve that holds it from the start
+        tight = calibrate(nominal, data, "free", noise=NOISE, unknowns=Unknowns(hold=held6), options=tight_options)
+        assert free.iterations <= 15 and abs(free.cost_final / tight.cost_final - 1) < 1e-9
         assert np.arccos(min(1.0, abs(axis6(kept.robot) @ axis6(actual)))) < 0.05 and not loose(kept)
         nominal, actual, data = _reflector_near_axis_6(seed, 100.0)
         with warnings.catch_warnings():
@@ -195,7 +206,8 @@ def test_an_axis_the_measured_point_barely_sees_is_held_at_the_start_and_named()
 
 def test_axes_turned_back_keep_their_point_nearest_the_tool_and_their_twist_form():
     """:func:`axes_turned_to` on the UR5 (revolute) and the SCARA (a prismatic joint):
-    each named axis gets the start's direction exactly, through the point of its own axis
+    each named axis gets the start's direction exactly (not its reverse, one axis turned
+    2.5 rad), through the point of its own axis
     nearest the tool point (a revolute twist stays a unit line: ``|w| = 1``, ``w.v = 0``);
     the other joints are untouched. Seeded round trip against the turned model."""
     from casadical.coordinates.modelset import axes_turned_to
@@ -209,6 +221,8 @@ def test_axes_turned_back_keep_their_point_nearest_the_tool_and_their_twist_form
             tw[i] = (
                 adjoint_from_transform(transform_from_twist(np.r_[rng.normal(0, 5, 3), rng.normal(0, 0.3, 3)])) @ tw[i]
             )
+        # one axis past a quarter turn (2.5 rad): turned back, not held reversed
+        tw[2] = adjoint_from_transform(transform_from_twist(np.r_[0.0, 0.0, 0.0, 2.5, 0.0, 0.0])) @ tw[2]
         turned = start.with_twists(tw)
         joints = list(range(0, start.n, 2)) + [2]
         back = axes_turned_to(turned, start, joints)
@@ -219,7 +233,7 @@ def test_axes_turned_back_keep_their_point_nearest_the_tool_and_their_twist_form
                 continue
             k = slice(3, 6) if j.rotational else slice(0, 3)
             d0, d1 = start.twists[i, k], back.twists[i, k]
-            assert abs(abs(d0 @ d1) / np.linalg.norm(d0) / np.linalg.norm(d1) - 1) < 1e-14
+            assert abs(d0 @ d1 / np.linalg.norm(d0) / np.linalg.norm(d1) - 1) < 1e-14
             if j.rotational:
                 w, v = back.twists[i, 3:], back.twists[i, :3]
                 assert abs(w @ w - 1) < 1e-12 and abs(w @ v) < 1e-9

@@ -494,10 +494,12 @@ def test_readings_in_degrees_are_warned_about_for_small_motions() -> None:
 
 
 def test_directions_a_target_on_an_axis_cannot_see_are_held_and_listed() -> None:
-    """One reflector exactly on the actual robot's axis 6: its position does not see two
-    directions of joint 6 at the calibrated geometry (the start, where it is off the
-    nominal axis, saw them). They are held and listed, the fit test does not count them,
-    and the free method converges instead of stalling on them."""
+    """One reflector exactly on the actual robot's axis 6: its position does not see axis
+    6's direction (a tilt about the point leaves it on the axis). The direction is named as
+    not determined, held at the start's (the fit found it loose on its way and stopped
+    there), the fit test does not count the two directions, and the free method converges.
+    Before the watch, the front end held the axis' two translations at the start instead,
+    which fixed the direction by the start's foot of the axis: as arbitrary, and unsaid."""
     from tests.instruments import point
 
     j6 = ACT.joints[5]
@@ -508,5 +510,7 @@ def test_directions_a_target_on_an_axis_cannot_see_are_held_and_listed() -> None
     rng = np.random.default_rng(1)
     data = simulate(actual, sample_configurations(actual, 60, rng), NoiseModel(0.02), rng, targets=("A",))
     res = calibrate(NOM.replace(targets=(point("A", offset),)), data, "free", noise=NoiseModel(0.02))
-    assert res.verdict == "ok" and res.unobserved == ["J6.trans_n1", "J6.trans_n2"], res.message
-    assert res.fit.dof == 60 * 3 - (24 + 3 - 2) and "cannot be seen by these data" in res.message
+    assert res.verdict == "ok" and {"J6.rot_n1", "J6.rot_n2"} <= res.unknowns.hold, res.message
+    assert res.fit.dof == 60 * 3 - (24 + 3 - 2) and "axis 6's direction is not determined by these data" in res.message
+    w = res.robot.twists[5, 3:]
+    assert w @ NOM.twists[5, 3:] > 1 - 1e-12 and res.converged

@@ -9,17 +9,18 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 from scipy.linalg import qr
+from scipy.linalg.lapack import dpotrf, dpotri
 
 from casadical.analysis.contacts import Limits, contact_reference, gauge_and_length
 from casadical.analysis.fitstats import SetFit, free_jacobian, free_triangular, holds_for_rank
 from casadical.analysis.identifiability import degenerate_data_notes
-from casadical.analysis.precision import WEAK_RATIO, loose_axis_words, weak_directions
+from casadical.analysis.precision import WEAK_RATIO, loose_axes, loose_axis_words, weak_directions
+from casadical.coordinates.jacobian import StepBasis
 from casadical.coordinates.modelset import axes_turned_to, model_set_basis
 from casadical.data.measurements import sample_configurations, simulate
 from casadical.kinematics.lie import adjoint_from_transform, transform_from_twist
 from casadical.kinematics.model import Robot
 from casadical.problem import Problem
-from casadical.result import Result
 
 REFERENCE_POSES = 60
 """Random poses of the start model that stand for "generic data of this kind"."""
@@ -296,18 +297,58 @@ def held_unseen(problem: Problem, g: Gate, names: list[str]) -> tuple[Problem, G
     return problem.replace(unknowns=problem.unknowns.holding(frozenset(names))), g
 
 
-def held_loose_axes(problem: Problem, g: Gate, result: Result) -> tuple[Problem, Gate, Robot]:
+STALL = 1e-2
+"""A step that lowers the cost by less than this fraction is a walk along a valley: where
+the watch of :class:`LooseAxisWatch` looks for loose axes (before it, the residuals the
+other parameters still leave would inflate the axes' spread)."""
+
+
+class LooseAxisWatch:
+    """A stopping rule for a fit whose axes may be held (:class:`~casadical.methods.lm.Options`'
+    ``stop_when``): at a step that lowers the cost by less than :data:`STALL`, the axes
+    whose direction the step basis' normal equations determine worse than
+    :data:`~casadical.analysis.precision.LOOSE_AXIS_RAD` at the residuals' noise
+    (:func:`~casadical.analysis.precision.loose_axes`); any found stop the fit, and are
+    kept in :attr:`found` (joint, 0-based, to its standard deviation in rad).
+
+    On a loose axis the least-squares optimum lies along a valley the steps turn the axis
+    through, up to several radians in all (one reflector a millimetre from axis 6): a
+    walk of 30 to 40 steps whose end the axis' hold at the start's direction undoes.
+    """
+
+    def __init__(self, problem: Problem) -> None:
+        self.equations = problem.n_residuals
+        self.found: dict[int, float] = {}
+
+    def __call__(self, basis: StepBasis, A: NDArray[np.float64], cost: float, decrease: float) -> str | None:
+        if decrease >= STALL or not any(nm.endswith((".rot_n1", ".rot_n2")) for nm in basis.names):
+            return None
+        d = np.sqrt(np.clip(np.diag(A), 1e-300, None))
+        H = A / np.outer(d, d)
+        c, info = dpotrf(H, lower=0, clean=0)
+        # the inverse's diagonal is all the rule reads: Cholesky's where it exists, which is
+        # a few tens of microseconds a step, the pseudo-inverse where the data miss a direction
+        inverse = dpotri(c, lower=0)[0] if info == 0 else np.linalg.pinv(H, hermitian=True)
+        scale = np.sqrt(2.0 * cost / max(self.equations - A.shape[0], 1))
+        self.found = loose_axes(basis.names, np.diag(np.diag(inverse) / d**2), scale)
+        if not self.found:
+            return None
+        return "; ".join(loose_axis_words(i, sd) for i, sd in self.found.items()) + ": stopped to hold it"
+
+
+def held_loose_axes(problem: Problem, g: Gate, loose: dict[int, float], robot: Robot) -> tuple[Problem, Gate, Robot]:
     """Axes whose direction the data determine worse than a tenth of a radian (a point on
-    or near the axis measured): turned back to the start's directions and held, for the
-    method to solve again from there (a fitted direction is wherever the residuals' errors
-    put it, up to a radian off, and a tool mounted elsewhere inherits it)."""
-    names = frozenset(f"J{i + 1}.{c}" for i in result.loose_axes for c in ("rot_n1", "rot_n2"))
+    or near the axis measured; ``loose``: joint, 0-based, to its standard deviation):
+    ``robot``'s turned back to the start's directions and held, for the method to solve
+    again from there (a fitted direction is wherever the residuals' errors put it, up to a
+    radian off, and a tool mounted elsewhere inherits it)."""
+    names = frozenset(f"J{i + 1}.{c}" for i in loose for c in ("rot_n1", "rot_n2"))
     said = [
         f"{loose_axis_words(i, sd)}: the measured points barely see it, so it is turned back to the start's and held "
         "there (a tool mounted elsewhere gets the start's axis, not a fitted one); measure a point farther from the "
         "axis to calibrate it"
-        for i, sd in result.loose_axes.items()
+        for i, sd in loose.items()
     ]
     g = dataclasses.replace(g, hold=g.hold | names, notes=list(g.notes) + said)
-    restart = axes_turned_to(result.robot, problem.nominal, result.loose_axes)
+    restart = axes_turned_to(robot, problem.nominal, loose)
     return problem.replace(unknowns=problem.unknowns.holding(names)), g, restart

@@ -373,7 +373,10 @@ def axes_turned_to(robot: Robot, start: Robot, joints: Iterable[int]) -> Robot:
     """``robot`` with the axes of ``joints`` (0-based) turned back to ``start``'s
     directions: a rotational joint's about its axis' point nearest the tool point (the
     point the data measured barely moves), a prismatic joint's direction alone; each
-    twist's length and pitch kept."""
+    twist's length and pitch kept. The start's direction, not its reverse: a fit that
+    turned an axis past a quarter turn has reversed the joint, and holding the reverse
+    would write it so (one reflector a millimetre from axis 6 left it there in 2 of 10
+    draws)."""
     tw = robot.twists.copy()
     feet, _ = axis_feet(robot, robot.tool[:3, 3])
     for i in joints:
@@ -381,10 +384,10 @@ def axes_turned_to(robot: Robot, start: Robot, joints: Iterable[int]) -> Robot:
         if joint.rotational:
             w = tw[i, 3:]
             u0 = start.twists[i, 3:] / np.linalg.norm(start.twists[i, 3:])
-            w_new = np.linalg.norm(w) * (u0 if u0 @ w >= 0 else -u0)
+            w_new = np.linalg.norm(w) * u0
             tw[i] = np.r_[np.cross(feet[i], w_new) + joint.pitch * w_new, w_new]
         else:
             v = tw[i, :3]
             u0 = start.twists[i, :3] / np.linalg.norm(start.twists[i, :3])
-            tw[i, :3] = np.linalg.norm(v) * (u0 if u0 @ v >= 0 else -u0)
+            tw[i, :3] = np.linalg.norm(v) * u0
     return robot.with_twists(tw)

@@ -54,6 +54,7 @@ class Options:
     cost_tolerance: float = 1e-10
     accept_rise: float = 0.0
     first_radius: float | None = None
+    stop_when: Callable[[StepBasis, NDArray[np.float64], float, float], str | None] | None = None
 
     def __post_init__(self) -> None:
         if self.first_radius is not None and not self.first_radius > 0:
@@ -276,6 +277,10 @@ def levenberg_marquardt(
                     if scaled < options.step_tolerance
                     else f"cost change {decrease:.2g} below tolerance"
                 )
+                break
+            said = None if options.stop_when is None else options.stop_when(basis, A, c, decrease)
+            if said:
+                status, message = "stopped", said
                 break
         else:
             rise = (tc - c) / max(c, 1e-300)
