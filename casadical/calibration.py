@@ -199,6 +199,7 @@ def _calibrate(
             start, rels = _prepare_relations(start, rels, notes)
         problem = Problem(
             nominal=start,
+            given=framed.robot,
             data=framed.data,
             noise=noise,
             unknowns=unknowns.holding(framed.held),

@@ -111,6 +111,10 @@ class Problem:
     repeats : Repeats, optional
         Rows that repeat a configuration, and how they are counted; their row weights
         multiply ``weights`` in the cost (:attr:`cost_weights`).
+    given : Robot, optional
+        The model as the user gave it (in the base frame), which a solve that starts from
+        an earlier fit (``nominal``) is still judged against: its size, its axes'
+        directions (:attr:`drawing`; None: ``nominal``).
     """
 
     nominal: Robot
@@ -120,6 +124,7 @@ class Problem:
     relations: tuple[Relation, ...] | None = None
     weights: NDArray[np.float64] | None = None
     repeats: Repeats | None = None
+    given: Robot | None = None
 
     def __post_init__(self) -> None:
         if self.weights is not None and np.shape(self.weights) != (self.data.n_poses,):
@@ -148,6 +153,13 @@ class Problem:
     def replace(self, **changes: object) -> Problem:
         """A copy with some fields changed."""
         return dataclasses.replace(self, **changes)
+
+    @property
+    def drawing(self) -> Robot:
+        """The model as given (:attr:`given`, else :attr:`nominal`): a second solve from the
+        first's fit compared its size with that fit's, and positions in metres measured
+        twice a configuration were calibrated ``ok``, the robot a thousand times small."""
+        return self.nominal if self.given is None else self.given
 
     @property
     def hold(self) -> frozenset[str]:

@@ -202,3 +202,42 @@ def test_a_robust_loss_does_not_hide_a_mistake():
                     loss="cauchy")  # fmt: skip
     assert res.verdict == "poor-fit" and "set aside" in res.message, res.message
     assert res.mistakes and res.mistakes[0].name == "the joint readings are in degrees, read as radians"
+
+
+@pytest.mark.parametrize(("nominal", "actual"), [("ur5_nominal", "ur5_actual"), ("iiwa14_nominal", "iiwa14_actual")])
+def test_mirrored_positions_are_a_mistake_not_a_mirrored_robot(tmp_path, nominal, actual):
+    """A tracker file of positions only whose z runs the other way (a left-handed frame):
+    a mirrored robot, its axes reversed, fits it about as well as the robot fits the file
+    as it should be, so the residuals cannot tell; the command line's default calibration
+    is poor-fit (exit 4), naming the reversed axes and the mirror, and writes no model.
+    Before the directions were checked the crawl case mirrored was ``unvalidated``, a
+    model to use. Fails with the turn limit at a full turn."""
+    act, data = _data(actual, 60, 4)
+    data = dataclasses.replace(data, has_orientation=np.zeros(data.n_poses, bool))
+    save_measurements(data, tmp_path / "right.csv")
+    save_measurements(dataclasses.replace(data, position=data.position * [1.0, 1.0, -1.0]), tmp_path / "mirror.csv")
+    for name, code in (("right", 0), ("mirror", 4)):
+        out_model = tmp_path / f"{name}.toml"
+        r = run_cli("calibrate", PROBLEMS / f"{nominal}.toml", tmp_path / f"{name}.csv", "--output", out_model,
+                    "--json")  # fmt: skip
+        out = json.loads(r.stdout)
+        assert r.returncode == code, out["message"]
+        if code:
+            assert out["verdict"] == "poor-fit" and "mirrored" in out["message"], out["message"]
+            assert "are turned up to" in out["message"] and not out_model.exists()
+
+
+def test_positions_in_metres_measured_twice_are_still_named(tmp_path):
+    """Every configuration measured twice (repeats, counted as one), positions in metres:
+    the repeats' second solve starts from the first fit, and its size was compared with
+    that fit's, not the model's: ``ok``, the robot a thousand times small. Now poor-fit
+    naming the unit, as without the repeats. Fails with the size taken against the start
+    of each solve."""
+    act, data = _data("iiwa14_actual", 40, 6)
+    twice = simulate(act, np.vstack([data.motor, data.motor]), NOISE, np.random.default_rng(7))
+    save_measurements(dataclasses.replace(twice, position=twice.position / 1000.0), tmp_path / "m.csv")
+    r = run_cli("calibrate", PROBLEMS / "iiwa14_nominal.toml", tmp_path / "m.csv", "--output", tmp_path / "c.toml",
+                "--json")  # fmt: skip
+    out = json.loads(r.stdout)
+    assert r.returncode == 4 and out["verdict"] == "poor-fit", out["message"]
+    assert "repeat" in out["message"] and out["mistakes"][0]["name"].startswith("the measured positions are in metres")

@@ -21,7 +21,7 @@ from casadical.analysis.crossval import cross_validate
 from casadical.analysis.effects import relations_beside_effects, residual_effects
 from casadical.analysis.fitstats import Own, SetFit, free_jacobian, free_triangular, relation_test, triangular
 from casadical.analysis.gate import Gate, holds_for_rank, unseen_holds
-from casadical.analysis.mistakes import excess, off_size, size_ratio
+from casadical.analysis.mistakes import excess, off_size, size_ratio, turned_axes
 from casadical.analysis.precision import loose_axes, loose_axis_words, predicted_precision
 from casadical.analysis.verdict import Findings, VerdictOptions, above_noise, decide, refusal
 from casadical.coordinates.jacobian import CHUNK_POSES
@@ -143,7 +143,9 @@ def examine(
     normres, outliers = _outliers(res, data.components, options)
     dp, dr = pose_residuals(robot, data)
     exc_mm, exc_mrad = excess(dp, dr, problem.noise)
-    size = size_ratio(robot, problem.nominal, data)
+    size = size_ratio(robot, problem.drawing, data)
+    # contacts fit degenerate robots in their instruments' gauge: their directions say nothing
+    turned = {} if data.contacts_only else turned_axes(robot, problem.drawing, data)
     notes: list[str] = []
     rel_test, free_sigma = None, float("nan")
     if keeps_relations and rels and stationary and kept:
@@ -243,6 +245,7 @@ def examine(
         excess_mm=exc_mm,
         excess_mrad=exc_mrad,
         size_ratio=size,
+        turned_axes=turned,
         pose_position_mm=dp,
         pose_orientation_rad=dr,
         contacts_only=data.contacts_only,

@@ -314,7 +314,7 @@ def wants_free_start(problem: Problem, result: Result) -> bool:
     cases :func:`solved_again_from_free_fit` solves once more."""
     if result.undetermined or result.verdict == "not-converged":
         return True
-    return off_size(size_ratio(result.robot, problem.nominal, problem.data))
+    return off_size(size_ratio(result.robot, problem.drawing, problem.data))
 
 
 def solved_again_from_free_fit(
@@ -338,7 +338,7 @@ def solved_again_from_free_fit(
         if first.undetermined
         else "did not converge"
         if first.verdict == "not-converged"
-        else f"folded the arm ({size_ratio(first.robot, problem.nominal, problem.data):.3g} times the start's size)"
+        else f"folded the arm ({size_ratio(first.robot, problem.drawing, problem.data):.3g} times the start's size)"
     )
     note = (
         f"the first solve {what} (cost {first.cost_final:.3g}); solved again from the free fit projected onto the "

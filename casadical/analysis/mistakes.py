@@ -33,6 +33,7 @@ from casadical.data.metrics import pose_residuals
 from casadical.errors import CalibrationError
 from casadical.kinematics.lie import invert_transform
 from casadical.kinematics.model import Robot
+from casadical.kinematics.relations import relation_errors
 from casadical.methods import free
 from casadical.methods.lm import Options
 from casadical.problem import Problem
@@ -87,6 +88,38 @@ def size_ratio(robot: Robot, nominal: Robot, data: Measurements) -> float:
 
     ref = spread(nominal)
     return spread(robot) / ref if ref > 0 else 1.0
+
+
+TURN_LIMIT = np.pi / 2
+"""The largest angle (rad) between a calibrated joint axis and the drawing's a calibration
+may reach: a real axis is its drawing's within milliradians, while a joint whose reading
+runs the other way is fitted exactly by its axis reversed, and positions mirrored (one
+coordinate's sign flipped: a left-handed frame) by a mirrored robot, its axes reversed
+(the crawl case mirrored: ``unvalidated`` at 2.3 mm RMS, axes 2 to 5 reversed), so that
+only the directions show the mistake."""
+
+
+def turned_axes(robot: Robot, drawing: Robot, data: Measurements) -> dict[int, float]:
+    """The joints (0-based) whose axis in ``robot`` is turned more than :data:`TURN_LIMIT`
+    from ``drawing``'s, with the angle (rad), once ``robot`` is turned as a whole onto the
+    drawing (the rotation that best maps its measured points at the data's configurations
+    onto the drawing's: a measurement frame the fit absorbed, unregistered, turns every
+    axis alike). None where the drawing breaks one of its own relations by more than a
+    tenth of a radian: a start made far on purpose says nothing of the robot's directions."""
+    if any(e.angle_rad > 0.1 for e in relation_errors(drawing)):
+        return {}
+    x = row_poses(robot, data)[:, :3, 3]
+    x0 = row_poses(drawing, data)[:, :3, 3]
+    U, _, Vt = np.linalg.svd((x0 - x0.mean(axis=0)).T @ (x - x.mean(axis=0)))
+    R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt  # a rotation: a mirror is not undone
+    out: dict[int, float] = {}
+    for i, (j, j0) in enumerate(zip(robot.joints, drawing.joints)):
+        u, u0 = R @ j.direction, j0.direction
+        cos = float(u @ u0) / max(float(np.linalg.norm(u) * np.linalg.norm(u0)), 1e-300)
+        angle = float(np.arccos(np.clip(cos, -1.0, 1.0)))
+        if angle > TURN_LIMIT:
+            out[i] = angle
+    return out
 
 
 def off_size(ratio: float) -> bool:

@@ -222,6 +222,9 @@ class Findings:
         better of the method's fit and the free fit (:func:`casadical.analysis.mistakes.excess`).
     size_ratio : float
         The calibrated robot's size over the nominal's (:func:`casadical.analysis.mistakes.size_ratio`).
+    turned_axes : dict of int to float
+        Joints (0-based) whose calibrated axis is turned beyond a quarter turn from the
+        model's, with the angle (:func:`casadical.analysis.mistakes.turned_axes`).
     pose_position_mm, pose_orientation_rad : ndarray, shape (N,)
         The method's per-pose residual norms (orientation NaN where not measured).
     contacts_only : bool
@@ -255,6 +258,7 @@ class Findings:
     excess_mm: float = 0.0
     excess_mrad: float = 0.0
     size_ratio: float = 1.0
+    turned_axes: dict[int, float] = field(default_factory=dict)
     pose_position_mm: NDArray[np.float64] = field(default_factory=lambda: np.zeros(0))
     pose_orientation_rad: NDArray[np.float64] = field(default_factory=lambda: np.zeros(0))
     contacts_only: bool = False
@@ -394,6 +398,17 @@ def decide(found: Findings, options: VerdictOptions = VerdictOptions()) -> tuple
         return "not-converged", (
             f"the kept relations are broken by up to {found.relation_angle_rad:.3g} rad and "
             f"{found.relation_distance_mm:.3g} mm"
+        )
+    if found.turned_axes:
+        joints = ", ".join(str(i + 1) for i in found.turned_axes)
+        worst = max(found.turned_axes.values())
+        return "poor-fit", (
+            f"the calibrated robot's {'axis' if len(found.turned_axes) == 1 else 'axes'} {joints} "
+            f"{'is' if len(found.turned_axes) == 1 else 'are'} turned up to "
+            f"{worst:.3g} rad from the model's (limit a quarter turn): a calibration moves an axis by milliradians, "
+            "so the data are fitted by reversed joints: a joint whose reading runs the other way from its axis in "
+            "the model (negate the axis in the model file, or the column), or, several reversed, measured positions "
+            "mirrored (one coordinate's sign flipped: a left-handed frame)"
         )
     if off_size(found.size_ratio):
         return "poor-fit", (
