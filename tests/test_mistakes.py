@@ -208,10 +208,12 @@ def test_a_robust_loss_does_not_hide_a_mistake():
 def test_mirrored_positions_are_a_mistake_not_a_mirrored_robot(tmp_path, nominal, actual):
     """A tracker file of positions only whose z runs the other way (a left-handed frame):
     a mirrored robot, its axes reversed, fits it about as well as the robot fits the file
-    as it should be, so the residuals cannot tell; the command line's default calibration
-    is poor-fit (exit 4), naming the reversed axes and the mirror, and writes no model.
-    Before the directions were checked the crawl case mirrored was ``unvalidated``, a
-    model to use. Fails with the turn limit at a full turn."""
+    as it should be where it reaches it, so the residuals cannot tell. Through the command
+    line's default calibration the UR5's and the iiwa's fits stop beyond the residuals'
+    bound: poor-fit (exit 4), the mirror named by its refit, no model written. The crawl
+    case mirrored is fitted within the bound (it was ``unvalidated``, a model to use):
+    poor-fit by its reversed axes. Fails with the turn limit at a full turn, and without
+    the mirror among the candidates."""
     act, data = _data(actual, 60, 4)
     data = dataclasses.replace(data, has_orientation=np.zeros(data.n_poses, bool))
     save_measurements(data, tmp_path / "right.csv")
@@ -222,9 +224,18 @@ def test_mirrored_positions_are_a_mistake_not_a_mirrored_robot(tmp_path, nominal
                     "--json")  # fmt: skip
         out = json.loads(r.stdout)
         assert r.returncode == code, out["message"]
-        if code:
-            assert out["verdict"] == "poor-fit" and "mirrored" in out["message"], out["message"]
-            assert "are turned up to" in out["message"] and not out_model.exists()
+        if code:  # beyond the residuals' bound here: the mirror named by its refit
+            assert out["verdict"] == "poor-fit" and not out_model.exists(), out["message"]
+            assert out["mistakes"][0]["name"].startswith("the measured positions are mirrored"), out["message"]
+            assert out["mistakes"][0]["rms_mm"] < 0.1
+    # the crawl case mirrored: a mirrored robot fits it within the bound (2.3 mm RMS, the
+    # unmodelled joint error's), and only the reversed axes show it
+    from tests.test_precision import _reflector_near_axis_6
+
+    nom, _, crawl = _reflector_near_axis_6(0, 0.0)
+    res = calibrate(nom, dataclasses.replace(crawl, position=crawl.position * [1.0, 1.0, -1.0]), "free",
+                    noise=NoiseModel(0.02, 2e-4))  # fmt: skip
+    assert res.verdict == "poor-fit" and "are turned up to" in res.message and res.rms_position_mm < 5, res.message
 
 
 def test_positions_in_metres_measured_twice_are_still_named(tmp_path):

@@ -217,6 +217,14 @@ def _candidates(robot: Robot, data: Measurements) -> Iterator[tuple[str, str, Me
             dataclasses.replace(data, motor=motor),
             1.0,
         )
+    # a left-handed frame: one coordinate flipped (any mirror is one and a rotation, which
+    # the registration takes); a mirrored robot fits the file as given only locally
+    yield (
+        "the measured positions are mirrored (a left-handed frame: one coordinate's sign flipped)",
+        "flip the sign of one coordinate of the measured positions (the tracker's frame is left-handed)",
+        dataclasses.replace(data, position=data.position * np.array([1.0, 1.0, -1.0])),
+        1.0,
+    )
     for factor, unit in LENGTH_UNITS:
         yield (
             f"the measured positions are in {unit}, read as millimetres",
@@ -299,7 +307,10 @@ def bookkeeping_mistakes(problem: Problem, fitted: Robot, plausible_mm: float = 
         for name, remedy, corrected, unit in _candidates(start, data):
             rms, robot, moved = refit(corrected)
             if unit == 1.0:
-                judge(name, remedy, rms)
+                # a correction whose refit reverses axes is none (a mirror with joint 2
+                # negated fitted within the bound, the UR5's axes 2 to 5 reversed)
+                if not turned_axes(robot, start, moved):
+                    judge(name, remedy, rms)
             elif sized and not off_size(size_ratio(robot, start, moved)):
                 # a scaled robot fits scaled positions as well: the unit shows in the size only
                 within = excess(np.full(1, rms), np.full(1, np.nan), problem.noise)[0] <= plausible_mm
@@ -348,8 +359,8 @@ def diagnose(result: Result, problem: Problem, plausible_mm: float = PLAUSIBLE_M
     else:
         text = (
             "; none of the bookkeeping mistakes tested (readings in degrees or radians, a joint reading the other "
-            "way, two joints' columns swapped, target labels swapped, positions in another unit) explains it on "
-            "its own: check that the model file is this robot's, and the start (a local minimum)"
+            "way, two joints' columns swapped, target labels swapped, positions mirrored or in another unit) "
+            "explains it on its own: check that the model file is this robot's, and the start (a local minimum)"
         )
     head, sep, tail = result.message.partition("; solver: ")
     verdict = result.verdict

@@ -399,17 +399,6 @@ def decide(found: Findings, options: VerdictOptions = VerdictOptions()) -> tuple
             f"the kept relations are broken by up to {found.relation_angle_rad:.3g} rad and "
             f"{found.relation_distance_mm:.3g} mm"
         )
-    if found.turned_axes:
-        joints = ", ".join(str(i + 1) for i in found.turned_axes)
-        worst = max(found.turned_axes.values())
-        return "poor-fit", (
-            f"the calibrated robot's {'axis' if len(found.turned_axes) == 1 else 'axes'} {joints} "
-            f"{'is' if len(found.turned_axes) == 1 else 'are'} turned up to "
-            f"{worst:.3g} rad from the model's (limit a quarter turn): a calibration moves an axis by milliradians, "
-            "so the data are fitted by reversed joints: a joint whose reading runs the other way from its axis in "
-            "the model (negate the axis in the model file, or the column), or, several reversed, measured positions "
-            "mirrored (one coordinate's sign flipped: a left-handed frame)"
-        )
     if off_size(found.size_ratio):
         return "poor-fit", (
             f"the calibrated robot is {found.size_ratio:.3g} times the size of the nominal (limit {SIZE_LIMIT:g} "
@@ -423,6 +412,18 @@ def decide(found: Findings, options: VerdictOptions = VerdictOptions()) -> tuple
             + (f" ({found.excess_mrad:.3g} mrad in orientation)" if found.excess_mrad > found.excess_mm else "")
             + f": more than errors a model lacks leave (compliance, gear and thermal errors: a few mm at the tool; "
             f"limit {options.plausible_mm:g} mm RMS), a mistake in the input, not an unmodelled effect"
+        )
+    # within the bound, reversed axes are the mistake (beyond it, a symptom of the one named)
+    if found.turned_axes:
+        joints = ", ".join(str(i + 1) for i in found.turned_axes)
+        worst = max(found.turned_axes.values())
+        return "poor-fit", (
+            f"the calibrated robot's {'axis' if len(found.turned_axes) == 1 else 'axes'} {joints} "
+            f"{'is' if len(found.turned_axes) == 1 else 'are'} turned up to "
+            f"{worst:.3g} rad from the model's (limit a quarter turn): a calibration moves an axis by milliradians, "
+            "so the data are fitted by reversed joints: a joint whose reading runs the other way from its axis in "
+            "the model (negate the axis in the model file, or the column), or, several reversed, measured positions "
+            "mirrored (one coordinate's sign flipped: a left-handed frame)"
         )
     limited, why_not = _model_limited(found, above, options.fit_threshold) if above else (False, "")
     if above and not limited and (found.gross_outliers or found.repeat_spread):
