@@ -241,3 +241,20 @@ def test_axes_turned_back_keep_their_point_nearest_the_tool_and_their_twist_form
                 q0 = np.cross(w0, v0)  # the turned axis' point nearest the origin (|w0| = 1)
                 foot = q0 + w0 * (w0 @ (tip - q0))
                 np.testing.assert_allclose(np.cross(foot, w), v, atol=1e-9)  # the foot is on the new axis
+
+
+def test_a_wrong_fit_is_not_mended_by_holding_the_axis_it_found_loose():
+    """The crawl case with its readings in degrees read as radians: the watched fit finds
+    axes loose on its way (every one, at residuals of half a metre), and the fit held there
+    is poor-fit, so it goes on unheld from where it stopped; the verdict names the
+    mistake, and no axis is held. Fails with the held fit kept whatever its verdict."""
+    import dataclasses
+    import warnings
+
+    nominal, _, data = _reflector_near_axis_6(0, 0.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = calibrate(nominal, dataclasses.replace(data, motor=np.degrees(data.motor)), "free", noise=NOISE)
+    assert res.verdict == "poor-fit" and not any(".rot_n" in h for h in res.unknowns.hold), res.message
+    assert res.mistakes[0].name == "the joint readings are in degrees, read as radians"
+    assert "turned back to the start's and held" not in res.message
