@@ -26,7 +26,7 @@ from casadical.analysis.contacts import (
 )
 from casadical.analysis.fitstats import predicted_cost
 from casadical.analysis.gate import Gate, LooseAxisWatch, gate, held_loose_axes, held_unseen
-from casadical.analysis.mistakes import diagnose, excess
+from casadical.analysis.mistakes import diagnose, too_many_set_aside
 from casadical.analysis.robust import DOWNWEIGHTED, Loss
 from casadical.analysis.validation import held_out_test
 from casadical.analysis.verdict import VerdictOptions, judge_prediction
@@ -290,7 +290,8 @@ def _calibrate(
                 f"robust loss {loss.name} (scale {loss.scale:g} sigma) by {rounds} reweighting rounds; "
                 + (f"rows {', '.join(map(str, downweighted))} down-weighted" if downweighted else "none down-weighted")
             )
-            result = _too_many_set_aside(result, len(downweighted), framed.data.n_poses, vopts, problem.noise)
+            down, rows = len(downweighted), framed.data.n_poses
+            result = too_many_set_aside(result, down, rows, vopts.max_set_aside, vopts.plausible_mm, problem.noise)
         if result.implausible:  # residuals no unmodelled effect leaves: look for the mistake
             result = diagnose(result, problem, vopts.plausible_mm)
         session = framed.held_out(validation) if validation is not None and validation_register else None
@@ -595,27 +596,6 @@ def _reweighted(
     )
     down = [int(i) for i in np.flatnonzero(weights < DOWNWEIGHTED)] if weights is not None else []
     return result, down, rounds
-
-
-def _too_many_set_aside(result: Result, down: int, rows: int, vopts: VerdictOptions, noise: NoiseModel) -> Result:
-    """A robust fit that fits only part of the data is no fit of the data, whatever its
-    own verdict (a loss that sets every row aside leaves no fit test); where all its rows
-    together are beyond the plausibility bound, the front end then looks for the mistake."""
-    limit = vopts.max_set_aside
-    if result.verdict in ("unidentifiable", "not-converged", "poor-fit") or down <= max(1, limit * rows):
-        return result
-    text = (
-        f"poor-fit: the robust loss set aside {down} of {rows} rows (more than {limit:.0%}); a blunder is "
-        "a few rows, this many is a model the data do not fit: compliance, a wrong relation, a wrong target, "
-        "or readings in the wrong unit"
-    )
-    implausible = max(excess(result.residual_position_mm, result.residual_orientation_rad, noise)) > vopts.plausible_mm
-    return dataclasses.replace(
-        result,
-        verdict="poor-fit",
-        message=f"{text}; the fit of the rows it kept: {result.message}",
-        implausible=result.implausible or implausible,
-    )
 
 
 def _registration_note(base: np.ndarray) -> str:

@@ -304,7 +304,7 @@ def assess(
         loose_axes=dict(found.loose_axes),
         cross_validation=found.cross_validation,
         effects=list(found.effects),
-        implausible=bool((above and found.implausible(options)) or off_size(found.size_ratio)),
+        implausible=bool((above and found.implausible(options)) or off_size(found.size_ratio) or found.turned_axes),
     )
 
 

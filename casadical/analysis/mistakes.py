@@ -106,12 +106,15 @@ def turned_axes(robot: Robot, drawing: Robot, data: Measurements) -> dict[int, f
     onto the drawing's: a measurement frame the fit absorbed, unregistered, turns every
     axis alike). None where the drawing breaks one of its own relations by more than a
     tenth of a radian: a start made far on purpose says nothing of the robot's directions."""
-    if any(e.angle_rad > 0.1 for e in relation_errors(drawing)):
-        return {}
-    x = row_poses(robot, data)[:, :3, 3]
-    x0 = row_poses(drawing, data)[:, :3, 3]
-    U, _, Vt = np.linalg.svd((x0 - x0.mean(axis=0)).T @ (x - x.mean(axis=0)))
+    # a dozen rows spread over the file fix the rotation (a whole file's kinematics twice
+    # was 3 % of a fig4 trial)
+    some = data.subset(np.unique(np.linspace(0, data.n_poses - 1, min(data.n_poses, 12)).astype(int)))
+    x = row_poses(robot, some)[:, :3, 3]
+    x0 = row_poses(drawing, some)[:, :3, 3]
+    U, sv, Vt = np.linalg.svd((x0 - x0.mean(axis=0)).T @ (x - x.mean(axis=0)))
     R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt  # a rotation: a mirror is not undone
+    if not sv[1] > 1e-9 * sv[0]:  # points on a line leave the turn about it open: none taken
+        R = np.eye(3)
     out: dict[int, float] = {}
     for i, (j, j0) in enumerate(zip(robot.joints, drawing.joints)):
         u, u0 = R @ j.direction, j0.direction
@@ -119,6 +122,8 @@ def turned_axes(robot: Robot, drawing: Robot, data: Measurements) -> dict[int, f
         angle = float(np.arccos(np.clip(cos, -1.0, 1.0)))
         if angle > TURN_LIMIT:
             out[i] = angle
+    if out and any(e.angle_rad > 0.1 for e in relation_errors(drawing)):
+        return {}
     return out
 
 
@@ -374,3 +379,31 @@ def diagnose(result: Result, problem: Problem, plausible_mm: float = PLAUSIBLE_M
         )
         verdict, head = "poor-fit", f"poor-fit: {why}, a mistake in the input ({head})"
     return dataclasses.replace(result, verdict=verdict, mistakes=found, message=head + text + sep + tail)
+
+
+def too_many_set_aside(
+    result: Result, down: int, rows: int, limit: float, plausible_mm: float, noise: NoiseModel
+) -> Result:
+    """A robust fit that fits only part of the data is no fit of the data, whatever its
+    own verdict (a loss that sets every row aside leaves no fit test); where all its rows
+    together are beyond the plausibility bound, the front end then looks for the mistake.
+    ``down`` of ``rows`` rows were set aside; ``limit``: the largest share that may be
+    (:attr:`~casadical.analysis.verdict.VerdictOptions.max_set_aside`)."""
+    if result.verdict in ("unidentifiable", "not-converged") or down <= max(1, limit * rows):
+        return result
+    if result.verdict == "poor-fit":  # wrong already: the rows set aside are said beside why
+        head, sep, tail = result.message.partition("; solver: ")
+        said = f"{head}; the robust loss set aside {down} of {rows} rows"
+        return dataclasses.replace(result, message=said + sep + tail)
+    text = (
+        f"poor-fit: the robust loss set aside {down} of {rows} rows (more than {limit:.0%}); a blunder is "
+        "a few rows, this many is a model the data do not fit: compliance, a wrong relation, a wrong target, "
+        "or readings in the wrong unit"
+    )
+    implausible = max(excess(result.residual_position_mm, result.residual_orientation_rad, noise)) > plausible_mm
+    return dataclasses.replace(
+        result,
+        verdict="poor-fit",
+        message=f"{text}; the fit of the rows it kept: {result.message}",
+        implausible=result.implausible or implausible,
+    )
