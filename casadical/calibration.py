@@ -227,13 +227,18 @@ def _calibrate(
             # a fit that may hold axes is watched: a walk along a loose axis' valley stops
             # where the axis is found, to hold it there (kept where the held fit is worth
             # writing; a wrong fit's mistake is said, not mended: it goes on unheld)
+            may_hold = record.holds_axes and not keeps and not contacts_only
+
+            def worth(r: Result) -> bool:  # a model worth writing
+                return r.usable or r.verdict == "imprecise"
+
             first, watch, result = None, LooseAxisWatch(problem), None
-            if record.holds_axes and not keeps and not contacts_only and issubclass(record.options, Options):
+            if may_hold and issubclass(record.options, Options):
                 first = _run(problem, record, dataclasses.replace(options or Options(), stop_when=watch))
             if first is not None and first.status == "stopped" and watch.found:
                 p, h, restart = held_loose_axes(problem, g, watch.found, first.robot)
                 result = again(p, h, dataclasses.replace(first, robot=restart))
-                if result.usable or result.verdict == "imprecise":
+                if worth(result):
                     problem, g = p, h
                 else:
                     tried = dataclasses.replace(first, iterations=result.iterations, time_s=result.time_s)
@@ -255,8 +260,7 @@ def _calibrate(
                 result = again(problem, g, result)
             # a model worth writing whose free axes are loose (the relations of a kept set
             # would break if one turned alone; a wrong fit's mistake is said, not mended)
-            worth = result.usable or result.verdict == "imprecise"
-            if result.loose_axes and record.holds_axes and not keeps and not contacts_only and worth:
+            if result.loose_axes and may_hold and worth(result):
                 problem, g, restart = held_loose_axes(problem, g, result.loose_axes, result.robot)
                 result = again(problem, g, dataclasses.replace(result, robot=restart))
             if problem.repeats is not None:
