@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import threading
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -24,6 +26,36 @@ VERDICTS: tuple[str, ...] = (
     "not-converged",
 )
 """Every verdict a result can carry, in the order summaries list them."""
+
+
+class Deferred:
+    """A value made when it is first read, once (a result's cross-validation, where the
+    verdict does not need it: a caller that never reads it does not pay for it).
+
+    Parameters
+    ----------
+    make : callable
+        Makes the value, without arguments; dropped once it has (with what it holds).
+    """
+
+    def __init__(self, make: Callable[[], Any]) -> None:
+        self._make: Callable[[], Any] | None = make
+        self._value: Any = None
+        self._lock = threading.Lock()
+
+    def __call__(self) -> Any:
+        """The value (made now if it has not been)."""
+        with self._lock:
+            if self._make is not None:
+                self._value, self._make = self._make(), None
+            return self._value
+
+    def __reduce__(self) -> tuple[Any, tuple[Any]]:
+        return _made, (self(),)  # pickled as its value
+
+
+def _made(value: Any) -> Any:
+    return value
 
 
 @dataclass(frozen=True, eq=False, kw_only=True)
@@ -300,7 +332,9 @@ class Result:
     cross_validation : CrossValidation or None
         The accuracy on new configurations, from the data's own folds
         (:mod:`casadical.analysis.crossval`); None where the data are too few (the message
-        says so) or it was not asked for.
+        says so) or it was not asked for. Where the verdict did not need it (residuals at
+        the stated noise) it is made when first read (a property over the field
+        ``_cross_validation``: a value, None, or a :class:`Deferred`).
     effects : list of Effect
         For a fit above the stated noise: what its residuals follow
         (:mod:`casadical.analysis.effects`).
@@ -349,7 +383,7 @@ class Result:
     precision: Any = None
     undetermined: list[str] = field(default_factory=list)
     loose_axes: dict[int, float] = field(default_factory=dict)
-    cross_validation: Any = None
+    _cross_validation: Any = field(default=None, repr=False)
     effects: list = field(default_factory=list)
     implausible: bool = False
     mistakes: list = field(default_factory=list)
@@ -357,6 +391,12 @@ class Result:
 
     def _finite(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
         return x[np.isfinite(x)]
+
+    @property
+    def cross_validation(self) -> Any:
+        """The cross-validation (made now where it was deferred)."""
+        v = self._cross_validation
+        return v() if isinstance(v, Deferred) else v
 
     @property
     def ok(self) -> bool:

@@ -396,3 +396,49 @@ def test_the_verdict_of_many_poses_without_a_held_jacobian_is_the_verdict_with_o
         a, b = getattr(made.cross_validation, key), getattr(held.cross_validation, key)
         assert a == pytest.approx(b, rel=1e-8), key
     assert np.allclose(made.covariance, held.covariance, rtol=1e-8, atol=1e-14)
+
+
+def test_a_cross_validation_the_verdict_does_not_need_is_made_when_read_and_is_the_same():
+    """A fit at the stated noise is cross-validated when its result's cross_validation is
+    first read, once, to the last digit what it is at once (after other work in between,
+    and with the Jacobian made again fold by fold beyond the poses whose Jacobian it
+    keeps); pickled, it travels as its value. A model-limited fit's is made at once."""
+    import pickle
+
+    import casadical.analysis.assess as assess
+    from casadical.analysis.crossval import cross_validate
+    from casadical.result import Deferred
+
+    nom, act = load_problem("robot6_nominal"), load_problem("robot6_strict")
+    rng = np.random.default_rng(11)
+    for poses in (60, assess.DEFERRED_JACOBIAN_POSES + 40):
+        data = simulate(act, sample_configurations(act, poses, rng), NOISE, rng)
+        made: list[bool] = []
+        real = cross_validate
+
+        def spy(*a, made=made, real=real, **k):
+            made.append(a[2] is None)  # the Jacobian not kept: made fold by fold
+            return real(*a, **k)
+
+        assess.cross_validate = spy
+        try:
+            res = calibrate(nom, data, "free")
+            assert res.verdict == "ok" and made == []
+            assert isinstance(res._cross_validation, Deferred)
+            calibrate(nom, simulate(act, sample_configurations(act, 50, rng), NOISE, rng), "explicit")
+            cv = res.cross_validation
+            assert made == [poses > assess.DEFERRED_JACOBIAN_POSES]
+            assert res.cross_validation is cv and len(made) == 1  # made once
+            # made at once, by a verdict that asks for it where it is needed
+            at_once = calibrate(nom, data, "free", verdict=VerdictOptions(fit_threshold=0.5))
+            assert at_once.verdict != "ok" and not isinstance(at_once._cross_validation, Deferred)
+        finally:
+            assess.cross_validate = real
+        same = at_once.cross_validation
+        for key in ("statistic", "ratio", "consistency_p", "dispersion"):
+            assert getattr(cv, key) == pytest.approx(getattr(same, key), rel=1e-10, abs=0), key
+        assert cv.position_mm == pytest.approx(same.position_mm, rel=1e-10)
+        if poses <= assess.DEFERRED_JACOBIAN_POSES:  # the same Jacobian, the same numbers exactly
+            assert cv.as_dict() == same.as_dict()
+        back = pickle.loads(pickle.dumps(calibrate(nom, data, "free")))
+        assert not isinstance(back._cross_validation, Deferred) and back.cross_validation.as_dict() == cv.as_dict()

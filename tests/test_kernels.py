@@ -167,3 +167,39 @@ def test_the_blocked_normal_equations_and_factor_are_the_full_jacobians(monkeypa
     assert np.abs(R2.T @ q2 - J.T @ r).max() < 1e-10 * np.abs(J.T @ r).max()
     v = rng.normal(size=r.size)
     assert np.allclose(jac.weighted_jacobian_transpose(nom, problem, basis, v), J.T @ v, rtol=1e-12, atol=1e-9)
+
+
+def test_the_same_inputs_give_the_last_block_and_any_change_makes_it_again():
+    """The block the compiled kernels made last is handed out again for the same inputs
+    (the tests of a fit at the solver's last model) and made again when anything the
+    kernel reads differs: a step of the model, another basis, data edited in place."""
+    nom, act = load_problem("robot6_nominal"), load_problem("robot6_strict")
+    rng = np.random.default_rng(4)
+    data = simulate(act, sample_configurations(act, 30, rng), NoiseModel(), rng)
+    problem = Problem(nominal=nom, data=data)
+    basis = free_basis(nom, problem)
+    r1, J1 = weighted_jacobian(nom, problem, basis)
+    r2, J2 = weighted_jacobian(nom, problem, free_basis(nom, problem))  # an equal basis: handed out again
+    assert np.array_equal(r1, r2) and np.array_equal(J1, J2)
+    ref_r, ref_J = numpy_weighted_jacobian(nom, problem, basis)
+    assert np.abs(J2 - ref_J).max() < 1e-9 * np.abs(ref_J).max()
+    # another pivot, another chart: made again
+    moved = dataclasses.replace(basis, pivot=basis.pivot + 10.0)
+    _, J3 = weighted_jacobian(nom, problem, moved)
+    assert np.abs(J3 - numpy_weighted_jacobian(nom, problem, moved)[1]).max() < 1e-9 * np.abs(ref_J).max()
+    assert not np.allclose(J3, J1)
+    weighted_jacobian(nom, problem, basis)
+    # the data edited in place after a block was made (a problem packs its rows once: a new
+    # problem of the same data object): not the old block
+    data.position[3] += 1.0
+    fresh = Problem(nominal=nom, data=data)
+    r4, _ = weighted_jacobian(nom, fresh, basis)
+    assert not np.array_equal(r4, r1)
+    assert np.abs(r4 - numpy_weighted_jacobian(nom, fresh, basis)[0]).max() < 1e-9 * np.abs(ref_r).max()
+    # a step of the model: made again
+    from casadical.coordinates.jacobian import apply_step
+
+    stepped = apply_step(nom, basis, 1e-3 * np.ones(basis.k))
+    r5, _ = weighted_jacobian(stepped, fresh, basis)
+    assert np.abs(r5 - numpy_weighted_jacobian(stepped, fresh, basis)[0]).max() < 1e-9 * np.abs(ref_r).max()
+    assert not np.allclose(r5, r4)

@@ -30,7 +30,8 @@ from casadical.data.metrics import per_pose_rms, pose_residuals
 from casadical.kinematics.relations import relation_errors
 from casadical.methods import free
 from casadical.problem import Problem
-from casadical.result import FitTest, Result, Solution
+from casadical.result import Deferred, FitTest, Result, Solution
+from casadical.threads import single_blas_thread
 
 
 def _outliers(res: NDArray[np.float64], components: NDArray[np.int_], options: VerdictOptions):
@@ -52,6 +53,10 @@ def _outliers(res: NDArray[np.float64], components: NDArray[np.int_], options: V
     limit = chdtri(k, options.outlier_alpha / per.size)  # chi-square upper quantiles
     return per, [int(i) for i in np.flatnonzero((s / level > limit) & (per > options.outlier_floor))]
 
+
+DEFERRED_JACOBIAN_POSES = 256
+"""Up to this many poses a deferred cross-validation keeps the fit's Jacobian (at most
+about 0.7 MB); beyond, it makes each fold's rows again when it is read."""
 
 GROSS_RATIO = 10.0
 """A gross outlier's residual over the median pose's, beside standing out on a log scale:
@@ -168,11 +173,17 @@ def examine(
     # a rejected relation set decides the verdict: what the residuals follow is the relations
     needed = above and stationary and not (rel_test is not None and rel_test.rejects)
     effects = residual_effects(problem, robot, jacobian(), r, T, dof, options.alpha) if needed else []
-    cv, cv_note = None, ""
-    if options.folds and stationary and (needed or options.cross_validate == "always"):
+    cv, cv_note, later = None, "", None
+    if options.folds and stationary and needed:
         cv, cv_note = cross_validate(
             problem, robot, held[0] if held else None, r, T, chi2_fit, dof, options.folds, R=R, rq=rq
         )
+    elif options.folds and stationary and options.cross_validate == "always":
+        # the verdict does not need it: made when the result's cross_validation is read
+        later = _deferred_cross_validation(
+            problem, robot, held[0] if held and data.n_poses <= DEFERRED_JACOBIAN_POSES else None, r, T,
+            chi2_fit, dof, options.folds, R, rq,
+        )  # fmt: skip
     if not solution.least_squares:
         notes.append(
             "no covariance: the projection method's model is a fixed point of step-and-project, not a "
@@ -239,6 +250,7 @@ def examine(
         loose_axes=loose,
         cross_validation=cv,
         cross_validation_note=cv_note,
+        deferred_cross_validation=later,
         effects=effects,
         gross_outliers=_gross_outliers(normres, options) if above else [],
         repeat_spread=float(np.sqrt(problem.repeats.spread)) if problem.repeats and problem.repeats.excess else 0.0,
@@ -251,6 +263,17 @@ def examine(
         contacts_only=data.contacts_only,
         notes=notes,
     )
+
+
+def _deferred_cross_validation(problem, robot, J, r, T, chi2_fit, dof, folds, R, rq) -> Deferred:  # noqa: PLR0913
+    """:func:`~casadical.analysis.crossval.cross_validate` when first read, on one BLAS
+    thread as at once (the same numbers to the last digit)."""
+
+    def make():
+        with single_blas_thread():
+            return cross_validate(problem, robot, J, r, T, chi2_fit, dof, folds, R=R, rq=rq)[0]
+
+    return Deferred(make)
 
 
 def assess(
@@ -302,7 +325,7 @@ def assess(
         precision=found.precision,
         undetermined=found.undetermined,
         loose_axes=dict(found.loose_axes),
-        cross_validation=found.cross_validation,
+        _cross_validation=found.cross_validation or found.deferred_cross_validation,
         effects=list(found.effects),
         implausible=bool((above and found.implausible(options)) or off_size(found.size_ratio) or found.turned_axes),
     )

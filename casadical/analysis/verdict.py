@@ -61,7 +61,7 @@ from casadical.analysis.robust import MAX_SET_ASIDE
 from casadical.analysis.validation import rank_p_value
 from casadical.errors import CalibrationError
 from casadical.problem import Problem
-from casadical.result import FitTest, PredictionTest, RelationTest, Result
+from casadical.result import Deferred, FitTest, PredictionTest, RelationTest, Result
 
 
 @dataclass(frozen=True)
@@ -108,7 +108,9 @@ class VerdictOptions:
         Folds of the cross-validation (:mod:`casadical.analysis.crossval`); 0: none.
     cross_validate : {"always", "needed"}
         Cross-validate every fit, or only one the verdict needs it for (residuals above
-        the stated noise): a study's trials, which report no accuracy line.
+        the stated noise): a study's trials, which report no accuracy line. With
+        ``"always"``, a fit the verdict does not need it for is cross-validated when its
+        result's ``cross_validation`` is first read (the report reads it).
     held_out_ratio : float
         How much worse than the folds' left-out configurations the held-out ones must be,
         significantly (the rank test at level ``alpha / 2``), to make a model ``poor-fit``
@@ -207,6 +209,9 @@ class Findings:
         The accuracy on new configurations (None when not made or not possible).
     cross_validation_note : str
         Why there is none, where it was needed.
+    deferred_cross_validation : Deferred or None
+        Where the verdict does not need it: the cross-validation, made when the result's
+        is first read.
     effects : list of Effect
         Regressors that explain a significant share of the residuals
         (:mod:`casadical.analysis.effects`), for a fit above the stated noise.
@@ -252,6 +257,7 @@ class Findings:
     loose_axes: dict[int, float] = field(default_factory=dict)
     cross_validation: CrossValidation | None = None
     cross_validation_note: str = ""
+    deferred_cross_validation: Deferred | None = None
     effects: list = field(default_factory=list)
     gross_outliers: list[int] = field(default_factory=list)
     repeat_spread: float = 0.0

@@ -23,6 +23,7 @@ and the couplings.
 from __future__ import annotations
 
 import dataclasses
+import threading
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from functools import lru_cache
@@ -372,16 +373,43 @@ class _NearPiError(Exception):
     """A row's rotation is near pi: the compiled kernels hand it to the numpy ones."""
 
 
+class _LastBlock(threading.local):
+    """The last single block the compiled kernels made in this thread, and what it was
+    made from (the tests of a fit evaluate its Jacobian where the solver's last step
+    did, or a warm-started free fit's first: once, not twice)."""
+
+    inputs: tuple | None = None
+    block: Block | None = None
+
+
+_LAST = _LastBlock()
+
+
+def _same_inputs(a: tuple | None, b: tuple) -> bool:
+    """Whether the kernel's inputs ``a`` and ``b`` are the same: the robot and kernel
+    objects themselves (their structure), every array it reads by value."""
+    if a is None or a[0] is not b[0] or a[1] is not b[1]:
+        return False
+    return all(x.shape == y.shape and np.array_equal(x, y) for x, y in zip(a[2:], b[2:]))
+
+
 def _compiled_blocks(robot: Robot, problem: Problem, basis: StepBasis, kernel) -> Iterator[Block]:
     data = problem.data
     n = robot.n
     H = hooks_of(robot, basis)
     D = packed_rows(robot, problem)
     Q = np.ascontiguousarray(robot.joint_values(data.motor, data.payload).T)
+    pg = parameters(robot, problem)
+    payload = np.zeros(0) if data.payload is None else data.payload
+    inputs = (robot, kernel, pg, D, Q, H, basis.ratio, basis.coupling, basis.compliance, data.motor, payload)
+    if _same_inputs(_LAST.inputs, inputs):
+        assert _LAST.block is not None
+        yield _LAST.block
+        return
     # the rows' angles, to hand rotations near pi to the numpy kernels (module kernels)
     unweigh = 1.0 / np.sqrt(np.where(D[13] > 0, D[13], 1.0))
     So_inv = np.linalg.inv(problem.noise.orientation_whitening())
-    for rows, rr, Jh in kernel.chunks(parameters(robot, problem), D, Q):
+    for rows, rr, Jh in kernel.chunks(pg, D, Q):
         angle = (rr[:, 3:] @ So_inv.T) * unweigh[rows, None]
         if np.any(np.einsum("ij,ij->i", angle, angle) > NEAR_PI**2):
             raise _NearPiError()
@@ -393,7 +421,12 @@ def _compiled_blocks(robot: Robot, problem: Problem, basis: StepBasis, kernel) -
         )
         if rate is not None:
             J += np.einsum("nai,nik->nak", Jh[:, :, 6 * n + 6 : 7 * n + 6], rate)
-        yield rows, rr.reshape(-1), J.reshape(-1, basis.k)
+        block = rows, rr.reshape(-1), J.reshape(-1, basis.k)
+        if rows.start == 0 and rows.stop == data.n_poses:  # every row in one block: kept
+            for a in block[1:]:
+                a.flags.writeable = False  # shared with the next caller of the same inputs
+            _LAST.inputs, _LAST.block = tuple(x.copy() if isinstance(x, np.ndarray) else x for x in inputs), block
+        yield block
 
 
 def _numpy_blocks(robot: Robot, problem: Problem, basis: StepBasis) -> Iterator[Block]:
