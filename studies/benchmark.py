@@ -240,6 +240,7 @@ with single_blas_thread():
     t0 = time.perf_counter()
     tracemalloc.start()
     res = calibrate(nominal, data, "free")
+    res.cross_validation  # made when read (a fit at the noise): counted, as a report reads it
     peak = tracemalloc.get_traced_memory()[1]
     tracemalloc.stop()
 print(json.dumps({"poses": n, "s": time.perf_counter() - t0, "kb_per_pose": peak / n / 1024,
@@ -509,12 +510,18 @@ with single_blas_thread():
         rng = np.random.default_rng(0)
         data = simulate(act, sample_configurations(act, 100, rng), NoiseModel(), rng)
         ensure(nom)
+        # "calibrate": the call alone (a cross-validation the verdict does not need is made
+        # when read, since cbebd29); "calibrate_read": and its cross_validation read, as the
+        # command line's report does
+        read = len(sys.argv) > 3
         for _ in range(10):
-            calibrate(nom, data, "free")
+            calibrate(nom, data, "free").cross_validation
         ts = []
         for _ in range(60):
             t = time.process_time()
-            calibrate(nom, data, "free")
+            res = calibrate(nom, data, "free")
+            if read:
+                res.cross_validation
             ts.append(time.process_time() - t)
     else:
         from casadical.study import load_study
@@ -532,9 +539,10 @@ print(1e3 * statistics.median(ts))
 
 
 def against(commit: str, rounds: int = 3) -> dict[str, Any]:
-    """The whole ``calibrate(free)`` of 100 poses and a fig4 trial (CPU ms, one BLAS thread,
-    medians) of this tree and of ``commit``, checked out in a temporary worktree, in fresh
-    processes alternated ``rounds`` times: a drift of the machine's speed falls on both."""
+    """The whole ``calibrate(free)`` of 100 poses (alone, and with its ``cross_validation``
+    read) and a fig4 trial (CPU ms, one BLAS thread, medians) of this tree and of
+    ``commit``, checked out in a temporary worktree, in fresh processes alternated
+    ``rounds`` times: a drift of the machine's speed falls on both."""
     import subprocess
     import sys
     import tempfile
@@ -544,13 +552,14 @@ def against(commit: str, rounds: int = 3) -> dict[str, Any]:
         old = Path(tmp) / "old"
         subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "-q", "--detach", str(old), commit], check=True)
         try:
-            for what in ("calibrate", "trial"):
+            for what in ("calibrate", "calibrate_read", "trial"):
                 pairs = []
                 for _ in range(rounds):
                     pair = []
                     for root in (old, ROOT):
+                        kind = ["calibrate", "read"] if what == "calibrate_read" else [what]
                         res = subprocess.run(
-                            [sys.executable, "-c", _AGAINST_CHILD, str(root), what],
+                            [sys.executable, "-c", _AGAINST_CHILD, str(root), *kind],
                             capture_output=True,
                             text=True,
                             check=True,
@@ -682,7 +691,11 @@ def _main() -> None:
     )
     if "against" in report:
         a = report["against"]
-        for what, label in (("calibrate", "whole calibrate(free), 100 poses"), ("trial", "fig4 trial")):
+        for what, label in (
+            ("calibrate", "whole calibrate(free), 100 poses"),
+            ("calibrate_read", "the same, its cross_validation read"),
+            ("trial", "fig4 trial"),
+        ):
             v = a[what]
             old = ", ".join(f"{x:.1f}" for x in v["old_ms"])
             new = ", ".join(f"{x:.1f}" for x in v["new_ms"])
