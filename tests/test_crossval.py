@@ -398,7 +398,7 @@ def test_the_verdict_of_many_poses_without_a_held_jacobian_is_the_verdict_with_o
     assert np.allclose(made.covariance, held.covariance, rtol=1e-8, atol=1e-14)
 
 
-def test_a_cross_validation_the_verdict_does_not_need_is_made_when_read_and_is_the_same():
+def test_a_cross_validation_the_verdict_does_not_need_is_made_when_read_and_is_the_same(monkeypatch):
     """A fit at the stated noise is cross-validated when its result's cross_validation is
     first read, once, to the last digit what it is at once (after other work in between,
     and with the Jacobian made again fold by fold beyond the poses whose Jacobian it
@@ -442,3 +442,8 @@ def test_a_cross_validation_the_verdict_does_not_need_is_made_when_read_and_is_t
             assert cv.as_dict() == same.as_dict()
         back = pickle.loads(pickle.dumps(calibrate(nom, data, "free")))
         assert not isinstance(back._cross_validation, Deferred) and back.cross_validation.as_dict() == cv.as_dict()
+    # beyond DEFERRED_POSES, at once: a large fit's data are not kept alive by its result
+    monkeypatch.setattr(assess, "DEFERRED_POSES", 50)
+    res = calibrate(nom, data, "free")
+    assert res.verdict == "ok" and not isinstance(res._cross_validation, Deferred)
+    assert res.cross_validation.as_dict() == same.as_dict()  # made at once, as by the verdict

@@ -54,6 +54,11 @@ def _outliers(res: NDArray[np.float64], components: NDArray[np.int_], options: V
     return per, [int(i) for i in np.flatnonzero((s / level > limit) & (per > options.outlier_floor))]
 
 
+DEFERRED_POSES = CHUNK_POSES
+"""Up to this many poses a cross-validation the verdict does not need is made when read
+(the result holds the fit's problem until then); beyond, at once, as a large fit's data
+are not kept alive by its result."""
+
 DEFERRED_JACOBIAN_POSES = 256
 """Up to this many poses a deferred cross-validation keeps the fit's Jacobian (at most
 about 0.7 MB); beyond, it makes each fold's rows again when it is read."""
@@ -174,11 +179,12 @@ def examine(
     needed = above and stationary and not (rel_test is not None and rel_test.rejects)
     effects = residual_effects(problem, robot, jacobian(), r, T, dof, options.alpha) if needed else []
     cv, cv_note, later = None, "", None
-    if options.folds and stationary and needed:
+    wanted = options.cross_validate == "always"
+    if options.folds and stationary and (needed or (wanted and data.n_poses > DEFERRED_POSES)):
         cv, cv_note = cross_validate(
             problem, robot, held[0] if held else None, r, T, chi2_fit, dof, options.folds, R=R, rq=rq
         )
-    elif options.folds and stationary and options.cross_validate == "always":
+    elif options.folds and stationary and wanted:
         # the verdict does not need it: made when the result's cross_validation is read
         later = _deferred_cross_validation(
             problem, robot, held[0] if held and data.n_poses <= DEFERRED_JACOBIAN_POSES else None, r, T,
