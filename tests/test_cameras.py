@@ -22,7 +22,7 @@ from casadical.data.instruments import Instrument
 from casadical.data.measurements import simulate_images
 from casadical.errors import CalibrationError
 from casadical.io.instruments import load_instruments
-from casadical.io.measurements import load_measurements, save_measurements
+from casadical.io.measurements import ReadOptions, load_measurements, save_measurements
 from casadical.kinematics.lie import invert_transform, transform_from_twist
 from casadical.problem import Problem, weighted_residuals
 from tests.conftest import load_problem, one_line_error, run_cli
@@ -332,7 +332,7 @@ def test_the_command_line_calibrates_images_with_intrinsics_as_opencv_and_ros_wr
     )
     (inst,) = load_instruments(toml)
     assert inst.camera.matrix == (900.0, 905.0, 640.0, 480.0) and inst.camera.distortion == DISTORTION
-    back = load_measurements(csv, 6, instruments=(inst,))
+    back = load_measurements(csv, 6, ReadOptions(joint_unit="deg"), instruments=(inst,))  # as it declares
     assert np.array_equal(back.position, data.position) and np.array_equal(back.instrument, data.instrument)
     out = tmp_path / "calibrated.toml"
     run = run_cli(

@@ -15,7 +15,7 @@ from casadical.data.instruments import Instrument
 from casadical.data.measurements import Measurements, simulate_distances
 from casadical.errors import CalibrationError
 from casadical.io.instruments import load_instruments
-from casadical.io.measurements import load_measurements, save_measurements
+from casadical.io.measurements import ReadOptions, load_measurements, save_measurements
 from tests.conftest import load_problem, one_line_error, run_cli
 from tests.test_instruments import PAIRS, _predicted_variance, aligned_error
 
@@ -132,7 +132,7 @@ def test_distances_through_the_command_line_and_refused_in_one_line(tmp_path):
     assert [i.measures_distance for i in load_instruments(toml)] == [True, True]
     csv = tmp_path / "distances.csv"
     save_measurements(data, csv, orientation=False, joint_unit="deg", comment="a wire sensor and an interferometer")
-    back = load_measurements(csv, 6, instruments=load_instruments(toml))
+    back = load_measurements(csv, 6, ReadOptions(joint_unit="deg"), instruments=load_instruments(toml))
     assert np.array_equal(back.position, data.position) and np.array_equal(back.instrument, data.instrument)
     out = tmp_path / "calibrated.toml"
     tail = ("--instruments", toml, "--joint-unit", "deg", "--output", out)

@@ -289,7 +289,8 @@ def test_the_command_line_calibrates_a_contacts_file_with_its_instruments_file(t
     placed = instruments_about(act, "plane,plane,plane,sphere,point")
     data = contact_data(act, placed, rng=np.random.default_rng(1))
     save_measurements(data, tmp_path / "probe.csv", orientation=False, comment="touch probe, session 1")
-    assert (tmp_path / "probe.csv").read_text().splitlines()[1] == "q1,q2,q3,q4,q5,q6,instrument"
+    lines = (tmp_path / "probe.csv").read_text().splitlines()
+    assert lines[1].startswith("# joint unit: rad") and lines[2] == "q1,q2,q3,q4,q5,q6,instrument"
     (tmp_path / "fixtures.toml").write_text(INSTRUMENTS_TOML)
     r = run_cli(
         "calibrate",
@@ -481,6 +482,9 @@ def test_contacts_read_in_the_wrong_unit_are_refused_with_the_unit_named(tmp_pat
     nom, act = (load_problem(x) for x in PAIRS["ur5"])
     data = contact_data(act, instruments_about(act, "plane,plane,plane,sphere,point"))
     save_measurements(data, tmp_path / "probe.csv", orientation=False, joint_unit="deg")
+    # as a probe's own log writes it: the unit undeclared (a declared one is refused before any fit)
+    text = (tmp_path / "probe.csv").read_text()
+    (tmp_path / "probe.csv").write_text(text.split("\n", 1)[1])
     (tmp_path / "fixtures.toml").write_text(INSTRUMENTS_TOML)
     args = [
         "calibrate",

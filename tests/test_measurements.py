@@ -127,3 +127,36 @@ def test_degrees_rotation_vectors_and_euler_angles_read_as_quaternions(tmp_path)
         got = load_measurements(path, 6, opts)
         assert np.allclose(got.motor, data.motor, atol=1e-12)
         assert np.allclose(got.rotation, data.rotation, atol=1e-12), name
+
+
+def test_a_measurement_file_declares_its_joint_unit_and_is_held_to_it(tmp_path: Path) -> None:
+    """``save_measurements`` writes the joint unit's comment line before the header; read
+    in that unit the file is the data, read in another it is refused in one line naming
+    the file, the line and the flag (on a robot with a prismatic joint, whose reading is mm
+    either way, too). A file without the line, or with it after the header, is read in
+    the unit asked for."""
+    for name in ("robot6_strict", "scara_strict"):
+        r = load_problem(name)
+        rot = tuple(j.rotational for j in r.joints)
+        data = simulate(r, sample_configurations(r, 20, np.random.default_rng(4)))
+        f = tmp_path / f"{name}.csv"
+        save_measurements(data, f, joint_unit="deg", rotational=rot, comment="from the tracker")
+        lines = f.read_text().splitlines(keepends=True)
+        assert lines[0] == "# from the tracker\n" and lines[1].startswith("# joint unit: deg")
+        back = load_measurements(f, r.n, ReadOptions(joint_unit="deg"), rot)
+        np.testing.assert_allclose(back.motor, data.motor, rtol=1e-13, atol=1e-13)
+        said = rf"{name}.csv: line 2: its readings are in deg, read here as rad: give --joint-unit deg$"
+        with pytest.raises(CalibrationError, match=said):
+            load_measurements(f, r.n, None, rot)
+        save_measurements(data, f, rotational=rot)
+        assert f.read_text().startswith("# joint unit: rad")
+        with pytest.raises(CalibrationError, match="give --joint-unit rad"):
+            load_measurements(f, r.n, ReadOptions(joint_unit="deg"), rot)
+        np.testing.assert_allclose(load_measurements(f, r.n, None, rot).motor, data.motor, rtol=1e-13)
+        # undeclared, or declared after the header (not searched for in the rows): as asked
+        body = f.read_text().splitlines(keepends=True)[1:]
+        f.write_text("".join(body))
+        assert np.allclose(load_measurements(f, r.n, ReadOptions(joint_unit="deg"), rot).motor[:, rot],
+                           np.radians(data.motor[:, rot]))  # fmt: skip
+        f.write_text(body[0] + "# joint unit: deg\n" + "".join(body[1:]))
+        np.testing.assert_allclose(load_measurements(f, r.n, None, rot).motor, data.motor, rtol=1e-13)

@@ -18,7 +18,7 @@ from casadical.analysis.mistakes import PLAUSIBLE_MM, bookkeeping_mistakes, exce
 from casadical.analysis.verdict import VerdictOptions
 from casadical.calibration import calibrate
 from casadical.problem import Problem
-from tests.conftest import PROBLEMS, load_problem, run_cli
+from tests.conftest import PROBLEMS, load_problem, one_line_error, run_cli
 from tests.instruments import NOISE as TRACKER
 from tests.instruments import instrument, start_model
 
@@ -32,12 +32,20 @@ def _data(actual: str, n: int, seed: int):
 
 
 def test_readings_in_degrees_through_the_command_line(tmp_path):
-    """The user's path: a file in degrees calibrated without --joint-unit deg, the default
-    registration on: poor-fit (exit 4), the unit named with its remedy, no model written;
-    with the flag the same file is ok."""
+    """The user's path: a file in degrees that does not say so (a controller's log)
+    calibrated without --joint-unit deg, the default registration on: poor-fit (exit 4),
+    the unit named with its remedy, no model written; with the flag the same file is ok.
+    A file that declares its unit (``# joint unit: deg``, as ``casadical simulate``
+    writes) read in another is refused in one line, before any fit."""
     r = run_cli("simulate", PROBLEMS / "robot6_strict.toml", "--poses", 60, "--seed", 3, "--joint-unit", "deg",
-                "--output", tmp_path / "deg.csv")  # fmt: skip
+                "--output", tmp_path / "declared.csv")  # fmt: skip
     assert r.returncode == 0, r.stderr
+    lines = (tmp_path / "declared.csv").read_text().splitlines(keepends=True)
+    assert lines[0].startswith("# joint unit: deg")
+    declared = ("calibrate", PROBLEMS / "robot6_nominal.toml", tmp_path / "declared.csv")
+    one_line_error(run_cli(*declared, "--output", tmp_path / "c.toml"), "declared.csv: line 1", "--joint-unit deg")
+    assert not (tmp_path / "c.toml").exists()
+    (tmp_path / "deg.csv").write_text("".join(lines[1:]))  # the same readings, undeclared
     args = ("calibrate", PROBLEMS / "robot6_nominal.toml", tmp_path / "deg.csv", "--output", tmp_path / "c.toml")
     r = run_cli(*args, "--json")
     out = json.loads(r.stdout)

@@ -184,6 +184,8 @@ def load_measurements(
     text = read_text(p)
     bound = _data_lines(text) - 1
     _check_row_count(p, bound, MEASUREMENT_LIMIT)  # before parsing: see _data_lines
+    if rotational is None or any(rotational):
+        _check_joint_unit(p, text, opts.joint_unit)
     records = _csv_records(p, text)
     first = next(records, None)
     if first is None:
@@ -377,7 +379,8 @@ def save_measurements(
 
     ``orientation=False`` writes no orientation columns (a tracker's file); ``joint_unit
     ="deg"`` writes the rotational joints' readings (``rotational``, default all) in
-    degrees; ``comment`` lines go first, after ``#``.
+    degrees; ``comment`` lines go first, after ``#``, then the line that declares the
+    joint unit (:data:`JOINT_UNIT_COMMENT`), which :func:`load_measurements` checks.
     """
     if orientation is False and data.has_orientation.any():
         raise CalibrationError("save_measurements: orientation=False would drop measured orientations")
@@ -389,6 +392,7 @@ def save_measurements(
     buf = io.StringIO()
     for line in comment.splitlines():
         buf.write(f"# {line}\n")
+    buf.write(joint_unit_comment(joint_unit))
     w = csv.writer(buf, lineterminator="\n")
     targets = data.uses_targets
     # contacts only: no pose columns; beside poses: their cells left empty
@@ -513,12 +517,37 @@ def joint_unit_comment(unit: str) -> str:
 
 def declared_joint_unit(text: str) -> tuple[str, int] | None:
     """The unit a file's ``# joint unit: ...`` comment line declares and that line's
-    number (from 1), or None."""
-    for k, line in enumerate(text.splitlines(), start=1):
+    number (from 1), or None: among the comment and blank lines before the header, where
+    the writers put it (a million rows are not searched)."""
+    for k, line in enumerate(_leading_lines(text), start=1):
         m = JOINT_UNIT_COMMENT.match(line.strip())
         if m:
             return m.group(1), k
     return None
+
+
+def _leading_lines(text: str) -> Iterator[str]:
+    """The lines up to the first that is neither blank nor a comment."""
+    start = 0
+    while start < len(text):
+        end = text.find("\n", start)
+        end = len(text) if end < 0 else end
+        line = text[start:end]
+        if line.strip() and not line.lstrip().startswith("#"):
+            return
+        yield line
+        start = end + 1
+
+
+def _check_joint_unit(path: Path, text: str, unit: str) -> None:
+    """Refuse a file whose declared joint unit is not the one it is read in: read in the
+    wrong unit, every pose is another."""
+    declared = declared_joint_unit(text)
+    if declared is not None and declared[0] != unit:
+        raise CalibrationError(
+            f"{path}: line {declared[1]}: its readings are in {declared[0]}, read here as {unit}: "
+            f"give --joint-unit {declared[0]}"
+        )
 
 
 def load_configurations(
@@ -543,11 +572,7 @@ def load_configurations(
     declared = declared_joint_unit(text)
     if joint_unit is None:
         joint_unit = "rad" if declared is None else declared[0]
-    if declared is not None and declared[0] != joint_unit:
-        raise CalibrationError(
-            f"{p}: line {declared[1]}: its readings are in {declared[0]}, read here as {joint_unit}: "
-            f"give --joint-unit {declared[0]}"
-        )
+    _check_joint_unit(p, text, joint_unit)
     records = [(k, r) for k, r in _csv_records(p, text) if r]
     if not records:
         raise CalibrationError(f"{p}: empty file, expected a header line")
