@@ -233,7 +233,7 @@ def _calibrate(
                 return r.usable or r.verdict == "imprecise"
 
             first, watch, result = None, LooseAxisWatch(problem), None
-            if may_hold and issubclass(record.options, Options):
+            if may_hold and record.watched:
                 first = _run(problem, record, dataclasses.replace(options or Options(), stop_when=watch))
             if first is not None and first.status == "stopped" and watch.found:
                 p, h, restart = held_loose_axes(problem, g, watch.found, first.robot)

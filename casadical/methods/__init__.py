@@ -49,6 +49,10 @@ class Method:
         It holds a joint axis' direction named in the problem's hold (``Ji.rot_n1``,
         ``Ji.rot_n2``: a step basis' coordinates; the explicit method's variables are the
         axes' directions themselves).
+    watched : bool
+        Its solver asks a stopping rule after every accepted step (its options are
+        :class:`~casadical.methods.lm.Options`, ``stop_when``): the front end stops a walk
+        along a loose axis' valley there (:class:`~casadical.analysis.gate.LooseAxisWatch`).
     """
 
     name: str
@@ -60,6 +64,10 @@ class Method:
     least_squares: bool = True
     contacts: bool = True
     holds_axes: bool = True
+
+    @property
+    def watched(self) -> bool:
+        return issubclass(self.options, Options)
 
     def __call__(self, problem: Problem, options: Any = None) -> Solution:
         """``solve(problem, options)``."""
