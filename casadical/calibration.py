@@ -31,6 +31,7 @@ from casadical.analysis.robust import DOWNWEIGHTED, Loss
 from casadical.analysis.validation import held_out_test
 from casadical.analysis.verdict import VerdictOptions, judge_prediction
 from casadical.coordinates import kernels
+from casadical.coordinates.jacobian import forget_last_block
 from casadical.coordinates.modelset import independent_relations
 from casadical.data.frames import in_base_frame, registration
 from casadical.data.instruments import contacts_note
@@ -147,15 +148,18 @@ def calibrate(
         loss=loss,
         validation_register=validation_register,
     )
-    if not unknowns.compliance:
-        return _calibrate(model, measurements, method, unknowns, reference, validation, **kw)
-    method_record(method).check(unknowns, options)
-    _check_inputs(model, measurements, validation, validation_register)
+    try:
+        if not unknowns.compliance:
+            return _calibrate(model, measurements, method, unknowns, reference, validation, **kw)
+        method_record(method).check(unknowns, options)
+        _check_inputs(model, measurements, validation, validation_register)
 
-    def fit(m: Robot, u: Unknowns, ref: Result | None) -> Result:
-        return _calibrate(m, measurements, method, u, ref, validation, **kw)
+        def fit(m: Robot, u: Unknowns, ref: Result | None) -> Result:
+            return _calibrate(m, measurements, method, u, ref, validation, **kw)
 
-    return fit_with_compliance(model, measurements, unknowns, reference, fit, (verdict or VerdictOptions()).alpha)
+        return fit_with_compliance(model, measurements, unknowns, reference, fit, (verdict or VerdictOptions()).alpha)
+    finally:
+        forget_last_block()  # the solver's last block served the tests; not held beyond the call
 
 
 def _calibrate(

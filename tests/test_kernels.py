@@ -203,3 +203,16 @@ def test_the_same_inputs_give_the_last_block_and_any_change_makes_it_again():
     r5, _ = weighted_jacobian(stepped, fresh, basis)
     assert np.abs(r5 - numpy_weighted_jacobian(stepped, fresh, basis)[0]).max() < 1e-9 * np.abs(ref_r).max()
     assert not np.allclose(r5, r4)
+
+
+def test_a_calibration_does_not_hold_the_last_block_beyond_the_call():
+    """The block the solver's last step made serves the tests of that fit, then is
+    dropped: up to a block of poses' Jacobian is not held between calls."""
+    import casadical.coordinates.jacobian as jac
+
+    nom, act = load_problem("robot6_nominal"), load_problem("robot6_strict")
+    data = measured(act, 40, seed=5)
+    weighted_jacobian(nom, Problem(nominal=nom, data=data), free_basis(nom, Problem(nominal=nom, data=data)))
+    assert jac._LAST.block is not None
+    res = calibrate(nom, data, "free")
+    assert res.verdict == "ok" and jac._LAST.block is None and jac._LAST.inputs is None

@@ -385,6 +385,12 @@ class _LastBlock(threading.local):
 _LAST = _LastBlock()
 
 
+def forget_last_block() -> None:
+    """Drop the kept block and its inputs (as a calibration returns: up to a block of
+    poses' Jacobian, a few MB, is not held between calls)."""
+    _LAST.inputs = _LAST.block = None
+
+
 def _same_inputs(a: tuple | None, b: tuple) -> bool:
     """Whether the kernel's inputs ``a`` and ``b`` are the same: the robot and kernel
     objects themselves (their structure), every array it reads by value."""
