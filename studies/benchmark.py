@@ -437,6 +437,64 @@ def cli_import_s(reps: int = 5) -> float:
     return statistics.median(cpu("import casadical.cli") - cpu("pass") for _ in range(reps))
 
 
+def calibrate_phases(calls: int = 100) -> dict[str, float]:
+    """A 100-pose ``calibrate(free)`` and what it spends in its phases (CPU ms a call, the
+    mean over ``calls`` calls after ten to warm up; the same data as the benchmark's): the
+    gate, the solve, the tests of the solution (the precision apart), the size and
+    direction checks of a wrong model, and the rest (the front end)."""
+    import casadical.analysis.assess as assess_module
+    import casadical.calibration as calibration_module
+    from casadical.methods import Method
+
+    nominal = load_robot(ROOT / "problems/robot6_nominal.toml")
+    actual = load_robot(ROOT / "problems/robot6_strict.toml")
+    rng = np.random.default_rng(0)
+    data = simulate(actual, sample_configurations(actual, 100, rng), NoiseModel(), rng)
+    spent = {"gate": 0.0, "solve": 0.0, "tests": 0.0, "precision": 0.0, "checks": 0.0}
+
+    def timed(key: str, f: Any) -> Any:
+        def g(*a: Any, **k: Any) -> Any:
+            t0 = time.process_time()
+            try:
+                return f(*a, **k)
+            finally:
+                spent[key] += time.process_time() - t0
+
+        return g
+
+    patches = [
+        (calibration_module, "gate", "gate"),
+        (assess_module, "examine", "tests"),
+        (assess_module, "predicted_precision", "precision"),
+        (assess_module, "size_ratio", "checks"),
+        (assess_module, "turned_axes", "checks"),
+    ]
+    saved = [(m, name, getattr(m, name)) for m, name, _ in patches]
+    call = Method.__call__
+    try:
+        for m, name, key in patches:
+            setattr(m, name, timed(key, getattr(m, name)))
+        Method.__call__ = timed("solve", call)  # type: ignore[method-assign]
+        with single_blas_thread():
+            for _ in range(10):
+                calibrate(nominal, data, "free")
+            for k in spent:
+                spent[k] = 0.0
+            t0 = time.process_time()
+            for _ in range(calls):
+                calibrate(nominal, data, "free")
+            total = time.process_time() - t0
+    finally:
+        for m, name, f in saved:
+            setattr(m, name, f)
+        Method.__call__ = call  # type: ignore[method-assign]
+    out = {k: 1e3 * v / calls for k, v in spent.items()}
+    out["tests"] -= out["precision"] + out["checks"]  # parts of the tests: counted apart
+    out["total"] = 1e3 * total / calls
+    out["rest"] = out["total"] - sum(v for k, v in out.items() if k != "total")
+    return out
+
+
 def study_trial_phases(trials: int) -> dict[str, float]:
     """A fig4 trial's time and what it spends in its phases (ms per trial, the mean over
     ``trials`` trials after two to warm up): the gate, the methods' solves, the tests of
@@ -647,6 +705,7 @@ def _main() -> None:
         ratios["scipy_trust_constr_over_explicit"] = report["scipy_trust_constr_ms"] / report["explicit_ms"]
         ratios["scipy_trust_constr_gn_over_explicit"] = report["scipy_trust_constr_gn_ms"] / report["explicit_ms"]
     report["ratios"] = ratios
+    report["calibrate_phases_ms"] = calibrate_phases()
     report["study_trial_ms"] = study_trial_phases(max(2, args.reps // 4))
     report["design"] = design_timing(nominal, max(1, args.reps // 10))
     report["position_only"] = position_only(nominal, actual, args.reps, args.seed)
@@ -683,6 +742,12 @@ def _main() -> None:
             f"  position-only {v['position_only_ms']:7.2f} ms {v['position_only_iterations']:3d} it "
             f"{v['position_only_verdict']}"
         )
+    cp = report["calibrate_phases_ms"]
+    print(
+        "calibrate(free) of 100 poses, ms: "
+        + ", ".join(f"{k} {v:.1f}" for k, v in cp.items() if k != "total")
+        + f"; total {cp['total']:.1f}"
+    )
     st = report["study_trial_ms"]
     print(
         "fig4 trial, ms: "
