@@ -205,6 +205,42 @@ def test_the_same_inputs_give_the_last_block_and_any_change_makes_it_again():
     assert not np.allclose(r5, r4)
 
 
+def test_another_basis_at_the_same_model_reads_the_same_kernel_call(monkeypatch):
+    """The gate's free basis and the free method's first (pivots moved to the tool point)
+    at the start model: one kernel call, each basis' own Jacobian (the numpy reference's);
+    a free calibration of a fresh problem then calls the kernel once a model it evaluates:
+    the gate's model is the solver's first, the tests' its last."""
+    import casadical.coordinates.jacobian as jac
+    from casadical.coordinates.jacobian import tip_pivots
+
+    nom, act = load_problem("robot6_nominal"), load_problem("robot6_strict")
+    data = measured(act, 30, seed=6)
+    problem = Problem(nominal=nom, data=data)
+    calls = []
+    real = kernels.Kernel.chunks
+
+    def counted(self, *a):
+        calls.append(1)
+        yield from real(self, *a)
+
+    monkeypatch.setattr(kernels.Kernel, "chunks", counted)
+    jac.forget_last_block()
+    gate_basis = free_basis(nom, problem)
+    moved = free_basis(nom, problem)
+    moved.pivot[:] = tip_pivots(nom, moved.pivot) + np.array([0.0, 0.0, 40.0])  # another chart
+    _, J1 = weighted_jacobian(nom, problem, gate_basis)
+    _, J2 = weighted_jacobian(nom, problem, moved)
+    assert len(calls) == 1
+    for b, J in ((gate_basis, J1), (moved, J2)):
+        ref = numpy_weighted_jacobian(nom, problem, b)[1]
+        assert np.abs(J - ref).max() < 1e-9 * np.abs(ref).max()
+    assert np.abs(J1 - J2).max() > 1e-3 * np.abs(J1).max()  # the other chart's columns, not the first's
+    calibrate(nom, data, "free")  # the spread poses' reference, made once per process
+    calls.clear()
+    res = calibrate(nom, data, "free")
+    assert res.verdict == "ok" and len(calls) == res.iterations + 1
+
+
 def test_a_calibration_does_not_hold_the_last_block_beyond_the_call():
     """The block the solver's last step made serves the tests of that fit, then is
     dropped: up to a block of poses' Jacobian is not held between calls."""

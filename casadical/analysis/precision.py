@@ -35,7 +35,6 @@ from numpy.typing import NDArray
 from casadical.analysis.accuracy import Points, tool_point_jacobian
 from casadical.coordinates.jacobian import cumulative_adjoints, free_basis, twist_jacobian
 from casadical.data.measurements import sample_configurations
-from casadical.kinematics.lie import so3_hat
 from casadical.kinematics.model import Robot
 from casadical.problem import Problem
 
@@ -174,10 +173,12 @@ def predicted_precision(
     if L.shape[1] == 0:
         median = p95 = 0.0
     else:
-        basis = free_basis(robot, problem.replace(unknowns=problem.unknowns.replace(hold=frozenset())))
+        # the Jacobian is linear in the basis' columns: taken in the covariance factor's
+        # columns at once, J (basis L) = (J basis) L without the (6N, k) product
+        basis = free_basis(robot, problem.replace(unknowns=problem.unknowns.replace(hold=frozenset()))).combined(L)
         normal = rng.standard_normal((L.shape[1], draws))
         payload = problem.data.payloads_spread(poses)
-        errors = _largest_errors(robot, motor, basis, L, normal, Points.measured(robot, problem.data), payload)
+        errors = _largest_errors(robot, motor, basis, normal, Points.measured(robot, problem.data), payload)
         median, p95 = (float(x) for x in np.percentile(errors, [50, 95]))
     return Precision(
         median_mm=median,
@@ -204,27 +205,35 @@ def _largest_errors(
     robot: Robot,
     motor: NDArray[np.float64],
     basis: Any,
-    factor: NDArray[np.float64],
     draws: NDArray[np.float64],
     points: Points,
     payload: NDArray[np.float64] | None = None,
 ) -> NDArray[np.float64]:
-    """Per draw the largest error over the poses and points, to first order (as
+    """Per draw (the columns of ``draws``, (r, D): coefficients of ``basis``' r columns)
+    the largest error over the poses and points, to first order (as
     :func:`~casadical.analysis.accuracy.sampled_max_errors`). Points of the tool frame are
     moved through the frame's error twist (six rows a pose, whatever the number of
     points), in single precision: a summary's quantiles, not a solve."""
+    r = basis.k
     if np.any(points.target >= 0):
         _, D = tool_point_jacobian(robot, motor, basis, points)
-        A = D.reshape(-1, 3, D.shape[-1]) @ factor  # (poses * points, 3, r)
+        A = D.reshape(-1, 3, r)  # (poses * points, 3, r)
         sd = np.sqrt(np.einsum("par,par->p", A, A))
         keep = sd >= SCREEN * sd.max(initial=0.0)
-        moved = (A[keep].reshape(-1, factor.shape[1]) @ draws).reshape(-1, 3, draws.shape[1])
+        moved = (A[keep].reshape(-1, r) @ draws).reshape(-1, 3, draws.shape[1])
         return np.sqrt(np.einsum("pas,pas->ps", moved, moved)).max(axis=0)
     P, poses = cumulative_adjoints(robot, motor, payload)
-    J = twist_jacobian(robot, motor, P, basis, payload) @ factor  # (N, 6, r): the tool frame's spatial twist
+    J = twist_jacobian(robot, motor, P, basis, payload)  # (N, 6, r): the tool frame's spatial twist
     o = poses[:, :3, 3]
-    # (v, w) moves a point x by v + w x x: at the tool origin a = v + w x o, elsewhere a + w x (x - o)
-    A = np.concatenate([J[:, :3] - so3_hat(o) @ J[:, 3:], J[:, 3:]], axis=1)
+    # (v, w) moves a point x by v + w x x: at the tool origin a = v + w x o (v - o x w,
+    # elementwise: a stack of 3 x 3 products is slower), elsewhere a + w x (x - o)
+    v, w = J[:, :3], J[:, 3:]
+    ox, oy, oz = (o[:, i, None] for i in range(3))
+    A = np.empty_like(J)
+    A[:, 3:] = w
+    A[:, 0] = v[:, 0] - (oy * w[:, 2] - oz * w[:, 1])
+    A[:, 1] = v[:, 1] - (oz * w[:, 0] - ox * w[:, 2])
+    A[:, 2] = v[:, 2] - (ox * w[:, 1] - oy * w[:, 0])
     if len(motor) > SCREEN_POSES:
         # the largest error of a draw is at the poses the covariance moves most: the draws
         # over those alone (the arm of a point is at most the points' largest radius)

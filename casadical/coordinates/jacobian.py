@@ -376,19 +376,23 @@ class _NearPiError(Exception):
 class _LastBlock(threading.local):
     """The last single block the compiled kernels made in this thread, and what it was
     made from (the tests of a fit evaluate its Jacobian where the solver's last step
-    did, or a warm-started free fit's first: once, not twice)."""
+    did, or a warm-started free fit's first: once, not twice); and the kernel's own
+    output beneath it, before the basis' hooks (the gate's free basis and the solver's
+    first, which moves the pivots of axes near the tool point, read the same kernel call)."""
 
     inputs: tuple | None = None
     block: Block | None = None
+    raw_inputs: tuple | None = None
+    raw: tuple | None = None
 
 
 _LAST = _LastBlock()
 
 
 def forget_last_block() -> None:
-    """Drop the kept block and its inputs (as a calibration returns: up to a block of
+    """Drop the kept blocks and their inputs (as a calibration returns: up to a block of
     poses' Jacobian, a few MB, is not held between calls)."""
-    _LAST.inputs = _LAST.block = None
+    _LAST.inputs = _LAST.block = _LAST.raw_inputs = _LAST.raw = None
 
 
 def _same_inputs(a: tuple | None, b: tuple) -> bool:
@@ -397,6 +401,34 @@ def _same_inputs(a: tuple | None, b: tuple) -> bool:
     if a is None or a[0] is not b[0] or a[1] is not b[1]:
         return False
     return all(x.shape == y.shape and np.array_equal(x, y) for x, y in zip(a[2:], b[2:]))
+
+
+def _kept(inputs: tuple) -> tuple:
+    """``inputs`` with their arrays copied (a caller may edit its own in place)."""
+    return tuple(x.copy() if isinstance(x, np.ndarray) else x for x in inputs)
+
+
+def _kernel_chunks(robot: Robot, problem: Problem, kernel, pg, D, Q) -> Iterator[tuple]:
+    """The kernel's chunks ``(rows, residuals, raw Jacobian)``, checked for rotations near
+    pi; a single chunk (every row) is kept, read-only, for the next call of the same inputs."""
+    raw_inputs = (robot, kernel, pg, D, Q)
+    if _same_inputs(_LAST.raw_inputs, raw_inputs):
+        assert _LAST.raw is not None
+        yield _LAST.raw
+        return
+    # the rows' angles, to hand rotations near pi to the numpy kernels (module kernels)
+    unweigh = 1.0 / np.sqrt(np.where(D[13] > 0, D[13], 1.0))
+    So_inv = np.linalg.inv(problem.noise.orientation_whitening())
+    for chunk in kernel.chunks(pg, D, Q):
+        rows, rr, _ = chunk
+        angle = (rr[:, 3:] @ So_inv.T) * unweigh[rows, None]
+        if np.any(np.einsum("ij,ij->i", angle, angle) > NEAR_PI**2):
+            raise _NearPiError()
+        if rows.start == 0 and rows.stop == problem.data.n_poses:  # every row in one chunk: kept
+            for a in chunk[1:]:
+                a.flags.writeable = False
+            _LAST.raw_inputs, _LAST.raw = _kept(raw_inputs), chunk
+        yield chunk
 
 
 def _compiled_blocks(robot: Robot, problem: Problem, basis: StepBasis, kernel) -> Iterator[Block]:
@@ -412,13 +444,7 @@ def _compiled_blocks(robot: Robot, problem: Problem, basis: StepBasis, kernel) -
         assert _LAST.block is not None
         yield _LAST.block
         return
-    # the rows' angles, to hand rotations near pi to the numpy kernels (module kernels)
-    unweigh = 1.0 / np.sqrt(np.where(D[13] > 0, D[13], 1.0))
-    So_inv = np.linalg.inv(problem.noise.orientation_whitening())
-    for rows, rr, Jh in kernel.chunks(pg, D, Q):
-        angle = (rr[:, 3:] @ So_inv.T) * unweigh[rows, None]
-        if np.any(np.einsum("ij,ij->i", angle, angle) > NEAR_PI**2):
-            raise _NearPiError()
+    for rows, rr, Jh in _kernel_chunks(robot, problem, kernel, pg, D, Q):
         J = (Jh.reshape(-1, Jh.shape[-1]) @ H).reshape(-1, 6, basis.k)
         # ratios, couplings, compliance change a joint value by a reading or a torque: per
         # pose (offsets are in H)
@@ -431,7 +457,7 @@ def _compiled_blocks(robot: Robot, problem: Problem, basis: StepBasis, kernel) -
         if rows.start == 0 and rows.stop == data.n_poses:  # every row in one block: kept
             for a in block[1:]:
                 a.flags.writeable = False  # shared with the next caller of the same inputs
-            _LAST.inputs, _LAST.block = tuple(x.copy() if isinstance(x, np.ndarray) else x for x in inputs), block
+            _LAST.inputs, _LAST.block = _kept(inputs), block
         yield block
 
 

@@ -317,7 +317,13 @@ def adjoint_from_transform(T: ArrayLike, out: FloatArray | None = None) -> Float
         out[..., 3:, :3] = 0.0
     out[..., :3, :3] = R
     out[..., 3:, 3:] = R
-    out[..., :3, 3:] = so3_hat(m[..., :3, 3]) @ R
+    # p^ R row by row (p x each column), elementwise: a stack of 3 x 3 products is several
+    # times slower in numpy than these six
+    px, py, pz = (m[..., i, 3, None] for i in range(3))
+    R0, R1, R2 = R[..., 0, :], R[..., 1, :], R[..., 2, :]
+    np.subtract(py * R2, pz * R1, out=out[..., 0, 3:])
+    np.subtract(pz * R0, px * R2, out=out[..., 1, 3:])
+    np.subtract(px * R1, py * R0, out=out[..., 2, 3:])
     return out
 
 
