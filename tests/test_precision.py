@@ -258,3 +258,29 @@ def test_a_wrong_fit_is_not_mended_by_holding_the_axis_it_found_loose():
     assert res.verdict == "poor-fit" and not any(".rot_n" in h for h in res.unknowns.hold), res.message
     assert res.mistakes[0].name == "the joint readings are in degrees, read as radians"
     assert "turned back to the start's and held" not in res.message
+
+
+def test_the_prediction_draws_numpys_percentiles_from_the_seeded_stream():
+    """The prediction's quantiles are numpy's linear percentiles (exact algebra on one
+    sort), and its configurations and draws the seeded stream's, in that order, the same
+    remembered arrays for every fit of a model and read-only."""
+    from casadical.analysis.precision import _percentiles, _samples
+
+    rng = np.random.default_rng(8)
+    for n in (1, 2, 5, 100, 137):
+        x = rng.exponential(size=n)
+        assert np.allclose(_percentiles(x, (50.0, 95.0, 0.0, 100.0)), np.percentile(x, [50, 95, 0, 100]), rtol=1e-14)
+    fresh = np.random.default_rng(3)
+    motor, normal = _samples(NOM, 40, 7, 11, 3)
+    assert np.array_equal(motor, sample_configurations(NOM, 40, fresh))
+    assert np.array_equal(normal, fresh.standard_normal((7, 11)))
+    again = _samples(NOM, 40, 7, 11, 3)
+    assert again[0] is motor and again[1] is normal and not motor.flags.writeable
+    other = _samples(
+        NOM.replace(joints=NOM.joints[:5] + (NOM.joints[5].__class__("revolute", NOM.joints[5].twist, (0.0, 0.1)),)),
+        40,
+        7,
+        11,
+        3,
+    )
+    assert not np.array_equal(other[0], motor)  # other ranges: other configurations

@@ -21,7 +21,7 @@ from casadical.analysis.crossval import cross_validate
 from casadical.analysis.effects import relations_beside_effects, residual_effects
 from casadical.analysis.fitstats import Own, SetFit, free_jacobian, free_triangular, relation_test, triangular
 from casadical.analysis.gate import Gate, holds_for_rank, unseen_holds
-from casadical.analysis.mistakes import excess, off_size, size_ratio, turned_axes
+from casadical.analysis.mistakes import excess, measured_points, off_size, size_ratio, turned_axes
 from casadical.analysis.precision import loose_axes, loose_axis_words, predicted_precision
 from casadical.analysis.verdict import Findings, VerdictOptions, above_noise, decide, refusal
 from casadical.coordinates.jacobian import CHUNK_POSES
@@ -45,12 +45,15 @@ def _outliers(res: NDArray[np.float64], components: NDArray[np.int_], options: V
     per = per_pose_rms(res, components)
     if per.size == 0:
         return per, []
+    # the quantiles of the few distinct component counts (3, 6, a contact's 1), each once:
+    # scipy's inverse per row cost more than the rest of the test
+    kinds, which = np.unique(components, return_inverse=True)
     k = components.astype(float)
     s = per**2 * k  # each pose's sum of squares
-    level = float(np.median(s / chdtri(k, 0.5)))  # the residuals' variance per component
+    level = float(np.median(s / chdtri(kinds.astype(float), 0.5)[which]))  # the residuals' variance per component
     if level <= 0:
         return per, []
-    limit = chdtri(k, options.outlier_alpha / per.size)  # chi-square upper quantiles
+    limit = chdtri(kinds.astype(float), options.outlier_alpha / per.size)[which]  # chi-square upper quantiles
     return per, [int(i) for i in np.flatnonzero((s / level > limit) & (per > options.outlier_floor))]
 
 
@@ -151,11 +154,13 @@ def examine(
         stationary = solution.solver_converged
     kept = angle <= tol[0] and dist <= tol[1]
     normres, outliers = _outliers(res, data.components, options)
-    dp, dr = pose_residuals(robot, data)
+    tool = robot.forward_kinematics(data.motor, data.payload)  # the residuals' and the checks' kinematics, once
+    dp, dr = pose_residuals(robot, data, poses=tool)
     exc_mm, exc_mrad = excess(dp, dr, problem.noise)
-    size = size_ratio(robot, problem.drawing, data)
+    points = measured_points(robot, problem.drawing, data, tool)
+    size = size_ratio(robot, problem.drawing, data, points)
     # contacts fit degenerate robots in their instruments' gauge: their directions say nothing
-    turned = {} if data.contacts_only else turned_axes(robot, problem.drawing, data)
+    turned = {} if data.contacts_only else turned_axes(robot, problem.drawing, data, points)
     notes: list[str] = []
     rel_test, free_sigma = None, float("nan")
     if keeps_relations and rels and stationary and kept:

@@ -168,6 +168,20 @@ def _reference(problem: Problem, orientation: bool, n_ref: int) -> tuple[NDArray
     return _REFERENCE[key]
 
 
+_RANKS: dict[tuple[bytes, bytes, tuple[int, ...]], int] = {}
+
+
+def _expected_rank(J_kind: NDArray[np.float64], T: NDArray[np.float64]) -> int:
+    """The rank of the model set ``T`` on the reference ``J_kind``: remembered, as the
+    reference is (every fit from one start and model set has the same)."""
+    key = (J_kind.tobytes(), T.tobytes(), T.shape)
+    if key not in _RANKS:
+        if len(_RANKS) > 64:
+            _RANKS.clear()
+        _RANKS[key] = SetFit.of(J_kind, T).rank
+    return _RANKS[key]
+
+
 UNSEEN_RATIO = 1e-8
 """A direction whose information per pose, at the solution, is below this fraction of what
 poses spread over the ranges give there (its standard deviation per pose 10 000 times
@@ -234,7 +248,7 @@ def gate(
     hold = frozenset(unobserved) | problem.hold
     T = model_set_basis(robot, problem.relations if keeps_relations else None, problem.unknowns.holding(hold))
     J = free_triangular(robot, problem)[1]
-    expected = SetFit.of(J_kind, T).rank
+    expected = _expected_rank(J_kind, T)
     rank = SetFit.of(J, T).rank
     notes = []
     unseen = [nm for nm in unobserved if nm not in limits.gauge]

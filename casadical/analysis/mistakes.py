@@ -78,16 +78,30 @@ def excess(dp_mm: NDArray[np.float64], dr_rad: NDArray[np.float64], noise: Noise
     return p, r
 
 
-def size_ratio(robot: Robot, nominal: Robot, data: Measurements) -> float:
+def size_ratio(robot: Robot, nominal: Robot, data: Measurements, points: MeasuredPoints | None = None) -> float:
     """The RMS distance of ``robot``'s measured points (tool origin or targets) from their
-    centroid at the data's configurations, over the same for ``nominal``."""
+    centroid at the data's configurations, over the same for ``nominal`` (``points``:
+    both models' points at the rows, where known)."""
 
-    def spread(model: Robot) -> float:
-        x = row_poses(model, data)[:, :3, 3]
+    def spread(x: NDArray[np.float64]) -> float:
         return float(np.sqrt(np.mean(np.sum((x - x.mean(axis=0)) ** 2, axis=1))))
 
-    ref = spread(nominal)
-    return spread(robot) / ref if ref > 0 else 1.0
+    x, x0 = points or measured_points(robot, nominal, data)
+    ref = spread(x0)
+    return spread(x) / ref if ref > 0 else 1.0
+
+
+MeasuredPoints = tuple[NDArray[np.float64], NDArray[np.float64]]
+"""A fitted model's measured points at the data's rows and its drawing's, (N, 3) each."""
+
+
+def measured_points(
+    robot: Robot, drawing: Robot, data: Measurements, tool_poses: NDArray[np.float64] | None = None
+) -> MeasuredPoints:
+    """``robot``'s and ``drawing``'s measured points (the tool origin, or each row's
+    target) at the data's rows: what :func:`size_ratio` and :func:`turned_axes` compare
+    (``tool_poses``: ``robot``'s tool poses there, where known)."""
+    return row_poses(robot, data, tool_poses)[:, :3, 3], row_poses(drawing, data)[:, :3, 3]
 
 
 TURN_LIMIT = np.pi / 2
@@ -99,18 +113,23 @@ coordinate's sign flipped: a left-handed frame) by a mirrored robot, its axes re
 only the directions show the mistake."""
 
 
-def turned_axes(robot: Robot, drawing: Robot, data: Measurements) -> dict[int, float]:
+def turned_axes(
+    robot: Robot, drawing: Robot, data: Measurements, points: MeasuredPoints | None = None
+) -> dict[int, float]:
     """The joints (0-based) whose axis in ``robot`` is turned more than :data:`TURN_LIMIT`
     from ``drawing``'s, with the angle (rad), once ``robot`` is turned as a whole onto the
     drawing (the rotation that best maps its measured points at the data's configurations
     onto the drawing's: a measurement frame the fit absorbed, unregistered, turns every
     axis alike). None where the drawing breaks one of its own relations by more than a
-    tenth of a radian: a start made far on purpose says nothing of the robot's directions."""
+    tenth of a radian: a start made far on purpose says nothing of the robot's directions.
+    ``points``: both models' measured points at the rows, where known (:func:`measured_points`)."""
     # a dozen rows spread over the file fix the rotation (a whole file's kinematics twice
-    # was 3 % of a fig4 trial)
-    some = data.subset(np.unique(np.linspace(0, data.n_poses - 1, min(data.n_poses, 12)).astype(int)))
-    x = row_poses(robot, some)[:, :3, 3]
-    x0 = row_poses(drawing, some)[:, :3, 3]
+    # was 3 % of a fig4 trial, where the points are not known already)
+    some = np.unique(np.linspace(0, data.n_poses - 1, min(data.n_poses, 12)).astype(int))
+    if points is None:
+        x, x0 = measured_points(robot, drawing, data.subset(some))
+    else:
+        x, x0 = points[0][some], points[1][some]
     U, sv, Vt = np.linalg.svd((x0 - x0.mean(axis=0)).T @ (x - x.mean(axis=0)))
     R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt  # a rotation: a mirror is not undone
     if not sv[1] > 1e-9 * sv[0]:  # points on a line leave the turn about it open: none taken

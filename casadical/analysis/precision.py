@@ -165,21 +165,19 @@ def predicted_precision(
     -------
     Precision
     """
-    rng = np.random.default_rng(seed)
-    motor = sample_configurations(problem.nominal, poses, rng)
     w, V = np.linalg.eigh(0.5 * (covariance + covariance.T))
     live = w > 1e-14 * max(float(w.max(initial=0.0)), 1e-300)
     L = V[:, live] * (noise_scale * np.sqrt(w[live]))
+    motor, normal = _samples(problem.nominal, poses, L.shape[1], draws, seed)
     if L.shape[1] == 0:
         median = p95 = 0.0
     else:
         # the Jacobian is linear in the basis' columns: taken in the covariance factor's
         # columns at once, J (basis L) = (J basis) L without the (6N, k) product
         basis = free_basis(robot, problem.replace(unknowns=problem.unknowns.replace(hold=frozenset()))).combined(L)
-        normal = rng.standard_normal((L.shape[1], draws))
         payload = problem.data.payloads_spread(poses)
         errors = _largest_errors(robot, motor, basis, normal, Points.measured(robot, problem.data), payload)
-        median, p95 = (float(x) for x in np.percentile(errors, [50, 95]))
+        median, p95 = _percentiles(errors, (50.0, 95.0))
     return Precision(
         median_mm=median,
         p95_mm=p95,
@@ -189,6 +187,41 @@ def predicted_precision(
         draws=draws,
         noise_scale=float(noise_scale),
     )
+
+
+_SAMPLES: dict[tuple, tuple[NDArray[np.float64], NDArray[np.float64]]] = {}
+
+
+def _samples(
+    nominal: Robot, poses: int, r: int, draws: int, seed: int
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The configurations over ``nominal``'s ranges (``poses``, n) and the standard normal
+    draws (r, ``draws``) of the stream ``seed``, in that order: the same for every fit
+    of a model (remembered, read-only: a study's trials ask for them hundreds of times)."""
+    key = (nominal.ranges.tobytes(), nominal.ratios.tobytes(), poses, r, draws, seed)
+    if key not in _SAMPLES:
+        if len(_SAMPLES) > 64:
+            _SAMPLES.clear()
+        rng = np.random.default_rng(seed)
+        motor = sample_configurations(nominal, poses, rng)
+        normal = rng.standard_normal((r, draws))
+        for a in (motor, normal):
+            a.flags.writeable = False
+        _SAMPLES[key] = motor, normal
+    return _SAMPLES[key]
+
+
+def _percentiles(x: NDArray[np.float64], q: tuple[float, ...]) -> tuple[float, ...]:
+    """``np.percentile(x, q)`` (its linear rule) of a short vector, on one sort: numpy's
+    general path costs more than the draws' largest errors it summarises."""
+    s = np.sort(x)
+    out = []
+    for p in q:
+        h = (len(s) - 1) * p / 100.0
+        i = min(int(h), len(s) - 1)
+        j = min(i + 1, len(s) - 1)
+        out.append(float(s[i] + (h - i) * (s[j] - s[i])))
+    return tuple(out)
 
 
 SCREEN_POSES = 100
@@ -273,14 +306,11 @@ def weak_directions(
     The ratios are the generalised eigenvalues of the two information matrices per pose
     on the set: 1 for a direction the data see as well as spread poses do.
     """
-    A, B = J @ T, J_ref @ T
-    M_ref = B.T @ B / max(n_ref, 1)
+    A = J @ T
     M_dat = A.T @ A / max(n_data, 1)
-    s, U = np.linalg.eigh(M_ref)
-    keep = s > 1e-12 * max(float(s.max(initial=0.0)), 1e-300)
-    if not keep.any():
+    W = _whitening(J_ref, T, n_ref)
+    if W.shape[1] == 0:
         return [], 1.0
-    W = U[:, keep] / np.sqrt(s[keep])  # whitens the reference: W^T M_ref W = I
     lam, E = np.linalg.eigh(W.T @ M_dat @ W)
     weakest = float(max(lam.min(initial=1.0), 0.0))
     low = lam < ratio
@@ -290,6 +320,26 @@ def weak_directions(
     weight = np.abs(K) * np.linalg.norm(J_ref, axis=0)[:, None]
     share = weight / np.maximum(weight.max(axis=0, keepdims=True), 1e-300)
     return [nm for nm, row in zip(names, share) if row.max() > 0.2], weakest
+
+
+_WHITENING: dict[tuple[bytes, bytes, tuple[int, ...], int], NDArray[np.float64]] = {}
+
+
+def _whitening(J_ref: NDArray[np.float64], T: NDArray[np.float64], n_ref: int) -> NDArray[np.float64]:
+    """``W`` with ``W^T M_ref W = I`` for the reference's information per pose on the set
+    ``T``, ``M_ref = (J_ref T)^T (J_ref T) / n_ref``, over its live directions; remembered
+    (read-only): every fit from one start and model set has the same."""
+    key = (J_ref.tobytes(), T.tobytes(), T.shape, n_ref)
+    if key not in _WHITENING:
+        if len(_WHITENING) > 64:
+            _WHITENING.clear()
+        B = J_ref @ T
+        s, U = np.linalg.eigh(B.T @ B / max(n_ref, 1))
+        keep = s > 1e-12 * max(float(s.max(initial=0.0)), 1e-300)
+        W = U[:, keep] / np.sqrt(s[keep])
+        W.flags.writeable = False
+        _WHITENING[key] = W
+    return _WHITENING[key]
 
 
 def loose_axes(

@@ -109,6 +109,12 @@ def _coefficients(theta: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray
         a, b, c = _series(t * t) if t < SERIES_BELOW else _closed(t, math.sin)
         return np.float64(a), np.float64(b), np.float64(c)
     small = theta < SERIES_BELOW
+    # one of the two forms where every angle takes it (a solver's steps are all small):
+    # the same values as the mixed case's choice, at half the operations
+    if small.all():
+        return _series(theta * theta)
+    if not small.any():
+        return _closed(theta, np.sin)
     series = _series(theta * theta)
     closed = _closed(np.where(small, 1.0, theta), np.sin)
     a, b, c = (np.where(small, s, f) for s, f in zip(series, closed))
