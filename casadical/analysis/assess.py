@@ -27,6 +27,7 @@ from casadical.analysis.verdict import Findings, VerdictOptions, above_noise, de
 from casadical.coordinates.jacobian import CHUNK_POSES
 from casadical.coordinates.modelset import model_set_basis
 from casadical.data.metrics import per_pose_rms, pose_residuals
+from casadical.kinematics.model import Robot
 from casadical.kinematics.relations import relation_errors
 from casadical.methods import free
 from casadical.problem import Problem
@@ -55,6 +56,22 @@ def _outliers(res: NDArray[np.float64], components: NDArray[np.int_], options: V
         return per, []
     limit = chdtri(kinds.astype(float), options.outlier_alpha / per.size)[which]  # chi-square upper quantiles
     return per, [int(i) for i in np.flatnonzero((s / level > limit) & (per > options.outlier_floor))]
+
+
+def _residuals_and_checks(
+    robot: Robot, problem: Problem
+) -> tuple[NDArray[np.float64], NDArray[np.float64], float, dict[int, float]]:
+    """The fit's position and orientation residual norms per pose, its size over the
+    drawing's and its axes turned from the drawing's, on one evaluation of its kinematics
+    at the rows (not held beyond this call: 0.18 KB a pose at the verdict's peak)."""
+    data = problem.data
+    tool = robot.forward_kinematics(data.motor, data.payload)
+    dp, dr = pose_residuals(robot, data, poses=tool)
+    points = measured_points(robot, problem.drawing, data, tool)
+    size = size_ratio(robot, problem.drawing, data, points)
+    # contacts fit degenerate robots in their instruments' gauge: their directions say nothing
+    turned = {} if data.contacts_only else turned_axes(robot, problem.drawing, data, points)
+    return dp, dr, size, turned
 
 
 DEFERRED_POSES = CHUNK_POSES
@@ -154,13 +171,8 @@ def examine(
         stationary = solution.solver_converged
     kept = angle <= tol[0] and dist <= tol[1]
     normres, outliers = _outliers(res, data.components, options)
-    tool = robot.forward_kinematics(data.motor, data.payload)  # the residuals' and the checks' kinematics, once
-    dp, dr = pose_residuals(robot, data, poses=tool)
+    dp, dr, size, turned = _residuals_and_checks(robot, problem)
     exc_mm, exc_mrad = excess(dp, dr, problem.noise)
-    points = measured_points(robot, problem.drawing, data, tool)
-    size = size_ratio(robot, problem.drawing, data, points)
-    # contacts fit degenerate robots in their instruments' gauge: their directions say nothing
-    turned = {} if data.contacts_only else turned_axes(robot, problem.drawing, data, points)
     notes: list[str] = []
     rel_test, free_sigma = None, float("nan")
     if keeps_relations and rels and stationary and kept:
