@@ -252,3 +252,27 @@ def test_a_calibration_does_not_hold_the_last_block_beyond_the_call():
     assert jac._LAST.block is not None
     res = calibrate(nom, data, "free")
     assert res.verdict == "ok" and jac._LAST.block is None and jac._LAST.inputs is None
+
+
+@pytest.mark.parametrize("name", ["robot6_strict", "scara_strict", "ur5_actual"])
+def test_the_tool_origin_rows_are_the_adjoints_twist_moved_to_the_origin(name):
+    """The precision's rows (the tool origin's displacement and the frame's rotation per
+    unit step) from the cumulative transforms alone equal the spatial twist of the
+    cumulative Adjoints moved to the tool origin, ``(v + w x o, w)``, to rounding: a
+    revolute arm, a SCARA's prismatic joint, and (through the Adjoints) a basis with ratio
+    columns; the tool poses are the forward kinematics'."""
+    from casadical.coordinates.jacobian import cumulative_adjoints, tool_origin_jacobian, twist_jacobian
+    from casadical.kinematics.lie import so3_hat
+
+    robot = load_problem(name)
+    rng = np.random.default_rng(9)
+    motor = sample_configurations(robot, 60, rng)
+    data = simulate(robot, motor, NoiseModel(), rng)
+    for unknowns in (Unknowns(), Unknowns(ratios=True)):
+        basis = free_basis(robot, Problem(nominal=robot, data=data, unknowns=unknowns))
+        A, poses = tool_origin_jacobian(robot, motor, basis)
+        P, g = cumulative_adjoints(robot, motor)
+        J = twist_jacobian(robot, motor, P, basis)
+        ref = np.concatenate([J[:, :3] - so3_hat(g[:, :3, 3]) @ J[:, 3:], J[:, 3:]], axis=1)
+        assert np.abs(A - ref).max() < 1e-12 * np.abs(ref).max()
+        assert np.abs(poses - robot.forward_kinematics(motor)).max() < 1e-9

@@ -33,7 +33,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from casadical.analysis.accuracy import Points, tool_point_jacobian
-from casadical.coordinates.jacobian import cumulative_adjoints, free_basis, twist_jacobian
+from casadical.coordinates.jacobian import free_basis, tool_origin_jacobian
 from casadical.data.measurements import sample_configurations
 from casadical.kinematics.model import Robot
 from casadical.problem import Problem
@@ -255,18 +255,9 @@ def _largest_errors(
         keep = sd >= SCREEN * sd.max(initial=0.0)
         moved = (A[keep].reshape(-1, r) @ draws).reshape(-1, 3, draws.shape[1])
         return np.sqrt(np.einsum("pas,pas->ps", moved, moved)).max(axis=0)
-    P, poses = cumulative_adjoints(robot, motor, payload)
-    J = twist_jacobian(robot, motor, P, basis, payload)  # (N, 6, r): the tool frame's spatial twist
-    o = poses[:, :3, 3]
-    # (v, w) moves a point x by v + w x x: at the tool origin a = v + w x o (v - o x w,
-    # elementwise: a stack of 3 x 3 products is slower), elsewhere a + w x (x - o)
-    v, w = J[:, :3], J[:, 3:]
-    ox, oy, oz = (o[:, i, None] for i in range(3))
-    A = np.empty_like(J)
-    A[:, 3:] = w
-    A[:, 0] = v[:, 0] - (oy * w[:, 2] - oz * w[:, 1])
-    A[:, 1] = v[:, 1] - (oz * w[:, 0] - ox * w[:, 2])
-    A[:, 2] = v[:, 2] - (ox * w[:, 1] - oy * w[:, 0])
+    # (N, 6, r): the tool origin's displacement a and the frame's rotation w; a point x
+    # of the tool frame moves by a + w x (x - o)
+    A, poses = tool_origin_jacobian(robot, motor, basis, payload)
     if len(motor) > SCREEN_POSES:
         # the largest error of a draw is at the poses the covariance moves most: the draws
         # over those alone (the arm of a point is at most the points' largest radius)

@@ -38,6 +38,7 @@ from casadical.kinematics.lie import (
     adjoint_from_transform,
     cross,
     joint_exponentials,
+    joint_exponentials_batch_last,
     normals_of,
     so3_hat,
     so3_left_jacobian_inv,
@@ -682,14 +683,8 @@ def twist_jacobian(
     A compliance coefficient moves its joint by the term's gravity torque; the torques'
     own change with the geometry (a coefficient times a torque's derivative, a millionth
     of the columns) is left out: the residuals are exact, so the fit is too."""
-    eta = basis.adjoint_errors()  # (n, 6, k)
-    # sum_i (P_{i-1} - P_i) eta_i + P_n eta_tool = sum_k P_k c_k with c_0 = eta_1,
-    # c_k = eta_{k+1} - eta_k, c_n = eta_tool - eta_n: no (n, N, 6, k) intermediate
+    c = _adjoint_steps(robot, basis)
     n = robot.n
-    c = np.empty((n + 1, 6, basis.k))
-    c[0] = eta[0]
-    c[1:n] = eta[1:] - eta[:-1]
-    c[n] = basis.tool - eta[n - 1]
     # P_0 .. P_n side by side, (6N, 6(n+1)): the sum is one matrix product (a view of
     # cumulative_adjoints' storage, copied only if P comes from elsewhere)
     N = motor.shape[0]
@@ -706,6 +701,71 @@ def twist_jacobian(
         lp = (P[:-1] @ w0[:, None, :, None])[..., 0]  # (n, N, 6)
         J += np.einsum("nia,in,nk->iak", lp, q, basis.pitch)
     return J
+
+
+def _adjoint_steps(robot: Robot, basis: StepBasis) -> NDArray[np.float64]:
+    """``c_k`` (n+1, 6, k) with ``sum_i (P_{i-1} - P_i) eta_i + P_n eta_tool = sum_k P_k c_k``:
+    ``c_0 = eta_1``, ``c_k = eta_{k+1} - eta_k``, ``c_n = eta_tool - eta_n`` (no (n, N, 6, k)
+    intermediate)."""
+    eta = basis.adjoint_errors()  # (n, 6, k)
+    n = robot.n
+    c = np.empty((n + 1, 6, basis.k))
+    c[0] = eta[0]
+    c[1:n] = eta[1:] - eta[:-1]
+    c[n] = basis.tool - eta[n - 1]
+    return c
+
+
+def tool_origin_jacobian(
+    robot: Robot, motor: NDArray[np.float64], basis: StepBasis, payload: NDArray[np.float64] | None = None
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The tool origin's displacement and the tool frame's rotation per unit ``delta``,
+    (N, 6, k) (:func:`twist_jacobian`'s spatial twist ``(v, w)`` moved to the origin
+    ``o``: ``(v + w x o, w)``), and the tool poses (N, 4, 4).
+
+    With ``A_v = sum_k R_k c_k^v + (p_k - o)^ R_k c_k^w`` and ``A_w = sum_k R_k c_k^w``
+    for the cumulative transforms ``(R_k, p_k)``, half the Adjoints' entries are written
+    and no twist is moved after; a basis that changes joint values (ratios, couplings,
+    offsets, compliance, pitch) takes :func:`twist_jacobian`'s Adjoints."""
+    if joint_value_rates(robot, motor, basis, payload) is not None or basis.pitch.any():
+        P, poses = cumulative_adjoints(robot, motor, payload)
+        J = twist_jacobian(robot, motor, P, basis, payload)
+        v, w = J[:, :3], J[:, 3:]
+        o = poses[:, None, :3, 3]  # (N, 1, 3): v + w x o = v - o x w, per column
+        return np.concatenate([v - np.cross(o, w.transpose(0, 2, 1)).transpose(0, 2, 1), w], axis=1), poses
+    q = robot.joint_values(motor, payload)
+    N, n = q.shape[0], robot.n
+    # every array with the poses last, so that numpy's loops run over them, not over 3 entries
+    E = joint_exponentials_batch_last(robot.twists, q)  # (n, 4, 4, N)
+    G = np.empty((n + 1, 3, 4, N))  # the cumulative transforms' top rows
+    G[0] = np.eye(4)[:3, :, None]
+    for i in range(n):
+        # [R p] E = [R E_R, R E_p + p]
+        G[i + 1] = np.einsum("abn,bcn->acn", G[i, :, :3], E[i, :3])
+        G[i + 1, :, 3] += G[i, :, 3]
+    tool = robot.tool
+    o = np.einsum("abn,b->an", G[n, :, :3], tool[:3, 3]) + G[n, :, 3]  # the tool origin, (3, N)
+    R = G[:, :, :3]  # (n+1, a, b, N)
+    d = G[:, :, 3] - o[None]  # p_k - o, (n+1, 3, N)
+    # S[part, k, b, a]: R_k[a, b] and ((p_k - o)^ R_k)[a, b], a pose per column
+    S = np.empty((2, n + 1, 3, 3, N))
+    S[0] = R.transpose(0, 2, 1, 3)
+    dx, dy, dz = (d[:, i, None] for i in range(3))
+    S[1, :, :, 0] = dy * R[:, 2] - dz * R[:, 1]
+    S[1, :, :, 1] = dz * R[:, 0] - dx * R[:, 2]
+    S[1, :, :, 2] = dx * R[:, 1] - dy * R[:, 0]
+    c = _adjoint_steps(robot, basis)  # (n+1, 6, k)
+    Cv = np.concatenate([c[:, :3], c[:, 3:]], axis=0).reshape(6 * (n + 1), basis.k)  # S's rows: v parts, w parts
+    Cw = c[:, 3:].reshape(3 * (n + 1), basis.k)
+    A = np.empty((N, 6, basis.k))
+    for a in range(3):
+        A[:, a] = S[:, :, :, a].reshape(6 * (n + 1), N).T @ Cv
+        A[:, 3 + a] = S[0, :, :, a].reshape(3 * (n + 1), N).T @ Cw
+    poses = np.zeros((N, 4, 4))
+    poses[:, :3] = np.einsum("abn,bc->nac", G[n, :, :3], tool[:3])
+    poses[:, :3, 3] += G[n, :, 3].T
+    poses[:, 3, 3] = 1.0
+    return A, poses
 
 
 def joint_value_rates(

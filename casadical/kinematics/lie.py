@@ -216,11 +216,20 @@ def joint_exponentials(twists: ArrayLike, q: ArrayLike, constants: tuple[FloatAr
     -------
     ndarray, shape (..., n, 4, 4)
     """
+    qq = np.asarray(q, dtype=float)
+    out = joint_exponentials_batch_last(twists, qq.reshape(-1, qq.shape[-1]), constants)
+    return np.ascontiguousarray(out.transpose(3, 0, 1, 2)).reshape(qq.shape + (4, 4))
+
+
+def joint_exponentials_batch_last(
+    twists: ArrayLike, q: ArrayLike, constants: tuple[FloatArray, ...] | None = None
+) -> FloatArray:
+    """:func:`joint_exponentials` of joint values ``q`` (M, n) laid out joints first and
+    the batch last, shape (n, 4, 4, M): numpy's inner loops then run over the batch, not
+    over 3 or 9 entries (the layout its own arithmetic uses)."""
     Uf, U2f, a1, a2, along, rate = joint_exponential_constants(twists) if constants is None else constants
     qq = np.asarray(q, dtype=float)
     n = rate.shape[0]
-    # joints first and the batch last, so that numpy's inner loops run over the batch,
-    # not over 3 or 9 entries; transposed back (a view) at the end
     qt = qq.reshape(-1, n).T  # (n, M)
     t = qt * rate[:, None]
     sn = np.sin(t)[:, None, :]
@@ -236,7 +245,7 @@ def joint_exponentials(twists: ArrayLike, q: ArrayLike, constants: tuple[FloatAr
     out[:, :3, 3] = p
     out[:, 3, :3] = 0.0
     out[:, 3, 3] = 1.0
-    return np.ascontiguousarray(out.transpose(3, 0, 1, 2)).reshape(qq.shape + (4, 4))
+    return out
 
 
 _I9 = np.eye(3).reshape(9)
