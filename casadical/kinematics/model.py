@@ -22,7 +22,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from casadical.errors import CalibrationError
 from casadical.kinematics.compliance import Compliance, deflections, gravity_torques
-from casadical.kinematics.lie import joint_exponentials_batch_last
+from casadical.kinematics.lie import joint_exponentials
 
 JointType = Literal["revolute", "prismatic", "screw"]
 JOINT_TYPES: tuple[str, ...] = ("revolute", "prismatic", "screw")
@@ -348,16 +348,8 @@ _POE_CHUNK = 8192
 
 
 def _poe(xi: NDArray[np.float64], q: NDArray[np.float64], tool: NDArray[np.float64]) -> NDArray[np.float64]:
-    # the poses last, so that numpy's loops run over them (a stack of 4 x 4 products
-    # loops over 4 entries), and the top three rows alone: [R p] E = [R E_R, R E_p + p]
-    E = joint_exponentials_batch_last(xi, q)  # (n, 4, 4, M)
-    G = E[0, :3] if xi.shape[0] else np.eye(4)[:3, :, None] * np.ones(q.shape[0])
-    for i in range(1, xi.shape[0]):
-        nxt = np.einsum("abm,bcm->acm", G[:, :3], E[i, :3])
-        nxt[:, 3] += G[:, 3]
-        G = nxt
-    out = np.empty((q.shape[0], 4, 4))
-    out[:, :3] = np.einsum("abm,bc->mac", G[:, :3], tool[:3])
-    out[:, :3] += G[:, 3].T[:, :, None] * tool[3]
-    out[:, 3] = tool[3]
-    return out
+    exps = joint_exponentials(xi, q)  # (M, n, 4, 4)
+    g = np.broadcast_to(np.eye(4), q.shape[:-1] + (4, 4))
+    for i in range(xi.shape[0]):
+        g = g @ exps[..., i, :, :]
+    return g @ tool
