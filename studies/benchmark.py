@@ -26,6 +26,8 @@ import os
 import statistics
 import time
 import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -437,6 +439,48 @@ def cli_import_s(reps: int = 5) -> float:
     return statistics.median(cpu("import casadical.cli") - cpu("pass") for _ in range(reps))
 
 
+@contextmanager
+def _phases(
+    patches: list[tuple[Any, str, str]], solve_key: str, clock: Any = time.process_time
+) -> Iterator[dict[str, float]]:
+    """Time, by ``clock``, every call of each ``(module, function, key)`` of ``patches``
+    and of every method's solve (``solve_key``) into the yielded ``{key: seconds}``; the
+    functions given back after."""
+    from casadical.methods import Method
+
+    spent = {solve_key: 0.0} | {key: 0.0 for _, _, key in patches}
+
+    def timed(key: str, f: Any) -> Any:
+        def g(*a: Any, **k: Any) -> Any:
+            t0 = clock()
+            try:
+                return f(*a, **k)
+            finally:
+                spent[key] += clock() - t0
+
+        return g
+
+    saved = [(m, name, getattr(m, name)) for m, name, _ in patches]
+    call = Method.__call__
+    try:
+        for m, name, key in patches:
+            setattr(m, name, timed(key, getattr(m, name)))
+        Method.__call__ = timed(solve_key, call)  # type: ignore[method-assign]
+        yield spent
+    finally:
+        for m, name, f in saved:
+            setattr(m, name, f)
+        Method.__call__ = call  # type: ignore[method-assign]
+
+
+def _per_call(spent: dict[str, float], total: float, calls: int) -> dict[str, float]:
+    """``spent`` and ``total`` in ms a call, and the rest of the total beside them."""
+    out = {k: 1e3 * v / calls for k, v in spent.items()}
+    out["total"] = 1e3 * total / calls
+    out["rest"] = out["total"] - sum(v for k, v in out.items() if k != "total")
+    return out
+
+
 def calibrate_phases(calls: int = 100) -> dict[str, float]:
     """A 100-pose ``calibrate(free)`` and what it spends in its phases (CPU ms a call, the
     mean over ``calls`` calls after ten to warm up; the same data as the benchmark's): the
@@ -444,24 +488,11 @@ def calibrate_phases(calls: int = 100) -> dict[str, float]:
     direction checks of a wrong model, and the rest (the front end)."""
     import casadical.analysis.assess as assess_module
     import casadical.calibration as calibration_module
-    from casadical.methods import Method
 
     nominal = load_robot(ROOT / "problems/robot6_nominal.toml")
     actual = load_robot(ROOT / "problems/robot6_strict.toml")
     rng = np.random.default_rng(0)
     data = simulate(actual, sample_configurations(actual, 100, rng), NoiseModel(), rng)
-    spent = {"gate": 0.0, "solve": 0.0, "tests": 0.0, "precision": 0.0, "checks": 0.0}
-
-    def timed(key: str, f: Any) -> Any:
-        def g(*a: Any, **k: Any) -> Any:
-            t0 = time.process_time()
-            try:
-                return f(*a, **k)
-            finally:
-                spent[key] += time.process_time() - t0
-
-        return g
-
     patches = [
         (calibration_module, "gate", "gate"),
         (assess_module, "examine", "tests"),
@@ -469,30 +500,17 @@ def calibrate_phases(calls: int = 100) -> dict[str, float]:
         (assess_module, "size_ratio", "checks"),
         (assess_module, "turned_axes", "checks"),
     ]
-    saved = [(m, name, getattr(m, name)) for m, name, _ in patches]
-    call = Method.__call__
-    try:
-        for m, name, key in patches:
-            setattr(m, name, timed(key, getattr(m, name)))
-        Method.__call__ = timed("solve", call)  # type: ignore[method-assign]
-        with single_blas_thread():
-            for _ in range(10):
-                calibrate(nominal, data, "free")
-            for k in spent:
-                spent[k] = 0.0
-            t0 = time.process_time()
-            for _ in range(calls):
-                calibrate(nominal, data, "free")
-            total = time.process_time() - t0
-    finally:
-        for m, name, f in saved:
-            setattr(m, name, f)
-        Method.__call__ = call  # type: ignore[method-assign]
-    out = {k: 1e3 * v / calls for k, v in spent.items()}
-    out["tests"] -= out["precision"] + out["checks"]  # parts of the tests: counted apart
-    out["total"] = 1e3 * total / calls
-    out["rest"] = out["total"] - sum(v for k, v in out.items() if k != "total")
-    return out
+    with _phases(patches, "solve") as spent, single_blas_thread():
+        for _ in range(10):
+            calibrate(nominal, data, "free")
+        for k in spent:
+            spent[k] = 0.0
+        t0 = time.process_time()
+        for _ in range(calls):
+            calibrate(nominal, data, "free")
+        total = time.process_time() - t0
+    spent["tests"] -= spent["precision"] + spent["checks"]  # parts of the tests: counted apart
+    return _per_call(spent, total, calls)
 
 
 def study_trial_phases(trials: int) -> dict[str, float]:
@@ -502,35 +520,17 @@ def study_trial_phases(trials: int) -> dict[str, float]:
     import casadical.analysis.assess as assess_module
     import casadical.calibration as calibration_module
     import casadical.study.trial as trial_module
-    from casadical.methods import Method
     from casadical.study import load_study
     from casadical.study.trial import run_trial
 
     config = load_study(ROOT / "studies/fig4")
-    spent = {"gate": 0.0, "solves": 0.0, "tests": 0.0, "precision": 0.0, "verification": 0.0}
-
-    def timed(key: str, f: Any) -> Any:
-        def g(*a: Any, **k: Any) -> Any:
-            t0 = time.perf_counter()
-            try:
-                return f(*a, **k)
-            finally:
-                spent[key] += time.perf_counter() - t0
-
-        return g
-
     patches = [
         (calibration_module, "gate", "gate"),
         (assess_module, "examine", "tests"),
         (assess_module, "predicted_precision", "precision"),
         (trial_module, "tool_point_errors", "verification"),
     ]
-    saved = [(m, name, getattr(m, name)) for m, name, _ in patches]
-    call = Method.__call__
-    try:
-        for m, name, key in patches:
-            setattr(m, name, timed(key, getattr(m, name)))
-        Method.__call__ = timed("solves", call)  # type: ignore[method-assign]
+    with _phases(patches, "solves", time.perf_counter) as spent:
         for t in range(2):
             run_trial(config, t)
         for k in spent:
@@ -539,15 +539,8 @@ def study_trial_phases(trials: int) -> dict[str, float]:
         for t in range(2, 2 + trials):
             run_trial(config, t)
         total = time.perf_counter() - t0
-    finally:
-        for m, name, f in saved:
-            setattr(m, name, f)
-        Method.__call__ = call  # type: ignore[method-assign]
-    out = {k: 1e3 * v / trials for k, v in spent.items()}
-    out["tests"] -= out["precision"]  # the precision is one of the tests: counted apart
-    out["total"] = 1e3 * total / trials
-    out["rest"] = out["total"] - sum(v for k, v in out.items() if k != "total")
-    return out
+    spent["tests"] -= spent["precision"]  # the precision is one of the tests: counted apart
+    return _per_call(spent, total, trials)
 
 
 _AGAINST_CHILD = r"""

@@ -14,7 +14,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = ROOT / "casadical"
 
 FLOORS: list[tuple[str, ...]] = [
-    ("errors", "threads", "version"),
+    ("errors", "threads", "memo", "version"),
     ("kinematics",),
     ("data",),
     ("unknowns", "problem", "result"),

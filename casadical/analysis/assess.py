@@ -49,12 +49,12 @@ def _outliers(res: NDArray[np.float64], components: NDArray[np.int_], options: V
     # the quantiles of the few distinct component counts (3, 6, a contact's 1), each once:
     # scipy's inverse per row cost more than the rest of the test
     kinds, which = np.unique(components, return_inverse=True)
-    k = components.astype(float)
-    s = per**2 * k  # each pose's sum of squares
-    level = float(np.median(s / chdtri(kinds.astype(float), 0.5)[which]))  # the residuals' variance per component
+    kinds = kinds.astype(float)
+    s = per**2 * components  # each pose's sum of squares
+    level = float(np.median(s / chdtri(kinds, 0.5)[which]))  # the residuals' variance per component
     if level <= 0:
         return per, []
-    limit = chdtri(kinds.astype(float), options.outlier_alpha / per.size)[which]  # chi-square upper quantiles
+    limit = chdtri(kinds, options.outlier_alpha / per.size)[which]  # chi-square upper quantiles
     return per, [int(i) for i in np.flatnonzero((s / level > limit) & (per > options.outlier_floor))]
 
 

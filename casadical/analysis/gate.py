@@ -20,6 +20,7 @@ from casadical.coordinates.modelset import axes_turned_to, model_set_basis
 from casadical.data.measurements import sample_configurations, simulate
 from casadical.kinematics.lie import adjoint_from_transform, transform_from_twist
 from casadical.kinematics.model import Robot
+from casadical.memo import Memo
 from casadical.problem import Problem
 
 REFERENCE_POSES = 60
@@ -168,18 +169,13 @@ def _reference(problem: Problem, orientation: bool, n_ref: int) -> tuple[NDArray
     return _REFERENCE[key]
 
 
-_RANKS: dict[tuple[bytes, bytes, tuple[int, ...]], int] = {}
+_RANKS: Memo[int] = Memo(64)
 
 
 def _expected_rank(J_kind: NDArray[np.float64], T: NDArray[np.float64]) -> int:
     """The rank of the model set ``T`` on the reference ``J_kind``: remembered, as the
     reference is (every fit from one start and model set has the same)."""
-    key = (J_kind.tobytes(), T.tobytes(), T.shape)
-    if key not in _RANKS:
-        if len(_RANKS) > 64:
-            _RANKS.clear()
-        _RANKS[key] = SetFit.of(J_kind, T).rank
-    return _RANKS[key]
+    return _RANKS.get((J_kind.tobytes(), T.tobytes(), T.shape), lambda: SetFit.of(J_kind, T).rank)
 
 
 UNSEEN_RATIO = 1e-8

@@ -36,6 +36,7 @@ from casadical.analysis.accuracy import Points, tool_point_jacobian
 from casadical.coordinates.jacobian import free_basis, tool_origin_jacobian
 from casadical.data.measurements import sample_configurations
 from casadical.kinematics.model import Robot
+from casadical.memo import Memo
 from casadical.problem import Problem
 
 ACCURACY_SIGMAS = 10.0
@@ -189,7 +190,7 @@ def predicted_precision(
     )
 
 
-_SAMPLES: dict[tuple, tuple[NDArray[np.float64], NDArray[np.float64]]] = {}
+_SAMPLES: Memo[tuple[NDArray[np.float64], NDArray[np.float64]]] = Memo(64)
 
 
 def _samples(
@@ -198,17 +199,16 @@ def _samples(
     """The configurations over ``nominal``'s ranges (``poses``, n) and the standard normal
     draws (r, ``draws``) of the stream ``seed``, in that order: the same for every fit
     of a model (remembered, read-only: a study's trials ask for them hundreds of times)."""
-    key = (nominal.ranges.tobytes(), nominal.ratios.tobytes(), poses, r, draws, seed)
-    if key not in _SAMPLES:
-        if len(_SAMPLES) > 64:
-            _SAMPLES.clear()
+
+    def make() -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         rng = np.random.default_rng(seed)
         motor = sample_configurations(nominal, poses, rng)
         normal = rng.standard_normal((r, draws))
         for a in (motor, normal):
             a.flags.writeable = False
-        _SAMPLES[key] = motor, normal
-    return _SAMPLES[key]
+        return motor, normal
+
+    return _SAMPLES.get((nominal.ranges.tobytes(), nominal.ratios.tobytes(), poses, r, draws, seed), make)
 
 
 def _percentiles(x: NDArray[np.float64], q: tuple[float, ...]) -> tuple[float, ...]:
@@ -313,24 +313,23 @@ def weak_directions(
     return [nm for nm, row in zip(names, share) if row.max() > 0.2], weakest
 
 
-_WHITENING: dict[tuple[bytes, bytes, tuple[int, ...], int], NDArray[np.float64]] = {}
+_WHITENING: Memo[NDArray[np.float64]] = Memo(64)
 
 
 def _whitening(J_ref: NDArray[np.float64], T: NDArray[np.float64], n_ref: int) -> NDArray[np.float64]:
     """``W`` with ``W^T M_ref W = I`` for the reference's information per pose on the set
     ``T``, ``M_ref = (J_ref T)^T (J_ref T) / n_ref``, over its live directions; remembered
     (read-only): every fit from one start and model set has the same."""
-    key = (J_ref.tobytes(), T.tobytes(), T.shape, n_ref)
-    if key not in _WHITENING:
-        if len(_WHITENING) > 64:
-            _WHITENING.clear()
+
+    def make() -> NDArray[np.float64]:
         B = J_ref @ T
         s, U = np.linalg.eigh(B.T @ B / max(n_ref, 1))
         keep = s > 1e-12 * max(float(s.max(initial=0.0)), 1e-300)
         W = U[:, keep] / np.sqrt(s[keep])
         W.flags.writeable = False
-        _WHITENING[key] = W
-    return _WHITENING[key]
+        return W
+
+    return _WHITENING.get((J_ref.tobytes(), T.tobytes(), T.shape, n_ref), make)
 
 
 def loose_axes(

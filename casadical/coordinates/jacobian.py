@@ -440,6 +440,7 @@ def _compiled_blocks(robot: Robot, problem: Problem, basis: StepBasis, kernel) -
     Q = np.ascontiguousarray(robot.joint_values(data.motor, data.payload).T)
     pg = parameters(robot, problem)
     payload = np.zeros(0) if data.payload is None else data.payload
+    # the first five are the raw chunk's inputs (_kernel_chunks)
     inputs = (robot, kernel, pg, D, Q, H, basis.ratio, basis.coupling, basis.compliance, data.motor, payload)
     if _same_inputs(_LAST.inputs, inputs):
         assert _LAST.block is not None
@@ -458,7 +459,8 @@ def _compiled_blocks(robot: Robot, problem: Problem, basis: StepBasis, kernel) -
         if rows.start == 0 and rows.stop == data.n_poses:  # every row in one block: kept
             for a in block[1:]:
                 a.flags.writeable = False  # shared with the next caller of the same inputs
-            _LAST.inputs, _LAST.block = _kept(inputs), block
+            # the kernel's inputs are those its raw chunk was kept under (copied there)
+            _LAST.inputs, _LAST.block = _LAST.raw_inputs + _kept(inputs[5:]), block
         yield block
 
 
@@ -732,7 +734,7 @@ def tool_origin_jacobian(
         J = twist_jacobian(robot, motor, P, basis, payload)
         v, w = J[:, :3], J[:, 3:]
         o = poses[:, None, :3, 3]  # (N, 1, 3): v + w x o = v - o x w, per column
-        return np.concatenate([v - np.cross(o, w.transpose(0, 2, 1)).transpose(0, 2, 1), w], axis=1), poses
+        return np.concatenate([v - cross(o, w.transpose(0, 2, 1)).transpose(0, 2, 1), w], axis=1), poses
     q = robot.joint_values(motor, payload)
     N, n = q.shape[0], robot.n
     # every array with the poses last, so that numpy's loops run over them, not over 3 entries

@@ -37,18 +37,18 @@ from casadical.kinematics.lie import (
     twist_from_transform,
 )
 from casadical.kinematics.model import Relation, Robot
+from casadical.memo import Memo
 from casadical.unknowns import TOOL_NAMES, Unknowns, screw_joints, target_columns
 
-_MAPS: dict[bytes, tuple[list[NDArray[np.float64]], list[NDArray[np.float64]]]] = {}
+_MAPS: Memo[tuple[list[NDArray[np.float64]], list[NDArray[np.float64]]]] = Memo(64)
 
 
 def joint_maps(robot: Robot) -> tuple[list[NDArray[np.float64]], list[NDArray[np.float64]]]:
     """Per joint, the map (6, n_moving) from its moving Adjoint-error coordinates to its
     twist change, and its pseudo-inverse (cached per geometry: the verdict asks often)."""
     key = robot.twists.tobytes() + "".join(robot.types).encode()
-    if key not in _MAPS:
-        if len(_MAPS) > 64:
-            _MAPS.clear()
+
+    def make() -> tuple[list[NDArray[np.float64]], list[NDArray[np.float64]]]:
         tw = robot.twists
         rot = np.array([j.rotational for j in robot.joints])
         d = np.where(rot[:, None], tw[:, 3:], tw[:, :3])
@@ -74,8 +74,9 @@ def joint_maps(robot: Robot) -> tuple[list[NDArray[np.float64]], list[NDArray[np
             Mi = M[i] if rot[i] else M[i, :, :2]
             maps.append(Mi)
             pinvs.append(np.linalg.pinv(Mi))
-        _MAPS[key] = (maps, pinvs)
-    return _MAPS[key]
+        return maps, pinvs
+
+    return _MAPS.get(key, make)
 
 
 def twist_change_coordinates(robot: Robot, dtwists: NDArray[np.float64]) -> NDArray[np.float64]:

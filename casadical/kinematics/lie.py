@@ -17,6 +17,8 @@ import math
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from casadical.memo import Memo
+
 SERIES_BELOW = 1e-2
 """Angle (rad) under which the exp/log coefficients are evaluated by their series."""
 
@@ -155,8 +157,7 @@ def transform_from_twist(xi: ArrayLike) -> FloatArray:
     return out
 
 
-_CONSTANTS: dict[bytes, tuple[FloatArray, ...]] = {}
-_CONSTANTS_KEPT = 256
+_CONSTANTS: Memo[tuple[FloatArray, ...]] = Memo(256)
 """Twist sets whose constants are remembered: a solve evaluates a few models many times."""
 
 
@@ -168,16 +169,14 @@ def joint_exponential_constants(twists: ArrayLike) -> tuple[FloatArray, ...]:
     test of a fit."""
     xi = np.ascontiguousarray(twists, dtype=float)
     key = xi.tobytes() + bytes(str(xi.shape), "ascii")
-    hit = _CONSTANTS.get(key)
-    if hit is not None:
-        return hit
-    if len(_CONSTANTS) >= _CONSTANTS_KEPT:
-        _CONSTANTS.clear()
-    out = _exponential_constants(xi)
-    for a in out:
-        a.setflags(write=False)
-    _CONSTANTS[key] = out
-    return out
+
+    def make() -> tuple[FloatArray, ...]:
+        out = _exponential_constants(xi)
+        for a in out:
+            a.setflags(write=False)
+        return out
+
+    return _CONSTANTS.get(key, make)
 
 
 def _exponential_constants(xi: FloatArray) -> tuple[FloatArray, ...]:
@@ -332,13 +331,8 @@ def adjoint_from_transform(T: ArrayLike, out: FloatArray | None = None) -> Float
         out[..., 3:, :3] = 0.0
     out[..., :3, :3] = R
     out[..., 3:, 3:] = R
-    # p^ R row by row (p x each column), elementwise: a stack of 3 x 3 products is several
-    # times slower in numpy than these six
-    px, py, pz = (m[..., i, 3, None] for i in range(3))
-    R0, R1, R2 = R[..., 0, :], R[..., 1, :], R[..., 2, :]
-    np.subtract(py * R2, pz * R1, out=out[..., 0, 3:])
-    np.subtract(pz * R0, px * R2, out=out[..., 1, 3:])
-    np.subtract(px * R1, py * R0, out=out[..., 2, 3:])
+    # p^ R as p x each column of R: a stack of 3 x 3 products is several times slower
+    out[..., :3, 3:] = np.swapaxes(cross(m[..., None, :3, 3], np.swapaxes(R, -1, -2)), -1, -2)
     return out
 
 
