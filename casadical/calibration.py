@@ -24,7 +24,7 @@ from casadical.analysis.contacts import (
     solved_again_from_free_fit,
     wants_free_start,
 )
-from casadical.analysis.fitstats import predicted_cost
+from casadical.analysis.fitstats import projected_promise
 from casadical.analysis.gate import Gate, LooseAxisWatch, gate, held_loose_axes, held_unseen
 from casadical.analysis.mistakes import diagnose, too_many_set_aside
 from casadical.analysis.robust import DOWNWEIGHTED, Loss
@@ -32,17 +32,16 @@ from casadical.analysis.validation import held_out_test
 from casadical.analysis.verdict import VerdictOptions, judge_prediction
 from casadical.coordinates import kernels
 from casadical.coordinates.jacobian import forget_last_block
-from casadical.coordinates.modelset import independent_relations
+from casadical.coordinates.modelset import prepared_relations
 from casadical.data.frames import in_base_frame, registration
 from casadical.data.instruments import contacts_note
 from casadical.data.measurements import REPEAT_TOLERANCE, Measurements, NoiseModel, readings_warnings, repeat_groups
 from casadical.data.metrics import residual_unit
 from casadical.data.repeatability import robust_spread
 from casadical.errors import CalibrationError
-from casadical.kinematics.constraints import project_onto_relations
 from casadical.kinematics.lie import invert_transform, rotvec_from_rotation
 from casadical.kinematics.model import Relation, Robot
-from casadical.kinematics.relations import relation_errors, validate_relations
+from casadical.kinematics.relations import validate_relations
 from casadical.methods import Method, free
 from casadical.methods import method as method_record
 from casadical.methods.lm import Options
@@ -50,9 +49,6 @@ from casadical.problem import LARGE_POSES, Problem, Repeats, cost, weighted_resi
 from casadical.result import Result, Solution
 from casadical.threads import single_blas_thread
 from casadical.unknowns import Unknowns
-
-_START_TOLERANCE = (1e-10, 1e-8)
-"""Relation errors (rad, mm) of a start below which it is not projected first."""
 
 LOG = logging.getLogger("casadical")
 
@@ -200,7 +196,8 @@ def _calibrate(
         if measurements.contacts and not any(nm.startswith("tool.") for nm in unknowns.hold):
             start = camera_start(start, framed.data, notes)
         if keeps:
-            start, rels = _prepare_relations(start, rels, notes)
+            start, rels, said = prepared_relations(start, rels)
+            notes += said
         problem = Problem(
             nominal=start,
             given=framed.robot,
@@ -426,49 +423,6 @@ def _relations(model: Robot, relations: tuple[Relation, ...] | None) -> tuple[Re
     return rels
 
 
-def _prepare_relations(model: Robot, relations: tuple[Relation, ...], notes: list[str]) -> tuple[Robot, tuple]:
-    """The start projected onto the relations if it breaks them, and the relations
-    reduced to an independent set."""
-    errs = relation_errors(model, relations)
-    worst = [e for e in errs if e.angle_rad > _START_TOLERANCE[0] or e.distance_mm > _START_TOLERANCE[1]]
-    if worst:
-        e = max(worst, key=lambda e: max(e.angle_rad * 1000.0, e.distance_mm))
-        model = project_onto_relations(model, relations)
-        if any(x.broken(model.relation_tolerance) for x in worst):
-            notes.append(
-                f"the start model breaks {', '.join(x.relation.label() for x in worst)} (up to "
-                f"{np.degrees(e.angle_rad):.3g} deg, {e.distance_mm:.3g} mm in {e.relation.label()}); "
-                "it was projected onto the relations first"
-            )
-    unreached = [e for e in relation_errors(model, relations) if e.broken(model.relation_tolerance)]
-    if unreached:
-        # a relation the nearest relation-keeping model does not keep cannot hold with the
-        # others between these axes (parallel axes intersect only as one line): bad input
-        e = max(unreached, key=lambda e: max(e.angle_rad * 1000.0, e.distance_mm))
-        raise CalibrationError(
-            f"relations: {', '.join(x.relation.label() for x in unreached)} cannot hold together with the other "
-            f"relations between these axes: the nearest model that keeps the rest breaks "
-            f"{e.relation.label()} by {np.degrees(e.angle_rad):.3g} deg and {e.distance_mm:.3g} mm"
-            + (
-                " (parallel axes meet only as one line: declare coaxial instead)"
-                if _parallel_meet(e.relation, relations)
-                else ""
-            )
-        )
-    kept, dropped = independent_relations(model, relations)
-    if dropped:
-        notes.append(f"{', '.join(r.label() for r in dropped)} implied by the other relations; dropped")
-    return model, tuple(kept)
-
-
-def _parallel_meet(rel: Relation, relations: tuple[Relation, ...]) -> bool:
-    """``rel`` asks two axes the relations also declare parallel to meet."""
-    if rel.kind not in ("intersecting", "concurrent"):
-        return False
-    parallel = [set(r.joints) for r in relations if r.kind == "parallel"]
-    return any(len(set(rel.joints) & p) >= 2 for p in parallel)
-
-
 def _warn_outside_ranges(problem: Problem) -> None:
     for message in readings_warnings(problem.nominal, problem.data):
         warnings.warn(message, stacklevel=4)
@@ -542,10 +496,8 @@ def _solve(
     if result.fit is None or free_fit.cost_final > 0.5 * result.fit.dof * vopts.fit_threshold**2:
         free_start = free.solve(problem.replace(relations=()))
         best_free = min((free_fit, free_start), key=lambda s: s.cost_final)
-    rels = tuple(problem.relations or ())
     try:
-        restart = project_onto_relations(best_free.robot, rels)
-        promise = predicted_cost(problem, restart, rels)
+        restart, promise = projected_promise(problem, best_free.robot)
     except CalibrationError:
         return result
     second = None

@@ -8,8 +8,13 @@ simply emptied (no eviction order to keep).
 
 from __future__ import annotations
 
+import dataclasses
+import enum
+import hashlib
 from collections.abc import Callable, Hashable
-from typing import Generic, TypeVar
+from typing import Any, Generic, TypeVar
+
+import numpy as np
 
 T = TypeVar("T")
 
@@ -37,3 +42,80 @@ class Memo(Generic[T]):
             self._values.clear()
         value = self._values[key] = make()
         return value
+
+
+_PLAIN = frozenset({type(None), bool, int, float, complex, str, bytes})
+
+
+class _UnkeyedError(Exception):
+    """A value of a type whose content :func:`content_digest` does not know."""
+
+
+def content_digest(value: Any) -> bytes | None:
+    """A digest of everything ``value`` holds (16 bytes), or None where it holds something
+    whose content is not plain data.
+
+    Dataclasses by their fields (and type), tuples, lists, sets and dicts by their items,
+    arrays by dtype, shape and bytes, numbers, strings, enums and None by value: two values
+    of equal digests are equal in every field, so a pure function of them may be
+    remembered under it. Anything else (an object with state of its own) gives None, and
+    the caller computes afresh: a missed field can cost time, never a wrong answer.
+    """
+    h = hashlib.blake2b(digest_size=16)
+    try:
+        _feed(h, value)
+    except _UnkeyedError:
+        return None
+    return h.digest()
+
+
+_FIELDS: dict[type, tuple[str, ...]] = {}
+
+
+def _feed(h: Any, v: Any) -> None:
+    t = type(v)
+    if t in _PLAIN or isinstance(v, enum.Enum):
+        h.update(f"{t.__name__}:{v!r};".encode())
+        return
+    if t is np.ndarray:
+        if v.dtype.hasobject:
+            raise _UnkeyedError
+        h.update(f"a{v.dtype.str}{v.shape};".encode())
+        h.update(v if v.flags.c_contiguous else np.ascontiguousarray(v))
+        return
+    if t is tuple or t is list:
+        if all(type(x) in _PLAIN for x in v):  # ranges, tolerances, names: their repr is exact
+            h.update(f"{t.__name__}{v!r};".encode())
+            return
+        h.update(f"{t.__name__}{len(v)}[".encode())
+        for x in v:
+            _feed(h, x)
+        h.update(b"]")
+        return
+    names = _FIELDS.get(t)
+    if names is None and dataclasses.is_dataclass(t):
+        names = _FIELDS[t] = tuple(f.name for f in dataclasses.fields(t))
+    if names is not None:
+        # the plain fields' values at once, at the end (their places marked by None among
+        # the others: one update instead of one a field)
+        h.update(f"d{t.__qualname__}(".encode())
+        plain: list[Any] = []
+        for name in names:
+            x = getattr(v, name)
+            if type(x) in _PLAIN:
+                plain.append(x)
+            else:
+                plain.append(...)
+                _feed(h, x)
+        h.update(f"){plain!r};".encode())
+    elif isinstance(v, np.generic) and not v.dtype.hasobject:
+        h.update(f"g{v.dtype.str}:".encode() + v.tobytes())
+    elif isinstance(v, (set, frozenset, dict)):
+        # unordered: the items' own digests, sorted
+        pairs = v.items() if isinstance(v, dict) else ((x, b"") for x in v)
+        parts = [(content_digest(k), b if b == b"" else content_digest(b)) for k, b in pairs]
+        if any(a is None or b is None for a, b in parts):
+            raise _UnkeyedError
+        h.update(f"{t.__name__}{len(parts)}{{".encode() + b"".join(a + b for a, b in sorted(parts)) + b"}")
+    else:
+        raise _UnkeyedError

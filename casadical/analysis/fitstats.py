@@ -20,8 +20,10 @@ from casadical.coordinates.jacobian import (
     weighted_triangular,
 )
 from casadical.coordinates.modelset import joint_maps, model_set_basis
+from casadical.kinematics.constraints import project_onto_relations
 from casadical.kinematics.model import Robot
 from casadical.kinematics.relations import relation_rank, relation_rows
+from casadical.memo import Memo, content_digest
 from casadical.problem import Problem
 from casadical.result import RelationTest, Solution
 
@@ -87,6 +89,30 @@ def predicted_cost(problem: Problem, robot: Robot, relations: tuple | None) -> f
     r, R, rq = free_triangular(robot, problem)
     fit = SetFit.of(R, model_set_basis(robot, relations, problem.unknowns))
     return 0.5 * float(r @ r) - fit.predicted_decrease(rq)
+
+
+_PROMISES: Memo[tuple[Robot, float]] = Memo(8)
+
+
+def projected_promise(problem: Problem, free_robot: Robot) -> tuple[Robot, float]:
+    """The free fit ``free_robot`` projected onto the problem's relations, and the cost one
+    Gauss-Newton step from there reaches in the models that keep them
+    (:func:`predicted_cost`): where a relation-keeping fit that failed restarts. Remembered
+    by content: every relation-keeping method of these data restarts from the same point.
+
+    Raises
+    ------
+    CalibrationError
+        Where the projection fails.
+    """
+    rels = tuple(problem.relations or ())
+
+    def make() -> tuple[Robot, float]:
+        restart = project_onto_relations(free_robot, rels)
+        return restart, predicted_cost(problem, restart, rels)
+
+    key = content_digest((problem, free_robot))
+    return make() if key is None else _PROMISES.get(key, make)
 
 
 def wald(free_robot: Robot, cov: NDArray[np.float64], rel) -> tuple[float, int] | None:
@@ -188,6 +214,26 @@ def _instrument_unknowns(data) -> int:
     return sum(i.unknowns for i, rows in zip(data.instruments, data.instrument_rows()) if rows.size)
 
 
+_WALDS: Memo[dict[str, tuple[float, int]]] = Memo(8)
+
+
+def free_walds(
+    problem: Problem, free_robot: Robot, T_free: NDArray[np.float64], R_f: NDArray[np.float64] | None = None
+) -> dict[str, tuple[float, int]]:
+    """Each relation's Wald statistic and degrees of freedom at the free fit ``free_robot``
+    (:func:`wald`, the covariance of ``R_f``, the free triangular factor there where None),
+    by relation label. Remembered by content: every relation-keeping fit of these data
+    tested against one free fit reads the same."""
+
+    def make() -> dict[str, tuple[float, int]]:
+        R = free_triangular(free_robot, problem)[1] if R_f is None else R_f
+        cov = SetFit.of(R, T_free).covariance()
+        return {rel.label(): one for rel in problem.relations or () if (one := wald(free_robot, cov, rel)) is not None}
+
+    key = content_digest((problem, free_robot, T_free, R_f))
+    return dict(make() if key is None else _WALDS.get(key, make))
+
+
 def relation_test(
     problem: Problem,
     chi2: float,
@@ -235,13 +281,11 @@ def relation_test(
     rejected: list[str] = []
     if p_f < alpha:
         # which relations: each one alone, by its Wald test at the free fit
-        R_f = free_triangular(free_fit.robot, problem)[1] if own is None else at_free.R
-        cov_free = SetFit.of(R_f, T_free).covariance()
-        raw: dict[str, tuple[float, int, float]] = {}
-        for rel in rels:
-            one = wald(free_fit.robot, cov_free, rel)
-            if one is not None:
-                raw[rel.label()] = (one[0], one[1], float(fdtrc(one[1], m - p_free, one[0] / one[1] / s2)))
+        R_f = None if own is None else at_free.R
+        raw = {
+            label: (stat, dof, float(fdtrc(dof, m - p_free, stat / dof / s2)))
+            for label, (stat, dof) in free_walds(problem, free_fit.robot, T_free, R_f).items()
+        }
         # Holm's step-down correction, family-wise level alpha over the relations: the
         # i-th smallest p-value is multiplied by (n - i), and the adjusted values kept
         # increasing; a relation is rejected when its adjusted p-value is below alpha

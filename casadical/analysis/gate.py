@@ -20,7 +20,7 @@ from casadical.coordinates.modelset import axes_turned_to, model_set_basis
 from casadical.data.measurements import sample_configurations, simulate
 from casadical.kinematics.lie import adjoint_from_transform, transform_from_twist
 from casadical.kinematics.model import Robot
-from casadical.memo import Memo
+from casadical.memo import Memo, content_digest
 from casadical.problem import Problem
 
 REFERENCE_POSES = 60
@@ -227,6 +227,25 @@ def _directions_below(
     return T @ (W @ E[:, lam < ratio])
 
 
+_GATES: Memo[Gate] = Memo(8)
+_FACTORS: Memo[NDArray[np.float64]] = Memo(4)
+
+
+def _start_factor(problem: Problem) -> NDArray[np.float64]:
+    """``R`` of the data's weighted free-basis Jacobian at the start model (read-only):
+    the same for every model set of these data, so the free method's gate and the
+    relation-keeping methods' share it."""
+    p = problem
+
+    def make() -> NDArray[np.float64]:
+        R = free_triangular(p.nominal, p)[1]
+        R.flags.writeable = False
+        return R
+
+    key = content_digest((p.nominal, p.data, p.noise, p.unknowns, p.weights, p.repeats))
+    return make() if key is None else _FACTORS.get(key, make)
+
+
 def gate(
     problem: Problem,
     keeps_relations: bool,
@@ -235,7 +254,23 @@ def gate(
 ) -> Gate:
     """Identifiability of the method's model set on these data, at the start model, and
     whether the data are enough to check a fit of it (``min_redundancy`` equations per
-    direction)."""
+    direction).
+
+    Remembered by the content of its arguments (:func:`~casadical.memo.content_digest`):
+    the methods a study or a comparison runs on the same data and start share one gate per
+    model set (the relation-keeping methods' is one); each caller gets its own lists."""
+    key = content_digest((problem, keeps_relations, reference_poses, min_redundancy))
+
+    def make() -> Gate:
+        return _gate(problem, keeps_relations, reference_poses, min_redundancy)
+
+    g = make() if key is None else _GATES.get(key, make)
+    return dataclasses.replace(
+        g, unobserved=list(g.unobserved), unidentified=list(g.unidentified), notes=list(g.notes), weak=list(g.weak)
+    )
+
+
+def _gate(problem: Problem, keeps_relations: bool, reference_poses: int, min_redundancy: float) -> Gate:
     robot = problem.nominal
     names = problem.coordinate_names()
     n_ref = max(reference_poses, len(names))
@@ -243,7 +278,7 @@ def gate(
     J_kind, unobserved, limits = _reference(problem, orientation, n_ref)
     hold = frozenset(unobserved) | problem.hold
     T = model_set_basis(robot, problem.relations if keeps_relations else None, problem.unknowns.holding(hold))
-    J = free_triangular(robot, problem)[1]
+    J = _start_factor(problem)
     expected = _expected_rank(J_kind, T)
     rank = SetFit.of(J, T).rank
     notes = []

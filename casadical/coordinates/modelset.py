@@ -22,7 +22,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from casadical.coordinates.jacobian import StepBasis, axis_feet
-from casadical.kinematics.constraints import Structure, constraint_arrays, constraint_set
+from casadical.errors import CalibrationError
+from casadical.kinematics.constraints import Structure, constraint_arrays, constraint_set, project_onto_relations
 from casadical.kinematics.lie import (
     adjoint_from_transform,
     adjoint_of_twist,
@@ -37,7 +38,8 @@ from casadical.kinematics.lie import (
     twist_from_transform,
 )
 from casadical.kinematics.model import Relation, Robot
-from casadical.memo import Memo
+from casadical.kinematics.relations import relation_errors
+from casadical.memo import Memo, content_digest
 from casadical.unknowns import TOOL_NAMES, Unknowns, screw_joints, target_columns
 
 _MAPS: Memo[tuple[list[NDArray[np.float64]], list[NDArray[np.float64]]]] = Memo(64)
@@ -392,3 +394,74 @@ def axes_turned_to(robot: Robot, start: Robot, joints: Iterable[int]) -> Robot:
             u0 = start.twists[i, :3] / np.linalg.norm(start.twists[i, :3])
             tw[i, :3] = np.linalg.norm(v) * u0
     return robot.with_twists(tw)
+
+
+START_TOLERANCE = (1e-10, 1e-8)
+"""Relation errors (rad, mm) of a start below which it is not projected first."""
+
+_PREPARED: Memo[tuple[Robot | None, tuple[Relation, ...], tuple[str, ...]]] = Memo(8)
+
+
+def prepared_relations(
+    model: Robot, relations: tuple[Relation, ...]
+) -> tuple[Robot, tuple[Relation, ...], tuple[str, ...]]:
+    """The start projected onto the relations if it breaks them, the relations reduced to
+    an independent set, and what was done (notes). Remembered by content: the
+    relation-keeping methods a study or a comparison runs from one start share it.
+
+    Raises
+    ------
+    CalibrationError
+        Where the nearest model that keeps the others breaks a relation (they cannot hold
+        together between these axes).
+    """
+
+    def make() -> tuple[Robot | None, tuple[Relation, ...], tuple[str, ...]]:
+        projected, kept, notes = _prepared(model, relations)
+        return (projected if projected is not model else None), kept, notes
+
+    key = content_digest((model, relations))
+    projected, kept, notes = make() if key is None else _PREPARED.get(key, make)
+    return (model if projected is None else projected), kept, notes
+
+
+def _prepared(model: Robot, relations: tuple[Relation, ...]) -> tuple[Robot, tuple[Relation, ...], tuple[str, ...]]:
+    notes = []
+    errs = relation_errors(model, relations)
+    worst = [e for e in errs if e.angle_rad > START_TOLERANCE[0] or e.distance_mm > START_TOLERANCE[1]]
+    if worst:
+        e = max(worst, key=lambda e: max(e.angle_rad * 1000.0, e.distance_mm))
+        model = project_onto_relations(model, relations)
+        if any(x.broken(model.relation_tolerance) for x in worst):
+            notes.append(
+                f"the start model breaks {', '.join(x.relation.label() for x in worst)} (up to "
+                f"{np.degrees(e.angle_rad):.3g} deg, {e.distance_mm:.3g} mm in {e.relation.label()}); "
+                "it was projected onto the relations first"
+            )
+    unreached = [e for e in relation_errors(model, relations) if e.broken(model.relation_tolerance)]
+    if unreached:
+        # a relation the nearest relation-keeping model does not keep cannot hold with the
+        # others between these axes (parallel axes intersect only as one line): bad input
+        e = max(unreached, key=lambda e: max(e.angle_rad * 1000.0, e.distance_mm))
+        raise CalibrationError(
+            f"relations: {', '.join(x.relation.label() for x in unreached)} cannot hold together with the other "
+            f"relations between these axes: the nearest model that keeps the rest breaks "
+            f"{e.relation.label()} by {np.degrees(e.angle_rad):.3g} deg and {e.distance_mm:.3g} mm"
+            + (
+                " (parallel axes meet only as one line: declare coaxial instead)"
+                if _parallel_meet(e.relation, relations)
+                else ""
+            )
+        )
+    kept, dropped = independent_relations(model, relations)
+    if dropped:
+        notes.append(f"{', '.join(r.label() for r in dropped)} implied by the other relations; dropped")
+    return model, tuple(kept), tuple(notes)
+
+
+def _parallel_meet(rel: Relation, relations: tuple[Relation, ...]) -> bool:
+    """``rel`` asks two axes the relations also declare parallel to meet."""
+    if rel.kind not in ("intersecting", "concurrent"):
+        return False
+    parallel = [set(r.joints) for r in relations if r.kind == "parallel"]
+    return any(len(set(rel.joints) & p) >= 2 for p in parallel)
