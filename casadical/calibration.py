@@ -42,6 +42,7 @@ from casadical.errors import CalibrationError
 from casadical.kinematics.lie import invert_transform, rotvec_from_rotation
 from casadical.kinematics.model import Relation, Robot
 from casadical.kinematics.relations import validate_relations
+from casadical.memo import digests_held
 from casadical.methods import Method, free
 from casadical.methods import method as method_record
 from casadical.methods.lm import Options
@@ -144,16 +145,19 @@ def calibrate(
         loss=loss,
         validation_register=validation_register,
     )
+    # a calibration's problems are its own: their digests are kept for its memos
     try:
-        if not unknowns.compliance:
-            return _calibrate(model, measurements, method, unknowns, reference, validation, **kw)
-        method_record(method).check(unknowns, options)
-        _check_inputs(model, measurements, validation, validation_register)
+        with digests_held():
+            if not unknowns.compliance:
+                return _calibrate(model, measurements, method, unknowns, reference, validation, **kw)
+            method_record(method).check(unknowns, options)
+            _check_inputs(model, measurements, validation, validation_register)
 
-        def fit(m: Robot, u: Unknowns, ref: Result | None) -> Result:
-            return _calibrate(m, measurements, method, u, ref, validation, **kw)
+            def fit(m: Robot, u: Unknowns, ref: Result | None) -> Result:
+                return _calibrate(m, measurements, method, u, ref, validation, **kw)
 
-        return fit_with_compliance(model, measurements, unknowns, reference, fit, (verdict or VerdictOptions()).alpha)
+            alpha = (verdict or VerdictOptions()).alpha
+            return fit_with_compliance(model, measurements, unknowns, reference, fit, alpha)
     finally:
         forget_last_block()  # the solver's last block served the tests; not held beyond the call
 

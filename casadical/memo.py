@@ -8,10 +8,12 @@ simply emptied (no eviction order to keep).
 
 from __future__ import annotations
 
+import contextvars
 import dataclasses
 import enum
 import hashlib
-from collections.abc import Callable, Hashable
+from collections.abc import Callable, Hashable, Iterator
+from contextlib import contextmanager
 from typing import Any, Generic, TypeVar
 
 import numpy as np
@@ -71,6 +73,52 @@ def content_digest(value: Any) -> bytes | None:
 
 _FIELDS: dict[type, tuple[str, ...]] = {}
 
+_HELD: contextvars.ContextVar[dict[int, tuple[Any, bytes]] | None] = contextvars.ContextVar(
+    "casadical_digests", default=None
+)
+
+
+@contextmanager
+def digests_held() -> Iterator[None]:
+    """Within it, each dataclass instance's digest is kept with the instance (by identity):
+    one calibration digests its problem, models and readings for several of its memos, and
+    walks each once. Only for a span in which nothing digested is changed in place (a
+    calibration's own problems); nested spans are the outermost's."""
+    if _HELD.get() is not None:
+        yield
+        return
+    token = _HELD.set({})
+    try:
+        yield
+    finally:
+        _HELD.reset(token)
+
+
+def _instance_digest(v: Any, names: tuple[str, ...]) -> bytes:
+    """A dataclass instance's own digest (fed to its container's: the same whether it was
+    kept or walked)."""
+    held = _HELD.get()
+    if held is not None:
+        hit = held.get(id(v))
+        if hit is not None and hit[0] is v:
+            return hit[1]
+    h = hashlib.blake2b(digest_size=16)
+    h.update(f"d{type(v).__qualname__}(".encode())
+    # the plain fields' values at once, at the end (the others' places marked among them)
+    plain: list[Any] = []
+    for name in names:
+        x = getattr(v, name)
+        if type(x) in _PLAIN:
+            plain.append(x)
+        else:
+            plain.append(...)
+            _feed(h, x)
+    h.update(f"){plain!r};".encode())
+    d = h.digest()
+    if held is not None:
+        held[id(v)] = (v, d)  # the instance kept too: its id is not reused within the span
+    return d
+
 
 def _feed(h: Any, v: Any) -> None:
     t = type(v)
@@ -96,18 +144,7 @@ def _feed(h: Any, v: Any) -> None:
     if names is None and dataclasses.is_dataclass(t):
         names = _FIELDS[t] = tuple(f.name for f in dataclasses.fields(t))
     if names is not None:
-        # the plain fields' values at once, at the end (their places marked by None among
-        # the others: one update instead of one a field)
-        h.update(f"d{t.__qualname__}(".encode())
-        plain: list[Any] = []
-        for name in names:
-            x = getattr(v, name)
-            if type(x) in _PLAIN:
-                plain.append(x)
-            else:
-                plain.append(...)
-                _feed(h, x)
-        h.update(f"){plain!r};".encode())
+        h.update(_instance_digest(v, names))
     elif isinstance(v, np.generic) and not v.dtype.hasobject:
         h.update(f"g{v.dtype.str}:".encode() + v.tobytes())
     elif isinstance(v, (set, frozenset, dict)):

@@ -4,6 +4,8 @@ new computation and an equal one reads the first's answer."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -12,7 +14,8 @@ from casadical.analysis import fitstats
 from casadical.analysis import gate as gate_module
 from casadical.calibration import calibrate
 from casadical.coordinates import modelset
-from casadical.memo import content_digest
+from casadical.memo import content_digest, digests_held
+from casadical.problem import Problem
 from casadical.study.trial import STUDY_VERDICT
 from tests.conftest import load_problem
 
@@ -41,6 +44,26 @@ def test_the_digest_is_of_the_content_and_every_field_counts():
     # an object whose state is its own: no digest, so nothing is remembered under it
     assert content_digest((robot, object())) is None
     assert content_digest({"x": lambda: 0}) is None
+
+
+def test_a_calibrations_span_walks_each_instance_once_and_digests_alike():
+    """Inside :func:`~casadical.memo.digests_held` an instance's digest is the one it had
+    when first met (so one calibration walks its problem once), the same digest as outside;
+    outside, an edit in place is seen at once."""
+    robot = load_problem("ur5_nominal")
+    rng = np.random.default_rng(2)
+    data = simulate(robot, sample_configurations(robot, 20, rng), NoiseModel(), rng)
+    problem = Problem(nominal=robot, data=data)
+    outside = content_digest((problem, True))
+    with digests_held():
+        assert content_digest((problem, True)) == outside
+        data.position[3, 1] += 1.0  # not done inside a calibration: the span keeps what it saw
+        assert content_digest((problem, True)) == outside
+        # a new instance over the same arrays is walked: it sees the edit
+        assert content_digest((Problem(nominal=robot, data=dataclasses.replace(data)), True)) != outside
+    assert content_digest((problem, True)) != outside
+    data.position[3, 1] -= 1.0
+    assert content_digest((problem, True)) == outside
 
 
 @pytest.fixture
