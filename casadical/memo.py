@@ -12,6 +12,7 @@ import contextvars
 import dataclasses
 import enum
 import hashlib
+import weakref
 from collections.abc import Callable, Hashable, Iterator
 from contextlib import contextmanager
 from typing import Any, Generic, TypeVar
@@ -73,7 +74,7 @@ def content_digest(value: Any) -> bytes | None:
 
 _FIELDS: dict[type, tuple[str, ...]] = {}
 
-_HELD: contextvars.ContextVar[dict[int, tuple[Any, bytes]] | None] = contextvars.ContextVar(
+_HELD: contextvars.ContextVar[dict[int, tuple[weakref.ref, bytes]] | None] = contextvars.ContextVar(
     "casadical_digests", default=None
 )
 
@@ -100,7 +101,7 @@ def _instance_digest(v: Any, names: tuple[str, ...]) -> bytes:
     held = _HELD.get()
     if held is not None:
         hit = held.get(id(v))
-        if hit is not None and hit[0] is v:
+        if hit is not None and hit[0]() is v:
             return hit[1]
     h = hashlib.blake2b(digest_size=16)
     h.update(f"d{type(v).__qualname__}(".encode())
@@ -116,7 +117,10 @@ def _instance_digest(v: Any, names: tuple[str, ...]) -> bytes:
     h.update(f"){plain!r};".encode())
     d = h.digest()
     if held is not None:
-        held[id(v)] = (v, d)  # the instance kept too: its id is not reused within the span
+        try:  # by a weak reference: an instance the call drops is not kept, and its id, reused, not mistaken for it
+            held[id(v)] = (weakref.ref(v), d)
+        except TypeError:  # an instance that takes no weak reference is walked each time
+            pass
     return d
 
 
