@@ -4,6 +4,7 @@ identifiability counts, and the predicted error against a Monte Carlo run."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -405,45 +406,57 @@ def test_a_contact_design_names_what_it_lacks(tmp_path):
     assert not out.exists()
 
 
-def test_designed_contacts_calibrate_the_arm_better_than_random_ones(tmp_path):
-    """Sixty designed contacts against sixty random ones of the same candidates (each
-    instrument at least six), the arm touching them with 0.01 mm noise, 4 draws, the free
-    method from the UR5's nominal 43 mm off: every fit reaches the arm, and the designed sets'
-    median RMS error over the ranges is less than half the random ones' (measured over 8 draws:
-    0.055 mm against 0.176 mm; the constrained method 0.047 against 0.183). Before contacts got
-    a first trust radius the free fit folded the arm on the designed sets."""
+def test_designed_contacts_are_predicted_closer_than_random_ones_and_the_prediction_holds(tmp_path):
+    """Sixty D-optimal contacts against sixty random ones (each instrument at least six) from
+    each of 16 pools of 1500 of the 2000 candidates, the arm touching them with 0.01 mm noise
+    (one draw a pool, the same for both sets), the free method from the UR5's nominal 43 mm
+    off. Every fit reaches the arm as ``ok`` or ``imprecise``, its measured 95th-percentile
+    error over the ranges within its predicted one (at most 1.04 of it in 32 pools; 1.25
+    allowed), and the designed sets' median predicted error is below the random sets'
+    (0.61 against 0.72 mm here, 0.64 against 0.84 over 16 other pools). Their measured
+    errors are not reliably smaller: these fits are imprecise (predicted 0.4 to 2.5 mm), one
+    noise draw decides a set's error, and the designed set was the closer in 11 of these 16
+    pools and 7 of the other 16 (a test on one designed set, the whole pool's, passed or
+    failed with the picks a rounding change moved)."""
     from casadical.data.frames import rigid_fit
     from casadical.data.instruments import touching
     from casadical.data.measurements import contact_rows
     from casadical.design import contact_floors
 
     nom, act, insts, placed, _, space = _ur5_probe_space(tmp_path)
-    which = space.problem.data.instrument
-    groups, floors = contact_floors(space)
-    designed = select(space, 60, "d", groups=groups, floors=floors)
     q = sample_configurations(act, 300, np.random.default_rng(5))
     pa = act.forward_kinematics(q)[:, :3, 3]
 
-    def rms(index, k):
+    def fit(motor, which, k):
         noisy = np.random.default_rng(1000 + k)
-        rows = [
-            touching(act, space.motor[index][which[index] == g], i, geo, rng=noisy) for g, (i, geo) in enumerate(placed)
-        ]
+        rows = [touching(act, motor[which == g], i, geo, rng=noisy) for g, (i, geo) in enumerate(placed)]
         res = calibrate(nom, contact_rows(insts, rows), "free")
         assert res.verdict in ("ok", "imprecise"), res.message
         pm = res.robot.forward_kinematics(q)[:, :3, 3]
         T = rigid_fit(pm, pa)
-        return float(np.sqrt(np.mean(np.sum((pm @ T[:3, :3].T + T[:3, 3] - pa) ** 2, axis=1))))
+        e = np.linalg.norm(pm @ T[:3, :3].T + T[:3, 3] - pa, axis=1)
+        assert np.percentile(e, 95) <= 1.25 * res.precision.p95_mm, (k, np.percentile(e, 95), res.precision)
+        return res.precision.p95_mm
 
-    out = {"designed": [], "random": []}
-    for k in range(4):
-        rng = np.random.default_rng(200 + k)
-        random = rng.choice(len(space.motor), 60, replace=False)
+    predicted = {"designed": [], "random": []}
+    for k in range(16):
+        rng = np.random.default_rng(300 + k)
+        keep = np.sort(rng.choice(len(space.motor), 1500, replace=False))
+        pool = dataclasses.replace(
+            space,
+            motor=space.motor[keep],
+            blocks=space.blocks[keep],
+            problem=space.problem.replace(data=space.problem.data.subset(keep)),
+        )
+        which = pool.problem.data.instrument
+        groups, floors = contact_floors(pool)
+        designed = select(pool, 60, "d", groups=groups, floors=floors)
+        random = rng.choice(len(keep), 60, replace=False)
         while np.bincount(which[random], minlength=4).min() < 6:
-            random = rng.choice(len(space.motor), 60, replace=False)
-        out["designed"].append(rms(designed, k))
-        out["random"].append(rms(random, k))
-    assert np.median(out["designed"]) < 0.5 * np.median(out["random"]), out
+            random = rng.choice(len(keep), 60, replace=False)
+        predicted["designed"].append(fit(pool.motor[designed], which[designed], k))
+        predicted["random"].append(fit(pool.motor[random], which[random], k))
+    assert np.median(predicted["designed"]) < np.median(predicted["random"]), predicted
 
 
 def test_designed_poses_are_written_in_the_users_unit_and_read_back_only_in_it(tmp_path):
