@@ -513,6 +513,58 @@ def calibrate_phases(calls: int = 100) -> dict[str, float]:
     return _per_call(spent, total, calls)
 
 
+def shared_path(problem: Problem, runs: int = 40) -> dict[str, float]:
+    """The free solve's time, the part of it in the calls ``scipy_lm`` makes too (the model
+    update ``apply_step`` and the compiled kernel's blocks), and scipy's time (CPU ms,
+    medians, the two solves alternated): ``scipy_lm / shared`` is what ``scipy_lm / free``
+    would be if the free method's own Python (its bases, pivots, trust steps,
+    normal-equation products and loop) cost nothing."""
+    import casadical.coordinates.jacobian as jacobian_module
+    import casadical.methods.lm as lm_module
+
+    spent = [0.0]
+    step, blocks = lm_module.apply_step, jacobian_module._compiled_blocks
+
+    def timed_step(*a: Any, **k: Any) -> Any:
+        t0 = time.process_time()
+        try:
+            return step(*a, **k)
+        finally:
+            spent[0] += time.process_time() - t0
+
+    def timed_blocks(*a: Any, **k: Any) -> Iterator[Any]:
+        it = blocks(*a, **k)
+        while True:
+            t0 = time.process_time()
+            try:
+                b = next(it)
+            except StopIteration:
+                spent[0] += time.process_time() - t0
+                return
+            spent[0] += time.process_time() - t0
+            yield b
+
+    out: dict[str, list[float]] = {"free_ms": [], "shared_ms": [], "scipy_lm_ms": []}
+    lm_module.apply_step, jacobian_module._compiled_blocks = timed_step, timed_blocks  # type: ignore[assignment]
+    try:
+        for r in range(runs + 5):
+            spent[0] = 0.0
+            t0 = time.process_time()
+            REGISTRY["free"](problem)
+            free_s, shared_s = time.process_time() - t0, spent[0]
+            t0 = time.process_time()
+            scipy_lm(problem)
+            if r >= 5:  # five to warm up
+                out["free_ms"].append(1e3 * free_s)
+                out["shared_ms"].append(1e3 * shared_s)
+                out["scipy_lm_ms"].append(1e3 * (time.process_time() - t0))
+    finally:
+        lm_module.apply_step, jacobian_module._compiled_blocks = step, blocks  # type: ignore[assignment]
+    m = {k: statistics.median(v) for k, v in out.items()}
+    m["scipy_lm_over_shared"] = m["scipy_lm_ms"] / m["shared_ms"]
+    return m
+
+
 def study_trial_phases(trials: int) -> dict[str, float]:
     """A fig4 trial's time and what it spends in its phases (ms per trial, the mean over
     ``trials`` trials after two to warm up): the gate, the methods' solves, the tests of
@@ -698,6 +750,7 @@ def _main() -> None:
         ratios["scipy_trust_constr_over_explicit"] = report["scipy_trust_constr_ms"] / report["explicit_ms"]
         ratios["scipy_trust_constr_gn_over_explicit"] = report["scipy_trust_constr_gn_ms"] / report["explicit_ms"]
     report["ratios"] = ratios
+    report["shared_path"] = shared_path(problem)
     report["calibrate_phases_ms"] = calibrate_phases()
     report["study_trial_ms"] = study_trial_phases(max(2, args.reps // 4))
     report["design"] = design_timing(nominal, max(1, args.reps // 10))
@@ -735,6 +788,12 @@ def _main() -> None:
             f"  position-only {v['position_only_ms']:7.2f} ms {v['position_only_iterations']:3d} it "
             f"{v['position_only_verdict']}"
         )
+    sp = report["shared_path"]
+    print(
+        f"free solve {sp['free_ms']:.2f} ms, of which {sp['shared_ms']:.2f} in the calls scipy_lm makes too "
+        f"(model update, kernel blocks); scipy_lm {sp['scipy_lm_ms']:.2f} ms: scipy_lm / free would be "
+        f"{sp['scipy_lm_over_shared']:.2f} were the free method's own Python free"
+    )
     cp = report["calibrate_phases_ms"]
     print(
         "calibrate(free) of 100 poses, ms: "
