@@ -37,7 +37,7 @@ from casadical.data.frames import in_base_frame, registration
 from casadical.data.instruments import contacts_note
 from casadical.data.measurements import REPEAT_TOLERANCE, Measurements, NoiseModel, readings_warnings, repeat_groups
 from casadical.data.metrics import residual_unit
-from casadical.data.repeatability import robust_spread
+from casadical.data.repeatability import COPY_SPREAD, robust_spread
 from casadical.errors import CalibrationError
 from casadical.kinematics.lie import invert_transform, rotvec_from_rotation
 from casadical.kinematics.model import Relation, Robot
@@ -364,7 +364,12 @@ def _weigh_repeats(problem: Problem, g: Gate, robot: Robot) -> tuple[Problem, Ga
     note = (
         f"{n - G} of the {n} rows repeat a configuration (the same target at joint values within "
         f"{REPEAT_TOLERANCE[0]:g} rad, {REPEAT_TOLERANCE[1]:g} mm): counted as {G} configurations, each by its mean; "
-        f"the repeats spread {np.sqrt(s2):.3g} times the stated noise about their means"
+        + (
+            f"the repeats spread {np.sqrt(s2):.3g} times the stated noise about their means"
+            if np.sqrt(s2) > 2 * COPY_SPREAD
+            else "the repeats are copies of one another (they spread by rounding alone): rows entered more than once, "
+            "not the robot measured again"
+        )
         + (
             f", significantly more than it (p = {p_more:.2g}): the robot's repeatability or a misread (a target "
             "column left out), not the instrument, limits a measurement; the fit test counts every row at the "

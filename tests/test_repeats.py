@@ -61,7 +61,25 @@ def test_a_file_passed_twice_gives_the_answer_of_the_file_once(method):
             # the jittered copy moves each row by about 1e-3 mm, 0.05 of the noise
             p_rel = 3e-2 if jitter else 1e-3
             assert twice.relations_test.p_value == pytest.approx(once.relations_test.p_value, rel=p_rel)
-        assert "30 of the 60 rows repeat a configuration" in " ".join(twice.notes)
+        said = " ".join(twice.notes)
+        assert "30 of the 60 rows repeat a configuration" in said
+        if not jitter:  # copies: said so, and no configuration named a blunder by its rounding
+            assert "copies of one another" in said and "blunders" not in said, said
+
+
+@pytest.mark.parametrize("name", ["robot6", "ur5"])
+def test_copies_of_rows_are_said_to_be_copies_not_blunders(name):
+    """Every row three times over (a file pasted thrice): the repeats' deviations are rounding
+    (1e-16 of a millimetre), whose ratios to one another the blunder test read as spreads far
+    beyond the others' and named a third of the configurations blunders. The note says they
+    are copies, and names none."""
+    nom, act = load_problem(f"{name}_nominal"), load_problem(f"{name}_actual" if name == "ur5" else "robot6_strict")
+    for seed in range(3):
+        d = measured(act, 30, seed, NoiseModel())
+        res = calibrate(nom, d.subset(np.repeat(np.arange(d.n_poses), 3)), "free")
+        said = " ".join(res.notes)
+        assert res.verdict == "ok" and "60 of the 90 rows repeat a configuration" in said, said
+        assert "copies of one another" in said and "blunders" not in said, said
 
 
 def test_the_relation_test_keeps_its_size_on_a_file_passed_twice():

@@ -33,6 +33,11 @@ from casadical.kinematics.lie import rotvec_from_rotation
 BLUNDER_ALPHA = 1e-3
 """Family-wise level at which a configuration's repeats are named as a blunder group."""
 
+COPY_SPREAD = 1e-6
+"""A spread below this, per component (a millionth of the stated noise in a calibration's
+units, a nanometre in a repeatability report's mm), is rounding: repeats that are copies of
+one another (a file passed twice), whose spreads differ by rounding alone, are no blunders."""
+
 
 def robust_spread(
     ss: NDArray[np.float64], dof: NDArray[np.float64], alpha: float = BLUNDER_ALPHA
@@ -43,7 +48,9 @@ def robust_spread(
     groups' mask. Groups with no degree of freedom take no part."""
     from scipy.special import fdtrc
 
-    ss, dof = np.asarray(ss, float), np.asarray(dof, float)
+    dof = np.asarray(dof, float)
+    # the rounding of exact copies is no spread (their ratios to one another are noise of 1e-30)
+    ss = np.maximum(np.asarray(ss, float), COPY_SPREAD**2 * dof)
     live = dof > 0
     out = np.zeros(ss.size, bool)
     G = int(live.sum())
