@@ -42,9 +42,13 @@ class Memo(Generic[T]):
         except KeyError:
             pass
         if len(self._values) >= self._limit:
-            self._values.clear()
+            self.clear()
         value = self._values[key] = make()
         return value
+
+    def clear(self) -> None:
+        """Forget every value."""
+        self._values.clear()
 
 
 _PLAIN = frozenset({type(None), bool, int, float, complex, str, bytes})
@@ -152,11 +156,10 @@ def _feed(h: Any, v: Any) -> None:
     elif isinstance(v, np.generic) and not v.dtype.hasobject:
         h.update(f"g{v.dtype.str}:".encode() + v.tobytes())
     elif isinstance(v, (set, frozenset, dict)):
-        # unordered: the items' own digests, sorted
-        pairs = v.items() if isinstance(v, dict) else ((x, b"") for x in v)
-        parts = [(content_digest(k), b if b == b"" else content_digest(b)) for k, b in pairs]
-        if any(a is None or b is None for a, b in parts):
+        # unordered: the items' own digests (a dict's item: its key's and its value's), sorted
+        parts = [content_digest(x) for x in (v.items() if isinstance(v, dict) else v)]
+        if None in parts:
             raise _UnkeyedError
-        h.update(f"{t.__name__}{len(parts)}{{".encode() + b"".join(a + b for a, b in sorted(parts)) + b"}")
+        h.update(f"{t.__name__}{len(parts)}{{".encode() + b"".join(sorted(parts)) + b"}")  # type: ignore[arg-type]
     else:
         raise _UnkeyedError

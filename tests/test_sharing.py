@@ -66,19 +66,18 @@ def test_a_calibrations_span_walks_each_instance_once_and_digests_alike():
     assert content_digest((problem, True)) == outside
 
 
+def _forgotten() -> None:
+    """Every memo of the shared work emptied: what follows is made afresh."""
+    for memo in (gate_module._GATES, gate_module._FACTORS, fitstats._WALDS, fitstats._PROMISES, modelset._PREPARED):
+        memo.clear()
+
+
 @pytest.fixture
 def counted(monkeypatch):
     """Counts of the shared computations made (not read back): gate, start factor, Wald
     tests, restart promise, prepared relations."""
     calls = dict.fromkeys(("gate", "factor", "walds", "promise", "prepared"), 0)
-    for module, memo in (
-        (gate_module, "_GATES"),
-        (gate_module, "_FACTORS"),
-        (fitstats, "_WALDS"),
-        (fitstats, "_PROMISES"),
-        (modelset, "_PREPARED"),
-    ):
-        getattr(module, memo)._values.clear()
+    _forgotten()
     for module, name, key in (
         (gate_module, "_gate", "gate"),
         (gate_module, "free_triangular", "factor"),
@@ -94,17 +93,6 @@ def counted(monkeypatch):
 
         monkeypatch.setattr(module, name, spy)
     return calls
-
-
-def _forgotten() -> None:
-    for module, memo in (
-        (gate_module, "_GATES"),
-        (gate_module, "_FACTORS"),
-        (fitstats, "_WALDS"),
-        (fitstats, "_PROMISES"),
-        (modelset, "_PREPARED"),
-    ):
-        getattr(module, memo)._values.clear()
 
 
 def _summary(res) -> tuple:
