@@ -257,10 +257,9 @@ def test_the_covariance_and_the_fit_test_match_a_monte_carlo_spread():
     assert np.mean(ratios) == pytest.approx(1.0, abs=0.02)
 
 
-def test_a_camera_beside_tracker_positions():
-    """A tracker's positions of the camera's origin beside the images: both fitted, the arm
-    recovered exactly, the residuals' unit said for both."""
-    nom, act = (load_problem(x) for x in PAIRS["ur5"])
+def _beside_tracker(act):
+    """Images of 40 configurations, then a tracker's positions of the camera's origin at 30
+    others."""
     data, _ = images(act, camera("hand"), configurations=40)
     from casadical import simulate
 
@@ -275,10 +274,40 @@ def test_a_camera_beside_tracker_positions():
         },
         instrument=np.concatenate([data.instrument, np.full(30, -1)]),
     )
+    return both
+
+
+def test_a_camera_beside_tracker_positions():
+    """A tracker's positions of the camera's origin beside the images: both fitted, the arm
+    recovered exactly, the residuals' unit said for both."""
+    nom, act = (load_problem(x) for x in PAIRS["ur5"])
+    both = _beside_tracker(act)
     res = calibrate(nom, both, "free", register=False)
     assert res.verdict in ("ok", "imprecise"), res.message
     assert aligned_error(act, res.robot) < 1e-6
     assert res.residual_unit == "mm (px on the camera's rows)"
+
+
+def test_a_position_unit_converts_the_trackers_rows_not_the_pixels(tmp_path):
+    """The images beside the tracker's positions written in metres and read so: every row
+    as it was (the pixels and board points untouched by the unit, the positions in mm).
+    Before, such a file (a tracker's x, y, z columns beside the images') read every camera
+    row's pixel as (0, 0) at board point 0."""
+    both = _beside_tracker(load_problem(PAIRS["ur5"][1]))
+    save_measurements(both, tmp_path / "m.csv", position_unit="m")
+    back = load_measurements(tmp_path / "m.csv", 6, ReadOptions(position_unit="m"), instruments=both.instruments)
+    cams = both.camera_rows()
+    assert cams.sum() > 100 and (~cams).sum() == 30
+    np.testing.assert_allclose(back.position[cams], both.position[cams], rtol=1e-15)
+    np.testing.assert_allclose(back.position[~cams], both.position[~cams], rtol=1e-14)
+    assert np.array_equal(back.instrument, both.instrument)
+    import csv
+
+    rows = list(csv.DictReader(line for line in (tmp_path / "m.csv").open() if not line.startswith("#")))
+    written = np.array([[float(r["u"]), float(r["v"])] for r in rows if r["u"]])
+    assert np.array_equal(written, both.position[cams, :2])  # pixels, as they are
+    tracker = np.array([[float(r[c]) for c in "xyz"] for r in rows if r["x"]])
+    np.testing.assert_allclose(tracker * 1000.0, both.position[~cams], rtol=1e-14)  # metres
 
 
 BOARD = "board = { columns = 9, rows = 6, square_mm = 30 }"

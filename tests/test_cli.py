@@ -328,6 +328,7 @@ def test_the_parsers_choices_are_the_librarys():
     from casadical.analysis.precision import ACCURACY_SIGMAS
     from casadical.analysis.robust import LOSSES
     from casadical.cli import choices
+    from casadical.data.measurements import POSITION_UNITS
     from casadical.design import CRITERIA
     from casadical.io.measurements import MAX_POSES
     from casadical.methods import REGISTRY
@@ -337,6 +338,7 @@ def test_the_parsers_choices_are_the_librarys():
     assert choices.LOSSES == LOSSES and choices.CRITERIA == CRITERIA
     assert choices.ACCURACY_SIGMAS == ACCURACY_SIGMAS and choices.MAX_POSES == MAX_POSES
     assert choices.UNKNOWN_FLAGS == Unknowns.FLAGS
+    assert choices.POSITION_UNITS == tuple(POSITION_UNITS)
 
 
 def test_the_command_line_imports_only_what_the_command_uses():

@@ -327,3 +327,18 @@ def test_a_lengths_pairs_designed_beat_random_ones(tmp_path, length_mm):
         assert np.allclose(np.linalg.norm(p[0::2] - p[1::2], axis=1), length_mm, atol=1e-6)
     refused = run_cli("design", "problems/ur5_nominal.toml", *args, "--geometry=bar=1,2,3", "--output", out)
     one_line_error(refused, "a length has no place to give")
+
+
+def test_distances_are_read_in_the_files_position_unit(tmp_path):
+    """A wire sensor's distances written in centimetres and read so are the distances in
+    mm; read in mm the declared file is refused."""
+    act = load_problem("ur5_actual")
+    data, _ = wire_data(act, poses=20)
+    f = tmp_path / "cm.csv"
+    save_measurements(data, f, position_unit="cm")
+    written = [float(line.rsplit(",", 1)[1]) for line in f.read_text().splitlines()[3:]]
+    np.testing.assert_allclose(written, data.position[:, 0] / 10.0, rtol=1e-15)
+    back = load_measurements(f, 6, ReadOptions(position_unit="cm"), instruments=(WIRE,))
+    np.testing.assert_allclose(back.position, data.position, rtol=1e-14)
+    with pytest.raises(CalibrationError, match="give --position-unit cm"):
+        load_measurements(f, 6, instruments=(WIRE,))

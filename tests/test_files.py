@@ -116,10 +116,10 @@ def test_study_values_of_the_wrong_type_are_refused(tmp_path) -> None:
 def test_a_huge_csv_field_is_a_one_line_error(tmp_path) -> None:
     save_measurements(measured(load_problem("robot6_strict"), 3), tmp_path / "d.csv")
     lines = (tmp_path / "d.csv").read_text().splitlines()
-    lines[2] = "x" * 200_000 + lines[2][1:]
+    lines[3] = "x" * 200_000 + lines[3][1:]  # the first row, below the units' lines and the header
     (tmp_path / "d.csv").write_text("\n".join(lines) + "\n")
     r = run_cli("residuals", PROBLEMS / "robot6_strict.toml", tmp_path / "d.csv")
-    one_line_error(r, "line 3", "is not a number")
+    one_line_error(r, "line 4", "is not a number")
     assert len(r.stderr) < 400
 
 

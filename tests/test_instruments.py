@@ -290,7 +290,8 @@ def test_the_command_line_calibrates_a_contacts_file_with_its_instruments_file(t
     data = contact_data(act, placed, rng=np.random.default_rng(1))
     save_measurements(data, tmp_path / "probe.csv", orientation=False, comment="touch probe, session 1")
     lines = (tmp_path / "probe.csv").read_text().splitlines()
-    assert lines[1].startswith("# joint unit: rad") and lines[2] == "q1,q2,q3,q4,q5,q6,instrument"
+    assert lines[1].startswith("# joint unit: rad") and lines[2] == "# position unit: mm"
+    assert lines[3] == "q1,q2,q3,q4,q5,q6,instrument"
     (tmp_path / "fixtures.toml").write_text(INSTRUMENTS_TOML)
     r = run_cli(
         "calibrate",

@@ -154,9 +154,50 @@ def test_a_measurement_file_declares_its_joint_unit_and_is_held_to_it(tmp_path: 
             load_measurements(f, r.n, ReadOptions(joint_unit="deg"), rot)
         np.testing.assert_allclose(load_measurements(f, r.n, None, rot).motor, data.motor, rtol=1e-13)
         # undeclared, or declared after the header (not searched for in the rows): as asked
-        body = f.read_text().splitlines(keepends=True)[1:]
+        body = f.read_text().splitlines(keepends=True)[2:]  # below the joint and position units' lines
         f.write_text("".join(body))
         assert np.allclose(load_measurements(f, r.n, ReadOptions(joint_unit="deg"), rot).motor[:, rot],
                            np.radians(data.motor[:, rot]))  # fmt: skip
         f.write_text(body[0] + "# joint unit: deg\n" + "".join(body[1:]))
         np.testing.assert_allclose(load_measurements(f, r.n, None, rot).motor, data.motor, rtol=1e-13)
+
+
+def test_positions_are_read_in_their_unit_and_a_declared_position_unit_is_held_to_it(tmp_path: Path) -> None:
+    """Positions written in metres, centimetres, micrometres or inches (the unit's comment
+    line after the joint unit's) read back in that unit are the data in mm, and the data
+    say which unit they were given in; read in mm the file is refused in one line naming
+    the file, the line and the flag; without the line, read as asked. On the paper's robot
+    and the SCARA (a prismatic joint, whose reading stays mm)."""
+    from casadical.data.measurements import POSITION_UNITS
+
+    for name in ("robot6_strict", "scara_strict"):
+        r = load_problem(name)
+        data = simulate(r, sample_configurations(r, 20, np.random.default_rng(4)))
+        for unit in ("m", "cm", "um", "in"):
+            f = tmp_path / f"{name}_{unit}.csv"
+            save_measurements(data, f, position_unit=unit)
+            lines = f.read_text().splitlines(keepends=True)
+            assert lines[1] == f"# position unit: {unit}\n"
+            x = float(lines[3].split(",")[r.n])  # the first row's x, as written
+            assert x == pytest.approx(data.position[0, 0] / POSITION_UNITS[unit][0], rel=1e-15)
+            back = load_measurements(f, r.n, ReadOptions(position_unit=unit))
+            np.testing.assert_allclose(back.position, data.position, rtol=1e-14)
+            np.testing.assert_allclose(back.motor, data.motor, rtol=1e-15)
+            np.testing.assert_allclose(back.rotation, data.rotation, atol=1e-14)
+            assert back.position_unit == unit
+            said = rf"{f.name}: line 2: its positions are in {unit}, read here as mm: give --position-unit {unit}$"
+            with pytest.raises(CalibrationError, match=said):
+                load_measurements(f, r.n)
+            f.write_text(lines[0] + "".join(lines[2:]))  # undeclared: read as asked
+            np.testing.assert_allclose(load_measurements(f, r.n, ReadOptions(position_unit=unit)).position,
+                                       data.position, rtol=1e-14)  # fmt: skip
+            plain = load_measurements(f, r.n)
+            np.testing.assert_allclose(plain.position * POSITION_UNITS[unit][0], data.position, rtol=1e-14)
+            assert plain.position_unit == "mm"
+        save_measurements(data, tmp_path / "mm.csv")
+        assert "# position unit: mm\n" in (tmp_path / "mm.csv").read_text()
+        refused = r"line 2: its positions are in mm, read here as m: give --position-unit mm$"
+        with pytest.raises(CalibrationError, match=refused):
+            load_measurements(tmp_path / "mm.csv", r.n, ReadOptions(position_unit="m"))
+    with pytest.raises(CalibrationError, match=r"^position_unit: expected one of mm, m, cm, um, in, got 'km'$"):
+        ReadOptions(position_unit="km")

@@ -101,14 +101,41 @@ def test_swapped_target_labels_are_named_with_their_rows(method):
     assert m.rms_mm < 3 * TRACKER.position_mm
 
 
-def test_positions_in_metres_are_named(tmp_path):
-    """A tracker file whose positions are in metres (a unit the reader cannot see)."""
-    act, data = _data("iiwa14_actual", 60, 2)
-    save_measurements(dataclasses.replace(data, position=data.position / 1000.0), tmp_path / "m.csv")
-    r = run_cli("calibrate", PROBLEMS / "iiwa14_nominal.toml", tmp_path / "m.csv", "--output", tmp_path / "c.toml",
-                "--json")  # fmt: skip
-    out = json.loads(r.stdout)
-    assert r.returncode == 4 and out["mistakes"][0]["name"].startswith("the measured positions are in metres")
+@pytest.mark.parametrize("robot", ["iiwa14", "ur5"])
+def test_positions_in_metres_are_named_and_read_with_their_unit(tmp_path, robot):
+    """A tracker file (positions only) whose positions are in metres and do not say so:
+    ``poor-fit`` (exit 4) naming metres read as millimetres and ``--position-unit m``, no
+    model written; with the flag, the calibration of the file in mm (the same cost, ok).
+    The reverse, a file in mm read with ``--position-unit m``: named against the unit read
+    (millimetres read as metres, ``--position-unit mm``)."""
+    act, data = _data(f"{robot}_actual", 60, 2)
+    data = dataclasses.replace(data, has_orientation=np.zeros(data.n_poses, bool))
+    save_measurements(data, tmp_path / "mm.csv", orientation=False)
+    save_measurements(data, tmp_path / "m.csv", orientation=False, position_unit="m")
+    for f in ("mm.csv", "m.csv"):  # as a tracker exports them: no unit line
+        lines = (tmp_path / f).read_text().splitlines(keepends=True)
+        assert lines[1].startswith("# position unit:")
+        (tmp_path / f).write_text(lines[0] + "".join(lines[2:]))
+
+    def calibrated(f: str, *flags):
+        out = tmp_path / "c.toml"
+        out.unlink(missing_ok=True)
+        r = run_cli("calibrate", PROBLEMS / f"{robot}_nominal.toml", tmp_path / f, *flags, "--output", out, "--json")
+        return r.returncode, json.loads(r.stdout), out.exists()
+
+    code, ref, written = calibrated("mm.csv")
+    assert code == 0 and ref["verdict"] == "ok" and written, ref["message"]
+    code, out, written = calibrated("m.csv")
+    assert code == 4 and out["verdict"] == "poor-fit" and not written
+    assert out["mistakes"][0]["name"] == "the measured positions are in metres, read as millimetres"
+    assert "state their unit (--position-unit m)" in out["message"]
+    code, out, written = calibrated("m.csv", "--position-unit", "m")
+    assert code == 0 and out["verdict"] == "ok" and written, out["message"]
+    assert out["cost_final"] == pytest.approx(ref["cost_final"], rel=1e-9)
+    code, out, written = calibrated("mm.csv", "--position-unit", "m")
+    assert code == 4 and out["verdict"] == "poor-fit" and not written
+    assert out["mistakes"][0]["name"] == "the measured positions are in millimetres, read as metres"
+    assert "state their unit (--position-unit mm)" in out["message"]
 
 
 def test_no_mistake_is_named_where_none_explains_it():

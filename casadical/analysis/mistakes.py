@@ -28,7 +28,7 @@ from numpy.typing import NDArray
 from scipy.optimize import linear_sum_assignment
 
 from casadical.data.frames import registration
-from casadical.data.measurements import Measurements, NoiseModel, row_poses
+from casadical.data.measurements import POSITION_UNITS, Measurements, NoiseModel, row_poses
 from casadical.data.metrics import pose_residuals
 from casadical.errors import CalibrationError
 from casadical.kinematics.lie import invert_transform
@@ -60,8 +60,6 @@ mistake of centimetres from one of millimetres, at a bounded cost on any file.""
 REFIT = Options(max_iterations=60)
 """The candidates' refits: a wrong candidate need not converge to be refuted."""
 
-LENGTH_UNITS = ((1e3, "metres"), (1e-3, "micrometres"), (25.4, "inches"), (10.0, "centimetres"))
-"""(factor to mm, unit) of the measured positions' unit mistakes tested."""
 
 AMBIGUOUS = 1.5
 """Other corrections whose refit is within this factor of the best one's are named beside
@@ -249,11 +247,20 @@ def _candidates(robot: Robot, data: Measurements) -> Iterator[tuple[str, str, Me
         dataclasses.replace(data, position=data.position * np.array([1.0, 1.0, -1.0])),
         1.0,
     )
-    for factor, unit in LENGTH_UNITS:
+    # the positions' unit mistaken: every other unit the reader knows, named against the
+    # one the positions were read in
+    read, read_name = POSITION_UNITS[data.position_unit]
+    lengths = ~data.camera_rows()  # a camera row's cells are a pixel and a board point
+    for code, (per_unit, name) in POSITION_UNITS.items():
+        if code == data.position_unit:
+            continue
+        factor = per_unit / read
+        position = data.position.copy()
+        position[lengths] *= factor
         yield (
-            f"the measured positions are in {unit}, read as millimetres",
-            "convert the positions to millimetres",
-            dataclasses.replace(data, position=data.position * factor),
+            f"the measured positions are in {name}, read as {read_name}",
+            f"state their unit (--position-unit {code})",
+            dataclasses.replace(data, position=position, position_unit=code),
             factor,
         )
 

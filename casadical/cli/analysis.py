@@ -15,6 +15,7 @@ from casadical.cli.common import (
     named_joints,
     noise_from,
     read_data,
+    read_options,
     targets_from,
     unknowns_from,
 )
@@ -233,7 +234,7 @@ def _identify_targets(args: argparse.Namespace, robot: Any, motor: np.ndarray, s
 
 def cmd_repeatability(args: argparse.Namespace) -> None:
     from casadical.data.repeatability import repeatability
-    from casadical.io.measurements import ReadOptions, load_measurements
+    from casadical.io.measurements import load_measurements
 
     rotational = None
     n = None
@@ -241,7 +242,7 @@ def cmd_repeatability(args: argparse.Namespace) -> None:
     if args.model:
         robot = load_model(args.model, args)
         rotational, n, names = robot.rotational, robot.n, named_joints(robot)
-    opts = ReadOptions(args.joint_unit, args.euler, args.orientation_unit)
+    opts = read_options(args)
     data = load_measurements(args.data, n, opts, rotational, names)
     try:
         rep = repeatability(data, rotational)

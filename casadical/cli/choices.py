@@ -1,7 +1,7 @@
 """The choices and limits the command line offers, as plain constants: the parser needs
 them before any numerics are imported. Each equals the library's own (``tests/test_cli.py``
 checks it): the method registry, the robust losses, the design criteria, the default
-accuracy, the optional unknowns and the row limit."""
+accuracy, the optional unknowns, the row limit and the position units."""
 
 from __future__ import annotations
 
@@ -22,3 +22,6 @@ UNKNOWN_FLAGS = ("ratios", "couplings", "screw_pitch", "offsets", "compliance")
 
 MAX_POSES = 1_000_000
 """``casadical.io.measurements.MAX_POSES``."""
+
+POSITION_UNITS = ("mm", "m", "cm", "um", "in")
+"""``casadical.data.measurements.POSITION_UNITS``' keys."""

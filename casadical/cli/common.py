@@ -11,7 +11,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, NoReturn
 
-from casadical.cli.choices import MAX_POSES, UNKNOWN_FLAGS
+from casadical.cli.choices import MAX_POSES, POSITION_UNITS, UNKNOWN_FLAGS
 from casadical.errors import CalibrationError
 
 if TYPE_CHECKING:
@@ -228,6 +228,13 @@ def reading_arguments(s: argparse.ArgumentParser) -> None:
     s.add_argument(
         "--orientation-unit", choices=["rad", "deg"], default="rad", help="unit of rx,ry,rz and a,b,c columns"
     )
+    s.add_argument(
+        "--position-unit",
+        choices=POSITION_UNITS,
+        default="mm",
+        help="unit of the x,y,z and distance columns, converted to mm as they are read (a file may declare its "
+        "own: # position unit: m)",
+    )
 
 
 def instruments_argument(s: argparse.ArgumentParser) -> None:
@@ -281,13 +288,23 @@ def named_joints(robot: Any) -> tuple[str, ...] | None:
     return names if all(names) and len(set(names)) == len(names) else None
 
 
+def read_options(args: argparse.Namespace) -> Any:
+    """The :class:`~casadical.io.measurements.ReadOptions` of the command's reading flags."""
+    from casadical.io.measurements import ReadOptions
+
+    return ReadOptions(
+        getattr(args, "joint_unit", "rad"),
+        getattr(args, "euler", None),
+        getattr(args, "orientation_unit", "rad"),
+        getattr(args, "position_unit", "mm"),
+    )
+
+
 def read_data(path: str, robot: Any, args: argparse.Namespace) -> Any:
     """A measurement file read with the command's units and Euler convention."""
-    from casadical.io.measurements import ReadOptions, load_measurements
+    from casadical.io.measurements import load_measurements
 
-    opts = ReadOptions(
-        getattr(args, "joint_unit", "rad"), getattr(args, "euler", None), getattr(args, "orientation_unit", "rad")
-    )
+    opts = read_options(args)
     instruments = ()
     if getattr(args, "instruments", None):
         from casadical.io.instruments import load_instruments

@@ -18,6 +18,15 @@ from casadical.errors import CalibrationError
 from casadical.kinematics.lie import rotation_from_rotvec
 from casadical.kinematics.model import Robot
 
+POSITION_UNITS: dict[str, tuple[float, str]] = {
+    "mm": (1.0, "millimetres"),
+    "m": (1000.0, "metres"),
+    "cm": (10.0, "centimetres"),
+    "um": (1e-3, "micrometres"),
+    "in": (25.4, "inches"),
+}
+"""The units measured positions may be given in: (millimetres per unit, name)."""
+
 
 @dataclass(frozen=True, eq=False)
 class Measurements:
@@ -46,6 +55,10 @@ class Measurements:
         its position and orientation cells are not read), or -1 for a measured pose.
     instruments : tuple of Instrument
         The instruments the contact rows refer to (:mod:`casadical.data.instruments`).
+    position_unit : str
+        The unit the positions were given in (a key of :data:`POSITION_UNITS`), before
+        they were converted to the millimetres every array here holds: what a mistaken
+        unit is named against.
     """
 
     motor: NDArray[np.float64]
@@ -57,9 +70,14 @@ class Measurements:
     payload: NDArray[np.float64] | None = None
     instrument: NDArray[np.int_] | None = None
     instruments: tuple[Instrument, ...] = ()
+    position_unit: str = "mm"
 
     def __post_init__(self) -> None:
         N = self.motor.shape[0]
+        if self.position_unit not in POSITION_UNITS:
+            raise CalibrationError(
+                f"measurements.position_unit: expected one of {', '.join(POSITION_UNITS)}, got {self.position_unit!r}"
+            )
         if self.target is None:
             object.__setattr__(self, "target", np.full(N, -1, dtype=int))
         if self.instrument is not None:
@@ -164,6 +182,7 @@ class Measurements:
             None if self.payload is None else self.payload[index],
             None if self.instrument is None else self.instrument[index],
             self.instruments,
+            self.position_unit,
         )
 
     def with_frame(self, T: NDArray[np.float64]) -> Measurements:

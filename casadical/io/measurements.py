@@ -3,7 +3,10 @@ measurement. The joint columns may carry the model's joint names instead, in the
 order (``shoulder_pan_joint,...``), as a controller's log does.
 
 Joint readings are motor angles where the model has a transmission, otherwise joint values
-(rad, or degrees with ``joint_unit="deg"``; mm for prismatic joints); position in mm.
+(rad, or degrees with ``joint_unit="deg"``; mm for prismatic joints); positions and a
+distance column in mm, or in the unit ``position_unit`` gives (m, cm, um, in), converted to
+mm as they are read. A comment line ``# joint unit: deg`` or ``# position unit: m`` before
+the header declares the file's unit: read in another, the file is refused.
 The orientation columns are one of: ``qw,qx,qy,qz`` (unit quaternion), ``rx,ry,rz``
 (rotation vector), ``a,b,c`` (Euler angles in a declared scipy convention), a controller's
 own: ``A,B,C`` (KUKA: Z-Y-X Euler angles, degrees) or ``W,P,R`` (Fanuc: fixed X-Y-Z,
@@ -31,7 +34,7 @@ from scipy.spatial.transform import Rotation
 
 from casadical.data.camera import check_pixels
 from casadical.data.instruments import MEASURED_DISTANCE, Instrument
-from casadical.data.measurements import Measurements
+from casadical.data.measurements import POSITION_UNITS, Measurements
 from casadical.errors import CalibrationError
 from casadical.io.files import read_text, write_text_atomic
 from casadical.kinematics.lie import quaternion_from_rotation, rotation_from_quaternion
@@ -71,16 +74,24 @@ class ReadOptions:
         (``"zyx"`` extrinsic, ``"ZYX"`` intrinsic); needed when the file has them.
     angle_unit : {"rad", "deg"}
         Unit of ``rx,ry,rz`` and ``a,b,c`` orientation columns.
+    position_unit : {"mm", "m", "cm", "um", "in"}
+        Unit of the ``x,y,z`` and ``distance`` columns (a camera's pixel columns are
+        pixels whatever it is); the positions read are in mm.
     """
 
     joint_unit: str = "rad"
     euler: str | None = None
     angle_unit: str = "rad"
+    position_unit: str = "mm"
 
     def __post_init__(self) -> None:
         for name in ("joint_unit", "angle_unit"):
             if getattr(self, name) not in ("rad", "deg"):
                 raise CalibrationError(f"{name}: expected rad or deg, got {getattr(self, name)!r}")
+        if self.position_unit not in POSITION_UNITS:
+            raise CalibrationError(
+                f"position_unit: expected one of {', '.join(POSITION_UNITS)}, got {self.position_unit!r}"
+            )
         if self.euler is not None:
             e = self.euler
             if len(e) != 3 or not (set(e) <= set("xyz") or set(e) <= set("XYZ")) or e[0] == e[1] or e[1] == e[2]:
@@ -186,6 +197,7 @@ def load_measurements(
     _check_row_count(p, bound, MEASUREMENT_LIMIT)  # before parsing: see _data_lines
     if rotational is None or any(rotational):
         _check_joint_unit(p, text, opts.joint_unit)
+    _check_position_unit(p, text, opts.position_unit)
     records = _csv_records(p, text)
     first = next(records, None)
     if first is None:
@@ -238,9 +250,8 @@ def load_measurements(
         if form == "contacts":
             vals[n : n + 3] = 0.0  # no position columns: a contact's are never read
         camera = contact and instruments[known[row[icol].strip()]].kind == "camera"
-        if camera_cols:
-            inst = instruments[touched[-1]] if camera else None
-            vals[n : n + 3] = _pixel_cells(p, k, header, row, camera_cols, inst)
+        if camera_cols:  # checked on every row: only a camera's has a pixel
+            pixel = _pixel_cells(p, k, header, row, camera_cols, instruments[touched[-1]] if camera else None)
         for c, (name, cell) in enumerate(zip(header, row)):
             cell = cell.strip()
             if c == icol or c in camera_cols or c == dcol:
@@ -271,6 +282,9 @@ def load_measurements(
                 continue
             vals[j] = v
             j += 1
+        if camera:
+            # after the pose cells, which a contact row's x, y, z (beside a tracker's rows) zero
+            vals[n : n + 3] = pixel
         if contact and instruments[touched[-1]].measures_distance:
             inst = instruments[touched[-1]]
             first = inst.kind == "distance" or paired[touched[-1]] % 2 == 0
@@ -312,14 +326,23 @@ def load_measurements(
         mask = np.ones(n, bool) if rotational is None else np.array(rotational, bool)
         m[:, mask] = np.radians(m[:, mask])
     pos = values[:, n : n + 3].copy()
+    scale = POSITION_UNITS[opts.position_unit][0]
+    if scale != 1.0:
+        # a camera row's cells are its pixel and board point; every other row's are lengths
+        # (a position, a distance, or zeros)
+        lengths = np.ones(count, bool)
+        if camera_cols:
+            lengths &= ~np.array([t >= 0 and instruments[t].kind == "camera" for t in touched], bool)
+        pos[lengths] *= scale
     pl = None if payload is None else payload[:count].copy()
     contacts = {} if icol is None else {"instrument": np.array(touched, dtype=int), "instruments": tuple(instruments)}
+    unit = {"position_unit": opts.position_unit}
     if tcol is None:
-        return Measurements(m, pos, rotation, has, payload=pl, **contacts)
+        return Measurements(m, pos, rotation, has, payload=pl, **contacts, **unit)
     order = list(dict.fromkeys(names))
     lookup = {x: i for i, x in enumerate(order)}
     index = np.array([lookup[x] for x in names])
-    return Measurements(m, pos, rotation, has, index, tuple(order), pl, **contacts)
+    return Measurements(m, pos, rotation, has, index, tuple(order), pl, **contacts, **unit)
 
 
 def _distance_cell(p: Path, k: int, row: list[str], col: int | None, inst: Instrument) -> float:
@@ -374,14 +397,19 @@ def save_measurements(
     joint_unit: str = "rad",
     rotational: tuple[bool, ...] | None = None,
     comment: str = "",
+    position_unit: str = "mm",
 ) -> None:
     """Write a measurement file (full precision); position-only rows get empty cells.
 
     ``orientation=False`` writes no orientation columns (a tracker's file); ``joint_unit
     ="deg"`` writes the rotational joints' readings (``rotational``, default all) in
-    degrees; ``comment`` lines go first, after ``#``, then the line that declares the
-    joint unit (:data:`JOINT_UNIT_COMMENT`), which :func:`load_measurements` checks.
+    degrees, ``position_unit`` the positions and distances in that unit (a camera's
+    pixels as they are); ``comment`` lines go first, after ``#``, then the lines that
+    declare the joint unit (:data:`JOINT_UNIT_COMMENT`) and the positions'
+    (:data:`POSITION_UNIT_COMMENT`), which :func:`load_measurements` checks.
     """
+    if position_unit not in POSITION_UNITS:
+        raise CalibrationError(f"position_unit: expected one of {', '.join(POSITION_UNITS)}, got {position_unit!r}")
     if orientation is False and data.has_orientation.any():
         raise CalibrationError("save_measurements: orientation=False would drop measured orientations")
     motor = data.motor.copy()
@@ -393,6 +421,7 @@ def save_measurements(
     for line in comment.splitlines():
         buf.write(f"# {line}\n")
     buf.write(joint_unit_comment(joint_unit))
+    buf.write(f"# position unit: {position_unit}\n")
     w = csv.writer(buf, lineterminator="\n")
     targets = data.uses_targets
     # contacts only: no pose columns; beside poses: their cells left empty
@@ -402,6 +431,7 @@ def save_measurements(
     payload = data.payload is not None
     names = [i.name for i in data.instruments]
     cams = data.camera_rows()
+    position = data.position / POSITION_UNITS[position_unit][0]  # a camera row's cells: below, as they are
     # the rows that state a distance: a sensor's every row, a measured length's pairs' first
     stated = np.zeros(data.n_poses, bool)
     for inst, rows in zip(data.instruments, data.instrument_rows()) if data.contacts else ():
@@ -421,13 +451,13 @@ def save_measurements(
         tcell = [data.target_names[data.target[i]] if data.target[i] >= 0 else ""] if targets else []
         pcell = [repr(float(data.payload[i]))] if payload else []
         icell = [names[data.instrument[i]] if touch else ""] if data.contacts else []
-        pose = [""] * 3 if touch else [repr(float(v)) for v in data.position[i]]
+        pose = [""] * 3 if touch else [repr(float(v)) for v in position[i]]
         numbers = [repr(float(v)) for v in motor[i]] + (pose + (qcells if orientation else []) if posed else [])
         ccell = []
         if cams.any():
             u, v, j = data.position[i]
             ccell = [str(int(j)), repr(float(u)), repr(float(v))] if cams[i] else [""] * 3
-        dcell = ([repr(float(data.position[i, MEASURED_DISTANCE]))] if stated[i] else [""]) if stated.any() else []
+        dcell = ([repr(float(position[i, MEASURED_DISTANCE]))] if stated[i] else [""]) if stated.any() else []
         w.writerow(numbers + tcell + pcell + icell + ccell + dcell)
     write_text_atomic(path, buf.getvalue())
 
@@ -517,13 +547,35 @@ def joint_unit_comment(unit: str) -> str:
 
 def declared_joint_unit(text: str) -> tuple[str, int] | None:
     """The unit a file's ``# joint unit: ...`` comment line declares and that line's
-    number (from 1), or None: among the comment and blank lines before the header, where
-    the writers put it (a million rows are not searched)."""
+    number (from 1), or None (:func:`_declared`)."""
+    return _declared(text, JOINT_UNIT_COMMENT)
+
+
+POSITION_UNIT_COMMENT = re.compile(r"#\s*position unit:\s*(" + "|".join(POSITION_UNITS) + r")\b")
+"""The comment line by which a measurement file says its positions' unit (``# position
+unit: m``): :func:`save_measurements` writes ``mm``, :func:`load_measurements` holds a
+reader to it."""
+
+
+def _declared(text: str, pattern: re.Pattern) -> tuple[str, int] | None:
+    """The unit a comment line of ``pattern`` declares and that line's number (from 1), or
+    None: among the comment and blank lines before the header, where the writers put it
+    (a million rows are not searched)."""
     for k, line in enumerate(_leading_lines(text), start=1):
-        m = JOINT_UNIT_COMMENT.match(line.strip())
+        m = pattern.match(line.strip())
         if m:
             return m.group(1), k
     return None
+
+
+def _check_position_unit(path: Path, text: str, unit: str) -> None:
+    """Refuse a file whose declared position unit is not the one it is read in."""
+    declared = _declared(text, POSITION_UNIT_COMMENT)
+    if declared is not None and declared[0] != unit:
+        raise CalibrationError(
+            f"{path}: line {declared[1]}: its positions are in {declared[0]}, read here as {unit}: "
+            f"give --position-unit {declared[0]}"
+        )
 
 
 def _leading_lines(text: str) -> Iterator[str]:
