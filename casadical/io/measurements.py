@@ -290,7 +290,7 @@ def load_measurements(
             first = inst.kind == "distance" or paired[touched[-1]] % 2 == 0
             paired[touched[-1]] += 1
             if first:
-                vals[n + MEASURED_DISTANCE] = _distance_cell(p, k, row, dcol, inst)
+                vals[n + MEASURED_DISTANCE] = _distance_cell(p, k, row, dcol, inst, opts.position_unit)
             elif dcol is not None and row[dcol].strip():
                 raise CalibrationError(
                     f"{p}: line {k}, column distance: the second row of a pair of {inst.name!r}; its distance is "
@@ -345,17 +345,17 @@ def load_measurements(
     return Measurements(m, pos, rotation, has, index, tuple(order), pl, **contacts, **unit)
 
 
-def _distance_cell(p: Path, k: int, row: list[str], col: int | None, inst: Instrument) -> float:
-    """A distance sensor's (or a measured length's first) row's distance cell, mm: a
-    positive finite number."""
+def _distance_cell(p: Path, k: int, row: list[str], col: int | None, inst: Instrument, unit: str = "mm") -> float:
+    """A distance sensor's (or a measured length's first) row's distance cell, in the file's
+    position ``unit``: a positive finite number."""
     if col is None:
         raise CalibrationError(
             f"{p}: line {k}: instrument {inst.name!r} measures distances: the file needs a distance column"
         )
     cell = row[col].strip()
-    v = _cell_value(p, k, "distance", cell, " (mm)")
+    v = _cell_value(p, k, "distance", cell, f" ({unit})")
     if v <= 0:
-        raise CalibrationError(f"{p}: line {k}, column distance: {_shown(cell)!r} is not a positive length (mm)")
+        raise CalibrationError(f"{p}: line {k}, column distance: {_shown(cell)!r} is not a positive length ({unit})")
     return v
 
 
