@@ -201,3 +201,45 @@ def test_positions_are_read_in_their_unit_and_a_declared_position_unit_is_held_t
             load_measurements(tmp_path / "mm.csv", r.n, ReadOptions(position_unit="m"))
     with pytest.raises(CalibrationError, match=r"^position_unit: expected one of mm, m, cm, um, in, got 'km'$"):
         ReadOptions(position_unit="km")
+
+
+def test_reflector_rows_beside_contacts_round_trip_and_a_tool_origin_row_is_refused_before_writing(tmp_path):
+    """A tracker's rows at three reflectors with payloads beside a touch probe's contacts
+    with a plane (their target cells empty: the tool origin touched) read back as written,
+    in mm and in cm; before, the reader refused the contacts' empty target cells, so the
+    file casadical wrote could not be read. A measured row of the tool origin beside named
+    targets cannot be written (its empty cell would read as a missing label): refused,
+    nothing written."""
+    import dataclasses
+
+    from casadical.data.instruments import Instrument
+    from casadical.data.measurements import Measurements, contact_rows
+    from tests.instruments import instrument
+
+    _, d = instrument(np.random.default_rng(1), n_poses=10)
+    d = dataclasses.replace(d, payload=np.linspace(0.0, 3.0, d.n_poses))
+    plane = Instrument("table", "plane", 0.01)
+    c = contact_rows([plane], [np.random.default_rng(2).uniform(-1, 1, (5, 6))])
+    both = Measurements(
+        np.concatenate([d.motor, c.motor]),
+        np.concatenate([d.position, c.position]),
+        np.concatenate([d.rotation, c.rotation]),
+        np.concatenate([d.has_orientation, c.has_orientation]),
+        np.concatenate([d.target, np.full(5, -1)]),
+        d.target_names,
+        np.concatenate([d.payload, np.zeros(5)]),
+        np.concatenate([np.full(d.n_poses, -1), c.instrument]),
+        (plane,),
+    )
+    for unit in ("mm", "cm"):
+        f = tmp_path / f"{unit}.csv"
+        save_measurements(both, f, position_unit=unit)
+        back = load_measurements(f, 6, ReadOptions(position_unit=unit), instruments=(plane,))
+        np.testing.assert_allclose(back.position, both.position, rtol=1e-14)
+        np.testing.assert_allclose(back.motor, both.motor, rtol=1e-15)
+        assert back.target_names == both.target_names and np.array_equal(back.target, both.target)
+        assert np.array_equal(back.instrument, both.instrument) and np.array_equal(back.payload, both.payload)
+    origin = dataclasses.replace(both, target=np.where(np.arange(both.n_poses) == 4, -1, both.target))
+    with pytest.raises(CalibrationError, match=r"row 4 measured the tool origin beside rows of named targets"):
+        save_measurements(origin, tmp_path / "origin.csv")
+    assert not (tmp_path / "origin.csv").exists()

@@ -266,9 +266,9 @@ def load_measurements(
                 j += 1
                 continue
             if c == tcol:
-                if not cell:
+                if not cell and not contact:
                     raise CalibrationError(f"{p}: line {k}, column target: empty; name the target")
-                names.append(cell)
+                names.append(cell)  # empty on a contact row: the tool origin touched it
                 continue
             if cell == "" and name in ocols:
                 vals[j] = math.nan
@@ -339,9 +339,9 @@ def load_measurements(
     unit = {"position_unit": opts.position_unit}
     if tcol is None:
         return Measurements(m, pos, rotation, has, payload=pl, **contacts, **unit)
-    order = list(dict.fromkeys(names))
+    order = list(dict.fromkeys(x for x in names if x))
     lookup = {x: i for i, x in enumerate(order)}
-    index = np.array([lookup[x] for x in names])
+    index = np.array([lookup[x] if x else -1 for x in names], dtype=int)
     return Measurements(m, pos, rotation, has, index, tuple(order), pl, **contacts, **unit)
 
 
@@ -412,6 +412,15 @@ def save_measurements(
         raise CalibrationError(f"position_unit: expected one of {', '.join(POSITION_UNITS)}, got {position_unit!r}")
     if orientation is False and data.has_orientation.any():
         raise CalibrationError("save_measurements: orientation=False would drop measured orientations")
+    if data.uses_targets:
+        # a measured row's target cell must name one (an empty one is refused as a missing
+        # label); a contact's may be empty: the tool origin touched
+        origin = np.flatnonzero((data.target < 0) & (data.instrument < 0 if data.contacts else True))
+        if origin.size:
+            raise CalibrationError(
+                f"save_measurements: row {origin[0]} measured the tool origin beside rows of named targets, which a "
+                "file cannot say (an empty target cell is a missing label): give the model a target at the tool origin"
+            )
     motor = data.motor.copy()
     if joint_unit == "deg":
         mask = np.ones(data.n_joints, bool) if rotational is None else np.array(rotational, bool)
