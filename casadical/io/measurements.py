@@ -326,23 +326,19 @@ def load_measurements(
         mask = np.ones(n, bool) if rotational is None else np.array(rotational, bool)
         m[:, mask] = np.radians(m[:, mask])
     pos = values[:, n : n + 3].copy()
-    scale = POSITION_UNITS[opts.position_unit][0]
-    if scale != 1.0:
-        # a camera row's cells are its pixel and board point; every other row's are lengths
-        # (a position, a distance, or zeros)
-        lengths = np.ones(count, bool)
-        if camera_cols:
-            lengths &= ~np.array([t >= 0 and instruments[t].kind == "camera" for t in touched], bool)
-        pos[lengths] *= scale
     pl = None if payload is None else payload[:count].copy()
     contacts = {} if icol is None else {"instrument": np.array(touched, dtype=int), "instruments": tuple(instruments)}
-    unit = {"position_unit": opts.position_unit}
     if tcol is None:
-        return Measurements(m, pos, rotation, has, payload=pl, **contacts, **unit)
-    order = list(dict.fromkeys(x for x in names if x))
-    lookup = {x: i for i, x in enumerate(order)}
-    index = np.array([lookup[x] if x else -1 for x in names], dtype=int)
-    return Measurements(m, pos, rotation, has, index, tuple(order), pl, **contacts, **unit)
+        out = Measurements(m, pos, rotation, has, payload=pl, **contacts, position_unit=opts.position_unit)
+    else:
+        order = list(dict.fromkeys(x for x in names if x))
+        lookup = {x: i for i, x in enumerate(order)}
+        index = np.array([lookup[x] if x else -1 for x in names], dtype=int)
+        out = Measurements(m, pos, rotation, has, index, tuple(order), pl, **contacts, position_unit=opts.position_unit)
+    # to mm: every row's cells are lengths (a position, a distance, or zeros) but a camera's,
+    # its pixel and board point (the array is this call's own)
+    out.position[~out.camera_rows()] *= POSITION_UNITS[opts.position_unit][0]
+    return out
 
 
 def _distance_cell(p: Path, k: int, row: list[str], col: int | None, inst: Instrument, unit: str = "mm") -> float:
